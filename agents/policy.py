@@ -1,0 +1,255 @@
+"""Policy files: a trained network plus everything needed to run it and to know where it came from.
+
+A policy file is one `torch.save` archive holding
+
+- `state_dict`: the network's weights (tensors only, so it loads with `weights_only=True`);
+- `metadata`: a JSON string (readable with any JSON tool once extracted, see
+  `read_policy_metadata`) with these fields:
+
+| field               | meaning                                                                 |
+|---------------------|-------------------------------------------------------------------------|
+| `format_version`    | version of this layout (`FORMAT_VERSION`)                               |
+| `game`              | game name (`games.GAMES` key, e.g. `"apple"`)                           |
+| `env_id`            | Gymnasium id the policy was trained on (e.g. `"humanlike/Apple-v0"`)    |
+| `observation_space` | the single-env observation space, as `space_to_dict` writes it          |
+| `action_space`      | the single-env action space, as `space_to_dict` writes it               |
+| `algorithm`         | `"dqn"`, `"distill"`, ...                                               |
+| `outputs`           | what the network returns: `"q_values"` or `"logits"`                    |
+| `network`           | the spec `agents.networks.build_network` rebuilds the module from       |
+| `alpha`             | trade-off α of a hybrid (0 = behaviour cloning), else null              |
+| `temperature`       | distillation temperature T, else null                                   |
+| `hyperparameters`   | the training configuration, as a JSON object                            |
+| `demo_episode_ids`  | ids of the demonstration episodes trained on (empty for pure RL)        |
+| `code_version`      | `git describe` of the code that trained it, else the package version    |
+| `created_at`        | UTC time of saving, ISO 8601                                            |
+
+`load_policy(path)` returns a `Policy` whose `act(observation)` takes one observation or a batch
+as the env returns it and answers one action or an array of actions (greedy: the arg-max of the
+network's outputs). A policy acts in any env of its game whose spaces match its own
+(`Policy.check_spaces`); loading it for another game is an error.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import io
+import json
+import subprocess
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from importlib import metadata as package_metadata
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import nn
+
+from agents.networks import build_network, resolve_device
+
+FORMAT_VERSION = 1
+NETWORK_OUTPUTS = ("q_values", "logits")
+
+
+def space_to_dict(space: spaces.Space) -> dict[str, Any]:
+    """A JSON-able description of a Discrete or Box space (uniform bounds kept as one number)."""
+    if isinstance(space, spaces.Discrete):
+        return {"type": "Discrete", "n": int(space.n), "start": int(space.start)}
+    if isinstance(space, spaces.Box):
+
+        def bound(values: np.ndarray) -> float | list[Any]:
+            flat = values.reshape(-1)
+            return float(flat[0]) if np.all(flat == flat[0]) else values.tolist()
+
+        return {
+            "type": "Box",
+            "shape": list(space.shape),
+            "dtype": str(space.dtype),
+            "low": bound(space.low),
+            "high": bound(space.high),
+        }
+    raise ValueError(f"policy files describe Discrete and Box spaces, got {space}")
+
+
+def space_from_dict(description: Mapping[str, Any]) -> spaces.Space:
+    if description["type"] == "Discrete":
+        return spaces.Discrete(description["n"], start=description["start"])
+    if description["type"] == "Box":
+        dtype = np.dtype(description["dtype"])
+        shape = tuple(description["shape"])
+        low = np.broadcast_to(np.asarray(description["low"], dtype=np.float64), shape)
+        high = np.broadcast_to(np.asarray(description["high"], dtype=np.float64), shape)
+        return spaces.Box(low=low.astype(dtype), high=high.astype(dtype), shape=shape, dtype=dtype)
+    raise ValueError(f"unknown space type {description['type']!r}")
+
+
+def code_version() -> str:
+    """`git describe --always --dirty` of the checkout this module lives in, else the installed
+    package version."""
+    try:
+        described = subprocess.run(
+            ["git", "describe", "--always", "--dirty"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        )
+        return described.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        try:
+            return package_metadata.version("humanlike")
+        except package_metadata.PackageNotFoundError:
+            return "unknown"
+
+
+@dataclass
+class Policy:
+    """A network ready to act, with its metadata (see the module docstring for the fields)."""
+
+    network: nn.Module
+    metadata: dict[str, Any]
+    device: torch.device
+
+    def __post_init__(self) -> None:
+        self.network.to(self.device).eval()
+        self.observation_space = space_from_dict(self.metadata["observation_space"])
+        self.action_space = space_from_dict(self.metadata["action_space"])
+
+    @property
+    def game(self) -> str:
+        return self.metadata["game"]
+
+    def check_spaces(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
+        """Raise ValueError unless an env with these single-env spaces can be played."""
+        if space_to_dict(observation_space) != self.metadata["observation_space"]:
+            raise ValueError(
+                f"policy for {self.game!r} expects observations {self.observation_space}, "
+                f"the env gives {observation_space}"
+            )
+        if space_to_dict(action_space) != self.metadata["action_space"]:
+            raise ValueError(
+                f"policy for {self.game!r} answers actions in {self.action_space}, "
+                f"the env takes {action_space}"
+            )
+
+    def check_env(self, env: gym.Env | gym.vector.VectorEnv) -> None:
+        """`check_spaces` for a single env or a vector env."""
+        if isinstance(env, gym.vector.VectorEnv):
+            self.check_spaces(env.single_observation_space, env.single_action_space)
+        else:
+            self.check_spaces(env.observation_space, env.action_space)
+
+    def outputs(self, observations: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """The network's outputs (Q-values or logits) for a batch of observations, without
+        gradient."""
+        batch = torch.as_tensor(np.asarray(observations), device=self.device)
+        with torch.no_grad():
+            return self.network(batch)
+
+    def act(self, observation: np.ndarray) -> int | np.ndarray:
+        """The greedy action for one observation (an int), or actions for a batch (an array)."""
+        observation = np.asarray(observation)
+        expected = self.observation_space.shape
+        if observation.shape == expected:
+            return int(self.act(observation[None])[0])
+        if observation.shape[1:] != expected:
+            raise ValueError(
+                f"observation of shape {observation.shape} is neither one observation "
+                f"{expected} nor a batch of them"
+            )
+        if not isinstance(self.action_space, spaces.Discrete):
+            raise ValueError(f"acting in {self.action_space} is not supported")
+        best = self.outputs(observation).argmax(dim=1).cpu().numpy()
+        return best + int(self.action_space.start)
+
+
+def save_policy(
+    path: str | Path,
+    network: nn.Module,
+    *,
+    game: str,
+    env_id: str,
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    algorithm: str,
+    outputs: str,
+    network_spec: Mapping[str, Any],
+    hyperparameters: Mapping[str, Any],
+    alpha: float | None = None,
+    temperature: float | None = None,
+    demo_episode_ids: Sequence[str | int] = (),
+) -> Path:
+    """Write a policy file (see the module docstring) and return its path."""
+    if not game:
+        raise ValueError("a policy needs the name of its game")
+    if outputs not in NETWORK_OUTPUTS:
+        raise ValueError(f"outputs must be one of {NETWORK_OUTPUTS}, got {outputs!r}")
+    policy_metadata = {
+        "format_version": FORMAT_VERSION,
+        "game": game,
+        "env_id": env_id,
+        "observation_space": space_to_dict(observation_space),
+        "action_space": space_to_dict(action_space),
+        "algorithm": algorithm,
+        "outputs": outputs,
+        "network": dict(network_spec),
+        "alpha": alpha,
+        "temperature": temperature,
+        "hyperparameters": dict(hyperparameters),
+        "demo_episode_ids": list(demo_episode_ids),
+        "code_version": code_version(),
+        "created_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+    }
+    state_dict = {name: tensor.detach().cpu() for name, tensor in network.state_dict().items()}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save({"metadata": json.dumps(policy_metadata), "state_dict": state_dict}, buffer)
+    path.write_bytes(buffer.getvalue())
+    return path
+
+
+def _read_archive(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no policy file at {path}")
+    try:
+        archive = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises several types for a file that is not its archive
+        raise ValueError(f"{path} is not a policy file: {error}") from error
+    if not isinstance(archive, dict) or set(archive) != {"metadata", "state_dict"}:
+        raise ValueError(f"{path} is not a policy file: missing metadata or state_dict")
+    return archive
+
+
+def _metadata_of(archive: Mapping[str, Any], path: str | Path) -> dict[str, Any]:
+    policy_metadata = json.loads(archive["metadata"])
+    if policy_metadata.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{path} has policy format {policy_metadata.get('format_version')!r}, "
+            f"this code reads {FORMAT_VERSION}"
+        )
+    return policy_metadata
+
+
+def read_policy_metadata(path: str | Path) -> dict[str, Any]:
+    """The metadata of a policy file, without building its network."""
+    return _metadata_of(_read_archive(path), path)
+
+
+def load_policy(path: str | Path, *, game: str | None = None, device: str = "cpu") -> Policy:
+    """Load a policy file to act on `device` ("auto", "cpu" or "cuda"); with `game`, refuse a
+    policy trained for another game."""
+    archive = _read_archive(path)
+    policy_metadata = _metadata_of(archive, path)
+    if game is not None and policy_metadata["game"] != game:
+        raise ValueError(
+            f"policy {Path(path).name} was trained for game {policy_metadata['game']!r}, "
+            f"not {game!r}"
+        )
+    network = build_network(policy_metadata["network"])
+    network.load_state_dict(archive["state_dict"])
+    return Policy(network=network, metadata=policy_metadata, device=resolve_device(device))
