@@ -14,7 +14,7 @@ A policy file is one `torch.save` archive holding
 | `observation_space` | the single-env observation space, as `space_to_dict` writes it          |
 | `action_space`      | the single-env action space, as `space_to_dict` writes it               |
 | `algorithm`         | `"dqn"`, `"distill"`, ...                                               |
-| `outputs`           | what the network returns: `"q_values"` or `"logits"`                    |
+| `outputs`           | what the network returns: `"q_values"`, `"logits"` or `"actions"`       |
 | `network`           | the spec `agents.networks.build_network` rebuilds the module from       |
 | `alpha`             | trade-off α of a hybrid (0 = behaviour cloning), else null              |
 | `temperature`       | distillation temperature T, else null                                   |
@@ -25,8 +25,10 @@ A policy file is one `torch.save` archive holding
 
 `load_policy(path)` returns a `Policy` whose `act(observation)` takes one observation or a batch
 as the env returns it and answers one action or an array of actions (greedy: the arg-max of the
-network's outputs). A policy acts in any env of its game whose spaces match its own
-(`Policy.check_spaces`); loading it for another game is an error.
+network's outputs; for Box actions, `"actions"` networks answer the action itself in [-1, 1],
+clipped and rescaled to the action bounds: the DDPG actor's μ(s), a Gaussian policy's mean).
+A policy acts in any env of its game whose spaces match its own (`Policy.check_spaces`); loading
+it for another game is an error.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ from torch import nn
 from agents.networks import build_network, resolve_device
 
 FORMAT_VERSION = 1
-NETWORK_OUTPUTS = ("q_values", "logits")
+NETWORK_OUTPUTS = ("q_values", "logits", "actions")
 
 
 def space_to_dict(space: spaces.Space) -> dict[str, Any]:
@@ -154,20 +156,24 @@ class Policy:
         observation = np.asarray(observation)
         expected = self.observation_space.shape
         if observation.shape == expected:
-            return int(self.act(observation[None])[0])
+            batch_action = self.act(observation[None])[0]
+            return batch_action if self.metadata["outputs"] == "actions" else int(batch_action)
         if observation.shape[1:] != expected:
             raise ValueError(
                 f"observation of shape {observation.shape} is neither one observation "
                 f"{expected} nor a batch of them"
             )
+        if isinstance(self.action_space, spaces.Box) and self.metadata["outputs"] == "actions":
+            unit = self.outputs(observation).clamp(-1.0, 1.0).cpu().numpy()
+            low, high = self.action_space.low, self.action_space.high
+            return (low + (unit + 1.0) * (high - low) / 2).astype(self.action_space.dtype)
         if not isinstance(self.action_space, spaces.Discrete):
             raise ValueError(f"acting in {self.action_space} is not supported")
         best = self.outputs(observation).argmax(dim=1).cpu().numpy()
         return best + int(self.action_space.start)
 
 
-def save_policy(
-    path: str | Path,
+def make_policy(
     network: nn.Module,
     *,
     game: str,
@@ -181,8 +187,9 @@ def save_policy(
     alpha: float | None = None,
     temperature: float | None = None,
     demo_episode_ids: Sequence[str | int] = (),
-) -> Path:
-    """Write a policy file (see the module docstring) and return its path."""
+    device: str = "cpu",
+) -> Policy:
+    """A trained network with its metadata (see the module docstring), ready to act or save."""
     if not game:
         raise ValueError("a policy needs the name of its game")
     if outputs not in NETWORK_OUTPUTS:
@@ -198,16 +205,22 @@ def save_policy(
         "network": dict(network_spec),
         "alpha": alpha,
         "temperature": temperature,
-        "hyperparameters": dict(hyperparameters),
+        "hyperparameters": json.loads(json.dumps(dict(hyperparameters))),
         "demo_episode_ids": list(demo_episode_ids),
         "code_version": code_version(),
         "created_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }
-    state_dict = {name: tensor.detach().cpu() for name, tensor in network.state_dict().items()}
+    return Policy(network=network, metadata=policy_metadata, device=resolve_device(device))
+
+
+def save_policy(policy: Policy, path: str | Path) -> Path:
+    """Write a policy file (see the module docstring) and return its path."""
+    weights = policy.network.state_dict()
+    state_dict = {name: tensor.detach().cpu() for name, tensor in weights.items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
-    torch.save({"metadata": json.dumps(policy_metadata), "state_dict": state_dict}, buffer)
+    torch.save({"metadata": json.dumps(policy.metadata), "state_dict": state_dict}, buffer)
     path.write_bytes(buffer.getvalue())
     return path
 

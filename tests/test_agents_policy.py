@@ -14,6 +14,7 @@ from agents.networks import build_network, cnn_spec, spec_for_observations
 from agents.policy import (
     FORMAT_VERSION,
     load_policy,
+    make_policy,
     read_policy_metadata,
     save_policy,
     space_from_dict,
@@ -26,8 +27,7 @@ def _cartpole_policy_file(path: Path) -> tuple[Path, torch.nn.Module, gym.vector
     spec = spec_for_observations(envs.single_observation_space, output_dim=2)
     torch.manual_seed(0)
     network = build_network(spec)
-    saved = save_policy(
-        path,
+    policy = make_policy(
         network,
         game="cartpole",
         env_id="CartPole-v1",
@@ -39,7 +39,7 @@ def _cartpole_policy_file(path: Path) -> tuple[Path, torch.nn.Module, gym.vector
         hyperparameters={"learning_rate": 1e-3},
         demo_episode_ids=["ep-1", "ep-2"],
     )
-    return saved, network, envs
+    return save_policy(policy, path), network, envs
 
 
 def test_round_trip_acts_identically_batched_and_single(tmp_path: Path) -> None:
@@ -102,7 +102,8 @@ def test_file_that_is_not_a_policy_is_refused(tmp_path: Path) -> None:
 def test_spaces_round_trip_including_byte_frames() -> None:
     frames = spaces.Box(0, 255, shape=(84, 84, 4), dtype=np.uint8)
     ram = spaces.Box(0, 255, shape=(128,), dtype=np.uint8)
-    mixed = spaces.Box(np.array([-1, 0], np.float32), np.array([1, 2], np.float32), dtype=np.float32)
+    low, high = np.array([-1, 0], np.float32), np.array([1, 2], np.float32)
+    mixed = spaces.Box(low, high, dtype=np.float32)
     for space in (frames, ram, mixed, spaces.Discrete(9), spaces.Discrete(3, start=1)):
         assert space_from_dict(space_to_dict(space)) == space
 
@@ -111,8 +112,7 @@ def test_cnn_policy_round_trip_on_byte_frames(tmp_path: Path) -> None:
     frames = spaces.Box(0, 255, shape=(84, 84, 4), dtype=np.uint8)
     spec = cnn_spec(frames.shape, output_dim=8)
     network = build_network(spec)
-    path = save_policy(
-        tmp_path / "cnn.pt",
+    cnn_policy = make_policy(
         network,
         game="gopher",
         env_id="humanlike/Gopher-v0",
@@ -123,7 +123,7 @@ def test_cnn_policy_round_trip_on_byte_frames(tmp_path: Path) -> None:
         network_spec=spec,
         hyperparameters={},
     )
-    policy = load_policy(path, game="gopher")
+    policy = load_policy(save_policy(cnn_policy, tmp_path / "cnn.pt"), game="gopher")
     batch = np.random.default_rng(1).integers(0, 256, size=(3, 84, 84, 4), dtype=np.uint8)
     with torch.no_grad():
         expected = network(torch.as_tensor(batch)).argmax(dim=1).numpy()
