@@ -1,28 +1,647 @@
-"""Apple: the paper's 2D apple-collecting game (work in progress)."""
+"""Apple: the paper's game. Steer an avatar across a field and collect apples for 30 seconds.
+
+One apple is on the field at a time. Touching it scores +1 and a new apple spawns elsewhere; an
+apple left alone for `APPLE_LIFETIME_S` seconds disappears and a new one spawns elsewhere. The game
+ticks at `FPS` = 30 steps per second, and an episode is `DURATION_S` = 30 s = 900 steps.
+
+## Action space
+
+`Discrete(9)` in the paper's order: action `i` moves the avatar by
+`(dx, dy) = (i % 3 - 1, i // 3 - 1)` times `SPEED` pixels, in screen coordinates (y points down):
+
+| action | 0 | 1 | 2 | 3 | 4 | 5 | 6 | 7 | 8 |
+|---|---|---|---|---|---|---|---|---|---|
+| (dx, dy) | (-1,-1) | (0,-1) | (1,-1) | (-1,0) | (0,0) | (1,0) | (-1,1) | (0,1) | (1,1) |
+
+Each axis moves at `SPEED` on its own, so a diagonal step covers both axes at once (a person holds
+two arrow keys). The avatar stops at the edges of the field.
+
+## Observation space
+
+With `obs_type="vector"` (the default), a `Box(8,)` of float32:
+
+| index | entry | range |
+|---|---|---|
+| 0 | avatar x / `WIDTH` | [0, 1] |
+| 1 | avatar y / `HEIGHT` | [0, 1] |
+| 2 | apple x / `WIDTH` | [0, 1] |
+| 3 | apple y / `HEIGHT` | [0, 1] |
+| 4 | the apple's time left / its lifetime | [0, 1] |
+| 5 | the episode's time left / its duration | [0, 1] |
+| 6 | (apple x - avatar x) / `WIDTH` | [-1, 1] |
+| 7 | (apple y - avatar y) / `HEIGHT` | [-1, 1] |
+
+Entries 6 and 7 repeat what 0-3 say, as the offset a policy steers by. With `obs_type="pixels"`,
+the observation is the rendered `(256, 256, 3)` uint8 frame.
+
+## Rewards
+
++1 for each apple collected, 0 otherwise; `score(...)` (the paper's metric) counts the apples.
+
+## Start and end
+
+The avatar starts in the centre; the first apple spawns at once. The episode is truncated (never
+terminated) after 900 steps. `info` carries what a scripted player or a recorder needs: `avatar`
+and `apple` positions in pixels, `apple_time_left` (steps), `apple_index` (apples spawned so far in
+the episode, minus one), `apples` (collected so far) and `collected` (this step).
+
+## Seeding
+
+An episode is fixed by a 64-bit seed and an episode counter: `reset(seed=s)` starts episode 0 of
+seed `s`, and each later `reset()` the next episode. The k-th apple of an episode is placed by a
+counter-based hash (splitmix64 over seed, episode and k) instead of a sequential random stream,
+so `AppleVectorEnv` can place the apples of thousands of games at once and still give exactly the
+trajectories of the single envs (seed `s + i` for game `i`, as `SyncVectorEnv` does).
+
+## Calibration
+
+Speed, sizes and lifetime are chosen so that the paper's numbers are reachable: the `optimal`
+bot scores within the paper's DQN range (average 36.3, maximum 53) and the `humanlike` bot near
+the paper's human average (18.7). The measured scores are in `docs/games.md`
+(`python -m bench.envs --calibrate` measures them again).
+
+The batched NumPy game core and the bots are written here by hand: no library ships this game.
+"""
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+import pygame
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
 
 from games import GameSpec, register_game
 
 FPS = 30
 DURATION_S = 30.0
+EPISODE_STEPS = int(FPS * DURATION_S)
+WIDTH = 256
+HEIGHT = 256
+SPEED = 5
+"""Pixels per step along each axis."""
+AVATAR_RADIUS = 10
+APPLE_RADIUS = 7
+PICKUP_DISTANCE = AVATAR_RADIUS + APPLE_RADIUS
+"""The apple is collected when the centres are at most this far apart (the circles touch)."""
+APPLE_LIFETIME_S = 2.0
+APPLE_LIFETIME_STEPS = int(FPS * APPLE_LIFETIME_S)
+APPLE_MARGIN = APPLE_RADIUS + 4
+"""Apples spawn at least this far inside the edges."""
+MIN_SPAWN_DISTANCE = 48
+"""A new apple spawns at least this far from the avatar along x or y (it cannot exceed a quarter
+of the spawn span, see `_AppleGames._spawn_apples`)."""
+BLINK_STEPS = FPS
+"""An apple blinks during its last second, so a person sees what `obs[4]` tells an agent."""
+
+NUM_ACTIONS = 9
+STILL = 4
+ACTION_DX = np.array([i % 3 - 1 for i in range(NUM_ACTIONS)], dtype=np.int32)
+ACTION_DY = np.array([i // 3 - 1 for i in range(NUM_ACTIONS)], dtype=np.int32)
+OBS_SIZE = 8
+
+_BACKGROUND = (92, 160, 72)
+_APPLE_COLOUR = (214, 38, 38)
+_STEM_COLOUR = (96, 60, 20)
+_AVATAR_COLOUR = (40, 90, 220)
+_AVATAR_EDGE = (250, 250, 250)
+
+
+def _splitmix64(x: npt.NDArray[np.uint64]) -> npt.NDArray[np.uint64]:
+    """One splitmix64 round (Steele, Lea, Flood 2014): a fast, well-mixed 64-bit hash."""
+    x = x + np.uint64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def apple_hash(
+    seed: npt.NDArray[np.uint64], episode: npt.NDArray[np.uint64], index: npt.NDArray[np.uint64]
+) -> npt.NDArray[np.uint64]:
+    """64 random bits for apple `index` of episode `episode` of seed `seed` (arrays broadcast)."""
+    return _splitmix64(_splitmix64(_splitmix64(seed) + episode) + index)
+
+
+class _AppleGames:
+    """The state of N Apple games and their rules, stepped all at once with NumPy.
+
+    Both `AppleEnv` (N = 1) and `AppleVectorEnv` run on this one implementation, so they cannot
+    drift apart. Positions are integer pixels, so every run is exact.
+    """
+
+    _spawn_low = APPLE_MARGIN
+    _spawn_span = WIDTH - 2 * APPLE_MARGIN
+    assert WIDTH == HEIGHT and MIN_SPAWN_DISTANCE <= _spawn_span // 4
+
+    def __init__(self, num_games: int) -> None:
+        self.num_games = num_games
+        self.seed = np.zeros(num_games, dtype=np.uint64)
+        self.episode = np.zeros(num_games, dtype=np.uint64)
+        self.avatar_x = np.zeros(num_games, dtype=np.int32)
+        self.avatar_y = np.zeros(num_games, dtype=np.int32)
+        self.apple_x = np.zeros(num_games, dtype=np.int32)
+        self.apple_y = np.zeros(num_games, dtype=np.int32)
+        self.apple_index = np.zeros(num_games, dtype=np.uint64)
+        self.apple_time_left = np.zeros(num_games, dtype=np.int32)
+        self.steps = np.zeros(num_games, dtype=np.int32)
+        self.apples = np.zeros(num_games, dtype=np.int32)
+        self.rewards = np.zeros(num_games, dtype=np.float32)
+        self.collected = np.zeros(num_games, dtype=bool)
+        self.truncated = np.zeros(num_games, dtype=bool)
+        self._move = np.zeros(num_games, dtype=np.int32)
+        self._offset_x = np.zeros(num_games, dtype=np.int32)
+        self._offset_y = np.zeros(num_games, dtype=np.int32)
+        self._respawn = np.zeros(num_games, dtype=bool)
+
+    def start_episodes(self, games: npt.NDArray[np.intp]) -> None:
+        """Put `games` at the start of their current (seed, episode)."""
+        self.avatar_x[games] = WIDTH // 2
+        self.avatar_y[games] = HEIGHT // 2
+        self.apple_index[games] = 0
+        self.steps[games] = 0
+        self.apples[games] = 0
+        self.rewards[games] = 0.0
+        self.collected[games] = False
+        self.truncated[games] = False
+        self._spawn_apples(games)
+
+    def _spawn_apples(self, games: npt.NDArray[np.intp]) -> None:
+        """Place apple `apple_index` of each game in `games`, away from its avatar.
+
+        A hashed spot within MIN_SPAWN_DISTANCE of the avatar on both axes is moved by half the
+        spawn span along each axis (wrapping), which puts it far away without a second draw.
+        """
+        bits = apple_hash(self.seed[games], self.episode[games], self.apple_index[games])
+        span = np.uint64(self._spawn_span)
+        x = ((bits & np.uint64(0xFFFFFFFF)) % span).astype(np.int32)
+        y = ((bits >> np.uint64(32)) % span).astype(np.int32)
+        near = (np.abs(x + self._spawn_low - self.avatar_x[games]) < MIN_SPAWN_DISTANCE) & (
+            np.abs(y + self._spawn_low - self.avatar_y[games]) < MIN_SPAWN_DISTANCE
+        )
+        half = self._spawn_span // 2
+        x = np.where(near, (x + half) % self._spawn_span, x) + self._spawn_low
+        y = np.where(near, (y + half) % self._spawn_span, y) + self._spawn_low
+        self.apple_x[games] = x
+        self.apple_y[games] = y
+        self.apple_time_left[games] = APPLE_LIFETIME_STEPS
+
+    def step(self, actions: npt.NDArray[np.integer]) -> None:
+        """Advance every game by one tick; results land in `rewards`, `collected`, `truncated`."""
+        move = self._move
+        np.take(ACTION_DX, actions, out=move)
+        move *= SPEED
+        self.avatar_x += move
+        np.clip(self.avatar_x, AVATAR_RADIUS, WIDTH - AVATAR_RADIUS, out=self.avatar_x)
+        np.take(ACTION_DY, actions, out=move)
+        move *= SPEED
+        self.avatar_y += move
+        np.clip(self.avatar_y, AVATAR_RADIUS, HEIGHT - AVATAR_RADIUS, out=self.avatar_y)
+
+        offset_x, offset_y = self._offset_x, self._offset_y
+        np.subtract(self.apple_x, self.avatar_x, out=offset_x)
+        np.subtract(self.apple_y, self.avatar_y, out=offset_y)
+        offset_x *= offset_x
+        offset_y *= offset_y
+        offset_x += offset_y
+        np.less_equal(offset_x, PICKUP_DISTANCE * PICKUP_DISTANCE, out=self.collected)
+        self.apples += self.collected
+        self.rewards[:] = self.collected
+
+        self.apple_time_left -= 1
+        np.less_equal(self.apple_time_left, 0, out=self._respawn)
+        self._respawn |= self.collected
+        if self._respawn.any():
+            games = np.flatnonzero(self._respawn)
+            self.apple_index[games] += np.uint64(1)
+            self._spawn_apples(games)
+
+        self.steps += 1
+        np.greater_equal(self.steps, EPISODE_STEPS, out=self.truncated)
+
+    def write_observations(self, out: npt.NDArray[np.float32]) -> None:
+        """Write the (N, 8) vector observation described in the module docstring into `out`."""
+        out[:, 0] = self.avatar_x
+        out[:, 1] = self.avatar_y
+        out[:, 2] = self.apple_x
+        out[:, 3] = self.apple_y
+        out[:, 6] = out[:, 2]
+        out[:, 6] -= out[:, 0]
+        out[:, 7] = out[:, 3]
+        out[:, 7] -= out[:, 1]
+        out[:, (0, 2, 6)] *= np.float32(1.0 / WIDTH)
+        out[:, (1, 3, 7)] *= np.float32(1.0 / HEIGHT)
+        out[:, 4] = self.apple_time_left
+        out[:, 4] *= np.float32(1.0 / APPLE_LIFETIME_STEPS)
+        out[:, 5] = EPISODE_STEPS - self.steps
+        out[:, 5] *= np.float32(1.0 / EPISODE_STEPS)
+
+    def info(self, game: int) -> dict[str, Any]:
+        return {
+            "avatar": (int(self.avatar_x[game]), int(self.avatar_y[game])),
+            "apple": (int(self.apple_x[game]), int(self.apple_y[game])),
+            "apple_time_left": int(self.apple_time_left[game]),
+            "apple_index": int(self.apple_index[game]),
+            "apples": int(self.apples[game]),
+            "collected": bool(self.collected[game]),
+        }
+
+
+class _Renderer:
+    """Draws one game's frame with pygame (no display needed): field, apple, avatar; no HUD."""
+
+    def __init__(self) -> None:
+        self.surface = pygame.Surface((WIDTH, HEIGHT))
+
+    def draw(self, games: _AppleGames, game: int) -> npt.NDArray[np.uint8]:
+        surface = self.surface
+        surface.fill(_BACKGROUND)
+        time_left = int(games.apple_time_left[game])
+        blink_off = time_left <= BLINK_STEPS and (time_left // 4) % 2 == 1
+        if not blink_off:
+            apple = (int(games.apple_x[game]), int(games.apple_y[game]))
+            pygame.draw.line(
+                surface, _STEM_COLOUR, apple, (apple[0] + 2, apple[1] - APPLE_RADIUS - 3), 2
+            )
+            pygame.draw.circle(surface, _APPLE_COLOUR, apple, APPLE_RADIUS)
+        avatar = (int(games.avatar_x[game]), int(games.avatar_y[game]))
+        pygame.draw.circle(surface, _AVATAR_COLOUR, avatar, AVATAR_RADIUS)
+        pygame.draw.circle(surface, _AVATAR_EDGE, avatar, AVATAR_RADIUS, 2)
+        frame = np.frombuffer(pygame.image.tobytes(surface, "RGB"), dtype=np.uint8)
+        return frame.reshape(HEIGHT, WIDTH, 3)
+
+
+def _vector_observation_space() -> spaces.Box:
+    low = np.zeros(OBS_SIZE, dtype=np.float32)
+    low[6:] = -1.0
+    return spaces.Box(low=low, high=np.ones(OBS_SIZE, dtype=np.float32), dtype=np.float32)
+
+
+def _check_obs_type(obs_type: str) -> None:
+    if obs_type not in ("vector", "pixels"):
+        raise ValueError(f"obs_type must be 'vector' or 'pixels', got {obs_type!r}")
+
+
+def _check_render_mode(render_mode: str | None) -> None:
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+
+
+class AppleEnv(gym.Env[npt.NDArray[Any], int]):
+    """One Apple game; see the module docstring for spaces, rewards, start and end."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
+
+    def __init__(self, render_mode: str | None = None, obs_type: str = "vector") -> None:
+        _check_render_mode(render_mode)
+        _check_obs_type(obs_type)
+        self.render_mode = render_mode
+        self.obs_type = obs_type
+        self.action_space = spaces.Discrete(NUM_ACTIONS)
+        if obs_type == "vector":
+            self.observation_space = _vector_observation_space()
+        else:
+            self.observation_space = spaces.Box(0, 255, (HEIGHT, WIDTH, 3), dtype=np.uint8)
+        self._games = _AppleGames(1)
+        self._all = np.zeros(1, dtype=np.intp)
+        self._actions = np.zeros(1, dtype=np.int64)
+        self._obs = np.zeros((1, OBS_SIZE), dtype=np.float32)
+        self._renderer: _Renderer | None = None
+        self._seeded = False
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[npt.NDArray[Any], dict[str, Any]]:
+        super().reset(seed=seed)
+        games = self._games
+        if seed is not None:
+            games.seed[0] = seed % 2**64
+            games.episode[0] = 0
+        elif not self._seeded:
+            games.seed[0] = int(self.np_random.integers(2**63))
+            games.episode[0] = 0
+        else:
+            games.episode[0] += np.uint64(1)
+        self._seeded = True
+        games.start_episodes(self._all)
+        return self._observation(), games.info(0)
+
+    def step(
+        self, action: int | np.integer
+    ) -> tuple[npt.NDArray[Any], float, bool, bool, dict[str, Any]]:
+        if not self._seeded:
+            raise RuntimeError("call reset() before step()")
+        if not (isinstance(action, int | np.integer) and 0 <= action < NUM_ACTIONS):
+            raise ValueError(f"action must be an integer in [0, {NUM_ACTIONS}), got {action!r}")
+        games = self._games
+        if games.truncated[0]:
+            raise RuntimeError("the episode is over (900 steps); call reset()")
+        self._actions[0] = action
+        games.step(self._actions)
+        reward = float(games.rewards[0])
+        return self._observation(), reward, False, bool(games.truncated[0]), games.info(0)
+
+    def render(self) -> npt.NDArray[np.uint8] | None:
+        if self.render_mode is None:
+            return None
+        return self._frame()
+
+    def _frame(self) -> npt.NDArray[np.uint8]:
+        if self._renderer is None:
+            self._renderer = _Renderer()
+        return self._renderer.draw(self._games, 0)
+
+    def _observation(self) -> npt.NDArray[Any]:
+        if self.obs_type == "pixels":
+            return self._frame().copy()
+        self._games.write_observations(self._obs)
+        return self._obs[0].copy()
+
+
+class AppleVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.int64], npt.NDArray[Any]]):
+    """N Apple games stepped at once in NumPy, equivalent to N `AppleEnv`s in a `SyncVectorEnv`.
+
+    Game `i` of `reset(seed=s)` plays exactly as `AppleEnv` reset with seed `s + i` (a list of
+    seeds gives one per game). Finished games reset on the following `step` (gymnasium's
+    NEXT_STEP autoreset): that step ignores their action and returns the first observation of the
+    next episode with reward 0. `options={"reset_mask": mask}` resets only the masked games.
+    Vector observations only; `infos` is empty (bots and recorders use the single env).
+    """
+
+    metadata = {
+        "render_modes": ["rgb_array"],
+        "render_fps": FPS,
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
+
+    def __init__(
+        self, num_envs: int, render_mode: str | None = None, obs_type: str = "vector"
+    ) -> None:
+        if not (isinstance(num_envs, int) and num_envs >= 1):
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        _check_render_mode(render_mode)
+        _check_obs_type(obs_type)
+        if obs_type != "vector":
+            raise ValueError(
+                "AppleVectorEnv supports obs_type='vector' only; for pixels use "
+                "gymnasium.make_vec(..., vectorization_mode='sync')"
+            )
+        self.num_envs = num_envs
+        self.render_mode = render_mode
+        self.single_action_space = spaces.Discrete(NUM_ACTIONS)
+        self.single_observation_space = _vector_observation_space()
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self._games = _AppleGames(num_envs)
+        self._obs = np.zeros((num_envs, OBS_SIZE), dtype=np.float32)
+        self._autoreset = np.zeros(num_envs, dtype=bool)
+        self._terminated = np.zeros(num_envs, dtype=bool)
+        self._seeded = False
+        self._renderer: _Renderer | None = None
+
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
+        super().reset(seed=seed if isinstance(seed, int) else None)
+        games = self._games
+        reset_mask = (options or {}).get("reset_mask")
+        if reset_mask is None:
+            selected = np.arange(self.num_envs)
+        else:
+            mask = np.asarray(reset_mask)
+            if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
+                raise ValueError(
+                    f"options['reset_mask'] must be a bool array of shape ({self.num_envs},), "
+                    f"got {mask.dtype} {mask.shape}"
+                )
+            selected = np.flatnonzero(mask)
+        if seed is not None:
+            games.seed[selected] = self._seeds_from(seed)[selected]
+            games.episode[selected] = 0
+        elif not self._seeded:
+            games.seed[:] = self.np_random.integers(2**63, size=self.num_envs, dtype=np.int64)
+            games.episode[:] = 0
+        else:
+            games.episode[selected] += np.uint64(1)
+        self._seeded = True
+        games.start_episodes(selected)
+        self._autoreset[selected] = False
+        games.write_observations(self._obs)
+        return self._obs.copy(), {}
+
+    def _seeds_from(self, seed: int | Sequence[int]) -> npt.NDArray[np.uint64]:
+        if isinstance(seed, int):
+            return (np.arange(self.num_envs, dtype=np.uint64) + np.uint64(seed % 2**64)).astype(
+                np.uint64
+            )
+        if len(seed) != self.num_envs:
+            raise ValueError(f"expected {self.num_envs} seeds, got {len(seed)}")
+        if any(s is None or not isinstance(s, int | np.integer) or s < 0 for s in seed):
+            raise ValueError("every seed in the list must be a non-negative integer")
+        return np.array([int(s) % 2**64 for s in seed], dtype=np.uint64)
+
+    def step(
+        self, actions: npt.ArrayLike
+    ) -> tuple[
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.bool_],
+        npt.NDArray[np.bool_],
+        dict[str, Any],
+    ]:
+        if not self._seeded:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs,) or actions.dtype.kind not in "iu":
+            raise ValueError(
+                f"actions must be an integer array of shape ({self.num_envs},), "
+                f"got {actions.dtype} {actions.shape}"
+            )
+        if actions.min() < 0 or actions.max() >= NUM_ACTIONS:
+            raise ValueError(f"actions must lie in [0, {NUM_ACTIONS})")
+        games = self._games
+        games.step(actions)
+        if self._autoreset.any():
+            finished = np.flatnonzero(self._autoreset)
+            games.episode[finished] += np.uint64(1)
+            games.start_episodes(finished)
+        np.copyto(self._autoreset, games.truncated)
+        games.write_observations(self._obs)
+        return (
+            self._obs.copy(),
+            games.rewards.copy(),
+            self._terminated.copy(),
+            games.truncated.copy(),
+            {},
+        )
+
+    def render(self) -> tuple[npt.NDArray[np.uint8], ...] | None:
+        if self.render_mode is None:
+            return None
+        if self._renderer is None:
+            self._renderer = _Renderer()
+        return tuple(self._renderer.draw(self._games, i).copy() for i in range(self.num_envs))
+
+
+KEY_DIRECTIONS: dict[str, tuple[int, int]] = {
+    "ArrowLeft": (-1, 0),
+    "ArrowRight": (1, 0),
+    "ArrowUp": (0, -1),
+    "ArrowDown": (0, 1),
+    "a": (-1, 0),
+    "d": (1, 0),
+    "w": (0, -1),
+    "s": (0, 1),
+    "A": (-1, 0),
+    "D": (1, 0),
+    "W": (0, -1),
+    "S": (0, 1),
+}
+"""Browser `KeyboardEvent.key` names and the direction each pushes (WASD in either case, since
+Shift or Caps Lock changes the reported letter)."""
+
+
+def action_from_direction(dx: int, dy: int) -> int:
+    """The action index of a move direction, each component in {-1, 0, 1}."""
+    return (dy + 1) * 3 + (dx + 1)
+
+
+class AppleKeyMap:
+    """Held keys (and optionally gamepad axes) to an Apple action.
+
+    Each held key pushes one way; pushes add up per axis and are clipped, so opposite keys cancel.
+    A gamepad stick counts as a push where an axis is past `AXIS_DEAD_ZONE`.
+    """
+
+    AXIS_DEAD_ZONE = 0.5
+    keys = frozenset(KEY_DIRECTIONS)
+
+    def reset(self) -> None:
+        """Stateless: nothing to reset."""
+
+    def __call__(self, held: frozenset[str], axes: Sequence[float] | None = None) -> int:
+        unknown = sorted(set(held) - self.keys)
+        if unknown:
+            raise ValueError(f"unknown key(s) for apple: {', '.join(map(repr, unknown))}")
+        dx = sum(KEY_DIRECTIONS[key][0] for key in set(held))
+        dy = sum(KEY_DIRECTIONS[key][1] for key in set(held))
+        if axes is not None:
+            if len(axes) < 2 or not all(np.isfinite(a) and -1.0 <= a <= 1.0 for a in axes[:2]):
+                raise ValueError(f"axes must hold at least two values in [-1, 1], got {axes!r}")
+            dx += int(np.sign(axes[0])) if abs(axes[0]) > self.AXIS_DEAD_ZONE else 0
+            dy += int(np.sign(axes[1])) if abs(axes[1]) > self.AXIS_DEAD_ZONE else 0
+        return action_from_direction(int(np.clip(dx, -1, 1)), int(np.clip(dy, -1, 1)))
+
+
+def _keys_toward(delta_x: float, delta_y: float, dead_zone: float) -> frozenset[str]:
+    keys = set()
+    if delta_x > dead_zone:
+        keys.add("ArrowRight")
+    elif delta_x < -dead_zone:
+        keys.add("ArrowLeft")
+    if delta_y > dead_zone:
+        keys.add("ArrowDown")
+    elif delta_y < -dead_zone:
+        keys.add("ArrowUp")
+    return frozenset(keys)
+
+
+class OptimalBot:
+    """Heads straight for the apple at full speed on both axes (the shortest path with these
+    moves); deterministic, so its seed is ignored."""
+
+    def reset(self, seed: int | None = None) -> None:
+        """Stateless: nothing to reset."""
+
+    def held_keys(self, observation: Any, info: Mapping[str, Any]) -> frozenset[str]:
+        (avatar_x, avatar_y), (apple_x, apple_y) = info["avatar"], info["apple"]
+        return _keys_toward(apple_x - avatar_x, apple_y - avatar_y, SPEED / 2)
+
+
+class HumanlikeBot:
+    """Plays like the paper's participants described themselves.
+
+    - Reaction: after an apple appears it keeps doing what it did for 200-300 ms
+      (`REACTION_STEPS`) before it turns to the new apple.
+    - Perception: it steers by where it saw the avatar `PERCEPTION_LAG_STEPS` ago, so it
+      overshoots a little and corrects.
+    - Aim noise: it aims at a point off the apple (`AIM_NOISE_PX`), re-aimed when it arrives
+      and misses, after a shorter reaction.
+    - Hesitation: now and then it lets go of every key for a moment.
+    - One axis, then the other: on some apples it closes the longer axis first.
+    """
+
+    REACTION_STEPS = (6, 10)
+    """Range (low inclusive, high exclusive) of the reaction delay in steps: 200-300 ms."""
+    CORRECTION_STEPS = (3, 6)
+    PERCEPTION_LAG_STEPS = 3
+    AIM_NOISE_PX = 8.0
+    HESITATION_PROBABILITY = 0.02
+    HESITATION_STEPS = (4, 12)
+    ONE_AXIS_FIRST_PROBABILITY = 0.35
+    DEAD_ZONE_PX = 3.0
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._apple_index = -1
+        self._wait = 0
+        self._aim = (0.0, 0.0)
+        self._first_axis: int | None = None
+        self._held: frozenset[str] = frozenset()
+        self._seen_avatar: deque[tuple[int, int]] = deque(maxlen=self.PERCEPTION_LAG_STEPS + 1)
+
+    def held_keys(self, observation: Any, info: Mapping[str, Any]) -> frozenset[str]:
+        rng = self._rng
+        self._seen_avatar.append(info["avatar"])
+        avatar_x, avatar_y = self._seen_avatar[0]
+        apple_x, apple_y = info["apple"]
+        if info["apple_index"] != self._apple_index:
+            self._apple_index = info["apple_index"]
+            self._wait = int(rng.integers(*self.REACTION_STEPS))
+            self._aim = tuple(rng.normal(0.0, self.AIM_NOISE_PX, 2))
+            longer_axis = int(abs(apple_y - avatar_y) > abs(apple_x - avatar_x))
+            one_axis_first = rng.random() < self.ONE_AXIS_FIRST_PROBABILITY
+            self._first_axis = longer_axis if one_axis_first else None
+        elif self._wait == 0 and rng.random() < self.HESITATION_PROBABILITY:
+            self._wait = int(rng.integers(*self.HESITATION_STEPS))
+            self._held = frozenset()
+        if self._wait > 0:
+            self._wait -= 1
+            return self._held
+        delta_x = apple_x + self._aim[0] - avatar_x
+        delta_y = apple_y + self._aim[1] - avatar_y
+        if self._first_axis is not None:
+            if abs((delta_x, delta_y)[self._first_axis]) > self.DEAD_ZONE_PX:
+                delta_x, delta_y = (delta_x, 0.0) if self._first_axis == 0 else (0.0, delta_y)
+            else:
+                self._first_axis = None
+        keys = _keys_toward(delta_x, delta_y, self.DEAD_ZONE_PX)
+        if not keys:
+            # Arrived at the aim point but the apple is still there: look again, aim closer.
+            self._wait = int(rng.integers(*self.CORRECTION_STEPS))
+            self._aim = tuple(rng.normal(0.0, self.AIM_NOISE_PX / 3, 2))
+        self._held = keys
+        return keys
+
+
+def score(rewards: Sequence[float], infos: Sequence[Mapping[str, Any]]) -> float:
+    """The paper's Apple score: the number of apples collected in the episode."""
+    return float(sum(1 for reward in rewards if reward > 0))
 
 
 def _make_play_env(**kwargs: Any) -> gym.Env:
     return gym.make("humanlike/Apple-v0", render_mode="rgb_array", **kwargs)
-
-
-def _not_ready(*args: Any, **kwargs: Any) -> Any:
-    raise NotImplementedError("apple is being built")
-
-
-def score(rewards: Sequence[float], infos: Sequence[Mapping[str, Any]]) -> float:
-    return float(sum(1 for reward in rewards if reward > 0))
 
 
 register_game(
@@ -33,8 +652,8 @@ register_game(
         fps=FPS,
         duration_s=DURATION_S,
         make_play_env=_make_play_env,
-        make_key_map=_not_ready,
-        bots={},
+        make_key_map=AppleKeyMap,
+        bots={"optimal": OptimalBot, "humanlike": HumanlikeBot},
         score=score,
     ),
     entry_point="games.apple:AppleEnv",
