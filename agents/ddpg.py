@@ -1,0 +1,248 @@
+"""DDPG: the racer's RL teacher (Lillicrap et al. 2016), in one file, CleanRL style.
+
+Deep Deterministic Policy Gradient learns a deterministic actor μ(s|θ^μ) and a critic Q(s, a|θ^Q):
+
+- the critic regresses on the one-step target y = r + γ·(1 − terminated)·Q′(s′, μ′(s′)), computed
+  with *target* copies μ′, Q′ that track the learned networks slowly, θ′ ← τθ + (1 − τ)θ′ with
+  τ ≪ 1 (`soft_update`), which keeps the bootstrapped target from chasing itself;
+- the actor climbs the critic: it minimises −Q(s, μ(s)) (the deterministic policy gradient);
+- exploration adds Gaussian noise N(0, σ²) to μ(s), clipped to the action bounds. The paper
+  leaves the noise process to the task; uncorrelated Gaussian noise does as well as
+  Ornstein-Uhlenbeck noise for DDPG (Fujimoto et al. 2018) and has no per-car state to reset when
+  one of the batched cars starts a new episode;
+- a crash (`terminated`) has no future value; a time limit (`truncated`) is bootstrapped like any
+  other step, because the car could have driven on.
+
+The actor is a tanh MLP acting in the unit box [-1, 1]^n (the racer's own action range; other
+bounds are rescaled by `agents.continuous.unit_to_action`), so the returned `Policy` with
+`outputs="actions"` plays μ(s) deterministically.
+
+The paper's settings: Adam, critic lr 1e-4 and actor lr 1e-3 *as the paper states them* (the DDPG
+paper has them the other way round), a replay memory of 1e6 transitions, 1e7 steps. Training
+drives many cars at once (`num_envs`, one vector env), keeps the transitions in a replay buffer of
+preallocated tensors on the training device, and makes `gradient_steps` updates per vector step;
+`device="auto"` trains on CUDA when there is one.
+
+    policy, metrics = train(DDPGConfig(total_steps=200_000))
+    policy.act(observations)  # μ(s), one observation or a batch
+
+Written by hand (not Stable-Baselines3's DDPG) because SB3 steps one environment per gradient
+update through host-side NumPy buffers; `bench/train_continuous.py` compares the two side by side.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents.continuous import VectorStepper, game_name, make_vector_env, unit_to_action
+from agents.networks import build_network, mlp_spec, resolve_device
+from agents.policy import Policy, make_policy
+
+
+@dataclass
+class DDPGConfig:
+    env_id: str = "humanlike/Racer-v0"
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    num_envs: int = 8
+    """Cars driven at once; one vector step is `num_envs` environment steps."""
+    total_steps: int = 10_000_000
+    """Environment steps, summed over the cars: the paper's 1e7."""
+    buffer_size: int = 1_000_000
+    learning_starts: int = 10_000
+    """Environment steps of uniform random actions before learning starts."""
+    batch_size: int = 256
+    gradient_steps: int = 1
+    """Updates per vector step."""
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-4
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    exploration_noise: float = 0.1
+    """Standard deviation of the Gaussian exploration noise in the unit action box."""
+    seed: int = 0
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
+        for name in ("num_envs", "total_steps", "buffer_size", "batch_size", "gradient_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.exploration_noise < 0:
+            raise ValueError(f"exploration_noise must be >= 0, got {self.exploration_noise}")
+
+
+class Critic(nn.Module):
+    """Q(s, a) on the observation and the unit-box action."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden_sizes: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = build_network(mlp_spec(obs_dim + act_dim, 1, hidden_sizes))
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, actions], dim=-1)).squeeze(-1)
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """θ′ ← τθ + (1 − τ)θ′ for every parameter."""
+    for target_param, param in zip(target.parameters(), source.parameters(), strict=True):
+        target_param.lerp_(param, tau)
+
+
+class ReplayBuffer:
+    """A ring of `capacity` transitions in preallocated tensors on the training device."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device) -> None:
+        self.capacity = capacity
+        self.device = device
+        self.obs = torch.empty((capacity, obs_dim), dtype=torch.float32, device=device)
+        self.next_obs = torch.empty((capacity, obs_dim), dtype=torch.float32, device=device)
+        self.actions = torch.empty((capacity, act_dim), dtype=torch.float32, device=device)
+        self.rewards = torch.empty(capacity, dtype=torch.float32, device=device)
+        self.terminated = torch.empty(capacity, dtype=torch.float32, device=device)
+        self.position = 0
+        self.size = 0
+
+    def add(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+    ) -> None:
+        slots = (self.position + torch.arange(len(obs), device=self.device)) % self.capacity
+        for buffer, values in (
+            (self.obs, obs),
+            (self.actions, actions),
+            (self.rewards, rewards),
+            (self.next_obs, next_obs),
+            (self.terminated, terminated),
+        ):
+            buffer[slots] = torch.as_tensor(values, dtype=torch.float32).to(self.device)
+        self.position = (self.position + len(obs)) % self.capacity
+        self.size = min(self.size + len(obs), self.capacity)
+
+    def sample(self, batch_size: int) -> tuple[torch.Tensor, ...]:
+        index = torch.randint(0, self.size, (batch_size,), device=self.device)
+        return (
+            self.obs[index],
+            self.actions[index],
+            self.rewards[index],
+            self.next_obs[index],
+            self.terminated[index],
+        )
+
+
+def train(
+    config: DDPGConfig, on_episode: Callable[[int, float], None] | None = None
+) -> tuple[Policy, dict[str, Any]]:
+    """Train a DDPG teacher; returns its deterministic policy (on the CPU) and the metrics.
+
+    `on_episode(env_steps, episode_return)` is called for each episode a car finishes.
+    """
+    device = resolve_device(config.device)
+    rng = np.random.default_rng(config.seed)
+    torch.manual_seed(config.seed)
+    envs = make_vector_env(config.env_id, config.num_envs, config.env_kwargs)
+    stepper = VectorStepper(envs)
+    obs_space, act_space = envs.single_observation_space, envs.single_action_space
+    obs_dim, act_dim = obs_space.shape[0], act_space.shape[0]
+
+    actor_spec = mlp_spec(obs_dim, act_dim, config.hidden_sizes, output_activation="tanh")
+    actor = build_network(actor_spec).to(device)
+    critic = Critic(obs_dim, act_dim, config.hidden_sizes).to(device)
+    actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=config.actor_lr)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=config.critic_lr)
+    buffer = ReplayBuffer(min(config.buffer_size, config.total_steps), obs_dim, act_dim, device)
+
+    episode_returns: list[float] = []
+    running_returns = np.zeros(config.num_envs)
+    critic_losses: list[float] = []
+    gradient_updates = 0
+    obs = stepper.reset(seed=config.seed)
+    started = time.perf_counter()
+    vector_steps = -(-config.total_steps // config.num_envs)
+    for vector_step in range(vector_steps):
+        env_steps = (vector_step + 1) * config.num_envs
+        if env_steps <= config.learning_starts:
+            unit_actions = rng.uniform(-1.0, 1.0, size=(config.num_envs, act_dim))
+        else:
+            with torch.no_grad():
+                mean = actor(torch.as_tensor(obs, device=device)).cpu().numpy()
+            noise = rng.normal(0.0, config.exploration_noise, size=mean.shape)
+            unit_actions = np.clip(mean + noise, -1.0, 1.0)
+        unit_actions = unit_actions.astype(np.float32)
+        step = stepper.step(unit_to_action(unit_actions, act_space))
+        valid = step.valid
+        buffer.add(
+            obs[valid], unit_actions[valid], step.rewards[valid], step.next_obs[valid],
+            step.terminated[valid],
+        )  # fmt: skip
+        running_returns += np.where(valid, step.rewards, 0.0)
+        for car in np.flatnonzero(step.terminated | step.truncated):
+            episode_returns.append(float(running_returns[car]))
+            running_returns[car] = 0.0
+            if on_episode is not None:
+                on_episode(env_steps, episode_returns[-1])
+        obs = step.obs
+        if env_steps <= config.learning_starts:
+            continue
+
+        for _ in range(config.gradient_steps):
+            b_obs, b_actions, b_rewards, b_next_obs, b_terminated = buffer.sample(config.batch_size)
+            with torch.no_grad():
+                next_q = critic_target(b_next_obs, actor_target(b_next_obs))
+                target_q = b_rewards + config.gamma * (1.0 - b_terminated) * next_q
+            critic_loss = nn.functional.mse_loss(critic(b_obs, b_actions), target_q)
+            critic_optimizer.zero_grad(set_to_none=True)
+            critic_loss.backward()
+            critic_optimizer.step()
+
+            actor_loss = -critic(b_obs, actor(b_obs)).mean()
+            actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            actor_optimizer.step()
+
+            soft_update(critic_target, critic, config.tau)
+            soft_update(actor_target, actor, config.tau)
+            gradient_updates += 1
+        if vector_step % 100 == 0:
+            critic_losses.append(critic_loss.item())
+    wall_s = time.perf_counter() - started
+    envs.close()
+    policy = make_policy(
+        actor.cpu(),
+        game=game_name(config.env_id),
+        env_id=config.env_id,
+        observation_space=obs_space,
+        action_space=act_space,
+        algorithm="ddpg",
+        outputs="actions",
+        network_spec=actor_spec,
+        hyperparameters=dataclasses.asdict(config),
+    )
+    metrics: dict[str, Any] = {
+        "env_steps": vector_steps * config.num_envs,
+        "gradient_updates": gradient_updates,
+        "wall_s": wall_s,
+        "steps_per_second": vector_steps * config.num_envs / wall_s,
+        "episode_returns": episode_returns,
+        "critic_losses": critic_losses,
+        "device": str(device),
+    }
+    return policy, metrics

@@ -1,0 +1,427 @@
+"""TRPO: Trust Region Policy Optimization (Schulman et al. 2015), the generator of GAIL.
+
+A Gaussian policy π(a|s) = N(μ_θ(s), diag(σ²)) (an MLP mean in the unit action box and a learned,
+state-independent log σ) is improved by a step on the surrogate
+
+    L(θ) = E[ π_θ(a|s) / π_old(a|s) · Â(s, a) ]   subject to   E[ KL(π_old(·|s) ‖ π_θ(·|s)) ] ≤ δ
+
+with δ = `max_kl` (the paper's 1e-2). The step direction x solves F x = g, F the Fisher matrix of
+the policy (the Hessian of the KL at θ_old) and g = ∇L: `conjugate_gradient` solves it with
+Fisher-vector products alone (two backward passes, never F itself), the step is scaled to the
+edge of the trust region, √(2δ / xᵀF x)·x, and a backtracking line search halves it until the
+measured KL is within δ and the surrogate improves (`trpo_step`); no step at all is taken when
+none qualifies.
+
+Advantages come from generalized advantage estimation (GAE(γ, λ), `compute_gae`) on a value
+baseline V(s) fitted by Adam on the λ-returns. An episode's end is not always an end of value: a
+time limit (`truncated`) is bootstrapped with V of the true final observation, a termination
+(a crash) with `terminal_value` (0 for the env's own rewards; GAIL passes the learned value of
+the absorbing state, see `agents.gail`).
+
+`TRPO.update(rollout, rewards)` takes the rewards apart from the rollout, so GAIL trains the same
+learner on rewards from its discriminator; `train(config)` is plain TRPO on the env's rewards.
+
+    policy, metrics = train(TRPOConfig(env_id="Pendulum-v1", total_steps=200_000))
+    policy.act(observations)  # the mean action μ_θ(s), clipped to the bounds
+
+Written by hand: Stable-Baselines3 has no TRPO (sb3-contrib's cannot take learned rewards
+without wrapping the env), and GAIL needs the update on arrays it computes itself.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Normal, kl_divergence
+
+from agents.continuous import VectorStepper, game_name, make_vector_env, unit_to_action
+from agents.networks import build_network, mlp_spec, resolve_device
+from agents.policy import Policy, make_policy
+
+
+@dataclass
+class TRPOConfig:
+    env_id: str = "humanlike/Racer-v0"
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    num_envs: int = 8
+    steps_per_iteration: int = 2048
+    """Environment steps (summed over the cars) collected for each policy update."""
+    total_steps: int = 1_000_000
+    gamma: float = 0.99
+    gae_lambda: float = 0.97
+    max_kl: float = 1e-2
+    cg_iterations: int = 10
+    cg_damping: float = 0.1
+    line_search_steps: int = 10
+    line_search_shrink: float = 0.5
+    entropy_coef: float = 0.0
+    hidden_sizes: tuple[int, ...] = (100, 100)
+    init_log_std: float = -0.5
+    value_lr: float = 1e-3
+    value_epochs: int = 5
+    value_batch_size: int = 128
+    seed: int = 0
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.max_kl <= 0:
+            raise ValueError(f"max_kl must be positive, got {self.max_kl}")
+        if not 0.0 < self.line_search_shrink < 1.0:
+            raise ValueError(f"line_search_shrink must be in (0, 1), got {self.line_search_shrink}")
+        for name in ("num_envs", "total_steps", "cg_iterations", "line_search_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.steps_per_iteration < self.num_envs:
+            raise ValueError(
+                f"steps_per_iteration ({self.steps_per_iteration}) must cover every one of the "
+                f"{self.num_envs} cars at least once"
+            )
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+
+
+class GaussianPolicy(nn.Module):
+    """π(a|s) = N(μ_θ(s), diag(exp(log σ))²) over the unit action box."""
+
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden_sizes: tuple[int, ...], init_log_std: float
+    ) -> None:
+        super().__init__()
+        self.mean_spec = mlp_spec(obs_dim, act_dim, hidden_sizes)
+        self.mean = build_network(self.mean_spec)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
+
+    def distribution(self, obs: torch.Tensor) -> Normal:
+        return Normal(self.mean(obs), self.log_std.exp())
+
+
+class ValueFunction(nn.Module):
+    def __init__(self, obs_dim: int, hidden_sizes: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = build_network(mlp_spec(obs_dim, 1, hidden_sizes))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """V for observations batched over any leading dimensions."""
+        return self.net(obs.reshape(-1, obs.shape[-1])).reshape(obs.shape[:-1])
+
+
+@dataclass
+class Rollout:
+    """`steps` vector steps of `num_envs` cars, arrays shaped (steps, num_envs, ...)."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    """The sampled unit-box actions (before the env's clipping: their log-probability counts)."""
+    env_rewards: np.ndarray
+    next_obs: np.ndarray
+    """True next observations (the final one where an episode ended)."""
+    terminated: np.ndarray
+    truncated: np.ndarray
+    valid: np.ndarray
+    """False where a row was an automatic reset, not a transition."""
+    episode_returns: list[float]
+    """Env returns of the episodes that ended during this rollout."""
+
+
+class RolloutCollector:
+    """Drives the cars with a Gaussian policy and hands out rollouts; episodes span rollouts."""
+
+    def __init__(
+        self, envs: gym.vector.VectorEnv, policy: GaussianPolicy, device: torch.device, seed: int
+    ) -> None:
+        self.envs = envs
+        self.stepper = VectorStepper(envs)
+        self.policy = policy
+        self.device = device
+        self.obs = self.stepper.reset(seed=seed)
+        self.running_returns = np.zeros(envs.num_envs)
+
+    def collect(self, steps: int) -> Rollout:
+        columns: dict[str, list[np.ndarray]] = {
+            name: [] for name in ("obs", "actions", "rewards", "next_obs", "term", "trunc", "valid")
+        }
+        finished: list[float] = []
+        for _ in range(steps):
+            with torch.no_grad():
+                obs_t = torch.as_tensor(self.obs, device=self.device)
+                actions = self.policy.distribution(obs_t).sample().cpu().numpy()
+            step = self.stepper.step(unit_to_action(actions, self.envs.single_action_space))
+            for name, values in (
+                ("obs", self.obs),
+                ("actions", actions),
+                ("rewards", step.rewards),
+                ("next_obs", step.next_obs),
+                ("term", step.terminated),
+                ("trunc", step.truncated),
+                ("valid", step.valid),
+            ):
+                columns[name].append(values)
+            self.running_returns += np.where(step.valid, step.rewards, 0.0)
+            for car in np.flatnonzero(step.terminated | step.truncated):
+                finished.append(float(self.running_returns[car]))
+                self.running_returns[car] = 0.0
+            self.obs = step.obs
+        stacked = {name: np.stack(values) for name, values in columns.items()}
+        return Rollout(
+            obs=stacked["obs"],
+            actions=stacked["actions"].astype(np.float32),
+            env_rewards=stacked["rewards"],
+            next_obs=stacked["next_obs"],
+            terminated=stacked["term"],
+            truncated=stacked["trunc"],
+            valid=stacked["valid"],
+            episode_returns=finished,
+        )
+
+
+def compute_gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    next_values: torch.Tensor,
+    episode_ends: torch.Tensor,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """GAE(γ, λ) advantages and λ-returns for (steps, num_envs) arrays.
+
+    `next_values` is the value to bootstrap each transition from (V of the true next observation,
+    or the terminal value where the episode terminated); `episode_ends` marks rows after which
+    the next row belongs to another episode (terminations, truncations, resets), where the
+    advantage recursion is cut. The last row of a rollout is cut too: its δ bootstraps from
+    `next_values`, as a truncation does.
+    """
+    deltas = rewards + gamma * next_values - values
+    advantages = torch.zeros_like(rewards)
+    running = torch.zeros_like(rewards[0])
+    continues = 1.0 - episode_ends.float()
+    for t in reversed(range(rewards.shape[0])):
+        running = deltas[t] + gamma * gae_lambda * continues[t] * running
+        advantages[t] = running
+    return advantages, advantages + values
+
+
+def conjugate_gradient(
+    matrix_vector_product: Callable[[torch.Tensor], torch.Tensor],
+    b: torch.Tensor,
+    iterations: int,
+    tolerance: float = 1e-10,
+) -> torch.Tensor:
+    """Approximately solve A x = b for symmetric positive definite A given only x ↦ A x."""
+    x = torch.zeros_like(b)
+    residual = b.clone()
+    direction = b.clone()
+    residual_norm = residual @ residual
+    for _ in range(iterations):
+        product = matrix_vector_product(direction)
+        step = residual_norm / (direction @ product)
+        x += step * direction
+        residual -= step * product
+        new_residual_norm = residual @ residual
+        if new_residual_norm < tolerance:
+            break
+        direction = residual + (new_residual_norm / residual_norm) * direction
+        residual_norm = new_residual_norm
+    return x
+
+
+def _flat_parameters(module: nn.Module) -> torch.Tensor:
+    return torch.cat([param.data.reshape(-1) for param in module.parameters()])
+
+
+def _set_flat_parameters(module: nn.Module, flat: torch.Tensor) -> None:
+    offset = 0
+    for param in module.parameters():
+        count = param.numel()
+        param.data.copy_(flat[offset : offset + count].view_as(param))
+        offset += count
+
+
+def trpo_step(
+    policy: GaussianPolicy,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    advantages: torch.Tensor,
+    config: TRPOConfig,
+) -> dict[str, float]:
+    """One KL-constrained natural-gradient step of `policy` on flat (batch, ...) tensors."""
+    params = list(policy.parameters())
+    with torch.no_grad():
+        old_distribution = policy.distribution(obs)
+        old_log_probs = old_distribution.log_prob(actions).sum(-1)
+
+    def surrogate() -> torch.Tensor:
+        distribution = policy.distribution(obs)
+        ratio = torch.exp(distribution.log_prob(actions).sum(-1) - old_log_probs)
+        entropy = distribution.entropy().sum(-1).mean()
+        return (ratio * advantages).mean() + config.entropy_coef * entropy
+
+    def mean_kl() -> torch.Tensor:
+        return kl_divergence(old_distribution, policy.distribution(obs)).sum(-1).mean()
+
+    def fisher_vector_product(vector: torch.Tensor) -> torch.Tensor:
+        kl_grads = torch.autograd.grad(mean_kl(), params, create_graph=True)
+        flat_kl_grad = torch.cat([grad.reshape(-1) for grad in kl_grads])
+        products = torch.autograd.grad(flat_kl_grad @ vector, params)
+        return torch.cat([p.reshape(-1) for p in products]) + config.cg_damping * vector
+
+    old_surrogate = surrogate()
+    gradient = torch.cat([g.reshape(-1) for g in torch.autograd.grad(old_surrogate, params)])
+    stats = {"kl": 0.0, "surrogate_gain": 0.0, "step_fraction": 0.0}
+    if not torch.isfinite(gradient).all() or gradient.abs().max() == 0:
+        return stats
+    direction = conjugate_gradient(fisher_vector_product, gradient, config.cg_iterations)
+    curvature = direction @ fisher_vector_product(direction)
+    full_step = direction * torch.sqrt(2.0 * config.max_kl / curvature.clamp_min(1e-12))
+    old_params = _flat_parameters(policy)
+    for attempt in range(config.line_search_steps):
+        fraction = config.line_search_shrink**attempt
+        _set_flat_parameters(policy, old_params + fraction * full_step)
+        with torch.no_grad():
+            kl = mean_kl().item()
+            gain = (surrogate() - old_surrogate).item()
+        if math.isfinite(kl) and kl <= config.max_kl and gain > 0:
+            return {"kl": kl, "surrogate_gain": gain, "step_fraction": fraction}
+    _set_flat_parameters(policy, old_params)
+    return stats
+
+
+class TRPO:
+    """A Gaussian policy, its value baseline, and the update that improves both."""
+
+    def __init__(
+        self,
+        config: TRPOConfig,
+        observation_space: gym.spaces.Box,
+        action_space: gym.spaces.Box,
+    ) -> None:
+        self.config = config
+        self.device = resolve_device(config.device)
+        obs_dim, act_dim = observation_space.shape[0], action_space.shape[0]
+        self.policy = GaussianPolicy(obs_dim, act_dim, config.hidden_sizes, config.init_log_std).to(
+            self.device
+        )
+        self.value = ValueFunction(obs_dim, config.hidden_sizes).to(self.device)
+        self.value_optimizer = torch.optim.Adam(self.value.parameters(), lr=config.value_lr)
+
+    def update(
+        self, rollout: Rollout, rewards: np.ndarray, terminal_value: float = 0.0
+    ) -> dict[str, float]:
+        """Improve the policy on `rollout` scored with `rewards` (steps, num_envs); a terminated
+        transition bootstraps from `terminal_value`."""
+        config, device = self.config, self.device
+        if rewards.shape != rollout.env_rewards.shape:
+            raise ValueError(
+                f"rewards of shape {rewards.shape} do not match the rollout's "
+                f"{rollout.env_rewards.shape}"
+            )
+
+        def tensor(array: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(array, dtype=torch.float32, device=device)
+
+        obs, next_obs = tensor(rollout.obs), tensor(rollout.next_obs)
+        terminated = tensor(rollout.terminated)
+        with torch.no_grad():
+            values = self.value(obs)
+            next_values = self.value(next_obs)
+            next_values = terminated * terminal_value + (1.0 - terminated) * next_values
+        episode_ends = tensor(rollout.terminated | rollout.truncated | ~rollout.valid)
+        advantages, returns = compute_gae(
+            tensor(rewards), values, next_values, episode_ends, config.gamma, config.gae_lambda
+        )
+        valid = torch.as_tensor(rollout.valid, device=device)
+        flat_obs, flat_actions = obs[valid], tensor(rollout.actions)[valid]
+        flat_advantages, flat_returns = advantages[valid], returns[valid]
+        flat_advantages = (flat_advantages - flat_advantages.mean()) / (
+            flat_advantages.std() + 1e-8
+        )
+        stats = trpo_step(self.policy, flat_obs, flat_actions, flat_advantages, config)
+        stats["value_loss"] = self._fit_value(flat_obs, flat_returns)
+        return stats
+
+    def _fit_value(self, obs: torch.Tensor, returns: torch.Tensor) -> float:
+        loss = torch.zeros(())
+        for _ in range(self.config.value_epochs):
+            for batch in torch.randperm(len(obs), device=obs.device).split(
+                self.config.value_batch_size
+            ):
+                loss = nn.functional.mse_loss(self.value(obs[batch]), returns[batch])
+                self.value_optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.value_optimizer.step()
+        return loss.item()
+
+    def as_policy(
+        self,
+        env_id: str,
+        observation_space: gym.spaces.Box,
+        action_space: gym.spaces.Box,
+        algorithm: str,
+        hyperparameters: dict[str, Any],
+        alpha: float | None = None,
+        demo_episode_ids: tuple[str | int, ...] = (),
+    ) -> Policy:
+        """The mean action μ_θ(s) as a `Policy` (on the CPU), the form policy files take."""
+        return make_policy(
+            copy.deepcopy(self.policy.mean).cpu(),
+            game=game_name(env_id),
+            env_id=env_id,
+            observation_space=observation_space,
+            action_space=action_space,
+            algorithm=algorithm,
+            outputs="actions",
+            network_spec=self.policy.mean_spec,
+            hyperparameters=hyperparameters,
+            alpha=alpha,
+            demo_episode_ids=demo_episode_ids,
+        )
+
+
+def train(
+    config: TRPOConfig, on_iteration: Callable[[int, dict[str, float]], None] | None = None
+) -> tuple[Policy, dict[str, Any]]:
+    """Plain TRPO on the env's rewards; returns the mean-action policy and the metrics.
+
+    `on_iteration(env_steps, stats)` is called after each update.
+    """
+    torch.manual_seed(config.seed)
+    envs = make_vector_env(config.env_id, config.num_envs, config.env_kwargs)
+    learner = TRPO(config, envs.single_observation_space, envs.single_action_space)
+    collector = RolloutCollector(envs, learner.policy, learner.device, config.seed)
+    rollout_steps = config.steps_per_iteration // config.num_envs
+    episode_returns: list[float] = []
+    env_steps = 0
+    started = time.perf_counter()
+    while env_steps < config.total_steps:
+        rollout = collector.collect(rollout_steps)
+        env_steps += rollout_steps * config.num_envs
+        stats = learner.update(rollout, rollout.env_rewards)
+        episode_returns.extend(rollout.episode_returns)
+        if on_iteration is not None:
+            on_iteration(env_steps, stats)
+    wall_s = time.perf_counter() - started
+    policy = learner.as_policy(
+        config.env_id,
+        envs.single_observation_space,
+        envs.single_action_space,
+        algorithm="trpo",
+        hyperparameters=dataclasses.asdict(config),
+    )
+    envs.close()
+    metrics = {
+        "env_steps": env_steps,
+        "wall_s": wall_s,
+        "steps_per_second": env_steps / wall_s,
+        "episode_returns": episode_returns,
+    }
+    return policy, metrics
