@@ -1,0 +1,130 @@
+"""`GET /healthz` reports the database, including while it is unreachable and after it returns.
+
+The outage is real: the app talks to PostgreSQL through a TCP proxy that the test stops (every
+connection cut, the port closed) and starts again on the same port.
+"""
+
+import socket
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy.engine import make_url
+
+from app.db import migrate
+from app.main import create_app
+from app.settings import load_settings
+from tests.conftest import (
+    LiveServer,
+    create_postgres_database,
+    database_backends,
+    drop_postgres_database,
+    free_port,
+)
+
+
+class TcpProxy:
+    """Forwards a loopback port to `target`; `stop()` cuts every connection and closes the port."""
+
+    def __init__(self, target: tuple[str, int], port: int) -> None:
+        self.target = target
+        self.port = port
+        self._sockets: list[socket.socket] = []
+        self._lock = threading.Lock()
+        self._listener: socket.socket | None = None
+
+    def start(self) -> None:
+        listener = socket.socket()
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(("127.0.0.1", self.port))
+        listener.listen()
+        self._listener = listener
+        threading.Thread(target=self._accept, args=(listener,), daemon=True).start()
+
+    def stop(self) -> None:
+        with self._lock:
+            sockets, self._sockets = self._sockets, []
+        if self._listener is not None:
+            sockets.append(self._listener)
+            self._listener = None
+        for sock in sockets:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            sock.close()
+
+    def _accept(self, listener: socket.socket) -> None:
+        while True:
+            try:
+                client, _ = listener.accept()
+            except OSError:
+                return
+            upstream = socket.create_connection(self.target)
+            with self._lock:
+                self._sockets += [client, upstream]
+            for source, sink in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pump, args=(source, sink), daemon=True).start()
+
+    @staticmethod
+    def _pump(source: socket.socket, sink: socket.socket) -> None:
+        try:
+            while data := source.recv(65536):
+                sink.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for sock in (source, sink):
+                try:
+                    sock.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+
+@pytest.fixture
+def proxied_postgres_url() -> Iterator[tuple[str, TcpProxy]]:
+    real_url = create_postgres_database()
+    migrate(real_url)
+    parsed = make_url(real_url)
+    proxy = TcpProxy((parsed.host or "127.0.0.1", parsed.port or 5432), free_port())
+    proxy.start()
+    try:
+        yield parsed.set(host="127.0.0.1", port=proxy.port).render_as_string(False), proxy
+    finally:
+        proxy.stop()
+        drop_postgres_database(real_url)
+
+
+def test_healthz_ok(client: TestClient) -> None:
+    response = client.get("/healthz")
+    assert response.status_code == 200
+    assert response.json() == {"status": "ok", "db": "ok"}
+
+
+@pytest.mark.parametrize("backend", [b for b in database_backends() if b == "postgresql"])
+def test_healthz_reports_a_database_outage_and_recovers_by_itself(
+    backend: str, proxied_postgres_url: tuple[str, TcpProxy], tmp_path: Path
+) -> None:
+    url, proxy = proxied_postgres_url
+    settings = load_settings(data_dir=tmp_path / "data", database_url=url, secret_key="k")
+    with TestClient(create_app(settings)) as client:
+        assert client.get("/healthz").json() == {"status": "ok", "db": "ok"}
+
+        proxy.stop()
+        down = client.get("/healthz")
+        assert down.status_code == 503
+        assert down.json()["db"] == "down"
+
+        proxy.start()
+        up = client.get("/healthz")
+        assert up.status_code == 200
+        assert up.json() == {"status": "ok", "db": "ok"}
+
+
+def test_healthz_is_public_on_a_real_server(live_server: LiveServer) -> None:
+    response = httpx.get(f"{live_server.base_url}/healthz")
+    assert response.status_code == 200
+    assert response.json() == {"status": "ok", "db": "ok"}

@@ -1,0 +1,50 @@
+"""Alembic builds exactly the models' schema and undoes it, on SQLite and on PostgreSQL."""
+
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import Engine, inspect
+
+from app.db import alembic_config, downgrade, make_engine, migrate
+from app.models import Base
+
+
+def schema_differences(engine: Engine) -> list[object]:
+    with engine.connect() as connection:
+        context = MigrationContext.configure(connection, opts={"compare_type": True})
+        return list(compare_metadata(context, Base.metadata))
+
+
+def test_upgrade_head_yields_exactly_the_models(migrated_engine: Engine) -> None:
+    assert schema_differences(migrated_engine) == []
+    tables = set(inspect(migrated_engine).get_table_names())
+    assert set(Base.metadata.tables) <= tables
+
+
+def test_an_empty_database_differs_from_the_models(db_url: str) -> None:
+    engine = make_engine(db_url)
+    try:
+        missing_tables = {
+            diff[1].name for diff in schema_differences(engine) if diff[0] == "add_table"
+        }
+    finally:
+        engine.dispose()
+    assert missing_tables == set(Base.metadata.tables)
+
+
+def test_downgrade_to_base_removes_every_table_and_upgrade_again_works(db_url: str) -> None:
+    migrate(db_url)
+    downgrade(db_url, "base")
+    engine = make_engine(db_url)
+    try:
+        assert set(inspect(engine).get_table_names()) <= {"alembic_version"}
+        migrate(db_url)
+        assert schema_differences(engine) == []
+    finally:
+        engine.dispose()
+
+
+def test_migration_history_is_one_linear_chain() -> None:
+    script = ScriptDirectory.from_config(alembic_config("sqlite://"))
+    assert len(script.get_heads()) == 1
+    assert len(script.get_bases()) == 1
