@@ -1,5 +1,323 @@
-import os
+"""Fixtures every test file may use.
 
-# pygame must never look for a screen or a sound card, in tests or in CI.
+Databases (every database test runs on SQLite and on PostgreSQL):
+
+- `db_url`: a fresh, empty database per test, parametrized `sqlite` / `postgresql`. The
+  PostgreSQL one is a uniquely named database created on `HUMANLIKE_TEST_POSTGRES_URL` (default
+  `postgresql+psycopg://postgres@127.0.0.1:5432/test`) and dropped afterwards. When PostgreSQL
+  cannot be reached the test FAILS saying so; `HUMANLIKE_TEST_POSTGRES=skip` removes the
+  `postgresql` parameter explicitly (and only then).
+- `migrated_engine`: an engine on `db_url` after `alembic upgrade head`.
+- `settings`: `Settings` with a temporary `data_dir` and the migrated `db_url`.
+- `client`: a `fastapi.testclient.TestClient` on `create_app(settings)` (lifespan running).
+
+Accounts:
+
+- `admin_user`, `experimenter_user`: an `Account` (id, email, password, role) in the database.
+- `login(client, account)`: logs the client in through the real form and sets its
+  `X-CSRF-Token` header, so later state-changing requests pass CSRF.
+
+Processes and browsers:
+
+- `start_server(data_dir, port=None, env=None) -> LiveServer`: migrates a SQLite database under
+  `data_dir` and starts `python -m uvicorn app.main:create_app --factory` on a free loopback port
+  (per-message deflate off, like `humanlike run`); returns once `/healthz` answers.
+  `LiveServer` has `base_url`, `process` (a `Popen`, e.g. to SIGKILL it), `data_dir`, `log_path`
+  and `stop()`.
+- `live_server`: one `start_server` per test, stopped afterwards.
+- `browser` (session) / `page` (per test): Playwright's sync API driving Debian's
+  `/usr/bin/chromium` headless; if it is missing the test fails saying how to install it.
+
+Environment: pygame runs headless, and `HUMANLIKE_*` variables of the calling shell (other
+than `HUMANLIKE_TEST_*`) are hidden from tests so they cannot change a test's settings.
+"""
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from sqlalchemy import Engine, create_engine, text
+from sqlalchemy.engine import make_url
+
+from app.db import make_engine, make_session_factory, migrate
+from app.models import Role
+from app.security import create_user
+from app.settings import Settings, get_settings, load_settings
+
+# pygame must never look for a screen or a sound card, in tests or in CI. (Nothing imported
+# above loads pygame, so setting them here is early enough.)
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_TEST_POSTGRES_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+CHROMIUM_PATH = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+TEST_SECRET_KEY = "test-secret-key-not-for-production"
+SERVER_START_TIMEOUT_S = 30.0
+
+
+def postgres_admin_url() -> str:
+    return os.environ.get("HUMANLIKE_TEST_POSTGRES_URL", DEFAULT_TEST_POSTGRES_URL)
+
+
+def database_backends() -> list[str]:
+    opt_out = os.environ.get("HUMANLIKE_TEST_POSTGRES", "").strip().lower()
+    return ["sqlite"] if opt_out == "skip" else ["sqlite", "postgresql"]
+
+
+@pytest.fixture(autouse=True)
+def _isolated_environment(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    for name in list(os.environ):
+        if name.startswith("HUMANLIKE_") and not name.startswith("HUMANLIKE_TEST_"):
+            monkeypatch.delenv(name)
+    get_settings.cache_clear()
+    yield
+    get_settings.cache_clear()
+
+
+def create_postgres_database() -> str:
+    """A new empty PostgreSQL database; its URL. Fails the test when the server is unreachable."""
+    admin_url = postgres_admin_url()
+    name = f"humanlike_test_{uuid.uuid4().hex[:12]}"
+    admin_engine = create_engine(
+        admin_url, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 5}
+    )
+    try:
+        with admin_engine.connect() as connection:
+            connection.execute(text(f'CREATE DATABASE "{name}"'))
+    except Exception as error:
+        pytest.fail(
+            f"PostgreSQL is not reachable at {admin_url} ({type(error).__name__}: {error}). "
+            "Start it (e.g. `pg_ctlcluster --skip-systemctl-redirect 15 main start`), point "
+            "HUMANLIKE_TEST_POSTGRES_URL at a server, or opt out explicitly with "
+            "HUMANLIKE_TEST_POSTGRES=skip.",
+            pytrace=False,
+        )
+    finally:
+        admin_engine.dispose()
+    return make_url(admin_url).set(database=name).render_as_string(hide_password=False)
+
+
+def drop_postgres_database(url: str) -> None:
+    name = make_url(url).database
+    admin_engine = create_engine(postgres_admin_url(), isolation_level="AUTOCOMMIT")
+    try:
+        with admin_engine.connect() as connection:
+            connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    finally:
+        admin_engine.dispose()
+
+
+@pytest.fixture(params=database_backends())
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'test.db'}"
+        return
+    url = create_postgres_database()
+    try:
+        yield url
+    finally:
+        drop_postgres_database(url)
+
+
+@pytest.fixture
+def migrated_engine(db_url: str) -> Iterator[Engine]:
+    migrate(db_url)
+    engine = make_engine(db_url)
+    yield engine
+    engine.dispose()
+
+
+@pytest.fixture
+def settings(migrated_engine: Engine, db_url: str, tmp_path: Path) -> Settings:
+    return load_settings(
+        data_dir=tmp_path / "data", database_url=db_url, secret_key=TEST_SECRET_KEY
+    )
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator[Any]:
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    with TestClient(create_app(settings)) as test_client:
+        yield test_client
+
+
+@dataclass(frozen=True)
+class Account:
+    id: int
+    email: str
+    password: str
+    role: Role
+
+
+def add_account(engine: Engine, email: str, role: Role, password: str | None = None) -> Account:
+    password = password or f"pw-{uuid.uuid4().hex[:12]}"
+    with make_session_factory(engine)() as session:
+        user = create_user(session, email, password, role)
+        session.commit()
+        return Account(id=user.id, email=user.email, password=password, role=role)
+
+
+@pytest.fixture
+def admin_user(migrated_engine: Engine) -> Account:
+    return add_account(migrated_engine, "admin@example.org", Role.ADMIN)
+
+
+@pytest.fixture
+def experimenter_user(migrated_engine: Engine) -> Account:
+    return add_account(migrated_engine, "experimenter@example.org", Role.EXPERIMENTER)
+
+
+CSRF_FIELD_PATTERN = re.compile(r'name="csrf_token" value="([^"]+)"')
+
+
+def form_csrf_token(html: str) -> str:
+    match = CSRF_FIELD_PATTERN.search(html)
+    assert match, "the page has no csrf_token field"
+    return match.group(1)
+
+
+def log_in(client: Any, account: Account) -> None:
+    """Log `client` in through the login form; set its X-CSRF-Token header for later requests."""
+    token = form_csrf_token(client.get("/login").text)
+    response = client.post(
+        "/login",
+        data={"email": account.email, "password": account.password, "csrf_token": token},
+        follow_redirects=False,
+    )
+    assert response.status_code == 303, f"login failed: {response.status_code} {response.text}"
+    me = client.get("/api/me")
+    assert me.status_code == 200, me.text
+    client.headers["X-CSRF-Token"] = me.json()["csrf_token"]
+
+
+@pytest.fixture
+def login() -> Callable[[Any, Account], None]:
+    return log_in
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@dataclass
+class LiveServer:
+    base_url: str
+    process: subprocess.Popen[bytes]
+    data_dir: Path
+    log_path: Path
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+
+def start_server(
+    data_dir: Path, port: int | None = None, env: dict[str, str] | None = None
+) -> LiveServer:
+    """A real uvicorn process serving the app on a migrated SQLite database under `data_dir`."""
+    data_dir.mkdir(parents=True, exist_ok=True)
+    port = port or free_port()
+    server_env = {
+        key: value
+        for key, value in os.environ.items()
+        if not key.startswith("HUMANLIKE_") or key.startswith("HUMANLIKE_TEST_")
+    }
+    server_env.update(
+        {
+            "HUMANLIKE_DATA_DIR": str(data_dir),
+            "HUMANLIKE_DATABASE_URL": f"sqlite:///{data_dir / 'humanlike.db'}",
+            "HUMANLIKE_SECRET_KEY": TEST_SECRET_KEY,
+            "HUMANLIKE_HOST": "127.0.0.1",
+            "HUMANLIKE_PORT": str(port),
+        }
+    )
+    server_env.update(env or {})
+    migrate(server_env["HUMANLIKE_DATABASE_URL"])
+    log_path = data_dir / f"server-{port}.log"
+    command = [
+        sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory",
+        "--host", "127.0.0.1", "--port", str(port), "--ws-per-message-deflate", "false",
+    ]  # fmt: skip
+    with log_path.open("wb") as log_file:
+        process = subprocess.Popen(
+            command, cwd=PROJECT_ROOT, env=server_env, stdout=log_file, stderr=subprocess.STDOUT
+        )
+    server = LiveServer(f"http://127.0.0.1:{port}", process, data_dir, log_path)
+    deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            pytest.fail(f"the server exited with {process.returncode}:\n{server.log()}")
+        try:
+            if httpx.get(f"{server.base_url}/healthz", timeout=1.0).status_code == 200:
+                return server
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    server.stop()
+    pytest.fail(f"no answer from /healthz within {SERVER_START_TIMEOUT_S} s:\n{server.log()}")
+
+
+@pytest.fixture
+def live_server(tmp_path: Path) -> Iterator[LiveServer]:
+    server = start_server(tmp_path / "live-data")
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Any]:
+    if not Path(CHROMIUM_PATH).exists():
+        pytest.fail(
+            f"{CHROMIUM_PATH} is missing: browser tests need Debian's chromium "
+            "(`apt-get install -y chromium`; `make test` installs it when run as root).",
+            pytrace=False,
+        )
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM_PATH, args=CHROMIUM_ARGS)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture
+def page(browser: Any) -> Iterator[Any]:
+    context = browser.new_context()
+    new_page = context.new_page()
+    yield new_page
+    context.close()

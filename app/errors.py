@@ -1,0 +1,134 @@
+"""One error format for the whole service.
+
+Every API error is JSON `{"error": {"code": "...", "message": "..."}}` with the matching HTTP
+status; validation errors add `"details"` (one entry per problem, FastAPI's `loc`/`msg`). Raise
+`ApiError(status, code, message)` from routes and dependencies for errors with a specific code;
+a plain `HTTPException` gets the generic code of its status (`STATUS_CODES`).
+
+HTML pages are the exception: a browser navigation (a GET or form POST outside `/api/` that
+accepts `text/html`) gets a small HTML error page, and a 401 there becomes a 303 redirect to
+`/login?next=...`.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+from urllib.parse import quote
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, RedirectResponse, Response
+from sqlalchemy.exc import IntegrityError, OperationalError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger(__name__)
+
+STATUS_CODES: dict[int, str] = {
+    400: "bad_request",
+    401: "not_authenticated",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    409: "conflict",
+    413: "too_large",
+    422: "validation_error",
+    429: "rate_limited",
+    500: "internal_error",
+    503: "unavailable",
+}
+
+
+class ApiError(StarletteHTTPException):
+    """An HTTP error with a machine-readable `code` (e.g. `consent_required`)."""
+
+    def __init__(
+        self, status_code: int, code: str, message: str, headers: dict[str, str] | None = None
+    ) -> None:
+        super().__init__(status_code=status_code, detail=message, headers=headers)
+        self.code = code
+
+
+def error_body(code: str, message: str, **extra: Any) -> dict[str, Any]:
+    return {"error": {"code": code, "message": message, **extra}}
+
+
+def wants_html(request: Request) -> bool:
+    """A browser page request rather than an API call."""
+    return not request.url.path.startswith("/api/") and "text/html" in request.headers.get(
+        "accept", ""
+    )
+
+
+def _html_error(request: Request, status_code: int, message: str) -> Response:
+    from app.deps import templates  # app.deps imports this module, hence the late import
+
+    return templates.TemplateResponse(
+        request,
+        "error.html",
+        {"status_code": status_code, "message": message},
+        status_code=status_code,
+    )
+
+
+def _respond(
+    request: Request,
+    status_code: int,
+    code: str,
+    message: str,
+    headers: dict[str, str] | None = None,
+    **extra: Any,
+) -> Response:
+    if wants_html(request):
+        if status_code == 401:
+            target = quote(
+                request.url.path + (f"?{request.url.query}" if request.url.query else "")
+            )
+            return RedirectResponse(f"/login?next={target}", status_code=303)
+        return _html_error(request, status_code, message)
+    return JSONResponse(
+        error_body(code, message, **extra), status_code=status_code, headers=headers
+    )
+
+
+async def http_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StarletteHTTPException)
+    code = getattr(exc, "code", None) or STATUS_CODES.get(exc.status_code, "error")
+    message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+    return _respond(request, exc.status_code, code, message, headers=exc.headers)
+
+
+async def validation_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    details = [
+        {"loc": [str(part) for part in item.get("loc", ())], "msg": item.get("msg", "")}
+        for item in exc.errors()
+    ]
+    message = "; ".join(f"{'.'.join(d['loc'])}: {d['msg']}" for d in details) or "invalid request"
+    if wants_html(request):
+        return _html_error(request, 422, message)
+    return JSONResponse(error_body("validation_error", message, details=details), status_code=422)
+
+
+async def database_unavailable(request: Request, exc: Exception) -> Response:
+    log.warning("database error on %s: %s", request.url.path, exc)
+    return _respond(request, 503, "database_unavailable", "the database is unavailable")
+
+
+async def database_conflict(request: Request, exc: Exception) -> Response:
+    # A unique or foreign-key constraint the route did not check first (e.g. a concurrent insert).
+    log.info("integrity error on %s: %s", request.url.path, exc)
+    return _respond(request, 409, "conflict", "the request conflicts with existing data")
+
+
+async def internal_error(request: Request, exc: Exception) -> Response:
+    log.exception("unhandled error on %s", request.url.path, exc_info=exc)
+    return _respond(request, 500, "internal_error", "internal server error")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(StarletteHTTPException, http_error)
+    app.add_exception_handler(RequestValidationError, validation_error)
+    app.add_exception_handler(OperationalError, database_unavailable)
+    app.add_exception_handler(IntegrityError, database_conflict)
+    app.add_exception_handler(Exception, internal_error)

@@ -1,0 +1,81 @@
+"""The web service: `create_app(settings)` builds the FastAPI application.
+
+Run it with `humanlike run` (or `uvicorn app.main:create_app --factory --ws-per-message-deflate
+false`, an ASGI factory so each process reads its settings at start-up).
+
+`app.state` carries what routes need beyond dependencies: `settings`, `engine`,
+`session_factory`, `login_limiter` and `instance_id`, a random id of this server process that
+the recorder writes on episodes so episodes left `running` by a dead process can be told apart.
+
+Routers come from `app.routes.ROUTER_MODULES`; static files are served under `/static`. The
+interactive API docs are off: the service has no anonymous API surface to document publicly.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.middleware.sessions import SessionMiddleware
+
+from app.db import database_is_up, make_engine, make_session_factory
+from app.deps import PUBLIC
+from app.errors import install_error_handlers
+from app.routes import all_routers
+from app.security import LoginRateLimiter
+from app.settings import Settings, get_settings
+
+STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+SESSION_COOKIE = "humanlike_session"
+
+health_router = APIRouter(dependencies=[PUBLIC])
+
+
+@health_router.get("/healthz")
+def healthz(request: Request) -> JSONResponse:
+    """`{"status":"ok","db":"ok"}`, or 503 with `"db":"down"` while the database is unreachable."""
+    if database_is_up(request.app.state.engine):
+        return JSONResponse({"status": "ok", "db": "ok"})
+    return JSONResponse({"status": "unavailable", "db": "down"}, status_code=503)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    settings.ensure_dirs()
+    engine = make_engine(settings.database_url)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        yield
+        engine.dispose()
+
+    app = FastAPI(
+        title="HumanLike", docs_url=None, redoc_url=None, openapi_url=None, lifespan=lifespan
+    )
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.session_factory = make_session_factory(engine)
+    app.state.login_limiter = LoginRateLimiter(
+        settings.login_attempts_per_window, settings.login_window_s
+    )
+    app.state.instance_id = uuid.uuid4().hex
+
+    app.add_middleware(
+        SessionMiddleware,
+        secret_key=settings.resolved_secret_key(),
+        session_cookie=SESSION_COOKIE,
+        max_age=settings.session_max_age_s,
+        same_site="lax",
+        https_only=settings.cookie_secure,
+    )
+    install_error_handlers(app)
+    app.include_router(health_router)
+    for router in all_routers():
+        app.include_router(router)
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    return app

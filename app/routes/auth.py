@@ -1,0 +1,113 @@
+"""Logging in and out (staff only: admins and experimenters; participants never log in).
+
+- `GET /login`: the login form (public).
+- `POST /login`: form `email`, `password`, `csrf_token`, optional `next` (a local path). Failed
+  attempts are limited per client address and e-mail (`HUMANLIKE_LOGIN_ATTEMPTS_PER_WINDOW` per
+  `HUMANLIKE_LOGIN_WINDOW_S`); beyond that 429 with `Retry-After`. Success starts a fresh session
+  (new CSRF token, so a token seen before login is worthless after it) and redirects (303).
+- `POST /logout`: ends the session.
+- `GET /`: sends a visitor to their landing page, or to the login page.
+- `GET /api/me`: who is logged in, and the CSRF token for script clients (`X-CSRF-Token`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Form, Request
+from fastapi.responses import RedirectResponse, Response
+from starlette.concurrency import run_in_threadpool
+
+from app.deps import PUBLIC, CurrentUser, OptionalUser, csrf_token, render, verify_csrf
+from app.errors import ApiError
+from app.models import AuditLog, Role, User
+from app.security import LoginRateLimiter, authenticate, new_token
+
+router = APIRouter()
+
+LANDING_PAGES = {Role.ADMIN: "/admin", Role.EXPERIMENTER: "/experimenter"}
+
+
+def landing_page(user: User) -> str:
+    return LANDING_PAGES[user.role]
+
+
+def safe_next(target: str | None) -> str | None:
+    """`target` when it is a path on this site; never an absolute or protocol-relative URL."""
+    if target and target.startswith("/") and not target.startswith(("//", "/\\")):
+        return target
+    return None
+
+
+@router.get("/", dependencies=[PUBLIC])
+def index(user: OptionalUser) -> RedirectResponse:
+    return RedirectResponse(landing_page(user) if user else "/login", status_code=303)
+
+
+@router.get("/login", dependencies=[PUBLIC])
+def login_page(request: Request, user: OptionalUser, next: str | None = None) -> Response:
+    return render(request, "login.html", {"next": safe_next(next) or "", "error": None}, user=user)
+
+
+@router.post("/login", dependencies=[PUBLIC])
+async def login(
+    request: Request,
+    email: Annotated[str, Form(max_length=320)],
+    password: Annotated[str, Form(max_length=1024)],
+    next: Annotated[str, Form(max_length=2048)] = "",
+) -> Response:
+    await verify_csrf(request)
+    limiter: LoginRateLimiter = request.app.state.login_limiter
+    client = request.client.host if request.client else "unknown"
+    key = f"{client}|{email.strip().lower()}"
+    wait_s = limiter.retry_after(key)
+    if wait_s > 0:
+        raise ApiError(
+            429,
+            "rate_limited",
+            f"too many failed logins; try again in {math.ceil(wait_s)} s",
+            headers={"Retry-After": str(math.ceil(wait_s))},
+        )
+    user = await _authenticate_in_thread(request, email, password)
+    if user is None:
+        limiter.record_failure(key)
+        context: dict[str, Any] = {
+            "next": safe_next(next) or "",
+            "error": "Wrong e-mail or password.",
+        }
+        return render(request, "login.html", context, status_code=400)
+    limiter.reset(key)
+    request.session.clear()
+    request.session["user_id"] = user.id
+    request.session["csrf"] = new_token()
+    return RedirectResponse(safe_next(next) or landing_page(user), status_code=303)
+
+
+async def _authenticate_in_thread(request: Request, email: str, password: str) -> User | None:
+    # argon2 takes tens of milliseconds by design: keep it (and the DB) off the event loop.
+    def check() -> User | None:
+        with request.app.state.session_factory() as session:
+            user = authenticate(session, email, password)
+            if user is not None:
+                session.add(AuditLog(user_id=user.id, action="login", target=user.email))
+            session.commit()
+            return user
+
+    return await run_in_threadpool(check)
+
+
+@router.post("/logout")
+def logout(request: Request, _user: CurrentUser) -> RedirectResponse:
+    request.session.clear()
+    return RedirectResponse("/login", status_code=303)
+
+
+@router.get("/api/me")
+def me(request: Request, user: CurrentUser) -> dict[str, Any]:
+    return {
+        "id": user.id,
+        "email": user.email,
+        "role": user.role.value,
+        "csrf_token": csrf_token(request),
+    }

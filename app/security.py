@@ -1,0 +1,145 @@
+"""Accounts and secrets: password hashing, account creation, tokens, CSRF and login throttling.
+
+- Passwords: argon2id through argon2-cffi's `PasswordHasher` (its defaults follow RFC 9106).
+- Participant bearer tokens (`?token=` clients): random, handed out once, stored as SHA-256.
+- CSRF: one random token per session (`request.session["csrf"]`), required on every
+  state-changing request of a logged-in session, as the `csrf_token` form field or the
+  `X-CSRF-Token` header (see `app.deps`).
+- `LoginRateLimiter`: failed logins per (client address, e-mail) in a sliding window. It is
+  in-process on purpose: one web process serves the product, and a restart forgetting the
+  counters costs an attacker nothing they would not get by waiting out the window.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import secrets
+import threading
+import time
+from collections import defaultdict, deque
+
+from argon2 import PasswordHasher
+from argon2.exceptions import InvalidHashError, VerificationError
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.models import Role, User, utcnow
+
+MIN_PASSWORD_LENGTH = 8
+EMAIL_PATTERN = re.compile(r"^[^@\s]+@[^@\s]+$")
+
+_hasher = PasswordHasher()
+# Verified against when the e-mail is unknown, so a login takes as long either way.
+_DUMMY_HASH = _hasher.hash("not a password of anyone")
+
+
+class AccountError(ValueError):
+    """An account cannot be created as asked (bad e-mail, short password, duplicate)."""
+
+
+def hash_password(password: str) -> str:
+    return _hasher.hash(password)
+
+
+def verify_password(password_hash: str, password: str) -> bool:
+    try:
+        return _hasher.verify(password_hash, password)
+    except (VerificationError, InvalidHashError):
+        return False
+
+
+def generate_password() -> str:
+    return secrets.token_urlsafe(12)
+
+
+def new_token() -> str:
+    """An unguessable URL-safe token (participant tokens, CSRF tokens, clip tokens)."""
+    return secrets.token_urlsafe(32)
+
+
+def hash_token(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def tokens_match(expected: str | None, given: str | None) -> bool:
+    if not expected or not given:
+        return False
+    return secrets.compare_digest(expected.encode(), given.encode())
+
+
+def normalise_email(email: str) -> str:
+    email = email.strip().lower()
+    if not EMAIL_PATTERN.match(email):
+        raise AccountError(f"not an e-mail address: {email!r}")
+    return email
+
+
+def create_user(session: Session, email: str, password: str, role: Role | str) -> User:
+    """Add an account (the caller commits). Raises `AccountError` naming the problem."""
+    email = normalise_email(email)
+    try:
+        role = Role(role)
+    except ValueError:
+        choices = ", ".join(r.value for r in Role)
+        raise AccountError(f"unknown role {role!r}: choose one of {choices}") from None
+    if len(password) < MIN_PASSWORD_LENGTH:
+        raise AccountError(f"password too short: at least {MIN_PASSWORD_LENGTH} characters")
+    if session.scalar(select(User.id).where(User.email == email)) is not None:
+        raise AccountError(f"an account for {email} already exists")
+    user = User(email=email, password_hash=hash_password(password), role=role, active=True)
+    session.add(user)
+    session.flush()
+    return user
+
+
+def authenticate(session: Session, email: str, password: str) -> User | None:
+    """The active user with this e-mail and password, else None (in constant-ish time)."""
+    user = session.scalar(select(User).where(User.email == email.strip().lower()))
+    if user is None:
+        verify_password(_DUMMY_HASH, password)
+        return None
+    if not verify_password(user.password_hash, password) or not user.active:
+        return None
+    if _hasher.check_needs_rehash(user.password_hash):
+        user.password_hash = hash_password(password)
+    user.last_login_at = utcnow()
+    return user
+
+
+def admin_exists(session: Session) -> bool:
+    count = session.scalar(select(func.count()).select_from(User).where(User.role == Role.ADMIN))
+    return bool(count)
+
+
+class LoginRateLimiter:
+    """At most `max_failures` failed logins per key within `window_s` seconds."""
+
+    def __init__(self, max_failures: int, window_s: float) -> None:
+        self.max_failures = max_failures
+        self.window_s = window_s
+        self._failures: defaultdict[str, deque[float]] = defaultdict(deque)
+        self._lock = threading.Lock()
+
+    def _recent(self, key: str, now: float) -> deque[float]:
+        failures = self._failures[key]
+        while failures and failures[0] <= now - self.window_s:
+            failures.popleft()
+        return failures
+
+    def retry_after(self, key: str) -> float:
+        """Seconds until `key` may try again; 0 when it may try now."""
+        now = time.monotonic()
+        with self._lock:
+            failures = self._recent(key, now)
+            if len(failures) < self.max_failures:
+                return 0.0
+            return failures[0] + self.window_s - now
+
+    def record_failure(self, key: str) -> None:
+        with self._lock:
+            self._recent(key, time.monotonic()).append(time.monotonic())
+
+    def reset(self, key: str) -> None:
+        with self._lock:
+            self._failures.pop(key, None)

@@ -1,0 +1,122 @@
+"""Configuration of the whole service: one pydantic-settings class read from `HUMANLIKE_*`.
+
+Every process (web service, worker, CLI) reads its configuration through `get_settings()`:
+
+- `HUMANLIKE_DATA_DIR` (`./data`): the SQLite file, artifacts (policies, clips, exports).
+- `HUMANLIKE_DATABASE_URL` (SQLite at `DATA_DIR/humanlike.db`): any SQLAlchemy URL, e.g.
+  `postgresql+psycopg://user:pass@host:5432/humanlike`.
+- `HUMANLIKE_SECRET_KEY` (generated once, kept in `DATA_DIR/secret_key`): signs session cookies
+  and CSRF tokens; set it when several web processes must accept each other's cookies.
+- `HUMANLIKE_HOST` (`127.0.0.1`), `HUMANLIKE_PORT` (`8000`): where the web service listens.
+- `HUMANLIKE_ADMIN_EMAIL` (`admin@localhost`), `HUMANLIKE_ADMIN_PASSWORD` (unset: generated and
+  printed once): the first admin account, created by `humanlike run` when there is none.
+- `HUMANLIKE_DEVICE` (`auto`): torch device for training, `auto`, `cpu` or `cuda`.
+- `HUMANLIKE_CONSENT_TEXT`, `HUMANLIKE_CONSENT_VERSION` (`1`): the consent screen shown before
+  play, and the version stored with each participant's consent.
+- `HUMANLIKE_SESSION_MAX_AGE_S` (`43200`): lifetime of a login session;
+  `HUMANLIKE_COOKIE_SECURE` (`false`): send the session cookie over HTTPS only.
+- `HUMANLIKE_LOGIN_ATTEMPTS_PER_WINDOW` (`5`), `HUMANLIKE_LOGIN_WINDOW_S` (`300`): failed logins
+  allowed per client address and e-mail within the window.
+- `HUMANLIKE_WORKER_POLL_S` (`1`), `HUMANLIKE_WORKER_HEARTBEAT_S` (`5`),
+  `HUMANLIKE_WORKER_STALE_S` (`60`): how often an idle worker looks for jobs, how often a busy one
+  heartbeats, and after how long without a heartbeat a running job is requeued.
+
+A malformed value stops start-up with `SettingsError`, whose message names the variable
+(e.g. `HUMANLIKE_PORT: Input should be a valid integer`).
+"""
+
+from __future__ import annotations
+
+import secrets
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, ValidationError, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ENV_PREFIX = "HUMANLIKE_"
+
+DEFAULT_CONSENT_TEXT = (
+    "You are invited to take part in a research study about game-playing agents. "
+    "You will play a short game and may be asked to watch short clips and judge whether a "
+    "human or a machine played them. We record your game inputs and the game frames; we do not "
+    "record your name. Participation is voluntary and you may stop at any time."
+)
+
+
+class SettingsError(RuntimeError):
+    """A `HUMANLIKE_*` variable holds a value the service cannot use."""
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore")
+
+    data_dir: Path = Path("./data")
+    database_url: str = ""
+    """Empty means SQLite at `data_dir/humanlike.db`."""
+    secret_key: str = ""
+    """Empty means a random key generated once and kept in `data_dir/secret_key`."""
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=1, le=65535)
+    admin_email: str = "admin@localhost"
+    admin_password: str | None = None
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    consent_text: str = DEFAULT_CONSENT_TEXT
+    consent_version: str = "1"
+    cookie_secure: bool = False
+    """Send the session cookie over HTTPS only; turn on behind a TLS-terminating proxy."""
+    session_max_age_s: int = Field(default=12 * 3600, gt=0)
+    login_attempts_per_window: int = Field(default=5, gt=0)
+    login_window_s: int = Field(default=300, gt=0)
+    worker_heartbeat_s: float = Field(default=5.0, gt=0)
+    worker_stale_s: float = Field(default=60.0, gt=0)
+    worker_poll_s: float = Field(default=1.0, gt=0)
+
+    @model_validator(mode="after")
+    def _derive_defaults(self) -> Settings:
+        if not self.database_url:
+            self.database_url = f"sqlite:///{(self.data_dir / 'humanlike.db').resolve()}"
+        return self
+
+    @property
+    def artifacts_dir(self) -> Path:
+        """Policy files, clips and exports: everything the database points to by path."""
+        return self.data_dir / "artifacts"
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.database_url.startswith("sqlite")
+
+    def ensure_dirs(self) -> None:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.artifacts_dir.mkdir(parents=True, exist_ok=True)
+
+    def resolved_secret_key(self) -> str:
+        """The configured key, else one generated on first use and kept under `data_dir`."""
+        if self.secret_key:
+            return self.secret_key
+        key_file = self.data_dir / "secret_key"
+        if not key_file.exists():
+            self.data_dir.mkdir(parents=True, exist_ok=True)
+            key_file.write_text(secrets.token_urlsafe(48))
+            key_file.chmod(0o600)
+        return key_file.read_text().strip()
+
+
+def load_settings(**overrides: Any) -> Settings:
+    """Read the environment (plus explicit overrides); raise `SettingsError` naming the variable."""
+    try:
+        return Settings(**overrides)
+    except ValidationError as error:
+        problems = []
+        for item in error.errors():
+            field = ".".join(str(part) for part in item["loc"]) or "settings"
+            problems.append(f"{ENV_PREFIX}{field.upper()}: {item['msg']}")
+        raise SettingsError("invalid configuration: " + "; ".join(problems)) from None
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process-wide settings, read once from the environment."""
+    return load_settings()
