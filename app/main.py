@@ -26,6 +26,7 @@ from starlette.middleware.sessions import SessionMiddleware
 from app.db import database_is_up, make_engine, make_session_factory
 from app.deps import PUBLIC
 from app.errors import install_error_handlers
+from app.recorder import play_service
 from app.routes import all_routers
 from app.security import LoginRateLimiter
 from app.settings import Settings, get_settings
@@ -51,7 +52,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        yield
+        async with play_service(app.state):
+            yield
         engine.dispose()
 
     app = FastAPI(

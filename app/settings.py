@@ -20,6 +20,8 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
 - `HUMANLIKE_WORKER_POLL_S` (`1`), `HUMANLIKE_WORKER_HEARTBEAT_S` (`5`),
   `HUMANLIKE_WORKER_STALE_S` (`60`): how often an idle worker looks for jobs, how often a busy one
   heartbeats, and after how long without a heartbeat a running job is requeued.
+- `HUMANLIKE_PLAY_RESUME_TIMEOUT_S` (`120`): how long a game whose socket dropped waits for its
+  participant to reconnect and resume before it ends as `abandoned`.
 
 A malformed value stops start-up with `SettingsError`, whose message names the variable
 (e.g. `HUMANLIKE_PORT: Input should be a valid integer`).
@@ -72,6 +74,7 @@ class Settings(BaseSettings):
     worker_heartbeat_s: float = Field(default=5.0, gt=0)
     worker_stale_s: float = Field(default=60.0, gt=0)
     worker_poll_s: float = Field(default=1.0, gt=0)
+    play_resume_timeout_s: float = Field(default=120.0, gt=0)
 
     @model_validator(mode="after")
     def _derive_defaults(self) -> Settings:

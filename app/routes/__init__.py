@@ -14,6 +14,7 @@ from fastapi import APIRouter
 ROUTER_MODULES: list[str] = [
     "app.routes.auth",
     "app.routes.admin",
+    "app.routes.play",
 ]
 
 

@@ -1,0 +1,302 @@
+"""The recorder: every step of every live episode goes to the database in batched writes.
+
+Play sessions call the `EpisodeSink` methods (`start_episode`, `append_step`, `add_event`,
+`finish_episode`) from the event loop; each call only appends to a queue. One writer thread
+drains the queue every `flush_interval_s` (0.25 s by default) and writes what it took in one
+transaction: new `episodes` rows, the `steps` rows as one multi-row insert, `episode_events`,
+the running step count of each episode, and the final fields of finished episodes. So no step
+older than about a quarter of a second lives only in memory, and the game loop never waits on
+the database. One writer for all sessions also suits SQLite's single writer.
+
+Observations are stored as `numpy.ndarray.tobytes()` with the dtype and shape in the episode
+row; the N+1-th observation goes to `episodes.final_observation` when the episode ends.
+
+`interrupt_orphaned_episodes` is the start-up hook: episodes a dead server process left
+`running` become `interrupted`, with their step count and score recomputed from the stored steps.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import AsyncIterator, Sequence
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy import insert, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.models import Episode, EpisodeEvent, EpisodeSource, EpisodeStatus, Step
+from app.streaming import EpisodeEnd, EpisodeStart, PlayHub, StepRecord
+from games import GAMES
+
+log = logging.getLogger(__name__)
+
+FLUSH_INTERVAL_S = 0.25
+MAX_WRITE_ATTEMPTS = 5
+
+
+@dataclass(frozen=True)
+class _Event:
+    episode_id: str
+    kind: str
+    step: int
+    detail: dict[str, Any]
+    wall_time: float
+
+
+@dataclass(frozen=True)
+class _Steps:
+    episode_id: str
+    step: StepRecord
+
+
+_Operation = EpisodeStart | _Steps | _Event | EpisodeEnd
+
+
+def observation_bytes(observation: Any) -> bytes:
+    return np.ascontiguousarray(observation).tobytes()
+
+
+def _timestamp(seconds: float) -> datetime:
+    return datetime.fromtimestamp(seconds, UTC)
+
+
+class Recorder:
+    """The `EpisodeSink` of the web service: a queue and the thread that writes it out."""
+
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        server_instance: str,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+    ) -> None:
+        self.session_factory = session_factory
+        self.server_instance = server_instance
+        self.flush_interval_s = flush_interval_s
+        self._queue: queue.Queue[_Operation | None] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._idle = threading.Event()
+        self._idle.set()
+        self.steps_written = 0
+
+    # -- EpisodeSink ----------------------------------------------------------------------------
+
+    def start_episode(self, start: EpisodeStart) -> None:
+        self._put(start)
+
+    def append_step(self, episode_id: str, step: StepRecord) -> None:
+        self._put(_Steps(episode_id, step))
+
+    def add_event(self, episode_id: str, kind: str, step: int, detail: dict[str, Any]) -> None:
+        self._put(_Event(episode_id, kind, step, detail, time.time()))
+
+    def finish_episode(self, end: EpisodeEnd) -> None:
+        self._put(end)
+
+    # -- the writer thread ----------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        """Write everything queued, then stop the thread."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def wait_idle(self, timeout: float = 10.0) -> bool:
+        """Block until everything queued so far is written (tests, the CLI); False on timeout."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self._queue.empty() and self._idle.is_set():
+                return True
+            time.sleep(0.01)
+        return False
+
+    def _put(self, operation: _Operation) -> None:
+        self._idle.clear()
+        self._queue.put(operation)
+
+    def _run(self) -> None:
+        stopping = False
+        while not stopping:
+            batch: list[_Operation] = []
+            try:
+                first = self._queue.get(timeout=self.flush_interval_s)
+            except queue.Empty:
+                self._idle.set()
+                continue
+            deadline = time.monotonic() + self.flush_interval_s
+            item: _Operation | None = first
+            while True:
+                if item is None:
+                    stopping = True
+                    break
+                batch.append(item)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                try:
+                    item = self._queue.get(timeout=remaining)
+                except queue.Empty:
+                    break
+            self._write_with_retries(batch)
+            if self._queue.empty():
+                self._idle.set()
+
+    def _write_with_retries(self, batch: Sequence[_Operation]) -> None:
+        for attempt in range(1, MAX_WRITE_ATTEMPTS + 1):
+            try:
+                self._write(batch)
+                return
+            except Exception:
+                log.exception("recorder write failed (attempt %d)", attempt)
+                time.sleep(min(0.2 * attempt, 1.0))
+        log.error("recorder dropped a batch of %d operations", len(batch))
+
+    def _write(self, batch: Sequence[_Operation]) -> None:
+        starts = [op for op in batch if isinstance(op, EpisodeStart)]
+        steps = [op for op in batch if isinstance(op, _Steps)]
+        events = [op for op in batch if isinstance(op, _Event)]
+        ends = [op for op in batch if isinstance(op, EpisodeEnd)]
+        with self.session_factory() as session, session.begin():
+            for start in starts:
+                observation = np.asarray(start.observation)
+                session.add(
+                    Episode(
+                        id=start.episode_id,
+                        game=start.game,
+                        game_version=start.game_version,
+                        seed=start.seed,
+                        source=EpisodeSource(start.source),
+                        bot_name=start.source_name if start.source == "bot" else None,
+                        participant_id=start.participant_id,
+                        status=EpisodeStatus.RUNNING,
+                        steps=0,
+                        fps=start.fps,
+                        observation_dtype=observation.dtype.str,
+                        observation_shape=list(observation.shape),
+                        started_at=_timestamp(start.started_at),
+                        flags={"source_name": start.source_name} if start.source_name else {},
+                        server_instance=self.server_instance,
+                    )
+                )
+            if starts:
+                session.flush()
+            if steps:
+                session.execute(insert(Step), [_step_row(op) for op in steps])
+                counts: dict[str, int] = {}
+                for op in steps:
+                    counts[op.episode_id] = max(counts.get(op.episode_id, 0), op.step.index + 1)
+                for episode_id, count in counts.items():
+                    session.execute(
+                        update(Episode)
+                        .where(Episode.id == episode_id, Episode.steps < count)
+                        .values(steps=count)
+                    )
+            if events:
+                session.execute(
+                    insert(EpisodeEvent),
+                    [
+                        {
+                            "episode_id": op.episode_id,
+                            "step": op.step,
+                            "kind": op.kind,
+                            "wall_time": op.wall_time,
+                            "detail": op.detail,
+                        }
+                        for op in events
+                    ],
+                )
+            for end in ends:
+                episode = session.get(Episode, end.episode_id)
+                if episode is None:
+                    raise LookupError(f"episode {end.episode_id} ended before it was recorded")
+                episode.status = EpisodeStatus(end.status)
+                episode.score = end.score
+                episode.steps = end.steps
+                episode.ended_at = _timestamp(end.ended_at)
+                episode.final_observation = observation_bytes(end.final_observation)
+                episode.flags = {**(episode.flags or {}), **end.flags}
+        self.steps_written += len(steps)
+
+
+def _step_row(op: _Steps) -> dict[str, Any]:
+    step = op.step
+    return {
+        "episode_id": op.episode_id,
+        "index": step.index,
+        "observation": observation_bytes(step.observation),
+        "action": step.action,
+        "reward": step.reward,
+        "terminated": step.terminated,
+        "truncated": step.truncated,
+        "input_id": step.input_id or None,
+        "seen_seq": step.seen_seq or None,
+        "wall_time": step.wall_time,
+        "info": step.info,
+    }
+
+
+def interrupt_orphaned_episodes(
+    session_factory: sessionmaker[Session], server_instance: str
+) -> int:
+    """Mark `interrupted` the episodes left `running` by other (dead) server processes.
+
+    Their step count and score are recomputed from the steps that reached the database. Returns
+    how many episodes were marked. One web process per database is assumed: a second live
+    process would see its peer's running episodes as orphans.
+    """
+    with session_factory() as session, session.begin():
+        orphans = session.scalars(
+            select(Episode).where(
+                Episode.status == EpisodeStatus.RUNNING,
+                (Episode.server_instance != server_instance) | Episode.server_instance.is_(None),
+            )
+        ).all()
+        for episode in orphans:
+            rows = session.execute(
+                select(Step.reward, Step.info, Step.wall_time)
+                .where(Step.episode_id == episode.id)
+                .order_by(Step.index)
+            ).all()
+            episode.status = EpisodeStatus.INTERRUPTED
+            episode.steps = len(rows)
+            spec = GAMES.get(episode.game)
+            if spec is not None and rows:
+                episode.score = float(spec.score([r.reward for r in rows], [r.info for r in rows]))
+            last_seen = rows[-1].wall_time if rows else None
+            episode.ended_at = _timestamp(last_seen) if last_seen else episode.started_at
+            episode.flags = {**(episode.flags or {}), "ended_by": "server_died"}
+        return len(orphans)
+
+
+@asynccontextmanager
+async def play_service(state: Any) -> AsyncIterator[PlayHub]:
+    """Run the recorder and the play hub for the lifetime of the web app (its lifespan).
+
+    Reads `settings`, `session_factory` and `instance_id` from `state` (the app's `app.state`)
+    and leaves the hub at `state.play_hub`. On the way in, episodes of dead processes become
+    `interrupted`; on the way out, live episodes end `interrupted` and every queued step is
+    written.
+    """
+    settings = state.settings
+    interrupt_orphaned_episodes(state.session_factory, state.instance_id)
+    recorder = Recorder(state.session_factory, state.instance_id)
+    recorder.start()
+    hub = PlayHub(recorder, GAMES, resume_timeout_s=settings.play_resume_timeout_s)
+    state.play_hub = hub
+    try:
+        yield hub
+    finally:
+        await hub.shutdown()
+        recorder.stop()

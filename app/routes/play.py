@@ -1,0 +1,158 @@
+"""Participants play: the play page, the play socket and anonymous participants (all public).
+
+- `GET /play/{game}`: the page (consent screen first, then instructions, countdown, the frame on
+  a canvas with score and time beside it, the end screen). `PROLIFIC_PID`, `STUDY_ID`,
+  `SESSION_ID` and MTurk's `workerId`, `assignmentId`, `hitId` in the URL are handed to the
+  page, which sends them along with the consent.
+- `POST /api/participants`: `{"consent": true, ...}` creates an anonymous participant, keeps it
+  in the session cookie, and answers `{"token": "..."}` for clients without cookies; without
+  consent it answers 400 `consent_required`.
+- `WS /ws/play/{game}`: the play protocol (v1, docs/protocol.md); the participant comes from
+  `?token=` or else the session cookie.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Annotated
+
+from fastapi import APIRouter, Request, WebSocket
+from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
+
+from app import protocol
+from app.deps import PUBLIC, SessionDep, SettingsDep, render
+from app.errors import ApiError
+from app.models import Participant
+from app.security import hash_token, new_token
+from app.streaming import Player
+from games import GAMES, GameSpec
+
+router = APIRouter(dependencies=[PUBLIC])
+
+INSTRUCTIONS: dict[str, str] = {
+    "apple": "Steer the blue avatar with the arrow keys (or WASD) and collect as many apples as "
+    "you can in 30 seconds. An apple that blinks is about to vanish.",
+    "gopher": "Move the farmer left and right with the arrow keys and press Space to fill the "
+    "holes and bonk the gopher before it eats your carrots.",
+    "racer": "Drive round the circuit: ArrowUp accelerates, ArrowDown brakes, ArrowLeft and "
+    "ArrowRight steer. A gamepad works too (left stick steers, triggers drive). Stay on the "
+    "track and go as far as you can.",
+}
+
+URL_IDENTIFIERS: dict[str, str] = {
+    "PROLIFIC_PID": "prolific_pid",
+    "STUDY_ID": "study_id",
+    "SESSION_ID": "session_id",
+    "workerId": "worker_id",
+    "assignmentId": "assignment_id",
+    "hitId": "hit_id",
+}
+"""URL query parameters a recruiting platform appends, and the body fields they travel in."""
+
+Identifier = Annotated[str | None, Field(default=None, max_length=64)]
+
+
+class ParticipantCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    consent: bool
+    prolific_pid: Identifier = None
+    study_id: Identifier = None
+    session_id: Identifier = None
+    worker_id: Identifier = None
+    assignment_id: Identifier = None
+    hit_id: Identifier = None
+
+
+def game_or_404(game: str) -> GameSpec:
+    spec = GAMES.get(game)
+    if spec is None:
+        raise ApiError(404, "unknown_game", f"no game {game!r}; try one of {sorted(GAMES)}")
+    return spec
+
+
+def _known_keys(spec: GameSpec) -> list[str]:
+    try:
+        return sorted(spec.make_key_map().keys)
+    except NotImplementedError:
+        return []
+
+
+@router.get("/play/{game}")
+def play_page(request: Request, game: str, session: SessionDep, settings: SettingsDep) -> Response:
+    spec = game_or_404(game)
+    participant_id = request.session.get("participant_id")
+    participant = session.get(Participant, participant_id) if participant_id else None
+    identifiers = {
+        field: request.query_params[name][:64]
+        for name, field in URL_IDENTIFIERS.items()
+        if request.query_params.get(name)
+    }
+    context = {
+        "game": spec.name,
+        "fps": spec.fps,
+        "duration_s": spec.duration_s,
+        "keys": _known_keys(spec),
+        "gamepad": spec.name == "racer",
+        "instructions": INSTRUCTIONS.get(spec.name, ""),
+        "consent_text": settings.consent_text,
+        "consented": bool(participant and participant.consent_at),
+        "identifiers": identifiers,
+    }
+    return render(request, "play.html", context)
+
+
+@router.post("/api/participants")
+def create_participant(
+    request: Request, body: ParticipantCreate, session: SessionDep, settings: SettingsDep
+) -> JSONResponse:
+    if not body.consent:
+        raise ApiError(400, "consent_required", "a participant must consent before playing")
+    token = new_token()
+    participant = Participant(
+        token_hash=hash_token(token),
+        consent_at=datetime.now(UTC),
+        consent_version=settings.consent_version,
+        prolific_pid=body.prolific_pid,
+        prolific_study_id=body.study_id,
+        prolific_session_id=body.session_id,
+        mturk_worker_id=body.worker_id,
+        mturk_assignment_id=body.assignment_id,
+        mturk_hit_id=body.hit_id,
+        user_agent=(request.headers.get("user-agent") or "")[:512] or None,
+    )
+    session.add(participant)
+    session.commit()
+    request.session["participant_id"] = participant.id
+    return JSONResponse({"token": token}, status_code=201)
+
+
+def _find_player(websocket: WebSocket) -> Player:
+    token = websocket.query_params.get("token")
+    with websocket.app.state.session_factory() as session:
+        if token:
+            participant = session.scalar(
+                select(Participant).where(Participant.token_hash == hash_token(token))
+            )
+        else:
+            participant_id = websocket.session.get("participant_id")
+            participant = session.get(Participant, participant_id) if participant_id else None
+        if participant is None:
+            return Player(participant_id=None, consented=False)
+        return Player(participant_id=participant.id, consented=participant.consent_at is not None)
+
+
+@router.websocket("/ws/play/{game}")
+async def play_socket(websocket: WebSocket, game: str) -> None:
+    await websocket.accept()
+    spec = GAMES.get(game)
+    if spec is None:
+        error = protocol.error_message("unknown_game", f"no game {game[:40]!r}")
+        await websocket.send_text(protocol.dumps(error))
+        await websocket.close(protocol.CLOSE_POLICY, "unknown_game")
+        return
+    player = await run_in_threadpool(_find_player, websocket)
+    await websocket.app.state.play_hub.serve(websocket, spec, player)
