@@ -126,9 +126,10 @@ class EpisodeStatus(enum.StrEnum):
     RUNNING = "running"
     COMPLETED = "completed"
     INTERRUPTED = "interrupted"
-    """The player stopped early or the connection was lost for good."""
-    ABANDONED = "abandoned"
     """The server instance that ran it died (found `running` with a foreign `server_instance`)."""
+    ABANDONED = "abandoned"
+    """The player left: the socket dropped and no resume came in time, or the player sent `stop`
+    (`flags["ended_by"]` tells which). Kept, and flagged."""
 
 
 class JobStatus(enum.StrEnum):
@@ -233,7 +234,7 @@ class Episode(Base):
     """The (N+1)-th observation, after the last step (Minari convention)."""
     flags: Mapped[dict[str, Any]] = mapped_column(default=dict)
     server_instance: Mapped[str | None] = mapped_column(String(64))
-    """Which server process ran the episode; a `running` episode of a dead instance is abandoned."""
+    """Which server process ran the episode; a `running` episode of a dead one is interrupted."""
 
     participant: Mapped[Participant | None] = relationship(back_populates="episodes")
     policy: Mapped[Policy | None] = relationship()
