@@ -1,0 +1,298 @@
+"""The `humanlike` command line.
+
+    humanlike run                       migrate, create the first admin, serve + one worker
+    humanlike serve                     migrate, create the first admin, serve (no worker)
+    humanlike worker [--once]           claim and run jobs until SIGTERM/SIGINT
+    humanlike migrate [--revision REV]  apply the database migrations
+    humanlike users add EMAIL --role admin|experimenter [--password-stdin]
+    humanlike users list
+
+Every command reads the `HUMANLIKE_*` settings (`app.settings`); a malformed value stops it with
+a message naming the variable (exit status 2).
+
+Adding commands: a module with `add_commands(subparsers)` (it adds its parsers, each with
+`set_defaults(handler=function)`, and a handler takes the parsed `argparse.Namespace` and
+returns an exit status) is listed in `COMMAND_MODULES`: one line. Keep heavy imports (torch)
+inside the handlers so `humanlike --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import getpass
+import importlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import OperationalError
+
+from app.db import make_engine, make_session_factory, migrate
+from app.models import Role, User
+from app.security import AccountError, admin_exists, create_user, generate_password
+from app.settings import Settings, SettingsError, get_settings
+
+COMMAND_MODULES: list[str] = []
+"""Modules that add subcommands through `add_commands(subparsers)`."""
+
+PASSWORD_ENV = "HUMANLIKE_USER_PASSWORD"
+STOP_TIMEOUT_S = 15.0
+
+log = logging.getLogger("humanlike")
+
+
+class CommandError(RuntimeError):
+    """A command cannot do what was asked; the message says why (exit status 1)."""
+
+
+def public_url(url: str) -> str:
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def migrate_database(settings: Settings, revision: str = "head") -> None:
+    try:
+        migrate(settings.database_url, revision)
+    except OperationalError as error:
+        raise CommandError(
+            f"cannot reach the database at {public_url(settings.database_url)}: {error.orig}"
+        ) from None
+
+
+def ensure_first_admin(settings: Settings) -> str | None:
+    """Create the admin account when there is none; the generated password, if one was made."""
+    engine = make_engine(settings.database_url)
+    try:
+        with make_session_factory(engine)() as session:
+            if admin_exists(session):
+                return None
+            password = settings.admin_password or generate_password()
+            try:
+                create_user(session, settings.admin_email, password, Role.ADMIN)
+            except AccountError as error:
+                raise CommandError(f"cannot create the first admin: {error}") from None
+            session.commit()
+            return None if settings.admin_password else password
+    finally:
+        engine.dispose()
+
+
+def prepare(settings: Settings) -> None:
+    """What every server start does first: data directories, migrations, the first admin."""
+    settings.ensure_dirs()
+    migrate_database(settings)
+    generated = ensure_first_admin(settings)
+    if generated is not None:
+        print(
+            f"Created the first admin account {settings.admin_email} with the password "
+            f"{generated} (shown only this once; set HUMANLIKE_ADMIN_PASSWORD to choose one).",
+            flush=True,
+        )
+
+
+def uvicorn_command(settings: Settings) -> list[str]:
+    return [
+        sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory",
+        "--host", settings.host, "--port", str(settings.port),
+        "--ws-per-message-deflate", "false",
+    ]  # fmt: skip
+
+
+def worker_command() -> list[str]:
+    return [sys.executable, "-m", "app.cli", "worker"]
+
+
+def command_run(args: argparse.Namespace) -> int:
+    """Web service and one worker as child processes; Ctrl-C or SIGTERM stops both."""
+    settings = get_settings()
+    prepare(settings)
+    print(f"HumanLike on http://{settings.host}:{settings.port} (Ctrl-C stops)", flush=True)
+    commands = {"web service": uvicorn_command(settings)}
+    if not args.no_worker:
+        commands["worker"] = worker_command()
+    # Own process groups: a terminal's Ctrl-C reaches only this process, which stops each child
+    # exactly once (a second SIGINT would make uvicorn skip its graceful shutdown).
+    children = {name: subprocess.Popen(cmd, process_group=0) for name, cmd in commands.items()}
+    stop_requested = False
+
+    def request_stop(_signum: int, _frame: Any) -> None:
+        nonlocal stop_requested
+        stop_requested = True
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+    while not stop_requested and all(child.poll() is None for child in children.values()):
+        time.sleep(0.2)
+    exited = {name: code for name, child in children.items() if (code := child.poll()) is not None}
+    stop_children(list(children.values()))
+    if stop_requested:
+        print("HumanLike stopped.", flush=True)
+        return 0
+    for name, returncode in exited.items():
+        print(f"humanlike: the {name} exited with status {returncode}", file=sys.stderr)
+    return 1
+
+
+def stop_children(children: Sequence[subprocess.Popen[Any]]) -> None:
+    """SIGTERM every child still running, then wait; SIGKILL what outlives the timeout."""
+    for child in children:
+        if child.poll() is None:
+            child.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + STOP_TIMEOUT_S
+    for child in children:
+        try:
+            child.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+def command_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    settings = get_settings()
+    prepare(settings)
+    uvicorn.run(
+        "app.main:create_app",
+        factory=True,
+        host=settings.host,
+        port=settings.port,
+        ws_per_message_deflate=False,
+    )
+    return 0
+
+
+def command_worker(args: argparse.Namespace) -> int:
+    from app.worker import Worker
+
+    settings = get_settings()
+    settings.ensure_dirs()
+    engine = make_engine(settings.database_url)
+    worker = Worker(settings, make_session_factory(engine), worker_id=args.id)
+    try:
+        if args.once:
+            worker.run_once()
+        else:
+            worker.install_signal_handlers()
+            worker.run_forever()
+    finally:
+        engine.dispose()
+    return 0
+
+
+def command_migrate(args: argparse.Namespace) -> int:
+    settings = get_settings()
+    settings.ensure_dirs()
+    migrate_database(settings, args.revision)
+    print(f"database at {public_url(settings.database_url)} is at revision {args.revision}")
+    return 0
+
+
+def read_new_password(args: argparse.Namespace) -> str:
+    if args.password_stdin:
+        password = sys.stdin.readline().rstrip("\r\n")
+    elif os.environ.get(PASSWORD_ENV):
+        password = os.environ[PASSWORD_ENV]
+    elif sys.stdin.isatty():
+        password = getpass.getpass("Password: ")
+        if getpass.getpass("Repeat the password: ") != password:
+            raise CommandError("the passwords differ")
+    else:
+        raise CommandError(
+            f"no password: pass --password-stdin, set {PASSWORD_ENV}, or run in a terminal"
+        )
+    return password
+
+
+def command_users_add(args: argparse.Namespace) -> int:
+    settings = get_settings()
+    password = read_new_password(args)
+    engine = make_engine(settings.database_url)
+    try:
+        with make_session_factory(engine)() as session:
+            user = create_user(session, args.email, password, args.role)
+            session.commit()
+            print(f"added {user.role.value} {user.email}")
+    except AccountError as error:
+        raise CommandError(str(error)) from None
+    finally:
+        engine.dispose()
+    return 0
+
+
+def command_users_list(args: argparse.Namespace) -> int:
+    engine = make_engine(get_settings().database_url)
+    try:
+        with make_session_factory(engine)() as session:
+            for user in session.scalars(select(User).order_by(User.email)):
+                state = "active" if user.active else "inactive"
+                print(f"{user.email}\t{user.role.value}\t{state}")
+    finally:
+        engine.dispose()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="humanlike",
+        description="HumanLike: record people playing, train human-like agents, run "
+        "double-blind human-or-machine studies. Configured by HUMANLIKE_* variables.",
+    )
+    subparsers = parser.add_subparsers(title="commands", dest="command", required=True)
+
+    run = subparsers.add_parser("run", help="migrate, create the first admin, serve + one worker")
+    run.add_argument("--no-worker", action="store_true", help="start the web service only")
+    run.set_defaults(handler=command_run)
+
+    serve = subparsers.add_parser("serve", help="migrate, create the first admin, serve only")
+    serve.set_defaults(handler=command_serve)
+
+    worker = subparsers.add_parser("worker", help="claim and run queued jobs")
+    worker.add_argument("--once", action="store_true", help="run at most one job, then exit")
+    worker.add_argument("--id", help="worker id recorded on claimed jobs (default host:pid:rand)")
+    worker.set_defaults(handler=command_worker)
+
+    migrate_parser = subparsers.add_parser("migrate", help="apply the database migrations")
+    migrate_parser.add_argument("--revision", default="head", help="target (default: head)")
+    migrate_parser.set_defaults(handler=command_migrate)
+
+    users = subparsers.add_parser("users", help="manage staff accounts")
+    users_commands = users.add_subparsers(dest="users_command", required=True)
+    add = users_commands.add_parser("add", help="add an account")
+    add.add_argument("email")
+    add.add_argument("--role", required=True, choices=[role.value for role in Role])
+    add.add_argument(
+        "--password-stdin",
+        action="store_true",
+        help=f"read the password from the first line of stdin (else {PASSWORD_ENV}, else ask)",
+    )
+    add.set_defaults(handler=command_users_add)
+    users_commands.add_parser("list", help="list accounts").set_defaults(handler=command_users_list)
+
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).add_commands(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    args = build_parser().parse_args(argv)
+    try:
+        get_settings()
+        return int(args.handler(args) or 0)
+    except SettingsError as error:
+        print(f"humanlike: {error}", file=sys.stderr)
+        return 2
+    except CommandError as error:
+        print(f"humanlike: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,251 @@
+"""The worker: claims queued jobs from the database, runs them, and survives its peers' deaths.
+
+`humanlike worker` runs `Worker.run_forever()`; any number of workers may share one database
+(`docker compose up --scale worker=4`). The loop:
+
+1. Requeue stale jobs: a `running` job whose heartbeat is older than `HUMANLIKE_WORKER_STALE_S`
+   lost its worker (killed, machine gone). It goes back to `queued`, or to `failed` once it has
+   used up `max_attempts`.
+2. Claim the oldest queued job atomically: one `UPDATE jobs SET status='running' ... WHERE id =
+   (SELECT id ... WHERE status='queued' ORDER BY created_at LIMIT 1 FOR UPDATE SKIP LOCKED) AND
+   status='queued' RETURNING id`. On PostgreSQL `SKIP LOCKED` lets concurrent workers pass each
+   other's candidate rows; SQLite ignores `FOR UPDATE` but runs one writer at a time, and the
+   repeated `status='queued'` condition makes a lost race claim nothing.
+3. Run the job's kind (`app.jobs`) while a heartbeat thread stamps `heartbeat_at` every
+   `HUMANLIKE_WORKER_HEARTBEAT_S`, stores reported progress, and watches `cancel_requested`.
+4. Record the outcome: `succeeded` with the result, `failed` with the error, or `cancelled`.
+   Every final write is conditional on this worker still owning the job, so a worker that was
+   presumed dead and requeued cannot overwrite its successor's work.
+
+SIGTERM or SIGINT stops the loop: the running job is asked to stop (`should_stop()`), is put back
+in the queue for another worker, and the process exits. While the database is unreachable the
+loop logs and retries.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+import traceback
+import uuid
+from datetime import timedelta
+from types import FrameType
+from typing import Any
+
+from sqlalchemy import and_, select, update
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.jobs import JobContext, JobParamsError, JobStopped, get_kind
+from app.models import Job, JobStatus, utcnow
+from app.settings import Settings
+
+log = logging.getLogger(__name__)
+
+
+def default_worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+
+
+class _Heartbeat(threading.Thread):
+    """Stamps the job's heartbeat, writes progress, and notices cancellation or lost ownership."""
+
+    def __init__(self, worker: Worker, job_id: int) -> None:
+        super().__init__(name=f"heartbeat-{job_id}", daemon=True)
+        self.worker = worker
+        self.job_id = job_id
+        self.done = threading.Event()
+        self.cancelled = threading.Event()
+        self.lost = threading.Event()
+        self._progress: dict[str, Any] | None = None
+        self._lock = threading.Lock()
+
+    def report_progress(self, progress: dict[str, Any]) -> None:
+        with self._lock:
+            self._progress = dict(progress)
+
+    def beat(self) -> None:
+        with self._lock:
+            progress, self._progress = self._progress, None
+        values: dict[str, Any] = {"heartbeat_at": utcnow()}
+        if progress is not None:
+            values["progress"] = progress
+        with self.worker.session_factory() as session:
+            owned = self.worker._owned(Job.id == self.job_id)
+            claimed = session.execute(update(Job).where(owned).values(**values)).rowcount
+            cancel = session.scalar(select(Job.cancel_requested).where(Job.id == self.job_id))
+            session.commit()
+        if not claimed:
+            self.lost.set()
+        if cancel:
+            self.cancelled.set()
+
+    def run(self) -> None:
+        while not self.done.wait(self.worker.settings.worker_heartbeat_s):
+            try:
+                self.beat()
+            except OperationalError as error:
+                log.warning("heartbeat of job %s failed: %s", self.job_id, error)
+
+
+class Worker:
+    def __init__(
+        self,
+        settings: Settings,
+        session_factory: sessionmaker[Session],
+        worker_id: str | None = None,
+    ) -> None:
+        self.settings = settings
+        self.session_factory = session_factory
+        self.worker_id = worker_id or default_worker_id()
+        self.stopping = threading.Event()
+
+    def _owned(self, *conditions: Any) -> Any:
+        return and_(Job.claimed_by == self.worker_id, Job.status == JobStatus.RUNNING, *conditions)
+
+    def requeue_stale(self) -> int:
+        """Return jobs of dead workers to the queue (or fail them after `max_attempts`)."""
+        cutoff = utcnow() - timedelta(seconds=self.settings.worker_stale_s)
+        stale = (Job.status == JobStatus.RUNNING) & (Job.heartbeat_at < cutoff)
+        with self.session_factory() as session:
+            failed = session.execute(
+                update(Job)
+                .where(stale, Job.attempts >= Job.max_attempts)
+                .values(
+                    status=JobStatus.FAILED,
+                    finished_at=utcnow(),
+                    error="its worker stopped responding on every attempt",
+                )
+            ).rowcount
+            requeued = session.execute(
+                update(Job).where(stale).values(status=JobStatus.QUEUED, claimed_by=None)
+            ).rowcount
+            session.commit()
+        if failed or requeued:
+            log.warning("stale jobs: %d requeued, %d failed", requeued, failed)
+        return requeued + failed
+
+    def claim(self) -> int | None:
+        """Atomically take the oldest queued job; its id, or None when the queue is empty."""
+        candidate = (
+            select(Job.id)
+            .where(Job.status == JobStatus.QUEUED)
+            .order_by(Job.created_at, Job.id)
+            .limit(1)
+            .with_for_update(skip_locked=True)
+            .scalar_subquery()
+        )
+        now = utcnow()
+        with self.session_factory() as session:
+            job_id = session.execute(
+                update(Job)
+                .where(Job.id == candidate, Job.status == JobStatus.QUEUED)
+                .values(
+                    status=JobStatus.RUNNING,
+                    claimed_by=self.worker_id,
+                    heartbeat_at=now,
+                    started_at=now,
+                    attempts=Job.attempts + 1,
+                    error=None,
+                )
+                .returning(Job.id)
+            ).scalar_one_or_none()
+            session.commit()
+        return job_id
+
+    def _finish(self, job_id: int, status: JobStatus, **values: Any) -> bool:
+        with self.session_factory() as session:
+            done = session.execute(
+                update(Job)
+                .where(self._owned(Job.id == job_id))
+                .values(status=status, heartbeat_at=utcnow(), **values)
+            ).rowcount
+            session.commit()
+        if not done:
+            log.warning("job %s was taken from this worker; its outcome is dropped", job_id)
+        return bool(done)
+
+    def execute(self, job_id: int) -> JobStatus:
+        """Run a claimed job to its end and record the outcome; the status it ended in."""
+        with self.session_factory() as session:
+            job = session.get_one(Job, job_id)
+            kind_name, params, demo_ids = job.kind, dict(job.params), list(job.demo_episode_ids)
+        heartbeat = _Heartbeat(self, job_id)
+        context = JobContext(
+            job_id=job_id,
+            demo_episode_ids=demo_ids,
+            settings=self.settings,
+            session_factory=self.session_factory,
+            report_progress=heartbeat.report_progress,
+            should_stop=lambda: (
+                self.stopping.is_set() or heartbeat.cancelled.is_set() or heartbeat.lost.is_set()
+            ),
+        )
+        heartbeat.start()
+        try:
+            kind = get_kind(kind_name)
+            result = kind.run(context, kind.parse_params(params))
+        except JobStopped:
+            heartbeat.done.set()
+            if heartbeat.cancelled.is_set():
+                self._finish(job_id, JobStatus.CANCELLED, finished_at=utcnow())
+                return JobStatus.CANCELLED
+            # The worker is stopping: hand the job back without spending one of its attempts.
+            self._finish(job_id, JobStatus.QUEUED, claimed_by=None, attempts=Job.attempts - 1)
+            return JobStatus.QUEUED
+        except JobParamsError as error:
+            heartbeat.done.set()
+            self._finish(job_id, JobStatus.FAILED, finished_at=utcnow(), error=str(error))
+            return JobStatus.FAILED
+        except Exception:
+            heartbeat.done.set()
+            log.exception("job %s (%s) failed", job_id, kind_name)
+            error_text = traceback.format_exc(limit=20)
+            self._finish(job_id, JobStatus.FAILED, finished_at=utcnow(), error=error_text)
+            return JobStatus.FAILED
+        finally:
+            heartbeat.done.set()
+            heartbeat.join()
+        try:
+            json.dumps(result)
+        except (TypeError, ValueError) as error:
+            message = f"the {kind_name} job returned a result that is not JSON: {error}"
+            self._finish(job_id, JobStatus.FAILED, finished_at=utcnow(), error=message)
+            return JobStatus.FAILED
+        self._finish(job_id, JobStatus.SUCCEEDED, finished_at=utcnow(), result=result)
+        return JobStatus.SUCCEEDED
+
+    def run_once(self) -> JobStatus | None:
+        """Requeue stale jobs, then claim and run one job; None when there was nothing to do."""
+        self.requeue_stale()
+        job_id = self.claim()
+        if job_id is None:
+            return None
+        log.info("worker %s runs job %s", self.worker_id, job_id)
+        return self.execute(job_id)
+
+    def run_forever(self) -> None:
+        log.info("worker %s started", self.worker_id)
+        while not self.stopping.is_set():
+            try:
+                ran = self.run_once()
+            except OperationalError as error:
+                log.warning("database unavailable, retrying: %s", error)
+                ran = None
+            if ran is None:
+                self.stopping.wait(self.settings.worker_poll_s)
+        log.info("worker %s stopped", self.worker_id)
+
+    def install_signal_handlers(self) -> None:
+        """SIGTERM and SIGINT stop the loop after handing the running job back."""
+
+        def stop(signum: int, _frame: FrameType | None) -> None:
+            log.info("worker %s got signal %d, stopping", self.worker_id, signum)
+            self.stopping.set()
+
+        signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGINT, stop)
