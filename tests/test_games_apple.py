@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 
 import games
 from games import apple
@@ -142,6 +145,14 @@ def test_frame_shows_apple_and_avatar_where_the_info_says() -> None:
     assert tuple(frame[py, px]) == apple._APPLE_COLOUR
     assert tuple(frame[ay, ax]) == apple._AVATAR_COLOUR
     assert tuple(frame[2, 2]) == apple._BACKGROUND
+
+
+@pytest.mark.parametrize("obs_type", ["vector", "pixels"])
+def test_passes_gymnasium_check_with_rendering(obs_type: str) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env = gym.make("humanlike/Apple-v0", render_mode="rgb_array", obs_type=obs_type)
+        check_env(env.unwrapped)
 
 
 def test_bad_arguments_are_rejected_with_clear_errors() -> None:
