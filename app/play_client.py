@@ -138,6 +138,13 @@ class PlayClient:
             if message.get("type") == "closed" or wanted is None or message["type"] in wanted:
                 return message
 
+    def pending_messages(self) -> list[dict[str, Any]]:
+        """Every text message received and not yet taken, oldest first."""
+        messages = []
+        while not self._texts.empty():
+            messages.append(self._texts.get_nowait())
+        return messages
+
     async def wait_closed(self, timeout: float = 10.0) -> int | None:
         """Wait for the server to close the socket; its close code."""
         if self._reader is not None:
