@@ -1,6 +1,7 @@
 """Accounts and secrets: password hashing, account creation, tokens, CSRF and login throttling.
 
-- Passwords: argon2id through argon2-cffi's `PasswordHasher` (its defaults follow RFC 9106).
+- Passwords: argon2id through argon2-cffi's `PasswordHasher` (its defaults follow RFC 9106);
+  `password_hasher` is module state so the test suite can swap in a cheap one.
 - Participant bearer tokens (`?token=` clients): random, handed out once, stored as SHA-256.
 - CSRF: one random token per session (`request.session["csrf"]`), required on every
   state-changing request of a logged-in session, as the `csrf_token` form field or the
@@ -29,9 +30,9 @@ from app.models import Role, User, utcnow
 MIN_PASSWORD_LENGTH = 8
 EMAIL_PATTERN = re.compile(r"^[^@\s]+@[^@\s]+$")
 
-_hasher = PasswordHasher()
+password_hasher = PasswordHasher()
 # Verified against when the e-mail is unknown, so a login takes as long either way.
-_DUMMY_HASH = _hasher.hash("not a password of anyone")
+_DUMMY_HASH = password_hasher.hash("not a password of anyone")
 
 
 class AccountError(ValueError):
@@ -39,12 +40,12 @@ class AccountError(ValueError):
 
 
 def hash_password(password: str) -> str:
-    return _hasher.hash(password)
+    return password_hasher.hash(password)
 
 
 def verify_password(password_hash: str, password: str) -> bool:
     try:
-        return _hasher.verify(password_hash, password)
+        return password_hasher.verify(password_hash, password)
     except (VerificationError, InvalidHashError):
         return False
 
@@ -101,7 +102,7 @@ def authenticate(session: Session, email: str, password: str) -> User | None:
         return None
     if not verify_password(user.password_hash, password) or not user.active:
         return None
-    if _hasher.check_needs_rehash(user.password_hash):
+    if password_hasher.check_needs_rehash(user.password_hash):
         user.password_hash = hash_password(password)
     user.last_login_at = utcnow()
     return user

@@ -7,7 +7,8 @@ Databases (every database test runs on SQLite and on PostgreSQL):
   `postgresql+psycopg://postgres@127.0.0.1:5432/test`) and dropped afterwards. When PostgreSQL
   cannot be reached the test FAILS saying so; `HUMANLIKE_TEST_POSTGRES=skip` removes the
   `postgresql` parameter explicitly (and only then).
-- `migrated_engine`: an engine on `db_url` after `alembic upgrade head`.
+- `migrated_engine`: an engine on `db_url` after `alembic upgrade head` (a copy of a database
+  migrated once per run; `tests/test_migrations.py` migrates fresh databases itself).
 - `settings`: `Settings` with a temporary `data_dir` and the migrated `db_url`.
 - `client`: a `fastapi.testclient.TestClient` on `create_app(settings)` (lifespan running).
 
@@ -28,12 +29,15 @@ Processes and browsers:
 - `browser` (session) / `page` (per test): Playwright's sync API driving Debian's
   `/usr/bin/chromium` headless; if it is missing the test fails saying how to install it.
 
+Password hashing inside the test process uses argon2id at minimal cost (`_cheap_password_hashing`).
+
 Environment: pygame runs headless, and `HUMANLIKE_*` variables of the calling shell (other
 than `HUMANLIKE_TEST_*`) are hidden from tests so they cannot change a test's settings.
 """
 
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -47,9 +51,11 @@ from typing import Any
 
 import httpx
 import pytest
+from argon2 import PasswordHasher
 from sqlalchemy import Engine, create_engine, text
 from sqlalchemy.engine import make_url
 
+from app import security
 from app.db import make_engine, make_session_factory, migrate
 from app.models import Role
 from app.security import create_user
@@ -84,6 +90,17 @@ def postgres_admin_url() -> str:
 def database_backends() -> list[str]:
     opt_out = os.environ.get("HUMANLIKE_TEST_POSTGRES", "").strip().lower()
     return ["sqlite"] if opt_out == "skip" else ["sqlite", "postgresql"]
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _cheap_password_hashing() -> Iterator[None]:
+    """argon2id with minimal cost inside the test process (the production cost is ~0.2 s of CPU
+    per hash on these machines); subprocess servers keep the real cost."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(
+            security, "_hasher", PasswordHasher(time_cost=1, memory_cost=64, parallelism=1)
+        )
+        yield
 
 
 @pytest.fixture(autouse=True)
@@ -141,9 +158,49 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
         drop_postgres_database(url)
 
 
+@pytest.fixture(scope="session")
+def _migrated_templates(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
+    """One migrated database per backend, made once per run; tests get copies of it."""
+    templates: dict[str, str] = {}
+    yield templates
+    if "postgresql" in templates:
+        drop_postgres_database(templates["postgresql"])
+
+
+def _migrated_template(backend: str, templates: dict[str, str], tmp_dir: Path) -> str:
+    if backend not in templates:
+        url = (
+            f"sqlite:///{tmp_dir / 'template.db'}"
+            if backend == "sqlite"
+            else create_postgres_database()
+        )
+        migrate(url)
+        templates[backend] = url
+    return templates[backend]
+
+
 @pytest.fixture
-def migrated_engine(db_url: str) -> Iterator[Engine]:
-    migrate(db_url)
+def migrated_engine(
+    db_url: str,
+    _migrated_templates: dict[str, str],
+    tmp_path_factory: pytest.TempPathFactory,
+) -> Iterator[Engine]:
+    """`db_url` at `alembic upgrade head`: a copy of a database migrated once per test run
+    (same schema and alembic_version as running the migrations here, in a fraction of the time;
+    tests/test_migrations.py runs the migrations themselves on fresh databases)."""
+    backend = make_url(db_url).get_backend_name()
+    template = _migrated_template(backend, _migrated_templates, tmp_path_factory.getbasetemp())
+    if backend == "sqlite":
+        shutil.copyfile(str(make_url(template).database), str(make_url(db_url).database))
+    else:
+        name, template_name = make_url(db_url).database, make_url(template).database
+        admin_engine = create_engine(postgres_admin_url(), isolation_level="AUTOCOMMIT")
+        try:
+            with admin_engine.connect() as connection:
+                connection.execute(text(f'DROP DATABASE "{name}"'))
+                connection.execute(text(f'CREATE DATABASE "{name}" TEMPLATE "{template_name}"'))
+        finally:
+            admin_engine.dispose()
     engine = make_engine(db_url)
     yield engine
     engine.dispose()
