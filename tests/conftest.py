@@ -97,9 +97,8 @@ def _cheap_password_hashing() -> Iterator[None]:
     """argon2id with minimal cost inside the test process (the production cost is ~0.2 s of CPU
     per hash on these machines); subprocess servers keep the real cost."""
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(
-            security, "_hasher", PasswordHasher(time_cost=1, memory_cost=64, parallelism=1)
-        )
+        cheap = PasswordHasher(time_cost=1, memory_cost=64, parallelism=1)
+        patch.setattr(security, "password_hasher", cheap)
         yield
 
 
