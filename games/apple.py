@@ -272,8 +272,8 @@ class _Renderer:
         avatar = (int(games.avatar_x[game]), int(games.avatar_y[game]))
         pygame.draw.circle(surface, _AVATAR_COLOUR, avatar, AVATAR_RADIUS)
         pygame.draw.circle(surface, _AVATAR_EDGE, avatar, AVATAR_RADIUS, 2)
-        frame = np.frombuffer(pygame.image.tobytes(surface, "RGB"), dtype=np.uint8)
-        return frame.reshape(HEIGHT, WIDTH, 3)
+        pixels = bytearray(pygame.image.tobytes(surface, "RGB"))
+        return np.frombuffer(pixels, dtype=np.uint8).reshape(HEIGHT, WIDTH, 3)
 
 
 def _vector_observation_space() -> spaces.Box:
@@ -358,7 +358,7 @@ class AppleEnv(gym.Env[npt.NDArray[Any], int]):
 
     def _observation(self) -> npt.NDArray[Any]:
         if self.obs_type == "pixels":
-            return self._frame().copy()
+            return self._frame()
         self._games.write_observations(self._obs)
         return self._obs[0].copy()
 
@@ -410,7 +410,7 @@ class AppleVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.int64], n
         seed: int | Sequence[int] | None = None,
         options: dict[str, Any] | None = None,
     ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
-        super().reset(seed=seed if isinstance(seed, int) else None)
+        super().reset(seed=int(seed) if isinstance(seed, int | np.integer) else None)
         games = self._games
         reset_mask = (options or {}).get("reset_mask")
         if reset_mask is None:
@@ -438,10 +438,10 @@ class AppleVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.int64], n
         return self._obs.copy(), {}
 
     def _seeds_from(self, seed: int | Sequence[int]) -> npt.NDArray[np.uint64]:
-        if isinstance(seed, int):
-            return (np.arange(self.num_envs, dtype=np.uint64) + np.uint64(seed % 2**64)).astype(
-                np.uint64
-            )
+        if isinstance(seed, int | np.integer):
+            if seed < 0:
+                raise ValueError(f"seed must be a non-negative integer, got {seed}")
+            return np.arange(self.num_envs, dtype=np.uint64) + np.uint64(int(seed) % 2**64)
         if len(seed) != self.num_envs:
             raise ValueError(f"expected {self.num_envs} seeds, got {len(seed)}")
         if any(s is None or not isinstance(s, int | np.integer) or s < 0 for s in seed):
@@ -488,7 +488,7 @@ class AppleVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.int64], n
             return None
         if self._renderer is None:
             self._renderer = _Renderer()
-        return tuple(self._renderer.draw(self._games, i).copy() for i in range(self.num_envs))
+        return tuple(self._renderer.draw(self._games, i) for i in range(self.num_envs))
 
 
 KEY_DIRECTIONS: dict[str, tuple[int, int]] = {

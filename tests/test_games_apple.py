@@ -325,3 +325,13 @@ def test_optimal_bot_heads_straight_for_the_apple() -> None:
 def test_score_counts_apples() -> None:
     assert apple.score([0.0, 1.0, 0.0, 1.0, 1.0], [{}] * 5) == 3.0
     assert apple.score([], []) == 0.0
+
+
+def test_vector_env_rejects_negative_seeds() -> None:
+    vector = AppleVectorEnv(num_envs=2)
+    with pytest.raises(ValueError, match="non-negative"):
+        vector.reset(seed=-1)
+    with pytest.raises(ValueError, match="non-negative"):
+        vector.reset(seed=[1, -2])
+    with pytest.raises(ValueError, match="expected 2 seeds"):
+        vector.reset(seed=[1, 2, 3])
