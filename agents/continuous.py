@@ -126,6 +126,12 @@ def unit_to_action(unit: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
     return (space.low + (unit + 1.0) * (space.high - space.low) / 2).astype(space.dtype)
 
 
+def action_to_unit(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
+    """The inverse of `unit_to_action`: env actions (clipped to the bounds) in [-1, 1]."""
+    action = np.clip(action, space.low, space.high)
+    return (2.0 * (action - space.low) / (space.high - space.low) - 1.0).astype(np.float32)
+
+
 def game_name(env_id: str) -> str:
     """The `games.GAMES` name of an env id; other envs (the unit tests' Pendulum) go by their id."""
     return next((spec.name for spec in GAMES.values() if spec.env_id == env_id), env_id)

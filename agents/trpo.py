@@ -314,40 +314,48 @@ class TRPO:
         self.value = ValueFunction(obs_dim, config.hidden_sizes).to(self.device)
         self.value_optimizer = torch.optim.Adam(self.value.parameters(), lr=config.value_lr)
 
-    def update(
+    def advantages(
         self, rollout: Rollout, rewards: np.ndarray, terminal_value: float = 0.0
-    ) -> dict[str, float]:
-        """Improve the policy on `rollout` scored with `rewards` (steps, num_envs); a terminated
-        transition bootstraps from `terminal_value`."""
-        config, device = self.config, self.device
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """GAE advantages and λ-returns, (steps, num_envs), of `rollout` scored with `rewards`:
+        a truncated transition bootstraps from V of its true next observation, a terminated one
+        from `terminal_value`."""
         if rewards.shape != rollout.env_rewards.shape:
             raise ValueError(
                 f"rewards of shape {rewards.shape} do not match the rollout's "
                 f"{rollout.env_rewards.shape}"
             )
-
-        def tensor(array: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(array, dtype=torch.float32, device=device)
-
-        obs, next_obs = tensor(rollout.obs), tensor(rollout.next_obs)
-        terminated = tensor(rollout.terminated)
+        terminated = self._tensor(rollout.terminated)
         with torch.no_grad():
-            values = self.value(obs)
-            next_values = self.value(next_obs)
-            next_values = terminated * terminal_value + (1.0 - terminated) * next_values
-        episode_ends = tensor(rollout.terminated | rollout.truncated | ~rollout.valid)
-        advantages, returns = compute_gae(
-            tensor(rewards), values, next_values, episode_ends, config.gamma, config.gae_lambda
+            values = self.value(self._tensor(rollout.obs))
+            next_values = self.value(self._tensor(rollout.next_obs))
+        next_values = terminated * terminal_value + (1.0 - terminated) * next_values
+        episode_ends = self._tensor(rollout.terminated | rollout.truncated | ~rollout.valid)
+        return compute_gae(
+            self._tensor(rewards),
+            values,
+            next_values,
+            episode_ends,
+            self.config.gamma,
+            self.config.gae_lambda,
         )
-        valid = torch.as_tensor(rollout.valid, device=device)
-        flat_obs, flat_actions = obs[valid], tensor(rollout.actions)[valid]
-        flat_advantages, flat_returns = advantages[valid], returns[valid]
-        flat_advantages = (flat_advantages - flat_advantages.mean()) / (
-            flat_advantages.std() + 1e-8
-        )
-        stats = trpo_step(self.policy, flat_obs, flat_actions, flat_advantages, config)
-        stats["value_loss"] = self._fit_value(flat_obs, flat_returns)
+
+    def update(
+        self, rollout: Rollout, rewards: np.ndarray, terminal_value: float = 0.0
+    ) -> dict[str, float]:
+        """Improve the policy on `rollout` scored with `rewards` (steps, num_envs), then refit
+        the value baseline; a terminated transition bootstraps from `terminal_value`."""
+        advantages, returns = self.advantages(rollout, rewards, terminal_value)
+        valid = torch.as_tensor(rollout.valid, device=self.device)
+        obs, actions = self._tensor(rollout.obs)[valid], self._tensor(rollout.actions)[valid]
+        advantages, returns = advantages[valid], returns[valid]
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        stats = trpo_step(self.policy, obs, actions, advantages, self.config)
+        stats["value_loss"] = self._fit_value(obs, returns)
         return stats
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(array, dtype=torch.float32, device=self.device)
 
     def _fit_value(self, obs: torch.Tensor, returns: torch.Tensor) -> float:
         loss = torch.zeros(())

@@ -1,0 +1,422 @@
+"""GAIL and the paper's hybrid GAIL: a TRPO policy taught by a discriminator (paper §3.2.2).
+
+Generative adversarial imitation learning (Ho & Ermon 2016) trains a discriminator
+D(s, a) ∈ (0, 1) to tell the student policy's state-action pairs from a demonstrator's, and the
+policy (TRPO, `agents.trpo`) to fool it. The paper's hybrid (its Eq. (1)) has *two*
+demonstrators, the RL teacher (DDPG, τ_RL) and the human expert (τ_HE), and the discriminator
+maximises
+
+    E_{τ∼π}[log D(s,a)] + α·E_{τ_RL}[log(1 − D(s,a))] + (1 − α)·E_{τ_HE}[log(1 − D(s,a))]
+
+so it learns to separate the policy from the α-mixture of the two demonstrators' occupancy
+measures, and the policy converges towards that mixture. α = 0 is plain GAIL on the human demos,
+α = 1 plain GAIL on the teacher's. The two sources are sampled independently (as in the paper)
+and *both* are in every discriminator batch, each term averaged over its own samples and weighted
+by α or 1 − α (`hybrid_discriminator_loss`): a weighted loss, not a lottery over which source
+fills a batch, so the weights hold exactly in every update.
+
+Sign convention: as in the paper, D is high for the *policy* (D → 1 means "the student did this").
+Its logit ℓ(s, a) = log D − log(1 − D). The policy's reward is
+
+    r(s, a) = log(1 − D(s,a)) − log D(s,a) = −ℓ(s, a)
+
+(`learned_rewards`), the log density ratio log ρ_demo/ρ_π at the optimal discriminator: positive
+where the pair looks like the demonstrators', negative where it looks like the student's, zero
+where the two are indistinguishable.
+
+Episode ends must not bias this reward towards dying early or living long for its own sake.
+GAIL's usual rewards have a constant sign: −log D > 0 pays the car for every step it survives,
+log(1 − D) < 0 pays it to crash at once. Here:
+
+- the reward −ℓ has no constant offset: its sign says only which demonstrator-likeness the pair
+  has;
+- a time limit (`truncated`) is not an end of value: TRPO bootstraps it with V of the true final
+  observation;
+- a termination (a crash) moves the car into an *absorbing state* s_∅ (Kostrikov et al. 2019,
+  "Discriminator-Actor-Critic") that the discriminator judges like any other pair, from an
+  indicator input: each terminated episode adds one absorbing sample to its source's samples.
+  The value of s_∅ is r(s_∅)/(1 − γ) (it loops forever), which TRPO uses as the terminal value.
+  So crashing is worth exactly what the discriminator says the demonstrators' crashes are worth:
+  penalised when demonstrators do not crash and the student does, neutral when both do alike,
+  and never a free exit from negative rewards.
+
+Rewards are clipped to ±`reward_clip` so a discriminator that has become certain cannot blow up
+the value targets.
+
+    human = demonstrations_from_bot(games.GAMES["racer"], "humanlike", num_episodes=20)
+    teacher = record_policy_demonstrations(ddpg_policy, "humanlike/Racer-v0", num_episodes=20)
+    policy, metrics = train(GAILConfig(alpha=0.5), human=human.demos, teacher=teacher.demos)
+
+Written by hand: the `imitation` package pins gymnasium 0.29 and SB3 2.2 and does not install
+beside gymnasium 1.x, and the hybrid objective needs the discriminator loss itself.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from agents.bot_demos import play_bot
+from agents.continuous import action_to_unit, make_vector_env
+from agents.networks import build_network, mlp_spec
+from agents.policy import Policy
+from agents.trpo import TRPO, RolloutCollector, TRPOConfig
+from games import GAMES, GameSpec
+
+
+@dataclass
+class Demonstrations:
+    """One demonstrator's transitions, flat over its episodes."""
+
+    observations: np.ndarray
+    """(n, obs_dim): what the demonstrator saw before each action."""
+    actions: np.ndarray
+    """(n, act_dim): its actions in the unit box [-1, 1]^act_dim."""
+    terminated: np.ndarray
+    """(n,) bool: True on the last transition of an episode that ended by termination (a crash),
+    not by the time limit."""
+
+    def __post_init__(self) -> None:
+        count = len(self.observations)
+        if self.observations.ndim != 2 or self.actions.ndim != 2:
+            raise ValueError(
+                "demonstrations need (n, obs_dim) observations and (n, act_dim) actions, got "
+                f"shapes {self.observations.shape} and {self.actions.shape}"
+            )
+        if len(self.actions) != count or self.terminated.shape != (count,):
+            raise ValueError(
+                f"demonstrations disagree on their length: {count} observations, "
+                f"{len(self.actions)} actions, {self.terminated.shape} termination flags"
+            )
+        if count == 0:
+            raise ValueError("demonstrations are empty")
+
+
+@dataclass
+class Recording:
+    """Demonstrations and the game's score of each recorded episode."""
+
+    demos: Demonstrations
+    episode_scores: list[float]
+    episode_ids: list[str]
+
+
+@dataclass
+class GAILConfig:
+    alpha: float = 0.0
+    """Trade-off between the RL teacher (α) and the human expert (1 − α); 0 is plain GAIL."""
+    trpo: TRPOConfig = field(default_factory=TRPOConfig)
+    """The generator; its `total_steps` is the training length."""
+    discriminator_lr: float = 1e-3
+    discriminator_hidden_sizes: tuple[int, ...] = (100, 100)
+    discriminator_epochs: int = 1
+    """Passes over each rollout's policy samples per iteration."""
+    discriminator_batch_size: int = 512
+    """Policy samples per discriminator batch; each batch also draws as many samples from each
+    demonstrator with a positive weight."""
+    reward_clip: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
+        if self.reward_clip <= 0:
+            raise ValueError(f"reward_clip must be positive, got {self.reward_clip}")
+        if self.discriminator_batch_size < 1 or self.discriminator_epochs < 1:
+            raise ValueError("discriminator_batch_size and discriminator_epochs must be >= 1")
+
+
+@dataclass
+class PairBatch:
+    """Discriminator inputs: observations, unit-box actions, absorbing-state indicators."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    absorbing: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    def take(self, index: torch.Tensor) -> PairBatch:
+        return PairBatch(self.obs[index], self.actions[index], self.absorbing[index])
+
+    def sample(self, count: int, generator: torch.Generator) -> PairBatch:
+        index = torch.randint(0, len(self), (count,), generator=generator)
+        return self.take(index)
+
+
+def pairs_with_absorbing(obs: np.ndarray, actions: np.ndarray, terminated: np.ndarray) -> PairBatch:
+    """The transitions' pairs plus one absorbing-state pair (zero observation and action,
+    indicator 1) for every termination among them."""
+    absorbing_count = int(np.count_nonzero(terminated))
+    zeros_obs = np.zeros((absorbing_count, obs.shape[1]), dtype=np.float32)
+    zeros_act = np.zeros((absorbing_count, actions.shape[1]), dtype=np.float32)
+    indicator = np.concatenate([np.zeros(len(obs)), np.ones(absorbing_count)])
+    return PairBatch(
+        obs=torch.as_tensor(np.concatenate([obs, zeros_obs]), dtype=torch.float32),
+        actions=torch.as_tensor(np.concatenate([actions, zeros_act]), dtype=torch.float32),
+        absorbing=torch.as_tensor(indicator, dtype=torch.float32),
+    )
+
+
+class Discriminator(nn.Module):
+    """D(s, a) as a logit, high for the policy. Observations are standardised with the
+    demonstrations' statistics; the absorbing state has its own indicator input."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden_sizes: tuple[int, ...],
+        obs_mean: np.ndarray,
+        obs_std: np.ndarray,
+    ) -> None:
+        super().__init__()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.net = build_network(mlp_spec(obs_dim + act_dim + 1, 1, hidden_sizes))
+        self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
+        self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
+
+    def logits(self, pairs: PairBatch) -> torch.Tensor:
+        real = 1.0 - pairs.absorbing[:, None]
+        obs = (pairs.obs - self.obs_mean) / self.obs_std * real
+        features = torch.cat([obs, pairs.actions * real, pairs.absorbing[:, None]], dim=-1)
+        return self.net(features).squeeze(-1)
+
+
+def hybrid_discriminator_loss(
+    discriminator: Discriminator,
+    policy: PairBatch,
+    teacher: PairBatch | None,
+    human: PairBatch | None,
+    alpha: float,
+) -> torch.Tensor:
+    """The negated Eq. (1), for gradient descent:
+
+    −( E_π[log D] + α·E_RL[log(1 − D)] + (1 − α)·E_HE[log(1 − D)] ),
+
+    with log D = −softplus(−ℓ) and log(1 − D) = −softplus(ℓ) on the logits ℓ. A source with zero
+    weight may be None (and is not evaluated at all).
+    """
+    loss = nn.functional.softplus(-discriminator.logits(policy)).mean()
+    for weight, source, name in ((alpha, teacher, "teacher"), (1.0 - alpha, human, "human")):
+        if weight == 0.0:
+            continue
+        if source is None:
+            raise ValueError(f"alpha = {alpha} weighs the {name} demonstrations, but none given")
+        loss = loss + weight * nn.functional.softplus(discriminator.logits(source)).mean()
+    return loss
+
+
+def learned_rewards(discriminator: Discriminator, pairs: PairBatch, clip: float) -> torch.Tensor:
+    """r = log(1 − D) − log D = −ℓ, clipped to ±clip: positive where a pair looks demonstrated."""
+    with torch.no_grad():
+        return (-discriminator.logits(pairs)).clamp(-clip, clip)
+
+
+def absorbing_value(discriminator: Discriminator, gamma: float, clip: float) -> float:
+    """V(s_∅) = r(s_∅) / (1 − γ): the absorbing state loops on itself forever."""
+    absorbing = PairBatch(
+        obs=torch.zeros((1, discriminator.obs_dim)),
+        actions=torch.zeros((1, discriminator.act_dim)),
+        absorbing=torch.ones(1),
+    )
+    reward = learned_rewards(discriminator, absorbing, clip).item()
+    return reward / (1.0 - gamma) if gamma < 1.0 else reward
+
+
+def train(
+    config: GAILConfig,
+    human: Demonstrations | None,
+    teacher: Demonstrations | None = None,
+    on_iteration: Callable[[int, dict[str, float]], None] | None = None,
+    demo_episode_ids: tuple[str, ...] = (),
+) -> tuple[Policy, dict[str, Any]]:
+    """Train a (hybrid) GAIL student; returns its mean-action policy and the metrics.
+
+    `human` may be None only for α = 1 and `teacher` only for α = 0.
+    """
+    alpha, trpo_config = config.alpha, config.trpo
+    sources = {"teacher": (alpha, teacher), "human": (1.0 - alpha, human)}
+    for name, (weight, demos) in sources.items():
+        if weight > 0 and demos is None:
+            raise ValueError(f"alpha = {alpha} weighs the {name} demonstrations, but none given")
+    used = [demos for weight, demos in sources.values() if weight > 0 and demos is not None]
+    torch.manual_seed(trpo_config.seed)
+    generator = torch.Generator().manual_seed(trpo_config.seed)
+    envs = make_vector_env(trpo_config.env_id, trpo_config.num_envs, trpo_config.env_kwargs)
+    obs_space, act_space = envs.single_observation_space, envs.single_action_space
+    for demos in used:
+        if demos.observations.shape[1:] != obs_space.shape or (
+            demos.actions.shape[1:] != act_space.shape
+        ):
+            raise ValueError(
+                f"demonstrations of shapes {demos.observations.shape[1:]} / "
+                f"{demos.actions.shape[1:]} do not fit {trpo_config.env_id}'s spaces "
+                f"{obs_space.shape} / {act_space.shape}"
+            )
+    all_obs = np.concatenate([demos.observations for demos in used])
+    discriminator = Discriminator(
+        obs_space.shape[0],
+        act_space.shape[0],
+        config.discriminator_hidden_sizes,
+        obs_mean=all_obs.mean(axis=0),
+        obs_std=all_obs.std(axis=0) + 1e-6,
+    )
+    optimizer = torch.optim.Adam(discriminator.parameters(), lr=config.discriminator_lr)
+    demo_pairs = {
+        name: pairs_with_absorbing(demos.observations, demos.actions, demos.terminated)
+        if weight > 0 and demos is not None
+        else None
+        for name, (weight, demos) in sources.items()
+    }
+
+    learner = TRPO(trpo_config, obs_space, act_space)
+    collector = RolloutCollector(envs, learner.policy, learner.device, trpo_config.seed)
+    rollout_steps = trpo_config.steps_per_iteration // trpo_config.num_envs
+    history: list[dict[str, float]] = []
+    episode_returns: list[float] = []
+    env_steps = 0
+    started = time.perf_counter()
+    while env_steps < trpo_config.total_steps:
+        rollout = collector.collect(rollout_steps)
+        env_steps += rollout_steps * trpo_config.num_envs
+        episode_returns.extend(rollout.episode_returns)
+        executed = np.clip(rollout.actions, -1.0, 1.0)
+        valid = rollout.valid
+        policy_pairs = pairs_with_absorbing(
+            rollout.obs[valid], executed[valid], rollout.terminated[valid]
+        )
+        discriminator_loss = 0.0
+        for _ in range(config.discriminator_epochs):
+            order = torch.randperm(len(policy_pairs), generator=generator)
+            for batch in order.split(config.discriminator_batch_size):
+                policy_batch = policy_pairs.take(batch)
+                teacher_batch, human_batch = (
+                    None if pairs is None else pairs.sample(len(batch), generator)
+                    for pairs in (demo_pairs["teacher"], demo_pairs["human"])
+                )
+                loss = hybrid_discriminator_loss(
+                    discriminator, policy_batch, teacher_batch, human_batch, alpha
+                )
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                discriminator_loss = loss.item()
+
+        step_pairs = PairBatch(
+            obs=torch.as_tensor(rollout.obs.reshape(-1, obs_space.shape[0])),
+            actions=torch.as_tensor(executed.reshape(-1, act_space.shape[0])),
+            absorbing=torch.zeros(rollout.obs.shape[0] * rollout.obs.shape[1]),
+        )
+        rewards = learned_rewards(discriminator, step_pairs, config.reward_clip)
+        rewards = rewards.reshape(rollout.env_rewards.shape).numpy()
+        terminal_value = absorbing_value(discriminator, trpo_config.gamma, config.reward_clip)
+        stats = learner.update(rollout, rewards, terminal_value=terminal_value)
+        stats.update(
+            discriminator_loss=discriminator_loss,
+            mean_learned_reward=float(rewards[valid].mean()),
+            terminal_value=terminal_value,
+            mean_env_return=float(np.mean(rollout.episode_returns))
+            if rollout.episode_returns
+            else float("nan"),
+        )
+        history.append({"env_steps": float(env_steps), **stats})
+        if on_iteration is not None:
+            on_iteration(env_steps, stats)
+    wall_s = time.perf_counter() - started
+    policy = learner.as_policy(
+        trpo_config.env_id,
+        obs_space,
+        act_space,
+        algorithm="gail" if alpha in (0.0, 1.0) else "hybrid_gail",
+        hyperparameters=dataclasses.asdict(config),
+        alpha=alpha,
+        demo_episode_ids=demo_episode_ids,
+    )
+    envs.close()
+    metrics = {
+        "env_steps": env_steps,
+        "wall_s": wall_s,
+        "steps_per_second": env_steps / wall_s,
+        "episode_returns": episode_returns,
+        "history": history,
+    }
+    return policy, metrics
+
+
+def record_policy_demonstrations(
+    policy: Policy,
+    env_id: str,
+    num_episodes: int,
+    seed: int = 0,
+    env_kwargs: Mapping[str, Any] | None = None,
+) -> Recording:
+    """τ_RL: roll out a (teacher) policy's deterministic actions for `num_episodes` episodes."""
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be at least 1, got {num_episodes}")
+    env = gym.make(env_id, **dict(env_kwargs or {}))
+    policy.check_env(env)
+    spec = next((game for game in GAMES.values() if game.env_id == env_id), None)
+    observations: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    terminated_flags: list[bool] = []
+    scores: list[float] = []
+    for episode in range(num_episodes):
+        observation, _ = env.reset(seed=seed + episode)
+        rewards: list[float] = []
+        infos: list[dict[str, Any]] = []
+        done = False
+        while not done:
+            action = policy.act(observation)
+            observations.append(observation)
+            actions.append(action_to_unit(action, env.action_space))
+            observation, reward, terminated, truncated, info = env.step(action)
+            rewards.append(float(reward))
+            infos.append(info)
+            terminated_flags.append(bool(terminated))
+            done = terminated or truncated
+        scores.append(_episode_score(spec, rewards, infos))
+    env.close()
+    demos = Demonstrations(
+        observations=np.stack(observations).astype(np.float32),
+        actions=np.stack(actions).astype(np.float32),
+        terminated=np.asarray(terminated_flags),
+    )
+    ids = [f"{env_id}-{policy.metadata['algorithm']}-seed{seed + i}" for i in range(num_episodes)]
+    return Recording(demos=demos, episode_scores=scores, episode_ids=ids)
+
+
+def demonstrations_from_bot(
+    game: GameSpec, bot_name: str, num_episodes: int, seed: int = 0
+) -> Recording:
+    """τ_HE stand-in: the game's scripted bot played through its key map (`agents.bot_demos`)."""
+    played = play_bot(game, bot_name, num_episodes=num_episodes, seed=seed)
+    action_space = gym.make(game.env_id).action_space
+    ends = np.flatnonzero(np.diff(played.episode_of_frame, append=-1) != 0)
+    terminated = np.zeros(len(played.actions), dtype=bool)
+    terminated[ends] = np.asarray(played.episode_terminated)
+    demos = Demonstrations(
+        observations=played.observations.astype(np.float32),
+        actions=action_to_unit(played.actions, action_space).astype(np.float32),
+        terminated=terminated,
+    )
+    scores = [
+        _episode_score(game, rewards, infos)
+        for rewards, infos in zip(played.episode_rewards, played.episode_infos, strict=True)
+    ]
+    return Recording(demos=demos, episode_scores=scores, episode_ids=list(played.episode_ids))
+
+
+def _episode_score(
+    game: GameSpec | None, rewards: list[float] | np.ndarray, infos: list[dict[str, Any]]
+) -> float:
+    """The game's metric of one episode; the return for envs that are not one of the games."""
+    return float(game.score(rewards, infos)) if game is not None else float(np.sum(rewards))

@@ -1,0 +1,239 @@
+"""GAIL and hybrid GAIL: the weighted Eq. (1), the sign of the reward, episode ends, short runs."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from agents.gail import (
+    Demonstrations,
+    Discriminator,
+    GAILConfig,
+    PairBatch,
+    absorbing_value,
+    hybrid_discriminator_loss,
+    learned_rewards,
+    pairs_with_absorbing,
+    train,
+)
+from agents.trpo import TRPO, Rollout, TRPOConfig
+
+OBS_DIM, ACT_DIM = 3, 1
+
+
+def _discriminator(seed: int = 0) -> Discriminator:
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    return Discriminator(OBS_DIM, ACT_DIM, (16,), np.zeros(OBS_DIM), np.ones(OBS_DIM))
+
+
+def _pairs(count: int, action: float, seed: int, absorbing: int = 0) -> PairBatch:
+    generator = torch.Generator().manual_seed(seed)
+    obs = torch.randn(count, OBS_DIM, generator=generator)
+    actions = action + 0.1 * torch.randn(count, ACT_DIM, generator=generator)
+    terminated = np.zeros(count, dtype=bool)
+    terminated[:absorbing] = True
+    return pairs_with_absorbing(obs.numpy(), actions.numpy(), terminated)
+
+
+def _loss_and_input_grads(
+    alpha: float, teacher: PairBatch, human: PairBatch
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    discriminator = _discriminator()
+    teacher = PairBatch(teacher.obs.clone().requires_grad_(), teacher.actions, teacher.absorbing)
+    human = PairBatch(human.obs.clone().requires_grad_(), human.actions, human.absorbing)
+    loss = hybrid_discriminator_loss(discriminator, _pairs(32, 0.0, 1), teacher, human, alpha)
+    loss.backward()
+    return loss.detach(), teacher.obs.grad, human.obs.grad
+
+
+def test_alpha_one_ignores_the_human_samples() -> None:
+    teacher = _pairs(32, 0.8, seed=2)
+    loss_a, teacher_grad, human_grad = _loss_and_input_grads(1.0, teacher, _pairs(32, -0.8, 3))
+    loss_b, _, _ = _loss_and_input_grads(1.0, teacher, _pairs(32, 5.0, 4))
+    torch.testing.assert_close(loss_a, loss_b)
+    assert human_grad is None or not human_grad.any()
+    assert teacher_grad.abs().sum() > 0
+
+
+def test_alpha_zero_ignores_the_rl_samples() -> None:
+    human = _pairs(32, -0.8, seed=3)
+    loss_a, teacher_grad, human_grad = _loss_and_input_grads(0.0, _pairs(32, 0.8, 2), human)
+    loss_b, _, _ = _loss_and_input_grads(0.0, _pairs(32, -7.0, 5), human)
+    torch.testing.assert_close(loss_a, loss_b)
+    assert teacher_grad is None or not teacher_grad.any()
+    assert human_grad.abs().sum() > 0
+
+
+def test_hybrid_loss_weighs_both_sources_in_every_batch() -> None:
+    discriminator = _discriminator()
+    policy, teacher, human = _pairs(32, 0.0, 1), _pairs(16, 0.8, 2), _pairs(48, -0.8, 3)
+    alpha = 0.3
+
+    def mean_log(pairs: PairBatch, of_policy: bool) -> torch.Tensor:
+        probability = torch.sigmoid(discriminator.logits(pairs))
+        return torch.log(probability if of_policy else 1.0 - probability).mean()
+
+    objective = (
+        mean_log(policy, True)
+        + alpha * mean_log(teacher, False)
+        + (1 - alpha) * mean_log(human, False)
+    )
+    loss = hybrid_discriminator_loss(discriminator, policy, teacher, human, alpha)
+    torch.testing.assert_close(loss, -objective)
+    with pytest.raises(ValueError, match="human demonstrations"):
+        hybrid_discriminator_loss(discriminator, policy, teacher, None, alpha)
+
+
+def test_discriminator_is_high_for_the_policy_and_rewards_demonstrated_pairs() -> None:
+    discriminator = _discriminator()
+    optimizer = torch.optim.Adam(discriminator.parameters(), lr=1e-2)
+    policy, human = _pairs(256, 0.9, seed=1), _pairs(256, -0.9, seed=2)
+    for _ in range(200):
+        loss = hybrid_discriminator_loss(discriminator, policy, None, human, alpha=0.0)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    fresh_policy, fresh_human = _pairs(64, 0.9, seed=3), _pairs(64, -0.9, seed=4)
+    with torch.no_grad():
+        assert torch.sigmoid(discriminator.logits(fresh_policy)).mean() > 0.9
+        assert torch.sigmoid(discriminator.logits(fresh_human)).mean() < 0.1
+    assert (learned_rewards(discriminator, fresh_human, clip=10.0) > 0).all()
+    assert (learned_rewards(discriminator, fresh_policy, clip=10.0) < 0).all()
+    assert learned_rewards(discriminator, fresh_policy, clip=0.5).min() >= -0.5
+
+
+def test_each_termination_adds_one_absorbing_pair() -> None:
+    pairs = _pairs(10, 0.0, seed=1, absorbing=3)
+    assert len(pairs) == 13
+    assert pairs.absorbing.tolist() == [0.0] * 10 + [1.0] * 3
+    assert not pairs.obs[10:].any() and not pairs.actions[10:].any()
+
+
+def _train_absorbing(policy_crashes: bool) -> float:
+    discriminator = _discriminator()
+    optimizer = torch.optim.Adam(discriminator.parameters(), lr=1e-2)
+    crashing, steady = _pairs(200, 0.0, seed=1, absorbing=20), _pairs(200, 0.0, seed=2)
+    policy, human = (crashing, steady) if policy_crashes else (steady, crashing)
+    for _ in range(200):
+        loss = hybrid_discriminator_loss(discriminator, policy, None, human, alpha=0.0)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return absorbing_value(discriminator, gamma=0.9, clip=10.0)
+
+
+def test_crashing_is_worth_what_the_demonstrators_crashes_are_worth() -> None:
+    # Same pairs on both sides; only the terminations differ. The absorbing state's value is
+    # learned: negative when only the student crashes, positive when only the demonstrator does.
+    assert _train_absorbing(policy_crashes=True) < -1.0
+    assert _train_absorbing(policy_crashes=False) > 1.0
+
+
+def test_an_undecided_discriminator_gives_no_reason_to_die_early_or_live_long() -> None:
+    discriminator = _discriminator()
+    with torch.no_grad():
+        for param in discriminator.parameters():
+            param.zero_()
+    pairs = _pairs(8, 0.3, seed=1)
+    assert not learned_rewards(discriminator, pairs, clip=10.0).any()
+    assert absorbing_value(discriminator, gamma=0.99, clip=10.0) == 0.0
+
+
+def test_terminations_bootstrap_the_absorbing_value_and_truncations_the_next_value() -> None:
+    space = gym.spaces.Box(-1.0, 1.0, (OBS_DIM,), np.float32)
+    config = TRPOConfig(env_id="Pendulum-v1", num_envs=2, gamma=0.9, gae_lambda=1.0, device="cpu")
+    learner = TRPO(config, space, gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32))
+    with torch.no_grad():  # V(s) = 5 everywhere
+        for param in learner.value.parameters():
+            param.zero_()
+        learner.value.net.layers[-1].bias.fill_(5.0)
+    shape = (1, 2)
+    rollout = Rollout(
+        obs=np.zeros((*shape, OBS_DIM), np.float32),
+        actions=np.zeros((*shape, ACT_DIM), np.float32),
+        env_rewards=np.zeros(shape, np.float32),
+        next_obs=np.zeros((*shape, OBS_DIM), np.float32),
+        terminated=np.array([[True, False]]),
+        truncated=np.array([[False, True]]),
+        valid=np.ones(shape, bool),
+        episode_returns=[],
+    )
+    rewards = np.array([[1.0, 1.0]], np.float32)
+    _, returns = learner.advantages(rollout, rewards, terminal_value=-20.0)
+    torch.testing.assert_close(returns, torch.tensor([[1.0 + 0.9 * -20.0, 1.0 + 0.9 * 5.0]]))
+
+
+class _ActionMatchingEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Nothing to see and nothing to win: a student can only imitate the actions themselves."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.steps = 0
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self.steps += 1
+        return np.zeros(2, np.float32), 0.0, False, self.steps >= 50, {}
+
+
+ACTION_MATCHING_ID = "tests/ActionMatching-v0"
+if ACTION_MATCHING_ID not in gym.registry:
+    gym.register(ACTION_MATCHING_ID, entry_point=_ActionMatchingEnv)
+
+
+def _gaussian_demos(mean: float, seed: int, count: int = 2_000) -> Demonstrations:
+    actions = np.random.default_rng(seed).normal(mean, 0.3, (count, 1)).clip(-1.0, 1.0)
+    return Demonstrations(
+        observations=np.zeros((count, 2), np.float32),
+        actions=actions.astype(np.float32),
+        terminated=np.zeros(count, bool),
+    )
+
+
+def _student_mean_action(alpha: float, teacher: Demonstrations, human: Demonstrations) -> float:
+    torch.set_num_threads(1)
+    config = GAILConfig(
+        alpha=alpha,
+        trpo=TRPOConfig(
+            env_id=ACTION_MATCHING_ID,
+            num_envs=4,
+            steps_per_iteration=1_000,
+            total_steps=10_000,
+            gamma=0.9,
+            hidden_sizes=(16,),
+            device="cpu",
+        ),
+    )
+    policy, metrics = train(config, human=human, teacher=teacher)
+    assert metrics["env_steps"] == 10_000
+    assert policy.metadata["alpha"] == alpha
+    return float(policy.act(np.zeros(2, np.float32))[0])
+
+
+def test_gail_and_hybrid_gail_students_follow_their_demonstrators() -> None:
+    # The RL teacher drives around +0.4, the human around -0.4; the student starts at 0. Plain
+    # GAIL (α = 0) must imitate the human, α = 1 the teacher, and the α = 0.5 hybrid the
+    # mixture of the two, in between.
+    teacher, human = _gaussian_demos(0.4, seed=0), _gaussian_demos(-0.4, seed=1)
+    human_student = _student_mean_action(0.0, teacher, human)
+    hybrid_student = _student_mean_action(0.5, teacher, human)
+    teacher_student = _student_mean_action(1.0, teacher, human)
+    assert human_student == pytest.approx(-0.4, abs=0.15)
+    assert teacher_student == pytest.approx(0.4, abs=0.15)
+    assert human_student + 0.15 < hybrid_student < teacher_student - 0.15
+
+
+def test_train_refuses_missing_demonstrations_and_bad_alpha() -> None:
+    with pytest.raises(ValueError, match="alpha"):
+        GAILConfig(alpha=1.5)
+    config = GAILConfig(alpha=0.5, trpo=TRPOConfig(env_id="Pendulum-v1", device="cpu"))
+    with pytest.raises(ValueError, match="teacher demonstrations"):
+        train(config, human=_gaussian_demos(0.0, seed=0, count=10), teacher=None)

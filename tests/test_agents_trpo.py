@@ -1,0 +1,93 @@
+"""TRPO: conjugate gradient, the KL trust region, GAE's bootstrapping, and a short Pendulum run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.distributions import kl_divergence
+
+from agents.trpo import (
+    GaussianPolicy,
+    TRPOConfig,
+    compute_gae,
+    conjugate_gradient,
+    train,
+    trpo_step,
+)
+
+
+def test_conjugate_gradient_solves_a_symmetric_positive_definite_system() -> None:
+    generator = torch.Generator().manual_seed(0)
+    factor = torch.randn(12, 12, generator=generator, dtype=torch.float64)
+    matrix = factor @ factor.T + 0.5 * torch.eye(12, dtype=torch.float64)
+    b = torch.randn(12, generator=generator, dtype=torch.float64)
+    x = conjugate_gradient(lambda v: matrix @ v, b, iterations=50, tolerance=1e-20)
+    torch.testing.assert_close(x, torch.linalg.solve(matrix, b))
+
+
+@pytest.mark.parametrize("max_kl", [1e-2, 1e-4])
+def test_a_trpo_step_improves_the_surrogate_within_the_kl_bound(max_kl: float) -> None:
+    torch.manual_seed(0)
+    policy = GaussianPolicy(obs_dim=4, act_dim=2, hidden_sizes=(16,), init_log_std=0.0)
+    obs = torch.randn(512, 4)
+    with torch.no_grad():
+        old = policy.distribution(obs)
+        actions = old.sample()
+    # Actions pushed the first way are good: the step must lean towards them, but only so far.
+    advantages = actions[:, 0] - actions[:, 0].mean()
+    config = TRPOConfig(max_kl=max_kl)
+    stats = trpo_step(policy, obs, actions, advantages, config)
+    with torch.no_grad():
+        new = policy.distribution(obs)
+        measured_kl = kl_divergence(old, new).sum(-1).mean().item()
+        ratio = torch.exp(new.log_prob(actions).sum(-1) - old.log_prob(actions).sum(-1))
+        gain = (ratio * advantages).mean().item()
+    assert 0.0 < measured_kl <= max_kl
+    assert measured_kl == pytest.approx(stats["kl"], rel=1e-4)
+    assert gain > 0 and gain == pytest.approx(stats["surrogate_gain"], rel=1e-3, abs=1e-7)
+
+
+def test_gae_bootstraps_truncations_and_cuts_at_episode_ends() -> None:
+    gamma, lam = 0.9, 0.5
+    rewards = torch.tensor([[1.0], [2.0], [3.0]])
+    values = torch.tensor([[0.5], [0.25], [1.0]])
+    # Row 0 ends an episode at its time limit (bootstrap V(final obs) = 4); rows 1-2 are the next.
+    next_values = torch.tensor([[4.0], [1.0], [2.0]])
+    episode_ends = torch.tensor([[True], [False], [False]])
+    advantages, returns = compute_gae(rewards, values, next_values, episode_ends, gamma, lam)
+    delta = rewards + gamma * next_values - values
+    expected_2 = delta[2]
+    expected_1 = delta[1] + gamma * lam * expected_2
+    expected_0 = delta[0]  # the new episode's advantages must not leak back
+    torch.testing.assert_close(advantages, torch.stack([expected_0, expected_1, expected_2]))
+    torch.testing.assert_close(returns, advantages + values)
+
+
+def test_config_rejects_bad_values() -> None:
+    with pytest.raises(ValueError, match="max_kl"):
+        TRPOConfig(max_kl=0.0)
+    with pytest.raises(ValueError, match="steps_per_iteration"):
+        TRPOConfig(num_envs=8, steps_per_iteration=4)
+
+
+def test_short_training_run_improves_on_pendulum() -> None:
+    torch.set_num_threads(1)
+    config = TRPOConfig(
+        env_id="Pendulum-v1",
+        num_envs=8,
+        steps_per_iteration=2_000,
+        total_steps=40_000,
+        gamma=0.95,
+        init_log_std=0.0,
+        hidden_sizes=(64, 64),
+        device="cpu",
+    )
+    kls: list[float] = []
+    policy, metrics = train(config, on_iteration=lambda steps, stats: kls.append(stats["kl"]))
+    returns = metrics["episode_returns"]
+    first, last = float(np.mean(returns[:16])), float(np.mean(returns[-16:]))
+    assert max(kls) <= config.max_kl
+    assert last > first + 300, (first, last)
+    assert policy.metadata["outputs"] == "actions"
+    assert policy.act(np.zeros(3, dtype=np.float32)).shape == (1,)
