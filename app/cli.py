@@ -39,7 +39,7 @@ from app.models import Role, User
 from app.security import AccountError, admin_exists, create_user, generate_password
 from app.settings import Settings, SettingsError, get_settings
 
-COMMAND_MODULES: list[str] = []
+COMMAND_MODULES: list[str] = ["app.play_commands"]
 """Modules that add subcommands through `add_commands(subparsers)`."""
 
 PASSWORD_ENV = "HUMANLIKE_USER_PASSWORD"

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import threading
+import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -275,9 +276,11 @@ def export_minari(demos: Sequence[Demo], out_dir: Path) -> str:
         for index, demo in enumerate(demos)
     ]
     out_dir.mkdir(parents=True, exist_ok=True)
-    with _minari_root(out_dir):
+    with _minari_root(out_dir), warnings.catch_warnings():
         if (out_dir / dataset_id).exists():
             raise DemoError(f"{out_dir / dataset_id} exists; choose another --out")
+        # Minari warns about authorship fields a local recording has nothing to put in.
+        warnings.filterwarnings("ignore", category=UserWarning, module="minari")
         dataset = minari.create_dataset_from_buffers(
             dataset_id=dataset_id,
             buffer=buffers,
