@@ -410,6 +410,7 @@ class AppleVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.int64], n
         seed: int | Sequence[int] | None = None,
         options: dict[str, Any] | None = None,
     ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
+        seeds = None if seed is None else self._seeds_from(seed)
         super().reset(seed=int(seed) if isinstance(seed, int | np.integer) else None)
         games = self._games
         reset_mask = (options or {}).get("reset_mask")
@@ -423,8 +424,8 @@ class AppleVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.int64], n
                     f"got {mask.dtype} {mask.shape}"
                 )
             selected = np.flatnonzero(mask)
-        if seed is not None:
-            games.seed[selected] = self._seeds_from(seed)[selected]
+        if seeds is not None:
+            games.seed[selected] = seeds[selected]
             games.episode[selected] = 0
         elif not self._seeded:
             games.seed[:] = self.np_random.integers(2**63, size=self.num_envs, dtype=np.int64)
