@@ -18,9 +18,9 @@ add `PUBLIC` to the route's or its router's `dependencies`,
     @router.get("/thing", dependencies=[PUBLIC])          # one route
 
 `is_public(route)` reads the marker; `tests/test_routes_auth_walk.py` walks every route of the app
-and checks that each route without it refuses anonymous requests and wrong roles. A public
-route that still wants the user asks for `optional_user`. `/static` (a mount, not a route) is
-public.
+(`iter_routes(app)`) and checks that each route without it refuses anonymous requests and wrong
+roles. A public route that still wants to know the user asks for `OptionalUser`. `/static` (a
+mount, not a route) is public.
 
 The session cookie (Starlette's `SessionMiddleware`: itsdangerous-signed, HttpOnly,
 SameSite=Lax) holds `user_id` and `csrf` for staff, and whatever the play routes keep for a
@@ -34,14 +34,14 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import Depends, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.params import Depends as DependsParam
+from fastapi.routing import iter_route_contexts
 from fastapi.templating import Jinja2Templates
 from sqlalchemy.orm import Session
 from starlette.exceptions import WebSocketException
 from starlette.requests import HTTPConnection
 from starlette.responses import Response
-from starlette.routing import BaseRoute
 from starlette.websockets import WebSocket
 
 from app.errors import ApiError
@@ -64,9 +64,21 @@ def public_route() -> None:
 PUBLIC = Depends(public_route)
 
 
-def is_public(route: BaseRoute) -> bool:
+def is_public(route: Any) -> bool:
+    """Whether a route (an entry of `iter_routes`) carries the `PUBLIC` marker."""
     dependencies: list[DependsParam] = list(getattr(route, "dependencies", []) or [])
     return any(dependency.dependency is public_route for dependency in dependencies)
+
+
+def iter_routes(app: FastAPI) -> Iterator[Any]:
+    """Every route the app serves, with the dependencies and path it has once included.
+
+    FastAPI >= 0.16x keeps included routers as a tree (`app.routes` holds the routers);
+    `fastapi.routing.iter_route_contexts` flattens it. Each entry has `path`, `methods`,
+    `dependencies`, `dependant` and `original_route` (the `APIRoute`, `APIWebSocketRoute` or
+    `Mount` as declared).
+    """
+    yield from iter_route_contexts(app.routes)
 
 
 def get_settings_dep(connection: HTTPConnection) -> Settings:
@@ -175,7 +187,7 @@ AdminUser = Annotated[User, require_role(Role.ADMIN)]
 ExperimenterUser = Annotated[User, require_role(Role.EXPERIMENTER, Role.ADMIN)]
 
 
-def route_roles(route: BaseRoute) -> frozenset[Role] | None:
+def route_roles(route: Any) -> frozenset[Role] | None:
     """The roles a route admits (intersection of its role requirements); None when unrestricted."""
     dependant = getattr(route, "dependant", None)
     if dependant is None:
