@@ -55,10 +55,10 @@ trajectories of the single envs (seed `s + i` for game `i`, as `SyncVectorEnv` d
 
 ## Calibration
 
-Speed, sizes and lifetime are chosen so that the paper's numbers are reachable: the `optimal`
-bot scores within the paper's DQN range (average 36.3, maximum 53) and the `humanlike` bot near
-the paper's human average (18.7). The measured scores are in `docs/games.md`
-(`python -m bench.envs --calibrate` measures them again).
+Speed, sizes and lifetime are chosen so that the paper's numbers are reachable. Over 100
+episodes the `optimal` bot scores 42.9 (std 3.0; the paper's DQN: 36.3, maximum 53) and the
+`humanlike` bot 19.0 (std 2.8; the paper's people: 18.7, std 2.9). The tuning is in
+`docs/games.md`; `python -m bench.envs --calibrate` measures the scores again.
 
 The batched NumPy game core and the bots are written here by hand: no library ships this game.
 """
@@ -101,7 +101,6 @@ BLINK_STEPS = FPS
 """An apple blinks during its last second, so a person sees what `obs[4]` tells an agent."""
 
 NUM_ACTIONS = 9
-STILL = 4
 ACTION_DX = np.array([i % 3 - 1 for i in range(NUM_ACTIONS)], dtype=np.int32)
 ACTION_DY = np.array([i // 3 - 1 for i in range(NUM_ACTIONS)], dtype=np.int32)
 OBS_SIZE = 8
