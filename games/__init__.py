@@ -49,6 +49,8 @@ class GameSpec:
     fps: int
     """Tick rate at which people play (and frames are streamed)."""
     duration_s: float
+    """Length of a played episode in seconds; an upper bound where the game can end sooner
+    (Gopher ends when the carrots are gone)."""
     make_play_env: Callable[..., gym.Env]
     """The env a person plays, at `fps`, with `render_mode="rgb_array"`."""
     make_key_map: Callable[[], KeyMap]
