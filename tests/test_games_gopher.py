@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 
 from games import GAMES, gopher
 from games.gopher import GopherKeyMap, HeuristicBot, demo_to_agent_steps
@@ -18,6 +21,11 @@ def test_agent_env_observes_ram_by_default_and_stacked_frames_on_request() -> No
     frames_env = gym.make("humanlike/Gopher-v0", obs_type="frames")
     observation, _ = frames_env.reset(seed=0)
     assert observation.shape == (4, 84, 84) and observation.dtype == np.uint8
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # The frames env is a wrapper stack by design; the checker must see the wrappers.
+        warnings.filterwarnings("ignore", message=".*different from the unwrapped version")
+        check_env(frames_env, skip_render_check=True)
     with pytest.raises(ValueError, match="obs_type"):
         gopher.make_agent_env(obs_type="rgb")
 
