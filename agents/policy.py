@@ -24,8 +24,9 @@ A policy file is one `torch.save` archive holding
 | `created_at`        | UTC time of saving, ISO 8601                                            |
 
 `load_policy(path)` returns a `Policy` whose `act(observation)` takes one observation or a batch
-as the env returns it and answers one action or an array of actions (greedy: the arg-max of the
-network's outputs; for Box actions, `"actions"` networks answer the action itself in [-1, 1],
+as the env returns it and answers one action or an array of actions (`"q_values"`: the greedy
+arg-max; `"logits"`: a sample of softmax(logits), the stochastic policy a distilled student is,
+seeded by `Policy.seed`; for Box actions, `"actions"` networks answer the action itself in [-1, 1],
 clipped and rescaled to the action bounds: the DDPG actor's μ(s), a Gaussian policy's mean).
 A policy acts in any env of its game whose spaces match its own (`Policy.check_spaces`); loading
 it for another game is an error.
@@ -117,12 +118,17 @@ class Policy:
 
     def __post_init__(self) -> None:
         self.network.to(self.device).eval()
+        self.generator = torch.Generator(device=self.device).manual_seed(0)
         self.observation_space = space_from_dict(self.metadata["observation_space"])
         self.action_space = space_from_dict(self.metadata["action_space"])
 
     @property
     def game(self) -> str:
         return self.metadata["game"]
+
+    def seed(self, seed: int) -> None:
+        """Seed the sampling of a `"logits"` policy's actions."""
+        self.generator.manual_seed(seed)
 
     def check_spaces(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
         """Raise ValueError unless an env with these single-env spaces can be played."""
@@ -152,7 +158,8 @@ class Policy:
             return self.network(batch)
 
     def act(self, observation: np.ndarray) -> int | np.ndarray:
-        """The greedy action for one observation (an int), or actions for a batch (an array)."""
+        """The action for one observation (an int), or actions for a batch (an array): greedy
+        for `"q_values"`, sampled from softmax(logits) for `"logits"`."""
         observation = np.asarray(observation)
         expected = self.observation_space.shape
         if observation.shape == expected:
@@ -169,8 +176,13 @@ class Policy:
             return (low + (unit + 1.0) * (high - low) / 2).astype(self.action_space.dtype)
         if not isinstance(self.action_space, spaces.Discrete):
             raise ValueError(f"acting in {self.action_space} is not supported")
-        best = self.outputs(observation).argmax(dim=1).cpu().numpy()
-        return best + int(self.action_space.start)
+        outputs = self.outputs(observation)
+        if self.metadata["outputs"] == "logits":
+            probabilities = torch.softmax(outputs, dim=1)
+            chosen = torch.multinomial(probabilities, 1, generator=self.generator).squeeze(1)
+        else:
+            chosen = outputs.argmax(dim=1)
+        return chosen.cpu().numpy() + int(self.action_space.start)
 
 
 def make_policy(

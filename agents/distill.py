@@ -1,0 +1,233 @@
+"""The hybrid student of the paper (§3.2.1): policy distillation from an RL teacher and a human.
+
+The student π minimises
+
+    L_mix(π) = α · E_s[−Σ_a softmax(Q_RL(s, ·) / T)_a · log π(a|s)]
+             + (1 − α) · E_s[−Σ_a π_HE(a|s) · log π(a|s)]
+
+- the first term is cross-entropy against the teacher's Q-values softened at temperature T
+  (soft labels; larger T is softer, T → 0 is the teacher's arg-max),
+- the second is cross-entropy against the human's actions as one-hot labels (hard labels),
+- the states s of *both* terms are the human demonstration frames, as the paper found best,
+- α ∈ [0, 1] trades the teacher against the human; α = 0 is behaviour cloning (the teacher then
+  weighs nothing but still names the game, env and spaces of the student).
+
+As in the paper: an MLP with dropout 0.5, Adam at lr 1e-4, the demo frames split at random into
+train and test sets (paper: 14,500 / 1,500 of 16,000, `test_fraction` = 1,500 / 16,000), and the
+checkpoint with the best test accuracy kept. Test accuracy is agreement of the student's arg-max
+with the arg-max of the mixed target α · softmax(Q/T) + (1 − α) · onehot(human action), which is
+the human's action at α = 0 and the teacher's greedy action at α = 1.
+
+The teacher is frozen: its Q-values are computed once, without gradient, before training.
+
+Example::
+
+    student, metrics = distill(demo_observations, demo_actions, teacher, DistillConfig(alpha=0.9))
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from gymnasium import spaces
+
+from agents.networks import build_network, resolve_device, spec_for_observations
+from agents.policy import Policy, make_policy
+
+PAPER_TEST_FRACTION = 1_500 / 16_000
+
+
+def _is_finite_number(value: object) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value)
+
+
+def check_alpha_temperature(alpha: float, temperature: float) -> None:
+    """Raise ValueError unless α ∈ [0, 1] and T > 0, both finite."""
+    if not (_is_finite_number(alpha) and 0.0 <= alpha <= 1.0):
+        raise ValueError(f"alpha must be a number in [0, 1], got {alpha!r}")
+    if not (_is_finite_number(temperature) and temperature > 0):
+        raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}")
+
+
+@dataclass
+class DistillConfig:
+    alpha: float = 0.0
+    """Weight of the RL teacher; 0 is behaviour cloning, 1 pure distillation of the teacher."""
+    temperature: float = 1.0
+    """Softness of the teacher's labels softmax(Q / T)."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    dropout: float = 0.5
+    learning_rate: float = 1e-4
+    batch_size: int = 64
+    epochs: int = 60
+    test_fraction: float = PAPER_TEST_FRACTION
+    seed: int = 0
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        check_alpha_temperature(self.alpha, self.temperature)
+        if not 0.0 < self.test_fraction < 1.0:
+            raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
+        for name in ("batch_size", "epochs"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        resolve_device(self.device)
+
+
+def mixed_loss(
+    student_logits: torch.Tensor,
+    human_actions: torch.Tensor,
+    teacher_q_values: torch.Tensor,
+    alpha: float,
+    temperature: float,
+) -> torch.Tensor:
+    """L_mix on a batch of demo states (see the module docstring); the teacher's Q-values are
+    detached, so no gradient ever reaches the teacher."""
+    check_alpha_temperature(alpha, temperature)
+    log_probs = F.log_softmax(student_logits, dim=1)
+    teacher_probs = F.softmax(teacher_q_values.detach() / temperature, dim=1)
+    teacher_term = -(teacher_probs * log_probs).sum(dim=1).mean()
+    human_term = F.nll_loss(log_probs, human_actions)
+    return alpha * teacher_term + (1.0 - alpha) * human_term
+
+
+def mixed_target_actions(
+    human_actions: torch.Tensor, teacher_q_values: torch.Tensor, alpha: float, temperature: float
+) -> torch.Tensor:
+    """Arg-max of α · softmax(Q/T) + (1 − α) · onehot(human action): the label test accuracy
+    is measured against."""
+    teacher_probs = F.softmax(teacher_q_values / temperature, dim=1)
+    human_probs = F.one_hot(human_actions, teacher_q_values.shape[1]).float()
+    return (alpha * teacher_probs + (1.0 - alpha) * human_probs).argmax(dim=1)
+
+
+def distill(
+    observations: np.ndarray,
+    actions: np.ndarray,
+    teacher: Policy,
+    config: DistillConfig,
+    demo_episode_ids: Sequence[str | int] = (),
+) -> tuple[Policy, list[dict[str, float]]]:
+    """Train a student on demo frames (`observations[i]` seen, `actions[i]` taken by the human)
+    and the teacher's Q-values on the same frames. Returns the best-test-accuracy student and
+    one metrics row per epoch (train/test loss, test accuracy, agreement with the human and
+    with the teacher on the test set, seconds)."""
+    action_space = teacher.action_space
+    if not isinstance(action_space, spaces.Discrete):
+        raise ValueError(f"distillation needs Discrete actions, the teacher has {action_space}")
+    observations, actions = np.asarray(observations), np.asarray(actions)
+    if observations.shape[1:] != teacher.observation_space.shape:
+        raise ValueError(
+            f"demo observations have shape {observations.shape[1:]}, the teacher reads "
+            f"{teacher.observation_space.shape}"
+        )
+    if actions.shape != (len(observations),):
+        raise ValueError(
+            f"need one action per observation: {len(observations)} observations, "
+            f"actions of shape {actions.shape}"
+        )
+    num_actions = int(action_space.n)
+    labels = actions.astype(np.int64) - int(action_space.start)
+    if labels.min(initial=0) < 0 or labels.max(initial=0) >= num_actions:
+        raise ValueError(f"demo actions must lie in {action_space}")
+    test_size = round(len(observations) * config.test_fraction)
+    if test_size < 1 or test_size >= len(observations):
+        raise ValueError(
+            f"{len(observations)} demo frames are too few for a test fraction of "
+            f"{config.test_fraction}"
+        )
+
+    device = resolve_device(config.device)
+    torch.manual_seed(config.seed)
+    generator = torch.Generator(device="cpu").manual_seed(config.seed)
+    all_observations = torch.as_tensor(observations, device=device)
+    all_labels = torch.as_tensor(labels, device=device)
+    all_teacher_q = teacher.outputs(observations).to(device)
+
+    order = torch.randperm(len(observations), generator=generator).to(device)
+    test_index, train_index = order[:test_size], order[test_size:]
+    test_targets = mixed_target_actions(
+        all_labels[test_index], all_teacher_q[test_index], config.alpha, config.temperature
+    )
+    test_teacher_actions = all_teacher_q[test_index].argmax(dim=1)
+
+    network_spec = spec_for_observations(
+        teacher.observation_space, num_actions, config.hidden_sizes, config.dropout
+    )
+    student = build_network(network_spec).to(device)
+    optimizer = torch.optim.Adam(student.parameters(), lr=config.learning_rate)
+
+    history: list[dict[str, float]] = []
+    best_accuracy = -1.0
+    best_state: dict[str, Any] = {}
+    started = time.perf_counter()
+    for epoch in range(config.epochs):
+        student.train()
+        shuffled = train_index[torch.randperm(len(train_index), generator=generator).to(device)]
+        train_losses = []
+        for batch in shuffled.split(config.batch_size):
+            loss = mixed_loss(
+                student(all_observations[batch]),
+                all_labels[batch],
+                all_teacher_q[batch],
+                config.alpha,
+                config.temperature,
+            )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            train_losses.append(loss.item())
+
+        student.eval()
+        with torch.no_grad():
+            test_logits = student(all_observations[test_index])
+            test_loss = mixed_loss(
+                test_logits,
+                all_labels[test_index],
+                all_teacher_q[test_index],
+                config.alpha,
+                config.temperature,
+            ).item()
+        predicted = test_logits.argmax(dim=1)
+        test_accuracy = (predicted == test_targets).float().mean().item()
+        history.append(
+            {
+                "epoch": float(epoch + 1),
+                "train_loss": float(np.mean(train_losses)),
+                "test_loss": test_loss,
+                "test_accuracy": test_accuracy,
+                "human_agreement": (predicted == all_labels[test_index]).float().mean().item(),
+                "teacher_agreement": (predicted == test_teacher_actions).float().mean().item(),
+                "seconds": time.perf_counter() - started,
+            }
+        )
+        if test_accuracy > best_accuracy:
+            best_accuracy = test_accuracy
+            best_state = copy.deepcopy(student.state_dict())
+
+    student.load_state_dict(best_state)
+    policy = make_policy(
+        student,
+        game=teacher.game,
+        env_id=teacher.metadata["env_id"],
+        observation_space=teacher.observation_space,
+        action_space=action_space,
+        algorithm="distill",
+        outputs="logits",
+        network_spec=network_spec,
+        hyperparameters=dataclasses.asdict(config) | {"teacher": teacher.metadata},
+        alpha=config.alpha,
+        temperature=config.temperature,
+        demo_episode_ids=demo_episode_ids,
+        device=str(device),
+    )
+    return policy, history

@@ -1,0 +1,331 @@
+"""Deep Q-Network (Mnih et al. 2015), the paper's RL teacher for Apple and Gopher.
+
+CleanRL style: the hyperparameters are one dataclass, `train` reads top to bottom. What differs
+from CleanRL's `dqn.py` is throughput: the agent steps a *batched* environment (`num_envs` games
+in one NumPy vector env, `gymnasium.make_vec(..., vectorization_mode="vector_entry_point")`),
+acts for all of them with one forward pass, stores their transitions with one slice assignment
+into a replay buffer preallocated on the training device, and takes `updates_per_step` gradient
+steps per vector step. Everything else is the textbook algorithm:
+
+- ε-greedy exploration, ε decaying linearly from `start_epsilon` to `end_epsilon` over the first
+  `exploration_fraction` of the env steps (paper: 1.0 → 0.1 on Apple, 1.0 → 0.01 on Gopher);
+- a replay buffer of the last `buffer_size` transitions, sampled uniformly;
+- the Huber loss between Q(s, a) and r + γ · max_a' Q_target(s', a') (no bootstrap past a
+  termination; a truncation, e.g. Apple's 30 s limit, still bootstraps);
+- a target network copied from the online one every `target_update_interval` env steps;
+- Adam, gradients clipped to `max_grad_norm`.
+
+The network follows the observation space (`agents.networks.spec_for_observations`): an MLP on
+Apple's vector and on Gopher's RAM (bytes scaled by 1/255), the Nature CNN on frames (Gopher's
+frames option, `env_kwargs={"obs_type": "frames"}` or whatever that env calls it).
+
+Vector envs must use Gymnasium's NEXT_STEP autoreset (the default of Gymnasium 1.x): the step
+after an episode ends resets that game and its "transition" is not stored.
+
+Example::
+
+    policy, metrics = train(DQNConfig(env_id="humanlike/Apple-v0", game="apple"))
+    save_policy(policy, "apple-dqn.pt")
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
+from torch import nn
+
+import games  # noqa: F401  (registers the humanlike/* env ids)
+from agents.networks import build_network, resolve_device, spec_for_observations
+from agents.policy import Policy, make_policy
+
+
+@dataclass
+class DQNConfig:
+    env_id: str = "humanlike/Apple-v0"
+    game: str = "apple"
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    num_envs: int = 32
+    """Games stepped at once in the batched env."""
+    total_steps: int = 1_000_000
+    """Env steps summed over all games."""
+    buffer_size: int = 200_000
+    learning_rate: float = 5e-4
+    batch_size: int = 256
+    gamma: float = 0.99
+    start_epsilon: float = 1.0
+    end_epsilon: float = 0.1
+    exploration_fraction: float = 0.5
+    """Fraction of `total_steps` over which ε decays."""
+    learning_starts: int = 10_000
+    """Env steps of pure exploration before the first update."""
+    updates_per_step: int = 1
+    """Gradient steps per vector step (one vector step = `num_envs` env steps)."""
+    target_update_interval: int = 10_000
+    """Env steps between copies of the online network into the target network."""
+    max_grad_norm: float = 10.0
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    seed: int = 0
+    device: str = "auto"
+    """"auto" (CUDA when available), "cpu" or "cuda"."""
+    log_interval: int = 20_000
+    """Env steps between rows of the metrics history."""
+
+    def __post_init__(self) -> None:
+        positive = ("num_envs", "total_steps", "buffer_size", "batch_size", "updates_per_step")
+        for name in positive + ("target_update_interval", "log_interval"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0.0 <= self.end_epsilon <= self.start_epsilon <= 1.0:
+            raise ValueError(
+                "epsilon must decay within [0, 1]: need 0 <= end_epsilon <= start_epsilon <= 1, "
+                f"got {self.start_epsilon} -> {self.end_epsilon}"
+            )
+        if not 0.0 < self.exploration_fraction <= 1.0:
+            raise ValueError(
+                f"exploration_fraction must be in (0, 1], got {self.exploration_fraction}"
+            )
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
+        resolve_device(self.device)
+
+
+def apple_config(**overrides: Any) -> DQNConfig:
+    """The paper's Apple teacher (replay 2e5, ε 1.0 → 0.1) at a CPU-sized step budget."""
+    return DQNConfig(**{"env_id": "humanlike/Apple-v0", "game": "apple", **overrides})
+
+
+def gopher_config(**overrides: Any) -> DQNConfig:
+    """The paper's Gopher teacher (replay 1e6, ε 1.0 → 0.01) on RAM; the paper's budget is 1e7
+    frames = 2.5e6 agent steps at frame skip 4."""
+    defaults: dict[str, Any] = {
+        "env_id": "humanlike/Gopher-v0",
+        "game": "gopher",
+        "buffer_size": 1_000_000,
+        "end_epsilon": 0.01,
+        "exploration_fraction": 0.1,
+        "learning_rate": 1e-4,
+        "gamma": 0.99,
+        "hidden_sizes": (256, 256),
+    }
+    return DQNConfig(**{**defaults, **overrides})
+
+
+def linear_schedule(start: float, end: float, duration: int, step: int) -> float:
+    """`start` at step 0, `end` from step `duration` on, linear in between."""
+    return end + (start - end) * max(0.0, 1.0 - step / duration)
+
+
+class ReplayBuffer:
+    """The last `capacity` transitions, in tensors preallocated on `device` (observations kept in
+    the env's dtype, so Atari bytes stay bytes)."""
+
+    def __init__(self, capacity: int, observation_space: spaces.Box, device: torch.device) -> None:
+        dtype = torch.from_numpy(np.zeros(0, dtype=observation_space.dtype)).dtype
+        shape = (capacity, *observation_space.shape)
+        self.observations = torch.zeros(shape, dtype=dtype, device=device)
+        self.next_observations = torch.zeros(shape, dtype=dtype, device=device)
+        self.actions = torch.zeros(capacity, dtype=torch.int64, device=device)
+        self.rewards = torch.zeros(capacity, dtype=torch.float32, device=device)
+        self.terminations = torch.zeros(capacity, dtype=torch.float32, device=device)
+        self.capacity = capacity
+        self.device = device
+        self.position = 0
+        self.size = 0
+
+    def add(
+        self,
+        observations: np.ndarray,
+        next_observations: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        terminations: np.ndarray,
+    ) -> None:
+        count = len(actions)
+        slots = (self.position + torch.arange(count, device=self.device)) % self.capacity
+        self.observations[slots] = torch.as_tensor(observations, device=self.device)
+        self.next_observations[slots] = torch.as_tensor(next_observations, device=self.device)
+        self.actions[slots] = torch.as_tensor(actions, device=self.device)
+        self.rewards[slots] = torch.as_tensor(rewards, dtype=torch.float32, device=self.device)
+        self.terminations[slots] = torch.as_tensor(
+            terminations, dtype=torch.float32, device=self.device
+        )
+        self.position = (self.position + count) % self.capacity
+        self.size = min(self.size + count, self.capacity)
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
+        index = torch.randint(self.size, (batch_size,), generator=generator, device=self.device)
+        return (
+            self.observations[index],
+            self.actions[index],
+            self.rewards[index],
+            self.next_observations[index],
+            self.terminations[index],
+        )
+
+
+def td_targets(
+    target_network: nn.Module,
+    rewards: torch.Tensor,
+    next_observations: torch.Tensor,
+    terminations: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
+    """r + γ · max_a' Q_target(s', a'), without the bootstrap term after a termination."""
+    with torch.no_grad():
+        next_values = target_network(next_observations).max(dim=1).values
+    return rewards + gamma * (1.0 - terminations) * next_values
+
+
+def make_vector_env(config: DQNConfig, num_envs: int) -> gym.vector.VectorEnv:
+    return gym.make_vec(
+        config.env_id,
+        num_envs=num_envs,
+        vectorization_mode="vector_entry_point",
+        **config.env_kwargs,
+    )
+
+
+Callback = Callable[[dict[str, float], Policy], bool]
+"""Called with each metrics row and the current greedy policy; returning True stops training."""
+
+
+def train(
+    config: DQNConfig,
+    make_envs: Callable[[DQNConfig, int], gym.vector.VectorEnv] = make_vector_env,
+    callback: Callback | None = None,
+) -> tuple[Policy, list[dict[str, float]]]:
+    """Train a DQN; return the greedy policy and the metrics history (one row per
+    `log_interval` env steps: env steps, training seconds (callback time excluded), steps/s,
+    ε, mean loss, mean return of the last 100 training episodes, episodes, target syncs)."""
+    device = resolve_device(config.device)
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    generator = torch.Generator(device=device).manual_seed(config.seed)
+
+    envs = make_envs(config, config.num_envs)
+    if envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) != AutoresetMode.NEXT_STEP:
+        raise ValueError(
+            f"{config.env_id}: DQN needs a vector env with NEXT_STEP autoreset, "
+            f"got {envs.metadata.get('autoreset_mode')}"
+        )
+    observation_space, action_space = envs.single_observation_space, envs.single_action_space
+    if not isinstance(action_space, spaces.Discrete):
+        raise ValueError(f"DQN needs a Discrete action space, {config.env_id} has {action_space}")
+    num_actions = int(action_space.n)
+
+    network_spec = spec_for_observations(observation_space, num_actions, config.hidden_sizes)
+    q_network = build_network(network_spec).to(device)
+    target_network = build_network(network_spec).to(device)
+    target_network.load_state_dict(q_network.state_dict())
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=config.learning_rate)
+    buffer = ReplayBuffer(config.buffer_size, observation_space, device)
+
+    def greedy_policy() -> Policy:
+        return make_policy(
+            q_network,
+            game=config.game,
+            env_id=config.env_id,
+            observation_space=observation_space,
+            action_space=action_space,
+            algorithm="dqn",
+            outputs="q_values",
+            network_spec=network_spec,
+            hyperparameters=dataclasses.asdict(config),
+            device=str(device),
+        )
+
+    observations, _ = envs.reset(seed=config.seed)
+    episode_returns = np.zeros(config.num_envs)
+    finished_returns: deque[float] = deque(maxlen=100)
+    resetting = np.zeros(config.num_envs, dtype=bool)
+    losses: list[float] = []
+    history: list[dict[str, float]] = []
+    env_steps = episodes = target_syncs = 0
+    next_target_sync = config.learning_starts + config.target_update_interval
+    next_log = config.log_interval
+    decay_steps = max(1, int(config.exploration_fraction * config.total_steps))
+    training_seconds = 0.0
+    started = time.perf_counter()
+
+    while env_steps < config.total_steps:
+        # ε-greedy actions for every game at once; the network runs in eval mode.
+        epsilon = linear_schedule(config.start_epsilon, config.end_epsilon, decay_steps, env_steps)
+        with torch.no_grad():
+            q_values = q_network(torch.as_tensor(observations, device=device))
+        actions = q_values.argmax(dim=1).cpu().numpy() + int(action_space.start)
+        explore = rng.random(config.num_envs) < epsilon
+        actions[explore] = rng.integers(num_actions, size=int(explore.sum())) + action_space.start
+
+        next_observations, rewards, terminations, truncations, _ = envs.step(actions)
+
+        # A game that ended on the previous step was reset by this one: not a transition.
+        stored = ~resetting
+        buffer.add(
+            observations[stored],
+            next_observations[stored],
+            actions[stored] - int(action_space.start),
+            rewards[stored],
+            terminations[stored],
+        )
+        episode_returns += np.where(stored, rewards, 0.0)
+        resetting = terminations | truncations
+        for game in np.flatnonzero(resetting):
+            finished_returns.append(float(episode_returns[game]))
+            episode_returns[game] = 0.0
+            episodes += 1
+        observations = next_observations
+        env_steps += config.num_envs
+
+        if env_steps >= config.learning_starts:
+            for _ in range(config.updates_per_step):
+                batch_obs, batch_actions, batch_rewards, batch_next_obs, batch_terms = (
+                    buffer.sample(config.batch_size, generator)
+                )
+                targets = td_targets(
+                    target_network, batch_rewards, batch_next_obs, batch_terms, config.gamma
+                )
+                predicted = q_network(batch_obs).gather(1, batch_actions[:, None]).squeeze(1)
+                loss = F.smooth_l1_loss(predicted, targets)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(q_network.parameters(), config.max_grad_norm)
+                optimizer.step()
+                losses.append(loss.item())
+            if env_steps >= next_target_sync:
+                target_network.load_state_dict(q_network.state_dict())
+                target_syncs += 1
+                next_target_sync += config.target_update_interval
+
+        if env_steps >= next_log or env_steps >= config.total_steps:
+            training_seconds += time.perf_counter() - started
+            row = {
+                "env_steps": float(env_steps),
+                "seconds": training_seconds,
+                "steps_per_second": env_steps / training_seconds,
+                "epsilon": epsilon,
+                "loss": float(np.mean(losses)) if losses else float("nan"),
+                "mean_return": float(np.mean(finished_returns)) if finished_returns else 0.0,
+                "episodes": float(episodes),
+                "target_syncs": float(target_syncs),
+            }
+            history.append(row)
+            losses.clear()
+            next_log += config.log_interval
+            stop = callback is not None and callback(row, greedy_policy())
+            started = time.perf_counter()
+            if stop:
+                break
+
+    envs.close()
+    return greedy_policy(), history

@@ -1,0 +1,160 @@
+"""Score tables: Max, Min, Average and Std of a game's score, the columns of the paper's Tables 1-2.
+
+- `evaluate_policy` runs a policy (anything with `act(batch_of_observations) -> actions`; a
+  `Policy` is seeded with the evaluation seed first) for N whole episodes on the game's batched
+  env (paper: 400 Apple episodes) and scores each episode with the game's `score(rewards, infos)`.
+- `summarize_episodes` does the same for recorded episodes given as per-episode rewards and
+  infos (the demonstrator's row, from demos).
+
+Both are generic over games: the score function and the info keys it needs come from
+`games.GAMES[name]` unless given, so the racer's score works the same way as Apple's.
+
+Episodes are spread evenly over the batched env's games (game i gets seed `seed + i`) so that
+every env contributes whole episodes and short episodes are not over-counted. Std is the
+population standard deviation (ddof = 0) of the episode scores.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+from agents.policy import Policy
+from games import GAMES
+
+ScoreFunction = Callable[[Sequence[float], Sequence[Mapping[str, Any]]], float]
+
+
+class Actor(Protocol):
+    def act(self, observation: np.ndarray) -> Any: ...
+
+
+@dataclass(frozen=True)
+class ScoreSummary:
+    episodes: int
+    max: float
+    min: float
+    average: float
+    std: float
+
+    def as_row(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def summarize_scores(scores: Sequence[float]) -> ScoreSummary:
+    if len(scores) == 0:
+        raise ValueError("no episodes to summarize")
+    values = np.asarray(scores, dtype=np.float64)
+    return ScoreSummary(
+        episodes=len(values),
+        max=float(values.max()),
+        min=float(values.min()),
+        average=float(values.mean()),
+        std=float(values.std()),
+    )
+
+
+def summarize_episodes(
+    episode_rewards: Sequence[Sequence[float]],
+    episode_infos: Sequence[Sequence[Mapping[str, Any]]],
+    score: ScoreFunction,
+) -> ScoreSummary:
+    """The score table row of recorded episodes (rewards and infos per step, per episode)."""
+    if len(episode_rewards) != len(episode_infos):
+        raise ValueError(
+            f"{len(episode_rewards)} episodes of rewards but {len(episode_infos)} of infos"
+        )
+    return summarize_scores(
+        [
+            score(rewards, infos)
+            for rewards, infos in zip(episode_rewards, episode_infos, strict=True)
+        ]
+    )
+
+
+def _info_of_game(infos: Mapping[str, Any], game: int, keys: Sequence[str]) -> dict[str, Any]:
+    return {key: infos[key][game] for key in keys if key in infos and infos[f"_{key}"][game]}
+
+
+def run_episodes(
+    actor: Actor,
+    env_id: str,
+    num_episodes: int,
+    score: ScoreFunction,
+    info_keys: Sequence[str] = (),
+    num_envs: int = 50,
+    seed: int = 0,
+    env_kwargs: Mapping[str, Any] | None = None,
+) -> list[float]:
+    """The scores of `num_episodes` whole episodes of `actor` on the batched env `env_id`."""
+    if num_episodes <= 0:
+        raise ValueError(f"num_episodes must be positive, got {num_episodes}")
+    num_envs = min(num_envs, num_episodes)
+    envs = gym.make_vec(
+        env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **(env_kwargs or {})
+    )
+    if envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) != AutoresetMode.NEXT_STEP:
+        raise ValueError(f"{env_id}: evaluation needs a vector env with NEXT_STEP autoreset")
+    if isinstance(actor, Policy):
+        actor.seed(seed)
+    quota = np.full(num_envs, num_episodes // num_envs)
+    quota[: num_episodes % num_envs] += 1
+    rewards: list[list[float]] = [[] for _ in range(num_envs)]
+    infos: list[list[dict[str, Any]]] = [[] for _ in range(num_envs)]
+    scores: list[float] = []
+    resetting = np.zeros(num_envs, dtype=bool)
+    observations, _ = envs.reset(seed=seed)
+    while (quota > 0).any():
+        actions = np.asarray(actor.act(observations))
+        observations, step_rewards, terminations, truncations, step_infos = envs.step(actions)
+        recording = ~resetting & (quota > 0)
+        for game in np.flatnonzero(recording):
+            rewards[game].append(float(step_rewards[game]))
+            infos[game].append(_info_of_game(step_infos, game, info_keys))
+        resetting = terminations | truncations
+        for game in np.flatnonzero(resetting & recording):
+            scores.append(float(score(rewards[game], infos[game])))
+            rewards[game], infos[game] = [], []
+            quota[game] -= 1
+    envs.close()
+    return scores
+
+
+def evaluate_policy(
+    actor: Actor,
+    game: str,
+    num_episodes: int = 400,
+    *,
+    env_id: str | None = None,
+    num_envs: int = 50,
+    seed: int = 0,
+    env_kwargs: Mapping[str, Any] | None = None,
+    score: ScoreFunction | None = None,
+    info_keys: Sequence[str] | None = None,
+) -> ScoreSummary:
+    """Max, Min, Average and Std of the game's score over `num_episodes` whole episodes.
+
+    `game` names an entry of `games.GAMES`, whose env id, score and info keys are used unless
+    given (an env outside the registry, e.g. CartPole in tests, passes all three)."""
+    spec = GAMES.get(game)
+    if spec is None and (env_id is None or score is None):
+        raise ValueError(
+            f"unknown game {game!r} (known: {sorted(GAMES)}); pass env_id and score for an "
+            "env outside the registry"
+        )
+    scores = run_episodes(
+        actor,
+        env_id=env_id or spec.env_id,
+        num_episodes=num_episodes,
+        score=score or spec.score,
+        info_keys=info_keys if info_keys is not None else (spec.info_keys if spec else ()),
+        num_envs=num_envs,
+        seed=seed,
+        env_kwargs=env_kwargs,
+    )
+    return summarize_scores(scores)
