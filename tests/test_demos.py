@@ -7,14 +7,18 @@ exports read what the service writes.
 from __future__ import annotations
 
 import asyncio
+import io
 import os
+import zipfile
+from collections.abc import Callable
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from typing import Any
 
 import minari
 import numpy as np
 import pytest
-from sqlalchemy import Engine
+from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import make_session_factory
@@ -25,10 +29,11 @@ from app.demos import (
     load_demos,
     select_episodes,
 )
-from app.models import Participant
+from app.models import AuditLog, Participant
 from app.recorder import Recorder, interrupt_orphaned_episodes
 from app.streaming import Actor, BotActor, FastClock, HumanActor, PlaySession
 from games import GAMES
+from tests.conftest import Account
 
 APPLE = GAMES["apple"]
 STEPS = round(APPLE.fps * APPLE.duration_s)
@@ -179,3 +184,29 @@ def test_an_interrupted_episode_exports_one_step_less_and_ends_truncated(
     assert demo.truncations[-1] and not demo.terminations.any()
     with pytest.raises(DemoError, match="no episode"):
         export_npz([], tmp_path / "empty.npz")
+
+
+def test_experimenters_download_demos_and_strangers_cannot(
+    recorded: tuple[sessionmaker[Session], dict[str, str], int],
+    client: Any,
+    experimenter_user: Account,
+    login: Callable[[Any, Account], None],
+) -> None:
+    factory, ids, _ = recorded
+    url = "/api/demos/export?game=apple&source=bot"
+    assert client.get(url).status_code == 401
+    login(client, experimenter_user)
+    response = client.get(url + "&format=npz")
+    assert response.status_code == 200, response.text
+    assert response.headers["content-disposition"].endswith('.npz"')
+    data = np.load(io.BytesIO(response.content))
+    assert list(data["episode_ids"]) == [ids["bot"]]
+    response = client.get(url + "&format=minari")
+    assert response.status_code == 200, response.text
+    names = zipfile.ZipFile(io.BytesIO(response.content)).namelist()
+    assert any(name.startswith("humanlike/apple-bot-v0/") for name in names), names
+    assert client.get(url + "&status=abandoned").json()["error"]["code"] == "no_demos"
+    assert client.get("/api/demos/export?game=chess").status_code == 400
+    with factory() as session:
+        audits = session.scalars(select(AuditLog).where(AuditLog.action == "demos.export")).all()
+    assert [audit.detail["format"] for audit in audits] == ["npz", "minari"]

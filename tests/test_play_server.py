@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import httpx
 from sqlalchemy import create_engine, text
 
 from app.play_client import PlayClient, create_participant
@@ -192,5 +193,8 @@ def test_start_without_consent_is_refused(tmp_path: Path) -> None:
     try:
         error = asyncio.run(scenario())
         assert error["code"] == "consent_required"
+        refused = httpx.post(f"{server.base_url}/api/participants", json={"consent": False})
+        assert refused.status_code == 400
+        assert refused.json()["error"]["code"] == "consent_required"
     finally:
         server.stop()

@@ -15,6 +15,7 @@ ROUTER_MODULES: list[str] = [
     "app.routes.auth",
     "app.routes.admin",
     "app.routes.play",
+    "app.routes.demos",
 ]
 
 
