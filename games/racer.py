@@ -212,6 +212,7 @@ class _Cars:
         self.obstacle_heading = np.zeros((n, OBSTACLE_COUNT))
         self.obstacle_arc = np.zeros((n, OBSTACLE_COUNT))
         self.obstacle_lateral = np.zeros((n, OBSTACLE_COUNT))
+        self._obstacle_discs = self._discs(self.obstacle_x, self.obstacle_y, self.obstacle_heading)
         self.crashed = np.zeros(n, bool)
         self.off_track = np.zeros(n, bool)
         self._rows = np.arange(n)
@@ -243,6 +244,7 @@ class _Cars:
             self.obstacle_x[car] = track.centre[sample, 0] + lateral * track.normal[sample, 0]
             self.obstacle_y[car] = track.centre[sample, 1] + lateral * track.normal[sample, 1]
             self.obstacle_heading[car] = track.heading[sample] + yaw
+        self._obstacle_discs = self._discs(self.obstacle_x, self.obstacle_y, self.obstacle_heading)
 
     def step(self, actions: np.ndarray) -> np.ndarray:
         """Advance every car by one step under `actions` (N, 2); returns the rewards (N,)."""
@@ -301,11 +303,10 @@ class _Cars:
 
     def _resolve_crashes(self, previous_x: np.ndarray, previous_y: np.ndarray) -> None:
         car_discs = self._discs(self.x[:, None], self.y[:, None], self.heading[:, None])
-        obstacle_discs = self._discs(self.obstacle_x, self.obstacle_y, self.obstacle_heading)
         reach = (2 * COLLISION_DISC_RADIUS_M) ** 2
         overlap = np.zeros(self.obstacle_x.shape, bool)
         for car_x, car_y in car_discs:
-            for obstacle_x, obstacle_y in obstacle_discs:
+            for obstacle_x, obstacle_y in self._obstacle_discs:
                 overlap |= (car_x - obstacle_x) ** 2 + (car_y - obstacle_y) ** 2 < reach
         self.crashed = overlap.any(axis=1)
         if not self.crashed.any():
@@ -753,7 +754,10 @@ class DriverStyle:
     """How a scripted driver perceives and acts; `HUMANLIKE_STYLE` and `FAST_STYLE` below."""
 
     reaction_steps: tuple[int, int]
-    """Perception delay in steps, drawn per episode from this inclusive range."""
+    """Delay, in steps, before it reacts to the stationary cars it sees; drawn per episode from
+    this inclusive range."""
+    steering_delay_steps: int
+    """Delay of the feedback it steers and brakes by (people anticipate, so this is short)."""
     min_hold_steps: int
     """Shortest time a key stays pressed or released, as a finger needs."""
     speed_factor: tuple[float, float]
@@ -771,16 +775,18 @@ class DriverStyle:
 
 HUMANLIKE_STYLE = DriverStyle(
     reaction_steps=(6, 8),
+    steering_delay_steps=2,
     min_hold_steps=3,
-    speed_factor=(0.8, 0.92),
+    speed_factor=(0.75, 0.9),
     clearance_m=3.3,
     notice_s=(1.2, 2.0),
     lane_wander_m=0.8,
     steering_gain=1.6,
-    lapse_per_s=0.12,
+    lapse_per_s=0.05,
 )
 FAST_STYLE = DriverStyle(
     reaction_steps=(0, 0),
+    steering_delay_steps=0,
     min_hold_steps=1,
     speed_factor=(1.0, 1.0),
     clearance_m=2.8,
@@ -790,7 +796,7 @@ FAST_STYLE = DriverStyle(
     lapse_per_s=0.0,
 )
 CORNER_GRIP_USE = 0.85
-LAPSE_STEPS = (6, 15)
+LAPSE_STEPS = (3, 8)
 LANE_WANDER_TIME_S = 3.0
 
 
@@ -819,7 +825,8 @@ class RacerDriver:
         )
         self._speed_factor = float(self._rng.uniform(*style.speed_factor))
         self._notice_s = float(self._rng.uniform(*style.notice_s))
-        self._seen: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self._reaction + 1)
+        self._observations: deque[np.ndarray] = deque(maxlen=style.steering_delay_steps + 1)
+        self._obstacles: deque[np.ndarray] = deque(maxlen=self._reaction + 1)
         self._lane = 0.0
         self._keys = (0, 0)
         self._held_for = 0
@@ -827,8 +834,8 @@ class RacerDriver:
 
     def held_keys(self, observation: np.ndarray, info: Mapping[str, Any]) -> frozenset[str]:
         style = self.style
-        self._seen.append((np.asarray(observation), np.asarray(info["obstacles"])))
-        seen_observation, seen_obstacles = self._seen[0]
+        self._observations.append(np.asarray(observation))
+        self._obstacles.append(np.asarray(info["obstacles"]))
         if style.lane_wander_m > 0:
             pull = STEP_S / LANE_WANDER_TIME_S
             self._lane += -pull * self._lane + style.lane_wander_m * math.sqrt(2 * pull) * float(
@@ -839,7 +846,7 @@ class RacerDriver:
         elif self._rng.random() < style.lapse_per_s * STEP_S:
             self._lapse_left = int(self._rng.integers(LAPSE_STEPS[0], LAPSE_STEPS[1] + 1))
         else:
-            steering, pedal = self._decide(seen_observation, seen_obstacles)
+            steering, pedal = self._decide(self._observations[0], self._obstacles[0])
             wanted = (
                 self._key_direction(steering, self._key_map.steering),
                 self._key_direction(pedal, self._key_map.pedal),

@@ -32,7 +32,6 @@ from scipy.spatial import cKDTree
 
 CONTROL_POINTS_M = 1.5 * np.array(
     [
-        (60, 30),
         (160, 25),
         (250, 30),
         (300, 55),
@@ -47,10 +46,12 @@ CONTROL_POINTS_M = 1.5 * np.array(
         (55, 182),
         (25, 140),
         (30, 70),
+        (60, 30),
     ],
     dtype=np.float64,
 )
-"""Where the centreline passes, in driving order; the start line is at the first point."""
+"""Where the centreline passes, in driving order; the start line is at the first point, in the
+middle of the start straight."""
 
 HALF_WIDTH_M = 6.0
 SAMPLE_SPACING_M = 0.5
@@ -111,19 +112,20 @@ class Track:
         radians, positive clockwise. Points must be on the track (|lateral| <= HALF_WIDTH_M).
         """
         arcs, laterals, angles = self.range_table.shape
-        arc_position = (arc / RANGE_ARC_STEP_M)[:, None]
+        # float32 and int32 halve the memory traffic of the 8 gathers per ray.
+        arc_position = (arc / RANGE_ARC_STEP_M).astype(np.float32)[:, None]
         lateral_position = np.clip(
-            (lateral + HALF_WIDTH_M) / RANGE_LATERAL_STEP_M, 0.0, laterals - 1.000001
-        )[:, None]
-        angle_position = np.mod(ray_angles, 2 * np.pi) * (angles / (2 * np.pi))
-        a0 = np.floor(arc_position).astype(np.int64)
-        l0 = np.floor(lateral_position).astype(np.int64)
-        g0 = np.floor(angle_position).astype(np.int64)
+            (lateral + HALF_WIDTH_M) / RANGE_LATERAL_STEP_M, 0.0, laterals - 1.0001
+        ).astype(np.float32)[:, None]
+        angle_position = (np.mod(ray_angles, 2 * np.pi) * (angles / (2 * np.pi))).astype(np.float32)
+        a0 = arc_position.astype(np.int32)
+        l0 = lateral_position.astype(np.int32)
+        g0 = angle_position.astype(np.int32)
         fa = arc_position - a0
         fl = lateral_position - l0
         fg = angle_position - g0
-        a0 %= arcs
         a1 = (a0 + 1) % arcs
+        a0 %= arcs
         g0 %= angles
         g1 = (g0 + 1) % angles
         table = self.range_table.reshape(-1)
@@ -134,8 +136,10 @@ class Track:
             low = table[base + g0]
             return low + fg * (table[base + g1] - low)
 
-        near = corner(a0, l0) + fl * (corner(a0, l0 + 1) - corner(a0, l0))
-        far = corner(a1, l0) + fl * (corner(a1, l0 + 1) - corner(a1, l0))
+        near_left, near_right = corner(a0, l0), corner(a0, l0 + 1)
+        far_left, far_right = corner(a1, l0), corner(a1, l0 + 1)
+        near = near_left + fl * (near_right - near_left)
+        far = far_left + fl * (far_right - far_left)
         return near + fa * (far - near)
 
     def distance_field(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
