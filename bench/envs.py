@@ -13,7 +13,9 @@
     python -m bench.envs --calibrate     # plus the bots' scores
 
 NumPy's element-wise operations run on one thread, so the batched figures are one core's.
-Every measurement is bounded by a fixed number of steps; run it with `nice` on a shared machine.
+Every figure is given in wall time and in this process's CPU time: on a shared machine the CPU
+time is the code's own cost, the wall time adds the time other work held the core. Every
+measurement is bounded by a fixed number of steps; run it with `nice` on a shared machine.
 """
 
 from __future__ import annotations
@@ -49,17 +51,33 @@ VECTOR_CASES: dict[str, VectorCase] = {
 }
 
 
-def _steps_per_second(env: gym.vector.VectorEnv, steps: int, seed: int) -> float:
+class _Clock:
+    """Wall time and this process's CPU time of a block. On a shared machine the CPU time is
+    the code's own cost; the wall time adds the time other work held the core."""
+
+    def __enter__(self) -> _Clock:
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.wall = time.perf_counter() - self._wall
+        self.cpu = time.process_time() - self._cpu
+
+
+def _steps_per_second(env: gym.vector.VectorEnv, steps: int, seed: int) -> tuple[float, float]:
+    """(wall, CPU) game-steps per second of `steps` batched steps on random actions."""
     env.action_space.seed(seed)
     action_pool = [env.action_space.sample() for _ in range(32)]
     env.reset(seed=seed)
-    start = time.perf_counter()
-    for step in range(steps):
-        env.step(action_pool[step % len(action_pool)])
-    return env.num_envs * steps / (time.perf_counter() - start)
+    with _Clock() as clock:
+        for step in range(steps):
+            env.step(action_pool[step % len(action_pool)])
+    game_steps = env.num_envs * steps
+    return game_steps / clock.wall, game_steps / clock.cpu
 
 
 def bench_vector(case: VectorCase, repeats: int) -> dict[str, float]:
+    """Medians over repeats, batched and SyncVectorEnv interleaved so both see the same load."""
     batched = gym.make_vec(
         case.env_id, num_envs=case.num_envs, vectorization_mode="vector_entry_point"
     )
@@ -70,34 +88,39 @@ def bench_vector(case: VectorCase, repeats: int) -> dict[str, float]:
         sync_runs.append(_steps_per_second(sync, case.sync_steps, seed=repeat))
     batched.close()
     sync.close()
-    batched_median, sync_median = statistics.median(batched_runs), statistics.median(sync_runs)
+    batched_wall, batched_cpu = (
+        statistics.median(runs) for runs in zip(*batched_runs, strict=True)
+    )
+    sync_wall, sync_cpu = (statistics.median(runs) for runs in zip(*sync_runs, strict=True))
     return {
-        "batched": batched_median,
-        "batched_min": min(batched_runs),
-        "batched_max": max(batched_runs),
-        "sync": sync_median,
-        "ratio": batched_median / sync_median,
+        "batched_wall": batched_wall,
+        "batched_cpu": batched_cpu,
+        "sync_wall": sync_wall,
+        "sync_cpu": sync_cpu,
+        "ratio_wall": batched_wall / sync_wall,
+        "ratio_cpu": batched_cpu / sync_cpu,
     }
 
 
-def bench_frame_cost(name: str, frames: int, repeats: int) -> float:
-    """Median over repeats of the mean ms per play-env step + render + JPEG encode."""
+def bench_frame_cost(name: str, frames: int, repeats: int) -> tuple[float, float]:
+    """Medians over repeats of the (wall, CPU) ms per play-env step + render + JPEG encode."""
     env = GAMES[name].make_play_env()
     env.action_space.seed(0)
     runs = []
     for repeat in range(repeats):
         env.reset(seed=repeat)
         actions = [env.action_space.sample() for _ in range(frames)]
-        start = time.perf_counter()
-        for action in actions:
-            _, _, terminated, truncated, _ = env.step(action)
-            frame = env.render()
-            cv2.imencode(".jpg", frame[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 80])
-            if terminated or truncated:
-                env.reset()
-        runs.append((time.perf_counter() - start) * 1000 / frames)
+        with _Clock() as clock:
+            for action in actions:
+                _, _, terminated, truncated, _ = env.step(action)
+                frame = env.render()
+                cv2.imencode(".jpg", frame[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 80])
+                if terminated or truncated:
+                    env.reset()
+        runs.append((clock.wall * 1000 / frames, clock.cpu * 1000 / frames))
     env.close()
-    return statistics.median(runs)
+    wall, cpu = (statistics.median(values) for values in zip(*runs, strict=True))
+    return wall, cpu
 
 
 def _play_episode(
@@ -156,25 +179,27 @@ def main() -> None:
     args = parser.parse_args()
 
     print(f"gymnasium {gym.__version__}, numpy {np.__version__}, {args.repeats} repeats")
-    print("\n| game | batched steps/s (N) | min-max | SyncVectorEnv steps/s (N) | ratio |")
-    print("|---|---|---|---|---|")
+    print("\nBatched env vs SyncVectorEnv, game-steps/s (wall / CPU time), medians:")
+    print("\n| game | batched (N) | SyncVectorEnv (N) | ratio |")
+    print("|---|---|---|---|")
     for name, case in VECTOR_CASES.items():
         result = bench_vector(case, args.repeats)
         print(
-            f"| {name} | {result['batched']:,.0f} ({case.num_envs}) "
-            f"| {result['batched_min']:,.0f}-{result['batched_max']:,.0f} "
-            f"| {result['sync']:,.0f} ({case.sync_num_envs}) | {result['ratio']:,.0f}x |"
+            f"| {name} | {result['batched_wall']:,.0f} / {result['batched_cpu']:,.0f} "
+            f"({case.num_envs}) | {result['sync_wall']:,.0f} / {result['sync_cpu']:,.0f} "
+            f"({case.sync_num_envs}) | {result['ratio_wall']:,.0f}x / "
+            f"{result['ratio_cpu']:,.0f}x |"
         )
 
-    print("\n| game | play env step + render + JPEG q80, ms/frame (median) | frame size |")
+    print("\n| game | step + render + JPEG q80, ms/frame (wall / CPU) | frame size |")
     print("|---|---|---|")
     for name in sorted(games.GAMES):
         env = GAMES[name].make_play_env()
         env.reset(seed=0)
         height, width, _ = env.render().shape
         env.close()
-        cost = bench_frame_cost(name, args.frames, args.repeats)
-        print(f"| {name} | {cost:.3f} | {width}x{height} |")
+        wall, cpu = bench_frame_cost(name, args.frames, args.repeats)
+        print(f"| {name} | {wall:.3f} / {cpu:.3f} | {width}x{height} |")
 
     if args.calibrate:
         print("\n| game | player | mean | std | min | max | episodes |")
