@@ -414,7 +414,6 @@ class PlaySession:
         self.height = 0
         self._observation: Any = None
         self._info: dict[str, Any] = {}
-        self._last_rgb: np.ndarray | None = None
         self._last_input_id = 0
         self._scores = _Scoreboard()
         self._unpaused = asyncio.Event()
@@ -561,7 +560,8 @@ class PlaySession:
         self._observation, self._info = observation, dict(info)
         self._last_input_id = decision.input_id
         finished = bool(terminated) or truncated
-        self._offer(self._render(), protocol.FLAG_FINAL if finished else 0)
+        if self.stream is not None:  # nobody watching (a recorded bot): no frame to render
+            self._offer(self._render(), protocol.FLAG_FINAL if finished else 0)
         return finished
 
     async def _finish(self, status: str, flags: dict[str, Any] | None = None) -> None:
@@ -599,7 +599,6 @@ class PlaySession:
         rgb = self.env.render()
         if not isinstance(rgb, np.ndarray):
             raise RuntimeError(f"{self.spec.env_id} render() must return an RGB array")
-        self._last_rgb = rgb
         return rgb
 
     def _pause_flag(self) -> int:
@@ -611,7 +610,7 @@ class PlaySession:
             self.stream.offer(self.seq, self.step_index, self._last_input_id, flags, rgb)
 
     def _announce(self, flags: int = 0) -> None:
-        if self.stream is None or self._last_rgb is None:
+        if self.stream is None or self.state == ENDED:
             return
         self.stream.send_json(
             protocol.episode_message(
@@ -625,7 +624,7 @@ class PlaySession:
             )
         )
         self._send_hud()
-        self._offer(self._last_rgb, flags)
+        self._offer(self._render(), flags)
 
     def _send_hud(self) -> None:
         if self.stream is not None:
