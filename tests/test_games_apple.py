@@ -335,3 +335,26 @@ def test_vector_env_rejects_negative_seeds() -> None:
         vector.reset(seed=[1, -2])
     with pytest.raises(ValueError, match="expected 2 seeds"):
         vector.reset(seed=[1, 2, 3])
+
+
+def _single_axis_share(bot_name: str) -> float:
+    """Share of steps, with the apple over 40 px away on both axes, where one axis key is held."""
+    env = AppleEnv()
+    bot = games.GAMES["apple"].bots[bot_name]()
+    observation, info = env.reset(seed=21)
+    bot.reset(seed=21)
+    single, far = 0, 0
+    for _ in range(EPISODE_STEPS):
+        held = bot.held_keys(observation, info)
+        (ax, ay), (px, py) = info["avatar"], info["apple"]
+        if abs(px - ax) > 40 and abs(py - ay) > 40 and held:
+            far += 1
+            single += len(held) == 1
+        observation, _, _, _, info = env.step(AppleKeyMap()(held))
+    return single / far
+
+
+def test_humanlike_bot_sometimes_closes_one_axis_first() -> None:
+    assert _single_axis_share("optimal") == 0.0
+    # Without the trait the share is about 0.15 (reaction time keeps earlier keys held).
+    assert _single_axis_share("humanlike") > 0.4
