@@ -1,6 +1,6 @@
 """Racer: a top-down circuit race against the clock, the project's stand-in for TORCS.
 
-A car drives laps of a closed circuit (`games.racer_track`: about 1,277 m, 12 m wide, eight distinct
+A car drives laps of a closed circuit (`games.racer_track`: 1,277 m, 12 m wide, eleven distinct
 turns) on which eight stationary cars stand as obstacles, as the paper's stationary TORCS bots did.
 Distances are metres, speeds metres per second, the world frame is the screen's (x east, y south),
 so angles grow clockwise and a positive lateral offset is to the right of the direction of travel.

@@ -2,9 +2,9 @@
 
 The circuit is a closed centripetal Catmull-Rom spline through `CONTROL_POINTS` (metres, world
 frame: x east, y south, as on screen), resampled every `SAMPLE_SPACING_M` metres of arc length,
-`HALF_WIDTH_M` wide on each side of the centreline. It is about 1,277 m long with eight distinct
-turns: a long start straight, a fast right sweeper, a tight hairpin (radius about 13 m), an S-bend,
-two left-right kinks and a long left curve back onto the straight.
+`HALF_WIDTH_M` wide on each side of the centreline. It runs clockwise, 1,277 m long: a start
+straight, then eleven distinct turns (eight right, three left; radii 18–67 m at their apexes, the
+tightest point 13 m), among them a hairpin, an S-bend and a long right-hander onto the straight.
 
 Everything a step needs is precomputed once per process (`load_track()`, cached):
 
@@ -184,13 +184,28 @@ def _resample(dense: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def _clearance_grid(track: Track) -> np.ndarray:
-    """The distance field sampled every TRACE_CELL_M metres, shape (rows, columns)."""
+    """The distance field sampled every TRACE_CELL_M metres, shape (rows, columns).
+
+    Only cells near the track are computed; the rest hold -HALF_WIDTH_M, since a ray stops at
+    the first off-track cell whatever its value."""
     columns, rows = np.ceil(track.world_size / TRACE_CELL_M).astype(int)
-    cell_x = track.world_min[0] + (np.arange(columns) + 0.5) * TRACE_CELL_M
-    cell_y = track.world_min[1] + (np.arange(rows) + 0.5) * TRACE_CELL_M
-    grid_x, grid_y = np.meshgrid(cell_x, cell_y)
-    clearance = track.distance_field(grid_x.ravel(), grid_y.ravel())
-    return clearance.reshape(rows, columns).astype(np.float32)
+    coarse_rows, coarse_columns = track.nearest_index.shape
+    coarse_x = track.world_min[0] + (np.arange(coarse_columns) + 0.5) * GRID_CELL_M
+    coarse_y = track.world_min[1] + (np.arange(coarse_rows) + 0.5) * GRID_CELL_M
+    nearest = track.centre[track.nearest_index]
+    coarse_distance = np.hypot(
+        coarse_x[None, :] - nearest[..., 0], coarse_y[:, None] - nearest[..., 1]
+    )
+    near_coarse = coarse_distance < HALF_WIDTH_M + GRID_CELL_M
+    per_cell = int(round(GRID_CELL_M / TRACE_CELL_M))
+    near = np.repeat(np.repeat(near_coarse, per_cell, axis=0), per_cell, axis=1)[:rows, :columns]
+    fine_row, fine_column = np.nonzero(near)
+    clearance = np.full((rows, columns), -HALF_WIDTH_M, np.float32)
+    clearance[fine_row, fine_column] = track.distance_field(
+        track.world_min[0] + (fine_column + 0.5) * TRACE_CELL_M,
+        track.world_min[1] + (fine_row + 0.5) * TRACE_CELL_M,
+    )
+    return clearance
 
 
 def _sphere_trace(
@@ -247,7 +262,7 @@ def _range_table(track: Track) -> np.ndarray:
 
 @functools.cache
 def load_track() -> Track:
-    """Build (once per process) the circuit and its lookup tables; about a second of work."""
+    """Build (once per process) the circuit and its lookup tables: 1–2 s of NumPy work."""
     centre, length = _resample(_catmull_rom_closed(CONTROL_POINTS_M))
     ahead = np.roll(centre, -1, axis=0)
     behind = np.roll(centre, 1, axis=0)
