@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import copy
 import logging
 import secrets
 import time
@@ -97,6 +98,11 @@ class HumanActor:
         self.keys = frozenset(keys)
         self.axes = tuple(axes) if axes is not None else None
         self.seen_seq = seen
+
+    def check(self, keys: Sequence[str], axes: Sequence[float] | None) -> None:
+        """Raise ValueError if the key map would refuse this input (e.g. the wrong number of
+        axes); tried on a copy, since a key map may carry state."""
+        copy.deepcopy(self.key_map)(frozenset(keys), axes)
 
     def release_all(self) -> None:
         """Release every key (the socket dropped: nobody is holding them any more)."""
@@ -852,6 +858,10 @@ class _Conversation:
                     "stale_input",
                     f"input id {message.id} is not above the last one ({actor.input_id})",
                 )
+            try:
+                actor.check(message.keys, message.axes)
+            except ValueError as error:
+                raise protocol.ProtocolError("bad_message", f"input refused: {error}") from None
             actor.set_input(message.id, message.keys, message.axes, message.seen)
         elif isinstance(message, protocol.StartMessage):
             self._ensure_idle()
