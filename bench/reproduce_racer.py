@@ -1,0 +1,268 @@
+"""Reproduce the shape of the paper's TORCS results (its Table 3 and Fig. 8) on the racer.
+
+The steps, as in the paper's §4.3:
+
+1. the human stand-in: the racer's `humanlike` bot, played through the racer's key map exactly as
+   a person's keys are (`agents.bot_demos`), records `--demo-episodes` episodes of 60 s (the
+   paper recorded 220 people's episodes; far fewer here, on a CPU);
+2. the RL teacher: DDPG (`agents.ddpg`) trained for `--ddpg-steps` env steps (paper 1e7);
+3. τ_RL: the teacher's deterministic trajectories, `--teacher-episodes` episodes;
+4. the students: GAIL (α = 0, human demos only) and the hybrids of Eq. (1) for each α of
+   `--alphas`, each trained for `--gail-steps` env steps with a TRPO generator (paper 5e6 and
+   7.5e6);
+5. every agent, and the demonstrator on fresh episodes, is scored on `--eval-episodes` racer
+   episodes (the paper's metric: mean metres per 5 s window, 0 for a window with a crash or with
+   the car off the track) as Max, Min, Average, Std.
+
+Writes the `## Racer` section of docs/results.md (Table 3's format and a check of the paper's
+shape: DDPG > hybrid α = 0.5 > demonstrator ≥ GAIL on average), the α sweep as
+docs/racer_alpha_sweep.csv and docs/racer_alpha_sweep.png (Fig. 8), and the trained policies under
+`--artifacts`. Every figure is measured by this run.
+
+    nice -n 10 python -m bench.reproduce_racer            # the CPU budget, tens of minutes
+    nice -n 10 python -m bench.reproduce_racer --teacher bench/out/racer/ddpg.pt   # reuse DDPG
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+
+from agents import ddpg, gail  # noqa: E402
+from agents.evaluate import ScoreSummary, evaluate_policy, summarize_scores  # noqa: E402
+from agents.policy import Policy, load_policy, save_policy  # noqa: E402
+from agents.trpo import TRPOConfig  # noqa: E402
+from bench.doc_sections import replace_section  # noqa: E402
+from games import GAMES  # noqa: E402
+
+ENV_ID = "humanlike/Racer-v0"
+EVAL_SEED = 10_000
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--demo-episodes", type=int, default=20)
+    parser.add_argument("--teacher-episodes", type=int, default=20)
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--ddpg-steps", type=int, default=150_000)
+    parser.add_argument("--ddpg-num-envs", type=int, default=8)
+    parser.add_argument("--gail-steps", type=int, default=300_000)
+    parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
+    parser.add_argument("--teacher", type=Path, help="a saved DDPG policy to use as the teacher")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--artifacts", type=Path, default=Path("bench/out/racer"))
+    parser.add_argument("--results", type=Path, default=Path("docs/results.md"))
+    parser.add_argument("--sweep-csv", type=Path, default=Path("docs/racer_alpha_sweep.csv"))
+    parser.add_argument("--sweep-png", type=Path, default=Path("docs/racer_alpha_sweep.png"))
+    args = parser.parse_args()
+    args.alpha_values = sorted({float(value) for value in args.alphas.split(",")})
+    if 0.0 not in args.alpha_values or 0.5 not in args.alpha_values:
+        parser.error("--alphas must include 0 (plain GAIL) and 0.5 (the paper's hybrid)")
+    if any(not 0.0 <= alpha <= 1.0 for alpha in args.alpha_values):
+        parser.error("every alpha must be in [0, 1]")
+    return args
+
+
+def evaluate(policy: Policy, episodes: int) -> ScoreSummary:
+    return evaluate_policy(policy, "racer", num_episodes=episodes, num_envs=10, seed=EVAL_SEED)
+
+
+def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
+    if args.teacher is not None:
+        teacher = load_policy(args.teacher, game="racer")
+        steps = teacher.metadata["hyperparameters"]["total_steps"]
+        return teacher, f"loaded from `{args.teacher}` (trained for {steps:,} steps)"
+    config = ddpg.DDPGConfig(
+        num_envs=args.ddpg_num_envs,
+        total_steps=args.ddpg_steps,
+        buffer_size=min(args.ddpg_steps, 1_000_000),
+        learning_starts=5_000,
+        hidden_sizes=(64, 64),
+        seed=args.seed,
+        device="auto",
+    )
+    teacher, metrics = ddpg.train(config)
+    save_policy(teacher, args.artifacts / "ddpg.pt")
+    return teacher, (
+        f"trained here for {args.ddpg_steps:,} steps ({args.ddpg_num_envs} cars batched, "
+        f"{metrics['wall_s']:.0f} s, {metrics['steps_per_second']:.0f} steps/s)"
+    )
+
+
+def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
+    return gail.GAILConfig(
+        alpha=alpha,
+        trpo=TRPOConfig(
+            num_envs=8,
+            steps_per_iteration=2_048,
+            total_steps=args.gail_steps,
+            gamma=0.995,
+            gae_lambda=0.97,
+            max_kl=1e-2,
+            seed=args.seed,
+            device="auto",
+        ),
+    )
+
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(1)
+    args.artifacts.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    racer = GAMES["racer"]
+
+    human = gail.demonstrations_from_bot(racer, "humanlike", args.demo_episodes, seed=args.seed)
+    human_eval = gail.demonstrations_from_bot(racer, "humanlike", args.eval_episodes, EVAL_SEED)
+    rows: dict[str, ScoreSummary] = {
+        "Demonstrator (humanlike bot)": summarize_scores(human_eval.episode_scores)
+    }
+    print("demonstrator", rows["Demonstrator (humanlike bot)"], flush=True)
+
+    teacher, teacher_origin = train_teacher(args)
+    rows["DDPG (RL)"] = evaluate(teacher, args.eval_episodes)
+    print("ddpg", rows["DDPG (RL)"], flush=True)
+    teacher_demos = gail.record_policy_demonstrations(
+        teacher, ENV_ID, args.teacher_episodes, seed=args.seed
+    )
+
+    sweep: dict[float, ScoreSummary] = {}
+    for alpha in args.alpha_values:
+        student, metrics = gail.train(
+            gail_config(args, alpha),
+            human=human.demos if alpha < 1.0 else None,
+            teacher=teacher_demos.demos if alpha > 0.0 else None,
+            demo_episode_ids=tuple(human.episode_ids) if alpha < 1.0 else (),
+        )
+        save_policy(student, args.artifacts / f"gail_alpha{alpha:g}.pt")
+        sweep[alpha] = evaluate(student, args.eval_episodes)
+        print(f"alpha {alpha:g}", sweep[alpha], f"{metrics['wall_s']:.0f} s", flush=True)
+    rows["GAIL (IL, α = 0)"] = sweep[0.0]
+    rows["Hybrid (RL+IL), α = 0.5"] = sweep[0.5]
+
+    write_sweep(args, sweep, rows)
+    transitions = len(human.demos.observations)
+    write_results(args, rows, sweep, teacher_origin, transitions, time.perf_counter() - started)
+
+
+def write_sweep(
+    args: argparse.Namespace, sweep: dict[float, ScoreSummary], rows: dict[str, ScoreSummary]
+) -> None:
+    args.sweep_csv.parent.mkdir(parents=True, exist_ok=True)
+    with args.sweep_csv.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["alpha", "episodes", "max", "min", "average", "std"])
+        for alpha, summary in sweep.items():
+            writer.writerow(
+                [alpha, summary.episodes, summary.max, summary.min, summary.average, summary.std]
+            )
+    figure, axes = plt.subplots(figsize=(6, 4))
+    alphas = list(sweep)
+    axes.errorbar(
+        alphas,
+        [sweep[alpha].average for alpha in alphas],
+        yerr=[sweep[alpha].std for alpha in alphas],
+        marker="o",
+        capsize=4,
+        label="hybrid GAIL (α = 0: GAIL)",
+    )
+    for name, style in (("DDPG (RL)", "--"), ("Demonstrator (humanlike bot)", ":")):
+        axes.axhline(rows[name].average, linestyle=style, color="grey", label=name)
+    axes.set_xlabel("trade-off α (0 = human demos only, 1 = DDPG demos only)")
+    axes.set_ylabel("score (m per 5 s window)")
+    axes.set_title("Racer: effect of α on the hybrid agent's score")
+    axes.legend(fontsize="small")
+    figure.tight_layout()
+    figure.savefig(args.sweep_png, dpi=120, metadata={"Software": None})
+    plt.close(figure)
+
+
+def write_results(
+    args: argparse.Namespace,
+    rows: dict[str, ScoreSummary],
+    sweep: dict[float, ScoreSummary],
+    teacher_origin: str,
+    human_transitions: int,
+    wall_s: float,
+) -> None:
+    demonstrator = rows["Demonstrator (humanlike bot)"].average
+    ddpg_average = rows["DDPG (RL)"].average
+    hybrid = rows["Hybrid (RL+IL), α = 0.5"].average
+    plain = rows["GAIL (IL, α = 0)"].average
+    checks = [
+        ("DDPG average > hybrid α = 0.5 average", ddpg_average > hybrid),
+        ("hybrid α = 0.5 average > demonstrator average", hybrid > demonstrator),
+        ("GAIL average ≤ demonstrator average", plain <= demonstrator),
+    ]
+    config = gail_config(args, 0.5)
+    lines = [
+        "`python -m bench.reproduce_racer "
+        + " ".join(
+            f"--{name.replace('_', '-')} {value}"
+            for name, value in (
+                ("demo_episodes", args.demo_episodes),
+                ("teacher_episodes", args.teacher_episodes),
+                ("eval_episodes", args.eval_episodes),
+                ("ddpg_steps", args.ddpg_steps),
+                ("gail_steps", args.gail_steps),
+                ("alphas", args.alphas),
+            )
+        )
+        + f"` ({wall_s / 60:.0f} min on a shared 2-core CPU, no GPU).",
+        "",
+        f"Stand-in for the human: the racer's `humanlike` bot through the racer's key map, "
+        f"{args.demo_episodes} episodes of 60 s ({human_transitions:,} transitions; the paper: "
+        f"220 episodes, 792,000 transitions). DDPG teacher "
+        f"{teacher_origin} (paper: 1e7 steps); τ_RL: {args.teacher_episodes} episodes of its "
+        f"deterministic policy. GAIL and the hybrids: TRPO generator, {args.gail_steps:,} steps "
+        f"each (paper: 5e6 and 7.5e6), KL bound {config.trpo.max_kl}, discriminator Adam lr "
+        f"{config.discriminator_lr}. Scores: {args.eval_episodes} fresh episodes per agent "
+        "(the demonstrator's on fresh bot episodes too), the paper's metric: mean metres raced "
+        "per 5 s window, 0 for a window with a crash or off-track.",
+        "",
+        "| Agent | Max | Min | Average | Std. | Identified as human |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, summary in rows.items():
+        lines.append(
+            f"| {name} | {summary.max:.1f} | {summary.min:.1f} | {summary.average:.1f} | "
+            f"{summary.std:.1f} | — |"
+        )
+    lines += [
+        "",
+        "The last column comes from a double-blind study of clips of these policies (run one "
+        "from the service); it is not measured here.",
+        "",
+        "The paper's shape:",
+        "",
+        *(f"- {claim}: {'yes' if holds else '**no**'}" for claim, holds in checks),
+        "",
+        f"α sweep (Fig. 8): `{args.sweep_csv}`, `{args.sweep_png}`.",
+        "",
+        "| α | Average | Std. | Min | Max |",
+        "|---|---|---|---|---|",
+        *(
+            f"| {alpha:g} | {s.average:.1f} | {s.std:.1f} | {s.min:.1f} | {s.max:.1f} |"
+            for alpha, s in sweep.items()
+        ),
+        "",
+        "Hyperparameters of the α = 0.5 run: `"
+        + json.dumps(dataclasses.asdict(config), default=str)
+        + "`.",
+    ]
+    replace_section(args.results, "Racer", "\n".join(lines), title="Results")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,153 @@
+"""DDPG training speed and score on the racer: ours (`agents.ddpg`) against Stable-Baselines3's.
+
+Both train the same networks (actor and critic MLPs with the same hidden layers, ReLU, tanh
+actor output) for the same number of environment steps, with the same batch size, γ, τ and
+Gaussian exploration noise (σ = 0.1 of the unit action box), on a CPU thread each (one torch
+thread). The differences are the ones the design is about: ours drives `--num-envs` cars in one
+batched env and keeps its replay buffer in preallocated tensors; SB3 steps one car per gradient
+update through NumPy buffers. Ours uses the paper's learning rates (critic 1e-4, actor 1e-3);
+SB3's DDPG has one learning rate for both, set to 1e-3.
+
+Reported per implementation: training steps/s over the whole run (env steps plus updates), the
+number of gradient updates, and the final deterministic policy's score table on `--eval-episodes`
+racer episodes (the paper's 5 s window metric, `agents.evaluate`). The table replaces the
+`## Training (continuous)` section of docs/benchmarks.md.
+
+    nice -n 10 python -m bench.train_continuous --steps 100000
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import games  # noqa: F401  (registers humanlike/Racer-v0)
+from agents.ddpg import DDPGConfig
+from agents.ddpg import train as train_ddpg
+from agents.evaluate import ScoreSummary, evaluate_policy
+from bench.doc_sections import replace_section
+
+ENV_ID = "humanlike/Racer-v0"
+
+
+class SB3Actor:
+    """SB3's deterministic actor behind the `act(batch)` interface of `agents.evaluate`."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        actions, _ = self.model.predict(observations, deterministic=True)
+        return actions
+
+
+def run_sb3(config: DDPGConfig) -> tuple[SB3Actor, dict[str, float]]:
+    from stable_baselines3 import DDPG
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    env = gym.make(ENV_ID)
+    act_dim = env.action_space.shape[0]
+    model = DDPG(
+        "MlpPolicy",
+        env,
+        learning_rate=config.actor_lr,
+        buffer_size=config.buffer_size,
+        learning_starts=config.learning_starts,
+        batch_size=config.batch_size,
+        tau=config.tau,
+        gamma=config.gamma,
+        action_noise=NormalActionNoise(
+            np.zeros(act_dim), config.exploration_noise * np.ones(act_dim)
+        ),
+        policy_kwargs={"net_arch": list(config.hidden_sizes)},
+        seed=config.seed,
+        device="cpu",
+    )
+    started = time.perf_counter()
+    model.learn(total_timesteps=config.total_steps)
+    wall_s = time.perf_counter() - started
+    env.close()
+    return SB3Actor(model), {
+        "steps_per_second": config.total_steps / wall_s,
+        "wall_s": wall_s,
+        "gradient_updates": float(model._n_updates),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--num-envs", type=int, default=8)
+    parser.add_argument("--gradient-steps", type=int, default=1)
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--output", default="docs/benchmarks.md")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    base = dict(
+        total_steps=args.steps,
+        buffer_size=min(args.steps, 1_000_000),
+        learning_starts=5_000,
+        batch_size=256,
+        hidden_sizes=(256, 256),
+        device="cpu",
+    )
+    ours_config = DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **base)
+    sb3_config = DDPGConfig(num_envs=1, gradient_steps=1, **base)
+
+    rows: list[tuple[str, dict[str, float], ScoreSummary]] = []
+    ours_policy, ours_metrics = train_ddpg(ours_config)
+    print(f"ours: {ours_metrics['steps_per_second']:.0f} steps/s", flush=True)
+    sb3_actor, sb3_metrics = run_sb3(sb3_config)
+    print(f"SB3: {sb3_metrics['steps_per_second']:.0f} steps/s", flush=True)
+    for name, actor, metrics in (
+        (f"ours ({args.num_envs} cars batched)", ours_policy, ours_metrics),
+        ("Stable-Baselines3 DDPG (1 car)", sb3_actor, sb3_metrics),
+    ):
+        summary = evaluate_policy(
+            actor, "racer", num_episodes=args.eval_episodes, num_envs=10, seed=10_000
+        )
+        rows.append((name, metrics, summary))
+        print(name, summary, flush=True)
+
+    ratio = ours_metrics["steps_per_second"] / sb3_metrics["steps_per_second"]
+    lines = [
+        f"`python -m bench.train_continuous --steps {args.steps} --num-envs {args.num_envs} "
+        f"--gradient-steps {args.gradient_steps} --eval-episodes {args.eval_episodes}` "
+        f"(`nice -n 10`, one torch thread each, {platform.processor() or platform.machine()}, "
+        f"2 cores shared with five other engineers' work, so absolute figures are pessimistic; "
+        "both ran in the same process one after the other). Same actor and critic MLPs "
+        f"{list(base['hidden_sizes'])}, batch {base['batch_size']}, γ 0.99, τ 0.005, Gaussian "
+        f"noise σ 0.1, {base['learning_starts']:,} random steps first, {args.steps:,} env "
+        "steps each. One training run each (a DDPG run is minutes here); the score is the "
+        f"deterministic policy over {args.eval_episodes} racer episodes of 60 s (score = mean "
+        "metres per 5 s window, 0 for a window with a crash or off-track).",
+        "",
+        "| implementation | steps/s | gradient updates | wall s | score avg | std | min | max |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, metrics, summary in rows:
+        lines.append(
+            f"| {name} | {metrics['steps_per_second']:,.0f} | "
+            f"{metrics['gradient_updates']:,.0f} | {metrics['wall_s']:,.0f} | "
+            f"{summary.average:.1f} | {summary.std:.1f} | {summary.min:.1f} | {summary.max:.1f} |"
+        )
+    lines += [
+        "",
+        f"Speed ratio ours / SB3: **{ratio:.1f}×** (target ≥ 3× at an equal or better score).",
+        "Ours makes one update per batched step of all cars (`--gradient-steps` per step), so "
+        "it does fewer, not cheaper, updates per env step; on a GPU the update cost falls and "
+        "more cars per step pay off further.",
+    ]
+    replace_section(args.output, "Training (continuous)", "\n".join(lines), title="Benchmarks")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
