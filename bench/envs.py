@@ -7,7 +7,9 @@
 2. Streaming cost: the play env's step + render + JPEG encode (OpenCV, quality 80) per frame, for
    every game in `games.GAMES`: what the streaming session pays each tick.
 3. `--calibrate`: Apple's two bots over `--episodes` episodes (mean, std, min, max of the
-   score), and Gopher's heuristic bot against random play; the figures docs/games.md quotes.
+   score), Gopher's heuristic bot against random play, and the racer's `humanlike` and `fast`
+   drivers over `--racer-episodes` episodes (the paper's 5 s window score); the figures
+   docs/games.md quotes. Every score is the game's own `GameSpec.score`.
 
     python -m bench.envs                 # speed tables (about a minute)
     python -m bench.envs --calibrate     # plus the bots' scores
@@ -48,6 +50,7 @@ class VectorCase:
 
 VECTOR_CASES: dict[str, VectorCase] = {
     "apple": VectorCase("humanlike/Apple-v0"),
+    "racer": VectorCase("humanlike/Racer-v0"),
 }
 
 
@@ -125,7 +128,7 @@ def bench_frame_cost(name: str, frames: int, repeats: int) -> tuple[float, float
 
 def _play_episode(
     env: gym.Env, choose_action: Callable[[Any, dict[str, Any]], Any], seed: int
-) -> float:
+) -> tuple[list[float], list[dict[str, Any]]]:
     observation, info = env.reset(seed=seed)
     rewards, infos = [], []
     done = False
@@ -136,7 +139,7 @@ def _play_episode(
         rewards.append(reward)
         infos.append(info)
         done = terminated or truncated
-    return float(sum(rewards))
+    return rewards, infos
 
 
 def bot_scores(game: str, bot_name: str, episodes: int) -> list[float]:
@@ -147,17 +150,20 @@ def bot_scores(game: str, bot_name: str, episodes: int) -> list[float]:
     for seed in range(episodes):
         bot.reset(seed=seed)
         key_map.reset()
-        scores.append(_play_episode(env, lambda obs, info: key_map(bot.held_keys(obs, info)), seed))
+        episode = _play_episode(env, lambda obs, info: key_map(bot.held_keys(obs, info)), seed)
+        scores.append(spec.score(*episode))
     env.close()
     return scores
 
 
 def random_scores(game: str, episodes: int) -> list[float]:
-    env = GAMES[game].make_play_env()
+    spec = GAMES[game]
+    env = spec.make_play_env()
     scores = []
     for seed in range(episodes):
         env.action_space.seed(seed)
-        scores.append(_play_episode(env, lambda obs, info: env.action_space.sample(), seed))
+        episode = _play_episode(env, lambda obs, info: env.action_space.sample(), seed)
+        scores.append(spec.score(*episode))
     env.close()
     return scores
 
@@ -176,6 +182,7 @@ def main() -> None:
     parser.add_argument("--calibrate", action="store_true", help="also measure the bots' scores")
     parser.add_argument("--episodes", type=int, default=100, help="Apple episodes per bot")
     parser.add_argument("--gopher-episodes", type=int, default=10)
+    parser.add_argument("--racer-episodes", type=int, default=30)
     args = parser.parse_args()
 
     print(f"gymnasium {gym.__version__}, numpy {np.__version__}, {args.repeats} repeats")
@@ -212,6 +219,9 @@ def main() -> None:
         heuristic = bot_scores("gopher", "heuristic", args.gopher_episodes)
         print(f"| gopher | heuristic | {_summary(heuristic)} |")
         print(f"| gopher | random | {_summary(random_scores('gopher', args.gopher_episodes))} |")
+        for bot_name in ("humanlike", "fast"):
+            scores = bot_scores("racer", bot_name, args.racer_episodes)
+            print(f"| racer | {bot_name} | {_summary(scores)} |")
 
 
 if __name__ == "__main__":
