@@ -10,6 +10,7 @@ import asyncio
 import json
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 
@@ -189,3 +190,36 @@ def test_a_paused_session_takes_no_steps_and_the_pause_is_recorded() -> None:
 def test_an_unknown_bot_is_refused_naming_the_known_ones() -> None:
     with pytest.raises(ValueError, match="humanlike"):
         BotActor(APPLE, "nobody")
+
+
+@pytest.mark.parametrize("game", sorted(GAMES))
+def test_every_game_streams_decodable_jpeg_frames_and_records_its_steps(game: str) -> None:
+    spec = GAMES[game]
+
+    async def scenario() -> tuple[MemorySink, RecordingConnection, PlaySession]:
+        sink = MemorySink()
+        connection = RecordingConnection()
+        stream = FrameStream(connection)
+        session = PlaySession(spec, HumanActor(spec), sink, seed=1, clock=FastClock())
+        session.attach(stream)
+        session.start()
+        while len(connection.frames) < 20:
+            await asyncio.sleep(0)
+            if connection.frames:
+                stream.ack(connection.frames[-1][0])
+        await session.end("abandoned", "stop")
+        await stream.flush()
+        await stream.close()
+        return sink, connection, session
+
+    sink, connection, session = run(scenario())
+    assert connection.texts[0]["type"] == "episode"
+    assert (connection.texts[0]["width"], connection.texts[0]["height"]) == (
+        session.width,
+        session.height,
+    )
+    assert connection.texts[-1]["type"] == "end" and connection.texts[-1]["status"] == "abandoned"
+    frame = cv2.imdecode(np.frombuffer(connection.jpegs[-1], np.uint8), cv2.IMREAD_COLOR)
+    assert frame.shape == (session.height, session.width, 3)
+    assert [header[0] for header in connection.frames] == sorted({h[0] for h in connection.frames})
+    assert len(sink.steps) == sink.ends[0].steps >= connection.frames[-1][1]
