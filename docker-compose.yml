@@ -1,0 +1,69 @@
+# HumanLike on PostgreSQL: `docker compose up --build` (add `--scale worker=4` for more workers).
+# Configure with the same HUMANLIKE_* variables as everywhere else (an .env file works).
+name: humanlike
+
+x-humanlike-environment: &humanlike-environment
+  HUMANLIKE_DATABASE_URL: postgresql+psycopg://humanlike:${POSTGRES_PASSWORD:-humanlike}@db:5432/humanlike
+  HUMANLIKE_DATA_DIR: /data
+  HUMANLIKE_SECRET_KEY: ${HUMANLIKE_SECRET_KEY:-}
+  HUMANLIKE_DEVICE: ${HUMANLIKE_DEVICE:-auto}
+
+x-humanlike-build: &humanlike-build
+  context: .
+  dockerfile: Dockerfile
+
+services:
+  db:
+    image: postgres:16
+    environment:
+      POSTGRES_USER: humanlike
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-humanlike}
+      POSTGRES_DB: humanlike
+    volumes:
+      - db-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U humanlike -d humanlike"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+
+  api:
+    build: *humanlike-build
+    image: humanlike:local
+    command: ["humanlike", "serve"]
+    environment:
+      <<: *humanlike-environment
+      HUMANLIKE_HOST: 0.0.0.0
+      HUMANLIKE_PORT: "8000"
+      HUMANLIKE_ADMIN_EMAIL: ${HUMANLIKE_ADMIN_EMAIL:-admin@localhost}
+      HUMANLIKE_ADMIN_PASSWORD: ${HUMANLIKE_ADMIN_PASSWORD:-}
+    ports:
+      - "${HUMANLIKE_PORT:-8000}:8000"
+    volumes:
+      - app-data:/data
+    depends_on:
+      db:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz')"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+
+  worker:
+    # Scalable: no container name, no published port.
+    build: *humanlike-build
+    image: humanlike:local
+    command: ["humanlike", "worker"]
+    environment: *humanlike-environment
+    volumes:
+      - app-data:/data
+    depends_on:
+      db:
+        condition: service_healthy
+      api:
+        condition: service_healthy  # the api applies the migrations at start
+
+volumes:
+  db-data:
+  app-data:
