@@ -7,11 +7,11 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import Engine, select
 
-from app.db import make_session_factory
+from app.db import make_engine, make_session_factory
 from app.main import SESSION_COOKIE
-from app.models import AuditLog, User
+from app.models import AuditLog, Role, User
 from app.security import AccountError, create_user, hash_password, verify_password
-from tests.conftest import Account, form_csrf_token
+from tests.conftest import Account, LiveServer, add_account, form_csrf_token
 
 Login = Callable[[TestClient, Account], None]
 
@@ -197,3 +197,24 @@ def test_landing_pages_show_who_is_logged_in(
     login(admin, admin_user)
     assert admin_user.email in admin.get("/admin").text
     assert admin.get("/experimenter").status_code == 200
+
+
+def test_logging_in_with_a_real_browser(live_server: LiveServer, page: Any) -> None:
+    engine = make_engine(f"sqlite:///{live_server.data_dir / 'humanlike.db'}")
+    try:
+        account = add_account(engine, "browser@example.org", Role.EXPERIMENTER)
+    finally:
+        engine.dispose()
+    page.goto(f"{live_server.base_url}/experimenter")
+    assert page.url.startswith(f"{live_server.base_url}/login?next=")
+    page.fill("input[name=email]", account.email)
+    page.fill("input[name=password]", account.password)
+    page.click("button[type=submit]")
+    page.wait_for_url(f"{live_server.base_url}/experimenter")
+    assert page.locator(".current-user").inner_text() == account.email
+    # The session cookie is HttpOnly: page scripts cannot read it.
+    assert SESSION_COOKIE not in page.evaluate("document.cookie")
+    page.click(".logout button")
+    page.wait_for_url(f"{live_server.base_url}/login")
+    page.goto(f"{live_server.base_url}/experimenter")
+    assert "/login?next=" in page.url
