@@ -68,7 +68,7 @@ class DistillConfig:
     dropout: float = 0.5
     learning_rate: float = 1e-4
     batch_size: int = 64
-    epochs: int = 60
+    epochs: int = 120
     test_fraction: float = PAPER_TEST_FRACTION
     seed: int = 0
     device: str = "auto"
@@ -110,6 +110,20 @@ def mixed_target_actions(
     return (alpha * teacher_probs + (1.0 - alpha) * human_probs).argmax(dim=1)
 
 
+def split_demo_frames(
+    num_frames: int, test_fraction: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """A random split of frame indices into (train, test), `round(num_frames · test_fraction)`
+    frames for test."""
+    test_size = round(num_frames * test_fraction)
+    if test_size < 1 or test_size >= num_frames:
+        raise ValueError(
+            f"{num_frames} demo frames are too few for a test fraction of {test_fraction}"
+        )
+    order = np.random.default_rng(seed).permutation(num_frames)
+    return order[test_size:], order[:test_size]
+
+
 def distill(
     observations: np.ndarray,
     actions: np.ndarray,
@@ -139,12 +153,9 @@ def distill(
     labels = actions.astype(np.int64) - int(action_space.start)
     if labels.min(initial=0) < 0 or labels.max(initial=0) >= num_actions:
         raise ValueError(f"demo actions must lie in {action_space}")
-    test_size = round(len(observations) * config.test_fraction)
-    if test_size < 1 or test_size >= len(observations):
-        raise ValueError(
-            f"{len(observations)} demo frames are too few for a test fraction of "
-            f"{config.test_fraction}"
-        )
+    train_frames, test_frames = split_demo_frames(
+        len(observations), config.test_fraction, config.seed
+    )
 
     device = resolve_device(config.device)
     torch.manual_seed(config.seed)
@@ -153,8 +164,8 @@ def distill(
     all_labels = torch.as_tensor(labels, device=device)
     all_teacher_q = teacher.outputs(observations).to(device)
 
-    order = torch.randperm(len(observations), generator=generator).to(device)
-    test_index, train_index = order[:test_size], order[test_size:]
+    train_index = torch.as_tensor(train_frames, device=device)
+    test_index = torch.as_tensor(test_frames, device=device)
     test_targets = mixed_target_actions(
         all_labels[test_index], all_teacher_q[test_index], config.alpha, config.temperature
     )

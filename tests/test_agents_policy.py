@@ -10,7 +10,7 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from agents.networks import build_network, cnn_spec, spec_for_observations
+from agents.networks import build_network, cnn_spec, mlp_spec, spec_for_observations
 from agents.policy import (
     FORMAT_VERSION,
     load_policy,
@@ -128,3 +128,30 @@ def test_cnn_policy_round_trip_on_byte_frames(tmp_path: Path) -> None:
     with torch.no_grad():
         expected = network(torch.as_tensor(batch)).argmax(dim=1).numpy()
     np.testing.assert_array_equal(policy.act(batch), expected)
+
+
+def test_logits_policy_samples_its_softmax_reproducibly() -> None:
+    spec = mlp_spec(input_dim=2, output_dim=3, hidden_sizes=())
+    network = build_network(spec)
+    with torch.no_grad():
+        network.layers[1].weight.zero_()
+        network.layers[1].bias.copy_(torch.log(torch.tensor([0.7, 0.2, 0.1])))
+    policy = make_policy(
+        network,
+        game="toy",
+        env_id="Toy-v0",
+        observation_space=spaces.Box(-1, 1, shape=(2,), dtype=np.float32),
+        action_space=spaces.Discrete(3),
+        algorithm="distill",
+        outputs="logits",
+        network_spec=spec,
+        hyperparameters={},
+    )
+    observations = np.zeros((20_000, 2), dtype=np.float32)
+    policy.seed(5)
+    first = policy.act(observations)
+    np.testing.assert_allclose(
+        np.bincount(first, minlength=3) / len(first), [0.7, 0.2, 0.1], atol=0.02
+    )
+    policy.seed(5)
+    np.testing.assert_array_equal(policy.act(observations), first)

@@ -1,0 +1,171 @@
+"""The hybrid student's loss L_mix and its training loop (agents.distill)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from gymnasium import spaces
+
+from agents.distill import DistillConfig, distill, mixed_loss, split_demo_frames
+from agents.networks import build_network, mlp_spec
+from agents.policy import Policy, make_policy
+
+NUM_ACTIONS = 5
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    """Two shared cores: more torch threads than free cores make training many times slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _batch(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    logits = torch.randn(32, NUM_ACTIONS, generator=generator)
+    human_actions = torch.randint(NUM_ACTIONS, (32,), generator=generator)
+    teacher_q = 3 * torch.randn(32, NUM_ACTIONS, generator=generator)
+    return logits, human_actions, teacher_q
+
+
+def test_alpha_zero_is_cross_entropy_on_human_actions() -> None:
+    logits, human_actions, teacher_q = _batch()
+    loss = mixed_loss(logits, human_actions, teacher_q, alpha=0.0, temperature=2.0)
+    torch.testing.assert_close(loss, F.cross_entropy(logits, human_actions))
+
+
+def test_alpha_one_is_cross_entropy_on_softened_teacher() -> None:
+    logits, human_actions, teacher_q = _batch()
+    for temperature in (0.5, 1.0, 4.0):
+        loss = mixed_loss(logits, human_actions, teacher_q, alpha=1.0, temperature=temperature)
+        soft_labels = torch.softmax(teacher_q / temperature, dim=1)
+        torch.testing.assert_close(loss, F.cross_entropy(logits, soft_labels))
+
+
+def test_intermediate_alpha_mixes_both_terms_linearly() -> None:
+    logits, human_actions, teacher_q = _batch(1)
+    human = mixed_loss(logits, human_actions, teacher_q, alpha=0.0, temperature=1.0)
+    teacher = mixed_loss(logits, human_actions, teacher_q, alpha=1.0, temperature=1.0)
+    mixed = mixed_loss(logits, human_actions, teacher_q, alpha=0.3, temperature=1.0)
+    torch.testing.assert_close(mixed, 0.3 * teacher + 0.7 * human)
+
+
+def test_small_temperature_approaches_teacher_argmax() -> None:
+    logits, human_actions, teacher_q = _batch(2)
+    hard = F.cross_entropy(logits, teacher_q.argmax(dim=1))
+    gaps = [
+        abs(mixed_loss(logits, human_actions, teacher_q, 1.0, temperature).item() - hard.item())
+        for temperature in (10.0, 1.0, 0.1, 1e-3)
+    ]
+    assert gaps == sorted(gaps, reverse=True)
+    assert gaps[-1] < 1e-4 < gaps[0]
+
+
+def test_no_gradient_reaches_the_teacher_outputs() -> None:
+    logits, human_actions, teacher_q = _batch(3)
+    logits.requires_grad_(True)
+    teacher_q.requires_grad_(True)
+    mixed_loss(logits, human_actions, teacher_q, alpha=0.9, temperature=1.0).backward()
+    assert logits.grad is not None and logits.grad.abs().sum() > 0
+    assert teacher_q.grad is None
+
+
+@pytest.mark.parametrize("alpha", [-0.1, 1.5, math.nan, math.inf, "0.5", None])
+def test_bad_alpha_is_rejected(alpha: object) -> None:
+    logits, human_actions, teacher_q = _batch()
+    with pytest.raises(ValueError, match="alpha must be a number in \\[0, 1\\]"):
+        mixed_loss(logits, human_actions, teacher_q, alpha=alpha, temperature=1.0)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="alpha"):
+        DistillConfig(alpha=alpha)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("temperature", [0.0, -1.0, math.nan, math.inf])
+def test_bad_temperature_is_rejected(temperature: float) -> None:
+    logits, human_actions, teacher_q = _batch()
+    with pytest.raises(ValueError, match="temperature must be a finite number > 0"):
+        mixed_loss(logits, human_actions, teacher_q, alpha=0.5, temperature=temperature)
+    with pytest.raises(ValueError, match="temperature"):
+        DistillConfig(temperature=temperature)
+
+
+def _toy_demos(frames: int = 960) -> tuple[np.ndarray, np.ndarray, Policy]:
+    """Demos where the human's action is the quadrant of (x, y), and a random teacher."""
+    rng = np.random.default_rng(0)
+    observations = rng.uniform(-1, 1, size=(frames, 4)).astype(np.float32)
+    actions = (observations[:, 0] > 0).astype(np.int64) * 2 + (observations[:, 1] > 0)
+    spec = mlp_spec(input_dim=4, output_dim=NUM_ACTIONS, hidden_sizes=(16,))
+    torch.manual_seed(1)
+    teacher = make_policy(
+        build_network(spec),
+        game="toy",
+        env_id="Toy-v0",
+        observation_space=spaces.Box(-1, 1, shape=(4,), dtype=np.float32),
+        action_space=spaces.Discrete(NUM_ACTIONS),
+        algorithm="dqn",
+        outputs="q_values",
+        network_spec=spec,
+        hyperparameters={},
+    )
+    return observations, actions, teacher
+
+
+def test_training_leaves_the_teacher_untouched_and_keeps_best_checkpoint() -> None:
+    observations, actions, teacher = _toy_demos()
+    before = {name: tensor.clone() for name, tensor in teacher.network.state_dict().items()}
+    config = DistillConfig(
+        alpha=0.0, epochs=8, learning_rate=3e-3, hidden_sizes=(32,), device="cpu"
+    )
+    student, history = distill(observations, actions, teacher, config, demo_episode_ids=["a"])
+
+    for name, tensor in teacher.network.state_dict().items():
+        torch.testing.assert_close(tensor, before[name])
+    assert all(parameter.grad is None for parameter in teacher.network.parameters())
+
+    # The student kept is the epoch with the best test accuracy, on the same split distill used.
+    _, test_index = split_demo_frames(len(observations), config.test_fraction, config.seed)
+    predicted = student.outputs(observations[test_index]).argmax(dim=1).numpy()
+    kept_accuracy = float(np.mean(predicted == actions[test_index]))
+    assert kept_accuracy == pytest.approx(max(row["test_accuracy"] for row in history))
+    assert kept_accuracy > 0.8  # a learnable rule is learnt: chance is 1/4
+
+    assert len(history) == config.epochs
+    assert student.metadata["algorithm"] == "distill"
+    assert student.metadata["outputs"] == "logits"
+    assert student.metadata["alpha"] == 0.0 and student.metadata["temperature"] == 1.0
+    assert student.metadata["demo_episode_ids"] == ["a"]
+    assert student.metadata["network"]["dropout"] == 0.5
+
+
+def test_alpha_one_student_follows_the_teacher_not_the_human() -> None:
+    observations, actions, teacher = _toy_demos()
+    config = DistillConfig(
+        alpha=1.0, temperature=0.05, epochs=8, learning_rate=3e-3, hidden_sizes=(32,), device="cpu"
+    )
+    student, history = distill(observations, actions, teacher, config)
+    teacher_actions = teacher.act(observations)
+    student_actions = student.outputs(observations).argmax(dim=1).numpy()
+    assert np.mean(student_actions == teacher_actions) > 0.8
+    assert history[-1]["teacher_agreement"] > history[-1]["human_agreement"]
+
+
+def test_split_matches_paper_sizes() -> None:
+    train_index, test_index = split_demo_frames(16_000, DistillConfig().test_fraction, seed=0)
+    assert (len(train_index), len(test_index)) == (14_500, 1_500)
+    assert len(np.intersect1d(train_index, test_index)) == 0
+
+
+def test_mismatched_demos_are_rejected() -> None:
+    observations, actions, teacher = _toy_demos(200)
+    with pytest.raises(ValueError, match="one action per observation"):
+        distill(observations, actions[:-1], teacher, DistillConfig(epochs=1, device="cpu"))
+    with pytest.raises(ValueError, match="the teacher reads"):
+        distill(observations[:, :3], actions, teacher, DistillConfig(epochs=1, device="cpu"))
+    with pytest.raises(ValueError, match="demo actions must lie in"):
+        distill(observations, actions + 10, teacher, DistillConfig(epochs=1, device="cpu"))

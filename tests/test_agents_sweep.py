@@ -1,0 +1,96 @@
+"""The α sweep (agents.sweep): a tiny grid end to end, CSV and PNG well formed."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Iterator
+from pathlib import Path
+
+import gymnasium as gym
+import matplotlib.image
+import numpy as np
+import pytest
+import torch
+
+from agents.distill import DistillConfig
+from agents.networks import build_network, spec_for_observations
+from agents.policy import load_policy, make_policy
+from agents.sweep import SWEEP_COLUMNS, run_sweep, smallest_alpha_beating
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    """Two shared cores: more torch threads than free cores make training many times slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _episode_length(rewards: list[float], infos: list[dict]) -> float:
+    return float(len(rewards))
+
+
+def test_tiny_sweep_writes_csv_png_and_students(tmp_path: Path) -> None:
+    envs = gym.make_vec("CartPole-v1", num_envs=1, vectorization_mode="vector_entry_point")
+    rng = np.random.default_rng(0)
+    observations = rng.normal(0, 0.1, size=(640, 4)).astype(np.float32)
+    actions = (observations[:, 2] > 0).astype(np.int64)  # push toward the pole's lean
+    spec = spec_for_observations(envs.single_observation_space, output_dim=2)
+    teacher = make_policy(
+        build_network(spec),
+        game="cartpole",
+        env_id="CartPole-v1",
+        observation_space=envs.single_observation_space,
+        action_space=envs.single_action_space,
+        algorithm="dqn",
+        outputs="q_values",
+        network_spec=spec,
+        hyperparameters={},
+    )
+    result = run_sweep(
+        observations,
+        actions,
+        teacher,
+        alphas=[1.0],
+        out_dir=tmp_path,
+        references={"demonstrator": 30.0, "DQN": 100.0},
+        distill_config=DistillConfig(epochs=2, hidden_sizes=(16,), device="cpu"),
+        num_episodes=4,
+        name="tiny",
+        evaluation={"env_id": "CartPole-v1", "score": _episode_length, "num_envs": 2},
+    )
+
+    with result.csv_path.open() as file:
+        reader = csv.DictReader(file)
+        assert tuple(reader.fieldnames or ()) == SWEEP_COLUMNS
+        rows = list(reader)
+    assert [float(row["alpha"]) for row in rows] == [0.0, 1.0]  # BC (α = 0) is always there
+    for row in rows:
+        assert int(row["episodes"]) == 4
+        assert float(row["min"]) <= float(row["average"]) <= float(row["max"])
+        assert float(row["std"]) >= 0 and 0 <= float(row["test_accuracy"]) <= 1
+        student = load_policy(tmp_path / row["policy_file"], game="cartpole")
+        assert student.metadata["alpha"] == float(row["alpha"])
+
+    assert result.png_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    image = matplotlib.image.imread(result.png_path)
+    assert image.shape[:2] == (400, 600)
+    assert sorted(result.students) == [0.0, 1.0]
+
+
+def test_smallest_alpha_beating_the_demonstrator() -> None:
+    rows = [
+        {"alpha": 0.0, "average": 17.0},
+        {"alpha": 0.5, "average": 12.0},
+        {"alpha": 0.9, "average": 22.0},
+        {"alpha": 1.0, "average": 40.0},
+    ]
+    assert smallest_alpha_beating(rows, 18.7)["alpha"] == 0.9
+    assert smallest_alpha_beating(rows, 16.0)["alpha"] == 0.0
+    assert smallest_alpha_beating(rows, 50.0) is None
+
+
+def test_empty_grid_is_rejected(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="grid is empty"):
+        run_sweep(np.zeros((4, 4)), np.zeros(4), None, [], out_dir=tmp_path, references={})  # type: ignore[arg-type]
