@@ -2,7 +2,7 @@
 
 CleanRL style: the hyperparameters are one dataclass, `train` reads top to bottom. What differs
 from CleanRL's `dqn.py` is throughput: the agent steps a *batched* environment (`num_envs` games
-in one NumPy vector env, `gymnasium.make_vec(..., vectorization_mode="vector_entry_point")`),
+in one NumPy vector env where the game has one, `agents.envs.make_batched_env`),
 acts for all of them with one forward pass, stores their transitions with one slice assignment
 into a replay buffer preallocated on the training device, and takes `updates_per_step` gradient
 steps per vector step. Everything else is the textbook algorithm:
@@ -45,7 +45,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from torch import nn
 
-import games  # noqa: F401  (registers the humanlike/* env ids)
+from agents.envs import make_batched_env
 from agents.networks import build_network, resolve_device, spec_for_observations
 from agents.policy import Policy, make_policy
 
@@ -188,12 +188,7 @@ def td_targets(
 
 
 def make_vector_env(config: DQNConfig, num_envs: int) -> gym.vector.VectorEnv:
-    return gym.make_vec(
-        config.env_id,
-        num_envs=num_envs,
-        vectorization_mode="vector_entry_point",
-        **config.env_kwargs,
-    )
+    return make_batched_env(config.env_id, num_envs, config.env_kwargs)
 
 
 Callback = Callable[[dict[str, float], Policy], bool]
@@ -215,10 +210,7 @@ def train(
 
     envs = make_envs(config, config.num_envs)
     if envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) != AutoresetMode.NEXT_STEP:
-        raise ValueError(
-            f"{config.env_id}: DQN needs a vector env with NEXT_STEP autoreset, "
-            f"got {envs.metadata.get('autoreset_mode')}"
-        )
+        raise ValueError(f"{config.env_id}: DQN needs a vector env with NEXT_STEP autoreset")
     observation_space, action_space = envs.single_observation_space, envs.single_action_space
     if not isinstance(action_space, spaces.Discrete):
         raise ValueError(f"DQN needs a Discrete action space, {config.env_id} has {action_space}")

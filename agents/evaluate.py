@@ -20,10 +20,9 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
-import gymnasium as gym
 import numpy as np
-from gymnasium.vector import AutoresetMode
 
+from agents.envs import make_batched_env
 from agents.policy import Policy
 from games import GAMES
 
@@ -95,11 +94,7 @@ def run_episodes(
     if num_episodes <= 0:
         raise ValueError(f"num_episodes must be positive, got {num_episodes}")
     num_envs = min(num_envs, num_episodes)
-    envs = gym.make_vec(
-        env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **(env_kwargs or {})
-    )
-    if envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) != AutoresetMode.NEXT_STEP:
-        raise ValueError(f"{env_id}: evaluation needs a vector env with NEXT_STEP autoreset")
+    envs = make_batched_env(env_id, num_envs, env_kwargs)
     if isinstance(actor, Policy):
         actor.seed(seed)
     quota = np.full(num_envs, num_episodes // num_envs)
