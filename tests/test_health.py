@@ -1,7 +1,8 @@
 """`GET /healthz` reports the database, including while it is unreachable and after it returns.
 
 The outage is real: the app talks to PostgreSQL through a TCP proxy that the test stops (every
-connection cut, the port closed) and starts again on the same port.
+connection cut, the port closed) and starts again on the same port. (An open SQLite file cannot
+become unreachable, so the outage is a PostgreSQL test.)
 """
 
 import socket
@@ -84,8 +85,18 @@ class TcpProxy:
                     pass
 
 
-@pytest.fixture
-def proxied_postgres_url() -> Iterator[tuple[str, TcpProxy]]:
+@pytest.fixture(
+    params=[
+        pytest.param(
+            "postgresql",
+            marks=[]
+            if "postgresql" in database_backends()
+            else [pytest.mark.skip(reason="PostgreSQL opted out: HUMANLIKE_TEST_POSTGRES=skip")],
+        )
+    ]
+)
+def proxied_postgres(request: pytest.FixtureRequest) -> Iterator[tuple[str, TcpProxy]]:
+    """A migrated PostgreSQL database reached through a running `TcpProxy`: (URL, proxy)."""
     real_url = create_postgres_database()
     migrate(real_url)
     parsed = make_url(real_url)
@@ -104,24 +115,24 @@ def test_healthz_ok(client: TestClient) -> None:
     assert response.json() == {"status": "ok", "db": "ok"}
 
 
-@pytest.mark.parametrize("backend", [b for b in database_backends() if b == "postgresql"])
 def test_healthz_reports_a_database_outage_and_recovers_by_itself(
-    backend: str, proxied_postgres_url: tuple[str, TcpProxy], tmp_path: Path
+    proxied_postgres: tuple[str, TcpProxy], tmp_path: Path
 ) -> None:
-    url, proxy = proxied_postgres_url
+    url, proxy = proxied_postgres
     settings = load_settings(data_dir=tmp_path / "data", database_url=url, secret_key="k")
     with TestClient(create_app(settings)) as client:
         assert client.get("/healthz").json() == {"status": "ok", "db": "ok"}
 
         proxy.stop()
         down = client.get("/healthz")
-        assert down.status_code == 503
-        assert down.json()["db"] == "down"
+        assert (down.status_code, down.json()) == (503, {"status": "unavailable", "db": "down"})
+        # Routes that need the database answer 503 in the error format meanwhile.
+        gone = client.post("/api/participants", json={"consent": True})
+        assert (gone.status_code, gone.json()["error"]["code"]) == (503, "database_unavailable")
 
         proxy.start()
         up = client.get("/healthz")
-        assert up.status_code == 200
-        assert up.json() == {"status": "ok", "db": "ok"}
+        assert (up.status_code, up.json()) == (200, {"status": "ok", "db": "ok"})
 
 
 def test_healthz_is_public_on_a_real_server(live_server: LiveServer) -> None:
