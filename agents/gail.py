@@ -68,7 +68,7 @@ from agents.bot_demos import play_bot
 from agents.continuous import action_to_unit, make_vector_env
 from agents.networks import build_network, mlp_spec
 from agents.policy import Policy
-from agents.trpo import TRPO, RolloutCollector, TRPOConfig
+from agents.trpo import TRPO, GaussianPolicy, RolloutCollector, TRPOConfig
 from games import GAMES, GameSpec
 
 
@@ -123,6 +123,11 @@ class GAILConfig:
     """Policy samples per discriminator batch; each batch also draws as many samples from each
     demonstrator with a positive weight."""
     reward_clip: float = 10.0
+    bc_warm_start_steps: int = 0
+    """Gradient steps of behaviour cloning before the adversarial phase (0: none, as in plain
+    GAIL). Each step regresses the policy's mean on both demonstrators, α-weighted like Eq. (1)."""
+    bc_lr: float = 1e-3
+    bc_batch_size: int = 256
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.alpha <= 1.0:
@@ -131,6 +136,8 @@ class GAILConfig:
             raise ValueError(f"reward_clip must be positive, got {self.reward_clip}")
         if self.discriminator_batch_size < 1 or self.discriminator_epochs < 1:
             raise ValueError("discriminator_batch_size and discriminator_epochs must be >= 1")
+        if self.bc_warm_start_steps < 0 or self.bc_batch_size < 1:
+            raise ValueError("bc_warm_start_steps must be >= 0 and bc_batch_size >= 1")
 
 
 @dataclass
@@ -232,6 +239,39 @@ def absorbing_value(discriminator: Discriminator, gamma: float, clip: float) -> 
     return reward / (1.0 - gamma) if gamma < 1.0 else reward
 
 
+def behaviour_cloning_warm_start(
+    policy: GaussianPolicy,
+    teacher: PairBatch | None,
+    human: PairBatch | None,
+    config: GAILConfig,
+    generator: torch.Generator,
+) -> float:
+    """Regress the policy's mean on α·(teacher's actions) and (1 − α)·(human's actions), both
+    sources in every batch (absorbing pairs left out); returns the last loss.
+
+    A CPU-budget shortcut, off by default: it starts the adversarial phase near the
+    demonstrators instead of at a car that does not move, which the paper's 5e6 GAIL steps
+    would otherwise have to cover."""
+    optimizer = torch.optim.Adam(policy.mean.parameters(), lr=config.bc_lr)
+    device = policy.log_std.device
+    sources = [
+        (weight, pairs.take(pairs.absorbing == 0))
+        for weight, pairs in ((config.alpha, teacher), (1.0 - config.alpha, human))
+        if weight > 0 and pairs is not None
+    ]
+    loss = torch.zeros(())
+    for _ in range(config.bc_warm_start_steps):
+        loss = torch.zeros((), device=device)
+        for weight, pairs in sources:
+            batch = pairs.sample(config.bc_batch_size, generator)
+            predicted = policy.mean(batch.obs.to(device))
+            loss = loss + weight * nn.functional.mse_loss(predicted, batch.actions.to(device))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    return loss.item()
+
+
 def train(
     config: GAILConfig,
     human: Demonstrations | None,
@@ -279,6 +319,9 @@ def train(
     }
 
     learner = TRPO(trpo_config, obs_space, act_space)
+    bc_loss = behaviour_cloning_warm_start(
+        learner.policy, demo_pairs["teacher"], demo_pairs["human"], config, generator
+    )
     collector = RolloutCollector(envs, learner.policy, learner.device, trpo_config.seed)
     rollout_steps = trpo_config.steps_per_iteration // trpo_config.num_envs
     history: list[dict[str, float]] = []
@@ -348,6 +391,7 @@ def train(
         "steps_per_second": env_steps / wall_s,
         "episode_returns": episode_returns,
         "history": history,
+        "bc_loss": bc_loss,
     }
     return policy, metrics
 

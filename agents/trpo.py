@@ -107,13 +107,34 @@ class GaussianPolicy(nn.Module):
 
 
 class ValueFunction(nn.Module):
+    """V(s) = σ·f(s) + μ: the network f fits standardised returns, μ and σ follow the returns.
+
+    Returns of a discounted learned reward run to hundreds; Adam at a small step size would take
+    many iterations to grow f's output that far. `rescale` moves μ, σ to new returns and rescales
+    f's last layer so that V is unchanged (PopArt's output preservation, van Hasselt et al. 2016).
+    """
+
     def __init__(self, obs_dim: int, hidden_sizes: tuple[int, ...]) -> None:
         super().__init__()
         self.net = build_network(mlp_spec(obs_dim, 1, hidden_sizes))
+        self.register_buffer("return_mean", torch.zeros(()))
+        self.register_buffer("return_std", torch.ones(()))
+
+    def standardised(self, obs: torch.Tensor) -> torch.Tensor:
+        """f(s) for observations batched over any leading dimensions."""
+        return self.net(obs.reshape(-1, obs.shape[-1])).reshape(obs.shape[:-1])
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """V for observations batched over any leading dimensions."""
-        return self.net(obs.reshape(-1, obs.shape[-1])).reshape(obs.shape[:-1])
+        return self.standardised(obs) * self.return_std + self.return_mean
+
+    @torch.no_grad()
+    def rescale(self, returns: torch.Tensor) -> None:
+        new_mean, new_std = returns.mean(), returns.std().clamp_min(1e-6)
+        last = self.net.layers[-1]
+        last.weight.mul_(self.return_std / new_std)
+        last.bias.mul_(self.return_std).add_(self.return_mean - new_mean).div_(new_std)
+        self.return_mean.copy_(new_mean)
+        self.return_std.copy_(new_std)
 
 
 @dataclass
@@ -358,12 +379,15 @@ class TRPO:
         return torch.as_tensor(array, dtype=torch.float32, device=self.device)
 
     def _fit_value(self, obs: torch.Tensor, returns: torch.Tensor) -> float:
+        """Fit V to the λ-returns; the loss reported is in standardised units."""
+        self.value.rescale(returns)
+        targets = (returns - self.value.return_mean) / self.value.return_std
         loss = torch.zeros(())
         for _ in range(self.config.value_epochs):
             for batch in torch.randperm(len(obs), device=obs.device).split(
                 self.config.value_batch_size
             ):
-                loss = nn.functional.mse_loss(self.value(obs[batch]), returns[batch])
+                loss = nn.functional.mse_loss(self.value.standardised(obs[batch]), targets[batch])
                 self.value_optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.value_optimizer.step()

@@ -13,12 +13,13 @@ from agents.gail import (
     GAILConfig,
     PairBatch,
     absorbing_value,
+    behaviour_cloning_warm_start,
     hybrid_discriminator_loss,
     learned_rewards,
     pairs_with_absorbing,
     train,
 )
-from agents.trpo import TRPO, Rollout, TRPOConfig
+from agents.trpo import TRPO, GaussianPolicy, Rollout, TRPOConfig
 
 OBS_DIM, ACT_DIM = 3, 1
 
@@ -229,6 +230,24 @@ def test_gail_and_hybrid_gail_students_follow_their_demonstrators() -> None:
     assert human_student == pytest.approx(-0.4, abs=0.15)
     assert teacher_student == pytest.approx(0.4, abs=0.15)
     assert human_student + 0.15 < hybrid_student < teacher_student - 0.15
+
+
+def test_behaviour_cloning_warm_start_fits_the_alpha_weighted_demonstrators() -> None:
+    torch.set_num_threads(1)
+    teacher, human = _gaussian_demos(0.4, seed=0), _gaussian_demos(-0.4, seed=1)
+    policy = GaussianPolicy(obs_dim=2, act_dim=1, hidden_sizes=(16,), init_log_std=0.0)
+    config = GAILConfig(alpha=0.75, bc_warm_start_steps=300)
+    teacher_pairs, human_pairs = (
+        pairs_with_absorbing(demos.observations, demos.actions, demos.terminated)
+        for demos in (teacher, human)
+    )
+    generator = torch.Generator().manual_seed(0)
+    behaviour_cloning_warm_start(policy, teacher_pairs, human_pairs, config, generator)
+    with torch.no_grad():
+        mean = policy.mean(torch.zeros(1, 2)).item()
+    # The α-weighted squared error is least at the α-weighted mean of the two sources' actions.
+    expected = 0.75 * float(teacher.actions.mean()) + 0.25 * float(human.actions.mean())
+    assert mean == pytest.approx(expected, abs=0.05)
 
 
 def test_train_refuses_missing_demonstrations_and_bad_alpha() -> None:

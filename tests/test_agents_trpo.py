@@ -10,6 +10,7 @@ from torch.distributions import kl_divergence
 from agents.trpo import (
     GaussianPolicy,
     TRPOConfig,
+    ValueFunction,
     compute_gae,
     conjugate_gradient,
     train,
@@ -91,3 +92,17 @@ def test_short_training_run_improves_on_pendulum() -> None:
     assert last > first + 300, (first, last)
     assert policy.metadata["outputs"] == "actions"
     assert policy.act(np.zeros(3, dtype=np.float32)).shape == (1,)
+
+
+def test_value_rescaling_keeps_predictions_and_standardises_the_targets() -> None:
+    torch.manual_seed(0)
+    value = ValueFunction(obs_dim=4, hidden_sizes=(8,))
+    obs = torch.randn(64, 4)
+    with torch.no_grad():
+        before = value(obs)
+    returns = 300.0 + 40.0 * torch.randn(64)
+    value.rescale(returns)
+    with torch.no_grad():
+        torch.testing.assert_close(value(obs), before, rtol=1e-4, atol=1e-4)
+    assert value.return_mean.item() == pytest.approx(returns.mean().item())
+    assert value.return_std.item() == pytest.approx(returns.std().item())
