@@ -8,6 +8,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import Engine, select
 
 from app.db import make_engine, make_session_factory
+from app.jobs import enqueue
 from app.main import SESSION_COOKIE
 from app.models import AuditLog, Role, User
 from app.security import AccountError, create_user, hash_password, verify_password
@@ -185,7 +186,11 @@ def test_admin_adds_a_user_through_the_form(
 
 
 def test_landing_pages_show_who_is_logged_in(
-    client: TestClient, admin_user: Account, experimenter_user: Account, login: Login
+    client: TestClient,
+    admin_user: Account,
+    experimenter_user: Account,
+    login: Login,
+    migrated_engine: Engine,
 ) -> None:
     login(client, experimenter_user)
     page = client.get("/experimenter")
@@ -193,9 +198,15 @@ def test_landing_pages_show_who_is_logged_in(
     assert experimenter_user.email in page.text
     assert client.get("/admin").status_code == 403
 
+    with make_session_factory(migrated_engine)() as session:
+        enqueue(session, "noop")
+        enqueue(session, "noop")
+        session.commit()
     admin = TestClient(client.app)
     login(admin, admin_user)
-    assert admin_user.email in admin.get("/admin").text
+    admin_page = admin.get("/admin").text
+    assert admin_user.email in admin_page
+    assert "<td>queued</td><td>2</td>" in admin_page
     assert admin.get("/experimenter").status_code == 200
 
 
