@@ -13,7 +13,7 @@ Example (the paper's 16,000 Apple frames)::
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,16 +54,20 @@ def play_bot(
     num_episodes: int | None = None,
     seed: int = 0,
     env_kwargs: Mapping[str, Any] | None = None,
+    make_env: Callable[[], gym.Env] | None = None,
 ) -> Demos:
     """Let the bot play `num_frames` steps (the last episode may be cut short) or
-    `num_episodes` whole episodes, whichever is given."""
+    `num_episodes` whole episodes, whichever is given, on `gym.make(game.env_id, **env_kwargs)`
+    or on the env `make_env()` returns (e.g. `game.make_play_env`, the env people play)."""
     if (num_frames is None) == (num_episodes is None):
         raise ValueError("give exactly one of num_frames and num_episodes")
     if (num_frames or num_episodes or 0) <= 0:
         raise ValueError("num_frames / num_episodes must be positive")
     if bot_name not in game.bots:
         raise ValueError(f"{game.name} has no bot {bot_name!r}; it has {sorted(game.bots)}")
-    env = gym.make(game.env_id, **dict(env_kwargs or {}))
+    if make_env is not None and env_kwargs:
+        raise ValueError("give env_kwargs or make_env, not both")
+    env = make_env() if make_env is not None else gym.make(game.env_id, **dict(env_kwargs or {}))
     bot, key_map = game.bots[bot_name](), game.make_key_map()
     observations: list[np.ndarray] = []
     actions: list[Any] = []
