@@ -10,7 +10,8 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
 - `HUMANLIKE_HOST` (`127.0.0.1`), `HUMANLIKE_PORT` (`8000`): where the web service listens.
 - `HUMANLIKE_ADMIN_EMAIL` (`admin@localhost`), `HUMANLIKE_ADMIN_PASSWORD` (unset: generated and
   printed once): the first admin account, created by `humanlike run` when there is none.
-- `HUMANLIKE_DEVICE` (`auto`): torch device for training, `auto`, `cpu` or `cuda`.
+- `HUMANLIKE_DEVICE` (`auto`): torch device for training, `auto`, `cpu` or `cuda`; training code
+  asks `Settings.torch_device()` for the device to use.
 - `HUMANLIKE_CONSENT_TEXT`, `HUMANLIKE_CONSENT_VERSION` (`1`): the consent screen shown before
   play, and the version stored with each participant's consent.
 - `HUMANLIKE_SESSION_MAX_AGE_S` (`43200`): lifetime of a login session;
@@ -90,6 +91,21 @@ class Settings(BaseSettings):
     @property
     def is_sqlite(self) -> bool:
         return self.database_url.startswith("sqlite")
+
+    def torch_device(self) -> str:
+        """The torch device to train on: `auto` picks `cuda` when torch sees a GPU, else `cpu`.
+
+        Raises `SettingsError` for `cuda` on a machine without one, rather than failing later
+        inside a training job.
+        """
+        import torch  # here, not at the top: only training needs torch
+
+        has_gpu = torch.cuda.is_available()
+        if self.device == "auto":
+            return "cuda" if has_gpu else "cpu"
+        if self.device == "cuda" and not has_gpu:
+            raise SettingsError(f"{ENV_PREFIX}DEVICE=cuda, but torch finds no CUDA device here")
+        return self.device
 
     def ensure_dirs(self) -> None:
         self.data_dir.mkdir(parents=True, exist_ok=True)

@@ -232,3 +232,35 @@ def test_run_serves_with_a_worker_and_ctrl_c_stops_both(tmp_path: Path) -> None:
         httpx.get(f"{base_url}/healthz", timeout=1)
 
     assert password not in output  # printed once, in the line read above
+
+
+def test_serve_is_the_web_service_alone_and_stops_on_sigterm(tmp_path: Path) -> None:
+    port = free_port()
+    env = {
+        **os.environ,
+        "HUMANLIKE_DATA_DIR": str(tmp_path / "data"),
+        "HUMANLIKE_PORT": str(port),
+        "HUMANLIKE_ADMIN_PASSWORD": "chosen by the operator",
+    }
+    process = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve"],
+        cwd=PROJECT_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        wait_until_healthy(f"http://127.0.0.1:{port}", process)
+        assert psutil.Process(process.pid).children() == []
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    # uvicorn shuts down gracefully, then re-raises the signal so the exit status tells of it.
+    assert process.returncode in (0, -signal.SIGTERM), output
+    assert "Application shutdown complete" in output
+    assert "chosen by the operator" not in output
+    engine = make_engine(f"sqlite:///{tmp_path / 'data' / 'humanlike.db'}")
+    try:
+        with make_session_factory(engine)() as session:
+            assert authenticate(session, "admin@localhost", "chosen by the operator")
+    finally:
+        engine.dispose()

@@ -81,3 +81,24 @@ def test_ensure_dirs_creates_data_and_artifacts(tmp_path: Path) -> None:
     settings = Settings(data_dir=tmp_path / "d")
     settings.ensure_dirs()
     assert settings.artifacts_dir.is_dir()
+
+
+@pytest.mark.parametrize(
+    ("device", "has_gpu", "expected"),
+    [("auto", True, "cuda"), ("auto", False, "cpu"), ("cpu", True, "cpu"), ("cuda", True, "cuda")],
+)
+def test_torch_device_resolution(
+    monkeypatch: pytest.MonkeyPatch, device: str, has_gpu: bool, expected: str
+) -> None:
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: has_gpu)
+    assert Settings(device=device).torch_device() == expected
+
+
+def test_asking_for_cuda_without_a_gpu_names_the_variable(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(SettingsError, match="HUMANLIKE_DEVICE=cuda"):
+        Settings(device="cuda").torch_device()
