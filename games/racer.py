@@ -40,9 +40,8 @@ the circuit).
   1 when there is none within range.
 - 60: speed along the car's heading (TORCS' speedX) / 50 m/s, in [−1, 1].
 - 61: sideways slip speed in the car's frame (TORCS' speedY), positive right, / 50 m/s.
-- 62, 63: track curvature 20 m and 60 m ahead, positive for a right-hand turn; × 10 m,
-  clipped to [−1, 1] (a 10 m radius reads 1).
-- 64: position around the lap / lap length, in [0, 1).
+- 62, 63, 64: track curvature at the car, 20 m and 60 m ahead along the centreline, positive
+  for a right-hand turn; × 10 m, clipped to [−1, 1] (a 10 m radius reads 1).
 
 Range finders are read from a table precomputed by sphere tracing the track's distance field
 (`games.racer_track`); obstacle sensors bin the obstacles' relative positions per sector.
@@ -126,6 +125,7 @@ WHEELBASE_M = 2.6
 CAR_LENGTH_M = 4.4
 CAR_WIDTH_M = 1.9
 COLLISION_DISC_OFFSET_M = 1.2
+"""Each car collides as two discs this far ahead of and behind its centre: 4.3 m by 1.9 m."""
 COLLISION_DISC_RADIUS_M = 0.95
 ENGINE_ACCEL = 10.0
 ENGINE_FADE_SPEED = 50.0
@@ -141,7 +141,7 @@ YAW_LAG_S = 0.1
 STEER_MAX_RAD = 0.55
 STEER_FADE_SPEED = 20.0
 CRASH_PUSH_M = 1.5
-MAX_PROGRESS_M = 2 * ENGINE_FADE_SPEED * STEP_S * 1.0
+MAX_PROGRESS_M = 2 * ENGINE_FADE_SPEED * STEP_S
 
 OBSTACLE_COUNT = 8
 OBSTACLE_START_CLEAR_M = 80.0
@@ -151,7 +151,7 @@ OBSTACLE_YAW_MAX_RAD = 0.15
 SPEED_SCALE = 50.0
 YAW_RATE_SCALE = 4.0
 CURVATURE_SCALE = 10.0
-CURVATURE_AHEAD_M = (20.0, 60.0)
+CURVATURE_AHEAD_M = (0.0, 20.0, 60.0)
 TRACK_POSITION_LIMIT = 2.0
 RANGE_FINDER_ANGLES_DEG = np.array(
     [-90, -75, -60, -45, -30, -20, -15, -10, -5, 0, 5, 10, 15, 20, 30, 45, 60, 75, 90], float
@@ -178,7 +178,7 @@ def _observation_bounds() -> tuple[np.ndarray, np.ndarray]:
     low[1:20] = -1.0
     low[20], high[20] = -TRACK_POSITION_LIMIT, TRACK_POSITION_LIMIT
     low[21:24] = -1.0
-    low[60:64] = -1.0
+    low[60:65] = -1.0
     return low, high
 
 
@@ -326,8 +326,8 @@ class _Cars:
     def _discs(
         x: np.ndarray, y: np.ndarray, heading: np.ndarray
     ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
-        offset_x = COLLISION_DISC_OFFSET_M / 2 * np.cos(heading)
-        offset_y = COLLISION_DISC_OFFSET_M / 2 * np.sin(heading)
+        offset_x = COLLISION_DISC_OFFSET_M * np.cos(heading)
+        offset_y = COLLISION_DISC_OFFSET_M * np.sin(heading)
         return (x + offset_x, y + offset_y), (x - offset_x, y - offset_y)
 
     def observe(self) -> np.ndarray:
@@ -363,10 +363,9 @@ class _Cars:
         sideways = -self.velocity_x * sin_heading + self.velocity_y * cos_heading
         observation[:, 60] = np.clip(forward / SPEED_SCALE, -1.0, 1.0)
         observation[:, 61] = np.clip(sideways / SPEED_SCALE, -1.0, 1.0)
-        for column, ahead_m in zip((62, 63), CURVATURE_AHEAD_M, strict=True):
+        for column, ahead_m in zip((62, 63, 64), CURVATURE_AHEAD_M, strict=True):
             ahead = (self.sample + int(ahead_m / SAMPLE_SPACING_M)) % track.samples
             observation[:, column] = np.clip(track.curvature[ahead] * CURVATURE_SCALE, -1.0, 1.0)
-        observation[:, 64] = self.arc / track.length
         return observation
 
     def _obstacle_sensors(self) -> np.ndarray:
@@ -494,10 +493,10 @@ class RacerVectorEnv(VectorEnv):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is None:
             seeds: Sequence[int | None] = [None] * self.num_envs
-        elif isinstance(seed, int):
-            seeds = [seed + i for i in range(self.num_envs)]
+        elif isinstance(seed, int | np.integer):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
         else:
-            seeds = list(seed)
+            seeds = [None if car_seed is None else int(car_seed) for car_seed in seed]
             if len(seeds) != self.num_envs:
                 raise ValueError(f"expected {self.num_envs} seeds, got {len(seeds)}")
         self._generators = [seeding.np_random(car_seed)[0] for car_seed in seeds]
@@ -870,12 +869,14 @@ class RacerDriver:
 
     @staticmethod
     def _key_direction(wanted: float, current: float) -> int:
+        """The key (−1, 0 for none, +1) that moves the ramped value toward `wanted`: letting go
+        when the value only needs to shrink toward 0, as a person does."""
         if abs(wanted) > 0.95:
             return int(np.sign(wanted))
         if wanted > current + 0.1:
-            return 1
+            return 0 if current < 0 and wanted <= 0 else 1
         if wanted < current - 0.1:
-            return -1
+            return 0 if current > 0 and wanted >= 0 else -1
         return 0
 
     def _decide(self, observation: np.ndarray, obstacles: np.ndarray) -> tuple[float, float]:
@@ -883,41 +884,34 @@ class RacerDriver:
         heading_error = float(observation[0]) * math.pi
         lateral = float(observation[20]) * HALF_WIDTH_M
         speed = float(observation[60]) * SPEED_SCALE
-        near_curvature = float(observation[62]) / CURVATURE_SCALE
-        far_curvature = float(observation[63]) / CURVATURE_SCALE
+        curvature_here, curvature_near, curvature_far = (
+            float(value) / CURVATURE_SCALE for value in observation[62:65]
+        )
         clear_ahead = float(observation[10]) * RANGE_MAX_M
 
         target = self._lane
         notice_m = 10.0 + self._notice_s * max(speed, 0.0)
-        near = [(ahead, side) for ahead, side in obstacles if -4.0 < ahead < notice_m]
+        near = [(ahead, side) for ahead, side in obstacles if -6.0 < ahead < notice_m]
         if near:
             _, obstacle_lateral = min(near)
-            limit = HALF_WIDTH_M - 1.3
+            # Obstacles stand within ±4 m, so at least one side of each is open.
             sides = [
                 offset
                 for offset in (
                     obstacle_lateral - style.clearance_m,
                     obstacle_lateral + style.clearance_m,
                 )
-                if abs(offset) <= limit
+                if abs(offset) <= HALF_WIDTH_M - 1.3
             ]
-            if not sides:
-                sides = [
-                    float(
-                        np.clip(
-                            obstacle_lateral + np.sign(-obstacle_lateral or 1) * style.clearance_m,
-                            -limit,
-                            limit,
-                        )
-                    )
-                ]
             target = min(sides, key=lambda offset: abs(offset - lateral))
         if abs(lateral) > HALF_WIDTH_M:
             target = 0.0
 
         look_m = max(6.0, 0.7 * abs(speed))
         wanted_heading = math.atan2(target - lateral, look_m)
-        steer_angle = math.atan(WHEELBASE_M * near_curvature) + style.steering_gain * (
+        # Feed the bend forward, a little ahead of where the car is, as a driver anticipates it.
+        anticipated_curvature = 0.7 * curvature_here + 0.3 * curvature_near
+        steer_angle = math.atan(WHEELBASE_M * anticipated_curvature) + style.steering_gain * (
             wanted_heading - heading_error
         )
         steer_limit = STEER_MAX_RAD / (1.0 + (speed / STEER_FADE_SPEED) ** 2)
@@ -930,8 +924,9 @@ class RacerDriver:
 
         braking = 0.6 * BRAKE_DECEL
         target_speed = min(
-            corner_speed(near_curvature),
-            math.sqrt(corner_speed(far_curvature) ** 2 + 2 * braking * 40.0),
+            corner_speed(curvature_here),
+            math.sqrt(corner_speed(curvature_near) ** 2 + 2 * braking * 15.0),
+            math.sqrt(corner_speed(curvature_far) ** 2 + 2 * braking * 50.0),
             math.sqrt(corner_speed(1 / 20) ** 2 + 2 * braking * max(clear_ahead - 10.0, 0.0)),
         )
         if abs(lateral) > HALF_WIDTH_M:
