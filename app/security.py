@@ -41,7 +41,11 @@ def _dummy_hash() -> str:
 
 
 class AccountError(ValueError):
-    """An account cannot be created as asked (bad e-mail, short password, duplicate)."""
+    """An account cannot be created as asked (bad e-mail, unknown role, short password)."""
+
+
+class DuplicateAccountError(AccountError):
+    """An account with that e-mail exists already."""
 
 
 def hash_password(password: str) -> str:
@@ -92,7 +96,7 @@ def create_user(session: Session, email: str, password: str, role: Role | str) -
     if len(password) < MIN_PASSWORD_LENGTH:
         raise AccountError(f"password too short: at least {MIN_PASSWORD_LENGTH} characters")
     if session.scalar(select(User.id).where(User.email == email)) is not None:
-        raise AccountError(f"an account for {email} already exists")
+        raise DuplicateAccountError(f"an account for {email} already exists")
     user = User(email=email, password_hash=hash_password(password), role=role, active=True)
     session.add(user)
     session.flush()

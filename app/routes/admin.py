@@ -19,7 +19,7 @@ from sqlalchemy import func, select
 from app.deps import AdminUser, ExperimenterUser, SessionDep, render
 from app.errors import ApiError
 from app.models import AuditLog, Job, Role, User
-from app.security import AccountError, create_user, normalise_email
+from app.security import AccountError, DuplicateAccountError, create_user
 
 router = APIRouter()
 
@@ -48,9 +48,9 @@ def add_user(
     password: Annotated[str, Form(max_length=1024)],
 ) -> RedirectResponse:
     try:
-        if session.scalar(select(User.id).where(User.email == normalise_email(email))):
-            raise ApiError(409, "conflict", f"an account for {email.strip().lower()} exists")
         created = create_user(session, email, password, role)
+    except DuplicateAccountError as error:
+        raise ApiError(409, "conflict", str(error)) from None
     except AccountError as error:
         raise ApiError(400, "bad_request", str(error)) from None
     session.add(
