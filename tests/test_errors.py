@@ -4,7 +4,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from fastapi import APIRouter, FastAPI
+from fastapi import APIRouter, FastAPI, HTTPException
 from fastapi.testclient import TestClient
 from pydantic import BaseModel
 from sqlalchemy.exc import IntegrityError, OperationalError
@@ -28,6 +28,10 @@ def error_app(settings: Settings) -> FastAPI:
     @failing.post("/api/things")
     def make_thing(thing: Thing) -> dict[str, Any]:
         return thing.model_dump()
+
+    @failing.get("/api/bad/{status}")
+    def plain_http_error(status: int) -> None:
+        raise HTTPException(status_code=status, detail=f"plain {status}")
 
     @failing.get("/api/conflict")
     def conflict() -> None:
@@ -66,7 +70,9 @@ def api(settings: Settings) -> TestClient:
     [
         ("GET", "/no/such/route", 404, "not_found"),
         ("DELETE", "/healthz", 405, "method_not_allowed"),
+        ("GET", "/api/bad/400", 400, "bad_request"),
         ("GET", "/api/me", 401, "not_authenticated"),
+        ("GET", "/api/bad/403", 403, "forbidden"),
         ("POST", "/login", 422, "validation_error"),
         ("GET", "/api/conflict", 409, "already_there"),
         ("GET", "/api/unique-violation", 409, "conflict"),
