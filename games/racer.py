@@ -11,7 +11,7 @@ so angles grow clockwise and a positive lateral offset is to the right of the di
 lock to the right (TORCS counts the other way round). The steering lock shrinks with speed,
 `0.55 rad / (1 + (u / 20 m/s)²)`. Pedal > 0 is throttle (10 m/s² at rest, fading to nothing at
 50 m/s), pedal < 0 brakes (15 m/s²) and, once the car is (nearly) stopped, reverses (4 m/s², at
-most 6 m/s). Values outside [−1, 1] are clipped.
+most 6 m/s). Values outside [−1, 1] are clipped; a non-finite value raises `ValueError`.
 
 ## Vehicle dynamics
 
@@ -50,8 +50,8 @@ Range finders are read from a table precomputed by sphere tracing the track's di
 
 The distance raced along the centreline during the step, in metres: the change of the car's arc
 length, counted only while the car is on the track at both ends of the step (off the track a step
-earns at most 0, so cutting across the grass does not pay), and bounded to ±3.33 m (twice the top
-speed times the step) so that no projection jump can be rewarded. `info["distance"]` is the sum.
+earns at most 0, so cutting across the grass does not pay), and bounded to ±3.33 m (twice 50 m/s
+times the step) so that no projection jump can be rewarded. `info["distance"]` is the sum.
 
 ## Crashes and leaving the track
 
@@ -265,7 +265,7 @@ class _Cars:
         engine = throttle * ENGINE_ACCEL * (1.0 - np.maximum(forward, 0.0) / ENGINE_FADE_SPEED)
         braking = np.where(rolling_forward, -BRAKE_DECEL, -REVERSE_ACCEL) * brake
         new_forward = forward + (engine + braking - drag * forward) * STEP_S
-        # Brakes stop the car; only a fresh press from (nearly) standing still reverses it.
+        # Braking from speed stops the car at 0; braking from (nearly) standing still reverses.
         new_forward = np.where(
             rolling_forward & (brake > 0), np.maximum(new_forward, 0.0), new_forward
         )
@@ -557,6 +557,7 @@ TRACK_COLOURS = {
     "kerb_red": (196, 48, 40),
     "kerb_white": (236, 236, 236),
     "line": (228, 228, 228),
+    "chequer": (20, 20, 20),
     "car": (214, 40, 40),
     "car_glass": (40, 40, 56),
     "obstacle": (44, 96, 200),
@@ -581,9 +582,10 @@ def _background() -> pygame.Surface:
             surface, TRACK_COLOURS["asphalt"], (px, py), (HALF_WIDTH_M - 0.7) * PIXELS_PER_M
         )
     dash_m, gap_m = 3.0, 5.0
-    for index in range(0, track.samples - 1):
+    for index in range(track.samples):
         if (index * SAMPLE_SPACING_M) % (dash_m + gap_m) < dash_m:
-            pygame.draw.line(surface, TRACK_COLOURS["line"], points[index], points[index + 1], 2)
+            following = points[(index + 1) % track.samples]
+            pygame.draw.line(surface, TRACK_COLOURS["line"], points[index], following, 2)
     # A chequered start line across the track at arc length 0.
     squares = 8
     square_m = 2 * HALF_WIDTH_M / squares
@@ -592,7 +594,7 @@ def _background() -> pygame.Surface:
             lateral = -HALF_WIDTH_M + (column + 0.5) * square_m
             along = (row - 0.5) * square_m
             centre = track.centre[0] + lateral * track.normal[0] + along * track.tangent[0]
-            colour = TRACK_COLOURS["line"] if (row + column) % 2 else (20, 20, 20)
+            colour = TRACK_COLOURS["line"] if (row + column) % 2 else TRACK_COLOURS["chequer"]
             _draw_box(
                 surface,
                 (centre - track.world_min) * PIXELS_PER_M,
