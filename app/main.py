@@ -8,7 +8,9 @@ false`, an ASGI factory so each process reads its settings at start-up).
 the recorder writes on episodes so episodes left `running` by a dead process can be told apart.
 
 Routers come from `app.routes.ROUTER_MODULES`; static files are served under `/static`. The
-interactive API docs are off: the service has no anonymous API surface to document publicly.
+lifespan runs the play service (`app.recorder.play_service`: recorder thread and play hub) and
+disposes of the engine at shutdown. FastAPI's generated docs (`/docs`, `/openapi.json`) are off,
+so the only routes anyone can reach unauthenticated are the ones marked `PUBLIC`.
 """
 
 from __future__ import annotations
