@@ -18,7 +18,8 @@ import re
 import secrets
 import threading
 import time
-from collections import defaultdict, deque
+from collections import deque
+from collections.abc import Callable
 from functools import lru_cache
 
 from argon2 import PasswordHasher
@@ -125,21 +126,27 @@ def admin_exists(session: Session) -> bool:
 class LoginRateLimiter:
     """At most `max_failures` failed logins per key within `window_s` seconds."""
 
-    def __init__(self, max_failures: int, window_s: float) -> None:
+    def __init__(
+        self, max_failures: int, window_s: float, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.max_failures = max_failures
         self.window_s = window_s
-        self._failures: defaultdict[str, deque[float]] = defaultdict(deque)
+        self.clock = clock
+        self._failures: dict[str, deque[float]] = {}
         self._lock = threading.Lock()
 
     def _recent(self, key: str, now: float) -> deque[float]:
-        failures = self._failures[key]
+        """The failures of `key` inside the window; forgets keys whose failures all expired."""
+        failures = self._failures.get(key, deque())
         while failures and failures[0] <= now - self.window_s:
             failures.popleft()
+        if not failures:
+            self._failures.pop(key, None)
         return failures
 
     def retry_after(self, key: str) -> float:
         """Seconds until `key` may try again; 0 when it may try now."""
-        now = time.monotonic()
+        now = self.clock()
         with self._lock:
             failures = self._recent(key, now)
             if len(failures) < self.max_failures:
@@ -147,8 +154,10 @@ class LoginRateLimiter:
             return failures[0] + self.window_s - now
 
     def record_failure(self, key: str) -> None:
+        now = self.clock()
         with self._lock:
-            self._recent(key, time.monotonic()).append(time.monotonic())
+            self._failures[key] = self._recent(key, now)
+            self._failures[key].append(now)
 
     def reset(self, key: str) -> None:
         with self._lock:

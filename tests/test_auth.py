@@ -11,7 +11,7 @@ from app.db import make_engine, make_session_factory
 from app.jobs import enqueue
 from app.main import SESSION_COOKIE
 from app.models import AuditLog, Role, User
-from app.security import AccountError, create_user, hash_password, verify_password
+from app.security import AccountError, LoginRateLimiter, create_user, hash_password, verify_password
 from tests.conftest import Account, LiveServer, add_account, form_csrf_token
 
 Login = Callable[[TestClient, Account], None]
@@ -229,3 +229,18 @@ def test_logging_in_with_a_real_browser(live_server: LiveServer, page: Any) -> N
     page.wait_for_url(f"{live_server.base_url}/login")
     page.goto(f"{live_server.base_url}/experimenter")
     assert "/login?next=" in page.url
+
+
+def test_the_rate_limiter_forgets_failures_after_the_window() -> None:
+    clock = [1000.0]
+    limiter = LoginRateLimiter(max_failures=2, window_s=60, clock=lambda: clock[0])
+    limiter.record_failure("ip|a")
+    clock[0] += 30
+    limiter.record_failure("ip|a")
+    assert limiter.retry_after("ip|a") == pytest.approx(30)
+    assert limiter.retry_after("ip|b") == 0
+    clock[0] += 31
+    assert limiter.retry_after("ip|a") == 0  # the first failure left the window
+    clock[0] += 60
+    assert limiter.retry_after("ip|a") == 0
+    assert limiter._failures == {}
