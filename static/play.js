@@ -31,7 +31,6 @@ let wantStart = false;
 
 function show(section) {
   for (const id of ["consent", "intro", "stage", "end"]) $(id).hidden = id !== section;
-  if (section === "stage") $("stage").hidden = false;
 }
 
 function socketUrl() {
