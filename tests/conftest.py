@@ -29,6 +29,10 @@ Processes and browsers:
 - `browser` (session) / `page` (per test): Playwright's sync API driving Debian's
   `/usr/bin/chromium` headless; if it is missing the test fails saying how to install it.
 
+Plain helpers, importable as `from tests.conftest import ...`: `start_server`, `LiveServer`,
+`add_account(engine, email, role)`, `log_in`, `form_csrf_token(html)`, `free_port`,
+`database_backends`, `create_postgres_database` / `drop_postgres_database`.
+
 Password hashing inside the test process uses argon2id at minimal cost (`_cheap_password_hashing`).
 
 Environment: pygame runs headless, and `HUMANLIKE_*` variables of the calling shell (other
