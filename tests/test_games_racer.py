@@ -78,6 +78,19 @@ def test_start_on_the_centreline_with_symmetric_side_ranges() -> None:
     assert info["obstacles"].shape == (8, 2)
 
 
+def test_obstacles_are_seeded_on_the_track_and_clear_of_the_start() -> None:
+    env = RacerEnv()
+    placements = [env.reset(seed=seed)[1]["obstacles"] for seed in range(5)]
+    for obstacles in placements:
+        ahead, lateral = obstacles[:, 0], obstacles[:, 1]
+        assert np.all(np.abs(lateral) <= 4.0)
+        arc = np.mod(ahead, load_track().length)
+        assert np.all(arc >= 80.0)
+        assert np.all(np.diff(np.sort(arc)) > 20.0)
+    assert not np.array_equal(placements[0], placements[1])
+    np.testing.assert_array_equal(env.reset(seed=0)[1]["obstacles"], placements[0])
+
+
 def test_edge_range_table_matches_brute_force_ray_marching() -> None:
     track = load_track()
     rng = np.random.default_rng(0)
@@ -276,6 +289,7 @@ def test_humanlike_driver_keeps_its_lane_slows_for_turns_and_passes_obstacles() 
             observation, reward, _, truncated, info = env.step(
                 key_map(bot.held_keys(observation, info))
             )
+            assert env.observation_space.contains(observation)
             rewards.append(reward)
             infos.append(info)
             curvature = abs(observation[62])
