@@ -220,7 +220,8 @@ def train(
     q_network = build_network(network_spec).to(device)
     target_network = build_network(network_spec).to(device)
     target_network.load_state_dict(q_network.state_dict())
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=config.learning_rate)
+    # The fused kernel is torch's fastest Adam on both CPU and CUDA; same update rule.
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=config.learning_rate, fused=True)
     buffer = ReplayBuffer(config.buffer_size, observation_space, device)
 
     def greedy_policy() -> Policy:
@@ -241,7 +242,7 @@ def train(
     episode_returns = np.zeros(config.num_envs)
     finished_returns: deque[float] = deque(maxlen=100)
     resetting = np.zeros(config.num_envs, dtype=bool)
-    losses: list[float] = []
+    losses: list[torch.Tensor] = []
     history: list[dict[str, float]] = []
     env_steps = episodes = target_syncs = 0
     next_target_sync = config.learning_starts + config.target_update_interval
@@ -293,7 +294,7 @@ def train(
                 loss.backward()
                 nn.utils.clip_grad_norm_(q_network.parameters(), config.max_grad_norm)
                 optimizer.step()
-                losses.append(loss.item())
+                losses.append(loss.detach())
             if env_steps >= next_target_sync:
                 target_network.load_state_dict(q_network.state_dict())
                 target_syncs += 1
@@ -306,7 +307,7 @@ def train(
                 "seconds": training_seconds,
                 "steps_per_second": env_steps / training_seconds,
                 "epsilon": epsilon,
-                "loss": float(np.mean(losses)) if losses else float("nan"),
+                "loss": torch.stack(losses).mean().item() if losses else float("nan"),
                 "mean_return": float(np.mean(finished_returns)) if finished_returns else 0.0,
                 "episodes": float(episodes),
                 "target_syncs": float(target_syncs),
