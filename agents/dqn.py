@@ -13,11 +13,12 @@ steps per vector step. Everything else is the textbook algorithm:
 - the Huber loss between Q(s, a) and r + γ · max_a' Q_target(s', a') (no bootstrap past a
   termination; a truncation, e.g. Apple's 30 s limit, still bootstraps);
 - a target network copied from the online one every `target_update_interval` env steps;
-- Adam, gradients clipped to `max_grad_norm`.
+- Adam (torch's fused kernel), gradients clipped to `max_grad_norm`.
 
 The network follows the observation space (`agents.networks.spec_for_observations`): an MLP on
-Apple's vector and on Gopher's RAM (bytes scaled by 1/255), the Nature CNN on frames (Gopher's
-frames option, `env_kwargs={"obs_type": "frames"}` or whatever that env calls it).
+Apple's vector and on Gopher's RAM (bytes scaled by 1/255), the Nature CNN on Gopher's stacked
+frames (`gopher_config(env_kwargs={"obs_type": "frames"}, buffer_size=100_000)`: the buffer
+keeps both s and s' as bytes, 56 KB per transition, so the paper's 1e6 needs 56 GB).
 
 Vector envs must use Gymnasium's NEXT_STEP autoreset (the default of Gymnasium 1.x): the step
 after an episode ends resets that game and its "transition" is not stored.

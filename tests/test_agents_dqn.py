@@ -169,3 +169,22 @@ def test_continuous_actions_are_rejected() -> None:
     config = _cartpole_config(env_id="MountainCarContinuous-v0", total_steps=16)
     with pytest.raises(ValueError, match="needs a Discrete action space"):
         train(config, make_envs=make_envs)
+
+
+def test_gopher_frames_option_trains_a_cnn() -> None:
+    config = gopher_config(
+        env_kwargs={"obs_type": "frames"},
+        num_envs=2,
+        total_steps=48,
+        buffer_size=48,
+        learning_starts=32,
+        batch_size=4,
+        log_interval=48,
+        device="cpu",
+    )
+    policy, history = train(config)
+    assert policy.metadata["network"]["kind"] == "cnn"
+    assert policy.observation_space.shape == (4, 84, 84)
+    assert np.isfinite(history[-1]["loss"])
+    frames = np.zeros((3, 4, 84, 84), dtype=np.uint8)
+    assert policy.act(frames).shape == (3,)
