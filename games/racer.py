@@ -661,6 +661,16 @@ class _Renderer:
     def _draw_car(
         self, centre_px: np.ndarray, heading: float, colour: tuple[int, int, int]
     ) -> None:
+        # A dark rim keeps a car legible on any background, in a small JPEG too.
+        rim_m = 2 / PIXELS_PER_M
+        _draw_box(
+            self._frame,
+            centre_px,
+            heading,
+            CAR_LENGTH_M + rim_m,
+            CAR_WIDTH_M + rim_m,
+            TRACK_COLOURS["car_glass"],
+        )
         _draw_box(self._frame, centre_px, heading, CAR_LENGTH_M, CAR_WIDTH_M, colour)
         windscreen = centre_px + 0.45 * CAR_LENGTH_M / 2 * PIXELS_PER_M * np.array(
             [math.cos(heading), math.sin(heading)]
