@@ -62,6 +62,14 @@ is off the track when its centre is more than 6 m from the centreline; it can dr
 step where either happens, `info["incident"]` is True (`info["crashed"]` and `info["off_track"]`
 say which).
 
+## Info
+
+`incident`, `crashed`, `off_track` (bool, this step), `distance` (metres raced this episode) and
+`obstacles`: a (8, 2) float32 array of each stationary car's arc distance ahead of the car
+(wrapped to ±half a lap) and lateral offset from the centreline, in metres, what a person sees on
+the screen and what the scripted drivers steer by. The batched env returns the same keys as
+arrays with Gymnasium's `_key` masks.
+
 ## Score
 
 `score(rewards, infos)` is the paper's metric: the episode is cut into 5 s windows (150 steps; a
