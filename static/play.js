@@ -110,6 +110,11 @@ function onFrame(data) {
   const header = new DataView(data, 0, 16);
   const seq = header.getUint32(0, true);
   createImageBitmap(new Blob([data.slice(16)], { type: "image/jpeg" })).then((bitmap) => {
+    // Decodes may finish out of order: never draw a frame older than one already drawn.
+    if (seq <= shownSeq || (pendingBitmap && pendingBitmap.seq > seq)) {
+      bitmap.close();
+      return;
+    }
     if (pendingBitmap) pendingBitmap.bitmap.close();
     pendingBitmap = { bitmap, seq };
     if (!drawScheduled) {
@@ -127,7 +132,7 @@ function draw() {
   context.drawImage(bitmap, 0, 0, canvas.width, canvas.height);
   bitmap.close();
   stats.framesDrawn += 1;
-  if (seq > shownSeq || seq < shownSeq - 1000) shownSeq = seq;
+  shownSeq = seq;
   send({ type: "ack", seq });
 }
 
