@@ -6,7 +6,8 @@ Deep Deterministic Policy Gradient learns a deterministic actor μ(s|θ^μ) and 
   with *target* copies μ′, Q′ that track the learned networks slowly, θ′ ← τθ + (1 − τ)θ′ with
   τ ≪ 1 (`soft_update`), which keeps the bootstrapped target from chasing itself;
 - the actor climbs the critic: it minimises −Q(s, μ(s)) (the deterministic policy gradient);
-- exploration adds Gaussian noise N(0, σ²) to μ(s), clipped to the action bounds. The paper
+- exploration adds Gaussian noise N(b, σ²) to μ(s), clipped to the action bounds (b = 0 unless
+  `exploration_bias` says otherwise). The paper
   leaves the noise process to the task; uncorrelated Gaussian noise does as well as
   Ornstein-Uhlenbeck noise for DDPG (Fujimoto et al. 2018) and has no per-car state to reset when
   one of the batched cars starts a new episode;
@@ -69,6 +70,10 @@ class DDPGConfig:
     hidden_sizes: tuple[int, ...] = (256, 256)
     exploration_noise: float = 0.1
     """Standard deviation of the Gaussian exploration noise in the unit action box."""
+    exploration_bias: tuple[float, ...] = ()
+    """Mean of the exploration noise per action dimension (empty: zero). DDPG drivers for TORCS
+    bias the throttle's noise forward so that exploring means driving, not reversing; the racer
+    uses e.g. (0.0, 0.3)."""
     seed: int = 0
     device: str = "auto"
 
@@ -82,6 +87,8 @@ class DDPGConfig:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.exploration_noise < 0:
             raise ValueError(f"exploration_noise must be >= 0, got {self.exploration_noise}")
+        if any(abs(bias) > 1 for bias in self.exploration_bias):
+            raise ValueError(f"exploration_bias must lie in [-1, 1], got {self.exploration_bias}")
 
 
 class Critic(nn.Module):
@@ -161,6 +168,11 @@ def train(
     stepper = VectorStepper(envs)
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
     obs_dim, act_dim = obs_space.shape[0], act_space.shape[0]
+    if config.exploration_bias and len(config.exploration_bias) != act_dim:
+        raise ValueError(
+            f"exploration_bias has {len(config.exploration_bias)} entries, the actions {act_dim}"
+        )
+    noise_mean = np.asarray(config.exploration_bias or np.zeros(act_dim), dtype=np.float64)
 
     actor_spec = mlp_spec(obs_dim, act_dim, config.hidden_sizes, output_activation="tanh")
     actor = build_network(actor_spec).to(device)
@@ -184,7 +196,7 @@ def train(
         else:
             with torch.no_grad():
                 mean = actor(torch.as_tensor(obs, device=device)).cpu().numpy()
-            noise = rng.normal(0.0, config.exploration_noise, size=mean.shape)
+            noise = rng.normal(noise_mean, config.exploration_noise, size=mean.shape)
             unit_actions = np.clip(mean + noise, -1.0, 1.0)
         unit_actions = unit_actions.astype(np.float32)
         step = stepper.step(unit_to_action(unit_actions, act_space))

@@ -71,6 +71,9 @@ from agents.policy import Policy
 from agents.trpo import TRPO, GaussianPolicy, RolloutCollector, TRPOConfig
 from games import GAMES, GameSpec
 
+MIN_FEATURE_STD = 1e-2
+"""Floor of the per-feature standard deviation the discriminator standardises with."""
+
 
 @dataclass
 class Demonstrations:
@@ -308,7 +311,8 @@ def train(
         act_space.shape[0],
         config.discriminator_hidden_sizes,
         obs_mean=all_obs.mean(axis=0),
-        obs_std=all_obs.std(axis=0) + 1e-6,
+        # A feature the demonstrators barely vary must not become a giveaway of the student.
+        obs_std=np.maximum(all_obs.std(axis=0), MIN_FEATURE_STD),
     )
     optimizer = torch.optim.Adam(discriminator.parameters(), lr=config.discriminator_lr)
     demo_pairs = {

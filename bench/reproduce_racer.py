@@ -58,7 +58,18 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--ddpg-num-envs", type=int, default=8)
     parser.add_argument("--gail-steps", type=int, default=300_000)
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
+    parser.add_argument("--ddpg-gradient-steps", type=int, default=4)
+    parser.add_argument("--ddpg-noise", type=float, default=0.1, help="exploration noise σ")
+    parser.add_argument("--ddpg-learning-starts", type=int, default=5_000)
+    parser.add_argument(
+        "--ddpg-pedal-bias", type=float, default=0.0, help="mean of the pedal's exploration noise"
+    )
     parser.add_argument("--teacher", type=Path, help="a saved DDPG policy to use as the teacher")
+    parser.add_argument(
+        "--train-teacher-only",
+        action="store_true",
+        help="train and save the DDPG teacher (under --artifacts), then stop",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--artifacts", type=Path, default=Path("bench/out/racer"))
     parser.add_argument("--results", type=Path, default=Path("docs/results.md"))
@@ -80,22 +91,37 @@ def evaluate(policy: Policy, episodes: int) -> ScoreSummary:
 def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
     if args.teacher is not None:
         teacher = load_policy(args.teacher, game="racer")
-        steps = teacher.metadata["hyperparameters"]["total_steps"]
-        return teacher, f"loaded from `{args.teacher}` (trained for {steps:,} steps)"
+        trained = teacher.metadata["hyperparameters"]
+        return teacher, (
+            f"loaded from `{args.teacher}` (trained for {trained['total_steps']:,} steps, "
+            f"{trained['num_envs']} cars batched, {trained['gradient_steps']} updates per "
+            f"batched step, by `--train-teacher-only` of this script)"
+        )
     config = ddpg.DDPGConfig(
         num_envs=args.ddpg_num_envs,
+        gradient_steps=args.ddpg_gradient_steps,
         total_steps=args.ddpg_steps,
         buffer_size=min(args.ddpg_steps, 1_000_000),
-        learning_starts=5_000,
+        learning_starts=args.ddpg_learning_starts,
+        exploration_noise=args.ddpg_noise,
+        exploration_bias=(0.0, args.ddpg_pedal_bias),
         hidden_sizes=(64, 64),
         seed=args.seed,
         device="auto",
     )
-    teacher, metrics = ddpg.train(config)
+    finished: list[float] = []
+
+    def report(env_steps: int, episode_return: float) -> None:
+        finished.append(episode_return)
+        if len(finished) % args.ddpg_num_envs == 0:
+            recent = sum(finished[-args.ddpg_num_envs :]) / args.ddpg_num_envs
+            print(f"ddpg {env_steps:,} steps: mean return {recent:.0f} m", flush=True)
+
+    teacher, metrics = ddpg.train(config, on_episode=report)
     save_policy(teacher, args.artifacts / "ddpg.pt")
     return teacher, (
-        f"trained here for {args.ddpg_steps:,} steps ({args.ddpg_num_envs} cars batched, "
-        f"{metrics['wall_s']:.0f} s, {metrics['steps_per_second']:.0f} steps/s)"
+        f"trained for {args.ddpg_steps:,} steps ({args.ddpg_num_envs} cars batched, "
+        f"{args.ddpg_gradient_steps} updates per batched step, {metrics['wall_s']:.0f} s)"
     )
 
 
@@ -122,14 +148,16 @@ def main() -> None:
     started = time.perf_counter()
     racer = GAMES["racer"]
 
+    teacher, teacher_origin = train_teacher(args)
+    if args.train_teacher_only:
+        print(teacher_origin)
+        return
     human = gail.demonstrations_from_bot(racer, "humanlike", args.demo_episodes, seed=args.seed)
     human_eval = gail.demonstrations_from_bot(racer, "humanlike", args.eval_episodes, EVAL_SEED)
     rows: dict[str, ScoreSummary] = {
         "Demonstrator (humanlike bot)": summarize_scores(human_eval.episode_scores)
     }
     print("demonstrator", rows["Demonstrator (humanlike bot)"], flush=True)
-
-    teacher, teacher_origin = train_teacher(args)
     rows["DDPG (RL)"] = evaluate(teacher, args.eval_episodes)
     print("ddpg", rows["DDPG (RL)"], flush=True)
     teacher_demos = gail.record_policy_demonstrations(

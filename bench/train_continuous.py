@@ -95,7 +95,7 @@ def main() -> None:
         buffer_size=min(args.steps, 1_000_000),
         learning_starts=5_000,
         batch_size=256,
-        hidden_sizes=(256, 256),
+        hidden_sizes=(64, 64),
         device="cpu",
     )
     ours_config = DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **base)

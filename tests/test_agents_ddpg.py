@@ -40,6 +40,8 @@ def test_config_rejects_bad_values() -> None:
         DDPGConfig(tau=0.0)
     with pytest.raises(ValueError, match="batch_size"):
         DDPGConfig(batch_size=0)
+    with pytest.raises(ValueError, match="exploration_bias"):
+        DDPGConfig(exploration_bias=(0.0, 1.5))
 
 
 def _mean_return(policy: Policy, episodes: int = 4) -> float:
