@@ -43,6 +43,10 @@ log(1 − D) < 0 pays it to crash at once. Here:
 Rewards are clipped to ±`reward_clip` so a discriminator that has become certain cannot blow up
 the value targets.
 
+`bc_warm_start_steps` > 0 first regresses the policy's mean on the demonstrators (α-weighted like
+Eq. (1), both sources in every batch): a shortcut for CPU budgets far below the paper's 5e6 steps,
+off by default.
+
     human = demonstrations_from_bot(games.GAMES["racer"], "humanlike", num_episodes=20)
     teacher = record_policy_demonstrations(ddpg_policy, "humanlike/Racer-v0", num_episodes=20)
     policy, metrics = train(GAILConfig(alpha=0.5), human=human.demos, teacher=teacher.demos)

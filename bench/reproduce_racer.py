@@ -56,7 +56,10 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--ddpg-steps", type=int, default=150_000)
     parser.add_argument("--ddpg-num-envs", type=int, default=8)
-    parser.add_argument("--gail-steps", type=int, default=300_000)
+    parser.add_argument("--gail-steps", type=int, default=150_000)
+    parser.add_argument(
+        "--bc-steps", type=int, default=2_000, help="behaviour-cloning warm start of the students"
+    )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
     parser.add_argument("--ddpg-gradient-steps", type=int, default=4)
     parser.add_argument("--ddpg-noise", type=float, default=0.1, help="exploration noise σ")
@@ -128,6 +131,7 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
 def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
     return gail.GAILConfig(
         alpha=alpha,
+        bc_warm_start_steps=args.bc_steps,
         trpo=TRPOConfig(
             num_envs=8,
             steps_per_iteration=2_048,
@@ -243,8 +247,11 @@ def write_results(
                 ("eval_episodes", args.eval_episodes),
                 ("ddpg_steps", args.ddpg_steps),
                 ("gail_steps", args.gail_steps),
+                ("bc_steps", args.bc_steps),
                 ("alphas", args.alphas),
+                ("teacher", args.teacher),
             )
+            if value is not None
         )
         + f"` ({wall_s / 60:.0f} min on a shared 2-core CPU, no GPU).",
         "",
@@ -253,7 +260,9 @@ def write_results(
         f"220 episodes, 792,000 transitions). DDPG teacher "
         f"{teacher_origin} (paper: 1e7 steps); τ_RL: {args.teacher_episodes} episodes of its "
         f"deterministic policy. GAIL and the hybrids: TRPO generator, {args.gail_steps:,} steps "
-        f"each (paper: 5e6 and 7.5e6), KL bound {config.trpo.max_kl}, discriminator Adam lr "
+        f"each (paper: 5e6 and 7.5e6) after a warm start of {args.bc_steps:,} steps of "
+        "behaviour cloning on the same α-weighted demonstrators (a CPU-budget shortcut the "
+        f"paper does not use), KL bound {config.trpo.max_kl}, discriminator Adam lr "
         f"{config.discriminator_lr}. Scores: {args.eval_episodes} fresh episodes per agent "
         "(the demonstrator's on fresh bot episodes too), the paper's metric: mean metres raced "
         "per 5 s window, 0 for a window with a crash or off-track.",

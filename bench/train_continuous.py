@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import statistics
 import time
 from typing import Any
 
@@ -80,12 +81,39 @@ def run_sb3(config: DDPGConfig) -> tuple[SB3Actor, dict[str, float]]:
     }
 
 
+def speed_repeats(args: argparse.Namespace, base: dict[str, Any]) -> dict[str, list[float]]:
+    """Steps/s of short runs, interleaved: ours as configured, ours with as many updates per
+    env step as SB3, and SB3."""
+    short = {**base, "total_steps": args.speed_steps, "learning_starts": 1_024}
+    short["buffer_size"] = args.speed_steps
+    speeds: dict[str, list[float]] = {"ours": [], "ours_equal": [], "sb3": []}
+    for repeat in range(args.speed_repeats):
+        for key, config in (
+            (
+                "ours",
+                DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **short),
+            ),
+            (
+                "ours_equal",
+                DDPGConfig(num_envs=args.num_envs, gradient_steps=args.num_envs, **short),
+            ),
+        ):
+            speeds[key].append(train_ddpg(config)[1]["steps_per_second"])
+        speeds["sb3"].append(run_sb3(DDPGConfig(num_envs=1, **short))[1]["steps_per_second"])
+        print(
+            f"speed repeat {repeat}:", {key: round(v[-1]) for key, v in speeds.items()}, flush=True
+        )
+    return speeds
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--num-envs", type=int, default=8)
     parser.add_argument("--gradient-steps", type=int, default=1)
     parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--speed-repeats", type=int, default=3)
+    parser.add_argument("--speed-steps", type=int, default=3_000)
     parser.add_argument("--output", default="docs/benchmarks.md")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -116,13 +144,15 @@ def main() -> None:
         rows.append((name, metrics, summary))
         print(name, summary, flush=True)
 
-    ratio = ours_metrics["steps_per_second"] / sb3_metrics["steps_per_second"]
+    speeds = speed_repeats(args, base)
+    ratio = statistics.median(speeds["ours"]) / statistics.median(speeds["sb3"])
+    equal_ratio = statistics.median(speeds["ours_equal"]) / statistics.median(speeds["sb3"])
     lines = [
         f"`python -m bench.train_continuous --steps {args.steps} --num-envs {args.num_envs} "
         f"--gradient-steps {args.gradient_steps} --eval-episodes {args.eval_episodes}` "
         f"(`nice -n 10`, one torch thread each, {platform.processor() or platform.machine()}, "
         f"2 cores shared with five other engineers' work, so absolute figures are pessimistic; "
-        "both ran in the same process one after the other). Same actor and critic MLPs "
+        "both in the same process). Same actor and critic MLPs "
         f"{list(base['hidden_sizes'])}, batch {base['batch_size']}, γ 0.99, τ 0.005, Gaussian "
         f"noise σ 0.1, {base['learning_starts']:,} random steps first, {args.steps:,} env "
         "steps each. One training run each (a DDPG run is minutes here); the score is the "
@@ -140,7 +170,27 @@ def main() -> None:
         )
     lines += [
         "",
-        f"Speed ratio ours / SB3: **{ratio:.1f}×** (target ≥ 3× at an equal or better score).",
+        f"Speed, {args.speed_repeats} interleaved repeats of {args.speed_steps:,} steps each "
+        "(1,024 random steps, then learning; medians, min–max), so that both see the same "
+        "machine load:",
+        "",
+        "| implementation | updates per env step | steps/s (median) | min–max |",
+        "|---|---|---|---|",
+    ]
+    for key, name, updates in (
+        ("ours", f"ours, {args.num_envs} cars batched", args.gradient_steps / args.num_envs),
+        ("ours_equal", f"ours, {args.num_envs} cars, as many updates as SB3", 1.0),
+        ("sb3", "Stable-Baselines3 DDPG, 1 car", 1.0),
+    ):
+        values = speeds[key]
+        lines.append(
+            f"| {name} | {updates:g} | {statistics.median(values):,.0f} | "
+            f"{min(values):,.0f}–{max(values):,.0f} |"
+        )
+    lines += [
+        "",
+        f"Speed ratio ours / SB3: **{ratio:.1f}×** (target ≥ 3× at an equal or better score); "
+        f"at an equal number of updates {equal_ratio:.1f}×.",
         "Ours makes one update per batched step of all cars (`--gradient-steps` per step), so "
         "it does fewer, not cheaper, updates per env step; on a GPU the update cost falls and "
         "more cars per step pay off further.",
