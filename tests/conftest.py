@@ -26,7 +26,7 @@ Processes and browsers:
   `LiveServer` has `base_url`, `process` (a `Popen`, e.g. to SIGKILL it), `data_dir`, `log_path`
   and `stop()`.
 - `live_server`: one `start_server` per test, stopped afterwards.
-- `browser` (session) / `page` (per test): Playwright's sync API driving Debian's
+- `browser` (per module) / `page` (per test): Playwright's sync API driving Debian's
   `/usr/bin/chromium` headless; if it is missing the test fails saying how to install it.
 
 Plain helpers, importable as `from tests.conftest import ...`: `start_server`, `LiveServer`,
@@ -359,7 +359,9 @@ def live_server(tmp_path: Path) -> Iterator[LiveServer]:
     server.stop()
 
 
-@pytest.fixture(scope="session")
+# Module scope, not session: Playwright's sync API keeps an event loop running in the main thread
+# while it is open, and `asyncio.run` in any later test would fail.
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     if not Path(CHROMIUM_PATH).exists():
         pytest.fail(
