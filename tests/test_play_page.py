@@ -93,3 +93,13 @@ def test_a_socket_for_an_unknown_game_is_closed_with_1008(client: Any) -> None:
         with pytest.raises(WebSocketDisconnect) as closed:
             socket.receive_text()
     assert closed.value.code == 1008
+
+
+def test_playing_needs_a_consenting_participant(client: Any) -> None:
+    refused = client.post("/api/participants", json={"consent": False})
+    assert refused.status_code == 400
+    assert refused.json()["error"]["code"] == "consent_required"
+    with client.websocket_connect("/ws/play/apple") as socket:
+        socket.send_text(json.dumps({"type": "start", "seed": None}))
+        error = json.loads(socket.receive_text())
+    assert error["code"] == "consent_required"

@@ -1,5 +1,5 @@
 """The play socket against a real uvicorn process: SIGKILL mid-episode, reconnect and resume,
-abandon after the resume timeout, consent."""
+abandon after the resume timeout."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import httpx
 from sqlalchemy import create_engine, text
 
 from app.play_client import PlayClient, create_participant
@@ -178,23 +177,5 @@ def test_without_a_resume_in_time_the_episode_is_abandoned_and_kept(tmp_path: Pa
         assert row.status == "abandoned"
         assert '"disconnect"' in row.flags
         assert row.steps == len(step_rows(server, episode_id)) > 0
-    finally:
-        server.stop()
-
-
-def test_start_without_consent_is_refused(tmp_path: Path) -> None:
-    server = start_server(tmp_path / "data")
-
-    async def scenario() -> dict[str, Any]:
-        async with await PlayClient.connect(server.base_url, "apple") as client:
-            await client.send({"type": "start", "seed": None})
-            return await client.next_message("error")
-
-    try:
-        error = asyncio.run(scenario())
-        assert error["code"] == "consent_required"
-        refused = httpx.post(f"{server.base_url}/api/participants", json={"consent": False})
-        assert refused.status_code == 400
-        assert refused.json()["error"]["code"] == "consent_required"
     finally:
         server.stop()
