@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import insert, select, update
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.models import Episode, EpisodeEvent, EpisodeSource, EpisodeStatus, Step
@@ -38,7 +39,7 @@ from games import GAMES
 log = logging.getLogger(__name__)
 
 FLUSH_INTERVAL_S = 0.25
-MAX_WRITE_ATTEMPTS = 5
+MAX_RETRY_PAUSE_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -154,14 +155,35 @@ class Recorder:
                 self._idle.set()
 
     def _write_with_retries(self, batch: Sequence[_Operation]) -> None:
-        for attempt in range(1, MAX_WRITE_ATTEMPTS + 1):
+        """Write a batch; wait out a database outage; isolate an episode whose rows are refused.
+
+        While the database is unreachable (`OperationalError`) the batch is retried with a
+        growing pause and new steps queue up in memory: nothing is dropped. Any other error is
+        a problem of some episode's rows (say, a participant deleted meanwhile): each episode's
+        operations are then written on their own, and only a failing episode's are dropped.
+        """
+        attempt = 0
+        while True:
             try:
                 self._write(batch)
                 return
+            except OperationalError:
+                attempt += 1
+                log.warning("database unreachable, recorder retrying (attempt %d)", attempt)
+                time.sleep(min(0.2 * attempt, MAX_RETRY_PAUSE_S))
             except Exception:
-                log.exception("recorder write failed (attempt %d)", attempt)
-                time.sleep(min(0.2 * attempt, 1.0))
-        log.error("recorder dropped a batch of %d operations", len(batch))
+                log.exception("recorder batch refused; writing episode by episode")
+                break
+        by_episode: dict[str, list[_Operation]] = {}
+        for operation in batch:
+            by_episode.setdefault(operation.episode_id, []).append(operation)
+        for episode_id, operations in by_episode.items():
+            try:
+                self._write(operations)
+            except Exception:
+                log.exception(
+                    "recorder dropped %d operations of episode %s", len(operations), episode_id
+                )
 
     def _write(self, batch: Sequence[_Operation]) -> None:
         starts = [op for op in batch if isinstance(op, EpisodeStart)]

@@ -110,3 +110,27 @@ def test_start_up_marks_a_dead_servers_running_episodes_interrupted(
         assert orphan.ended_at is not None and orphan.ended_at.timestamp() == 104.0
         assert live.status == EpisodeStatus.RUNNING
     assert interrupt_orphaned_episodes(factory, "alive") == 0
+
+
+def test_an_episode_the_database_refuses_does_not_take_others_down(
+    migrated_engine: Engine,
+) -> None:
+    factory = make_session_factory(migrated_engine)
+    recorder = Recorder(factory, server_instance="this", flush_interval_s=0.2)
+    observation = np.zeros(8, dtype=np.float32)
+    # Both episodes land in one batch; the first names a participant that does not exist.
+    for episode_id, participant_id in (("refused", 999_999), ("kept", None)):
+        recorder.start_episode(
+            EpisodeStart(
+                episode_id, "apple", "0", 1, "human", None, participant_id, 30, observation, 0.0
+            )
+        )
+        recorder.append_step(
+            episode_id, StepRecord(0, 4, 0.0, False, False, observation, 0, 0, 1.0, {})
+        )
+    recorder.start()
+    recorder.stop()
+    with factory() as session:
+        assert session.get(Episode, "refused") is None
+        kept = session.get(Episode, "kept")
+        assert kept is not None and kept.steps == 1
