@@ -36,6 +36,7 @@ from sqlalchemy.exc import OperationalError
 
 from app.db import make_engine, make_session_factory, migrate
 from app.models import Role, User
+from app.protocol import WS_MAX_SIZE
 from app.security import AccountError, admin_exists, create_user, generate_password
 from app.settings import Settings, SettingsError, get_settings
 
@@ -100,7 +101,7 @@ def uvicorn_command(settings: Settings) -> list[str]:
     return [
         sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory",
         "--host", settings.host, "--port", str(settings.port),
-        "--ws-per-message-deflate", "false",
+        "--ws-per-message-deflate", "false", "--ws-max-size", str(WS_MAX_SIZE),
     ]  # fmt: skip
 
 
@@ -164,6 +165,7 @@ def command_serve(args: argparse.Namespace) -> int:
         host=settings.host,
         port=settings.port,
         ws_per_message_deflate=False,
+        ws_max_size=WS_MAX_SIZE,
     )
     return 0
 

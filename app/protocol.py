@@ -33,6 +33,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 4096
+WS_MAX_SIZE = 65536
+"""The server's WebSocket layer refuses (close 1009, unread) any message above this, so nobody
+makes it buffer megabytes; messages between 4 KiB and this get the protocol's `too_big` error."""
 MAX_MESSAGES_PER_SECOND = 200
 MAX_KEYS = 16
 UINT32_MAX = 2**32 - 1

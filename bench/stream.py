@@ -42,6 +42,8 @@ import numpy as np
 import psutil
 from sqlalchemy import create_engine, text
 
+from app.protocol import WS_MAX_SIZE
+
 MAX_CLIENTS = 64
 MAX_SECONDS = 60.0
 KEY_SETS = [
@@ -99,6 +101,7 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
     command = [
         sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory",
         "--host", "127.0.0.1", "--port", str(port), "--ws-per-message-deflate", "false",
+        "--ws-max-size", str(WS_MAX_SIZE),
         "--log-level", "warning",
     ]  # fmt: skip
     log = (data_dir / "server.log").open("wb")

@@ -22,7 +22,8 @@ Processes and browsers:
 
 - `start_server(data_dir, port=None, env=None) -> LiveServer`: migrates a SQLite database under
   `data_dir` and starts `python -m uvicorn app.main:create_app --factory` on a free loopback port
-  (per-message deflate off, like `humanlike run`); returns once `/healthz` answers.
+  (per-message deflate off and a 64 KiB message limit, like `humanlike run`); returns once
+  `/healthz` answers.
   `LiveServer` has `base_url`, `process` (a `Popen`, e.g. to SIGKILL it), `data_dir`, `log_path`
   and `stop()`.
 - `live_server`: one `start_server` per test, stopped afterwards.
@@ -62,6 +63,7 @@ from sqlalchemy.engine import make_url
 from app import security
 from app.db import make_engine, make_session_factory, migrate
 from app.models import Role
+from app.protocol import WS_MAX_SIZE
 from app.security import create_user
 from app.settings import Settings, get_settings, load_settings
 
@@ -332,6 +334,7 @@ def start_server(
     command = [
         sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory",
         "--host", "127.0.0.1", "--port", str(port), "--ws-per-message-deflate", "false",
+        "--ws-max-size", str(WS_MAX_SIZE),
     ]  # fmt: skip
     with log_path.open("wb") as log_file:
         process = subprocess.Popen(

@@ -166,6 +166,10 @@ async def fatal_cases(base_url: str, token: str) -> dict[str, tuple[str, int | N
         reply = await client.next_message("error")
         results["too_big"] = (reply["code"], await client.wait_closed())
 
+    async with await PlayClient.connect(base_url, "apple") as client:
+        await client.send(json.dumps({"type": "stop", "pad": "x" * 2 * protocol.WS_MAX_SIZE}))
+        results["huge"] = ("", await client.wait_closed())
+
     async with await PlayClient.connect(base_url, "apple", token) as client:
         await client.start(seed=1)
         for _ in range(250):
@@ -234,6 +238,7 @@ def test_fuzzed_sockets_get_named_errors_while_another_session_plays(tmp_path: P
         assert {"not_json", "bad_message", "unknown_type", "unknown_key"} <= set(total)
         assert fatal["too_big"] == ("too_big", protocol.CLOSE_TOO_BIG)
         assert fatal["flood"] == ("rate_limited", protocol.CLOSE_POLICY)
+        assert fatal["huge"] == ("", protocol.CLOSE_TOO_BIG)  # refused unread by the server
         assert fatal["too_many_errors"] == ("too_many_errors", protocol.CLOSE_POLICY)
 
         # The player beside the fuzzers: no error, frames in order, inputs applied, all steps kept.
