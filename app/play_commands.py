@@ -1,6 +1,7 @@
 """`humanlike bot record` and `humanlike export demos`: bots through the same door, and datasets.
 
     humanlike bot record --game apple --bot humanlike --episodes 20 [--seed 0]
+    humanlike bot record --game apple --policy-id 3 --episodes 20 [--seed 0]
     humanlike export demos --game apple --source human --format minari|npz --out PATH
         [--status completed ...] [--since 2026-01-01] [--until 2026-02-01]
         [--participant ID ...] [--episode ID ...]
@@ -10,6 +11,9 @@ session code people play through (`app.streaming.PlaySession`: the game's key ma
 loop, the recorder), only on a clock that does not wait for wall time. The bot needs the env's
 observation and info, which a socket client never receives, hence in-process. Its episodes are
 stored with source `bot` and the bot's name, so they are never mistaken for human data.
+With `--policy-id` a trained policy (a `policies` row; its file under the artifact store,
+loaded with `agents.policy.load_policy`) plays instead, stored with source `policy` and the
+policy's id.
 
 `export demos` selects recorded episodes (`app.demos.select_episodes`) and writes a Minari
 dataset (under `--out`, which becomes Minari's datasets root) or one `.npz` file.
@@ -21,21 +25,26 @@ import argparse
 import asyncio
 import statistics
 import uuid
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import make_engine, make_session_factory
 from app.settings import get_settings
+from games import GAMES
 
 
 def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from games import GAMES
-
     bot = subparsers.add_parser("bot", help="record a game's scripted demonstrators")
     bot_commands = bot.add_subparsers(dest="bot_command", required=True)
     record = bot_commands.add_parser("record", help="play and record episodes of a bot")
     record.add_argument("--game", required=True, choices=sorted(GAMES))
-    record.add_argument("--bot", required=True, help="a bot of the game, e.g. humanlike")
+    player = record.add_mutually_exclusive_group(required=True)
+    player.add_argument("--bot", help="a scripted bot of the game, e.g. humanlike")
+    player.add_argument("--policy-id", type=int, help="a trained policy (`policies` row)")
     record.add_argument("--episodes", type=_positive_int, default=20)
     record.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i")
     record.set_defaults(handler=command_bot_record)
@@ -77,47 +86,77 @@ def _date(value: str) -> datetime:
 
 
 def command_bot_record(args: argparse.Namespace) -> int:
-    from app.cli import CommandError
     from app.recorder import Recorder
-    from app.streaming import BotActor, FastClock, PlaySession
-    from games import GAMES
+    from app.streaming import FastClock, PlaySession
 
-    spec = GAMES[args.game]
-    if args.bot not in spec.bots:
-        raise CommandError(
-            f"game {args.game!r} has no bot {args.bot!r}; it has {sorted(spec.bots)}"
-        )
     settings = get_settings()
     engine = make_engine(settings.database_url)
-    recorder = Recorder(make_session_factory(engine), server_instance=f"cli-{uuid.uuid4().hex}")
-    recorder.start()
-
-    async def play_all() -> list[PlaySession]:
-        sessions = []
-        for index in range(args.episodes):
-            seed = args.seed + index
-            session = PlaySession(
-                spec, BotActor(spec, args.bot, seed=seed), recorder, seed=seed, clock=FastClock()
-            )
-            session.start()
-            await session.done.wait()
-            sessions.append(session)
-        return sessions
-
+    factory = make_session_factory(engine)
     try:
-        sessions = asyncio.run(play_all())
+        make_actor, label = _actor_factory(args, factory)
+        recorder = Recorder(factory, server_instance=f"cli-{uuid.uuid4().hex}")
+        recorder.start()
+
+        async def play_all() -> list[PlaySession]:
+            sessions = []
+            for index in range(args.episodes):
+                seed = args.seed + index
+                session = PlaySession(
+                    GAMES[args.game],
+                    make_actor(seed),
+                    recorder,
+                    seed=seed,
+                    clock=FastClock(),
+                )
+                session.start()
+                await session.done.wait()
+                sessions.append(session)
+            return sessions
+
+        try:
+            sessions = asyncio.run(play_all())
+        finally:
+            recorder.stop()
     finally:
-        recorder.stop()
         engine.dispose()
     scores = [session.score for session in sessions]
     for session in sessions:
         print(f"{session.episode_id}\tseed {session.seed}\tscore {session.score:g}")
     spread = statistics.pstdev(scores) if len(scores) > 1 else 0.0
     print(
-        f"recorded {len(sessions)} {args.game} episodes of bot {args.bot!r} (source bot): "
+        f"recorded {len(sessions)} {args.game} episodes of {label}: "
         f"score mean {statistics.fmean(scores):.2f}, std {spread:.2f}"
     )
     return 0
+
+
+def _actor_factory(
+    args: argparse.Namespace, factory: sessionmaker[Session]
+) -> tuple[Callable[[int], Any], str]:
+    """How to make each episode's actor, and how to name it in the summary."""
+    from app.cli import CommandError
+    from app.streaming import BotActor, PolicyActor
+
+    spec = GAMES[args.game]
+    if args.bot is not None:
+        if args.bot not in spec.bots:
+            known = sorted(spec.bots)
+            raise CommandError(f"game {args.game!r} has no bot {args.bot!r}; it has {known}")
+        return (lambda seed: BotActor(spec, args.bot, seed=seed)), f"bot {args.bot!r} (source bot)"
+
+    from agents.policy import load_policy
+    from app.models import Policy
+
+    with factory() as session:
+        row = session.get(Policy, args.policy_id)
+        if row is None:
+            raise CommandError(f"no policy with id {args.policy_id}")
+        name, game, path = row.name, row.game, get_settings().artifacts_dir / row.path
+    if game != args.game:
+        raise CommandError(f"policy {args.policy_id} plays {game!r}, not {args.game!r}")
+    policy = load_policy(path, game=game)
+    actor = PolicyActor(policy, name, policy_id=args.policy_id)
+    return (lambda seed: actor), f"policy {name!r} (source policy)"
 
 
 def command_export_demos(args: argparse.Namespace) -> int:

@@ -201,6 +201,7 @@ class Recorder:
                         seed=start.seed,
                         source=EpisodeSource(start.source),
                         bot_name=start.source_name if start.source == "bot" else None,
+                        policy_id=start.policy_id,
                         participant_id=start.participant_id,
                         status=EpisodeStatus.RUNNING,
                         steps=0,

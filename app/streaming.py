@@ -72,6 +72,8 @@ class Actor(Protocol):
     source: str
     """`human`, `bot` or `policy`: stored with the episode, so bot data never passes as human."""
     name: str | None
+    policy_id: int | None
+    """The `policies` row of a trained policy's episodes; None for people and bots."""
 
     def reset(self, observation: Any, info: Mapping[str, Any]) -> None: ...
 
@@ -83,6 +85,7 @@ class HumanActor:
 
     source = "human"
     name: str | None = None
+    policy_id: int | None = None
 
     def __init__(self, spec: GameSpec) -> None:
         self.key_map = spec.make_key_map()
@@ -121,6 +124,7 @@ class BotActor:
     """A scripted demonstrator of the game, playing through the key map a person uses."""
 
     source = "bot"
+    policy_id: int | None = None
 
     def __init__(self, spec: GameSpec, bot_name: str, seed: int | None = None) -> None:
         if bot_name not in spec.bots:
@@ -146,9 +150,10 @@ class PolicyActor:
 
     source = "policy"
 
-    def __init__(self, policy: Any, name: str) -> None:
+    def __init__(self, policy: Any, name: str, policy_id: int | None = None) -> None:
         self.policy = policy
         self.name = name
+        self.policy_id = policy_id
 
     def reset(self, observation: Any, info: Mapping[str, Any]) -> None:
         reset = getattr(self.policy, "reset", None)
@@ -176,6 +181,7 @@ class EpisodeStart:
     observation: Any
     """The reset observation (observation 0 of N+1): its dtype and shape hold for the episode."""
     started_at: float
+    policy_id: int | None = None
 
 
 @dataclass(frozen=True)
@@ -447,6 +453,7 @@ class PlaySession:
                 fps=self.spec.fps,
                 observation=observation,
                 started_at=time.time(),
+                policy_id=self.actor.policy_id,
             )
         )
         self.state = RUNNING

@@ -11,7 +11,7 @@ from sqlalchemy import Engine, select
 
 from app.cli import main
 from app.db import make_session_factory
-from app.models import Episode, EpisodeSource, EpisodeStatus
+from app.models import Episode, EpisodeSource, EpisodeStatus, Policy, Step
 from app.settings import get_settings
 
 
@@ -58,3 +58,56 @@ def test_an_unknown_bot_is_refused_naming_the_known_ones(
 ) -> None:
     assert main(["bot", "record", "--game", "apple", "--bot", "nobody", "--episodes", "1"]) == 1
     assert "'humanlike'" in capsys.readouterr().err
+
+
+def test_a_trained_policy_records_as_source_policy_with_its_id(
+    configured: Engine, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import torch
+
+    from agents.networks import build_network, spec_for_observations
+    from agents.policy import load_policy, make_policy, save_policy
+    from games import GAMES
+
+    env = GAMES["apple"].make_play_env()
+    spec = spec_for_observations(env.observation_space, output_dim=9)
+    torch.manual_seed(0)
+    policy = make_policy(
+        build_network(spec),
+        game="apple",
+        env_id="humanlike/Apple-v0",
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        algorithm="bc",
+        outputs="q_values",
+        network_spec=spec,
+        hyperparameters={},
+    )
+    env.close()
+    artifacts = get_settings().artifacts_dir
+    save_policy(policy, artifacts / "policies" / "untrained.pt")
+    with make_session_factory(configured)() as session:
+        row = Policy(name="untrained", game="apple", algorithm="bc", path="policies/untrained.pt")
+        session.add(row)
+        session.commit()
+        policy_id = row.id
+
+    command = ["bot", "record", "--game", "apple", "--policy-id", str(policy_id)]
+    assert main([*command, "--episodes", "1", "--seed", "9"]) == 0
+    assert "of policy 'untrained' (source policy)" in capsys.readouterr().out
+    with make_session_factory(configured)() as session:
+        (episode,) = session.scalars(select(Episode)).all()
+        steps = session.scalars(select(Step).order_by(Step.index).limit(50)).all()
+    assert (episode.source, episode.policy_id, episode.bot_name) == (
+        EpisodeSource.POLICY,
+        policy_id,
+        None,
+    )
+    assert episode.status == EpisodeStatus.COMPLETED and episode.seed == 9
+    loaded = load_policy(artifacts / "policies" / "untrained.pt")
+    for step in steps:
+        observation = np.frombuffer(step.observation, dtype=episode.observation_dtype)
+        assert step.action == int(loaded.act(observation))
+
+    assert main(["bot", "record", "--game", "gopher", "--policy-id", str(policy_id)]) == 1
+    assert "plays 'apple', not 'gopher'" in capsys.readouterr().err
