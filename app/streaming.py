@@ -419,7 +419,6 @@ class PlaySession:
         self.step_index = 0
         self.seq = 0
         self.state = PAUSED
-        self.status = "running"
         self.stream: FrameStream | None = None
         self.pause_reasons: set[str] = set()
         self.width = 0
@@ -581,7 +580,6 @@ class PlaySession:
         if self.state == ENDED:
             return
         self.state = ENDED
-        self.status = status
         self._unpaused.set()
         score = self.score
         self.sink.finish_episode(
@@ -768,6 +766,8 @@ class PlayHub:
         session.attach(stream)
         session.record_event("reconnect")
         session.announce_resume()
+        # A fresh page starts visible; if it is hidden it says so with `visibility`.
+        session.unpause("hidden")
         session.unpause("disconnect")
         return session
 
