@@ -765,10 +765,10 @@ class PlayHub:
             timer.cancel()
         session.attach(stream)
         session.record_event("reconnect")
-        session.announce_resume()
         # A fresh page starts visible; if it is hidden it says so with `visibility`.
         session.unpause("hidden")
         session.unpause("disconnect")
+        session.announce_resume()
         return session
 
     async def shutdown(self) -> None:
