@@ -179,3 +179,30 @@ def test_without_a_resume_in_time_the_episode_is_abandoned_and_kept(tmp_path: Pa
         assert row.steps == len(step_rows(server, episode_id)) > 0
     finally:
         server.stop()
+
+
+def test_a_client_that_never_acks_gets_two_frames_while_its_game_goes_on(tmp_path: Path) -> None:
+    server = start_server(tmp_path / "data")
+    token = create_participant(server.base_url)
+
+    async def scenario() -> tuple[str, int, int, int]:
+        client = await PlayClient.connect(server.base_url, "apple", token, auto_ack=False)
+        episode = await client.start(seed=8)
+        await asyncio.sleep(1.5)
+        unacked = len(client.frames)
+        await client.send({"type": "ack", "seq": client.frames[-1].seq})
+        await asyncio.sleep(0.5)
+        after_ack = len(client.frames)
+        await client.send({"type": "stop"})
+        end = await client.next_message("end")
+        await client.close()
+        return episode["episode"], unacked, after_ack, end["steps"]
+
+    try:
+        episode_id, unacked, after_ack, steps = asyncio.run(scenario())
+        assert unacked == 2
+        assert after_ack == 4  # one ack frees both slots; the newest frames fill them
+        time.sleep(0.6)
+        assert len(step_rows(server, episode_id)) == steps > after_ack
+    finally:
+        server.stop()
