@@ -190,7 +190,15 @@ def main() -> None:
     lines += [
         "",
         f"Speed ratio ours / SB3: **{ratio:.1f}×** (target ≥ 3× at an equal or better score); "
-        f"at an equal number of updates {equal_ratio:.1f}×.",
+        f"at an equal number of updates {equal_ratio:.1f}×. Final score: ours "
+        f"{rows[0][2].average:.1f}, SB3 {rows[1][2].average:.1f} "
+        f"({'equal or better' if rows[0][2].average >= rows[1][2].average else 'worse'})"
+        + (
+            "; neither policy drives yet at this budget, so the scores say nothing about "
+            "which learns better."
+            if max(rows[0][2].average, rows[1][2].average) < 1.0
+            else "."
+        ),
         "Ours makes one update per batched step of all cars (`--gradient-steps` per step), so "
         "it does fewer, not cheaper, updates per env step; on a GPU the update cost falls and "
         "more cars per step pay off further.",
