@@ -175,15 +175,21 @@ def student_seconds(seed: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--sb3-repeats", type=int, default=None, help="SB3 runs (default: --repeats)"
+    )
     arguments = parser.parse_args()
     torch.set_num_threads(1)
     load_before = Path("/proc/loadavg").read_text().split()[:3]
 
+    sb3_repeats = arguments.repeats if arguments.sb3_repeats is None else arguments.sb3_repeats
     ours, sb3 = [], []
-    for repeat in range(arguments.repeats):
-        ours.append(run_ours(seed=repeat))
-        sb3.append(run_sb3(seed=repeat))
-        print(f"repeat {repeat}: ours {ours[-1]} SB3 {sb3[-1]}", flush=True)
+    for repeat in range(max(arguments.repeats, sb3_repeats)):
+        if repeat < arguments.repeats:
+            ours.append(run_ours(seed=repeat))
+        if repeat < sb3_repeats:
+            sb3.append(run_sb3(seed=repeat))
+        print(f"repeat {repeat}: ours {ours[-1:]} SB3 {sb3[-1:]}", flush=True)
 
     bot = play_bot(GAMES["apple"], "humanlike", num_episodes=100, seed=10_000)
     bot_average = summarize_episodes(*bot.complete_episodes(), GAMES["apple"].score).average
@@ -214,11 +220,14 @@ def main() -> None:
     )
     body = "\n".join(
         [
-            f"`nice -n 10 python -m bench.train --repeats {arguments.repeats}` "
+            f"`nice -n 10 python -m bench.train --repeats {arguments.repeats} --sb3-repeats "
+            f"{sb3_repeats}` "
             f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}) on the 2-core CPU, no GPU, "
             f"shared with other work (load average {' '.join(load_before)} before, "
             f"{' '.join(load_after)} after), one torch thread. Medians of "
-            f"{arguments.repeats} repeats; wall time includes what other work took from the "
+            f"{arguments.repeats} repeats ({sb3_repeats} for SB3, whose "
+            f"{SIDE_BY_SIDE_STEPS:,} steps take a quarter of an hour here); wall time includes "
+            "what other work took from the "
             "core, process CPU time is the code's own cost.",
             "",
             f"DQN on Apple, {SIDE_BY_SIDE_STEPS:,} env steps each, same MLP 64-64, same env and "
