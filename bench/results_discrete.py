@@ -279,7 +279,33 @@ def reproduce(reproduction: Reproduction, figures: Path) -> str:
         f"({_frames(reproduction)}) in {dqn_seconds:.0f} s of training "
         f"({dqn_history[-1]['steps_per_second']:,.0f} env steps/s), {_dqn_settings(reproduction)}.",
     ]
+    if reproduction.game == "gopher":
+        lines += ["", paper_budget_note(dqn_history[-1]["steps_per_second"])]
     return "\n".join(lines)
+
+
+PAPER_GOPHER_FRAMES = 10_010_000
+ASSUMED_GPU_UPDATE_S = 0.002
+"""Not measured (no GPU here): a Nature-CNN DQN update at batch 32 on one current GPU."""
+ALE_STEPS_PER_CORE = 1_900
+"""ALE/Gopher-v5 steps per second on one core of this machine (docs/DESIGN.md)."""
+
+
+def paper_budget_note(steps_per_second: float) -> str:
+    """What the paper's Gopher budget costs: measured rate here, estimated rate on a GPU."""
+    paper_steps = PAPER_GOPHER_FRAMES // gopher.AGENT_FRAME_SKIP
+    updates = paper_steps // 4
+    gpu_minutes = (updates * ASSUMED_GPU_UPDATE_S + paper_steps / (8 * ALE_STEPS_PER_CORE)) / 60
+    return (
+        f"The paper's {PAPER_GOPHER_FRAMES:.4g} frames are {paper_steps:,} agent steps: at this "
+        f"run's {steps_per_second:,.0f} env steps/s (RAM, MLP, this CPU) that is "
+        f"{paper_steps / steps_per_second / 3600:.1f} h here. On frames the CNN dominates: SB3's "
+        "CNN DQN runs at 24–78 steps/s on this CPU (docs/DESIGN.md), "
+        f"{paper_steps / 78 / 3600:.0f}–{paper_steps / 24 / 3600:.0f} h. Estimate for one GPU "
+        f"(not measured, no GPU here): {updates:,} updates (one per 4 steps) at an assumed "
+        f"{ASSUMED_GPU_UPDATE_S * 1e3:.0f} ms plus ALE at {ALE_STEPS_PER_CORE:,} steps/s per "
+        f"core on 8 cores: about {gpu_minutes:.0f} min."
+    )
 
 
 def _frames(reproduction: Reproduction) -> str:
