@@ -16,7 +16,7 @@ The steps, as in the paper's §4.3:
 
 Writes the `## Racer` section of docs/results.md (Table 3's format and a check of the paper's
 shape: DDPG > hybrid α = 0.5 > demonstrator ≥ GAIL on average), the α sweep as
-docs/racer_alpha_sweep.csv and docs/racer_alpha_sweep.png (Fig. 8), and the trained policies under
+docs/results/racer-alpha-sweep.csv and .png (Fig. 8), and the trained policies under
 `--artifacts`. Every figure is measured by this run.
 
     nice -n 10 python -m bench.reproduce_racer            # the CPU budget, tens of minutes
@@ -29,6 +29,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -76,8 +77,12 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--artifacts", type=Path, default=Path("bench/out/racer"))
     parser.add_argument("--results", type=Path, default=Path("docs/results.md"))
-    parser.add_argument("--sweep-csv", type=Path, default=Path("docs/racer_alpha_sweep.csv"))
-    parser.add_argument("--sweep-png", type=Path, default=Path("docs/racer_alpha_sweep.png"))
+    parser.add_argument(
+        "--sweep-csv", type=Path, default=Path("docs/results/racer-alpha-sweep.csv")
+    )
+    parser.add_argument(
+        "--sweep-png", type=Path, default=Path("docs/results/racer-alpha-sweep.png")
+    )
     args = parser.parse_args()
     args.alpha_values = sorted({float(value) for value in args.alphas.split(",")})
     if 0.0 not in args.alpha_values or 0.5 not in args.alpha_values:
@@ -191,6 +196,7 @@ def write_sweep(
     args: argparse.Namespace, sweep: dict[float, ScoreSummary], rows: dict[str, ScoreSummary]
 ) -> None:
     args.sweep_csv.parent.mkdir(parents=True, exist_ok=True)
+    args.sweep_png.parent.mkdir(parents=True, exist_ok=True)
     with args.sweep_csv.open("w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["alpha", "episodes", "max", "min", "average", "std"])
@@ -245,7 +251,7 @@ def write_results(
                 ("demo_episodes", args.demo_episodes),
                 ("teacher_episodes", args.teacher_episodes),
                 ("eval_episodes", args.eval_episodes),
-                ("ddpg_steps", args.ddpg_steps),
+                ("ddpg_steps", None if args.teacher else args.ddpg_steps),
                 ("gail_steps", args.gail_steps),
                 ("bc_steps", args.bc_steps),
                 ("alphas", args.alphas),
@@ -284,7 +290,10 @@ def write_results(
         "",
         *(f"- {claim}: {'yes' if holds else '**no**'}" for claim, holds in checks),
         "",
-        f"α sweep (Fig. 8): `{args.sweep_csv}`, `{args.sweep_png}`.",
+        "Paper (Table 3, metres per 5 s in TORCS): human 637.2 ± 31.1, DDPG 819.6 ± 0.5, GAIL "
+        "527.3 ± 72.4, hybrid (α = 0.5) 661.2 ± 179.2.",
+        "",
+        f"α sweep (Fig. 8; [CSV]({os.path.relpath(args.sweep_csv, args.results.parent)})):",
         "",
         "| α | Average | Std. | Min | Max |",
         "|---|---|---|---|---|",
@@ -292,6 +301,8 @@ def write_results(
             f"| {alpha:g} | {s.average:.1f} | {s.std:.1f} | {s.min:.1f} | {s.max:.1f} |"
             for alpha, s in sweep.items()
         ),
+        "",
+        f"![Racer: score against α]({os.path.relpath(args.sweep_png, args.results.parent)})",
         "",
         "Hyperparameters of the α = 0.5 run: `"
         + json.dumps(dataclasses.asdict(config), default=str)
