@@ -26,9 +26,7 @@ router = APIRouter()
 
 @router.get("/admin")
 def admin_home(request: Request, user: AdminUser, session: SessionDep) -> Response:
-    job_counts = dict(
-        session.execute(select(Job.status, func.count()).group_by(Job.status)).tuples().all()
-    )
+    job_counts = dict(session.execute(select(Job.status, func.count()).group_by(Job.status)).all())
     return render(request, "admin/home.html", {"job_counts": job_counts}, user=user)
 
 
