@@ -68,7 +68,7 @@ class DistillConfig:
     dropout: float = 0.5
     learning_rate: float = 1e-4
     batch_size: int = 64
-    epochs: int = 120
+    epochs: int = 100
     test_fraction: float = PAPER_TEST_FRACTION
     seed: int = 0
     device: str = "auto"
@@ -175,7 +175,7 @@ def distill(
         teacher.observation_space, num_actions, config.hidden_sizes, config.dropout
     )
     student = build_network(network_spec).to(device)
-    optimizer = torch.optim.Adam(student.parameters(), lr=config.learning_rate)
+    optimizer = torch.optim.Adam(student.parameters(), lr=config.learning_rate, fused=True)
 
     history: list[dict[str, float]] = []
     best_accuracy = -1.0
