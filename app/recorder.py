@@ -13,6 +13,8 @@ row; the N+1-th observation goes to `episodes.final_observation` when the episod
 
 `interrupt_orphaned_episodes` is the start-up hook: episodes a dead server process left
 `running` become `interrupted`, with their step count and score recomputed from the stored steps.
+When the database is unreachable at start-up the service still starts (`/healthz` then says
+`"db":"down"`), and the writer thread runs the hook first thing once the database returns.
 """
 
 from __future__ import annotations
@@ -84,6 +86,8 @@ class Recorder:
         self._thread: threading.Thread | None = None
         self._idle = threading.Event()
         self._idle.set()
+        self._stopping = threading.Event()
+        self._sweep_orphans_first = False
         self.steps_written = 0
 
     # -- EpisodeSink ----------------------------------------------------------------------------
@@ -102,14 +106,21 @@ class Recorder:
 
     # -- the writer thread ----------------------------------------------------------------------
 
-    def start(self) -> None:
+    def start(self, sweep_orphans_first: bool = False) -> None:
+        """Start the writer thread; with `sweep_orphans_first`, it first runs
+        `interrupt_orphaned_episodes`, waiting out a database outage (see `play_service`)."""
         if self._thread is None:
+            self._sweep_orphans_first = sweep_orphans_first
+            if sweep_orphans_first:
+                self._idle.clear()
+            self._stopping.clear()
             self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
             self._thread.start()
 
     def stop(self) -> None:
         """Write everything queued, then stop the thread."""
         if self._thread is not None:
+            self._stopping.set()
             self._queue.put(None)
             self._thread.join()
             self._thread = None
@@ -128,6 +139,8 @@ class Recorder:
         self._queue.put(operation)
 
     def _run(self) -> None:
+        if self._sweep_orphans_first:
+            self._sweep_orphans()
         stopping = False
         while not stopping:
             batch: list[_Operation] = []
@@ -153,6 +166,17 @@ class Recorder:
             self._write_with_retries(batch)
             if self._queue.empty():
                 self._idle.set()
+
+    def _sweep_orphans(self) -> None:
+        attempt = 0
+        while not self._stopping.is_set():
+            try:
+                marked = interrupt_orphaned_episodes(self.session_factory, self.server_instance)
+                log.info("database back: %d orphaned episodes marked interrupted", marked)
+                return
+            except OperationalError:
+                attempt += 1
+                time.sleep(min(0.2 * attempt, MAX_RETRY_PAUSE_S))
 
     def _write_with_retries(self, batch: Sequence[_Operation]) -> None:
         """Write a batch; wait out a database outage; isolate an episode whose rows are refused.
@@ -313,9 +337,16 @@ async def play_service(state: Any) -> AsyncIterator[PlayHub]:
     written.
     """
     settings = state.settings
-    interrupt_orphaned_episodes(state.session_factory, state.instance_id)
+    try:
+        interrupt_orphaned_episodes(state.session_factory, state.instance_id)
+        database_was_down = False
+    except OperationalError:
+        log.warning(
+            "database unreachable at start-up; orphaned episodes are marked when it returns"
+        )
+        database_was_down = True
     recorder = Recorder(state.session_factory, state.instance_id)
-    recorder.start()
+    recorder.start(sweep_orphans_first=database_was_down)
     hub = PlayHub(recorder, GAMES, resume_timeout_s=settings.play_resume_timeout_s)
     state.play_hub = hub
     try:

@@ -15,8 +15,9 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import make_url
 
-from app.db import migrate
+from app.db import make_engine, make_session_factory, migrate
 from app.main import create_app
+from app.models import Episode, EpisodeSource, EpisodeStatus
 from app.settings import load_settings
 from tests.conftest import (
     LiveServer,
@@ -139,3 +140,38 @@ def test_healthz_is_public_on_a_real_server(live_server: LiveServer) -> None:
     response = httpx.get(f"{live_server.base_url}/healthz")
     assert response.status_code == 200
     assert response.json() == {"status": "ok", "db": "ok"}
+
+
+def test_the_service_starts_while_the_database_is_down_and_catches_up_when_it_returns(
+    proxied_postgres: tuple[str, TcpProxy], tmp_path: Path
+) -> None:
+    url, proxy = proxied_postgres
+    engine = make_engine(url)
+    with make_session_factory(engine)() as session, session.begin():
+        session.add(
+            Episode(
+                id="orphan",
+                game="apple",
+                game_version="1",
+                source=EpisodeSource.BOT,
+                status=EpisodeStatus.RUNNING,
+                server_instance="a-dead-process",
+            )
+        )
+    proxy.stop()
+    settings = load_settings(data_dir=tmp_path / "data", database_url=url, secret_key="k")
+    with TestClient(create_app(settings)) as client:
+        down = client.get("/healthz")
+        assert (down.status_code, down.json()) == (503, {"status": "unavailable", "db": "down"})
+
+        proxy.start()
+        up = client.get("/healthz")
+        assert (up.status_code, up.json()) == (200, {"status": "ok", "db": "ok"})
+        # The start-up sweep of orphaned episodes, deferred by the outage, runs by itself.
+        assert client.app.state.play_hub.sink.wait_idle(timeout=20)
+        with make_session_factory(engine)() as session:
+            orphan = session.get(Episode, "orphan")
+            assert orphan is not None
+            assert orphan.status == EpisodeStatus.INTERRUPTED
+            assert orphan.flags["ended_by"] == "server_died"
+    engine.dispose()
