@@ -103,7 +103,9 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
         return teacher, (
             f"loaded from `{args.teacher}` (trained for {trained['total_steps']:,} steps, "
             f"{trained['num_envs']} cars batched, {trained['gradient_steps']} updates per "
-            f"batched step, by `--train-teacher-only` of this script)"
+            f"batched step, exploration σ {trained['exploration_noise']} with mean "
+            f"{trained['exploration_bias']}, critic lr {trained['critic_lr']}, actor lr "
+            f"{trained['actor_lr']}, by `--train-teacher-only` of this script)"
         )
     config = ddpg.DDPGConfig(
         num_envs=args.ddpg_num_envs,
