@@ -225,9 +225,8 @@ def main() -> None:
             f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}) on the 2-core CPU, no GPU, "
             f"shared with other work (load average {' '.join(load_before)} before, "
             f"{' '.join(load_after)} after), one torch thread. Medians of "
-            f"{arguments.repeats} repeats ({sb3_repeats} for SB3, whose "
-            f"{SIDE_BY_SIDE_STEPS:,} steps take a quarter of an hour here); wall time includes "
-            "what other work took from the "
+            f"{arguments.repeats} repeats ({sb3_repeats} for SB3, the slow side); wall time "
+            "includes what other work took from the "
             "core, process CPU time is the code's own cost.",
             "",
             f"DQN on Apple, {SIDE_BY_SIDE_STEPS:,} env steps each, same MLP 64-64, same env and "
