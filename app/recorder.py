@@ -149,18 +149,19 @@ class Recorder:
             except queue.Empty:
                 self._idle.set()
                 continue
-            deadline = time.monotonic() + self.flush_interval_s
+            if first is not None:
+                # Let the batch gather for one interval, then take it all at once: waking on
+                # every operation (one per step of every session) would take the GIL from the
+                # event loop hundreds of times a second.
+                self._stopping.wait(self.flush_interval_s)
             item: _Operation | None = first
             while True:
                 if item is None:
                     stopping = True
                     break
                 batch.append(item)
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
                 try:
-                    item = self._queue.get(timeout=remaining)
+                    item = self._queue.get_nowait()
                 except queue.Empty:
                     break
             self._write_with_retries(batch)
@@ -240,14 +241,18 @@ class Recorder:
             if starts:
                 session.flush()
             if steps:
-                session.execute(insert(Step), [_step_row(op) for op in steps])
+                # Core statements on the session's connection: the ORM's bulk insert and update
+                # paths cost several times more CPU per row, taken from the event loop's GIL.
+                connection = session.connection()
+                connection.execute(insert(Step.__table__), [_step_row(op) for op in steps])
                 counts: dict[str, int] = {}
                 for op in steps:
                     counts[op.episode_id] = max(counts.get(op.episode_id, 0), op.step.index + 1)
+                episodes = Episode.__table__
                 for episode_id, count in counts.items():
-                    session.execute(
-                        update(Episode)
-                        .where(Episode.id == episode_id, Episode.steps < count)
+                    connection.execute(
+                        update(episodes)
+                        .where(episodes.c.id == episode_id, episodes.c.steps < count)
                         .values(steps=count)
                     )
             if events:

@@ -297,7 +297,11 @@ class FrameStream:
             return False
         while self._unacked and self._unacked[0] <= seq:
             self._unacked.popleft()
-        self._wake.set()
+        latest = self._latest
+        if latest is not None and latest.seq > self._last_sent_seq:
+            # Wake the sender only for a frame the full window held back: most acks arrive
+            # after the latest frame went out, and `offer` wakes it for the next one.
+            self._wake.set()
         return True
 
     def reset_acks(self) -> None:

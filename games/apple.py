@@ -69,6 +69,7 @@ from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import cv2
 import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
@@ -271,8 +272,9 @@ class _Renderer:
         avatar = (int(games.avatar_x[game]), int(games.avatar_y[game]))
         pygame.draw.circle(surface, _AVATAR_COLOUR, avatar, AVATAR_RADIUS)
         pygame.draw.circle(surface, _AVATAR_EDGE, avatar, AVATAR_RADIUS, 2)
-        pixels = bytearray(pygame.image.tobytes(surface, "RGB"))
-        return np.frombuffer(pixels, dtype=np.uint8).reshape(HEIGHT, WIDTH, 3)
+        # "RGBX" is a near-copy of the 32-bit surface; "RGB" converts pixel by pixel, ~20x slower.
+        rgbx = np.frombuffer(pygame.image.tobytes(surface, "RGBX"), dtype=np.uint8)
+        return cv2.cvtColor(rgbx.reshape(HEIGHT, WIDTH, 4), cv2.COLOR_RGBA2RGB)
 
 
 def _vector_observation_space() -> spaces.Box:
