@@ -11,7 +11,9 @@ steps per vector step. Everything else is the textbook algorithm:
   `exploration_fraction` of the env steps (paper: 1.0 → 0.1 on Apple, 1.0 → 0.01 on Gopher);
 - a replay buffer of the last `buffer_size` transitions, sampled uniformly;
 - the Huber loss between Q(s, a) and r + γ · max_a' Q_target(s', a') (no bootstrap past a
-  termination; a truncation, e.g. Apple's 30 s limit, still bootstraps);
+  termination; a truncation, e.g. Apple's 30 s limit, still bootstraps); with `double_q`, the
+  Double DQN target of van Hasselt et al. 2016, r + γ · Q_target(s', argmax_a' Q(s', a')), which
+  curbs the max operator's overestimation (off by default: the paper's teacher is plain DQN);
 - a target network copied from the online one every `target_update_interval` env steps;
 - Adam (torch's fused kernel), gradients clipped to `max_grad_norm`.
 
@@ -75,6 +77,8 @@ class DQNConfig:
     target_update_interval: int = 10_000
     """Env steps between copies of the online network into the target network."""
     max_grad_norm: float = 10.0
+    double_q: bool = False
+    """Double DQN targets: the online network picks a', the target network values it."""
     hidden_sizes: tuple[int, ...] = (64, 64)
     seed: int = 0
     device: str = "auto"
@@ -181,10 +185,17 @@ def td_targets(
     next_observations: torch.Tensor,
     terminations: torch.Tensor,
     gamma: float,
+    online_network: nn.Module | None = None,
 ) -> torch.Tensor:
-    """r + γ · max_a' Q_target(s', a'), without the bootstrap term after a termination."""
+    """r + γ · max_a' Q_target(s', a'), without the bootstrap term after a termination; given
+    `online_network`, the Double DQN target r + γ · Q_target(s', argmax_a' Q_online(s', a'))."""
     with torch.no_grad():
-        next_values = target_network(next_observations).max(dim=1).values
+        next_q = target_network(next_observations)
+        if online_network is None:
+            next_values = next_q.max(dim=1).values
+        else:
+            chosen = online_network(next_observations).argmax(dim=1, keepdim=True)
+            next_values = next_q.gather(1, chosen).squeeze(1)
     return rewards + gamma * (1.0 - terminations) * next_values
 
 
@@ -287,7 +298,12 @@ def train(
                     buffer.sample(config.batch_size, generator)
                 )
                 targets = td_targets(
-                    target_network, batch_rewards, batch_next_obs, batch_terms, config.gamma
+                    target_network,
+                    batch_rewards,
+                    batch_next_obs,
+                    batch_terms,
+                    config.gamma,
+                    online_network=q_network if config.double_q else None,
                 )
                 predicted = q_network(batch_obs).gather(1, batch_actions[:, None]).squeeze(1)
                 loss = F.smooth_l1_loss(predicted, targets)

@@ -90,6 +90,21 @@ def test_td_targets_bootstrap_from_the_target_network_unless_terminated() -> Non
     torch.testing.assert_close(targets, torch.tensor([1.0 + 0.9 * 5.0, 1.0]))
 
 
+def test_double_q_targets_value_the_online_networks_choice_with_the_target_network() -> None:
+    target, online = _ConstantQ([1.0, 5.0, 2.0]), _ConstantQ([0.0, 1.0, 3.0])
+    targets = td_targets(
+        target,
+        rewards=torch.tensor([1.0, 1.0]),
+        next_observations=torch.zeros(2, 4),
+        terminations=torch.tensor([0.0, 1.0]),
+        gamma=0.9,
+        online_network=online,
+    )
+    # The online network picks action 2; the target network's value of it (2.0) is used,
+    # not the target network's own maximum (5.0).
+    torch.testing.assert_close(targets, torch.tensor([1.0 + 0.9 * 2.0, 1.0]))
+
+
 def _cartpole_config(**overrides: object) -> DQNConfig:
     settings: dict = {
         "env_id": "CartPole-v1",
