@@ -386,3 +386,15 @@ def page(browser: Any) -> Iterator[Any]:
     new_page = context.new_page()
     yield new_page
     context.close()
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """Torch on one thread for the test, restored after: on two shared cores, more torch threads
+    than free cores make training many times slower. Agent tests use it module-wide."""
+    import torch  # here, so that tests which never train do not pay for importing torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -11,6 +11,8 @@ from torch import nn
 from agents.ddpg import DDPGConfig, ReplayBuffer, soft_update, train
 from agents.policy import Policy
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 
 def test_soft_update_moves_targets_a_fraction_tau_towards_the_source() -> None:
     source, target = nn.Linear(3, 2), nn.Linear(3, 2)
@@ -59,7 +61,6 @@ def _mean_return(policy: Policy, episodes: int = 4) -> float:
 
 
 def test_short_training_run_learns_to_swing_up_the_pendulum() -> None:
-    torch.set_num_threads(1)
     config = DDPGConfig(
         env_id="Pendulum-v1",
         num_envs=4,

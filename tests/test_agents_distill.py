@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -15,16 +14,9 @@ from agents.distill import DistillConfig, distill, mixed_loss, split_demo_frames
 from agents.networks import build_network, mlp_spec
 from agents.policy import Policy, make_policy
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 NUM_ACTIONS = 5
-
-
-@pytest.fixture(autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    """Two shared cores: more torch threads than free cores make training many times slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _batch(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -21,11 +21,12 @@ from agents.gail import (
 )
 from agents.trpo import TRPO, GaussianPolicy, Rollout, TRPOConfig
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 OBS_DIM, ACT_DIM = 3, 1
 
 
 def _discriminator(seed: int = 0) -> Discriminator:
-    torch.set_num_threads(1)
     torch.manual_seed(seed)
     return Discriminator(OBS_DIM, ACT_DIM, (16,), np.zeros(OBS_DIM), np.ones(OBS_DIM))
 
@@ -200,7 +201,6 @@ def _gaussian_demos(mean: float, seed: int, count: int = 2_000) -> Demonstration
 
 
 def _student_mean_action(alpha: float, teacher: Demonstrations, human: Demonstrations) -> float:
-    torch.set_num_threads(1)
     config = GAILConfig(
         alpha=alpha,
         trpo=TRPOConfig(
@@ -233,7 +233,6 @@ def test_gail_and_hybrid_gail_students_follow_their_demonstrators() -> None:
 
 
 def test_behaviour_cloning_warm_start_fits_the_alpha_weighted_demonstrators() -> None:
-    torch.set_num_threads(1)
     teacher, human = _gaussian_demos(0.4, seed=0), _gaussian_demos(-0.4, seed=1)
     policy = GaussianPolicy(obs_dim=2, act_dim=1, hidden_sizes=(16,), init_log_std=0.0)
     config = GAILConfig(alpha=0.75, bc_warm_start_steps=300)

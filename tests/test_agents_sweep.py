@@ -3,28 +3,19 @@
 from __future__ import annotations
 
 import csv
-from collections.abc import Iterator
 from pathlib import Path
 
 import gymnasium as gym
 import matplotlib.image
 import numpy as np
 import pytest
-import torch
 
 from agents.distill import DistillConfig
 from agents.networks import build_network, spec_for_observations
 from agents.policy import load_policy, make_policy
 from agents.sweep import SWEEP_COLUMNS, run_sweep, smallest_alpha_beating
 
-
-@pytest.fixture(autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    """Two shared cores: more torch threads than free cores make training many times slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _episode_length(rewards: list[float], infos: list[dict]) -> float:

@@ -17,6 +17,8 @@ from agents.trpo import (
     trpo_step,
 )
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 
 def test_conjugate_gradient_solves_a_symmetric_positive_definite_system() -> None:
     generator = torch.Generator().manual_seed(0)
@@ -73,7 +75,6 @@ def test_config_rejects_bad_values() -> None:
 
 
 def test_short_training_run_improves_on_pendulum() -> None:
-    torch.set_num_threads(1)
     config = TRPOConfig(
         env_id="Pendulum-v1",
         num_envs=8,
