@@ -68,12 +68,20 @@ class DDPGConfig:
     actor_lr: float = 1e-3
     critic_lr: float = 1e-4
     hidden_sizes: tuple[int, ...] = (256, 256)
+    layer_norm: bool = False
+    """Normalise every hidden layer of actor and critic (OpenAI Baselines' DDPG, which the paper's
+    teacher was built on, does by default); it keeps the critic's scale in check when the actor
+    learns ten times faster than the critic, as with the paper's learning rates."""
     exploration_noise: float = 0.1
     """Standard deviation of the Gaussian exploration noise in the unit action box."""
     exploration_bias: tuple[float, ...] = ()
     """Mean of the exploration noise per action dimension (empty: zero). DDPG drivers for TORCS
     bias the throttle's noise forward so that exploring means driving, not reversing; the racer
     uses e.g. (0.0, 0.3)."""
+    eval_every: int = 0
+    """Environment steps between evaluations of the deterministic actor (0: none). With an
+    `evaluate` callback, `train` returns the best evaluated actor rather than the last one: DDPG's
+    return swings between nearby updates, so the last actor is a lottery ticket."""
     seed: int = 0
     device: str = "auto"
 
@@ -82,6 +90,8 @@ class DDPGConfig:
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0, got {self.eval_every}")
         for name in ("num_envs", "total_steps", "buffer_size", "batch_size", "gradient_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -94,9 +104,13 @@ class DDPGConfig:
 class Critic(nn.Module):
     """Q(s, a) on the observation and the unit-box action."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden_sizes: tuple[int, ...]) -> None:
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden_sizes: tuple[int, ...], layer_norm: bool = False
+    ) -> None:
         super().__init__()
-        self.net = build_network(mlp_spec(obs_dim + act_dim, 1, hidden_sizes))
+        self.net = build_network(
+            mlp_spec(obs_dim + act_dim, 1, hidden_sizes, layer_norm=layer_norm)
+        )
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([obs, actions], dim=-1)).squeeze(-1)
@@ -104,9 +118,11 @@ class Critic(nn.Module):
 
 @torch.no_grad()
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """θ′ ← τθ + (1 − τ)θ′ for every parameter."""
-    for target_param, param in zip(target.parameters(), source.parameters(), strict=True):
-        target_param.lerp_(param, tau)
+    """θ′ ← τθ + (1 − τ)θ′ for every parameter, in one multi-tensor kernel."""
+    target_params, params = list(target.parameters()), list(source.parameters())
+    if len(target_params) != len(params):
+        raise ValueError("target and source networks have different parameters")
+    torch._foreach_lerp_(target_params, params, tau)
 
 
 class ReplayBuffer:
@@ -155,11 +171,15 @@ class ReplayBuffer:
 
 
 def train(
-    config: DDPGConfig, on_episode: Callable[[int, float], None] | None = None
+    config: DDPGConfig,
+    on_episode: Callable[[int, float], None] | None = None,
+    evaluate: Callable[[Policy], float] | None = None,
 ) -> tuple[Policy, dict[str, Any]]:
     """Train a DDPG teacher; returns its deterministic policy (on the CPU) and the metrics.
 
     `on_episode(env_steps, episode_return)` is called for each episode a car finishes.
+    `evaluate(policy)` scores a copy of the current actor every `config.eval_every` env steps
+    (and once at the end); the best-scoring actor is the one returned.
     """
     device = resolve_device(config.device)
     rng = np.random.default_rng(config.seed)
@@ -174,13 +194,46 @@ def train(
         )
     noise_mean = np.asarray(config.exploration_bias or np.zeros(act_dim), dtype=np.float64)
 
-    actor_spec = mlp_spec(obs_dim, act_dim, config.hidden_sizes, output_activation="tanh")
+    actor_spec = mlp_spec(
+        obs_dim, act_dim, config.hidden_sizes, output_activation="tanh",
+        layer_norm=config.layer_norm,
+    )  # fmt: skip
     actor = build_network(actor_spec).to(device)
-    critic = Critic(obs_dim, act_dim, config.hidden_sizes).to(device)
+    critic = Critic(obs_dim, act_dim, config.hidden_sizes, config.layer_norm).to(device)
     actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=config.actor_lr)
-    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=config.critic_lr)
+    # The fused kernel is torch's fastest Adam on both CPU and CUDA (a third of the default's time
+    # per step on these small networks); same update rule.
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=config.actor_lr, fused=True)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=config.critic_lr, fused=True)
     buffer = ReplayBuffer(min(config.buffer_size, config.total_steps), obs_dim, act_dim, device)
+
+    def as_policy(network: nn.Module) -> Policy:
+        return make_policy(
+            copy.deepcopy(network).cpu(),
+            game=game_name(config.env_id),
+            env_id=config.env_id,
+            observation_space=obs_space,
+            action_space=act_space,
+            algorithm="ddpg",
+            outputs="actions",
+            network_spec=actor_spec,
+            hyperparameters=dataclasses.asdict(config),
+        )
+
+    evaluations: list[tuple[int, float]] = []
+    best_score, best_state = -np.inf, None
+    evaluation_s = 0.0
+
+    def run_evaluation(env_steps: int) -> None:
+        nonlocal best_score, best_state, evaluation_s
+        assert evaluate is not None
+        evaluation_started = time.perf_counter()
+        score = float(evaluate(as_policy(actor)))
+        evaluation_s += time.perf_counter() - evaluation_started
+        evaluations.append((env_steps, score))
+        if score > best_score:
+            best_score = score
+            best_state = {key: value.detach().clone() for key, value in actor.state_dict().items()}
 
     episode_returns: list[float] = []
     running_returns = np.zeros(config.num_envs)
@@ -235,19 +288,22 @@ def train(
             gradient_updates += 1
         if vector_step % 100 == 0:
             critic_losses.append(critic_loss.item())
-    wall_s = time.perf_counter() - started
+        if (
+            evaluate is not None
+            and config.eval_every
+            and env_steps // config.eval_every > (env_steps - config.num_envs) // config.eval_every
+        ):
+            run_evaluation(env_steps)
+    # Training speed leaves the evaluations out: they are the caller's episodes, not DDPG's.
+    wall_s = time.perf_counter() - started - evaluation_s
     envs.close()
-    policy = make_policy(
-        actor.cpu(),
-        game=game_name(config.env_id),
-        env_id=config.env_id,
-        observation_space=obs_space,
-        action_space=act_space,
-        algorithm="ddpg",
-        outputs="actions",
-        network_spec=actor_spec,
-        hyperparameters=dataclasses.asdict(config),
-    )
+    if evaluate is not None:
+        final_steps = vector_steps * config.num_envs
+        if not evaluations or evaluations[-1][0] != final_steps:
+            run_evaluation(final_steps)
+        assert best_state is not None
+        actor.load_state_dict(best_state)
+    policy = as_policy(actor)
     metrics: dict[str, Any] = {
         "env_steps": vector_steps * config.num_envs,
         "gradient_updates": gradient_updates,
@@ -256,5 +312,7 @@ def train(
         "episode_returns": episode_returns,
         "critic_losses": critic_losses,
         "device": str(device),
+        "evaluations": evaluations,
+        "best_evaluation": max(evaluations, key=lambda item: item[1]) if evaluations else None,
     }
     return policy, metrics

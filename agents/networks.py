@@ -7,7 +7,9 @@ Two kinds:
 
 - `"mlp"`: fully connected layers with ReLU, optional dropout after each hidden layer (the
   distillation student uses 0.5, as in the paper) and an optional `tanh` output (actors of
-  continuous policies). Vector observations (Apple), Atari RAM (Gopher) and the racer's state.
+  continuous policies), and optional layer normalisation before each hidden ReLU (OpenAI
+  Baselines' DDPG, which the paper's racer teacher used, normalises its layers by default).
+  Vector observations (Apple), Atari RAM (Gopher) and the racer's state.
 - `"cnn"`: the Nature-DQN convolutional torso (Mnih et al. 2015: 32×8×8/4, 64×4×4/2, 64×3×3/1,
   then 512 units) for stacked frames, channels first or last.
 
@@ -40,6 +42,7 @@ def mlp_spec(
     dropout: float = 0.0,
     input_scale: float = 1.0,
     output_activation: str | None = None,
+    layer_norm: bool = False,
 ) -> dict[str, Any]:
     """The spec of a multi-layer perceptron; see `build_network`."""
     return {
@@ -50,6 +53,7 @@ def mlp_spec(
         "dropout": float(dropout),
         "input_scale": float(input_scale),
         "output_activation": output_activation,
+        "layer_norm": bool(layer_norm),
     }
 
 
@@ -104,13 +108,17 @@ class MLP(nn.Module):
         dropout: float,
         input_scale: float,
         output_activation: str | None,
+        layer_norm: bool = False,
     ) -> None:
         super().__init__()
         self.input_scale = input_scale
         layers: list[nn.Module] = [nn.Flatten()]
         width = input_dim
         for size in hidden_sizes:
-            layers += [nn.Linear(width, size), nn.ReLU()]
+            layers.append(nn.Linear(width, size))
+            if layer_norm:
+                layers.append(nn.LayerNorm(size))
+            layers.append(nn.ReLU())
             if dropout > 0:
                 layers.append(nn.Dropout(dropout))
             width = size
@@ -178,6 +186,8 @@ def build_network(spec: Mapping[str, Any]) -> nn.Module:
             dropout=spec["dropout"],
             input_scale=spec["input_scale"],
             output_activation=spec["output_activation"],
+            # Specs saved before layer normalisation existed have no key: plain layers.
+            layer_norm=spec.get("layer_norm", False),
         )
     if kind == "cnn":
         if len(spec["input_shape"]) != 3:

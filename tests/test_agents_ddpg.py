@@ -1,6 +1,9 @@
-"""DDPG: soft target updates, the replay ring, and a short run that learns Pendulum."""
+"""DDPG: soft target updates, the replay ring, a short run that learns Pendulum, keeping the best
+evaluated actor, and layer-normalised networks."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -9,7 +12,7 @@ import torch
 from torch import nn
 
 from agents.ddpg import DDPGConfig, ReplayBuffer, soft_update, train
-from agents.policy import Policy
+from agents.policy import Policy, load_policy, save_policy
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -80,3 +83,50 @@ def test_short_training_run_learns_to_swing_up_the_pendulum() -> None:
     untrained_return, trained_return = _mean_return(untrained), _mean_return(policy)
     assert trained_return > untrained_return + 300, (untrained_return, trained_return)
     assert trained_return > -700
+
+
+def test_training_returns_the_best_evaluated_actor_not_the_last() -> None:
+    config = DDPGConfig(
+        env_id="Pendulum-v1",
+        num_envs=2,
+        total_steps=1_000,
+        learning_starts=200,
+        batch_size=32,
+        hidden_sizes=(16,),
+        eval_every=300,
+        device="cpu",
+    )
+    scores = iter([1.0, 5.0, 2.0, 3.0])
+    seen: list[dict[str, torch.Tensor]] = []
+
+    def evaluate(policy: Policy) -> float:
+        seen.append({key: value.clone() for key, value in policy.network.state_dict().items()})
+        return next(scores)
+
+    policy, metrics = train(config, evaluate=evaluate)
+    # Every 300 env steps, then once at the end (1,000 steps).
+    assert [steps for steps, _ in metrics["evaluations"]] == [300, 600, 900, 1_000]
+    assert metrics["best_evaluation"] == (600, 5.0)
+    # The actor kept learning after its best evaluation, and the returned one is the best.
+    assert not torch.equal(seen[1]["layers.1.weight"], seen[3]["layers.1.weight"])
+    for key, value in policy.network.state_dict().items():
+        torch.testing.assert_close(value, seen[1][key])
+
+
+def test_layer_normalised_networks_train_and_round_trip(tmp_path: Path) -> None:
+    config = DDPGConfig(
+        env_id="Pendulum-v1",
+        num_envs=2,
+        total_steps=400,
+        learning_starts=200,
+        batch_size=32,
+        hidden_sizes=(16, 16),
+        layer_norm=True,
+        device="cpu",
+    )
+    policy, _ = train(config)
+    assert sum(isinstance(module, nn.LayerNorm) for module in policy.network.modules()) == 2
+    save_policy(policy, tmp_path / "ddpg.pt")
+    loaded = load_policy(tmp_path / "ddpg.pt")
+    observations = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    np.testing.assert_allclose(loaded.act(observations), policy.act(observations), rtol=1e-6)

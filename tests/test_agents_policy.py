@@ -155,3 +155,16 @@ def test_logits_policy_samples_its_softmax_reproducibly() -> None:
     )
     policy.seed(5)
     np.testing.assert_array_equal(policy.act(observations), first)
+
+
+def test_mlp_specs_saved_before_layer_normalisation_build_plain_layers() -> None:
+    spec = mlp_spec(input_dim=4, output_dim=2, hidden_sizes=(8,))
+    old_spec = {key: value for key, value in spec.items() if key != "layer_norm"}
+    plain = build_network(old_spec)
+    normalised = build_network(
+        mlp_spec(input_dim=4, output_dim=2, hidden_sizes=(8,), layer_norm=True)
+    )
+    assert not any(isinstance(module, torch.nn.LayerNorm) for module in plain.modules())
+    assert any(isinstance(module, torch.nn.LayerNorm) for module in normalised.modules())
+    # One scale and one shift per normalised layer, nothing else.
+    assert len(normalised.state_dict()) == len(plain.state_dict()) + 2
