@@ -29,8 +29,10 @@ import argparse
 import csv
 import dataclasses
 import json
+import multiprocessing
 import os
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import matplotlib
@@ -48,6 +50,10 @@ from games import GAMES  # noqa: E402
 
 ENV_ID = "humanlike/Racer-v0"
 EVAL_SEED = 10_000
+SELECTION_SEED = 20_000
+"""Episodes the teacher's checkpoints are chosen on: other episodes than the scored ones, so the
+choice does not flatter the DDPG row of the table."""
+SELECTION_EPISODES = 10
 
 
 def parse_args() -> argparse.Namespace:
@@ -67,6 +73,21 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--ddpg-learning-starts", type=int, default=5_000)
     parser.add_argument(
         "--ddpg-pedal-bias", type=float, default=0.0, help="mean of the pedal's exploration noise"
+    )
+    parser.add_argument(
+        "--ddpg-layer-norm",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="normalise the hidden layers of actor and critic (Baselines' default)",
+    )
+    parser.add_argument(
+        "--ddpg-eval-every",
+        type=int,
+        default=25_000,
+        help="env steps between evaluations of the teacher; the best one is kept (0: the last)",
+    )
+    parser.add_argument(
+        "--jobs", type=int, default=1, help="students trained at once, one process and CPU each"
     )
     parser.add_argument("--teacher", type=Path, help="a saved DDPG policy to use as the teacher")
     parser.add_argument(
@@ -116,6 +137,8 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
         exploration_noise=args.ddpg_noise,
         exploration_bias=(0.0, args.ddpg_pedal_bias),
         hidden_sizes=(64, 64),
+        layer_norm=args.ddpg_layer_norm,
+        eval_every=args.ddpg_eval_every,
         seed=args.seed,
         device="auto",
     )
@@ -127,11 +150,29 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
             recent = sum(finished[-args.ddpg_num_envs :]) / args.ddpg_num_envs
             print(f"ddpg {env_steps:,} steps: mean return {recent:.0f} m", flush=True)
 
-    teacher, metrics = ddpg.train(config, on_episode=report)
+    def select(policy: Policy) -> float:
+        summary = evaluate_policy(
+            policy, "racer", num_episodes=SELECTION_EPISODES, num_envs=10, seed=SELECTION_SEED
+        )
+        print(f"ddpg checkpoint: selection score {summary.average:.1f}", flush=True)
+        return summary.average
+
+    teacher, metrics = ddpg.train(config, on_episode=report, evaluate=select)
     save_policy(teacher, args.artifacts / "ddpg.pt")
     return teacher, (
         f"trained for {args.ddpg_steps:,} steps ({args.ddpg_num_envs} cars batched, "
         f"{args.ddpg_gradient_steps} updates per batched step, {metrics['wall_s']:.0f} s)"
+        + describe_selection(metrics["best_evaluation"])
+    )
+
+
+def describe_selection(best: tuple[int, float] | None) -> str:
+    if best is None:
+        return ", the last actor"
+    return (
+        f", the actor of the best of its evaluations every so many steps on "
+        f"{SELECTION_EPISODES} selection episodes (other seeds than the scored ones): "
+        f"{best[1]:.1f} at {best[0]:,} steps"
     )
 
 
@@ -150,6 +191,24 @@ def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
             device="auto",
         ),
     )
+
+
+def train_student(
+    args: argparse.Namespace,
+    alpha: float,
+    human: gail.Recording,
+    teacher_demos: gail.Demonstrations,
+) -> tuple[float, ScoreSummary, float]:
+    """Train, save and score the student of one α (in a worker process)."""
+    torch.set_num_threads(1)
+    student, metrics = gail.train(
+        gail_config(args, alpha),
+        human=human.demos if alpha < 1.0 else None,
+        teacher=teacher_demos if alpha > 0.0 else None,
+        demo_episode_ids=tuple(human.episode_ids) if alpha < 1.0 else (),
+    )
+    save_policy(student, args.artifacts / f"gail_alpha{alpha:g}.pt")
+    return alpha, evaluate(student, args.eval_episodes), metrics["wall_s"]
 
 
 def main() -> None:
@@ -176,16 +235,12 @@ def main() -> None:
     )
 
     sweep: dict[float, ScoreSummary] = {}
-    for alpha in args.alpha_values:
-        student, metrics = gail.train(
-            gail_config(args, alpha),
-            human=human.demos if alpha < 1.0 else None,
-            teacher=teacher_demos.demos if alpha > 0.0 else None,
-            demo_episode_ids=tuple(human.episode_ids) if alpha < 1.0 else (),
-        )
-        save_policy(student, args.artifacts / f"gail_alpha{alpha:g}.pt")
-        sweep[alpha] = evaluate(student, args.eval_episodes)
-        print(f"alpha {alpha:g}", sweep[alpha], f"{metrics['wall_s']:.0f} s", flush=True)
+    jobs = [(args, alpha, human, teacher_demos.demos) for alpha in args.alpha_values]
+    # Each student is independent: one process (and one torch thread) per student.
+    with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        for alpha, summary, wall_s in pool.map(train_student, *zip(*jobs, strict=True)):
+            sweep[alpha] = summary
+            print(f"alpha {alpha:g}", summary, f"{wall_s:.0f} s", flush=True)
     rows["GAIL (IL, α = 0)"] = sweep[0.0]
     rows["Hybrid (RL+IL), α = 0.5"] = sweep[0.5]
 

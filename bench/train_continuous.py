@@ -1,12 +1,12 @@
 """DDPG training speed and score on the racer: ours (`agents.ddpg`) against Stable-Baselines3's.
 
 Both train the same networks (actor and critic MLPs with the same hidden layers, ReLU, tanh
-actor output) for the same number of environment steps, with the same batch size, γ, τ and
-Gaussian exploration noise (σ = 0.1 of the unit action box), on a CPU thread each (one torch
-thread). The differences are the ones the design is about: ours drives `--num-envs` cars in one
-batched env and keeps its replay buffer in preallocated tensors; SB3 steps one car per gradient
-update through NumPy buffers. Ours uses the paper's learning rates (critic 1e-4, actor 1e-3);
-SB3's DDPG has one learning rate for both, set to 1e-3.
+actor output, layer normalisation unless `--no-layer-norm`; SB3's actor and critic are swapped
+for ours) for the same number of environment steps, with the same batch size, γ, τ, the paper's
+learning rates (critic 1e-4, actor 1e-3; SB3's single schedule is overridden) and the same
+Gaussian exploration noise, on a CPU thread each (one torch thread). The differences are the ones
+the design is about: ours drives `--num-envs` cars in one batched env and keeps its replay buffer
+in preallocated tensors; SB3 steps one car per gradient update through NumPy buffers.
 
 Reported per implementation: training steps/s over the whole run (env steps plus updates), the
 number of gradient updates, and the final deterministic policy's score table on `--eval-episodes`
@@ -19,6 +19,7 @@ racer episodes (the paper's 5 s window metric, `agents.evaluate`). The table rep
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -27,11 +28,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium.spaces.utils import flatdim
 
 import games  # noqa: F401  (registers humanlike/Racer-v0)
 from agents.ddpg import DDPGConfig
 from agents.ddpg import train as train_ddpg
 from agents.evaluate import ScoreSummary, evaluate_policy
+from agents.networks import build_network, mlp_spec
 from bench.doc_sections import replace_section
 
 ENV_ID = "humanlike/Racer-v0"
@@ -48,14 +51,55 @@ class SB3Actor:
         return actions
 
 
+def layer_normalised_sb3_policy() -> type:
+    """SB3's TD3/DDPG policy with our layer-normalised MLPs as actor and critic, so that both
+    implementations train the same networks (SB3's own MLPs have no layer normalisation)."""
+    from stable_baselines3.td3.policies import TD3Policy
+
+    class LayerNormPolicy(TD3Policy):
+        def make_actor(self, features_extractor: Any = None) -> Any:
+            actor = super().make_actor(features_extractor)
+            actor.mu = build_network(
+                mlp_spec(
+                    actor.features_dim,
+                    flatdim(self.action_space),
+                    self.net_arch,
+                    output_activation="tanh",
+                    layer_norm=True,
+                )  # fmt: skip
+            ).to(self.device)
+            return actor
+
+        def make_critic(self, features_extractor: Any = None) -> Any:
+            critic = super().make_critic(features_extractor)
+            input_dim = critic.features_extractor.features_dim + flatdim(self.action_space)
+            for index in range(critic.n_critics):
+                network = build_network(mlp_spec(input_dim, 1, self.net_arch, layer_norm=True)).to(
+                    self.device
+                )
+                setattr(critic, f"qf{index}", network)
+                critic.q_networks[index] = network
+            return critic
+
+    return LayerNormPolicy
+
+
 def run_sb3(config: DDPGConfig) -> tuple[SB3Actor, dict[str, float]]:
     from stable_baselines3 import DDPG
     from stable_baselines3.common.noise import NormalActionNoise
+    from stable_baselines3.common.utils import update_learning_rate
+
+    class PaperRatesDDPG(DDPG):
+        """SB3's DDPG with the paper's two learning rates (SB3 has one schedule for both)."""
+
+        def _update_learning_rate(self, optimizers: Any) -> None:
+            update_learning_rate(self.actor.optimizer, config.actor_lr)
+            update_learning_rate(self.critic.optimizer, config.critic_lr)
 
     env = gym.make(ENV_ID)
     act_dim = env.action_space.shape[0]
-    model = DDPG(
-        "MlpPolicy",
+    model = PaperRatesDDPG(
+        layer_normalised_sb3_policy() if config.layer_norm else "MlpPolicy",
         env,
         learning_rate=config.actor_lr,
         buffer_size=config.buffer_size,
@@ -64,7 +108,8 @@ def run_sb3(config: DDPGConfig) -> tuple[SB3Actor, dict[str, float]]:
         tau=config.tau,
         gamma=config.gamma,
         action_noise=NormalActionNoise(
-            np.zeros(act_dim), config.exploration_noise * np.ones(act_dim)
+            np.asarray(config.exploration_bias or np.zeros(act_dim)),
+            config.exploration_noise * np.ones(act_dim),
         ),
         policy_kwargs={"net_arch": list(config.hidden_sizes)},
         seed=config.seed,
@@ -114,6 +159,9 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--speed-repeats", type=int, default=3)
     parser.add_argument("--speed-steps", type=int, default=3_000)
+    parser.add_argument("--noise", type=float, default=0.2, help="exploration noise σ")
+    parser.add_argument("--pedal-bias", type=float, default=0.3, help="pedal noise mean")
+    parser.add_argument("--layer-norm", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--output", default="docs/benchmarks.md")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -124,6 +172,9 @@ def main() -> None:
         learning_starts=5_000,
         batch_size=256,
         hidden_sizes=(64, 64),
+        layer_norm=args.layer_norm,
+        exploration_noise=args.noise,
+        exploration_bias=(0.0, args.pedal_bias),
         device="cpu",
     )
     ours_config = DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **base)
@@ -149,14 +200,18 @@ def main() -> None:
     equal_ratio = statistics.median(speeds["ours_equal"]) / statistics.median(speeds["sb3"])
     lines = [
         f"`python -m bench.train_continuous --steps {args.steps} --num-envs {args.num_envs} "
-        f"--gradient-steps {args.gradient_steps} --eval-episodes {args.eval_episodes}` "
+        f"--gradient-steps {args.gradient_steps} --eval-episodes {args.eval_episodes} "
+        f"--noise {args.noise} --pedal-bias {args.pedal_bias}"
+        f"{'' if args.layer_norm else ' --no-layer-norm'}` "
         f"(`nice -n 10`, one torch thread each, {platform.processor() or platform.machine()}, "
-        f"2 cores shared with five other engineers' work, so absolute figures are pessimistic; "
-        "both in the same process). Same actor and critic MLPs "
-        f"{list(base['hidden_sizes'])}, batch {base['batch_size']}, γ 0.99, τ 0.005, Gaussian "
-        f"noise σ 0.1, {base['learning_starts']:,} random steps first, {args.steps:,} env "
-        "steps each. One training run each (a DDPG run is minutes here); the score is the "
-        f"deterministic policy over {args.eval_episodes} racer episodes of 60 s (score = mean "
+        f"{os.cpu_count()} cores, both in the same process, one after the other). Same actor and "
+        f"critic MLPs {list(base['hidden_sizes'])}"
+        f"{' with layer normalisation' if args.layer_norm else ''}, batch {base['batch_size']}, "
+        "γ 0.99, τ 0.005, critic lr 1e-4, actor lr 1e-3, Gaussian noise σ "
+        f"{args.noise} (pedal mean {args.pedal_bias}), {base['learning_starts']:,} random steps "
+        f"first, {args.steps:,} env steps each. One training run each; the score is the final "
+        f"deterministic policy (no checkpoint selection) over {args.eval_episodes} racer "
+        "episodes of 60 s (score = mean "
         "metres per 5 s window, 0 for a window with a crash or off-track).",
         "",
         "| implementation | steps/s | gradient updates | wall s | score avg | std | min | max |",
