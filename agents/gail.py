@@ -135,6 +135,10 @@ class GAILConfig:
     GAIL). Each step regresses the policy's mean on both demonstrators, α-weighted like Eq. (1)."""
     bc_lr: float = 1e-3
     bc_batch_size: int = 256
+    eval_every: int = 0
+    """Environment steps between evaluations of the mean-action policy (0: none). With an
+    `evaluate` callback, `train` returns the best evaluated policy rather than the last one: the
+    adversarial game does not converge to a point, and the student's score drifts with it."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.alpha <= 1.0:
@@ -143,6 +147,8 @@ class GAILConfig:
             raise ValueError(f"reward_clip must be positive, got {self.reward_clip}")
         if self.discriminator_batch_size < 1 or self.discriminator_epochs < 1:
             raise ValueError("discriminator_batch_size and discriminator_epochs must be >= 1")
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0, got {self.eval_every}")
         if self.bc_warm_start_steps < 0 or self.bc_batch_size < 1:
             raise ValueError("bc_warm_start_steps must be >= 0 and bc_batch_size >= 1")
 
@@ -285,10 +291,13 @@ def train(
     teacher: Demonstrations | None = None,
     on_iteration: Callable[[int, dict[str, float]], None] | None = None,
     demo_episode_ids: tuple[str, ...] = (),
+    evaluate: Callable[[Policy], float] | None = None,
 ) -> tuple[Policy, dict[str, Any]]:
     """Train a (hybrid) GAIL student; returns its mean-action policy and the metrics.
 
-    `human` may be None only for α = 1 and `teacher` only for α = 0.
+    `human` may be None only for α = 1 and `teacher` only for α = 0. `evaluate(policy)` scores
+    the current policy every `config.eval_every` env steps (and once at the end); the
+    best-scoring one is returned.
     """
     alpha, trpo_config = config.alpha, config.trpo
     sources = {"teacher": (alpha, teacher), "human": (1.0 - alpha, human)}
@@ -334,6 +343,33 @@ def train(
     rollout_steps = trpo_config.steps_per_iteration // trpo_config.num_envs
     history: list[dict[str, float]] = []
     episode_returns: list[float] = []
+
+    def as_policy() -> Policy:
+        return learner.as_policy(
+            trpo_config.env_id,
+            obs_space,
+            act_space,
+            algorithm="gail" if alpha in (0.0, 1.0) else "hybrid_gail",
+            hyperparameters=dataclasses.asdict(config),
+            alpha=alpha,
+            demo_episode_ids=demo_episode_ids,
+        )
+
+    evaluations: list[tuple[int, float]] = []
+    best: Policy | None = None
+    evaluation_s = 0.0
+
+    def run_evaluation(at_steps: int) -> None:
+        nonlocal best, evaluation_s
+        assert evaluate is not None
+        evaluation_started = time.perf_counter()
+        candidate = as_policy()
+        score = float(evaluate(candidate))
+        evaluation_s += time.perf_counter() - evaluation_started
+        if not evaluations or score > max(value for _, value in evaluations):
+            best = candidate
+        evaluations.append((at_steps, score))
+
     env_steps = 0
     started = time.perf_counter()
     while env_steps < trpo_config.total_steps:
@@ -382,16 +418,18 @@ def train(
         history.append({"env_steps": float(env_steps), **stats})
         if on_iteration is not None:
             on_iteration(env_steps, stats)
-    wall_s = time.perf_counter() - started
-    policy = learner.as_policy(
-        trpo_config.env_id,
-        obs_space,
-        act_space,
-        algorithm="gail" if alpha in (0.0, 1.0) else "hybrid_gail",
-        hyperparameters=dataclasses.asdict(config),
-        alpha=alpha,
-        demo_episode_ids=demo_episode_ids,
-    )
+        if (
+            evaluate is not None
+            and config.eval_every
+            and env_steps // config.eval_every
+            > (env_steps - rollout_steps * trpo_config.num_envs) // config.eval_every
+        ):
+            run_evaluation(env_steps)
+    # Training speed leaves the evaluations out: they are the caller's episodes.
+    wall_s = time.perf_counter() - started - evaluation_s
+    if evaluate is not None and (not evaluations or evaluations[-1][0] != env_steps):
+        run_evaluation(env_steps)
+    policy = best if best is not None else as_policy()
     envs.close()
     metrics = {
         "env_steps": env_steps,
@@ -400,6 +438,8 @@ def train(
         "episode_returns": episode_returns,
         "history": history,
         "bc_loss": bc_loss,
+        "evaluations": evaluations,
+        "best_evaluation": max(evaluations, key=lambda item: item[1]) if evaluations else None,
     }
     return policy, metrics
 

@@ -1,4 +1,5 @@
-"""GAIL and hybrid GAIL: the weighted Eq. (1), the sign of the reward, episode ends, short runs."""
+"""GAIL and hybrid GAIL: the weighted Eq. (1), the sign of the reward, episode ends, short runs,
+keeping the best evaluated student."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from agents.gail import (
     pairs_with_absorbing,
     train,
 )
+from agents.policy import Policy
 from agents.trpo import TRPO, GaussianPolicy, Rollout, TRPOConfig
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -255,3 +257,30 @@ def test_train_refuses_missing_demonstrations_and_bad_alpha() -> None:
     config = GAILConfig(alpha=0.5, trpo=TRPOConfig(env_id="Pendulum-v1", device="cpu"))
     with pytest.raises(ValueError, match="teacher demonstrations"):
         train(config, human=_gaussian_demos(0.0, seed=0, count=10), teacher=None)
+
+
+def test_training_returns_the_best_evaluated_student_not_the_last() -> None:
+    config = GAILConfig(
+        eval_every=2_000,
+        trpo=TRPOConfig(
+            env_id=ACTION_MATCHING_ID,
+            num_envs=2,
+            steps_per_iteration=1_000,
+            total_steps=7_000,
+            hidden_sizes=(8,),
+            device="cpu",
+        ),
+    )
+    scores = iter([1.0, 4.0, 2.0, 3.0])
+    actions: list[float] = []
+
+    def evaluate(policy: Policy) -> float:
+        actions.append(float(policy.act(np.zeros(2, np.float32))[0]))
+        return next(scores)
+
+    policy, metrics = train(config, human=_gaussian_demos(0.4, seed=0), evaluate=evaluate)
+    # Every 2,000 env steps, then once at the end (7,000 steps).
+    assert [steps for steps, _ in metrics["evaluations"]] == [2_000, 4_000, 6_000, 7_000]
+    assert metrics["best_evaluation"] == (4_000, 4.0)
+    assert actions[1] != actions[3]  # the student moved on after its best evaluation
+    assert float(policy.act(np.zeros(2, np.float32))[0]) == actions[1]
