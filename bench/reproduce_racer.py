@@ -87,9 +87,21 @@ def parse_args() -> argparse.Namespace:
         help="env steps between evaluations of the teacher; the best one is kept (0: the last)",
     )
     parser.add_argument(
+        "--gail-eval-every",
+        type=int,
+        default=20_480,
+        help="env steps between evaluations of each student; the best one is kept (0: the last)",
+    )
+    parser.add_argument(
         "--jobs", type=int, default=1, help="students trained at once, one process and CPU each"
     )
     parser.add_argument("--teacher", type=Path, help="a saved DDPG policy to use as the teacher")
+    parser.add_argument(
+        "--teacher-steps",
+        type=int,
+        help="env steps the --teacher had trained for when it was saved, if its run was stopped "
+        "before its total_steps (a checkpoint of a longer run)",
+    )
     parser.add_argument(
         "--train-teacher-only",
         action="store_true",
@@ -117,12 +129,25 @@ def evaluate(policy: Policy, episodes: int) -> ScoreSummary:
     return evaluate_policy(policy, "racer", num_episodes=episodes, num_envs=10, seed=EVAL_SEED)
 
 
+def selection_score(policy: Policy) -> float:
+    """The score checkpoints are chosen by, on the selection episodes."""
+    summary = evaluate_policy(
+        policy, "racer", num_episodes=SELECTION_EPISODES, num_envs=10, seed=SELECTION_SEED
+    )
+    return summary.average
+
+
 def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
     if args.teacher is not None:
         teacher = load_policy(args.teacher, game="racer")
         trained = teacher.metadata["hyperparameters"]
+        steps = (
+            f"{trained['total_steps']:,} steps"
+            if args.teacher_steps is None
+            else f"{args.teacher_steps:,} steps of a run of {trained['total_steps']:,}"
+        )
         return teacher, (
-            f"loaded from `{args.teacher}` (trained for {trained['total_steps']:,} steps, "
+            f"loaded from `{args.teacher}` (trained for {steps}, "
             f"{trained['num_envs']} cars batched, {trained['gradient_steps']} updates per "
             f"batched step, exploration σ {trained['exploration_noise']} with mean "
             f"{trained['exploration_bias']}, critic lr {trained['critic_lr']}, actor lr "
@@ -151,11 +176,9 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
             print(f"ddpg {env_steps:,} steps: mean return {recent:.0f} m", flush=True)
 
     def select(policy: Policy) -> float:
-        summary = evaluate_policy(
-            policy, "racer", num_episodes=SELECTION_EPISODES, num_envs=10, seed=SELECTION_SEED
-        )
-        print(f"ddpg checkpoint: selection score {summary.average:.1f}", flush=True)
-        return summary.average
+        score = selection_score(policy)
+        print(f"ddpg checkpoint: selection score {score:.1f}", flush=True)
+        return score
 
     teacher, metrics = ddpg.train(config, on_episode=report, evaluate=select)
     save_policy(teacher, args.artifacts / "ddpg.pt")
@@ -180,6 +203,7 @@ def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
     return gail.GAILConfig(
         alpha=alpha,
         bc_warm_start_steps=args.bc_steps,
+        eval_every=args.gail_eval_every,
         trpo=TRPOConfig(
             num_envs=8,
             steps_per_iteration=2_048,
@@ -198,17 +222,20 @@ def train_student(
     alpha: float,
     human: gail.Recording,
     teacher_demos: gail.Demonstrations,
-) -> tuple[float, ScoreSummary, float]:
-    """Train, save and score the student of one α (in a worker process)."""
+) -> tuple[float, ScoreSummary, float, tuple[int, float] | None]:
+    """Train, save and score the student of one α (in a worker process); also says which
+    evaluation it was kept from."""
     torch.set_num_threads(1)
     student, metrics = gail.train(
         gail_config(args, alpha),
         human=human.demos if alpha < 1.0 else None,
         teacher=teacher_demos if alpha > 0.0 else None,
         demo_episode_ids=tuple(human.episode_ids) if alpha < 1.0 else (),
+        evaluate=selection_score if args.gail_eval_every else None,
     )
     save_policy(student, args.artifacts / f"gail_alpha{alpha:g}.pt")
-    return alpha, evaluate(student, args.eval_episodes), metrics["wall_s"]
+    summary = evaluate(student, args.eval_episodes)
+    return alpha, summary, metrics["wall_s"], metrics["best_evaluation"]
 
 
 def main() -> None:
@@ -235,18 +262,21 @@ def main() -> None:
     )
 
     sweep: dict[float, ScoreSummary] = {}
+    kept: dict[float, tuple[int, float] | None] = {}
     jobs = [(args, alpha, human, teacher_demos.demos) for alpha in args.alpha_values]
     # Each student is independent: one process (and one torch thread) per student.
     with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for alpha, summary, wall_s in pool.map(train_student, *zip(*jobs, strict=True)):
-            sweep[alpha] = summary
-            print(f"alpha {alpha:g}", summary, f"{wall_s:.0f} s", flush=True)
+        for alpha, summary, wall_s, best in pool.map(train_student, *zip(*jobs, strict=True)):
+            sweep[alpha], kept[alpha] = summary, best
+            print(f"alpha {alpha:g}", summary, f"{wall_s:.0f} s, kept {best}", flush=True)
     rows["GAIL (IL, α = 0)"] = sweep[0.0]
     rows["Hybrid (RL+IL), α = 0.5"] = sweep[0.5]
 
     write_sweep(args, sweep, rows)
     transitions = len(human.demos.observations)
-    write_results(args, rows, sweep, teacher_origin, transitions, time.perf_counter() - started)
+    write_results(
+        args, rows, sweep, kept, teacher_origin, transitions, time.perf_counter() - started
+    )
 
 
 def write_sweep(
@@ -286,6 +316,7 @@ def write_results(
     args: argparse.Namespace,
     rows: dict[str, ScoreSummary],
     sweep: dict[float, ScoreSummary],
+    kept: dict[float, tuple[int, float] | None],
     teacher_origin: str,
     human_transitions: int,
     wall_s: float,
@@ -326,7 +357,16 @@ def write_results(
         f"each (paper: 5e6 and 7.5e6) after a warm start of {args.bc_steps:,} steps of "
         "behaviour cloning on the same α-weighted demonstrators (a CPU-budget shortcut the "
         f"paper does not use), KL bound {config.trpo.max_kl}, discriminator Adam lr "
-        f"{config.discriminator_lr}. Scores: {args.eval_episodes} fresh episodes per agent "
+        f"{config.discriminator_lr}. "
+        + (
+            f"Each student is evaluated every {args.gail_eval_every:,} steps on the "
+            f"{SELECTION_EPISODES} selection episodes and the best is kept (the column 'kept "
+            "at' below), as for the teacher; the adversarial game does not settle on a point, "
+            "and the paper does not say which iterate it scored. "
+            if args.gail_eval_every
+            else ""
+        )
+        + f"Scores: {args.eval_episodes} fresh episodes per agent "
         "(the demonstrator's on fresh bot episodes too), the paper's metric: mean metres raced "
         "per 5 s window, 0 for a window with a crash or off-track.",
         "",
@@ -352,10 +392,12 @@ def write_results(
         "",
         f"α sweep (Fig. 8; [CSV]({os.path.relpath(args.sweep_csv, args.results.parent)})):",
         "",
-        "| α | Average | Std. | Min | Max |",
-        "|---|---|---|---|---|",
+        "| α | Average | Std. | Min | Max | kept at (env steps, selection score) |",
+        "|---|---|---|---|---|---|",
         *(
-            f"| {alpha:g} | {s.average:.1f} | {s.std:.1f} | {s.min:.1f} | {s.max:.1f} |"
+            f"| {alpha:g} | {s.average:.1f} | {s.std:.1f} | {s.min:.1f} | {s.max:.1f} | "
+            + ("last" if kept[alpha] is None else f"{kept[alpha][0]:,}, {kept[alpha][1]:.1f}")
+            + " |"
             for alpha, s in sweep.items()
         ),
         "",
