@@ -24,6 +24,12 @@ drives many cars at once (`num_envs`, one vector env), keeps the transitions in 
 preallocated tensors on the training device, and makes `gradient_steps` updates per vector step;
 `device="auto"` trains on CUDA when there is one.
 
+Two choices the paper inherits from OpenAI Baselines' DDPG without stating them: layer
+normalisation of the hidden layers (`layer_norm`, Baselines' default; off by default here so that
+plain MLPs stay the baseline, on for the racer's teacher, where it keeps the critic stable under
+the paper's actor-faster-than-critic learning rates), and keeping the best of periodic
+evaluations (`eval_every` with an `evaluate` callback) rather than the last actor.
+
     policy, metrics = train(DDPGConfig(total_steps=200_000))
     policy.act(observations)  # μ(s), one observation or a batch
 
