@@ -19,8 +19,8 @@ shape: DDPG > hybrid α = 0.5 > demonstrator ≥ GAIL on average), the α sweep 
 docs/results/racer-alpha-sweep.csv and .png (Fig. 8), and the trained policies under
 `--artifacts`. Every figure is measured by this run.
 
-    nice -n 10 python -m bench.reproduce_racer            # the CPU budget, tens of minutes
-    nice -n 10 python -m bench.reproduce_racer --teacher bench/out/racer/ddpg.pt   # reuse DDPG
+    nice -n 10 python -m bench.reproduce_racer --train-teacher-only   # DDPG: ~75 min on a CPU core
+    nice -n 10 python -m bench.reproduce_racer --teacher bench/out/racer/ddpg.pt --jobs 2
 """
 
 from __future__ import annotations
@@ -53,26 +53,28 @@ EVAL_SEED = 10_000
 SELECTION_SEED = 20_000
 """Episodes the teacher's checkpoints are chosen on: other episodes than the scored ones, so the
 choice does not flatter the DDPG row of the table."""
-SELECTION_EPISODES = 10
+SELECTION_EPISODES = 30
+"""Ten were too few: a teacher chosen as the best of 80 checkpoints on 10 episodes scored 112 there
+and 90 on the scored episodes (per-episode spread about 24)."""
 
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--demo-episodes", type=int, default=20)
+    parser.add_argument("--demo-episodes", type=int, default=100)
     parser.add_argument("--teacher-episodes", type=int, default=20)
     parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--ddpg-steps", type=int, default=150_000)
+    parser.add_argument("--ddpg-steps", type=int, default=2_000_000)
     parser.add_argument("--ddpg-num-envs", type=int, default=8)
-    parser.add_argument("--gail-steps", type=int, default=150_000)
+    parser.add_argument("--gail-steps", type=int, default=300_000)
     parser.add_argument(
         "--bc-steps", type=int, default=2_000, help="behaviour-cloning warm start of the students"
     )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
-    parser.add_argument("--ddpg-gradient-steps", type=int, default=4)
-    parser.add_argument("--ddpg-noise", type=float, default=0.1, help="exploration noise σ")
+    parser.add_argument("--ddpg-gradient-steps", type=int, default=2)
+    parser.add_argument("--ddpg-noise", type=float, default=0.2, help="exploration noise σ")
     parser.add_argument("--ddpg-learning-starts", type=int, default=5_000)
     parser.add_argument(
-        "--ddpg-pedal-bias", type=float, default=0.0, help="mean of the pedal's exploration noise"
+        "--ddpg-pedal-bias", type=float, default=0.3, help="mean of the pedal's exploration noise"
     )
     parser.add_argument(
         "--ddpg-layer-norm",
