@@ -254,9 +254,15 @@ def main() -> None:
             if max(rows[0][2].average, rows[1][2].average) < 1.0
             else "."
         ),
-        "Ours makes one update per batched step of all cars (`--gradient-steps` per step), so "
-        "it does fewer, not cheaper, updates per env step; on a GPU the update cost falls and "
-        "more cars per step pay off further.",
+        (
+            "Ours makes `--gradient-steps` updates per batched step of all cars, so it does "
+            "fewer, not cheaper, updates per env step than SB3; that buys speed at the cost of "
+            "score per env step."
+            if args.gradient_steps < args.num_envs
+            else "Ours makes as many updates per env step as SB3 (`--gradient-steps` = "
+            "`--num-envs`): the same algorithm at the same update-to-data ratio, so the speed "
+            "ratio is the cost of an update and of an env step, not fewer updates."
+        ),
     ]
     replace_section(args.output, "Training (continuous)", "\n".join(lines), title="Benchmarks")
     print("\n".join(lines))
