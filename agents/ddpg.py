@@ -51,6 +51,7 @@ import torch
 from torch import nn
 
 from agents.continuous import VectorStepper, game_name, make_vector_env, unit_to_action
+from agents.evaluate import CheckpointSelection
 from agents.networks import build_network, mlp_spec, resolve_device
 from agents.policy import Policy, make_policy
 
@@ -226,21 +227,7 @@ def train(
             hyperparameters=dataclasses.asdict(config),
         )
 
-    evaluations: list[tuple[int, float]] = []
-    best_score, best_state = -np.inf, None
-    evaluation_s = 0.0
-
-    def run_evaluation(env_steps: int) -> None:
-        nonlocal best_score, best_state, evaluation_s
-        assert evaluate is not None
-        evaluation_started = time.perf_counter()
-        score = float(evaluate(as_policy(actor)))
-        evaluation_s += time.perf_counter() - evaluation_started
-        evaluations.append((env_steps, score))
-        if score > best_score:
-            best_score = score
-            best_state = {key: value.detach().clone() for key, value in actor.state_dict().items()}
-
+    selection = CheckpointSelection(evaluate, config.eval_every)
     episode_returns: list[float] = []
     running_returns = np.zeros(config.num_envs)
     critic_losses: list[float] = []
@@ -294,22 +281,13 @@ def train(
             gradient_updates += 1
         if vector_step % 100 == 0:
             critic_losses.append(critic_loss.item())
-        if (
-            evaluate is not None
-            and config.eval_every
-            and env_steps // config.eval_every > (env_steps - config.num_envs) // config.eval_every
-        ):
-            run_evaluation(env_steps)
+        selection.maybe_evaluate(env_steps, config.num_envs, lambda: as_policy(actor))
     # Training speed leaves the evaluations out: they are the caller's episodes, not DDPG's.
-    wall_s = time.perf_counter() - started - evaluation_s
+    wall_s = time.perf_counter() - started - selection.seconds
     envs.close()
-    if evaluate is not None:
-        final_steps = vector_steps * config.num_envs
-        if not evaluations or evaluations[-1][0] != final_steps:
-            run_evaluation(final_steps)
-        assert best_state is not None
-        actor.load_state_dict(best_state)
-    policy = as_policy(actor)
+    policy = selection.finish(vector_steps * config.num_envs, lambda: as_policy(actor))
+    if policy is None:
+        policy = as_policy(actor)
     metrics: dict[str, Any] = {
         "env_steps": vector_steps * config.num_envs,
         "gradient_updates": gradient_updates,
@@ -318,7 +296,7 @@ def train(
         "episode_returns": episode_returns,
         "critic_losses": critic_losses,
         "device": str(device),
-        "evaluations": evaluations,
-        "best_evaluation": max(evaluations, key=lambda item: item[1]) if evaluations else None,
+        "evaluations": selection.evaluations,
+        "best_evaluation": selection.best_evaluation,
     }
     return policy, metrics

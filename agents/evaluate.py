@@ -5,6 +5,8 @@
   env (paper: 400 Apple episodes) and scores each episode with the game's `score(rewards, infos)`.
 - `summarize_episodes` does the same for recorded episodes given as per-episode rewards and
   infos (the demonstrator's row, from demos).
+- `CheckpointSelection` scores a trainer's policy every so many env steps and keeps the best
+  (DDPG and GAIL use it).
 
 Both are generic over games: the score function and the info keys it needs come from
 `games.GAMES[name]` unless given, so the racer's score works the same way as Apple's.
@@ -16,6 +18,7 @@ population standard deviation (ddof = 0) of the episode scores.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
@@ -153,3 +156,57 @@ def evaluate_policy(
         env_kwargs=env_kwargs,
     )
     return summarize_scores(scores)
+
+
+class CheckpointSelection:
+    """Score a trainer's current policy every `every` env steps and keep the best one.
+
+    Adversarial and actor-critic training (DDPG, GAIL) does not settle on a point: the score
+    swings between nearby updates, so the trainers return the best evaluated policy rather than
+    the last. `evaluate` is the caller's score of a policy (e.g. `evaluate_policy(...).average` on
+    selection episodes); None turns the selection off. The time spent evaluating is summed in
+    `seconds`, so the trainers can leave it out of their speed.
+
+        selection = CheckpointSelection(evaluate, every=25_000)
+        for ...:  # training iterations of `steps` env steps each
+            selection.maybe_evaluate(env_steps, steps, current_policy)
+        best = selection.finish(env_steps, current_policy)  # None without `evaluate`
+    """
+
+    def __init__(self, evaluate: Callable[[Policy], float] | None, every: int) -> None:
+        self.evaluate = evaluate
+        self.every = every
+        self.evaluations: list[tuple[int, float]] = []
+        self.best: Policy | None = None
+        self.seconds = 0.0
+
+    def maybe_evaluate(
+        self, env_steps: int, steps: int, current_policy: Callable[[], Policy]
+    ) -> None:
+        """Evaluate when the last `steps` env steps crossed a multiple of `every`."""
+        if self.evaluate is None or not self.every:
+            return
+        if env_steps // self.every > (env_steps - steps) // self.every:
+            self._evaluate(env_steps, current_policy())
+
+    def finish(self, env_steps: int, current_policy: Callable[[], Policy]) -> Policy | None:
+        """Evaluate the final policy (unless just done) and return the best; None without
+        `evaluate`."""
+        if self.evaluate is None:
+            return None
+        if not self.evaluations or self.evaluations[-1][0] != env_steps:
+            self._evaluate(env_steps, current_policy())
+        return self.best
+
+    @property
+    def best_evaluation(self) -> tuple[int, float] | None:
+        return max(self.evaluations, key=lambda item: item[1]) if self.evaluations else None
+
+    def _evaluate(self, env_steps: int, candidate: Policy) -> None:
+        assert self.evaluate is not None
+        started = time.perf_counter()
+        score = float(self.evaluate(candidate))
+        self.seconds += time.perf_counter() - started
+        if self.best is None or score > max(value for _, value in self.evaluations):
+            self.best = candidate
+        self.evaluations.append((env_steps, score))

@@ -70,6 +70,7 @@ from torch import nn
 
 from agents.bot_demos import play_bot
 from agents.continuous import action_to_unit, make_vector_env
+from agents.evaluate import CheckpointSelection
 from agents.networks import build_network, mlp_spec
 from agents.policy import Policy
 from agents.trpo import TRPO, GaussianPolicy, RolloutCollector, TRPOConfig
@@ -355,20 +356,7 @@ def train(
             demo_episode_ids=demo_episode_ids,
         )
 
-    evaluations: list[tuple[int, float]] = []
-    best: Policy | None = None
-    evaluation_s = 0.0
-
-    def run_evaluation(at_steps: int) -> None:
-        nonlocal best, evaluation_s
-        assert evaluate is not None
-        evaluation_started = time.perf_counter()
-        candidate = as_policy()
-        score = float(evaluate(candidate))
-        evaluation_s += time.perf_counter() - evaluation_started
-        if not evaluations or score > max(value for _, value in evaluations):
-            best = candidate
-        evaluations.append((at_steps, score))
+    selection = CheckpointSelection(evaluate, config.eval_every)
 
     env_steps = 0
     started = time.perf_counter()
@@ -418,18 +406,12 @@ def train(
         history.append({"env_steps": float(env_steps), **stats})
         if on_iteration is not None:
             on_iteration(env_steps, stats)
-        if (
-            evaluate is not None
-            and config.eval_every
-            and env_steps // config.eval_every
-            > (env_steps - rollout_steps * trpo_config.num_envs) // config.eval_every
-        ):
-            run_evaluation(env_steps)
+        selection.maybe_evaluate(env_steps, rollout_steps * trpo_config.num_envs, as_policy)
     # Training speed leaves the evaluations out: they are the caller's episodes.
-    wall_s = time.perf_counter() - started - evaluation_s
-    if evaluate is not None and (not evaluations or evaluations[-1][0] != env_steps):
-        run_evaluation(env_steps)
-    policy = best if best is not None else as_policy()
+    wall_s = time.perf_counter() - started - selection.seconds
+    policy = selection.finish(env_steps, as_policy)
+    if policy is None:
+        policy = as_policy()
     envs.close()
     metrics = {
         "env_steps": env_steps,
@@ -438,8 +420,8 @@ def train(
         "episode_returns": episode_returns,
         "history": history,
         "bc_loss": bc_loss,
-        "evaluations": evaluations,
-        "best_evaluation": max(evaluations, key=lambda item: item[1]) if evaluations else None,
+        "evaluations": selection.evaluations,
+        "best_evaluation": selection.best_evaluation,
     }
     return policy, metrics
 
