@@ -128,21 +128,17 @@ def run_sb3(config: DDPGConfig) -> tuple[SB3Actor, dict[str, float]]:
 
 def speed_repeats(args: argparse.Namespace, base: dict[str, Any]) -> dict[str, list[float]]:
     """Steps/s of short runs, interleaved: ours as configured, ours with as many updates per
-    env step as SB3, and SB3."""
+    env step as SB3 (only when that differs from ours as configured), and SB3."""
     short = {**base, "total_steps": args.speed_steps, "learning_starts": 1_024}
     short["buffer_size"] = args.speed_steps
-    speeds: dict[str, list[float]] = {"ours": [], "ours_equal": [], "sb3": []}
+    ours = {"ours": DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **short)}
+    if args.gradient_steps != args.num_envs:
+        ours["ours_equal"] = DDPGConfig(
+            num_envs=args.num_envs, gradient_steps=args.num_envs, **short
+        )
+    speeds: dict[str, list[float]] = {key: [] for key in (*ours, "sb3")}
     for repeat in range(args.speed_repeats):
-        for key, config in (
-            (
-                "ours",
-                DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **short),
-            ),
-            (
-                "ours_equal",
-                DDPGConfig(num_envs=args.num_envs, gradient_steps=args.num_envs, **short),
-            ),
-        ):
+        for key, config in ours.items():
             speeds[key].append(train_ddpg(config)[1]["steps_per_second"])
         speeds["sb3"].append(run_sb3(DDPGConfig(num_envs=1, **short))[1]["steps_per_second"])
         print(
@@ -197,7 +193,11 @@ def main() -> None:
 
     speeds = speed_repeats(args, base)
     ratio = statistics.median(speeds["ours"]) / statistics.median(speeds["sb3"])
-    equal_ratio = statistics.median(speeds["ours_equal"]) / statistics.median(speeds["sb3"])
+    equal_ratio = (
+        statistics.median(speeds["ours_equal"]) / statistics.median(speeds["sb3"])
+        if "ours_equal" in speeds
+        else ratio
+    )
     lines = [
         f"`python -m bench.train_continuous --steps {args.steps} --num-envs {args.num_envs} "
         f"--gradient-steps {args.gradient_steps} --eval-episodes {args.eval_episodes} "
@@ -237,6 +237,8 @@ def main() -> None:
         ("ours_equal", f"ours, {args.num_envs} cars, as many updates as SB3", 1.0),
         ("sb3", "Stable-Baselines3 DDPG, 1 car", 1.0),
     ):
+        if key not in speeds:
+            continue  # ours as configured already makes as many updates as SB3
         values = speeds[key]
         lines.append(
             f"| {name} | {updates:g} | {statistics.median(values):,.0f} | "
