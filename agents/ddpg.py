@@ -52,7 +52,7 @@ from torch import nn
 
 from agents.continuous import VectorStepper, game_name, make_vector_env, unit_to_action
 from agents.evaluate import CheckpointSelection
-from agents.networks import build_network, mlp_spec, resolve_device
+from agents.networks import FlatParameters, build_network, mlp_spec, resolve_device
 from agents.policy import Policy, make_policy
 
 
@@ -124,25 +124,60 @@ class Critic(nn.Module):
 
 
 @torch.no_grad()
-def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """θ′ ← τθ + (1 − τ)θ′ for every parameter, in one multi-tensor kernel."""
-    target_params, params = list(target.parameters()), list(source.parameters())
-    if len(target_params) != len(params):
+def soft_update(target: FlatParameters, source: FlatParameters, tau: float) -> None:
+    """θ′ ← τθ + (1 − τ)θ′ for every parameter of a network, in one kernel."""
+    if target.data.shape != source.data.shape:
         raise ValueError("target and source networks have different parameters")
-    torch._foreach_lerp_(target_params, params, tau)
+    target.data.lerp_(source.data, tau)
+
+
+class FlatAdam:
+    """torch.optim.Adam's update (β 0.9 and 0.999, ε 1e-8, no weight decay: its defaults) on the
+    one flat tensor of a `FlatParameters`, in five kernels.
+
+    Written by hand for speed: torch's optimiser spends about 0.2 ms of Python per step even on a
+    single tensor, which was a sixth of a whole DDPG update of the racer's 64x64 networks on a CPU
+    core; the arithmetic is torch's (tested against it).
+    """
+
+    def __init__(
+        self,
+        parameters: FlatParameters,
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        if lr <= 0:
+            raise ValueError(f"lr must be positive, got {lr}")
+        self.parameters = parameters
+        self.lr, self.betas, self.eps = lr, betas, eps
+        self.exp_avg = torch.zeros_like(parameters.data)
+        self.exp_avg_sq = torch.zeros_like(parameters.data)
+        self.steps = 0
+
+    @torch.no_grad()
+    def step(self) -> None:
+        beta1, beta2 = self.betas
+        self.steps += 1
+        grad = self.parameters.grad
+        self.exp_avg.lerp_(grad, 1 - beta1)
+        self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        bias_correction1 = 1 - beta1**self.steps
+        bias_correction2_sqrt = (1 - beta2**self.steps) ** 0.5
+        denominator = (self.exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(self.eps)
+        self.parameters.data.addcdiv_(self.exp_avg, denominator, value=-self.lr / bias_correction1)
 
 
 class ReplayBuffer:
-    """A ring of `capacity` transitions in preallocated tensors on the training device."""
+    """A ring of `capacity` transitions, one row each of one preallocated tensor on the training
+    device: a batch is a single gather, whatever the number of fields."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device) -> None:
         self.capacity = capacity
         self.device = device
-        self.obs = torch.empty((capacity, obs_dim), dtype=torch.float32, device=device)
-        self.next_obs = torch.empty((capacity, obs_dim), dtype=torch.float32, device=device)
-        self.actions = torch.empty((capacity, act_dim), dtype=torch.float32, device=device)
-        self.rewards = torch.empty(capacity, dtype=torch.float32, device=device)
-        self.terminated = torch.empty(capacity, dtype=torch.float32, device=device)
+        self.widths = (obs_dim, act_dim, 1, obs_dim, 1)
+        """obs, actions, reward, next_obs, terminated."""
+        self.rows = torch.empty((capacity, sum(self.widths)), dtype=torch.float32, device=device)
         self.position = 0
         self.size = 0
 
@@ -154,27 +189,27 @@ class ReplayBuffer:
         next_obs: np.ndarray,
         terminated: np.ndarray,
     ) -> None:
-        slots = (self.position + torch.arange(len(obs), device=self.device)) % self.capacity
-        for buffer, values in (
-            (self.obs, obs),
-            (self.actions, actions),
-            (self.rewards, rewards),
-            (self.next_obs, next_obs),
-            (self.terminated, terminated),
-        ):
-            buffer[slots] = torch.as_tensor(values, dtype=torch.float32).to(self.device)
-        self.position = (self.position + len(obs)) % self.capacity
-        self.size = min(self.size + len(obs), self.capacity)
-
-    def sample(self, batch_size: int) -> tuple[torch.Tensor, ...]:
-        index = torch.randint(0, self.size, (batch_size,), device=self.device)
-        return (
-            self.obs[index],
-            self.actions[index],
-            self.rewards[index],
-            self.next_obs[index],
-            self.terminated[index],
+        rows = np.concatenate(
+            [obs, actions, rewards[:, None], next_obs, terminated[:, None]],
+            axis=1,
+            dtype=np.float32,
         )
+        slots = (self.position + torch.arange(len(rows), device=self.device)) % self.capacity
+        self.rows[slots] = torch.from_numpy(rows).to(self.device)
+        self.position = (self.position + len(rows)) % self.capacity
+        self.size = min(self.size + len(rows), self.capacity)
+
+    def fields(self, rows: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """obs, actions, rewards, next_obs, terminated of `rows` (views, rewards and terminated
+        as vectors)."""
+        obs, actions, rewards, next_obs, terminated = torch.split(rows, self.widths, dim=-1)
+        return obs, actions, rewards.squeeze(-1), next_obs, terminated.squeeze(-1)
+
+    def sample(self, batch_size: int, batches: int = 1) -> torch.Tensor:
+        """`batches` batches of `batch_size` rows drawn uniformly with replacement, gathered at
+        once: shape (batches, batch_size, row width); `fields` splits one."""
+        index = torch.randint(0, self.size, (batches * batch_size,), device=self.device)
+        return self.rows.index_select(0, index).view(batches, batch_size, -1)
 
 
 def train(
@@ -208,10 +243,15 @@ def train(
     actor = build_network(actor_spec).to(device)
     critic = Critic(obs_dim, act_dim, config.hidden_sizes, config.layer_norm).to(device)
     actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
-    # The fused kernel is torch's fastest Adam on both CPU and CUDA (a third of the default's time
-    # per step on these small networks); same update rule.
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=config.actor_lr, fused=True)
-    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=config.critic_lr, fused=True)
+    # Each network's parameters live in one flat tensor, so that the optimiser steps and the soft
+    # target updates are a few kernels each rather than a few per layer (see FlatAdam).
+    actor_flat, critic_flat = FlatParameters(actor), FlatParameters(critic)
+    actor_target_flat, critic_target_flat = (
+        FlatParameters(actor_target),
+        FlatParameters(critic_target),
+    )
+    actor_optimizer = FlatAdam(actor_flat, lr=config.actor_lr)
+    critic_optimizer = FlatAdam(critic_flat, lr=config.critic_lr)
     buffer = ReplayBuffer(min(config.buffer_size, config.total_steps), obs_dim, act_dim, device)
 
     def as_policy(network: nn.Module) -> Policy:
@@ -261,23 +301,25 @@ def train(
         if env_steps <= config.learning_starts:
             continue
 
-        for _ in range(config.gradient_steps):
-            b_obs, b_actions, b_rewards, b_next_obs, b_terminated = buffer.sample(config.batch_size)
+        batches = buffer.sample(config.batch_size, config.gradient_steps)
+        for batch in batches:
+            b_obs, b_actions, b_rewards, b_next_obs, b_terminated = buffer.fields(batch)
             with torch.no_grad():
                 next_q = critic_target(b_next_obs, actor_target(b_next_obs))
                 target_q = b_rewards + config.gamma * (1.0 - b_terminated) * next_q
             critic_loss = nn.functional.mse_loss(critic(b_obs, b_actions), target_q)
-            critic_optimizer.zero_grad(set_to_none=True)
-            critic_loss.backward()
+            critic_flat.zero_grad()
+            critic_loss.backward(inputs=critic_flat.parameters)
             critic_optimizer.step()
 
+            # `inputs` keeps the actor's loss from computing gradients of the critic's weights.
             actor_loss = -critic(b_obs, actor(b_obs)).mean()
-            actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            actor_flat.zero_grad()
+            actor_loss.backward(inputs=actor_flat.parameters)
             actor_optimizer.step()
 
-            soft_update(critic_target, critic, config.tau)
-            soft_update(actor_target, actor, config.tau)
+            soft_update(critic_target_flat, critic_flat, config.tau)
+            soft_update(actor_target_flat, actor_flat, config.tau)
             gradient_updates += 1
         if vector_step % 100 == 0:
             critic_losses.append(critic_loss.item())

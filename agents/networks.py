@@ -128,7 +128,14 @@ class MLP(nn.Module):
         self.layers = nn.Sequential(*layers)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        return self.layers(observations.float() * self.input_scale)
+        hidden = observations.float()
+        if self.input_scale != 1.0:
+            hidden = hidden * self.input_scale
+        # Each layer's own forward, skipping nn.Sequential's per-module call machinery (hook
+        # checks): that was a quarter of a 64x64 MLP's forward pass on a CPU, and no hooks are used.
+        for layer in self.layers:
+            hidden = layer.forward(hidden)
+        return hidden
 
 
 class NatureCNN(nn.Module):
@@ -200,6 +207,40 @@ def build_network(spec: Mapping[str, Any]) -> nn.Module:
             input_scale=spec["input_scale"],
         )
     raise ValueError(f"unknown network kind {kind!r}; expected 'mlp' or 'cnn'")
+
+
+class FlatParameters:
+    """A module's parameters turned into views of one contiguous tensor, their gradients too.
+
+    An optimiser step, zeroing the gradients or a soft target update is then a few kernels over
+    one tensor instead of a few per layer and per bias: on a CPU the racer teacher's small
+    networks spend more time dispatching per-tensor work than doing it (`agents.ddpg`). Autograd
+    accumulates into the preset gradient views in place, so `grad` holds every gradient after a
+    backward pass as long as nothing sets a parameter's `.grad` to None: zero with
+    `zero_grad()`, not the optimiser's `set_to_none`. Written by hand: torch's
+    `parameters_to_vector` copies instead of viewing.
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        parameters = list(module.parameters())
+        if not parameters:
+            raise ValueError("the module has no parameters to flatten")
+        first = parameters[0]
+        total = sum(parameter.numel() for parameter in parameters)
+        self.data = torch.empty(total, dtype=first.dtype, device=first.device)
+        self.grad = torch.zeros_like(self.data)
+        offset = 0
+        with torch.no_grad():
+            for parameter in parameters:
+                size = parameter.numel()
+                self.data[offset : offset + size].copy_(parameter.reshape(-1))
+                parameter.data = self.data[offset : offset + size].view_as(parameter)
+                parameter.grad = self.grad[offset : offset + size].view_as(parameter)
+                offset += size
+        self.parameters = parameters
+
+    def zero_grad(self) -> None:
+        self.grad.zero_()
 
 
 DEVICES = ("auto", "cpu", "cuda")

@@ -177,9 +177,15 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
             recent = sum(finished[-args.ddpg_num_envs :]) / args.ddpg_num_envs
             print(f"ddpg {env_steps:,} steps: mean return {recent:.0f} m", flush=True)
 
+    best: list[float] = []
+
     def select(policy: Policy) -> float:
         score = selection_score(policy)
         print(f"ddpg checkpoint: selection score {score:.1f}", flush=True)
+        if not best or score > best[0]:
+            # Saved as it is found, so that a stopped run still leaves its best actor behind.
+            best[:] = [score]
+            save_policy(policy, args.artifacts / "ddpg-best-so-far.pt")
         return score
 
     teacher, metrics = ddpg.train(config, on_episode=report, evaluate=select)

@@ -8,9 +8,11 @@ Gaussian exploration noise, on a CPU thread each (one torch thread). The differe
 the design is about: ours drives `--num-envs` cars in one batched env and keeps its replay buffer
 in preallocated tensors; SB3 steps one car per gradient update through NumPy buffers.
 
-Reported per implementation: training steps/s over the whole run (env steps plus updates), the
-number of gradient updates, and the final deterministic policy's score table on `--eval-episodes`
-racer episodes (the paper's 5 s window metric, `agents.evaluate`). The table replaces the
+Reported per implementation and seed (`--seeds`; DDPG's score on the racer varies a lot from
+seed to seed, so one run each says little): training steps/s over the whole run (env steps plus
+updates), the number of gradient updates, and the final deterministic policy's score table on
+`--eval-episodes` racer episodes (the paper's 5 s window metric, `agents.evaluate`); then the
+mean score over seeds and interleaved speed repeats. The table replaces the
 `## Training (continuous)` section of docs/benchmarks.md.
 
     nice -n 10 python -m bench.train_continuous --steps 100000
@@ -151,8 +153,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--num-envs", type=int, default=8)
-    parser.add_argument("--gradient-steps", type=int, default=1)
+    parser.add_argument("--gradient-steps", type=int, default=8)
     parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument(
+        "--seeds", type=int, default=3, help="training runs per implementation (seeds 0, 1, ...)"
+    )
     parser.add_argument("--speed-repeats", type=int, default=3)
     parser.add_argument("--speed-steps", type=int, default=3_000)
     parser.add_argument("--noise", type=float, default=0.2, help="exploration noise σ")
@@ -173,23 +178,33 @@ def main() -> None:
         exploration_bias=(0.0, args.pedal_bias),
         device="cpu",
     )
-    ours_config = DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **base)
-    sb3_config = DDPGConfig(num_envs=1, gradient_steps=1, **base)
-
-    rows: list[tuple[str, dict[str, float], ScoreSummary]] = []
-    ours_policy, ours_metrics = train_ddpg(ours_config)
-    print(f"ours: {ours_metrics['steps_per_second']:.0f} steps/s", flush=True)
-    sb3_actor, sb3_metrics = run_sb3(sb3_config)
-    print(f"SB3: {sb3_metrics['steps_per_second']:.0f} steps/s", flush=True)
-    for name, actor, metrics in (
-        (f"ours ({args.num_envs} cars batched)", ours_policy, ours_metrics),
-        ("Stable-Baselines3 DDPG (1 car)", sb3_actor, sb3_metrics),
-    ):
-        summary = evaluate_policy(
-            actor, "racer", num_episodes=args.eval_episodes, num_envs=10, seed=10_000
+    # (implementation, seed) → the run's metrics and the final policy's scores
+    runs: dict[tuple[str, int], tuple[dict[str, float], ScoreSummary]] = {}
+    for seed in range(args.seeds):
+        seeded = {**base, "seed": seed}
+        ours_policy, ours_metrics = train_ddpg(
+            DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **seeded)
         )
-        rows.append((name, metrics, summary))
-        print(name, summary, flush=True)
+        print(f"ours seed {seed}: {ours_metrics['steps_per_second']:.0f} steps/s", flush=True)
+        sb3_actor, sb3_metrics = run_sb3(DDPGConfig(num_envs=1, gradient_steps=1, **seeded))
+        print(f"SB3 seed {seed}: {sb3_metrics['steps_per_second']:.0f} steps/s", flush=True)
+        for key, actor, metrics in (
+            ("ours", ours_policy, ours_metrics),
+            ("sb3", sb3_actor, sb3_metrics),
+        ):
+            summary = evaluate_policy(
+                actor, "racer", num_episodes=args.eval_episodes, num_envs=10, seed=10_000
+            )
+            runs[key, seed] = (metrics, summary)
+            print(key, seed, summary, flush=True)
+    names = {
+        "ours": f"ours ({args.num_envs} cars batched)",
+        "sb3": "Stable-Baselines3 DDPG (1 car)",
+    }
+    mean_score = {
+        key: statistics.mean(runs[key, seed][1].average for seed in range(args.seeds))
+        for key in names
+    }
 
     speeds = speed_repeats(args, base)
     ratio = statistics.median(speeds["ours"]) / statistics.median(speeds["sb3"])
@@ -201,28 +216,34 @@ def main() -> None:
     lines = [
         f"`python -m bench.train_continuous --steps {args.steps} --num-envs {args.num_envs} "
         f"--gradient-steps {args.gradient_steps} --eval-episodes {args.eval_episodes} "
-        f"--noise {args.noise} --pedal-bias {args.pedal_bias}"
+        f"--noise {args.noise} --pedal-bias {args.pedal_bias} --seeds {args.seeds}"
         f"{'' if args.layer_norm else ' --no-layer-norm'}` "
         f"(`nice -n 10`, one torch thread each, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores, both in the same process, one after the other). Same actor and "
-        f"critic MLPs {list(base['hidden_sizes'])}"
+        f"{os.cpu_count()} cores, both in the same process, one after the other, seed by "
+        f"seed). Same actor and critic MLPs {list(base['hidden_sizes'])}"
         f"{' with layer normalisation' if args.layer_norm else ''}, batch {base['batch_size']}, "
         "γ 0.99, τ 0.005, critic lr 1e-4, actor lr 1e-3, Gaussian noise σ "
         f"{args.noise} (pedal mean {args.pedal_bias}), {base['learning_starts']:,} random steps "
-        f"first, {args.steps:,} env steps each. One training run each; the score is the final "
-        f"deterministic policy (no checkpoint selection) over {args.eval_episodes} racer "
-        "episodes of 60 s (score = mean "
-        "metres per 5 s window, 0 for a window with a crash or off-track).",
+        f"first, {args.steps:,} env steps each. One training run per seed and implementation; "
+        f"the score is the final deterministic policy (no checkpoint selection) over "
+        f"{args.eval_episodes} racer episodes of 60 s (score = mean metres per 5 s window, 0 for "
+        "a window with a crash or off-track).",
         "",
-        "| implementation | steps/s | gradient updates | wall s | score avg | std | min | max |",
-        "|---|---|---|---|---|---|---|---|",
+        "| implementation | seed | steps/s | gradient updates | wall s | score avg | std | min "
+        "| max |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, metrics, summary in rows:
+    for (key, seed), (metrics, summary) in sorted(runs.items()):
         lines.append(
-            f"| {name} | {metrics['steps_per_second']:,.0f} | "
+            f"| {names[key]} | {seed} | {metrics['steps_per_second']:,.0f} | "
             f"{metrics['gradient_updates']:,.0f} | {metrics['wall_s']:,.0f} | "
             f"{summary.average:.1f} | {summary.std:.1f} | {summary.min:.1f} | {summary.max:.1f} |"
         )
+    lines += ["", "Mean over seeds of the average score:", ""]
+    for key, name in names.items():
+        averages = [runs[key, seed][1].average for seed in range(args.seeds)]
+        spread = f" ± {statistics.stdev(averages):.1f}" if len(averages) > 1 else ""
+        lines.append(f"- {name}: {mean_score[key]:.1f}{spread} ({args.seeds} seeds)")
     lines += [
         "",
         f"Speed, {args.speed_repeats} interleaved repeats of {args.speed_steps:,} steps each "
@@ -247,13 +268,13 @@ def main() -> None:
     lines += [
         "",
         f"Speed ratio ours / SB3: **{ratio:.1f}×** (target ≥ 3× at an equal or better score); "
-        f"at an equal number of updates {equal_ratio:.1f}×. Final score: ours "
-        f"{rows[0][2].average:.1f}, SB3 {rows[1][2].average:.1f} "
-        f"({'equal or better' if rows[0][2].average >= rows[1][2].average else 'worse'})"
+        f"at an equal number of updates {equal_ratio:.1f}×. Final score, mean over "
+        f"{args.seeds} seed(s): ours {mean_score['ours']:.1f}, SB3 {mean_score['sb3']:.1f} "
+        f"({'equal or better' if mean_score['ours'] >= mean_score['sb3'] else 'worse'})"
         + (
             "; neither policy drives yet at this budget, so the scores say nothing about "
             "which learns better."
-            if max(rows[0][2].average, rows[1][2].average) < 1.0
+            if max(mean_score.values()) < 1.0
             else "."
         ),
         (

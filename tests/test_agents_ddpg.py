@@ -3,6 +3,7 @@ evaluated actor, and layer-normalised networks."""
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import gymnasium as gym
@@ -11,21 +12,48 @@ import pytest
 import torch
 from torch import nn
 
-from agents.ddpg import DDPGConfig, ReplayBuffer, soft_update, train
+from agents.ddpg import DDPGConfig, FlatAdam, ReplayBuffer, soft_update, train
+from agents.networks import FlatParameters
 from agents.policy import Policy, load_policy, save_policy
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_soft_update_moves_targets_a_fraction_tau_towards_the_source() -> None:
-    source, target = nn.Linear(3, 2), nn.Linear(3, 2)
-    before = [param.detach().clone() for param in target.parameters()]
+    source_net, target_net = nn.Linear(3, 2), nn.Linear(3, 2)
+    before = [param.detach().clone() for param in target_net.parameters()]
+    source, target = FlatParameters(source_net), FlatParameters(target_net)
     soft_update(target, source, tau=0.1)
-    for old, new, learned in zip(before, target.parameters(), source.parameters(), strict=True):
+    pairs = zip(before, target_net.parameters(), source_net.parameters(), strict=True)
+    for old, new, learned in pairs:
         torch.testing.assert_close(new, 0.1 * learned + 0.9 * old)
     soft_update(target, source, tau=1.0)
-    for new, learned in zip(target.parameters(), source.parameters(), strict=True):
+    for new, learned in zip(target_net.parameters(), source_net.parameters(), strict=True):
         torch.testing.assert_close(new, learned)
+
+
+def test_flat_parameters_collect_every_gradient_and_flat_adam_steps_as_torch_adam() -> None:
+    torch.manual_seed(0)
+    reference = nn.Sequential(nn.Linear(4, 8), nn.LayerNorm(8), nn.ReLU(), nn.Linear(8, 2))
+    flat_net = copy.deepcopy(reference)
+    flat = FlatParameters(flat_net)
+    torch_adam = torch.optim.Adam(reference.parameters(), lr=1e-2)
+    ours = FlatAdam(flat, lr=1e-2)
+    initial = flat.data.clone()
+    for step in range(5):
+        inputs = torch.randn(16, 4, generator=torch.Generator().manual_seed(step))
+        torch_adam.zero_grad()
+        reference(inputs).square().mean().backward()
+        flat.zero_grad()
+        flat_net(inputs).square().mean().backward()
+        # Autograd wrote into the flat gradient, not into fresh tensors of its own.
+        expected = torch.cat([param.grad.reshape(-1) for param in reference.parameters()])
+        torch.testing.assert_close(flat.grad, expected)
+        torch_adam.step()
+        ours.step()
+    for learned, expected in zip(flat_net.parameters(), reference.parameters(), strict=True):
+        torch.testing.assert_close(learned, expected)
+    assert not torch.allclose(flat.data, initial)  # both stepped: the comparison is not vacuous
 
 
 def test_replay_buffer_overwrites_the_oldest_transitions() -> None:
@@ -34,10 +62,16 @@ def test_replay_buffer_overwrites_the_oldest_transitions() -> None:
         values = np.arange(start, start + 3, dtype=np.float32)
         buffer.add(values[:, None], values[:, None], values, values[:, None], values > 7)
     assert buffer.size == 5
-    assert sorted(buffer.rewards.tolist()) == [4.0, 5.0, 6.0, 7.0, 8.0]
-    obs, actions, rewards, next_obs, terminated = buffer.sample(64)
-    torch.testing.assert_close(obs[:, 0], rewards)
-    torch.testing.assert_close(terminated, (rewards > 7).float())
+    _, _, stored_rewards, _, _ = buffer.fields(buffer.rows)
+    assert sorted(stored_rewards.tolist()) == [4.0, 5.0, 6.0, 7.0, 8.0]
+    batches = buffer.sample(64, batches=3)
+    assert batches.shape == (3, 64, 5)
+    for batch in batches:
+        obs, actions, rewards, next_obs, terminated = buffer.fields(batch)
+        torch.testing.assert_close(obs[:, 0], rewards)
+        torch.testing.assert_close(actions[:, 0], rewards)
+        torch.testing.assert_close(next_obs[:, 0], rewards)
+        torch.testing.assert_close(terminated, (rewards > 7).float())
 
 
 def test_config_rejects_bad_values() -> None:
