@@ -207,6 +207,8 @@ class CheckpointSelection:
         started = time.perf_counter()
         score = float(self.evaluate(candidate))
         self.seconds += time.perf_counter() - started
+        # The policy file then says which iterate it is and what it scored when it was chosen.
+        candidate.metadata["checkpoint"] = {"env_steps": env_steps, "selection_score": score}
         if self.best is None or score > max(value for _, value in self.evaluations):
             self.best = candidate
         self.evaluations.append((env_steps, score))

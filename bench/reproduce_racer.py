@@ -148,12 +148,20 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
             if args.teacher_steps is None
             else f"{args.teacher_steps:,} steps of a run of {trained['total_steps']:,}"
         )
+        checkpoint = teacher.metadata.get("checkpoint")
+        kept = (
+            f"; the actor kept is the one of {checkpoint['env_steps']:,} steps, the best of its "
+            f"evaluations every {trained['eval_every']:,} steps on {SELECTION_EPISODES} selection "
+            f"episodes (other seeds than the scored ones): {checkpoint['selection_score']:.1f}"
+            if checkpoint
+            else ""
+        )
         return teacher, (
             f"loaded from `{args.teacher}` (trained for {steps}, "
             f"{trained['num_envs']} cars batched, {trained['gradient_steps']} updates per "
             f"batched step, exploration σ {trained['exploration_noise']} with mean "
             f"{trained['exploration_bias']}, critic lr {trained['critic_lr']}, actor lr "
-            f"{trained['actor_lr']}, by `--train-teacher-only` of this script)"
+            f"{trained['actor_lr']}, by `--train-teacher-only` of this script{kept})"
         )
     config = ddpg.DDPGConfig(
         num_envs=args.ddpg_num_envs,

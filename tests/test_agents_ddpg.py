@@ -145,6 +145,8 @@ def test_training_returns_the_best_evaluated_actor_not_the_last() -> None:
     assert not torch.equal(seen[1]["layers.1.weight"], seen[3]["layers.1.weight"])
     for key, value in policy.network.state_dict().items():
         torch.testing.assert_close(value, seen[1][key])
+    # Its file says which iterate it is and what it scored.
+    assert policy.metadata["checkpoint"] == {"env_steps": 600, "selection_score": 5.0}
 
 
 def test_layer_normalised_networks_train_and_round_trip(tmp_path: Path) -> None:
