@@ -85,6 +85,11 @@ class DDPGConfig:
     """Mean of the exploration noise per action dimension (empty: zero). DDPG drivers for TORCS
     bias the throttle's noise forward so that exploring means driving, not reversing; the racer
     uses e.g. (0.0, 0.3)."""
+    action_smoothness: float = 0.0
+    """Weight λ_T of a temporal smoothness term λ_T·E‖μ(s) − μ(s′)‖² in the actor's loss (CAPS,
+    Mysore et al. 2021; 0: plain DDPG). DDPG's actor drifts to bang-bang control, full lock one
+    way then the other, which a student imitating it with a Gaussian policy cannot follow; the
+    term asks consecutive actions to differ only as much as the return needs."""
     eval_every: int = 0
     """Environment steps between evaluations of the deterministic actor (0: none). With an
     `evaluate` callback, `train` returns the best evaluated actor rather than the last one: DDPG's
@@ -102,6 +107,8 @@ class DDPGConfig:
         for name in ("num_envs", "total_steps", "buffer_size", "batch_size", "gradient_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.action_smoothness < 0:
+            raise ValueError(f"action_smoothness must be >= 0, got {self.action_smoothness}")
         if self.exploration_noise < 0:
             raise ValueError(f"exploration_noise must be >= 0, got {self.exploration_noise}")
         if any(abs(bias) > 1 for bias in self.exploration_bias):
@@ -313,7 +320,11 @@ def train(
             critic_optimizer.step()
 
             # `inputs` keeps the actor's loss from computing gradients of the critic's weights.
-            actor_loss = -critic(b_obs, actor(b_obs)).mean()
+            actions = actor(b_obs)
+            actor_loss = -critic(b_obs, actions).mean()
+            if config.action_smoothness > 0:
+                change = actions - actor(b_next_obs)
+                actor_loss = actor_loss + config.action_smoothness * change.square().sum(-1).mean()
             actor_flat.zero_grad()
             actor_loss.backward(inputs=actor_flat.parameters)
             actor_optimizer.step()

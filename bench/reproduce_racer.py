@@ -39,6 +39,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from agents import ddpg, gail  # noqa: E402
@@ -81,6 +82,12 @@ def parse_args() -> argparse.Namespace:
         action=argparse.BooleanOptionalAction,
         default=True,
         help="normalise the hidden layers of actor and critic (Baselines' default)",
+    )
+    parser.add_argument(
+        "--ddpg-action-smoothness",
+        type=float,
+        default=0.0,
+        help="weight of the teacher's temporal action smoothness term (CAPS; 0: plain DDPG)",
     )
     parser.add_argument(
         "--ddpg-eval-every",
@@ -161,7 +168,9 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
             f"{trained['num_envs']} cars batched, {trained['gradient_steps']} updates per "
             f"batched step, exploration σ {trained['exploration_noise']} with mean "
             f"{trained['exploration_bias']}, critic lr {trained['critic_lr']}, actor lr "
-            f"{trained['actor_lr']}, by `--train-teacher-only` of this script{kept})"
+            f"{trained['actor_lr']}, action smoothness λ_T "
+            f"{trained.get('action_smoothness', 0.0)}, by `--train-teacher-only` of this "
+            f"script{kept})"
         )
     config = ddpg.DDPGConfig(
         num_envs=args.ddpg_num_envs,
@@ -173,6 +182,7 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
         exploration_bias=(0.0, args.ddpg_pedal_bias),
         hidden_sizes=(64, 64),
         layer_norm=args.ddpg_layer_norm,
+        action_smoothness=args.ddpg_action_smoothness,
         eval_every=args.ddpg_eval_every,
         seed=args.seed,
         device="auto",
@@ -215,6 +225,40 @@ def describe_selection(best: tuple[int, float] | None) -> str:
     )
 
 
+STYLE_EPISODES = 5
+STYLE_SEED = 30_000
+
+
+@dataclasses.dataclass(frozen=True)
+class SteeringStyle:
+    """How a driver steers: the share of steps at full lock (|steering| > 0.95) and how often
+    per second the steering changes side (sign changes outside a ±0.05 dead band)."""
+
+    full_lock: float
+    side_changes_per_s: float
+
+    @classmethod
+    def of(cls, actions: np.ndarray, fps: int) -> SteeringStyle:
+        steering = actions[:, 0]
+        signs = np.sign(steering[np.abs(steering) > 0.05])
+        changes = int(np.count_nonzero(np.diff(signs)))
+        return cls(
+            full_lock=float(np.mean(np.abs(steering) > 0.95)),
+            side_changes_per_s=changes / (len(steering) / fps),
+        )
+
+    def __str__(self) -> str:
+        return (
+            f"{self.full_lock:.0%} of steps at full lock, "
+            f"{self.side_changes_per_s:.1f} side changes/s"
+        )
+
+
+def policy_style(policy: Policy) -> SteeringStyle:
+    recording = gail.record_policy_demonstrations(policy, ENV_ID, STYLE_EPISODES, seed=STYLE_SEED)
+    return SteeringStyle.of(recording.demos.actions, GAMES["racer"].fps)
+
+
 def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
     return gail.GAILConfig(
         alpha=alpha,
@@ -238,9 +282,9 @@ def train_student(
     alpha: float,
     human: gail.Recording,
     teacher_demos: gail.Demonstrations,
-) -> tuple[float, ScoreSummary, float, tuple[int, float] | None]:
+) -> tuple[float, ScoreSummary, float, tuple[int, float] | None, SteeringStyle]:
     """Train, save and score the student of one α (in a worker process); also says which
-    evaluation it was kept from."""
+    evaluation it was kept from and how it steers."""
     torch.set_num_threads(1)
     student, metrics = gail.train(
         gail_config(args, alpha),
@@ -251,7 +295,7 @@ def train_student(
     )
     save_policy(student, args.artifacts / f"gail_alpha{alpha:g}.pt")
     summary = evaluate(student, args.eval_episodes)
-    return alpha, summary, metrics["wall_s"], metrics["best_evaluation"]
+    return alpha, summary, metrics["wall_s"], metrics["best_evaluation"], policy_style(student)
 
 
 def main() -> None:
@@ -277,21 +321,37 @@ def main() -> None:
         teacher, ENV_ID, args.teacher_episodes, seed=args.seed
     )
 
+    styles = {
+        "Demonstrator (humanlike bot)": SteeringStyle.of(human_eval.demos.actions, racer.fps),
+        "DDPG (RL)": policy_style(teacher),
+    }
+    print("steering", {name: str(style) for name, style in styles.items()}, flush=True)
     sweep: dict[float, ScoreSummary] = {}
     kept: dict[float, tuple[int, float] | None] = {}
+    student_styles: dict[float, SteeringStyle] = {}
     jobs = [(args, alpha, human, teacher_demos.demos) for alpha in args.alpha_values]
     # Each student is independent: one process (and one torch thread) per student.
     with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for alpha, summary, wall_s, best in pool.map(train_student, *zip(*jobs, strict=True)):
-            sweep[alpha], kept[alpha] = summary, best
-            print(f"alpha {alpha:g}", summary, f"{wall_s:.0f} s, kept {best}", flush=True)
+        for alpha, summary, wall_s, best, style in pool.map(
+            train_student, *zip(*jobs, strict=True)
+        ):
+            sweep[alpha], kept[alpha], student_styles[alpha] = summary, best, style
+            print(f"alpha {alpha:g}", summary, f"{wall_s:.0f} s, kept {best}, {style}", flush=True)
     rows["GAIL (IL, α = 0)"] = sweep[0.0]
     rows["Hybrid (RL+IL), α = 0.5"] = sweep[0.5]
 
     write_sweep(args, sweep, rows)
     transitions = len(human.demos.observations)
     write_results(
-        args, rows, sweep, kept, teacher_origin, transitions, time.perf_counter() - started
+        args,
+        rows,
+        sweep,
+        kept,
+        styles,
+        student_styles,
+        teacher_origin,
+        transitions,
+        time.perf_counter() - started,
     )
 
 
@@ -333,6 +393,8 @@ def write_results(
     rows: dict[str, ScoreSummary],
     sweep: dict[float, ScoreSummary],
     kept: dict[float, tuple[int, float] | None],
+    styles: dict[str, SteeringStyle],
+    student_styles: dict[float, SteeringStyle],
     teacher_origin: str,
     human_transitions: int,
     wall_s: float,
@@ -408,14 +470,22 @@ def write_results(
         "",
         f"α sweep (Fig. 8; [CSV]({os.path.relpath(args.sweep_csv, args.results.parent)})):",
         "",
-        "| α | Average | Std. | Min | Max | kept at (env steps, selection score) |",
-        "|---|---|---|---|---|---|",
+        "| α | Average | Std. | Min | Max | kept at (env steps, selection score) "
+        "| full lock | side changes/s |",
+        "|---|---|---|---|---|---|---|---|",
         *(
             f"| {alpha:g} | {s.average:.1f} | {s.std:.1f} | {s.min:.1f} | {s.max:.1f} | "
             + ("last" if kept[alpha] is None else f"{kept[alpha][0]:,}, {kept[alpha][1]:.1f}")
-            + " |"
+            + f" | {student_styles[alpha].full_lock:.0%} "
+            f"| {student_styles[alpha].side_changes_per_s:.1f} |"
             for alpha, s in sweep.items()
         ),
+        "",
+        f"Steering (the last two columns; {STYLE_EPISODES} episodes of each policy, seed "
+        f"{STYLE_SEED:,}; the demonstrator on its scored episodes): the share of steps at full "
+        "lock (|steering| > 0.95) and how often per second the steering changes side. "
+        + "; ".join(f"{name}: {style}" for name, style in styles.items())
+        + ".",
         "",
         f"![Racer: score against α]({os.path.relpath(args.sweep_png, args.results.parent)})",
         "",

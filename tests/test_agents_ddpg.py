@@ -166,3 +166,35 @@ def test_layer_normalised_networks_train_and_round_trip(tmp_path: Path) -> None:
     loaded = load_policy(tmp_path / "ddpg.pt")
     observations = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
     np.testing.assert_allclose(loaded.act(observations), policy.act(observations), rtol=1e-6)
+
+
+def test_action_smoothness_makes_consecutive_actions_closer() -> None:
+    config = DDPGConfig(
+        env_id="Pendulum-v1",
+        num_envs=4,
+        total_steps=2_000,
+        learning_starts=400,
+        batch_size=64,
+        gradient_steps=4,
+        hidden_sizes=(32, 32),
+        device="cpu",
+    )
+    smooth_config = DDPGConfig(**{**config.__dict__, "action_smoothness": 100.0})
+    env = gym.make("Pendulum-v1")
+    observations = [env.reset(seed=7)[0]]
+    for _ in range(200):  # one fixed trajectory of random actions to compare the actors on
+        observations.append(env.step(env.action_space.sample())[0])
+    states = np.stack(observations).astype(np.float32)
+
+    def mean_squared_change(policy: Policy) -> float:
+        actions = policy.act(states)
+        return float(np.mean(np.square(np.diff(actions, axis=0))))
+
+    plain, _ = train(config)
+    smooth, _ = train(smooth_config)
+    assert mean_squared_change(smooth) < 0.5 * mean_squared_change(plain), (
+        mean_squared_change(smooth),
+        mean_squared_change(plain),
+    )
+    with pytest.raises(ValueError, match="action_smoothness"):
+        DDPGConfig(action_smoothness=-1.0)
