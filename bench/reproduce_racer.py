@@ -40,6 +40,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import scipy.stats  # noqa: E402
 import torch  # noqa: E402
 
 from agents import ddpg, gail  # noqa: E402
@@ -355,6 +356,21 @@ def main() -> None:
     )
 
 
+def welch_test(first: ScoreSummary, second: ScoreSummary) -> tuple[float, float, float]:
+    """Difference of the averages, Welch's t and its two-sided p-value, from the summaries
+    (their population standard deviations turned into sample ones)."""
+
+    def sample_std(summary: ScoreSummary) -> float:
+        return summary.std * (summary.episodes / max(summary.episodes - 1, 1)) ** 0.5
+
+    result = scipy.stats.ttest_ind_from_stats(
+        first.average, sample_std(first), first.episodes,
+        second.average, sample_std(second), second.episodes,
+        equal_var=False,
+    )  # fmt: skip
+    return first.average - second.average, float(result.statistic), float(result.pvalue)
+
+
 def write_sweep(
     args: argparse.Namespace, sweep: dict[float, ScoreSummary], rows: dict[str, ScoreSummary]
 ) -> None:
@@ -408,6 +424,7 @@ def write_results(
         ("hybrid α = 0.5 average > demonstrator average", hybrid > demonstrator),
         ("GAIL average ≤ demonstrator average", plain <= demonstrator),
     ]
+    hybrid_test = welch_test(rows["Hybrid (RL+IL), α = 0.5"], rows["Demonstrator (humanlike bot)"])
     config = gail_config(args, 0.5)
     lines = [
         "`python -m bench.reproduce_racer "
@@ -464,6 +481,12 @@ def write_results(
         "The paper's shape:",
         "",
         *(f"- {claim}: {'yes' if holds else '**no**'}" for claim, holds in checks),
+        "",
+        f"Hybrid α = 0.5 against the demonstrator, Welch's t-test over the scored episodes: "
+        f"difference {hybrid_test[0]:+.1f} m per window, t = {hybrid_test[1]:.2f}, two-sided "
+        f"p = {hybrid_test[2]:.2f}"
+        + (" (not significant at 0.05)" if hybrid_test[2] >= 0.05 else "")
+        + ".",
         "",
         "Paper (Table 3, metres per 5 s in TORCS): human 637.2 ± 31.1, DDPG 819.6 ± 0.5, GAIL "
         "527.3 ± 72.4, hybrid (α = 0.5) 661.2 ± 179.2.",
