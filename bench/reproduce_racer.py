@@ -19,7 +19,7 @@ shape: DDPG > hybrid α = 0.5 > demonstrator ≥ GAIL on average), the α sweep 
 docs/results/racer-alpha-sweep.csv and .png (Fig. 8), and the trained policies under
 `--artifacts`. Every figure is measured by this run.
 
-    nice -n 10 python -m bench.reproduce_racer --train-teacher-only   # DDPG: ~75 min on a CPU core
+    nice -n 10 python -m bench.reproduce_racer --train-teacher-only   # DDPG: ~25 min on a CPU core
     nice -n 10 python -m bench.reproduce_racer --teacher bench/out/racer/ddpg.pt --jobs 2
 """
 
@@ -65,14 +65,14 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--demo-episodes", type=int, default=100)
     parser.add_argument("--teacher-episodes", type=int, default=20)
     parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--ddpg-steps", type=int, default=2_000_000)
+    parser.add_argument("--ddpg-steps", type=int, default=400_000)
     parser.add_argument("--ddpg-num-envs", type=int, default=8)
-    parser.add_argument("--gail-steps", type=int, default=300_000)
+    parser.add_argument("--gail-steps", type=int, default=1_500_000)
     parser.add_argument(
         "--bc-steps", type=int, default=2_000, help="behaviour-cloning warm start of the students"
     )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
-    parser.add_argument("--ddpg-gradient-steps", type=int, default=2)
+    parser.add_argument("--ddpg-gradient-steps", type=int, default=8)
     parser.add_argument("--ddpg-noise", type=float, default=0.2, help="exploration noise σ")
     parser.add_argument("--ddpg-learning-starts", type=int, default=5_000)
     parser.add_argument(
@@ -99,7 +99,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument(
         "--gail-eval-every",
         type=int,
-        default=20_480,
+        default=100_000,
         help="env steps between evaluations of each student; the best one is kept (0: the last)",
     )
     parser.add_argument(
@@ -438,7 +438,10 @@ def write_results(
                 ("gail_steps", args.gail_steps),
                 ("bc_steps", args.bc_steps),
                 ("alphas", args.alphas),
+                ("gail_eval_every", args.gail_eval_every),
+                ("seed", args.seed),
                 ("teacher", args.teacher),
+                ("teacher_steps", args.teacher_steps),
             )
             if value is not None
         )

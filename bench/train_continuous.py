@@ -149,6 +149,24 @@ def speed_repeats(args: argparse.Namespace, base: dict[str, Any]) -> dict[str, l
     return speeds
 
 
+def score_verdict(
+    runs: dict[tuple[str, int], tuple[dict[str, float], ScoreSummary]], seeds: int
+) -> str:
+    """Ours against SB3 on the seeds' average scores: 'equal' while the difference is within two
+    standard errors of the seed-to-seed spread (with one seed, the plain comparison)."""
+    ours = [runs["ours", seed][1].average for seed in range(seeds)]
+    sb3 = [runs["sb3", seed][1].average for seed in range(seeds)]
+    difference = statistics.mean(ours) - statistics.mean(sb3)
+    if seeds > 1:
+        error = (statistics.variance(ours) / seeds + statistics.variance(sb3) / seeds) ** 0.5
+        if abs(difference) < 2 * error:
+            return (
+                f"equal within the seeds' spread: difference {difference:+.1f}, standard error "
+                f"{error:.1f}"
+            )
+    return f"{'better' if difference > 0 else 'worse'}: difference {difference:+.1f}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100_000)
@@ -270,7 +288,7 @@ def main() -> None:
         f"Speed ratio ours / SB3: **{ratio:.1f}×** (target ≥ 3× at an equal or better score); "
         f"at an equal number of updates {equal_ratio:.1f}×. Final score, mean over "
         f"{args.seeds} seed(s): ours {mean_score['ours']:.1f}, SB3 {mean_score['sb3']:.1f} "
-        f"({'equal or better' if mean_score['ours'] >= mean_score['sb3'] else 'worse'})"
+        f"({score_verdict(runs, args.seeds)})"
         + (
             "; neither policy drives yet at this budget, so the scores say nothing about "
             "which learns better."
