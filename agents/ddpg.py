@@ -339,8 +339,6 @@ def train(
     wall_s = time.perf_counter() - started - selection.seconds
     envs.close()
     policy = selection.finish(vector_steps * config.num_envs, lambda: as_policy(actor))
-    if policy is None:
-        policy = as_policy(actor)
     metrics: dict[str, Any] = {
         "env_steps": vector_steps * config.num_envs,
         "gradient_updates": gradient_updates,

@@ -170,7 +170,7 @@ class CheckpointSelection:
         selection = CheckpointSelection(evaluate, every=25_000)
         for ...:  # training iterations of `steps` env steps each
             selection.maybe_evaluate(env_steps, steps, current_policy)
-        best = selection.finish(env_steps, current_policy)  # None without `evaluate`
+        policy = selection.finish(env_steps, current_policy)  # the current one without `evaluate`
     """
 
     def __init__(self, evaluate: Callable[[Policy], float] | None, every: int) -> None:
@@ -189,13 +189,14 @@ class CheckpointSelection:
         if env_steps // self.every > (env_steps - steps) // self.every:
             self._evaluate(env_steps, current_policy())
 
-    def finish(self, env_steps: int, current_policy: Callable[[], Policy]) -> Policy | None:
-        """Evaluate the final policy (unless just done) and return the best; None without
-        `evaluate`."""
+    def finish(self, env_steps: int, current_policy: Callable[[], Policy]) -> Policy:
+        """Evaluate the final policy (unless just done) and return the best; without
+        `evaluate`, the final policy."""
         if self.evaluate is None:
-            return None
+            return current_policy()
         if not self.evaluations or self.evaluations[-1][0] != env_steps:
             self._evaluate(env_steps, current_policy())
+        assert self.best is not None
         return self.best
 
     @property

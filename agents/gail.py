@@ -410,8 +410,6 @@ def train(
     # Training speed leaves the evaluations out: they are the caller's episodes.
     wall_s = time.perf_counter() - started - selection.seconds
     policy = selection.finish(env_steps, as_policy)
-    if policy is None:
-        policy = as_policy()
     envs.close()
     metrics = {
         "env_steps": env_steps,

@@ -196,14 +196,15 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
             recent = sum(finished[-args.ddpg_num_envs :]) / args.ddpg_num_envs
             print(f"ddpg {env_steps:,} steps: mean return {recent:.0f} m", flush=True)
 
-    best: list[float] = []
+    best_score = float("-inf")
 
     def select(policy: Policy) -> float:
+        nonlocal best_score
         score = selection_score(policy)
         print(f"ddpg checkpoint: selection score {score:.1f}", flush=True)
-        if not best or score > best[0]:
+        if score > best_score:
             # Saved as it is found, so that a stopped run still leaves its best actor behind.
-            best[:] = [score]
+            best_score = score
             save_policy(policy, args.artifacts / "ddpg-best-so-far.pt")
         return score
 

@@ -190,11 +190,8 @@ def test_action_smoothness_makes_consecutive_actions_closer() -> None:
         actions = policy.act(states)
         return float(np.mean(np.square(np.diff(actions, axis=0))))
 
-    plain, _ = train(config)
-    smooth, _ = train(smooth_config)
-    assert mean_squared_change(smooth) < 0.5 * mean_squared_change(plain), (
-        mean_squared_change(smooth),
-        mean_squared_change(plain),
-    )
+    plain_change = mean_squared_change(train(config)[0])
+    smooth_change = mean_squared_change(train(smooth_config)[0])
+    assert smooth_change < 0.5 * plain_change, (smooth_change, plain_change)
     with pytest.raises(ValueError, match="action_smoothness"):
         DDPGConfig(action_smoothness=-1.0)
