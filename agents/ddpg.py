@@ -34,7 +34,11 @@ evaluations (`eval_every` with an `evaluate` callback) rather than the last acto
     policy.act(observations)  # μ(s), one observation or a batch
 
 Written by hand (not Stable-Baselines3's DDPG) because SB3 steps one environment per gradient
-update through host-side NumPy buffers; `bench/train_continuous.py` compares the two side by side.
+update through host-side NumPy buffers and autograd; here an update is a few whole-tensor
+operations: gradients by hand-written backward passes (`DDPGGradients` on `agents.networks.
+MLPPasses`, optionally compiled, `compile_updates`), one Adam step per network on its flat
+parameters (`FlatAdam`) and one lerp per soft target update. `bench/train_continuous.py`
+compares the two side by side.
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ from torch import nn
 
 from agents.continuous import VectorStepper, game_name, make_vector_env, unit_to_action
 from agents.evaluate import CheckpointSelection
-from agents.networks import FlatParameters, build_network, mlp_spec, resolve_device
+from agents.networks import FlatParameters, MLPPasses, build_network, mlp_spec, resolve_device
 from agents.policy import Policy, make_policy
 
 
@@ -94,6 +98,11 @@ class DDPGConfig:
     """Environment steps between evaluations of the deterministic actor (0: none). With an
     `evaluate` callback, `train` returns the best evaluated actor rather than the last one: DDPG's
     return swings between nearby updates, so the last actor is a lottery ticket."""
+    compile_updates: bool = False
+    """Compile the update's gradient computations with `torch.compile` (its default inductor
+    backend: fused C++ loops on a CPU, which needs a C++ compiler at run time). About 25 s of
+    compilation at the start of a run buys about a quarter off each update on a CPU core
+    (docs/benchmarks.md); off for short runs."""
     seed: int = 0
     device: str = "auto"
 
@@ -163,10 +172,10 @@ class FlatAdam:
         self.steps = 0
 
     @torch.no_grad()
-    def step(self) -> None:
+    def step(self, grad: torch.Tensor) -> None:
+        """One step along `grad`, the gradient of the loss with respect to `parameters.data`."""
         beta1, beta2 = self.betas
         self.steps += 1
-        grad = self.parameters.grad
         self.exp_avg.lerp_(grad, 1 - beta1)
         self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
         bias_correction1 = 1 - beta1**self.steps
@@ -219,6 +228,72 @@ class ReplayBuffer:
         return self.rows.index_select(0, index).view(batches, batch_size, -1)
 
 
+class DDPGGradients:
+    """The two gradients of a DDPG update, from a batch of replay rows, by `MLPPasses`.
+
+    - `critic_loss_and_gradient(rows)`: the critic's loss E[(Q(s, a) − y)²] with
+      y = r + γ(1 − terminated)Q′(s′, μ′(s′)), and its gradient with respect to the critic's
+      parameters;
+    - `actor_gradient(rows)`: the gradient of the actor's loss −E[Q(s, μ(s))] (plus
+      λ_T·E‖μ(s) − μ(s′)‖² with `action_smoothness`) with respect to the actor's parameters,
+      through the critic as it
+      is now (the update steps the critic first, as SB3's DDPG does).
+
+    Both read the networks' current parameters, so `torch.compile` can compile each once and
+    the optimiser steps between calls are seen by the next call.
+    """
+
+    def __init__(
+        self,
+        actor: nn.Module,
+        critic: Critic,
+        actor_target: nn.Module,
+        critic_target: Critic,
+        widths: tuple[int, ...],
+        gamma: float,
+        action_smoothness: float,
+    ) -> None:
+        self.actor, self.critic = MLPPasses(actor), MLPPasses(critic.net)
+        self.actor_target, self.critic_target = (
+            MLPPasses(actor_target),
+            MLPPasses(critic_target.net),
+        )
+        self.widths = widths
+        self.obs_dim = widths[0]
+        self.gamma = gamma
+        self.action_smoothness = action_smoothness
+
+    @torch.no_grad()
+    def critic_loss_and_gradient(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        obs, actions, rewards, next_obs, terminated = torch.split(rows, self.widths, dim=-1)
+        next_actions, _ = self.actor_target.forward(next_obs)
+        next_q, _ = self.critic_target.forward(torch.cat([next_obs, next_actions], dim=-1))
+        target_q = rewards + self.gamma * (1.0 - terminated) * next_q
+        # obs and actions are neighbouring columns of a replay row: the critic's input as it is.
+        q, tape = self.critic.forward(rows[:, : self.obs_dim + actions.shape[-1]])
+        error = q - target_q
+        _, gradient = self.critic.backward(tape, q, error * (2.0 / len(rows)))
+        return error.square().mean(), gradient
+
+    @torch.no_grad()
+    def actor_gradient(self, rows: torch.Tensor) -> torch.Tensor:
+        obs, _, _, next_obs, _ = torch.split(rows, self.widths, dim=-1)
+        batch = len(rows)
+        inputs = obs if self.action_smoothness == 0 else torch.cat([obs, next_obs])
+        actions, actor_tape = self.actor.forward(inputs)
+        q, critic_tape = self.critic.forward(torch.cat([obs, actions[:batch]], dim=-1))
+        q_input_grad, _ = self.critic.backward(
+            critic_tape, q, torch.full_like(q, -1.0 / batch), parameter_grad=False, input_grad=True
+        )
+        action_grad = q_input_grad[:, self.obs_dim :]
+        if self.action_smoothness > 0:
+            change = actions[:batch] - actions[batch:]
+            smoothing = change * (2.0 * self.action_smoothness / batch)
+            action_grad = torch.cat([action_grad + smoothing, -smoothing])
+        _, gradient = self.actor.backward(actor_tape, actions, action_grad)
+        return gradient
+
+
 def train(
     config: DDPGConfig,
     on_episode: Callable[[int, float], None] | None = None,
@@ -260,6 +335,25 @@ def train(
     actor_optimizer = FlatAdam(actor_flat, lr=config.actor_lr)
     critic_optimizer = FlatAdam(critic_flat, lr=config.critic_lr)
     buffer = ReplayBuffer(min(config.buffer_size, config.total_steps), obs_dim, act_dim, device)
+    gradients = DDPGGradients(
+        actor, critic, actor_target, critic_target, buffer.widths, config.gamma,
+        config.action_smoothness,
+    )  # fmt: skip
+    critic_loss_and_gradient, actor_gradient = (
+        gradients.critic_loss_and_gradient,
+        gradients.actor_gradient,
+    )
+    compile_s = 0.0
+    if config.compile_updates:
+        compiling = time.perf_counter()
+        critic_loss_and_gradient = torch.compile(critic_loss_and_gradient, dynamic=False)
+        actor_gradient = torch.compile(actor_gradient, dynamic=False)
+        # Compiled now, on a batch of the one shape they will see: both only read the networks,
+        # so the warm-up changes nothing, and the compilation is timed apart from training.
+        warm_up = torch.zeros((config.batch_size, buffer.rows.shape[1]), device=device)
+        critic_loss_and_gradient(warm_up)
+        actor_gradient(warm_up)
+        compile_s = time.perf_counter() - compiling
 
     def as_policy(network: nn.Module) -> Policy:
         return make_policy(
@@ -308,27 +402,10 @@ def train(
         if env_steps <= config.learning_starts:
             continue
 
-        batches = buffer.sample(config.batch_size, config.gradient_steps)
-        for batch in batches:
-            b_obs, b_actions, b_rewards, b_next_obs, b_terminated = buffer.fields(batch)
-            with torch.no_grad():
-                next_q = critic_target(b_next_obs, actor_target(b_next_obs))
-                target_q = b_rewards + config.gamma * (1.0 - b_terminated) * next_q
-            critic_loss = nn.functional.mse_loss(critic(b_obs, b_actions), target_q)
-            critic_flat.zero_grad()
-            critic_loss.backward(inputs=critic_flat.parameters)
-            critic_optimizer.step()
-
-            # `inputs` keeps the actor's loss from computing gradients of the critic's weights.
-            actions = actor(b_obs)
-            actor_loss = -critic(b_obs, actions).mean()
-            if config.action_smoothness > 0:
-                change = actions - actor(b_next_obs)
-                actor_loss = actor_loss + config.action_smoothness * change.square().sum(-1).mean()
-            actor_flat.zero_grad()
-            actor_loss.backward(inputs=actor_flat.parameters)
-            actor_optimizer.step()
-
+        for rows in buffer.sample(config.batch_size, config.gradient_steps):
+            critic_loss, critic_gradient = critic_loss_and_gradient(rows)
+            critic_optimizer.step(critic_gradient)
+            actor_optimizer.step(actor_gradient(rows))
             soft_update(critic_target_flat, critic_flat, config.tau)
             soft_update(actor_target_flat, actor_flat, config.tau)
             gradient_updates += 1
@@ -343,6 +420,7 @@ def train(
         "env_steps": vector_steps * config.num_envs,
         "gradient_updates": gradient_updates,
         "wall_s": wall_s,
+        "compile_s": compile_s,
         "steps_per_second": vector_steps * config.num_envs / wall_s,
         "episode_returns": episode_returns,
         "critic_losses": critic_losses,

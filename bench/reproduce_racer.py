@@ -185,6 +185,7 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
         layer_norm=args.ddpg_layer_norm,
         action_smoothness=args.ddpg_action_smoothness,
         eval_every=args.ddpg_eval_every,
+        compile_updates=True,
         seed=args.seed,
         device="auto",
     )

@@ -138,6 +138,7 @@ def speed_repeats(args: argparse.Namespace, base: dict[str, Any]) -> dict[str, l
         ours["ours_equal"] = DDPGConfig(
             num_envs=args.num_envs, gradient_steps=args.num_envs, **short
         )
+    short.pop("compile_updates")
     speeds: dict[str, list[float]] = {key: [] for key in (*ours, "sb3")}
     for repeat in range(args.speed_repeats):
         for key, config in ours.items():
@@ -177,10 +178,16 @@ def main() -> None:
         "--seeds", type=int, default=3, help="training runs per implementation (seeds 0, 1, ...)"
     )
     parser.add_argument("--speed-repeats", type=int, default=3)
-    parser.add_argument("--speed-steps", type=int, default=3_000)
+    parser.add_argument("--speed-steps", type=int, default=10_000)
     parser.add_argument("--noise", type=float, default=0.2, help="exploration noise σ")
     parser.add_argument("--pedal-bias", type=float, default=0.3, help="pedal noise mean")
     parser.add_argument("--layer-norm", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument(
+        "--compile",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="compile our update's gradient computations (DDPGConfig.compile_updates)",
+    )
     parser.add_argument("--output", default="docs/benchmarks.md")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -195,6 +202,7 @@ def main() -> None:
         exploration_noise=args.noise,
         exploration_bias=(0.0, args.pedal_bias),
         device="cpu",
+        compile_updates=args.compile,
     )
     # (implementation, seed) → the run's metrics and the final policy's scores
     runs: dict[tuple[str, int], tuple[dict[str, float], ScoreSummary]] = {}
@@ -204,7 +212,9 @@ def main() -> None:
             DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **seeded)
         )
         print(f"ours seed {seed}: {ours_metrics['steps_per_second']:.0f} steps/s", flush=True)
-        sb3_actor, sb3_metrics = run_sb3(DDPGConfig(num_envs=1, gradient_steps=1, **seeded))
+        sb3_actor, sb3_metrics = run_sb3(
+            DDPGConfig(num_envs=1, gradient_steps=1, **{**seeded, "compile_updates": False})
+        )
         print(f"SB3 seed {seed}: {sb3_metrics['steps_per_second']:.0f} steps/s", flush=True)
         for key, actor, metrics in (
             ("ours", ours_policy, ours_metrics),
@@ -225,6 +235,11 @@ def main() -> None:
     }
 
     speeds = speed_repeats(args, base)
+    # The long runs' speed with the compilation counted as training time.
+    whole_run_ratio = statistics.mean(
+        args.steps / (runs["ours", seed][0]["wall_s"] + runs["ours", seed][0]["compile_s"])
+        for seed in range(args.seeds)
+    ) / statistics.mean(runs["sb3", seed][0]["steps_per_second"] for seed in range(args.seeds))
     ratio = statistics.median(speeds["ours"]) / statistics.median(speeds["sb3"])
     equal_ratio = (
         statistics.median(speeds["ours_equal"]) / statistics.median(speeds["sb3"])
@@ -247,15 +262,16 @@ def main() -> None:
         f"{args.eval_episodes} racer episodes of 60 s (score = mean metres per 5 s window, 0 for "
         "a window with a crash or off-track).",
         "",
-        "| implementation | seed | steps/s | gradient updates | wall s | score avg | std | min "
-        "| max |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| implementation | seed | steps/s | gradient updates | wall s | compile s | score avg "
+        "| std | min | max |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (key, seed), (metrics, summary) in sorted(runs.items()):
         lines.append(
             f"| {names[key]} | {seed} | {metrics['steps_per_second']:,.0f} | "
             f"{metrics['gradient_updates']:,.0f} | {metrics['wall_s']:,.0f} | "
-            f"{summary.average:.1f} | {summary.std:.1f} | {summary.min:.1f} | {summary.max:.1f} |"
+            f"{metrics.get('compile_s', 0.0):.0f} | {summary.average:.1f} | {summary.std:.1f} | "
+            f"{summary.min:.1f} | {summary.max:.1f} |"
         )
     lines += ["", "Mean over seeds of the average score:", ""]
     for key, name in names.items():
@@ -266,7 +282,8 @@ def main() -> None:
         "",
         f"Speed, {args.speed_repeats} interleaved repeats of {args.speed_steps:,} steps each "
         "(1,024 random steps, then learning; medians, min–max), so that both see the same "
-        "machine load:",
+        "machine load; ours' steps/s leave out its compilation, which the long runs above "
+        "count:",
         "",
         "| implementation | updates per env step | steps/s (median) | min–max |",
         "|---|---|---|---|",
@@ -286,9 +303,11 @@ def main() -> None:
     lines += [
         "",
         f"Speed ratio ours / SB3: **{ratio:.1f}×** (target ≥ 3× at an equal or better score); "
-        f"at an equal number of updates {equal_ratio:.1f}×. Final score, mean over "
-        f"{args.seeds} seed(s): ours {mean_score['ours']:.1f}, SB3 {mean_score['sb3']:.1f} "
-        f"({score_verdict(runs, args.seeds)})"
+        f"at an equal number of updates {equal_ratio:.1f}×; over the long runs above, with our "
+        f"compilation counted as training time (the 'compile s' column: "
+        f"{'on' if args.compile else 'off'}, `--compile`), {whole_run_ratio:.1f}×. Final score, "
+        f"mean over {args.seeds} seed(s): ours {mean_score['ours']:.1f}, SB3 "
+        f"{mean_score['sb3']:.1f} ({score_verdict(runs, args.seeds)})"
         + (
             "; neither policy drives yet at this budget, so the scores say nothing about "
             "which learns better."

@@ -12,8 +12,16 @@ import pytest
 import torch
 from torch import nn
 
-from agents.ddpg import DDPGConfig, FlatAdam, ReplayBuffer, soft_update, train
-from agents.networks import FlatParameters
+from agents.ddpg import (
+    Critic,
+    DDPGConfig,
+    DDPGGradients,
+    FlatAdam,
+    ReplayBuffer,
+    soft_update,
+    train,
+)
+from agents.networks import FlatParameters, MLPPasses, build_network, mlp_spec
 from agents.policy import Policy, load_policy, save_policy
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -32,11 +40,13 @@ def test_soft_update_moves_targets_a_fraction_tau_towards_the_source() -> None:
         torch.testing.assert_close(new, learned)
 
 
-def test_flat_parameters_collect_every_gradient_and_flat_adam_steps_as_torch_adam() -> None:
+def test_flat_parameters_view_the_weights_and_flat_adam_steps_as_torch_adam() -> None:
     torch.manual_seed(0)
     reference = nn.Sequential(nn.Linear(4, 8), nn.LayerNorm(8), nn.ReLU(), nn.Linear(8, 2))
     flat_net = copy.deepcopy(reference)
     flat = FlatParameters(flat_net)
+    # The module's parameters are views of the flat tensor.
+    assert flat_net[0].weight.data_ptr() == flat.data.data_ptr()
     torch_adam = torch.optim.Adam(reference.parameters(), lr=1e-2)
     ours = FlatAdam(flat, lr=1e-2)
     initial = flat.data.clone()
@@ -44,16 +54,123 @@ def test_flat_parameters_collect_every_gradient_and_flat_adam_steps_as_torch_ada
         inputs = torch.randn(16, 4, generator=torch.Generator().manual_seed(step))
         torch_adam.zero_grad()
         reference(inputs).square().mean().backward()
-        flat.zero_grad()
+        flat_net.zero_grad()
         flat_net(inputs).square().mean().backward()
-        # Autograd wrote into the flat gradient, not into fresh tensors of its own.
-        expected = torch.cat([param.grad.reshape(-1) for param in reference.parameters()])
-        torch.testing.assert_close(flat.grad, expected)
         torch_adam.step()
-        ours.step()
+        ours.step(torch.cat([param.grad.reshape(-1) for param in flat_net.parameters()]))
     for learned, expected in zip(flat_net.parameters(), reference.parameters(), strict=True):
         torch.testing.assert_close(learned, expected)
     assert not torch.allclose(flat.data, initial)  # both stepped: the comparison is not vacuous
+
+
+@pytest.mark.parametrize(
+    ("hidden_sizes", "layer_norm", "output_activation", "input_scale"),
+    [((8, 8), True, "tanh", 1.0), ((8, 8), False, None, 1.0), ((6,), True, None, 0.5)],
+)
+def test_mlp_passes_give_autograds_gradients(
+    hidden_sizes: tuple[int, ...],
+    layer_norm: bool,
+    output_activation: str | None,
+    input_scale: float,
+) -> None:
+    torch.manual_seed(0)
+    spec = mlp_spec(5, 3, hidden_sizes, input_scale=input_scale, layer_norm=layer_norm,
+                    output_activation=output_activation)  # fmt: skip
+    network = build_network(spec)
+    inputs = torch.randn(32, 5, requires_grad=True)
+    grad_outputs = torch.randn(32, 3)
+    outputs = network(inputs)
+    outputs.backward(grad_outputs)
+    expected = torch.cat([param.grad.reshape(-1) for param in network.parameters()])
+
+    passes = MLPPasses(network)
+    with torch.no_grad():
+        manual_outputs, tape = passes.forward(inputs)
+        input_grad, parameter_grad = passes.backward(
+            tape, manual_outputs, grad_outputs, input_grad=True
+        )
+    torch.testing.assert_close(manual_outputs, outputs)
+    torch.testing.assert_close(input_grad, inputs.grad)
+    torch.testing.assert_close(parameter_grad, expected)
+    assert parameter_grad.abs().min() < parameter_grad.abs().max()  # not all zeros or constant
+
+
+def test_mlp_passes_refuse_dropout() -> None:
+    with pytest.raises(ValueError, match="dropout"):
+        MLPPasses(build_network(mlp_spec(4, 2, (8,), dropout=0.5)))
+
+
+def _ddpg_networks(seed: int = 0) -> tuple[nn.Module, Critic, nn.Module, Critic]:
+    torch.manual_seed(seed)
+    actor = build_network(mlp_spec(6, 2, (16, 16), output_activation="tanh", layer_norm=True))
+    critic = Critic(6, 2, (16, 16), layer_norm=True)
+    actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
+    with torch.no_grad():  # targets that differ from the learned networks, as after training
+        for param in [*actor_target.parameters(), *critic_target.parameters()]:
+            param.add_(0.1 * torch.randn_like(param))
+    return actor, critic, actor_target, critic_target
+
+
+def _replay_rows(batch: int, seed: int) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    obs, next_obs = (
+        torch.randn(batch, 6, generator=generator),
+        torch.randn(batch, 6, generator=generator),
+    )
+    actions = torch.rand(batch, 2, generator=generator) * 2 - 1
+    rewards = torch.randn(batch, 1, generator=generator)
+    terminated = (torch.rand(batch, 1, generator=generator) < 0.3).float()
+    return torch.cat([obs, actions, rewards, next_obs, terminated], dim=1)
+
+
+@pytest.mark.parametrize("action_smoothness", [0.0, 0.7])
+def test_ddpg_gradients_are_the_gradients_of_ddpgs_losses(action_smoothness: float) -> None:
+    actor, critic, actor_target, critic_target = _ddpg_networks()
+    widths = (6, 2, 1, 6, 1)
+    gradients = DDPGGradients(actor, critic, actor_target, critic_target, widths, 0.9,
+                              action_smoothness)  # fmt: skip
+    rows = _replay_rows(64, seed=1)
+    obs, actions, rewards, next_obs, terminated = torch.split(rows, widths, dim=1)
+
+    with torch.no_grad():
+        target = rewards[:, 0] + 0.9 * (1 - terminated[:, 0]) * critic_target(
+            next_obs, actor_target(next_obs)
+        )
+    critic_loss = nn.functional.mse_loss(critic(obs, actions), target)
+    critic_loss.backward()
+    expected_critic = torch.cat([param.grad.reshape(-1) for param in critic.parameters()])
+    loss, critic_gradient = gradients.critic_loss_and_gradient(rows)
+    torch.testing.assert_close(loss, critic_loss.detach())
+    torch.testing.assert_close(critic_gradient, expected_critic)
+
+    actor_loss = -critic(obs, actor(obs)).mean()
+    if action_smoothness:
+        change = actor(obs) - actor(next_obs)
+        actor_loss = actor_loss + action_smoothness * change.square().sum(-1).mean()
+    actor_grads = torch.autograd.grad(actor_loss, list(actor.parameters()))
+    expected_actor = torch.cat([grad.reshape(-1) for grad in actor_grads])
+    torch.testing.assert_close(gradients.actor_gradient(rows), expected_actor)
+
+
+def test_compiled_ddpg_gradients_follow_the_weights_as_they_change() -> None:
+    actor, critic, actor_target, critic_target = _ddpg_networks()
+    gradients = DDPGGradients(actor, critic, actor_target, critic_target, (6, 2, 1, 6, 1), 0.99,
+                              0.0)  # fmt: skip
+    compiled_critic = torch.compile(gradients.critic_loss_and_gradient, dynamic=False)
+    compiled_actor = torch.compile(gradients.actor_gradient, dynamic=False)
+    critic_flat, actor_flat = FlatParameters(critic), FlatParameters(actor)
+    critic_optimizer, actor_optimizer = FlatAdam(critic_flat, 1e-2), FlatAdam(actor_flat, 1e-2)
+    for step in range(3):
+        rows = _replay_rows(32, seed=step)
+        loss, critic_gradient = compiled_critic(rows)
+        eager_loss, eager_critic_gradient = gradients.critic_loss_and_gradient(rows)
+        torch.testing.assert_close(loss, eager_loss)
+        torch.testing.assert_close(critic_gradient, eager_critic_gradient)
+        critic_optimizer.step(critic_gradient)
+        actor_gradient = compiled_actor(rows)
+        torch.testing.assert_close(actor_gradient, gradients.actor_gradient(rows))
+        # The weights move between calls: a compiled function that froze them would drift apart.
+        actor_optimizer.step(actor_gradient)
 
 
 def test_replay_buffer_overwrites_the_oldest_transitions() -> None:
