@@ -303,7 +303,8 @@ def train(
 
     `on_episode(env_steps, episode_return)` is called for each episode a car finishes.
     `evaluate(policy)` scores a copy of the current actor every `config.eval_every` env steps
-    (and once at the end); the best-scoring actor is the one returned.
+    (and once at the end); the best-scoring actor is the one returned. The metrics' `wall_s`
+    and `steps_per_second` leave out the evaluations and the compilation (`compile_s`).
     """
     device = resolve_device(config.device)
     rng = np.random.default_rng(config.seed)
