@@ -76,6 +76,9 @@ from agents.policy import Policy
 from agents.trpo import TRPO, GaussianPolicy, RolloutCollector, TRPOConfig
 from games import GAMES, GameSpec
 
+MIN_BC_STD = 0.05
+"""Floor of the policy's σ after a behaviour-cloning warm start (a deterministic demonstrator's
+residuals can be near zero, and TRPO still needs to explore)."""
 MIN_FEATURE_STD = 1e-2
 """Floor of the per-feature standard deviation the discriminator standardises with."""
 
@@ -261,7 +264,8 @@ def behaviour_cloning_warm_start(
     generator: torch.Generator,
 ) -> float:
     """Regress the policy's mean on α·(teacher's actions) and (1 − α)·(human's actions), both
-    sources in every batch (absorbing pairs left out); returns the last loss.
+    sources in every batch (absorbing pairs left out), then set its σ to the residuals' RMS;
+    returns the last loss.
 
     A CPU-budget shortcut, off by default: it starts the adversarial phase near the
     demonstrators instead of at a car that does not move, which the paper's 5e6 GAIL steps
@@ -283,6 +287,18 @@ def behaviour_cloning_warm_start(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+    if sources and config.bc_warm_start_steps > 0:
+        # The Gaussian's maximum-likelihood spread around the fitted mean: the residuals' RMS per
+        # action dimension, α-weighted like the mean. Left at its initial σ, a policy whose mean
+        # now drives like the demonstrators would explore with σ ≈ 0.6 in the unit box, crash,
+        # and unlearn the warm start in the first adversarial iterations.
+        with torch.no_grad():
+            squared = sum(
+                weight
+                * (policy.mean(pairs.obs.to(device)) - pairs.actions.to(device)).square().mean(0)
+                for weight, pairs in sources
+            ) / sum(weight for weight, _ in sources)
+            policy.log_std.copy_(squared.sqrt().clamp(min=MIN_BC_STD).log())
     return loss.item()
 
 

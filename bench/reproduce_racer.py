@@ -63,13 +63,13 @@ and 90 on the scored episodes (per-episode spread about 24)."""
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--demo-episodes", type=int, default=100)
-    parser.add_argument("--teacher-episodes", type=int, default=20)
+    parser.add_argument("--teacher-episodes", type=int, default=100)
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--ddpg-steps", type=int, default=400_000)
     parser.add_argument("--ddpg-num-envs", type=int, default=8)
     parser.add_argument("--gail-steps", type=int, default=1_500_000)
     parser.add_argument(
-        "--bc-steps", type=int, default=2_000, help="behaviour-cloning warm start of the students"
+        "--bc-steps", type=int, default=20_000, help="behaviour-cloning warm start of the students"
     )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
     parser.add_argument("--ddpg-gradient-steps", type=int, default=8)

@@ -249,6 +249,11 @@ def test_behaviour_cloning_warm_start_fits_the_alpha_weighted_demonstrators() ->
     # The α-weighted squared error is least at the α-weighted mean of the two sources' actions.
     expected = 0.75 * float(teacher.actions.mean()) + 0.25 * float(human.actions.mean())
     assert mean == pytest.approx(expected, abs=0.05)
+    # σ is the residuals' α-weighted RMS around that mean (about 0.46 here, not the initial 1).
+    variance = 0.75 * float(np.mean(np.square(teacher.actions - mean))) + 0.25 * float(
+        np.mean(np.square(human.actions - mean))
+    )
+    assert policy.log_std.exp().item() == pytest.approx(variance**0.5, rel=1e-3)
 
 
 def test_train_refuses_missing_demonstrations_and_bad_alpha() -> None:
