@@ -455,8 +455,9 @@ def write_results(
         f"{teacher_origin} (paper: 1e7 steps); τ_RL: {args.teacher_episodes} episodes of its "
         f"deterministic policy. GAIL and the hybrids: TRPO generator, {args.gail_steps:,} steps "
         f"each (paper: 5e6 and 7.5e6) after a warm start of {args.bc_steps:,} steps of "
-        "behaviour cloning on the same α-weighted demonstrators (a CPU-budget shortcut the "
-        f"paper does not use), KL bound {config.trpo.max_kl}, discriminator Adam lr "
+        "behaviour cloning on the same α-weighted demonstrators (the Gaussian's mean by "
+        "regression, its σ from the residuals; a CPU-budget shortcut the paper does not use), "
+        f"KL bound {config.trpo.max_kl}, discriminator Adam lr "
         f"{config.discriminator_lr}. "
         + (
             f"Each student is evaluated every {args.gail_eval_every:,} steps on the "

@@ -312,3 +312,27 @@ def test_action_smoothness_makes_consecutive_actions_closer() -> None:
     assert smooth_change < 0.5 * plain_change, (smooth_change, plain_change)
     with pytest.raises(ValueError, match="action_smoothness"):
         DDPGConfig(action_smoothness=-1.0)
+
+
+def test_compiled_updates_train_the_same_actor_as_eager_ones() -> None:
+    config = DDPGConfig(
+        env_id="Pendulum-v1",
+        num_envs=2,
+        total_steps=300,
+        learning_starts=200,
+        batch_size=32,
+        hidden_sizes=(16, 16),
+        layer_norm=True,
+        device="cpu",
+    )
+    eager, eager_metrics = train(config)
+    compiled, compiled_metrics = train(DDPGConfig(**{**config.__dict__, "compile_updates": True}))
+    assert eager_metrics["compile_s"] == 0.0 < compiled_metrics["compile_s"]
+    assert compiled_metrics["gradient_updates"] == eager_metrics["gradient_updates"] == 50
+    untrained, _ = train(DDPGConfig(**{**config.__dict__, "total_steps": 4}))
+    observations = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
+    # Fused kernels round differently, so the two drift apart by rounding only: far less than
+    # fifty updates moved either from its start.
+    drift = np.abs(compiled.act(observations) - eager.act(observations)).max()
+    learned = np.abs(eager.act(observations) - untrained.act(observations)).max()
+    assert drift < 1e-3 < learned, (drift, learned)
