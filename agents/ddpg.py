@@ -100,9 +100,9 @@ class DDPGConfig:
     return swings between nearby updates, so the last actor is a lottery ticket."""
     compile_updates: bool = False
     """Compile the update's gradient computations with `torch.compile` (its default inductor
-    backend: fused C++ loops on a CPU, which needs a C++ compiler at run time). About 25 s of
-    compilation at the start of a run buys about a quarter off each update on a CPU core
-    (docs/benchmarks.md); off for short runs."""
+    backend: fused C++ loops on a CPU, which needs a C++ compiler at run time). 4–9 s of
+    compilation before the first update bought 1.2x the training steps/s on the racer on a CPU
+    core (docs/benchmarks.md); off for short runs."""
     seed: int = 0
     device: str = "auto"
 
@@ -215,15 +215,9 @@ class ReplayBuffer:
         self.position = (self.position + len(rows)) % self.capacity
         self.size = min(self.size + len(rows), self.capacity)
 
-    def fields(self, rows: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """obs, actions, rewards, next_obs, terminated of `rows` (views, rewards and terminated
-        as vectors)."""
-        obs, actions, rewards, next_obs, terminated = torch.split(rows, self.widths, dim=-1)
-        return obs, actions, rewards.squeeze(-1), next_obs, terminated.squeeze(-1)
-
     def sample(self, batch_size: int, batches: int = 1) -> torch.Tensor:
         """`batches` batches of `batch_size` rows drawn uniformly with replacement, gathered at
-        once: shape (batches, batch_size, row width); `fields` splits one."""
+        once: shape (batches, batch_size, row width); `torch.split(rows, widths, -1)` splits one."""
         index = torch.randint(0, self.size, (batches * batch_size,), device=self.device)
         return self.rows.index_select(0, index).view(batches, batch_size, -1)
 
@@ -236,8 +230,7 @@ class DDPGGradients:
       parameters;
     - `actor_gradient(rows)`: the gradient of the actor's loss −E[Q(s, μ(s))] (plus
       λ_T·E‖μ(s) − μ(s′)‖² with `action_smoothness`) with respect to the actor's parameters,
-      through the critic as it
-      is now (the update steps the critic first, as SB3's DDPG does).
+      through the critic as it is now (the update steps the critic first, as SB3's DDPG does).
 
     Both read the networks' current parameters, so `torch.compile` can compile each once and
     the optimiser steps between calls are seen by the next call.

@@ -138,7 +138,6 @@ def speed_repeats(args: argparse.Namespace, base: dict[str, Any]) -> dict[str, l
         ours["ours_equal"] = DDPGConfig(
             num_envs=args.num_envs, gradient_steps=args.num_envs, **short
         )
-    short.pop("compile_updates")
     speeds: dict[str, list[float]] = {key: [] for key in (*ours, "sb3")}
     for repeat in range(args.speed_repeats):
         for key, config in ours.items():
@@ -212,9 +211,7 @@ def main() -> None:
             DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **seeded)
         )
         print(f"ours seed {seed}: {ours_metrics['steps_per_second']:.0f} steps/s", flush=True)
-        sb3_actor, sb3_metrics = run_sb3(
-            DDPGConfig(num_envs=1, gradient_steps=1, **{**seeded, "compile_updates": False})
-        )
+        sb3_actor, sb3_metrics = run_sb3(DDPGConfig(num_envs=1, gradient_steps=1, **seeded))
         print(f"SB3 seed {seed}: {sb3_metrics['steps_per_second']:.0f} steps/s", flush=True)
         for key, actor, metrics in (
             ("ours", ours_policy, ours_metrics),

@@ -179,15 +179,15 @@ def test_replay_buffer_overwrites_the_oldest_transitions() -> None:
         values = np.arange(start, start + 3, dtype=np.float32)
         buffer.add(values[:, None], values[:, None], values, values[:, None], values > 7)
     assert buffer.size == 5
-    _, _, stored_rewards, _, _ = buffer.fields(buffer.rows)
-    assert sorted(stored_rewards.tolist()) == [4.0, 5.0, 6.0, 7.0, 8.0]
+    _, _, stored_rewards, _, _ = torch.split(buffer.rows, buffer.widths, dim=-1)
+    assert sorted(stored_rewards[:, 0].tolist()) == [4.0, 5.0, 6.0, 7.0, 8.0]
     batches = buffer.sample(64, batches=3)
     assert batches.shape == (3, 64, 5)
     for batch in batches:
-        obs, actions, rewards, next_obs, terminated = buffer.fields(batch)
-        torch.testing.assert_close(obs[:, 0], rewards)
-        torch.testing.assert_close(actions[:, 0], rewards)
-        torch.testing.assert_close(next_obs[:, 0], rewards)
+        obs, actions, rewards, next_obs, terminated = torch.split(batch, buffer.widths, dim=-1)
+        torch.testing.assert_close(obs, rewards)
+        torch.testing.assert_close(actions, rewards)
+        torch.testing.assert_close(next_obs, rewards)
         torch.testing.assert_close(terminated, (rewards > 7).float())
 
 
@@ -266,17 +266,21 @@ def test_training_returns_the_best_evaluated_actor_not_the_last() -> None:
     assert policy.metadata["checkpoint"] == {"env_steps": 600, "selection_score": 5.0}
 
 
-def test_layer_normalised_networks_train_and_round_trip(tmp_path: Path) -> None:
-    config = DDPGConfig(
+def _tiny_layer_normalised_config(total_steps: int) -> DDPGConfig:
+    return DDPGConfig(
         env_id="Pendulum-v1",
         num_envs=2,
-        total_steps=400,
+        total_steps=total_steps,
         learning_starts=200,
         batch_size=32,
         hidden_sizes=(16, 16),
         layer_norm=True,
         device="cpu",
     )
+
+
+def test_layer_normalised_networks_train_and_round_trip(tmp_path: Path) -> None:
+    config = _tiny_layer_normalised_config(total_steps=400)
     policy, _ = train(config)
     assert sum(isinstance(module, nn.LayerNorm) for module in policy.network.modules()) == 2
     save_policy(policy, tmp_path / "ddpg.pt")
@@ -315,16 +319,7 @@ def test_action_smoothness_makes_consecutive_actions_closer() -> None:
 
 
 def test_compiled_updates_train_the_same_actor_as_eager_ones() -> None:
-    config = DDPGConfig(
-        env_id="Pendulum-v1",
-        num_envs=2,
-        total_steps=300,
-        learning_starts=200,
-        batch_size=32,
-        hidden_sizes=(16, 16),
-        layer_norm=True,
-        device="cpu",
-    )
+    config = _tiny_layer_normalised_config(total_steps=300)
     eager, eager_metrics = train(config)
     compiled, compiled_metrics = train(DDPGConfig(**{**config.__dict__, "compile_updates": True}))
     assert eager_metrics["compile_s"] == 0.0 < compiled_metrics["compile_s"]
