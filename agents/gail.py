@@ -69,7 +69,7 @@ import torch
 from torch import nn
 
 from agents.bot_demos import play_bot
-from agents.continuous import action_to_unit, make_vector_env
+from agents.continuous import action_to_unit, make_vector_env, unit_to_action
 from agents.evaluate import CheckpointSelection
 from agents.networks import build_network, mlp_spec
 from agents.policy import Policy
@@ -446,12 +446,25 @@ def record_policy_demonstrations(
     num_episodes: int,
     seed: int = 0,
     env_kwargs: Mapping[str, Any] | None = None,
+    action_noise: float = 0.0,
 ) -> Recording:
-    """τ_RL: roll out a (teacher) policy's deterministic actions for `num_episodes` episodes."""
+    """τ_RL: roll out a (teacher) policy for `num_episodes` episodes.
+
+    `action_noise` σ > 0 adds N(0, σ²) to every action in the unit box (clipped to it) before it
+    is executed, and the executed action is what is recorded: the teacher becomes a stochastic
+    demonstrator. A deterministic teacher's pairs lie on the curve a = μ(s), which a
+    discriminator tells from any Gaussian student by the student's spread alone, whatever it
+    drives like; and its trajectories never leave the line it races, so a student imitating it
+    has never seen the way back from its own errors (the noise injection of DART, Laskey et al.
+    2017). 0 records the deterministic policy.
+    """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be at least 1, got {num_episodes}")
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     env = gym.make(env_id, **dict(env_kwargs or {}))
     policy.check_env(env)
+    noise = np.random.default_rng(seed)
     spec = next((game for game in GAMES.values() if game.env_id == env_id), None)
     observations: list[np.ndarray] = []
     actions: list[np.ndarray] = []
@@ -464,6 +477,11 @@ def record_policy_demonstrations(
         done = False
         while not done:
             action = policy.act(observation)
+            if action_noise > 0:
+                unit = action_to_unit(action, env.action_space)
+                action = unit_to_action(
+                    unit + noise.normal(0.0, action_noise, unit.shape), env.action_space
+                )
             observations.append(observation)
             actions.append(action_to_unit(action, env.action_space))
             observation, reward, terminated, truncated, info = env.step(action)

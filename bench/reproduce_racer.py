@@ -71,6 +71,12 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument(
         "--bc-steps", type=int, default=20_000, help="behaviour-cloning warm start of the students"
     )
+    parser.add_argument(
+        "--teacher-noise",
+        type=float,
+        default=0.0,
+        help="σ of the Gaussian noise on the teacher's actions while τ_RL is recorded (unit box)",
+    )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
     parser.add_argument("--ddpg-gradient-steps", type=int, default=8)
     parser.add_argument("--ddpg-noise", type=float, default=0.2, help="exploration noise σ")
@@ -89,6 +95,13 @@ def parse_args() -> argparse.Namespace:
         type=float,
         default=0.0,
         help="weight of the teacher's temporal action smoothness term (CAPS; 0: plain DDPG)",
+    )
+    parser.add_argument(
+        "--ddpg-compile",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="compile the teacher's updates (agents.ddpg compile_updates); --no-ddpg-compile "
+        "trains bitwise like the eager trainer",
     )
     parser.add_argument(
         "--ddpg-eval-every",
@@ -185,7 +198,7 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
         layer_norm=args.ddpg_layer_norm,
         action_smoothness=args.ddpg_action_smoothness,
         eval_every=args.ddpg_eval_every,
-        compile_updates=True,
+        compile_updates=args.ddpg_compile,
         seed=args.seed,
         device="auto",
     )
@@ -321,8 +334,9 @@ def main() -> None:
     rows["DDPG (RL)"] = evaluate(teacher, args.eval_episodes)
     print("ddpg", rows["DDPG (RL)"], flush=True)
     teacher_demos = gail.record_policy_demonstrations(
-        teacher, ENV_ID, args.teacher_episodes, seed=args.seed
+        teacher, ENV_ID, args.teacher_episodes, seed=args.seed, action_noise=args.teacher_noise
     )
+    rows["DDPG's τ_RL (recorded episodes)"] = summarize_scores(teacher_demos.episode_scores)
 
     styles = {
         "Demonstrator (humanlike bot)": SteeringStyle.of(human_eval.demos.actions, racer.fps),
@@ -435,6 +449,7 @@ def write_results(
             for name, value in (
                 ("demo_episodes", args.demo_episodes),
                 ("teacher_episodes", args.teacher_episodes),
+                ("teacher_noise", args.teacher_noise),
                 ("eval_episodes", args.eval_episodes),
                 ("ddpg_steps", None if args.teacher else args.ddpg_steps),
                 ("gail_steps", args.gail_steps),
@@ -453,7 +468,14 @@ def write_results(
         f"{args.demo_episodes} episodes of 60 s ({human_transitions:,} transitions; the paper: "
         f"220 episodes, 792,000 transitions). DDPG teacher "
         f"{teacher_origin} (paper: 1e7 steps); τ_RL: {args.teacher_episodes} episodes of its "
-        f"deterministic policy. GAIL and the hybrids: TRPO generator, {args.gail_steps:,} steps "
+        + (
+            f"policy with Gaussian noise σ {args.teacher_noise} on its actions in the unit box "
+            "(the executed, noisy actions are the demonstrations; the row 'DDPG's τ_RL' scores "
+            "them). "
+            if args.teacher_noise
+            else "deterministic policy. "
+        )
+        + f"GAIL and the hybrids: TRPO generator, {args.gail_steps:,} steps "
         f"each (paper: 5e6 and 7.5e6) after a warm start of {args.bc_steps:,} steps of "
         "behaviour cloning on the same α-weighted demonstrators (the Gaussian's mean by "
         "regression, its σ from the residuals; a CPU-budget shortcut the paper does not use), "

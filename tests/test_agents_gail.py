@@ -18,6 +18,7 @@ from agents.gail import (
     hybrid_discriminator_loss,
     learned_rewards,
     pairs_with_absorbing,
+    record_policy_demonstrations,
     train,
 )
 from agents.policy import Policy
@@ -191,6 +192,61 @@ class _ActionMatchingEnv(gym.Env[np.ndarray, np.ndarray]):
 ACTION_MATCHING_ID = "tests/ActionMatching-v0"
 if ACTION_MATCHING_ID not in gym.registry:
     gym.register(ACTION_MATCHING_ID, entry_point=_ActionMatchingEnv)
+
+
+class _ActionEchoEnv(_ActionMatchingEnv):
+    """Shows the agent the action it executed last, so a test can see what was executed."""
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        _, reward, terminated, truncated, info = super().step(action)
+        return np.array([action[0], 0.0], np.float32), reward, terminated, truncated, info
+
+
+ACTION_ECHO_ID = "tests/ActionEcho-v0"
+if ACTION_ECHO_ID not in gym.registry:
+    gym.register(ACTION_ECHO_ID, entry_point=_ActionEchoEnv)
+
+
+def _untrained_policy(env_id: str) -> Policy:
+    torch.manual_seed(0)
+    env = gym.make(env_id)
+    learner = TRPO(
+        TRPOConfig(env_id=env_id, hidden_sizes=(8,), device="cpu"),
+        env.observation_space,
+        env.action_space,
+    )
+    return learner.as_policy(env_id, env.observation_space, env.action_space, "trpo", {})
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.3])
+def test_teacher_demonstrations_record_the_noisy_actions_they_execute(noise: float) -> None:
+    teacher = _untrained_policy(ACTION_ECHO_ID)
+    recording = record_policy_demonstrations(teacher, ACTION_ECHO_ID, 4, action_noise=noise)
+    demos = recording.demos
+    assert len(demos.actions) == 4 * 50
+    # Each step's observation echoes the previous step's executed action: the recorded one.
+    for episode in range(4):
+        steps = slice(episode * 50, (episode + 1) * 50)
+        np.testing.assert_allclose(
+            demos.observations[steps][1:, 0], demos.actions[steps][:-1, 0], atol=1e-6
+        )
+    clean = teacher.act(demos.observations)[:, 0]
+    residuals = demos.actions[:, 0] - clean
+    if noise == 0.0:
+        np.testing.assert_allclose(residuals, 0.0, atol=1e-6)
+    else:
+        assert residuals.std() == pytest.approx(noise, rel=0.15)
+        assert abs(residuals.mean()) < 0.1
+        assert np.all(np.abs(demos.actions) <= 1.0)
+    again = record_policy_demonstrations(teacher, ACTION_ECHO_ID, 4, action_noise=noise)
+    np.testing.assert_array_equal(again.demos.actions, demos.actions)
+
+
+def test_teacher_demonstrations_refuse_negative_noise() -> None:
+    with pytest.raises(ValueError, match="action_noise"):
+        record_policy_demonstrations(
+            _untrained_policy(ACTION_ECHO_ID), ACTION_ECHO_ID, 1, action_noise=-0.1
+        )
 
 
 def _gaussian_demos(mean: float, seed: int, count: int = 2_000) -> Demonstrations:
