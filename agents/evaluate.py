@@ -189,6 +189,11 @@ class CheckpointSelection:
         if env_steps // self.every > (env_steps - steps) // self.every:
             self._evaluate(env_steps, current_policy())
 
+    def evaluate_now(self, env_steps: int, current_policy: Callable[[], Policy]) -> None:
+        """Evaluate the current policy whatever the step count (e.g. a warm start, at 0)."""
+        if self.evaluate is not None:
+            self._evaluate(env_steps, current_policy())
+
     def finish(self, env_steps: int, current_policy: Callable[[], Policy]) -> Policy:
         """Evaluate the final policy (unless just done) and return the best; without
         `evaluate`, the final policy."""

@@ -134,6 +134,9 @@ class GAILConfig:
     """Policy samples per discriminator batch; each batch also draws as many samples from each
     demonstrator with a positive weight."""
     reward_clip: float = 10.0
+    gradient_penalty: float = 0.0
+    """Weight λ of the discriminator's gradient penalty (`gradient_penalty`; DAC uses 10). The
+    paper trains an unregularised discriminator: 0."""
     bc_warm_start_steps: int = 0
     """Gradient steps of behaviour cloning before the adversarial phase (0: none, as in plain
     GAIL). Each step regresses the policy's mean on both demonstrators, α-weighted like Eq. (1)."""
@@ -142,11 +145,14 @@ class GAILConfig:
     eval_every: int = 0
     """Environment steps between evaluations of the mean-action policy (0: none). With an
     `evaluate` callback, `train` returns the best evaluated policy rather than the last one: the
-    adversarial game does not converge to a point, and the student's score drifts with it."""
+    adversarial game does not converge to a point, and the student's score drifts with it. A
+    behaviour-cloning warm start is evaluated too, as the iterate of 0 env steps."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.alpha <= 1.0:
             raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
+        if self.gradient_penalty < 0:
+            raise ValueError(f"gradient_penalty must be >= 0, got {self.gradient_penalty}")
         if self.reward_clip <= 0:
             raise ValueError(f"reward_clip must be positive, got {self.reward_clip}")
         if self.discriminator_batch_size < 1 or self.discriminator_epochs < 1:
@@ -208,11 +214,17 @@ class Discriminator(nn.Module):
         self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
         self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
 
-    def logits(self, pairs: PairBatch) -> torch.Tensor:
+    def features(self, pairs: PairBatch) -> torch.Tensor:
+        """The network's inputs: standardised observation, action, absorbing indicator."""
         real = 1.0 - pairs.absorbing[:, None]
         obs = (pairs.obs - self.obs_mean) / self.obs_std * real
-        features = torch.cat([obs, pairs.actions * real, pairs.absorbing[:, None]], dim=-1)
+        return torch.cat([obs, pairs.actions * real, pairs.absorbing[:, None]], dim=-1)
+
+    def logits_of_features(self, features: torch.Tensor) -> torch.Tensor:
         return self.net(features).squeeze(-1)
+
+    def logits(self, pairs: PairBatch) -> torch.Tensor:
+        return self.logits_of_features(self.features(pairs))
 
 
 def hybrid_discriminator_loss(
@@ -237,6 +249,44 @@ def hybrid_discriminator_loss(
             raise ValueError(f"alpha = {alpha} weighs the {name} demonstrations, but none given")
         loss = loss + weight * nn.functional.softplus(discriminator.logits(source)).mean()
     return loss
+
+
+def gradient_penalty(
+    discriminator: Discriminator,
+    policy: PairBatch,
+    teacher: PairBatch | None,
+    human: PairBatch | None,
+    alpha: float,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """The discriminator's gradient penalty of DAC (Kostrikov et al. 2019, after WGAN-GP):
+    E[(‖∇ℓ(x̂)‖₂ − 1)²] at points x̂ drawn uniformly on the segments between policy and
+    demonstrator inputs, each demonstrator's term weighted by its α weight as in Eq. (1).
+
+    It keeps the logit ℓ, and so the policy's reward −ℓ, a smooth function of the state and
+    action: unpenalised, a discriminator that can separate the student from the demonstrators
+    sharpens into a step, and a student that strays a little from the demonstrated pairs sees the
+    same clipped penalty wherever it is, with no slope back towards them. Each source batch
+    must hold as many pairs as the policy batch.
+    """
+    policy_features = discriminator.features(policy)
+    penalty = torch.zeros((), device=policy_features.device)
+    for weight, source in ((alpha, teacher), (1.0 - alpha, human)):
+        if weight == 0.0 or source is None:
+            continue
+        if len(source) != len(policy):
+            raise ValueError(
+                f"gradient penalty pairs {len(policy)} policy samples with {len(source)} "
+                "demonstrated ones; they must be as many"
+            )
+        mix = torch.rand((len(policy), 1), generator=generator).to(policy_features.device)
+        points = (mix * policy_features + (1.0 - mix) * discriminator.features(source)).detach()
+        points.requires_grad_(True)
+        (gradient,) = torch.autograd.grad(
+            discriminator.logits_of_features(points).sum(), points, create_graph=True
+        )
+        penalty = penalty + weight * (gradient.norm(dim=-1) - 1.0).square().mean()
+    return penalty
 
 
 def learned_rewards(discriminator: Discriminator, pairs: PairBatch, clip: float) -> torch.Tensor:
@@ -373,6 +423,10 @@ def train(
         )
 
     selection = CheckpointSelection(evaluate, config.eval_every)
+    if config.bc_warm_start_steps > 0 and config.eval_every:
+        # The warm start is a candidate like any later iterate: the adversarial phase does not
+        # always improve on it (on the racer it drifts away from a DDPG teacher it cloned well).
+        selection.evaluate_now(0, as_policy)
 
     env_steps = 0
     started = time.perf_counter()
@@ -397,6 +451,10 @@ def train(
                 loss = hybrid_discriminator_loss(
                     discriminator, policy_batch, teacher_batch, human_batch, alpha
                 )
+                if config.gradient_penalty > 0:
+                    loss = loss + config.gradient_penalty * gradient_penalty(
+                        discriminator, policy_batch, teacher_batch, human_batch, alpha, generator
+                    )
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()

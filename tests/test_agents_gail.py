@@ -15,6 +15,7 @@ from agents.gail import (
     PairBatch,
     absorbing_value,
     behaviour_cloning_warm_start,
+    gradient_penalty,
     hybrid_discriminator_loss,
     learned_rewards,
     pairs_with_absorbing,
@@ -108,6 +109,50 @@ def test_discriminator_is_high_for_the_policy_and_rewards_demonstrated_pairs() -
     assert (learned_rewards(discriminator, fresh_human, clip=10.0) > 0).all()
     assert (learned_rewards(discriminator, fresh_policy, clip=10.0) < 0).all()
     assert learned_rewards(discriminator, fresh_policy, clip=0.5).min() >= -0.5
+
+
+def test_gradient_penalty_of_a_linear_discriminator_is_its_slope_off_one() -> None:
+    # ℓ = w·x + b has the gradient w everywhere: the penalty is (‖w‖ − 1)² per weighted source.
+    torch.manual_seed(0)
+    discriminator = Discriminator(OBS_DIM, ACT_DIM, (), np.zeros(OBS_DIM), np.ones(OBS_DIM))
+    slope = discriminator.net.layers[-1].weight.detach().norm().item()
+    policy, teacher, human = _pairs(64, 0.0, 1), _pairs(64, 0.5, 2), _pairs(64, -0.5, 3)
+    generator = torch.Generator().manual_seed(0)
+    for alpha, sources in ((0.5, (teacher, human)), (1.0, (teacher, None))):
+        penalty = gradient_penalty(discriminator, policy, *sources, alpha, generator)
+        assert penalty.item() == pytest.approx((slope - 1.0) ** 2, rel=1e-5)
+    with pytest.raises(ValueError, match="as many"):
+        gradient_penalty(discriminator, policy, _pairs(8, 0.5, 2), None, 1.0, generator)
+    with pytest.raises(ValueError, match="gradient_penalty"):
+        GAILConfig(gradient_penalty=-1.0)
+
+
+def _slope_after_training(weight: float) -> float:
+    """Mean ‖∇ℓ‖ between two separable sources after training the discriminator on them."""
+    discriminator = _discriminator(seed=0)
+    optimizer = torch.optim.Adam(discriminator.parameters(), lr=1e-2)
+    policy, teacher = _pairs(256, 0.8, 1), _pairs(256, -0.8, 2)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(300):
+        loss = hybrid_discriminator_loss(discriminator, policy, teacher, None, 1.0)
+        if weight > 0:
+            loss = loss + weight * gradient_penalty(
+                discriminator, policy, teacher, None, 1.0, generator
+            )
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    mix = torch.rand((256, 1), generator=generator)
+    points = mix * discriminator.features(policy) + (1 - mix) * discriminator.features(teacher)
+    points.requires_grad_(True)
+    (gradient,) = torch.autograd.grad(discriminator.logits_of_features(points).sum(), points)
+    return gradient.norm(dim=-1).mean().item()
+
+
+def test_gradient_penalty_keeps_a_separating_discriminator_smooth() -> None:
+    unpenalised, penalised = _slope_after_training(0.0), _slope_after_training(10.0)
+    assert unpenalised > 3.0  # free to sharpen into a step between the two sources
+    assert penalised == pytest.approx(1.0, abs=0.3)
 
 
 def test_each_termination_adds_one_absorbing_pair() -> None:
@@ -345,3 +390,32 @@ def test_training_returns_the_best_evaluated_student_not_the_last() -> None:
     assert metrics["best_evaluation"] == (4_000, 4.0)
     assert actions[1] != actions[3]  # the student moved on after its best evaluation
     assert float(policy.act(np.zeros(2, np.float32))[0]) == actions[1]
+
+
+def test_a_warm_start_is_a_candidate_and_can_be_the_student_kept() -> None:
+    config = GAILConfig(
+        eval_every=2_000,
+        bc_warm_start_steps=200,
+        trpo=TRPOConfig(
+            env_id=ACTION_MATCHING_ID,
+            num_envs=2,
+            steps_per_iteration=1_000,
+            total_steps=4_000,
+            hidden_sizes=(8,),
+            device="cpu",
+        ),
+    )
+    scores = iter([5.0, 1.0, 2.0])
+    actions: list[float] = []
+
+    def evaluate(policy: Policy) -> float:
+        actions.append(float(policy.act(np.zeros(2, np.float32))[0]))
+        return next(scores)
+
+    policy, metrics = train(config, human=_gaussian_demos(0.4, seed=0), evaluate=evaluate)
+    assert [steps for steps, _ in metrics["evaluations"]] == [0, 2_000, 4_000]
+    assert metrics["best_evaluation"] == (0, 5.0)
+    # The cloned start already acts like the demonstrator (its mean action, 0.4).
+    assert actions[0] == pytest.approx(0.4, abs=0.1)
+    assert float(policy.act(np.zeros(2, np.float32))[0]) == actions[0]
+    assert policy.metadata["checkpoint"] == {"env_steps": 0, "selection_score": 5.0}
