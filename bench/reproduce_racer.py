@@ -6,10 +6,12 @@ The steps, as in the paper's §4.3:
    a person's keys are (`agents.bot_demos`), records `--demo-episodes` episodes of 60 s (the
    paper recorded 220 people's episodes; far fewer here, on a CPU);
 2. the RL teacher: DDPG (`agents.ddpg`) trained for `--ddpg-steps` env steps (paper 1e7);
-3. τ_RL: the teacher's deterministic trajectories, `--teacher-episodes` episodes;
+3. τ_RL: the teacher's trajectories, `--teacher-episodes` episodes, with Gaussian noise of σ
+   `--teacher-noise` on its actions (0: its deterministic policy; the paper does not say);
 4. the students: GAIL (α = 0, human demos only) and the hybrids of Eq. (1) for each α of
    `--alphas`, each trained for `--gail-steps` env steps with a TRPO generator (paper 5e6 and
-   7.5e6);
+   7.5e6), their discriminator regularised by a gradient penalty of weight `--gradient-penalty`
+   (0: the paper's unregularised one);
 5. every agent, and the demonstrator on fresh episodes, is scored on `--eval-episodes` racer
    episodes (the paper's metric: mean metres per 5 s window, 0 for a window with a crash or with
    the car off the track) as Max, Min, Average, Std.
@@ -72,9 +74,16 @@ def parse_args() -> argparse.Namespace:
         "--bc-steps", type=int, default=20_000, help="behaviour-cloning warm start of the students"
     )
     parser.add_argument(
+        "--gradient-penalty",
+        type=float,
+        default=10.0,
+        help="weight of the discriminator's gradient penalty (DAC's 10; 0: the paper's "
+        "unregularised discriminator)",
+    )
+    parser.add_argument(
         "--teacher-noise",
         type=float,
-        default=0.0,
+        default=0.2,
         help="σ of the Gaussian noise on the teacher's actions while τ_RL is recorded (unit box)",
     )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
@@ -280,6 +289,7 @@ def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
         alpha=alpha,
         bc_warm_start_steps=args.bc_steps,
         eval_every=args.gail_eval_every,
+        gradient_penalty=args.gradient_penalty,
         trpo=TRPOConfig(
             num_envs=8,
             steps_per_iteration=2_048,
@@ -450,6 +460,7 @@ def write_results(
                 ("demo_episodes", args.demo_episodes),
                 ("teacher_episodes", args.teacher_episodes),
                 ("teacher_noise", args.teacher_noise),
+                ("gradient_penalty", args.gradient_penalty),
                 ("eval_episodes", args.eval_episodes),
                 ("ddpg_steps", None if args.teacher else args.ddpg_steps),
                 ("gail_steps", args.gail_steps),
@@ -480,12 +491,20 @@ def write_results(
         "behaviour cloning on the same α-weighted demonstrators (the Gaussian's mean by "
         "regression, its σ from the residuals; a CPU-budget shortcut the paper does not use), "
         f"KL bound {config.trpo.max_kl}, discriminator Adam lr "
-        f"{config.discriminator_lr}. "
+        f"{config.discriminator_lr}"
+        + (
+            f", discriminator gradient penalty λ {config.gradient_penalty} (DAC's, at points "
+            "between policy and demonstrated pairs; the paper's discriminator is "
+            "unregularised). "
+            if config.gradient_penalty
+            else ". "
+        )
         + (
             f"Each student is evaluated every {args.gail_eval_every:,} steps on the "
-            f"{SELECTION_EPISODES} selection episodes and the best is kept (the column 'kept "
-            "at' below), as for the teacher; the adversarial game does not settle on a point, "
-            "and the paper does not say which iterate it scored. "
+            f"{SELECTION_EPISODES} selection episodes, the behaviour-cloned start too (as "
+            "the iterate of 0 steps), and the best is kept (the column 'kept at' below), as "
+            "for the teacher; the adversarial game does not settle on a point, and the paper "
+            "does not say which iterate it scored. "
             if args.gail_eval_every
             else ""
         )
