@@ -150,21 +150,23 @@ def speed_repeats(args: argparse.Namespace, base: dict[str, Any]) -> dict[str, l
 
 
 def score_verdict(
-    runs: dict[tuple[str, int], tuple[dict[str, float], ScoreSummary]], seeds: int
+    runs: dict[tuple[str, int], tuple[dict[str, float], ScoreSummary]], seeds: list[int]
 ) -> str:
     """Ours against SB3 on the seeds' average scores: 'equal' while the difference is within two
     standard errors of the seed-to-seed spread (with one seed, the plain comparison)."""
-    ours = [runs["ours", seed][1].average for seed in range(seeds)]
-    sb3 = [runs["sb3", seed][1].average for seed in range(seeds)]
+    ours = [runs["ours", seed][1].average for seed in seeds]
+    sb3 = [runs["sb3", seed][1].average for seed in seeds]
     difference = statistics.mean(ours) - statistics.mean(sb3)
-    if seeds > 1:
-        error = (statistics.variance(ours) / seeds + statistics.variance(sb3) / seeds) ** 0.5
+    if len(seeds) > 1:
+        count = len(seeds)
+        error = (statistics.variance(ours) / count + statistics.variance(sb3) / count) ** 0.5
         if abs(difference) < 2 * error:
             return (
                 f"equal within the seeds' spread: difference {difference:+.1f}, standard error "
                 f"{error:.1f}"
             )
-    return f"{'better' if difference > 0 else 'worse'}: difference {difference:+.1f}"
+    verdict = "better" if difference > 0 else "worse" if difference < 0 else "equal"
+    return f"{verdict}: difference {difference:+.1f}"
 
 
 def main() -> None:
@@ -173,8 +175,9 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=8)
     parser.add_argument("--gradient-steps", type=int, default=8)
     parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--seeds", type=int, default=3, help="training runs per implementation")
     parser.add_argument(
-        "--seeds", type=int, default=3, help="training runs per implementation (seeds 0, 1, ...)"
+        "--first-seed", type=int, default=0, help="the runs' seeds: first, first + 1, ..."
     )
     parser.add_argument("--speed-repeats", type=int, default=3)
     parser.add_argument("--speed-steps", type=int, default=10_000)
@@ -205,7 +208,8 @@ def main() -> None:
     )
     # (implementation, seed) → the run's metrics and the final policy's scores
     runs: dict[tuple[str, int], tuple[dict[str, float], ScoreSummary]] = {}
-    for seed in range(args.seeds):
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    for seed in seeds:
         seeded = {**base, "seed": seed}
         ours_policy, ours_metrics = train_ddpg(
             DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **seeded)
@@ -227,16 +231,15 @@ def main() -> None:
         "sb3": "Stable-Baselines3 DDPG (1 car)",
     }
     mean_score = {
-        key: statistics.mean(runs[key, seed][1].average for seed in range(args.seeds))
-        for key in names
+        key: statistics.mean(runs[key, seed][1].average for seed in seeds) for key in names
     }
 
     speeds = speed_repeats(args, base)
     # The long runs' speed with the compilation counted as training time.
     whole_run_ratio = statistics.mean(
         args.steps / (runs["ours", seed][0]["wall_s"] + runs["ours", seed][0]["compile_s"])
-        for seed in range(args.seeds)
-    ) / statistics.mean(runs["sb3", seed][0]["steps_per_second"] for seed in range(args.seeds))
+        for seed in seeds
+    ) / statistics.mean(runs["sb3", seed][0]["steps_per_second"] for seed in seeds)
     ratio = statistics.median(speeds["ours"]) / statistics.median(speeds["sb3"])
     equal_ratio = (
         statistics.median(speeds["ours_equal"]) / statistics.median(speeds["sb3"])
@@ -247,6 +250,7 @@ def main() -> None:
         f"`python -m bench.train_continuous --steps {args.steps} --num-envs {args.num_envs} "
         f"--gradient-steps {args.gradient_steps} --eval-episodes {args.eval_episodes} "
         f"--noise {args.noise} --pedal-bias {args.pedal_bias} --seeds {args.seeds}"
+        f"{f' --first-seed {args.first_seed}' if args.first_seed else ''}"
         f"{'' if args.layer_norm else ' --no-layer-norm'}` "
         f"(`nice -n 10`, one torch thread each, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, both in the same process, one after the other, seed by "
@@ -272,7 +276,7 @@ def main() -> None:
         )
     lines += ["", "Mean over seeds of the average score:", ""]
     for key, name in names.items():
-        averages = [runs[key, seed][1].average for seed in range(args.seeds)]
+        averages = [runs[key, seed][1].average for seed in seeds]
         spread = f" ± {statistics.stdev(averages):.1f}" if len(averages) > 1 else ""
         lines.append(f"- {name}: {mean_score[key]:.1f}{spread} ({args.seeds} seeds)")
     lines += [
@@ -304,7 +308,7 @@ def main() -> None:
         f"compilation counted as training time (the 'compile s' column: "
         f"{'on' if args.compile else 'off'}, `--compile`), {whole_run_ratio:.1f}×. Final score, "
         f"mean over {args.seeds} seed(s): ours {mean_score['ours']:.1f}, SB3 "
-        f"{mean_score['sb3']:.1f} ({score_verdict(runs, args.seeds)})"
+        f"{mean_score['sb3']:.1f} ({score_verdict(runs, seeds)})"
         + (
             "; neither policy drives yet at this budget, so the scores say nothing about "
             "which learns better."
