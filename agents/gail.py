@@ -41,7 +41,9 @@ log(1 − D) < 0 pays it to crash at once. Here:
   and never a free exit from negative rewards.
 
 Rewards are clipped to ±`reward_clip` so a discriminator that has become certain cannot blow up
-the value targets.
+the value targets. `gradient_penalty` > 0 adds DAC's gradient penalty to the discriminator's loss
+(`gradient_penalty`), which keeps the reward a smooth function of the pair; the paper's
+discriminator is unregularised, and so is the default.
 
 `bc_warm_start_steps` > 0 first regresses the policy's mean on the demonstrators (α-weighted like
 Eq. (1), both sources in every batch): a shortcut for CPU budgets far below the paper's 5e6 steps,
