@@ -229,6 +229,21 @@ class Discriminator(nn.Module):
         return self.logits_of_features(self.features(pairs))
 
 
+def weighted_sources(
+    teacher: PairBatch | None, human: PairBatch | None, alpha: float
+) -> list[tuple[float, PairBatch]]:
+    """The demonstrators Eq. (1) weighs, with their weights α and 1 − α; a source with zero
+    weight may be None and is left out, one with a positive weight must be given."""
+    sources = []
+    for weight, source, name in ((alpha, teacher, "teacher"), (1.0 - alpha, human, "human")):
+        if weight == 0.0:
+            continue
+        if source is None:
+            raise ValueError(f"alpha = {alpha} weighs the {name} demonstrations, but none given")
+        sources.append((weight, source))
+    return sources
+
+
 def hybrid_discriminator_loss(
     discriminator: Discriminator,
     policy: PairBatch,
@@ -244,11 +259,7 @@ def hybrid_discriminator_loss(
     weight may be None (and is not evaluated at all).
     """
     loss = nn.functional.softplus(-discriminator.logits(policy)).mean()
-    for weight, source, name in ((alpha, teacher, "teacher"), (1.0 - alpha, human, "human")):
-        if weight == 0.0:
-            continue
-        if source is None:
-            raise ValueError(f"alpha = {alpha} weighs the {name} demonstrations, but none given")
+    for weight, source in weighted_sources(teacher, human, alpha):
         loss = loss + weight * nn.functional.softplus(discriminator.logits(source)).mean()
     return loss
 
@@ -273,9 +284,7 @@ def gradient_penalty(
     """
     policy_features = discriminator.features(policy)
     penalty = torch.zeros((), device=policy_features.device)
-    for weight, source in ((alpha, teacher), (1.0 - alpha, human)):
-        if weight == 0.0 or source is None:
-            continue
+    for weight, source in weighted_sources(teacher, human, alpha):
         if len(source) != len(policy):
             raise ValueError(
                 f"gradient penalty pairs {len(policy)} policy samples with {len(source)} "

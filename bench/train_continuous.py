@@ -157,8 +157,8 @@ def score_verdict(
     ours = [runs["ours", seed][1].average for seed in seeds]
     sb3 = [runs["sb3", seed][1].average for seed in seeds]
     difference = statistics.mean(ours) - statistics.mean(sb3)
-    if len(seeds) > 1:
-        count = len(seeds)
+    count = len(seeds)
+    if count > 1:
         error = (statistics.variance(ours) / count + statistics.variance(sb3) / count) ** 0.5
         if abs(difference) < 2 * error:
             return (

@@ -3,6 +3,8 @@ keeping the best evaluated student."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -365,26 +367,36 @@ def test_train_refuses_missing_demonstrations_and_bad_alpha() -> None:
         train(config, human=_gaussian_demos(0.0, seed=0, count=10), teacher=None)
 
 
-def test_training_returns_the_best_evaluated_student_not_the_last() -> None:
+def _train_with_scripted_scores(
+    scores: list[float], total_steps: int, bc_warm_start_steps: int = 0
+) -> tuple[Policy, dict[str, Any], list[float]]:
+    """Train on the action-matching env, evaluated every 2,000 steps with `scores` in turn;
+    also returns the mean action of each evaluated policy."""
     config = GAILConfig(
         eval_every=2_000,
+        bc_warm_start_steps=bc_warm_start_steps,
         trpo=TRPOConfig(
             env_id=ACTION_MATCHING_ID,
             num_envs=2,
             steps_per_iteration=1_000,
-            total_steps=7_000,
+            total_steps=total_steps,
             hidden_sizes=(8,),
             device="cpu",
         ),
     )
-    scores = iter([1.0, 4.0, 2.0, 3.0])
+    remaining = iter(scores)
     actions: list[float] = []
 
     def evaluate(policy: Policy) -> float:
         actions.append(float(policy.act(np.zeros(2, np.float32))[0]))
-        return next(scores)
+        return next(remaining)
 
     policy, metrics = train(config, human=_gaussian_demos(0.4, seed=0), evaluate=evaluate)
+    return policy, metrics, actions
+
+
+def test_training_returns_the_best_evaluated_student_not_the_last() -> None:
+    policy, metrics, actions = _train_with_scripted_scores([1.0, 4.0, 2.0, 3.0], 7_000)
     # Every 2,000 env steps, then once at the end (7,000 steps).
     assert [steps for steps, _ in metrics["evaluations"]] == [2_000, 4_000, 6_000, 7_000]
     assert metrics["best_evaluation"] == (4_000, 4.0)
@@ -393,26 +405,9 @@ def test_training_returns_the_best_evaluated_student_not_the_last() -> None:
 
 
 def test_a_warm_start_is_a_candidate_and_can_be_the_student_kept() -> None:
-    config = GAILConfig(
-        eval_every=2_000,
-        bc_warm_start_steps=200,
-        trpo=TRPOConfig(
-            env_id=ACTION_MATCHING_ID,
-            num_envs=2,
-            steps_per_iteration=1_000,
-            total_steps=4_000,
-            hidden_sizes=(8,),
-            device="cpu",
-        ),
+    policy, metrics, actions = _train_with_scripted_scores(
+        [5.0, 1.0, 2.0], 4_000, bc_warm_start_steps=200
     )
-    scores = iter([5.0, 1.0, 2.0])
-    actions: list[float] = []
-
-    def evaluate(policy: Policy) -> float:
-        actions.append(float(policy.act(np.zeros(2, np.float32))[0]))
-        return next(scores)
-
-    policy, metrics = train(config, human=_gaussian_demos(0.4, seed=0), evaluate=evaluate)
     assert [steps for steps, _ in metrics["evaluations"]] == [0, 2_000, 4_000]
     assert metrics["best_evaluation"] == (0, 5.0)
     # The cloned start already acts like the demonstrator (its mean action, 0.4).
