@@ -8,10 +8,10 @@ The steps, as in the paper's §4.3:
 2. the RL teacher: DDPG (`agents.ddpg`) trained for `--ddpg-steps` env steps (paper 1e7);
 3. τ_RL: the teacher's trajectories, `--teacher-episodes` episodes, with Gaussian noise of σ
    `--teacher-noise` on its actions (0: its deterministic policy; the paper does not say);
-4. the students: GAIL (α = 0, human demos only) and the hybrids of Eq. (1) for each α of
-   `--alphas`, each trained for `--gail-steps` env steps with a TRPO generator (paper 5e6 and
-   7.5e6), their discriminator regularised by a gradient penalty of weight `--gradient-penalty`
-   (0: the paper's unregularised one);
+4. the students: GAIL (α = 0, human demos only, `--gail-steps` env steps) and the hybrids of
+   Eq. (1) for each other α of `--alphas` (`--hybrid-steps`; by default 1.5 times GAIL's, the
+   paper's 7.5e6 against 5e6), with a TRPO generator, their discriminator regularised by a
+   gradient penalty of weight `--gradient-penalty` (0: the paper's unregularised one);
 5. every agent, and the demonstrator on fresh episodes, is scored on `--eval-episodes` racer
    episodes (the paper's metric: mean metres per 5 s window, 0 for a window with a crash or with
    the car off the track) as Max, Min, Average, Std.
@@ -69,7 +69,12 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--ddpg-steps", type=int, default=400_000)
     parser.add_argument("--ddpg-num-envs", type=int, default=8)
-    parser.add_argument("--gail-steps", type=int, default=1_500_000)
+    parser.add_argument("--gail-steps", type=int, default=1_500_000, help="plain GAIL's (α = 0)")
+    parser.add_argument(
+        "--hybrid-steps",
+        type=int,
+        help="each hybrid's (α > 0); default 1.5 × --gail-steps, the paper's 7.5e6 against 5e6",
+    )
     parser.add_argument(
         "--bc-steps", type=int, default=20_000, help="behaviour-cloning warm start of the students"
     )
@@ -150,6 +155,8 @@ def parse_args() -> argparse.Namespace:
     )
     args = parser.parse_args()
     args.alpha_values = sorted({float(value) for value in args.alphas.split(",")})
+    if args.hybrid_steps is None:
+        args.hybrid_steps = args.gail_steps * 3 // 2
     if 0.0 not in args.alpha_values or 0.5 not in args.alpha_values:
         parser.error("--alphas must include 0 (plain GAIL) and 0.5 (the paper's hybrid)")
     if any(not 0.0 <= alpha <= 1.0 for alpha in args.alpha_values):
@@ -293,7 +300,7 @@ def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
         trpo=TRPOConfig(
             num_envs=8,
             steps_per_iteration=2_048,
-            total_steps=args.gail_steps,
+            total_steps=args.gail_steps if alpha == 0.0 else args.hybrid_steps,
             gamma=0.995,
             gae_lambda=0.97,
             max_kl=1e-2,
@@ -320,6 +327,10 @@ def train_student(
         evaluate=selection_score if args.gail_eval_every else None,
     )
     save_policy(student, args.artifacts / f"gail_alpha{alpha:g}.pt")
+    # The selection curve says whether the student was still improving when it stopped.
+    curve = args.artifacts / f"gail_alpha{alpha:g}-evaluations.json"
+    curve.write_text(json.dumps(metrics["evaluations"]))
+    print(f"alpha {alpha:g} selection curve", metrics["evaluations"], flush=True)
     summary = evaluate(student, args.eval_episodes)
     return alpha, summary, metrics["wall_s"], metrics["best_evaluation"], policy_style(student)
 
@@ -464,6 +475,7 @@ def write_results(
                 ("eval_episodes", args.eval_episodes),
                 ("ddpg_steps", None if args.teacher else args.ddpg_steps),
                 ("gail_steps", args.gail_steps),
+                ("hybrid_steps", args.hybrid_steps),
                 ("bc_steps", args.bc_steps),
                 ("alphas", args.alphas),
                 ("gail_eval_every", args.gail_eval_every),
@@ -486,10 +498,11 @@ def write_results(
             if args.teacher_noise
             else "deterministic policy. "
         )
-        + f"GAIL and the hybrids: TRPO generator, {args.gail_steps:,} steps "
-        f"each (paper: 5e6 and 7.5e6) after a warm start of {args.bc_steps:,} steps of "
-        "behaviour cloning on the same α-weighted demonstrators (the Gaussian's mean by "
-        "regression, its σ from the residuals; a CPU-budget shortcut the paper does not use), "
+        + f"GAIL and the hybrids: TRPO generator, {args.gail_steps:,} steps for GAIL and "
+        f"{args.hybrid_steps:,} for each hybrid (paper: 5e6 and 7.5e6) after a warm start of "
+        f"{args.bc_steps:,} steps of behaviour cloning on the same α-weighted demonstrators "
+        "(the Gaussian's mean by regression, its σ from the residuals; a CPU-budget shortcut "
+        "the paper does not use), "
         f"KL bound {config.trpo.max_kl}, discriminator Adam lr "
         f"{config.discriminator_lr}"
         + (
