@@ -159,6 +159,10 @@ def test_compiled_ddpg_gradients_follow_the_weights_as_they_change() -> None:
     compiled_critic = torch.compile(gradients.critic_loss_and_gradient, dynamic=False)
     compiled_actor = torch.compile(gradients.actor_gradient, dynamic=False)
     critic_flat, actor_flat = FlatParameters(critic), FlatParameters(actor)
+    critic_target_flat, actor_target_flat = (
+        FlatParameters(critic_target),
+        FlatParameters(actor_target),
+    )
     critic_optimizer, actor_optimizer = FlatAdam(critic_flat, 1e-2), FlatAdam(actor_flat, 1e-2)
     for step in range(3):
         rows = _replay_rows(32, seed=step)
@@ -169,8 +173,11 @@ def test_compiled_ddpg_gradients_follow_the_weights_as_they_change() -> None:
         critic_optimizer.step(critic_gradient)
         actor_gradient = compiled_actor(rows)
         torch.testing.assert_close(actor_gradient, gradients.actor_gradient(rows))
-        # The weights move between calls: a compiled function that froze them would drift apart.
+        # The weights move between calls, the targets' too: a compiled function that froze any
+        # of them would drift apart from the eager one.
         actor_optimizer.step(actor_gradient)
+        soft_update(critic_target_flat, critic_flat, 0.3)
+        soft_update(actor_target_flat, actor_flat, 0.3)
 
 
 def test_replay_buffer_overwrites_the_oldest_transitions() -> None:
