@@ -45,6 +45,9 @@ the value targets. `gradient_penalty` > 0 adds DAC's gradient penalty to the dis
 (`gradient_penalty`), which keeps the reward a smooth function of the pair; the paper's
 discriminator is unregularised, and so is the default.
 
+`policy_averaging` > 0 scores and returns an exponential moving average of the policy's
+iterates rather than the last one (off by default: the paper scores one iterate).
+
 `bc_warm_start_steps` > 0 first regresses the policy's mean on the demonstrators (α-weighted like
 Eq. (1), both sources in every batch): a shortcut for CPU budgets far below the paper's 5e6 steps,
 off by default.
@@ -59,6 +62,7 @@ beside gymnasium 1.x, and the hybrid objective needs the discriminator loss itse
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from collections.abc import Callable, Mapping
@@ -144,6 +148,13 @@ class GAILConfig:
     GAIL). Each step regresses the policy's mean on both demonstrators, α-weighted like Eq. (1)."""
     bc_lr: float = 1e-3
     bc_batch_size: int = 256
+    policy_averaging: float = 0.0
+    """Decay β of an exponential moving average of the policy's mean network over the TRPO
+    iterations, θ̄ ← βθ̄ + (1 − β)θ, started at the (warm-started) initial policy; with β > 0 the
+    student evaluated and returned is the average θ̄, while training goes on with θ (0: the last
+    iterate, as in the paper). GAN generators oscillate around the game's equilibrium, and an
+    average of their iterates lies nearer it than any one of them (Yazıcı et al. 2019); on the
+    racer the student's score swings by ±15 between iterates 100,000 steps apart."""
     eval_every: int = 0
     """Environment steps between evaluations of the mean-action policy (0: none). With an
     `evaluate` callback, `train` returns the best evaluated policy rather than the last one: the
@@ -161,6 +172,8 @@ class GAILConfig:
             raise ValueError("discriminator_batch_size and discriminator_epochs must be >= 1")
         if self.eval_every < 0:
             raise ValueError(f"eval_every must be >= 0, got {self.eval_every}")
+        if not 0.0 <= self.policy_averaging < 1.0:
+            raise ValueError(f"policy_averaging must be in [0, 1), got {self.policy_averaging}")
         if self.bc_warm_start_steps < 0 or self.bc_batch_size < 1:
             raise ValueError("bc_warm_start_steps must be >= 0 and bc_batch_size >= 1")
 
@@ -422,6 +435,10 @@ def train(
     history: list[dict[str, float]] = []
     episode_returns: list[float] = []
 
+    # The averaged student (policy_averaging): a copy of the mean network that follows the
+    # iterates; training never reads it.
+    averaged_mean = copy.deepcopy(learner.policy.mean) if config.policy_averaging else None
+
     def as_policy() -> Policy:
         return learner.as_policy(
             trpo_config.env_id,
@@ -431,6 +448,7 @@ def train(
             hyperparameters=dataclasses.asdict(config),
             alpha=alpha,
             demo_episode_ids=demo_episode_ids,
+            mean=averaged_mean,
         )
 
     selection = CheckpointSelection(evaluate, config.eval_every)
@@ -480,6 +498,11 @@ def train(
         rewards = rewards.reshape(rollout.env_rewards.shape).numpy()
         terminal_value = absorbing_value(discriminator, trpo_config.gamma, config.reward_clip)
         stats = learner.update(rollout, rewards, terminal_value=terminal_value)
+        if averaged_mean is not None:
+            with torch.no_grad():
+                averaged = list(averaged_mean.parameters())
+                current = list(learner.policy.mean.parameters())
+                torch._foreach_lerp_(averaged, current, 1.0 - config.policy_averaging)
         stats.update(
             discriminator_loss=discriminator_loss,
             mean_learned_reward=float(rewards[valid].mean()),

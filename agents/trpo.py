@@ -402,10 +402,13 @@ class TRPO:
         hyperparameters: dict[str, Any],
         alpha: float | None = None,
         demo_episode_ids: tuple[str | int, ...] = (),
+        mean: nn.Module | None = None,
     ) -> Policy:
-        """The mean action μ_θ(s) as a `Policy` (on the CPU), the form policy files take."""
+        """The mean action μ_θ(s) as a `Policy` (on the CPU), the form policy files take;
+        `mean` stands in for the policy's own mean network (e.g. an average of its iterates,
+        of the same architecture)."""
         return make_policy(
-            copy.deepcopy(self.policy.mean).cpu(),
+            copy.deepcopy(self.policy.mean if mean is None else mean).cpu(),
             game=game_name(env_id),
             env_id=env_id,
             observation_space=observation_space,

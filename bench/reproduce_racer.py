@@ -91,6 +91,13 @@ def parse_args() -> argparse.Namespace:
         default=0.2,
         help="σ of the Gaussian noise on the teacher's actions while τ_RL is recorded (unit box)",
     )
+    parser.add_argument(
+        "--policy-averaging",
+        type=float,
+        default=0.0,
+        help="decay of the moving average of each student's iterates that is scored and kept "
+        "(agents.gail GAILConfig.policy_averaging; 0: the iterate itself)",
+    )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
     parser.add_argument("--ddpg-gradient-steps", type=int, default=8)
     parser.add_argument("--ddpg-noise", type=float, default=0.2, help="exploration noise σ")
@@ -297,6 +304,7 @@ def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
         bc_warm_start_steps=args.bc_steps,
         eval_every=args.gail_eval_every,
         gradient_penalty=args.gradient_penalty,
+        policy_averaging=args.policy_averaging,
         trpo=TRPOConfig(
             num_envs=8,
             steps_per_iteration=2_048,
@@ -472,6 +480,7 @@ def write_results(
                 ("teacher_episodes", args.teacher_episodes),
                 ("teacher_noise", args.teacher_noise),
                 ("gradient_penalty", args.gradient_penalty),
+                ("policy_averaging", args.policy_averaging or None),
                 ("eval_episodes", args.eval_episodes),
                 ("ddpg_steps", None if args.teacher else args.ddpg_steps),
                 ("gail_steps", args.gail_steps),
@@ -511,6 +520,13 @@ def write_results(
             "unregularised). "
             if config.gradient_penalty
             else ". "
+        )
+        + (
+            f"Each student scored is the moving average of its iterates' weights (decay "
+            f"{config.policy_averaging} per TRPO iteration of {config.trpo.steps_per_iteration:,} "
+            "steps, `GAILConfig.policy_averaging`), not one iterate. "
+            if config.policy_averaging
+            else ""
         )
         + (
             f"Each student is evaluated every {args.gail_eval_every:,} steps on the "

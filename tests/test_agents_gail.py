@@ -368,19 +368,25 @@ def test_train_refuses_missing_demonstrations_and_bad_alpha() -> None:
 
 
 def _train_with_scripted_scores(
-    scores: list[float], total_steps: int, bc_warm_start_steps: int = 0
+    scores: list[float],
+    total_steps: int,
+    bc_warm_start_steps: int = 0,
+    eval_every: int = 2_000,
+    policy_averaging: float = 0.0,
+    hidden_sizes: tuple[int, ...] = (8,),
 ) -> tuple[Policy, dict[str, Any], list[float]]:
-    """Train on the action-matching env, evaluated every 2,000 steps with `scores` in turn;
-    also returns the mean action of each evaluated policy."""
+    """Train on the action-matching env, evaluated every `eval_every` steps with `scores` in
+    turn; also returns the mean action of each evaluated policy."""
     config = GAILConfig(
-        eval_every=2_000,
+        eval_every=eval_every,
         bc_warm_start_steps=bc_warm_start_steps,
+        policy_averaging=policy_averaging,
         trpo=TRPOConfig(
             env_id=ACTION_MATCHING_ID,
             num_envs=2,
             steps_per_iteration=1_000,
             total_steps=total_steps,
-            hidden_sizes=(8,),
+            hidden_sizes=hidden_sizes,
             device="cpu",
         ),
     )
@@ -414,3 +420,25 @@ def test_a_warm_start_is_a_candidate_and_can_be_the_student_kept() -> None:
     assert actions[0] == pytest.approx(0.4, abs=0.1)
     assert float(policy.act(np.zeros(2, np.float32))[0]) == actions[0]
     assert policy.metadata["checkpoint"] == {"env_steps": 0, "selection_score": 5.0}
+
+
+def test_an_averaged_student_is_the_moving_average_of_the_iterates() -> None:
+    # A linear mean network (no hidden layer): its action at s = 0 is its bias, so the average
+    # of the weights acts as the average of the iterates' actions. Averaging changes nothing
+    # of the training, so the run without it shows the iterates the average follows.
+    scores = [0.0] * 7
+    _, _, iterates = _train_with_scripted_scores(
+        scores, 6_000, bc_warm_start_steps=100, eval_every=1_000, hidden_sizes=()
+    )
+    _, _, averaged = _train_with_scripted_scores(
+        scores, 6_000, bc_warm_start_steps=100, eval_every=1_000, policy_averaging=0.6,
+        hidden_sizes=(),
+    )  # fmt: skip
+    expected = [iterates[0]]
+    for action in iterates[1:]:
+        expected.append(0.6 * expected[-1] + 0.4 * action)
+    assert len(iterates) == 7  # the warm start and six iterations of 1,000 steps
+    assert averaged == pytest.approx(expected, abs=1e-6)
+    assert max(abs(a - b) for a, b in zip(averaged[1:], iterates[1:], strict=True)) > 1e-3
+    with pytest.raises(ValueError, match="policy_averaging"):
+        GAILConfig(policy_averaging=1.0)
