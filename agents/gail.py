@@ -67,7 +67,7 @@ import dataclasses
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -242,12 +242,16 @@ class Discriminator(nn.Module):
         return self.logits_of_features(self.features(pairs))
 
 
+Source = TypeVar("Source")
+"""A demonstrator's samples in any form: `Demonstrations`, `PairBatch`."""
+
+
 def weighted_sources(
-    teacher: PairBatch | None, human: PairBatch | None, alpha: float
-) -> list[tuple[float, PairBatch]]:
+    teacher: Source | None, human: Source | None, alpha: float
+) -> list[tuple[float, Source]]:
     """The demonstrators Eq. (1) weighs, with their weights α and 1 − α; a source with zero
     weight may be None and is left out, one with a positive weight must be given."""
-    sources = []
+    sources: list[tuple[float, Source]] = []
     for weight, source, name in ((alpha, teacher, "teacher"), (1.0 - alpha, human, "human")):
         if weight == 0.0:
             continue
@@ -348,8 +352,7 @@ def behaviour_cloning_warm_start(
     device = policy.log_std.device
     sources = [
         (weight, pairs.take(pairs.absorbing == 0))
-        for weight, pairs in ((config.alpha, teacher), (1.0 - config.alpha, human))
-        if weight > 0 and pairs is not None
+        for weight, pairs in weighted_sources(teacher, human, config.alpha)
     ]
     loss = torch.zeros(())
     for _ in range(config.bc_warm_start_steps):
@@ -361,7 +364,7 @@ def behaviour_cloning_warm_start(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-    if sources and config.bc_warm_start_steps > 0:
+    if config.bc_warm_start_steps > 0:
         # The Gaussian's maximum-likelihood spread around the fitted mean: the residuals' RMS per
         # action dimension, α-weighted like the mean. Left at its initial σ, a policy whose mean
         # now drives like the demonstrators would explore with σ ≈ 0.6 in the unit box, crash,
@@ -391,11 +394,7 @@ def train(
     best-scoring one is returned.
     """
     alpha, trpo_config = config.alpha, config.trpo
-    sources = {"teacher": (alpha, teacher), "human": (1.0 - alpha, human)}
-    for name, (weight, demos) in sources.items():
-        if weight > 0 and demos is None:
-            raise ValueError(f"alpha = {alpha} weighs the {name} demonstrations, but none given")
-    used = [demos for weight, demos in sources.values() if weight > 0 and demos is not None]
+    used = [demos for _, demos in weighted_sources(teacher, human, alpha)]
     torch.manual_seed(trpo_config.seed)
     generator = torch.Generator().manual_seed(trpo_config.seed)
     envs = make_vector_env(trpo_config.env_id, trpo_config.num_envs, trpo_config.env_kwargs)
@@ -419,11 +418,12 @@ def train(
         obs_std=np.maximum(all_obs.std(axis=0), MIN_FEATURE_STD),
     )
     optimizer = torch.optim.Adam(discriminator.parameters(), lr=config.discriminator_lr)
+    # Each weighted demonstrator's pairs; None for one that Eq. (1) does not weigh.
     demo_pairs = {
         name: pairs_with_absorbing(demos.observations, demos.actions, demos.terminated)
         if weight > 0 and demos is not None
         else None
-        for name, (weight, demos) in sources.items()
+        for name, weight, demos in (("teacher", alpha, teacher), ("human", 1.0 - alpha, human))
     }
 
     learner = TRPO(trpo_config, obs_space, act_space)
@@ -500,9 +500,11 @@ def train(
         stats = learner.update(rollout, rewards, terminal_value=terminal_value)
         if averaged_mean is not None:
             with torch.no_grad():
-                averaged = list(averaged_mean.parameters())
-                current = list(learner.policy.mean.parameters())
-                torch._foreach_lerp_(averaged, current, 1.0 - config.policy_averaging)
+                torch._foreach_lerp_(
+                    list(averaged_mean.parameters()),
+                    list(learner.policy.mean.parameters()),
+                    1.0 - config.policy_averaging,
+                )
         stats.update(
             discriminator_loss=discriminator_loss,
             mean_learned_reward=float(rewards[valid].mean()),
