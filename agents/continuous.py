@@ -89,8 +89,17 @@ class VectorStepper:
         self.same_step = mode == AutoresetMode.SAME_STEP
         self._resetting = np.zeros(envs.num_envs, dtype=bool)
 
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        obs, _ = self.envs.reset(seed=seed)
+    def reset(self, seed: int | None = None, stagger: bool = False) -> np.ndarray:
+        """Reset every env; with `stagger`, spread their episodes' clocks (the racer's
+        `staggered_reset`) so that a batch of steps covers every moment of an episode rather
+        than the same one N times: an env whose episodes all last as long, and that resets all
+        its cars together, otherwise keeps them in lockstep."""
+        if stagger and not self.envs.metadata.get("staggered_reset", False):
+            raise ValueError(
+                f"{self.envs.spec.id if self.envs.spec else self.envs} cannot stagger its "
+                "episodes (its metadata has no 'staggered_reset')"
+            )
+        obs, _ = self.envs.reset(seed=seed, options={"stagger": True} if stagger else None)
         self._resetting[:] = False
         return np.asarray(obs, dtype=np.float32)
 

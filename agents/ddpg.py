@@ -103,6 +103,13 @@ class DDPGConfig:
     backend: fused C++ loops on a CPU, which needs a C++ compiler at run time). 4–9 s of
     compilation before the first update bought 1.2x the training steps/s on the racer on a CPU
     core (docs/benchmarks.md); off for short runs."""
+    stagger_episodes: bool = False
+    """Spread the cars' episodes over the episode's length at the start (the racer's
+    `staggered_reset`). The racer never terminates, so cars reset together stay in lockstep for
+    ever: each part of the lap then gets its fresh transitions in bursts of `num_envs` cars once a
+    lap, where one car (Stable-Baselines3's) visits every part once per `num_envs` times as many
+    updates; staggered, the replay buffer fills as it would from one car driving `num_envs` times
+    as fast."""
     seed: int = 0
     device: str = "auto"
 
@@ -367,7 +374,7 @@ def train(
     running_returns = np.zeros(config.num_envs)
     critic_losses: list[float] = []
     gradient_updates = 0
-    obs = stepper.reset(seed=config.seed)
+    obs = stepper.reset(seed=config.seed, stagger=config.stagger_episodes)
     started = time.perf_counter()
     vector_steps = -(-config.total_steps // config.num_envs)
     for vector_step in range(vector_steps):

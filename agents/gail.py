@@ -430,7 +430,9 @@ def train(
     bc_loss = behaviour_cloning_warm_start(
         learner.policy, demo_pairs["teacher"], demo_pairs["human"], config, generator
     )
-    collector = RolloutCollector(envs, learner.policy, learner.device, trpo_config.seed)
+    collector = RolloutCollector(
+        envs, learner.policy, learner.device, trpo_config.seed, stagger=trpo_config.stagger_episodes
+    )
     rollout_steps = trpo_config.steps_per_iteration // trpo_config.num_envs
     history: list[dict[str, float]] = []
     episode_returns: list[float] = []

@@ -70,6 +70,12 @@ class TRPOConfig:
     value_lr: float = 1e-3
     value_epochs: int = 5
     value_batch_size: int = 128
+    stagger_episodes: bool = False
+    """Spread the cars' episodes over the episode's length at the start (the racer's
+    `staggered_reset`). The racer never terminates, so cars reset together stay in lockstep, and
+    a rollout of 2,048 steps of 8 cars is then 8.5 s of the same part of the lap each time: the
+    update (and a GAIL discriminator, which tells the policy's pairs from the demonstrators' by
+    where on the lap they were) sees a different slice of the lap at each iteration."""
     seed: int = 0
     device: str = "auto"
 
@@ -159,13 +165,18 @@ class RolloutCollector:
     """Drives the cars with a Gaussian policy and hands out rollouts; episodes span rollouts."""
 
     def __init__(
-        self, envs: gym.vector.VectorEnv, policy: GaussianPolicy, device: torch.device, seed: int
+        self,
+        envs: gym.vector.VectorEnv,
+        policy: GaussianPolicy,
+        device: torch.device,
+        seed: int,
+        stagger: bool = False,
     ) -> None:
         self.envs = envs
         self.stepper = VectorStepper(envs)
         self.policy = policy
         self.device = device
-        self.obs = self.stepper.reset(seed=seed)
+        self.obs = self.stepper.reset(seed=seed, stagger=stagger)
         self.running_returns = np.zeros(envs.num_envs)
 
     def collect(self, steps: int) -> Rollout:
@@ -432,7 +443,9 @@ def train(
     torch.manual_seed(config.seed)
     envs = make_vector_env(config.env_id, config.num_envs, config.env_kwargs)
     learner = TRPO(config, envs.single_observation_space, envs.single_action_space)
-    collector = RolloutCollector(envs, learner.policy, learner.device, config.seed)
+    collector = RolloutCollector(
+        envs, learner.policy, learner.device, config.seed, stagger=config.stagger_episodes
+    )
     rollout_steps = config.steps_per_iteration // config.num_envs
     episode_returns: list[float] = []
     env_steps = 0

@@ -98,6 +98,13 @@ def parse_args() -> argparse.Namespace:
         help="decay of the moving average of each student's iterates that is scored and kept "
         "(agents.gail GAILConfig.policy_averaging; 0: the iterate itself)",
     )
+    parser.add_argument(
+        "--stagger",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="spread the students' cars over the lap's clock at the start (agents.trpo "
+        "TRPOConfig.stagger_episodes); without it the 8 cars drive in lockstep",
+    )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
     parser.add_argument("--ddpg-gradient-steps", type=int, default=8)
     parser.add_argument("--ddpg-noise", type=float, default=0.2, help="exploration noise σ")
@@ -116,6 +123,13 @@ def parse_args() -> argparse.Namespace:
         type=float,
         default=0.0,
         help="weight of the teacher's temporal action smoothness term (CAPS; 0: plain DDPG)",
+    )
+    parser.add_argument(
+        "--ddpg-stagger",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="spread the teacher's cars over the lap's clock at the start (agents.ddpg "
+        "DDPGConfig.stagger_episodes)",
     )
     parser.add_argument(
         "--ddpg-compile",
@@ -222,6 +236,7 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
         action_smoothness=args.ddpg_action_smoothness,
         eval_every=args.ddpg_eval_every,
         compile_updates=args.ddpg_compile,
+        stagger_episodes=args.ddpg_stagger,
         seed=args.seed,
         device="auto",
     )
@@ -312,6 +327,7 @@ def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
             gamma=0.995,
             gae_lambda=0.97,
             max_kl=1e-2,
+            stagger_episodes=args.stagger,
             seed=args.seed,
             device="auto",
         ),

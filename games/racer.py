@@ -99,6 +99,13 @@ as they are.
 N = 1), registered as the `vector_entry_point` of `humanlike/Racer-v0`; it autoresets in
 Gymnasium's next-step mode.
 
+Since the racer never terminates, cars reset together stay at the same moment of their episodes
+for ever: every batch of a few hundred steps then comes from the same part of the lap.
+`reset(options={"stagger": True})` spreads them: car i's first episode starts with its clock at
+i/N of the 60 s (it starts on the start line as usual, and that episode is truncated early), so
+from the first truncations on the N cars are at evenly spaced moments of their episodes. Trainers
+ask for it (`agents.continuous.VectorStepper`); scoring never does.
+
 The vehicle model, sensors and bots are written here by hand: no maintained library offers a
 TORCS-like driving env in pure NumPy.
 """
@@ -473,6 +480,7 @@ class RacerVectorEnv(VectorEnv):
         "render_modes": ["rgb_array"],
         "render_fps": FPS,
         "autoreset_mode": AutoresetMode.NEXT_STEP,
+        "staggered_reset": True,
     }
 
     def __init__(self, num_envs: int, render_mode: str | None = None) -> None:
@@ -507,8 +515,14 @@ class RacerVectorEnv(VectorEnv):
             seeds = [None if car_seed is None else int(car_seed) for car_seed in seed]
             if len(seeds) != self.num_envs:
                 raise ValueError(f"expected {self.num_envs} seeds, got {len(seeds)}")
+        unknown = set(options or {}) - {"stagger"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; the racer knows 'stagger'")
         self._generators = [seeding.np_random(car_seed)[0] for car_seed in seeds]
         self._cars.reset(np.arange(self.num_envs), self._generators)
+        if (options or {}).get("stagger"):
+            # The clock, not the place: each car still starts on the start line.
+            self._cars.steps[:] = np.arange(self.num_envs) * EPISODE_STEPS // self.num_envs
         self._needs_reset[:] = False
         return self._cars.observe(), self._infos()
 

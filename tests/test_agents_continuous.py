@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
 
+from agents import ddpg, gail
 from agents.continuous import VectorStepper, action_to_unit, make_vector_env, unit_to_action
+from agents.ddpg import DDPGConfig
+from agents.gail import Demonstrations, GAILConfig
+from agents.trpo import TRPOConfig
+from agents.trpo import train as trpo_train
 
 
 def _pendulum_envs(mode: AutoresetMode) -> gym.vector.VectorEnv:
@@ -56,3 +61,48 @@ def test_make_vector_env_rejects_bad_input() -> None:
         make_vector_env("Pendulum-v1", 0)
     with pytest.raises(ValueError, match="action space must be a flat Box"):
         make_vector_env("CartPole-v1", 2)
+
+
+def test_stepper_staggers_only_envs_that_can() -> None:
+    stepper = VectorStepper(make_vector_env("humanlike/Racer-v0", 2))
+    stepper.reset(seed=0, stagger=True)
+    steps_to_truncation = []
+    for step in range(1, 2_000):
+        truncated = stepper.step(np.zeros((2, 2), np.float32)).truncated
+        steps_to_truncation += [step] * int(truncated.sum())
+        if len(steps_to_truncation) == 2:
+            break
+    assert steps_to_truncation == [900, 1_800]
+    with pytest.raises(ValueError, match="Pendulum-v1 cannot stagger its episodes"):
+        VectorStepper(_pendulum_envs(AutoresetMode.NEXT_STEP)).reset(seed=0, stagger=True)
+
+
+def _train_racer_briefly(trainer: str, stagger: bool) -> list[float]:
+    """The episode returns of 1,000 steps of 2 cars with each trainer (no learning needed)."""
+    trpo = TRPOConfig(
+        num_envs=2, steps_per_iteration=2_000, total_steps=2_000, hidden_sizes=(8,),
+        stagger_episodes=stagger, device="cpu",
+    )  # fmt: skip
+    if trainer == "ddpg":
+        config = DDPGConfig(
+            num_envs=2, total_steps=2_000, learning_starts=2_000, hidden_sizes=(8,),
+            stagger_episodes=stagger, device="cpu",
+        )  # fmt: skip
+        return ddpg.train(config)[1]["episode_returns"]
+    if trainer == "trpo":
+        return trpo_train(trpo)[1]["episode_returns"]
+    obs_dim = make_vector_env("humanlike/Racer-v0", 1).single_observation_space.shape[0]
+    human = Demonstrations(
+        observations=np.zeros((64, obs_dim), np.float32),
+        actions=np.zeros((64, 2), np.float32),
+        terminated=np.zeros(64, bool),
+    )
+    return gail.train(GAILConfig(alpha=0.0, trpo=trpo), human=human)[1]["episode_returns"]
+
+
+@pytest.mark.parametrize("trainer", ["ddpg", "trpo", "gail"])
+def test_trainers_stagger_the_racers_cars_when_asked(trainer: str) -> None:
+    # The racer's episodes all last 1,800 steps: in lockstep neither car has finished one after
+    # 1,000 steps; staggered, the second car's first episode ends after 900.
+    assert _train_racer_briefly(trainer, stagger=False) == []
+    assert len(_train_racer_briefly(trainer, stagger=True)) == 1

@@ -322,3 +322,29 @@ def test_frame_shows_the_car_in_the_middle_and_follows_it() -> None:
     for _ in range(60):
         observation, *_ = env.step(_steer_towards(observation, 0.0))
     assert not np.array_equal(env.render(), first)
+
+
+def test_staggered_reset_spreads_the_cars_clocks_from_the_start_line() -> None:
+    cars = 4
+    batched = gym.make_vec(
+        "humanlike/Racer-v0", num_envs=cars, vectorization_mode="vector_entry_point"
+    )
+    assert batched.metadata["staggered_reset"]
+    plain, _ = gym.make_vec(
+        "humanlike/Racer-v0", num_envs=cars, vectorization_mode="vector_entry_point"
+    ).reset(seed=3)
+    staggered, _ = batched.reset(seed=3, options={"stagger": True})
+    np.testing.assert_array_equal(staggered, plain)  # every car still starts on the start line
+    truncations: dict[int, list[int]] = {car: [] for car in range(cars)}
+    for step in range(1, 2 * EPISODE_STEPS + 2):
+        _, _, terminated, truncated, _ = batched.step(np.zeros((cars, 2), np.float32))
+        assert not terminated.any()
+        for car in np.flatnonzero(truncated):
+            truncations[car].append(step)
+    # Car i's first episode is cut short by i/N of 60 s; after it (and the reset step) every
+    # episode lasts the full 60 s, so the cars stay evenly spread over the episode's clock.
+    for car, steps in truncations.items():
+        first = EPISODE_STEPS - car * EPISODE_STEPS // cars
+        assert steps[:2] == [first, first + 1 + EPISODE_STEPS]
+    with pytest.raises(ValueError, match="unknown reset options \\['spread'\\]"):
+        batched.reset(seed=3, options={"spread": True})
