@@ -89,6 +89,12 @@ class DDPGConfig:
     """Mean of the exploration noise per action dimension (empty: zero). DDPG drivers for TORCS
     bias the throttle's noise forward so that exploring means driving, not reversing; the racer
     uses e.g. (0.0, 0.3)."""
+    warm_up_noise: bool = False
+    """Add the exploration noise to the uniform random actions of the first `learning_starts`
+    steps too, as Stable-Baselines3's off-policy algorithms do. With an `exploration_bias` on the
+    pedal the random cars then drive off along the track instead of jittering on the start line,
+    so the first transitions the critic learns from include driving. Off by default: the racer's
+    documented teacher was trained without it and retrains bitwise."""
     action_smoothness: float = 0.0
     """Weight λ_T of a temporal smoothness term λ_T·E‖μ(s) − μ(s′)‖² in the actor's loss (CAPS,
     Mysore et al. 2021; 0: plain DDPG). DDPG's actor drifts to bang-bang control, full lock one
@@ -381,6 +387,9 @@ def train(
         env_steps = (vector_step + 1) * config.num_envs
         if env_steps <= config.learning_starts:
             unit_actions = rng.uniform(-1.0, 1.0, size=(config.num_envs, act_dim))
+            if config.warm_up_noise:
+                noise = rng.normal(noise_mean, config.exploration_noise, size=unit_actions.shape)
+                unit_actions = np.clip(unit_actions + noise, -1.0, 1.0)
         else:
             with torch.no_grad():
                 mean = actor(torch.as_tensor(obs, device=device)).cpu().numpy()

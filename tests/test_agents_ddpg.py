@@ -338,3 +338,43 @@ def test_compiled_updates_train_the_same_actor_as_eager_ones() -> None:
     drift = np.abs(compiled.act(observations) - eager.act(observations)).max()
     learned = np.abs(eager.act(observations) - untrained.act(observations)).max()
     assert drift < 1e-3 < learned, (drift, learned)
+
+
+class _ActionRewardEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Pays the action executed: an episode's return is the sum of its actions."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.steps = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self.steps += 1
+        return np.zeros(1, np.float32), float(action[0]), False, self.steps >= 100, {}
+
+
+ACTION_REWARD_ID = "tests/ActionReward-v0"
+if ACTION_REWARD_ID not in gym.registry:
+    gym.register(ACTION_REWARD_ID, entry_point=_ActionRewardEnv)
+
+
+def test_warm_up_noise_adds_the_biased_exploration_noise_to_the_random_actions() -> None:
+    # Every step is warm-up (no learning): the mean executed action is the warm-up's, 0 for
+    # uniform actions, about 0.4 once noise of mean 0.5 is added and the sum clipped to [-1, 1].
+    def mean_warm_up_action(warm_up_noise: bool) -> float:
+        config = DDPGConfig(
+            env_id=ACTION_REWARD_ID, num_envs=4, total_steps=4_000, learning_starts=4_000,
+            hidden_sizes=(8,), exploration_noise=0.2, exploration_bias=(0.5,),
+            warm_up_noise=warm_up_noise, device="cpu",
+        )  # fmt: skip
+        _, metrics = train(config)
+        assert metrics["gradient_updates"] == 0 and len(metrics["episode_returns"]) == 40
+        return float(np.mean(metrics["episode_returns"])) / 100
+
+    assert mean_warm_up_action(False) == pytest.approx(0.0, abs=0.05)
+    assert mean_warm_up_action(True) == pytest.approx(0.4, abs=0.05)
