@@ -101,7 +101,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument(
         "--stagger",
         action=argparse.BooleanOptionalAction,
-        default=False,
+        default=True,
         help="spread the students' cars over the lap's clock at the start (agents.trpo "
         "TRPOConfig.stagger_episodes); without it the 8 cars drive in lockstep",
     )
@@ -127,9 +127,16 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument(
         "--ddpg-stagger",
         action=argparse.BooleanOptionalAction,
-        default=False,
+        default=True,
         help="spread the teacher's cars over the lap's clock at the start (agents.ddpg "
         "DDPGConfig.stagger_episodes)",
+    )
+    parser.add_argument(
+        "--ddpg-warm-up-noise",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="add the exploration noise to the teacher's random warm-up actions "
+        "(DDPGConfig.warm_up_noise)",
     )
     parser.add_argument(
         "--ddpg-compile",
@@ -220,7 +227,9 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
             f"batched step, exploration σ {trained['exploration_noise']} with mean "
             f"{trained['exploration_bias']}, critic lr {trained['critic_lr']}, actor lr "
             f"{trained['actor_lr']}, action smoothness λ_T "
-            f"{trained.get('action_smoothness', 0.0)}, by `--train-teacher-only` of this "
+            f"{trained.get('action_smoothness', 0.0)}, cars staggered "
+            f"{'yes' if trained.get('stagger_episodes') else 'no'}, warm-up noise "
+            f"{'yes' if trained.get('warm_up_noise') else 'no'}, by `--train-teacher-only` of this "
             f"script{kept})"
         )
     config = ddpg.DDPGConfig(
@@ -237,6 +246,7 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
         eval_every=args.ddpg_eval_every,
         compile_updates=args.ddpg_compile,
         stagger_episodes=args.ddpg_stagger,
+        warm_up_noise=args.ddpg_warm_up_noise,
         seed=args.seed,
         device="auto",
     )
@@ -490,7 +500,7 @@ def write_results(
     lines = [
         "`python -m bench.reproduce_racer "
         + " ".join(
-            f"--{name.replace('_', '-')} {value}"
+            f"--{name.replace('_', '-')} {value}".rstrip()
             for name, value in (
                 ("demo_episodes", args.demo_episodes),
                 ("teacher_episodes", args.teacher_episodes),
@@ -505,6 +515,7 @@ def write_results(
                 ("alphas", args.alphas),
                 ("gail_eval_every", args.gail_eval_every),
                 ("seed", args.seed),
+                ("no_stagger", None if args.stagger else ""),
                 ("teacher", args.teacher),
                 ("teacher_steps", args.teacher_steps),
             )
@@ -543,6 +554,15 @@ def write_results(
             "steps, `GAILConfig.policy_averaging`), not one iterate. "
             if config.policy_averaging
             else ""
+        )
+        + (
+            f"The students' {config.trpo.num_envs} cars start staggered over the episode's "
+            "60 s (`TRPOConfig.stagger_episodes`), so that each TRPO batch of "
+            f"{config.trpo.steps_per_iteration:,} steps spans the lap rather than the same "
+            f"{config.trpo.steps_per_iteration / config.trpo.num_envs / GAMES['racer'].fps:.1f} "
+            "s of it in every car. "
+            if config.trpo.stagger_episodes
+            else f"The students' {config.trpo.num_envs} cars drive in lockstep (`--no-stagger`). "
         )
         + (
             f"Each student is evaluated every {args.gail_eval_every:,} steps on the "

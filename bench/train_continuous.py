@@ -190,6 +190,19 @@ def main() -> None:
         default=True,
         help="compile our update's gradient computations (DDPGConfig.compile_updates)",
     )
+    parser.add_argument(
+        "--stagger",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="spread our cars over the lap's clock at the start (DDPGConfig.stagger_episodes)",
+    )
+    parser.add_argument(
+        "--warm-up-noise",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="add the exploration noise to our warm-up's random actions, as SB3 always does "
+        "(DDPGConfig.warm_up_noise)",
+    )
     parser.add_argument("--output", default="docs/benchmarks.md")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -205,6 +218,8 @@ def main() -> None:
         exploration_bias=(0.0, args.pedal_bias),
         device="cpu",
         compile_updates=args.compile,
+        stagger_episodes=args.stagger,
+        warm_up_noise=args.warm_up_noise,
     )
     # (implementation, seed) → the run's metrics and the final policy's scores
     runs: dict[tuple[str, int], tuple[dict[str, float], ScoreSummary]] = {}
@@ -251,7 +266,9 @@ def main() -> None:
         f"--gradient-steps {args.gradient_steps} --eval-episodes {args.eval_episodes} "
         f"--noise {args.noise} --pedal-bias {args.pedal_bias} --seeds {args.seeds}"
         f"{f' --first-seed {args.first_seed}' if args.first_seed else ''}"
-        f"{'' if args.layer_norm else ' --no-layer-norm'}` "
+        f"{'' if args.layer_norm else ' --no-layer-norm'}"
+        f"{'' if args.stagger else ' --no-stagger'}"
+        f"{'' if args.warm_up_noise else ' --no-warm-up-noise'}` "
         f"(`nice -n 10`, one torch thread each, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, both in the same process, one after the other, seed by "
         f"seed). Same actor and critic MLPs {list(base['hidden_sizes'])}"
