@@ -22,7 +22,10 @@ The paper's settings: Adam, critic lr 1e-4 and actor lr 1e-3 *as the paper state
 paper has them the other way round), a replay memory of 1e6 transitions, 1e7 steps. Training
 drives many cars at once (`num_envs`, one vector env), keeps the transitions in a replay buffer of
 preallocated tensors on the training device, and makes `gradient_steps` updates per vector step;
-`device="auto"` trains on CUDA when there is one.
+`device="auto"` trains on CUDA when there is one. Batched cars that reset together and never
+terminate stay in lockstep; `stagger_episodes` spreads them over the episode (the racer's bench
+sets it, with `warm_up_noise`: with both, 8 batched cars score as Stable-Baselines3's single car
+does, docs/benchmarks.md).
 
 Two choices the paper inherits from OpenAI Baselines' DDPG without stating them: layer
 normalisation of the hidden layers (`layer_norm`, Baselines' default; off by default here so that
