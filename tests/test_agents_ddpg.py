@@ -23,6 +23,7 @@ from agents.ddpg import (
 )
 from agents.networks import FlatParameters, MLPPasses, build_network, mlp_spec
 from agents.policy import Policy, load_policy, save_policy
+from tests.action_envs import ACTION_REWARD_ID
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -338,29 +339,6 @@ def test_compiled_updates_train_the_same_actor_as_eager_ones() -> None:
     drift = np.abs(compiled.act(observations) - eager.act(observations)).max()
     learned = np.abs(eager.act(observations) - untrained.act(observations)).max()
     assert drift < 1e-3 < learned, (drift, learned)
-
-
-class _ActionRewardEnv(gym.Env[np.ndarray, np.ndarray]):
-    """Pays the action executed: an episode's return is the sum of its actions."""
-
-    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-
-    def reset(
-        self, *, seed: int | None = None, options: dict | None = None
-    ) -> tuple[np.ndarray, dict]:
-        super().reset(seed=seed)
-        self.steps = 0
-        return np.zeros(1, np.float32), {}
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
-        self.steps += 1
-        return np.zeros(1, np.float32), float(action[0]), False, self.steps >= 100, {}
-
-
-ACTION_REWARD_ID = "tests/ActionReward-v0"
-if ACTION_REWARD_ID not in gym.registry:
-    gym.register(ACTION_REWARD_ID, entry_point=_ActionRewardEnv)
 
 
 def test_warm_up_noise_adds_the_biased_exploration_noise_to_the_random_actions() -> None:

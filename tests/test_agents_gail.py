@@ -26,6 +26,7 @@ from agents.gail import (
 )
 from agents.policy import Policy
 from agents.trpo import TRPO, GaussianPolicy, Rollout, TRPOConfig
+from tests.action_envs import ACTION_ECHO_ID, ACTION_MATCHING_ID
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -216,42 +217,6 @@ def test_terminations_bootstrap_the_absorbing_value_and_truncations_the_next_val
     rewards = np.array([[1.0, 1.0]], np.float32)
     _, returns = learner.advantages(rollout, rewards, terminal_value=-20.0)
     torch.testing.assert_close(returns, torch.tensor([[1.0 + 0.9 * -20.0, 1.0 + 0.9 * 5.0]]))
-
-
-class _ActionMatchingEnv(gym.Env[np.ndarray, np.ndarray]):
-    """Nothing to see and nothing to win: a student can only imitate the actions themselves."""
-
-    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-
-    def reset(
-        self, *, seed: int | None = None, options: dict | None = None
-    ) -> tuple[np.ndarray, dict]:
-        super().reset(seed=seed)
-        self.steps = 0
-        return np.zeros(2, np.float32), {}
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
-        self.steps += 1
-        return np.zeros(2, np.float32), 0.0, False, self.steps >= 50, {}
-
-
-ACTION_MATCHING_ID = "tests/ActionMatching-v0"
-if ACTION_MATCHING_ID not in gym.registry:
-    gym.register(ACTION_MATCHING_ID, entry_point=_ActionMatchingEnv)
-
-
-class _ActionEchoEnv(_ActionMatchingEnv):
-    """Shows the agent the action it executed last, so a test can see what was executed."""
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
-        _, reward, terminated, truncated, info = super().step(action)
-        return np.array([action[0], 0.0], np.float32), reward, terminated, truncated, info
-
-
-ACTION_ECHO_ID = "tests/ActionEcho-v0"
-if ACTION_ECHO_ID not in gym.registry:
-    gym.register(ACTION_ECHO_ID, entry_point=_ActionEchoEnv)
 
 
 def _untrained_policy(env_id: str) -> Policy:
