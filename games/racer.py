@@ -515,12 +515,13 @@ class RacerVectorEnv(VectorEnv):
             seeds = [None if car_seed is None else int(car_seed) for car_seed in seed]
             if len(seeds) != self.num_envs:
                 raise ValueError(f"expected {self.num_envs} seeds, got {len(seeds)}")
-        unknown = set(options or {}) - {"stagger"}
+        options = options or {}
+        unknown = set(options) - {"stagger"}
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; the racer knows 'stagger'")
         self._generators = [seeding.np_random(car_seed)[0] for car_seed in seeds]
         self._cars.reset(np.arange(self.num_envs), self._generators)
-        if (options or {}).get("stagger"):
+        if options.get("stagger"):
             # The clock, not the place: each car still starts on the start line.
             self._cars.steps[:] = np.arange(self.num_envs) * EPISODE_STEPS // self.num_envs
         self._needs_reset[:] = False
