@@ -105,6 +105,12 @@ def parse_args() -> argparse.Namespace:
         help="spread the students' cars over the lap's clock at the start (agents.trpo "
         "TRPOConfig.stagger_episodes); without it the 8 cars drive in lockstep",
     )
+    parser.add_argument(
+        "--steps-per-iteration",
+        type=int,
+        default=2_048,
+        help="env steps (over the 8 cars) in each TRPO batch of the students",
+    )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
     parser.add_argument("--ddpg-gradient-steps", type=int, default=8)
     parser.add_argument("--ddpg-noise", type=float, default=0.2, help="exploration noise σ")
@@ -332,7 +338,7 @@ def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
         policy_averaging=args.policy_averaging,
         trpo=TRPOConfig(
             num_envs=8,
-            steps_per_iteration=2_048,
+            steps_per_iteration=args.steps_per_iteration,
             total_steps=args.gail_steps if alpha == 0.0 else args.hybrid_steps,
             gamma=0.995,
             gae_lambda=0.97,
@@ -512,6 +518,7 @@ def write_results(
                 ("gail_steps", args.gail_steps),
                 ("hybrid_steps", args.hybrid_steps),
                 ("bc_steps", args.bc_steps),
+                ("steps_per_iteration", args.steps_per_iteration),
                 ("alphas", args.alphas),
                 ("gail_eval_every", args.gail_eval_every),
                 ("seed", args.seed),
