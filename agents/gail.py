@@ -597,11 +597,16 @@ def record_policy_demonstrations(
 
 
 def demonstrations_from_bot(
-    game: GameSpec, bot_name: str, num_episodes: int, seed: int = 0
+    game: GameSpec,
+    bot_name: str,
+    num_episodes: int,
+    seed: int = 0,
+    env_kwargs: Mapping[str, Any] | None = None,
 ) -> Recording:
-    """τ_HE stand-in: the game's scripted bot played through its key map (`agents.bot_demos`)."""
-    played = play_bot(game, bot_name, num_episodes=num_episodes, seed=seed)
-    action_space = gym.make(game.env_id).action_space
+    """τ_HE stand-in: the game's scripted bot played through its key map (`agents.bot_demos`)
+    on `gym.make(game.env_id, **env_kwargs)`."""
+    played = play_bot(game, bot_name, num_episodes=num_episodes, seed=seed, env_kwargs=env_kwargs)
+    action_space = gym.make(game.env_id, **dict(env_kwargs or {})).action_space
     ends = np.flatnonzero(np.diff(played.episode_of_frame, append=-1) != 0)
     terminated = np.zeros(len(played.actions), dtype=bool)
     terminated[ends] = np.asarray(played.episode_terminated)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import multiprocessing
 import os
@@ -110,6 +111,13 @@ def parse_args() -> argparse.Namespace:
         type=int,
         default=2_048,
         help="env steps (over the 8 cars) in each TRPO batch of the students",
+    )
+    parser.add_argument(
+        "--nearest-obstacles",
+        type=int,
+        default=0,
+        help="the racer's nearest_obstacles: append the K nearest stationary cars ahead (arc "
+        "distance, lateral offset) to every agent's observation (0: TORCS' sensors only)",
     )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
     parser.add_argument("--ddpg-gradient-steps", type=int, default=8)
@@ -198,14 +206,26 @@ def parse_args() -> argparse.Namespace:
     return args
 
 
-def evaluate(policy: Policy, episodes: int) -> ScoreSummary:
-    return evaluate_policy(policy, "racer", num_episodes=episodes, num_envs=10, seed=EVAL_SEED)
+def racer_kwargs(args: argparse.Namespace) -> dict[str, int]:
+    """The racer's env kwargs every env of the run is made with (teacher, students, bot, scores)."""
+    return {"nearest_obstacles": args.nearest_obstacles} if args.nearest_obstacles else {}
 
 
-def selection_score(policy: Policy) -> float:
+def evaluate(policy: Policy, episodes: int, env_kwargs: dict[str, int]) -> ScoreSummary:
+    return evaluate_policy(
+        policy, "racer", num_episodes=episodes, num_envs=10, seed=EVAL_SEED, env_kwargs=env_kwargs
+    )
+
+
+def selection_score(policy: Policy, env_kwargs: dict[str, int]) -> float:
     """The score checkpoints are chosen by, on the selection episodes."""
     summary = evaluate_policy(
-        policy, "racer", num_episodes=SELECTION_EPISODES, num_envs=10, seed=SELECTION_SEED
+        policy,
+        "racer",
+        num_episodes=SELECTION_EPISODES,
+        num_envs=10,
+        seed=SELECTION_SEED,
+        env_kwargs=env_kwargs,
     )
     return summary.average
 
@@ -253,6 +273,7 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
         compile_updates=args.ddpg_compile,
         stagger_episodes=args.ddpg_stagger,
         warm_up_noise=args.ddpg_warm_up_noise,
+        env_kwargs=racer_kwargs(args),
         seed=args.seed,
         device="auto",
     )
@@ -268,7 +289,7 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
 
     def select(policy: Policy) -> float:
         nonlocal best_score
-        score = selection_score(policy)
+        score = selection_score(policy, racer_kwargs(args))
         print(f"ddpg checkpoint: selection score {score:.1f}", flush=True)
         if score > best_score:
             # Saved as it is found, so that a stopped run still leaves its best actor behind.
@@ -324,8 +345,10 @@ class SteeringStyle:
         )
 
 
-def policy_style(policy: Policy) -> SteeringStyle:
-    recording = gail.record_policy_demonstrations(policy, ENV_ID, STYLE_EPISODES, seed=STYLE_SEED)
+def policy_style(policy: Policy, env_kwargs: dict[str, int]) -> SteeringStyle:
+    recording = gail.record_policy_demonstrations(
+        policy, ENV_ID, STYLE_EPISODES, seed=STYLE_SEED, env_kwargs=env_kwargs
+    )
     return SteeringStyle.of(recording.demos.actions, GAMES["racer"].fps)
 
 
@@ -344,6 +367,7 @@ def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
             gae_lambda=0.97,
             max_kl=1e-2,
             stagger_episodes=args.stagger,
+            env_kwargs=racer_kwargs(args),
             seed=args.seed,
             device="auto",
         ),
@@ -364,15 +388,18 @@ def train_student(
         human=human.demos if alpha < 1.0 else None,
         teacher=teacher_demos if alpha > 0.0 else None,
         demo_episode_ids=tuple(human.episode_ids) if alpha < 1.0 else (),
-        evaluate=selection_score if args.gail_eval_every else None,
+        evaluate=functools.partial(selection_score, env_kwargs=racer_kwargs(args))
+        if args.gail_eval_every
+        else None,
     )
     save_policy(student, args.artifacts / f"gail_alpha{alpha:g}.pt")
     # The selection curve says whether the student was still improving when it stopped.
     curve = args.artifacts / f"gail_alpha{alpha:g}-evaluations.json"
     curve.write_text(json.dumps(metrics["evaluations"]))
     print(f"alpha {alpha:g} selection curve", metrics["evaluations"], flush=True)
-    summary = evaluate(student, args.eval_episodes)
-    return alpha, summary, metrics["wall_s"], metrics["best_evaluation"], policy_style(student)
+    summary = evaluate(student, args.eval_episodes, racer_kwargs(args))
+    style = policy_style(student, racer_kwargs(args))
+    return alpha, summary, metrics["wall_s"], metrics["best_evaluation"], style
 
 
 def main() -> None:
@@ -386,22 +413,32 @@ def main() -> None:
     if args.train_teacher_only:
         print(teacher_origin)
         return
-    human = gail.demonstrations_from_bot(racer, "humanlike", args.demo_episodes, seed=args.seed)
-    human_eval = gail.demonstrations_from_bot(racer, "humanlike", args.eval_episodes, EVAL_SEED)
+    env_kwargs = racer_kwargs(args)
+    human = gail.demonstrations_from_bot(
+        racer, "humanlike", args.demo_episodes, seed=args.seed, env_kwargs=env_kwargs
+    )
+    human_eval = gail.demonstrations_from_bot(
+        racer, "humanlike", args.eval_episodes, EVAL_SEED, env_kwargs=env_kwargs
+    )
     rows: dict[str, ScoreSummary] = {
         "Demonstrator (humanlike bot)": summarize_scores(human_eval.episode_scores)
     }
     print("demonstrator", rows["Demonstrator (humanlike bot)"], flush=True)
-    rows["DDPG (RL)"] = evaluate(teacher, args.eval_episodes)
+    rows["DDPG (RL)"] = evaluate(teacher, args.eval_episodes, env_kwargs)
     print("ddpg", rows["DDPG (RL)"], flush=True)
     teacher_demos = gail.record_policy_demonstrations(
-        teacher, ENV_ID, args.teacher_episodes, seed=args.seed, action_noise=args.teacher_noise
+        teacher,
+        ENV_ID,
+        args.teacher_episodes,
+        seed=args.seed,
+        env_kwargs=env_kwargs,
+        action_noise=args.teacher_noise,
     )
     rows["DDPG's τ_RL (recorded episodes)"] = summarize_scores(teacher_demos.episode_scores)
 
     styles = {
         "Demonstrator (humanlike bot)": SteeringStyle.of(human_eval.demos.actions, racer.fps),
-        "DDPG (RL)": policy_style(teacher),
+        "DDPG (RL)": policy_style(teacher, env_kwargs),
     }
     print("steering", {name: str(style) for name, style in styles.items()}, flush=True)
     sweep: dict[float, ScoreSummary] = {}
@@ -519,6 +556,7 @@ def write_results(
                 ("hybrid_steps", args.hybrid_steps),
                 ("bc_steps", args.bc_steps),
                 ("steps_per_iteration", args.steps_per_iteration),
+                ("nearest_obstacles", args.nearest_obstacles or None),
                 ("alphas", args.alphas),
                 ("gail_eval_every", args.gail_eval_every),
                 ("seed", args.seed),
@@ -532,7 +570,15 @@ def write_results(
         "",
         f"Stand-in for the human: the racer's `humanlike` bot through the racer's key map, "
         f"{args.demo_episodes} episodes of 60 s ({human_transitions:,} transitions; the paper: "
-        f"220 episodes, 792,000 transitions). DDPG teacher "
+        f"220 episodes, 792,000 transitions). "
+        + (
+            f"Every driver, the bot included, races the racer with `nearest_obstacles` "
+            f"{args.nearest_obstacles}: its 65 TORCS-like features plus the arc distance and "
+            f"lateral offset of the {args.nearest_obstacles} nearest stationary cars ahead. "
+            if args.nearest_obstacles
+            else ""
+        )
+        + "DDPG teacher "
         f"{teacher_origin} (paper: 1e7 steps); τ_RL: {args.teacher_episodes} episodes of its "
         + (
             f"policy with Gaussian noise σ {args.teacher_noise} on its actions in the unit box "

@@ -43,6 +43,14 @@ the circuit).
 - 62, 63, 64: track curvature at the car, 20 m and 60 m ahead along the centreline, positive
   for a right-hand turn; × 10 m, clipped to [−1, 1] (a 10 m radius reads 1).
 
+`nearest_obstacles=K` (an env kwarg, 0 by default) appends 2·K features, the K nearest
+stationary cars from 6 m behind to 200 m ahead along the track, nearest first, as the scripted
+drivers and a person on the screen see them: the arc distance ahead / 200 m (in [0, 1], 1 for
+none) and the obstacle's lateral offset from the car / 6 m (clipped to [−2, 2], 0 for none). The
+36 sectors above are TORCS' and place a car 30 m ahead only within ±2.6 m sideways; the learned
+drivers crash into the stationary cars in one 5 s window of four or five with them alone
+(docs/results.md).
+
 Range finders are read from a table precomputed by sphere tracing the track's distance field
 (`games.racer_track`); obstacle sensors bin the obstacles' relative positions per sector.
 
@@ -173,6 +181,9 @@ RANGE_FINDER_ANGLES_DEG = np.array(
 )
 OBSTACLE_SECTORS = 36
 OBSERVATION_SIZE = 65
+"""Features without `nearest_obstacles`; each nearest obstacle adds 2."""
+NEAREST_OBSTACLE_BEHIND_M = 6.0
+"""An obstacle this far behind the car's centre still overlaps it and still counts as near."""
 
 FRAME_WIDTH = 320
 FRAME_HEIGHT = 240
@@ -186,18 +197,24 @@ KEY_BRAKE_RAMP = 6.0
 KEY_PEDAL_RETURN = 5.0
 
 
-def _observation_bounds() -> tuple[np.ndarray, np.ndarray]:
-    low = np.zeros(OBSERVATION_SIZE, np.float32)
-    high = np.ones(OBSERVATION_SIZE, np.float32)
+def observation_space(nearest_obstacles: int = 0) -> spaces.Box:
+    """One car's observation space, with `nearest_obstacles` obstacles' features appended."""
+    if not 0 <= nearest_obstacles <= OBSTACLE_COUNT:
+        raise ValueError(
+            f"nearest_obstacles must be in [0, {OBSTACLE_COUNT}] (the racer has "
+            f"{OBSTACLE_COUNT} stationary cars), got {nearest_obstacles}"
+        )
+    size = OBSERVATION_SIZE + 2 * nearest_obstacles
+    low = np.zeros(size, np.float32)
+    high = np.ones(size, np.float32)
     low[0] = -1.0
     low[1:20] = -1.0
     low[20], high[20] = -TRACK_POSITION_LIMIT, TRACK_POSITION_LIMIT
     low[21:24] = -1.0
     low[60:65] = -1.0
-    return low, high
-
-
-OBSERVATION_LOW, OBSERVATION_HIGH = _observation_bounds()
+    low[OBSERVATION_SIZE + 1 :: 2] = -TRACK_POSITION_LIMIT
+    high[OBSERVATION_SIZE + 1 :: 2] = TRACK_POSITION_LIMIT
+    return spaces.Box(low, high, dtype=np.float32)
 
 
 def _wrap_angle(angle: np.ndarray) -> np.ndarray:
@@ -207,9 +224,10 @@ def _wrap_angle(angle: np.ndarray) -> np.ndarray:
 class _Cars:
     """The state of N independent races and the NumPy code that steps them all at once."""
 
-    def __init__(self, num_cars: int) -> None:
+    def __init__(self, num_cars: int, nearest_obstacles: int = 0) -> None:
         self.track: Track = load_track()
         self.num_cars = num_cars
+        self.nearest_obstacles = nearest_obstacles
         n = num_cars
         self.x = np.zeros(n)
         self.y = np.zeros(n)
@@ -346,10 +364,11 @@ class _Cars:
         return (x + offset_x, y + offset_y), (x - offset_x, y - offset_y)
 
     def observe(self) -> np.ndarray:
-        """The (N, 65) float32 observations of the current state (see the module docstring)."""
+        """The (N, 65 + 2K) float32 observations of the current state, K the nearest obstacles
+        (see the module docstring)."""
         track = self.track
         n = self.num_cars
-        observation = np.empty((n, OBSERVATION_SIZE), np.float32)
+        observation = np.empty((n, OBSERVATION_SIZE + 2 * self.nearest_obstacles), np.float32)
         track_heading = track.heading[self.sample]
         relative_heading = _wrap_angle(self.heading - track_heading)
         observation[:, 0] = relative_heading / np.pi
@@ -381,7 +400,26 @@ class _Cars:
         for column, ahead_m in zip((62, 63, 64), CURVATURE_AHEAD_M, strict=True):
             ahead = (self.sample + int(ahead_m / SAMPLE_SPACING_M)) % track.samples
             observation[:, column] = np.clip(track.curvature[ahead] * CURVATURE_SCALE, -1.0, 1.0)
+        if self.nearest_obstacles:
+            observation[:, OBSERVATION_SIZE:] = self._nearest_obstacles()
         return observation
+
+    def _nearest_obstacles(self) -> np.ndarray:
+        """(N, 2K): the K nearest obstacles ahead, (arc distance / range, lateral offset from the
+        car / half width) each, nearest first; (1, 0) for each one missing."""
+        obstacles = self.obstacles_ahead()
+        ahead = obstacles[..., 0]
+        near = (ahead > -NEAREST_OBSTACLE_BEHIND_M) & (ahead < RANGE_MAX_M)
+        order = np.argsort(np.where(near, ahead, np.inf), axis=1)[:, : self.nearest_obstacles]
+        rows = self._rows[:, None]
+        found = near[rows, order]
+        side = (obstacles[..., 1][rows, order] - self.lateral[:, None]) / HALF_WIDTH_M
+        features = np.empty((self.num_cars, self.nearest_obstacles, 2))
+        features[..., 0] = np.where(found, np.maximum(ahead[rows, order], 0.0) / RANGE_MAX_M, 1.0)
+        features[..., 1] = np.where(
+            found, np.clip(side, -TRACK_POSITION_LIMIT, TRACK_POSITION_LIMIT), 0.0
+        )
+        return features.reshape(self.num_cars, -1)
 
     def _obstacle_sensors(self) -> np.ndarray:
         offset_x = self.obstacle_x - self.x[:, None]
@@ -417,13 +455,13 @@ class RacerEnv(gym.Env[np.ndarray, np.ndarray]):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
-    def __init__(self, render_mode: str | None = None) -> None:
+    def __init__(self, render_mode: str | None = None, nearest_obstacles: int = 0) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}")
         self.render_mode = render_mode
-        self.observation_space = spaces.Box(OBSERVATION_LOW, OBSERVATION_HIGH, dtype=np.float32)
+        self.observation_space = observation_space(nearest_obstacles)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
-        self._cars = _Cars(1)
+        self._cars = _Cars(1, nearest_obstacles)
         self._renderer: _Renderer | None = None
 
     def reset(
@@ -483,20 +521,20 @@ class RacerVectorEnv(VectorEnv):
         "staggered_reset": True,
     }
 
-    def __init__(self, num_envs: int, render_mode: str | None = None) -> None:
+    def __init__(
+        self, num_envs: int, render_mode: str | None = None, nearest_obstacles: int = 0
+    ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}")
         self.num_envs = num_envs
         self.render_mode = render_mode
-        self.single_observation_space = spaces.Box(
-            OBSERVATION_LOW, OBSERVATION_HIGH, dtype=np.float32
-        )
+        self.single_observation_space = observation_space(nearest_obstacles)
         self.single_action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self._cars = _Cars(num_envs)
+        self._cars = _Cars(num_envs, nearest_obstacles)
         self._generators = [seeding.np_random()[0] for _ in range(num_envs)]
         self._needs_reset = np.zeros(num_envs, bool)
         self._renderer: _Renderer | None = None

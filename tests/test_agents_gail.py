@@ -17,6 +17,7 @@ from agents.gail import (
     PairBatch,
     absorbing_value,
     behaviour_cloning_warm_start,
+    demonstrations_from_bot,
     gradient_penalty,
     hybrid_discriminator_loss,
     learned_rewards,
@@ -26,6 +27,7 @@ from agents.gail import (
 )
 from agents.policy import Policy
 from agents.trpo import TRPO, GaussianPolicy, Rollout, TRPOConfig
+from games import GAMES
 from tests.action_envs import ACTION_ECHO_ID, ACTION_MATCHING_ID
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -407,3 +409,18 @@ def test_an_averaged_student_is_the_moving_average_of_the_iterates() -> None:
     assert max(abs(a - b) for a, b in zip(averaged[1:], iterates[1:], strict=True)) > 1e-3
     with pytest.raises(ValueError, match="policy_averaging"):
         GAILConfig(policy_averaging=1.0)
+
+
+def test_bot_demonstrations_take_the_envs_kwargs_and_the_bot_drives_the_same() -> None:
+    """The racer's nearest_obstacles only appends features: the bot's demonstrations carry them
+    and its actions (it reads the first 65 features and the info) stay the same."""
+    racer = GAMES["racer"]
+    plain = demonstrations_from_bot(racer, "humanlike", 1, seed=4)
+    extended = demonstrations_from_bot(
+        racer, "humanlike", 1, seed=4, env_kwargs={"nearest_obstacles": 2}
+    )
+    assert plain.demos.observations.shape[1] == 65
+    assert extended.demos.observations.shape == (len(plain.demos.observations), 69)
+    np.testing.assert_array_equal(extended.demos.observations[:, :65], plain.demos.observations)
+    np.testing.assert_array_equal(extended.demos.actions, plain.demos.actions)
+    assert extended.episode_scores == plain.episode_scores

@@ -348,3 +348,54 @@ def test_staggered_reset_spreads_the_cars_clocks_from_the_start_line() -> None:
         assert steps[:2] == [first, first + 1 + EPISODE_STEPS]
     with pytest.raises(ValueError, match="unknown reset options \\['spread'\\]"):
         batched.reset(seed=3, options={"spread": True})
+
+
+def test_nearest_obstacles_append_what_the_scripted_driver_sees() -> None:
+    """K = 2 appends (arc distance ahead / 200 m, lateral offset from the car / 6 m) of the two
+    nearest stationary cars from 6 m behind to 200 m ahead, nearest first, (1, 0) for a missing
+    one; the first 65 features are the plain env's."""
+    plain = gym.make("humanlike/Racer-v0")
+    extended = gym.make("humanlike/Racer-v0", nearest_obstacles=2)
+    assert extended.observation_space.shape == (69,)
+    observation, info = extended.reset(seed=5)
+    plain_observation, _ = plain.reset(seed=5)
+    rng = np.random.default_rng(1)
+    missing_seen = found_seen = 0
+    for _ in range(600):
+        assert extended.observation_space.contains(observation)
+        np.testing.assert_array_equal(observation[:65], plain_observation)
+        ahead, side = info["obstacles"][:, 0], info["obstacles"][:, 1]
+        near = np.flatnonzero((ahead > -6.0) & (ahead < RANGE_MAX_M))
+        near = near[np.argsort(ahead[near])]
+        car_lateral = observation[TRACK_POSITION] * HALF_WIDTH_M
+        for slot in range(2):
+            distance, offset = observation[65 + 2 * slot : 67 + 2 * slot]
+            if slot < len(near):
+                found_seen += 1
+                obstacle = near[slot]
+                assert distance == pytest.approx(max(ahead[obstacle], 0.0) / RANGE_MAX_M, abs=1e-5)
+                expected = np.clip((side[obstacle] - car_lateral) / HALF_WIDTH_M, -2.0, 2.0)
+                assert offset == pytest.approx(expected, abs=1e-4)
+            else:
+                missing_seen += 1
+                assert (distance, offset) == (1.0, 0.0)
+        action = _steer_towards(observation, rng.uniform(-3.0, 3.0), 25.0)
+        observation, _, _, _, info = extended.step(action)
+        plain_observation, *_ = plain.step(action)
+    assert found_seen > 0 and missing_seen > 0
+
+
+def test_nearest_obstacles_batched_match_single_envs_and_bad_counts_are_refused() -> None:
+    batched = gym.make_vec(
+        "humanlike/Racer-v0", num_envs=2, vectorization_mode="vector_entry_point",
+        nearest_obstacles=3,
+    )  # fmt: skip
+    single = gym.vector.SyncVectorEnv([lambda: RacerEnv(nearest_obstacles=3) for _ in range(2)])
+    assert batched.single_observation_space == single.single_observation_space
+    np.testing.assert_array_equal(batched.reset(seed=3)[0], single.reset(seed=3)[0])
+    actions = np.tile(np.float32([0.05, 1.0]), (2, 1))
+    for _ in range(200):
+        np.testing.assert_array_equal(batched.step(actions)[0], single.step(actions)[0])
+    for count in (-1, 9):
+        with pytest.raises(ValueError, match="nearest_obstacles must be in \\[0, 8\\]"):
+            RacerEnv(nearest_obstacles=count)
