@@ -383,12 +383,13 @@ def train_student(
     """Train, save and score the student of one α (in a worker process); also says which
     evaluation it was kept from and how it steers."""
     torch.set_num_threads(1)
+    env_kwargs = racer_kwargs(args)
     student, metrics = gail.train(
         gail_config(args, alpha),
         human=human.demos if alpha < 1.0 else None,
         teacher=teacher_demos if alpha > 0.0 else None,
         demo_episode_ids=tuple(human.episode_ids) if alpha < 1.0 else (),
-        evaluate=functools.partial(selection_score, env_kwargs=racer_kwargs(args))
+        evaluate=functools.partial(selection_score, env_kwargs=env_kwargs)
         if args.gail_eval_every
         else None,
     )
@@ -397,8 +398,8 @@ def train_student(
     curve = args.artifacts / f"gail_alpha{alpha:g}-evaluations.json"
     curve.write_text(json.dumps(metrics["evaluations"]))
     print(f"alpha {alpha:g} selection curve", metrics["evaluations"], flush=True)
-    summary = evaluate(student, args.eval_episodes, racer_kwargs(args))
-    style = policy_style(student, racer_kwargs(args))
+    summary = evaluate(student, args.eval_episodes, env_kwargs)
+    style = policy_style(student, env_kwargs)
     return alpha, summary, metrics["wall_s"], metrics["best_evaluation"], style
 
 

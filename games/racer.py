@@ -411,11 +411,11 @@ class _Cars:
         ahead = obstacles[..., 0]
         near = (ahead > -NEAREST_OBSTACLE_BEHIND_M) & (ahead < RANGE_MAX_M)
         order = np.argsort(np.where(near, ahead, np.inf), axis=1)[:, : self.nearest_obstacles]
-        rows = self._rows[:, None]
-        found = near[rows, order]
-        side = (obstacles[..., 1][rows, order] - self.lateral[:, None]) / HALF_WIDTH_M
+        nearest = obstacles[self._rows[:, None], order]
+        found = np.take_along_axis(near, order, axis=1)
+        side = (nearest[..., 1] - self.lateral[:, None]) / HALF_WIDTH_M
         features = np.empty((self.num_cars, self.nearest_obstacles, 2))
-        features[..., 0] = np.where(found, np.maximum(ahead[rows, order], 0.0) / RANGE_MAX_M, 1.0)
+        features[..., 0] = np.where(found, np.maximum(nearest[..., 0], 0.0) / RANGE_MAX_M, 1.0)
         features[..., 1] = np.where(
             found, np.clip(side, -TRACK_POSITION_LIMIT, TRACK_POSITION_LIMIT), 0.0
         )
