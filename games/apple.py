@@ -78,7 +78,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from games import GameSpec, register_game
+from games.spec import ARROW_KEYS, GameSpec, check_render_mode, register_game
 
 FPS = 30
 DURATION_S = 30.0
@@ -288,18 +288,13 @@ def _check_obs_type(obs_type: str) -> None:
         raise ValueError(f"obs_type must be 'vector' or 'pixels', got {obs_type!r}")
 
 
-def _check_render_mode(render_mode: str | None) -> None:
-    if render_mode not in (None, "rgb_array"):
-        raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-
-
 class AppleEnv(gym.Env[npt.NDArray[Any], int]):
     """One Apple game; see the module docstring for spaces, rewards, start and end."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
     def __init__(self, render_mode: str | None = None, obs_type: str = "vector") -> None:
-        _check_render_mode(render_mode)
+        check_render_mode(render_mode)
         _check_obs_type(obs_type)
         self.render_mode = render_mode
         self.obs_type = obs_type
@@ -385,7 +380,7 @@ class AppleVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.int64], n
     ) -> None:
         if not (isinstance(num_envs, int) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        _check_render_mode(render_mode)
+        check_render_mode(render_mode)
         _check_obs_type(obs_type)
         if obs_type != "vector":
             raise ValueError(
@@ -493,22 +488,16 @@ class AppleVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.int64], n
         return tuple(self._renderer.draw(self._games, i) for i in range(self.num_envs))
 
 
-KEY_DIRECTIONS: dict[str, tuple[int, int]] = {
+_ARROW_DIRECTIONS = {
     "ArrowLeft": (-1, 0),
     "ArrowRight": (1, 0),
     "ArrowUp": (0, -1),
     "ArrowDown": (0, 1),
-    "a": (-1, 0),
-    "d": (1, 0),
-    "w": (0, -1),
-    "s": (0, 1),
-    "A": (-1, 0),
-    "D": (1, 0),
-    "W": (0, -1),
-    "S": (0, 1),
 }
-"""Browser `KeyboardEvent.key` names and the direction each pushes (WASD in either case, since
-Shift or Caps Lock changes the reported letter)."""
+KEY_DIRECTIONS: dict[str, tuple[int, int]] = {
+    key: _ARROW_DIRECTIONS[arrow] for key, arrow in ARROW_KEYS.items()
+}
+"""Each key a person steers with (`games.spec.ARROW_KEYS`) and the direction it pushes."""
 
 
 def action_from_direction(dx: int, dy: int) -> int:

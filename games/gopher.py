@@ -60,7 +60,7 @@ import numpy.typing as npt
 from ale_py.env import AtariEnv
 from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation
 
-from games import GameSpec, register_game
+from games.spec import GameSpec, check_render_mode, register_game
 
 FPS = 60
 AGENT_FRAME_SKIP = 4
@@ -74,7 +74,18 @@ FARMER_X_RAM = 31
 GOPHER_X_RAM = 41
 
 
-def _atari_env(obs_type: str, frameskip: int, max_frames: int, render_mode: str | None) -> AtariEnv:
+RenderMode = Literal["human", "rgb_array"]
+"""ALE's render modes; "human" opens a window, the service uses "rgb_array"."""
+RENDER_MODES: tuple[RenderMode, ...] = ("human", "rgb_array")
+
+
+def _atari_env(
+    obs_type: Literal["ram", "grayscale"],
+    frameskip: int,
+    max_frames: int,
+    render_mode: RenderMode | None,
+) -> AtariEnv:
+    check_render_mode(render_mode, RENDER_MODES)
     return AtariEnv(
         game="gopher",
         obs_type=obs_type,
@@ -86,7 +97,7 @@ def _atari_env(obs_type: str, frameskip: int, max_frames: int, render_mode: str 
     )
 
 
-def make_agent_env(obs_type: str = "ram", render_mode: str | None = None) -> gym.Env:
+def make_agent_env(obs_type: str = "ram", render_mode: RenderMode | None = None) -> gym.Env:
     """The env agents train on (`humanlike/Gopher-v0`); see the module docstring."""
     if obs_type == "ram":
         return _atari_env("ram", AGENT_FRAME_SKIP, ALE_MAX_FRAMES, render_mode)
@@ -99,7 +110,7 @@ def make_agent_env(obs_type: str = "ram", render_mode: str | None = None) -> gym
     raise ValueError(f"obs_type must be 'ram' or 'frames', got {obs_type!r}")
 
 
-def make_play_env(render_mode: str | None = "rgb_array") -> gym.Env:
+def make_play_env(render_mode: RenderMode | None = "rgb_array") -> gym.Env:
     """The env people play at 60 frames/s (frame skip 1, sticky actions kept, RAM obs)."""
     env = _atari_env("ram", 1, int(PLAY_DURATION_S * FPS), render_mode)
     env.metadata = {**env.metadata, "render_fps": FPS}

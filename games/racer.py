@@ -135,8 +135,8 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from games import GameSpec, register_game
 from games.racer_track import HALF_WIDTH_M, RANGE_MAX_M, SAMPLE_SPACING_M, Track, load_track
+from games.spec import ARROW_KEYS, GameSpec, check_render_mode, register_game
 
 FPS = 30
 STEP_S = 1.0 / FPS
@@ -456,8 +456,7 @@ class RacerEnv(gym.Env[np.ndarray, np.ndarray]):
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
     def __init__(self, render_mode: str | None = None, nearest_obstacles: int = 0) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}")
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
         self.observation_space = observation_space(nearest_obstacles)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
@@ -526,8 +525,7 @@ class RacerVectorEnv(VectorEnv):
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}")
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.num_envs = num_envs
         self.render_mode = render_mode
         self.single_observation_space = observation_space(nearest_obstacles)
@@ -741,22 +739,6 @@ class _Renderer:
         )
 
 
-ARROW_KEYS = {
-    "ArrowLeft": "left",
-    "ArrowRight": "right",
-    "ArrowUp": "up",
-    "ArrowDown": "down",
-    "a": "left",
-    "d": "right",
-    "w": "up",
-    "s": "down",
-    "A": "left",
-    "D": "right",
-    "W": "up",
-    "S": "down",
-}
-
-
 def _ramp(value: float, target: float, rate_held: float, rate_released: float) -> float:
     """Move `value` toward `target` at `rate_held` per second, or `rate_released` toward 0."""
     step = (rate_held if target != 0.0 else rate_released) * STEP_S
@@ -797,8 +779,8 @@ class RacerKeyMap:
             self.steering, self.pedal = (float(v) for v in np.clip(values, -1.0, 1.0))
             return np.array([self.steering, self.pedal], np.float32)
         pressed = {ARROW_KEYS[key] for key in held}
-        steer_target = float(("right" in pressed) - ("left" in pressed))
-        pedal_target = float(("up" in pressed) - ("down" in pressed))
+        steer_target = float(("ArrowRight" in pressed) - ("ArrowLeft" in pressed))
+        pedal_target = float(("ArrowUp" in pressed) - ("ArrowDown" in pressed))
         self.steering = _ramp(self.steering, steer_target, KEY_STEER_RAMP, KEY_STEER_RETURN)
         pedal_rate = KEY_THROTTLE_RAMP if pedal_target > 0 else KEY_BRAKE_RAMP
         self.pedal = _ramp(self.pedal, pedal_target, pedal_rate, KEY_PEDAL_RETURN)

@@ -13,7 +13,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import games
-from games import GAMES, GameSpec
+from games import GAMES, GameSpec, spec_for_env
 
 STEPS = 240
 BOT_STEPS = 600
@@ -48,6 +48,19 @@ def test_all_three_games_are_registered_on_import() -> None:
         assert spec.env_id in gym.registry
         assert spec.fps > 0 and spec.duration_s > 0
     assert games.GAMES is GAMES
+
+
+def test_spec_for_env_finds_each_game_by_its_env_id() -> None:
+    for spec in GAMES.values():
+        assert spec_for_env(spec.env_id) is spec
+    assert spec_for_env("humanlike/NoSuchGame-v0") is None
+    assert spec_for_env("CartPole-v1") is None
+
+
+@pytest.mark.filterwarnings("ignore:.*not in the possible render_modes")
+def test_render_mode_outside_the_envs_modes_is_refused(spec: GameSpec) -> None:
+    with pytest.raises(ValueError, match="render_mode"):
+        gym.make(spec.env_id, render_mode="human-eyes")
 
 
 def test_env_passes_gymnasium_check(spec: GameSpec) -> None:
