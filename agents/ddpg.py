@@ -57,7 +57,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.continuous import VectorStepper, game_name, make_vector_env, unit_to_action
+from agents.continuous import game_name, make_box_vector_env, unit_to_action
+from agents.envs import VectorStepper
 from agents.evaluate import CheckpointSelection
 from agents.networks import FlatParameters, MLPPasses, build_network, mlp_spec, resolve_device
 from agents.policy import Policy, make_policy
@@ -318,8 +319,8 @@ def train(
     device = resolve_device(config.device)
     rng = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)
-    envs = make_vector_env(config.env_id, config.num_envs, config.env_kwargs)
-    stepper = VectorStepper(envs)
+    envs = make_box_vector_env(config.env_id, config.num_envs, config.env_kwargs)
+    stepper = VectorStepper(envs, np.float32)
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
     obs_dim, act_dim = obs_space.shape[0], act_space.shape[0]
     if config.exploration_bias and len(config.exploration_bias) != act_dim:
@@ -402,7 +403,7 @@ def train(
         step = stepper.step(unit_to_action(unit_actions, act_space))
         valid = step.valid
         buffer.add(
-            obs[valid], unit_actions[valid], step.rewards[valid], step.next_obs[valid],
+            obs[valid], unit_actions[valid], step.rewards[valid], step.obs[valid],
             step.terminated[valid],
         )  # fmt: skip
         running_returns += np.where(valid, step.rewards, 0.0)

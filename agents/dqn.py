@@ -48,7 +48,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from torch import nn
 
-from agents.envs import make_batched_env
+from agents.envs import make_vector_env as make_batched_env
 from agents.networks import build_network, resolve_device, spec_for_observations
 from agents.policy import Policy, make_policy
 

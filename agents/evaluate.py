@@ -25,7 +25,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from agents.envs import make_batched_env
+from agents.envs import make_vector_env
 from agents.policy import Policy
 from games import GAMES
 
@@ -97,7 +97,7 @@ def run_episodes(
     if num_episodes <= 0:
         raise ValueError(f"num_episodes must be positive, got {num_episodes}")
     num_envs = min(num_envs, num_episodes)
-    envs = make_batched_env(env_id, num_envs, env_kwargs)
+    envs = make_vector_env(env_id, num_envs, env_kwargs)
     if isinstance(actor, Policy):
         actor.seed(seed)
     quota = np.full(num_envs, num_episodes // num_envs)

@@ -75,7 +75,7 @@ import torch
 from torch import nn
 
 from agents.bot_demos import play_bot
-from agents.continuous import action_to_unit, make_vector_env, unit_to_action
+from agents.continuous import action_to_unit, make_box_vector_env, unit_to_action
 from agents.evaluate import CheckpointSelection
 from agents.networks import build_network, mlp_spec
 from agents.policy import Policy
@@ -397,7 +397,7 @@ def train(
     used = [demos for _, demos in weighted_sources(teacher, human, alpha)]
     torch.manual_seed(trpo_config.seed)
     generator = torch.Generator().manual_seed(trpo_config.seed)
-    envs = make_vector_env(trpo_config.env_id, trpo_config.num_envs, trpo_config.env_kwargs)
+    envs = make_box_vector_env(trpo_config.env_id, trpo_config.num_envs, trpo_config.env_kwargs)
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
     for demos in used:
         if demos.observations.shape[1:] != obs_space.shape or (

@@ -44,7 +44,8 @@ import torch
 from torch import nn
 from torch.distributions import Normal, kl_divergence
 
-from agents.continuous import VectorStepper, game_name, make_vector_env, unit_to_action
+from agents.continuous import game_name, make_box_vector_env, unit_to_action
+from agents.envs import VectorStepper
 from agents.networks import build_network, mlp_spec, resolve_device
 from agents.policy import Policy, make_policy
 
@@ -173,7 +174,7 @@ class RolloutCollector:
         stagger: bool = False,
     ) -> None:
         self.envs = envs
-        self.stepper = VectorStepper(envs)
+        self.stepper = VectorStepper(envs, np.float32)
         self.policy = policy
         self.device = device
         self.obs = self.stepper.reset(seed=seed, stagger=stagger)
@@ -193,7 +194,7 @@ class RolloutCollector:
                 ("obs", self.obs),
                 ("actions", actions),
                 ("rewards", step.rewards),
-                ("next_obs", step.next_obs),
+                ("next_obs", step.obs),
                 ("term", step.terminated),
                 ("trunc", step.truncated),
                 ("valid", step.valid),
@@ -441,7 +442,7 @@ def train(
     `on_iteration(env_steps, stats)` is called after each update.
     """
     torch.manual_seed(config.seed)
-    envs = make_vector_env(config.env_id, config.num_envs, config.env_kwargs)
+    envs = make_box_vector_env(config.env_id, config.num_envs, config.env_kwargs)
     learner = TRPO(config, envs.single_observation_space, envs.single_action_space)
     collector = RolloutCollector(
         envs, learner.policy, learner.device, config.seed, stagger=config.stagger_episodes

@@ -344,9 +344,10 @@ def test_compiled_updates_train_the_same_actor_as_eager_ones() -> None:
 def test_warm_up_noise_adds_the_biased_exploration_noise_to_the_random_actions() -> None:
     # Every step is warm-up (no learning): the mean executed action is the warm-up's, 0 for
     # uniform actions, about 0.4 once noise of mean 0.5 is added and the sum clipped to [-1, 1].
+    # Ten episodes of 100 steps per car, each followed by its NEXT_STEP reset step.
     def mean_warm_up_action(warm_up_noise: bool) -> float:
         config = DDPGConfig(
-            env_id=ACTION_REWARD_ID, num_envs=4, total_steps=4_000, learning_starts=4_000,
+            env_id=ACTION_REWARD_ID, num_envs=4, total_steps=4_040, learning_starts=4_040,
             hidden_sizes=(8,), exploration_noise=0.2, exploration_bias=(0.5,),
             warm_up_noise=warm_up_noise, device="cpu",
         )  # fmt: skip

@@ -1,0 +1,142 @@
+"""The one shape every trainer has: what it reports, when it stops, how it resumes, what it returns.
+
+Every trainer (`agents.dqn`, `agents.ddpg`, `agents.trpo`, `agents.distill`, `agents.gail`) is
+
+    train(config, demos=None, *, progress=None, should_stop=None, checkpoint=None, ...)
+        -> TrainResult
+
+- `progress(Progress)` is called after each unit of work (a logged block of env steps, a TRPO
+  iteration, an epoch) with the fraction done, the phase, the speed and the newest point of the
+  learning curve;
+- `should_stop()` is asked between units; once it answers True the trainer saves a checkpoint
+  (if it has one), and returns early with `TrainResult.stopped` set;
+- `checkpoint` (a `Checkpoint`) is where the trainer's whole state is saved every few minutes:
+  networks, optimisers, replay buffers, random generators and the environments themselves, so
+  that a run resumed from it ends with the same policy as a run that was never interrupted
+  (bitwise, for envs whose state pickles whole: every NumPy game here; ALE's Gopher restores its
+  emulator but not its random stream, so a resumed Gopher run is a valid run, not a replay);
+- the `TrainResult` holds the policy, a summary of metrics and the learning curve.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cloudpickle
+import gymnasium as gym
+import numpy as np
+import torch
+
+from agents.policy import Policy
+
+
+@dataclass(frozen=True)
+class Progress:
+    """How far a training run is."""
+
+    done: float
+    """Units of work done: env steps, or epochs for the supervised learners."""
+    total: float
+    phase: str = "training"
+    unit: str = "env_steps"
+    steps_per_second: float | None = None
+    """Env steps per second of training so far (None for the supervised learners)."""
+    point: Mapping[str, float] | None = None
+    """The learning-curve point made by this unit of work, if it made one."""
+
+    @property
+    def fraction(self) -> float:
+        return min(1.0, self.done / self.total) if self.total > 0 else 1.0
+
+
+ProgressCallback = Callable[[Progress], None]
+StopCallback = Callable[[], bool]
+
+
+@dataclass
+class TrainResult:
+    policy: Policy
+    metrics: dict[str, Any]
+    """A summary of the run: env steps, wall seconds, steps/s, and what the trainer adds."""
+    curve: list[dict[str, float]] = field(default_factory=list)
+    """The learning curve: one point per logged block, iteration or epoch."""
+    stopped: bool = False
+    """True when `should_stop` ended the run before its budget."""
+
+
+class Checkpoint:
+    """A trainer's saved state at `path`: written every `every_s` seconds of training (and when
+    the run is stopped), read back to resume. Written to a temporary file and renamed, so a
+    crash while saving leaves the previous checkpoint whole."""
+
+    def __init__(self, path: str | Path, every_s: float = 300.0) -> None:
+        if every_s < 0:
+            raise ValueError(f"every_s must be >= 0, got {every_s}")
+        self.path = Path(path)
+        self.every_s = every_s
+        self._last = time.monotonic()
+        self.saves = 0
+
+    def due(self) -> bool:
+        return time.monotonic() - self._last >= self.every_s
+
+    def save(self, state: Mapping[str, Any]) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        partial = self.path.with_name(self.path.name + ".partial")
+        with open(partial, "wb") as file:
+            torch.save(dict(state), file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(partial, self.path)
+        self._last = time.monotonic()
+        self.saves += 1
+
+    def load(self) -> dict[str, Any] | None:
+        """The saved state, or None when there is none yet."""
+        if not self.path.exists():
+            return None
+        # A checkpoint holds pickled envs and generators: it is trusted, written by this code.
+        state: dict[str, Any] = torch.load(self.path, weights_only=False)
+        return state
+
+
+def env_state(envs: gym.vector.VectorEnv) -> bytes:
+    """The whole environment, pickled (cloudpickle: Gymnasium's vector envs hold closures)."""
+    return cloudpickle.dumps(envs)
+
+
+def restore_envs(state: bytes) -> gym.vector.VectorEnv:
+    envs: gym.vector.VectorEnv = cloudpickle.loads(state)
+    return envs
+
+
+def generator_states(
+    rng: np.random.Generator | None = None, generator: torch.Generator | None = None
+) -> dict[str, Any]:
+    """The random state a trainer draws from: torch's global generator, and its own ones."""
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": None if rng is None else rng.bit_generator.state,
+        "generator": None if generator is None else generator.get_state(),
+    }
+
+
+def restore_generators(
+    states: Mapping[str, Any],
+    rng: np.random.Generator | None = None,
+    generator: torch.Generator | None = None,
+) -> None:
+    torch.set_rng_state(states["torch"])
+    if rng is not None:
+        rng.bit_generator.state = states["numpy"]
+    if generator is not None:
+        generator.set_state(states["generator"])
+
+
+def stop_requested(should_stop: StopCallback | None) -> bool:
+    return should_stop is not None and should_stop()
