@@ -180,8 +180,32 @@ RANGE_FINDER_ANGLES_DEG = np.array(
     [-90, -75, -60, -45, -30, -20, -15, -10, -5, 0, 5, 10, 15, 20, 30, 45, 60, 75, 90], float
 )
 OBSTACLE_SECTORS = 36
+
+# The observation's layout (the module docstring says what each entry means and how it is
+# scaled); `observation_space`, `_Cars.observe` and `RacerDriver` all read it from here.
+OBS_ANGLE = 0
+OBS_EDGE_RANGES = slice(1, 20)
+"""The 19 range finders, in the order of `RANGE_FINDER_ANGLES_DEG`."""
+OBS_RANGE_AHEAD = OBS_EDGE_RANGES.start + RANGE_FINDER_ANGLES_DEG.tolist().index(0)
+"""The range finder that looks straight ahead."""
+OBS_TRACK_POSITION = 20
+OBS_SPEED_ALONG_TRACK = 21
+OBS_SPEED_ACROSS_TRACK = 22
+OBS_YAW_RATE = 23
+OBS_OBSTACLE_SECTORS = slice(24, 60)
+OBS_SPEED_FORWARD = 60
+OBS_SPEED_SIDEWAYS = 61
+OBS_CURVATURE = slice(62, 65)
+"""Curvature at each of `CURVATURE_AHEAD_M`."""
 OBSERVATION_SIZE = 65
 """Features without `nearest_obstacles`; each nearest obstacle adds 2."""
+OBS_NEAREST_AHEAD = slice(OBSERVATION_SIZE, None, 2)
+"""Each nearest obstacle's arc distance ahead, nearest first (as many as `nearest_obstacles`)."""
+OBS_NEAREST_SIDE = slice(OBSERVATION_SIZE + 1, None, 2)
+"""Each nearest obstacle's lateral offset from the car, in the order of `OBS_NEAREST_AHEAD`."""
+assert len(range(*OBS_EDGE_RANGES.indices(OBSERVATION_SIZE))) == len(RANGE_FINDER_ANGLES_DEG)
+assert len(range(*OBS_OBSTACLE_SECTORS.indices(OBSERVATION_SIZE))) == OBSTACLE_SECTORS
+assert len(range(*OBS_CURVATURE.indices(OBSERVATION_SIZE))) == len(CURVATURE_AHEAD_M)
 NEAREST_OBSTACLE_BEHIND_M = 6.0
 """An obstacle this far behind the car's centre still overlaps it and still counts as near."""
 
@@ -207,13 +231,15 @@ def observation_space(nearest_obstacles: int = 0) -> spaces.Box:
     size = OBSERVATION_SIZE + 2 * nearest_obstacles
     low = np.zeros(size, np.float32)
     high = np.ones(size, np.float32)
-    low[0] = -1.0
-    low[1:20] = -1.0
-    low[20], high[20] = -TRACK_POSITION_LIMIT, TRACK_POSITION_LIMIT
-    low[21:24] = -1.0
-    low[60:65] = -1.0
-    low[OBSERVATION_SIZE + 1 :: 2] = -TRACK_POSITION_LIMIT
-    high[OBSERVATION_SIZE + 1 :: 2] = TRACK_POSITION_LIMIT
+    low[OBS_ANGLE] = -1.0
+    low[OBS_EDGE_RANGES] = -1.0
+    low[OBS_TRACK_POSITION], high[OBS_TRACK_POSITION] = -TRACK_POSITION_LIMIT, TRACK_POSITION_LIMIT
+    for entry in (OBS_SPEED_ALONG_TRACK, OBS_SPEED_ACROSS_TRACK, OBS_YAW_RATE):
+        low[entry] = -1.0
+    low[OBS_SPEED_FORWARD] = low[OBS_SPEED_SIDEWAYS] = -1.0
+    low[OBS_CURVATURE] = -1.0
+    low[OBS_NEAREST_SIDE] = -TRACK_POSITION_LIMIT
+    high[OBS_NEAREST_SIDE] = TRACK_POSITION_LIMIT
     return spaces.Box(low, high, dtype=np.float32)
 
 
@@ -289,10 +315,7 @@ class _Cars:
         drag = np.where(on_track, DRAG_TRACK, DRAG_GRASS)
         grip = np.where(on_track, GRIP_TRACK, GRIP_GRASS)
 
-        cos_heading = np.cos(self.heading)
-        sin_heading = np.sin(self.heading)
-        forward = self.velocity_x * cos_heading + self.velocity_y * sin_heading
-        sideways = -self.velocity_x * sin_heading + self.velocity_y * cos_heading
+        cos_heading, sin_heading, forward, sideways = self._velocity_in_car_frame()
 
         rolling_forward = forward > 0.5
         engine = throttle * ENGINE_ACCEL * (1.0 - np.maximum(forward, 0.0) / ENGINE_FADE_SPEED)
@@ -334,6 +357,14 @@ class _Cars:
         self.steps += 1
         return reward
 
+    def _velocity_in_car_frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """cos and sin of the heading, and the velocity along the heading and to its right."""
+        cos_heading = np.cos(self.heading)
+        sin_heading = np.sin(self.heading)
+        forward = self.velocity_x * cos_heading + self.velocity_y * sin_heading
+        sideways = -self.velocity_x * sin_heading + self.velocity_y * cos_heading
+        return cos_heading, sin_heading, forward, sideways
+
     def _resolve_crashes(self, previous_x: np.ndarray, previous_y: np.ndarray) -> None:
         car_discs = self._discs(self.x[:, None], self.y[:, None], self.heading[:, None])
         reach = (2 * COLLISION_DISC_RADIUS_M) ** 2
@@ -371,7 +402,7 @@ class _Cars:
         observation = np.empty((n, OBSERVATION_SIZE + 2 * self.nearest_obstacles), np.float32)
         track_heading = track.heading[self.sample]
         relative_heading = _wrap_angle(self.heading - track_heading)
-        observation[:, 0] = relative_heading / np.pi
+        observation[:, OBS_ANGLE] = relative_heading / np.pi
 
         on_track = ~self.off_track
         ranges = np.full((n, len(RANGE_FINDER_ANGLES_DEG)), -1.0)
@@ -379,25 +410,23 @@ class _Cars:
             cars = np.flatnonzero(on_track)
             rays = relative_heading[cars, None] + self._ray_offsets
             ranges[cars] = track.edge_ranges(self.arc[cars], self.lateral[cars], rays) / RANGE_MAX_M
-        observation[:, 1:20] = ranges
-        observation[:, 20] = np.clip(
+        observation[:, OBS_EDGE_RANGES] = ranges
+        observation[:, OBS_TRACK_POSITION] = np.clip(
             self.lateral / HALF_WIDTH_M, -TRACK_POSITION_LIMIT, TRACK_POSITION_LIMIT
         )
         tangent = track.tangent[self.sample]
         normal = track.normal[self.sample]
         along_track = self.velocity_x * tangent[:, 0] + self.velocity_y * tangent[:, 1]
         across_track = self.velocity_x * normal[:, 0] + self.velocity_y * normal[:, 1]
-        observation[:, 21] = np.clip(along_track / SPEED_SCALE, -1.0, 1.0)
-        observation[:, 22] = np.clip(across_track / SPEED_SCALE, -1.0, 1.0)
-        observation[:, 23] = np.clip(self.yaw_rate / YAW_RATE_SCALE, -1.0, 1.0)
-        observation[:, 24:60] = self._obstacle_sensors()
-        cos_heading = np.cos(self.heading)
-        sin_heading = np.sin(self.heading)
-        forward = self.velocity_x * cos_heading + self.velocity_y * sin_heading
-        sideways = -self.velocity_x * sin_heading + self.velocity_y * cos_heading
-        observation[:, 60] = np.clip(forward / SPEED_SCALE, -1.0, 1.0)
-        observation[:, 61] = np.clip(sideways / SPEED_SCALE, -1.0, 1.0)
-        for column, ahead_m in zip((62, 63, 64), CURVATURE_AHEAD_M, strict=True):
+        observation[:, OBS_SPEED_ALONG_TRACK] = np.clip(along_track / SPEED_SCALE, -1.0, 1.0)
+        observation[:, OBS_SPEED_ACROSS_TRACK] = np.clip(across_track / SPEED_SCALE, -1.0, 1.0)
+        observation[:, OBS_YAW_RATE] = np.clip(self.yaw_rate / YAW_RATE_SCALE, -1.0, 1.0)
+        observation[:, OBS_OBSTACLE_SECTORS] = self._obstacle_sensors()
+        _, _, forward, sideways = self._velocity_in_car_frame()
+        observation[:, OBS_SPEED_FORWARD] = np.clip(forward / SPEED_SCALE, -1.0, 1.0)
+        observation[:, OBS_SPEED_SIDEWAYS] = np.clip(sideways / SPEED_SCALE, -1.0, 1.0)
+        curvature_columns = range(*OBS_CURVATURE.indices(OBSERVATION_SIZE))
+        for column, ahead_m in zip(curvature_columns, CURVATURE_AHEAD_M, strict=True):
             ahead = (self.sample + int(ahead_m / SAMPLE_SPACING_M)) % track.samples
             observation[:, column] = np.clip(track.curvature[ahead] * CURVATURE_SCALE, -1.0, 1.0)
         if self.nearest_obstacles:
@@ -850,8 +879,36 @@ FAST_STYLE = DriverStyle(
     lapse_per_s=0.0,
 )
 CORNER_GRIP_USE = 0.85
+"""Share of the track's grip the drivers plan corners with, leaving room for their errors."""
 LAPSE_STEPS = (3, 8)
 LANE_WANDER_TIME_S = 3.0
+NOTICE_MIN_M = 10.0
+"""A stationary car this close is noticed even at a standstill (`notice_s` adds to it)."""
+PASSING_EDGE_MARGIN_M = 1.3
+"""A passing line keeps the car's centre this far inside the track edge: its half width and
+some room."""
+LOOK_AHEAD_MIN_M = 6.0
+LOOK_AHEAD_S = 0.7
+"""The lane is steered for at the point this far ahead in time (at least `LOOK_AHEAD_MIN_M`),
+so the correction is gentle at speed."""
+BEND_FEED_FORWARD = (0.7, 0.3)
+"""Weights of the curvature at the car and 20 m ahead in the steering fed forward: a driver
+turns in a little before the bend."""
+PLANNED_BRAKE_USE = 0.6
+"""Share of `BRAKE_DECEL` the speed plan counts on, so braking starts early enough."""
+BRAKING_ROOM_M = (15.0, 50.0)
+"""Room to brake in before the bends read 20 m and 60 m ahead (`CURVATURE_AHEAD_M`), a few
+metres short of them so the car is slow enough on entry."""
+STRAIGHT_CURVATURE = 1e-4
+"""Curvature below which a stretch counts as straight (10 km radius): caps the corner speed."""
+BLIND_BEND_RADIUS_M = 20.0
+BLIND_BEND_MARGIN_M = 10.0
+"""What the forward range finder sees as the track edge is treated as a bend of
+`BLIND_BEND_RADIUS_M` this many metres before it: the driver slows for what it cannot see round."""
+OFF_TRACK_SPEED = 10.0
+"""Speed at which a driver off the track heads back onto it (grass drag allows about 12 m/s)."""
+PEDAL_GAIN = 0.5
+"""Pedal per m/s of speed error: full throttle or brake 2 m/s away from the target."""
 
 
 class RacerDriver:
@@ -864,6 +921,11 @@ class RacerDriver:
     `DriverStyle` sets its imperfections: reaction delay, minimum key-press time, caution,
     a wandering line and lapses of attention.
     """
+
+    KEY_FULL = 0.95
+    """A wanted value beyond this is held at the key's full ±1."""
+    KEY_TOLERANCE = 0.1
+    """A ramped value this close to the wanted one is left alone (no key)."""
 
     def __init__(self, style: DriverStyle) -> None:
         self.style = style
@@ -926,27 +988,31 @@ class RacerDriver:
     def _key_direction(wanted: float, current: float) -> int:
         """The key (−1, 0 for none, +1) that moves the ramped value toward `wanted`: letting go
         when the value only needs to shrink toward 0, as a person does."""
-        if abs(wanted) > 0.95:
+        if abs(wanted) > RacerDriver.KEY_FULL:
             return int(np.sign(wanted))
-        if wanted > current + 0.1:
+        if wanted > current + RacerDriver.KEY_TOLERANCE:
             return 0 if current < 0 and wanted <= 0 else 1
-        if wanted < current - 0.1:
+        if wanted < current - RacerDriver.KEY_TOLERANCE:
             return 0 if current > 0 and wanted >= 0 else -1
         return 0
 
     def _decide(self, observation: np.ndarray, obstacles: np.ndarray) -> tuple[float, float]:
         style = self.style
-        heading_error = float(observation[0]) * math.pi
-        lateral = float(observation[20]) * HALF_WIDTH_M
-        speed = float(observation[60]) * SPEED_SCALE
+        heading_error = float(observation[OBS_ANGLE]) * math.pi
+        lateral = float(observation[OBS_TRACK_POSITION]) * HALF_WIDTH_M
+        speed = float(observation[OBS_SPEED_FORWARD]) * SPEED_SCALE
         curvature_here, curvature_near, curvature_far = (
-            float(value) / CURVATURE_SCALE for value in observation[62:65]
+            float(value) / CURVATURE_SCALE for value in observation[OBS_CURVATURE]
         )
-        clear_ahead = float(observation[10]) * RANGE_MAX_M
+        clear_ahead = float(observation[OBS_RANGE_AHEAD]) * RANGE_MAX_M
 
         target = self._lane
-        notice_m = 10.0 + self._notice_s * max(speed, 0.0)
-        near = [(ahead, side) for ahead, side in obstacles if -6.0 < ahead < notice_m]
+        notice_m = NOTICE_MIN_M + self._notice_s * max(speed, 0.0)
+        near = [
+            (ahead, side)
+            for ahead, side in obstacles
+            if -NEAREST_OBSTACLE_BEHIND_M < ahead < notice_m
+        ]
         if near:
             _, obstacle_lateral = min(near)
             # Obstacles stand within ±4 m, so at least one side of each is open.
@@ -956,16 +1022,17 @@ class RacerDriver:
                     obstacle_lateral - style.clearance_m,
                     obstacle_lateral + style.clearance_m,
                 )
-                if abs(offset) <= HALF_WIDTH_M - 1.3
+                if abs(offset) <= HALF_WIDTH_M - PASSING_EDGE_MARGIN_M
             ]
             target = min(sides, key=lambda offset: abs(offset - lateral))
         if abs(lateral) > HALF_WIDTH_M:
             target = 0.0
 
-        look_m = max(6.0, 0.7 * abs(speed))
+        look_m = max(LOOK_AHEAD_MIN_M, LOOK_AHEAD_S * abs(speed))
         wanted_heading = math.atan2(target - lateral, look_m)
         # Feed the bend forward, a little ahead of where the car is, as a driver anticipates it.
-        anticipated_curvature = 0.7 * curvature_here + 0.3 * curvature_near
+        weight_here, weight_near = BEND_FEED_FORWARD
+        anticipated_curvature = weight_here * curvature_here + weight_near * curvature_near
         steer_angle = math.atan(WHEELBASE_M * anticipated_curvature) + style.steering_gain * (
             wanted_heading - heading_error
         )
@@ -975,18 +1042,20 @@ class RacerDriver:
         grip = CORNER_GRIP_USE * GRIP_TRACK * self._speed_factor
 
         def corner_speed(curvature: float) -> float:
-            return math.sqrt(grip / max(abs(curvature), 1e-4))
+            return math.sqrt(grip / max(abs(curvature), STRAIGHT_CURVATURE))
 
-        braking = 0.6 * BRAKE_DECEL
+        braking = PLANNED_BRAKE_USE * BRAKE_DECEL
+        room_near_m, room_far_m = BRAKING_ROOM_M
+        room_ahead_m = max(clear_ahead - BLIND_BEND_MARGIN_M, 0.0)
         target_speed = min(
             corner_speed(curvature_here),
-            math.sqrt(corner_speed(curvature_near) ** 2 + 2 * braking * 15.0),
-            math.sqrt(corner_speed(curvature_far) ** 2 + 2 * braking * 50.0),
-            math.sqrt(corner_speed(1 / 20) ** 2 + 2 * braking * max(clear_ahead - 10.0, 0.0)),
+            math.sqrt(corner_speed(curvature_near) ** 2 + 2 * braking * room_near_m),
+            math.sqrt(corner_speed(curvature_far) ** 2 + 2 * braking * room_far_m),
+            math.sqrt(corner_speed(1 / BLIND_BEND_RADIUS_M) ** 2 + 2 * braking * room_ahead_m),
         )
         if abs(lateral) > HALF_WIDTH_M:
-            target_speed = min(target_speed, 10.0)
-        pedal = float(np.clip(0.5 * (target_speed - speed), -1.0, 1.0))
+            target_speed = min(target_speed, OFF_TRACK_SPEED)
+        pedal = float(np.clip(PEDAL_GAIN * (target_speed - speed), -1.0, 1.0))
         return steering, pedal
 
 

@@ -19,8 +19,20 @@ from games.racer import (
     KEY_STEER_RAMP,
     KEY_STEER_RETURN,
     KEY_THROTTLE_RAMP,
+    NEAREST_OBSTACLE_BEHIND_M,
+    OBS_ANGLE,
+    OBS_CURVATURE,
+    OBS_EDGE_RANGES,
+    OBS_NEAREST_AHEAD,
+    OBS_NEAREST_SIDE,
+    OBS_OBSTACLE_SECTORS,
+    OBS_RANGE_AHEAD,
+    OBS_SPEED_FORWARD,
+    OBS_TRACK_POSITION,
+    OBSERVATION_SIZE,
     RANGE_FINDER_ANGLES_DEG,
     SCORE_WINDOW_STEPS,
+    SPEED_SCALE,
     RacerEnv,
     RacerKeyMap,
     RacerVectorEnv,
@@ -28,20 +40,15 @@ from games.racer import (
 )
 from games.racer_track import HALF_WIDTH_M, RANGE_MAX_M, load_track
 
-SPEED = 60  # observation index of the speed along the heading
-TRACK_POSITION = 20
-EDGE_RANGES = slice(1, 20)
-OBSTACLE_SECTORS = slice(24, 60)
-
 
 def _steer_towards(
     observation: np.ndarray, lateral_m: float, speed_m_s: float = 40.0
 ) -> np.ndarray:
     """A plain proportional driver steering toward a lateral offset at about a given speed."""
-    lateral = observation[TRACK_POSITION] * HALF_WIDTH_M
-    heading_error = observation[0] * math.pi
+    lateral = observation[OBS_TRACK_POSITION] * HALF_WIDTH_M
+    heading_error = observation[OBS_ANGLE] * math.pi
     steering = 0.3 * (lateral_m - lateral) - 2.0 * heading_error
-    pedal = 0.5 * (speed_m_s - observation[SPEED] * 50.0)
+    pedal = 0.5 * (speed_m_s - observation[OBS_SPEED_FORWARD] * SPEED_SCALE)
     return np.clip([steering, pedal], -1, 1).astype(np.float32)
 
 
@@ -66,13 +73,14 @@ def test_spaces_metadata_and_registration() -> None:
 
 def test_start_on_the_centreline_with_symmetric_side_ranges() -> None:
     observation, info = RacerEnv().reset(seed=0)
-    assert observation[0] == pytest.approx(0.0, abs=1e-3)
-    assert observation[TRACK_POSITION] == pytest.approx(0.0, abs=1e-3)
-    assert observation[SPEED] == 0.0
-    side_left, side_right = observation[1], observation[19]
+    assert observation[OBS_ANGLE] == pytest.approx(0.0, abs=1e-3)
+    assert observation[OBS_TRACK_POSITION] == pytest.approx(0.0, abs=1e-3)
+    assert observation[OBS_SPEED_FORWARD] == 0.0
+    side_left, side_right = observation[OBS_EDGE_RANGES][0], observation[OBS_EDGE_RANGES][-1]
     assert side_left * RANGE_MAX_M == pytest.approx(HALF_WIDTH_M, abs=0.3)
     assert side_right * RANGE_MAX_M == pytest.approx(HALF_WIDTH_M, abs=0.3)
-    straight_ahead = observation[1 + list(RANGE_FINDER_ANGLES_DEG).index(0)]
+    assert RANGE_FINDER_ANGLES_DEG[OBS_RANGE_AHEAD - OBS_EDGE_RANGES.start] == 0
+    straight_ahead = observation[OBS_RANGE_AHEAD]
     assert straight_ahead * RANGE_MAX_M > 50.0  # the start straight
     assert not info["incident"] and info["distance"] == 0.0
     assert info["obstacles"].shape == (8, 2)
@@ -125,11 +133,11 @@ def test_driving_into_an_obstacle_crashes_stops_the_car_and_lets_it_go_on() -> N
         if info["crashed"]:
             break
         ahead = float(info["obstacles"][_nearest_ahead(info["obstacles"]), 0])
-        sensed_ahead.append((ahead, float(observation[OBSTACLE_SECTORS][16:20].min())))
+        sensed_ahead.append((ahead, float(observation[OBS_OBSTACLE_SECTORS][16:20].min())))
     else:
         pytest.fail("aiming at a stationary car never crashed into it")
     assert info["incident"]
-    assert observation[SPEED] == 0.0
+    assert observation[OBS_SPEED_FORWARD] == 0.0
     # Far from it, the front sectors read the obstacle's distance (centre to centre).
     far = [(ahead, sensed) for ahead, sensed in sensed_ahead if 20 < ahead < 60]
     assert far
@@ -140,7 +148,7 @@ def test_driving_into_an_obstacle_crashes_stops_the_car_and_lets_it_go_on() -> N
     distance_at_crash = info["distance"]
     for _ in range(20):
         observation, reward, _, _, info = env.step(np.array([0.0, -1.0], np.float32))
-    assert observation[SPEED] < 0.0 and reward < 0.0
+    assert observation[OBS_SPEED_FORWARD] < 0.0 and reward < 0.0
     away = -3.0 if target > 0 else 3.0
     for _ in range(120):
         observation, _, _, _, info = env.step(_steer_towards(observation, target + away))
@@ -159,8 +167,8 @@ def test_leaving_the_track_is_reported_unrewarded_and_recoverable() -> None:
         assert not terminated
         if info["off_track"]:
             assert info["incident"]
-            assert np.all(observation[EDGE_RANGES] == -1.0)
-            assert observation[TRACK_POSITION] > 1.0
+            assert np.all(observation[OBS_EDGE_RANGES] == -1.0)
+            assert observation[OBS_TRACK_POSITION] > 1.0
             off_rewards.append(reward)
             if len(off_rewards) == 15:
                 break
@@ -179,7 +187,7 @@ def test_reward_is_the_distance_raced_and_sums_to_info_distance() -> None:
     speeds = []
     for _ in range(90):
         observation, reward, _, _, info = env.step(_steer_towards(observation, 0.0))
-        speeds.append(observation[SPEED] * 50.0)
+        speeds.append(observation[OBS_SPEED_FORWARD] * SPEED_SCALE)
         total += reward
         # On the start straight the car's path is the centreline: reward = speed × step.
         assert reward == pytest.approx(speeds[-1] / FPS, rel=0.05, abs=0.01)
@@ -292,13 +300,13 @@ def test_humanlike_driver_keeps_its_lane_slows_for_turns_and_passes_obstacles() 
             assert env.observation_space.contains(observation)
             rewards.append(reward)
             infos.append(info)
-            curvature = abs(observation[62])
-            speed = observation[SPEED] * 50.0
+            curvature = abs(observation[OBS_CURVATURE][0])
+            speed = observation[OBS_SPEED_FORWARD] * SPEED_SCALE
             if curvature > 0.4:
                 corner_speeds.append(speed)
             elif curvature < 0.05:
                 straight_speeds.append(speed)
-            lateral.append(observation[TRACK_POSITION])
+            lateral.append(observation[OBS_TRACK_POSITION])
         assert truncated
         results[name] = score(rewards, infos)
         crashes = sum(step_info["crashed"] for step_info in infos)
@@ -363,13 +371,14 @@ def test_nearest_obstacles_append_what_the_scripted_driver_sees() -> None:
     missing_seen = found_seen = 0
     for _ in range(600):
         assert extended.observation_space.contains(observation)
-        np.testing.assert_array_equal(observation[:65], plain_observation)
+        np.testing.assert_array_equal(observation[:OBSERVATION_SIZE], plain_observation)
         ahead, side = info["obstacles"][:, 0], info["obstacles"][:, 1]
-        near = np.flatnonzero((ahead > -6.0) & (ahead < RANGE_MAX_M))
+        near = np.flatnonzero((ahead > -NEAREST_OBSTACLE_BEHIND_M) & (ahead < RANGE_MAX_M))
         near = near[np.argsort(ahead[near])]
-        car_lateral = observation[TRACK_POSITION] * HALF_WIDTH_M
+        car_lateral = observation[OBS_TRACK_POSITION] * HALF_WIDTH_M
         for slot in range(2):
-            distance, offset = observation[65 + 2 * slot : 67 + 2 * slot]
+            distance = observation[OBS_NEAREST_AHEAD][slot]
+            offset = observation[OBS_NEAREST_SIDE][slot]
             if slot < len(near):
                 found_seen += 1
                 obstacle = near[slot]
