@@ -36,11 +36,11 @@ from sqlalchemy.exc import OperationalError
 
 from app.db import make_engine, make_session_factory, migrate
 from app.models import Role, User
-from app.protocol import WS_MAX_SIZE
+from app.play.protocol import WS_MAX_SIZE
 from app.security import AccountError, admin_exists, create_user, generate_password
 from app.settings import Settings, SettingsError, get_settings
 
-COMMAND_MODULES: list[str] = ["app.play_commands"]
+COMMAND_MODULES: list[str] = ["app.play.commands"]
 """Modules that add subcommands through `add_commands(subparsers)`."""
 
 PASSWORD_ENV = "HUMANLIKE_USER_PASSWORD"

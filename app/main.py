@@ -7,10 +7,12 @@ false`, an ASGI factory so each process reads its settings at start-up).
 `session_factory`, `login_limiter` and `instance_id`, a random id of this server process that
 the recorder writes on episodes so episodes left `running` by a dead process can be told apart.
 
-Routers come from `app.routes.ROUTER_MODULES`; static files are served under `/static`. The
-lifespan runs the play service (`app.recorder.play_service`: recorder thread and play hub) and
-disposes of the engine at shutdown. FastAPI's generated docs (`/docs`, `/openapi.json`) are off,
-so the only routes anyone can reach unauthenticated are the ones marked `PUBLIC`.
+Routers come from `app.routes`; static files are served under `/static`. The lifespan runs the
+play service: it starts the recorder (`app.play.recorder.start_recorder`, which first marks the
+episodes of dead processes `interrupted`) and the play hub (`app.state.play_hub`); at shutdown
+live episodes end `interrupted`, every queued step is written, and the engine is disposed of.
+FastAPI's generated docs (`/docs`, `/openapi.json`) are off, so the only routes anyone can reach
+unauthenticated are the ones marked `PUBLIC`.
 """
 
 from __future__ import annotations
@@ -28,10 +30,12 @@ from starlette.middleware.sessions import SessionMiddleware
 from app.db import database_is_up, make_engine, make_session_factory
 from app.deps import PUBLIC
 from app.errors import install_error_handlers
-from app.recorder import play_service
+from app.play.hub import PlayHub
+from app.play.recorder import start_recorder
 from app.routes import all_routers
 from app.security import LoginRateLimiter
 from app.settings import Settings, get_settings
+from games import GAMES
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 SESSION_COOKIE = "humanlike_session"
@@ -52,10 +56,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings.ensure_dirs()
     engine = make_engine(settings.database_url)
 
+    session_factory = make_session_factory(engine)
+    instance_id = uuid.uuid4().hex
+
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        async with play_service(app.state):
+        recorder = start_recorder(session_factory, instance_id)
+        hub = PlayHub(recorder, GAMES, resume_timeout_s=settings.play_resume_timeout_s)
+        app.state.play_hub = hub
+        try:
             yield
+        finally:
+            await hub.shutdown()
+            recorder.stop()
         engine.dispose()
 
     app = FastAPI(
@@ -63,11 +76,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.engine = engine
-    app.state.session_factory = make_session_factory(engine)
+    app.state.session_factory = session_factory
     app.state.login_limiter = LoginRateLimiter(
         settings.login_attempts_per_window, settings.login_window_s
     )
-    app.state.instance_id = uuid.uuid4().hex
+    app.state.instance_id = instance_id
 
     app.add_middleware(
         SessionMiddleware,

@@ -4,7 +4,7 @@
 
 For each N it starts a fresh uvicorn process on the loopback interface (a migrated SQLite
 database in a temporary directory, per-message deflate off, as `humanlike run` starts it),
-connects N clients of the play protocol (`app.play_client.PlayClient`, split over
+connects N clients of the play protocol (`app.play.client.PlayClient`, split over
 `--client-processes` processes), and lets each play one Apple episode for `--seconds` while it
 changes its held keys every 150-450 ms. It reports per N (medians over the repeats):
 
@@ -42,7 +42,7 @@ import numpy as np
 import psutil
 from sqlalchemy import create_engine, text
 
-from app.protocol import WS_MAX_SIZE
+from app.play.protocol import WS_MAX_SIZE
 
 MAX_CLIENTS = 64
 MAX_SECONDS = 60.0
@@ -119,7 +119,7 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
 
 
 async def play_one(base_url: str, token: str, seconds: float, seed: int) -> ClientResult:
-    from app.play_client import PlayClient
+    from app.play.client import PlayClient
 
     rng = random.Random(seed)
     async with await PlayClient.connect(base_url, "apple", token) as client:
@@ -161,7 +161,7 @@ def client_process(base_url: str, tokens: list[str], seconds: float, first_seed:
 
 
 def run_once(clients: int, seconds: float, client_processes: int) -> RunResult:
-    from app.play_client import create_participant
+    from app.play.client import create_participant
 
     with tempfile.TemporaryDirectory(prefix="bench-stream-") as tmp:
         data_dir = Path(tmp)

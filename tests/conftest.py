@@ -63,7 +63,7 @@ from sqlalchemy.engine import make_url
 from app import security
 from app.db import make_engine, make_session_factory, migrate
 from app.models import Role
-from app.protocol import WS_MAX_SIZE
+from app.play.protocol import WS_MAX_SIZE
 from app.security import create_user
 from app.settings import Settings, get_settings, load_settings
 

@@ -30,8 +30,9 @@ from app.demos import (
     select_episodes,
 )
 from app.models import AuditLog, Participant
-from app.recorder import Recorder, interrupt_orphaned_episodes
-from app.streaming import Actor, BotActor, FastClock, HumanActor, PlaySession
+from app.play.actors import Actor, BotActor, HumanActor
+from app.play.recorder import Recorder, interrupt_orphaned_episodes
+from app.play.session import FastClock, PlaySession
 from games import GAMES
 from tests.conftest import Account
 

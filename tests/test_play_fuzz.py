@@ -20,8 +20,8 @@ from typing import Any
 import httpx
 from sqlalchemy import create_engine, text
 
-from app import protocol
-from app.play_client import PlayClient, create_participant
+from app.play import protocol
+from app.play.client import PlayClient, create_participant
 from tests.conftest import LiveServer, start_server
 
 FUZZ_CONNECTIONS = 4

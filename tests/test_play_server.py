@@ -12,7 +12,7 @@ from typing import Any
 
 from sqlalchemy import create_engine, text
 
-from app.play_client import PlayClient, create_participant
+from app.play.client import PlayClient, create_participant
 from tests.conftest import LiveServer, start_server
 
 

@@ -14,18 +14,11 @@ import cv2
 import numpy as np
 import pytest
 
-from app import protocol
-from app.streaming import (
-    MAX_FRAMES_IN_FLIGHT,
-    BotActor,
-    EpisodeEnd,
-    EpisodeStart,
-    FastClock,
-    FrameStream,
-    HumanActor,
-    PlaySession,
-    StepRecord,
-)
+from app.play import protocol
+from app.play.actors import BotActor, HumanActor
+from app.play.episode import EpisodeEnd, EpisodeStart, StepRecord
+from app.play.frames import MAX_FRAMES_IN_FLIGHT, FrameStream
+from app.play.session import FastClock, PlaySession
 from games import GAMES
 
 APPLE = GAMES["apple"]

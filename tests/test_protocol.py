@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from app import protocol
-from app.protocol import ProtocolError, parse_client_message
+from app.play import protocol
+from app.play.protocol import ProtocolError, parse_client_message
 
 KEYS = frozenset({"ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight"})
 

@@ -11,8 +11,10 @@ from sqlalchemy import Engine, func, select
 
 from app.db import make_session_factory
 from app.models import Episode, EpisodeEvent, EpisodeStatus, Step
-from app.recorder import Recorder, interrupt_orphaned_episodes
-from app.streaming import EpisodeStart, FastClock, HumanActor, PlaySession, StepRecord
+from app.play.actors import HumanActor
+from app.play.episode import EpisodeStart, StepRecord
+from app.play.recorder import Recorder, interrupt_orphaned_episodes
+from app.play.session import FastClock, PlaySession
 from games import GAMES
 
 APPLE = GAMES["apple"]

@@ -22,12 +22,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
-from app import protocol
 from app.deps import PUBLIC, SessionDep, SettingsDep, render
 from app.errors import ApiError
 from app.models import Participant
+from app.play import protocol
+from app.play.hub import Player, PlayHub
 from app.security import hash_token, new_token
-from app.streaming import Player
 from games import GAMES, GameSpec
 
 router = APIRouter(dependencies=[PUBLIC])
@@ -155,4 +155,5 @@ async def play_socket(websocket: WebSocket, game: str) -> None:
         await websocket.close(protocol.CLOSE_POLICY, "unknown_game")
         return
     player = await run_in_threadpool(_find_player, websocket)
-    await websocket.app.state.play_hub.serve(websocket, spec, player)
+    hub: PlayHub = websocket.app.state.play_hub
+    await hub.serve(websocket, spec, player)

@@ -7,7 +7,7 @@
         [--participant ID ...] [--episode ID ...]
 
 `bot record` plays a game's scripted demonstrator (`GameSpec.bots`) in-process through the very
-session code people play through (`app.streaming.PlaySession`: the game's key map, the step
+session code people play through (`app.play.session.PlaySession`: the game's key map, the step
 loop, the recorder), only on a clock that does not wait for wall time. The bot needs the env's
 observation and info, which a socket client never receives, hence in-process. Its episodes are
 stored with source `bot` and the bot's name, so they are never mistaken for human data.
@@ -86,8 +86,8 @@ def _date(value: str) -> datetime:
 
 
 def command_bot_record(args: argparse.Namespace) -> int:
-    from app.recorder import Recorder
-    from app.streaming import FastClock, PlaySession
+    from app.play.recorder import Recorder
+    from app.play.session import FastClock, PlaySession
 
     settings = get_settings()
     engine = make_engine(settings.database_url)
@@ -135,7 +135,7 @@ def _actor_factory(
 ) -> tuple[Callable[[int], Any], str]:
     """How to make each episode's actor, and how to name it in the summary."""
     from app.cli import CommandError
-    from app.streaming import BotActor, PolicyActor
+    from app.play.actors import BotActor, PolicyActor
 
     spec = GAMES[args.game]
     if args.bot is not None:

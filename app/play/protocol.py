@@ -11,6 +11,7 @@ Client → server messages are JSON text of at most `MAX_MESSAGE_BYTES`:
 - `{"type": "ack", "seq": 1234}`
 - `{"type": "resume", "episode": "<id>"}`
 - `{"type": "stop"}`
+- `{"type": "visibility", "hidden": true}` (a v1 extension: the tab was hidden or shown)
 
 A binary frame is `HEADER` (four little-endian uint32: `seq`, `step`, `input_id`, `flags`)
 followed by the JPEG bytes of the frame.
@@ -212,8 +213,16 @@ def episode_message(
     }
 
 
-def hud_message(score: float, time_left: float) -> dict[str, Any]:
-    return {"type": "hud", "score": _finite(score), "time_left": round(max(time_left, 0.0), 1)}
+def hud_message(score: float, time_left: float, paused: bool | None = None) -> dict[str, Any]:
+    """The HUD beside the frame; `paused` (a v1 extension) is included when given."""
+    hud: dict[str, Any] = {
+        "type": "hud",
+        "score": _finite(score),
+        "time_left": round(max(time_left, 0.0), 1),
+    }
+    if paused is not None:
+        hud["paused"] = paused
+    return hud
 
 
 def end_message(episode_id: str, score: float, steps: int, status: str) -> dict[str, Any]:

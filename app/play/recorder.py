@@ -11,10 +11,11 @@ the database. One writer for all sessions also suits SQLite's single writer.
 Observations are stored as `numpy.ndarray.tobytes()` with the dtype and shape in the episode
 row; the N+1-th observation goes to `episodes.final_observation` when the episode ends.
 
-`interrupt_orphaned_episodes` is the start-up hook: episodes a dead server process left
-`running` become `interrupted`, with their step count and score recomputed from the stored steps.
-When the database is unreachable at start-up the service still starts (`/healthz` then says
-`"db":"down"`), and the writer thread runs the hook first thing once the database returns.
+`start_recorder` (the web service's start-up) first runs `interrupt_orphaned_episodes`: episodes
+a dead server process left `running` become `interrupted`, with their step count and score
+recomputed from the stored steps. When the database is unreachable at start-up the service still
+starts (`/healthz` then says `"db":"down"`), and the writer thread runs the hook first thing once
+the database returns.
 """
 
 from __future__ import annotations
@@ -23,8 +24,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import AsyncIterator, Sequence
-from contextlib import asynccontextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -35,7 +35,7 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.models import Episode, EpisodeEvent, EpisodeSource, EpisodeStatus, Step
-from app.streaming import EpisodeEnd, EpisodeStart, PlayHub, StepRecord
+from app.play.episode import EpisodeEnd, EpisodeStart, StepRecord
 from games import GAMES
 
 log = logging.getLogger(__name__)
@@ -108,7 +108,7 @@ class Recorder:
 
     def start(self, sweep_orphans_first: bool = False) -> None:
         """Start the writer thread; with `sweep_orphans_first`, it first runs
-        `interrupt_orphaned_episodes`, waiting out a database outage (see `play_service`)."""
+        `interrupt_orphaned_episodes`, waiting out a database outage (see `start_recorder`)."""
         if self._thread is None:
             self._sweep_orphans_first = sweep_orphans_first
             if sweep_orphans_first:
@@ -332,30 +332,20 @@ def interrupt_orphaned_episodes(
         return len(orphans)
 
 
-@asynccontextmanager
-async def play_service(state: Any) -> AsyncIterator[PlayHub]:
-    """Run the recorder and the play hub for the lifetime of the web app (its lifespan).
+def start_recorder(session_factory: sessionmaker[Session], server_instance: str) -> Recorder:
+    """The started recorder of a web server process (call `stop()` at shutdown).
 
-    Reads `settings`, `session_factory` and `instance_id` from `state` (the app's `app.state`)
-    and leaves the hub at `state.play_hub`. On the way in, episodes of dead processes become
-    `interrupted`; on the way out, live episodes end `interrupted` and every queued step is
-    written.
+    Episodes of dead processes become `interrupted` first; while the database is unreachable
+    the service starts anyway and the writer thread marks them once the database returns.
     """
-    settings = state.settings
     try:
-        interrupt_orphaned_episodes(state.session_factory, state.instance_id)
+        interrupt_orphaned_episodes(session_factory, server_instance)
         database_was_down = False
     except OperationalError:
         log.warning(
             "database unreachable at start-up; orphaned episodes are marked when it returns"
         )
         database_was_down = True
-    recorder = Recorder(state.session_factory, state.instance_id)
+    recorder = Recorder(session_factory, server_instance)
     recorder.start(sweep_orphans_first=database_was_down)
-    hub = PlayHub(recorder, GAMES, resume_timeout_s=settings.play_resume_timeout_s)
-    state.play_hub = hub
-    try:
-        yield hub
-    finally:
-        await hub.shutdown()
-        recorder.stop()
+    return recorder

@@ -27,7 +27,7 @@ import httpx
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
-from app import protocol
+from app.play import protocol
 
 
 def create_participant(base_url: str, **identifiers: str) -> str:

@@ -1,0 +1,272 @@
+"""The hub: every live session of one server process, and the WebSocket conversation.
+
+`PlayHub` keeps the live sessions and, for `resume_timeout_s`, the paused sessions of dropped
+sockets for their participant to `resume`; after that they end as `abandoned`. `PlayHub.serve`
+holds one socket's conversation (`_Conversation`): it parses each client message
+(`app.play.protocol`), rate-limits, dispatches, and answers errors with the protocol's codes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from app.models import EpisodeStatus
+from app.play import protocol
+from app.play.actors import Actor, HumanActor
+from app.play.episode import EpisodeSink, SessionState
+from app.play.frames import FrameStream
+from app.play.session import Clock, PlaySession
+from games import GameSpec
+
+MAX_ERRORS_PER_CONNECTION = 50
+"""Non-fatal protocol errors a connection may make before it is closed (1008)."""
+
+
+@dataclass(frozen=True)
+class Player:
+    """Who is on the other end of a socket: a participant, and whether they consented."""
+
+    participant_id: int | None
+    consented: bool
+
+
+class WebSocketLike(Protocol):
+    """The parts of Starlette's WebSocket the conversation uses."""
+
+    async def receive(self) -> Mapping[str, Any]: ...
+
+    async def send_text(self, data: str) -> None: ...
+
+    async def send_bytes(self, data: bytes) -> None: ...
+
+    async def close(self, code: int = 1000, reason: str | None = None) -> None: ...
+
+
+class PlayHub:
+    """The live sessions of this server process, and the sessions waiting for a reconnect.
+
+    A session whose socket dropped is paused and kept for `resume_timeout_s`; a `resume` from
+    the same participant within that time re-attaches it at the same step, otherwise it ends as
+    `abandoned`. `shutdown()` ends every live session as `interrupted`.
+    """
+
+    def __init__(
+        self,
+        sink: EpisodeSink,
+        games: Mapping[str, GameSpec],
+        resume_timeout_s: float = 120.0,
+    ) -> None:
+        self.sink = sink
+        self.games = games
+        self.resume_timeout_s = resume_timeout_s
+        self.sessions: dict[str, PlaySession] = {}
+        self._abandon_timers: dict[str, asyncio.TimerHandle] = {}
+        self._background: set[asyncio.Task[None]] = set()
+
+    def create_session(
+        self,
+        spec: GameSpec,
+        actor: Actor,
+        *,
+        seed: int | None = None,
+        participant_id: int | None = None,
+        clock: Clock | None = None,
+    ) -> PlaySession:
+        session = PlaySession(
+            spec,
+            actor,
+            self.sink,
+            seed=seed,
+            participant_id=participant_id,
+            clock=clock,
+            on_end=self._forget,
+        )
+        self.sessions[session.episode_id] = session
+        return session
+
+    def _forget(self, session: PlaySession) -> None:
+        self.sessions.pop(session.episode_id, None)
+        timer = self._abandon_timers.pop(session.episode_id, None)
+        if timer is not None:
+            timer.cancel()
+
+    def orphan(self, session: PlaySession) -> None:
+        """The socket of a running session dropped: pause it and wait for a `resume`."""
+        session.detach()
+        session.record_event("disconnect")
+        session.pause("disconnect")
+        loop = asyncio.get_running_loop()
+        self._abandon_timers[session.episode_id] = loop.call_later(
+            self.resume_timeout_s, self._abandon, session
+        )
+
+    def _abandon(self, session: PlaySession) -> None:
+        self._abandon_timers.pop(session.episode_id, None)
+        task = asyncio.create_task(session.end(EpisodeStatus.ABANDONED, "disconnect"))
+        self._background.add(task)
+        task.add_done_callback(self._background.discard)
+
+    def adopt(self, episode_id: str, player: Player, stream: FrameStream) -> PlaySession:
+        """Re-attach a paused session to a reconnected socket of the same participant."""
+        session = self.sessions.get(episode_id)
+        if (
+            session is None
+            or session.stream is not None
+            or player.participant_id is None
+            or session.participant_id != player.participant_id
+        ):
+            raise protocol.ProtocolError(
+                "unknown_episode",
+                f"no episode {episode_id[:64]!r} of yours is waiting to be resumed",
+            )
+        timer = self._abandon_timers.pop(episode_id, None)
+        if timer is not None:
+            timer.cancel()
+        session.attach(stream)
+        session.record_event("reconnect")
+        # A fresh page starts visible; if it is hidden it says so with `visibility`.
+        session.unpause("hidden")
+        session.unpause("disconnect")
+        session.announce_resume()
+        return session
+
+    async def shutdown(self) -> None:
+        for timer in self._abandon_timers.values():
+            timer.cancel()
+        self._abandon_timers.clear()
+        for session in list(self.sessions.values()):
+            await session.end(EpisodeStatus.INTERRUPTED, "shutdown")
+
+    async def serve(self, websocket: WebSocketLike, spec: GameSpec, player: Player) -> None:
+        """Hold the conversation of one accepted WebSocket until it closes."""
+        conversation = _Conversation(self, websocket, spec, player)
+        await conversation.run()
+
+
+class _Conversation:
+    """One socket's message loop: parse, rate-limit, dispatch, answer errors."""
+
+    def __init__(
+        self, hub: PlayHub, websocket: WebSocketLike, spec: GameSpec, player: Player
+    ) -> None:
+        self.hub = hub
+        self.websocket = websocket
+        self.spec = spec
+        self.player = player
+        self.stream = FrameStream(websocket)
+        self.limiter = protocol.MessageRateLimiter()
+        self.known_keys = frozenset(spec.make_key_map().keys)
+        self.session: PlaySession | None = None
+        self.errors = 0
+
+    async def run(self) -> None:
+        try:
+            while True:
+                message = await self.websocket.receive()
+                if message["type"] == "websocket.disconnect":
+                    return
+                raw = message.get("text")
+                if raw is None:
+                    raw = message.get("bytes") or b""
+                try:
+                    if not self.limiter.allow(time.monotonic()):
+                        raise protocol.ProtocolError(
+                            "rate_limited",
+                            f"more than {protocol.MAX_MESSAGES_PER_SECOND} messages a second",
+                            protocol.CLOSE_POLICY,
+                        )
+                    await self._dispatch(protocol.parse_client_message(raw, self.known_keys))
+                except protocol.ProtocolError as error:
+                    if not await self._refuse(error):
+                        return
+        finally:
+            await self.stream.close()
+            session = self.session
+            if (
+                session is not None
+                and session.state != SessionState.ENDED
+                and session.stream is self.stream
+            ):
+                self.hub.orphan(session)
+
+    async def _refuse(self, error: protocol.ProtocolError) -> bool:
+        """Answer an error; False when the socket has been closed because of it."""
+        self.errors += 1
+        if error.close_code is None and self.errors > MAX_ERRORS_PER_CONNECTION:
+            error = protocol.ProtocolError(
+                "too_many_errors",
+                f"more than {MAX_ERRORS_PER_CONNECTION} bad messages on one connection",
+                protocol.CLOSE_POLICY,
+            )
+        self.stream.send_json(error.to_message())
+        if error.close_code is None:
+            return True
+        await self.stream.flush()
+        await self.stream.close()
+        with contextlib.suppress(Exception):
+            await self.websocket.close(error.close_code, error.code)
+        return False
+
+    def _active(self) -> PlaySession:
+        if self.session is None or self.session.state == SessionState.ENDED:
+            raise protocol.ProtocolError("no_episode", "send 'start' or 'resume' first")
+        return self.session
+
+    async def _dispatch(self, message: protocol.ClientMessage) -> None:
+        if isinstance(message, protocol.AckMessage):
+            if not self.stream.ack(message.seq):
+                raise protocol.ProtocolError(
+                    "bad_ack", f"frame {message.seq} was never sent on this connection"
+                )
+        elif isinstance(message, protocol.InputMessage):
+            session = self._active()
+            actor = session.actor
+            if not actor.takes_input:
+                raise protocol.ProtocolError("bad_state", "this episode takes no input")
+            if message.id <= actor.input_id:
+                raise protocol.ProtocolError(
+                    "stale_input",
+                    f"input id {message.id} is not above the last one ({actor.input_id})",
+                )
+            try:
+                actor.apply_input(message.id, message.keys, message.axes, message.seen)
+            except ValueError as error:
+                raise protocol.ProtocolError("bad_message", f"input refused: {error}") from None
+        elif isinstance(message, protocol.StartMessage):
+            self._ensure_idle()
+            if not self.player.consented or self.player.participant_id is None:
+                raise protocol.ProtocolError(
+                    "consent_required",
+                    "create a participant with consent (POST /api/participants) before playing",
+                )
+            session = self.hub.create_session(
+                self.spec,
+                HumanActor(self.spec),
+                seed=message.seed,
+                participant_id=self.player.participant_id,
+            )
+            self.session = session
+            session.attach(self.stream)
+            session.start()
+        elif isinstance(message, protocol.ResumeMessage):
+            self._ensure_idle()
+            self.session = self.hub.adopt(message.episode, self.player, self.stream)
+        elif isinstance(message, protocol.StopMessage):
+            await self._active().end(EpisodeStatus.ABANDONED, "stop")
+        elif isinstance(message, protocol.VisibilityMessage):
+            session = self._active()
+            if message.hidden:
+                session.pause("hidden")
+            else:
+                session.unpause("hidden")
+
+    def _ensure_idle(self) -> None:
+        if self.session is not None and self.session.state != SessionState.ENDED:
+            raise protocol.ProtocolError(
+                "already_playing", f"episode {self.session.episode_id} is still running"
+            )
