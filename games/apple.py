@@ -274,7 +274,9 @@ class _Renderer:
         pygame.draw.circle(surface, _AVATAR_EDGE, avatar, AVATAR_RADIUS, 2)
         # "RGBX" is a near-copy of the 32-bit surface; "RGB" converts pixel by pixel, ~20x slower.
         rgbx = np.frombuffer(pygame.image.tobytes(surface, "RGBX"), dtype=np.uint8)
-        return cv2.cvtColor(rgbx.reshape(HEIGHT, WIDTH, 4), cv2.COLOR_RGBA2RGB)
+        return np.asarray(
+            cv2.cvtColor(rgbx.reshape(HEIGHT, WIDTH, 4), cv2.COLOR_RGBA2RGB), np.uint8
+        )
 
 
 def _vector_observation_space() -> spaces.Box:
@@ -288,7 +290,7 @@ def _check_obs_type(obs_type: str) -> None:
         raise ValueError(f"obs_type must be 'vector' or 'pixels', got {obs_type!r}")
 
 
-class AppleEnv(gym.Env[npt.NDArray[Any], int]):
+class AppleEnv(gym.Env[npt.NDArray[Any], np.int64]):
     """One Apple game; see the module docstring for spaces, rewards, start and end."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}

@@ -372,7 +372,7 @@ class _Cars:
         for car_x, car_y in car_discs:
             for obstacle_x, obstacle_y in self._obstacle_discs:
                 overlap |= (car_x - obstacle_x) ** 2 + (car_y - obstacle_y) ** 2 < reach
-        self.crashed = overlap.any(axis=1)
+        self.crashed = np.any(overlap, axis=1)
         if not self.crashed.any():
             return
         cars = np.flatnonzero(self.crashed)
