@@ -55,10 +55,10 @@ trajectories of the single envs (seed `s + i` for game `i`, as `SyncVectorEnv` d
 
 ## Calibration
 
-Speed, sizes and lifetime are chosen so that the paper's numbers are reachable. Over 100
-episodes the `optimal` bot scores 42.9 (std 3.0; the paper's DQN: 36.3, maximum 53) and the
-`humanlike` bot 19.0 (std 2.8; the paper's people: 18.7, std 2.9). The tuning is in
-`docs/games.md`; `python -m bench.envs --calibrate` measures the scores again.
+Speed, sizes and lifetime are chosen so that the paper's scores are reachable: the `optimal` bot
+should score near the paper's DQN and the `humanlike` bot near the paper's participants. The
+tuning and the measured scores are in `docs/games.md`; `python -m bench.envs --calibrate`
+measures them again.
 
 The batched NumPy game core and the bots are written here by hand: no library ships this game.
 """
@@ -272,7 +272,8 @@ class _Renderer:
         avatar = (int(games.avatar_x[game]), int(games.avatar_y[game]))
         pygame.draw.circle(surface, _AVATAR_COLOUR, avatar, AVATAR_RADIUS)
         pygame.draw.circle(surface, _AVATAR_EDGE, avatar, AVATAR_RADIUS, 2)
-        # "RGBX" is a near-copy of the 32-bit surface; "RGB" converts pixel by pixel, ~20x slower.
+        # "RGBX" is a near-copy of the 32-bit surface; "RGB" converts pixel by pixel, far slower
+        # (docs/benchmarks.md).
         rgbx = np.frombuffer(pygame.image.tobytes(surface, "RGBX"), dtype=np.uint8)
         return np.asarray(
             cv2.cvtColor(rgbx.reshape(HEIGHT, WIDTH, 4), cv2.COLOR_RGBA2RGB), np.uint8

@@ -47,9 +47,9 @@ the circuit).
 stationary cars from 6 m behind to 200 m ahead along the track, nearest first, as the scripted
 drivers and a person on the screen see them: the arc distance ahead / 200 m (in [0, 1], 1 for
 none) and the obstacle's lateral offset from the car / 6 m (clipped to [−2, 2], 0 for none). The
-36 sectors above are TORCS' and place a car 30 m ahead only within ±2.6 m sideways; the learned
-drivers crash into the stationary cars in one 5 s window of four or five with them alone
-(docs/results.md).
+36 sectors above are TORCS' and place a car 30 m ahead only within ±2.6 m sideways, too coarse to
+choose a side to pass on; these features say it as a person sees it. The default keeps
+Gym-TORCS' 65 features.
 
 Range finders are read from a table precomputed by sphere tracing the track's distance field
 (`games.racer_track`); obstacle sensors bin the obstacles' relative positions per sector.
@@ -112,7 +112,7 @@ for ever: every batch of a few hundred steps then comes from the same part of th
 `reset(options={"stagger": True})` spreads them: car i's first episode starts with its clock at
 i/N of the 60 s (it starts on the start line as usual, and that episode is truncated early), so
 from the first truncations on the N cars are at evenly spaced moments of their episodes. Trainers
-ask for it (`agents.continuous.VectorStepper`); scoring never does.
+ask for it (`metadata["staggered_reset"]` says the env offers it); scoring never does.
 
 The vehicle model, sensors and bots are written here by hand: no maintained library offers a
 TORCS-like driving env in pure NumPy.

@@ -12,10 +12,11 @@ Everything a step needs is precomputed once per process (`load_track()`, cached)
   track coordinates (arc length `s`, signed lateral offset `d`, positive to the right of the
   direction of travel) of any point cost two gathers and a projection instead of a search.
 - `range_table`: the distance from a point on the track to the track edge along a ray, tabulated
-  over arc length (1 m), lateral offset (0.5 m) and ray angle relative to the track axis (2°),
-  found once by sphere tracing the distance field `HALF_WIDTH_M - |p - centreline|`. A step
-  reads the 19 range finders by trilinear interpolation in this table instead of marching rays
-  or intersecting them with edge segments.
+  over arc length (`RANGE_ARC_STEP_M`), lateral offset (`RANGE_LATERAL_STEP_M`) and ray angle
+  relative to the track axis (`RANGE_ANGLE_BINS` bins over the full turn), found once by
+  sphere tracing the distance field `HALF_WIDTH_M - |p - centreline|`. A step reads the 19
+  range finders by trilinear interpolation in this table instead of marching rays or
+  intersecting them with edge segments.
 
 No library tabulates ray lengths in track coordinates, so this is written here by hand; the
 nearest-sample search uses scipy's cKDTree.
