@@ -37,8 +37,8 @@ from sqlalchemy.exc import OperationalError
 from app.db import make_engine, make_session_factory, migrate
 from app.models import Role, User
 from app.play.protocol import WS_MAX_SIZE
-from app.security import AccountError, admin_exists, create_user, generate_password
 from app.settings import Settings, SettingsError, get_settings
+from app.web.security import AccountError, admin_exists, create_user, generate_password
 
 COMMAND_MODULES: list[str] = ["app.play.commands"]
 """Modules that add subcommands through `add_commands(subparsers)`."""
@@ -99,7 +99,7 @@ def prepare(settings: Settings) -> None:
 
 def uvicorn_command(settings: Settings) -> list[str]:
     return [
-        sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory",
+        sys.executable, "-m", "uvicorn", "app.web.main:create_app", "--factory",
         "--host", settings.host, "--port", str(settings.port),
         "--ws-per-message-deflate", "false", "--ws-max-size", str(WS_MAX_SIZE),
     ]  # fmt: skip
@@ -160,7 +160,7 @@ def command_serve(args: argparse.Namespace) -> int:
     settings = get_settings()
     prepare(settings)
     uvicorn.run(
-        "app.main:create_app",
+        "app.web.main:create_app",
         factory=True,
         host=settings.host,
         port=settings.port,

@@ -99,7 +99,7 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
         "SDL_AUDIODRIVER": "dummy",
     }
     command = [
-        sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory",
+        sys.executable, "-m", "uvicorn", "app.web.main:create_app", "--factory",
         "--host", "127.0.0.1", "--port", str(port), "--ws-per-message-deflate", "false",
         "--ws-max-size", str(WS_MAX_SIZE),
         "--log-level", "warning",

@@ -21,8 +21,8 @@ Accounts:
 Processes and browsers:
 
 - `start_server(data_dir, port=None, env=None) -> LiveServer`: migrates a SQLite database under
-  `data_dir` and starts `python -m uvicorn app.main:create_app --factory` on a free loopback port
-  (per-message deflate off and a 64 KiB message limit, like `humanlike run`); returns once
+  `data_dir` and starts `python -m uvicorn app.web.main:create_app --factory` on a free loopback
+  port (per-message deflate off and a 64 KiB message limit, like `humanlike run`); returns once
   `/healthz` answers.
   `LiveServer` has `base_url`, `process` (a `Popen`, e.g. to SIGKILL it), `data_dir`, `log_path`
   and `stop()`.
@@ -60,12 +60,12 @@ from argon2 import PasswordHasher
 from sqlalchemy import Engine, create_engine, text
 from sqlalchemy.engine import make_url
 
-from app import security
 from app.db import make_engine, make_session_factory, migrate
 from app.models import Role
 from app.play.protocol import WS_MAX_SIZE
-from app.security import create_user
 from app.settings import Settings, get_settings, load_settings
+from app.web import security
+from app.web.security import create_user
 
 # pygame must never look for a screen or a sound card, in tests or in CI. (Nothing imported
 # above loads pygame, so setting them here is early enough.)
@@ -222,7 +222,7 @@ def settings(migrated_engine: Engine, db_url: str, tmp_path: Path) -> Settings:
 def client(settings: Settings) -> Iterator[Any]:
     from fastapi.testclient import TestClient
 
-    from app.main import create_app
+    from app.web.main import create_app
 
     with TestClient(create_app(settings)) as test_client:
         yield test_client
@@ -332,7 +332,7 @@ def start_server(
     migrate(server_env["HUMANLIKE_DATABASE_URL"])
     log_path = data_dir / f"server-{port}.log"
     command = [
-        sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory",
+        sys.executable, "-m", "uvicorn", "app.web.main:create_app", "--factory",
         "--host", "127.0.0.1", "--port", str(port), "--ws-per-message-deflate", "false",
         "--ws-max-size", str(WS_MAX_SIZE),
     ]  # fmt: skip

@@ -9,9 +9,15 @@ from sqlalchemy import Engine, select
 
 from app.db import make_engine, make_session_factory
 from app.jobs import enqueue
-from app.main import SESSION_COOKIE
 from app.models import AuditLog, Role, User
-from app.security import AccountError, LoginRateLimiter, create_user, hash_password, verify_password
+from app.web.main import SESSION_COOKIE
+from app.web.security import (
+    AccountError,
+    LoginRateLimiter,
+    create_user,
+    hash_password,
+    verify_password,
+)
 from tests.conftest import Account, LiveServer, add_account, form_csrf_token
 
 Login = Callable[[TestClient, Account], None]

@@ -18,8 +18,8 @@ from sqlalchemy import Engine
 from app.cli import ensure_first_admin, main
 from app.db import alembic_config, make_engine, make_session_factory
 from app.models import Role
-from app.security import authenticate
 from app.settings import Settings, get_settings
+from app.web.security import authenticate
 from tests.conftest import PROJECT_ROOT, form_csrf_token, free_port
 
 SUBCOMMANDS = ["run", "serve", "worker", "migrate", "users"]

@@ -9,10 +9,10 @@ from fastapi.testclient import TestClient
 from pydantic import BaseModel
 from sqlalchemy.exc import IntegrityError, OperationalError
 
-from app.deps import PUBLIC
-from app.errors import ApiError
-from app.main import create_app
 from app.settings import Settings
+from app.web.deps import PUBLIC
+from app.web.errors import ApiError
+from app.web.main import create_app
 
 
 class Thing(BaseModel):

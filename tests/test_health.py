@@ -16,9 +16,9 @@ from fastapi.testclient import TestClient
 from sqlalchemy.engine import make_url
 
 from app.db import make_engine, make_session_factory, migrate
-from app.main import create_app
 from app.models import Episode, EpisodeSource, EpisodeStatus
 from app.settings import load_settings
+from app.web.main import create_app
 from tests.conftest import (
     LiveServer,
     create_postgres_database,

@@ -1,6 +1,6 @@
 """Every route of the app is public by an explicit marker, or refuses strangers and wrong roles.
 
-The walk covers whatever `create_app` mounts (every router of `app.routes.ROUTER_MODULES`), so
+The walk covers whatever `create_app` mounts (every router of `app.web.routes.ROUTERS`), so
 a new private route is checked the day it is added. For each route without `PUBLIC`:
 
 - anonymous: 401 `not_authenticated` as JSON; for a browser page (a GET outside `/api/` with
@@ -18,8 +18,8 @@ from fastapi.testclient import TestClient
 from starlette.routing import Mount
 from starlette.websockets import WebSocketDisconnect
 
-from app.deps import CurrentUser, is_public, iter_routes, route_roles
 from app.models import Role
+from app.web.deps import CurrentUser, is_public, iter_routes, route_roles
 from tests.conftest import Account
 
 PUBLIC_MOUNTS = {"/static"}

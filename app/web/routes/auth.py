@@ -19,10 +19,11 @@ from fastapi import APIRouter, Form, Request
 from fastapi.responses import RedirectResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from app.deps import PUBLIC, CurrentUser, OptionalUser, csrf_token, render, verify_csrf
-from app.errors import ApiError
 from app.models import AuditLog, Role, User
-from app.security import LoginRateLimiter, authenticate, new_token
+from app.web.deps import PUBLIC, CurrentUser, OptionalUser, verify_csrf
+from app.web.errors import ApiError
+from app.web.security import LoginRateLimiter, authenticate, csrf_token, new_token
+from app.web.templating import render
 
 router = APIRouter()
 

@@ -5,7 +5,7 @@ Aliases:
 - `SettingsDep`: the app's `Settings` (`app.state.settings`).
 - `SessionDep`: a SQLAlchemy `Session`, closed after the request; routes commit explicitly.
 - `CurrentUser`: the logged-in, active `User`. Anonymous: 401 JSON for API calls, a 303 redirect
-  to `/login?next=...` for browser pages (`app.errors`), close 1008 for websockets. For a
+  to `/login?next=...` for browser pages (`app.web.errors`), close 1008 for websockets. For a
   state-changing method (POST, PUT, PATCH, DELETE) it also checks CSRF: the session's token must
   come back as the `csrf_token` form field or the `X-CSRF-Token` header, else 403 `csrf_failed`.
 - `AdminUser`, `ExperimenterUser`: `CurrentUser` with a role, from `require_role(...)`; a wrong
@@ -24,37 +24,31 @@ mount, not a route) is public.
 
 The session cookie (Starlette's `SessionMiddleware`: itsdangerous-signed, HttpOnly,
 SameSite=Lax) holds `user_id` and `csrf` for staff, and whatever the play routes keep for a
-participant (`participant_id`). `templates` renders `app/templates`; `render(...)` adds the
-current user and CSRF token every page needs.
+participant (`participant_id`). Pages are rendered by `app.web.templating`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Request
 from fastapi.params import Depends as DependsParam
 from fastapi.routing import iter_route_contexts
-from fastapi.templating import Jinja2Templates
 from sqlalchemy.orm import Session
 from starlette.exceptions import WebSocketException
 from starlette.requests import HTTPConnection
-from starlette.responses import Response
 from starlette.websockets import WebSocket
 
-from app.errors import ApiError
 from app.models import Role, User
-from app.security import new_token, tokens_match
 from app.settings import Settings
+from app.web.errors import ApiError
+from app.web.security import tokens_match
 
 UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 CSRF_FORM_FIELD = "csrf_token"
 CSRF_HEADER = "X-CSRF-Token"
 FORM_CONTENT_TYPES = ("application/x-www-form-urlencoded", "multipart/form-data")
-
-templates = Jinja2Templates(directory=str(Path(__file__).parent / "templates"))
 
 
 def public_route() -> None:
@@ -94,15 +88,6 @@ def get_session(connection: HTTPConnection) -> Iterator[Session]:
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
-
-
-def csrf_token(connection: HTTPConnection) -> str:
-    """The session's CSRF token, created on first use."""
-    token = connection.session.get("csrf")
-    if not token:
-        token = new_token()
-        connection.session["csrf"] = token
-    return token
 
 
 async def submitted_csrf_token(request: Request) -> str | None:
@@ -201,16 +186,3 @@ def route_roles(route: Any) -> frozenset[Role] | None:
             allowed = call.allowed_roles if allowed is None else allowed & call.allowed_roles
         pending.extend(current.dependencies)
     return allowed
-
-
-def render(
-    request: Request,
-    name: str,
-    context: dict[str, Any] | None = None,
-    *,
-    user: User | None = None,
-    status_code: int = 200,
-) -> Response:
-    """A page from `app/templates` with `user` and `csrf_token` in its context."""
-    page_context = {"user": user, "csrf_token": csrf_token(request), **(context or {})}
-    return templates.TemplateResponse(request, name, page_context, status_code=status_code)

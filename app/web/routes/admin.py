@@ -16,10 +16,11 @@ from fastapi import APIRouter, Form, Request
 from fastapi.responses import RedirectResponse, Response
 from sqlalchemy import func, select
 
-from app.deps import AdminUser, ExperimenterUser, SessionDep, render
-from app.errors import ApiError
 from app.models import AuditLog, Job, Role, User
-from app.security import AccountError, DuplicateAccountError, create_user
+from app.web.deps import AdminUser, ExperimenterUser, SessionDep
+from app.web.errors import ApiError
+from app.web.security import AccountError, DuplicateAccountError, create_user
+from app.web.templating import render
 
 router = APIRouter()
 

@@ -5,7 +5,7 @@
 - Participant bearer tokens (`?token=` clients): random, handed out once, stored as SHA-256.
 - CSRF: one random token per session (`request.session["csrf"]`), required on every
   state-changing request of a logged-in session, as the `csrf_token` form field or the
-  `X-CSRF-Token` header (see `app.deps`).
+  `X-CSRF-Token` header (checked by `app.web.deps`).
 - `LoginRateLimiter`: failed logins per (client address, e-mail) in a sliding window. It is
   in-process on purpose: one web process serves the product, and a restart forgetting the
   counters costs an attacker nothing they would not get by waiting out the window.
@@ -26,6 +26,7 @@ from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
 
 from app.models import Role, User, utcnow
 
@@ -67,6 +68,15 @@ def generate_password() -> str:
 def new_token() -> str:
     """An unguessable URL-safe token (participant tokens, CSRF tokens, clip tokens)."""
     return secrets.token_urlsafe(32)
+
+
+def csrf_token(connection: HTTPConnection) -> str:
+    """The session's CSRF token, created on first use."""
+    token = connection.session.get("csrf")
+    if not token:
+        token = new_token()
+        connection.session["csrf"] = token
+    return token
 
 
 def hash_token(token: str) -> str:

@@ -19,9 +19,9 @@ from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse
 from starlette.background import BackgroundTask
 
-from app.deps import ExperimenterUser, SessionDep
-from app.errors import ApiError
 from app.models import AuditLog
+from app.web.deps import ExperimenterUser, SessionDep
+from app.web.errors import ApiError
 
 router = APIRouter()
 

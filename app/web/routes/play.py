@@ -22,12 +22,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
-from app.deps import PUBLIC, SessionDep, SettingsDep, render
-from app.errors import ApiError
 from app.models import Participant
 from app.play import protocol
 from app.play.hub import Player, PlayHub
-from app.security import hash_token, new_token
+from app.web.deps import PUBLIC, SessionDep, SettingsDep
+from app.web.errors import ApiError
+from app.web.security import hash_token, new_token
+from app.web.templating import render
 from games import GAMES, GameSpec
 
 router = APIRouter(dependencies=[PUBLIC])

@@ -22,6 +22,8 @@ from fastapi.responses import JSONResponse, RedirectResponse, Response
 from sqlalchemy.exc import IntegrityError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app.web.templating import templates
+
 log = logging.getLogger(__name__)
 
 STATUS_CODES: dict[int, str] = {
@@ -61,8 +63,6 @@ def wants_html(request: Request) -> bool:
 
 
 def _html_error(request: Request, status_code: int, message: str) -> Response:
-    from app.deps import templates  # app.deps imports this module, hence the late import
-
     return templates.TemplateResponse(
         request,
         "error.html",

@@ -1,16 +1,17 @@
 """The web service: `create_app(settings)` builds the FastAPI application.
 
-Run it with `humanlike run` (or `uvicorn app.main:create_app --factory --ws-per-message-deflate
-false`, an ASGI factory so each process reads its settings at start-up).
+Run it with `humanlike run` (or `uvicorn app.web.main:create_app --factory
+--ws-per-message-deflate false`, an ASGI factory so each process reads its settings at start-up).
 
 `app.state` carries what routes need beyond dependencies: `settings`, `engine`,
 `session_factory`, `login_limiter` and `instance_id`, a random id of this server process that
 the recorder writes on episodes so episodes left `running` by a dead process can be told apart.
 
-Routers come from `app.routes`; static files are served under `/static`. The lifespan runs the
-play service: it starts the recorder (`app.play.recorder.start_recorder`, which first marks the
-episodes of dead processes `interrupted`) and the play hub (`app.state.play_hub`); at shutdown
-live episodes end `interrupted`, every queued step is written, and the engine is disposed of.
+Routers come from `app.web.routes.ROUTERS`; static files are served under `/static`. The
+lifespan runs the play service: it starts the recorder (`app.play.recorder.start_recorder`,
+which first marks the episodes of dead processes `interrupted`) and the play hub
+(`app.state.play_hub`); at shutdown live episodes end `interrupted`, every queued step is
+written, and the engine is disposed of.
 FastAPI's generated docs (`/docs`, `/openapi.json`) are off, so the only routes anyone can reach
 unauthenticated are the ones marked `PUBLIC`.
 """
@@ -28,16 +29,16 @@ from fastapi.staticfiles import StaticFiles
 from starlette.middleware.sessions import SessionMiddleware
 
 from app.db import database_is_up, make_engine, make_session_factory
-from app.deps import PUBLIC
-from app.errors import install_error_handlers
 from app.play.hub import PlayHub
 from app.play.recorder import start_recorder
-from app.routes import all_routers
-from app.security import LoginRateLimiter
 from app.settings import Settings, get_settings
+from app.web.deps import PUBLIC
+from app.web.errors import install_error_handlers
+from app.web.routes import ROUTERS
+from app.web.security import LoginRateLimiter
 from games import GAMES
 
-STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 SESSION_COOKIE = "humanlike_session"
 
 health_router = APIRouter(dependencies=[PUBLIC])
@@ -92,7 +93,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     install_error_handlers(app)
     app.include_router(health_router)
-    for router in all_routers():
+    for router in ROUTERS:
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     return app
