@@ -2,7 +2,7 @@
 
 CleanRL style: the hyperparameters are one dataclass, `train` reads top to bottom. What differs
 from CleanRL's `dqn.py` is throughput: the agent steps a *batched* environment (`num_envs` games
-in one NumPy vector env where the game has one, `agents.envs.make_batched_env`),
+in one NumPy vector env where the game has one, `agents.envs.make_vector_env`),
 acts for all of them with one forward pass, stores their transitions with one slice assignment
 into a replay buffer preallocated on the training device, and takes `updates_per_step` gradient
 steps per vector step. Everything else is the textbook algorithm:
@@ -22,17 +22,23 @@ Apple's vector and on Gopher's RAM (bytes scaled by 1/255), the Nature CNN on Go
 frames (`gopher_config(env_kwargs={"obs_type": "frames"}, buffer_size=100_000)`: the buffer
 keeps both s and s' as bytes, 56 KB per transition, so the paper's 1e6 needs 56 GB).
 
-Vector envs must use Gymnasium's NEXT_STEP autoreset (the default of Gymnasium 1.x): the step
-after an episode ends resets that game and its "transition" is not stored.
+The envs are stepped through `agents.envs.VectorStepper` (NEXT_STEP autoreset): the step after
+an episode ends resets that game and its "transition" is not stored.
+
+`train` follows the trainer contract of `agents.training`: progress per logged block, a stop
+request between blocks, and with a `Checkpoint` the whole run (networks, optimiser, replay
+buffer, random generators, envs) saved so that a resumed run ends with the same weights as one
+never interrupted.
 
 Example::
 
-    policy, metrics = train(DQNConfig(env_id="humanlike/Apple-v0", game="apple"))
-    save_policy(policy, "apple-dqn.pt")
+    result = train(apple_config())
+    save_policy(result.policy, "apple-dqn.pt")
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from collections import deque
@@ -40,23 +46,35 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
 from gymnasium import spaces
-from gymnasium.vector import AutoresetMode
 from torch import nn
 
-from agents.envs import make_vector_env as make_batched_env
+from agents.demonstrations import Demonstrations
+from agents.envs import VectorStepper, make_vector_env
+from agents.evaluate import CheckpointSelection
 from agents.networks import build_network, resolve_device, spec_for_observations
 from agents.policy import Policy, make_policy
+from agents.training import (
+    Checkpoint,
+    Progress,
+    ProgressCallback,
+    StopCallback,
+    TrainResult,
+    env_state,
+    generator_states,
+    restore_envs,
+    restore_generators,
+    stop_requested,
+)
+from games import spec_for_env
 
 
 @dataclass
 class DQNConfig:
     env_id: str = "humanlike/Apple-v0"
-    game: str = "apple"
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     num_envs: int = 32
     """Games stepped at once in the batched env."""
@@ -85,12 +103,17 @@ class DQNConfig:
     """"auto" (CUDA when available), "cpu" or "cuda"."""
     log_interval: int = 20_000
     """Env steps between rows of the metrics history."""
+    eval_every: int = 0
+    """Env steps between scorings of the greedy policy by `train`'s `evaluate` (0: only at the
+    end)."""
 
     def __post_init__(self) -> None:
         positive = ("num_envs", "total_steps", "buffer_size", "batch_size", "updates_per_step")
         for name in positive + ("target_update_interval", "log_interval"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0, got {self.eval_every}")
         if not 0.0 <= self.end_epsilon <= self.start_epsilon <= 1.0:
             raise ValueError(
                 "epsilon must decay within [0, 1]: need 0 <= end_epsilon <= start_epsilon <= 1, "
@@ -104,10 +127,16 @@ class DQNConfig:
             raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
         resolve_device(self.device)
 
+    @property
+    def game(self) -> str:
+        """The `games.GAMES` name of `env_id`; an env outside the registry goes by its id."""
+        spec = spec_for_env(self.env_id)
+        return spec.name if spec is not None else self.env_id
+
 
 def apple_config(**overrides: Any) -> DQNConfig:
     """The paper's Apple teacher (replay 2e5, ε 1.0 → 0.1) at a CPU-sized step budget."""
-    return DQNConfig(**{"env_id": "humanlike/Apple-v0", "game": "apple", **overrides})
+    return DQNConfig(**{"env_id": "humanlike/Apple-v0", **overrides})
 
 
 def gopher_config(**overrides: Any) -> DQNConfig:
@@ -115,7 +144,6 @@ def gopher_config(**overrides: Any) -> DQNConfig:
     frames = 2.5e6 agent steps at frame skip 4."""
     defaults: dict[str, Any] = {
         "env_id": "humanlike/Gopher-v0",
-        "game": "gopher",
         "buffer_size": 1_000_000,
         "end_epsilon": 0.01,
         "exploration_fraction": 0.1,
@@ -168,6 +196,27 @@ class ReplayBuffer:
         self.position = (self.position + count) % self.capacity
         self.size = min(self.size + count, self.capacity)
 
+    def state_dict(self) -> dict[str, Any]:
+        """The stored transitions (the filled slots only) and the write position."""
+        filled = slice(0, self.size)
+        return {
+            "observations": self.observations[filled].clone(),
+            "next_observations": self.next_observations[filled].clone(),
+            "actions": self.actions[filled].clone(),
+            "rewards": self.rewards[filled].clone(),
+            "terminations": self.terminations[filled].clone(),
+            "position": self.position,
+            "size": self.size,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        size = state["size"]
+        if size > self.capacity:
+            raise ValueError(f"{size} stored transitions do not fit a buffer of {self.capacity}")
+        for name in ("observations", "next_observations", "actions", "rewards", "terminations"):
+            getattr(self, name)[:size] = state[name].to(self.device)
+        self.position, self.size = state["position"], size
+
     def sample(self, batch_size: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
         index = torch.randint(self.size, (batch_size,), generator=generator, device=self.device)
         return (
@@ -199,33 +248,57 @@ def td_targets(
     return rewards + gamma * (1.0 - terminations) * next_values
 
 
-def make_vector_env(config: DQNConfig, num_envs: int) -> gym.vector.VectorEnv:
-    return make_batched_env(config.env_id, num_envs, config.env_kwargs)
+def selection_state(selection: CheckpointSelection) -> dict[str, Any]:
+    return {
+        "evaluations": list(selection.evaluations),
+        "best": selection.best,
+        "seconds": selection.seconds,
+    }
 
 
-Callback = Callable[[dict[str, float], Policy], bool]
-"""Called with each metrics row and the current greedy policy; returning True stops training."""
+def restore_selection(selection: CheckpointSelection, state: dict[str, Any]) -> None:
+    selection.evaluations = list(state["evaluations"])
+    selection.best = state["best"]
+    selection.seconds = state["seconds"]
 
 
 def train(
     config: DQNConfig,
-    make_envs: Callable[[DQNConfig, int], gym.vector.VectorEnv] = make_vector_env,
-    callback: Callback | None = None,
-) -> tuple[Policy, list[dict[str, float]]]:
-    """Train a DQN; return the greedy policy and the metrics history (one row per
-    `log_interval` env steps: env steps, training seconds (callback time excluded), steps/s,
-    ε, mean loss, mean return of the last 100 training episodes, episodes, target syncs)."""
+    demos: Demonstrations | None = None,
+    *,
+    progress: ProgressCallback | None = None,
+    should_stop: StopCallback | None = None,
+    checkpoint: Checkpoint | None = None,
+    evaluate: Callable[[Policy], float] | None = None,
+) -> TrainResult:
+    """Train a DQN (see `agents.training` for the contract).
+
+    The curve has one point per `log_interval` env steps: env steps, training seconds
+    (evaluation time excluded), steps/s, ε, mean loss, mean return of the last 100 training
+    episodes, episodes, target syncs. `evaluate(policy)` scores a copy of the greedy policy at
+    the first log row at or after every `config.eval_every` env steps and at the end; the result
+    is then the best evaluated policy (`agents.evaluate.CheckpointSelection`), else the final
+    greedy policy. DQN learns from its own play only: `demos` must be None."""
+    if demos is not None:
+        raise ValueError("DQN learns from its own play; it takes no demonstrations")
     device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     generator = torch.Generator(device=device).manual_seed(config.seed)
 
-    envs = make_envs(config, config.num_envs)
-    if envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) != AutoresetMode.NEXT_STEP:
-        raise ValueError(f"{config.env_id}: DQN needs a vector env with NEXT_STEP autoreset")
+    saved = checkpoint.load() if checkpoint is not None else None
+    if saved is not None:
+        envs = restore_envs(saved["envs"])
+    else:
+        envs = make_vector_env(config.env_id, config.num_envs, config.env_kwargs)
+    stepper = VectorStepper(envs)
     observation_space, action_space = envs.single_observation_space, envs.single_action_space
     if not isinstance(action_space, spaces.Discrete):
+        envs.close()
         raise ValueError(f"DQN needs a Discrete action space, {config.env_id} has {action_space}")
+    if not isinstance(observation_space, spaces.Box):
+        envs.close()
+        raise ValueError(f"DQN needs Box observations, {config.env_id} has {observation_space}")
     num_actions = int(action_space.n)
 
     network_spec = spec_for_observations(observation_space, num_actions, config.hidden_sizes)
@@ -236,9 +309,9 @@ def train(
     optimizer = torch.optim.Adam(q_network.parameters(), lr=config.learning_rate, fused=True)
     buffer = ReplayBuffer(config.buffer_size, observation_space, device)
 
-    def greedy_policy() -> Policy:
+    def greedy_policy(network: nn.Module) -> Policy:
         return make_policy(
-            q_network,
+            network,
             game=config.game,
             env_id=config.env_id,
             observation_space=observation_space,
@@ -250,10 +323,12 @@ def train(
             device=str(device),
         )
 
-    observations, _ = envs.reset(seed=config.seed)
+    def snapshot() -> Policy:
+        return greedy_policy(copy.deepcopy(q_network))
+
+    selection = CheckpointSelection(evaluate, config.eval_every)
     episode_returns = np.zeros(config.num_envs)
     finished_returns: deque[float] = deque(maxlen=100)
-    resetting = np.zeros(config.num_envs, dtype=bool)
     losses: list[torch.Tensor] = []
     history: list[dict[str, float]] = []
     env_steps = episodes = target_syncs = 0
@@ -261,7 +336,27 @@ def train(
     next_log = config.log_interval
     decay_steps = max(1, int(config.exploration_fraction * config.total_steps))
     training_seconds = 0.0
+    if saved is None:
+        observations = stepper.reset(seed=config.seed)
+    else:
+        q_network.load_state_dict(saved["q_network"])
+        target_network.load_state_dict(saved["target_network"])
+        optimizer.load_state_dict(saved["optimizer"])
+        buffer.load_state_dict(saved["buffer"])
+        restore_generators(saved["generators"], rng, generator)
+        stepper._resetting = saved["resetting"]
+        observations = saved["observations"]
+        episode_returns = saved["episode_returns"]
+        finished_returns.extend(saved["finished_returns"])
+        losses = list(saved["losses"])
+        history = saved["history"]
+        env_steps, episodes, target_syncs = saved["counters"]
+        next_target_sync, next_log = saved["next_target_sync"], saved["next_log"]
+        training_seconds = saved["training_seconds"]
+        restore_selection(selection, saved["selection"])
+    logged_steps = env_steps
     started = time.perf_counter()
+    stopped = False
 
     while env_steps < config.total_steps:
         # ε-greedy actions for every game at once; the network runs in eval mode.
@@ -272,24 +367,22 @@ def train(
         explore = rng.random(config.num_envs) < epsilon
         actions[explore] = rng.integers(num_actions, size=int(explore.sum())) + action_space.start
 
-        next_observations, rewards, terminations, truncations, _ = envs.step(actions)
-
+        step = stepper.step(actions)
         # A game that ended on the previous step was reset by this one: not a transition.
-        stored = ~resetting
+        stored = step.valid
         buffer.add(
             observations[stored],
-            next_observations[stored],
+            step.obs[stored],
             actions[stored] - int(action_space.start),
-            rewards[stored],
-            terminations[stored],
+            step.rewards[stored],
+            step.terminated[stored],
         )
-        episode_returns += np.where(stored, rewards, 0.0)
-        resetting = terminations | truncations
-        for game in np.flatnonzero(resetting):
+        episode_returns += np.where(stored, step.rewards, 0.0)
+        for game in np.flatnonzero(step.terminated | step.truncated):
             finished_returns.append(float(episode_returns[game]))
             episode_returns[game] = 0.0
             episodes += 1
-        observations = next_observations
+        observations = step.obs
         env_steps += config.num_envs
 
         if env_steps >= config.learning_starts:
@@ -319,6 +412,8 @@ def train(
 
         if env_steps >= next_log or env_steps >= config.total_steps:
             training_seconds += time.perf_counter() - started
+            selection.maybe_evaluate(env_steps, env_steps - logged_steps, snapshot)
+            logged_steps = env_steps
             row = {
                 "env_steps": float(env_steps),
                 "seconds": training_seconds,
@@ -332,10 +427,58 @@ def train(
             history.append(row)
             losses.clear()
             next_log += config.log_interval
-            stop = callback is not None and callback(row, greedy_policy())
+            if progress is not None:
+                progress(
+                    Progress(
+                        done=env_steps,
+                        total=config.total_steps,
+                        phase="dqn",
+                        steps_per_second=row["steps_per_second"],
+                        point=row,
+                    )
+                )
+            unfinished = env_steps < config.total_steps
+            stopped = unfinished and stop_requested(should_stop)
+            if checkpoint is not None and unfinished and (stopped or checkpoint.due()):
+                checkpoint.save(
+                    {
+                        "q_network": q_network.state_dict(),
+                        "target_network": target_network.state_dict(),
+                        "optimizer": optimizer.state_dict(),
+                        "buffer": buffer.state_dict(),
+                        "generators": generator_states(rng, generator),
+                        "envs": env_state(envs),
+                        # Which games the next step resets (VectorStepper's NEXT_STEP mask).
+                        "resetting": stepper._resetting.copy(),
+                        "observations": observations,
+                        "episode_returns": episode_returns,
+                        "finished_returns": list(finished_returns),
+                        "losses": list(losses),
+                        "history": history,
+                        "counters": (env_steps, episodes, target_syncs),
+                        "next_target_sync": next_target_sync,
+                        "next_log": next_log,
+                        "training_seconds": training_seconds,
+                        "selection": selection_state(selection),
+                    }
+                )
             started = time.perf_counter()
-            if stop:
+            if stopped:
                 break
 
     envs.close()
-    return greedy_policy(), history
+    policy = selection.finish(env_steps, snapshot) if evaluate else greedy_policy(q_network)
+    return TrainResult(
+        policy=policy,
+        metrics={
+            "env_steps": env_steps,
+            "wall_s": training_seconds,
+            "steps_per_second": env_steps / training_seconds if training_seconds else 0.0,
+            "episodes": episodes,
+            "target_syncs": target_syncs,
+            "evaluations": selection.evaluations,
+            "best_evaluation": selection.best_evaluation,
+        },
+        curve=history,
+        stopped=stopped,
+    )

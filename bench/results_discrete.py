@@ -192,7 +192,8 @@ def reproduce(reproduction: Reproduction, figures: Path) -> str:
     started = time.perf_counter()
     out_dir = ARTIFACTS / reproduction.game
 
-    teacher, dqn_history = train(reproduction.dqn)
+    trained = train(reproduction.dqn)
+    teacher, dqn_history = trained.policy, trained.curve
     dqn_seconds = dqn_history[-1]["seconds"]
     save_policy(teacher, out_dir / "dqn.pt")
     print(f"DQN: {dqn_history[-1]}", flush=True)

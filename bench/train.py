@@ -40,6 +40,7 @@ from agents.distill import DistillConfig, distill
 from agents.dqn import DQNConfig, apple_config, train
 from agents.evaluate import evaluate_policy, summarize_episodes
 from agents.policy import Policy
+from agents.training import Progress
 from bench.doc_sections import replace_section
 from games import GAMES
 
@@ -109,8 +110,8 @@ def _timed(run: Callable[[], Any]) -> tuple[Any, float, float]:
 
 
 def run_ours(seed: int) -> dict[str, float]:
-    (policy, history), wall, cpu = _timed(lambda: train(_ours_config(seed)))
-    score = evaluate_policy(policy, "apple", EVAL_EPISODES, seed=50_000).average
+    result, wall, cpu = _timed(lambda: train(_ours_config(seed)))
+    score = evaluate_policy(result.policy, "apple", EVAL_EPISODES, seed=50_000).average
     return {
         "steps_per_s_wall": SIDE_BY_SIDE_STEPS / wall,
         "steps_per_s_cpu": SIDE_BY_SIDE_STEPS / cpu,
@@ -151,25 +152,31 @@ def run_sb3(seed: int) -> dict[str, float]:
 def time_to_target(target: float, seed: int) -> dict[str, float]:
     """Seconds of training until the greedy policy averages `target` over 50 episodes."""
     reached: dict[str, float] = {}
+    scores: list[float] = []
 
-    def check(row: dict[str, float], policy: Policy) -> bool:
-        score = evaluate_policy(policy, "apple", 50, seed=60_000).average
-        if score >= target:
-            reached.update(seconds=row["seconds"], env_steps=row["env_steps"], score=score)
-        return bool(reached)
+    def evaluate(policy: Policy) -> float:
+        scores.append(evaluate_policy(policy, "apple", 50, seed=60_000).average)
+        return scores[-1]
+
+    def note(progress: Progress) -> None:
+        # The policy of this row was scored just before the row was made.
+        if not reached and scores and scores[-1] >= target and progress.point is not None:
+            point = progress.point
+            reached.update(seconds=point["seconds"], env_steps=point["env_steps"], score=scores[-1])
 
     config = apple_config(
         num_envs=64,
         total_steps=3_000_000,
         exploration_fraction=0.1,
         log_interval=CHECK_INTERVAL,
+        eval_every=CHECK_INTERVAL,
         seed=seed,
         device="cpu",
     )
-    _, history = train(config, callback=check)
+    result = train(config, progress=note, should_stop=lambda: bool(reached), evaluate=evaluate)
     return reached or {
         "seconds": float("nan"),
-        "env_steps": history[-1]["env_steps"],
+        "env_steps": result.curve[-1]["env_steps"],
         "score": float("nan"),
     }
 
@@ -179,7 +186,7 @@ def student_seconds(seed: int) -> float:
     teacher_config = apple_config(
         num_envs=16, total_steps=20_000, learning_starts=1_000, device="cpu"
     )
-    teacher, _ = train(teacher_config)
+    teacher = train(teacher_config).policy
     _, history = distill(
         demos.observations,
         demos.actions,

@@ -1,8 +1,10 @@
-"""The DQN teacher (agents.dqn): schedule, buffer, targets, and a tiny run that learns."""
+"""The DQN teacher (agents.dqn): schedule, buffer, targets, a tiny run that learns, and a run
+stopped and resumed from its checkpoint."""
 
 from __future__ import annotations
 
-import gymnasium as gym
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -19,6 +21,8 @@ from agents.dqn import (
     train,
 )
 from agents.evaluate import evaluate_policy
+from agents.policy import Policy
+from agents.training import Checkpoint, Progress
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -99,7 +103,6 @@ def test_double_q_targets_value_the_online_networks_choice_with_the_target_netwo
 def _cartpole_config(**overrides: object) -> DQNConfig:
     settings: dict = {
         "env_id": "CartPole-v1",
-        "game": "cartpole",
         "num_envs": 16,
         "total_steps": 24_000,
         "buffer_size": 24_000,
@@ -117,7 +120,8 @@ def _cartpole_config(**overrides: object) -> DQNConfig:
 
 def test_tiny_cartpole_run_learns_and_syncs_its_target() -> None:
     config = _cartpole_config()
-    policy, history = train(config)
+    result = train(config)
+    policy, history = result.policy, result.curve
 
     evaluation = {"env_id": "CartPole-v1", "score": _episode_length, "num_envs": 10}
     trained = evaluate_policy(policy, "cartpole", 20, **evaluation)
@@ -139,18 +143,83 @@ def test_tiny_cartpole_run_learns_and_syncs_its_target() -> None:
     assert history[-1]["epsilon"] == pytest.approx(config.end_epsilon)
     assert [row["env_steps"] for row in history] == sorted(row["env_steps"] for row in history)
     assert policy.metadata["algorithm"] == "dqn"
+    assert policy.game == "CartPole-v1"  # an env outside the registry goes by its id
     assert policy.metadata["hyperparameters"]["total_steps"] == config.total_steps
+    assert not result.stopped and result.metrics["env_steps"] == config.total_steps
 
 
-def test_callback_can_stop_training_early() -> None:
-    seen: list[float] = []
+def test_progress_reports_every_row_and_should_stop_ends_the_run_early() -> None:
+    seen: list[Progress] = []
+    result = train(
+        _cartpole_config(total_steps=8_000),
+        progress=seen.append,
+        should_stop=lambda: True,
+    )
+    assert result.stopped and len(result.curve) == 1
+    (report,) = seen
+    assert (report.done, report.total, report.phase) == (4_000, 8_000, "dqn")
+    assert report.point == result.curve[0] and report.fraction == 0.5
 
-    def stop_after_first_row(row: dict[str, float], policy: object) -> bool:
-        seen.append(row["env_steps"])
-        return True
 
-    _, history = train(_cartpole_config(total_steps=8_000), callback=stop_after_first_row)
-    assert len(history) == 1 and seen == [history[0]["env_steps"]] and seen[0] < 8_000
+def _apple_run(**overrides: object) -> DQNConfig:
+    settings: dict = {
+        "num_envs": 2,
+        "total_steps": 3_000,
+        "buffer_size": 3_000,
+        "learning_starts": 500,
+        "target_update_interval": 500,
+        "batch_size": 32,
+        "log_interval": 500,
+        "device": "cpu",
+    }
+    return apple_config(**{**settings, **overrides})
+
+
+WALL_TIME_COLUMNS = ("seconds", "steps_per_second")
+
+
+def _without_wall_time(curve: list[dict[str, float]]) -> list[dict[str, float]]:
+    return [{k: v for k, v in row.items() if k not in WALL_TIME_COLUMNS} for row in curve]
+
+
+def test_a_stopped_run_resumed_from_its_checkpoint_ends_as_an_uninterrupted_run(
+    tmp_path: Path,
+) -> None:
+    config = _apple_run()
+    uninterrupted = train(config)
+
+    checkpoint = Checkpoint(tmp_path / "ckpt", every_s=0)
+    blocks = iter(range(100))
+    first = train(config, should_stop=lambda: next(blocks) == 1, checkpoint=checkpoint)
+    assert first.stopped and len(first.curve) == 2 and checkpoint.saves >= 1
+    resumed = train(config, checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0))
+
+    assert not resumed.stopped
+    expected = uninterrupted.policy.network.state_dict()
+    weights = resumed.policy.network.state_dict()
+    assert weights.keys() == expected.keys()
+    assert all(torch.equal(weights[name], expected[name]) for name in expected)
+    assert _without_wall_time(resumed.curve) == _without_wall_time(uninterrupted.curve)
+    assert uninterrupted.curve[-1]["episodes"] >= 2  # the resumed part crossed episode ends
+
+
+def test_evaluate_keeps_the_best_scored_policy() -> None:
+    scores = iter([1.0, 5.0, 2.0])
+    scored: list[Policy] = []
+
+    def evaluate(policy: Policy) -> float:
+        scored.append(policy)
+        return next(scores)
+
+    result = train(_apple_run(total_steps=1_500, eval_every=500), evaluate=evaluate)
+    assert result.metrics["evaluations"] == [(500, 1.0), (1000, 5.0), (1500, 2.0)]
+    assert result.policy is scored[1]
+    assert result.policy.metadata["checkpoint"] == {"env_steps": 1000, "selection_score": 5.0}
+
+
+def test_demonstrations_are_refused() -> None:
+    with pytest.raises(ValueError, match="takes no demonstrations"):
+        train(_apple_run(), demos=object())  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(
@@ -169,12 +238,9 @@ def test_bad_configuration_is_rejected(overrides: dict, message: str) -> None:
 
 
 def test_continuous_actions_are_rejected() -> None:
-    def make_envs(config: DQNConfig, num_envs: int) -> gym.vector.VectorEnv:
-        return gym.make_vec(config.env_id, num_envs=num_envs, vectorization_mode="sync")
-
     config = _cartpole_config(env_id="MountainCarContinuous-v0", total_steps=16)
     with pytest.raises(ValueError, match="needs a Discrete action space"):
-        train(config, make_envs=make_envs)
+        train(config)
 
 
 def test_gopher_frames_option_trains_a_cnn() -> None:
@@ -188,7 +254,8 @@ def test_gopher_frames_option_trains_a_cnn() -> None:
         log_interval=48,
         device="cpu",
     )
-    policy, history = train(config)
+    result = train(config)
+    policy, history = result.policy, result.curve
     assert policy.metadata["network"]["kind"] == "cnn"
     assert policy.observation_space.shape == (4, 84, 84)
     assert np.isfinite(history[-1]["loss"])
