@@ -171,7 +171,7 @@ def command_serve(args: argparse.Namespace) -> int:
 
 
 def command_worker(args: argparse.Namespace) -> int:
-    from app.worker import Worker
+    from app.jobs.worker import Worker
 
     settings = get_settings()
     settings.ensure_dirs()

@@ -300,7 +300,7 @@ class Job(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     kind: Mapped[str] = mapped_column(String(64))
-    """A key of `app.jobs.HANDLERS`."""
+    """A key of `app.jobs.queue.KINDS`."""
     status: Mapped[JobStatus] = mapped_column(
         string_enum(JobStatus, "job_status"), default=JobStatus.QUEUED
     )

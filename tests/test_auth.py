@@ -8,7 +8,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import Engine, select
 
 from app.db import make_engine, make_session_factory
-from app.jobs import enqueue
+from app.jobs.queue import enqueue
 from app.models import AuditLog, Role, User
 from app.web.main import SESSION_COOKIE
 from app.web.security import (

@@ -16,10 +16,11 @@ from sqlalchemy import Engine, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import make_session_factory
-from app.jobs import KINDS, JobContext, JobKind, JobParams, JobParamsError, enqueue
+from app.jobs.kinds import JobContext, JobKind, JobParams, JobParamsError
+from app.jobs.queue import KINDS, enqueue
+from app.jobs.worker import Worker
 from app.models import Job, JobStatus, utcnow
 from app.settings import Settings
-from app.worker import Worker
 from tests.conftest import PROJECT_ROOT
 
 WAIT_S = 20.0

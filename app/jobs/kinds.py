@@ -1,11 +1,10 @@
-"""The job queue's vocabulary: job kinds, their parameters, and how to enqueue one.
+"""What a job is: a kind, its parameters, the context it runs in; and the built-in kinds.
 
 A job kind is a `JobKind`: a name, a pydantic model of its parameters (checked when the job is
 enqueued, so a bad request fails at once with a message naming the field, and again when it
-runs) and a `run(context, params)` function returning the job's result (a JSON-able dict).
-`register(kind)` adds one to `KINDS`; the worker (`app.worker`) claims queued jobs and calls the
-registered kind. Training and clip-rendering kinds register themselves from their own modules,
-named in `KIND_MODULES` (import side effects are the registration, one line per module).
+runs) and a `run(context, params)` function returning the job's result (a JSON-able dict). The
+kinds a worker can run are listed in `app.jobs.queue.KINDS`; a kind defined in a module of its
+own (training, clip rendering) is imported there explicitly.
 
 `run` receives a `JobContext`: the job's id, frozen demo episode ids, settings and a session
 factory, plus `report_progress(...)` (stored on the job for the admin pages) and
@@ -19,20 +18,15 @@ steps, reporting progress and honouring `should_stop()`), used to exercise the q
 
 from __future__ import annotations
 
-import importlib
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.models import Job, JobStatus
 from app.settings import Settings
-
-KIND_MODULES: list[str] = []
-"""Modules whose import registers more job kinds (e.g. training); imported by `kinds()`."""
 
 
 class JobParamsError(ValueError):
@@ -74,53 +68,6 @@ class JobKind:
             raise JobParamsError(f"bad parameters for a {self.name} job: {problems}") from None
 
 
-KINDS: dict[str, JobKind] = {}
-
-
-def register(kind: JobKind) -> JobKind:
-    if kind.name in KINDS:
-        raise ValueError(f"job kind {kind.name!r} is registered twice")
-    KINDS[kind.name] = kind
-    return kind
-
-
-def kinds() -> dict[str, JobKind]:
-    """Every registered kind, after importing the modules of `KIND_MODULES`."""
-    for module in KIND_MODULES:
-        importlib.import_module(module)
-    return KINDS
-
-
-def get_kind(name: str) -> JobKind:
-    known = kinds()
-    if name not in known:
-        raise JobParamsError(f"unknown job kind {name!r}; known: {', '.join(sorted(known))}")
-    return known[name]
-
-
-def enqueue(
-    session: Session,
-    kind: str,
-    params: dict[str, Any] | None = None,
-    demo_episode_ids: Sequence[Any] = (),
-    created_by_id: int | None = None,
-    max_attempts: int = 3,
-) -> Job:
-    """Validate and queue a job (the caller commits). Raises `JobParamsError`."""
-    parsed = get_kind(kind).parse_params(params or {})
-    job = Job(
-        kind=kind,
-        status=JobStatus.QUEUED,
-        params=parsed.model_dump(mode="json"),
-        demo_episode_ids=list(demo_episode_ids),
-        created_by_id=created_by_id,
-        max_attempts=max_attempts,
-    )
-    session.add(job)
-    session.flush()
-    return job
-
-
 class NoopParams(JobParams):
     echo: Any = None
 
@@ -144,5 +91,5 @@ def run_sleep(context: JobContext, params: SleepParams) -> dict[str, Any]:
     return {"slept_s": round(time.monotonic() - started, 3)}
 
 
-register(JobKind("noop", NoopParams, run_noop))
-register(JobKind("sleep", SleepParams, run_sleep))
+NOOP = JobKind("noop", NoopParams, run_noop)
+SLEEP = JobKind("sleep", SleepParams, run_sleep)

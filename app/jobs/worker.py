@@ -11,7 +11,7 @@
    status='queued' RETURNING id`. On PostgreSQL `SKIP LOCKED` lets concurrent workers pass each
    other's candidate rows; SQLite ignores `FOR UPDATE` but runs one writer at a time, and the
    repeated `status='queued'` condition makes a lost race claim nothing.
-3. Run the job's kind (`app.jobs`) while a heartbeat thread stamps `heartbeat_at` every
+3. Run the job's kind (`app.jobs.queue.KINDS`) while a heartbeat thread stamps `heartbeat_at` every
    `HUMANLIKE_WORKER_HEARTBEAT_S`, stores reported progress, and watches `cancel_requested`.
 4. Record the outcome: `succeeded` with the result, `failed` with the error, or `cancelled`.
    Every final write is conditional on this worker still owning the job, so a worker that was
@@ -40,7 +40,8 @@ from sqlalchemy import and_, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.jobs import JobContext, JobParamsError, JobStopped, get_kind
+from app.jobs.kinds import JobContext, JobParamsError, JobStopped
+from app.jobs.queue import get_kind
 from app.models import Job, JobStatus, utcnow
 from app.settings import Settings
 

@@ -1,0 +1,57 @@
+"""The job queue: the kinds a worker runs, and how to enqueue a job.
+
+`KINDS` lists every job kind by name, from explicit imports: adding a kind is importing it here
+and adding it to the tuple. `enqueue(...)` checks a job's parameters against its kind and adds
+the `jobs` row a worker (`app.jobs.worker`) will claim.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+from app.jobs.kinds import NOOP, SLEEP, JobKind, JobParamsError
+from app.models import Job, JobStatus
+
+
+def _by_name(kinds: Iterable[JobKind]) -> dict[str, JobKind]:
+    indexed: dict[str, JobKind] = {}
+    for kind in kinds:
+        if kind.name in indexed:
+            raise ValueError(f"job kind {kind.name!r} is listed twice")
+        indexed[kind.name] = kind
+    return indexed
+
+
+KINDS: dict[str, JobKind] = _by_name((NOOP, SLEEP))
+
+
+def get_kind(name: str) -> JobKind:
+    if name not in KINDS:
+        raise JobParamsError(f"unknown job kind {name!r}; known: {', '.join(sorted(KINDS))}")
+    return KINDS[name]
+
+
+def enqueue(
+    session: Session,
+    kind: str,
+    params: dict[str, Any] | None = None,
+    demo_episode_ids: Sequence[Any] = (),
+    created_by_id: int | None = None,
+    max_attempts: int = 3,
+) -> Job:
+    """Validate and queue a job (the caller commits). Raises `JobParamsError`."""
+    parsed = get_kind(kind).parse_params(params or {})
+    job = Job(
+        kind=kind,
+        status=JobStatus.QUEUED,
+        params=parsed.model_dump(mode="json"),
+        demo_episode_ids=list(demo_episode_ids),
+        created_by_id=created_by_id,
+        max_attempts=max_attempts,
+    )
+    session.add(job)
+    session.flush()
+    return job
