@@ -1,16 +1,15 @@
-"""DDPG: the racer's RL teacher (Lillicrap et al. 2016), in one file, CleanRL style.
+"""DDPG: the racer's RL teacher (Lillicrap et al. 2016).
 
 Deep Deterministic Policy Gradient learns a deterministic actor μ(s|θ^μ) and a critic Q(s, a|θ^Q):
 
 - the critic regresses on the one-step target y = r + γ·(1 − terminated)·Q′(s′, μ′(s′)), computed
   with *target* copies μ′, Q′ that track the learned networks slowly, θ′ ← τθ + (1 − τ)θ′ with
-  τ ≪ 1 (`soft_update`), which keeps the bootstrapped target from chasing itself;
+  τ ≪ 1, which keeps the bootstrapped target from chasing itself;
 - the actor climbs the critic: it minimises −Q(s, μ(s)) (the deterministic policy gradient);
 - exploration adds Gaussian noise N(b, σ²) to μ(s), clipped to the action bounds (b = 0 unless
-  `exploration_bias` says otherwise). The paper
-  leaves the noise process to the task; uncorrelated Gaussian noise does as well as
-  Ornstein-Uhlenbeck noise for DDPG (Fujimoto et al. 2018) and has no per-car state to reset when
-  one of the batched cars starts a new episode;
+  `exploration_bias` says otherwise). The paper leaves the noise process to the task;
+  uncorrelated Gaussian noise does as well as Ornstein-Uhlenbeck noise for DDPG (Fujimoto et al.
+  2018) and has no per-car state to reset when one of the batched cars starts a new episode;
 - a crash (`terminated`) has no future value; a time limit (`truncated`) is bootstrapped like any
   other step, because the car could have driven on.
 
@@ -21,47 +20,60 @@ bounds are rescaled by `agents.continuous.unit_to_action`), so the returned `Pol
 The paper's settings: Adam, critic lr 1e-4 and actor lr 1e-3 *as the paper states them* (the DDPG
 paper has them the other way round), a replay memory of 1e6 transitions, 1e7 steps. Training
 drives many cars at once (`num_envs`, one vector env), keeps the transitions in a replay buffer of
-preallocated tensors on the training device, and makes `gradient_steps` updates per vector step;
-`device="auto"` trains on CUDA when there is one. Batched cars that reset together and never
-terminate stay in lockstep; `stagger_episodes` spreads them over the episode (the racer's bench
-sets it, with `warm_up_noise`: with both, 8 batched cars score as Stable-Baselines3's single car
-does, docs/benchmarks.md).
+preallocated tensors on the training device (`PackedReplayBuffer`), and makes `gradient_steps`
+updates per vector step; `device="auto"` trains on CUDA when there is one.
 
 Two choices the paper inherits from OpenAI Baselines' DDPG without stating them: layer
-normalisation of the hidden layers (`layer_norm`, Baselines' default; off by default here so that
-plain MLPs stay the baseline, on for the racer's teacher, where it keeps the critic stable under
-the paper's actor-faster-than-critic learning rates), and keeping the best of periodic
-evaluations (`eval_every` with an `evaluate` callback) rather than the last actor.
+normalisation of the hidden layers (`layer_norm`) and keeping the best of periodic evaluations
+(`eval_every` with an `evaluate` callback) rather than the last actor.
 
-    policy, metrics = train(DDPGConfig(total_steps=200_000))
-    policy.act(observations)  # μ(s), one observation or a batch
+    result = train(DDPGConfig(total_steps=200_000))
+    result.policy.act(observations)  # μ(s), one observation or a batch
 
-Written by hand (not Stable-Baselines3's DDPG) because SB3 steps one environment per gradient
-update through host-side NumPy buffers and autograd; here an update is a few whole-tensor
-operations: gradients by hand-written backward passes (`DDPGGradients` on `agents.networks.
-MLPPasses`, optionally compiled, `compile_updates`), one Adam step per network on its flat
-parameters (`FlatAdam`) and one lerp per soft target update. `bench/train_continuous.py`
-compares the two side by side.
+Written by hand (not Stable-Baselines3's DDPG, which steps one environment per gradient update
+through host-side NumPy buffers and autograd): an update is a few whole-tensor operations, its
+gradients by hand-written backward passes (`DDPGGradients`, on `agents.fast_mlp`).
+`bench/train_continuous.py` compares the two side by side (docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
 
-from agents.continuous import game_name, make_box_vector_env, unit_to_action
+from agents.continuous import (
+    box_spaces,
+    config_dict,
+    end_of_unit,
+    game_name,
+    load_checkpoint,
+    make_box_vector_env,
+    random_states,
+    restore_random_states,
+    restore_stepper,
+    stepper_state,
+    training_metrics,
+    unit_to_action,
+)
+from agents.demonstrations import Demonstrations
 from agents.envs import VectorStepper
 from agents.evaluate import CheckpointSelection
-from agents.networks import FlatParameters, MLPPasses, build_network, mlp_spec, resolve_device
+from agents.fast_mlp import FlatAdam, FlatParameters, MLPPasses, soft_update
+from agents.networks import build_network, mlp_spec, resolve_device
 from agents.policy import Policy, make_policy
+from agents.training import Checkpoint, Progress, ProgressCallback, StopCallback, TrainResult
+
+LOG_EVERY = 100
+"""Vector steps per point of the learning curve (each point keeps one critic loss)."""
 
 
 @dataclass
@@ -71,7 +83,7 @@ class DDPGConfig:
     num_envs: int = 8
     """Cars driven at once; one vector step is `num_envs` environment steps."""
     total_steps: int = 10_000_000
-    """Environment steps, summed over the cars: the paper's 1e7."""
+    """Environment steps, summed over the cars (the paper's 1e7)."""
     buffer_size: int = 1_000_000
     learning_starts: int = 10_000
     """Environment steps of uniform random actions before learning starts."""
@@ -84,42 +96,30 @@ class DDPGConfig:
     critic_lr: float = 1e-4
     hidden_sizes: tuple[int, ...] = (256, 256)
     layer_norm: bool = False
-    """Normalise every hidden layer of actor and critic (OpenAI Baselines' DDPG, which the paper's
-    teacher was built on, does by default); it keeps the critic's scale in check when the actor
-    learns ten times faster than the critic, as with the paper's learning rates."""
+    """Normalise every hidden layer of actor and critic, as OpenAI Baselines' DDPG does by default:
+    it keeps the critic's scale in check when the actor learns faster than the critic."""
     exploration_noise: float = 0.1
     """Standard deviation of the Gaussian exploration noise in the unit action box."""
     exploration_bias: tuple[float, ...] = ()
-    """Mean of the exploration noise per action dimension (empty: zero). DDPG drivers for TORCS
-    bias the throttle's noise forward so that exploring means driving, not reversing; the racer
-    uses e.g. (0.0, 0.3)."""
+    """Mean of the exploration noise per action dimension (empty: zero); e.g. (0.0, 0.3) biases
+    the racer's pedal forward, as DDPG drivers for TORCS do, so that exploring means driving."""
     warm_up_noise: bool = False
-    """Add the exploration noise to the uniform random actions of the first `learning_starts`
-    steps too, as Stable-Baselines3's off-policy algorithms do. With an `exploration_bias` on the
-    pedal the random cars then drive off along the track instead of jittering on the start line,
-    so the first transitions the critic learns from include driving. Off by default: the racer's
-    documented teacher was trained without it and retrains bitwise."""
+    """Add the exploration noise to the random actions of the first `learning_starts` steps too
+    (as Stable-Baselines3 does), so that biased random cars drive off rather than jitter; off by
+    default, as the racer's documented teacher was trained."""
     action_smoothness: float = 0.0
-    """Weight λ_T of a temporal smoothness term λ_T·E‖μ(s) − μ(s′)‖² in the actor's loss (CAPS,
-    Mysore et al. 2021; 0: plain DDPG). DDPG's actor drifts to bang-bang control, full lock one
-    way then the other, which a student imitating it with a Gaussian policy cannot follow; the
-    term asks consecutive actions to differ only as much as the return needs."""
+    """Weight λ_T of a smoothness term λ_T·E‖μ(s) − μ(s′)‖² in the actor's loss (CAPS, Mysore et
+    al. 2021; 0: plain DDPG), against the bang-bang steering a Gaussian student cannot follow."""
     eval_every: int = 0
-    """Environment steps between evaluations of the deterministic actor (0: none). With an
-    `evaluate` callback, `train` returns the best evaluated actor rather than the last one: DDPG's
-    return swings between nearby updates, so the last actor is a lottery ticket."""
+    """Environment steps between evaluations of the actor (0: none); with an `evaluate` callback
+    the best evaluated actor is returned, since DDPG's return swings between nearby updates."""
     compile_updates: bool = False
-    """Compile the update's gradient computations with `torch.compile` (its default inductor
-    backend: fused C++ loops on a CPU, which needs a C++ compiler at run time). 4–9 s of
-    compilation before the first update bought 1.2x the training steps/s on the racer on a CPU
-    core (docs/benchmarks.md); off for short runs."""
+    """Compile the update's gradients with `torch.compile` (inductor; a C++ compiler on a CPU):
+    seconds of compilation first, faster updates after; off for short runs."""
     stagger_episodes: bool = False
     """Spread the cars' episodes over the episode's length at the start (the racer's
-    `staggered_reset`). The racer never terminates, so cars reset together stay in lockstep for
-    ever: each part of the lap then gets its fresh transitions in bursts of `num_envs` cars once a
-    lap, where one car (Stable-Baselines3's) visits every part once per `num_envs` times as many
-    updates; staggered, the replay buffer fills as it would from one car driving `num_envs` times
-    as fast."""
+    `staggered_reset`): cars that reset together and never terminate stay in lockstep, and the
+    replay buffer then gets each part of the lap in bursts of `num_envs` cars."""
     seed: int = 0
     device: str = "auto"
 
@@ -156,54 +156,10 @@ class Critic(nn.Module):
         return self.net(torch.cat([obs, actions], dim=-1)).squeeze(-1)
 
 
-@torch.no_grad()
-def soft_update(target: FlatParameters, source: FlatParameters, tau: float) -> None:
-    """θ′ ← τθ + (1 − τ)θ′ for every parameter of a network, in one kernel."""
-    if target.data.shape != source.data.shape:
-        raise ValueError("target and source networks have different parameters")
-    target.data.lerp_(source.data, tau)
-
-
-class FlatAdam:
-    """torch.optim.Adam's update (β 0.9 and 0.999, ε 1e-8, no weight decay: its defaults) on the
-    one flat tensor of a `FlatParameters`, in five kernels.
-
-    Written by hand for speed: torch's optimiser spends about 0.2 ms of Python per step even on a
-    single tensor, which was a sixth of a whole DDPG update of the racer's 64x64 networks on a CPU
-    core; the arithmetic is torch's (tested against it).
-    """
-
-    def __init__(
-        self,
-        parameters: FlatParameters,
-        lr: float,
-        betas: tuple[float, float] = (0.9, 0.999),
-        eps: float = 1e-8,
-    ) -> None:
-        if lr <= 0:
-            raise ValueError(f"lr must be positive, got {lr}")
-        self.parameters = parameters
-        self.lr, self.betas, self.eps = lr, betas, eps
-        self.exp_avg = torch.zeros_like(parameters.data)
-        self.exp_avg_sq = torch.zeros_like(parameters.data)
-        self.steps = 0
-
-    @torch.no_grad()
-    def step(self, grad: torch.Tensor) -> None:
-        """One step along `grad`, the gradient of the loss with respect to `parameters.data`."""
-        beta1, beta2 = self.betas
-        self.steps += 1
-        self.exp_avg.lerp_(grad, 1 - beta1)
-        self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-        bias_correction1 = 1 - beta1**self.steps
-        bias_correction2_sqrt = (1 - beta2**self.steps) ** 0.5
-        denominator = (self.exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(self.eps)
-        self.parameters.data.addcdiv_(self.exp_avg, denominator, value=-self.lr / bias_correction1)
-
-
-class ReplayBuffer:
-    """A ring of `capacity` transitions, one row each of one preallocated tensor on the training
-    device: a batch is a single gather, whatever the number of fields."""
+class PackedReplayBuffer:
+    """DDPG's replay memory: a ring of `capacity` transitions packed as the rows of one
+    preallocated float tensor on the training device (observation, action, reward, next
+    observation, termination side by side), so that a batch is a single gather."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device) -> None:
         self.capacity = capacity
@@ -238,9 +194,24 @@ class ReplayBuffer:
         index = torch.randint(0, self.size, (batches * batch_size,), device=self.device)
         return self.rows.index_select(0, index).view(batches, batch_size, -1)
 
+    def state(self) -> dict[str, Any]:
+        """The stored rows and the ring's position, to resume from."""
+        return {
+            "rows": self.rows[: self.size].to("cpu", copy=True),
+            "position": self.position,
+            "size": self.size,
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        size = int(state["size"])
+        if size > self.capacity or state["rows"].shape[1:] != self.rows.shape[1:]:
+            raise ValueError("the saved replay buffer does not fit this one")
+        self.rows[:size].copy_(state["rows"])
+        self.position, self.size = int(state["position"]), size
+
 
 class DDPGGradients:
-    """The two gradients of a DDPG update, from a batch of replay rows, by `MLPPasses`.
+    """The two gradients of a DDPG update from a batch of replay rows, by `fast_mlp.MLPPasses`.
 
     - `critic_loss_and_gradient(rows)`: the critic's loss E[(Q(s, a) − y)²] with
       y = r + γ(1 − terminated)Q′(s′, μ′(s′)), and its gradient with respect to the critic's
@@ -268,7 +239,7 @@ class DDPGGradients:
             MLPPasses(actor_target),
             MLPPasses(critic_target.net),
         )
-        self.widths = widths
+        self.widths = list(widths)
         self.obs_dim = widths[0]
         self.gamma = gamma
         self.action_smoothness = action_smoothness
@@ -283,6 +254,7 @@ class DDPGGradients:
         q, tape = self.critic.forward(rows[:, : self.obs_dim + actions.shape[-1]])
         error = q - target_q
         _, gradient = self.critic.backward(tape, q, error * (2.0 / len(rows)))
+        assert gradient is not None
         return error.square().mean(), gradient
 
     @torch.no_grad()
@@ -295,99 +267,221 @@ class DDPGGradients:
         q_input_grad, _ = self.critic.backward(
             critic_tape, q, torch.full_like(q, -1.0 / batch), parameter_grad=False, input_grad=True
         )
+        assert q_input_grad is not None
         action_grad = q_input_grad[:, self.obs_dim :]
         if self.action_smoothness > 0:
             change = actions[:batch] - actions[batch:]
             smoothing = change * (2.0 * self.action_smoothness / batch)
             action_grad = torch.cat([action_grad + smoothing, -smoothing])
         _, gradient = self.actor.backward(actor_tape, actions, action_grad)
+        assert gradient is not None
         return gradient
+
+
+class DDPG:
+    """The actor, the critic, their target copies and optimisers, the replay buffer, and the
+    update that improves them from it."""
+
+    def __init__(
+        self,
+        config: DDPGConfig,
+        observation_space: gym.spaces.Box,
+        action_space: gym.spaces.Box,
+        device: torch.device,
+    ) -> None:
+        self.config = config
+        obs_dim, act_dim = observation_space.shape[0], action_space.shape[0]
+        self.actor_spec = mlp_spec(
+            obs_dim,
+            act_dim,
+            config.hidden_sizes,
+            output_activation="tanh",
+            layer_norm=config.layer_norm,
+        )
+        self.actor = build_network(self.actor_spec).to(device)
+        self.critic = Critic(obs_dim, act_dim, config.hidden_sizes, config.layer_norm).to(device)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critic_target = copy.deepcopy(self.critic)
+        # Each network's parameters live in one flat tensor, so that the optimiser steps and the
+        # soft target updates are a few kernels each rather than a few per layer.
+        self.actor_flat, self.critic_flat = FlatParameters(self.actor), FlatParameters(self.critic)
+        self.actor_target_flat = FlatParameters(self.actor_target)
+        self.critic_target_flat = FlatParameters(self.critic_target)
+        self.actor_optimizer = FlatAdam(self.actor_flat, lr=config.actor_lr)
+        self.critic_optimizer = FlatAdam(self.critic_flat, lr=config.critic_lr)
+        self.buffer = PackedReplayBuffer(
+            min(config.buffer_size, config.total_steps), obs_dim, act_dim, device
+        )
+        gradients = DDPGGradients(
+            self.actor,
+            self.critic,
+            self.actor_target,
+            self.critic_target,
+            self.buffer.widths,
+            config.gamma,
+            config.action_smoothness,
+        )
+        self.critic_loss_and_gradient = gradients.critic_loss_and_gradient
+        self.actor_gradient = gradients.actor_gradient
+        self.compile_s = 0.0
+        if config.compile_updates:
+            compiling = time.perf_counter()
+            self.critic_loss_and_gradient = torch.compile(
+                self.critic_loss_and_gradient, dynamic=False
+            )
+            self.actor_gradient = torch.compile(self.actor_gradient, dynamic=False)
+            # Compiled now, on a batch of the one shape they will see: both only read the
+            # networks, so the warm-up changes nothing, and the compilation is timed apart.
+            warm_up = torch.zeros((config.batch_size, self.buffer.rows.shape[1]), device=device)
+            self.critic_loss_and_gradient(warm_up)
+            self.actor_gradient(warm_up)
+            self.compile_s = time.perf_counter() - compiling
+
+    def update(self) -> torch.Tensor:
+        """`gradient_steps` updates on batches from the replay buffer; the last critic loss."""
+        critic_loss = torch.zeros(())
+        for rows in self.buffer.sample(self.config.batch_size, self.config.gradient_steps):
+            critic_loss, critic_gradient = self.critic_loss_and_gradient(rows)
+            self.critic_optimizer.step(critic_gradient)
+            self.actor_optimizer.step(self.actor_gradient(rows))
+            soft_update(self.critic_target_flat, self.critic_flat, self.config.tau)
+            soft_update(self.actor_target_flat, self.actor_flat, self.config.tau)
+        return critic_loss
+
+    def state(self) -> dict[str, Any]:
+        """Every tensor training reads: the four networks, the optimisers, the replay buffer."""
+        return {
+            "networks": {
+                name: getattr(self, f"{name}_flat").data.to("cpu", copy=True)
+                for name in ("actor", "critic", "actor_target", "critic_target")
+            },
+            "actor_optimizer": self.actor_optimizer.state(),
+            "critic_optimizer": self.critic_optimizer.state(),
+            "buffer": self.buffer.state(),
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        with torch.no_grad():
+            for name, data in state["networks"].items():
+                getattr(self, f"{name}_flat").data.copy_(data)
+        self.actor_optimizer.restore(state["actor_optimizer"])
+        self.critic_optimizer.restore(state["critic_optimizer"])
+        self.buffer.restore(state["buffer"])
 
 
 def train(
     config: DDPGConfig,
-    on_episode: Callable[[int, float], None] | None = None,
+    demos: Demonstrations | None = None,
+    *,
+    progress: ProgressCallback | None = None,
+    should_stop: StopCallback | None = None,
+    checkpoint: Checkpoint | None = None,
     evaluate: Callable[[Policy], float] | None = None,
-) -> tuple[Policy, dict[str, Any]]:
-    """Train a DDPG teacher; returns its deterministic policy (on the CPU) and the metrics.
+) -> TrainResult:
+    """Train a DDPG teacher; its deterministic policy (on the CPU), metrics and learning curve.
 
-    `on_episode(env_steps, episode_return)` is called for each episode a car finishes.
-    `evaluate(policy)` scores a copy of the current actor every `config.eval_every` env steps
-    (and once at the end); the best-scoring actor is the one returned. The metrics' `wall_s`
-    and `steps_per_second` leave out the evaluations and the compilation (`compile_s`).
+    DDPG learns from its own experience: `demos` must be None. `progress` gets one learning-curve
+    point per `LOG_EVERY` vector steps (the mean return of the last `num_envs` episodes finished,
+    the critic loss); `should_stop` is asked after each. `evaluate(policy)` scores a copy of the
+    current actor every `config.eval_every` env steps (and once at the end); the best-scoring
+    actor is the one returned (a stopped run returns the best so far, else its current actor).
+    `checkpoint` saves the whole state at those points when due and on a stop, and a run
+    resumes from it. The metrics' `wall_s` and `steps_per_second` leave out the evaluations and
+    the compilation (`compile_s`).
     """
+    if demos is not None:
+        raise ValueError("DDPG learns from its own experience: it takes no demonstrations")
+    saved = load_checkpoint(checkpoint, config)
     device = resolve_device(config.device)
     rng = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)
     envs = make_box_vector_env(config.env_id, config.num_envs, config.env_kwargs)
-    stepper = VectorStepper(envs, np.float32)
-    obs_space, act_space = envs.single_observation_space, envs.single_action_space
-    obs_dim, act_dim = obs_space.shape[0], act_space.shape[0]
+    obs_space, act_space = box_spaces(envs)
+    act_dim = act_space.shape[0]
     if config.exploration_bias and len(config.exploration_bias) != act_dim:
+        envs.close()
         raise ValueError(
             f"exploration_bias has {len(config.exploration_bias)} entries, the actions {act_dim}"
         )
     noise_mean = np.asarray(config.exploration_bias or np.zeros(act_dim), dtype=np.float64)
+    learner = DDPG(config, obs_space, act_space, device)
 
-    actor_spec = mlp_spec(
-        obs_dim, act_dim, config.hidden_sizes, output_activation="tanh",
-        layer_norm=config.layer_norm,
-    )  # fmt: skip
-    actor = build_network(actor_spec).to(device)
-    critic = Critic(obs_dim, act_dim, config.hidden_sizes, config.layer_norm).to(device)
-    actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
-    # Each network's parameters live in one flat tensor, so that the optimiser steps and the soft
-    # target updates are a few kernels each rather than a few per layer (see FlatAdam).
-    actor_flat, critic_flat = FlatParameters(actor), FlatParameters(critic)
-    actor_target_flat, critic_target_flat = (
-        FlatParameters(actor_target),
-        FlatParameters(critic_target),
-    )
-    actor_optimizer = FlatAdam(actor_flat, lr=config.actor_lr)
-    critic_optimizer = FlatAdam(critic_flat, lr=config.critic_lr)
-    buffer = ReplayBuffer(min(config.buffer_size, config.total_steps), obs_dim, act_dim, device)
-    gradients = DDPGGradients(
-        actor, critic, actor_target, critic_target, buffer.widths, config.gamma,
-        config.action_smoothness,
-    )  # fmt: skip
-    critic_loss_and_gradient, actor_gradient = (
-        gradients.critic_loss_and_gradient,
-        gradients.actor_gradient,
-    )
-    compile_s = 0.0
-    if config.compile_updates:
-        compiling = time.perf_counter()
-        critic_loss_and_gradient = torch.compile(critic_loss_and_gradient, dynamic=False)
-        actor_gradient = torch.compile(actor_gradient, dynamic=False)
-        # Compiled now, on a batch of the one shape they will see: both only read the networks,
-        # so the warm-up changes nothing, and the compilation is timed apart from training.
-        warm_up = torch.zeros((config.batch_size, buffer.rows.shape[1]), device=device)
-        critic_loss_and_gradient(warm_up)
-        actor_gradient(warm_up)
-        compile_s = time.perf_counter() - compiling
-
-    def as_policy(network: nn.Module) -> Policy:
+    def as_policy() -> Policy:
         return make_policy(
-            copy.deepcopy(network).cpu(),
+            copy.deepcopy(learner.actor).cpu(),
             game=game_name(config.env_id),
             env_id=config.env_id,
             observation_space=obs_space,
             action_space=act_space,
             algorithm="ddpg",
             outputs="actions",
-            network_spec=actor_spec,
-            hyperparameters=dataclasses.asdict(config),
+            network_spec=learner.actor_spec,
+            hyperparameters=config_dict(config),
         )
 
     selection = CheckpointSelection(evaluate, config.eval_every)
     episode_returns: list[float] = []
     running_returns = np.zeros(config.num_envs)
     critic_losses: list[float] = []
-    gradient_updates = 0
-    obs = stepper.reset(seed=config.seed, stagger=config.stagger_episodes)
+    curve: list[dict[str, float]] = []
+    gradient_updates, first_step, earlier_s = 0, 0, 0.0
+    if saved is None:
+        stepper = VectorStepper(envs, np.float32)
+        obs = stepper.reset(seed=config.seed, stagger=config.stagger_episodes)
+    else:
+        envs.close()
+        stepper = restore_stepper(saved["stepper"], np.float32)
+        envs, obs = stepper.envs, saved["obs"]
+        learner.restore(saved["learner"])
+        selection.restore(saved["selection"])
+        running_returns = saved["running_returns"]
+        episode_returns, critic_losses, curve = (
+            saved["episode_returns"],
+            saved["critic_losses"],
+            saved["curve"],
+        )
+        gradient_updates, first_step = saved["gradient_updates"], saved["vector_steps"]
+        earlier_s = saved["elapsed_s"]
+        restore_random_states(saved["random"], device, rng)
+
     started = time.perf_counter()
     vector_steps = -(-config.total_steps // config.num_envs)
-    for vector_step in range(vector_steps):
+
+    def wall_s() -> float:
+        # Training time only: the evaluations are the caller's episodes, not DDPG's.
+        return earlier_s + time.perf_counter() - started - selection.seconds
+
+    def state(done: int) -> dict[str, Any]:
+        return {
+            "config": config_dict(config),
+            "vector_steps": done,
+            "learner": learner.state(),
+            "stepper": stepper_state(stepper),
+            "obs": obs,
+            "running_returns": running_returns,
+            "episode_returns": episode_returns,
+            "critic_losses": critic_losses,
+            "curve": curve,
+            "gradient_updates": gradient_updates,
+            "selection": selection.state(),
+            "elapsed_s": earlier_s + time.perf_counter() - started,
+            "random": random_states(device, rng),
+        }
+
+    def metrics(env_steps: int) -> dict[str, Any]:
+        return training_metrics(
+            env_steps,
+            wall_s(),
+            episode_returns,
+            gradient_updates=gradient_updates,
+            compile_s=learner.compile_s,
+            critic_losses=critic_losses,
+            device=str(device),
+            evaluations=selection.evaluations,
+            best_evaluation=selection.best_evaluation,
+        )
+
+    for vector_step in range(first_step, vector_steps):
         env_steps = (vector_step + 1) * config.num_envs
         if env_steps <= config.learning_starts:
             unit_actions = rng.uniform(-1.0, 1.0, size=(config.num_envs, act_dim))
@@ -396,50 +490,55 @@ def train(
                 unit_actions = np.clip(unit_actions + noise, -1.0, 1.0)
         else:
             with torch.no_grad():
-                mean = actor(torch.as_tensor(obs, device=device)).cpu().numpy()
+                mean = learner.actor(torch.as_tensor(obs, device=device)).cpu().numpy()
             noise = rng.normal(noise_mean, config.exploration_noise, size=mean.shape)
             unit_actions = np.clip(mean + noise, -1.0, 1.0)
         unit_actions = unit_actions.astype(np.float32)
         step = stepper.step(unit_to_action(unit_actions, act_space))
         valid = step.valid
-        buffer.add(
-            obs[valid], unit_actions[valid], step.rewards[valid], step.obs[valid],
+        learner.buffer.add(
+            obs[valid],
+            unit_actions[valid],
+            step.rewards[valid],
+            step.obs[valid],
             step.terminated[valid],
-        )  # fmt: skip
+        )
         running_returns += np.where(valid, step.rewards, 0.0)
         for car in np.flatnonzero(step.terminated | step.truncated):
             episode_returns.append(float(running_returns[car]))
             running_returns[car] = 0.0
-            if on_episode is not None:
-                on_episode(env_steps, episode_returns[-1])
         obs = step.obs
-        if env_steps <= config.learning_starts:
-            continue
+        if env_steps > config.learning_starts:
+            critic_loss = learner.update()
+            gradient_updates += config.gradient_steps
+            if vector_step % LOG_EVERY == 0:
+                critic_losses.append(critic_loss.item())
+            selection.maybe_evaluate(env_steps, config.num_envs, as_policy)
 
-        for rows in buffer.sample(config.batch_size, config.gradient_steps):
-            critic_loss, critic_gradient = critic_loss_and_gradient(rows)
-            critic_optimizer.step(critic_gradient)
-            actor_optimizer.step(actor_gradient(rows))
-            soft_update(critic_target_flat, critic_flat, config.tau)
-            soft_update(actor_target_flat, actor_flat, config.tau)
-            gradient_updates += 1
-        if vector_step % 100 == 0:
-            critic_losses.append(critic_loss.item())
-        selection.maybe_evaluate(env_steps, config.num_envs, lambda: as_policy(actor))
-    # Training speed leaves the evaluations out: they are the caller's episodes, not DDPG's.
-    wall_s = time.perf_counter() - started - selection.seconds
+        done = vector_step + 1
+        if done % LOG_EVERY and done < vector_steps:
+            continue
+        recent = episode_returns[-config.num_envs :]
+        point = {
+            "env_steps": float(env_steps),
+            "mean_return": float(np.mean(recent)) if recent else float("nan"),
+            "episodes": float(len(episode_returns)),
+            "critic_loss": critic_losses[-1] if critic_losses else float("nan"),
+        }
+        curve.append(point)
+        if progress is not None:
+            speed = env_steps / wall_s()
+            progress(
+                Progress(env_steps, config.total_steps, "ddpg", steps_per_second=speed, point=point)
+            )
+        stop = done < vector_steps and end_of_unit(
+            checkpoint, should_stop, functools.partial(state, done)
+        )
+        if stop:
+            envs.close()
+            policy = selection.best if selection.best is not None else as_policy()
+            return TrainResult(policy, metrics(env_steps), curve, stopped=True)
     envs.close()
-    policy = selection.finish(vector_steps * config.num_envs, lambda: as_policy(actor))
-    metrics: dict[str, Any] = {
-        "env_steps": vector_steps * config.num_envs,
-        "gradient_updates": gradient_updates,
-        "wall_s": wall_s,
-        "compile_s": compile_s,
-        "steps_per_second": vector_steps * config.num_envs / wall_s,
-        "episode_returns": episode_returns,
-        "critic_losses": critic_losses,
-        "device": str(device),
-        "evaluations": selection.evaluations,
-        "best_evaluation": selection.best_evaluation,
-    }
-    return policy, metrics
+    env_steps = vector_steps * config.num_envs
+    policy = selection.finish(env_steps, as_policy)
+    return TrainResult(policy, metrics(env_steps), curve)

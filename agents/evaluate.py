@@ -180,6 +180,17 @@ class CheckpointSelection:
         self.best: Policy | None = None
         self.seconds = 0.0
 
+    def state(self) -> dict[str, Any]:
+        """The evaluations so far, the best policy and the time spent, for a trainer's
+        checkpoint (the policy is pickled whole: a checkpoint is trusted, written by this code)."""
+        return {"evaluations": list(self.evaluations), "best": self.best, "seconds": self.seconds}
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Continue from `state()` of a selection with the same `evaluate` and `every`."""
+        self.evaluations = [(int(steps), float(score)) for steps, score in state["evaluations"]]
+        self.best = state["best"]
+        self.seconds = float(state["seconds"])
+
     def maybe_evaluate(
         self, env_steps: int, steps: int, current_policy: Callable[[], Policy]
     ) -> None:

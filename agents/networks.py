@@ -14,7 +14,7 @@ Two kinds:
   then 512 units) for stacked frames, channels first or last.
 
 Both scale their input by `input_scale` first (1/255 for bytes), so raw observations go in as the
-env returns them, whatever their dtype.
+env returns them, whatever their dtype. `agents.fast_mlp` trains MLPs without autograd.
 
 Example::
 
@@ -132,98 +132,10 @@ class MLP(nn.Module):
         if self.input_scale != 1.0:
             hidden = hidden * self.input_scale
         # Each layer's own forward, skipping nn.Sequential's per-module call machinery (hook
-        # checks): that was a quarter of a 64x64 MLP's forward pass on a CPU, and no hooks are used.
+        # checks, a cost on small networks; docs/benchmarks.md): no hooks are used.
         for layer in self.layers:
             hidden = layer.forward(hidden)
         return hidden
-
-
-class MLPPasses:
-    """An `MLP`'s forward and backward passes written out as tensor operations, without autograd.
-
-    Written by hand for speed, for DDPG's updates (`agents.ddpg`): on a CPU core, autograd's graph
-    bookkeeping was a fifth of an update of the racer's 64x64 networks, and a function of plain
-    tensor operations is one that `torch.compile` can fuse (layer norm, ReLU and their backward
-    passes into a few loops) without tracing autograd. The passes read the module's own
-    parameters, so they always see its current weights; the arithmetic is autograd's (the same
-    aten kernels; tested against it). No dropout: a network that has some is refused.
-
-        passes = MLPPasses(mlp)
-        outputs, tape = passes.forward(inputs)
-        input_grad, parameter_grad = passes.backward(tape, outputs, grad_outputs)
-    """
-
-    def __init__(self, mlp: MLP) -> None:
-        layers = [layer for layer in mlp.layers if not isinstance(layer, nn.Flatten)]
-        if any(isinstance(layer, nn.Dropout) for layer in layers):
-            raise ValueError("MLPPasses has no dropout: train networks with dropout by autograd")
-        self.input_scale = mlp.input_scale
-        self.tanh_output = isinstance(layers[-1], nn.Tanh)
-        linears = [layer for layer in layers if isinstance(layer, nn.Linear)]
-        norms = [layer for layer in layers if isinstance(layer, nn.LayerNorm)]
-        self.hidden: list[tuple[nn.Linear, nn.LayerNorm | None]] = [
-            (linear, norms[index] if norms else None) for index, linear in enumerate(linears[:-1])
-        ]
-        self.output = linears[-1]
-
-    def forward(self, inputs: torch.Tensor) -> tuple[torch.Tensor, list[Any]]:
-        """The outputs and the tape the backward pass needs: each layer's input and its layer
-        norm's statistics."""
-        hidden = inputs if self.input_scale == 1.0 else inputs * self.input_scale
-        tape: list[Any] = []
-        for linear, norm in self.hidden:
-            tape.append(hidden)
-            hidden = torch.addmm(linear.bias, hidden, linear.weight.t())
-            if norm is not None:
-                normalised, mean, rstd = torch.ops.aten.native_layer_norm(
-                    hidden, norm.normalized_shape, norm.weight, norm.bias, norm.eps
-                )
-                tape.append((hidden, mean, rstd))
-                hidden = normalised
-            hidden = torch.relu(hidden)
-        tape.append(hidden)
-        outputs = torch.addmm(self.output.bias, hidden, self.output.weight.t())
-        return (torch.tanh(outputs) if self.tanh_output else outputs), tape
-
-    def backward(
-        self,
-        tape: list[Any],
-        outputs: torch.Tensor,
-        grad_outputs: torch.Tensor,
-        parameter_grad: bool = True,
-        input_grad: bool = False,
-    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """The gradient with respect to the inputs (if `input_grad`) and to every parameter, as
-        one flat tensor in `module.parameters()` order (if `parameter_grad`; the layout of
-        `FlatParameters`), given the gradient with respect to the outputs of `forward`."""
-        aten = torch.ops.aten
-        grad = aten.tanh_backward(grad_outputs, outputs) if self.tanh_output else grad_outputs
-        pieces: list[torch.Tensor] = []  # parameter gradients, last layer first
-        position = len(tape) - 1
-        if parameter_grad:
-            pieces += [grad.sum(0), torch.mm(grad.t(), tape[position]).view(-1)]
-        grad = torch.mm(grad, self.output.weight)
-        for index in range(len(self.hidden) - 1, -1, -1):
-            linear, norm = self.hidden[index]
-            grad = aten.threshold_backward(grad, tape[position], 0)
-            position -= 1
-            if norm is not None:
-                pre_norm, mean, rstd = tape[position]
-                position -= 1
-                grad, norm_weight_grad, norm_bias_grad = aten.native_layer_norm_backward(
-                    grad, pre_norm, norm.normalized_shape, mean, rstd, norm.weight, norm.bias,
-                    [True, parameter_grad, parameter_grad],
-                )  # fmt: skip
-                if parameter_grad:
-                    pieces += [norm_bias_grad, norm_weight_grad]
-            if parameter_grad:
-                pieces += [grad.sum(0), torch.mm(grad.t(), tape[position]).view(-1)]
-            if index > 0 or input_grad:
-                grad = torch.mm(grad, linear.weight)
-        input_gradient = None
-        if input_grad:
-            input_gradient = grad if self.input_scale == 1.0 else grad * self.input_scale
-        return input_gradient, (torch.cat(pieces[::-1]) if parameter_grad else None)
 
 
 class NatureCNN(nn.Module):
@@ -295,33 +207,6 @@ def build_network(spec: Mapping[str, Any]) -> nn.Module:
             input_scale=spec["input_scale"],
         )
     raise ValueError(f"unknown network kind {kind!r}; expected 'mlp' or 'cnn'")
-
-
-class FlatParameters:
-    """A module's parameters turned into views of one contiguous tensor, `data`.
-
-    An optimiser step or a soft target update is then a few kernels over one tensor instead of a
-    few per layer and per bias: on a CPU the racer teacher's small networks spend more time
-    dispatching per-tensor work than doing it (`agents.ddpg`). A gradient in the same layout is
-    what `MLPPasses.backward` returns. Written by hand: torch's `parameters_to_vector` copies
-    instead of viewing.
-    """
-
-    def __init__(self, module: nn.Module) -> None:
-        parameters = list(module.parameters())
-        if not parameters:
-            raise ValueError("the module has no parameters to flatten")
-        first = parameters[0]
-        total = sum(parameter.numel() for parameter in parameters)
-        self.data = torch.empty(total, dtype=first.dtype, device=first.device)
-        offset = 0
-        with torch.no_grad():
-            for parameter in parameters:
-                size = parameter.numel()
-                self.data[offset : offset + size].copy_(parameter.reshape(-1))
-                parameter.data = self.data[offset : offset + size].view_as(parameter)
-                offset += size
-        self.parameters = parameters
 
 
 DEVICES = ("auto", "cpu", "cuda")

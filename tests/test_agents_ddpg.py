@@ -12,17 +12,11 @@ import pytest
 import torch
 from torch import nn
 
-from agents.ddpg import (
-    Critic,
-    DDPGConfig,
-    DDPGGradients,
-    FlatAdam,
-    ReplayBuffer,
-    soft_update,
-    train,
-)
-from agents.networks import FlatParameters, MLPPasses, build_network, mlp_spec
+from agents.ddpg import Critic, DDPGConfig, DDPGGradients, PackedReplayBuffer, train
+from agents.fast_mlp import FlatAdam, FlatParameters, MLPPasses, soft_update
+from agents.networks import build_network, mlp_spec
 from agents.policy import Policy, load_policy, save_policy
+from agents.training import Checkpoint, Progress
 from tests.action_envs import ACTION_REWARD_ID
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -75,8 +69,14 @@ def test_mlp_passes_give_autograds_gradients(
     input_scale: float,
 ) -> None:
     torch.manual_seed(0)
-    spec = mlp_spec(5, 3, hidden_sizes, input_scale=input_scale, layer_norm=layer_norm,
-                    output_activation=output_activation)  # fmt: skip
+    spec = mlp_spec(
+        5,
+        3,
+        hidden_sizes,
+        input_scale=input_scale,
+        layer_norm=layer_norm,
+        output_activation=output_activation,
+    )
     network = build_network(spec)
     inputs = torch.randn(32, 5, requires_grad=True)
     grad_outputs = torch.randn(32, 3)
@@ -128,8 +128,9 @@ def _replay_rows(batch: int, seed: int) -> torch.Tensor:
 def test_ddpg_gradients_are_the_gradients_of_ddpgs_losses(action_smoothness: float) -> None:
     actor, critic, actor_target, critic_target = _ddpg_networks()
     widths = (6, 2, 1, 6, 1)
-    gradients = DDPGGradients(actor, critic, actor_target, critic_target, widths, 0.9,
-                              action_smoothness)  # fmt: skip
+    gradients = DDPGGradients(
+        actor, critic, actor_target, critic_target, widths, 0.9, action_smoothness
+    )
     rows = _replay_rows(64, seed=1)
     obs, actions, rewards, next_obs, terminated = torch.split(rows, widths, dim=1)
 
@@ -155,8 +156,8 @@ def test_ddpg_gradients_are_the_gradients_of_ddpgs_losses(action_smoothness: flo
 
 def test_compiled_ddpg_gradients_follow_the_weights_as_they_change() -> None:
     actor, critic, actor_target, critic_target = _ddpg_networks()
-    gradients = DDPGGradients(actor, critic, actor_target, critic_target, (6, 2, 1, 6, 1), 0.99,
-                              0.0)  # fmt: skip
+    widths = (6, 2, 1, 6, 1)
+    gradients = DDPGGradients(actor, critic, actor_target, critic_target, widths, 0.99, 0.0)
     compiled_critic = torch.compile(gradients.critic_loss_and_gradient, dynamic=False)
     compiled_actor = torch.compile(gradients.actor_gradient, dynamic=False)
     critic_flat, actor_flat = FlatParameters(critic), FlatParameters(actor)
@@ -182,7 +183,7 @@ def test_compiled_ddpg_gradients_follow_the_weights_as_they_change() -> None:
 
 
 def test_replay_buffer_overwrites_the_oldest_transitions() -> None:
-    buffer = ReplayBuffer(capacity=5, obs_dim=1, act_dim=1, device=torch.device("cpu"))
+    buffer = PackedReplayBuffer(capacity=5, obs_dim=1, act_dim=1, device=torch.device("cpu"))
     for start in (0, 3, 6):
         values = np.arange(start, start + 3, dtype=np.float32)
         buffer.add(values[:, None], values[:, None], values, values[:, None], values > 7)
@@ -234,9 +235,10 @@ def test_short_training_run_learns_to_swing_up_the_pendulum() -> None:
         critic_lr=1e-3,
         device="cpu",
     )
-    untrained, _ = train(DDPGConfig(**{**config.__dict__, "total_steps": 4}))
-    policy, metrics = train(config)
-    assert metrics["env_steps"] == 6_000
+    untrained = train(DDPGConfig(**{**config.__dict__, "total_steps": 4})).policy
+    result = train(config)
+    policy, metrics = result.policy, result.metrics
+    assert metrics["env_steps"] == 6_000 and not result.stopped
     assert metrics["gradient_updates"] == 4 * (6_000 - 1_000) // 4
     assert policy.metadata["algorithm"] == "ddpg" and policy.metadata["outputs"] == "actions"
     untrained_return, trained_return = _mean_return(untrained), _mean_return(policy)
@@ -262,7 +264,8 @@ def test_training_returns_the_best_evaluated_actor_not_the_last() -> None:
         seen.append({key: value.clone() for key, value in policy.network.state_dict().items()})
         return next(scores)
 
-    policy, metrics = train(config, evaluate=evaluate)
+    result = train(config, evaluate=evaluate)
+    policy, metrics = result.policy, result.metrics
     # Every 300 env steps, then once at the end (1,000 steps).
     assert [steps for steps, _ in metrics["evaluations"]] == [300, 600, 900, 1_000]
     assert metrics["best_evaluation"] == (600, 5.0)
@@ -289,7 +292,7 @@ def _tiny_layer_normalised_config(total_steps: int) -> DDPGConfig:
 
 def test_layer_normalised_networks_train_and_round_trip(tmp_path: Path) -> None:
     config = _tiny_layer_normalised_config(total_steps=400)
-    policy, _ = train(config)
+    policy = train(config).policy
     assert sum(isinstance(module, nn.LayerNorm) for module in policy.network.modules()) == 2
     save_policy(policy, tmp_path / "ddpg.pt")
     loaded = load_policy(tmp_path / "ddpg.pt")
@@ -319,8 +322,8 @@ def test_action_smoothness_makes_consecutive_actions_closer() -> None:
         actions = policy.act(states)
         return float(np.mean(np.square(np.diff(actions, axis=0))))
 
-    plain_change = mean_squared_change(train(config)[0])
-    smooth_change = mean_squared_change(train(smooth_config)[0])
+    plain_change = mean_squared_change(train(config).policy)
+    smooth_change = mean_squared_change(train(smooth_config).policy)
     assert smooth_change < 0.5 * plain_change, (smooth_change, plain_change)
     with pytest.raises(ValueError, match="action_smoothness"):
         DDPGConfig(action_smoothness=-1.0)
@@ -328,11 +331,13 @@ def test_action_smoothness_makes_consecutive_actions_closer() -> None:
 
 def test_compiled_updates_train_the_same_actor_as_eager_ones() -> None:
     config = _tiny_layer_normalised_config(total_steps=300)
-    eager, eager_metrics = train(config)
-    compiled, compiled_metrics = train(DDPGConfig(**{**config.__dict__, "compile_updates": True}))
+    eager_result = train(config)
+    compiled_result = train(DDPGConfig(**{**config.__dict__, "compile_updates": True}))
+    eager, eager_metrics = eager_result.policy, eager_result.metrics
+    compiled, compiled_metrics = compiled_result.policy, compiled_result.metrics
     assert eager_metrics["compile_s"] == 0.0 < compiled_metrics["compile_s"]
     assert compiled_metrics["gradient_updates"] == eager_metrics["gradient_updates"] == 50
-    untrained, _ = train(DDPGConfig(**{**config.__dict__, "total_steps": 4}))
+    untrained = train(DDPGConfig(**{**config.__dict__, "total_steps": 4})).policy
     observations = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
     # Fused kernels round differently, so the two drift apart by rounding only: far less than
     # fifty updates moved either from its start.
@@ -347,13 +352,86 @@ def test_warm_up_noise_adds_the_biased_exploration_noise_to_the_random_actions()
     # Ten episodes of 100 steps per car, each followed by its NEXT_STEP reset step.
     def mean_warm_up_action(warm_up_noise: bool) -> float:
         config = DDPGConfig(
-            env_id=ACTION_REWARD_ID, num_envs=4, total_steps=4_040, learning_starts=4_040,
-            hidden_sizes=(8,), exploration_noise=0.2, exploration_bias=(0.5,),
-            warm_up_noise=warm_up_noise, device="cpu",
-        )  # fmt: skip
-        _, metrics = train(config)
+            env_id=ACTION_REWARD_ID,
+            num_envs=4,
+            total_steps=4_040,
+            learning_starts=4_040,
+            hidden_sizes=(8,),
+            exploration_noise=0.2,
+            exploration_bias=(0.5,),
+            warm_up_noise=warm_up_noise,
+            device="cpu",
+        )
+        metrics = train(config).metrics
         assert metrics["gradient_updates"] == 0 and len(metrics["episode_returns"]) == 40
         return float(np.mean(metrics["episode_returns"])) / 100
 
     assert mean_warm_up_action(False) == pytest.approx(0.0, abs=0.05)
     assert mean_warm_up_action(True) == pytest.approx(0.4, abs=0.05)
+
+
+def _resumable_config() -> DDPGConfig:
+    return DDPGConfig(
+        env_id="Pendulum-v1",
+        num_envs=2,
+        total_steps=1_000,
+        learning_starts=300,
+        batch_size=16,
+        gradient_steps=2,
+        hidden_sizes=(8,),
+        layer_norm=True,
+        exploration_bias=(0.3,),
+        warm_up_noise=True,
+        eval_every=400,
+        device="cpu",
+    )
+
+
+def _scores(policy: Policy) -> float:
+    """A deterministic score of a policy that depends on its weights."""
+    return float(np.sum(policy.act(np.ones((1, 3), np.float32))))
+
+
+def test_progress_reports_one_point_per_block_and_the_curve_keeps_them() -> None:
+    seen: list[Progress] = []
+    result = train(_resumable_config(), progress=seen.append)
+    # 500 vector steps: a point every 100 of them.
+    assert [progress.done for progress in seen] == [200, 400, 600, 800, 1_000]
+    assert all(progress.phase == "ddpg" and progress.total == 1_000 for progress in seen)
+    assert result.curve == [progress.point for progress in seen]
+    assert result.curve[-1]["env_steps"] == 1_000.0
+    assert not np.isnan(result.curve[-1]["critic_loss"])
+
+
+def test_a_stopped_and_resumed_run_ends_with_the_uninterrupted_runs_policy(
+    tmp_path: Path,
+) -> None:
+    config = _resumable_config()
+    uninterrupted = train(config, evaluate=_scores)
+    checkpoint = Checkpoint(tmp_path / "ckpt", every_s=0)
+    points: list[Progress] = []
+    stopped = train(
+        config,
+        progress=points.append,
+        should_stop=lambda: len(points) == 2,
+        checkpoint=checkpoint,
+        evaluate=_scores,
+    )
+    assert stopped.stopped and stopped.metrics["env_steps"] == 400
+    assert [steps for steps, _ in stopped.metrics["evaluations"]] == [400]
+    resumed = train(config, checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0), evaluate=_scores)
+    assert not resumed.stopped
+    assert resumed.metrics["evaluations"] == uninterrupted.metrics["evaluations"]
+    assert resumed.metrics["episode_returns"] == uninterrupted.metrics["episode_returns"]
+    assert resumed.metrics["gradient_updates"] == uninterrupted.metrics["gradient_updates"]
+    np.testing.assert_equal(resumed.curve, uninterrupted.curve)  # NaN before the first episode
+    expected = uninterrupted.policy.network.state_dict()
+    for name, tensor in resumed.policy.network.state_dict().items():
+        assert torch.equal(tensor, expected[name]), name
+    with pytest.raises(ValueError, match="another configuration"):
+        train(DDPGConfig(**{**config.__dict__, "seed": 1}), checkpoint=checkpoint)
+
+
+def test_ddpg_takes_no_demonstrations() -> None:
+    with pytest.raises(ValueError, match="no demonstrations"):
+        train(_resumable_config(), demos=object())  # type: ignore[arg-type]
