@@ -10,17 +10,17 @@
 Every command reads the `HUMANLIKE_*` settings (`app.settings`); a malformed value stops it with
 a message naming the variable (exit status 2).
 
-Adding commands: a module with `add_commands(subparsers)` (it adds its parsers, each with
-`set_defaults(handler=function)`, and a handler takes the parsed `argparse.Namespace` and
-returns an exit status) is listed in `COMMAND_MODULES`: one line. Keep heavy imports (torch)
-inside the handlers so `humanlike --help` stays fast.
+Adding commands: a capability's `commands` module has `add_commands(subparsers)` (it adds its
+parsers, each with `set_defaults(handler=function)`; a handler takes the parsed
+`argparse.Namespace`, returns an exit status and raises `app.cli_support.CommandError` for a
+refusal); `build_parser` imports it and calls it (today `app.play.commands`). Keep heavy imports
+(torch) inside the handlers so `humanlike --help` stays fast.
 """
 
 from __future__ import annotations
 
 import argparse
 import getpass
-import importlib
 import logging
 import os
 import signal
@@ -34,23 +34,18 @@ from sqlalchemy import select
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 
-from app.db import make_engine, make_session_factory, migrate
+from app.cli_support import CommandError
+from app.db import migrate, open_database
 from app.models import Role, User
+from app.play import commands as play_commands
 from app.play.protocol import WS_MAX_SIZE
 from app.settings import Settings, SettingsError, get_settings
 from app.web.security import AccountError, admin_exists, create_user, generate_password
-
-COMMAND_MODULES: list[str] = ["app.play.commands"]
-"""Modules that add subcommands through `add_commands(subparsers)`."""
 
 PASSWORD_ENV = "HUMANLIKE_USER_PASSWORD"
 STOP_TIMEOUT_S = 15.0
 
 log = logging.getLogger("humanlike")
-
-
-class CommandError(RuntimeError):
-    """A command cannot do what was asked; the message says why (exit status 1)."""
 
 
 def public_url(url: str) -> str:
@@ -68,20 +63,16 @@ def migrate_database(settings: Settings, revision: str = "head") -> None:
 
 def ensure_first_admin(settings: Settings) -> str | None:
     """Create the admin account when there is none; the generated password, if one was made."""
-    engine = make_engine(settings.database_url)
-    try:
-        with make_session_factory(engine)() as session:
-            if admin_exists(session):
-                return None
-            password = settings.admin_password or generate_password()
-            try:
-                create_user(session, settings.admin_email, password, Role.ADMIN)
-            except AccountError as error:
-                raise CommandError(f"cannot create the first admin: {error}") from None
-            session.commit()
-            return None if settings.admin_password else password
-    finally:
-        engine.dispose()
+    with open_database(settings.database_url) as sessions, sessions() as session:
+        if admin_exists(session):
+            return None
+        password = settings.admin_password or generate_password()
+        try:
+            create_user(session, settings.admin_email, password, Role.ADMIN)
+        except AccountError as error:
+            raise CommandError(f"cannot create the first admin: {error}") from None
+        session.commit()
+        return None if settings.admin_password else password
 
 
 def prepare(settings: Settings) -> None:
@@ -175,16 +166,13 @@ def command_worker(args: argparse.Namespace) -> int:
 
     settings = get_settings()
     settings.ensure_dirs()
-    engine = make_engine(settings.database_url)
-    worker = Worker(settings, make_session_factory(engine), worker_id=args.id)
-    try:
+    with open_database(settings.database_url) as sessions:
+        worker = Worker(settings, sessions, worker_id=args.id)
         if args.once:
             worker.run_once()
         else:
             worker.install_signal_handlers()
             worker.run_forever()
-    finally:
-        engine.dispose()
     return 0
 
 
@@ -215,28 +203,21 @@ def read_new_password(args: argparse.Namespace) -> str:
 def command_users_add(args: argparse.Namespace) -> int:
     settings = get_settings()
     password = read_new_password(args)
-    engine = make_engine(settings.database_url)
     try:
-        with make_session_factory(engine)() as session:
+        with open_database(settings.database_url) as sessions, sessions() as session:
             user = create_user(session, args.email, password, args.role)
             session.commit()
             print(f"added {user.role.value} {user.email}")
     except AccountError as error:
         raise CommandError(str(error)) from None
-    finally:
-        engine.dispose()
     return 0
 
 
 def command_users_list(args: argparse.Namespace) -> int:
-    engine = make_engine(get_settings().database_url)
-    try:
-        with make_session_factory(engine)() as session:
-            for user in session.scalars(select(User).order_by(User.email)):
-                state = "active" if user.active else "inactive"
-                print(f"{user.email}\t{user.role.value}\t{state}")
-    finally:
-        engine.dispose()
+    with open_database(get_settings().database_url) as sessions, sessions() as session:
+        for user in session.scalars(select(User).order_by(User.email)):
+            state = "active" if user.active else "inactive"
+            print(f"{user.email}\t{user.role.value}\t{state}")
     return 0
 
 
@@ -277,8 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     add.set_defaults(handler=command_users_add)
     users_commands.add_parser("list", help="list accounts").set_defaults(handler=command_users_list)
 
-    for module in COMMAND_MODULES:
-        importlib.import_module(module).add_commands(subparsers)
+    play_commands.add_commands(subparsers)
     return parser
 
 

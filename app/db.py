@@ -1,8 +1,9 @@
 """Database engine and sessions (SQLAlchemy 2.0, synchronous).
 
 `make_engine(url)` builds the one engine a process uses; `make_session_factory(engine)` the
-sessions. The web service is async but talks to the database through plain sync sessions: FastAPI
-runs sync dependencies and routes in its thread pool, and async code that needs the database calls
+sessions; `open_database(url)` both, for a `with` block that disposes of the engine after. The
+web service is async but talks to the database through plain sync sessions: FastAPI runs sync
+dependencies and routes in its thread pool, and async code that needs the database calls
 `anyio.to_thread.run_sync` / `asyncio.to_thread`.
 
 SQLite gets write-ahead logging (readers never block the one writer), `foreign_keys=ON` (off by
@@ -57,17 +58,18 @@ def make_session_factory(engine: Engine) -> sessionmaker[Session]:
 
 
 @contextmanager
-def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
-    """A session that commits when the block succeeds and rolls back when it raises."""
-    session = factory()
+def open_database(url: str) -> Iterator[sessionmaker[Session]]:
+    """An engine for `url` for the length of a `with` block, as its session factory; the engine
+    is disposed of afterwards. For one-off processes (the CLI's commands):
+
+        with open_database(settings.database_url) as sessions, sessions() as session:
+            ...
+    """
+    engine = make_engine(url)
     try:
-        yield session
-        session.commit()
-    except BaseException:
-        session.rollback()
-        raise
+        yield make_session_factory(engine)
     finally:
-        session.close()
+        engine.dispose()
 
 
 def database_is_up(engine: Engine) -> bool:

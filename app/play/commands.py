@@ -32,7 +32,8 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.db import make_engine, make_session_factory
+from app.cli_support import CommandError
+from app.db import open_database
 from app.settings import get_settings
 from games import GAMES
 
@@ -90,9 +91,7 @@ def command_bot_record(args: argparse.Namespace) -> int:
     from app.play.session import FastClock, PlaySession
 
     settings = get_settings()
-    engine = make_engine(settings.database_url)
-    factory = make_session_factory(engine)
-    try:
+    with open_database(settings.database_url) as factory:
         make_actor, label = _actor_factory(args, factory)
         recorder = Recorder(factory, server_instance=f"cli-{uuid.uuid4().hex}")
         recorder.start()
@@ -117,8 +116,6 @@ def command_bot_record(args: argparse.Namespace) -> int:
             sessions = asyncio.run(play_all())
         finally:
             recorder.stop()
-    finally:
-        engine.dispose()
     scores = [session.score for session in sessions]
     for session in sessions:
         print(f"{session.episode_id}\tseed {session.seed}\tscore {session.score:g}")
@@ -134,7 +131,6 @@ def _actor_factory(
     args: argparse.Namespace, factory: sessionmaker[Session]
 ) -> tuple[Callable[[int], Any], str]:
     """How to make each episode's actor, and how to name it in the summary."""
-    from app.cli import CommandError
     from app.play.actors import BotActor, PolicyActor
 
     spec = GAMES[args.game]
@@ -160,13 +156,11 @@ def _actor_factory(
 
 
 def command_export_demos(args: argparse.Namespace) -> int:
-    from app.cli import CommandError
     from app.demos import DemoError, export_minari, export_npz, load_demos, select_episodes
 
     settings = get_settings()
-    engine = make_engine(settings.database_url)
     try:
-        with make_session_factory(engine)() as session:
+        with open_database(settings.database_url) as sessions, sessions() as session:
             episodes = select_episodes(
                 session,
                 args.game,
@@ -190,6 +184,4 @@ def command_export_demos(args: argparse.Namespace) -> int:
             )
     except DemoError as error:
         raise CommandError(str(error)) from None
-    finally:
-        engine.dispose()
     return 0
