@@ -38,7 +38,7 @@ from games.racer import (
     RacerVectorEnv,
     score,
 )
-from games.racer_track import HALF_WIDTH_M, RANGE_MAX_M, load_track
+from games.racer.track import HALF_WIDTH_M, RANGE_MAX_M, load_track
 
 
 def _steer_towards(
