@@ -21,8 +21,8 @@ the absorbing state, see `agents.gail`).
 `TRPO.update(rollout, rewards)` takes the rewards apart from the rollout, so GAIL trains the same
 learner on rewards from its discriminator; `train(config)` is plain TRPO on the env's rewards.
 
-    policy, metrics = train(TRPOConfig(env_id="Pendulum-v1", total_steps=200_000))
-    policy.act(observations)  # the mean action μ_θ(s), clipped to the bounds
+    result = train(TRPOConfig(env_id="Pendulum-v1", total_steps=200_000))
+    result.policy.act(observations)  # the mean action μ_θ(s), clipped to the bounds
 
 Written by hand: Stable-Baselines3 has no TRPO (sb3-contrib's cannot take learned rewards
 without wrapping the env), and GAIL needs the update on arrays it computes itself.
@@ -31,10 +31,9 @@ without wrapping the env), and GAIL needs the update on arrays it computes itsel
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,10 +43,25 @@ import torch
 from torch import nn
 from torch.distributions import Normal, kl_divergence
 
-from agents.continuous import game_name, make_box_vector_env, unit_to_action
+from agents.continuous import (
+    box_spaces,
+    config_dict,
+    end_of_unit,
+    game_name,
+    load_checkpoint,
+    make_box_vector_env,
+    random_states,
+    restore_random_states,
+    restore_stepper,
+    stepper_state,
+    training_metrics,
+    unit_to_action,
+)
+from agents.demonstrations import Demonstrations
 from agents.envs import VectorStepper
 from agents.networks import build_network, mlp_spec, resolve_device
 from agents.policy import Policy, make_policy
+from agents.training import Checkpoint, Progress, ProgressCallback, StopCallback, TrainResult
 
 
 @dataclass
@@ -73,10 +87,8 @@ class TRPOConfig:
     value_batch_size: int = 128
     stagger_episodes: bool = False
     """Spread the cars' episodes over the episode's length at the start (the racer's
-    `staggered_reset`). The racer never terminates, so cars reset together stay in lockstep, and
-    a rollout of 2,048 steps of 8 cars is then 8.5 s of the same part of the lap each time: the
-    update (and a GAIL discriminator, which tells the policy's pairs from the demonstrators' by
-    where on the lap they were) sees a different slice of the lap at each iteration."""
+    `staggered_reset`): cars reset together stay in lockstep, and each rollout (and a GAIL
+    discriminator's batch) would then hold the same short slice of the episode in every car."""
     seed: int = 0
     device: str = "auto"
 
@@ -121,6 +133,9 @@ class ValueFunction(nn.Module):
     f's last layer so that V is unchanged (PopArt's output preservation, van Hasselt et al. 2016).
     """
 
+    return_mean: torch.Tensor
+    return_std: torch.Tensor
+
     def __init__(self, obs_dim: int, hidden_sizes: tuple[int, ...]) -> None:
         super().__init__()
         self.net = build_network(mlp_spec(obs_dim, 1, hidden_sizes))
@@ -137,7 +152,10 @@ class ValueFunction(nn.Module):
     @torch.no_grad()
     def rescale(self, returns: torch.Tensor) -> None:
         new_mean, new_std = returns.mean(), returns.std().clamp_min(1e-6)
-        last = self.net.layers[-1]
+        layers = self.net.layers
+        assert isinstance(layers, nn.Sequential)
+        last = layers[-1]
+        assert isinstance(last, nn.Linear)
         last.weight.mul_(self.return_std / new_std)
         last.bias.mul_(self.return_std).add_(self.return_mean - new_mean).div_(new_std)
         self.return_mean.copy_(new_mean)
@@ -174,11 +192,27 @@ class RolloutCollector:
         stagger: bool = False,
     ) -> None:
         self.envs = envs
+        _, self.action_space = box_spaces(envs)
         self.stepper = VectorStepper(envs, np.float32)
         self.policy = policy
         self.device = device
         self.obs = self.stepper.reset(seed=seed, stagger=stagger)
         self.running_returns = np.zeros(envs.num_envs)
+
+    def state(self) -> dict[str, Any]:
+        """The envs, the observation to act on and the running returns, to resume from."""
+        return {
+            "stepper": stepper_state(self.stepper),
+            "obs": self.obs,
+            "running_returns": self.running_returns,
+        }
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Continue from `state()`, in place of the envs this collector was made with."""
+        self.envs.close()
+        self.stepper = restore_stepper(state["stepper"], np.float32)
+        self.envs = self.stepper.envs
+        self.obs, self.running_returns = state["obs"], state["running_returns"]
 
     def collect(self, steps: int) -> Rollout:
         columns: dict[str, list[np.ndarray]] = {
@@ -189,7 +223,7 @@ class RolloutCollector:
             with torch.no_grad():
                 obs_t = torch.as_tensor(self.obs, device=self.device)
                 actions = self.policy.distribution(obs_t).sample().cpu().numpy()
-            step = self.stepper.step(unit_to_action(actions, self.envs.single_action_space))
+            step = self.stepper.step(unit_to_action(actions, self.action_space))
             for name, values in (
                 ("obs", self.obs),
                 ("actions", actions),
@@ -387,6 +421,19 @@ class TRPO:
         stats["value_loss"] = self._fit_value(obs, returns)
         return stats
 
+    def state(self) -> dict[str, Any]:
+        """The policy, the value baseline and its optimiser, to resume from."""
+        return {
+            "policy": self.policy.state_dict(),
+            "value": self.value.state_dict(),
+            "value_optimizer": self.value_optimizer.state_dict(),
+        }
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.value.load_state_dict(state["value"])
+        self.value_optimizer.load_state_dict(state["value_optimizer"])
+
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(array, dtype=torch.float32, device=self.device)
 
@@ -434,43 +481,84 @@ class TRPO:
         )
 
 
-def train(
-    config: TRPOConfig, on_iteration: Callable[[int, dict[str, float]], None] | None = None
-) -> tuple[Policy, dict[str, Any]]:
-    """Plain TRPO on the env's rewards; returns the mean-action policy and the metrics.
+def iteration_row(env_steps: int, stats: Mapping[str, float], rollout: Rollout) -> dict[str, float]:
+    """One point of a TRPO learner's learning curve: the env steps so far, the update's stats and
+    the mean env return of the episodes the rollout finished (NaN when none)."""
+    returns = rollout.episode_returns
+    return {
+        "env_steps": float(env_steps),
+        **stats,
+        "mean_env_return": float(np.mean(returns)) if returns else float("nan"),
+    }
 
-    `on_iteration(env_steps, stats)` is called after each update.
+
+def train(
+    config: TRPOConfig,
+    demos: Demonstrations | None = None,
+    *,
+    progress: ProgressCallback | None = None,
+    should_stop: StopCallback | None = None,
+    checkpoint: Checkpoint | None = None,
+) -> TrainResult:
+    """Plain TRPO on the env's rewards: the mean-action policy, metrics and learning curve.
+
+    TRPO learns from its own rollouts: `demos` must be None. `progress` gets each iteration's
+    stats as a learning-curve point; `should_stop` is asked after each, and `checkpoint` saves
+    the whole state then when due and on a stop (a run resumes from it).
     """
+    if demos is not None:
+        raise ValueError("TRPO learns from its own rollouts: it takes no demonstrations")
+    saved = load_checkpoint(checkpoint, config)
     torch.manual_seed(config.seed)
     envs = make_box_vector_env(config.env_id, config.num_envs, config.env_kwargs)
-    learner = TRPO(config, envs.single_observation_space, envs.single_action_space)
+    obs_space, act_space = box_spaces(envs)
+    learner = TRPO(config, obs_space, act_space)
     collector = RolloutCollector(
         envs, learner.policy, learner.device, config.seed, stagger=config.stagger_episodes
     )
     rollout_steps = config.steps_per_iteration // config.num_envs
     episode_returns: list[float] = []
-    env_steps = 0
+    curve: list[dict[str, float]] = []
+    env_steps, earlier_s = 0, 0.0
+    if saved is not None:
+        learner.restore(saved["learner"])
+        collector.restore(saved["collector"])
+        episode_returns, curve = saved["episode_returns"], saved["curve"]
+        env_steps, earlier_s = saved["env_steps"], saved["elapsed_s"]
+        restore_random_states(saved["random"], learner.device)
     started = time.perf_counter()
-    while env_steps < config.total_steps:
+
+    def state() -> dict[str, Any]:
+        return {
+            "config": config_dict(config),
+            "learner": learner.state(),
+            "collector": collector.state(),
+            "episode_returns": episode_returns,
+            "curve": curve,
+            "env_steps": env_steps,
+            "elapsed_s": earlier_s + time.perf_counter() - started,
+            "random": random_states(learner.device),
+        }
+
+    stopped = False
+    while env_steps < config.total_steps and not stopped:
         rollout = collector.collect(rollout_steps)
         env_steps += rollout_steps * config.num_envs
         stats = learner.update(rollout, rollout.env_rewards)
         episode_returns.extend(rollout.episode_returns)
-        if on_iteration is not None:
-            on_iteration(env_steps, stats)
-    wall_s = time.perf_counter() - started
+        curve.append(iteration_row(env_steps, stats, rollout))
+        wall_s = earlier_s + time.perf_counter() - started
+        if progress is not None:
+            speed = env_steps / wall_s
+            progress(Progress(env_steps, config.total_steps, "trpo", "env_steps", speed, curve[-1]))
+        stopped = env_steps < config.total_steps and end_of_unit(checkpoint, should_stop, state)
+    wall_s = earlier_s + time.perf_counter() - started
     policy = learner.as_policy(
         config.env_id,
-        envs.single_observation_space,
-        envs.single_action_space,
+        obs_space,
+        act_space,
         algorithm="trpo",
-        hyperparameters=dataclasses.asdict(config),
+        hyperparameters=config_dict(config),
     )
-    envs.close()
-    metrics = {
-        "env_steps": env_steps,
-        "wall_s": wall_s,
-        "steps_per_second": env_steps / wall_s,
-        "episode_returns": episode_returns,
-    }
-    return policy, metrics
+    collector.envs.close()
+    return TrainResult(policy, training_metrics(env_steps, wall_s, episode_returns), curve, stopped)

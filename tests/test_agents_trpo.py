@@ -1,12 +1,16 @@
-"""TRPO: conjugate gradient, the KL trust region, GAE's bootstrapping, and a short Pendulum run."""
+"""TRPO: conjugate gradient, the KL trust region, GAE's bootstrapping, a short Pendulum run, and
+resuming a stopped run."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from torch.distributions import kl_divergence
 
+from agents.training import Checkpoint, Progress
 from agents.trpo import (
     GaussianPolicy,
     TRPOConfig,
@@ -85,8 +89,12 @@ def test_short_training_run_improves_on_pendulum() -> None:
         hidden_sizes=(64, 64),
         device="cpu",
     )
-    kls: list[float] = []
-    policy, metrics = train(config, on_iteration=lambda steps, stats: kls.append(stats["kl"]))
+    seen: list[Progress] = []
+    result = train(config, progress=seen.append)
+    policy, metrics = result.policy, result.metrics
+    kls = [progress.point["kl"] for progress in seen if progress.point is not None]
+    assert [progress.done for progress in seen] == list(range(2_000, 40_001, 2_000))
+    assert result.curve == [progress.point for progress in seen]
     returns = metrics["episode_returns"]
     first, last = float(np.mean(returns[:16])), float(np.mean(returns[-16:]))
     assert max(kls) <= config.max_kl
@@ -107,3 +115,33 @@ def test_value_rescaling_keeps_predictions_and_standardises_the_targets() -> Non
         torch.testing.assert_close(value(obs), before, rtol=1e-4, atol=1e-4)
     assert value.return_mean.item() == pytest.approx(returns.mean().item())
     assert value.return_std.item() == pytest.approx(returns.std().item())
+
+
+def test_a_stopped_and_resumed_run_ends_with_the_uninterrupted_runs_policy(
+    tmp_path: Path,
+) -> None:
+    config = TRPOConfig(
+        env_id="Pendulum-v1",
+        num_envs=2,
+        steps_per_iteration=300,
+        total_steps=1_500,
+        hidden_sizes=(8,),
+        value_batch_size=64,
+        device="cpu",
+    )
+    uninterrupted = train(config)
+    iterations: list[Progress] = []
+    stopped = train(
+        config,
+        progress=iterations.append,
+        should_stop=lambda: len(iterations) == 2,
+        checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0),
+    )
+    assert stopped.stopped and stopped.metrics["env_steps"] == 600
+    resumed = train(config, checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0))
+    assert not resumed.stopped and resumed.metrics["env_steps"] == 1_500
+    assert resumed.metrics["episode_returns"] == uninterrupted.metrics["episode_returns"]
+    np.testing.assert_equal(resumed.curve, uninterrupted.curve)
+    expected = uninterrupted.policy.network.state_dict()
+    for name, tensor in resumed.policy.network.state_dict().items():
+        assert torch.equal(tensor, expected[name]), name
