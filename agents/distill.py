@@ -9,8 +9,8 @@ The student π minimises
   (soft labels; larger T is softer, T → 0 is the teacher's arg-max),
 - the second is cross-entropy against the human's actions as one-hot labels (hard labels),
 - the states s of *both* terms are the human demonstration frames, as the paper found best,
-- α ∈ [0, 1] trades the teacher against the human; α = 0 is behaviour cloning (the teacher then
-  weighs nothing but still names the game, env and spaces of the student).
+- α ∈ [0, 1] trades the teacher against the human; α = 0 is behaviour cloning, which needs no
+  teacher (the student's spaces then come from the game's env).
 
 As in the paper: an MLP with dropout 0.5, Adam at lr 1e-4, the demo frames split at random into
 train and test sets (paper: 14,500 / 1,500 of 16,000, `test_fraction` = 1,500 / 16,000), and the
@@ -18,11 +18,15 @@ checkpoint with the best test accuracy kept. Test accuracy is agreement of the s
 with the arg-max of the mixed target α · softmax(Q/T) + (1 − α) · onehot(human action), which is
 the human's action at α = 0 and the teacher's greedy action at α = 1.
 
-The teacher is frozen: its Q-values are computed once, without gradient, before training.
+The teacher is frozen: its Q-values are computed once, without gradient, before training. The
+frames are the demonstrations' transitions (`agents.demonstrations.Demonstrations`), and the
+student's policy file names the episodes it learnt from. `train` follows the trainer contract of
+`agents.training`, one unit of work per epoch.
 
 Example::
 
-    student, metrics = distill(demo_observations, demo_actions, teacher, DistillConfig(alpha=0.9))
+    result = train(DistillConfig(alpha=0.9), demos, teacher=teacher)
+    save_policy(result.policy, "apple-hybrid.pt")
 """
 
 from __future__ import annotations
@@ -31,17 +35,29 @@ import copy
 import dataclasses
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
 from gymnasium import spaces
 
+from agents.demonstrations import Demonstrations
 from agents.networks import build_network, resolve_device, spec_for_observations
 from agents.policy import Policy, make_policy
+from agents.training import (
+    Checkpoint,
+    Progress,
+    ProgressCallback,
+    StopCallback,
+    TrainResult,
+    generator_states,
+    restore_generators,
+    stop_requested,
+)
+from games import GAMES
 
 PAPER_TEST_FRACTION = 1_500 / 16_000
 
@@ -124,25 +140,54 @@ def split_demo_frames(
     return order[test_size:], order[:test_size]
 
 
-def distill(
-    observations: np.ndarray,
-    actions: np.ndarray,
-    teacher: Policy,
+def _student_spaces(
+    demos: Demonstrations, teacher: Policy | None
+) -> tuple[str, str, spaces.Space, spaces.Space]:
+    """The game, env id and spaces of the student: the teacher's, or without one the game's env."""
+    if teacher is not None:
+        return (
+            teacher.game,
+            teacher.metadata["env_id"],
+            teacher.observation_space,
+            teacher.action_space,
+        )
+    spec = GAMES.get(demos.game)
+    env_id = spec.env_id if spec is not None else demos.game
+    env = gym.make(env_id)
+    try:
+        return demos.game, env_id, env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+def train(
     config: DistillConfig,
-    demo_episode_ids: Sequence[str | int] = (),
-) -> tuple[Policy, list[dict[str, float]]]:
-    """Train a student on demo frames (`observations[i]` seen, `actions[i]` taken by the human)
-    and the teacher's Q-values on the same frames. Returns the best-test-accuracy student and
-    one metrics row per epoch (train/test loss, test accuracy, agreement with the human and
-    with the teacher on the test set, seconds)."""
-    action_space = teacher.action_space
+    demos: Demonstrations,
+    *,
+    teacher: Policy | None = None,
+    progress: ProgressCallback | None = None,
+    should_stop: StopCallback | None = None,
+    checkpoint: Checkpoint | None = None,
+) -> TrainResult:
+    """Train a student on the demos' frames (what was seen before each action, the action taken)
+    and the teacher's Q-values on the same frames (see `agents.training` for the contract).
+
+    The result holds the best-test-accuracy student and one curve point per epoch (train/test
+    loss, test accuracy, agreement with the human and with the teacher on the test set,
+    seconds). At α = 0 (behaviour cloning) the teacher may be None: the student's spaces are
+    then those of the demos' game env, and its teacher agreement is NaN."""
+    if teacher is None and config.alpha > 0:
+        raise ValueError(f"alpha = {config.alpha} needs a teacher; only alpha = 0 trains without")
+    game, env_id, observation_space, action_space = _student_spaces(demos, teacher)
+    reader = "the teacher reads" if teacher is not None else f"{env_id} has"
     if not isinstance(action_space, spaces.Discrete):
-        raise ValueError(f"distillation needs Discrete actions, the teacher has {action_space}")
-    observations, actions = np.asarray(observations), np.asarray(actions)
-    if observations.shape[1:] != teacher.observation_space.shape:
+        raise ValueError(f"distillation needs Discrete actions, {reader} {action_space}")
+    frames = demos.transitions()
+    observations, actions = frames.observations, frames.actions
+    if observations.shape[1:] != observation_space.shape:
         raise ValueError(
-            f"demo observations have shape {observations.shape[1:]}, the teacher reads "
-            f"{teacher.observation_space.shape}"
+            f"demo observations have shape {observations.shape[1:]}, {reader} "
+            f"{observation_space.shape}"
         )
     if actions.shape != (len(observations),):
         raise ValueError(
@@ -162,7 +207,11 @@ def distill(
     generator = torch.Generator(device="cpu").manual_seed(config.seed)
     all_observations = torch.as_tensor(observations, device=device)
     all_labels = torch.as_tensor(labels, device=device)
-    all_teacher_q = teacher.outputs(observations).to(device)
+    if teacher is not None:
+        all_teacher_q = teacher.outputs(observations).to(device)
+    else:
+        # At α = 0 the teacher's term weighs nothing; uniform labels stand in for it.
+        all_teacher_q = torch.zeros(len(observations), num_actions, device=device)
 
     train_index = torch.as_tensor(train_frames, device=device)
     test_index = torch.as_tensor(test_frames, device=device)
@@ -172,7 +221,7 @@ def distill(
     test_teacher_actions = all_teacher_q[test_index].argmax(dim=1)
 
     network_spec = spec_for_observations(
-        teacher.observation_space, num_actions, config.hidden_sizes, config.dropout
+        observation_space, num_actions, config.hidden_sizes, config.dropout
     )
     student = build_network(network_spec).to(device)
     optimizer = torch.optim.Adam(student.parameters(), lr=config.learning_rate, fused=True)
@@ -180,8 +229,19 @@ def distill(
     history: list[dict[str, float]] = []
     best_accuracy = -1.0
     best_state: dict[str, Any] = {}
+    first_epoch, seconds_before = 0, 0.0
+    saved = checkpoint.load() if checkpoint is not None else None
+    if saved is not None:
+        student.load_state_dict(saved["student"])
+        optimizer.load_state_dict(saved["optimizer"])
+        restore_generators(saved["generators"], generator=generator)
+        if saved["cuda_rng"] is not None:
+            torch.cuda.set_rng_state(saved["cuda_rng"], device)
+        best_state, best_accuracy = saved["best_state"], saved["best_accuracy"]
+        history, first_epoch, seconds_before = saved["history"], saved["epoch"], saved["seconds"]
     started = time.perf_counter()
-    for epoch in range(config.epochs):
+    stopped = False
+    for epoch in range(first_epoch, config.epochs):
         student.train()
         shuffled = train_index[torch.randperm(len(train_index), generator=generator).to(device)]
         train_losses = []
@@ -210,35 +270,79 @@ def distill(
             ).item()
         predicted = test_logits.argmax(dim=1)
         test_accuracy = (predicted == test_targets).float().mean().item()
-        history.append(
-            {
-                "epoch": float(epoch + 1),
-                "train_loss": float(np.mean(train_losses)),
-                "test_loss": test_loss,
-                "test_accuracy": test_accuracy,
-                "human_agreement": (predicted == all_labels[test_index]).float().mean().item(),
-                "teacher_agreement": (predicted == test_teacher_actions).float().mean().item(),
-                "seconds": time.perf_counter() - started,
-            }
+        teacher_agreement = (
+            (predicted == test_teacher_actions).float().mean().item()
+            if teacher is not None
+            else float("nan")
         )
+        row = {
+            "epoch": float(epoch + 1),
+            "train_loss": float(np.mean(train_losses)),
+            "test_loss": test_loss,
+            "test_accuracy": test_accuracy,
+            "human_agreement": (predicted == all_labels[test_index]).float().mean().item(),
+            "teacher_agreement": teacher_agreement,
+            "seconds": seconds_before + time.perf_counter() - started,
+        }
+        history.append(row)
         if test_accuracy > best_accuracy:
             best_accuracy = test_accuracy
             best_state = copy.deepcopy(student.state_dict())
+        if progress is not None:
+            progress(
+                Progress(
+                    done=epoch + 1,
+                    total=config.epochs,
+                    phase="distill",
+                    unit="epochs",
+                    point=row,
+                )
+            )
+        unfinished = epoch + 1 < config.epochs
+        stopped = unfinished and stop_requested(should_stop)
+        if checkpoint is not None and unfinished and (stopped or checkpoint.due()):
+            checkpoint.save(
+                {
+                    "student": student.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "generators": generator_states(generator=generator),
+                    # Dropout on CUDA draws from the device's own generator.
+                    "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
+                    "best_state": best_state,
+                    "best_accuracy": best_accuracy,
+                    "history": history,
+                    "epoch": epoch + 1,
+                    "seconds": row["seconds"],
+                }
+            )
+        if stopped:
+            break
 
     student.load_state_dict(best_state)
+    teacher_metadata = {"teacher": teacher.metadata} if teacher is not None else {}
     policy = make_policy(
         student,
-        game=teacher.game,
-        env_id=teacher.metadata["env_id"],
-        observation_space=teacher.observation_space,
+        game=game,
+        env_id=env_id,
+        observation_space=observation_space,
         action_space=action_space,
         algorithm="distill",
         outputs="logits",
         network_spec=network_spec,
-        hyperparameters=dataclasses.asdict(config) | {"teacher": teacher.metadata},
+        hyperparameters=dataclasses.asdict(config) | teacher_metadata,
         alpha=config.alpha,
         temperature=config.temperature,
-        demo_episode_ids=demo_episode_ids,
+        demo_episode_ids=demos.episode_ids,
         device=str(device),
     )
-    return policy, history
+    return TrainResult(
+        policy=policy,
+        metrics={
+            "epochs": len(history),
+            "frames": len(observations),
+            "wall_s": history[-1]["seconds"] if history else 0.0,
+            "best_test_accuracy": best_accuracy,
+        },
+        curve=history,
+        stopped=stopped,
+    )

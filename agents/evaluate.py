@@ -3,12 +3,12 @@
 - `evaluate_policy` runs a policy (anything with `act(batch_of_observations) -> actions`; a
   `Policy` is seeded with the evaluation seed first) for N whole episodes on the game's batched
   env (paper: 400 Apple episodes) and scores each episode with the game's `score(rewards, infos)`.
-- `summarize_episodes` does the same for recorded episodes given as per-episode rewards and
-  infos (the demonstrator's row, from demos).
+- `summarize_demonstrations` does the same for recorded episodes (`agents.demonstrations`: the
+  demonstrator's row), from the score each complete episode carries.
 - `CheckpointSelection` scores a trainer's policy every so many env steps and keeps the best
   (DDPG and GAIL use it).
 
-Both are generic over games: the score function and the info keys it needs come from
+All are generic over games: the score function and the info keys it needs come from
 `games.GAMES[name]` unless given, so the racer's score works the same way as Apple's.
 
 Episodes are spread evenly over the batched env's games (game i gets seed `seed + i`) so that
@@ -23,9 +23,11 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
+import gymnasium as gym
 import numpy as np
 
-from agents.envs import make_vector_env
+from agents.demonstrations import Demonstrations
+from agents.envs import VectorStepper, make_vector_env
 from agents.policy import Policy
 from games import GAMES
 
@@ -61,22 +63,10 @@ def summarize_scores(scores: Sequence[float]) -> ScoreSummary:
     )
 
 
-def summarize_episodes(
-    episode_rewards: Sequence[Sequence[float]],
-    episode_infos: Sequence[Sequence[Mapping[str, Any]]],
-    score: ScoreFunction,
-) -> ScoreSummary:
-    """The score table row of recorded episodes (rewards and infos per step, per episode)."""
-    if len(episode_rewards) != len(episode_infos):
-        raise ValueError(
-            f"{len(episode_rewards)} episodes of rewards but {len(episode_infos)} of infos"
-        )
-    return summarize_scores(
-        [
-            score(rewards, infos)
-            for rewards, infos in zip(episode_rewards, episode_infos, strict=True)
-        ]
-    )
+def summarize_demonstrations(demos: Demonstrations) -> ScoreSummary:
+    """The score table row of recorded episodes: those that ran to their end, each scored by the
+    game's `score` when it was recorded."""
+    return summarize_scores(demos.scores())
 
 
 def _info_of_game(infos: Mapping[str, Any], game: int, keys: Sequence[str]) -> dict[str, Any]:
@@ -105,22 +95,34 @@ def run_episodes(
     rewards: list[list[float]] = [[] for _ in range(num_envs)]
     infos: list[list[dict[str, Any]]] = [[] for _ in range(num_envs)]
     scores: list[float] = []
-    resetting = np.zeros(num_envs, dtype=bool)
-    observations, _ = envs.reset(seed=seed)
+    raw = _LastRewards(envs)
+    stepper = VectorStepper(raw)
+    observations = stepper.reset(seed=seed)
     while (quota > 0).any():
-        actions = np.asarray(actor.act(observations))
-        observations, step_rewards, terminations, truncations, step_infos = envs.step(actions)
-        recording = ~resetting & (quota > 0)
+        step = stepper.step(np.asarray(actor.act(observations)))
+        observations = step.obs
+        recording = step.valid & (quota > 0)
         for game in np.flatnonzero(recording):
-            rewards[game].append(float(step_rewards[game]))
-            infos[game].append(_info_of_game(step_infos, game, info_keys))
-        resetting = terminations | truncations
-        for game in np.flatnonzero(resetting & recording):
+            rewards[game].append(float(raw.rewards[game]))
+            infos[game].append(_info_of_game(step.infos, int(game), info_keys))
+        for game in np.flatnonzero((step.terminated | step.truncated) & recording):
             scores.append(float(score(rewards[game], infos[game])))
             rewards[game], infos[game] = [], []
             quota[game] -= 1
     envs.close()
     return scores
+
+
+class _LastRewards(gym.vector.VectorWrapper):
+    """Keeps the env's own rewards of the last step: the scores sum them as the env gives them
+    (the racer's float64 distances), where `VectorStepper` reports float32."""
+
+    rewards: np.ndarray
+
+    def step(self, actions: Any) -> Any:
+        result = super().step(actions)
+        self.rewards = np.asarray(result[1])
+        return result
 
 
 def evaluate_policy(
@@ -140,17 +142,20 @@ def evaluate_policy(
     `game` names an entry of `games.GAMES`, whose env id, score and info keys are used unless
     given (an env outside the registry, e.g. CartPole in tests, passes all three)."""
     spec = GAMES.get(game)
-    if spec is None and (env_id is None or score is None):
+    if spec is not None:
+        env_id, score = env_id or spec.env_id, score or spec.score
+        info_keys = spec.info_keys if info_keys is None else info_keys
+    if env_id is None or score is None:
         raise ValueError(
             f"unknown game {game!r} (known: {sorted(GAMES)}); pass env_id and score for an "
             "env outside the registry"
         )
     scores = run_episodes(
         actor,
-        env_id=env_id or spec.env_id,
+        env_id=env_id,
         num_episodes=num_episodes,
-        score=score or spec.score,
-        info_keys=info_keys if info_keys is not None else (spec.info_keys if spec else ()),
+        score=score,
+        info_keys=info_keys or (),
         num_envs=num_envs,
         seed=seed,
         env_kwargs=env_kwargs,

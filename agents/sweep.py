@@ -1,8 +1,8 @@
 """The α sweep of the paper's Fig. 4 and 6: one student per α, each evaluated, as a CSV and a PNG.
 
 For every α of the grid (α = 0, behaviour cloning, is always included: it is the BC reference
-line), a student is distilled from the same demos and teacher (`agents.distill`), saved as a
-policy file, and scored over `num_episodes` episodes (`agents.evaluate`). The results go to
+line), a student is distilled from the same demonstrations and teacher (`agents.distill`), saved
+as a policy file, and scored over `num_episodes` episodes (`agents.evaluate`). The results go to
 
 - `<name>.csv`: one row per α with the columns of `SWEEP_COLUMNS` (the paper's Max, Min,
   Average, Std, plus the student's test accuracy and training seconds);
@@ -29,7 +29,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
 import numpy as np  # noqa: E402
 
-from agents.distill import DistillConfig, distill  # noqa: E402
+from agents.demonstrations import Demonstrations  # noqa: E402
+from agents.distill import DistillConfig, train  # noqa: E402
 from agents.evaluate import evaluate_policy  # noqa: E402
 from agents.policy import Policy, save_policy  # noqa: E402
 
@@ -55,8 +56,7 @@ class SweepResult:
 
 
 def run_sweep(
-    observations: np.ndarray,
-    actions: np.ndarray,
+    demos: Demonstrations,
     teacher: Policy,
     alphas: Sequence[float],
     *,
@@ -65,7 +65,6 @@ def run_sweep(
     distill_config: DistillConfig | None = None,
     num_episodes: int = 400,
     name: str = "alpha-sweep",
-    demo_episode_ids: Sequence[str | int] = (),
     evaluation: Mapping[str, Any] | None = None,
 ) -> SweepResult:
     """Train and score one student per α (see the module docstring).
@@ -83,7 +82,8 @@ def run_sweep(
     students: dict[float, Policy] = {}
     for alpha in grid:
         config = dataclasses.replace(base_config, alpha=alpha)
-        student, history = distill(observations, actions, teacher, config, demo_episode_ids)
+        result = train(config, demos, teacher=teacher)
+        student, history = result.policy, result.curve
         policy_file = save_policy(student, out_dir / "students" / f"{name}-alpha-{alpha:.2f}.pt")
         summary = evaluate_policy(student, teacher.game, num_episodes, **dict(evaluation or {}))
         rows.append(
@@ -125,7 +125,8 @@ def plot_sweep(
     figure, axes = plt.subplots(figsize=(6, 4), dpi=100)
     axes.plot(alphas, averages, marker="o", color="black", label="hybrid student")
     axes.fill_between(alphas, averages - stds, averages + stds, color="black", alpha=0.1)
-    for (label, value), color in zip(references.items(), plt.cm.tab10.colors, strict=False):
+    colors = plt.cm.tab10.colors  # type: ignore[attr-defined]
+    for (label, value), color in zip(references.items(), colors, strict=False):
         axes.axhline(value, linestyle="--", color=color, label=f"{label} ({value:.2f})")
     axes.set_xlabel("trade-off α (0 = behaviour cloning, 1 = teacher only)")
     axes.set_ylabel("average score")

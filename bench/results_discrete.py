@@ -41,10 +41,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from agents.bot_demos import Demos, play_bot
+from agents.demonstrations import Demonstrations, record_bot
 from agents.distill import DistillConfig
 from agents.dqn import DQNConfig, apple_config, gopher_config, train
-from agents.evaluate import ScoreSummary, evaluate_policy, summarize_episodes
+from agents.evaluate import ScoreSummary, evaluate_policy, summarize_demonstrations
 from agents.policy import Policy, save_policy
 from agents.sweep import run_sweep, smallest_alpha_beating
 from bench.doc_sections import replace_section
@@ -131,41 +131,41 @@ def teacher_temperature(teacher: Policy, observations: np.ndarray) -> float:
     return float(gaps.median()) / 5.0
 
 
-def demos_on_agent_steps(reproduction: Reproduction, num_steps: int, seed: int) -> Demos:
+def demos_on_agent_steps(reproduction: Reproduction, num_steps: int, seed: int) -> Demonstrations:
     """The bot's demos as the agent env sees them (Gopher: played at 60 frames/s, blocked)."""
     spec = GAMES[reproduction.game]
     if reproduction.game != "gopher":
-        return play_bot(spec, reproduction.bot, num_frames=num_steps, seed=seed)
-    frames = play_bot(
+        return record_bot(spec, reproduction.bot, num_steps=num_steps, seed=seed)
+    frames = record_bot(
         spec,
         reproduction.bot,
-        num_frames=num_steps * gopher.AGENT_FRAME_SKIP,
+        num_steps=num_steps * gopher.AGENT_FRAME_SKIP,
         seed=seed,
         make_env=spec.make_play_env,
     )
-    observations, actions, episode_of_frame = [], [], []
-    for episode in range(len(frames.episode_ids)):
-        in_episode = frames.episode_of_frame == episode
-        rewards = frames.episode_rewards[episode]
-        ends = np.zeros(len(rewards), dtype=bool)
-        # The blocking reads N + 1 observations; the last one (never a training state) repeats.
-        episode_observations = frames.observations[in_episode]
+    episodes = []
+    for episode in frames:
         steps = gopher.demo_to_agent_steps(
-            np.concatenate([episode_observations, episode_observations[-1:]]),
-            frames.actions[in_episode].astype(np.int64),
-            rewards,
-            ends,
-            ends,
+            episode.observations,
+            episode.actions.astype(np.int64),
+            episode.rewards,
+            episode.terminations,
+            episode.truncations,
         )
-        observations.append(steps.observations[:-1])
-        actions.append(steps.actions)
-        episode_of_frame.append(np.full(len(steps.actions), episode))
-    return dataclasses.replace(
-        frames,
-        observations=np.concatenate(observations),
-        actions=np.concatenate(actions),
-        episode_of_frame=np.concatenate(episode_of_frame),
-    )
+        # The per-frame infos do not survive the blocking; the episode's score does.
+        episodes.append(
+            dataclasses.replace(
+                episode,
+                observations=steps.observations,
+                actions=steps.actions,
+                rewards=steps.rewards,
+                terminations=steps.terminations,
+                truncations=steps.truncations,
+                infos=(),
+                metadata={**episode.metadata, "frame_skip": gopher.AGENT_FRAME_SKIP},
+            )
+        )
+    return Demonstrations(tuple(episodes))
 
 
 def demonstrator_summary(reproduction: Reproduction, seed: int) -> ScoreSummary:
@@ -173,10 +173,10 @@ def demonstrator_summary(reproduction: Reproduction, seed: int) -> ScoreSummary:
     make_env: Callable[[], gym.Env] | None = (
         spec.make_play_env if reproduction.game == "gopher" else None
     )
-    episodes = play_bot(
+    episodes = record_bot(
         spec, reproduction.bot, num_episodes=reproduction.episodes, seed=seed, make_env=make_env
     )
-    return summarize_episodes(*episodes.complete_episodes(), spec.score)
+    return summarize_demonstrations(episodes)
 
 
 def _table_row(label: str, summary: ScoreSummary | dict[str, Any]) -> str:
@@ -206,11 +206,10 @@ def reproduce(reproduction: Reproduction, figures: Path) -> str:
     dqn = evaluate_policy(teacher, reproduction.game, reproduction.episodes, **evaluation)
     print(f"demonstrator {demonstrator}\nDQN {dqn}", flush=True)
 
-    temperature = teacher_temperature(teacher, demos.observations)
+    temperature = teacher_temperature(teacher, demos.transitions().observations)
     distill_config = dataclasses.replace(reproduction.distill, temperature=temperature)
     sweep = run_sweep(
-        demos.observations,
-        demos.actions,
+        demos,
         teacher,
         reproduction.alphas,
         out_dir=out_dir,
@@ -218,7 +217,6 @@ def reproduce(reproduction: Reproduction, figures: Path) -> str:
         distill_config=distill_config,
         num_episodes=reproduction.episodes,
         name=f"{reproduction.game}-alpha-sweep",
-        demo_episode_ids=demos.episode_ids,
         evaluation=evaluation,
     )
     figures.mkdir(parents=True, exist_ok=True)
@@ -264,7 +262,7 @@ def reproduce(reproduction: Reproduction, figures: Path) -> str:
         "",
         f"α sweep ([CSV](results/{Path(csv_copy).name}), plot below); students: "
         f"{', '.join(f'{key}={value}' for key, value in _student_settings(distill_config))}; "
-        f"{len(demos.actions):,} demo steps in {len(demos.episode_ids)} episodes.",
+        f"{demos.num_steps:,} demo steps in {len(demos)} episodes.",
         "",
         "| α | Max | Min | Average | Std | best test accuracy | train s |",
         "|---|---|---|---|---|---|---|",

@@ -35,10 +35,11 @@ import torch
 from stable_baselines3 import DQN as SB3DQN
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from agents.bot_demos import play_bot
-from agents.distill import DistillConfig, distill
+from agents import distill
+from agents.demonstrations import record_bot
+from agents.distill import DistillConfig
 from agents.dqn import DQNConfig, apple_config, train
-from agents.evaluate import evaluate_policy, summarize_episodes
+from agents.evaluate import evaluate_policy, summarize_demonstrations
 from agents.policy import Policy
 from agents.training import Progress
 from bench.doc_sections import replace_section
@@ -182,18 +183,15 @@ def time_to_target(target: float, seed: int) -> dict[str, float]:
 
 
 def student_seconds(seed: int) -> float:
-    demos = play_bot(GAMES["apple"], "humanlike", num_frames=16_000, seed=seed)
+    demos = record_bot(GAMES["apple"], "humanlike", num_steps=16_000, seed=seed)
     teacher_config = apple_config(
         num_envs=16, total_steps=20_000, learning_starts=1_000, device="cpu"
     )
     teacher = train(teacher_config).policy
-    _, history = distill(
-        demos.observations,
-        demos.actions,
-        teacher,
-        DistillConfig(alpha=0.93, seed=seed, device="cpu"),
+    result = distill.train(
+        DistillConfig(alpha=0.93, seed=seed, device="cpu"), demos, teacher=teacher
     )
-    return history[-1]["seconds"]
+    return result.curve[-1]["seconds"]
 
 
 def main() -> None:
@@ -215,8 +213,8 @@ def main() -> None:
             sb3.append(run_sb3(seed=repeat))
         print(f"repeat {repeat}: ours {ours[-1:]} SB3 {sb3[-1:]}", flush=True)
 
-    bot = play_bot(GAMES["apple"], "humanlike", num_episodes=100, seed=10_000)
-    bot_average = summarize_episodes(*bot.complete_episodes(), GAMES["apple"].score).average
+    bot = record_bot(GAMES["apple"], "humanlike", num_episodes=100, seed=10_000)
+    bot_average = summarize_demonstrations(bot).average
     target = TARGET_FACTOR * bot_average
     reach = [time_to_target(target, seed=repeat) for repeat in range(arguments.repeats)]
     print(f"time to {target:.2f}: {reach}", flush=True)

@@ -1,8 +1,9 @@
-"""The hybrid student's loss L_mix and its training loop (agents.distill)."""
+"""The hybrid student's loss L_mix and its training loop (agents.distill), stopped and resumed."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,9 +11,12 @@ import torch
 import torch.nn.functional as F
 from gymnasium import spaces
 
-from agents.distill import DistillConfig, distill, mixed_loss, split_demo_frames
+from agents.demonstrations import Demonstrations, Episode, record_bot
+from agents.distill import DistillConfig, mixed_loss, split_demo_frames, train
 from agents.networks import build_network, mlp_spec
 from agents.policy import Policy, make_policy
+from agents.training import Checkpoint, Progress
+from games import GAMES
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -87,6 +91,24 @@ def test_bad_temperature_is_rejected(temperature: float) -> None:
         DistillConfig(temperature=temperature)
 
 
+def _demonstrations(
+    observations: np.ndarray, actions: np.ndarray, game: str = "toy"
+) -> Demonstrations:
+    """One episode of these frames (its final observation repeats the last one)."""
+    steps = len(actions)
+    episode = Episode(
+        id="a",
+        game=game,
+        source="human",
+        observations=np.concatenate([observations, observations[-1:]]),
+        actions=actions,
+        rewards=np.zeros(steps),
+        terminations=np.zeros(steps, dtype=bool),
+        truncations=np.arange(steps) == steps - 1,
+    )
+    return Demonstrations((episode,))
+
+
 def _toy_demos(frames: int = 960) -> tuple[np.ndarray, np.ndarray, Policy]:
     """Demos where the human's action is the quadrant of (x, y), and a random teacher."""
     rng = np.random.default_rng(0)
@@ -114,7 +136,8 @@ def test_training_leaves_the_teacher_untouched_and_keeps_best_checkpoint() -> No
     config = DistillConfig(
         alpha=0.0, epochs=8, learning_rate=3e-3, hidden_sizes=(32,), device="cpu"
     )
-    student, history = distill(observations, actions, teacher, config, demo_episode_ids=["a"])
+    result = train(config, _demonstrations(observations, actions), teacher=teacher)
+    student, history = result.policy, result.curve
 
     for name, tensor in teacher.network.state_dict().items():
         torch.testing.assert_close(tensor, before[name])
@@ -140,7 +163,8 @@ def test_alpha_one_student_follows_the_teacher_not_the_human() -> None:
     config = DistillConfig(
         alpha=1.0, temperature=0.05, epochs=8, learning_rate=3e-3, hidden_sizes=(32,), device="cpu"
     )
-    student, history = distill(observations, actions, teacher, config)
+    result = train(config, _demonstrations(observations, actions), teacher=teacher)
+    student, history = result.policy, result.curve
     teacher_actions = teacher.act(observations)
     student_actions = student.outputs(observations).argmax(dim=1).numpy()
     assert np.mean(student_actions == teacher_actions) > 0.8
@@ -155,9 +179,82 @@ def test_split_matches_paper_sizes() -> None:
 
 def test_mismatched_demos_are_rejected() -> None:
     observations, actions, teacher = _toy_demos(200)
+    config = DistillConfig(epochs=1, device="cpu")
     with pytest.raises(ValueError, match="one action per observation"):
-        distill(observations, actions[:-1], teacher, DistillConfig(epochs=1, device="cpu"))
+        train(
+            config, _demonstrations(observations, np.stack([actions, actions], 1)), teacher=teacher
+        )
     with pytest.raises(ValueError, match="the teacher reads"):
-        distill(observations[:, :3], actions, teacher, DistillConfig(epochs=1, device="cpu"))
+        train(config, _demonstrations(observations[:, :3], actions), teacher=teacher)
     with pytest.raises(ValueError, match="demo actions must lie in"):
-        distill(observations, actions + 10, teacher, DistillConfig(epochs=1, device="cpu"))
+        train(config, _demonstrations(observations, actions + 10), teacher=teacher)
+    with pytest.raises(ValueError, match="needs a teacher"):
+        train(
+            DistillConfig(alpha=0.5, epochs=1, device="cpu"), _demonstrations(observations, actions)
+        )
+
+
+def test_behaviour_cloning_needs_no_teacher() -> None:
+    demos = record_bot(GAMES["apple"], "humanlike", num_steps=1_000, seed=0)
+    config = DistillConfig(alpha=0.0, epochs=2, hidden_sizes=(16,), device="cpu")
+    result = train(config, demos)
+    student = result.policy
+    assert (student.game, student.metadata["env_id"]) == ("apple", "humanlike/Apple-v0")
+    assert student.action_space == spaces.Discrete(9)
+    assert "teacher" not in student.metadata["hyperparameters"]
+    assert student.metadata["demo_episode_ids"] == demos.episode_ids
+    assert all(math.isnan(row["teacher_agreement"]) for row in result.curve)
+
+
+def _toy_run(**overrides: object) -> DistillConfig:
+    settings: dict = {"alpha": 0.5, "epochs": 5, "hidden_sizes": (16,), "device": "cpu"}
+    return DistillConfig(**{**settings, **overrides})
+
+
+def test_progress_is_reported_per_epoch() -> None:
+    observations, actions, teacher = _toy_demos(200)
+    seen: list[Progress] = []
+    result = train(
+        _toy_run(epochs=3),
+        _demonstrations(observations, actions),
+        teacher=teacher,
+        progress=seen.append,
+    )
+    assert [(report.done, report.total, report.unit) for report in seen] == [
+        (1, 3, "epochs"),
+        (2, 3, "epochs"),
+        (3, 3, "epochs"),
+    ]
+    assert [report.point for report in seen] == result.curve
+
+
+def test_a_stopped_run_resumed_from_its_checkpoint_ends_as_an_uninterrupted_run(
+    tmp_path: Path,
+) -> None:
+    observations, actions, teacher = _toy_demos(400)
+    demos, config = _demonstrations(observations, actions), _toy_run()
+    uninterrupted = train(config, demos, teacher=teacher)
+
+    epochs = iter(range(100))
+    first = train(
+        config,
+        demos,
+        teacher=teacher,
+        should_stop=lambda: next(epochs) == 1,
+        checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0),
+    )
+    assert first.stopped and len(first.curve) == 2
+    resumed = train(
+        config, demos, teacher=teacher, checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0)
+    )
+
+    assert not resumed.stopped
+    expected = uninterrupted.policy.network.state_dict()
+    weights = resumed.policy.network.state_dict()
+    assert weights.keys() == expected.keys()
+    assert all(torch.equal(weights[name], expected[name]) for name in expected)
+
+    def without_seconds(curve: list[dict[str, float]]) -> list[dict[str, float]]:
+        return [{k: v for k, v in row.items() if k != "seconds"} for row in curve]
+
+    assert without_seconds(resumed.curve) == without_seconds(uninterrupted.curve)

@@ -1,4 +1,4 @@
-"""Score tables (agents.evaluate) and bot demonstrations (agents.bot_demos)."""
+"""Score tables (agents.evaluate) of live policies and of recorded bot demonstrations."""
 
 from __future__ import annotations
 
@@ -6,8 +6,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from agents.bot_demos import play_bot
-from agents.evaluate import evaluate_policy, run_episodes, summarize_episodes, summarize_scores
+from agents.demonstrations import record_bot
+from agents.evaluate import (
+    evaluate_policy,
+    run_episodes,
+    summarize_demonstrations,
+    summarize_scores,
+)
 from games import GAMES, apple
 
 
@@ -80,28 +85,45 @@ def test_apple_evaluation_equals_the_recorded_bot_episodes() -> None:
     """Scoring a policy live and scoring recorded episodes agree: the observation version of the
     optimal bot, evaluated on seed 0's first episodes, scores what the recorded bot scored."""
     live = evaluate_policy(ObservationOptimalApple(), "apple", num_episodes=3, num_envs=1)
-    demos = play_bot(GAMES["apple"], "optimal", num_episodes=3, seed=0)
-    recorded = summarize_episodes(*demos.complete_episodes(), GAMES["apple"].score)
+    demos = record_bot(GAMES["apple"], "optimal", num_episodes=3, seed=0)
+    recorded = summarize_demonstrations(demos)
     assert live == recorded
     assert recorded.average > 20  # the optimal bot collects many apples in 30 s
 
 
-def test_bot_demos_are_cut_at_the_frame_budget() -> None:
-    demos = play_bot(GAMES["apple"], "humanlike", num_frames=2_000, seed=3)
-    assert demos.observations.shape == (2_000, 8) and demos.actions.shape == (2_000,)
-    assert len(demos.episode_ids) == 3 and demos.episode_complete == [True, True, False]
-    assert np.bincount(demos.episode_of_frame).tolist() == [900, 900, 200]
-    assert set(np.unique(demos.actions)) <= set(range(9)) and len(np.unique(demos.actions)) > 3
-    rewards, _ = demos.complete_episodes()
-    assert len(rewards) == 2
+def test_bot_demos_are_cut_at_the_step_budget_and_only_whole_episodes_are_scored() -> None:
+    demos = record_bot(GAMES["apple"], "humanlike", num_steps=2_000, seed=3)
+    frames = demos.transitions()
+    assert frames.observations.shape == (2_000, 8) and frames.actions.shape == (2_000,)
+    assert len(demos.episode_ids) == 3 and [e.complete for e in demos] == [True, True, False]
+    assert np.bincount(frames.episode_index).tolist() == [900, 900, 200]
+    assert set(np.unique(frames.actions)) <= set(range(9)) and len(np.unique(frames.actions)) > 3
+    assert summarize_demonstrations(demos).episodes == 2
+
+
+def test_the_racer_is_scored_on_its_own_float64_distances() -> None:
+    spec = GAMES["racer"]
+
+    class Straight:
+        def act(self, observations: np.ndarray) -> np.ndarray:
+            return np.tile(np.array([0.0, 1.0], dtype=np.float32), (len(observations), 1))
+
+    (live,) = run_episodes(Straight(), spec.env_id, 1, spec.score, spec.info_keys, num_envs=1)
+    env = gym.make(spec.env_id)
+    env.reset(seed=0)
+    rewards, infos, done = [], [], False
+    while not done:
+        _, reward, terminated, truncated, info = env.step(np.array([0.0, 1.0], dtype=np.float32))
+        rewards.append(float(reward))
+        infos.append({key: info[key] for key in spec.info_keys})
+        done = terminated or truncated
+    assert live == spec.score(rewards, infos)
 
 
 def test_bad_requests_are_rejected() -> None:
     with pytest.raises(ValueError, match="unknown game 'chess'"):
         evaluate_policy(ConstantActor(0), "chess", 1)
-    with pytest.raises(ValueError, match="2 episodes of rewards but 1 of infos"):
-        summarize_episodes([[1.0], [0.0]], [[{}]], GAMES["apple"].score)
     with pytest.raises(ValueError, match="has no bot 'perfect'"):
-        play_bot(GAMES["apple"], "perfect", num_frames=10)
+        record_bot(GAMES["apple"], "perfect", num_steps=10)
     with pytest.raises(ValueError, match="exactly one of"):
-        play_bot(GAMES["apple"], "optimal", num_frames=10, num_episodes=1)
+        record_bot(GAMES["apple"], "optimal", num_steps=10, num_episodes=1)

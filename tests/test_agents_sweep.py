@@ -10,6 +10,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 
+from agents.demonstrations import Demonstrations, Episode
 from agents.distill import DistillConfig
 from agents.networks import build_network, spec_for_observations
 from agents.policy import load_policy, make_policy
@@ -39,9 +40,22 @@ def test_tiny_sweep_writes_csv_png_and_students(tmp_path: Path) -> None:
         network_spec=spec,
         hyperparameters={},
     )
+    demos = Demonstrations(
+        (
+            Episode(
+                id="demo",
+                game="cartpole",
+                source="human",
+                observations=np.concatenate([observations, observations[-1:]]),
+                actions=actions,
+                rewards=np.ones(len(actions)),
+                terminations=np.arange(len(actions)) == len(actions) - 1,
+                truncations=np.zeros(len(actions), dtype=bool),
+            ),
+        )
+    )
     result = run_sweep(
-        observations,
-        actions,
+        demos,
         teacher,
         alphas=[1.0],
         out_dir=tmp_path,
@@ -63,6 +77,7 @@ def test_tiny_sweep_writes_csv_png_and_students(tmp_path: Path) -> None:
         assert float(row["std"]) >= 0 and 0 <= float(row["test_accuracy"]) <= 1
         student = load_policy(tmp_path / row["policy_file"], game="cartpole")
         assert student.metadata["alpha"] == float(row["alpha"])
+        assert student.metadata["demo_episode_ids"] == ["demo"]
 
     assert result.png_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     image = matplotlib.image.imread(result.png_path)
@@ -84,4 +99,4 @@ def test_smallest_alpha_beating_the_demonstrator() -> None:
 
 def test_empty_grid_is_rejected(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="grid is empty"):
-        run_sweep(np.zeros((4, 4)), np.zeros(4), None, [], out_dir=tmp_path, references={})  # type: ignore[arg-type]
+        run_sweep(None, None, [], out_dir=tmp_path, references={})  # type: ignore[arg-type]
