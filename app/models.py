@@ -1,6 +1,6 @@
 """The data model of the whole product (SQLAlchemy 2.0 typed declarative models).
 
-Tables, by the data flow of DESIGN.md:
+Tables, in the order the data flows (play, train, judge; see docs/architecture.md):
 
 - Accounts: `users` (admins and experimenters; participants are not users).
 - Play and recording: `participants` (anonymous people who consent and play), `episodes` (one

@@ -34,9 +34,9 @@ import traceback
 import uuid
 from datetime import timedelta
 from types import FrameType
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import and_, select, update
+from sqlalchemy import CursorResult, Result, and_, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -46,6 +46,12 @@ from app.models import Job, JobStatus, utcnow
 from app.settings import Settings
 
 log = logging.getLogger(__name__)
+
+
+def _rowcount(result: Result[*tuple[Any, ...]]) -> int:
+    """The rows an UPDATE matched: a DML statement's result is a `CursorResult`, though
+    `Session.execute` is typed as returning a plain `Result`."""
+    return cast(CursorResult[*tuple[Any, ...]], result).rowcount
 
 
 def default_worker_id() -> str:
@@ -77,7 +83,7 @@ class _Heartbeat(threading.Thread):
             values["progress"] = progress
         with self.worker.session_factory() as session:
             owned = self.worker._owned(Job.id == self.job_id)
-            claimed = session.execute(update(Job).where(owned).values(**values)).rowcount
+            claimed = _rowcount(session.execute(update(Job).where(owned).values(**values)))
             cancel = session.scalar(select(Job.cancel_requested).where(Job.id == self.job_id))
             session.commit()
         if not claimed:
@@ -113,18 +119,22 @@ class Worker:
         cutoff = utcnow() - timedelta(seconds=self.settings.worker_stale_s)
         stale = (Job.status == JobStatus.RUNNING) & (Job.heartbeat_at < cutoff)
         with self.session_factory() as session:
-            failed = session.execute(
-                update(Job)
-                .where(stale, Job.attempts >= Job.max_attempts)
-                .values(
-                    status=JobStatus.FAILED,
-                    finished_at=utcnow(),
-                    error="its worker stopped responding on every attempt",
+            failed = _rowcount(
+                session.execute(
+                    update(Job)
+                    .where(stale, Job.attempts >= Job.max_attempts)
+                    .values(
+                        status=JobStatus.FAILED,
+                        finished_at=utcnow(),
+                        error="its worker stopped responding on every attempt",
+                    )
                 )
-            ).rowcount
-            requeued = session.execute(
-                update(Job).where(stale).values(status=JobStatus.QUEUED, claimed_by=None)
-            ).rowcount
+            )
+            requeued = _rowcount(
+                session.execute(
+                    update(Job).where(stale).values(status=JobStatus.QUEUED, claimed_by=None)
+                )
+            )
             session.commit()
         if failed or requeued:
             log.warning("stale jobs: %d requeued, %d failed", requeued, failed)
@@ -160,11 +170,13 @@ class Worker:
 
     def _finish(self, job_id: int, status: JobStatus, **values: Any) -> bool:
         with self.session_factory() as session:
-            done = session.execute(
-                update(Job)
-                .where(self._owned(Job.id == job_id))
-                .values(status=status, heartbeat_at=utcnow(), **values)
-            ).rowcount
+            done = _rowcount(
+                session.execute(
+                    update(Job)
+                    .where(self._owned(Job.id == job_id))
+                    .values(status=status, heartbeat_at=utcnow(), **values)
+                )
+            )
             session.commit()
         if not done:
             log.warning("job %s was taken from this worker; its outcome is dropped", job_id)

@@ -27,10 +27,10 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
-from sqlalchemy import insert, select, update
+from sqlalchemy import Table, insert, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -42,6 +42,11 @@ log = logging.getLogger(__name__)
 
 FLUSH_INTERVAL_S = 0.25
 MAX_RETRY_PAUSE_S = 2.0
+
+# The tables of the hot path, for Core statements (a mapped class's `__table__` is typed as any
+# FromClause; these are Tables).
+_STEPS = cast(Table, Step.__table__)
+_EPISODES = cast(Table, Episode.__table__)
 
 
 @dataclass(frozen=True)
@@ -244,15 +249,14 @@ class Recorder:
                 # Core statements on the session's connection: the ORM's bulk insert and update
                 # paths cost several times more CPU per row, taken from the event loop's GIL.
                 connection = session.connection()
-                connection.execute(insert(Step.__table__), [_step_row(op) for op in steps])
+                connection.execute(insert(_STEPS), [_step_row(op) for op in steps])
                 counts: dict[str, int] = {}
                 for op in steps:
                     counts[op.episode_id] = max(counts.get(op.episode_id, 0), op.step.index + 1)
-                episodes = Episode.__table__
                 for episode_id, count in counts.items():
                     connection.execute(
-                        update(episodes)
-                        .where(episodes.c.id == episode_id, episodes.c.steps < count)
+                        update(_EPISODES)
+                        .where(_EPISODES.c.id == episode_id, _EPISODES.c.steps < count)
                         .values(steps=count)
                     )
             if events:

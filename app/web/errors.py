@@ -13,6 +13,7 @@ accepts `text/html`) gets a small HTML error page, and a 401 there becomes a 303
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from typing import Any
 from urllib.parse import quote
 
@@ -76,7 +77,7 @@ def _respond(
     status_code: int,
     code: str,
     message: str,
-    headers: dict[str, str] | None = None,
+    headers: Mapping[str, str] | None = None,
     **extra: Any,
 ) -> Response:
     if wants_html(request):
