@@ -1,9 +1,12 @@
 """Demonstration datasets: select recorded episodes and export them to Minari or `.npz`.
 
 `select_episodes` picks episodes by game, source (human, bot, policy), status, start dates,
-participants or ids. `load_demos` reads their steps back into `Demo`s following the Minari
-dataset standard: an episode of N steps has N+1 observations, terminations and truncations are
-kept apart, and the seed stays with the episode.
+participants or ids. `load_demos` reads their steps back into `agents.demonstrations.Episode`s,
+the Minari-like type every learner reads: an episode of N steps has N+1 observations,
+terminations and truncations are kept apart, and the seed and score stay with the episode; its
+`metadata` holds the status and participant, its `extras` the client's input ids, the frame seqs
+those inputs were made on and the steps' wall times. `load_demonstrations` gives a selection as
+one `agents.demonstrations.Demonstrations`, the set a trainer takes.
 
 An episode that ended early without its final observation (its server died: `interrupted`)
 keeps N-1 of its N stored steps, the N-th step's observation becoming the final one; an episode
@@ -12,10 +15,10 @@ that step marked truncated, since it was cut short from outside.
 
 Exports:
 
-- `export_minari(demos, out_dir)` builds a Minari dataset `humanlike/{game}-{source}-v0` under
+- `export_minari(episodes, out_dir)` builds a Minari dataset `humanlike/{game}-{source}-v0` under
   `out_dir` (Minari's `MINARI_DATASETS_PATH`) from in-memory episode buffers; episode metadata
   carry the seed and the HumanLike episode id, source, status and participant.
-- `export_npz(demos, path)` writes one compressed `.npz`; its arrays are listed in `NPZ_ARRAYS`.
+- `export_npz(episodes, path)` writes one compressed `.npz`; its arrays are listed in `NPZ_ARRAYS`.
 """
 
 from __future__ import annotations
@@ -25,7 +28,6 @@ import threading
 import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -35,6 +37,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from agents import demonstrations
+from agents.demonstrations import Demonstrations
 from app.models import Episode, EpisodeSource, EpisodeStatus, Step
 from games import GAMES
 
@@ -58,29 +62,6 @@ NPZ_ARRAYS = {
 
 class DemoError(ValueError):
     """The export cannot be made as asked (no such game, nothing selected, bad output path)."""
-
-
-@dataclass(frozen=True)
-class Demo:
-    episode_id: str
-    game: str
-    source: str
-    status: str
-    seed: int | None
-    participant_id: int | None
-    score: float | None
-    observations: np.ndarray
-    """N+1 observations."""
-    actions: np.ndarray
-    rewards: np.ndarray
-    terminations: np.ndarray
-    truncations: np.ndarray
-    input_ids: np.ndarray
-    seen_seqs: np.ndarray
-    wall_times: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.rewards)
 
 
 def select_episodes(
@@ -121,8 +102,8 @@ def _enum(enum_class: type[EpisodeSource] | type[EpisodeStatus], value: str) -> 
         raise DemoError(f"unknown {enum_class.__name__} {value!r}; known: {known}") from None
 
 
-def load_demo(session: Session, episode: Episode) -> Demo | None:
-    """The episode's steps as arrays (None when fewer than one step survives)."""
+def load_demo(session: Session, episode: Episode) -> demonstrations.Episode | None:
+    """The episode's steps (None when fewer than one step survives)."""
     rows = session.execute(
         select(
             Step.observation,
@@ -133,6 +114,7 @@ def load_demo(session: Session, episode: Episode) -> Demo | None:
             Step.input_id,
             Step.seen_seq,
             Step.wall_time,
+            Step.info,
         )
         .where(Step.episode_id == episode.id)
         .order_by(Step.index)
@@ -157,28 +139,48 @@ def load_demo(session: Session, episode: Episode) -> Demo | None:
     truncations = np.array([row.truncated for row in rows], dtype=bool)
     if not (terminations[-1] or truncations[-1]):
         truncations[-1] = True
-    return Demo(
-        episode_id=episode.id,
+    spec = GAMES.get(episode.game)
+    info_keys = spec.info_keys if spec is not None else ()
+    infos = (
+        tuple({key: row.info[key] for key in info_keys if key in row.info} for row in rows)
+        if info_keys
+        else ()
+    )
+    return demonstrations.Episode(
+        id=episode.id,
         game=episode.game,
         source=episode.source.value,
-        status=episode.status.value,
-        seed=episode.seed,
-        participant_id=episode.participant_id,
-        score=episode.score,
         observations=observations,
         actions=np.asarray([row.action for row in rows]),
         rewards=np.array([row.reward for row in rows], dtype=np.float64),
         terminations=terminations,
         truncations=truncations,
-        input_ids=np.array([row.input_id or 0 for row in rows], dtype=np.int64),
-        seen_seqs=np.array([row.seen_seq or 0 for row in rows], dtype=np.int64),
-        wall_times=np.array([row.wall_time for row in rows], dtype=np.float64),
+        seed=episode.seed,
+        score=episode.score,
+        infos=infos,
+        extras={
+            "input_ids": np.array([row.input_id or 0 for row in rows], dtype=np.int64),
+            "seen_seqs": np.array([row.seen_seq or 0 for row in rows], dtype=np.int64),
+            "wall_times": np.array([row.wall_time for row in rows], dtype=np.float64),
+        },
+        metadata={"status": episode.status.value, "participant_id": episode.participant_id},
     )
 
 
-def load_demos(session: Session, episodes: Sequence[Episode]) -> list[Demo]:
-    demos = [load_demo(session, episode) for episode in episodes]
-    return [demo for demo in demos if demo is not None]
+def load_demos(session: Session, episodes: Sequence[Episode]) -> list[demonstrations.Episode]:
+    """The episodes that have steps to learn from, in the order given."""
+    loaded = [load_demo(session, episode) for episode in episodes]
+    return [episode for episode in loaded if episode is not None]
+
+
+def load_demonstrations(session: Session, episodes: Sequence[Episode]) -> Demonstrations:
+    """A selection (`select_episodes`) as the demonstrations a trainer takes."""
+    loaded = load_demos(session, episodes)
+    _single_game(loaded)
+    try:
+        return Demonstrations(tuple(loaded))
+    except ValueError as error:
+        raise DemoError(str(error)) from None
 
 
 def _spaces(game: str) -> tuple[gym.Space, gym.Space]:
@@ -189,39 +191,63 @@ def _spaces(game: str) -> tuple[gym.Space, gym.Space]:
         env.close()
 
 
-def _single_game(demos: Sequence[Demo]) -> str:
-    if not demos:
+def _single_game(episodes: Sequence[demonstrations.Episode]) -> str:
+    if not episodes:
         raise DemoError("no episode matches the selection")
-    games = {demo.game for demo in demos}
+    games = {episode.game for episode in episodes}
     if len(games) != 1:
         raise DemoError(f"an export holds one game; the selection has {sorted(games)}")
     return games.pop()
 
 
-def export_npz(demos: Sequence[Demo], path: Path) -> Path:
-    """Write `demos` to one compressed `.npz` (see `NPZ_ARRAYS`); returns the path."""
-    _single_game(demos)
+def _extra(episode: demonstrations.Episode, name: str) -> np.ndarray:
+    """A recorded extra; episodes not played through the service (bot and policy rollouts made
+    in-process) have none: 0 for ids and seqs, NaN for wall times."""
+    if name in episode.extras:
+        return np.asarray(episode.extras[name])
+    if name == "wall_times":
+        return np.full(len(episode), np.nan)
+    return np.zeros(len(episode), dtype=np.int64)
+
+
+def _status(episode: demonstrations.Episode) -> str:
+    return str(episode.metadata.get("status", ""))
+
+
+def _participant(episode: demonstrations.Episode) -> int:
+    participant = episode.metadata.get("participant_id")
+    return -1 if participant is None else int(participant)
+
+
+def export_npz(episodes: Sequence[demonstrations.Episode], path: Path) -> Path:
+    """Write `episodes` to one compressed `.npz` (see `NPZ_ARRAYS`); returns the path."""
+    game = _single_game(episodes)
     if path.suffix != ".npz":
         path = path.with_name(path.name + ".npz")
     path.parent.mkdir(parents=True, exist_ok=True)
-    _, action_space = _spaces(demos[0].game)
+    _, action_space = _spaces(game)
     np.savez_compressed(
         path,
-        observations=np.concatenate([demo.observations for demo in demos]),
-        actions=np.concatenate([demo.actions for demo in demos]).astype(action_space.dtype),
-        rewards=np.concatenate([demo.rewards for demo in demos]),
-        terminations=np.concatenate([demo.terminations for demo in demos]),
-        truncations=np.concatenate([demo.truncations for demo in demos]),
-        input_ids=np.concatenate([demo.input_ids for demo in demos]),
-        seen_seqs=np.concatenate([demo.seen_seqs for demo in demos]),
-        wall_times=np.concatenate([demo.wall_times for demo in demos]),
-        episode_lengths=np.array([len(demo) for demo in demos], dtype=np.int64),
-        episode_ids=np.array([demo.episode_id for demo in demos]),
-        seeds=np.array([-1 if demo.seed is None else demo.seed for demo in demos], dtype=np.int64),
-        sources=np.array([demo.source for demo in demos]),
-        statuses=np.array([demo.status for demo in demos]),
+        observations=np.concatenate([episode.observations for episode in episodes]),
+        actions=np.concatenate([episode.actions for episode in episodes]).astype(
+            action_space.dtype
+        ),
+        rewards=np.concatenate([episode.rewards for episode in episodes]),
+        terminations=np.concatenate([episode.terminations for episode in episodes]),
+        truncations=np.concatenate([episode.truncations for episode in episodes]),
+        input_ids=np.concatenate([_extra(episode, "input_ids") for episode in episodes]),
+        seen_seqs=np.concatenate([_extra(episode, "seen_seqs") for episode in episodes]),
+        wall_times=np.concatenate([_extra(episode, "wall_times") for episode in episodes]),
+        episode_lengths=np.array([len(episode) for episode in episodes], dtype=np.int64),
+        episode_ids=np.array([episode.id for episode in episodes]),
+        seeds=np.array(
+            [-1 if episode.seed is None else episode.seed for episode in episodes], dtype=np.int64
+        ),
+        sources=np.array([episode.source for episode in episodes]),
+        statuses=np.array([_status(episode) for episode in episodes]),
         scores=np.array(
-            [np.nan if demo.score is None else demo.score for demo in demos], dtype=np.float64
+            [np.nan if episode.score is None else episode.score for episode in episodes],
+            dtype=np.float64,
         ),
     )
     return path
@@ -250,30 +276,30 @@ def minari_dataset_id(game: str, sources: Sequence[str]) -> str:
     return f"humanlike/{game}-{label}-v0"
 
 
-def export_minari(demos: Sequence[Demo], out_dir: Path) -> str:
-    """Build a Minari dataset of `demos` under `out_dir`; returns its dataset id.
+def export_minari(episodes: Sequence[demonstrations.Episode], out_dir: Path) -> str:
+    """Build a Minari dataset of `episodes` under `out_dir`; returns its dataset id.
 
     Load it with `MINARI_DATASETS_PATH=out_dir` and `minari.load_dataset(dataset_id)`.
     """
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    game = _single_game(demos)
+    game = _single_game(episodes)
     spec = GAMES[game]
-    sources = sorted({demo.source for demo in demos})
+    sources = sorted({episode.source for episode in episodes})
     dataset_id = minari_dataset_id(game, sources)
     observation_space, action_space = _spaces(game)
     buffers = [
         EpisodeBuffer(
             id=index,
-            seed=demo.seed,
-            observations=demo.observations.astype(observation_space.dtype),
-            actions=demo.actions.astype(action_space.dtype),
-            rewards=demo.rewards.tolist(),
-            terminations=demo.terminations.tolist(),
-            truncations=demo.truncations.tolist(),
+            seed=episode.seed,
+            observations=episode.observations.astype(observation_space.dtype),
+            actions=episode.actions.astype(action_space.dtype),
+            rewards=episode.rewards.tolist(),
+            terminations=episode.terminations.tolist(),
+            truncations=episode.truncations.tolist(),
         )
-        for index, demo in enumerate(demos)
+        for index, episode in enumerate(episodes)
     ]
     out_dir.mkdir(parents=True, exist_ok=True)
     with _minari_root(out_dir), warnings.catch_warnings():
@@ -288,18 +314,20 @@ def export_minari(demos: Sequence[Demo], out_dir: Path) -> str:
             algorithm_name="humanlike-recording",
             observation_space=observation_space,
             action_space=action_space,
-            description=f"{len(demos)} recorded {game} episodes, sources: {', '.join(sources)}",
+            description=(
+                f"{len(episodes)} recorded {game} episodes, sources: {', '.join(sources)}"
+            ),
         )
         dataset.storage.update_episode_metadata(
             [
                 {
-                    "humanlike_episode_id": demo.episode_id,
-                    "source": demo.source,
-                    "status": demo.status,
-                    "participant_id": -1 if demo.participant_id is None else demo.participant_id,
+                    "humanlike_episode_id": episode.id,
+                    "source": episode.source,
+                    "status": _status(episode),
+                    "participant_id": _participant(episode),
                 }
-                for demo in demos
+                for episode in episodes
             ],
-            episode_indices=range(len(demos)),
+            episode_indices=range(len(episodes)),
         )
     return dataset_id

@@ -21,11 +21,13 @@ import pytest
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, sessionmaker
 
+from agents.demonstrations import record_bot
 from app.db import make_session_factory
 from app.demos import (
     DemoError,
     export_minari,
     export_npz,
+    load_demonstrations,
     load_demos,
     select_episodes,
 )
@@ -157,6 +159,34 @@ def test_minari_export_loads_with_minari(
     assert (metadata["source"], metadata["participant_id"]) == ("human", participant_id)
     with pytest.raises(DemoError, match="exists"):
         export_minari(demos, out)
+
+
+def test_a_selection_loads_as_the_demonstrations_a_trainer_takes(
+    recorded: tuple[sessionmaker[Session], dict[str, str], int],
+) -> None:
+    factory, ids, participant_id = recorded
+    with factory() as session:
+        demos = load_demonstrations(session, select_episodes(session, "apple"))
+        with pytest.raises(DemoError, match="no episode"):
+            load_demonstrations(session, select_episodes(session, "gopher"))
+    assert demos.game == "apple" and demos.episode_ids == [ids["human"], ids["bot"]]
+    human, bot = demos
+    assert (human.source, human.seed, bot.source, bot.seed) == ("human", 21, "bot", 22)
+    assert human.metadata == {"status": "completed", "participant_id": participant_id}
+    assert bot.metadata["participant_id"] is None
+    assert set(human.extras) == {"input_ids", "seen_seqs", "wall_times"}
+    assert (human.extras["input_ids"] == 1).all() and len(human.extras["wall_times"]) == STEPS
+    assert bot.score == float(bot.rewards.sum()) and demos.scores() == [human.score, bot.score]
+    frames = demos.transitions()
+    assert frames.observations.shape == (2 * STEPS, 8) and frames.actions.shape == (2 * STEPS,)
+
+
+def test_bot_rollouts_made_in_process_export_too(tmp_path: Path) -> None:
+    demos = record_bot(APPLE, "humanlike", num_episodes=1, seed=4)
+    data = np.load(export_npz(demos, tmp_path / "bot.npz"))
+    assert list(data["episode_lengths"]) == [STEPS] and list(data["sources"]) == ["bot"]
+    assert not data["input_ids"].any() and np.isnan(data["wall_times"]).all()
+    assert list(data["seeds"]) == [4] and data["scores"][0] == demos[0].score
 
 
 def test_an_interrupted_episode_exports_one_step_less_and_ends_truncated(

@@ -81,7 +81,7 @@ def export_demos(
             user_id=user.id,
             action="demos.export",
             target=game,
-            detail={"format": format, "episodes": [demo.episode_id for demo in demos]},
+            detail={"format": format, "episodes": [demo.id for demo in demos]},
         )
     )
     session.commit()
