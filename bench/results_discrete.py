@@ -287,7 +287,7 @@ PAPER_GOPHER_FRAMES = 10_010_000
 ASSUMED_GPU_UPDATE_S = 0.002
 """Not measured (no GPU here): a Nature-CNN DQN update at batch 32 on one current GPU."""
 ALE_STEPS_PER_CORE = 1_900
-"""ALE/Gopher-v5 steps per second on one core of this machine (docs/DESIGN.md)."""
+"""ALE/Gopher-v5 steps per second on one core of this machine, measured once with ALE alone."""
 
 
 def paper_budget_note(steps_per_second: float) -> str:
@@ -299,7 +299,8 @@ def paper_budget_note(steps_per_second: float) -> str:
         f"The paper's {PAPER_GOPHER_FRAMES:.4g} frames are {paper_steps:,} agent steps: at this "
         f"run's {steps_per_second:,.0f} env steps/s (RAM, MLP, this CPU) that is "
         f"{paper_steps / steps_per_second / 3600:.1f} h here. On frames the CNN dominates: SB3's "
-        "CNN DQN runs at 24–78 steps/s on this CPU (docs/DESIGN.md), "
+        "CNN DQN runs at 24–78 steps/s on this CPU (measured once, before this project's own DQN "
+        "existed), "
         f"{paper_steps / 78 / 3600:.0f}–{paper_steps / 24 / 3600:.0f} h. Estimate for one GPU "
         f"(not measured, no GPU here): {updates:,} updates (one per 4 steps) at an assumed "
         f"{ASSUMED_GPU_UPDATE_S * 1e3:.0f} ms plus ALE at {ALE_STEPS_PER_CORE:,} steps/s per "

@@ -68,13 +68,8 @@ SHARED = {
 }
 
 # Ours takes 3 gradient steps per 32 env steps (0.094 per env step, SB3 0.25): more would cost
-# the 5x speed, so each step must teach more. With the shared settings it scored a median 32.6
-# (seeds 0-2: 32.58, 41.93, 20.31) against SB3's 41.5. Measured on seeds 0-2 (same env steps):
-# ε over 10% of the steps alone 33.8 (33.79, 39.18, 31.77); plus Double DQN targets (which curb
-# the max target's overestimation) 38.3 (38.27, 40.42, 32.11); plus lr 1e-3, fewer steps taking
-# bigger ones, 40.0 (39.98, 41.52, 36.25); plus a target copied every 2,500 env steps instead
-# of 5,000 so the few updates propagate sooner, 41.7 (41.74, 41.47, 41.89), the setting kept.
-# (Target every 1,000: 33.96 on seed 0; ε over 5%: 29.24 on seed 0.) None costs speed.
+# the speed, so each step must teach more. These settings make up for it at no cost in speed;
+# how each was chosen, with its scores, is in docs/benchmarks.md ("Our DQN settings").
 OUR_OVERRIDES: dict[str, Any] = {
     "exploration_fraction": 0.1,
     "double_q": True,
