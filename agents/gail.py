@@ -48,13 +48,17 @@ discriminator is unregularised, and so is the default.
 `policy_averaging` > 0 scores and returns an exponential moving average of the policy's
 iterates rather than the last one (off by default: the paper scores one iterate).
 
+Both demonstrators come as `agents.demonstrations.Demonstrations` (the human's from the database
+or a bot, the teacher's from `agents.demonstrations.record_policy`); their actions are read in the
+unit box, as the policy acts.
+
 `bc_warm_start_steps` > 0 first regresses the policy's mean on the demonstrators (α-weighted like
 Eq. (1), both sources in every batch): a shortcut for CPU budgets far below the paper's 5e6 steps,
 off by default.
 
-    human = demonstrations_from_bot(games.GAMES["racer"], "humanlike", num_episodes=20)
-    teacher = record_policy_demonstrations(ddpg_policy, "humanlike/Racer-v0", num_episodes=20)
-    policy, metrics = train(GAILConfig(alpha=0.5), human=human.demos, teacher=teacher.demos)
+    human = record_bot(games.GAMES["racer"], "humanlike", num_episodes=20)
+    teacher = record_policy(ddpg_policy, "humanlike/Racer-v0", num_episodes=20, action_noise=0.2)
+    result = train(GAILConfig(alpha=0.5), human, teacher_demos=teacher)
 
 Written by hand: the `imitation` package pins gymnasium 0.29 and SB3 2.2 and does not install
 beside gymnasium 1.x, and the hybrid objective needs the discriminator loss itself.
@@ -63,9 +67,8 @@ beside gymnasium 1.x, and the hybrid objective needs the discriminator loss itse
 from __future__ import annotations
 
 import copy
-import dataclasses
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -74,56 +77,30 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.bot_demos import play_bot
-from agents.continuous import action_to_unit, make_box_vector_env, unit_to_action
+from agents.continuous import (
+    action_to_unit,
+    box_spaces,
+    config_dict,
+    end_of_unit,
+    game_name,
+    load_checkpoint,
+    make_box_vector_env,
+    random_states,
+    restore_random_states,
+    training_metrics,
+)
+from agents.demonstrations import Demonstrations
 from agents.evaluate import CheckpointSelection
 from agents.networks import build_network, mlp_spec
 from agents.policy import Policy
-from agents.trpo import TRPO, GaussianPolicy, RolloutCollector, TRPOConfig
-from games import GAMES, GameSpec
+from agents.training import Checkpoint, Progress, ProgressCallback, StopCallback, TrainResult
+from agents.trpo import TRPO, GaussianPolicy, Rollout, RolloutCollector, TRPOConfig, iteration_row
 
 MIN_BC_STD = 0.05
 """Floor of the policy's σ after a behaviour-cloning warm start (a deterministic demonstrator's
 residuals can be near zero, and TRPO still needs to explore)."""
 MIN_FEATURE_STD = 1e-2
 """Floor of the per-feature standard deviation the discriminator standardises with."""
-
-
-@dataclass
-class Demonstrations:
-    """One demonstrator's transitions, flat over its episodes."""
-
-    observations: np.ndarray
-    """(n, obs_dim): what the demonstrator saw before each action."""
-    actions: np.ndarray
-    """(n, act_dim): its actions in the unit box [-1, 1]^act_dim."""
-    terminated: np.ndarray
-    """(n,) bool: True on the last transition of an episode that ended by termination (a crash),
-    not by the time limit."""
-
-    def __post_init__(self) -> None:
-        count = len(self.observations)
-        if self.observations.ndim != 2 or self.actions.ndim != 2:
-            raise ValueError(
-                "demonstrations need (n, obs_dim) observations and (n, act_dim) actions, got "
-                f"shapes {self.observations.shape} and {self.actions.shape}"
-            )
-        if len(self.actions) != count or self.terminated.shape != (count,):
-            raise ValueError(
-                f"demonstrations disagree on their length: {count} observations, "
-                f"{len(self.actions)} actions, {self.terminated.shape} termination flags"
-            )
-        if count == 0:
-            raise ValueError("demonstrations are empty")
-
-
-@dataclass
-class Recording:
-    """Demonstrations and the game's score of each recorded episode."""
-
-    demos: Demonstrations
-    episode_scores: list[float]
-    episode_ids: list[str]
 
 
 @dataclass
@@ -137,29 +114,23 @@ class GAILConfig:
     discriminator_epochs: int = 1
     """Passes over each rollout's policy samples per iteration."""
     discriminator_batch_size: int = 512
-    """Policy samples per discriminator batch; each batch also draws as many samples from each
-    demonstrator with a positive weight."""
+    """Policy samples per discriminator batch, with as many from each weighted demonstrator."""
     reward_clip: float = 10.0
     gradient_penalty: float = 0.0
-    """Weight λ of the discriminator's gradient penalty (`gradient_penalty`; DAC uses 10). The
-    paper trains an unregularised discriminator: 0."""
+    """Weight λ of DAC's gradient penalty (`gradient_penalty`; DAC uses 10, the paper 0)."""
     bc_warm_start_steps: int = 0
-    """Gradient steps of behaviour cloning before the adversarial phase (0: none, as in plain
-    GAIL). Each step regresses the policy's mean on both demonstrators, α-weighted like Eq. (1)."""
+    """Behaviour-cloning steps on both demonstrators, α-weighted, before the adversarial phase."""
     bc_lr: float = 1e-3
     bc_batch_size: int = 256
     policy_averaging: float = 0.0
-    """Decay β of an exponential moving average of the policy's mean network over the TRPO
-    iterations, θ̄ ← βθ̄ + (1 − β)θ, started at the (warm-started) initial policy; with β > 0 the
-    student evaluated and returned is the average θ̄, while training goes on with θ (0: the last
-    iterate, as in the paper). GAN generators oscillate around the game's equilibrium, and an
-    average of their iterates lies nearer it than any one of them (Yazıcı et al. 2019); on the
-    racer the student's score swings by ±15 between iterates 100,000 steps apart."""
+    """Decay β of a moving average θ̄ ← βθ̄ + (1 − β)θ of the policy's mean network over the TRPO
+    iterations (0: none, as in the paper); with β > 0 the average is evaluated and returned while
+    training goes on with θ: GAN generators oscillate around the equilibrium, and an average of
+    their iterates lies nearer it (Yazıcı et al. 2019)."""
     eval_every: int = 0
-    """Environment steps between evaluations of the mean-action policy (0: none). With an
-    `evaluate` callback, `train` returns the best evaluated policy rather than the last one: the
-    adversarial game does not converge to a point, and the student's score drifts with it. A
-    behaviour-cloning warm start is evaluated too, as the iterate of 0 env steps."""
+    """Environment steps between evaluations of the policy (0: none); with an `evaluate` callback
+    the best one is returned (a behaviour-cloned start counts, as the iterate of 0 steps), since
+    the adversarial game does not settle on a point."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.alpha <= 1.0:
@@ -214,6 +185,9 @@ def pairs_with_absorbing(obs: np.ndarray, actions: np.ndarray, terminated: np.nd
 class Discriminator(nn.Module):
     """D(s, a) as a logit, high for the policy. Observations are standardised with the
     demonstrations' statistics; the absorbing state has its own indicator input."""
+
+    obs_mean: torch.Tensor
+    obs_std: torch.Tensor
 
     def __init__(
         self,
@@ -379,36 +353,124 @@ def behaviour_cloning_warm_start(
     return loss.item()
 
 
+def demonstration_pairs(demos: Demonstrations, action_space: gym.spaces.Box) -> PairBatch:
+    """A demonstrator's pairs as the discriminator reads them: float32 observations, actions in
+    the unit box, one absorbing pair per terminated episode."""
+    transitions = demos.transitions()
+    return pairs_with_absorbing(
+        transitions.observations.astype(np.float32),
+        action_to_unit(transitions.actions, action_space),
+        transitions.terminated,
+    )
+
+
+def rollout_pairs(rollout: Rollout) -> PairBatch:
+    """The policy's pairs of a rollout: its transitions (not the reset rows), with the actions
+    as executed (the sampled ones clipped to the unit box)."""
+    executed = np.clip(rollout.actions, -1.0, 1.0)
+    valid = rollout.valid
+    return pairs_with_absorbing(rollout.obs[valid], executed[valid], rollout.terminated[valid])
+
+
+def update_discriminator(
+    discriminator: Discriminator,
+    optimizer: torch.optim.Optimizer,
+    policy: PairBatch,
+    teacher: PairBatch | None,
+    human: PairBatch | None,
+    config: GAILConfig,
+    generator: torch.Generator,
+) -> float:
+    """`discriminator_epochs` passes over the policy's pairs in batches, each with as many pairs
+    of every weighted demonstrator, descending the negated Eq. (1) (plus the gradient penalty);
+    returns the last batch's loss."""
+    loss_value = 0.0
+    for _ in range(config.discriminator_epochs):
+        order = torch.randperm(len(policy), generator=generator)
+        for batch in order.split(config.discriminator_batch_size):
+            policy_batch = policy.take(batch)
+            teacher_batch, human_batch = (
+                None if pairs is None else pairs.sample(len(batch), generator)
+                for pairs in (teacher, human)
+            )
+            loss = hybrid_discriminator_loss(
+                discriminator, policy_batch, teacher_batch, human_batch, config.alpha
+            )
+            if config.gradient_penalty > 0:
+                loss = loss + config.gradient_penalty * gradient_penalty(
+                    discriminator, policy_batch, teacher_batch, human_batch, config.alpha, generator
+                )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            loss_value = loss.item()
+    return loss_value
+
+
+def rollout_rewards(
+    discriminator: Discriminator, rollout: Rollout, config: GAILConfig
+) -> tuple[np.ndarray, float]:
+    """The learned reward of every row of a rollout, shaped (steps, num_envs), and the value of
+    the absorbing state a termination leads to."""
+    obs_dim, act_dim = rollout.obs.shape[-1], rollout.actions.shape[-1]
+    rows = rollout.obs.shape[0] * rollout.obs.shape[1]
+    pairs = PairBatch(
+        obs=torch.as_tensor(rollout.obs.reshape(-1, obs_dim)),
+        actions=torch.as_tensor(np.clip(rollout.actions, -1.0, 1.0).reshape(-1, act_dim)),
+        absorbing=torch.zeros(rows),
+    )
+    rewards = learned_rewards(discriminator, pairs, config.reward_clip)
+    terminal_value = absorbing_value(discriminator, config.trpo.gamma, config.reward_clip)
+    return rewards.reshape(rollout.env_rewards.shape).numpy(), terminal_value
+
+
 def train(
     config: GAILConfig,
-    human: Demonstrations | None,
-    teacher: Demonstrations | None = None,
-    on_iteration: Callable[[int, dict[str, float]], None] | None = None,
-    demo_episode_ids: tuple[str, ...] = (),
+    demos: Demonstrations | None,
+    *,
+    teacher_demos: Demonstrations | None = None,
+    progress: ProgressCallback | None = None,
+    should_stop: StopCallback | None = None,
+    checkpoint: Checkpoint | None = None,
     evaluate: Callable[[Policy], float] | None = None,
-) -> tuple[Policy, dict[str, Any]]:
-    """Train a (hybrid) GAIL student; returns its mean-action policy and the metrics.
+) -> TrainResult:
+    """Train a (hybrid) GAIL student: its mean-action policy, metrics and learning curve.
 
-    `human` may be None only for α = 1 and `teacher` only for α = 0. `evaluate(policy)` scores
-    the current policy every `config.eval_every` env steps (and once at the end); the
-    best-scoring one is returned.
+    `demos` are the human expert's (None only for α = 1), `teacher_demos` the RL teacher's (None
+    only for α = 0); the policy lists the episodes of each one Eq. (1) weighs. `progress` gets
+    each TRPO iteration's stats as a learning-curve point; `should_stop` is asked after each,
+    and `checkpoint` saves the whole state then when due and on a stop (a run resumes from it).
+    `evaluate(policy)` scores the current policy every `config.eval_every` env steps (and once
+    at the end); the best-scoring one is returned (a stopped run returns the best so far, else
+    its current policy).
     """
     alpha, trpo_config = config.alpha, config.trpo
-    used = [demos for _, demos in weighted_sources(teacher, human, alpha)]
+    used = weighted_sources(teacher_demos, demos, alpha)
+    saved = load_checkpoint(checkpoint, config)
     torch.manual_seed(trpo_config.seed)
     generator = torch.Generator().manual_seed(trpo_config.seed)
     envs = make_box_vector_env(trpo_config.env_id, trpo_config.num_envs, trpo_config.env_kwargs)
-    obs_space, act_space = envs.single_observation_space, envs.single_action_space
-    for demos in used:
-        if demos.observations.shape[1:] != obs_space.shape or (
-            demos.actions.shape[1:] != act_space.shape
+    obs_space, act_space = box_spaces(envs)
+    for _, source in used:
+        shapes = (source[0].observations.shape[1:], source[0].actions.shape[1:])
+        if source.game != game_name(trpo_config.env_id) or shapes != (
+            obs_space.shape,
+            act_space.shape,
         ):
+            envs.close()
             raise ValueError(
-                f"demonstrations of shapes {demos.observations.shape[1:]} / "
-                f"{demos.actions.shape[1:]} do not fit {trpo_config.env_id}'s spaces "
+                f"demonstrations of {source.game} with observations and actions of shapes "
+                f"{shapes[0]} / {shapes[1]} do not fit {trpo_config.env_id}'s spaces "
                 f"{obs_space.shape} / {act_space.shape}"
             )
-    all_obs = np.concatenate([demos.observations for demos in used])
+    # Each weighted demonstrator's pairs; None for one that Eq. (1) does not weigh.
+    teacher_pairs, human_pairs = (
+        demonstration_pairs(source, act_space) if weight > 0 and source is not None else None
+        for weight, source in ((alpha, teacher_demos), (1.0 - alpha, demos))
+    )
+    all_obs = np.concatenate(
+        [source.transitions().observations.astype(np.float32) for _, source in used]
+    )
     discriminator = Discriminator(
         obs_space.shape[0],
         act_space.shape[0],
@@ -418,28 +480,25 @@ def train(
         obs_std=np.maximum(all_obs.std(axis=0), MIN_FEATURE_STD),
     )
     optimizer = torch.optim.Adam(discriminator.parameters(), lr=config.discriminator_lr)
-    # Each weighted demonstrator's pairs; None for one that Eq. (1) does not weigh.
-    demo_pairs = {
-        name: pairs_with_absorbing(demos.observations, demos.actions, demos.terminated)
-        if weight > 0 and demos is not None
-        else None
-        for name, weight, demos in (("teacher", alpha, teacher), ("human", 1.0 - alpha, human))
-    }
-
     learner = TRPO(trpo_config, obs_space, act_space)
-    bc_loss = behaviour_cloning_warm_start(
-        learner.policy, demo_pairs["teacher"], demo_pairs["human"], config, generator
-    )
+    bc_loss = 0.0
+    if saved is None:
+        bc_loss = behaviour_cloning_warm_start(
+            learner.policy, teacher_pairs, human_pairs, config, generator
+        )
     collector = RolloutCollector(
         envs, learner.policy, learner.device, trpo_config.seed, stagger=trpo_config.stagger_episodes
     )
     rollout_steps = trpo_config.steps_per_iteration // trpo_config.num_envs
-    history: list[dict[str, float]] = []
-    episode_returns: list[float] = []
-
     # The averaged student (policy_averaging): a copy of the mean network that follows the
     # iterates; training never reads it.
     averaged_mean = copy.deepcopy(learner.policy.mean) if config.policy_averaging else None
+    demo_episode_ids = tuple(
+        episode_id
+        for weight, source in ((1.0 - alpha, demos), (alpha, teacher_demos))
+        if weight > 0 and source is not None
+        for episode_id in source.episode_ids
+    )
 
     def as_policy() -> Policy:
         return learner.as_policy(
@@ -447,58 +506,70 @@ def train(
             obs_space,
             act_space,
             algorithm="gail" if alpha in (0.0, 1.0) else "hybrid_gail",
-            hyperparameters=dataclasses.asdict(config),
+            hyperparameters=config_dict(config),
             alpha=alpha,
             demo_episode_ids=demo_episode_ids,
             mean=averaged_mean,
         )
 
     selection = CheckpointSelection(evaluate, config.eval_every)
-    if config.bc_warm_start_steps > 0 and config.eval_every:
-        # The warm start is a candidate like any later iterate: the adversarial phase does not
-        # always improve on it (on the racer it drifts away from a DDPG teacher it cloned well).
-        selection.evaluate_now(0, as_policy)
-
-    env_steps = 0
+    episode_returns: list[float] = []
+    curve: list[dict[str, float]] = []
+    env_steps, earlier_s = 0, 0.0
+    if saved is None:
+        if config.bc_warm_start_steps > 0 and config.eval_every:
+            # The warm start is a candidate like any later iterate: the adversarial phase does
+            # not always improve on it (on the racer it drifts away from a teacher it cloned).
+            selection.evaluate_now(0, as_policy)
+    else:
+        learner.restore(saved["learner"])
+        collector.restore(saved["collector"])
+        discriminator.load_state_dict(saved["discriminator"])
+        optimizer.load_state_dict(saved["discriminator_optimizer"])
+        if averaged_mean is not None:
+            averaged_mean.load_state_dict(saved["averaged_mean"])
+        selection.restore(saved["selection"])
+        episode_returns, curve = saved["episode_returns"], saved["curve"]
+        env_steps, earlier_s, bc_loss = saved["env_steps"], saved["elapsed_s"], saved["bc_loss"]
+        restore_random_states(saved["random"], learner.device, generator=generator)
     started = time.perf_counter()
-    while env_steps < trpo_config.total_steps:
+
+    def wall_s() -> float:
+        # Training time only: the evaluations are the caller's episodes.
+        return earlier_s + time.perf_counter() - started - selection.seconds
+
+    def state() -> dict[str, Any]:
+        return {
+            "config": config_dict(config),
+            "learner": learner.state(),
+            "collector": collector.state(),
+            "discriminator": discriminator.state_dict(),
+            "discriminator_optimizer": optimizer.state_dict(),
+            "averaged_mean": None if averaged_mean is None else averaged_mean.state_dict(),
+            "selection": selection.state(),
+            "episode_returns": episode_returns,
+            "curve": curve,
+            "env_steps": env_steps,
+            "bc_loss": bc_loss,
+            "elapsed_s": earlier_s + time.perf_counter() - started,
+            "random": random_states(learner.device, generator=generator),
+        }
+
+    stopped = False
+    while env_steps < trpo_config.total_steps and not stopped:
         rollout = collector.collect(rollout_steps)
         env_steps += rollout_steps * trpo_config.num_envs
         episode_returns.extend(rollout.episode_returns)
-        executed = np.clip(rollout.actions, -1.0, 1.0)
-        valid = rollout.valid
-        policy_pairs = pairs_with_absorbing(
-            rollout.obs[valid], executed[valid], rollout.terminated[valid]
+        discriminator_loss = update_discriminator(
+            discriminator,
+            optimizer,
+            rollout_pairs(rollout),
+            teacher_pairs,
+            human_pairs,
+            config,
+            generator,
         )
-        discriminator_loss = 0.0
-        for _ in range(config.discriminator_epochs):
-            order = torch.randperm(len(policy_pairs), generator=generator)
-            for batch in order.split(config.discriminator_batch_size):
-                policy_batch = policy_pairs.take(batch)
-                teacher_batch, human_batch = (
-                    None if pairs is None else pairs.sample(len(batch), generator)
-                    for pairs in (demo_pairs["teacher"], demo_pairs["human"])
-                )
-                loss = hybrid_discriminator_loss(
-                    discriminator, policy_batch, teacher_batch, human_batch, alpha
-                )
-                if config.gradient_penalty > 0:
-                    loss = loss + config.gradient_penalty * gradient_penalty(
-                        discriminator, policy_batch, teacher_batch, human_batch, alpha, generator
-                    )
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                discriminator_loss = loss.item()
-
-        step_pairs = PairBatch(
-            obs=torch.as_tensor(rollout.obs.reshape(-1, obs_space.shape[0])),
-            actions=torch.as_tensor(executed.reshape(-1, act_space.shape[0])),
-            absorbing=torch.zeros(rollout.obs.shape[0] * rollout.obs.shape[1]),
-        )
-        rewards = learned_rewards(discriminator, step_pairs, config.reward_clip)
-        rewards = rewards.reshape(rollout.env_rewards.shape).numpy()
-        terminal_value = absorbing_value(discriminator, trpo_config.gamma, config.reward_clip)
+        rewards, terminal_value = rollout_rewards(discriminator, rollout, config)
         stats = learner.update(rollout, rewards, terminal_value=terminal_value)
         if averaged_mean is not None:
             with torch.no_grad():
@@ -509,121 +580,29 @@ def train(
                 )
         stats.update(
             discriminator_loss=discriminator_loss,
-            mean_learned_reward=float(rewards[valid].mean()),
+            mean_learned_reward=float(rewards[rollout.valid].mean()),
             terminal_value=terminal_value,
-            mean_env_return=float(np.mean(rollout.episode_returns))
-            if rollout.episode_returns
-            else float("nan"),
         )
-        history.append({"env_steps": float(env_steps), **stats})
-        if on_iteration is not None:
-            on_iteration(env_steps, stats)
+        curve.append(iteration_row(env_steps, stats, rollout))
+        if progress is not None:
+            speed = env_steps / wall_s()
+            total = trpo_config.total_steps
+            progress(Progress(env_steps, total, "gail", "env_steps", speed, curve[-1]))
         selection.maybe_evaluate(env_steps, rollout_steps * trpo_config.num_envs, as_policy)
-    # Training speed leaves the evaluations out: they are the caller's episodes.
-    wall_s = time.perf_counter() - started - selection.seconds
-    policy = selection.finish(env_steps, as_policy)
-    envs.close()
-    metrics = {
-        "env_steps": env_steps,
-        "wall_s": wall_s,
-        "steps_per_second": env_steps / wall_s,
-        "episode_returns": episode_returns,
-        "history": history,
-        "bc_loss": bc_loss,
-        "evaluations": selection.evaluations,
-        "best_evaluation": selection.best_evaluation,
-    }
-    return policy, metrics
-
-
-def record_policy_demonstrations(
-    policy: Policy,
-    env_id: str,
-    num_episodes: int,
-    seed: int = 0,
-    env_kwargs: Mapping[str, Any] | None = None,
-    action_noise: float = 0.0,
-) -> Recording:
-    """τ_RL: roll out a (teacher) policy for `num_episodes` episodes.
-
-    `action_noise` σ > 0 adds N(0, σ²) to every action in the unit box (clipped to it) before it
-    is executed, and the executed action is what is recorded: the teacher becomes a stochastic
-    demonstrator. A deterministic teacher's pairs lie on the curve a = μ(s), which a
-    discriminator tells from any Gaussian student by the student's spread alone, whatever it
-    drives like; and its trajectories never leave the line it races, so a student imitating it
-    has never seen the way back from its own errors (the noise injection of DART, Laskey et al.
-    2017). 0 records the deterministic policy.
-    """
-    if num_episodes < 1:
-        raise ValueError(f"num_episodes must be at least 1, got {num_episodes}")
-    if action_noise < 0:
-        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
-    env = gym.make(env_id, **dict(env_kwargs or {}))
-    policy.check_env(env)
-    noise = np.random.default_rng(seed)
-    spec = next((game for game in GAMES.values() if game.env_id == env_id), None)
-    observations: list[np.ndarray] = []
-    actions: list[np.ndarray] = []
-    terminated_flags: list[bool] = []
-    scores: list[float] = []
-    for episode in range(num_episodes):
-        observation, _ = env.reset(seed=seed + episode)
-        rewards: list[float] = []
-        infos: list[dict[str, Any]] = []
-        done = False
-        while not done:
-            action = policy.act(observation)
-            if action_noise > 0:
-                unit = action_to_unit(action, env.action_space)
-                action = unit_to_action(
-                    unit + noise.normal(0.0, action_noise, unit.shape), env.action_space
-                )
-            observations.append(observation)
-            actions.append(action_to_unit(action, env.action_space))
-            observation, reward, terminated, truncated, info = env.step(action)
-            rewards.append(float(reward))
-            infos.append(info)
-            terminated_flags.append(bool(terminated))
-            done = terminated or truncated
-        scores.append(_episode_score(spec, rewards, infos))
-    env.close()
-    demos = Demonstrations(
-        observations=np.stack(observations).astype(np.float32),
-        actions=np.stack(actions).astype(np.float32),
-        terminated=np.asarray(terminated_flags),
+        stopped = env_steps < trpo_config.total_steps and end_of_unit(
+            checkpoint, should_stop, state
+        )
+    if stopped:
+        policy = selection.best if selection.best is not None else as_policy()
+    else:
+        policy = selection.finish(env_steps, as_policy)
+    collector.envs.close()
+    metrics = training_metrics(
+        env_steps,
+        wall_s(),
+        episode_returns,
+        bc_loss=bc_loss,
+        evaluations=selection.evaluations,
+        best_evaluation=selection.best_evaluation,
     )
-    ids = [f"{env_id}-{policy.metadata['algorithm']}-seed{seed + i}" for i in range(num_episodes)]
-    return Recording(demos=demos, episode_scores=scores, episode_ids=ids)
-
-
-def demonstrations_from_bot(
-    game: GameSpec,
-    bot_name: str,
-    num_episodes: int,
-    seed: int = 0,
-    env_kwargs: Mapping[str, Any] | None = None,
-) -> Recording:
-    """τ_HE stand-in: the game's scripted bot played through its key map (`agents.bot_demos`)
-    on `gym.make(game.env_id, **env_kwargs)`."""
-    played = play_bot(game, bot_name, num_episodes=num_episodes, seed=seed, env_kwargs=env_kwargs)
-    action_space = gym.make(game.env_id, **dict(env_kwargs or {})).action_space
-    ends = np.flatnonzero(np.diff(played.episode_of_frame, append=-1) != 0)
-    terminated = np.zeros(len(played.actions), dtype=bool)
-    terminated[ends] = np.asarray(played.episode_terminated)
-    demos = Demonstrations(
-        observations=played.observations.astype(np.float32),
-        actions=action_to_unit(played.actions, action_space).astype(np.float32),
-        terminated=terminated,
-    )
-    scores = [
-        _episode_score(game, rewards, infos)
-        for rewards, infos in zip(played.episode_rewards, played.episode_infos, strict=True)
-    ]
-    return Recording(demos=demos, episode_scores=scores, episode_ids=list(played.episode_ids))
-
-
-def _episode_score(
-    game: GameSpec | None, rewards: list[float] | np.ndarray, infos: list[dict[str, Any]]
-) -> float:
-    """The game's metric of one episode; the return for envs that are not one of the games."""
-    return float(game.score(rewards, infos)) if game is not None else float(np.sum(rewards))
+    return TrainResult(policy, metrics, curve, stopped)

@@ -9,7 +9,8 @@ import pytest
 from agents import ddpg, gail
 from agents.continuous import action_to_unit, make_box_vector_env, unit_to_action
 from agents.ddpg import DDPGConfig
-from agents.gail import Demonstrations, GAILConfig
+from agents.demonstrations import Demonstrations, Episode
+from agents.gail import GAILConfig
 from agents.trpo import TRPOConfig
 from agents.trpo import train as trpo_train
 
@@ -31,24 +32,40 @@ def test_box_vector_env_rejects_other_spaces() -> None:
 def _train_racer_briefly(trainer: str, stagger: bool) -> list[float]:
     """The episode returns of 1,000 steps of 2 cars with each trainer (no learning needed)."""
     trpo = TRPOConfig(
-        num_envs=2, steps_per_iteration=2_000, total_steps=2_000, hidden_sizes=(8,),
-        stagger_episodes=stagger, device="cpu",
-    )  # fmt: skip
+        num_envs=2,
+        steps_per_iteration=2_000,
+        total_steps=2_000,
+        hidden_sizes=(8,),
+        stagger_episodes=stagger,
+        device="cpu",
+    )
     if trainer == "ddpg":
         config = DDPGConfig(
-            num_envs=2, total_steps=2_000, learning_starts=2_000, hidden_sizes=(8,),
-            stagger_episodes=stagger, device="cpu",
-        )  # fmt: skip
-        return ddpg.train(config)[1]["episode_returns"]
+            num_envs=2,
+            total_steps=2_000,
+            learning_starts=2_000,
+            hidden_sizes=(8,),
+            stagger_episodes=stagger,
+            device="cpu",
+        )
+        return ddpg.train(config).metrics["episode_returns"]
     if trainer == "trpo":
-        return trpo_train(trpo)[1]["episode_returns"]
-    obs_dim = make_box_vector_env("humanlike/Racer-v0", 1).single_observation_space.shape[0]
-    human = Demonstrations(
-        observations=np.zeros((64, obs_dim), np.float32),
+        return trpo_train(trpo).metrics["episode_returns"]
+    envs = make_box_vector_env("humanlike/Racer-v0", 1)
+    obs_dim = envs.single_observation_space.shape[0]
+    envs.close()
+    episode = Episode(
+        id="racer-still",
+        game="racer",
+        source="bot",
+        observations=np.zeros((65, obs_dim), np.float32),
         actions=np.zeros((64, 2), np.float32),
-        terminated=np.zeros(64, bool),
+        rewards=np.zeros(64),
+        terminations=np.zeros(64, bool),
+        truncations=np.zeros(64, bool),
     )
-    return gail.train(GAILConfig(alpha=0.0, trpo=trpo), human=human)[1]["episode_returns"]
+    result = gail.train(GAILConfig(alpha=0.0, trpo=trpo), Demonstrations((episode,)))
+    return result.metrics["episode_returns"]
 
 
 @pytest.mark.parametrize("trainer", ["ddpg", "trpo", "gail"])

@@ -1,8 +1,9 @@
 """GAIL and hybrid GAIL: the weighted Eq. (1), the sign of the reward, episode ends, short runs,
-keeping the best evaluated student."""
+keeping the best evaluated student, resuming a stopped run."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -10,25 +11,25 @@ import numpy as np
 import pytest
 import torch
 
+from agents.demonstrations import Demonstrations, Episode, record_bot, record_policy
 from agents.gail import (
-    Demonstrations,
     Discriminator,
     GAILConfig,
     PairBatch,
     absorbing_value,
     behaviour_cloning_warm_start,
-    demonstrations_from_bot,
+    demonstration_pairs,
     gradient_penalty,
     hybrid_discriminator_loss,
     learned_rewards,
     pairs_with_absorbing,
-    record_policy_demonstrations,
     train,
 )
 from agents.policy import Policy
+from agents.training import Checkpoint, Progress
 from agents.trpo import TRPO, GaussianPolicy, Rollout, TRPOConfig
 from games import GAMES
-from tests.action_envs import ACTION_ECHO_ID, ACTION_MATCHING_ID
+from tests.action_envs import ACTION_MATCHING_ID
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -232,44 +233,39 @@ def _untrained_policy(env_id: str) -> Policy:
     return learner.as_policy(env_id, env.observation_space, env.action_space, "trpo", {})
 
 
-@pytest.mark.parametrize("noise", [0.0, 0.3])
-def test_teacher_demonstrations_record_the_noisy_actions_they_execute(noise: float) -> None:
-    teacher = _untrained_policy(ACTION_ECHO_ID)
-    recording = record_policy_demonstrations(teacher, ACTION_ECHO_ID, 4, action_noise=noise)
-    demos = recording.demos
-    assert len(demos.actions) == 4 * 50
-    # Each step's observation echoes the previous step's executed action: the recorded one.
-    for episode in range(4):
-        steps = slice(episode * 50, (episode + 1) * 50)
-        np.testing.assert_allclose(
-            demos.observations[steps][1:, 0], demos.actions[steps][:-1, 0], atol=1e-6
-        )
-    clean = teacher.act(demos.observations)[:, 0]
-    residuals = demos.actions[:, 0] - clean
-    if noise == 0.0:
-        np.testing.assert_allclose(residuals, 0.0, atol=1e-6)
-    else:
-        assert residuals.std() == pytest.approx(noise, rel=0.15)
-        assert abs(residuals.mean()) < 0.1
-        assert np.all(np.abs(demos.actions) <= 1.0)
-    again = record_policy_demonstrations(teacher, ACTION_ECHO_ID, 4, action_noise=noise)
-    np.testing.assert_array_equal(again.demos.actions, demos.actions)
+def test_demonstration_pairs_read_the_teachers_executed_actions_in_the_unit_box() -> None:
+    env = gym.make(ACTION_MATCHING_ID)
+    teacher = _untrained_policy(ACTION_MATCHING_ID)
+    demos = record_policy(teacher, ACTION_MATCHING_ID, 2, action_noise=0.3)
+    pairs = demonstration_pairs(demos, env.action_space)
+    assert len(pairs) == 2 * 50 and not pairs.absorbing.any()  # time limits, no crash
+    assert pairs.obs.dtype == pairs.actions.dtype == torch.float32
+    transitions = demos.transitions()
+    # The env's bounds are the unit box: the actions are read as executed, up to rounding.
+    np.testing.assert_allclose(pairs.actions.numpy(), transitions.actions, atol=1e-6)
 
 
-def test_teacher_demonstrations_refuse_negative_noise() -> None:
-    with pytest.raises(ValueError, match="action_noise"):
-        record_policy_demonstrations(
-            _untrained_policy(ACTION_ECHO_ID), ACTION_ECHO_ID, 1, action_noise=-0.1
-        )
+def _demos(actions: np.ndarray, name: str, game: str = ACTION_MATCHING_ID) -> Demonstrations:
+    """One episode of the given actions on constant zero observations, ended by its time limit."""
+    count = len(actions)
+    truncations = np.zeros(count, bool)
+    truncations[-1] = True
+    episode = Episode(
+        id=f"{game}-{name}",
+        game=game,
+        source="bot",
+        observations=np.zeros((count + 1, 2), np.float32),
+        actions=actions.astype(np.float32),
+        rewards=np.zeros(count),
+        terminations=np.zeros(count, bool),
+        truncations=truncations,
+    )
+    return Demonstrations((episode,))
 
 
 def _gaussian_demos(mean: float, seed: int, count: int = 2_000) -> Demonstrations:
     actions = np.random.default_rng(seed).normal(mean, 0.3, (count, 1)).clip(-1.0, 1.0)
-    return Demonstrations(
-        observations=np.zeros((count, 2), np.float32),
-        actions=actions.astype(np.float32),
-        terminated=np.zeros(count, bool),
-    )
+    return _demos(actions, name=f"gaussian{mean:+}-seed{seed}")
 
 
 def _student_mean_action(alpha: float, teacher: Demonstrations, human: Demonstrations) -> float:
@@ -285,7 +281,8 @@ def _student_mean_action(alpha: float, teacher: Demonstrations, human: Demonstra
             device="cpu",
         ),
     )
-    policy, metrics = train(config, human=human, teacher=teacher)
+    result = train(config, human, teacher_demos=teacher)
+    policy, metrics = result.policy, result.metrics
     assert metrics["env_steps"] == 10_000
     assert policy.metadata["alpha"] == alpha
     return float(policy.act(np.zeros(2, np.float32))[0])
@@ -308,20 +305,19 @@ def test_behaviour_cloning_warm_start_fits_the_alpha_weighted_demonstrators() ->
     teacher, human = _gaussian_demos(0.4, seed=0), _gaussian_demos(-0.4, seed=1)
     policy = GaussianPolicy(obs_dim=2, act_dim=1, hidden_sizes=(16,), init_log_std=0.0)
     config = GAILConfig(alpha=0.75, bc_warm_start_steps=300)
-    teacher_pairs, human_pairs = (
-        pairs_with_absorbing(demos.observations, demos.actions, demos.terminated)
-        for demos in (teacher, human)
-    )
+    space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    teacher_pairs, human_pairs = (demonstration_pairs(demos, space) for demos in (teacher, human))
+    teacher_actions, human_actions = (demos[0].actions for demos in (teacher, human))
     generator = torch.Generator().manual_seed(0)
     behaviour_cloning_warm_start(policy, teacher_pairs, human_pairs, config, generator)
     with torch.no_grad():
         mean = policy.mean(torch.zeros(1, 2)).item()
     # The α-weighted squared error is least at the α-weighted mean of the two sources' actions.
-    expected = 0.75 * float(teacher.actions.mean()) + 0.25 * float(human.actions.mean())
+    expected = 0.75 * float(teacher_actions.mean()) + 0.25 * float(human_actions.mean())
     assert mean == pytest.approx(expected, abs=0.05)
     # σ is the residuals' α-weighted RMS around that mean (about 0.46 here, not the initial 1).
-    variance = 0.75 * float(np.mean(np.square(teacher.actions - mean))) + 0.25 * float(
-        np.mean(np.square(human.actions - mean))
+    variance = 0.75 * float(np.mean(np.square(teacher_actions - mean))) + 0.25 * float(
+        np.mean(np.square(human_actions - mean))
     )
     assert policy.log_std.exp().item() == pytest.approx(variance**0.5, rel=1e-3)
 
@@ -331,7 +327,11 @@ def test_train_refuses_missing_demonstrations_and_bad_alpha() -> None:
         GAILConfig(alpha=1.5)
     config = GAILConfig(alpha=0.5, trpo=TRPOConfig(env_id="Pendulum-v1", device="cpu"))
     with pytest.raises(ValueError, match="teacher demonstrations"):
-        train(config, human=_gaussian_demos(0.0, seed=0, count=10), teacher=None)
+        train(config, _gaussian_demos(0.0, seed=0, count=10), teacher_demos=None)
+    with pytest.raises(ValueError, match="human demonstrations"):
+        train(config, None, teacher_demos=_gaussian_demos(0.0, seed=0, count=10))
+    with pytest.raises(ValueError, match="do not fit"):
+        train(GAILConfig(trpo=config.trpo), _gaussian_demos(0.0, seed=0, count=10))
 
 
 def _train_with_scripted_scores(
@@ -364,8 +364,8 @@ def _train_with_scripted_scores(
         actions.append(float(policy.act(np.zeros(2, np.float32))[0]))
         return next(remaining)
 
-    policy, metrics = train(config, human=_gaussian_demos(0.4, seed=0), evaluate=evaluate)
-    return policy, metrics, actions
+    result = train(config, _gaussian_demos(0.4, seed=0), evaluate=evaluate)
+    return result.policy, result.metrics, actions
 
 
 def test_training_returns_the_best_evaluated_student_not_the_last() -> None:
@@ -398,9 +398,13 @@ def test_an_averaged_student_is_the_moving_average_of_the_iterates() -> None:
         scores, 6_000, bc_warm_start_steps=100, eval_every=1_000, hidden_sizes=()
     )
     _, _, averaged = _train_with_scripted_scores(
-        scores, 6_000, bc_warm_start_steps=100, eval_every=1_000, policy_averaging=0.6,
+        scores,
+        6_000,
+        bc_warm_start_steps=100,
+        eval_every=1_000,
+        policy_averaging=0.6,
         hidden_sizes=(),
-    )  # fmt: skip
+    )
     expected = [iterates[0]]
     for action in iterates[1:]:
         expected.append(0.6 * expected[-1] + 0.4 * action)
@@ -411,16 +415,77 @@ def test_an_averaged_student_is_the_moving_average_of_the_iterates() -> None:
         GAILConfig(policy_averaging=1.0)
 
 
+def _hybrid_config() -> GAILConfig:
+    return GAILConfig(
+        alpha=0.5,
+        bc_warm_start_steps=20,
+        gradient_penalty=1.0,
+        policy_averaging=0.5,
+        eval_every=400,
+        discriminator_batch_size=64,
+        trpo=TRPOConfig(
+            env_id=ACTION_MATCHING_ID,
+            num_envs=2,
+            steps_per_iteration=200,
+            total_steps=1_000,
+            hidden_sizes=(8,),
+            value_batch_size=64,
+            device="cpu",
+        ),
+    )
+
+
+def _score(policy: Policy) -> float:
+    return float(policy.act(np.zeros(2, np.float32))[0])
+
+
+def test_a_stopped_and_resumed_hybrid_ends_with_the_uninterrupted_runs_policy(
+    tmp_path: Path,
+) -> None:
+    config = _hybrid_config()
+    human, teacher = _gaussian_demos(-0.4, seed=1, count=300), _gaussian_demos(0.4, 0, 300)
+    uninterrupted = train(config, human, teacher_demos=teacher, evaluate=_score)
+    iterations: list[Progress] = []
+    stopped = train(
+        config,
+        human,
+        teacher_demos=teacher,
+        progress=iterations.append,
+        should_stop=lambda: len(iterations) == 2,
+        checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0),
+        evaluate=_score,
+    )
+    assert stopped.stopped and stopped.metrics["env_steps"] == 400
+    assert [iteration.phase for iteration in iterations] == ["gail", "gail"]
+    resumed = train(
+        config,
+        human,
+        teacher_demos=teacher,
+        checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0),
+        evaluate=_score,
+    )
+    assert not resumed.stopped and resumed.metrics["env_steps"] == 1_000
+    assert resumed.metrics["evaluations"] == uninterrupted.metrics["evaluations"]
+    assert resumed.metrics["bc_loss"] == uninterrupted.metrics["bc_loss"]
+    np.testing.assert_equal(resumed.curve, uninterrupted.curve)
+    expected = uninterrupted.policy.network.state_dict()
+    for name, tensor in resumed.policy.network.state_dict().items():
+        assert torch.equal(tensor, expected[name]), name
+    # The policy lists the episodes of both demonstrators it imitated, the human's first.
+    assert resumed.policy.metadata["demo_episode_ids"] == human.episode_ids + teacher.episode_ids
+
+
 def test_bot_demonstrations_take_the_envs_kwargs_and_the_bot_drives_the_same() -> None:
     """The racer's nearest_obstacles only appends features: the bot's demonstrations carry them
     and its actions (it reads the first 65 features and the info) stay the same."""
     racer = GAMES["racer"]
-    plain = demonstrations_from_bot(racer, "humanlike", 1, seed=4)
-    extended = demonstrations_from_bot(
-        racer, "humanlike", 1, seed=4, env_kwargs={"nearest_obstacles": 2}
+    plain = record_bot(racer, "humanlike", num_episodes=1, seed=4)
+    extended = record_bot(
+        racer, "humanlike", num_episodes=1, seed=4, env_kwargs={"nearest_obstacles": 2}
     )
-    assert plain.demos.observations.shape[1] == 65
-    assert extended.demos.observations.shape == (len(plain.demos.observations), 69)
-    np.testing.assert_array_equal(extended.demos.observations[:, :65], plain.demos.observations)
-    np.testing.assert_array_equal(extended.demos.actions, plain.demos.actions)
-    assert extended.episode_scores == plain.episode_scores
+    plain_steps, extended_steps = plain.transitions(), extended.transitions()
+    assert plain_steps.observations.shape[1] == 65
+    assert extended_steps.observations.shape == (len(plain_steps.observations), 69)
+    np.testing.assert_array_equal(extended_steps.observations[:, :65], plain_steps.observations)
+    np.testing.assert_array_equal(extended_steps.actions, plain_steps.actions)
+    assert extended.scores() == plain.scores()
