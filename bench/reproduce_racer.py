@@ -47,8 +47,11 @@ import scipy.stats  # noqa: E402
 import torch  # noqa: E402
 
 from agents import ddpg, gail  # noqa: E402
+from agents.continuous import action_to_unit  # noqa: E402
+from agents.demonstrations import Demonstrations, record_bot, record_policy  # noqa: E402
 from agents.evaluate import ScoreSummary, evaluate_policy, summarize_scores  # noqa: E402
 from agents.policy import Policy, load_policy, save_policy  # noqa: E402
+from agents.training import Progress  # noqa: E402
 from agents.trpo import TRPOConfig  # noqa: E402
 from bench.doc_sections import replace_section  # noqa: E402
 from games import GAMES  # noqa: E402
@@ -277,13 +280,17 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
         seed=args.seed,
         device="auto",
     )
-    finished: list[float] = []
+    reported = 0
 
-    def report(env_steps: int, episode_return: float) -> None:
-        finished.append(episode_return)
-        if len(finished) % args.ddpg_num_envs == 0:
-            recent = sum(finished[-args.ddpg_num_envs :]) / args.ddpg_num_envs
-            print(f"ddpg {env_steps:,} steps: mean return {recent:.0f} m", flush=True)
+    def report(progress: Progress) -> None:
+        # Once per num_envs episodes finished: the mean return of the last num_envs.
+        nonlocal reported
+        point = progress.point or {}
+        finished = int(point.get("episodes", 0)) // args.ddpg_num_envs
+        if finished > reported:
+            reported = finished
+            recent = point["mean_return"]
+            print(f"ddpg {int(progress.done):,} steps: mean return {recent:.0f} m", flush=True)
 
     best_score = float("-inf")
 
@@ -297,7 +304,8 @@ def train_teacher(args: argparse.Namespace) -> tuple[Policy, str]:
             save_policy(policy, args.artifacts / "ddpg-best-so-far.pt")
         return score
 
-    teacher, metrics = ddpg.train(config, on_episode=report, evaluate=select)
+    result = ddpg.train(config, progress=report, evaluate=select)
+    teacher, metrics = result.policy, result.metrics
     save_policy(teacher, args.artifacts / "ddpg.pt")
     return teacher, (
         f"trained for {args.ddpg_steps:,} steps ({args.ddpg_num_envs} cars batched, "
@@ -345,11 +353,14 @@ class SteeringStyle:
         )
 
 
+def unit_actions(demos: Demonstrations, policy: Policy) -> np.ndarray:
+    """The demonstrations' actions in the unit box (the racer's bounds, as the policy reads)."""
+    return action_to_unit(demos.transitions().actions, policy.action_space)
+
+
 def policy_style(policy: Policy, env_kwargs: dict[str, int]) -> SteeringStyle:
-    recording = gail.record_policy_demonstrations(
-        policy, ENV_ID, STYLE_EPISODES, seed=STYLE_SEED, env_kwargs=env_kwargs
-    )
-    return SteeringStyle.of(recording.demos.actions, GAMES["racer"].fps)
+    demos = record_policy(policy, ENV_ID, STYLE_EPISODES, seed=STYLE_SEED, env_kwargs=env_kwargs)
+    return SteeringStyle.of(unit_actions(demos, policy), GAMES["racer"].fps)
 
 
 def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
@@ -377,22 +388,22 @@ def gail_config(args: argparse.Namespace, alpha: float) -> gail.GAILConfig:
 def train_student(
     args: argparse.Namespace,
     alpha: float,
-    human: gail.Recording,
-    teacher_demos: gail.Demonstrations,
+    human: Demonstrations,
+    teacher_demos: Demonstrations,
 ) -> tuple[float, ScoreSummary, float, tuple[int, float] | None, SteeringStyle]:
     """Train, save and score the student of one α (in a worker process); also says which
     evaluation it was kept from and how it steers."""
     torch.set_num_threads(1)
     env_kwargs = racer_kwargs(args)
-    student, metrics = gail.train(
+    result = gail.train(
         gail_config(args, alpha),
-        human=human.demos if alpha < 1.0 else None,
-        teacher=teacher_demos if alpha > 0.0 else None,
-        demo_episode_ids=tuple(human.episode_ids) if alpha < 1.0 else (),
+        human if alpha < 1.0 else None,
+        teacher_demos=teacher_demos if alpha > 0.0 else None,
         evaluate=functools.partial(selection_score, env_kwargs=env_kwargs)
         if args.gail_eval_every
         else None,
     )
+    student, metrics = result.policy, result.metrics
     save_policy(student, args.artifacts / f"gail_alpha{alpha:g}.pt")
     # The selection curve says whether the student was still improving when it stopped.
     curve = args.artifacts / f"gail_alpha{alpha:g}-evaluations.json"
@@ -415,19 +426,19 @@ def main() -> None:
         print(teacher_origin)
         return
     env_kwargs = racer_kwargs(args)
-    human = gail.demonstrations_from_bot(
-        racer, "humanlike", args.demo_episodes, seed=args.seed, env_kwargs=env_kwargs
+    human = record_bot(
+        racer, "humanlike", num_episodes=args.demo_episodes, seed=args.seed, env_kwargs=env_kwargs
     )
-    human_eval = gail.demonstrations_from_bot(
-        racer, "humanlike", args.eval_episodes, EVAL_SEED, env_kwargs=env_kwargs
+    human_eval = record_bot(
+        racer, "humanlike", num_episodes=args.eval_episodes, seed=EVAL_SEED, env_kwargs=env_kwargs
     )
     rows: dict[str, ScoreSummary] = {
-        "Demonstrator (humanlike bot)": summarize_scores(human_eval.episode_scores)
+        "Demonstrator (humanlike bot)": summarize_scores(human_eval.scores())
     }
     print("demonstrator", rows["Demonstrator (humanlike bot)"], flush=True)
     rows["DDPG (RL)"] = evaluate(teacher, args.eval_episodes, env_kwargs)
     print("ddpg", rows["DDPG (RL)"], flush=True)
-    teacher_demos = gail.record_policy_demonstrations(
+    teacher_demos = record_policy(
         teacher,
         ENV_ID,
         args.teacher_episodes,
@@ -435,17 +446,19 @@ def main() -> None:
         env_kwargs=env_kwargs,
         action_noise=args.teacher_noise,
     )
-    rows["DDPG's τ_RL (recorded episodes)"] = summarize_scores(teacher_demos.episode_scores)
+    rows["DDPG's τ_RL (recorded episodes)"] = summarize_scores(teacher_demos.scores())
 
     styles = {
-        "Demonstrator (humanlike bot)": SteeringStyle.of(human_eval.demos.actions, racer.fps),
+        "Demonstrator (humanlike bot)": SteeringStyle.of(
+            unit_actions(human_eval, teacher), racer.fps
+        ),
         "DDPG (RL)": policy_style(teacher, env_kwargs),
     }
     print("steering", {name: str(style) for name, style in styles.items()}, flush=True)
     sweep: dict[float, ScoreSummary] = {}
     kept: dict[float, tuple[int, float] | None] = {}
     student_styles: dict[float, SteeringStyle] = {}
-    jobs = [(args, alpha, human, teacher_demos.demos) for alpha in args.alpha_values]
+    jobs = [(args, alpha, human, teacher_demos) for alpha in args.alpha_values]
     # Each student is independent: one process (and one torch thread) per student.
     with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         for alpha, summary, wall_s, best, style in pool.map(
@@ -457,7 +470,7 @@ def main() -> None:
     rows["Hybrid (RL+IL), α = 0.5"] = sweep[0.5]
 
     write_sweep(args, sweep, rows)
-    transitions = len(human.demos.observations)
+    transitions = human.num_steps
     write_results(
         args,
         rows,

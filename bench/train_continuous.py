@@ -68,7 +68,7 @@ def layer_normalised_sb3_policy() -> type:
                     self.net_arch,
                     output_activation="tanh",
                     layer_norm=True,
-                )  # fmt: skip
+                )
             ).to(self.device)
             return actor
 
@@ -141,7 +141,7 @@ def speed_repeats(args: argparse.Namespace, base: dict[str, Any]) -> dict[str, l
     speeds: dict[str, list[float]] = {key: [] for key in (*ours, "sb3")}
     for repeat in range(args.speed_repeats):
         for key, config in ours.items():
-            speeds[key].append(train_ddpg(config)[1]["steps_per_second"])
+            speeds[key].append(train_ddpg(config).metrics["steps_per_second"])
         speeds["sb3"].append(run_sb3(DDPGConfig(num_envs=1, **short))[1]["steps_per_second"])
         print(
             f"speed repeat {repeat}:", {key: round(v[-1]) for key, v in speeds.items()}, flush=True
@@ -226,9 +226,10 @@ def main() -> None:
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     for seed in seeds:
         seeded = {**base, "seed": seed}
-        ours_policy, ours_metrics = train_ddpg(
+        ours = train_ddpg(
             DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **seeded)
         )
+        ours_policy, ours_metrics = ours.policy, ours.metrics
         print(f"ours seed {seed}: {ours_metrics['steps_per_second']:.0f} steps/s", flush=True)
         sb3_actor, sb3_metrics = run_sb3(DDPGConfig(num_envs=1, gradient_steps=1, **seeded))
         print(f"SB3 seed {seed}: {sb3_metrics['steps_per_second']:.0f} steps/s", flush=True)
