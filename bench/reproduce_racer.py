@@ -62,8 +62,8 @@ SELECTION_SEED = 20_000
 """Episodes the teacher's checkpoints are chosen on: other episodes than the scored ones, so the
 choice does not flatter the DDPG row of the table."""
 SELECTION_EPISODES = 30
-"""Ten were too few: a teacher chosen as the best of 80 checkpoints on 10 episodes scored 112 there
-and 90 on the scored episodes (per-episode spread about 24)."""
+"""Enough that the best of many checkpoints is not chosen by luck (docs/results.md, Racer: other
+runs)."""
 
 
 def parse_args() -> argparse.Namespace:
@@ -492,10 +492,14 @@ def welch_test(first: ScoreSummary, second: ScoreSummary) -> tuple[float, float,
         return summary.std * (summary.episodes / max(summary.episodes - 1, 1)) ** 0.5
 
     result = scipy.stats.ttest_ind_from_stats(
-        first.average, sample_std(first), first.episodes,
-        second.average, sample_std(second), second.episodes,
+        first.average,
+        sample_std(first),
+        first.episodes,
+        second.average,
+        sample_std(second),
+        second.episodes,
         equal_var=False,
-    )  # fmt: skip
+    )
     return first.average - second.average, float(result.statistic), float(result.pvalue)
 
 
