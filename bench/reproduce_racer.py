@@ -3,8 +3,8 @@
 The steps, as in the paper's §4.3:
 
 1. the human stand-in: the racer's `humanlike` bot, played through the racer's key map exactly as
-   a person's keys are (`agents.bot_demos`), records `--demo-episodes` episodes of 60 s (the
-   paper recorded 220 people's episodes; far fewer here, on a CPU);
+   a person's keys are (`agents.demonstrations.record_bot`), records `--demo-episodes` episodes
+   of 60 s (the paper recorded 220 people's episodes; far fewer here, on a CPU);
 2. the RL teacher: DDPG (`agents.ddpg`) trained for `--ddpg-steps` env steps (paper 1e7);
 3. τ_RL: the teacher's trajectories, `--teacher-episodes` episodes, with Gaussian noise of σ
    `--teacher-noise` on its actions (0: its deterministic policy; the paper does not say);
