@@ -1,0 +1,89 @@
+"""What both pipelines share: phases of progress, stopping between stages, the paper's checks."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import scipy.stats
+
+from agents.evaluate import ScoreSummary
+from agents.training import Progress, ProgressCallback, StopCallback, stop_requested
+
+
+class PipelineStopped(Exception):
+    """`should_stop` answered True: the pipeline ended during (or before) `phase`."""
+
+    def __init__(self, phase: str) -> None:
+        super().__init__(f"stopped in phase {phase!r}")
+        self.phase = phase
+
+
+def phase_progress(progress: ProgressCallback | None, phase: str) -> ProgressCallback | None:
+    """`progress`, with every report's phase replaced by `phase` (the pipeline's stage)."""
+    if progress is None:
+        return None
+    report = progress
+
+    def renamed(update: Progress) -> None:
+        report(dataclasses.replace(update, phase=phase))
+
+    return renamed
+
+
+def check_stop(should_stop: StopCallback | None, phase: str) -> None:
+    """Raise `PipelineStopped` before `phase` when a stop was asked for."""
+    if stop_requested(should_stop):
+        raise PipelineStopped(phase)
+
+
+def report_evaluation(
+    progress: ProgressCallback | None, done: int, total: int, phase: str = "evaluation"
+) -> None:
+    """One evaluated agent of `total`, as a `Progress` in unit "agents"."""
+    if progress is not None:
+        progress(Progress(done=done, total=total, phase=phase, unit="agents"))
+
+
+@dataclass(frozen=True)
+class WelchTest:
+    """Welch's t-test of two score rows: the difference of their averages (first − second), t and
+    its two-sided p-value."""
+
+    difference: float
+    t: float
+    p_value: float
+
+    @property
+    def significant(self) -> bool:
+        """At the 0.05 level."""
+        return self.p_value < 0.05
+
+
+def welch_test(first: ScoreSummary, second: ScoreSummary) -> WelchTest:
+    """Welch's t-test from the summaries (their population standard deviations turned into
+    sample ones)."""
+
+    def sample_std(summary: ScoreSummary) -> float:
+        return float(summary.std * (summary.episodes / max(summary.episodes - 1, 1)) ** 0.5)
+
+    result = scipy.stats.ttest_ind_from_stats(
+        first.average, sample_std(first), first.episodes,
+        second.average, sample_std(second), second.episodes,
+        equal_var=False,
+    )  # fmt: skip
+    return WelchTest(first.average - second.average, float(result.statistic), float(result.pvalue))
+
+
+@dataclass(frozen=True)
+class ShapeCheck:
+    """One claim of the paper's ordering, whether this run bears it out, and the Welch test of
+    the two rows it compares."""
+
+    name: str
+    """A stable key, e.g. "teacher_above_hybrid"."""
+    claim: str
+    """The claim in words, e.g. "DQN average > hybrid average"."""
+    holds: bool
+    welch: WelchTest | None = None
+    """None when one of the two rows is missing (e.g. no α beat the demonstrator)."""

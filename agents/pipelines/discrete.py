@@ -1,0 +1,398 @@
+"""The paper's discrete-action pipeline (Tables 1-2, Fig. 4 and 6) for Apple and Gopher.
+
+One run does everything the paper did, at a CPU-sized budget (`APPLE`, `GOPHER`):
+
+1. `train_teacher`: the DQN teacher (`agents.dqn`);
+2. `record_demonstrations`: the game's scripted bot stands in for the human, `demo_steps` agent
+   steps of demos (Apple: 16,000 frames, as the paper); `score_demonstrator`: the
+   demonstrator's score row from `episodes` further bot episodes;
+3. `evaluate_teacher`: the teacher scored over `episodes` episodes (paper: 400 on Apple);
+4. `train_students`: the α sweep (`agents.pipelines.sweep`), one student per α, BC at α = 0,
+   each scored the same way;
+5. `check_shape`: the hybrid picked as the paper did (the smallest α of the grid beating the
+   demonstrator) and the paper's ordering checked: DQN > hybrid > demonstrator ≈ BC (within
+   15 %), each comparison with its Welch test.
+
+`reproduce` runs the stages in order and returns a `DiscreteResult`.
+
+Temperature: the paper does not state T. Softmax(Q/T) depends on the scale of Q, which differs
+by orders of magnitude between games, so T is set from the teacher itself: a fifth of the median
+gap, over the demo frames, between the best and the median Q-value of a state (best action then
+e^5 ≈ 150 times as likely as a middling one; near-equal actions stay near-equal).
+
+Gopher: the bot plays the 60 frames/s play env (sessions capped at 120 s) and its demos are
+blocked into agent steps at frame skip 4 by `games.gopher.demo_to_agent_steps`; agents are scored
+on the agent env capped at the same 120 s (1,800 agent steps), so every row plays the same game
+length.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from agents import dqn
+from agents.demonstrations import Demonstrations, record_bot
+from agents.distill import DistillConfig
+from agents.dqn import DQNConfig, apple_config, gopher_config
+from agents.evaluate import ScoreSummary, evaluate_policy, summarize_demonstrations
+from agents.pipelines.common import (
+    PipelineStopped,
+    ShapeCheck,
+    check_stop,
+    phase_progress,
+    report_evaluation,
+    welch_test,
+)
+from agents.pipelines.sweep import SweepResult, SweepRow, run_sweep, smallest_alpha_beating
+from agents.policy import Policy, save_policy
+from agents.training import ProgressCallback, StopCallback, TrainResult
+from games import GAMES, gopher
+
+BC_TOLERANCE = 0.15
+"""How near the demonstrator BC must score (relative gap of the averages) to count as equal."""
+GOPHER_SESSION_STEPS = int(gopher.PLAY_DURATION_S * gopher.FPS) // gopher.AGENT_FRAME_SKIP
+DEMO_SEED = 0
+DEMONSTRATOR_SEED = 10_000
+EVAL_SEED = 20_000
+
+
+@dataclass
+class DiscreteRecipe:
+    """Every setting of one discrete reproduction."""
+
+    game: str
+    heading: str
+    """The section of docs/results.md it fills."""
+    dqn: DQNConfig
+    bot: str
+    """The `games.GAMES[game].bots` entry standing in for the human."""
+    demo_steps: int
+    alphas: tuple[float, ...]
+    distill: DistillConfig
+    """The students' settings; α and T are set per student and from the teacher."""
+    episodes: int
+    """Episodes per score row."""
+    eval_num_envs: int
+    eval_env_kwargs: dict[str, Any] = field(default_factory=dict)
+    paper_note: str = ""
+    """The paper's figures for this table, in words."""
+
+    def evaluation(self) -> dict[str, Any]:
+        """Keyword arguments of `agents.evaluate.evaluate_policy` for every agent's row."""
+        evaluation: dict[str, Any] = {"num_envs": self.eval_num_envs, "seed": EVAL_SEED}
+        if self.eval_env_kwargs:
+            evaluation["env_kwargs"] = self.eval_env_kwargs
+        return evaluation
+
+
+APPLE = DiscreteRecipe(
+    game="apple",
+    heading="Apple",
+    dqn=apple_config(
+        num_envs=64, total_steps=1_500_000, exploration_fraction=0.2, log_interval=100_000
+    ),
+    bot="humanlike",
+    demo_steps=16_000,
+    alphas=(0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 0.93, 0.96, 1.0),
+    distill=DistillConfig(epochs=100),
+    episodes=400,
+    eval_num_envs=100,
+    paper_note=(
+        "Paper (Table 1, 400 episodes): human 18.71 ± 2.86, DQN 36.27 ± 5.44, BC 17.57 ± 4.37, "
+        "hybrid (α = 0.93) 22.02 ± 3.70."
+    ),
+)
+
+GOPHER = DiscreteRecipe(
+    game="gopher",
+    heading="Gopher",
+    dqn=gopher_config(
+        num_envs=16,
+        total_steps=300_000,
+        buffer_size=300_000,
+        learning_starts=10_000,
+        exploration_fraction=0.25,
+        target_update_interval=8_000,
+        batch_size=128,
+        learning_rate=2.5e-4,
+        hidden_sizes=(128, 128),
+        log_interval=50_000,
+        env_kwargs={"max_episode_steps": GOPHER_SESSION_STEPS},
+    ),
+    bot="heuristic",
+    demo_steps=16_000,
+    alphas=(0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0),
+    distill=DistillConfig(epochs=40),
+    episodes=30,
+    eval_num_envs=10,
+    eval_env_kwargs={"max_episode_steps": GOPHER_SESSION_STEPS},
+    paper_note=(
+        "Paper (Table 2, game points on an unstated scale, see docs/games.md): human "
+        "23.87 ± 19.81, DQN 40.30 ± 36.81, BC 23.91 ± 23.79, hybrid (α = 0.8) 26.05 ± 24.31; "
+        "DQN trained on 1e7 frames."
+    ),
+)
+
+RECIPES = {"apple": APPLE, "gopher": GOPHER}
+
+
+def smoke_recipe(recipe: DiscreteRecipe) -> DiscreteRecipe:
+    """The same pipeline at a budget of seconds, to check it end to end."""
+    return dataclasses.replace(
+        recipe,
+        dqn=dataclasses.replace(
+            recipe.dqn, total_steps=20_000, learning_starts=2_000, log_interval=10_000
+        ),
+        demo_steps=2_000,
+        alphas=(1.0,),
+        distill=dataclasses.replace(recipe.distill, epochs=1),
+        episodes=4,
+        eval_num_envs=2,
+    )
+
+
+@dataclass(frozen=True)
+class AgentScore:
+    """One row of the paper's table."""
+
+    agent: str
+    """"demonstrator", "teacher", "bc" or "hybrid"."""
+    summary: ScoreSummary
+    alpha: float | None = None
+    """The student's α (BC: 0), None for the demonstrator and the teacher."""
+
+
+@dataclass
+class DiscreteResult:
+    recipe: DiscreteRecipe
+    teacher: TrainResult
+    """The DQN's training: the teacher policy, its metrics and learning curve."""
+    teacher_file: Path
+    num_demo_steps: int
+    num_demo_episodes: int
+    temperature: float
+    agents: list[AgentScore]
+    """Demonstrator, teacher, BC and (when one beat the demonstrator) the hybrid, in this order."""
+    sweep: SweepResult
+    checks: list[ShapeCheck]
+    wall_s: float
+
+    def agent(self, name: str) -> AgentScore | None:
+        return next((row for row in self.agents if row.agent == name), None)
+
+    @property
+    def hybrid(self) -> AgentScore | None:
+        return self.agent("hybrid")
+
+
+def train_teacher(
+    recipe: DiscreteRecipe,
+    *,
+    progress: ProgressCallback | None = None,
+    should_stop: StopCallback | None = None,
+) -> TrainResult:
+    """The DQN teacher, reported in the phase "teacher"; raises `PipelineStopped` if stopped."""
+    check_stop(should_stop, "teacher")
+    result = dqn.train(
+        recipe.dqn, progress=phase_progress(progress, "teacher"), should_stop=should_stop
+    )
+    if result.stopped:
+        raise PipelineStopped("teacher")
+    return result
+
+
+def record_demonstrations(recipe: DiscreteRecipe, seed: int = DEMO_SEED) -> Demonstrations:
+    """The bot's `demo_steps` demos as the agent env sees them (Gopher: played at 60 frames/s,
+    blocked into agent steps)."""
+    spec = GAMES[recipe.game]
+    if recipe.game != "gopher":
+        return record_bot(spec, recipe.bot, num_steps=recipe.demo_steps, seed=seed)
+    frames = record_bot(
+        spec,
+        recipe.bot,
+        num_steps=recipe.demo_steps * gopher.AGENT_FRAME_SKIP,
+        seed=seed,
+        make_env=spec.make_play_env,
+    )
+    episodes = []
+    for episode in frames:
+        steps = gopher.demo_to_agent_steps(
+            episode.observations,
+            episode.actions.astype(np.int64),
+            episode.rewards,
+            episode.terminations,
+            episode.truncations,
+        )
+        # The per-frame infos do not survive the blocking; the episode's score does.
+        episodes.append(
+            dataclasses.replace(
+                episode,
+                observations=steps.observations,
+                actions=steps.actions,
+                rewards=steps.rewards,
+                terminations=steps.terminations,
+                truncations=steps.truncations,
+                infos=(),
+                metadata={**episode.metadata, "frame_skip": gopher.AGENT_FRAME_SKIP},
+            )
+        )
+    return Demonstrations(tuple(episodes))
+
+
+def score_demonstrator(recipe: DiscreteRecipe, seed: int = DEMONSTRATOR_SEED) -> ScoreSummary:
+    """The demonstrator's row: `episodes` fresh bot episodes (Gopher's on the play env)."""
+    spec = GAMES[recipe.game]
+    make_env: Callable[[], gym.Env] | None = spec.make_play_env if recipe.game == "gopher" else None
+    episodes = record_bot(
+        spec, recipe.bot, num_episodes=recipe.episodes, seed=seed, make_env=make_env
+    )
+    return summarize_demonstrations(episodes)
+
+
+def evaluate_teacher(recipe: DiscreteRecipe, teacher: Policy) -> ScoreSummary:
+    return evaluate_policy(teacher, recipe.game, recipe.episodes, **recipe.evaluation())
+
+
+def teacher_temperature(teacher: Policy, observations: np.ndarray) -> float:
+    """A fifth of the median gap between a state's best and median Q-value (module docstring)."""
+    q_values = teacher.outputs(observations)
+    gaps = q_values.max(dim=1).values - q_values.median(dim=1).values
+    return float(gaps.median()) / 5.0
+
+
+def train_students(
+    recipe: DiscreteRecipe,
+    demos: Demonstrations,
+    teacher: Policy,
+    *,
+    out_dir: str | Path,
+    references: dict[str, float],
+    alphas: tuple[float, ...] | None = None,
+    temperature: float | None = None,
+    progress: ProgressCallback | None = None,
+    should_stop: StopCallback | None = None,
+) -> SweepResult:
+    """The α sweep over `alphas` (default: the recipe's), BC always included, at the teacher's
+    temperature (`teacher_temperature` on the demo frames unless given); each student's epochs
+    are reported in the phase "α = <α>". `references` are the plot's lines (label → average)."""
+    if temperature is None:
+        temperature = teacher_temperature(teacher, demos.transitions().observations)
+    return run_sweep(
+        demos,
+        teacher,
+        recipe.alphas if alphas is None else alphas,
+        out_dir=out_dir,
+        references=references,
+        distill_config=dataclasses.replace(recipe.distill, temperature=temperature),
+        num_episodes=recipe.episodes,
+        name=f"{recipe.game}-alpha-sweep",
+        evaluation=recipe.evaluation(),
+        progress=progress,
+        should_stop=should_stop,
+    )
+
+
+def check_shape(
+    demonstrator: ScoreSummary,
+    teacher: ScoreSummary,
+    bc: ScoreSummary,
+    hybrid: ScoreSummary | None,
+) -> list[ShapeCheck]:
+    """The paper's ordering: DQN > hybrid > demonstrator, and BC within `BC_TOLERANCE` of the
+    demonstrator. Without a hybrid (no α beat the demonstrator) its two claims fail."""
+    bc_gap = (bc.average - demonstrator.average) / demonstrator.average
+    return [
+        ShapeCheck(
+            "teacher_above_hybrid",
+            "DQN average > hybrid average",
+            hybrid is not None and teacher.average > hybrid.average,
+            welch_test(teacher, hybrid) if hybrid is not None else None,
+        ),
+        ShapeCheck(
+            "hybrid_above_demonstrator",
+            "hybrid average > demonstrator average",
+            hybrid is not None and hybrid.average > demonstrator.average,
+            welch_test(hybrid, demonstrator) if hybrid is not None else None,
+        ),
+        ShapeCheck(
+            "bc_near_demonstrator",
+            f"BC within {BC_TOLERANCE:.0%} of the demonstrator ({bc_gap:+.1%})",
+            abs(bc_gap) <= BC_TOLERANCE,
+            welch_test(bc, demonstrator),
+        ),
+    ]
+
+
+def score_rows(
+    demonstrator: ScoreSummary, teacher: ScoreSummary, sweep: SweepResult
+) -> list[AgentScore]:
+    """The table's rows: demonstrator, teacher, BC (α = 0) and the hybrid, if one beat the
+    demonstrator (the smallest such α)."""
+    rows = [
+        AgentScore("demonstrator", demonstrator),
+        AgentScore("teacher", teacher),
+        AgentScore("bc", sweep.bc.summary, alpha=sweep.bc.alpha),
+    ]
+    hybrid: SweepRow | None = smallest_alpha_beating(sweep.rows, demonstrator.average)
+    if hybrid is not None:
+        rows.append(AgentScore("hybrid", hybrid.summary, alpha=hybrid.alpha))
+    return rows
+
+
+def reproduce(
+    recipe: DiscreteRecipe,
+    out_dir: str | Path,
+    *,
+    progress: ProgressCallback | None = None,
+    should_stop: StopCallback | None = None,
+) -> DiscreteResult:
+    """Every stage in order; the teacher and the students' files, the sweep's CSV and PNG go
+    under `out_dir`. Progress comes in the phases "teacher", "demonstrations", "evaluation"
+    and "α = <α>"; a stop raises `PipelineStopped` naming the phase it ended."""
+    started = time.perf_counter()
+    out_dir = Path(out_dir)
+    trained = train_teacher(recipe, progress=progress, should_stop=should_stop)
+    teacher = trained.policy
+    teacher_file = save_policy(teacher, out_dir / "dqn.pt")
+
+    check_stop(should_stop, "demonstrations")
+    demos = record_demonstrations(recipe)
+    check_stop(should_stop, "evaluation")
+    demonstrator = score_demonstrator(recipe)
+    report_evaluation(progress, 1, 2)
+    teacher_score = evaluate_teacher(recipe, teacher)
+    report_evaluation(progress, 2, 2)
+
+    temperature = teacher_temperature(teacher, demos.transitions().observations)
+    sweep = train_students(
+        recipe,
+        demos,
+        teacher,
+        out_dir=out_dir,
+        references={"demonstrator": demonstrator.average, "DQN": teacher_score.average},
+        temperature=temperature,
+        progress=progress,
+        should_stop=should_stop,
+    )
+    agents = score_rows(demonstrator, teacher_score, sweep)
+    hybrid = next((row.summary for row in agents if row.agent == "hybrid"), None)
+    return DiscreteResult(
+        recipe=recipe,
+        teacher=trained,
+        teacher_file=teacher_file,
+        num_demo_steps=demos.num_steps,
+        num_demo_episodes=len(demos),
+        temperature=temperature,
+        agents=agents,
+        sweep=sweep,
+        checks=check_shape(demonstrator, teacher_score, sweep.bc.summary, hybrid),
+        wall_s=time.perf_counter() - started,
+    )
