@@ -50,27 +50,26 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.continuous import (
-    box_spaces,
-    config_dict,
-    end_of_unit,
-    game_name,
-    load_checkpoint,
-    make_box_vector_env,
-    random_states,
-    restore_random_states,
-    restore_stepper,
-    stepper_state,
-    training_metrics,
-    unit_to_action,
-)
+from agents.continuous import box_spaces, game_name, make_box_vector_env, unit_to_action
 from agents.demonstrations import Demonstrations
 from agents.envs import VectorStepper
 from agents.evaluate import CheckpointSelection
 from agents.fast_mlp import FlatAdam, FlatParameters, MLPPasses, soft_update
 from agents.networks import build_network, mlp_spec, resolve_device
 from agents.policy import Policy, make_policy
-from agents.training import Checkpoint, Progress, ProgressCallback, StopCallback, TrainResult
+from agents.training import (
+    Checkpoint,
+    Progress,
+    ProgressCallback,
+    StopCallback,
+    TrainResult,
+    config_dict,
+    end_of_unit,
+    generator_states,
+    load_checkpoint,
+    restore_generators,
+    training_metrics,
+)
 
 LOG_EVERY = 100
 """Vector steps per point of the learning curve (each point keeps one critic loss)."""
@@ -430,7 +429,7 @@ def train(
         obs = stepper.reset(seed=config.seed, stagger=config.stagger_episodes)
     else:
         envs.close()
-        stepper = restore_stepper(saved["stepper"], np.float32)
+        stepper = VectorStepper.restore(saved["stepper"], np.float32)
         envs, obs = stepper.envs, saved["obs"]
         learner.restore(saved["learner"])
         selection.restore(saved["selection"])
@@ -442,7 +441,7 @@ def train(
         )
         gradient_updates, first_step = saved["gradient_updates"], saved["vector_steps"]
         earlier_s = saved["elapsed_s"]
-        restore_random_states(saved["random"], device, rng)
+        restore_generators(saved["random"], rng, device=device)
 
     started = time.perf_counter()
     vector_steps = -(-config.total_steps // config.num_envs)
@@ -456,7 +455,7 @@ def train(
             "config": config_dict(config),
             "vector_steps": done,
             "learner": learner.state(),
-            "stepper": stepper_state(stepper),
+            "stepper": stepper.state(),
             "obs": obs,
             "running_returns": running_returns,
             "episode_returns": episode_returns,
@@ -465,7 +464,7 @@ def train(
             "gradient_updates": gradient_updates,
             "selection": selection.state(),
             "elapsed_s": earlier_s + time.perf_counter() - started,
-            "random": random_states(device, rng),
+            "random": generator_states(rng, device=device),
         }
 
     def metrics(env_steps: int) -> dict[str, Any]:

@@ -28,7 +28,7 @@ import numpy as np
 
 from agents.continuous import action_to_unit, unit_to_action
 from agents.policy import Policy
-from games import GAMES, GameSpec
+from games import GAMES, GameSpec, spec_for_env
 
 SOURCES = ("human", "bot", "policy")
 
@@ -181,10 +181,6 @@ def episode_score(
 ) -> float:
     """The game's metric of one episode; the return for envs that are not one of the games."""
     return float(game.score(rewards, infos)) if game is not None else float(np.sum(rewards))
-
-
-def spec_of(env_id: str) -> GameSpec | None:
-    return next((spec for spec in GAMES.values() if spec.env_id == env_id), None)
 
 
 ChooseAction = Callable[[Any, Mapping[str, Any]], Any]
@@ -340,12 +336,12 @@ def record_policy(
 
     def act(observation: Any, info: Mapping[str, Any]) -> Any:
         action = policy.act(observation)
-        if action_noise > 0:
-            unit = action_to_unit(action, space)
+        if action_noise > 0 and isinstance(space, gym.spaces.Box):
+            unit = action_to_unit(np.asarray(action), space)
             action = unit_to_action(unit + noise.normal(0.0, action_noise, unit.shape), space)
         return action
 
-    spec = spec_of(env_id)
+    spec = spec_for_env(env_id)
     game = spec.name if spec is not None else env_id
     algorithm = policy.metadata["algorithm"]
     try:

@@ -53,7 +53,7 @@ from gymnasium import spaces
 from torch import nn
 
 from agents.demonstrations import Demonstrations
-from agents.envs import VectorStepper, make_vector_env
+from agents.envs import VectorStepper, env_state, make_vector_env, restore_envs
 from agents.evaluate import CheckpointSelection
 from agents.networks import build_network, resolve_device, spec_for_observations
 from agents.policy import Policy, make_policy
@@ -63,9 +63,7 @@ from agents.training import (
     ProgressCallback,
     StopCallback,
     TrainResult,
-    env_state,
     generator_states,
-    restore_envs,
     restore_generators,
     stop_requested,
 )

@@ -19,6 +19,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import cloudpickle
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
@@ -49,6 +50,16 @@ def check_autoreset(envs: gym.vector.VectorEnv) -> None:
     if mode != AutoresetMode.NEXT_STEP:
         name = envs.spec.id if envs.spec else type(envs).__name__
         raise ValueError(f"{name}: agents need NEXT_STEP autoreset, the env uses {mode}")
+
+
+def env_state(envs: gym.vector.VectorEnv) -> bytes:
+    """The whole environment, pickled (cloudpickle: Gymnasium's vector envs hold closures)."""
+    return cloudpickle.dumps(envs)
+
+
+def restore_envs(state: bytes) -> gym.vector.VectorEnv:
+    envs: gym.vector.VectorEnv = cloudpickle.loads(state)
+    return envs
 
 
 @dataclass
@@ -91,6 +102,19 @@ class VectorStepper:
         obs, _ = self.envs.reset(seed=seed, options={"stagger": True} if stagger else None)
         self._resetting[:] = False
         return np.asarray(obs, dtype=self.observation_dtype)
+
+    def state(self) -> dict[str, Any]:
+        """The envs it drives, pickled whole, and which of them reset at the next step: what a
+        checkpoint needs to go on exactly where it stopped."""
+        return {"envs": env_state(self.envs), "resetting": self._resetting.copy()}
+
+    @classmethod
+    def restore(
+        cls, state: Mapping[str, Any], observation_dtype: type | None = None
+    ) -> VectorStepper:
+        stepper = cls(restore_envs(state["envs"]), observation_dtype)
+        stepper._resetting[:] = state["resetting"]
+        return stepper
 
     def step(self, actions: np.ndarray) -> VectorStep:
         obs, rewards, terminated, truncated, infos = self.envs.step(actions)

@@ -77,23 +77,24 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.continuous import (
-    action_to_unit,
-    box_spaces,
-    config_dict,
-    end_of_unit,
-    game_name,
-    load_checkpoint,
-    make_box_vector_env,
-    random_states,
-    restore_random_states,
-    training_metrics,
-)
+from agents.continuous import action_to_unit, box_spaces, game_name, make_box_vector_env
 from agents.demonstrations import Demonstrations
 from agents.evaluate import CheckpointSelection
 from agents.networks import build_network, mlp_spec
 from agents.policy import Policy
-from agents.training import Checkpoint, Progress, ProgressCallback, StopCallback, TrainResult
+from agents.training import (
+    Checkpoint,
+    Progress,
+    ProgressCallback,
+    StopCallback,
+    TrainResult,
+    config_dict,
+    end_of_unit,
+    generator_states,
+    load_checkpoint,
+    restore_generators,
+    training_metrics,
+)
 from agents.trpo import TRPO, GaussianPolicy, Rollout, RolloutCollector, TRPOConfig, iteration_row
 
 MIN_BC_STD = 0.05
@@ -531,7 +532,7 @@ def train(
         selection.restore(saved["selection"])
         episode_returns, curve = saved["episode_returns"], saved["curve"]
         env_steps, earlier_s, bc_loss = saved["env_steps"], saved["elapsed_s"], saved["bc_loss"]
-        restore_random_states(saved["random"], learner.device, generator=generator)
+        restore_generators(saved["random"], generator=generator, device=learner.device)
     started = time.perf_counter()
 
     def wall_s() -> float:
@@ -552,7 +553,7 @@ def train(
             "env_steps": env_steps,
             "bc_loss": bc_loss,
             "elapsed_s": earlier_s + time.perf_counter() - started,
-            "random": random_states(learner.device, generator=generator),
+            "random": generator_states(generator=generator, device=learner.device),
         }
 
     stopped = False

@@ -163,8 +163,12 @@ class Policy:
         observation = np.asarray(observation)
         expected = self.observation_space.shape
         if observation.shape == expected:
-            batch_action = self.act(observation[None])[0]
+            batch_action = self._act_batch(observation[None])[0]
             return batch_action if self.metadata["outputs"] == "actions" else int(batch_action)
+        return self._act_batch(observation)
+
+    def _act_batch(self, observation: np.ndarray) -> np.ndarray:
+        expected = self.observation_space.shape
         if observation.shape[1:] != expected:
             raise ValueError(
                 f"observation of shape {observation.shape} is neither one observation "

@@ -20,6 +20,7 @@ Every trainer (`agents.dqn`, `agents.ddpg`, `agents.trpo`, `agents.distill`, `ag
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable, Mapping
@@ -27,8 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cloudpickle
-import gymnasium as gym
 import numpy as np
 import torch
 
@@ -105,24 +104,21 @@ class Checkpoint:
         return state
 
 
-def env_state(envs: gym.vector.VectorEnv) -> bytes:
-    """The whole environment, pickled (cloudpickle: Gymnasium's vector envs hold closures)."""
-    return cloudpickle.dumps(envs)
-
-
-def restore_envs(state: bytes) -> gym.vector.VectorEnv:
-    envs: gym.vector.VectorEnv = cloudpickle.loads(state)
-    return envs
-
-
 def generator_states(
-    rng: np.random.Generator | None = None, generator: torch.Generator | None = None
+    rng: np.random.Generator | None = None,
+    generator: torch.Generator | None = None,
+    device: torch.device | None = None,
 ) -> dict[str, Any]:
-    """The random state a trainer draws from: torch's global generator, and its own ones."""
+    """The random state a trainer draws from: torch's global generator, its own ones, and the
+    CUDA generator when it trains on CUDA (where replay samples and policy samples are drawn)."""
+    cuda = (
+        torch.cuda.get_rng_state(device) if device is not None and device.type == "cuda" else None
+    )
     return {
         "torch": torch.get_rng_state(),
         "numpy": None if rng is None else rng.bit_generator.state,
         "generator": None if generator is None else generator.get_state(),
+        "cuda": cuda,
     }
 
 
@@ -130,13 +126,58 @@ def restore_generators(
     states: Mapping[str, Any],
     rng: np.random.Generator | None = None,
     generator: torch.Generator | None = None,
+    device: torch.device | None = None,
 ) -> None:
     torch.set_rng_state(states["torch"])
     if rng is not None:
         rng.bit_generator.state = states["numpy"]
     if generator is not None:
         generator.set_state(states["generator"])
+    if states.get("cuda") is not None and device is not None:
+        torch.cuda.set_rng_state(states["cuda"], device)
 
 
 def stop_requested(should_stop: StopCallback | None) -> bool:
     return should_stop is not None and should_stop()
+
+
+def training_metrics(
+    env_steps: int, wall_s: float, episode_returns: list[float], **extra: Any
+) -> dict[str, Any]:
+    """The summary an RL trainer returns: env steps, wall seconds (training only), steps/s, the
+    returns of the episodes its envs finished, and what the trainer adds."""
+    return {
+        "env_steps": env_steps,
+        "wall_s": wall_s,
+        "steps_per_second": env_steps / wall_s if wall_s > 0 else float("nan"),
+        "episode_returns": episode_returns,
+        **extra,
+    }
+
+
+def load_checkpoint(checkpoint: Checkpoint | None, config: Any) -> dict[str, Any] | None:
+    """The saved state to resume from, if any; refused when it was saved by another config."""
+    if checkpoint is None:
+        return None
+    state = checkpoint.load()
+    if state is not None and state["config"] != config_dict(config):
+        raise ValueError(f"{checkpoint.path} was saved by a run of another configuration")
+    return state
+
+
+def config_dict(config: Any) -> dict[str, Any]:
+    """A trainer's config as the dict its checkpoints are checked against."""
+    return dataclasses.asdict(config)
+
+
+def end_of_unit(
+    checkpoint: Checkpoint | None,
+    should_stop: StopCallback | None,
+    state: Callable[[], dict[str, Any]],
+) -> bool:
+    """At a boundary between units of work: save `state()` when the checkpoint is due or the run
+    is asked to stop; True when it is asked to stop."""
+    stop = stop_requested(should_stop)
+    if checkpoint is not None and (stop or checkpoint.due()):
+        checkpoint.save(state())
+    return stop

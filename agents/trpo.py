@@ -43,25 +43,24 @@ import torch
 from torch import nn
 from torch.distributions import Normal, kl_divergence
 
-from agents.continuous import (
-    box_spaces,
-    config_dict,
-    end_of_unit,
-    game_name,
-    load_checkpoint,
-    make_box_vector_env,
-    random_states,
-    restore_random_states,
-    restore_stepper,
-    stepper_state,
-    training_metrics,
-    unit_to_action,
-)
+from agents.continuous import box_spaces, game_name, make_box_vector_env, unit_to_action
 from agents.demonstrations import Demonstrations
 from agents.envs import VectorStepper
 from agents.networks import build_network, mlp_spec, resolve_device
 from agents.policy import Policy, make_policy
-from agents.training import Checkpoint, Progress, ProgressCallback, StopCallback, TrainResult
+from agents.training import (
+    Checkpoint,
+    Progress,
+    ProgressCallback,
+    StopCallback,
+    TrainResult,
+    config_dict,
+    end_of_unit,
+    generator_states,
+    load_checkpoint,
+    restore_generators,
+    training_metrics,
+)
 
 
 @dataclass
@@ -202,7 +201,7 @@ class RolloutCollector:
     def state(self) -> dict[str, Any]:
         """The envs, the observation to act on and the running returns, to resume from."""
         return {
-            "stepper": stepper_state(self.stepper),
+            "stepper": self.stepper.state(),
             "obs": self.obs,
             "running_returns": self.running_returns,
         }
@@ -210,7 +209,7 @@ class RolloutCollector:
     def restore(self, state: Mapping[str, Any]) -> None:
         """Continue from `state()`, in place of the envs this collector was made with."""
         self.envs.close()
-        self.stepper = restore_stepper(state["stepper"], np.float32)
+        self.stepper = VectorStepper.restore(state["stepper"], np.float32)
         self.envs = self.stepper.envs
         self.obs, self.running_returns = state["obs"], state["running_returns"]
 
@@ -525,7 +524,7 @@ def train(
         collector.restore(saved["collector"])
         episode_returns, curve = saved["episode_returns"], saved["curve"]
         env_steps, earlier_s = saved["env_steps"], saved["elapsed_s"]
-        restore_random_states(saved["random"], learner.device)
+        restore_generators(saved["random"], device=learner.device)
     started = time.perf_counter()
 
     def state() -> dict[str, Any]:
@@ -537,7 +536,7 @@ def train(
             "curve": curve,
             "env_steps": env_steps,
             "elapsed_s": earlier_s + time.perf_counter() - started,
-            "random": random_states(learner.device),
+            "random": generator_states(device=learner.device),
         }
 
     stopped = False
