@@ -53,9 +53,11 @@ from agents.training import (
     ProgressCallback,
     StopCallback,
     TrainResult,
+    config_dict,
+    end_of_unit,
     generator_states,
+    load_checkpoint,
     restore_generators,
-    stop_requested,
 )
 from games import GAMES
 
@@ -230,17 +232,31 @@ def train(
     best_accuracy = -1.0
     best_state: dict[str, Any] = {}
     first_epoch, seconds_before = 0, 0.0
-    saved = checkpoint.load() if checkpoint is not None else None
+    saved = load_checkpoint(checkpoint, config)
     if saved is not None:
         student.load_state_dict(saved["student"])
         optimizer.load_state_dict(saved["optimizer"])
-        restore_generators(saved["generators"], generator=generator)
-        if saved["cuda_rng"] is not None:
-            torch.cuda.set_rng_state(saved["cuda_rng"], device)
+        # Dropout on CUDA draws from the device's own generator, restored with the others.
+        restore_generators(saved["generators"], generator=generator, device=device)
         best_state, best_accuracy = saved["best_state"], saved["best_accuracy"]
         history, first_epoch, seconds_before = saved["history"], saved["epoch"], saved["seconds"]
     started = time.perf_counter()
     stopped = False
+
+    def state() -> dict[str, Any]:
+        """Everything the next epoch needs, after epoch `epoch` (read when a save is due)."""
+        return {
+            "config": config_dict(config),
+            "student": student.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "generators": generator_states(generator=generator, device=device),
+            "best_state": best_state,
+            "best_accuracy": best_accuracy,
+            "history": history,
+            "epoch": epoch + 1,
+            "seconds": history[-1]["seconds"],
+        }
+
     for epoch in range(first_epoch, config.epochs):
         student.train()
         shuffled = train_index[torch.randperm(len(train_index), generator=generator).to(device)]
@@ -298,23 +314,7 @@ def train(
                     point=row,
                 )
             )
-        unfinished = epoch + 1 < config.epochs
-        stopped = unfinished and stop_requested(should_stop)
-        if checkpoint is not None and unfinished and (stopped or checkpoint.due()):
-            checkpoint.save(
-                {
-                    "student": student.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "generators": generator_states(generator=generator),
-                    # Dropout on CUDA draws from the device's own generator.
-                    "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
-                    "best_state": best_state,
-                    "best_accuracy": best_accuracy,
-                    "history": history,
-                    "epoch": epoch + 1,
-                    "seconds": row["seconds"],
-                }
-            )
+        stopped = epoch + 1 < config.epochs and end_of_unit(checkpoint, should_stop, state)
         if stopped:
             break
 

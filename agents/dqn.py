@@ -53,7 +53,7 @@ from gymnasium import spaces
 from torch import nn
 
 from agents.demonstrations import Demonstrations
-from agents.envs import VectorStepper, env_state, make_vector_env, restore_envs
+from agents.envs import VectorStepper, make_vector_env
 from agents.evaluate import CheckpointSelection
 from agents.networks import build_network, resolve_device, spec_for_observations
 from agents.policy import Policy, make_policy
@@ -63,7 +63,9 @@ from agents.training import (
     ProgressCallback,
     StopCallback,
     TrainResult,
+    config_dict,
     generator_states,
+    load_checkpoint,
     restore_generators,
     stop_requested,
 )
@@ -246,20 +248,6 @@ def td_targets(
     return rewards + gamma * (1.0 - terminations) * next_values
 
 
-def selection_state(selection: CheckpointSelection) -> dict[str, Any]:
-    return {
-        "evaluations": list(selection.evaluations),
-        "best": selection.best,
-        "seconds": selection.seconds,
-    }
-
-
-def restore_selection(selection: CheckpointSelection, state: dict[str, Any]) -> None:
-    selection.evaluations = list(state["evaluations"])
-    selection.best = state["best"]
-    selection.seconds = state["seconds"]
-
-
 def train(
     config: DQNConfig,
     demos: Demonstrations | None = None,
@@ -284,12 +272,12 @@ def train(
     rng = np.random.default_rng(config.seed)
     generator = torch.Generator(device=device).manual_seed(config.seed)
 
-    saved = checkpoint.load() if checkpoint is not None else None
+    saved = load_checkpoint(checkpoint, config)
     if saved is not None:
-        envs = restore_envs(saved["envs"])
+        stepper = VectorStepper.restore(saved["stepper"])
     else:
-        envs = make_vector_env(config.env_id, config.num_envs, config.env_kwargs)
-    stepper = VectorStepper(envs)
+        stepper = VectorStepper(make_vector_env(config.env_id, config.num_envs, config.env_kwargs))
+    envs = stepper.envs
     observation_space, action_space = envs.single_observation_space, envs.single_action_space
     if not isinstance(action_space, spaces.Discrete):
         envs.close()
@@ -342,7 +330,6 @@ def train(
         optimizer.load_state_dict(saved["optimizer"])
         buffer.load_state_dict(saved["buffer"])
         restore_generators(saved["generators"], rng, generator)
-        stepper._resetting = saved["resetting"]
         observations = saved["observations"]
         episode_returns = saved["episode_returns"]
         finished_returns.extend(saved["finished_returns"])
@@ -351,7 +338,7 @@ def train(
         env_steps, episodes, target_syncs = saved["counters"]
         next_target_sync, next_log = saved["next_target_sync"], saved["next_log"]
         training_seconds = saved["training_seconds"]
-        restore_selection(selection, saved["selection"])
+        selection.restore(saved["selection"])
     logged_steps = env_steps
     started = time.perf_counter()
     stopped = False
@@ -445,9 +432,8 @@ def train(
                         "optimizer": optimizer.state_dict(),
                         "buffer": buffer.state_dict(),
                         "generators": generator_states(rng, generator),
-                        "envs": env_state(envs),
-                        # Which games the next step resets (VectorStepper's NEXT_STEP mask).
-                        "resetting": stepper._resetting.copy(),
+                        "config": config_dict(config),
+                        "stepper": stepper.state(),
                         "observations": observations,
                         "episode_returns": episode_returns,
                         "finished_returns": list(finished_returns),
@@ -457,7 +443,7 @@ def train(
                         "next_target_sync": next_target_sync,
                         "next_log": next_log,
                         "training_seconds": training_seconds,
-                        "selection": selection_state(selection),
+                        "selection": selection.state(),
                     }
                 )
             started = time.perf_counter()

@@ -81,12 +81,20 @@ class VectorStep:
 class VectorStepper:
     """Steps a NEXT_STEP vector env and reports transitions, leaving out the reset steps.
 
-    `observation_dtype` casts what the env returns (the continuous agents read float32)."""
+    `observation_dtype` casts the observations the env returns (the continuous agents read
+    float32), `reward_dtype` its rewards (float32 for learners, None to keep the env's own: the
+    scores sum the racer's float64 distances)."""
 
-    def __init__(self, envs: gym.vector.VectorEnv, observation_dtype: type | None = None) -> None:
+    def __init__(
+        self,
+        envs: gym.vector.VectorEnv,
+        observation_dtype: type | None = None,
+        reward_dtype: type | None = np.float32,
+    ) -> None:
         check_autoreset(envs)
         self.envs = envs
         self.observation_dtype = observation_dtype
+        self.reward_dtype = reward_dtype
         self._resetting = np.zeros(envs.num_envs, dtype=bool)
 
     def reset(self, seed: int | None = None, stagger: bool = False) -> np.ndarray:
@@ -125,7 +133,7 @@ class VectorStepper:
         self._resetting = terminated | truncated
         return VectorStep(
             obs=obs,
-            rewards=np.asarray(rewards, dtype=np.float32),
+            rewards=np.asarray(rewards, dtype=self.reward_dtype),
             terminated=terminated & valid,
             truncated=truncated & valid,
             valid=valid,

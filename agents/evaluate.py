@@ -23,7 +23,6 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
-import gymnasium as gym
 import numpy as np
 
 from agents.demonstrations import Demonstrations
@@ -95,15 +94,14 @@ def run_episodes(
     rewards: list[list[float]] = [[] for _ in range(num_envs)]
     infos: list[list[dict[str, Any]]] = [[] for _ in range(num_envs)]
     scores: list[float] = []
-    raw = _LastRewards(envs)
-    stepper = VectorStepper(raw)
+    stepper = VectorStepper(envs, reward_dtype=None)
     observations = stepper.reset(seed=seed)
     while (quota > 0).any():
         step = stepper.step(np.asarray(actor.act(observations)))
         observations = step.obs
         recording = step.valid & (quota > 0)
         for game in np.flatnonzero(recording):
-            rewards[game].append(float(raw.rewards[game]))
+            rewards[game].append(float(step.rewards[game]))
             infos[game].append(_info_of_game(step.infos, int(game), info_keys))
         for game in np.flatnonzero((step.terminated | step.truncated) & recording):
             scores.append(float(score(rewards[game], infos[game])))
@@ -111,18 +109,6 @@ def run_episodes(
             quota[game] -= 1
     envs.close()
     return scores
-
-
-class _LastRewards(gym.vector.VectorWrapper):
-    """Keeps the env's own rewards of the last step: the scores sum them as the env gives them
-    (the racer's float64 distances), where `VectorStepper` reports float32."""
-
-    rewards: np.ndarray
-
-    def step(self, actions: Any) -> Any:
-        result = super().step(actions)
-        self.rewards = np.asarray(result[1])
-        return result
 
 
 def evaluate_policy(
