@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import torch
+
+from agents.policy import Policy
+from agents.trpo import TRPO, TRPOConfig
 
 
 class ActionMatchingEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -57,3 +61,15 @@ for env_id, entry_point in (
 ):
     if env_id not in gym.registry:
         gym.register(env_id, entry_point=entry_point)
+
+
+def untrained_gaussian_policy(env_id: str) -> Policy:
+    """The mean action of a fresh TRPO policy (seeded): a teacher whose actions are known."""
+    torch.manual_seed(0)
+    env = gym.make(env_id)
+    learner = TRPO(
+        TRPOConfig(env_id=env_id, hidden_sizes=(8,), device="cpu"),
+        env.observation_space,
+        env.action_space,
+    )
+    return learner.as_policy(env_id, env.observation_space, env.action_space, "trpo", {})

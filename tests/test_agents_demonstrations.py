@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 
 from agents.demonstrations import Demonstrations, Episode, concatenate, record_bot, record_policy
-from agents.policy import Policy
-from agents.trpo import TRPO, TRPOConfig
 from games import GAMES
-from tests.action_envs import ACTION_ECHO_ID
+from tests.action_envs import ACTION_ECHO_ID, untrained_gaussian_policy
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -95,20 +91,9 @@ def test_bot_recordings_play_through_the_key_map_and_keep_the_score() -> None:
         record_bot(apple, "nobody", num_episodes=1)
 
 
-def _untrained_policy(env_id: str) -> Policy:
-    torch.manual_seed(0)
-    env = gym.make(env_id)
-    learner = TRPO(
-        TRPOConfig(env_id=env_id, hidden_sizes=(8,), device="cpu"),
-        env.observation_space,
-        env.action_space,
-    )
-    return learner.as_policy(env_id, env.observation_space, env.action_space, "trpo", {})
-
-
 @pytest.mark.parametrize("noise", [0.0, 0.3])
 def test_policy_recordings_record_the_noisy_actions_they_execute(noise: float) -> None:
-    teacher = _untrained_policy(ACTION_ECHO_ID)
+    teacher = untrained_gaussian_policy(ACTION_ECHO_ID)
     demos = record_policy(teacher, ACTION_ECHO_ID, 4, action_noise=noise, policy_id=7)
     assert len(demos) == 4 and all(len(episode) == 50 for episode in demos)
     assert [episode.seed for episode in demos] == [0, 1, 2, 3]
@@ -129,7 +114,7 @@ def test_policy_recordings_record_the_noisy_actions_they_execute(noise: float) -
 
 
 def test_policy_recordings_refuse_negative_noise_and_no_episodes() -> None:
-    teacher = _untrained_policy(ACTION_ECHO_ID)
+    teacher = untrained_gaussian_policy(ACTION_ECHO_ID)
     with pytest.raises(ValueError, match="action_noise"):
         record_policy(teacher, ACTION_ECHO_ID, 1, action_noise=-0.1)
     with pytest.raises(ValueError, match="num_episodes"):

@@ -29,7 +29,7 @@ from agents.policy import Policy
 from agents.training import Checkpoint, Progress
 from agents.trpo import TRPO, GaussianPolicy, Rollout, TRPOConfig
 from games import GAMES
-from tests.action_envs import ACTION_MATCHING_ID
+from tests.action_envs import ACTION_MATCHING_ID, untrained_gaussian_policy
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -222,20 +222,9 @@ def test_terminations_bootstrap_the_absorbing_value_and_truncations_the_next_val
     torch.testing.assert_close(returns, torch.tensor([[1.0 + 0.9 * -20.0, 1.0 + 0.9 * 5.0]]))
 
 
-def _untrained_policy(env_id: str) -> Policy:
-    torch.manual_seed(0)
-    env = gym.make(env_id)
-    learner = TRPO(
-        TRPOConfig(env_id=env_id, hidden_sizes=(8,), device="cpu"),
-        env.observation_space,
-        env.action_space,
-    )
-    return learner.as_policy(env_id, env.observation_space, env.action_space, "trpo", {})
-
-
 def test_demonstration_pairs_read_the_teachers_executed_actions_in_the_unit_box() -> None:
     env = gym.make(ACTION_MATCHING_ID)
-    teacher = _untrained_policy(ACTION_MATCHING_ID)
+    teacher = untrained_gaussian_policy(ACTION_MATCHING_ID)
     demos = record_policy(teacher, ACTION_MATCHING_ID, 2, action_noise=0.3)
     pairs = demonstration_pairs(demos, env.action_space)
     assert len(pairs) == 2 * 50 and not pairs.absorbing.any()  # time limits, no crash
