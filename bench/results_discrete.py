@@ -21,9 +21,9 @@ import torch
 
 from agents.distill import DistillConfig
 from agents.evaluate import ScoreSummary
+from agents.pipelines.common import AgentScore
 from agents.pipelines.discrete import (
     RECIPES,
-    AgentScore,
     DiscreteRecipe,
     DiscreteResult,
     reproduce,

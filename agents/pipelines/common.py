@@ -46,6 +46,18 @@ def report_evaluation(
 
 
 @dataclass(frozen=True)
+class AgentScore:
+    """One row of the paper's table: an agent and its score over the scored episodes."""
+
+    agent: str
+    """Its role: "demonstrator", "teacher", "bc", "hybrid" (discrete), "teacher_demos", "gail"
+    (racer)."""
+    summary: ScoreSummary
+    alpha: float | None = None
+    """A student's α, None for the demonstrator and the teacher."""
+
+
+@dataclass(frozen=True)
 class WelchTest:
     """Welch's t-test of two score rows: the difference of their averages (first − second), t and
     its two-sided p-value."""

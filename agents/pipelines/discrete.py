@@ -44,6 +44,7 @@ from agents.distill import DistillConfig
 from agents.dqn import DQNConfig, apple_config, gopher_config
 from agents.evaluate import ScoreSummary, evaluate_policy, summarize_demonstrations
 from agents.pipelines.common import (
+    AgentScore,
     PipelineStopped,
     ShapeCheck,
     check_stop,
@@ -157,17 +158,6 @@ def smoke_recipe(recipe: DiscreteRecipe) -> DiscreteRecipe:
         episodes=4,
         eval_num_envs=2,
     )
-
-
-@dataclass(frozen=True)
-class AgentScore:
-    """One row of the paper's table."""
-
-    agent: str
-    """"demonstrator", "teacher", "bc" or "hybrid"."""
-    summary: ScoreSummary
-    alpha: float | None = None
-    """The student's α (BC: 0), None for the demonstrator and the teacher."""
 
 
 @dataclass
