@@ -1,7 +1,8 @@
 """Demonstration datasets: select recorded episodes and export them to Minari or `.npz`.
 
 `select_episodes` picks episodes by game, source (human, bot, policy), status, start dates,
-participants or ids. `load_demos` reads their steps back into `agents.demonstrations.Episode`s,
+participants, the bot or policy that played, ids, leaving practice rounds out if asked.
+`load_demos` reads their steps back into `agents.demonstrations.Episode`s,
 the Minari-like type every learner reads: an episode of N steps has N+1 observations,
 terminations and truncations are kept apart, and the seed and score stay with the episode; its
 `metadata` holds the status and participant, its `extras` the client's input ids, the frame seqs
@@ -74,8 +75,15 @@ def select_episodes(
     started_before: datetime | None = None,
     participant_ids: Sequence[int] = (),
     episode_ids: Sequence[str] = (),
+    bot_name: str | None = None,
+    policy_id: int | None = None,
+    exclude_practice: bool = False,
 ) -> list[Episode]:
-    """Episodes of `game` matching every filter given, oldest first; empty filters match all."""
+    """Episodes of `game` matching every filter given, oldest first; empty filters match all.
+
+    `bot_name` and `policy_id` keep the episodes of one scripted bot or one trained policy;
+    `exclude_practice` leaves out practice rounds (episodes whose `flags` hold
+    `"practice": true`)."""
     if game not in GAMES:
         raise DemoError(f"unknown game {game!r}; known: {sorted(GAMES)}")
     query = select(Episode).where(Episode.game == game)
@@ -91,7 +99,14 @@ def select_episodes(
         query = query.where(Episode.participant_id.in_(list(participant_ids)))
     if episode_ids:
         query = query.where(Episode.id.in_(list(episode_ids)))
-    return list(session.scalars(query.order_by(Episode.started_at, Episode.id)))
+    if bot_name is not None:
+        query = query.where(Episode.bot_name == bot_name)
+    if policy_id is not None:
+        query = query.where(Episode.policy_id == policy_id)
+    episodes = list(session.scalars(query.order_by(Episode.started_at, Episode.id)))
+    if exclude_practice:
+        episodes = [episode for episode in episodes if not (episode.flags or {}).get("practice")]
+    return episodes
 
 
 def _enum(enum_class: type[EpisodeSource] | type[EpisodeStatus], value: str) -> Any:

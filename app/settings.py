@@ -21,6 +21,12 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
 - `HUMANLIKE_WORKER_POLL_S` (`1`), `HUMANLIKE_WORKER_HEARTBEAT_S` (`5`),
   `HUMANLIKE_WORKER_STALE_S` (`60`): how often an idle worker looks for jobs, how often a busy one
   heartbeats, and after how long without a heartbeat a running job is requeued.
+- `HUMANLIKE_ARTIFACTS_DIR` (`DATA_DIR/artifacts`): policy files, checkpoints, exports, clips;
+  on several machines, a volume every worker and the web service share.
+- `HUMANLIKE_TORCH_THREADS` (`1`): torch's intra-op threads in a worker (`torch.set_num_threads`),
+  so that several workers on one machine do not fight over its cores.
+- `HUMANLIKE_CHECKPOINT_EVERY_S` (`300`): how often a long training job saves its checkpoint
+  (a requeued job resumes from the last one).
 - `HUMANLIKE_PLAY_RESUME_TIMEOUT_S` (`120`): how long a game whose socket dropped waits for its
   participant to reconnect and resume before it ends as `abandoned`.
 
@@ -76,17 +82,19 @@ class Settings(BaseSettings):
     worker_stale_s: float = Field(default=60.0, gt=0)
     worker_poll_s: float = Field(default=1.0, gt=0)
     play_resume_timeout_s: float = Field(default=120.0, gt=0)
+    artifacts_dir: Path = Path("./data/artifacts")
+    """Policy files, checkpoints, clips and exports: everything the database points to by path.
+    Unset: `data_dir/artifacts`."""
+    torch_threads: int = Field(default=1, ge=1)
+    checkpoint_every_s: float = Field(default=300.0, ge=0)
 
     @model_validator(mode="after")
     def _derive_defaults(self) -> Settings:
+        if "artifacts_dir" not in self.model_fields_set:
+            self.artifacts_dir = self.data_dir / "artifacts"
         if not self.database_url:
             self.database_url = f"sqlite:///{(self.data_dir / 'humanlike.db').resolve()}"
         return self
-
-    @property
-    def artifacts_dir(self) -> Path:
-        """Policy files, clips and exports: everything the database points to by path."""
-        return self.data_dir / "artifacts"
 
     @property
     def is_sqlite(self) -> bool:

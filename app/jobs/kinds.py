@@ -12,6 +12,17 @@ factory, plus `report_progress(...)` (stored on the job for the admin pages) and
 checks it between units of work and raises `JobStopped`; the worker then marks the job
 cancelled, or puts it back in the queue when the worker itself is stopping.
 
+It also has `log(message)` (a timestamped line in `jobs.log`), `artifacts_dir` (the artifact
+store, `HUMANLIKE_ARTIFACTS_DIR`), `checkpoint_path` (`artifacts/checkpoints/job-{id}.ckpt`, the
+same for every attempt of the job, so a requeued job resumes where the last attempt saved) and
+`trainer_progress(phase, start, end)`, the callback a trainer's `progress=` takes, turning its
+`agents.training.Progress` into the report stored on `jobs.progress` (`app.jobs.progress`).
+
+Parameters shared by every kind have the same names everywhere: `game`, `seed`, `name` (of the
+policy made), `policy` (a policy id), `bot` (a scripted player's name), `teacher` (a policy id),
+`episodes` (how many) and `demos` (a `DemoSelection`, frozen into the job's demo episode ids when
+it is submitted, `app.jobs.submit`).
+
 Built-in kinds: `noop` (returns its `echo` parameter) and `sleep` (sleeps `seconds` in small
 steps, reporting progress and honouring `should_stop()`), used to exercise the queue end to end.
 """
@@ -19,18 +30,31 @@ steps, reporting progress and honouring `should_stop()`), used to exercise the q
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.jobs.progress import ProgressReporter, TrainerProgressCallback
 from app.settings import Settings
+
+LOG_LIMIT = 64 * 1024
+"""Characters of `jobs.log` kept (its tail)."""
 
 
 class JobParamsError(ValueError):
-    """The parameters of a job do not fit its kind; the message names the offending fields."""
+    """The parameters of a job do not fit its kind; the message names the offending fields.
+
+    `problems` lists them as (dotted field name, message) pairs, e.g. `("demos", "no recorded
+    episode matches the selection")`; the HTTP API answers them as the 422's details."""
+
+    def __init__(self, message: str, problems: Sequence[tuple[str, str]] = ()) -> None:
+        super().__init__(message)
+        self.problems = list(problems)
 
 
 class JobStopped(Exception):
@@ -41,6 +65,55 @@ class JobParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+EpisodeSourceName = Literal["human", "bot", "policy"]
+EpisodeStatusName = Literal["completed", "interrupted", "abandoned", "running"]
+
+
+def _completed() -> list[EpisodeStatusName]:
+    return ["completed"]
+
+
+def _as_list(value: Any) -> Any:
+    return [value] if isinstance(value, str | int) and not isinstance(value, bool) else value
+
+
+class DemoSelection(BaseModel):
+    """Which recorded episodes a job learns from or scores (`demos.*` parameters).
+
+    Every filter given must match; the game defaults to the job's `game`. When the job is
+    submitted the matching episode ids are frozen into `jobs.demo_episode_ids`; a selection that
+    matches nothing is refused (naming `demos`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    game: str | None = None
+    source: list[EpisodeSourceName] = Field(default_factory=list)
+    """human, bot or policy (one or a list; empty: any)."""
+    status: list[EpisodeStatusName] = Field(default_factory=_completed)
+    bot: str | None = None
+    """Only episodes of this scripted bot."""
+    policy: int | None = None
+    """Only episodes played by this policy id."""
+    participant: list[int] = Field(default_factory=list)
+    since: datetime | None = None
+    """Started at or after (ISO date or time; UTC unless it says otherwise)."""
+    until: datetime | None = None
+    """Started before."""
+    episodes: list[str] = Field(default_factory=list)
+    """Explicit episode ids."""
+    exclude_practice: bool = True
+    """Leave out practice episodes (those whose `flags` say `"practice": true`)."""
+
+    _lists = field_validator("source", "status", "participant", "episodes", mode="before")(_as_list)
+
+    @field_validator("since", "until")
+    @classmethod
+    def _utc(cls, value: datetime | None) -> datetime | None:
+        if value is not None and value.tzinfo is None:
+            return value.replace(tzinfo=UTC)
+        return value
+
+
 @dataclass
 class JobContext:
     job_id: int
@@ -49,6 +122,34 @@ class JobContext:
     session_factory: sessionmaker[Session]
     report_progress: Callable[[dict[str, Any]], None]
     should_stop: Callable[[], bool]
+    write_log: Callable[[str], None] | None = None
+    """Where `log` sends its lines (the worker's heartbeat, which appends them to `jobs.log`)."""
+    progress: ProgressReporter = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.progress = ProgressReporter(self.report_progress)
+
+    def log(self, message: str) -> None:
+        """A line in the job's log, stamped with the UTC time."""
+        stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+        line = f"{stamp} {message}"
+        if self.write_log is not None:
+            self.write_log(line)
+
+    @property
+    def artifacts_dir(self) -> Path:
+        return self.settings.artifacts_dir
+
+    @property
+    def checkpoint_path(self) -> Path:
+        """Where a training job keeps its checkpoint; the same path on every attempt."""
+        return self.artifacts_dir / "checkpoints" / f"job-{self.job_id}.ckpt"
+
+    def trainer_progress(
+        self, phase: str | None = None, start: float = 0.0, end: float = 1.0
+    ) -> TrainerProgressCallback:
+        """A trainer's `progress=` callback, its fraction mapped onto [start, end] of the job."""
+        return self.progress.stage(phase, start, end)
 
 
 @dataclass(frozen=True)
@@ -56,16 +157,24 @@ class JobKind:
     name: str
     params_model: type[JobParams]
     run: Callable[[JobContext, Any], dict[str, Any]]
+    uses_torch: bool = False
+    """The worker sets torch's thread count (`HUMANLIKE_TORCH_THREADS`) before running it."""
+    check: Callable[[Session, Any], None] | None = None
+    """Checks at submission that need the database (a policy id exists and plays the job's
+    game); raises `JobParamsError` naming the field."""
+    description: str = ""
 
     def parse_params(self, params: dict[str, Any]) -> JobParams:
         try:
             return self.params_model.model_validate(params)
         except ValidationError as error:
-            problems = "; ".join(
-                f"{'.'.join(str(p) for p in item['loc']) or 'params'}: {item['msg']}"
+            problems = [
+                (".".join(str(p) for p in item["loc"]) or "params", item["msg"])
                 for item in error.errors()
-            )
-            raise JobParamsError(f"bad parameters for a {self.name} job: {problems}") from None
+            ]
+            text = "; ".join(f"{name}: {message}" for name, message in problems)
+            message = f"bad parameters for a {self.name} job: {text}"
+            raise JobParamsError(message, problems) from None
 
 
 class NoopParams(JobParams):

@@ -2,7 +2,8 @@
 
 `KINDS` lists every job kind by name, from explicit imports: adding a kind is importing it here
 and adding it to the tuple. `enqueue(...)` checks a job's parameters against its kind and adds
-the `jobs` row a worker (`app.jobs.worker`) will claim.
+the `jobs` row a worker (`app.jobs.worker`) will claim; `app.jobs.submit.submit_job` is the
+entry point the API, the command line and the console call (it also freezes the demo selection).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ def enqueue(
     demo_episode_ids: Sequence[Any] = (),
     created_by_id: int | None = None,
     max_attempts: int = 3,
+    parent_id: int | None = None,
 ) -> Job:
     """Validate and queue a job (the caller commits). Raises `JobParamsError`."""
     parsed = get_kind(kind).parse_params(params or {})
@@ -51,6 +53,7 @@ def enqueue(
         demo_episode_ids=list(demo_episode_ids),
         created_by_id=created_by_id,
         max_attempts=max_attempts,
+        parent_id=parent_id,
     )
     session.add(job)
     session.flush()

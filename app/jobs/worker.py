@@ -13,7 +13,9 @@
    repeated `status='queued'` condition makes a lost race claim nothing.
 3. Run the job's kind (`app.jobs.queue.KINDS`) while a heartbeat thread stamps `heartbeat_at` every
    `HUMANLIKE_WORKER_HEARTBEAT_S`, stores reported progress, and watches `cancel_requested`.
-4. Record the outcome: `succeeded` with the result, `failed` with the error, or `cancelled`.
+4. Record the outcome: `succeeded` with the result, `failed` with the error (the traceback, also
+   appended to the job's log), or `cancelled`. The lines a job logs (`JobContext.log`) are
+   appended to `jobs.log` at each heartbeat and at the end.
    Every final write is conditional on this worker still owning the job, so a worker that was
    presumed dead and requeued cannot overwrite its successor's work.
 
@@ -32,6 +34,7 @@ import socket
 import threading
 import traceback
 import uuid
+from collections.abc import Callable
 from datetime import timedelta
 from types import FrameType
 from typing import Any, cast
@@ -40,7 +43,7 @@ from sqlalchemy import CursorResult, Result, and_, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.jobs.kinds import JobContext, JobParamsError, JobStopped
+from app.jobs.kinds import LOG_LIMIT, JobContext, JobParamsError, JobStopped
 from app.jobs.queue import get_kind
 from app.models import Job, JobStatus, utcnow
 from app.settings import Settings
@@ -58,8 +61,20 @@ def default_worker_id() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
 
 
+def append_log(log_text: str, lines: str) -> str:
+    """`log_text` with `lines` appended, cut to its last `LOG_LIMIT` characters (at a line
+    start when there is one in the kept part)."""
+    combined = log_text + lines
+    if len(combined) <= LOG_LIMIT:
+        return combined
+    tail = combined[-LOG_LIMIT:]
+    newline = tail.find("\n")
+    return tail[newline + 1 :] if 0 <= newline < len(tail) - 1 else tail
+
+
 class _Heartbeat(threading.Thread):
-    """Stamps the job's heartbeat, writes progress, and notices cancellation or lost ownership."""
+    """Stamps the job's heartbeat, writes progress and log lines, and notices cancellation or lost
+    ownership."""
 
     def __init__(self, worker: Worker, job_id: int) -> None:
         super().__init__(name=f"heartbeat-{job_id}", daemon=True)
@@ -69,19 +84,33 @@ class _Heartbeat(threading.Thread):
         self.cancelled = threading.Event()
         self.lost = threading.Event()
         self._progress: dict[str, Any] | None = None
+        self._log_lines: list[str] = []
         self._lock = threading.Lock()
 
     def report_progress(self, progress: dict[str, Any]) -> None:
         with self._lock:
             self._progress = dict(progress)
 
-    def beat(self) -> None:
+    def log(self, line: str) -> None:
+        with self._lock:
+            self._log_lines.append(line.rstrip("\n") + "\n")
+
+    def take(self) -> tuple[dict[str, Any] | None, str]:
+        """The progress and log lines reported since the last beat."""
         with self._lock:
             progress, self._progress = self._progress, None
+            lines, self._log_lines = "".join(self._log_lines), []
+        return progress, lines
+
+    def beat(self) -> None:
+        progress, lines = self.take()
         values: dict[str, Any] = {"heartbeat_at": utcnow()}
         if progress is not None:
             values["progress"] = progress
         with self.worker.session_factory() as session:
+            if lines:
+                current = session.scalar(select(Job.log).where(Job.id == self.job_id)) or ""
+                values["log"] = append_log(current, lines)
             owned = self.worker._owned(Job.id == self.job_id)
             claimed = _rowcount(session.execute(update(Job).where(owned).values(**values)))
             cancel = session.scalar(select(Job.cancel_requested).where(Job.id == self.job_id))
@@ -110,6 +139,7 @@ class Worker:
         self.session_factory = session_factory
         self.worker_id = worker_id or default_worker_id()
         self.stopping = threading.Event()
+        self._torch_configured = False
 
     def _owned(self, *conditions: Any) -> Any:
         return and_(Job.claimed_by == self.worker_id, Job.status == JobStatus.RUNNING, *conditions)
@@ -140,12 +170,14 @@ class Worker:
             log.warning("stale jobs: %d requeued, %d failed", requeued, failed)
         return requeued + failed
 
-    def claim(self) -> int | None:
-        """Atomically take the oldest queued job; its id, or None when the queue is empty."""
+    def claim(self, job_id: int | None = None) -> int | None:
+        """Atomically take the oldest queued job (or the job `job_id`, if it is queued); its id,
+        or None when there is none to take."""
+        query = select(Job.id).where(Job.status == JobStatus.QUEUED)
+        if job_id is not None:
+            query = query.where(Job.id == job_id)
         candidate = (
-            select(Job.id)
-            .where(Job.status == JobStatus.QUEUED)
-            .order_by(Job.created_at, Job.id)
+            query.order_by(Job.created_at, Job.id)
             .limit(1)
             .with_for_update(skip_locked=True)
             .scalar_subquery()
@@ -168,8 +200,11 @@ class Worker:
             session.commit()
         return job_id
 
-    def _finish(self, job_id: int, status: JobStatus, **values: Any) -> bool:
+    def _finish(self, job_id: int, status: JobStatus, log_lines: str = "", **values: Any) -> bool:
         with self.session_factory() as session:
+            if log_lines:
+                current = session.scalar(select(Job.log).where(Job.id == job_id)) or ""
+                values["log"] = append_log(current, log_lines)
             done = _rowcount(
                 session.execute(
                     update(Job)
@@ -182,55 +217,83 @@ class Worker:
             log.warning("job %s was taken from this worker; its outcome is dropped", job_id)
         return bool(done)
 
-    def execute(self, job_id: int) -> JobStatus:
-        """Run a claimed job to its end and record the outcome; the status it ended in."""
+    def configure_torch(self) -> None:
+        """Torch's thread count for this worker's jobs (`HUMANLIKE_TORCH_THREADS`), set once."""
+        if not self._torch_configured:
+            import torch  # here: only the kinds that train or play policies need torch
+
+            torch.set_num_threads(self.settings.torch_threads)
+            self._torch_configured = True
+
+    def execute(
+        self, job_id: int, on_progress: Callable[[dict[str, Any]], None] | None = None
+    ) -> JobStatus:
+        """Run a claimed job to its end and record the outcome; the status it ended in.
+
+        `on_progress` also receives every progress report (the command line's progress bar)."""
         with self.session_factory() as session:
             job = session.get_one(Job, job_id)
             kind_name, params, demo_ids = job.kind, dict(job.params), list(job.demo_episode_ids)
+            attempt = job.attempts
         heartbeat = _Heartbeat(self, job_id)
+
+        def report_progress(progress: dict[str, Any]) -> None:
+            heartbeat.report_progress(progress)
+            if on_progress is not None:
+                on_progress(progress)
+
         context = JobContext(
             job_id=job_id,
             demo_episode_ids=demo_ids,
             settings=self.settings,
             session_factory=self.session_factory,
-            report_progress=heartbeat.report_progress,
+            report_progress=report_progress,
             should_stop=lambda: (
                 self.stopping.is_set() or heartbeat.cancelled.is_set() or heartbeat.lost.is_set()
             ),
+            write_log=heartbeat.log,
         )
+        context.log(f"{kind_name} job, attempt {attempt}, on worker {self.worker_id}")
         heartbeat.start()
+        status, values, tail = JobStatus.FAILED, dict[str, Any](), ""
         try:
             kind = get_kind(kind_name)
+            if kind.uses_torch:
+                self.configure_torch()
             result = kind.run(context, kind.parse_params(params))
         except JobStopped:
-            heartbeat.done.set()
             if heartbeat.cancelled.is_set():
-                self._finish(job_id, JobStatus.CANCELLED, finished_at=utcnow())
-                return JobStatus.CANCELLED
-            # The worker is stopping: hand the job back without spending one of its attempts.
-            self._finish(job_id, JobStatus.QUEUED, claimed_by=None, attempts=Job.attempts - 1)
-            return JobStatus.QUEUED
+                status, values, tail = JobStatus.CANCELLED, {"finished_at": utcnow()}, "cancelled"
+            else:
+                # The worker is stopping: hand the job back without spending one of its attempts.
+                status, tail = JobStatus.QUEUED, "stopped; back in the queue"
+                values = {"claimed_by": None, "attempts": Job.attempts - 1}
         except JobParamsError as error:
-            heartbeat.done.set()
-            self._finish(job_id, JobStatus.FAILED, finished_at=utcnow(), error=str(error))
-            return JobStatus.FAILED
+            values, tail = {"finished_at": utcnow(), "error": str(error)}, f"failed: {error}"
         except Exception:
-            heartbeat.done.set()
             log.exception("job %s (%s) failed", job_id, kind_name)
-            error_text = traceback.format_exc(limit=20)
-            self._finish(job_id, JobStatus.FAILED, finished_at=utcnow(), error=error_text)
-            return JobStatus.FAILED
+            error_text = traceback.format_exc()
+            values, tail = {"finished_at": utcnow(), "error": error_text}, f"failed:\n{error_text}"
+        else:
+            try:
+                json.dumps(result)
+            except (TypeError, ValueError) as error:
+                message = f"the {kind_name} job returned a result that is not JSON: {error}"
+                values, tail = {"finished_at": utcnow(), "error": message}, f"failed: {message}"
+            else:
+                status, values = JobStatus.SUCCEEDED, {"finished_at": utcnow(), "result": result}
+                tail = "succeeded"
         finally:
             heartbeat.done.set()
             heartbeat.join()
-        try:
-            json.dumps(result)
-        except (TypeError, ValueError) as error:
-            message = f"the {kind_name} job returned a result that is not JSON: {error}"
-            self._finish(job_id, JobStatus.FAILED, finished_at=utcnow(), error=message)
-            return JobStatus.FAILED
-        self._finish(job_id, JobStatus.SUCCEEDED, finished_at=utcnow(), result=result)
-        return JobStatus.SUCCEEDED
+        progress, lines = heartbeat.take()
+        if progress is not None:
+            values["progress"] = progress
+        context.write_log = None
+        stamp = utcnow().strftime("%Y-%m-%dT%H:%M:%SZ")
+        lines += f"{stamp} {tail.rstrip()}\n"
+        self._finish(job_id, status, log_lines=lines, **values)
+        return status
 
     def run_once(self) -> JobStatus | None:
         """Requeue stale jobs, then claim and run one job; None when there was nothing to do."""
