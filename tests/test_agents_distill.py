@@ -12,7 +12,13 @@ import torch.nn.functional as F
 from gymnasium import spaces
 
 from agents.demonstrations import Demonstrations, Episode, record_bot
-from agents.distill import DistillConfig, mixed_loss, split_demo_frames, train
+from agents.distill import (
+    DistillConfig,
+    mixed_loss,
+    mixed_target_actions,
+    split_demo_frames,
+    train,
+)
 from agents.networks import build_network, mlp_spec
 from agents.policy import Policy, make_policy
 from agents.training import Checkpoint, Progress
@@ -169,6 +175,55 @@ def test_alpha_one_student_follows_the_teacher_not_the_human() -> None:
     student_actions = student.outputs(observations).argmax(dim=1).numpy()
     assert np.mean(student_actions == teacher_actions) > 0.8
     assert history[-1]["teacher_agreement"] > history[-1]["human_agreement"]
+
+
+def _reference_targets(
+    human_actions: np.ndarray, teacher_q: np.ndarray, alpha: float, temperature: float
+) -> np.ndarray:
+    """argmax of α · softmax(Q/T) + (1 − α) · onehot(human action), in NumPy."""
+    scaled = teacher_q / temperature
+    soft = np.exp(scaled - scaled.max(axis=1, keepdims=True))
+    soft /= soft.sum(axis=1, keepdims=True)
+    onehot = np.eye(teacher_q.shape[1])[human_actions]
+    return np.argmax(alpha * soft + (1.0 - alpha) * onehot, axis=1)
+
+
+def test_the_hybrid_label_is_the_argmax_of_the_mix_at_temperature_t() -> None:
+    # One state, human action 0, the teacher prefers action 1 by a margin of 1. At α = 0.6 a
+    # sharp teacher (small T) outvotes the human; a soft one (large T, or T = 1) does not.
+    teacher_q = torch.tensor([[0.0, 1.0, 0.0, 0.0, 0.0]])
+    human = torch.tensor([0])
+    assert mixed_target_actions(human, teacher_q, 0.6, 0.01).tolist() == [1]
+    assert mixed_target_actions(human, teacher_q, 0.6, 1.0).tolist() == [0]
+    assert mixed_target_actions(human, teacher_q, 0.6, 100.0).tolist() == [0]
+    assert mixed_target_actions(human, teacher_q, 0.0, 0.01).tolist() == [0]
+    assert mixed_target_actions(human, teacher_q, 1.0, 100.0).tolist() == [1]
+    _, human_actions, teacher_q = _batch(4)
+    for alpha in (0.1, 0.3, 0.7, 0.9):  # not 0.5: a sharp teacher there ties with the human
+        for temperature in (0.2, 1.0, 5.0):
+            expected = _reference_targets(
+                human_actions.numpy(), teacher_q.numpy(), alpha, temperature
+            )
+            got = mixed_target_actions(human_actions, teacher_q, alpha, temperature).numpy()
+            np.testing.assert_array_equal(got, expected, err_msg=f"α={alpha} T={temperature}")
+
+
+def test_a_hybrids_test_accuracy_is_measured_against_the_mixed_label_at_t() -> None:
+    observations, actions, teacher = _toy_demos()
+    config = DistillConfig(
+        alpha=0.7, temperature=0.05, epochs=1, learning_rate=3e-3, hidden_sizes=(32,), device="cpu"
+    )
+    result = train(config, _demonstrations(observations, actions), teacher=teacher)
+    _, test_index = split_demo_frames(len(observations), config.test_fraction, config.seed)
+    teacher_q = teacher.outputs(observations[test_index]).numpy()
+    human = actions[test_index]
+    targets = _reference_targets(human, teacher_q, config.alpha, config.temperature)
+    # T matters on this test set: at T = 1 the label would be another one on some frames.
+    assert np.any(targets != _reference_targets(human, teacher_q, config.alpha, 1.0))
+    predicted = result.policy.outputs(observations[test_index]).argmax(dim=1).numpy()
+    (row,) = result.curve
+    assert row["test_accuracy"] == pytest.approx(float(np.mean(predicted == targets)))
+    assert row["human_agreement"] == pytest.approx(float(np.mean(predicted == human)))
 
 
 def test_split_matches_paper_sizes() -> None:

@@ -170,6 +170,31 @@ def test_logout_needs_csrf_and_ends_the_session(
     assert client.get("/api/me").status_code == 401
 
 
+def test_a_logged_in_session_refuses_a_wrong_or_foreign_csrf_token(
+    client: TestClient, admin_user: Account, experimenter_user: Account, login: Login
+) -> None:
+    login(client, admin_user)
+    token = client.headers.pop("X-CSRF-Token")
+    other = TestClient(client.app)
+    login(other, experimenter_user)
+    foreign = other.headers["X-CSRF-Token"]
+    assert foreign != token
+    form = {"email": "wrong@example.org", "role": "experimenter", "password": "a long password"}
+    for bad in ("x", token[:-1], token + "x", foreign):
+        as_field = client.post("/admin/users", data={**form, "csrf_token": bad})
+        as_header = client.post("/admin/users", data=form, headers={"X-CSRF-Token": bad})
+        for response in (as_field, as_header):
+            assert response.status_code == 403, (bad, response.text)
+            assert response.json()["error"]["code"] == "csrf_failed"
+    assert "wrong@example.org" not in client.get("/admin/users").text
+    logged_out = client.post("/logout", headers={"X-CSRF-Token": foreign})
+    assert logged_out.status_code == 403
+    assert client.get("/api/me").status_code == 200
+    right = client.post("/admin/users", data=form, headers={"X-CSRF-Token": token})
+    assert right.status_code in (200, 303), right.text
+    assert "wrong@example.org" in client.get("/admin/users").text
+
+
 def test_admin_adds_a_user_through_the_form(
     client: TestClient, admin_user: Account, login: Login, migrated_engine: Engine
 ) -> None:
