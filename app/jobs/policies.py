@@ -1,0 +1,187 @@
+"""Trained policies in the artifact store: a `policies` row plus its file.
+
+- `register_policy(session, settings, policy, name=..., ...)` writes an `agents.policy.Policy`
+  to `artifacts/policies/policy-{id}.pt` (a temporary file renamed into place, so a reader never
+  sees half a file) and adds its row: game, algorithm, α, teacher, job, and in `params` the
+  file's temperature, demo episode ids, hyperparameters and code version.
+- `import_policy(session, settings, file, name)` checks a policy file (`read_policy_metadata`)
+  and copies it into the store the same way; `export_policy(session, settings, id, out)` copies
+  a stored file out.
+- `record_evaluation(session, row, evaluation)` keeps the newest evaluation (an `evaluate` job's
+  result) in `metrics["evaluation"]`.
+- `policy_dict(row, settings)` is what `humanlike policies show --json` and
+  `GET /api/policies/{id}` answer.
+
+The row's `path` is relative to `Settings.artifacts_dir`.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy.orm import Session
+
+from app.models import Policy as PolicyRow
+from app.settings import Settings
+
+if TYPE_CHECKING:
+    from agents.policy import Policy
+
+POLICIES_DIR = "policies"
+
+
+class PolicyStoreError(ValueError):
+    """A policy cannot be stored, found, imported or exported as asked."""
+
+
+def policy_file(settings: Settings, row: PolicyRow) -> Path:
+    return settings.artifacts_dir / row.path
+
+
+def _atomic_copy(source: Path, target: Path) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    handle, partial = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
+    os.close(handle)
+    try:
+        shutil.copyfile(source, partial)
+        with open(partial, "rb+") as file:
+            os.fsync(file.fileno())
+        os.replace(partial, target)
+    except BaseException:
+        Path(partial).unlink(missing_ok=True)
+        raise
+
+
+def _store_path(row_id: int) -> str:
+    return f"{POLICIES_DIR}/policy-{row_id}.pt"
+
+
+def _row_from_metadata(
+    metadata: Mapping[str, Any],
+    *,
+    name: str,
+    job_id: int | None,
+    teacher_id: int | None,
+    metrics: Mapping[str, Any] | None,
+) -> PolicyRow:
+    return PolicyRow(
+        name=name,
+        game=metadata["game"],
+        algorithm=metadata["algorithm"],
+        alpha=metadata.get("alpha"),
+        teacher_id=teacher_id,
+        job_id=job_id,
+        path="",
+        params={
+            "temperature": metadata.get("temperature"),
+            "demo_episode_ids": list(metadata.get("demo_episode_ids", [])),
+            "hyperparameters": metadata.get("hyperparameters", {}),
+            "env_id": metadata.get("env_id"),
+            "code_version": metadata.get("code_version"),
+        },
+        metrics=dict(metrics or {}),
+    )
+
+
+def register_policy(
+    session: Session,
+    settings: Settings,
+    policy: Policy,
+    *,
+    name: str,
+    job_id: int | None = None,
+    teacher_id: int | None = None,
+    metrics: Mapping[str, Any] | None = None,
+) -> PolicyRow:
+    """Store a trained policy's file and add its row (the caller commits)."""
+    from agents.policy import save_policy
+
+    row = _row_from_metadata(
+        policy.metadata, name=name, job_id=job_id, teacher_id=teacher_id, metrics=metrics
+    )
+    session.add(row)
+    session.flush()
+    row.path = _store_path(row.id)
+    target = policy_file(settings, row)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent, prefix=".saving-") as scratch:
+        written = save_policy(policy, Path(scratch) / target.name)
+        _atomic_copy(written, target)
+    session.flush()
+    return row
+
+
+def import_policy(session: Session, settings: Settings, file: Path, name: str) -> PolicyRow:
+    """Copy a policy file into the store and add its row (the caller commits)."""
+    from agents.policy import read_policy_metadata
+
+    try:
+        metadata = read_policy_metadata(file)
+    except (OSError, ValueError, KeyError) as error:
+        raise PolicyStoreError(f"cannot import {file}: {error}") from None
+    row = _row_from_metadata(metadata, name=name, job_id=None, teacher_id=None, metrics=None)
+    session.add(row)
+    session.flush()
+    row.path = _store_path(row.id)
+    _atomic_copy(Path(file), policy_file(settings, row))
+    session.flush()
+    return row
+
+
+def get_policy_row(session: Session, policy_id: int) -> PolicyRow:
+    row = session.get(PolicyRow, policy_id)
+    if row is None:
+        raise PolicyStoreError(f"no policy with id {policy_id}")
+    return row
+
+
+def export_policy(session: Session, settings: Settings, policy_id: int, out: Path) -> Path:
+    """Copy policy `policy_id`'s file to `out`; the path written."""
+    source = policy_file(settings, get_policy_row(session, policy_id))
+    if not source.is_file():
+        raise PolicyStoreError(f"policy {policy_id}'s file {source} is missing")
+    _atomic_copy(source, Path(out))
+    return Path(out)
+
+
+def load_stored_policy(session: Session, settings: Settings, policy_id: int) -> Policy:
+    """The policy `policy_id` ready to act (on the CPU)."""
+    from agents.policy import load_policy
+
+    row = get_policy_row(session, policy_id)
+    return load_policy(policy_file(settings, row), game=row.game)
+
+
+def record_evaluation(session: Session, row: PolicyRow, evaluation: Mapping[str, Any]) -> None:
+    """Keep `evaluation` as the policy's newest (the caller commits)."""
+    row.metrics = {**(row.metrics or {}), "evaluation": dict(evaluation)}
+    session.flush()
+
+
+def policy_dict(row: PolicyRow, settings: Settings) -> dict[str, Any]:
+    """A policy as `policies show --json` and `GET /api/policies/{id}` describe it."""
+    params = row.params or {}
+    metrics = row.metrics or {}
+    return {
+        "id": row.id,
+        "name": row.name,
+        "game": row.game,
+        "algorithm": row.algorithm,
+        "alpha": row.alpha,
+        "temperature": params.get("temperature"),
+        "teacher": row.teacher_id,
+        "job": row.job_id,
+        "path": row.path,
+        "file": str(policy_file(settings, row).resolve()),
+        "demo_episode_ids": params.get("demo_episode_ids", []),
+        "evaluation": metrics.get("evaluation"),
+        "metrics": {key: value for key, value in metrics.items() if key != "evaluation"},
+        "hyperparameters": params.get("hyperparameters", {}),
+        "code_version": params.get("code_version"),
+        "created_at": row.created_at.isoformat() if row.created_at else None,
+    }
