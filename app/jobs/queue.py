@@ -13,7 +13,10 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from app.jobs.evaluation import EVALUATE
 from app.jobs.kinds import NOOP, SLEEP, JobKind, JobParamsError
+from app.jobs.recording import EXPORT_DEMOS, RECORD_DEMOS
+from app.jobs.training import TRAIN_DDPG, TRAIN_DQN, TRAIN_GAIL, TRAIN_STUDENT
 from app.models import Job, JobStatus
 
 
@@ -26,7 +29,19 @@ def _by_name(kinds: Iterable[JobKind]) -> dict[str, JobKind]:
     return indexed
 
 
-KINDS: dict[str, JobKind] = _by_name((NOOP, SLEEP))
+KINDS: dict[str, JobKind] = _by_name(
+    (
+        NOOP,
+        SLEEP,
+        TRAIN_DQN,
+        TRAIN_DDPG,
+        TRAIN_STUDENT,
+        TRAIN_GAIL,
+        EVALUATE,
+        RECORD_DEMOS,
+        EXPORT_DEMOS,
+    )
+)
 
 
 def get_kind(name: str) -> JobKind:

@@ -6,7 +6,8 @@
         [--status completed ...] [--since 2026-01-01] [--until 2026-02-01]
         [--participant ID ...] [--episode ID ...]
 
-`bot record` plays a game's scripted demonstrator (`GameSpec.bots`) in-process through the very
+`bot record` is a shortcut for the `record_demos` job kind (`app.jobs.recording`), run in this
+process: it plays a game's scripted demonstrator (`GameSpec.bots`) through the very
 session code people play through (`app.play.session.PlaySession`: the game's key map, the step
 loop, the recorder), only on a clock that does not wait for wall time. The bot needs the env's
 observation and info, which a socket client never receives, hence in-process. Its episodes are
@@ -22,15 +23,8 @@ dataset (under `--out`, which becomes Minari's datasets root) or one `.npz` file
 from __future__ import annotations
 
 import argparse
-import asyncio
-import statistics
-import uuid
-from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
-
-from sqlalchemy.orm import Session, sessionmaker
 
 from app.cli_support import CommandError
 from app.db import open_database
@@ -87,72 +81,39 @@ def _date(value: str) -> datetime:
 
 
 def command_bot_record(args: argparse.Namespace) -> int:
-    from app.play.recorder import Recorder
-    from app.play.session import FastClock, PlaySession
+    """A shortcut for `humanlike jobs run record_demos ...` (one code path for recordings)."""
+    from app.jobs.kinds import JobParamsError
+    from app.jobs.submit import run_job_in_process, submit_job
+    from app.models import JobStatus
 
     settings = get_settings()
+    player = {"bot": args.bot} if args.bot is not None else {"policy": args.policy_id}
+    params = {"game": args.game, "episodes": args.episodes, "seed": args.seed, **player}
     with open_database(settings.database_url) as factory:
-        make_actor, label = _actor_factory(args, factory)
-        recorder = Recorder(factory, server_instance=f"cli-{uuid.uuid4().hex}")
-        recorder.start()
-
-        async def play_all() -> list[PlaySession]:
-            sessions = []
-            for index in range(args.episodes):
-                seed = args.seed + index
-                session = PlaySession(
-                    GAMES[args.game],
-                    make_actor(seed),
-                    recorder,
-                    seed=seed,
-                    clock=FastClock(),
-                )
-                session.start()
-                await session.done.wait()
-                sessions.append(session)
-            return sessions
-
-        try:
-            sessions = asyncio.run(play_all())
-        finally:
-            recorder.stop()
-    scores = [session.score for session in sessions]
-    for session in sessions:
-        print(f"{session.episode_id}\tseed {session.seed}\tscore {session.score:g}")
-    spread = statistics.pstdev(scores) if len(scores) > 1 else 0.0
+        with factory() as session:
+            try:
+                job_id = submit_job(session, "record_demos", params).id
+            except JobParamsError as error:
+                raise CommandError(str(error)) from None
+            session.commit()
+        job = run_job_in_process(settings, job_id, session_factory=factory)
+    if job.status != JobStatus.SUCCEEDED or job.result is None:
+        raise CommandError(f"recording job {job_id} {job.status.value}: {job.error}")
+    result = job.result
+    for episode_id, seed, score in zip(
+        result["episode_ids"], result["seeds"], result["scores"], strict=True
+    ):
+        print(f"{episode_id}\tseed {seed}\tscore {score:g}")
+    label = (
+        f"bot {result['player']!r} (source bot)"
+        if result["source"] == "bot"
+        else f"policy {result['player']!r} (source policy)"
+    )
     print(
-        f"recorded {len(sessions)} {args.game} episodes of {label}: "
-        f"score mean {statistics.fmean(scores):.2f}, std {spread:.2f}"
+        f"recorded {result['episodes']} {args.game} episodes of {label}: "
+        f"score mean {result['average']:.2f}, std {result['std']:.2f}"
     )
     return 0
-
-
-def _actor_factory(
-    args: argparse.Namespace, factory: sessionmaker[Session]
-) -> tuple[Callable[[int], Any], str]:
-    """How to make each episode's actor, and how to name it in the summary."""
-    from app.play.actors import BotActor, PolicyActor
-
-    spec = GAMES[args.game]
-    if args.bot is not None:
-        if args.bot not in spec.bots:
-            known = sorted(spec.bots)
-            raise CommandError(f"game {args.game!r} has no bot {args.bot!r}; it has {known}")
-        return (lambda seed: BotActor(spec, args.bot, seed=seed)), f"bot {args.bot!r} (source bot)"
-
-    from agents.policy import load_policy
-    from app.models import Policy
-
-    with factory() as session:
-        row = session.get(Policy, args.policy_id)
-        if row is None:
-            raise CommandError(f"no policy with id {args.policy_id}")
-        name, game, path = row.name, row.game, get_settings().artifacts_dir / row.path
-    if game != args.game:
-        raise CommandError(f"policy {args.policy_id} plays {game!r}, not {args.game!r}")
-    policy = load_policy(path, game=game)
-    actor = PolicyActor(policy, name, policy_id=args.policy_id)
-    return (lambda seed: actor), f"policy {name!r} (source policy)"
 
 
 def command_export_demos(args: argparse.Namespace) -> int:

@@ -1,0 +1,155 @@
+"""What the job kinds share: checks of policy references, the frozen demonstrations, a training
+run's end (the policy registered, the checkpoint removed), JSON-safe results.
+
+Each kind's `run` stays a few lines of library calls on top of these."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+from pydantic import AfterValidator
+from sqlalchemy.orm import Session
+
+from app.jobs.kinds import JobContext, JobParamsError, JobStopped
+from app.models import Policy as PolicyRow
+from games import GAMES
+
+if TYPE_CHECKING:
+    from agents.demonstrations import Demonstrations
+    from agents.policy import Policy
+    from agents.training import Checkpoint, TrainResult
+
+
+def refuse(field: str, message: str) -> JobParamsError:
+    return JobParamsError(f"{field}: {message}", [(field, message)])
+
+
+def check_game(game: str) -> str:
+    if game not in GAMES:
+        raise ValueError(f"unknown game {game!r}; known: {', '.join(sorted(GAMES))}")
+    return game
+
+
+GameName = Annotated[str, AfterValidator(check_game)]
+"""A `games.GAMES` name."""
+
+
+def check_bot(game: str, bot: str | None, field: str = "bot") -> None:
+    if bot is not None and bot not in GAMES[game].bots:
+        known = ", ".join(repr(name) for name in sorted(GAMES[game].bots))
+        raise refuse(field, f"game {game!r} has no bot {bot!r}; it has {known}")
+
+
+def check_policy(session: Session, policy_id: int | None, game: str, field: str) -> None:
+    """The policy row exists and plays `game` (else a `JobParamsError` naming `field`)."""
+    if policy_id is None:
+        return
+    row = session.get(PolicyRow, policy_id)
+    if row is None:
+        raise refuse(field, f"no policy with id {policy_id}")
+    if row.game != game:
+        raise refuse(field, f"policy {policy_id} plays {row.game!r}, not {game!r}")
+
+
+def load_policy_of(context: JobContext, policy_id: int) -> Policy:
+    from app.jobs.policies import load_stored_policy
+
+    with context.session_factory() as session:
+        return load_stored_policy(session, context.settings, policy_id)
+
+
+def job_demonstrations(context: JobContext, game: str) -> Demonstrations:
+    """The job's frozen demo episodes (whatever their status now), in their frozen order."""
+    from app.demos import load_demonstrations
+    from app.models import Episode
+
+    ids = [str(episode_id) for episode_id in context.demo_episode_ids]
+    with context.session_factory() as session:
+        rows = {row.id: row for row in session.query(Episode).filter(Episode.id.in_(ids))}
+        missing = [episode_id for episode_id in ids if episode_id not in rows]
+        if missing:
+            raise ValueError(f"demo episodes deleted since the job was submitted: {missing[:5]}")
+        demos = load_demonstrations(session, [rows[episode_id] for episode_id in ids])
+    if demos.game != game:
+        raise ValueError(f"the demo episodes are of {demos.game!r}, the job trains {game!r}")
+    return demos
+
+
+def checkpoint_of(context: JobContext) -> Checkpoint:
+    from agents.training import Checkpoint
+
+    return Checkpoint(context.checkpoint_path, every_s=context.settings.checkpoint_every_s)
+
+
+def device_of(context: JobContext, device: str | None) -> str:
+    return device or context.settings.device
+
+
+def jsonable(value: Any) -> Any:
+    """`value` as plain JSON: NumPy and torch scalars unwrapped, NaN and infinities as null,
+    tuples as lists, anything else as its string."""
+    if isinstance(value, Mapping):
+        return {str(key): jsonable(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(item) for item in value]
+    if isinstance(value, bool | int | str) or value is None:
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if hasattr(value, "item") and getattr(value, "ndim", 0) == 0:
+        return jsonable(value.item())
+    if hasattr(value, "tolist"):
+        return jsonable(value.tolist())
+    if isinstance(value, Path):
+        return str(value)
+    return str(value)
+
+
+SUMMARY_METRICS = (
+    "env_steps",
+    "wall_s",
+    "steps_per_second",
+    "best_evaluation",
+    "best_test_accuracy",
+    "epochs",
+)
+
+
+def finish_training(
+    context: JobContext,
+    result: TrainResult,
+    *,
+    name: str | None,
+    default_name: str,
+    teacher_id: int | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """A training's end: raise `JobStopped` if it was stopped (its checkpoint kept for the
+    next attempt), else register the policy, drop the checkpoint, and answer the result
+    `{"policy": id, "name": ..., <summary metrics>}`."""
+    from app.jobs.policies import register_policy
+
+    if result.stopped:
+        context.log("stopped; the checkpoint is kept for the next attempt")
+        raise JobStopped
+    metrics = jsonable(result.metrics)
+    summary = {key: metrics[key] for key in SUMMARY_METRICS if key in metrics}
+    policy_name = name or default_name
+    with context.session_factory() as session:
+        row = register_policy(
+            session,
+            context.settings,
+            result.policy,
+            name=policy_name,
+            job_id=context.job_id,
+            teacher_id=teacher_id,
+            metrics={**summary, **jsonable(dict(extra or {}))},
+        )
+        session.commit()
+        policy_id = row.id
+    context.checkpoint_path.unlink(missing_ok=True)
+    context.log(f"policy {policy_id} ({policy_name}) registered")
+    return {"policy": policy_id, "name": policy_name, **summary, **jsonable(dict(extra or {}))}

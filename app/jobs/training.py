@@ -1,0 +1,414 @@
+"""The training job kinds: `train_dqn`, `train_ddpg`, `train_student`, `train_gail`.
+
+Each is a pydantic parameter model (defaults: the paper's settings at the CPU budgets of
+docs/results.md, i.e. `agents.pipelines`' recipes) and a `run` of a few lines: build the
+trainer's config, call its `train` with the job's progress, stop and checkpoint, and register
+the policy (`app.jobs.helpers.finish_training`). A hyperparameter left at None takes the game's
+preset (`DQN_PRESETS`, `STUDENT_EPOCHS`, ...), so one kind serves Apple and Gopher with each
+game's own settings. docs/jobs.md lists every parameter.
+
+A stopped run (the worker shutting down, the job cancelled) keeps its checkpoint under
+`artifacts/checkpoints/job-{id}.ckpt`; the job's next attempt resumes from it and ends with the
+same policy as a run never stopped.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import Field, model_validator
+from sqlalchemy.orm import Session
+
+from app.jobs.helpers import (
+    check_policy,
+    checkpoint_of,
+    device_of,
+    finish_training,
+    job_demonstrations,
+    load_policy_of,
+)
+from app.jobs.kinds import DemoSelection, JobContext, JobKind, JobParams
+
+Device = Literal["auto", "cpu", "cuda"]
+
+
+def _human_demos() -> DemoSelection:
+    return DemoSelection(source=["human"])
+
+
+class TrainingParams(JobParams):
+    seed: int = 0
+    name: str | None = Field(default=None, max_length=128)
+    """The policy's name (default `{game}-{algorithm}-job{id}`)."""
+    device: Device | None = None
+    """Torch device (default `HUMANLIKE_DEVICE`)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# train_dqn
+
+
+def gopher_session_steps() -> int:
+    from games import gopher
+
+    return int(gopher.PLAY_DURATION_S * gopher.FPS) // gopher.AGENT_FRAME_SKIP
+
+
+DQN_PRESETS: dict[str, dict[str, Any]] = {
+    # agents.dqn.apple_config at docs/results.md's budget (the discrete pipeline's recipe)
+    "apple": {
+        "num_envs": 64,
+        "total_steps": 1_500_000,
+        "exploration_fraction": 0.2,
+        "log_interval": 100_000,
+    },
+    # agents.dqn.gopher_config at docs/results.md's budget; episodes cut at a play session's length
+    "gopher": {
+        "num_envs": 16,
+        "total_steps": 300_000,
+        "buffer_size": 300_000,
+        "learning_starts": 10_000,
+        "exploration_fraction": 0.25,
+        "target_update_interval": 8_000,
+        "batch_size": 128,
+        "learning_rate": 2.5e-4,
+        "hidden_sizes": (128, 128),
+        "log_interval": 50_000,
+    },
+}
+
+
+class TrainDQNParams(TrainingParams):
+    game: Literal["apple", "gopher"] = "apple"
+    total_steps: int | None = Field(default=None, gt=0)
+    num_envs: int | None = Field(default=None, gt=0)
+    buffer_size: int | None = Field(default=None, gt=0)
+    learning_starts: int | None = Field(default=None, ge=0)
+    learning_rate: float | None = Field(default=None, gt=0)
+    batch_size: int | None = Field(default=None, gt=0)
+    exploration_fraction: float | None = Field(default=None, gt=0, le=1)
+    target_update_interval: int | None = Field(default=None, gt=0)
+    hidden_sizes: list[int] | None = None
+    log_interval: int | None = Field(default=None, gt=0)
+
+
+def dqn_config(params: TrainDQNParams, device: str) -> Any:
+    from agents.dqn import apple_config, gopher_config
+
+    preset = dict(DQN_PRESETS[params.game])
+    if params.game == "gopher":
+        preset["env_kwargs"] = {"max_episode_steps": gopher_session_steps()}
+    chosen = params.model_dump(exclude={"game", "seed", "name", "device"}, exclude_none=True)
+    if "hidden_sizes" in chosen:
+        chosen["hidden_sizes"] = tuple(chosen["hidden_sizes"])
+    make = apple_config if params.game == "apple" else gopher_config
+    return make(**{**preset, **chosen, "seed": params.seed, "device": device})
+
+
+def run_train_dqn(context: JobContext, params: TrainDQNParams) -> dict[str, Any]:
+    from agents import dqn
+
+    config = dqn_config(params, device_of(context, params.device))
+    context.log(f"DQN on {config.env_id}, {config.total_steps} env steps")
+    result = dqn.train(
+        config,
+        progress=context.trainer_progress("training"),
+        should_stop=context.should_stop,
+        checkpoint=checkpoint_of(context),
+    )
+    default = f"{params.game}-dqn-job{context.job_id}"
+    return finish_training(context, result, name=params.name, default_name=default)
+
+
+# ---------------------------------------------------------------------------------------------
+# train_ddpg
+
+RACER_ENV_ID = "humanlike/Racer-v0"
+RACER_SELECTION_SEED = 20_000
+"""Checkpoints are chosen on other episodes than the scored ones (the racer pipeline's)."""
+
+
+class TrainDDPGParams(TrainingParams):
+    game: Literal["racer"] = "racer"
+    total_steps: int = Field(default=400_000, gt=0)
+    num_envs: int = Field(default=8, gt=0)
+    gradient_steps: int = Field(default=8, gt=0)
+    """Updates per batched step."""
+    learning_starts: int = Field(default=5_000, ge=0)
+    exploration_noise: float = Field(default=0.2, ge=0)
+    pedal_bias: float = Field(default=0.3, ge=-1, le=1)
+    """Mean of the pedal's exploration noise (the steering's is 0)."""
+    hidden_sizes: list[int] = Field(default_factory=lambda: [64, 64])
+    layer_norm: bool = True
+    action_smoothness: float = Field(default=0.0, ge=0)
+    stagger: bool = True
+    """Cars start staggered over the episode's clock, as the bench trains them."""
+    warm_up_noise: bool = True
+    compile_updates: bool = False
+    """torch.compile the updates (faster, needs a C compiler; the bench turns it on)."""
+    eval_every: int = Field(default=25_000, ge=0)
+    """Env steps between evaluations on the selection episodes; the best actor is kept."""
+    selection_episodes: int = Field(default=30, gt=0)
+
+
+def selection_score(selection_episodes: int) -> Any:
+    from agents.evaluate import evaluate_policy
+
+    def score(policy: Any) -> float:
+        return evaluate_policy(
+            policy, "racer", selection_episodes, num_envs=10, seed=RACER_SELECTION_SEED
+        ).average
+
+    return score
+
+
+def run_train_ddpg(context: JobContext, params: TrainDDPGParams) -> dict[str, Any]:
+    from agents import ddpg
+
+    config = ddpg.DDPGConfig(
+        env_id=RACER_ENV_ID,
+        num_envs=params.num_envs,
+        gradient_steps=params.gradient_steps,
+        total_steps=params.total_steps,
+        buffer_size=min(params.total_steps, 1_000_000),
+        learning_starts=params.learning_starts,
+        exploration_noise=params.exploration_noise,
+        exploration_bias=(0.0, params.pedal_bias),
+        hidden_sizes=tuple(params.hidden_sizes),
+        layer_norm=params.layer_norm,
+        action_smoothness=params.action_smoothness,
+        eval_every=params.eval_every,
+        compile_updates=params.compile_updates,
+        stagger_episodes=params.stagger,
+        warm_up_noise=params.warm_up_noise,
+        seed=params.seed,
+        device=device_of(context, params.device),
+    )
+    result = ddpg.train(
+        config,
+        progress=context.trainer_progress("training"),
+        should_stop=context.should_stop,
+        checkpoint=checkpoint_of(context),
+        evaluate=selection_score(params.selection_episodes) if params.eval_every else None,
+    )
+    default = f"racer-ddpg-job{context.job_id}"
+    return finish_training(context, result, name=params.name, default_name=default)
+
+
+# ---------------------------------------------------------------------------------------------
+# train_student
+
+STUDENT_EPOCHS = {"apple": 100, "gopher": 40}
+
+
+class StudentParams(TrainingParams):
+    game: Literal["apple", "gopher"] = "apple"
+    alpha: float = Field(default=0.0, ge=0, le=1)
+    """Weight of the teacher; 0 is behaviour cloning (no teacher needed)."""
+    temperature: float | None = Field(default=None, gt=0)
+    """Softness T of the teacher's labels; default: a fifth of the teacher's median gap between
+    a state's best and median Q-value on the demo frames (the pipelines' rule)."""
+    teacher: int | None = None
+    """The teacher policy's id (needed for α > 0)."""
+    demos: DemoSelection = Field(default_factory=_human_demos)
+    epochs: int | None = Field(default=None, gt=0)
+    """Default: 100 on Apple, 40 on Gopher."""
+    learning_rate: float = Field(default=1e-4, gt=0)
+    batch_size: int = Field(default=64, gt=0)
+    dropout: float = Field(default=0.5, ge=0, lt=1)
+    hidden_sizes: list[int] = Field(default_factory=lambda: [256, 256])
+
+    @model_validator(mode="after")
+    def _teacher_for_alpha(self) -> StudentParams:
+        if self.alpha > 0 and self.teacher is None:
+            raise ValueError(f"alpha = {self.alpha} needs a teacher (a policy id)")
+        return self
+
+
+def check_student(session: Session, params: StudentParams) -> None:
+    check_policy(session, params.teacher, params.game, "teacher")
+
+
+def run_train_student(context: JobContext, params: StudentParams) -> dict[str, Any]:
+    from agents import distill
+
+    demos = job_demonstrations(context, params.game)
+    teacher = load_policy_of(context, params.teacher) if params.teacher is not None else None
+    temperature = params.temperature
+    if temperature is None:
+        temperature = 1.0 if teacher is None else teacher_temperature(teacher, demos)
+    config = distill.DistillConfig(
+        alpha=params.alpha,
+        temperature=temperature,
+        hidden_sizes=tuple(params.hidden_sizes),
+        dropout=params.dropout,
+        learning_rate=params.learning_rate,
+        batch_size=params.batch_size,
+        epochs=params.epochs or STUDENT_EPOCHS[params.game],
+        seed=params.seed,
+        device=device_of(context, params.device),
+    )
+    context.log(f"student α = {params.alpha:g}, T = {temperature:g}, {demos.num_steps} frames")
+    result = distill.train(
+        config,
+        demos,
+        teacher=teacher,
+        progress=context.trainer_progress(f"α = {params.alpha:g}"),
+        should_stop=context.should_stop,
+        checkpoint=checkpoint_of(context),
+    )
+    default = f"{params.game}-student-a{params.alpha:g}-job{context.job_id}"
+    extra = {"alpha": params.alpha, "temperature": temperature}
+    return finish_training(
+        context,
+        result,
+        name=params.name,
+        default_name=default,
+        teacher_id=params.teacher,
+        extra=extra,
+    )
+
+
+def teacher_temperature(teacher: Any, demos: Any) -> float:
+    """A fifth of the median gap between a state's best and median Q-value on the demo frames."""
+    from agents.pipelines.discrete import teacher_temperature as rule
+
+    return float(rule(teacher, demos.transitions().observations))
+
+
+# ---------------------------------------------------------------------------------------------
+# train_gail
+
+
+class TrainGAILParams(TrainingParams):
+    game: Literal["racer"] = "racer"
+    alpha: float = Field(default=0.0, ge=0, le=1)
+    """Weight of the teacher's demonstrations τ_RL; 0 is plain GAIL (no teacher needed)."""
+    teacher: int | None = None
+    """The RL teacher's policy id, recorded for τ_RL (needed for α > 0)."""
+    demos: DemoSelection | None = Field(default_factory=_human_demos)
+    """The human demonstrations (unused, and may be null, at α = 1)."""
+    teacher_episodes: int = Field(default=100, gt=0)
+    """Episodes of τ_RL."""
+    teacher_noise: float = Field(default=0.2, ge=0)
+    """σ of the Gaussian noise on the teacher's actions (unit box) while τ_RL is recorded."""
+    total_steps: int | None = Field(default=None, gt=0)
+    """Default: 1,500,000 for α = 0, 2,250,000 for a hybrid (the paper's 5e6 : 7.5e6)."""
+    num_envs: int = Field(default=8, gt=0)
+    steps_per_iteration: int = Field(default=2_048, gt=0)
+    max_kl: float = Field(default=0.01, gt=0)
+    gamma: float = Field(default=0.995, ge=0, le=1)
+    gae_lambda: float = Field(default=0.97, ge=0, le=1)
+    stagger: bool = True
+    discriminator_lr: float = Field(default=1e-3, gt=0)
+    discriminator_epochs: int = Field(default=1, gt=0)
+    gradient_penalty: float = Field(default=10.0, ge=0)
+    bc_steps: int = Field(default=20_000, ge=0)
+    """Behaviour-cloning warm start (α-weighted demonstrators)."""
+    policy_averaging: float = Field(default=0.0, ge=0, lt=1)
+    eval_every: int = Field(default=100_000, ge=0)
+    selection_episodes: int = Field(default=30, gt=0)
+
+    @model_validator(mode="after")
+    def _sources(self) -> TrainGAILParams:
+        if self.alpha > 0 and self.teacher is None:
+            raise ValueError(f"alpha = {self.alpha} needs a teacher (a policy id)")
+        if self.alpha < 1 and self.demos is None:
+            raise ValueError(f"alpha = {self.alpha} needs human demos")
+        return self
+
+
+def check_gail(session: Session, params: TrainGAILParams) -> None:
+    check_policy(session, params.teacher, params.game, "teacher")
+
+
+def run_train_gail(context: JobContext, params: TrainGAILParams) -> dict[str, Any]:
+    from agents import gail
+    from agents.demonstrations import record_policy
+    from agents.trpo import TRPOConfig
+
+    human = job_demonstrations(context, params.game) if params.alpha < 1 else None
+    teacher_demos = None
+    if params.alpha > 0 and params.teacher is not None:
+        teacher = load_policy_of(context, params.teacher)
+        teacher_demos = record_policy(
+            teacher,
+            RACER_ENV_ID,
+            params.teacher_episodes,
+            seed=params.seed,
+            action_noise=params.teacher_noise,
+            policy_id=params.teacher,
+        )
+        context.log(f"τ_RL: {len(teacher_demos)} episodes of policy {params.teacher}")
+    total_steps = params.total_steps or (1_500_000 if params.alpha == 0 else 2_250_000)
+    config = gail.GAILConfig(
+        alpha=params.alpha,
+        bc_warm_start_steps=params.bc_steps,
+        eval_every=params.eval_every,
+        gradient_penalty=params.gradient_penalty,
+        policy_averaging=params.policy_averaging,
+        discriminator_lr=params.discriminator_lr,
+        discriminator_epochs=params.discriminator_epochs,
+        trpo=TRPOConfig(
+            env_id=RACER_ENV_ID,
+            num_envs=params.num_envs,
+            steps_per_iteration=params.steps_per_iteration,
+            total_steps=total_steps,
+            gamma=params.gamma,
+            gae_lambda=params.gae_lambda,
+            max_kl=params.max_kl,
+            stagger_episodes=params.stagger,
+            seed=params.seed,
+            device=device_of(context, params.device),
+        ),
+    )
+    result = gail.train(
+        config,
+        human,
+        teacher_demos=teacher_demos,
+        progress=context.trainer_progress(f"α = {params.alpha:g}"),
+        should_stop=context.should_stop,
+        checkpoint=checkpoint_of(context),
+        evaluate=selection_score(params.selection_episodes) if params.eval_every else None,
+    )
+    default = f"racer-gail-a{params.alpha:g}-job{context.job_id}"
+    return finish_training(
+        context,
+        result,
+        name=params.name,
+        default_name=default,
+        teacher_id=params.teacher,
+        extra={"alpha": params.alpha},
+    )
+
+
+TRAIN_DQN = JobKind(
+    "train_dqn",
+    TrainDQNParams,
+    run_train_dqn,
+    uses_torch=True,
+    description="a DQN teacher (Apple, Gopher)",
+)
+TRAIN_DDPG = JobKind(
+    "train_ddpg",
+    TrainDDPGParams,
+    run_train_ddpg,
+    uses_torch=True,
+    description="a DDPG teacher (racer)",
+)
+TRAIN_STUDENT = JobKind(
+    "train_student",
+    StudentParams,
+    run_train_student,
+    uses_torch=True,
+    check=check_student,
+    description="a distilled student (α, T, teacher); α = 0 is behaviour cloning",
+)
+TRAIN_GAIL = JobKind(
+    "train_gail",
+    TrainGAILParams,
+    run_train_gail,
+    uses_torch=True,
+    check=check_gail,
+    description="a (hybrid) GAIL student on the racer (α, teacher, τ_RL, TRPO settings)",
+)
