@@ -34,6 +34,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import numbers
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -65,7 +66,12 @@ PAPER_TEST_FRACTION = 1_500 / 16_000
 
 
 def _is_finite_number(value: object) -> bool:
-    return isinstance(value, int | float) and math.isfinite(value)
+    """A finite real number of any type (NumPy scalars included), but not a bool."""
+    return (
+        isinstance(value, numbers.Real)
+        and not isinstance(value, bool | np.bool_)
+        and math.isfinite(value)
+    )
 
 
 def check_alpha_temperature(alpha: float, temperature: float) -> None:
