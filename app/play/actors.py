@@ -5,10 +5,14 @@ on):
 
 - `HumanActor`: the keys a person holds (set by `input` messages), through the game's key map;
 - `BotActor`: a scripted demonstrator's held keys, through the same key map;
-- `PolicyActor`: a trained policy's `act(observation)`.
+- `PolicyActor`: a trained policy's `act(observation)`;
+- `ReplayActor`: the actions of a recorded episode, one per tick, in order (the games are
+  deterministic from seed and actions, so a session reset with the episode's seed shows the
+  recorded play again).
 
 Only a person's actor takes `input` messages (`takes_input`); the others refuse them, and
-`release_all()` (the socket dropped) does nothing for them.
+`release_all()` (the socket dropped) does nothing for them. An actor that has nothing more to
+play (a replay past its last recorded action) says so with `exhausted`; the session then ends.
 """
 
 from __future__ import annotations
@@ -44,6 +48,11 @@ class Actor(Protocol):
     input_id: int
     """The id of the newest input applied (always 0 for an actor that takes no input)."""
 
+    @property
+    def exhausted(self) -> bool:
+        """True once the actor has no further action (a replay at its end); False for the rest."""
+        ...
+
     def apply_input(
         self, input_id: int, keys: Sequence[str], axes: Sequence[float] | None, seen: int
     ) -> None:
@@ -67,6 +76,7 @@ class HumanActor:
     name: str | None = None
     policy_id: int | None = None
     takes_input = True
+    exhausted = False
 
     def __init__(self, spec: GameSpec) -> None:
         self.key_map = spec.make_key_map()
@@ -113,6 +123,7 @@ class _NoInput:
 
     takes_input = False
     input_id = 0
+    exhausted = False
 
     def apply_input(
         self, input_id: int, keys: Sequence[str], axes: Sequence[float] | None, seen: int
@@ -155,7 +166,7 @@ class PolicyActor(_NoInput):
 
     def __init__(self, policy: Any, name: str, policy_id: int | None = None) -> None:
         self.policy = policy
-        self.name = name
+        self.name: str | None = name
         self.policy_id = policy_id
 
     def reset(self, observation: Any, info: Mapping[str, Any]) -> None:
@@ -165,3 +176,41 @@ class PolicyActor(_NoInput):
 
     def decide(self, observation: Any, info: Mapping[str, Any]) -> Decision:
         return Decision(self.policy.act(observation))
+
+
+class ReplayActor(_NoInput):
+    """A recorded episode played again: its actions, one per tick, as the env took them.
+
+    Reset the session with the episode's seed; the observations then follow the recorded ones
+    step for step. `keys` (the held keys recorded with each step, if any) are passed on in the
+    decisions. Once every action is played the actor is `exhausted`.
+    """
+
+    source = "replay"
+    policy_id: int | None = None
+
+    def __init__(
+        self,
+        actions: Sequence[Any],
+        name: str,
+        keys: Sequence[Sequence[str]] | None = None,
+    ) -> None:
+        self.actions = list(actions)
+        self.keys = [tuple(held) for held in keys] if keys is not None else None
+        self.name: str | None = name
+        self.index = 0
+
+    @property
+    def exhausted(self) -> bool:  # type: ignore[override]
+        return self.index >= len(self.actions)
+
+    def reset(self, observation: Any, info: Mapping[str, Any]) -> None:
+        self.index = 0
+
+    def decide(self, observation: Any, info: Mapping[str, Any]) -> Decision:
+        if self.exhausted:
+            raise RuntimeError(f"replay {self.name} has no action left")
+        action = self.actions[self.index]
+        keys = self.keys[self.index] if self.keys is not None else ()
+        self.index += 1
+        return Decision(action, keys=tuple(sorted(keys)))

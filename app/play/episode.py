@@ -78,3 +78,19 @@ class EpisodeSink(Protocol):
     def add_event(self, episode_id: str, kind: str, step: int, detail: dict[str, Any]) -> None: ...
 
     def finish_episode(self, end: EpisodeEnd) -> None: ...
+
+
+class DiscardSink:
+    """A sink that keeps nothing: what staff watch (a policy playing, a replay) is not data."""
+
+    def start_episode(self, start: EpisodeStart) -> None:
+        pass
+
+    def append_step(self, episode_id: str, step: StepRecord) -> None:
+        pass
+
+    def add_event(self, episode_id: str, kind: str, step: int, detail: dict[str, Any]) -> None:
+        pass
+
+    def finish_episode(self, end: EpisodeEnd) -> None:
+        pass

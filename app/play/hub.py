@@ -4,6 +4,12 @@
 sockets for their participant to `resume`; after that they end as `abandoned`. `PlayHub.serve`
 holds one socket's conversation (`_Conversation`): it parses each client message
 (`app.play.protocol`), rate-limits, dispatches, and answers errors with the protocol's codes.
+
+`PlayHub.watch` holds a staff socket's conversation (`_WatchConversation`, `/ws/watch/{game}`):
+the same messages and frames, but episodes start with `watch` (a trained policy plays) or
+`replay` (a recorded episode's actions play again) instead of `start`; an `opener` supplied by
+the route turns the message into an actor and a seed. Those episodes go to a `DiscardSink`
+(nothing is recorded), take no input, and end when their socket drops (there is no resume).
 """
 
 from __future__ import annotations
@@ -11,14 +17,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from app.models import EpisodeStatus
 from app.play import protocol
 from app.play.actors import Actor, HumanActor
-from app.play.episode import EpisodeSink, SessionState
+from app.play.episode import DiscardSink, EpisodeSink, SessionState
 from app.play.frames import FrameStream
 from app.play.session import Clock, PlaySession
 from games import GameSpec
@@ -33,6 +39,12 @@ class Player:
 
     participant_id: int | None
     consented: bool
+
+
+WatchRequest = protocol.WatchMessage | protocol.ReplayMessage
+WatchOpener = Callable[[WatchRequest], Awaitable[tuple[Actor, int | None]]]
+"""Turns a `watch` or `replay` message into the actor and seed of the episode to show; raises
+`protocol.ProtocolError` (e.g. `unknown_policy`, `forbidden`) to refuse it."""
 
 
 class WebSocketLike(Protocol):
@@ -76,11 +88,13 @@ class PlayHub:
         seed: int | None = None,
         participant_id: int | None = None,
         clock: Clock | None = None,
+        sink: EpisodeSink | None = None,
     ) -> PlaySession:
+        """A session in this hub; `sink` overrides the hub's recorder (watched episodes)."""
         session = PlaySession(
             spec,
             actor,
-            self.sink,
+            sink if sink is not None else self.sink,
             seed=seed,
             participant_id=participant_id,
             clock=clock,
@@ -147,6 +161,12 @@ class PlayHub:
         conversation = _Conversation(self, websocket, spec, player)
         await conversation.run()
 
+    async def watch(self, websocket: WebSocketLike, spec: GameSpec, opener: WatchOpener) -> None:
+        """Hold the conversation of one accepted staff socket (`watch` / `replay`) until it
+        closes; its episodes are not recorded."""
+        conversation = _WatchConversation(self, websocket, spec, opener)
+        await conversation.run()
+
 
 class _Conversation:
     """One socket's message loop: parse, rate-limit, dispatch, answer errors."""
@@ -192,7 +212,11 @@ class _Conversation:
                 and session.state != SessionState.ENDED
                 and session.stream is self.stream
             ):
-                self.hub.orphan(session)
+                await self._socket_dropped(session)
+
+    async def _socket_dropped(self, session: PlaySession) -> None:
+        """A running episode lost its socket: wait for its participant to `resume` it."""
+        self.hub.orphan(session)
 
     async def _refuse(self, error: protocol.ProtocolError) -> bool:
         """Answer an error; False when the socket has been closed because of it."""
@@ -264,9 +288,43 @@ class _Conversation:
                 session.pause("hidden")
             else:
                 session.unpause("hidden")
+        elif isinstance(message, protocol.WatchMessage | protocol.ReplayMessage):
+            raise protocol.ProtocolError(
+                "unknown_type",
+                f"'{message.type}' is not a play message; staff watch on /ws/watch/{{game}}",
+            )
 
     def _ensure_idle(self) -> None:
         if self.session is not None and self.session.state != SessionState.ENDED:
             raise protocol.ProtocolError(
                 "already_playing", f"episode {self.session.episode_id} is still running"
             )
+
+
+class _WatchConversation(_Conversation):
+    """A staff socket: `watch` and `replay` start episodes nobody plays and nothing records."""
+
+    def __init__(
+        self, hub: PlayHub, websocket: WebSocketLike, spec: GameSpec, opener: WatchOpener
+    ) -> None:
+        super().__init__(hub, websocket, spec, Player(participant_id=None, consented=False))
+        self.opener = opener
+
+    async def _dispatch(self, message: protocol.ClientMessage) -> None:
+        if isinstance(message, protocol.WatchMessage | protocol.ReplayMessage):
+            self._ensure_idle()
+            actor, seed = await self.opener(message)
+            session = self.hub.create_session(self.spec, actor, seed=seed, sink=DiscardSink())
+            self.session = session
+            session.attach(self.stream)
+            session.start()
+        elif isinstance(message, protocol.StartMessage | protocol.ResumeMessage):
+            raise protocol.ProtocolError(
+                "bad_state", "this socket watches: send 'watch' or 'replay' to start an episode"
+            )
+        else:
+            await super()._dispatch(message)
+
+    async def _socket_dropped(self, session: PlaySession) -> None:
+        """Nobody is watching any more, and nothing waits to be resumed: end the episode."""
+        await session.end(EpisodeStatus.ABANDONED, "disconnect")

@@ -12,6 +12,9 @@ Client → server messages are JSON text of at most `MAX_MESSAGE_BYTES`:
 - `{"type": "resume", "episode": "<id>"}`
 - `{"type": "stop"}`
 - `{"type": "visibility", "hidden": true}` (a v1 extension: the tab was hidden or shown)
+- `{"type": "watch", "policy": 3, "seed": null}` and `{"type": "replay", "episode": "<id>"}`
+  (v1 extensions, staff only, on `/ws/watch/{game}`): watch a trained policy play, or a
+  recorded episode played again; nothing is recorded
 
 A binary frame is `HEADER` (four little-endian uint32: `seq`, `step`, `input_id`, `flags`)
 followed by the JPEG bytes of the frame.
@@ -96,8 +99,30 @@ class VisibilityMessage(_Message):
     hidden: bool = Field(strict=True)
 
 
+class WatchMessage(_Message):
+    """Extension of v1 (staff, `/ws/watch/{game}`): start an episode a trained policy plays."""
+
+    type: Literal["watch"]
+    policy: Annotated[int, Field(ge=1, le=2**63 - 1, strict=True)]
+    seed: Uint32 | None = None
+
+
+class ReplayMessage(_Message):
+    """Extension of v1 (staff, `/ws/watch/{game}`): play a recorded episode again."""
+
+    type: Literal["replay"]
+    episode: Annotated[str, Field(min_length=1, max_length=64)]
+
+
 ClientMessage = (
-    StartMessage | InputMessage | AckMessage | ResumeMessage | StopMessage | VisibilityMessage
+    StartMessage
+    | InputMessage
+    | AckMessage
+    | ResumeMessage
+    | StopMessage
+    | VisibilityMessage
+    | WatchMessage
+    | ReplayMessage
 )
 
 MESSAGE_TYPES: dict[str, type[_Message]] = {
@@ -107,6 +132,8 @@ MESSAGE_TYPES: dict[str, type[_Message]] = {
     "resume": ResumeMessage,
     "stop": StopMessage,
     "visibility": VisibilityMessage,
+    "watch": WatchMessage,
+    "replay": ReplayMessage,
 }
 
 

@@ -213,6 +213,9 @@ class PlaySession:
                 await self.clock.sleep_until(next_tick)
                 if self.state != SessionState.RUNNING:
                     continue
+                if self.actor.exhausted:  # a replay past its last recorded action
+                    await self._finish(EpisodeStatus.COMPLETED, {"ended_by": "actor_exhausted"})
+                    return
                 finished = self._tick()
                 if finished:
                     await self._finish(EpisodeStatus.COMPLETED)
