@@ -1,51 +1,36 @@
 // The play page: a client of the play protocol v1 (docs/protocol.md).
 //
-// Frames arrive as binary messages (16-byte little-endian header + JPEG); each is decoded with
-// createImageBitmap, drawn in requestAnimationFrame, then acknowledged, so the server never has
+// Frames are drawn and acknowledged by `FrameSocket` (static/stream.js), so the server never has
 // more than two frames in flight to us. Input messages carry the whole held-key set after every
 // change and the seq of the newest frame on screen (the latency stamp). Keys are released when
 // the window loses focus; a hidden tab pauses the game (the server records the pause). A dropped
 // socket is reopened and the episode resumed where it stopped.
 
+import { FrameSocket } from "/static/stream.js";
+
 const config = JSON.parse(document.getElementById("play-config").textContent);
 const knownKeys = new Set(config.keys);
 const $ = (id) => document.getElementById(id);
 const canvas = $("frame");
-const context = canvas.getContext("2d");
 
 // Read by the browser test as well as by people debugging a session.
 const stats = { framesDrawn: 0, framesReceived: 0, inputsSent: 0, episode: null, errors: [] };
 window.playStats = stats;
 
-let socket = null;
 let episodeId = null;
 let playing = false; // an episode is running (or paused) on the server
-let shownSeq = 0; // seq of the newest frame drawn
 let inputId = 0;
 let held = new Set();
 let axes = null;
-let pendingBitmap = null;
-let drawScheduled = false;
 let reconnectDelay = 250;
 let wantStart = false;
 
-function show(section) {
-  for (const id of ["consent", "intro", "stage", "end"]) $(id).hidden = id !== section;
-}
-
-function socketUrl() {
-  const scheme = location.protocol === "https:" ? "wss:" : "ws:";
-  return `${scheme}//${location.host}/ws/play/${encodeURIComponent(config.game)}`;
-}
-
-function send(message) {
-  if (socket && socket.readyState === WebSocket.OPEN) socket.send(JSON.stringify(message));
-}
-
-function connect() {
-  socket = new WebSocket(socketUrl());
-  socket.binaryType = "arraybuffer";
-  socket.onopen = () => {
+const stream = new FrameSocket({
+  path: `/ws/play/${encodeURIComponent(config.game)}`,
+  canvas,
+  stats,
+  onText,
+  onOpen: () => {
     reconnectDelay = 250;
     if (playing && episodeId) {
       $("status").textContent = "Reconnected, resuming…";
@@ -54,19 +39,26 @@ function connect() {
       wantStart = false;
       send({ type: "start", seed: null });
     }
-  };
-  socket.onmessage = (event) => {
-    if (typeof event.data === "string") onText(JSON.parse(event.data));
-    else onFrame(event.data);
-  };
-  socket.onclose = () => {
-    socket = null;
+  },
+  onClose: () => {
     if (playing) {
       $("status").textContent = "Connection lost, reconnecting…";
       setTimeout(connect, reconnectDelay);
       reconnectDelay = Math.min(reconnectDelay * 2, 4000);
     }
-  };
+  },
+});
+
+function show(section) {
+  for (const id of ["consent", "intro", "stage", "end"]) $(id).hidden = id !== section;
+}
+
+function send(message) {
+  stream.send(message);
+}
+
+function connect() {
+  stream.connect();
 }
 
 function onText(message) {
@@ -105,42 +97,11 @@ function onText(message) {
   }
 }
 
-function onFrame(data) {
-  stats.framesReceived += 1;
-  const header = new DataView(data, 0, 16);
-  const seq = header.getUint32(0, true);
-  createImageBitmap(new Blob([data.slice(16)], { type: "image/jpeg" })).then((bitmap) => {
-    // Decodes may finish out of order: never draw a frame older than one already drawn.
-    if (seq <= shownSeq || (pendingBitmap && pendingBitmap.seq > seq)) {
-      bitmap.close();
-      return;
-    }
-    if (pendingBitmap) pendingBitmap.bitmap.close();
-    pendingBitmap = { bitmap, seq };
-    if (!drawScheduled) {
-      drawScheduled = true;
-      requestAnimationFrame(draw);
-    }
-  });
-}
-
-function draw() {
-  drawScheduled = false;
-  if (!pendingBitmap) return;
-  const { bitmap, seq } = pendingBitmap;
-  pendingBitmap = null;
-  context.drawImage(bitmap, 0, 0, canvas.width, canvas.height);
-  bitmap.close();
-  stats.framesDrawn += 1;
-  shownSeq = seq;
-  send({ type: "ack", seq });
-}
-
 function sendInput() {
   if (!playing) return;
   inputId += 1;
   stats.inputsSent += 1;
-  send({ type: "input", id: inputId, keys: [...held], axes, seen: shownSeq });
+  send({ type: "input", id: inputId, keys: [...held], axes, seen: stream.shownSeq });
 }
 
 function releaseKeys() {
@@ -207,11 +168,11 @@ function countdownThenStart() {
     clearInterval(timer);
     overlay.hidden = true;
     held = new Set();
-    shownSeq = 0;
-    if (socket && socket.readyState === WebSocket.OPEN) send({ type: "start", seed: null });
+    stream.resetFrames();
+    if (stream.open) send({ type: "start", seed: null });
     else {
       wantStart = true;
-      if (!socket) connect();
+      if (!stream.connected) connect();
     }
   }, 1000);
 }

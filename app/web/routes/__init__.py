@@ -9,6 +9,13 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from app.web.routes import admin, auth, demos, play
+from app.web.routes import admin, auth, console, demos, play, recordings
 
-ROUTERS: list[APIRouter] = [auth.router, admin.router, play.router, demos.router]
+ROUTERS: list[APIRouter] = [
+    auth.router,
+    admin.router,
+    console.router,
+    recordings.router,
+    play.router,
+    demos.router,
+]

@@ -3,9 +3,11 @@
 - `GET /admin` (admin): who is logged in, and what the job queue holds.
 - `GET /admin/users` (admin): the accounts; `POST /admin/users` (admin, form `email`, `role`,
   `password`, `csrf_token`) adds one (400 naming the problem, 409 for a taken e-mail).
-- `GET /experimenter` (experimenter or admin): the experimenter's landing page.
+- `GET /experimenter` (experimenter or admin): the experimenter's landing page: what has been
+  recorded (episodes and frames per game and source), with links to the recordings.
 
-The training and study pages of later issues hang below these.
+Both link the staff pages: the admin console (`/console/...`, `app.web.routes.console`) and the
+recordings (`/recordings`, `app.web.routes.recordings`).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from fastapi import APIRouter, Form, Request
 from fastapi.responses import RedirectResponse, Response
 from sqlalchemy import func, select
 
-from app.models import AuditLog, Job, Role, User
+from app.models import AuditLog, Episode, Job, Role, User
 from app.web.deps import AdminUser, ExperimenterUser, SessionDep
 from app.web.errors import ApiError
 from app.web.security import AccountError, DuplicateAccountError, create_user
@@ -28,7 +30,8 @@ router = APIRouter()
 @router.get("/admin")
 def admin_home(request: Request, user: AdminUser, session: SessionDep) -> Response:
     job_counts = dict(session.execute(select(Job.status, func.count()).group_by(Job.status)).all())
-    return render(request, "admin/home.html", {"job_counts": job_counts}, user=user)
+    context = {"job_counts": job_counts, "recorded": recorded_counts(session)}
+    return render(request, "admin/home.html", context, user=user)
 
 
 @router.get("/admin/users")
@@ -59,6 +62,22 @@ def add_user(
     return RedirectResponse("/admin/users", status_code=303)
 
 
+def recorded_counts(session: SessionDep) -> list[dict[str, object]]:
+    """Episodes and frames recorded per game and source (every status)."""
+    rows = session.execute(
+        select(
+            Episode.game, Episode.source, func.count(), func.coalesce(func.sum(Episode.steps), 0)
+        )
+        .group_by(Episode.game, Episode.source)
+        .order_by(Episode.game, Episode.source)
+    ).all()
+    return [
+        {"game": game, "source": source.value, "episodes": count, "frames": int(frames)}
+        for game, source, count, frames in rows
+    ]
+
+
 @router.get("/experimenter")
-def experimenter_home(request: Request, user: ExperimenterUser) -> Response:
-    return render(request, "experimenter/home.html", user=user)
+def experimenter_home(request: Request, user: ExperimenterUser, session: SessionDep) -> Response:
+    context = {"recorded": recorded_counts(session)}
+    return render(request, "experimenter/home.html", context, user=user)

@@ -26,7 +26,7 @@ from app.web.errors import ApiError
 router = APIRouter()
 
 
-def _utc(moment: datetime | None) -> datetime | None:
+def utc(moment: datetime | None) -> datetime | None:
     if moment is None or moment.tzinfo is not None:
         return moment
     return moment.replace(tzinfo=UTC)
@@ -53,8 +53,8 @@ def export_demos(
             game,
             sources=source,
             statuses=status or ["completed"],
-            started_after=_utc(since),
-            started_before=_utc(until),
+            started_after=utc(since),
+            started_before=utc(until),
             participant_ids=participant,
             episode_ids=episode,
         )
