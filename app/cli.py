@@ -6,6 +6,8 @@
     humanlike migrate [--revision REV]  apply the database migrations
     humanlike users add EMAIL --role admin|experimenter [--password-stdin]
     humanlike users list
+    humanlike jobs run|submit|list|show|wait|cancel|kinds ...    (app.jobs.commands)
+    humanlike policies list|show|import|export ...               (app.jobs.commands)
 
 Every command reads the `HUMANLIKE_*` settings (`app.settings`); a malformed value stops it with
 a message naming the variable (exit status 2).
@@ -13,8 +15,8 @@ a message naming the variable (exit status 2).
 Adding commands: a capability's `commands` module has `add_commands(subparsers)` (it adds its
 parsers, each with `set_defaults(handler=function)`; a handler takes the parsed
 `argparse.Namespace`, returns an exit status and raises `app.cli_support.CommandError` for a
-refusal); `build_parser` imports it and calls it (today `app.play.commands`). Keep heavy imports
-(torch) inside the handlers so `humanlike --help` stays fast.
+refusal); `build_parser` imports it and calls it (`app.play.commands`, `app.jobs.commands`).
+Keep heavy imports (torch) inside the handlers so `humanlike --help` stays fast.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from sqlalchemy.exc import OperationalError
 
 from app.cli_support import CommandError
 from app.db import migrate, open_database
+from app.jobs import commands as job_commands
 from app.models import Role, User
 from app.play import commands as play_commands
 from app.play.protocol import WS_MAX_SIZE
@@ -259,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     users_commands.add_parser("list", help="list accounts").set_defaults(handler=command_users_list)
 
     play_commands.add_commands(subparsers)
+    job_commands.add_commands(subparsers)
     return parser
 
 

@@ -22,7 +22,7 @@ from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
 from app.jobs.helpers import GameName, check_bot, check_policy, job_demonstrations, load_policy_of
-from app.jobs.kinds import DemoSelection, JobContext, JobKind, JobParams
+from app.jobs.kinds import DemoSelection, FieldError, JobContext, JobKind, JobParams
 
 EPISODES = {"apple": 400, "gopher": 30, "racer": 20}
 SEEDS = {"apple": 20_000, "gopher": 20_000, "racer": 10_000}
@@ -49,7 +49,7 @@ class EvaluateParams(JobParams):
     def _one_subject(self) -> EvaluateParams:
         given = [name for name in ("policy", "bot", "demos") if getattr(self, name) is not None]
         if len(given) != 1:
-            raise ValueError("give exactly one of policy, bot and demos")
+            raise FieldError("policy", "give exactly one of policy, bot and demos")
         return self
 
 

@@ -57,6 +57,23 @@ class JobParamsError(ValueError):
         self.problems = list(problems)
 
 
+class FieldError(ValueError):
+    """Raised by a parameter model's own validators to name the field a problem is about
+    (a model validator has no field of its own: `alpha = 0.5 needs a teacher` names `teacher`)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+        self.message = message
+
+
+def _problem(item: Any) -> tuple[str, str]:
+    error = (item.get("ctx") or {}).get("error")
+    if isinstance(error, FieldError):
+        return error.field, error.message
+    return ".".join(str(part) for part in item["loc"]) or "params", item["msg"]
+
+
 class JobStopped(Exception):
     """Raised by a job's `run` when `context.should_stop()` turned true."""
 
@@ -168,10 +185,7 @@ class JobKind:
         try:
             return self.params_model.model_validate(params)
         except ValidationError as error:
-            problems = [
-                (".".join(str(p) for p in item["loc"]) or "params", item["msg"])
-                for item in error.errors()
-            ]
+            problems = [_problem(item) for item in error.errors()]
             text = "; ".join(f"{name}: {message}" for name, message in problems)
             message = f"bad parameters for a {self.name} job: {text}"
             raise JobParamsError(message, problems) from None

@@ -20,7 +20,14 @@ from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
 from app.jobs.helpers import GameName, check_bot, check_policy, job_demonstrations
-from app.jobs.kinds import DemoSelection, JobContext, JobKind, JobParams, JobStopped
+from app.jobs.kinds import (
+    DemoSelection,
+    FieldError,
+    JobContext,
+    JobKind,
+    JobParams,
+    JobStopped,
+)
 from games import GAMES
 
 
@@ -37,7 +44,7 @@ class RecordDemosParams(JobParams):
     @model_validator(mode="after")
     def _one_player(self) -> RecordDemosParams:
         if (self.bot is None) == (self.policy is None):
-            raise ValueError("give exactly one of bot and policy")
+            raise FieldError("bot", "give exactly one of bot and policy")
         return self
 
 

@@ -27,7 +27,7 @@ from app.jobs.helpers import (
     job_demonstrations,
     load_policy_of,
 )
-from app.jobs.kinds import DemoSelection, JobContext, JobKind, JobParams
+from app.jobs.kinds import DemoSelection, FieldError, JobContext, JobKind, JobParams
 
 Device = Literal["auto", "cpu", "cuda"]
 
@@ -221,7 +221,7 @@ class StudentParams(TrainingParams):
     @model_validator(mode="after")
     def _teacher_for_alpha(self) -> StudentParams:
         if self.alpha > 0 and self.teacher is None:
-            raise ValueError(f"alpha = {self.alpha} needs a teacher (a policy id)")
+            raise FieldError("teacher", f"alpha = {self.alpha} needs a teacher (a policy id)")
         return self
 
 
@@ -312,9 +312,9 @@ class TrainGAILParams(TrainingParams):
     @model_validator(mode="after")
     def _sources(self) -> TrainGAILParams:
         if self.alpha > 0 and self.teacher is None:
-            raise ValueError(f"alpha = {self.alpha} needs a teacher (a policy id)")
+            raise FieldError("teacher", f"alpha = {self.alpha} needs a teacher (a policy id)")
         if self.alpha < 1 and self.demos is None:
-            raise ValueError(f"alpha = {self.alpha} needs human demos")
+            raise FieldError("demos", f"alpha = {self.alpha} needs human demos")
         return self
 
 
