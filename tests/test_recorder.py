@@ -5,14 +5,18 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
-from sqlalchemy import Engine, func, select
+import pytest
+from sqlalchemy import Engine, event, func, select
+from sqlalchemy.exc import OperationalError
 
 from app.db import make_session_factory
 from app.models import Episode, EpisodeEvent, EpisodeStatus, Step
-from app.play.actors import HumanActor
-from app.play.episode import EpisodeStart, StepRecord
+from app.play.actors import BotActor
+from app.play.episode import EpisodeEnd, EpisodeStart, StepRecord
 from app.play.recorder import Recorder, interrupt_orphaned_episodes
 from app.play.session import FastClock, PlaySession
 from games import GAMES
@@ -64,8 +68,7 @@ def test_a_finished_session_has_its_final_fields(migrated_engine: Engine) -> Non
     recorder.start()
 
     async def play() -> PlaySession:
-        actor = HumanActor(APPLE)
-        actor.set_input(1, ["ArrowLeft"], None, seen=0)
+        actor = BotActor(APPLE, "humanlike", seed=4)
         session = PlaySession(APPLE, actor, recorder, seed=4, clock=FastClock())
         session.start()
         await session.done.wait()
@@ -78,7 +81,12 @@ def test_a_finished_session_has_its_final_fields(migrated_engine: Engine) -> Non
         assert episode is not None
         assert episode.status == EpisodeStatus.COMPLETED
         assert episode.steps == step_count(migrated_engine, played.episode_id) == 900
-        assert episode.score == played.score
+        # The bot scores, so the stored score is a real number computed from its steps.
+        rewards = session.scalars(
+            select(Step.reward).where(Step.episode_id == played.episode_id).order_by(Step.index)
+        ).all()
+        assert episode.score == played.score == APPLE.score(list(rewards), [{}] * len(rewards))
+        assert episode.score > 0
         assert episode.final_observation is not None and episode.ended_at is not None
         assert episode.server_instance == "this"
 
@@ -136,3 +144,108 @@ def test_an_episode_the_database_refuses_does_not_take_others_down(
         assert session.get(Episode, "refused") is None
         kept = session.get(Episode, "kept")
         assert kept is not None and kept.steps == 1
+
+
+class Outage:
+    """Makes the next `failures` INSERTs on `engine` fail as an unreachable database does."""
+
+    def __init__(self, engine: Engine, failures: int) -> None:
+        self.engine = engine
+        self.failures_left = failures
+        self.refused = 0
+        event.listen(engine, "before_cursor_execute", self._fail)
+
+    def _fail(self, *args: Any) -> None:
+        statement = args[2]
+        if self.failures_left > 0 and statement.lstrip().upper().startswith("INSERT"):
+            self.failures_left -= 1
+            self.refused += 1
+            raise OperationalError(statement, None, ConnectionRefusedError("database is down"))
+
+    def end(self) -> None:
+        event.remove(self.engine, "before_cursor_execute", self._fail)
+
+
+@pytest.fixture
+def outage(migrated_engine: Engine) -> Iterator[Outage]:
+    cut = Outage(migrated_engine, failures=0)
+    yield cut
+    cut.end()
+
+
+def queue_episode(recorder: Recorder, episode_id: str, steps: int) -> None:
+    observation = np.zeros(8, dtype=np.float32)
+    recorder.start_episode(
+        EpisodeStart(episode_id, "apple", "0", 1, "human", None, None, 30, observation, 0.0)
+    )
+    for index in range(steps):
+        step = StepRecord(index, 4, 1.0, False, index == steps - 1, observation, 0, 0, 1.0, {})
+        recorder.append_step(episode_id, step)
+    recorder.add_event(episode_id, "pause", 3, {"reason": "hidden"})
+    recorder.finish_episode(
+        EpisodeEnd(episode_id, "completed", float(steps), steps, observation, 2.0, {})
+    )
+
+
+def test_a_database_outage_loses_no_step(migrated_engine: Engine, outage: Outage) -> None:
+    factory = make_session_factory(migrated_engine)
+    recorder = Recorder(factory, server_instance="this", flush_interval_s=0.05)
+    queue_episode(recorder, "through-outage", 30)
+    outage.failures_left = 3  # the first three writes find the database down
+    recorder.start()
+    assert recorder.wait_idle(timeout=20)
+    recorder.stop()
+    assert (outage.refused, outage.failures_left) == (3, 0)
+    assert step_count(migrated_engine, "through-outage") == 30
+    assert recorder.steps_written == 30
+    with factory() as session:
+        episode = session.get(Episode, "through-outage")
+        assert episode is not None
+        assert (episode.status, episode.steps, episode.score) == (EpisodeStatus.COMPLETED, 30, 30)
+        (pause,) = session.scalars(select(EpisodeEvent)).all()
+        assert (pause.kind, pause.step) == ("pause", 3)
+
+
+def test_what_queues_within_one_interval_is_written_in_one_transaction_and_one_insert(
+    migrated_engine: Engine, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    factory = make_session_factory(migrated_engine)
+    recorder = Recorder(factory, server_instance="this", flush_interval_s=0.05)
+    batches: list[int] = []
+    write = recorder._write
+
+    def counted_write(batch: Any) -> None:
+        batches.append(len(batch))
+        write(batch)
+
+    monkeypatch.setattr(recorder, "_write", counted_write)
+    step_inserts: list[int] = []
+    commits: list[None] = []
+
+    def on_execute(_conn: Any, _cursor: Any, statement: str, params: Any, *rest: Any) -> None:
+        if statement.lstrip().upper().startswith("INSERT INTO STEPS"):
+            step_inserts.append(len(params) if isinstance(params, list) else 1)
+
+    def on_commit(_conn: Any) -> None:
+        commits.append(None)
+
+    event.listen(migrated_engine, "before_cursor_execute", on_execute)
+    event.listen(migrated_engine, "commit", on_commit)
+    try:
+        # Two episodes queued before the writer starts: one batch (2 starts, 2 × 40 steps,
+        # 2 events, 2 ends), its steps in one INSERT, one commit.
+        queue_episode(recorder, "first", 40)
+        queue_episode(recorder, "second", 40)
+        recorder.start()
+        assert recorder.wait_idle()
+        assert batches == [2 + 80 + 2 + 2]
+        assert sum(step_inserts) == 80 and len(step_inserts) == 1
+        assert len(commits) == 1
+        # Nothing queued: the writer wakes each interval but writes nothing.
+        time.sleep(0.2)
+        assert len(batches) == 1 and len(commits) == 1
+    finally:
+        recorder.stop()
+        event.remove(migrated_engine, "before_cursor_execute", on_execute)
+        event.remove(migrated_engine, "commit", on_commit)
+    assert step_count(migrated_engine, "first") == step_count(migrated_engine, "second") == 40
