@@ -46,7 +46,8 @@ KINDS: dict[str, JobKind] = _by_name(
 
 def get_kind(name: str) -> JobKind:
     if name not in KINDS:
-        raise JobParamsError(f"unknown job kind {name!r}; known: {', '.join(sorted(KINDS))}")
+        message = f"unknown job kind {name!r}; known: {', '.join(sorted(KINDS))}"
+        raise JobParamsError(message, [("kind", message)])
     return KINDS[name]
 
 

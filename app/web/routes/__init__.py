@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from app.web.routes import admin, auth, console, demos, play, recordings
+from app.web.routes import admin, auth, console, demos, jobs, play, recordings
 
 ROUTERS: list[APIRouter] = [
     auth.router,
@@ -18,4 +18,5 @@ ROUTERS: list[APIRouter] = [
     recordings.router,
     play.router,
     demos.router,
+    jobs.router,
 ]
