@@ -5,8 +5,9 @@
   `SESSION_ID` and MTurk's `workerId`, `assignmentId`, `hitId` in the URL are handed to the
   page, which sends them along with the consent.
 - `POST /api/participants`: `{"consent": true, ...}` creates an anonymous participant, keeps it
-  in the session cookie, and answers `{"token": "..."}` for clients without cookies; without
-  consent it answers 400 `consent_required`.
+  in the session cookie, and answers `{"token": "..."}` for clients without cookies; with
+  `"consent": false` it answers 400 `consent_required`, and a consent that is not a JSON
+  boolean ("yes", 1) is a 422 naming the field.
 - `WS /ws/play/{game}`: the play protocol (v1, docs/protocol.md); the participant comes from
   `?token=` or else the session cookie.
 """
@@ -18,7 +19,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictBool
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
@@ -59,7 +60,8 @@ Identifier = Annotated[str | None, Field(default=None, max_length=64)]
 class ParticipantCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    consent: bool
+    consent: StrictBool
+    """Only JSON `true` consents (`false`: 400 `consent_required`; "yes", 1, null: 422)."""
     prolific_pid: Identifier = None
     study_id: Identifier = None
     session_id: Identifier = None
