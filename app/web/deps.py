@@ -10,6 +10,9 @@ Aliases:
   come back as the `csrf_token` form field or the `X-CSRF-Token` header, else 403 `csrf_failed`.
 - `AdminUser`, `ExperimenterUser`: `CurrentUser` with a role, from `require_role(...)`; a wrong
   role gets 403. Admins may do everything experimenters may.
+- `RowId`: an integer parameter naming a row by its id (e.g. `participant`), bounded to the id
+  columns' range (INTEGER: 1 … 2³¹ − 1 on PostgreSQL), so that a huge number is a 422 naming the
+  parameter rather than an overflow inside the database driver.
 
 Access is closed by default. **Every route is private unless it is explicitly marked public**:
 add `PUBLIC` to the route's or its router's `dependencies`,
@@ -35,6 +38,7 @@ from typing import Annotated, Any
 from fastapi import Depends, FastAPI, Request
 from fastapi.params import Depends as DependsParam
 from fastapi.routing import iter_route_contexts
+from pydantic import Field
 from sqlalchemy.orm import Session
 from starlette.exceptions import WebSocketException
 from starlette.requests import HTTPConnection
@@ -56,6 +60,11 @@ def public_route() -> None:
 
 
 PUBLIC = Depends(public_route)
+
+MAX_ROW_ID = 2**31 - 1
+"""The largest value of an INTEGER id column on PostgreSQL (ids start at 1)."""
+
+RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
 
 
 def is_public(route: Any) -> bool:

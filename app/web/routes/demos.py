@@ -4,7 +4,8 @@
   the selected episodes (`app.demos.select_episodes`; repeatable `source`, `status` (default
   completed), `participant` and `episode`, and `since` / `until` as ISO dates) as one `.npz`
   file, or as a zip of the Minari dataset directory (unzip it and point `MINARI_DATASETS_PATH`
-  at it). 404 `no_demos` when nothing matches. Every download is written to the audit log.
+  at it). 404 `no_demos` when nothing matches; a `participant` outside the id columns' range
+  (`app.web.deps.RowId`) is a 422 naming it. Every download is written to the audit log.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from fastapi.responses import FileResponse
 from starlette.background import BackgroundTask
 
 from app.models import AuditLog
-from app.web.deps import ExperimenterUser, SessionDep
+from app.web.deps import ExperimenterUser, RowId, SessionDep
 from app.web.errors import ApiError
 
 router = APIRouter()
@@ -40,7 +41,7 @@ def export_demos(
     format: Literal["npz", "minari"] = "npz",
     source: Annotated[list[str], Query()] = [],  # noqa: B006 (FastAPI reads, never mutates)
     status: Annotated[list[str], Query()] = [],  # noqa: B006
-    participant: Annotated[list[int], Query()] = [],  # noqa: B006
+    participant: Annotated[list[RowId], Query()] = [],  # noqa: B006
     episode: Annotated[list[str], Query()] = [],  # noqa: B006
     since: datetime | None = None,
     until: datetime | None = None,
