@@ -207,21 +207,35 @@ def test_a_failing_job_records_its_error_and_the_worker_carries_on(
     assert job(sessions, good).status == JobStatus.SUCCEEDED
 
 
-def test_a_worker_that_lost_its_job_does_not_overwrite_the_outcome(
+def test_a_worker_that_lost_its_job_stops_it_and_does_not_overwrite_the_outcome(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
-    job_id = add_job(sessions, "sleep", seconds=30)
+    job_id = add_job(sessions, "sleep", seconds=30, step_s=0.02)
     slow = Worker(fast_settings, sessions, worker_id="slow")
     runner = threading.Thread(target=slow.run_once)
     runner.start()
-    wait_for(lambda: job(sessions, job_id).claimed_by == "slow", "the claim")
-    # Another worker presumed "slow" dead and took the job over.
+    wait_for(lambda: job(sessions, job_id).progress.get("elapsed_s", 0) > 0, "the job to run")
+    # Another worker presumed "slow" dead and took the job over, with its own heartbeat and
+    # progress: nothing "slow" writes from now on may land.
     with sessions() as session:
-        session.execute(update(Job).where(Job.id == job_id).values(claimed_by="successor"))
+        session.execute(
+            update(Job)
+            .where(Job.id == job_id)
+            .values(claimed_by="successor", progress={"by": "successor"})
+        )
         session.commit()
+    taken_over = job(sessions, job_id)
+    took_over_at = time.monotonic()
     runner.join(WAIT_S)
-    taken = job(sessions, job_id)
-    assert (taken.status, taken.claimed_by) == (JobStatus.RUNNING, "successor")
+    assert not runner.is_alive(), "the worker never noticed that its job was taken over"
+    # It noticed at a heartbeat (every 0.05 s here), not at the end of the 30 s job.
+    assert time.monotonic() - took_over_at < 5.0
+    after = job(sessions, job_id)
+    assert (after.status, after.claimed_by, after.attempts) == (JobStatus.RUNNING, "successor", 1)
+    assert after.heartbeat_at == taken_over.heartbeat_at
+    assert after.progress == {"by": "successor"}
+    assert (after.finished_at, after.result, after.error) == (None, None, None)
+    assert after.log == taken_over.log
 
 
 def start_worker_process(settings: Settings) -> subprocess.Popen[bytes]:
