@@ -125,15 +125,29 @@ class PlayHub:
         self._background.add(task)
         task.add_done_callback(self._background.discard)
 
-    def adopt(self, episode_id: str, player: Player, stream: FrameStream) -> PlaySession:
-        """Re-attach a paused session to a reconnected socket of the same participant."""
+    def adopt(
+        self, episode_id: str, player: Player, stream: FrameStream, spec: GameSpec
+    ) -> PlaySession:
+        """Re-attach a paused session to a reconnected socket of the same participant and the
+        same game (`spec`, the game of the socket): another game's socket gets `wrong_game`, and
+        the episode goes on waiting for its own."""
         session = self.sessions.get(episode_id)
         if (
             session is None
-            or session.stream is not None
             or player.participant_id is None
             or session.participant_id != player.participant_id
         ):
+            raise protocol.ProtocolError(
+                "unknown_episode",
+                f"no episode {episode_id[:64]!r} of yours is waiting to be resumed",
+            )
+        if session.spec.name != spec.name:
+            raise protocol.ProtocolError(
+                "wrong_game",
+                f"episode {episode_id[:64]!r} is a game of {session.spec.name}, not of "
+                f"{spec.name}: resume it on /ws/play/{session.spec.name}",
+            )
+        if session.stream is not None:
             raise protocol.ProtocolError(
                 "unknown_episode",
                 f"no episode {episode_id[:64]!r} of yours is waiting to be resumed",
@@ -279,7 +293,7 @@ class _Conversation:
             session.start()
         elif isinstance(message, protocol.ResumeMessage):
             self._ensure_idle()
-            self.session = self.hub.adopt(message.episode, self.player, self.stream)
+            self.session = self.hub.adopt(message.episode, self.player, self.stream, self.spec)
         elif isinstance(message, protocol.StopMessage):
             await self._active().end(EpisodeStatus.ABANDONED, "stop")
         elif isinstance(message, protocol.VisibilityMessage):
