@@ -1,0 +1,169 @@
+"""The jobs API: admins only on every route (401 anonymous, 403 experimenters), 201 `{"id": N}`,
+422 naming the field for bad parameters and an empty demo selection, listing, detail, cancel,
+and the policies."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+from sqlalchemy import Engine
+
+from app.db import make_session_factory
+from app.models import Episode, EpisodeSource, EpisodeStatus
+from app.settings import Settings
+from tests.conftest import Account
+
+ROUTES = [
+    ("POST", "/api/jobs"),
+    ("GET", "/api/jobs"),
+    ("GET", "/api/jobs/kinds"),
+    ("GET", "/api/jobs/1"),
+    ("POST", "/api/jobs/1/cancel"),
+    ("GET", "/api/policies"),
+    ("GET", "/api/policies/1"),
+]
+
+
+@pytest.mark.parametrize(("method", "path"), ROUTES)
+def test_every_route_refuses_anonymous_and_experimenters(
+    client: Any,
+    experimenter_user: Account,
+    login: Callable[[Any, Account], None],
+    method: str,
+    path: str,
+) -> None:
+    body = {"kind": "noop", "params": {}} if method == "POST" else None
+    anonymous = client.request(method, path, json=body)
+    assert anonymous.status_code == 401
+    assert anonymous.json()["error"]["code"] == "not_authenticated"
+    login(client, experimenter_user)
+    refused = client.request(method, path, json=body)
+    assert refused.status_code == 403 and refused.json()["error"]["code"] == "forbidden"
+
+
+def test_admins_submit_list_show_and_cancel(
+    client: Any, admin_user: Account, login: Callable[[Any, Account], None]
+) -> None:
+    login(client, admin_user)
+    created = client.post("/api/jobs", json={"kind": "sleep", "params": {"seconds": 30}})
+    assert created.status_code == 201 and set(created.json()) == {"id"}
+    job_id = created.json()["id"]
+    listed = client.get("/api/jobs").json()["jobs"]
+    assert [job["id"] for job in listed] == [job_id] and listed[0]["status"] == "queued"
+    shown = client.get(f"/api/jobs/{job_id}").json()
+    assert shown["kind"] == "sleep" and shown["params"]["seconds"] == 30 and shown["log"] == ""
+    assert shown["created_by_id"] == admin_user.id
+    cancelled = client.post(f"/api/jobs/{job_id}/cancel").json()
+    assert cancelled["status"] == "cancelled"
+    assert client.get("/api/jobs/999").status_code == 404
+    kinds = client.get("/api/jobs/kinds").json()["kinds"]
+    assert {"train_student", "evaluate", "record_demos"} <= set(kinds)
+    assert "alpha" in kinds["train_student"]["params_schema"]["properties"]
+
+
+def test_without_the_csrf_token_a_post_is_refused(
+    client: Any, admin_user: Account, login: Callable[[Any, Account], None]
+) -> None:
+    login(client, admin_user)
+    del client.headers["X-CSRF-Token"]
+    refused = client.post("/api/jobs", json={"kind": "noop", "params": {}})
+    assert refused.status_code == 403 and refused.json()["error"]["code"] == "csrf_failed"
+
+
+def test_bad_parameters_are_a_422_naming_the_field(
+    client: Any,
+    admin_user: Account,
+    login: Callable[[Any, Account], None],
+    migrated_engine: Engine,
+) -> None:
+    login(client, admin_user)
+
+    def problem(kind: str, params: dict[str, Any]) -> dict[str, Any]:
+        response = client.post("/api/jobs", json={"kind": kind, "params": params})
+        assert response.status_code == 422, response.text
+        error = response.json()["error"]
+        assert error["code"] == "validation_error"
+        return error
+
+    error = problem("evaluate", {"bot": "humanlike", "episodes": -3})
+    assert "episodes" in error["message"]
+    assert error["details"][0]["loc"] == ["params", "episodes"]
+    error = problem("train_student", {"alpha": 0.5})
+    assert error["details"][0]["loc"] == ["params", "teacher"]
+    error = problem("train_student", {"alpha": 0.5, "teacher": 42})
+    assert "no policy with id 42" in error["message"]
+    assert problem("nothing", {})["details"][0]["loc"] == ["kind"]
+    error = problem("train_student", {"demos": {"source": "human"}})
+    assert error["details"] == [
+        {"loc": ["params", "demos"], "msg": "no recorded episode matches the selection"}
+    ]
+    assert problem("record_demos", {"bot": "nobody"})["details"][0]["loc"] == ["params", "bot"]
+
+    with make_session_factory(migrated_engine)() as session:
+        episode = Episode(
+            game="apple",
+            game_version="1",
+            source=EpisodeSource.HUMAN,
+            status=EpisodeStatus.COMPLETED,
+        )
+        session.add(episode)
+        session.commit()
+        episode_id = episode.id
+    created = client.post(
+        "/api/jobs", json={"kind": "train_student", "params": {"demos.source": "human"}}
+    )
+    assert created.status_code == 201
+    shown = client.get(f"/api/jobs/{created.json()['id']}").json()
+    assert shown["demo_episode_ids"] == [episode_id]
+    assert shown["params"]["demos"]["source"] == ["human"]
+
+
+def test_policies_are_listed_and_described(
+    client: Any,
+    admin_user: Account,
+    login: Callable[[Any, Account], None],
+    migrated_engine: Engine,
+    settings: Settings,
+    tmp_path: Path,
+) -> None:
+    import torch
+
+    from agents.networks import build_network, spec_for_observations
+    from agents.policy import make_policy, save_policy
+    from app.jobs.policies import import_policy
+    from games import GAMES
+
+    env = GAMES["apple"].make_play_env()
+    spec = spec_for_observations(env.observation_space, output_dim=9)
+    torch.manual_seed(0)
+    policy = make_policy(
+        build_network(spec),
+        game="apple",
+        env_id="humanlike/Apple-v0",
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        algorithm="distill",
+        outputs="logits",
+        network_spec=spec,
+        hyperparameters={},
+        alpha=0.25,
+        temperature=0.5,
+        demo_episode_ids=["a", "b"],
+    )
+    env.close()
+    with make_session_factory(migrated_engine)() as session:
+        row = import_policy(session, settings, save_policy(policy, tmp_path / "p.pt"), "hybrid")
+        session.commit()
+        policy_id = row.id
+    login(client, admin_user)
+    listed = client.get("/api/policies").json()["policies"]
+    assert [entry["id"] for entry in listed] == [policy_id]
+    shown = client.get(f"/api/policies/{policy_id}").json()
+    assert (shown["name"], shown["game"], shown["algorithm"]) == ("hybrid", "apple", "distill")
+    assert (shown["alpha"], shown["temperature"], shown["teacher"]) == (0.25, 0.5, None)
+    assert shown["demo_episode_ids"] == ["a", "b"] and Path(shown["file"]).is_file()
+    assert shown["path"] == f"policies/policy-{policy_id}.pt" and shown["evaluation"] is None
+    assert client.get("/api/policies/999").status_code == 404
