@@ -7,11 +7,13 @@ dependencies and routes in its thread pool, and async code that needs the databa
 `anyio.to_thread.run_sync` / `asyncio.to_thread`.
 
 SQLite gets write-ahead logging (readers never block the one writer), `foreign_keys=ON` (off by
-default in SQLite) and a busy timeout, so the web service and the worker can share the file.
+default in SQLite) and a busy timeout, so the web service and the worker can share the file; a
+new SQLite file is created readable by its owner only (0600), as the secret key is.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -33,7 +35,7 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
     parsed = make_url(url)
     if parsed.get_backend_name() == "sqlite":
         if parsed.database and parsed.database != ":memory:" and not parsed.query.get("uri"):
-            Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
+            _create_private_file(Path(parsed.database))
         connect_args = {"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_MS / 1000}
         engine = create_engine(url, connect_args=connect_args, **kwargs)
         event.listen(engine, "connect", _configure_sqlite_connection)
@@ -43,6 +45,18 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
     return create_engine(
         url, pool_pre_ping=True, connect_args={"connect_timeout": CONNECT_TIMEOUT_S}, **kwargs
     )
+
+
+def _create_private_file(path: Path) -> None:
+    """Create the SQLite file (and its folder) readable by its owner only, as the secret key is:
+    it holds participants' recruiting ids. SQLite gives its -wal and -shm files the same mode.
+    An existing file keeps its mode."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        descriptor = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+    except FileExistsError:
+        return
+    os.close(descriptor)
 
 
 def _configure_sqlite_connection(dbapi_connection: Any, _record: Any) -> None:
