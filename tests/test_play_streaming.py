@@ -18,7 +18,7 @@ from app.play import protocol
 from app.play.actors import BotActor, HumanActor
 from app.play.episode import EpisodeEnd, EpisodeStart, StepRecord
 from app.play.frames import MAX_FRAMES_IN_FLIGHT, FrameStream
-from app.play.session import FastClock, PlaySession
+from app.play.session import MAX_TICKS_BEHIND, FastClock, PlaySession
 from games import GAMES
 
 APPLE = GAMES["apple"]
@@ -216,3 +216,82 @@ def test_every_game_streams_decodable_jpeg_frames_and_records_its_steps(game: st
     assert frame.shape == (session.height, session.width, 3)
     assert [header[0] for header in connection.frames] == sorted({h[0] for h in connection.frames})
     assert len(sink.steps) == sink.ends[0].steps >= connection.frames[-1][1]
+
+
+class ManualClock:
+    """Time that passes only when the game loop sleeps, or when a test stalls it."""
+
+    def __init__(self) -> None:
+        self._now = 0.0
+
+    def now(self) -> float:
+        return self._now
+
+    async def sleep_until(self, deadline: float) -> None:
+        self._now = max(self._now, deadline)
+        await asyncio.sleep(0)
+
+    def stall(self, seconds: float) -> None:
+        self._now += seconds
+
+
+class StallingSink(MemorySink):
+    """Notes the clock time of every step and of the end; step `at` takes `stall_s` (a CPU
+    that froze while the step was recorded)."""
+
+    def __init__(self, clock: ManualClock, at: int, stall_s: float) -> None:
+        super().__init__()
+        self.clock, self.at, self.stall_s = clock, at, stall_s
+        self.step_times: list[float] = []
+        self.end_time = -1.0
+
+    def append_step(self, episode_id: str, step: StepRecord) -> None:
+        super().append_step(episode_id, step)
+        self.step_times.append(self.clock.now())
+        if step.index == self.at:
+            self.clock.stall(self.stall_s)
+
+    def finish_episode(self, end: EpisodeEnd) -> None:
+        super().finish_episode(end)
+        self.end_time = self.clock.now()
+
+
+def _stalled_episode(stall_ticks: float) -> tuple[StallingSink, float]:
+    period = 1.0 / APPLE.fps
+
+    async def scenario() -> StallingSink:
+        clock = ManualClock()
+        sink = StallingSink(clock, at=100, stall_s=stall_ticks * period)
+        session = PlaySession(APPLE, HumanActor(APPLE), sink, seed=6, clock=clock)
+        session.start()
+        await asyncio.wait_for(session.done.wait(), 30)
+        return sink
+
+    return run(scenario()), period
+
+
+def test_a_loop_a_little_late_catches_up_in_a_burst() -> None:
+    # Late by less than MAX_TICKS_BEHIND ticks: the lost ticks are stepped at once, and the
+    # episode ends on time.
+    sink, period = _stalled_episode(MAX_TICKS_BEHIND - 0.5)
+    steps = round(APPLE.fps * APPLE.duration_s)
+    assert len(sink.steps) == steps
+    assert sink.step_times[0] == pytest.approx(period)
+    assert sink.end_time == pytest.approx(steps * period)
+    # Step 100 ended at tick 101 + 4.5: the ticks due at 102..105 are stepped at that moment.
+    burst = [t for t in sink.step_times[101:] if t == pytest.approx(sink.step_times[101])]
+    assert len(burst) == MAX_TICKS_BEHIND - 1
+    assert sink.step_times[101] == pytest.approx((101 + MAX_TICKS_BEHIND - 0.5) * period)
+
+
+def test_a_loop_far_behind_after_a_stall_drops_the_lost_time() -> None:
+    # Late by more than MAX_TICKS_BEHIND ticks: no burst of steps the player never saw; the
+    # loop starts afresh from now and the episode ends that much later.
+    stall_ticks = MAX_TICKS_BEHIND + 1.5
+    sink, period = _stalled_episode(stall_ticks)
+    steps = round(APPLE.fps * APPLE.duration_s)
+    assert len(sink.steps) == steps
+    after = np.diff(sink.step_times[101:])
+    np.testing.assert_allclose(after, period, rtol=1e-6)
+    assert sink.step_times[101] == pytest.approx(101 * period + stall_ticks * period)
+    assert sink.end_time == pytest.approx((steps - 1) * period + stall_ticks * period)
