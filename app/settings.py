@@ -29,6 +29,9 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
   (a requeued job resumes from the last one).
 - `HUMANLIKE_PLAY_RESUME_TIMEOUT_S` (`120`): how long a game whose socket dropped waits for its
   participant to reconnect and resume before it ends as `abandoned`.
+- `HUMANLIKE_ALLOWED_ORIGINS` (empty): origins besides this site's own (comma-separated
+  `scheme://host[:port]`, e.g. `https://study.example.org`) whose pages may open the play
+  socket; a browser's handshake from any other `Origin` is refused (`app.web.middleware`).
 
 A malformed value stops start-up with `SettingsError`, whose message names the variable
 (e.g. `HUMANLIKE_PORT: Input should be a valid integer`).
@@ -40,8 +43,9 @@ import secrets
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Literal
+from urllib.parse import urlsplit
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ENV_PREFIX = "HUMANLIKE_"
@@ -52,6 +56,32 @@ DEFAULT_CONSENT_TEXT = (
     "human or a machine played them. We record your game inputs and the game frames; we do not "
     "record your name. Participation is voluntary and you may stop at any time."
 )
+
+
+DEFAULT_PORTS = {"http": 80, "https": 443}
+
+
+def normalise_origin(origin: str) -> str:
+    """`scheme://host[:port]`, lower case, the scheme's default port left out; ValueError for
+    anything else (a path, a query, user info, a scheme other than http or https)."""
+    parts = urlsplit(origin.strip())
+    if (
+        parts.scheme.lower() not in ("http", "https")
+        or not parts.hostname
+        or parts.path not in ("", "/")
+        or parts.query
+        or parts.fragment
+        or parts.username is not None
+    ):
+        raise ValueError(f"not an origin (scheme://host[:port]): {origin!r}")
+    scheme = parts.scheme.lower()
+    port = parts.port  # ValueError for a port that is not a number
+    host = parts.hostname.lower()
+    if ":" in host:
+        host = f"[{host}]"
+    if port is None or port == DEFAULT_PORTS[scheme]:
+        return f"{scheme}://{host}"
+    return f"{scheme}://{host}:{port}"
 
 
 class SettingsError(RuntimeError):
@@ -87,6 +117,18 @@ class Settings(BaseSettings):
     Unset: `data_dir/artifacts`."""
     torch_threads: int = Field(default=1, ge=1)
     checkpoint_every_s: float = Field(default=300.0, ge=0)
+    allowed_origins: str = ""
+    """Comma-separated origins (`scheme://host[:port]`) besides this site's own that may open
+    WebSockets; kept normalised (`allowed_origin_list`)."""
+
+    @field_validator("allowed_origins")
+    @classmethod
+    def _normalise_origins(cls, value: str) -> str:
+        return ",".join(normalise_origin(item) for item in value.split(",") if item.strip())
+
+    @property
+    def allowed_origin_list(self) -> list[str]:
+        return [item for item in self.allowed_origins.split(",") if item]
 
     @model_validator(mode="after")
     def _derive_defaults(self) -> Settings:

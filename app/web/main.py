@@ -12,6 +12,9 @@ lifespan runs the play service: it starts the recorder (`app.play.recorder.start
 which first marks the episodes of dead processes `interrupted`) and the play hub
 (`app.state.play_hub`); at shutdown live episodes end `interrupted`, every queued step is
 written, and the engine is disposed of.
+Tokens and recruiting ids in URLs are redacted from uvicorn's logs (`app.web.logs`).
+Outside everything (`HumanLikeApp`, `app.web.middleware`): the security headers on every HTTP
+response, and the `Origin` check of every WebSocket handshake (`HUMANLIKE_ALLOWED_ORIGINS`).
 FastAPI's generated docs (`/docs`, `/openapi.json`) are off, so the only routes anyone can reach
 unauthenticated are the ones marked `PUBLIC`.
 """
@@ -27,6 +30,7 @@ from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.middleware.sessions import SessionMiddleware
+from starlette.types import ASGIApp
 
 from app.db import database_is_up, make_engine, make_session_factory
 from app.play.hub import PlayHub
@@ -34,6 +38,8 @@ from app.play.recorder import start_recorder
 from app.settings import Settings, get_settings
 from app.web.deps import PUBLIC
 from app.web.errors import install_error_handlers
+from app.web.logs import install_log_redaction
+from app.web.middleware import SecurityHeaders, WebSocketOrigins
 from app.web.routes import ROUTERS
 from app.web.security import LoginRateLimiter
 from games import GAMES
@@ -52,9 +58,20 @@ def healthz(request: Request) -> JSONResponse:
     return JSONResponse({"status": "unavailable", "db": "down"}, status_code=503)
 
 
+class HumanLikeApp(FastAPI):
+    """FastAPI with `app.web.middleware` wrapped round everything, the 500 handler included."""
+
+    allowed_origins: tuple[str, ...] = ()
+
+    def build_middleware_stack(self) -> ASGIApp:
+        stack = super().build_middleware_stack()
+        return SecurityHeaders(WebSocketOrigins(stack, self.allowed_origins))
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     settings.ensure_dirs()
+    install_log_redaction()
     engine = make_engine(settings.database_url)
 
     session_factory = make_session_factory(engine)
@@ -72,9 +89,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             recorder.stop()
         engine.dispose()
 
-    app = FastAPI(
+    app = HumanLikeApp(
         title="HumanLike", docs_url=None, redoc_url=None, openapi_url=None, lifespan=lifespan
     )
+    app.allowed_origins = tuple(settings.allowed_origin_list)
     app.state.settings = settings
     app.state.engine = engine
     app.state.session_factory = session_factory
