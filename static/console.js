@@ -225,8 +225,12 @@ function coerceItem(text, itemKind) {
 function collectParams(form) {
   const params = {};
   const problems = [];
+  const disabled = [...form.querySelectorAll("[data-group-enable]")]
+    .filter((toggle) => !toggle.checked)
+    .map((toggle) => `${toggle.dataset.groupEnable}.`);
   for (const input of form.querySelectorAll("[data-field]")) {
     const name = input.dataset.field;
+    if (disabled.some((prefix) => name.startsWith(prefix))) continue;
     const { value, omit, problem } = fieldValue(input);
     if (problem) problems.push([name, problem]);
     if (omit || problem) continue;

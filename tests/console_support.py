@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -37,10 +38,12 @@ def record_bot_episodes(
             ids.append(session.episode_id)
         return ids
 
-    try:
-        return asyncio.run(play_all())
-    finally:
-        recorder.stop()
+    # In a thread of its own: Playwright's sync API keeps an event loop running in this one.
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        try:
+            return pool.submit(asyncio.run, play_all()).result()
+        finally:
+            recorder.stop()
 
 
 def cut_episode(engine: Engine, episode_id: str, steps: int) -> None:

@@ -429,3 +429,17 @@ def test_policy_pages_show_the_score_table_and_serve_the_file(
     assert download.status_code == 200 and len(download.content) > 100
     assert download.headers["content-disposition"].startswith("attachment")
     assert admin.get("/console/policies/999999").status_code == 404
+
+
+def test_the_real_kinds_forms_keep_their_group_defaults_and_optional_groups() -> None:
+    from app.jobs.queue import KINDS
+
+    student = {group.name: group for group in form_for(KINDS["train_student"].params_model)}
+    fields = {field.name: field for field in student["demos"].fields}
+    assert fields["demos.source"].kind == "choices"
+    assert fields["demos.source"].default_list == ["human"]  # the group's own default
+    assert "scripted bot" in fields["demos.bot"].help  # a docstring under the field
+    assert not student["demos"].optional
+    evaluate = {group.name: group for group in form_for(KINDS["evaluate"].params_model)}
+    assert evaluate["demos"].optional and not evaluate["demos"].enabled
+    assert {field.kind for field in evaluate["demos"].fields} != {"json"}

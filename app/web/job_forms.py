@@ -1,15 +1,17 @@
 """Launch forms generated from a job kind's pydantic parameter model.
 
 `form_for(model)` reads the model's fields (defaults, including default factories, and the
-field descriptions as help text) and its JSON schema (types, bounds, choices) and gives the
-fields the console's launch form renders: top-level fields in a group of their own, each nested
-model (`demos: DemoSelection`) as a group of dotted names (`demos.game`, `demos.sources`).
+field descriptions, or the docstrings under the fields, as help text) and its JSON schema
+(types, bounds, choices) and gives the fields the console's launch form renders: top-level
+fields in a group of their own, each nested model (`demos: DemoSelection`) as a group of dotted
+names (`demos.game`, `demos.source`) whose defaults are the group's own default.
 
 A field's `kind` says which input it gets: `integer`, `number` (number inputs with the model's
 bounds), `boolean` (a checkbox), `choice` (a select), `choices` (a list of choices: checkboxes),
 `list` (comma-separated values of `item_kind`), `string`, or `json` (anything else, typed as
-JSON). `static/console.js` turns the form back into the JSON `params` object, and maps the
-fields a 422 names back to their inputs.
+JSON). A nested model that may be null (`demos: DemoSelection | None`) is an `optional` group
+with a switch; switched off, the form leaves it out. `static/console.js` turns the form back
+into the JSON `params` object, and maps the fields a 422 names back to their inputs.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import ast
 import inspect
 import json
 import textwrap
+import typing
 from dataclasses import dataclass, field
 from functools import cache
 from typing import Any
@@ -72,6 +75,10 @@ class FormGroup:
     label: str
     help: str = ""
     fields: list[FormField] = field(default_factory=list)
+    optional: bool = False
+    """The group may be left out (`demos: DemoSelection | None`): the form has a switch."""
+    enabled: bool = True
+    """Whether the switch starts on (the field's default is not null)."""
 
 
 def _resolve(schema: dict[str, Any], defs: dict[str, Any]) -> dict[str, Any]:
@@ -178,11 +185,17 @@ def _describe(
     return described
 
 
-def _nested_model(info: FieldInfo) -> type[BaseModel] | None:
+def _nested_model(info: FieldInfo) -> tuple[type[BaseModel] | None, bool]:
+    """The model of a nested-model field (`demos: DemoSelection`, or `DemoSelection | None`),
+    and whether the field may be null."""
     annotation = info.annotation
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-        return annotation
-    return None
+        return annotation, False
+    options = typing.get_args(annotation)
+    models = [o for o in options if isinstance(o, type) and issubclass(o, BaseModel)]
+    if len(models) == 1 and len(options) == 2 and type(None) in options:
+        return models[0], True
+    return None, False
 
 
 def form_for(model: type[BaseModel]) -> list[FormGroup]:
@@ -195,30 +208,38 @@ def form_for(model: type[BaseModel]) -> list[FormGroup]:
     groups = [top]
     docs = attribute_docs(model)
     for name, info in model.model_fields.items():
-        nested = _nested_model(info)
+        nested, optional = _nested_model(info)
         if nested is None:
             top.fields.append(
                 _describe(name, info, properties.get(name, {}), defs, docs.get(name, ""))
             )
             continue
-        nested_schema = _resolve(properties.get(name, {}), defs)
+        nested_schema, _ = _unwrap_optional(properties.get(name, {}), defs)
         nested_properties = nested_schema.get("properties", {})
+        group_default = None if info.is_required() else info.get_default(call_default_factory=True)
+        # The group's own default (`Field(default_factory=_human_demos)`) overrides its fields'.
+        overrides = (
+            group_default.model_dump(mode="json") if isinstance(group_default, BaseModel) else {}
+        )
         nested_docs = attribute_docs(nested)
         group = FormGroup(
             name=name,
             label=str(info.title or name.replace("_", " ")),
             help=info.description or docs.get(name) or _own_doc(nested),
+            optional=optional,
+            enabled=not optional or info.is_required() or group_default is not None,
         )
         for inner_name, inner_info in nested.model_fields.items():
-            group.fields.append(
-                _describe(
-                    f"{name}.{inner_name}",
-                    inner_info,
-                    nested_properties.get(inner_name, {}),
-                    defs,
-                    nested_docs.get(inner_name, ""),
-                )
+            described = _describe(
+                f"{name}.{inner_name}",
+                inner_info,
+                nested_properties.get(inner_name, {}),
+                defs,
+                nested_docs.get(inner_name, ""),
             )
+            if inner_name in overrides:
+                described.default, described.has_default = overrides[inner_name], True
+            group.fields.append(described)
         groups.append(group)
     return [group for group in groups if group.fields]
 

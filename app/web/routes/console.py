@@ -23,9 +23,10 @@ JSON for the pages:
   /console/jobs/{id}.json`: one job's summary plus `params`, `result`, `error`, `log`, `curve`
   and `policy_id`. A summary's `fraction` is `progress.fraction`, else `done / total` (or the
   sleep kind's `elapsed_s / total_s`), and 1 once the job succeeded.
-- `GET /console/demos/count?game=apple&source=bot&status=completed`: `{"episodes": n,
-  "frames": n}` for a demo selection (`app.demos.select_episodes`; the filters of
-  `GET /api/demos/export`; status defaults to completed).
+- `GET /console/demos/count?game=apple&source=bot&status=completed`: `{"game", "episodes": n,
+  "frames": n}` for a demo selection (`app.demos.select_episodes`: the filters of
+  `GET /api/demos/export` plus `bot`, `policy` and `exclude_practice`, the fields of a job's
+  `demos.*`; status defaults to completed).
 """
 
 from __future__ import annotations
@@ -184,7 +185,7 @@ def launch_page(kind: str, request: Request, user: AdminUser) -> Response:
     context = {
         "kind": kind,
         "kinds": sorted(kinds),
-        "summary": kind_summary(model),
+        "summary": getattr(kinds[kind], "description", "") or kind_summary(model),
         "groups": form_for(model),
         "games": sorted(GAMES),
     }
@@ -202,6 +203,9 @@ def demo_count(
     episode: Annotated[list[str], Query()] = [],  # noqa: B006
     since: datetime | None = None,
     until: datetime | None = None,
+    bot: str | None = None,
+    policy: int | None = None,
+    exclude_practice: bool = False,
 ) -> dict[str, Any]:
     from app.demos import DemoError, select_episodes
 
@@ -215,6 +219,9 @@ def demo_count(
             started_before=utc(until),
             participant_ids=participant,
             episode_ids=episode,
+            bot_name=bot or None,
+            policy_id=policy,
+            exclude_practice=exclude_practice,
         )
     except DemoError as error:
         raise ApiError(400, "bad_request", str(error)) from None
