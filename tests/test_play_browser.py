@@ -58,7 +58,7 @@ def test_chromium_plays_apple_and_the_recorded_actions_follow_the_keys(
     page.click("#consent-agree")
     page.wait_for_selector("#intro:not([hidden])")
     page.click("#start")
-    page.wait_for_function("window.playStats.framesDrawn > 5", timeout=15_000)
+    page.wait_for_function("() => window.playStats.framesDrawn > 5", timeout=15_000)
 
     page.keyboard.down("ArrowRight")
     time.sleep(HOLD_S)
