@@ -388,6 +388,10 @@ function setupLaunchForm(form) {
   setupDemoPicker(form);
 }
 
+// The pages are rendered without inline styles (the CSP forbids them): paint the bars here.
+for (const bar of document.querySelectorAll(".bar[data-fraction]")) {
+  bar.querySelector(".fill").style.width = `${Number(bar.dataset.fraction) * 100}%`;
+}
 const jobTable = $("job-table");
 if (jobTable) pollJobList(jobTable);
 const jobPage = $("job-page");

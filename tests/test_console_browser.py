@@ -1,5 +1,6 @@
 """The staff pages in a real browser (Debian's Chromium through Playwright, a uvicorn process and
-a worker process on one SQLite database).
+a worker process on one SQLite database). `wait_for_function` predicates are functions, not
+expressions: the pages' Content-Security-Policy forbids evaluating strings.
 
 - An admin follows a running `sleep` job on the job list until its bar reads 100 %, and sees a
   launch form's inline error for a bad value.
@@ -113,14 +114,16 @@ def test_an_admin_follows_a_sleep_job_to_100_percent_and_sees_an_inline_error(
         return value
 
     page.wait_for_function(
-        f"document.querySelector('{row}').dataset.status === 'running'", timeout=TIMEOUT_MS
+        f"() => document.querySelector('{row}').dataset.status === 'running'", timeout=TIMEOUT_MS
     )
     page.wait_for_function(
-        f"Number(document.querySelector('{row} .bar').dataset.fraction) > 0.1", timeout=TIMEOUT_MS
+        f"() => Number(document.querySelector('{row} .bar').dataset.fraction) > 0.1",
+        timeout=TIMEOUT_MS,
     )
     fraction()
     page.wait_for_function(
-        f"document.querySelector('{row}').dataset.status === 'succeeded'", timeout=TIMEOUT_MS
+        f"() => document.querySelector('{row}').dataset.status === 'succeeded'",
+        timeout=TIMEOUT_MS,
     )
     assert fraction() == 1.0
     assert page.text_content(f"{row} .pct") == "100 %"
@@ -157,8 +160,8 @@ def test_an_experimenter_finds_a_bot_episode_and_replays_it(
     page.click(f'tr[data-episode-id="{episode_id}"] .replay-link')
     page.wait_for_url(f"{server.base_url}/recordings/{episode_id}")
     page.click("#watch-start")
-    page.wait_for_function("window.watchStats.framesDrawn > 10", timeout=TIMEOUT_MS)
-    page.wait_for_function("window.watchStats.ended !== null", timeout=TIMEOUT_MS)
+    page.wait_for_function("() => window.watchStats.framesDrawn > 10", timeout=TIMEOUT_MS)
+    page.wait_for_function("() => window.watchStats.ended !== null", timeout=TIMEOUT_MS)
     stats = page.evaluate("window.watchStats")
     assert stats["errors"] == [] and stats["ended"]["steps"] == 60, stats
     assert stats["ended"]["status"] == "completed"
@@ -187,7 +190,7 @@ def test_an_admin_trains_a_student_on_bot_demos_and_watches_it_play(
     page.uncheck("[data-field='demos.source'] input[value=human]")
     page.check("[data-field='demos.source'] input[value=bot]")
     page.wait_for_function(
-        "document.getElementById('demo-count').dataset.episodes === '2'", timeout=TIMEOUT_MS
+        "() => document.getElementById('demo-count').dataset.episodes === '2'", timeout=TIMEOUT_MS
     )
     assert "1800 frames" in (page.text_content("#demo-count") or "")
     page.fill("[data-field=epochs]", "2")
@@ -203,7 +206,7 @@ def test_an_admin_trains_a_student_on_bot_demos_and_watches_it_play(
     page.wait_for_url(f"{server.base_url}/console/policies/*")
     assert "bot-student" in (page.text_content("h1") or "")
     page.click("#watch-start")
-    page.wait_for_function("window.watchStats.framesDrawn > 10", timeout=TIMEOUT_MS)
+    page.wait_for_function("() => window.watchStats.framesDrawn > 10", timeout=TIMEOUT_MS)
     assert page.evaluate("window.watchStats.errors") == []
     page.click("#watch-stop")
-    page.wait_for_function("window.watchStats.ended !== null", timeout=TIMEOUT_MS)
+    page.wait_for_function("() => window.watchStats.ended !== null", timeout=TIMEOUT_MS)

@@ -8,15 +8,15 @@
 - `GET /recordings/{episode_id}`: one episode and its replay in the browser.
 - `WS /ws/watch/{game}`: the play protocol for staff (docs/protocol.md): `replay` plays a
   recorded episode again (its seed and recorded actions through the same session code, with a
-  `ReplayActor`); `watch` (admins) lets a trained policy play. Nothing is recorded. A
-  handshake whose `Origin` is another site is refused (close 1008).
+  `ReplayActor`); `watch` (admins) lets a trained policy play. Nothing is recorded. (A
+  handshake from another site is refused before it gets here: `app.web.middleware`.)
 """
 
 from __future__ import annotations
 
 from datetime import datetime
 from typing import Annotated, Any
-from urllib.parse import urlencode, urlsplit
+from urllib.parse import urlencode
 
 import numpy as np
 from fastapi import APIRouter, Query, Request, WebSocket
@@ -261,18 +261,8 @@ def load_policy_actor(
     return PolicyActor(policy, row.name, row.id)
 
 
-def _same_origin(websocket: WebSocket) -> bool:
-    origin = websocket.headers.get("origin")
-    if not origin:
-        return True  # not a browser (a browser always sends Origin on a WebSocket handshake)
-    return urlsplit(origin).netloc == websocket.headers.get("host", "")
-
-
 @router.websocket("/ws/watch/{game}")
 async def watch_socket(websocket: WebSocket, game: str, user: ExperimenterUser) -> None:
-    if not _same_origin(websocket):
-        await websocket.close(protocol.CLOSE_POLICY, "cross_origin")
-        return
     await websocket.accept()
     spec = GAMES.get(game)
     if spec is None:
