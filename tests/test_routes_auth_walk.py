@@ -12,14 +12,15 @@ import re
 from typing import Any
 
 import pytest
-from fastapi import APIRouter, FastAPI
+from fastapi import APIRouter, Depends, FastAPI, WebSocket
 from fastapi.routing import APIRoute, APIWebSocketRoute
 from fastapi.testclient import TestClient
+from starlette.requests import HTTPConnection
 from starlette.routing import Mount
 from starlette.websockets import WebSocketDisconnect
 
-from app.models import Role
-from app.web.deps import CurrentUser, is_public, iter_routes, route_roles
+from app.models import Role, User
+from app.web.deps import CurrentUser, RoleRequirement, is_public, iter_routes, route_roles
 from tests.conftest import Account
 
 PUBLIC_MOUNTS = {"/static"}
@@ -124,7 +125,29 @@ def test_the_walk_catches_an_unprotected_route_and_a_role_hole(
     def any_user_route(user: CurrentUser) -> dict[str, str]:
         return {"email": user.email}
 
+    class ForgetfulRequirement(RoleRequirement):
+        """Declares the admin role (so the walk expects it) but never checks it: a role hole."""
+
+        def __call__(self, connection: HTTPConnection, user: CurrentUser) -> User:
+            return user
+
+    @leaky.get("/api/admin-only", dependencies=[Depends(ForgetfulRequirement(Role.ADMIN))])
+    def role_hole_route() -> dict[str, str]:
+        return {"secret": "for admins"}
+
+    @leaky.websocket("/ws/leaky")
+    async def leaky_socket(websocket: WebSocket) -> None:
+        await websocket.accept()
+        await websocket.send_text("hello, stranger")
+        await websocket.close()
+
     app.include_router(leaky)
     problems = route_violations(app, clients_by_role)
     assert "GET /leaky/{item}: anonymous got 200" in problems
+    assert "GET /leaky/{item}: anonymous page got 200 " in problems
+    assert "GET /api/admin-only: experimenter got 200" in problems
+    assert "WS /ws/leaky: accepted an anonymous connection" in problems
+    # The sound routes added beside them are not reported; the admin passes the role hole.
     assert not any("/logged-in-only" in problem for problem in problems)
+    assert not any("admin got" in problem for problem in problems)
+    assert len(problems) == 4, problems
