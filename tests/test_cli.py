@@ -1,7 +1,9 @@
 """The `humanlike` command line: help, migrate, users add, settings errors, and `run`."""
 
+import argparse
 import io
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -15,7 +17,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine
 
-from app.cli import ensure_first_admin, main
+from app.cli import build_parser, ensure_first_admin, main
 from app.db import alembic_config, make_engine, make_session_factory
 from app.models import Role
 from app.settings import Settings, get_settings
@@ -39,11 +41,29 @@ def humanlike(
     )
 
 
+HELP_COMMAND_LINE = re.compile(r"^    ([a-z][a-z-]*)\s{2,}\S", re.MULTILINE)
+
+
+def help_commands(help_text: str) -> list[str]:
+    """The commands the help describes, each on its own line (`    name   what it does`)."""
+    return HELP_COMMAND_LINE.findall(help_text.partition("\ncommands:\n")[2])
+
+
 def test_help_lists_every_subcommand() -> None:
     result = humanlike("--help")
     assert result.returncode == 0
+    listed = help_commands(result.stdout)
+    assert set(SUBCOMMANDS) <= set(listed), listed
+    # Every command the parser knows has its own help line, and no line names an unknown one.
+    (subparsers,) = (
+        action
+        for action in build_parser()._actions
+        if isinstance(action, argparse._SubParsersAction)
+    )
+    assert listed == list(subparsers.choices)
     for command in SUBCOMMANDS:
-        assert command in result.stdout
+        own = humanlike(command, "--help")
+        assert own.returncode == 0 and own.stdout.startswith(f"usage: humanlike {command}")
 
 
 def test_the_console_script_is_installed() -> None:
