@@ -3,6 +3,9 @@ frames, determinism, a key map that rejects unknown keys, and bots that play thr
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import warnings
 from collections.abc import Iterator
 from typing import Any
@@ -12,8 +15,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import games
 from games import GAMES, GameSpec, spec_for_env
+from tests.conftest import PROJECT_ROOT
 
 STEPS = 240
 BOT_STEPS = 600
@@ -47,7 +50,26 @@ def test_all_three_games_are_registered_on_import() -> None:
         assert spec.env_id == f"humanlike/{name.capitalize()}-v{spec.version}"
         assert spec.env_id in gym.registry
         assert spec.fps > 0 and spec.duration_s > 0
-    assert games.GAMES is GAMES
+    # In a fresh interpreter nothing is registered before `import games`, all three after.
+    probe = (
+        "import json, gymnasium as gym\n"
+        "before = sorted(i for i in gym.registry if i.startswith('humanlike/'))\n"
+        "import games\n"
+        "after = sorted(i for i in gym.registry if i.startswith('humanlike/'))\n"
+        "print(json.dumps([before, after, sorted(games.GAMES)]))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe],
+        cwd=PROJECT_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    before, after, names = json.loads(result.stdout.strip().splitlines()[-1])
+    assert before == []
+    assert after == sorted(spec.env_id for spec in GAMES.values())
+    assert names == ["apple", "gopher", "racer"]
 
 
 def test_spec_for_env_finds_each_game_by_its_env_id() -> None:
