@@ -6,17 +6,20 @@
   `HUMANLIKE_LOGIN_WINDOW_S`); beyond that 429 with `Retry-After`. Success starts a fresh session
   (new CSRF token, so a token seen before login is worthless after it) and redirects (303).
 - `POST /logout`: ends the session.
-- `GET /`: sends a visitor to their landing page, or to the login page.
+- `GET /`: sends staff to their landing page; anyone else sees a neutral page saying what this
+  is, with a link to the login for staff (participants arrive on a study's own link instead).
+- `GET /favicon.ico`: the site's icon (also `static/favicon.svg`, linked from every page).
 - `GET /api/me`: who is logged in, and the CSRF token for script clients (`X-CSRF-Token`).
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Form, Request
-from fastapi.responses import RedirectResponse, Response
+from fastapi.responses import FileResponse, RedirectResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from app.models import AuditLog, Role, User
@@ -26,6 +29,8 @@ from app.web.security import LoginRateLimiter, authenticate, csrf_token, new_tok
 from app.web.templating import render
 
 router = APIRouter()
+
+STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
 
 LANDING_PAGES = {Role.ADMIN: "/admin", Role.EXPERIMENTER: "/experimenter"}
 
@@ -42,8 +47,19 @@ def safe_next(target: str | None) -> str | None:
 
 
 @router.get("/", dependencies=[PUBLIC])
-def index(user: OptionalUser) -> RedirectResponse:
-    return RedirectResponse(landing_page(user) if user else "/login", status_code=303)
+def index(request: Request, user: OptionalUser) -> Response:
+    if user:
+        return RedirectResponse(landing_page(user), status_code=303)
+    return render(request, "index.html")
+
+
+@router.get("/favicon.ico", dependencies=[PUBLIC])
+def favicon() -> FileResponse:
+    return FileResponse(
+        STATIC_DIR / "favicon.ico",
+        media_type="image/x-icon",
+        headers={"Cache-Control": "public, max-age=86400"},
+    )
 
 
 @router.get("/login", dependencies=[PUBLIC])
