@@ -4,7 +4,10 @@
 // more than two frames in flight to us. Input messages carry the whole held-key set after every
 // change and the seq of the newest frame on screen (the latency stamp). Keys are released when
 // the window loses focus; a hidden tab pauses the game (the server records the pause). A dropped
-// socket is reopened and the episode resumed where it stopped.
+// socket is reopened and the episode resumed where it stopped; so is a reloaded page: the tab's
+// sessionStorage keeps the running episode's id and the last input id, and the page sends
+// `resume` when it loads. The frame is shown at its own aspect ratio, in whole multiples of its
+// size wherever one fits the window.
 
 import { FrameSocket } from "/static/stream.js";
 
@@ -14,7 +17,14 @@ const $ = (id) => document.getElementById(id);
 const canvas = $("frame");
 
 // Read by the browser test as well as by people debugging a session.
-const stats = { framesDrawn: 0, framesReceived: 0, inputsSent: 0, episode: null, errors: [] };
+const stats = {
+  framesDrawn: 0,
+  framesReceived: 0,
+  inputsSent: 0,
+  episode: null,
+  errors: [],
+  resumeRetries: 0,
+};
 window.playStats = stats;
 
 let episodeId = null;
@@ -24,6 +34,38 @@ let held = new Set();
 let axes = null;
 let reconnectDelay = 250;
 let wantStart = false;
+let resumeRetries = 0;
+
+// The running episode of this tab, kept across reloads (never across tabs or browser restarts).
+const storageKey = `humanlike.play.${config.game}`;
+const RESUME_RETRIES = 8; // a reloaded page may ask before the server saw the old socket drop
+const RESUME_RETRY_MS = 250;
+
+function remember() {
+  try {
+    sessionStorage.setItem(storageKey, JSON.stringify({ episode: episodeId, inputId }));
+  } catch (error) {
+    // Storage may be off (private modes): a reload then starts a new game.
+  }
+}
+
+function forget() {
+  try {
+    sessionStorage.removeItem(storageKey);
+  } catch (error) {
+    // as above
+  }
+}
+
+function remembered() {
+  try {
+    const saved = JSON.parse(sessionStorage.getItem(storageKey) || "null");
+    if (saved && typeof saved.episode === "string" && Number.isInteger(saved.inputId)) return saved;
+  } catch (error) {
+    // unreadable: start afresh
+  }
+  return null;
+}
 
 const stream = new FrameSocket({
   path: `/ws/play/${encodeURIComponent(config.game)}`,
@@ -33,7 +75,7 @@ const stream = new FrameSocket({
   onOpen: () => {
     reconnectDelay = 250;
     if (playing && episodeId) {
-      $("status").textContent = "Reconnected, resuming…";
+      if (!$("status").textContent) $("status").textContent = "Reconnected, resuming your game…";
       send({ type: "resume", episode: episodeId });
     } else if (wantStart) {
       wantStart = false;
@@ -51,7 +93,30 @@ const stream = new FrameSocket({
 
 function show(section) {
   for (const id of ["consent", "intro", "stage", "end"]) $(id).hidden = id !== section;
+  if (section === "stage") fitFrame();
 }
+
+// The frame at its own aspect ratio, as large as the window allows: a whole multiple of its size
+// when at least one fits (pixels stay square and sharp), else scaled down to fit.
+function fitFrame() {
+  const stage = $("stage");
+  if (stage.hidden) return;
+  const hud = stage.querySelector(".hud");
+  const stacked = getComputedStyle(stage).flexDirection === "column";
+  const gap = 24;
+  const margin = 16;
+  const top = stage.getBoundingClientRect().top + window.scrollY;
+  const roomWidth = stacked ? stage.clientWidth : stage.clientWidth - hud.offsetWidth - gap;
+  const roomHeight =
+    window.innerHeight - top - margin - (stacked ? hud.offsetHeight + gap : 0);
+  let scale = Math.min(roomWidth / canvas.width, roomHeight / canvas.height);
+  scale = scale >= 1 ? Math.floor(scale) : Math.max(scale, 0.1);
+  const width = Math.round(canvas.width * scale);
+  canvas.style.width = `${width}px`;
+  canvas.style.height = `${Math.round((width * canvas.height) / canvas.width)}px`;
+}
+
+window.addEventListener("resize", fitFrame);
 
 function send(message) {
   stream.send(message);
@@ -63,15 +128,25 @@ function connect() {
 
 function onText(message) {
   switch (message.type) {
-    case "episode":
+    case "episode": {
+      const resumed = episodeId === message.episode;
       episodeId = message.episode;
       stats.episode = episodeId;
       playing = true;
+      resumeRetries = 0;
+      remember();
       canvas.width = message.width;
       canvas.height = message.height;
-      $("status").textContent = "";
+      stats.frameSize = [message.width, message.height];
+      $("status").textContent = resumed ? "Resumed your game." : "";
+      if (resumed) {
+        setTimeout(() => {
+          if ($("status").textContent === "Resumed your game.") $("status").textContent = "";
+        }, 3000);
+      }
       show("stage");
       break;
+    }
     case "hud":
       $("score").textContent = String(message.score);
       $("time-left").textContent = message.time_left.toFixed(1);
@@ -79,6 +154,7 @@ function onText(message) {
       break;
     case "end":
       playing = false;
+      forget();
       releaseKeys();
       $("final-score").textContent = String(message.score);
       $("end-note").textContent =
@@ -86,10 +162,18 @@ function onText(message) {
       show("end");
       break;
     case "error":
+      if (message.code === "unknown_episode" && resumeRetries < RESUME_RETRIES) {
+        // The server may not have seen the old socket (of the page before a reload) drop yet.
+        resumeRetries += 1;
+        stats.resumeRetries += 1;
+        setTimeout(() => send({ type: "resume", episode: episodeId }), RESUME_RETRY_MS);
+        break;
+      }
       stats.errors.push(message.code);
       $("status").textContent = `${message.code}: ${message.message}`;
-      if (message.code === "unknown_episode") {
+      if (message.code === "unknown_episode" || message.code === "wrong_game") {
         playing = false;
+        forget();
         $("end-note").textContent = "The game could not be resumed.";
         show("end");
       }
@@ -101,6 +185,7 @@ function sendInput() {
   if (!playing) return;
   inputId += 1;
   stats.inputsSent += 1;
+  remember();
   send({ type: "input", id: inputId, keys: [...held], axes, seen: stream.shownSeq });
 }
 
@@ -201,4 +286,16 @@ $("start").addEventListener("click", () => {
 });
 $("again").addEventListener("click", countdownThenStart);
 if (config.gamepad) requestAnimationFrame(pollGamepad);
-show(config.consented ? "intro" : "consent");
+
+const saved = config.consented ? remembered() : null;
+if (saved) {
+  // A reload mid-game: take the same episode up again where it stands.
+  episodeId = saved.episode;
+  inputId = saved.inputId;
+  playing = true;
+  show("stage");
+  $("status").textContent = "Resuming your game…";
+  connect();
+} else {
+  show(config.consented ? "intro" : "consent");
+}
