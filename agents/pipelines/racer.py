@@ -21,7 +21,8 @@
    comparison with its Welch test.
 
 `reproduce` runs them in order and returns a `RacerResult`; `write_sweep_csv` and `plot_sweep`
-write Fig. 8's α sweep.
+write Fig. 8's α sweep. The recipe (`RacerRecipe`, `smoke_recipe`) and the seeds live in
+`agents.pipelines.racer_recipe`, free of torch, and are re-exported here.
 """
 
 from __future__ import annotations
@@ -34,7 +35,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -53,143 +53,21 @@ from agents.pipelines.common import (
     report_evaluation,
     welch_test,
 )
+from agents.pipelines.racer_recipe import (
+    ENV_ID,
+    EVAL_NUM_ENVS,
+    EVAL_SEED,
+    PAPER_HYBRID_ALPHA,
+    SELECTION_SEED,
+    STYLE_SEED,
+    RacerRecipe,
+)
+from agents.pipelines.racer_recipe import SELECTION_EPISODES as SELECTION_EPISODES
+from agents.pipelines.racer_recipe import smoke_recipe as smoke_recipe
 from agents.pipelines.sweep import alpha_phase
 from agents.policy import Policy, load_policy, save_policy
 from agents.training import Progress, ProgressCallback, StopCallback
-from agents.trpo import TRPOConfig
 from games import GAMES
-
-ENV_ID = "humanlike/Racer-v0"
-EVAL_SEED = 10_000
-SELECTION_SEED = 20_000
-"""Episodes the checkpoints are chosen on: other episodes than the scored ones, so the choice
-does not flatter the table's rows."""
-SELECTION_EPISODES = 30
-"""Enough that the best of many checkpoints is not chosen by luck (docs/results.md, Racer: other
-runs)."""
-STYLE_SEED = 30_000
-EVAL_NUM_ENVS = 10
-PAPER_HYBRID_ALPHA = 0.5
-
-
-@dataclass
-class RacerRecipe:
-    """Every setting of the racer's reproduction (defaults: `bench.reproduce_racer`'s)."""
-
-    demo_episodes: int = 100
-    teacher_episodes: int = 100
-    eval_episodes: int = 20
-    ddpg_steps: int = 400_000
-    ddpg_num_envs: int = 8
-    gail_steps: int = 1_500_000
-    """Plain GAIL's (α = 0) env steps."""
-    hybrid_steps: int | None = None
-    """Each hybrid's (α > 0); None: 1.5 × `gail_steps`, the paper's 7.5e6 against 5e6."""
-    bc_steps: int = 20_000
-    """Behaviour-cloning warm start of the students."""
-    gradient_penalty: float = 10.0
-    """Weight of the discriminator's gradient penalty (DAC's 10; 0: the paper's unregularised
-    discriminator)."""
-    teacher_noise: float = 0.2
-    """σ of the Gaussian noise on the teacher's actions while τ_RL is recorded (unit box)."""
-    policy_averaging: float = 0.0
-    """`GAILConfig.policy_averaging` of every student (0: the iterate itself)."""
-    stagger: bool = True
-    """Spread the students' cars over the lap's clock at the start (`TRPOConfig.stagger_episodes`);
-    without it the 8 cars drive in lockstep."""
-    steps_per_iteration: int = 2_048
-    """Env steps (over the 8 cars) in each TRPO batch of the students."""
-    nearest_obstacles: int = 0
-    """The racer's `nearest_obstacles` for every env of the run (0: TORCS' sensors only)."""
-    alphas: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
-    """The students' α; must hold 0 (plain GAIL) and 0.5 (the paper's hybrid)."""
-    ddpg_gradient_steps: int = 8
-    ddpg_noise: float = 0.2
-    """The teacher's exploration noise σ."""
-    ddpg_learning_starts: int = 5_000
-    ddpg_pedal_bias: float = 0.3
-    """Mean of the pedal's exploration noise."""
-    ddpg_layer_norm: bool = True
-    ddpg_action_smoothness: float = 0.0
-    ddpg_stagger: bool = True
-    ddpg_warm_up_noise: bool = True
-    ddpg_compile: bool = True
-    """Compile the teacher's updates (`DDPGConfig.compile_updates`)."""
-    ddpg_eval_every: int = 25_000
-    """Env steps between evaluations of the teacher; the best one is kept (0: the last)."""
-    gail_eval_every: int = 100_000
-    """Env steps between evaluations of each student; the best one is kept (0: the last)."""
-    teacher: Path | None = None
-    """A saved DDPG policy to use as the teacher instead of training one."""
-    teacher_steps: int | None = None
-    """Env steps `teacher` had trained for when it was saved, if its run was stopped before its
-    total_steps."""
-    seed: int = 0
-    selection_episodes: int = SELECTION_EPISODES
-    style_episodes: int = 5
-    """Episodes of each policy its steering style is measured on."""
-    device: str = "auto"
-    """Of the trainers ("auto": CUDA when available)."""
-
-    def __post_init__(self) -> None:
-        self.alphas = tuple(sorted({float(alpha) for alpha in self.alphas}))
-        if 0.0 not in self.alphas or PAPER_HYBRID_ALPHA not in self.alphas:
-            raise ValueError("alphas must include 0 (plain GAIL) and 0.5 (the paper's hybrid)")
-        if any(not 0.0 <= alpha <= 1.0 for alpha in self.alphas):
-            raise ValueError("every alpha must be in [0, 1]")
-        if self.teacher is not None:
-            self.teacher = Path(self.teacher)
-
-    @property
-    def hybrid_total_steps(self) -> int:
-        return self.gail_steps * 3 // 2 if self.hybrid_steps is None else self.hybrid_steps
-
-    def env_kwargs(self) -> dict[str, Any]:
-        """The racer's env kwargs every env of the run is made with (teacher, students, bot,
-        scores)."""
-        return {"nearest_obstacles": self.nearest_obstacles} if self.nearest_obstacles else {}
-
-    def ddpg_config(self) -> ddpg.DDPGConfig:
-        return ddpg.DDPGConfig(
-            num_envs=self.ddpg_num_envs,
-            gradient_steps=self.ddpg_gradient_steps,
-            total_steps=self.ddpg_steps,
-            buffer_size=min(self.ddpg_steps, 1_000_000),
-            learning_starts=self.ddpg_learning_starts,
-            exploration_noise=self.ddpg_noise,
-            exploration_bias=(0.0, self.ddpg_pedal_bias),
-            hidden_sizes=(64, 64),
-            layer_norm=self.ddpg_layer_norm,
-            action_smoothness=self.ddpg_action_smoothness,
-            eval_every=self.ddpg_eval_every,
-            compile_updates=self.ddpg_compile,
-            stagger_episodes=self.ddpg_stagger,
-            warm_up_noise=self.ddpg_warm_up_noise,
-            env_kwargs=self.env_kwargs(),
-            seed=self.seed,
-            device=self.device,
-        )
-
-    def gail_config(self, alpha: float) -> gail.GAILConfig:
-        return gail.GAILConfig(
-            alpha=alpha,
-            bc_warm_start_steps=self.bc_steps,
-            eval_every=self.gail_eval_every,
-            gradient_penalty=self.gradient_penalty,
-            policy_averaging=self.policy_averaging,
-            trpo=TRPOConfig(
-                num_envs=8,
-                steps_per_iteration=self.steps_per_iteration,
-                total_steps=self.gail_steps if alpha == 0.0 else self.hybrid_total_steps,
-                gamma=0.995,
-                gae_lambda=0.97,
-                max_kl=1e-2,
-                stagger_episodes=self.stagger,
-                env_kwargs=self.env_kwargs(),
-                seed=self.seed,
-                device=self.device,
-            ),
-        )
 
 
 @dataclass(frozen=True)

@@ -14,11 +14,13 @@ same policy as a run never stopped.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Literal
 
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
+from agents.pipelines.racer_recipe import ENV_ID, RacerRecipe
 from app.jobs.helpers import (
     check_policy,
     checkpoint_of,
@@ -123,73 +125,73 @@ def run_train_dqn(context: JobContext, params: TrainDQNParams) -> dict[str, Any]
 # ---------------------------------------------------------------------------------------------
 # train_ddpg
 
-RACER_ENV_ID = "humanlike/Racer-v0"
-RACER_SELECTION_SEED = 20_000
-"""Checkpoints are chosen on other episodes than the scored ones (the racer pipeline's)."""
+RACER = RacerRecipe()
+"""The racer pipeline's recipe at its defaults: the one source of `train_ddpg`'s and
+`train_gail`'s defaults (`agents.pipelines.racer_recipe`)."""
 
 
 class TrainDDPGParams(TrainingParams):
     game: Literal["racer"] = "racer"
-    total_steps: int = Field(default=400_000, gt=0)
-    num_envs: int = Field(default=8, gt=0)
-    gradient_steps: int = Field(default=8, gt=0)
+    total_steps: int = Field(default=RACER.ddpg_steps, gt=0)
+    num_envs: int = Field(default=RACER.ddpg_num_envs, gt=0)
+    gradient_steps: int = Field(default=RACER.ddpg_gradient_steps, gt=0)
     """Updates per batched step."""
-    learning_starts: int = Field(default=5_000, ge=0)
-    exploration_noise: float = Field(default=0.2, ge=0)
-    pedal_bias: float = Field(default=0.3, ge=-1, le=1)
+    learning_starts: int = Field(default=RACER.ddpg_learning_starts, ge=0)
+    exploration_noise: float = Field(default=RACER.ddpg_noise, ge=0)
+    pedal_bias: float = Field(default=RACER.ddpg_pedal_bias, ge=-1, le=1)
     """Mean of the pedal's exploration noise (the steering's is 0)."""
-    hidden_sizes: list[int] = Field(default_factory=lambda: [64, 64])
-    layer_norm: bool = True
-    action_smoothness: float = Field(default=0.0, ge=0)
-    stagger: bool = True
+    hidden_sizes: list[int] = Field(default_factory=lambda: list(RACER.ddpg_hidden_sizes))
+    layer_norm: bool = RACER.ddpg_layer_norm
+    action_smoothness: float = Field(default=RACER.ddpg_action_smoothness, ge=0)
+    stagger: bool = RACER.ddpg_stagger
     """Cars start staggered over the episode's clock, as the bench trains them."""
-    warm_up_noise: bool = True
+    warm_up_noise: bool = RACER.ddpg_warm_up_noise
     compile_updates: bool = False
     """torch.compile the updates (faster, needs a C compiler; the bench turns it on)."""
-    eval_every: int = Field(default=25_000, ge=0)
+    eval_every: int = Field(default=RACER.ddpg_eval_every, ge=0)
     """Env steps between evaluations on the selection episodes; the best actor is kept."""
-    selection_episodes: int = Field(default=30, gt=0)
+    selection_episodes: int = Field(default=RACER.selection_episodes, gt=0)
 
 
-def selection_score(selection_episodes: int) -> Any:
-    from agents.evaluate import evaluate_policy
+def ddpg_recipe(params: TrainDDPGParams, device: str) -> RacerRecipe:
+    """The racer recipe of a `train_ddpg` job (its teacher's settings)."""
+    return RacerRecipe(
+        ddpg_steps=params.total_steps,
+        ddpg_num_envs=params.num_envs,
+        ddpg_gradient_steps=params.gradient_steps,
+        ddpg_learning_starts=params.learning_starts,
+        ddpg_noise=params.exploration_noise,
+        ddpg_pedal_bias=params.pedal_bias,
+        ddpg_hidden_sizes=tuple(params.hidden_sizes),
+        ddpg_layer_norm=params.layer_norm,
+        ddpg_action_smoothness=params.action_smoothness,
+        ddpg_stagger=params.stagger,
+        ddpg_warm_up_noise=params.warm_up_noise,
+        ddpg_compile=params.compile_updates,
+        ddpg_eval_every=params.eval_every,
+        selection_episodes=params.selection_episodes,
+        seed=params.seed,
+        device=device,
+    )
 
-    def score(policy: Any) -> float:
-        return evaluate_policy(
-            policy, "racer", selection_episodes, num_envs=10, seed=RACER_SELECTION_SEED
-        ).average
 
-    return score
+def selection_score(recipe: RacerRecipe) -> Any:
+    """The racer pipeline's checkpoint selection score (other seeds than the scored ones)."""
+    from agents.pipelines import racer
+
+    return functools.partial(racer.selection_score, recipe)
 
 
 def run_train_ddpg(context: JobContext, params: TrainDDPGParams) -> dict[str, Any]:
     from agents import ddpg
 
-    config = ddpg.DDPGConfig(
-        env_id=RACER_ENV_ID,
-        num_envs=params.num_envs,
-        gradient_steps=params.gradient_steps,
-        total_steps=params.total_steps,
-        buffer_size=min(params.total_steps, 1_000_000),
-        learning_starts=params.learning_starts,
-        exploration_noise=params.exploration_noise,
-        exploration_bias=(0.0, params.pedal_bias),
-        hidden_sizes=tuple(params.hidden_sizes),
-        layer_norm=params.layer_norm,
-        action_smoothness=params.action_smoothness,
-        eval_every=params.eval_every,
-        compile_updates=params.compile_updates,
-        stagger_episodes=params.stagger,
-        warm_up_noise=params.warm_up_noise,
-        seed=params.seed,
-        device=device_of(context, params.device),
-    )
+    recipe = ddpg_recipe(params, device_of(context, params.device))
     result = ddpg.train(
-        config,
+        recipe.ddpg_config(),
         progress=context.trainer_progress("training"),
         should_stop=context.should_stop,
         checkpoint=checkpoint_of(context),
-        evaluate=selection_score(params.selection_episodes) if params.eval_every else None,
+        evaluate=selection_score(recipe) if params.eval_every else None,
     )
     default = f"racer-ddpg-job{context.job_id}"
     return finish_training(context, result, name=params.name, default_name=default)
@@ -231,12 +233,16 @@ def check_student(session: Session, params: StudentParams) -> None:
 
 def run_train_student(context: JobContext, params: StudentParams) -> dict[str, Any]:
     from agents import distill
+    from agents.pipelines.discrete import teacher_temperature
 
     demos = job_demonstrations(context, params.game)
     teacher = load_policy_of(context, params.teacher) if params.teacher is not None else None
     temperature = params.temperature
     if temperature is None:
-        temperature = 1.0 if teacher is None else teacher_temperature(teacher, demos)
+        if teacher is None:
+            temperature = 1.0
+        else:
+            temperature = teacher_temperature(teacher, demos.transitions().observations)
     config = distill.DistillConfig(
         alpha=params.alpha,
         temperature=temperature,
@@ -269,13 +275,6 @@ def run_train_student(context: JobContext, params: StudentParams) -> dict[str, A
     )
 
 
-def teacher_temperature(teacher: Any, demos: Any) -> float:
-    """A fifth of the median gap between a state's best and median Q-value on the demo frames."""
-    from agents.pipelines.discrete import teacher_temperature as rule
-
-    return float(rule(teacher, demos.transitions().observations))
-
-
 # ---------------------------------------------------------------------------------------------
 # train_gail
 
@@ -288,26 +287,26 @@ class TrainGAILParams(TrainingParams):
     """The RL teacher's policy id, recorded for τ_RL (needed for α > 0)."""
     demos: DemoSelection | None = Field(default_factory=_human_demos)
     """The human demonstrations (unused, and may be null, at α = 1)."""
-    teacher_episodes: int = Field(default=100, gt=0)
+    teacher_episodes: int = Field(default=RACER.teacher_episodes, gt=0)
     """Episodes of τ_RL."""
-    teacher_noise: float = Field(default=0.2, ge=0)
+    teacher_noise: float = Field(default=RACER.teacher_noise, ge=0)
     """σ of the Gaussian noise on the teacher's actions (unit box) while τ_RL is recorded."""
     total_steps: int | None = Field(default=None, gt=0)
     """Default: 1,500,000 for α = 0, 2,250,000 for a hybrid (the paper's 5e6 : 7.5e6)."""
-    num_envs: int = Field(default=8, gt=0)
-    steps_per_iteration: int = Field(default=2_048, gt=0)
-    max_kl: float = Field(default=0.01, gt=0)
-    gamma: float = Field(default=0.995, ge=0, le=1)
-    gae_lambda: float = Field(default=0.97, ge=0, le=1)
-    stagger: bool = True
-    discriminator_lr: float = Field(default=1e-3, gt=0)
-    discriminator_epochs: int = Field(default=1, gt=0)
-    gradient_penalty: float = Field(default=10.0, ge=0)
-    bc_steps: int = Field(default=20_000, ge=0)
+    num_envs: int = Field(default=RACER.gail_num_envs, gt=0)
+    steps_per_iteration: int = Field(default=RACER.steps_per_iteration, gt=0)
+    max_kl: float = Field(default=RACER.max_kl, gt=0)
+    gamma: float = Field(default=RACER.gamma, ge=0, le=1)
+    gae_lambda: float = Field(default=RACER.gae_lambda, ge=0, le=1)
+    stagger: bool = RACER.stagger
+    discriminator_lr: float = Field(default=RACER.discriminator_lr, gt=0)
+    discriminator_epochs: int = Field(default=RACER.discriminator_epochs, gt=0)
+    gradient_penalty: float = Field(default=RACER.gradient_penalty, ge=0)
+    bc_steps: int = Field(default=RACER.bc_steps, ge=0)
     """Behaviour-cloning warm start (α-weighted demonstrators)."""
-    policy_averaging: float = Field(default=0.0, ge=0, lt=1)
-    eval_every: int = Field(default=100_000, ge=0)
-    selection_episodes: int = Field(default=30, gt=0)
+    policy_averaging: float = Field(default=RACER.policy_averaging, ge=0, lt=1)
+    eval_every: int = Field(default=RACER.gail_eval_every, ge=0)
+    selection_episodes: int = Field(default=RACER.selection_episodes, gt=0)
 
     @model_validator(mode="after")
     def _sources(self) -> TrainGAILParams:
@@ -322,54 +321,58 @@ def check_gail(session: Session, params: TrainGAILParams) -> None:
     check_policy(session, params.teacher, params.game, "teacher")
 
 
+def gail_recipe(params: TrainGAILParams, device: str) -> RacerRecipe:
+    """The racer recipe of a `train_gail` job (its student's settings)."""
+    return RacerRecipe(
+        gail_steps=params.total_steps or RACER.gail_steps,
+        hybrid_steps=params.total_steps,
+        bc_steps=params.bc_steps,
+        gradient_penalty=params.gradient_penalty,
+        teacher_episodes=params.teacher_episodes,
+        teacher_noise=params.teacher_noise,
+        policy_averaging=params.policy_averaging,
+        stagger=params.stagger,
+        steps_per_iteration=params.steps_per_iteration,
+        gail_num_envs=params.num_envs,
+        max_kl=params.max_kl,
+        gamma=params.gamma,
+        gae_lambda=params.gae_lambda,
+        discriminator_lr=params.discriminator_lr,
+        discriminator_epochs=params.discriminator_epochs,
+        gail_eval_every=params.eval_every,
+        selection_episodes=params.selection_episodes,
+        seed=params.seed,
+        device=device,
+    )
+
+
 def run_train_gail(context: JobContext, params: TrainGAILParams) -> dict[str, Any]:
     from agents import gail
     from agents.demonstrations import record_policy
-    from agents.trpo import TRPOConfig
 
+    recipe = gail_recipe(params, device_of(context, params.device))
     human = job_demonstrations(context, params.game) if params.alpha < 1 else None
     teacher_demos = None
     if params.alpha > 0 and params.teacher is not None:
         teacher = load_policy_of(context, params.teacher)
         teacher_demos = record_policy(
             teacher,
-            RACER_ENV_ID,
-            params.teacher_episodes,
-            seed=params.seed,
-            action_noise=params.teacher_noise,
+            ENV_ID,
+            recipe.teacher_episodes,
+            seed=recipe.seed,
+            env_kwargs=recipe.env_kwargs(),
+            action_noise=recipe.teacher_noise,
             policy_id=params.teacher,
         )
         context.log(f"τ_RL: {len(teacher_demos)} episodes of policy {params.teacher}")
-    total_steps = params.total_steps or (1_500_000 if params.alpha == 0 else 2_250_000)
-    config = gail.GAILConfig(
-        alpha=params.alpha,
-        bc_warm_start_steps=params.bc_steps,
-        eval_every=params.eval_every,
-        gradient_penalty=params.gradient_penalty,
-        policy_averaging=params.policy_averaging,
-        discriminator_lr=params.discriminator_lr,
-        discriminator_epochs=params.discriminator_epochs,
-        trpo=TRPOConfig(
-            env_id=RACER_ENV_ID,
-            num_envs=params.num_envs,
-            steps_per_iteration=params.steps_per_iteration,
-            total_steps=total_steps,
-            gamma=params.gamma,
-            gae_lambda=params.gae_lambda,
-            max_kl=params.max_kl,
-            stagger_episodes=params.stagger,
-            seed=params.seed,
-            device=device_of(context, params.device),
-        ),
-    )
     result = gail.train(
-        config,
+        recipe.gail_config(params.alpha),
         human,
         teacher_demos=teacher_demos,
         progress=context.trainer_progress(f"α = {params.alpha:g}"),
         should_stop=context.should_stop,
         checkpoint=checkpoint_of(context),
-        evaluate=selection_score(params.selection_episodes) if params.eval_every else None,
+        evaluate=selection_score(recipe) if params.eval_every else None,
     )
     default = f"racer-gail-a{params.alpha:g}-job{context.job_id}"
     return finish_training(
