@@ -20,13 +20,16 @@ Accounts:
 
 Processes and browsers:
 
-- `start_server(data_dir, port=None, env=None) -> LiveServer`: migrates a SQLite database under
-  `data_dir` and starts `python -m uvicorn app.web.main:create_app --factory` on a free loopback
-  port (per-message deflate off and a 64 KiB message limit, like `humanlike run`); returns once
+- `start_server(data_dir, port=None, env=None, database_url=None) -> LiveServer`: migrates the
+  database (`database_url`, else a SQLite file under `data_dir`) and starts
+  `python -m uvicorn app.web.main:create_app --factory` on a free loopback port (per-message
+  deflate off and a 64 KiB message limit, like `humanlike run`); returns once
   `/healthz` answers.
-  `LiveServer` has `base_url`, `process` (a `Popen`, e.g. to SIGKILL it), `data_dir`, `log_path`
-  and `stop()`.
-- `live_server`: one `start_server` per test, stopped afterwards.
+  `LiveServer` has `base_url`, `process` (a `Popen`, e.g. to SIGKILL it), `data_dir`,
+  `database_url`, `log_path`, `stop()` and `engine()` (a new engine on its database).
+- `live_server`: one `start_server` per test on `db_url` (so on SQLite and on PostgreSQL, like
+  every database test), stopped afterwards. Tests that start servers themselves pass
+  `database_url=db_url`.
 - `browser` (per module) / `page` (per test): Playwright's sync API driving Debian's
   `/usr/bin/chromium` headless; if it is missing the test fails saying how to install it.
 
@@ -294,6 +297,7 @@ class LiveServer:
     process: subprocess.Popen[bytes]
     data_dir: Path
     log_path: Path
+    database_url: str
 
     def stop(self) -> None:
         if self.process.poll() is None:
@@ -307,11 +311,19 @@ class LiveServer:
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
 
+    def engine(self) -> Engine:
+        """A new engine on the server's database (the caller disposes of it)."""
+        return create_engine(self.database_url)
+
 
 def start_server(
-    data_dir: Path, port: int | None = None, env: dict[str, str] | None = None
+    data_dir: Path,
+    port: int | None = None,
+    env: dict[str, str] | None = None,
+    database_url: str | None = None,
 ) -> LiveServer:
-    """A real uvicorn process serving the app on a migrated SQLite database under `data_dir`."""
+    """A real uvicorn process serving the app on a migrated database: `database_url`, else a
+    SQLite file under `data_dir`."""
     data_dir.mkdir(parents=True, exist_ok=True)
     port = port or free_port()
     server_env = {
@@ -322,7 +334,7 @@ def start_server(
     server_env.update(
         {
             "HUMANLIKE_DATA_DIR": str(data_dir),
-            "HUMANLIKE_DATABASE_URL": f"sqlite:///{data_dir / 'humanlike.db'}",
+            "HUMANLIKE_DATABASE_URL": database_url or f"sqlite:///{data_dir / 'humanlike.db'}",
             "HUMANLIKE_SECRET_KEY": TEST_SECRET_KEY,
             "HUMANLIKE_HOST": "127.0.0.1",
             "HUMANLIKE_PORT": str(port),
@@ -340,7 +352,13 @@ def start_server(
         process = subprocess.Popen(
             command, cwd=PROJECT_ROOT, env=server_env, stdout=log_file, stderr=subprocess.STDOUT
         )
-    server = LiveServer(f"http://127.0.0.1:{port}", process, data_dir, log_path)
+    server = LiveServer(
+        f"http://127.0.0.1:{port}",
+        process,
+        data_dir,
+        log_path,
+        server_env["HUMANLIKE_DATABASE_URL"],
+    )
     deadline = time.monotonic() + SERVER_START_TIMEOUT_S
     while time.monotonic() < deadline:
         if process.poll() is not None:
@@ -356,8 +374,8 @@ def start_server(
 
 
 @pytest.fixture
-def live_server(tmp_path: Path) -> Iterator[LiveServer]:
-    server = start_server(tmp_path / "live-data")
+def live_server(tmp_path: Path, db_url: str) -> Iterator[LiveServer]:
+    server = start_server(tmp_path / "live-data", database_url=db_url)
     yield server
     server.stop()
 

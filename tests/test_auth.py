@@ -242,7 +242,7 @@ def test_landing_pages_show_who_is_logged_in(
 
 
 def test_logging_in_with_a_real_browser(live_server: LiveServer, page: Any) -> None:
-    engine = make_engine(f"sqlite:///{live_server.data_dir / 'humanlike.db'}")
+    engine = make_engine(live_server.database_url)
     try:
         account = add_account(engine, "browser@example.org", Role.EXPERIMENTER)
     finally:

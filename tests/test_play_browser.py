@@ -8,11 +8,12 @@ pause.
 
 from __future__ import annotations
 
+import json
 import time
 from typing import Any
 
 import numpy as np
-from sqlalchemy import create_engine, text
+from sqlalchemy import text
 
 from tests.conftest import LiveServer
 
@@ -22,7 +23,7 @@ HOLD_S = 1.5
 
 
 def recorded(server: LiveServer) -> tuple[Any, list[Any], list[Any], Any]:
-    engine = create_engine(f"sqlite:///{server.data_dir / 'humanlike.db'}")
+    engine = server.engine()
     try:
         with engine.connect() as connection:
             episode = connection.execute(
@@ -100,4 +101,5 @@ def test_chromium_plays_apple_and_the_recorded_actions_follow_the_keys(
     moved_down = avatar(by_index[down[-1].index + 1]) - avatar(down[0])
     assert moved_right[0] > 0.1 and abs(moved_right[1]) < 1e-6, moved_right
     assert moved_down[1] > 0.1 and abs(moved_down[0]) < 1e-6, moved_down
-    assert any(kind == "pause" and '"hidden"' in detail for kind, detail in events), events
+    details = [(kind, json.loads(d) if isinstance(d, str) else d) for kind, d in events]
+    assert ("pause", {"reason": "hidden"}) in details, events

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-from sqlalchemy import create_engine, text
+from sqlalchemy import text
 
 from app.play import protocol
 from app.play.client import PlayClient, create_participant
@@ -213,8 +213,10 @@ async def play_beside(base_url: str, token: str, done: asyncio.Event) -> dict[st
         }
 
 
-def test_fuzzed_sockets_get_named_errors_while_another_session_plays(tmp_path: Path) -> None:
-    server: LiveServer = start_server(tmp_path / "data")
+def test_fuzzed_sockets_get_named_errors_while_another_session_plays(
+    tmp_path: Path, db_url: str
+) -> None:
+    server: LiveServer = start_server(tmp_path / "data", database_url=db_url)
     player_token = create_participant(server.base_url)
     flooder_token = create_participant(server.base_url)
 
@@ -249,7 +251,7 @@ def test_fuzzed_sockets_get_named_errors_while_another_session_plays(tmp_path: P
         steps = played["end"]["steps"]
         assert steps > 0
         time.sleep(0.6)
-        engine = create_engine(f"sqlite:///{server.data_dir / 'humanlike.db'}")
+        engine = server.engine()
         with engine.connect() as connection:
             indices = connection.execute(
                 text('SELECT "index" FROM steps WHERE episode_id = :id ORDER BY "index"'),

@@ -4,30 +4,35 @@ abandon after the resume timeout."""
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import signal
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
-from sqlalchemy import create_engine, text
+from sqlalchemy import text
 
 from app.play.client import PlayClient, create_participant
 from tests.conftest import LiveServer, start_server
 
 
 def database(server: LiveServer) -> Any:
-    return create_engine(f"sqlite:///{server.data_dir / 'humanlike.db'}")
+    return server.engine()
 
 
 def episode_row(server: LiveServer, episode_id: str) -> Any:
     engine = database(server)
     try:
         with engine.connect() as connection:
-            return connection.execute(
+            row = connection.execute(
                 text("SELECT status, steps, flags, source FROM episodes WHERE id = :id"),
                 {"id": episode_id},
             ).one()
+            # JSON is text on SQLite and decoded by the driver on PostgreSQL.
+            flags = json.loads(row.flags) if isinstance(row.flags, str) else row.flags
+            return SimpleNamespace(status=row.status, steps=row.steps, flags=flags)
     finally:
         engine.dispose()
 
@@ -72,8 +77,10 @@ async def play_for(client: PlayClient, seconds: float) -> None:
         await asyncio.sleep(0.1)
 
 
-def test_sigkill_mid_episode_keeps_every_step_older_than_a_second(tmp_path: Path) -> None:
-    server = start_server(tmp_path / "data")
+def test_sigkill_mid_episode_keeps_every_step_older_than_a_second(
+    tmp_path: Path, db_url: str
+) -> None:
+    server = start_server(tmp_path / "data", database_url=db_url)
     token = create_participant(server.base_url)
 
     async def scenario() -> tuple[str, int]:
@@ -98,18 +105,22 @@ def test_sigkill_mid_episode_keeps_every_step_older_than_a_second(tmp_path: Path
     finally:
         server.stop()
 
-    restarted = start_server(server.data_dir)
+    restarted = start_server(server.data_dir, database_url=db_url)
     try:
         row = episode_row(restarted, episode_id)
         assert row.status == "interrupted"
         assert row.steps == len(rows)
-        assert '"server_died"' in row.flags
+        assert row.flags["ended_by"] == "server_died"
     finally:
         restarted.stop()
 
 
-def test_a_dropped_socket_resumes_the_same_episode_at_the_same_step(tmp_path: Path) -> None:
-    server = start_server(tmp_path / "data", env={"HUMANLIKE_PLAY_RESUME_TIMEOUT_S": "30"})
+def test_a_dropped_socket_resumes_the_same_episode_at_the_same_step(
+    tmp_path: Path, db_url: str
+) -> None:
+    server = start_server(
+        tmp_path / "data", env={"HUMANLIKE_PLAY_RESUME_TIMEOUT_S": "30"}, database_url=db_url
+    )
     token = create_participant(server.base_url)
 
     async def scenario() -> tuple[str, int, dict[str, Any], int, int]:
@@ -144,13 +155,17 @@ def test_a_dropped_socket_resumes_the_same_episode_at_the_same_step(tmp_path: Pa
         assert recorded[3] == ("resume", paused_at)
         row = episode_row(server, episode_id)
         assert (row.status, row.steps) == ("abandoned", steps)
-        assert '"stop"' in row.flags
+        assert row.flags["ended_by"] == "stop"
     finally:
         server.stop()
 
 
-def test_without_a_resume_in_time_the_episode_is_abandoned_and_kept(tmp_path: Path) -> None:
-    server = start_server(tmp_path / "data", env={"HUMANLIKE_PLAY_RESUME_TIMEOUT_S": "1"})
+def test_without_a_resume_in_time_the_episode_is_abandoned_and_kept(
+    tmp_path: Path, db_url: str
+) -> None:
+    server = start_server(
+        tmp_path / "data", env={"HUMANLIKE_PLAY_RESUME_TIMEOUT_S": "1"}, database_url=db_url
+    )
     token = create_participant(server.base_url)
     stranger = create_participant(server.base_url)
 
@@ -175,14 +190,16 @@ def test_without_a_resume_in_time_the_episode_is_abandoned_and_kept(tmp_path: Pa
         time.sleep(0.6)
         row = episode_row(server, episode_id)
         assert row.status == "abandoned"
-        assert '"disconnect"' in row.flags
+        assert row.flags["ended_by"] == "disconnect"
         assert row.steps == len(step_rows(server, episode_id)) > 0
     finally:
         server.stop()
 
 
-def test_a_client_that_never_acks_gets_two_frames_while_its_game_goes_on(tmp_path: Path) -> None:
-    server = start_server(tmp_path / "data")
+def test_a_client_that_never_acks_gets_two_frames_while_its_game_goes_on(
+    tmp_path: Path, db_url: str
+) -> None:
+    server = start_server(tmp_path / "data", database_url=db_url)
     token = create_participant(server.base_url)
 
     async def scenario() -> tuple[str, int, int, int]:
