@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 CHROMIUM := /usr/bin/chromium
 
-.PHONY: run test lint format chromium
+.PHONY: run test lint format chromium mutate
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -46,3 +46,9 @@ lint: $(VENV)/.installed-dev
 format: $(VENV)/.installed-dev
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
+
+# Mutation testing of the modules where a silent bug costs data or trust (docs/mutation.md); not
+# part of `make test` or .ci/run: it takes tens of minutes. `make mutate MUTATE_GROUPS=auth` runs
+# some groups of pyproject.toml's [tool.humanlike.mutation]; the summary: build/mutation/summary.md.
+mutate: $(VENV)/.installed-dev
+	nice -n 10 $(BIN)/python tools/mutate.py $(MUTATE_GROUPS)

@@ -6,6 +6,8 @@
     humanlike migrate [--revision REV]  apply the database migrations
     humanlike users add EMAIL --role admin|experimenter [--password-stdin]
     humanlike users list
+    humanlike users deactivate EMAIL    deactivate an account, ending its logins
+    humanlike users set-password EMAIL [--password-stdin]   (ends its logins)
     humanlike jobs run|submit|list|show|wait|cancel|kinds ...    (app.jobs.commands)
     humanlike policies list|show|import|export ...               (app.jobs.commands)
 
@@ -39,11 +41,18 @@ from sqlalchemy.exc import OperationalError
 from app.cli_support import CommandError
 from app.db import migrate, open_database
 from app.jobs import commands as job_commands
-from app.models import Role, User
+from app.models import AuditLog, Role, User
 from app.play import commands as play_commands
 from app.play.protocol import WS_MAX_SIZE
 from app.settings import Settings, SettingsError, get_settings
-from app.web.security import AccountError, admin_exists, create_user, generate_password
+from app.web.security import (
+    AccountError,
+    admin_exists,
+    create_user,
+    deactivate_user,
+    generate_password,
+    set_password,
+)
 
 PASSWORD_ENV = "HUMANLIKE_USER_PASSWORD"
 STOP_TIMEOUT_S = 15.0
@@ -216,6 +225,37 @@ def command_users_add(args: argparse.Namespace) -> int:
     return 0
 
 
+def _account(session: Any, email: str) -> User:
+    user = session.scalar(select(User).where(User.email == email.strip().lower()))
+    if user is None:
+        raise CommandError(f"no account {email}")
+    return user
+
+
+def command_users_deactivate(args: argparse.Namespace) -> int:
+    with open_database(get_settings().database_url) as sessions, sessions() as session:
+        user = _account(session, args.email)
+        ended = deactivate_user(session, user)
+        session.add(AuditLog(action="user.deactivate", target=user.email, detail={"cli": True}))
+        session.commit()
+        print(f"deactivated {user.email} ({ended} logins ended)")
+    return 0
+
+
+def command_users_set_password(args: argparse.Namespace) -> int:
+    password = read_new_password(args)
+    with open_database(get_settings().database_url) as sessions, sessions() as session:
+        user = _account(session, args.email)
+        try:
+            set_password(session, user, password)
+        except AccountError as error:
+            raise CommandError(str(error)) from None
+        session.add(AuditLog(action="user.password", target=user.email, detail={"cli": True}))
+        session.commit()
+        print(f"changed the password of {user.email}; its logins ended")
+    return 0
+
+
 def command_users_list(args: argparse.Namespace) -> int:
     with open_database(get_settings().database_url) as sessions, sessions() as session:
         for user in session.scalars(select(User).order_by(User.email)):
@@ -260,6 +300,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add.set_defaults(handler=command_users_add)
     users_commands.add_parser("list", help="list accounts").set_defaults(handler=command_users_list)
+
+    deactivate = users_commands.add_parser(
+        "deactivate", help="deactivate an account and end its logins"
+    )
+    deactivate.add_argument("email")
+    deactivate.set_defaults(handler=command_users_deactivate)
+    set_pw = users_commands.add_parser(
+        "set-password", help="change an account's password and end its logins"
+    )
+    set_pw.add_argument("email")
+    set_pw.add_argument(
+        "--password-stdin",
+        action="store_true",
+        help=f"read the password from the first line of stdin (else {PASSWORD_ENV}, else ask)",
+    )
+    set_pw.set_defaults(handler=command_users_set_password)
 
     play_commands.add_commands(subparsers)
     job_commands.add_commands(subparsers)

@@ -165,6 +165,23 @@ class User(Base):
     last_login_at: Mapped[datetime | None]
 
 
+class LoginSession(Base):
+    """A staff login: the session cookie carries a random token whose SHA-256 is `id`. A
+    request is logged in only while its row exists, has not ended and has not expired, so
+    logging out, deactivating the account or changing its password ends the login for every
+    copy of the cookie."""
+
+    __tablename__ = "login_sessions"
+
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column(index=True)
+    ended_at: Mapped[datetime | None]
+    ended_by: Mapped[str | None] = mapped_column(String(32))
+    """logout, deactivated, password_changed."""
+
+
 class Participant(Base):
     __tablename__ = "participants"
 
