@@ -32,6 +32,28 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
 - `HUMANLIKE_ALLOWED_ORIGINS` (empty): origins besides this site's own (comma-separated
   `scheme://host[:port]`, e.g. `https://study.example.org`) whose pages may open the play
   socket; a browser's handshake from any other `Origin` is refused (`app.web.middleware`).
+- `HUMANLIKE_MAX_BODY_BYTES` (`65536`), `HUMANLIKE_MAX_JOB_BODY_BYTES` (`1048576`): the largest
+  request body any route accepts, and the larger one of `POST /api/jobs` (a job's parameters and
+  demo episode ids); beyond it 413 `payload_too_large` (`app.web.limits`).
+- `HUMANLIKE_PARTICIPANTS_PER_WINDOW` (`30`), `HUMANLIKE_PARTICIPANTS_WINDOW_S` (`60`): new
+  participants one client address may create within the window (then 429).
+- `HUMANLIKE_LOGIN_FAILURES_PER_ADDRESS` (`20`): failed logins one client address may make
+  within `HUMANLIKE_LOGIN_WINDOW_S`, whatever the e-mails (then 429).
+- `HUMANLIKE_PASSWORD_HASH_CONCURRENCY` (`2`), `HUMANLIKE_PASSWORD_HASH_WAIT_S` (`3`): password
+  hashes (argon2, 64 MiB each) the web process computes at once, and how long a login waits for
+  a turn before it is answered 503 `server_busy`.
+- `HUMANLIKE_TRUSTED_PROXIES` (empty): addresses or networks (comma-separated, e.g.
+  `127.0.0.1,10.0.0.0/8`) of the reverse proxies whose `X-Forwarded-For` is believed; empty:
+  nobody's, and the client address is the TCP peer's (throttles and logs alike).
+- `HUMANLIKE_PLAY_GAMES_PER_PARTICIPANT` (`1`): games one participant may have running at once
+  (then `already_playing`); `HUMANLIKE_PLAY_MAX_GAMES` (`40`): games of all participants at
+  once (then `server_busy`); `HUMANLIKE_PLAY_MAX_PAUSED` (`100`): games whose socket dropped
+  waiting for a resume (beyond it the longest waiting ends `abandoned`). A participant keeps at
+  most one such game: a new `start` ends it.
+- `HUMANLIKE_HEADER_TIMEOUT_S` (`10`): a connection that has not sent a whole request head
+  within this many seconds is closed (`app.web.server`).
+- `HUMANLIKE_RECORDER_STALL_S` (`10`): a recorder whose writes have failed for this long is
+  stalled: `/healthz` answers 503 and players are told (`recording_stalled`).
 
 A malformed value stops start-up with `SettingsError`, whose message names the variable
 (e.g. `HUMANLIKE_PORT: Input should be a valid integer`).
@@ -39,6 +61,7 @@ A malformed value stops start-up with `SettingsError`, whose message names the v
 
 from __future__ import annotations
 
+import ipaddress
 import secrets
 from functools import lru_cache
 from pathlib import Path
@@ -120,6 +143,21 @@ class Settings(BaseSettings):
     allowed_origins: str = ""
     """Comma-separated origins (`scheme://host[:port]`) besides this site's own that may open
     WebSockets; kept normalised (`allowed_origin_list`)."""
+    max_body_bytes: int = Field(default=64 * 1024, ge=1024)
+    max_job_body_bytes: int = Field(default=1024 * 1024, ge=1024)
+    participants_per_window: int = Field(default=30, gt=0)
+    participants_window_s: float = Field(default=60.0, gt=0)
+    login_failures_per_address: int = Field(default=20, gt=0)
+    password_hash_concurrency: int = Field(default=2, ge=1)
+    password_hash_wait_s: float = Field(default=3.0, ge=0)
+    trusted_proxies: str = ""
+    """Comma-separated addresses or networks of reverse proxies whose `X-Forwarded-For` is
+    believed; empty: none (`trusted_proxy_list`)."""
+    play_games_per_participant: int = Field(default=1, ge=1)
+    play_max_games: int = Field(default=40, ge=1)
+    play_max_paused: int = Field(default=100, ge=0)
+    header_timeout_s: float = Field(default=10.0, gt=0)
+    recorder_stall_s: float = Field(default=10.0, gt=0)
 
     @field_validator("allowed_origins")
     @classmethod
@@ -129,6 +167,18 @@ class Settings(BaseSettings):
     @property
     def allowed_origin_list(self) -> list[str]:
         return [item for item in self.allowed_origins.split(",") if item]
+
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _check_proxies(cls, value: str) -> str:
+        items = [item.strip() for item in value.split(",") if item.strip()]
+        for item in items:
+            ipaddress.ip_network(item, strict=False)  # ValueError names the bad item
+        return ",".join(items)
+
+    @property
+    def trusted_proxy_list(self) -> list[str]:
+        return [item for item in self.trusted_proxies.split(",") if item]
 
     @model_validator(mode="after")
     def _derive_defaults(self) -> Settings:

@@ -26,8 +26,10 @@ roles. A public route that still wants to know the user asks for `OptionalUser`.
 mount, not a route) is public.
 
 The session cookie (Starlette's `SessionMiddleware`: itsdangerous-signed, HttpOnly,
-SameSite=Lax) holds `user_id` and `csrf` for staff, and whatever the play routes keep for a
-participant (`participant_id`). Pages are rendered by `app.web.templating`.
+SameSite=Lax) holds `user_id`, `login` (the token of its server-side login, `login_sessions`:
+`optional_user` accepts the cookie only while that login is live) and `csrf` for staff, and
+whatever the play routes keep for a participant (`participant_id`). Pages are rendered by
+`app.web.templating`.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ from starlette.websockets import WebSocket
 from app.models import Role, User
 from app.settings import Settings
 from app.web.errors import ApiError
-from app.web.security import tokens_match
+from app.web.security import login_user_id, tokens_match
 
 UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 CSRF_FORM_FIELD = "csrf_token"
@@ -131,6 +133,8 @@ def optional_user(connection: HTTPConnection, session: SessionDep) -> User | Non
     user_id = connection.session.get("user_id")
     if user_id is None:
         return None
+    if login_user_id(session, connection.session.get("login")) != user_id:
+        return None  # logged out, deactivated, password changed, expired, or a forged cookie
     user = session.get(User, user_id)
     if user is None or not user.active:
         return None

@@ -25,12 +25,14 @@ import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import cast
 
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.middleware.sessions import SessionMiddleware
 from starlette.types import ASGIApp
+from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from app.db import database_is_up, make_engine, make_session_factory
 from app.play.hub import PlayHub
@@ -38,6 +40,7 @@ from app.play.recorder import start_recorder
 from app.settings import Settings, get_settings
 from app.web.deps import PUBLIC
 from app.web.errors import install_error_handlers
+from app.web.limits import LARGER_BODY_ROUTES, BodyLimit, HashSlots, SlidingWindowLimiter
 from app.web.logs import install_log_redaction
 from app.web.middleware import SecurityHeaders, WebSocketOrigins
 from app.web.routes import ROUTERS
@@ -59,13 +62,22 @@ def healthz(request: Request) -> JSONResponse:
 
 
 class HumanLikeApp(FastAPI):
-    """FastAPI with `app.web.middleware` wrapped round everything, the 500 handler included."""
+    """FastAPI with `app.web.middleware` and `app.web.limits.BodyLimit` wrapped round
+    everything, the 500 handler included, and, when proxies are trusted, uvicorn's
+    `ProxyHeadersMiddleware` outermost (so the access log sees the client it names)."""
 
     allowed_origins: tuple[str, ...] = ()
+    trusted_proxies: tuple[str, ...] = ()
+    max_body_bytes: int = 64 * 1024
+    larger_bodies: dict[tuple[str, str], int] = {}
 
     def build_middleware_stack(self) -> ASGIApp:
         stack = super().build_middleware_stack()
-        return SecurityHeaders(WebSocketOrigins(stack, self.allowed_origins))
+        limited = BodyLimit(stack, self.max_body_bytes, self.larger_bodies)
+        app: ASGIApp = SecurityHeaders(WebSocketOrigins(limited, self.allowed_origins))
+        if self.trusted_proxies:
+            app = cast(ASGIApp, ProxyHeadersMiddleware(app, list(self.trusted_proxies)))  # type: ignore[arg-type]
+        return app
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -93,11 +105,25 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="HumanLike", docs_url=None, redoc_url=None, openapi_url=None, lifespan=lifespan
     )
     app.allowed_origins = tuple(settings.allowed_origin_list)
+    app.trusted_proxies = tuple(settings.trusted_proxy_list)
+    app.max_body_bytes = settings.max_body_bytes
+    app.larger_bodies = {
+        route: getattr(settings, setting) for route, setting in LARGER_BODY_ROUTES.items()
+    }
     app.state.settings = settings
     app.state.engine = engine
     app.state.session_factory = session_factory
     app.state.login_limiter = LoginRateLimiter(
         settings.login_attempts_per_window, settings.login_window_s
+    )
+    app.state.participant_limiter = SlidingWindowLimiter(
+        settings.participants_per_window, settings.participants_window_s
+    )
+    app.state.login_address_limiter = SlidingWindowLimiter(
+        settings.login_failures_per_address, settings.login_window_s
+    )
+    app.state.hash_slots = HashSlots(
+        settings.password_hash_concurrency, settings.password_hash_wait_s
     )
     app.state.instance_id = instance_id
 

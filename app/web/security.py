@@ -6,6 +6,10 @@
 - CSRF: one random token per session (`request.session["csrf"]`), required on every
   state-changing request of a logged-in session, as the `csrf_token` form field or the
   `X-CSRF-Token` header (checked by `app.web.deps`).
+- Logins are server-side (`login_sessions`): the cookie carries a random token, and a request
+  is logged in only while its row is live (`start_login`, `login_user_id`); `end_logins` ends
+  one (logout) or all of a user's (`deactivate_user`, `set_password`), so a copied cookie stops
+  working then.
 - `LoginRateLimiter`: failed logins per (client address, e-mail) in a sliding window. It is
   in-process on purpose: one web process serves the product, and a restart forgetting the
   counters costs an attacker nothing they would not get by waiting out the window.
@@ -20,15 +24,16 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from datetime import timedelta
 from functools import lru_cache
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
-from sqlalchemy import func, select
+from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
-from app.models import Role, User, utcnow
+from app.models import LoginSession, Role, User, utcnow
 
 MIN_PASSWORD_LENGTH = 8
 EMAIL_PATTERN = re.compile(r"^[^@\s]+@[^@\s]+$")
@@ -126,6 +131,62 @@ def authenticate(session: Session, email: str, password: str) -> User | None:
         user.password_hash = hash_password(password)
     user.last_login_at = utcnow()
     return user
+
+
+def start_login(session: Session, user: User, max_age_s: float) -> str:
+    """A new server-side login of `user` (the caller commits); the token for the cookie."""
+    now = utcnow()
+    session.execute(delete(LoginSession).where(LoginSession.expires_at < now))
+    token = new_token()
+    session.add(
+        LoginSession(
+            id=hash_token(token),
+            user_id=user.id,
+            created_at=now,
+            expires_at=now + timedelta(seconds=max_age_s),
+        )
+    )
+    return token
+
+
+def login_user_id(session: Session, token: str | None) -> int | None:
+    """The user of the live login `token` names (not ended, not expired), else None."""
+    if not token:
+        return None
+    login = session.get(LoginSession, hash_token(token))
+    if login is None or login.ended_at is not None or login.expires_at <= utcnow():
+        return None
+    return login.user_id
+
+
+def end_logins(
+    session: Session, reason: str, *, user_id: int | None = None, token: str | None = None
+) -> int:
+    """End the live logins of a user (every copy of every cookie), or the one `token` names;
+    how many ended (the caller commits)."""
+    query = update(LoginSession).where(LoginSession.ended_at.is_(None))
+    if token is not None:
+        query = query.where(LoginSession.id == hash_token(token))
+    elif user_id is not None:
+        query = query.where(LoginSession.user_id == user_id)
+    else:
+        raise ValueError("end_logins needs a user_id or a token")
+    result = session.execute(query.values(ended_at=utcnow(), ended_by=reason))
+    return int(getattr(result, "rowcount", 0) or 0)
+
+
+def set_password(session: Session, user: User, password: str) -> None:
+    """Change a password; every login of the account ends (the caller commits)."""
+    if len(password) < MIN_PASSWORD_LENGTH:
+        raise AccountError(f"password too short: at least {MIN_PASSWORD_LENGTH} characters")
+    user.password_hash = hash_password(password)
+    end_logins(session, "password_changed", user_id=user.id)
+
+
+def deactivate_user(session: Session, user: User) -> int:
+    """Deactivate an account and end its logins; how many ended (the caller commits)."""
+    user.active = False
+    return end_logins(session, "deactivated", user_id=user.id)
 
 
 def admin_exists(session: Session) -> bool:

@@ -3,6 +3,8 @@
 - `GET /admin` (admin): who is logged in, and what the job queue holds.
 - `GET /admin/users` (admin): the accounts; `POST /admin/users` (admin, form `email`, `role`,
   `password`, `csrf_token`) adds one (400 naming the problem, 409 for a taken e-mail).
+- `POST /admin/users/{id}/deactivate` (admin, form `csrf_token`): the account can no longer
+  log in and every login it has ends at once (not one's own account: 400).
 - `GET /experimenter` (experimenter or admin): the experimenter's landing page: what has been
   recorded (episodes and frames per game and source), with links to the recordings.
 
@@ -19,9 +21,9 @@ from fastapi.responses import RedirectResponse, Response
 from sqlalchemy import func, select
 
 from app.models import AuditLog, Episode, Job, Role, User
-from app.web.deps import AdminUser, ExperimenterUser, SessionDep
+from app.web.deps import AdminUser, ExperimenterUser, RowId, SessionDep
 from app.web.errors import ApiError
-from app.web.security import AccountError, DuplicateAccountError, create_user
+from app.web.security import AccountError, DuplicateAccountError, create_user, deactivate_user
 from app.web.templating import render
 
 router = APIRouter()
@@ -57,6 +59,26 @@ def add_user(
         raise ApiError(400, "bad_request", str(error)) from None
     session.add(
         AuditLog(user_id=user.id, action="user.create", target=created.email, detail={"role": role})
+    )
+    session.commit()
+    return RedirectResponse("/admin/users", status_code=303)
+
+
+@router.post("/admin/users/{user_id}/deactivate")
+def deactivate(user_id: RowId, user: AdminUser, session: SessionDep) -> RedirectResponse:
+    account = session.get(User, user_id)
+    if account is None:
+        raise ApiError(404, "not_found", f"no user {user_id}")
+    if account.id == user.id:
+        raise ApiError(400, "bad_request", "you cannot deactivate your own account")
+    ended = deactivate_user(session, account)
+    session.add(
+        AuditLog(
+            user_id=user.id,
+            action="user.deactivate",
+            target=account.email,
+            detail={"logins_ended": ended},
+        )
     )
     session.commit()
     return RedirectResponse("/admin/users", status_code=303)

@@ -3,9 +3,14 @@
 - `GET /login`: the login form (public).
 - `POST /login`: form `email`, `password`, `csrf_token`, optional `next` (a local path). Failed
   attempts are limited per client address and e-mail (`HUMANLIKE_LOGIN_ATTEMPTS_PER_WINDOW` per
-  `HUMANLIKE_LOGIN_WINDOW_S`); beyond that 429 with `Retry-After`. Success starts a fresh session
-  (new CSRF token, so a token seen before login is worthless after it) and redirects (303).
-- `POST /logout`: ends the session.
+  `HUMANLIKE_LOGIN_WINDOW_S`) and per client address whatever the e-mail
+  (`HUMANLIKE_LOGIN_FAILURES_PER_ADDRESS`); beyond that 429 with `Retry-After`. At most
+  `HUMANLIKE_PASSWORD_HASH_CONCURRENCY` password checks run at once; a login that finds no slot
+  within `HUMANLIKE_PASSWORD_HASH_WAIT_S` is answered 503 `server_busy` with `Retry-After`.
+  Success starts a fresh session and a server-side login (`login_sessions`; new CSRF token, so a
+  token seen before login is worthless after it) and redirects (303).
+- `POST /logout`: ends the server-side login (a copy of the cookie stops working too) and the
+  session.
 - `GET /`: sends staff to their landing page; anyone else sees a neutral page saying what this
   is, with a link to the login for staff (participants arrive on a study's own link instead).
 - `GET /favicon.ico`: the site's icon (also `static/favicon.svg`, linked from every page).
@@ -14,7 +19,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -23,9 +27,16 @@ from fastapi.responses import FileResponse, RedirectResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from app.models import AuditLog, Role, User
-from app.web.deps import PUBLIC, CurrentUser, OptionalUser, verify_csrf
-from app.web.errors import ApiError
-from app.web.security import LoginRateLimiter, authenticate, csrf_token, new_token
+from app.web.deps import PUBLIC, CurrentUser, OptionalUser, SessionDep, verify_csrf
+from app.web.limits import HashSlots, SlidingWindowLimiter, client_address, rate_limited
+from app.web.security import (
+    LoginRateLimiter,
+    authenticate,
+    csrf_token,
+    end_logins,
+    new_token,
+    start_login,
+)
 from app.web.templating import render
 
 router = APIRouter()
@@ -76,19 +87,18 @@ async def login(
 ) -> Response:
     await verify_csrf(request)
     limiter: LoginRateLimiter = request.app.state.login_limiter
-    client = request.client.host if request.client else "unknown"
+    address_limiter: SlidingWindowLimiter = request.app.state.login_address_limiter
+    client = client_address(request)
     key = f"{client}|{email.strip().lower()}"
-    wait_s = limiter.retry_after(key)
+    wait_s = max(limiter.retry_after(key), address_limiter.retry_after(client))
     if wait_s > 0:
-        raise ApiError(
-            429,
-            "rate_limited",
-            f"too many failed logins; try again in {math.ceil(wait_s)} s",
-            headers={"Retry-After": str(math.ceil(wait_s))},
-        )
-    user = await _authenticate_in_thread(request, email, password)
-    if user is None:
+        raise rate_limited(wait_s, "too many failed logins")
+    hash_slots: HashSlots = request.app.state.hash_slots
+    async with hash_slots.slot():
+        user, login_token = await _authenticate_in_thread(request, email, password)
+    if user is None or login_token is None:
         limiter.record_failure(key)
+        address_limiter.record(client)
         context: dict[str, Any] = {
             "next": safe_next(next) or "",
             "error": "Wrong e-mail or password.",
@@ -97,25 +107,34 @@ async def login(
     limiter.reset(key)
     request.session.clear()
     request.session["user_id"] = user.id
+    request.session["login"] = login_token
     request.session["csrf"] = new_token()
     return RedirectResponse(safe_next(next) or landing_page(user), status_code=303)
 
 
-async def _authenticate_in_thread(request: Request, email: str, password: str) -> User | None:
+async def _authenticate_in_thread(
+    request: Request, email: str, password: str
+) -> tuple[User | None, str | None]:
     # argon2 takes tens of milliseconds by design: keep it (and the DB) off the event loop.
-    def check() -> User | None:
+    max_age_s = request.app.state.settings.session_max_age_s
+
+    def check() -> tuple[User | None, str | None]:
         with request.app.state.session_factory() as session:
             user = authenticate(session, email, password)
+            token = None
             if user is not None:
+                token = start_login(session, user, max_age_s)
                 session.add(AuditLog(user_id=user.id, action="login", target=user.email))
             session.commit()
-            return user
+            return user, token
 
     return await run_in_threadpool(check)
 
 
 @router.post("/logout")
-def logout(request: Request, _user: CurrentUser) -> RedirectResponse:
+def logout(request: Request, _user: CurrentUser, session: SessionDep) -> RedirectResponse:
+    end_logins(session, "logout", token=request.session.get("login"))
+    session.commit()
     request.session.clear()
     return RedirectResponse("/login", status_code=303)
 

@@ -7,7 +7,9 @@
 - `POST /api/participants`: `{"consent": true, ...}` creates an anonymous participant, keeps it
   in the session cookie, and answers `{"token": "..."}` for clients without cookies; with
   `"consent": false` it answers 400 `consent_required`, and a consent that is not a JSON
-  boolean ("yes", 1) is a 422 naming the field.
+  boolean ("yes", 1) is a 422 naming the field. One client address may create
+  `HUMANLIKE_PARTICIPANTS_PER_WINDOW` participants per `HUMANLIKE_PARTICIPANTS_WINDOW_S`
+  (refused ones count too); beyond that 429 `rate_limited` with `Retry-After`.
 - `WS /ws/play/{game}`: the play protocol (v1, docs/protocol.md); the participant comes from
   `?token=` or else the session cookie.
 """
@@ -28,6 +30,7 @@ from app.play import protocol
 from app.play.hub import Player, PlayHub
 from app.web.deps import PUBLIC, SessionDep, SettingsDep
 from app.web.errors import ApiError
+from app.web.limits import SlidingWindowLimiter, client_address, rate_limited
 from app.web.security import hash_token, new_token
 from app.web.templating import render
 from games import GAMES, GameSpec
@@ -112,6 +115,10 @@ def play_page(request: Request, game: str, session: SessionDep, settings: Settin
 def create_participant(
     request: Request, body: ParticipantCreate, session: SessionDep, settings: SettingsDep
 ) -> JSONResponse:
+    limiter: SlidingWindowLimiter = request.app.state.participant_limiter
+    wait_s = limiter.take(client_address(request))
+    if wait_s > 0:
+        raise rate_limited(wait_s, "too many new participants from this address")
     if not body.consent:
         raise ApiError(400, "consent_required", "a participant must consent before playing")
     token = new_token()
