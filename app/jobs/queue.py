@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 
 from app.jobs.evaluation import EVALUATE
 from app.jobs.kinds import NOOP, SLEEP, JobKind, JobParamsError
+from app.jobs.pipelines import REPRODUCE, SWEEP_ALPHA
 from app.jobs.recording import EXPORT_DEMOS, RECORD_DEMOS
 from app.jobs.training import TRAIN_DDPG, TRAIN_DQN, TRAIN_GAIL, TRAIN_STUDENT
 from app.models import Job, JobStatus
@@ -40,6 +41,8 @@ KINDS: dict[str, JobKind] = _by_name(
         EVALUATE,
         RECORD_DEMOS,
         EXPORT_DEMOS,
+        SWEEP_ALPHA,
+        REPRODUCE,
     )
 )
 

@@ -1,0 +1,734 @@
+"""The job kinds of the paper's pipelines: `sweep_alpha` (one student per α, each a job of its
+own) and `reproduce` (a whole paper table for one game, `agents.pipelines`).
+
+`sweep_alpha` fans out: on its first attempt it submits one child job per α (`train_student` on
+Apple and Gopher, `train_gail` on the racer) with `parent_id` set, so every worker of the queue
+may take one. Then it waits for them, reporting their mean fraction (phase "α = …"), and while
+a child waits in the queue it runs it itself (a worker busy with the parent is not idle, and a
+sweep run by `jobs run` without any worker still ends). A later attempt of the parent (its worker
+stopped or died) finds its children by `parent_id` and submits none again. Cancelling the parent
+cancels its unfinished children. Once every child succeeded, each child's policy is scored (as
+an `evaluate` job would), the demonstrator (the demo selection's recorded scores) and the
+teacher too, and the sweep's CSV and plot (`agents.pipelines.sweep`) go to
+`artifacts/sweeps/job-{id}/`.
+
+`reproduce` runs `agents.pipelines.discrete.reproduce` or `agents.pipelines.racer.reproduce` in
+the job, the recipe being the game's (or its smoke recipe) with the job's parameters over it; its
+files go to `artifacts/reproductions/job-{id}/`, and its teacher and students are registered as
+policies. A pipeline keeps no checkpoint: a stopped `reproduce` starts over on its next attempt.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import TYPE_CHECKING, Any, Literal
+
+from pydantic import Field, model_validator
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.jobs.evaluation import EPISODES, NUM_ENVS, SEEDS, env_kwargs
+from app.jobs.helpers import check_policy, device_of, job_demonstrations, jsonable, load_policy_of
+from app.jobs.kinds import (
+    DemoSelection,
+    FieldError,
+    JobContext,
+    JobKind,
+    JobParams,
+    JobParamsError,
+    JobStopped,
+)
+from app.jobs.progress import ProgressReporter
+from app.jobs.training import Device
+from app.models import Job, JobStatus
+
+if TYPE_CHECKING:
+    from agents.evaluate import ScoreSummary
+
+SweepGame = Literal["apple", "gopher", "racer"]
+CHILD_KIND = {"apple": "train_student", "gopher": "train_student", "racer": "train_gail"}
+DEFAULT_ALPHAS: dict[str, tuple[float, ...]] = {
+    # agents.pipelines.discrete.APPLE / GOPHER and agents.pipelines.racer_recipe.RacerRecipe
+    "apple": (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 0.93, 0.96, 1.0),
+    "gopher": (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0),
+    "racer": (0.0, 0.25, 0.5, 0.75, 1.0),
+}
+EVALUATION_SHARE = 0.1
+"""The part of a sweep's progress its final evaluations take."""
+FINISHED = (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
+ALL_STATUSES = ["completed", "interrupted", "abandoned", "running"]
+
+
+def _human_demos() -> DemoSelection:
+    return DemoSelection(source=["human"])
+
+
+def alpha_phase(alpha: float) -> str:
+    """The phase of α's student (as `agents.pipelines.sweep.alpha_phase` names it)."""
+    return f"α = {alpha:g}"
+
+
+# ---------------------------------------------------------------------------------------------
+# sweep_alpha
+
+
+class SweepParams(JobParams):
+    game: SweepGame = "apple"
+    alphas: list[float] | None = None
+    """The α grid (each in [0, 1]; 0, the BC or plain-GAIL reference, is always added); default:
+    the pipeline recipe's grid."""
+    teacher: int
+    """The teacher's policy id (a DQN on Apple and Gopher, a DDPG on the racer)."""
+    demos: DemoSelection = Field(default_factory=_human_demos)
+    """The demonstrations every student learns from, and the demonstrator it is compared with."""
+    child: dict[str, Any] = Field(default_factory=dict)
+    """More parameters of every child job (`train_student`'s or `train_gail`'s: epochs,
+    total_steps, learning_rate, ...); not game, alpha, teacher, demos or name."""
+    episodes: int | None = Field(default=None, gt=0)
+    """Episodes of every score row; default: the `evaluate` kind's (400 Apple, 30 Gopher, 20
+    racer)."""
+    evaluation_seed: int | None = None
+    """Default: the `evaluate` kind's (20,000 on Apple and Gopher, 10,000 on the racer)."""
+    seed: int = 0
+    """Every child's seed."""
+    name: str | None = Field(default=None, max_length=100)
+    """Prefix of the children's policy names (default `{game}-sweep-job{id}`)."""
+    device: Device | None = None
+
+    @model_validator(mode="after")
+    def _grid(self) -> SweepParams:
+        if self.alphas is not None:
+            if not self.alphas:
+                raise FieldError("alphas", "the α grid is empty")
+            if any(not 0.0 <= alpha <= 1.0 for alpha in self.alphas):
+                raise FieldError("alphas", "every α must be in [0, 1]")
+        reserved = sorted({"game", "alpha", "teacher", "demos", "name"} & set(self.child))
+        if reserved:
+            raise FieldError("child", f"the sweep sets {', '.join(reserved)} itself")
+        return self
+
+    def grid(self) -> list[float]:
+        alphas = DEFAULT_ALPHAS[self.game] if self.alphas is None else self.alphas
+        return sorted({0.0, *(float(alpha) for alpha in alphas)})
+
+
+def child_params(
+    params: SweepParams, alpha: float, demo_ids: list[Any], prefix: str
+) -> dict[str, Any]:
+    """The parameters of α's child job: the sweep's demos (exactly its frozen episodes), its
+    teacher, seed and device, and `child`."""
+    demos = {
+        "source": [],
+        "status": ALL_STATUSES,
+        "episodes": [str(episode_id) for episode_id in demo_ids],
+        "exclude_practice": False,
+    }
+    return {
+        **params.child,
+        "game": params.game,
+        "alpha": alpha,
+        "teacher": params.teacher,
+        "demos": demos,
+        "seed": params.seed,
+        "device": params.device,
+        "name": f"{prefix}-a{alpha:g}",
+    }
+
+
+def check_sweep(session: Session, params: SweepParams) -> None:
+    from app.jobs.queue import get_kind
+
+    check_policy(session, params.teacher, params.game, "teacher")
+    kind = get_kind(CHILD_KIND[params.game])
+    for alpha in params.grid():
+        child = child_params(params, alpha, ["-"], "sweep")
+        try:
+            kind.parse_params(child)
+        except JobParamsError as error:
+            problems = [(f"child.{name}", message) for name, message in error.problems]
+            text = "; ".join(f"{name}: {message}" for name, message in problems)
+            message = f"bad child parameters (α = {alpha:g}): {text}"
+            raise JobParamsError(message, problems) from None
+
+
+def children_of(session: Session, parent_id: int) -> list[Job]:
+    return list(session.scalars(select(Job).where(Job.parent_id == parent_id).order_by(Job.id)))
+
+
+def submit_children(context: JobContext, params: SweepParams) -> dict[float, int]:
+    """α → child job id: the children an earlier attempt submitted, else new ones (one
+    transaction, so an attempt that dies midway leaves all of them or none)."""
+    from app.jobs.submit import submit_job
+
+    prefix = params.name or f"{params.game}-sweep-job{context.job_id}"
+    with context.session_factory() as session:
+        existing = children_of(session, context.job_id)
+        if existing:
+            context.log(f"found the {len(existing)} children of an earlier attempt")
+            return {float(job.params["alpha"]): job.id for job in existing}
+        parent = session.get_one(Job, context.job_id)
+        children = {}
+        for alpha in params.grid():
+            child = submit_job(
+                session,
+                CHILD_KIND[params.game],
+                child_params(params, alpha, context.demo_episode_ids, prefix),
+                created_by_id=parent.created_by_id,
+                parent_id=context.job_id,
+                max_attempts=parent.max_attempts,
+            )
+            children[alpha] = child.id
+        session.commit()
+    context.log(f"submitted children {sorted(children.values())} for α = {sorted(children)}")
+    return children
+
+
+def cancel_children(context: JobContext, children: dict[float, int]) -> None:
+    from app.jobs.submit import cancel_job
+
+    with context.session_factory() as session:
+        for job in children_of(session, context.job_id):
+            if job.status not in FINISHED:
+                cancel_job(session, job)
+        session.commit()
+
+
+def cancel_requested(context: JobContext) -> bool:
+    with context.session_factory() as session:
+        return bool(session.scalar(select(Job.cancel_requested).where(Job.id == context.job_id)))
+
+
+def child_fraction(job: Job) -> float:
+    if job.status == JobStatus.SUCCEEDED:
+        return 1.0
+    fraction = (job.progress or {}).get("fraction")
+    return float(fraction) if isinstance(fraction, int | float) else 0.0
+
+
+def report_children(context: JobContext, children: dict[float, int], jobs: dict[int, Job]) -> None:
+    by_alpha = {alpha: jobs[job_id] for alpha, job_id in children.items()}
+    fractions = {alpha: child_fraction(job) for alpha, job in by_alpha.items()}
+    running = [alpha for alpha, job in by_alpha.items() if job.status == JobStatus.RUNNING]
+    waiting = [alpha for alpha, job in by_alpha.items() if job.status not in FINISHED]
+    shown = min(running or waiting or [max(by_alpha)])
+    done = sum(fractions.values())
+    # Built aside (not reported), then reported once with the children's rows added.
+    report = ProgressReporter(lambda _report: None).update(
+        phase=alpha_phase(shown),
+        done=round(done, 6),
+        total=len(children),
+        unit="students",
+        fraction=(1 - EVALUATION_SHARE) * done / len(children),
+    )
+    children_rows = [
+        {
+            "job": job.id,
+            "alpha": alpha,
+            "status": job.status.value,
+            "fraction": round(fractions[alpha], 6),
+        }
+        for alpha, job in sorted(by_alpha.items())
+    ]
+    context.report_progress({**report, "children": children_rows})
+
+
+def child_jobs(context: JobContext) -> dict[int, Job]:
+    with context.session_factory() as session:
+        jobs = {job.id: job for job in children_of(session, context.job_id)}
+        session.expunge_all()
+    return jobs
+
+
+def run_child_here(context: JobContext, children: dict[float, int], job_id: int) -> None:
+    """Claim the queued child `job_id` and run it in this process as a worker would; a stop of
+    the parent stops it too (it goes back to the queue, its checkpoint kept)."""
+    from app.jobs.worker import Worker, default_worker_id
+
+    helper = Worker(
+        context.settings,
+        context.session_factory,
+        worker_id=f"{default_worker_id()}:for-job-{context.job_id}",
+    )
+    if helper.claim(job_id) is None:
+        return  # another worker took it first
+    finished = threading.Event()
+
+    def watch() -> None:
+        last_report = time.monotonic()
+        while not finished.wait(0.2):
+            if context.should_stop():
+                helper.stopping.set()
+                return
+            if time.monotonic() - last_report >= context.settings.worker_heartbeat_s:
+                report_children(context, children, child_jobs(context))
+                last_report = time.monotonic()
+
+    watcher = threading.Thread(target=watch, name=f"parent-{context.job_id}", daemon=True)
+    watcher.start()
+    try:
+        helper.execute(job_id)
+    finally:
+        finished.set()
+        watcher.join()
+
+
+def wait_for_children(context: JobContext, children: dict[float, int]) -> dict[float, Job]:
+    """Every child, once all succeeded; runs queued ones here meanwhile. Raises `JobStopped`
+    (cancelling the children when the parent was cancelled) or `RuntimeError` if a child failed
+    or was cancelled."""
+    poll_s = min(1.0, context.settings.worker_poll_s)
+    while True:
+        if context.should_stop():
+            if cancel_requested(context):
+                cancel_children(context, children)
+                context.log("cancelled, and so are its unfinished children")
+            raise JobStopped
+        jobs = child_jobs(context)
+        report_children(context, children, jobs)
+        by_alpha = {alpha: jobs[job_id] for alpha, job_id in children.items()}
+        broken = [
+            (alpha, job)
+            for alpha, job in by_alpha.items()
+            if job.status in (JobStatus.FAILED, JobStatus.CANCELLED)
+        ]
+        if broken:
+            alpha, job = broken[0]
+            raise RuntimeError(
+                f"child job {job.id} (α = {alpha:g}) {job.status.value}: {job.error or ''}"
+            )
+        if all(job.status == JobStatus.SUCCEEDED for job in by_alpha.values()):
+            return by_alpha
+        queued = [job.id for _, job in sorted(by_alpha.items()) if job.status == JobStatus.QUEUED]
+        if queued and not context.should_stop():
+            run_child_here(context, children, queued[0])
+        else:
+            time.sleep(poll_s)
+
+
+def score_policy(context: JobContext, policy_id: int, game: str, episodes: int, seed: int) -> Any:
+    from agents.evaluate import evaluate_policy
+
+    return evaluate_policy(
+        load_policy_of(context, policy_id),
+        game,
+        episodes,
+        num_envs=min(NUM_ENVS[game], episodes),
+        seed=seed,
+        env_kwargs=env_kwargs(game) or None,
+    )
+
+
+def summary_dict(summary: ScoreSummary) -> dict[str, Any]:
+    return jsonable(summary.as_row())
+
+
+def run_sweep_alpha(context: JobContext, params: SweepParams) -> dict[str, Any]:
+    from agents.evaluate import summarize_demonstrations
+    from agents.pipelines.sweep import SweepRow, plot_sweep, smallest_alpha_beating, write_sweep_csv
+    from app.jobs.policies import get_policy_row, record_evaluation
+
+    children = submit_children(context, params)
+    finished = wait_for_children(context, children)
+
+    game = params.game
+    episodes = params.episodes or EPISODES[game]
+    seed = SEEDS[game] if params.evaluation_seed is None else params.evaluation_seed
+    demonstrator = summarize_demonstrations(job_demonstrations(context, game))
+    total = len(finished) + 1
+    context.progress.update(
+        phase="evaluation", done=0, total=total, unit="agents", fraction=1 - EVALUATION_SHARE
+    )
+    teacher = score_policy(context, params.teacher, game, episodes, seed)
+    rows: list[SweepRow] = []
+    students = []
+    for done, (alpha, job) in enumerate(sorted(finished.items()), start=2):
+        result = job.result or {}
+        policy_id = int(result["policy"])
+        summary = score_policy(context, policy_id, game, episodes, seed)
+        evaluation = {"game": game, "policy": policy_id, **summary_dict(summary), "seed": seed}
+        with context.session_factory() as session:
+            row = get_policy_row(session, policy_id)
+            record_evaluation(session, row, evaluation)
+            path = row.path
+            session.commit()
+        accuracy = result.get("best_test_accuracy")
+        rows.append(
+            SweepRow(
+                alpha=alpha,
+                summary=summary,
+                test_accuracy=float("nan") if accuracy is None else float(accuracy),
+                train_seconds=float(result.get("wall_s") or 0.0),
+                policy_file=path,
+            )
+        )
+        students.append(
+            {"alpha": alpha, "job": job.id, "policy": policy_id, **summary_dict(summary)}
+        )
+        context.progress.update(
+            phase="evaluation",
+            done=done,
+            total=total,
+            unit="agents",
+            fraction=1 - EVALUATION_SHARE + EVALUATION_SHARE * done / total,
+        )
+
+    out_dir = context.artifacts_dir / "sweeps" / f"job-{context.job_id}"
+    name = f"{game}-alpha-sweep"
+    csv_path = write_sweep_csv(rows, out_dir / f"{name}.csv")
+    teacher_label = "DDPG" if game == "racer" else "DQN"
+    bc_label = "GAIL" if game == "racer" else "BC"
+    references = {
+        "demonstrator": demonstrator.average,
+        teacher_label: teacher.average,
+        bc_label: rows[0].average,
+    }
+    png_path = plot_sweep(rows, references, out_dir / f"{name}.png", title=f"{game}: score vs α")
+    beating = smallest_alpha_beating(rows, demonstrator.average)
+    context.log(f"sweep written to {csv_path.relative_to(context.artifacts_dir)}")
+    return {
+        "game": game,
+        "alphas": [row.alpha for row in rows],
+        "students": students,
+        "policies": [student["policy"] for student in students],
+        "children": [student["job"] for student in students],
+        "demonstrator": summary_dict(demonstrator),
+        "teacher": {"policy": params.teacher, **summary_dict(teacher)},
+        "smallest_alpha_beating_demonstrator": None if beating is None else beating.alpha,
+        "csv": str(csv_path.relative_to(context.artifacts_dir)),
+        "plot": str(png_path.relative_to(context.artifacts_dir)),
+        "csv_file": str(csv_path.resolve()),
+        "plot_file": str(png_path.resolve()),
+        "episodes": episodes,
+        "seed": seed,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# reproduce
+
+
+class ReproduceParams(JobParams):
+    game: SweepGame = "apple"
+    smoke: bool = False
+    """Start from the pipeline's smoke recipe (seconds of training, a check end to end) instead
+    of the paper's."""
+    alphas: list[float] | None = None
+    """The students' α (default: the recipe's; the racer's must hold 0 and 0.5)."""
+    episodes: int | None = Field(default=None, gt=0)
+    """Episodes of every score row (default: the recipe's: 400 Apple, 30 Gopher, 20 racer)."""
+    teacher_steps: int | None = Field(default=None, gt=0)
+    """The teacher's env steps (DQN's total_steps, the racer's ddpg_steps)."""
+    demo_steps: int | None = Field(default=None, gt=0)
+    """Apple, Gopher: agent steps of bot demonstrations."""
+    epochs: int | None = Field(default=None, gt=0)
+    """Apple, Gopher: every student's epochs."""
+    demo_episodes: int | None = Field(default=None, gt=0)
+    """Racer: episodes of the human stand-in's demonstrations."""
+    teacher_episodes: int | None = Field(default=None, gt=0)
+    """Racer: episodes of τ_RL."""
+    gail_steps: int | None = Field(default=None, gt=0)
+    """Racer: plain GAIL's env steps."""
+    hybrid_steps: int | None = Field(default=None, gt=0)
+    """Racer: each hybrid's env steps (default 1.5 × gail_steps)."""
+    bc_steps: int | None = Field(default=None, ge=0)
+    """Racer: the students' behaviour-cloning warm start."""
+    compile_updates: bool = False
+    """Racer: torch.compile the teacher's updates (needs a C compiler; the bench turns it on)."""
+    seed: int | None = None
+    """Default: the recipe's (0)."""
+    device: Device | None = None
+
+    @model_validator(mode="after")
+    def _fits_the_game(self) -> ReproduceParams:
+        discrete_only = ("demo_steps", "epochs")
+        racer_only = ("demo_episodes", "teacher_episodes", "gail_steps", "hybrid_steps", "bc_steps")
+        wrong = racer_only if self.game != "racer" else discrete_only
+        for name in wrong:
+            if getattr(self, name) is not None:
+                raise FieldError(name, f"{name} is not a setting of the {self.game} pipeline")
+        if self.alphas is not None:
+            if any(not 0.0 <= alpha <= 1.0 for alpha in self.alphas):
+                raise FieldError("alphas", "every α must be in [0, 1]")
+            if self.game == "racer" and not {0.0, 0.5} <= set(self.alphas):
+                raise FieldError("alphas", "the racer's alphas must include 0 and 0.5")
+            if not self.alphas:
+                raise FieldError("alphas", "the α grid is empty")
+        return self
+
+
+def discrete_recipe(params: ReproduceParams, device: str) -> Any:
+    import dataclasses
+
+    from agents.pipelines import discrete
+
+    recipe = discrete.RECIPES[params.game]
+    if params.smoke:
+        recipe = discrete.smoke_recipe(recipe)
+    dqn = dataclasses.replace(recipe.dqn, device=device)
+    if params.teacher_steps is not None:
+        dqn = dataclasses.replace(
+            dqn,
+            total_steps=params.teacher_steps,
+            learning_starts=min(dqn.learning_starts, params.teacher_steps // 2),
+        )
+    if params.seed is not None:
+        dqn = dataclasses.replace(dqn, seed=params.seed)
+    distill = dataclasses.replace(recipe.distill, device=device)
+    if params.epochs is not None:
+        distill = dataclasses.replace(distill, epochs=params.epochs)
+    if params.seed is not None:
+        distill = dataclasses.replace(distill, seed=params.seed)
+    changes: dict[str, Any] = {"dqn": dqn, "distill": distill}
+    if params.alphas is not None:
+        changes["alphas"] = tuple(params.alphas)
+    if params.episodes is not None:
+        changes["episodes"] = params.episodes
+        changes["eval_num_envs"] = min(recipe.eval_num_envs, params.episodes)
+    if params.demo_steps is not None:
+        changes["demo_steps"] = params.demo_steps
+    return dataclasses.replace(recipe, **changes)
+
+
+def racer_recipe(params: ReproduceParams, device: str) -> Any:
+    import dataclasses
+
+    from agents.pipelines.racer_recipe import RacerRecipe, smoke_recipe
+
+    recipe = smoke_recipe() if params.smoke else RacerRecipe()
+    changes: dict[str, Any] = {"device": device, "ddpg_compile": params.compile_updates}
+    for name, field in (
+        ("teacher_steps", "ddpg_steps"),
+        ("episodes", "eval_episodes"),
+        ("demo_episodes", "demo_episodes"),
+        ("teacher_episodes", "teacher_episodes"),
+        ("gail_steps", "gail_steps"),
+        ("hybrid_steps", "hybrid_steps"),
+        ("bc_steps", "bc_steps"),
+        ("seed", "seed"),
+    ):
+        if getattr(params, name) is not None:
+            changes[field] = getattr(params, name)
+    if params.teacher_steps is not None:
+        starts = min(recipe.ddpg_learning_starts, params.teacher_steps // 2)
+        changes["ddpg_learning_starts"] = starts
+    if params.alphas is not None:
+        changes["alphas"] = tuple(params.alphas)
+    return dataclasses.replace(recipe, **changes)
+
+
+def phase_spans(phases: list[str]) -> dict[str, tuple[float, float]]:
+    """Each phase's part of the job: the teacher 40 %, the demonstrations and evaluations 5 %,
+    the students the rest in equal shares."""
+    spans = {"teacher": (0.0, 0.4), "demonstrations": (0.4, 0.42), "evaluation": (0.42, 0.45)}
+    share = 0.55 / max(1, len(phases))
+    for index, phase in enumerate(phases):
+        spans[phase] = (0.45 + index * share, 0.45 + (index + 1) * share)
+    spans["students"] = (0.45, 1.0)
+    return spans
+
+
+def pipeline_progress(context: JobContext, student_phases: list[str]) -> Any:
+    """The pipeline's `progress=`: each phase's fraction mapped onto its part of the job."""
+    spans = phase_spans(student_phases)
+    callbacks = {phase: context.trainer_progress(phase, *span) for phase, span in spans.items()}
+    fallback = context.trainer_progress(None)
+
+    def on_progress(progress: Any) -> None:
+        callbacks.get(progress.phase, fallback)(progress)
+
+    return on_progress
+
+
+def check_row(check: Any) -> dict[str, Any]:
+    welch = check.welch
+    return {
+        "name": check.name,
+        "claim": check.claim,
+        "holds": bool(check.holds),
+        "welch": None
+        if welch is None
+        else jsonable(
+            {
+                "difference": welch.difference,
+                "t": welch.t,
+                "p_value": welch.p_value,
+                "significant": welch.significant,
+            }
+        ),
+    }
+
+
+def agent_rows(agents: list[Any]) -> list[dict[str, Any]]:
+    return [{"agent": row.agent, "alpha": row.alpha, **summary_dict(row.summary)} for row in agents]
+
+
+def register(
+    context: JobContext,
+    policy: Any,
+    name: str,
+    *,
+    teacher_id: int | None = None,
+    metrics: dict[str, Any] | None = None,
+) -> int:
+    from app.jobs.policies import register_policy
+
+    with context.session_factory() as session:
+        row = register_policy(
+            session,
+            context.settings,
+            policy,
+            name=name,
+            job_id=context.job_id,
+            teacher_id=teacher_id,
+            metrics=jsonable(metrics or {}),
+        )
+        session.commit()
+        return row.id
+
+
+def relative(context: JobContext, path: Any) -> str:
+    return str(path.resolve().relative_to(context.artifacts_dir.resolve()))
+
+
+def run_reproduce(context: JobContext, params: ReproduceParams) -> dict[str, Any]:
+    from agents.pipelines.common import PipelineStopped
+
+    device = device_of(context, params.device)
+    out_dir = context.artifacts_dir / "reproductions" / f"job-{context.job_id}"
+    prefix = f"{params.game}-reproduce-job{context.job_id}"
+    try:
+        if params.game == "racer":
+            return reproduce_racer(context, params, device, out_dir, prefix)
+        return reproduce_discrete(context, params, device, out_dir, prefix)
+    except PipelineStopped as stopped:
+        context.log(f"stopped in phase {stopped.phase!r}; the next attempt starts over")
+        raise JobStopped from None
+
+
+def reproduce_discrete(
+    context: JobContext, params: ReproduceParams, device: str, out_dir: Any, prefix: str
+) -> dict[str, Any]:
+    from agents.pipelines import discrete
+
+    recipe = discrete_recipe(params, device)
+    grid = sorted({0.0, *recipe.alphas})
+    context.log(f"{recipe.heading}: teacher {recipe.dqn.total_steps} steps, α = {grid}")
+    result = discrete.reproduce(
+        recipe,
+        out_dir,
+        progress=pipeline_progress(context, [alpha_phase(alpha) for alpha in grid]),
+        should_stop=context.should_stop,
+    )
+    scores = {row.agent: row for row in result.agents}
+    teacher_id = register(
+        context,
+        result.teacher.policy,
+        f"{prefix}-teacher",
+        metrics={"evaluation": summary_dict(scores["teacher"].summary)},
+    )
+    students = []
+    for row in result.sweep.rows:
+        policy_id = register(
+            context,
+            result.sweep.students[row.alpha],
+            f"{prefix}-a{row.alpha:g}",
+            teacher_id=teacher_id,
+            metrics={
+                "alpha": row.alpha,
+                "temperature": result.temperature,
+                "evaluation": summary_dict(row.summary),
+            },
+        )
+        students.append({"alpha": row.alpha, "policy": policy_id, **summary_dict(row.summary)})
+    hybrid = result.hybrid
+    return {
+        "game": params.game,
+        "smoke": params.smoke,
+        "agents": agent_rows(result.agents),
+        "checks": [check_row(check) for check in result.checks],
+        "teacher": teacher_id,
+        "students": students,
+        "policies": [teacher_id, *(student["policy"] for student in students)],
+        "hybrid_alpha": None if hybrid is None else hybrid.alpha,
+        "temperature": result.temperature,
+        "demo_steps": result.num_demo_steps,
+        "demo_episodes": result.num_demo_episodes,
+        "csv": relative(context, result.sweep.csv_path),
+        "plot": relative(context, result.sweep.png_path),
+        "out_dir": relative(context, out_dir),
+        "wall_s": result.wall_s,
+    }
+
+
+def reproduce_racer(
+    context: JobContext, params: ReproduceParams, device: str, out_dir: Any, prefix: str
+) -> dict[str, Any]:
+    from agents.pipelines import racer
+    from agents.policy import load_policy
+
+    recipe = racer_recipe(params, device)
+    context.log(f"racer: teacher {recipe.ddpg_steps} steps, α = {list(recipe.alphas)}")
+    result = racer.reproduce(
+        recipe,
+        out_dir,
+        progress=pipeline_progress(context, [alpha_phase(alpha) for alpha in recipe.alphas]),
+        should_stop=context.should_stop,
+    )
+    csv_path = racer.write_sweep_csv(result, out_dir / "racer-alpha-sweep.csv")
+    png_path = racer.plot_sweep(result, out_dir / "racer-alpha-sweep.png")
+    teacher_score = result.agent("teacher").summary
+    teacher_id = register(
+        context,
+        result.teacher.policy,
+        f"{prefix}-teacher",
+        metrics={"evaluation": summary_dict(teacher_score)},
+    )
+    students = []
+    for student in result.students:
+        policy_id = register(
+            context,
+            load_policy(student.policy_file, game="racer"),
+            f"{prefix}-a{student.alpha:g}",
+            teacher_id=teacher_id,
+            metrics={"alpha": student.alpha, "evaluation": summary_dict(student.summary)},
+        )
+        students.append(
+            {"alpha": student.alpha, "policy": policy_id, **summary_dict(student.summary)}
+        )
+    return {
+        "game": "racer",
+        "smoke": params.smoke,
+        "agents": agent_rows(result.agents),
+        "checks": [check_row(check) for check in result.checks],
+        "teacher": teacher_id,
+        "students": students,
+        "policies": [teacher_id, *(student["policy"] for student in students)],
+        "hybrid_alpha": racer.PAPER_HYBRID_ALPHA,
+        "human_transitions": result.human_transitions,
+        "styles": {
+            name: {"full_lock": style.full_lock, "side_changes_per_s": style.side_changes_per_s}
+            for name, style in result.styles.items()
+        },
+        "csv": relative(context, csv_path),
+        "plot": relative(context, png_path),
+        "out_dir": relative(context, out_dir),
+        "wall_s": result.wall_s,
+    }
+
+
+SWEEP_ALPHA = JobKind(
+    "sweep_alpha",
+    SweepParams,
+    run_sweep_alpha,
+    uses_torch=True,
+    check=check_sweep,
+    description="one student per α as child jobs, each scored; the sweep's CSV and plot",
+)
+REPRODUCE = JobKind(
+    "reproduce",
+    ReproduceParams,
+    run_reproduce,
+    uses_torch=True,
+    description="a whole paper table for one game (teacher, demos, students, scores, checks)",
+)
