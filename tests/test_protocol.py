@@ -106,3 +106,76 @@ def test_server_messages_are_plain_json() -> None:
     }
     end = protocol.end_message("e1", 19.0, 900, "completed")
     assert end == {"type": "end", "episode": "e1", "score": 19, "steps": 900, "status": "completed"}
+
+
+def test_the_size_limit_is_inclusive_and_counts_utf8_bytes() -> None:
+    padding = protocol.MAX_MESSAGE_BYTES - len('{"type":"stop","x":""}')
+    exactly = '{"type":"stop","x":"' + "a" * padding + '"}'
+    assert len(exactly.encode()) == protocol.MAX_MESSAGE_BYTES
+    assert refusal(exactly).code == "bad_message"  # read (an unknown field), not too big
+    one_more = '{"type":"stop","x":"' + "a" * (padding + 1) + '"}'
+    assert (refusal(one_more).code, refusal(one_more).close_code) == ("too_big", 1009)
+    assert "4096 bytes" in refusal(one_more).message
+    wide = '{"type":"stop","x":"' + "é" * (padding // 2 + 1) + '"}'  # 2 bytes a character
+    assert len(wide) < protocol.MAX_MESSAGE_BYTES < len(wide.encode())
+    assert refusal(wide).code == "too_big"
+
+
+def test_a_refusal_names_the_message_type_and_field() -> None:
+    error = refusal({"type": "input", "id": "1", "keys": [], "seen": 0})
+    assert error.message.startswith("bad 'input' message: id: ")
+    assert error.to_message() == {"type": "error", "code": "bad_message", "message": error.message}
+    assert str(error) == f"bad_message: {error.message}"
+    assert refusal({"type": "x" * 100}).message.startswith(f"unknown message type {'x' * 40!r};")
+    assert "JSON object" in refusal([1]).message and "'type'" in refusal({"type": 3}).message
+    assert "not binary" in refusal(b"\x00").message
+
+
+def test_a_header_needs_all_16_bytes() -> None:
+    frame = protocol.pack_header(1, 2, 3, 4)
+    assert len(frame) == protocol.HEADER.size == 16
+    assert protocol.unpack_header(frame) == (1, 2, 3, 4)
+    assert protocol.pack_header(5, 6, 7) == protocol.HEADER.pack(5, 6, 7, 0)
+    with pytest.raises(ValueError, match="16-byte header; got 15 bytes"):
+        protocol.unpack_header(frame[:15])
+
+
+def test_the_rate_window_is_one_second_exactly() -> None:
+    limiter = protocol.MessageRateLimiter(limit=2)
+    assert limiter.allow(10.0) and limiter.allow(10.5)
+    assert not limiter.allow(10.9)  # three within one second
+    # At 11.0 the arrival of 10.0 is a full second old and no longer counts.
+    limiter = protocol.MessageRateLimiter(limit=2)
+    assert limiter.allow(10.0) and limiter.allow(10.5) and limiter.allow(11.0)
+
+
+def test_server_messages_carry_every_field_compactly() -> None:
+    episode = protocol.episode_message("e1", "apple", 30, 30.0, 160, 210, 7)
+    assert episode == {
+        "type": "episode",
+        "episode": "e1",
+        "game": "apple",
+        "fps": 30,
+        "duration_s": 30.0,
+        "width": 160,
+        "height": 210,
+        "step": 7,
+    }
+    assert protocol.dumps({"a": 1, "b": [1, 2]}) == '{"a":1,"b":[1,2]}'
+    assert protocol.hud_message(2.0, 12.34) == {"type": "hud", "score": 2, "time_left": 12.3}
+    assert protocol.hud_message(1.23456, -1.0, paused=False) == {
+        "type": "hud",
+        "score": 1.235,
+        "time_left": 0.0,
+        "paused": False,
+    }
+    assert protocol.hud_message(float("nan"), 1.0)["score"] == 0
+    assert protocol.hud_message(float("inf"), 1.0)["score"] == 0
+    assert protocol.end_message("e1", 3, 900, "completed") == {
+        "type": "end",
+        "episode": "e1",
+        "score": 3,
+        "steps": 900,
+        "status": "completed",
+    }
+    assert isinstance(protocol.end_message("e1", 3.0, 1, "completed")["score"], int)
