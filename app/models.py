@@ -49,6 +49,7 @@ from sqlalchemy import (
     UniqueConstraint,
 )
 from sqlalchemy import Enum as SAEnum
+from sqlalchemy import false as sa_false
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 NAMING_CONVENTION = {
@@ -397,15 +398,28 @@ class Clip(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     token: Mapped[str] = mapped_column(String(64), unique=True)
     """Opaque and random (`secrets.token_urlsafe`): the only name a participant ever sees."""
-    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    study_id: Mapped[int] = mapped_column(
+        ForeignKey("studies.id", ondelete="CASCADE"), index=True, nullable=True
+    )
+    """NULL (with `source_id`) only on the clips of an explicit episode list (`render_clips`
+    with `episode_ids`), which belong to no study; every clip a study reads has both."""
     source_id: Mapped[int] = mapped_column(
-        ForeignKey("study_sources.id", ondelete="CASCADE"), index=True
+        ForeignKey("study_sources.id", ondelete="CASCADE"), index=True, nullable=True
     )
     episode_id: Mapped[str | None] = mapped_column(ForeignKey("episodes.id", ondelete="SET NULL"))
     start_step: Mapped[int] = mapped_column(Integer, default=0)
+    """The episode state (steps taken) the clip's first frame shows."""
     frames: Mapped[int] = mapped_column(Integer)
     path: Mapped[str] = mapped_column(String(512))
-    """Relative to `Settings.artifacts_dir`."""
+    """Relative to `Settings.artifacts_dir` (`clips/{token}.mp4`)."""
+    width: Mapped[int | None] = mapped_column(Integer)
+    height: Mapped[int | None] = mapped_column(Integer)
+    fps: Mapped[int | None] = mapped_column(Integer)
+    hud: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sa_false())
+    sha256: Mapped[str | None] = mapped_column(String(64))
+    """Hex SHA-256 of the file's bytes (its ETag when served)."""
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"))
+    """The `render_clips` job that made it."""
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 

@@ -6,14 +6,20 @@ table) and `export_demos` (a selection as Minari or `.npz` in the artifact store
 does not wait for wall time; `humanlike bot record` is a shortcut for it. Bot episodes are
 stored with source `bot` and the bot's name, policy episodes with source `policy` and the
 policy's id, so neither is ever taken for human data. Episode i is seeded `seed + i`.
+
+Every episode a `record_demos` job records carries the job's id in its flags (`{"job": id}`), so
+an attempt of a job that was stopped or whose worker died resumes: it finds the episodes the job
+already recorded to their end and records only the others, with the seeds they would have had.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import statistics
 import uuid
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, Literal
 
 from pydantic import Field, model_validator
@@ -28,7 +34,12 @@ from app.jobs.kinds import (
     JobParams,
     JobStopped,
 )
+from app.models import Episode, EpisodeSource, EpisodeStatus
+from app.play.episode import EpisodeEnd, EpisodeSink, EpisodeStart, StepRecord
 from games import GAMES
+
+JOB_FLAG = "job"
+"""The key of an episode's flags naming the `record_demos` job that recorded it."""
 
 
 class RecordDemosParams(JobParams):
@@ -73,45 +84,103 @@ def actor_factory(
     return (lambda seed: actor), name
 
 
+class JobTaggingSink:
+    """The recorder, with `{"job": job_id}` added to every episode's flags when it ends."""
+
+    def __init__(self, sink: EpisodeSink, job_id: int) -> None:
+        self.sink = sink
+        self.job_id = job_id
+
+    def start_episode(self, start: EpisodeStart) -> None:
+        self.sink.start_episode(start)
+
+    def append_step(self, episode_id: str, step: StepRecord) -> None:
+        self.sink.append_step(episode_id, step)
+
+    def add_event(self, episode_id: str, kind: str, step: int, detail: dict[str, Any]) -> None:
+        self.sink.add_event(episode_id, kind, step, detail)
+
+    def finish_episode(self, end: EpisodeEnd) -> None:
+        flags = {**end.flags, JOB_FLAG: self.job_id}
+        self.sink.finish_episode(dataclasses.replace(end, flags=flags))
+
+
+@dataclass(frozen=True)
+class RecordedEpisode:
+    episode_id: str
+    seed: int
+    score: float
+
+
+def recorded_by_job(context: JobContext, params: RecordDemosParams) -> dict[int, RecordedEpisode]:
+    """The episodes this job recorded to their end on an earlier attempt, by seed."""
+    seeds = (params.seed, params.seed + params.episodes)
+    source = EpisodeSource.BOT if params.bot is not None else EpisodeSource.POLICY
+    with context.session_factory() as session:
+        rows = (
+            session.query(Episode)
+            .filter(
+                Episode.game == params.game,
+                Episode.source == source,
+                Episode.status == EpisodeStatus.COMPLETED,
+                Episode.seed >= seeds[0],
+                Episode.seed < seeds[1],
+            )
+            .order_by(Episode.started_at, Episode.id)
+            .all()
+        )
+        found: dict[int, RecordedEpisode] = {}
+        for row in rows:
+            if (row.flags or {}).get(JOB_FLAG) == context.job_id and row.seed is not None:
+                found.setdefault(row.seed, RecordedEpisode(row.id, row.seed, float(row.score or 0)))
+    return found
+
+
 def run_record_demos(context: JobContext, params: RecordDemosParams) -> dict[str, Any]:
     from app.play.recorder import Recorder
     from app.play.session import FastClock, PlaySession
 
+    recorded = recorded_by_job(context, params)
+    if recorded:
+        context.log(f"resuming: {len(recorded)} episodes were recorded by an earlier attempt")
     make_actor, player = actor_factory(context, params)
     recorder = Recorder(context.session_factory, server_instance=f"job-{uuid.uuid4().hex}")
+    sink = JobTaggingSink(recorder, context.job_id)
     recorder.start()
-    recorded: list[PlaySession] = []
 
     async def play_all() -> None:
         for index in range(params.episodes):
-            if context.should_stop():
-                context.log(f"stopped after {index} episodes (they stay recorded)")
-                raise JobStopped
             seed = params.seed + index
+            if seed in recorded:
+                continue
+            if context.should_stop():
+                context.log(f"stopped after {len(recorded)} episodes (they stay recorded)")
+                raise JobStopped
             session = PlaySession(
-                GAMES[params.game], make_actor(seed), recorder, seed=seed, clock=FastClock()
+                GAMES[params.game], make_actor(seed), sink, seed=seed, clock=FastClock()
             )
             session.start()
             await session.done.wait()
-            recorded.append(session)
+            recorded[seed] = RecordedEpisode(session.episode_id, seed, float(session.score))
             context.progress.update(
-                phase="recording", done=index + 1, total=params.episodes, unit="episodes"
+                phase="recording", done=len(recorded), total=params.episodes, unit="episodes"
             )
 
     try:
         asyncio.run(play_all())
     finally:
         recorder.stop()
-    scores = [float(session.score) for session in recorded]
+    episodes = [recorded[seed] for seed in sorted(recorded)]
+    scores = [episode.score for episode in episodes]
     return {
         "game": params.game,
         "source": "bot" if params.bot is not None else "policy",
         "bot": params.bot,
         "policy": params.policy,
         "player": player,
-        "episodes": len(recorded),
-        "episode_ids": [session.episode_id for session in recorded],
-        "seeds": [session.seed for session in recorded],
+        "episodes": len(episodes),
+        "episode_ids": [episode.episode_id for episode in episodes],
+        "seeds": [episode.seed for episode in episodes],
         "scores": scores,
         "average": statistics.fmean(scores),
         "std": statistics.pstdev(scores) if len(scores) > 1 else 0.0,
