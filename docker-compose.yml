@@ -1,10 +1,15 @@
 # HumanLike on PostgreSQL: `docker compose up --build` (add `--scale worker=4` for more workers).
 # Configure with the same HUMANLIKE_* variables as everywhere else (an .env file works).
+# Every worker and the api share the artifact store (policies, checkpoints, exports, sweeps) on
+# the app-data volume, so a job a dead worker left is resumed by any other from its checkpoint.
+# GPU workers (the NVIDIA Container Toolkit on the host): `docker compose --profile gpu up
+# --scale worker=0 --scale worker-gpu=2` (or both kinds side by side).
 name: humanlike
 
 x-humanlike-environment: &humanlike-environment
   HUMANLIKE_DATABASE_URL: postgresql+psycopg://humanlike:${POSTGRES_PASSWORD:-humanlike}@db:5432/humanlike
   HUMANLIKE_DATA_DIR: /data
+  HUMANLIKE_ARTIFACTS_DIR: /data/artifacts
   HUMANLIKE_SECRET_KEY: ${HUMANLIKE_SECRET_KEY:-}
   HUMANLIKE_DEVICE: ${HUMANLIKE_DEVICE:-auto}
 
@@ -63,6 +68,30 @@ services:
         condition: service_healthy
       api:
         condition: service_healthy  # the api applies the migrations at start
+
+  worker-gpu:
+    # The worker on the host's NVIDIA GPUs: only with `--profile gpu`; scales like `worker`.
+    profiles: ["gpu"]
+    build: *humanlike-build
+    image: humanlike:local
+    command: ["humanlike", "worker"]
+    environment:
+      <<: *humanlike-environment
+      HUMANLIKE_DEVICE: cuda
+    volumes:
+      - app-data:/data
+    depends_on:
+      db:
+        condition: service_healthy
+      api:
+        condition: service_healthy
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1  # GPUs per worker container
+              capabilities: [gpu]
 
 volumes:
   db-data:

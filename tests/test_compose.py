@@ -1,7 +1,9 @@
 """docker-compose.yml and the Dockerfile agree with each other and with the settings.
 
 No Docker engine runs here, so the file is parsed and checked: services, images, the shared data
-volume, healthchecks, a scalable worker, and that every HUMANLIKE_ variable is a real setting.
+volume, healthchecks, a scalable worker (and its GPU variant behind the `gpu` profile, with the
+NVIDIA device reservation), the artifact store on the shared volume, and that every HUMANLIKE_
+variable is a real setting.
 """
 
 import re
@@ -40,8 +42,14 @@ def named_volume_at(service: dict[str, Any], target: str) -> str:
     raise AssertionError(f"nothing is mounted at {target}")
 
 
+APP_SERVICES = ("api", "worker", "worker-gpu")
+WORKERS = ("worker", "worker-gpu")
+
+
 def test_the_services_are_db_api_and_worker(compose: dict[str, Any]) -> None:
-    assert set(compose["services"]) == {"db", "api", "worker"}
+    default = {name for name, service in compose["services"].items() if "profiles" not in service}
+    assert default == {"db", "api", "worker"}
+    assert set(compose["services"]) == default | {"worker-gpu"}
 
 
 def test_db_is_postgres_16_with_a_volume_and_a_healthcheck(compose: dict[str, Any]) -> None:
@@ -64,14 +72,14 @@ def test_api_and_worker_are_one_image_from_the_dockerfile(compose: dict[str, Any
 
 
 def test_the_commands_exist_on_the_cli(compose: dict[str, Any]) -> None:
-    for name in ("api", "worker"):
+    for name in APP_SERVICES:
         program, subcommand = compose["services"][name]["command"]
         assert program == "humanlike"
         assert callable(build_parser().parse_args([subcommand]).handler)
 
 
 def test_every_humanlike_variable_is_a_setting(compose: dict[str, Any]) -> None:
-    for name in ("api", "worker"):
+    for name in APP_SERVICES:
         for variable in environment(compose["services"][name]):
             assert variable.startswith(ENV_PREFIX), variable
             assert variable.removeprefix(ENV_PREFIX).lower() in Settings.model_fields, variable
@@ -81,7 +89,7 @@ def test_api_and_worker_reach_the_db_service_with_its_credentials(
     compose: dict[str, Any],
 ) -> None:
     db_environment = environment(compose["services"]["db"])
-    for name in ("api", "worker"):
+    for name in APP_SERVICES:
         service = compose["services"][name]
         url = make_url(environment(service)["HUMANLIKE_DATABASE_URL"])
         assert url.get_backend_name() == "postgresql"
@@ -94,7 +102,7 @@ def test_api_and_worker_reach_the_db_service_with_its_credentials(
 
 def test_api_and_worker_share_the_data_volume_at_the_data_dir(compose: dict[str, Any]) -> None:
     volumes = set()
-    for name in ("api", "worker"):
+    for name in APP_SERVICES:
         service = compose["services"][name]
         data_dir = environment(service)["HUMANLIKE_DATA_DIR"]
         volumes.add(named_volume_at(service, data_dir))
@@ -102,10 +110,32 @@ def test_api_and_worker_share_the_data_volume_at_the_data_dir(compose: dict[str,
     assert volumes <= set(compose["volumes"])
 
 
-def test_the_worker_scales(compose: dict[str, Any]) -> None:
-    worker = compose["services"]["worker"]
-    assert "container_name" not in worker
-    assert "ports" not in worker
+def test_the_artifact_store_is_on_the_shared_volume(compose: dict[str, Any]) -> None:
+    for name in APP_SERVICES:
+        service_environment = environment(compose["services"][name])
+        data_dir = service_environment["HUMANLIKE_DATA_DIR"]
+        artifacts = service_environment["HUMANLIKE_ARTIFACTS_DIR"]
+        assert artifacts.startswith(data_dir.rstrip("/") + "/"), (name, artifacts)
+
+
+def test_the_workers_scale(compose: dict[str, Any]) -> None:
+    for name in WORKERS:
+        worker = compose["services"][name]
+        assert "container_name" not in worker
+        assert "ports" not in worker
+        assert worker["command"] == ["humanlike", "worker"]
+
+
+def test_the_gpu_worker_is_a_profile_reserving_nvidia_gpus(compose: dict[str, Any]) -> None:
+    worker, gpu = compose["services"]["worker"], compose["services"]["worker-gpu"]
+    assert gpu["profiles"] == ["gpu"]
+    assert (gpu["build"], gpu["image"]) == (worker["build"], worker["image"])
+    assert environment(gpu)["HUMANLIKE_DEVICE"] == "cuda"
+    assert environment(worker)["HUMANLIKE_DEVICE"] == "auto"
+    assert gpu["depends_on"] == worker["depends_on"]
+    (device,) = gpu["deploy"]["resources"]["reservations"]["devices"]
+    assert device["driver"] == "nvidia" and device["capabilities"] == ["gpu"]
+    assert device["count"] == "all" or int(device["count"]) >= 1
 
 
 def test_the_api_publishes_its_port_and_checks_its_health(compose: dict[str, Any]) -> None:
