@@ -45,6 +45,7 @@ from app.models import Job, JobStatus
 
 if TYPE_CHECKING:
     from agents.evaluate import ScoreSummary
+    from app.jobs.worker import Worker
 
 SweepGame = Literal["apple", "gopher", "racer"]
 CHILD_KIND = {"apple": "train_student", "gopher": "train_student", "racer": "train_gail"}
@@ -240,16 +241,21 @@ def child_jobs(context: JobContext) -> dict[int, Job]:
     return jobs
 
 
-def run_child_here(context: JobContext, children: dict[float, int], job_id: int) -> None:
-    """Claim the queued child `job_id` and run it in this process as a worker would; a stop of
-    the parent stops it too (it goes back to the queue, its checkpoint kept)."""
+def helper_worker(context: JobContext) -> Worker:
+    """A worker in this process for the parent's children."""
     from app.jobs.worker import Worker, default_worker_id
 
-    helper = Worker(
+    return Worker(
         context.settings,
         context.session_factory,
         worker_id=f"{default_worker_id()}:for-job-{context.job_id}",
     )
+
+
+def run_child_here(context: JobContext, children: dict[float, int], job_id: int) -> None:
+    """Claim the queued child `job_id` and run it in this process as a worker would; a stop of
+    the parent stops it too (it goes back to the queue, its checkpoint kept)."""
+    helper = helper_worker(context)
     if helper.claim(job_id) is None:
         return  # another worker took it first
     finished = threading.Event()
@@ -303,6 +309,9 @@ def wait_for_children(context: JobContext, children: dict[float, int]) -> dict[f
         if queued and not context.should_stop():
             run_child_here(context, children, queued[0])
         else:
+            # A child whose worker died goes back to the queue even when this worker is the
+            # only one (busy with the parent, it does not look for stale jobs otherwise).
+            helper_worker(context).requeue_stale()
             time.sleep(poll_s)
 
 
