@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from app.play.actors import Actor, BotActor
-from app.play.hub import Player, PlayHub
+from app.play.hub import MAX_ERRORS_PER_CONNECTION, Player, PlayHub
 from games import GAMES
 from tests.test_play_streaming import MemorySink
 
@@ -199,3 +199,122 @@ def test_keys_held_when_the_socket_drops_are_released() -> None:
     assert all(step.action == 4 for step in after)  # Apple's no-op
     kinds = [kind for kind, _, _ in sink.events]
     assert kinds[:3] == ["disconnect", "pause", "reconnect"]
+
+
+def test_only_its_participant_resumes_a_dropped_episode_and_a_resume_stops_the_abandon_timer() -> (
+    None
+):
+    async def scenario() -> tuple[MemorySink, FakeSocket, FakeSocket, PlayHub]:
+        sink = MemorySink()
+        hub = PlayHub(sink, GAMES, resume_timeout_s=0.3)
+        socket = FakeSocket()
+        served = asyncio.create_task(hub.serve(socket, APPLE, PLAYER))
+        socket.send({"type": "start", "seed": 3})
+        await until(lambda: len(sink.steps) > 3, "some steps")
+        episode = episode_id(socket)
+        socket.drop()
+        await served
+
+        stranger = FakeSocket()
+        other = Player(participant_id=2, consented=True)
+        refused = asyncio.create_task(hub.serve(stranger, APPLE, other))
+        stranger.send({"type": "resume", "episode": episode})
+        await until(lambda: bool(stranger.error_codes()), "the stranger's refusal")
+        stranger.drop()
+        await refused
+
+        again = FakeSocket()
+        resumed = asyncio.create_task(hub.serve(again, APPLE, PLAYER))
+        again.send({"type": "resume", "episode": episode})
+        await until(lambda: bool(again.of_type("episode")), "the resumed episode")
+        await asyncio.sleep(0.6)  # twice the resume timeout: the resumed episode must go on
+        assert not sink.ends and episode in hub.sessions
+        again.send({"type": "stop"})
+        await until(lambda: bool(sink.ends), "the end")
+        again.drop()
+        await resumed
+        return sink, stranger, again, hub
+
+    sink, stranger, again, hub = asyncio.run(scenario())
+    assert stranger.error_codes() == ["unknown_episode"]
+    assert again.error_codes() == []
+    assert [(end.status, end.flags["ended_by"]) for end in sink.ends] == [("abandoned", "stop")]
+    assert hub.sessions == {}
+
+
+def test_an_episode_nobody_resumes_in_time_ends_abandoned_and_is_forgotten() -> None:
+    async def scenario() -> tuple[MemorySink, PlayHub, FakeSocket, str]:
+        sink = MemorySink()
+        hub = PlayHub(sink, GAMES, resume_timeout_s=0.2)
+        socket = FakeSocket()
+        served = asyncio.create_task(hub.serve(socket, APPLE, PLAYER))
+        socket.send({"type": "start", "seed": 3})
+        await until(lambda: len(sink.steps) > 3, "some steps")
+        episode = episode_id(socket)
+        socket.drop()
+        await served
+        await until(lambda: bool(sink.ends), "the abandonment")
+        late = FakeSocket()
+        refused = asyncio.create_task(hub.serve(late, APPLE, PLAYER))
+        late.send({"type": "resume", "episode": episode})
+        await until(lambda: bool(late.error_codes()), "the late refusal")
+        late.drop()
+        await refused
+        return sink, hub, late, episode
+
+    sink, hub, late, episode = asyncio.run(scenario())
+    (end,) = sink.ends
+    assert (end.episode_id, end.status, end.flags["ended_by"]) == (
+        episode,
+        "abandoned",
+        "disconnect",
+    )
+    assert end.steps == len(sink.steps)
+    assert hub.sessions == {}
+    assert late.error_codes() == ["unknown_episode"]
+
+
+def test_the_fifty_first_bad_message_closes_the_socket() -> None:
+    async def scenario() -> FakeSocket:
+        hub = PlayHub(MemorySink(), GAMES)
+        socket = FakeSocket()
+        served = asyncio.create_task(hub.serve(socket, APPLE, PLAYER))
+        for _ in range(MAX_ERRORS_PER_CONNECTION + 1):
+            socket.send({"type": "ack", "seq": 99})
+        await asyncio.wait_for(served, WAIT_S)
+        return socket
+
+    socket = asyncio.run(scenario())
+    codes = socket.error_codes()
+    assert codes == ["bad_ack"] * MAX_ERRORS_PER_CONNECTION + ["too_many_errors"]
+    assert socket.closed == (1008, "too_many_errors")
+
+
+def test_a_tab_hidden_when_its_socket_dropped_plays_again_once_resumed() -> None:
+    async def scenario() -> tuple[MemorySink, int, int]:
+        sink = MemorySink()
+        hub = PlayHub(sink, GAMES, resume_timeout_s=30)
+        socket = FakeSocket()
+        served = asyncio.create_task(hub.serve(socket, APPLE, PLAYER))
+        socket.send({"type": "start", "seed": 3})
+        await until(lambda: len(sink.steps) > 3, "some steps")
+        socket.send({"type": "visibility", "hidden": True})
+        await until(lambda: any(kind == "pause" for kind, _, _ in sink.events), "the pause")
+        hidden_at = len(sink.steps)
+        socket.drop()
+        await served
+        again = FakeSocket()
+        resumed = asyncio.create_task(hub.serve(again, APPLE, PLAYER))
+        again.send({"type": "resume", "episode": episode_id(socket)})
+        # A fresh page starts visible: the game goes on without a `visibility` message.
+        await until(lambda: len(sink.steps) > hidden_at + 5, "steps after the resume")
+        again.send({"type": "stop"})
+        await until(lambda: bool(sink.ends), "the end")
+        again.drop()
+        await resumed
+        return sink, hidden_at, len(sink.steps)
+
+    sink, hidden_at, steps = asyncio.run(scenario())
+    assert steps > hidden_at + 5
+    reasons = [(kind, detail.get("reason")) for kind, _, detail in sink.events]
+    assert ("resume", "hidden") in reasons and ("resume", "disconnect") in reasons
