@@ -13,6 +13,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from app.jobs.clips import RENDER_CLIPS
 from app.jobs.evaluation import EVALUATE
 from app.jobs.kinds import NOOP, SLEEP, JobKind, JobParamsError
 from app.jobs.pipelines import REPRODUCE, SWEEP_ALPHA
@@ -41,6 +42,7 @@ KINDS: dict[str, JobKind] = _by_name(
         EVALUATE,
         RECORD_DEMOS,
         EXPORT_DEMOS,
+        RENDER_CLIPS,
         SWEEP_ALPHA,
         REPRODUCE,
     )

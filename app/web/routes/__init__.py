@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from app.web.routes import admin, auth, console, demos, jobs, play, recordings
+from app.web.routes import admin, auth, clips, console, demos, jobs, play, recordings
 
 ROUTERS: list[APIRouter] = [
     auth.router,
@@ -19,4 +19,5 @@ ROUTERS: list[APIRouter] = [
     play.router,
     demos.router,
     jobs.router,
+    clips.router,
 ]
