@@ -10,6 +10,8 @@
     humanlike users set-password EMAIL [--password-stdin]   (ends its logins)
     humanlike jobs run|submit|list|show|wait|cancel|kinds ...    (app.jobs.commands)
     humanlike policies list|show|import|export ...               (app.jobs.commands)
+    humanlike studies create|open|close|list|show ...             (app.study.commands)
+    humanlike export labels|summary|participants --study S --out P  (app.study.commands)
 
 Every command reads the `HUMANLIKE_*` settings (`app.settings`); a malformed value stops it with
 a message naming the variable (exit status 2).
@@ -45,6 +47,7 @@ from app.models import AuditLog, Role, User
 from app.play import commands as play_commands
 from app.play.protocol import WS_MAX_SIZE
 from app.settings import Settings, SettingsError, get_settings
+from app.study import commands as study_commands
 from app.web.security import (
     AccountError,
     admin_exists,
@@ -300,7 +303,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add.set_defaults(handler=command_users_add)
     users_commands.add_parser("list", help="list accounts").set_defaults(handler=command_users_list)
-
     deactivate = users_commands.add_parser(
         "deactivate", help="deactivate an account and end its logins"
     )
@@ -319,6 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     play_commands.add_commands(subparsers)
     job_commands.add_commands(subparsers)
+    study_commands.add_commands(subparsers)
     return parser
 
 

@@ -50,7 +50,7 @@ from sqlalchemy import (
 )
 from sqlalchemy import Enum as SAEnum
 from sqlalchemy import false as sa_false
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, synonym
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -353,6 +353,7 @@ class Study(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(128), unique=True)
+    """The study's slug: its address `/s/{slug}` (`slug` is a synonym)."""
     game: Mapped[str] = mapped_column(String(32))
     description: Mapped[str] = mapped_column(Text, default="")
     status: Mapped[StudyStatus] = mapped_column(
@@ -362,6 +363,19 @@ class Study(Base):
     clips_per_source: Mapped[int] = mapped_column(Integer, default=2)
     seed: Mapped[int] = mapped_column(BigInteger)
     """Root seed of clip selection and of every participant's clip order."""
+    title: Mapped[str] = mapped_column(String(200), default="", server_default="")
+    design: Mapped[str] = mapped_column(String(16), default="single", server_default="single")
+    """`single` (one clip an item: human or machine?) or `paired` (two: which one is human?)."""
+    practice: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sa_false())
+    """Participants play the game once (recorded as a practice human demo) before judging."""
+    target_participants: Mapped[int | None] = mapped_column(Integer)
+    completion_code: Mapped[str | None] = mapped_column(String(64))
+    completion_url: Mapped[str | None] = mapped_column(String(1024))
+    consent_text: Mapped[str] = mapped_column(Text, default="", server_default="")
+    instructions: Mapped[str] = mapped_column(Text, default="", server_default="")
+    config: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    """The rest of the study's definition (`app.study.studies.StudyConfig`: the question, the
+    items a participant sees per source, ...) and the progress of opening it (its jobs)."""
     created_by_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     opened_at: Mapped[datetime | None]
@@ -370,6 +384,8 @@ class Study(Base):
     sources: Mapped[list[StudySource]] = relationship(
         back_populates="study", cascade="all, delete-orphan", order_by="StudySource.id"
     )
+
+    slug = synonym("name")
 
 
 class StudySource(Base):
@@ -386,6 +402,10 @@ class StudySource(Base):
     bot_name: Mapped[str | None] = mapped_column(String(64))
     episode_ids: Mapped[list[Any]] = mapped_column(default=list)
     """The recorded episodes clips are cut from (human and bot sources; policies may roll out)."""
+    selection: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    """A human source's demo selection (`demos.*` of the jobs, e.g. `{"source": "human"}`)."""
+    attention_answer: Mapped[str | None] = mapped_column(String(16))
+    """Set on an attention-check source: the answer its items must get (`human`/`machine`)."""
 
     study: Mapped[Study] = relationship(back_populates="sources")
 
@@ -435,7 +455,10 @@ class Assignment(Base):
     )
     seed: Mapped[int] = mapped_column(BigInteger)
     order: Mapped[list[Any]] = mapped_column(default=list)
-    """Clip ids in the order shown."""
+    """The items in the order shown: `{"item": token, "clips": [clip id, ...]}` (two clips,
+    left then right, in a paired study)."""
+    token: Mapped[str] = mapped_column(String(64), unique=True)
+    """Opaque and random: the assignment's name on the participant side."""
     played_episode_id: Mapped[str | None] = mapped_column(
         ForeignKey("episodes.id", ondelete="SET NULL")
     )
@@ -455,13 +478,24 @@ class Label(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     assignment_id: Mapped[int] = mapped_column(ForeignKey("assignments.id", ondelete="CASCADE"))
     clip_id: Mapped[int] = mapped_column(ForeignKey("clips.id", ondelete="CASCADE"), index=True)
+    """The item's clip (the left one in a paired study)."""
     answer: Mapped[Answer] = mapped_column(string_enum(Answer, "label_answer"))
+    """In a paired study: `human` when the left clip was picked as the human one."""
     comment: Mapped[str] = mapped_column(Text, default="")
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    position: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    """The item's place in the assignment's order (0-based)."""
+    item: Mapped[str] = mapped_column(String(64), default="", server_default="")
+    clip_right_id: Mapped[int | None] = mapped_column(ForeignKey("clips.id", ondelete="CASCADE"))
+    response_ms: Mapped[int | None] = mapped_column(Integer)
+    """From the end of the clip to the answer."""
+    watched_ms: Mapped[int | None] = mapped_column(Integer)
 
     assignment: Mapped[Assignment] = relationship(back_populates="labels")
 
-    __table_args__ = (UniqueConstraint("assignment_id", "clip_id"),)
+    __table_args__ = (
+        UniqueConstraint("assignment_id", "position", name="uq_labels_assignment_position"),
+    )
 
 
 class AuditLog(Base):

@@ -9,7 +9,18 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from app.web.routes import admin, auth, clips, console, demos, jobs, play, recordings
+from app.web.routes import (
+    admin,
+    auth,
+    clips,
+    console,
+    demos,
+    jobs,
+    play,
+    recordings,
+    studies,
+    study,
+)
 
 ROUTERS: list[APIRouter] = [
     auth.router,
@@ -20,4 +31,6 @@ ROUTERS: list[APIRouter] = [
     demos.router,
     jobs.router,
     clips.router,
+    studies.router,
+    study.router,
 ]

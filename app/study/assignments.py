@@ -1,0 +1,383 @@
+"""Studies on the participant side: joining, the seeded and balanced item order, answering.
+
+- `build_order(study, clips, number, seed)`: one participant's items. Every judged source gets
+  the same number of items (`items_per_source`, default all its clips); which of a source's clips
+  a participant sees rotates with the participant's number, so clips are used evenly. The items
+  are laid out in blocks holding one item of each source, each block shuffled, so every source is
+  spread evenly over the positions; attention checks are put at random places after the first
+  item. In a paired study an item is a machine clip beside a human clip, the side drawn at
+  random. Everything is drawn from `random.Random(seed)`, and the seed and the order are stored.
+- `join_study(...)`: a participant's assignment, new (201) or resumed (200); refusals are
+  `StudyError`s with the protocol's codes.
+- `assignment_view(session, assignment)`: the `A` object the participant sees: opaque tokens and
+  clip addresses only.
+- `answer_item(session, participant, study, body)`: store one answer (once).
+- `may_see_clip(session, participant_id, clip)`: whether the participant's assignment holds it
+  (the clip route's check).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import random
+import secrets
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import func, or_, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app.models import (
+    Answer,
+    Assignment,
+    Clip,
+    Episode,
+    EpisodeSource,
+    EpisodeStatus,
+    Label,
+    Participant,
+    Study,
+    StudySource,
+    StudyStatus,
+    utcnow,
+)
+from app.study.studies import StudyError, clips_by_source
+
+SINGLE_ANSWERS = ["human", "machine"]
+PAIRED_ANSWERS = ["left", "right"]
+MAX_RESPONSE_MS = 24 * 3600 * 1000
+
+
+def new_opaque() -> str:
+    """An opaque random token: 128 random bits, URL-safe, unrelated to any id."""
+    return secrets.token_urlsafe(16)
+
+
+def participant_seed(study_seed: int, number: int) -> int:
+    digest = hashlib.sha256(f"humanlike-study:{study_seed}:{number}".encode()).digest()
+    return int.from_bytes(digest[:4], "big") & 0x7FFFFFFF
+
+
+def answers_for(study: Study) -> list[str]:
+    return PAIRED_ANSWERS if study.design == "paired" else SINGLE_ANSWERS
+
+
+def _rotated(clips: Sequence[Clip], count: int, start: int) -> list[Clip]:
+    if not clips:
+        return []
+    return [clips[(start + offset) % len(clips)] for offset in range(min(count, len(clips)))]
+
+
+def build_order(
+    study: Study, clips: dict[int, list[Clip]], number: int, seed: int
+) -> list[dict[str, Any]]:
+    """The items of participant `number` (0-based) of `study`, drawn from `seed`."""
+    rng = random.Random(seed)
+    per_source = int((study.config or {}).get("items_per_source") or study.clips_per_source)
+    judged = [source for source in study.sources if source.attention_answer is None]
+    checks = [source for source in study.sources if source.attention_answer is not None]
+    paired = study.design == "paired"
+
+    def chosen(source: StudySource, count: int) -> list[Clip]:
+        picked = _rotated(clips.get(source.id, []), count, number * count)
+        rng.shuffle(picked)
+        return picked
+
+    humans: list[Clip] = []
+    if paired:
+        for source in judged:
+            if source.source == EpisodeSource.HUMAN:
+                humans.extend(clips.get(source.id, []))
+        humans.sort(key=lambda clip: clip.id)
+    human_turn = [number * per_source]
+
+    def item(clip: Clip, check: str | None) -> dict[str, Any]:
+        if not paired:
+            return {"item": new_opaque(), "clips": [clip.id], "check": check}
+        partner = humans[human_turn[0] % len(humans)]
+        human_turn[0] += 1
+        # An attention item in a paired study: the right answer is the human clip's side.
+        if rng.random() < 0.5:
+            return {"item": new_opaque(), "clips": [partner.id, clip.id], "check": check and "left"}
+        return {"item": new_opaque(), "clips": [clip.id, partner.id], "check": check and "right"}
+
+    lanes = []
+    for source in judged:
+        if paired and source.source == EpisodeSource.HUMAN:
+            continue
+        lanes.append([item(clip, None) for clip in chosen(source, per_source)])
+    blocks = max((len(lane) for lane in lanes), default=0)
+    order: list[dict[str, Any]] = []
+    for index in range(blocks):
+        block = [lane[index] for lane in lanes if index < len(lane)]
+        rng.shuffle(block)
+        order.extend(block)
+    for source in checks:
+        for clip in chosen(source, 1):
+            check_item = item(clip, source.attention_answer)
+            position = rng.randint(1, len(order)) if order else 0
+            order.insert(position, check_item)
+    return order
+
+
+# -- who is asking ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JoinRequest:
+    consent: bool
+    prolific_pid: str | None = None
+    study_id: str | None = None
+    session_id: str | None = None
+    worker_id: str | None = None
+    assignment_id: str | None = None
+    hit_id: str | None = None
+    user_agent: str | None = None
+    consent_version: str | None = None
+
+
+@dataclass
+class Joined:
+    participant: Participant
+    assignment: Assignment
+    created: bool
+    token: str | None
+    """A new bearer token for the participant (None when the caller's own is still good)."""
+
+
+def _same_recruit(session: Session, study: Study, request: JoinRequest) -> Assignment | None:
+    conditions = []
+    if request.prolific_pid:
+        conditions.append(Participant.prolific_pid == request.prolific_pid)
+    if request.worker_id:
+        conditions.append(Participant.mturk_worker_id == request.worker_id)
+    if not conditions:
+        return None
+    return session.scalar(
+        select(Assignment)
+        .join(Participant, Assignment.participant_id == Participant.id)
+        .where(Assignment.study_id == study.id, or_(*conditions))
+        .order_by(Assignment.id)
+        .limit(1)
+    )
+
+
+def join_study(
+    session: Session,
+    study: Study,
+    caller: Participant | None,
+    request: JoinRequest,
+    new_token: str,
+    token_hash: str,
+) -> Joined:
+    """The caller's assignment in `study` (the caller commits). `new_token`/`token_hash` are used
+    when a participant is made or a resumed one needs a token for this device."""
+    if not request.consent:
+        raise StudyError(400, "consent_required", "a participant must consent to take part")
+    if caller is not None:
+        mine = session.scalar(
+            select(Assignment).where(
+                Assignment.study_id == study.id, Assignment.participant_id == caller.id
+            )
+        )
+        if mine is not None:
+            return Joined(caller, mine, created=False, token=None)
+    if study.status != StudyStatus.OPEN:
+        raise StudyError(409, "study_not_open", "this study is not open")
+    earlier = _same_recruit(session, study, request)
+    if earlier is not None:
+        if earlier.completed_at is not None:
+            raise StudyError(409, "already_completed", "you have already completed this study")
+        participant = session.get_one(Participant, earlier.participant_id)
+        participant.token_hash = token_hash
+        session.flush()
+        return Joined(participant, earlier, created=False, token=new_token)
+    taken = session.scalar(
+        select(func.count()).select_from(Assignment).where(Assignment.study_id == study.id)
+    )
+    if study.target_participants is not None and (taken or 0) >= study.target_participants:
+        raise StudyError(409, "study_full", "this study has all the participants it needs")
+    token: str | None = None
+    if caller is not None and caller.consent_at is not None:
+        participant = caller
+    else:
+        participant = Participant(
+            token_hash=token_hash,
+            consent_at=utcnow(),
+            consent_version=request.consent_version,
+            user_agent=request.user_agent,
+        )
+        token = new_token
+        session.add(participant)
+    participant.prolific_pid = request.prolific_pid or participant.prolific_pid
+    participant.prolific_study_id = request.study_id or participant.prolific_study_id
+    participant.prolific_session_id = request.session_id or participant.prolific_session_id
+    participant.mturk_worker_id = request.worker_id or participant.mturk_worker_id
+    participant.mturk_assignment_id = request.assignment_id or participant.mturk_assignment_id
+    participant.mturk_hit_id = request.hit_id or participant.mturk_hit_id
+    session.flush()
+    number = taken or 0
+    seed = participant_seed(study.seed, number)
+    order = build_order(study, clips_by_source(session, study), number, seed)
+    assignment = Assignment(
+        study_id=study.id,
+        participant_id=participant.id,
+        seed=seed,
+        order=order,
+        token=new_opaque(),
+    )
+    session.add(assignment)
+    try:
+        session.flush()
+    except IntegrityError:
+        session.rollback()
+        raise StudyError(409, "conflict", "joined twice at once; try again") from None
+    return Joined(participant, assignment, created=True, token=token)
+
+
+# -- what the participant sees ----------------------------------------------------------------
+
+
+def clip_address(token: str) -> str:
+    return f"/clips/{token}.mp4"
+
+
+def _answered_positions(session: Session, assignment: Assignment) -> set[int]:
+    return set(session.scalars(select(Label.position).where(Label.assignment_id == assignment.id)))
+
+
+def completion(study: Study, assignment: Assignment) -> dict[str, Any] | None:
+    if assignment.completed_at is None:
+        return None
+    return {"code": study.completion_code, "redirect": study.completion_url}
+
+
+def _next(order: Sequence[Any], answered: set[int]) -> int:
+    return next((index for index in range(len(order)) if index not in answered), len(order))
+
+
+def _practice(session: Session, study: Study, assignment: Assignment) -> dict[str, Any] | None:
+    if not study.practice:
+        return None
+    done = False
+    if assignment.played_episode_id is not None:
+        status = session.scalar(
+            select(Episode.status).where(Episode.id == assignment.played_episode_id)
+        )
+        done = status is not None and status != EpisodeStatus.RUNNING
+    return {"game": study.game, "done": done}
+
+
+def _mark_completed(session: Session, assignment: Assignment, answered: set[int]) -> None:
+    if assignment.completed_at is None and len(answered) >= len(assignment.order):
+        assignment.completed_at = utcnow()
+        session.flush()
+
+
+def assignment_view(session: Session, study: Study, assignment: Assignment) -> dict[str, Any]:
+    answered = _answered_positions(session, assignment)
+    _mark_completed(session, assignment, answered)
+    clip_ids = {clip_id for entry in assignment.order for clip_id in entry["clips"]}
+    tokens = dict(
+        session.execute(select(Clip.id, Clip.token).where(Clip.id.in_(clip_ids))).tuples().all()
+    )
+    items = [
+        {
+            "item": entry["item"],
+            "clips": [clip_address(tokens[clip_id]) for clip_id in entry["clips"]],
+            "answered": index in answered,
+        }
+        for index, entry in enumerate(assignment.order)
+    ]
+    return {
+        "assignment": assignment.token,
+        "practice": _practice(session, study, assignment),
+        "question": (study.config or {}).get("question") or "",
+        "answers": answers_for(study),
+        "items": items,
+        "next": _next(assignment.order, answered),
+        "completion": completion(study, assignment),
+    }
+
+
+class AnswerBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    item: str = Field(min_length=1, max_length=64)
+    answer: str = Field(min_length=1, max_length=16)
+    comment: str = Field(default="", max_length=2000)
+    response_ms: int | None = Field(default=None, ge=0, le=MAX_RESPONSE_MS)
+    watched_ms: int | None = Field(default=None, ge=0, le=MAX_RESPONSE_MS)
+
+
+def stored_answer(study: Study, answer: str) -> Answer:
+    """A paired study's `left` is stored as `human` (the left clip picked as the human one)."""
+    if study.design == "paired":
+        return Answer.HUMAN if answer == "left" else Answer.MACHINE
+    return Answer(answer)
+
+
+def shown_answer(study: Study, answer: Answer) -> str:
+    if study.design == "paired":
+        return "left" if answer == Answer.HUMAN else "right"
+    return answer.value
+
+
+def answer_item(
+    session: Session, study: Study, assignment: Assignment, body: AnswerBody
+) -> dict[str, Any]:
+    """Store one answer (the caller commits); `{"next": k, "completion": ...}`."""
+    position = next(
+        (index for index, entry in enumerate(assignment.order) if entry["item"] == body.item),
+        None,
+    )
+    if position is None:
+        raise StudyError(404, "no_such_item", "no such item in your assignment")
+    allowed = answers_for(study)
+    if body.answer not in allowed:
+        raise StudyError(
+            422, "validation_error", f"answer: one of {allowed}, not {body.answer[:16]!r}"
+        )
+    if study.status != StudyStatus.OPEN:
+        raise StudyError(409, "study_not_open", "this study is not open")
+    entry = assignment.order[position]
+    clip_ids = entry["clips"]
+    if session.scalar(
+        select(Label.id).where(Label.assignment_id == assignment.id, Label.position == position)
+    ):
+        raise StudyError(409, "already_answered", "this item has been answered already")
+    label = Label(
+        assignment_id=assignment.id,
+        clip_id=clip_ids[0],
+        clip_right_id=clip_ids[1] if len(clip_ids) > 1 else None,
+        position=position,
+        item=entry["item"],
+        answer=stored_answer(study, body.answer),
+        comment=body.comment,
+        response_ms=body.response_ms,
+        watched_ms=body.watched_ms,
+    )
+    session.add(label)
+    try:
+        session.flush()
+    except IntegrityError:
+        session.rollback()
+        raise StudyError(409, "already_answered", "this item has been answered already") from None
+    answered = _answered_positions(session, assignment)
+    _mark_completed(session, assignment, answered)
+    return {"next": _next(assignment.order, answered), "completion": completion(study, assignment)}
+
+
+def may_see_clip(session: Session, participant_id: int | None, clip: Clip) -> bool:
+    """Whether `participant_id`'s assignment in the clip's study holds the clip."""
+    if participant_id is None:
+        return False
+    order = session.scalar(
+        select(Assignment.order).where(
+            Assignment.study_id == clip.study_id, Assignment.participant_id == participant_id
+        )
+    )
+    return any(clip.id in entry["clips"] for entry in order or [])

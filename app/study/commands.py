@@ -1,0 +1,217 @@
+"""`humanlike studies ...` and `humanlike export ...`: the experimenter's calls on the command line.
+
+    humanlike studies create --file study.json       the draft study: {"slug", "status"}
+    humanlike studies open SLUG [--submit]           record, render (jobs run here), open
+    humanlike studies close SLUG
+    humanlike studies list [--json]
+    humanlike studies show SLUG                      counts only while open
+    humanlike export labels|summary|participants --study SLUG --out PATH
+
+`studies open` runs the `record_demos` and `render_clips` jobs it needs in this process (a worker
+need not run); `--submit` only queues them and exits 3 while they are pending. The same calls as
+`POST /api/studies...` (`app.study.studies`); a refusal prints the protocol's code and exits 1
+(2 for a bad file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from app.cli_support import CommandError
+from app.db import open_database
+from app.settings import get_settings
+
+EXIT_PENDING = 3
+
+
+def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    studies = subparsers.add_parser("studies", help="human-or-machine studies")
+    commands = studies.add_subparsers(dest="studies_command", required=True)
+    create = commands.add_parser("create", help="a draft study from a JSON file")
+    create.add_argument("--file", required=True, type=Path)
+    create.set_defaults(handler=command_create)
+    opening = commands.add_parser("open", help="render the clips if needed, then open")
+    opening.add_argument("slug")
+    opening.add_argument("--submit", action="store_true", help="queue the jobs, do not run them")
+    opening.set_defaults(handler=command_open)
+    close = commands.add_parser("close", help="close a study (its results become visible)")
+    close.add_argument("slug")
+    close.set_defaults(handler=command_close)
+    listing = commands.add_parser("list", help="every study")
+    listing.add_argument("--json", action="store_true")
+    listing.set_defaults(handler=command_list)
+    show = commands.add_parser("show", help="one study (counts only while open)")
+    show.add_argument("slug")
+    show.set_defaults(handler=command_show)
+
+    # `humanlike export` is shared with `export demos` (app.play.commands): join its commands.
+    export = subparsers.choices.get("export") or subparsers.add_parser(
+        "export", help="export recorded data"
+    )
+    exports = next(
+        (action for action in export._actions if isinstance(action, argparse._SubParsersAction)),
+        None,
+    ) or export.add_subparsers(dest="export_command", required=True)
+    for name in ("labels", "summary", "participants"):
+        parser = exports.add_parser(name, help=f"a closed study's {name}.csv")
+        parser.add_argument("--study", required=True)
+        parser.add_argument("--out", required=True, type=Path)
+        parser.set_defaults(handler=command_export, name=name)
+
+
+def _print(value: Any) -> None:
+    print(json.dumps(value, sort_keys=True, default=str), flush=True)
+
+
+def _refused(error: Any) -> CommandError:
+    return CommandError(f"{error.code}: {error.message}")
+
+
+def command_create(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from app.jobs.kinds import JobParamsError
+    from app.study.studies import StudyCreate, StudyError, audit, create_study
+
+    try:
+        spec = StudyCreate.model_validate(json.loads(args.file.read_text()))
+    except (OSError, ValueError) as error:
+        if isinstance(error, ValidationError):
+            problems = "; ".join(
+                f"{'.'.join(str(part) for part in item['loc'])}: {item['msg']}"
+                for item in error.errors()
+            )
+            print(f"humanlike: {problems}", file=sys.stderr)
+        else:
+            print(f"humanlike: cannot read {args.file}: {error}", file=sys.stderr)
+        return 2
+    settings = get_settings()
+    with open_database(settings.database_url) as sessions, sessions() as session:
+        try:
+            study = create_study(session, spec, None)
+        except StudyError as error:
+            raise _refused(error) from None
+        except JobParamsError as error:
+            print(f"humanlike: {error}", file=sys.stderr)
+            return 2
+        audit(session, None, "study.create", study)
+        session.commit()
+        _print({"slug": study.name, "status": study.status.value})
+    return 0
+
+
+def command_open(args: argparse.Namespace) -> int:
+    from app.jobs.kinds import JobParamsError
+    from app.jobs.submit import run_job_in_process
+    from app.models import Job, JobStatus
+    from app.study.studies import StudyError, advance_open, get_study
+
+    settings = get_settings()
+    with open_database(settings.database_url) as sessions:
+        while True:
+            with sessions() as session:
+                try:
+                    study = get_study(session, args.slug)
+                    step = advance_open(session, study, None)
+                except StudyError as error:
+                    raise _refused(error) from None
+                except JobParamsError as error:
+                    raise CommandError(f"open_failed: {error}") from None
+                session.commit()
+                if step["status"] == "open":
+                    _print({"slug": study.name, "status": "open"})
+                    return 0
+                pending = [
+                    state["id"]
+                    for state in step["progress"]["jobs"]
+                    if state["status"] == JobStatus.QUEUED.value
+                ]
+                running = [
+                    state["id"]
+                    for state in step["progress"]["jobs"]
+                    if state["status"] == JobStatus.RUNNING.value
+                ]
+            if args.submit:
+                _print({"slug": args.slug, **step})
+                return EXIT_PENDING
+            if not pending and running:
+                import time
+
+                time.sleep(1.0)
+                continue
+            for job_id in pending:
+                print(f"humanlike: running job {job_id}", file=sys.stderr, flush=True)
+                job: Job = run_job_in_process(settings, job_id, session_factory=sessions)
+                if job.status != JobStatus.SUCCEEDED:
+                    raise CommandError(f"open_failed: job {job_id} {job.status.value}: {job.error}")
+
+
+def command_close(args: argparse.Namespace) -> int:
+    from app.study.studies import StudyError, close_study, get_study
+
+    settings = get_settings()
+    with open_database(settings.database_url) as sessions, sessions() as session:
+        try:
+            study = get_study(session, args.slug)
+            close_study(session, study, None)
+        except StudyError as error:
+            raise _refused(error) from None
+        session.commit()
+        _print({"slug": study.name, "status": study.status.value})
+    return 0
+
+
+def command_list(args: argparse.Namespace) -> int:
+    from app.study.studies import list_studies
+
+    settings = get_settings()
+    with open_database(settings.database_url) as sessions, sessions() as session:
+        rows = [
+            {"slug": s.name, "title": s.title, "game": s.game, "status": s.status.value}
+            for s in list_studies(session)
+        ]
+    if args.json:
+        _print(rows)
+    else:
+        for row in rows:
+            print(f"{row['slug']:<32} {row['status']:<8} {row['game']:<8} {row['title']}")
+    return 0
+
+
+def command_show(args: argparse.Namespace) -> int:
+    from app.models import StudyStatus
+    from app.study.studies import StudyError, audit, get_study, study_dict
+
+    settings = get_settings()
+    with open_database(settings.database_url) as sessions, sessions() as session:
+        try:
+            study = get_study(session, args.slug)
+        except StudyError as error:
+            raise _refused(error) from None
+        described = study_dict(session, study)
+        if study.status == StudyStatus.CLOSED:
+            audit(session, None, "unblind", study, view="cli")
+            session.commit()
+    _print(described)
+    return 0
+
+
+def command_export(args: argparse.Namespace) -> int:
+    from app.study.exports import export_csv
+    from app.study.studies import StudyError, get_study
+
+    settings = get_settings()
+    with open_database(settings.database_url) as sessions, sessions() as session:
+        try:
+            study = get_study(session, args.study)
+            text = export_csv(session, study, args.name, None)
+        except StudyError as error:
+            raise _refused(error) from None
+        args.out.write_text(text)
+        session.commit()
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0

@@ -1,0 +1,147 @@
+"""A closed study's CSV files: labels, summary, participants (the columns are the protocol's).
+
+`export_csv(session, study, name, user_id)` writes the audit-log entry and returns the text;
+a study that is not closed is refused (`StudyError` 409 `study_open`; a draft has nothing to
+export either, and gets the same refusal). Empty cells are NaN figures and missing values.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+from app.models import Study, StudyStatus
+from app.study.labels import study_results
+from app.study.studies import StudyError, audit
+
+LABEL_COLUMNS = [
+    "study", "participant", "assignment", "position", "item", "clip", "source_label",
+    "source_kind", "policy_id", "episode_id", "answer", "comment", "response_ms", "watched_ms",
+    "answered_at",
+]  # fmt: skip
+PAIRED_COLUMNS = [
+    "clip_right", "source_label_right", "source_kind_right", "policy_id_right", "episode_id_right",
+]  # fmt: skip
+SUMMARY_COLUMNS = [
+    "source_label", "source_kind", "n", "judged_human", "rate", "wilson_low", "wilson_high",
+    "p_vs_half", "p_vs_human", "humanness_ratio", "median_response_ms", "score_avg", "score_std",
+    "score_min", "score_max",
+]  # fmt: skip
+PARTICIPANT_COLUMNS = [
+    "participant", "prolific_pid", "started_at", "completed_at", "answers", "hit_rate",
+    "false_alarm_rate", "d_prime", "criterion", "excluded", "exclusion_reason",
+]  # fmt: skip
+EXPORTS = ("labels", "summary", "participants")
+
+
+def _cell(value: Any) -> Any:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.6g}"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if hasattr(value, "isoformat"):
+        return value.isoformat()
+    return value
+
+
+def _write(columns: list[str], rows: list[dict[str, Any]]) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([_cell(row.get(column)) for column in columns])
+    return buffer.getvalue()
+
+
+def labels_csv(study: Study, results: dict[str, Any]) -> str:
+    paired = study.design == "paired"
+    rows = []
+    for row in results["labels"]:
+        line = {
+            "study": study.name,
+            "participant": row.participant,
+            "assignment": row.assignment,
+            "position": row.position,
+            "item": row.item,
+            "clip": row.left.token,
+            "source_label": row.left.source.name,
+            "source_kind": row.left.source.source.value,
+            "policy_id": row.left.source.policy_id,
+            "episode_id": row.left.episode_id,
+            "answer": row.answer,
+            "comment": row.comment,
+            "response_ms": row.response_ms,
+            "watched_ms": row.watched_ms,
+            "answered_at": row.answered_at,
+        }
+        if paired and row.right is not None:
+            line |= {
+                "clip_right": row.right.token,
+                "source_label_right": row.right.source.name,
+                "source_kind_right": row.right.source.source.value,
+                "policy_id_right": row.right.source.policy_id,
+                "episode_id_right": row.right.episode_id,
+            }
+        rows.append(line)
+    return _write(LABEL_COLUMNS + (PAIRED_COLUMNS if paired else []), rows)
+
+
+def summary_csv(results: dict[str, Any]) -> str:
+    rows = [
+        {
+            "source_label": result.source.name,
+            "source_kind": result.source.source.value,
+            "n": result.n,
+            "judged_human": result.judged_human,
+            "rate": result.rate,
+            "wilson_low": result.wilson_low,
+            "wilson_high": result.wilson_high,
+            "p_vs_half": result.p_vs_half,
+            "p_vs_human": result.p_vs_human,
+            "humanness_ratio": result.humanness_ratio,
+            "median_response_ms": result.median_response_ms,
+            "score_avg": result.score["average"],
+            "score_std": result.score["std"],
+            "score_min": result.score["min"],
+            "score_max": result.score["max"],
+        }
+        for result in results["sources"]
+    ]
+    return _write(SUMMARY_COLUMNS, rows)
+
+
+def participants_csv(results: dict[str, Any]) -> str:
+    rows = [
+        {column: getattr(row, column) for column in PARTICIPANT_COLUMNS}
+        for row in results["participants"]
+    ]
+    return _write(PARTICIPANT_COLUMNS, rows)
+
+
+def require_closed(study: Study) -> None:
+    if study.status != StudyStatus.CLOSED:
+        raise StudyError(
+            409, "study_open", f"study {study.name!r} is {study.status.value}; close it first"
+        )
+
+
+def export_csv(session: Session, study: Study, name: str, user_id: int | None) -> str:
+    """The CSV `name` (labels, summary, participants) of a closed study (the caller commits)."""
+    if name not in EXPORTS:
+        raise StudyError(404, "not_found", f"no export {name[:32]!r}; one of {list(EXPORTS)}")
+    require_closed(study)
+    results = study_results(session, study)
+    if name == "labels":
+        text = labels_csv(study, results)
+    elif name == "summary":
+        text = summary_csv(results)
+    else:
+        text = participants_csv(results)
+    audit(session, user_id, "export", study, file=f"{name}.csv", rows=text.count("\n") - 1)
+    return text

@@ -1,0 +1,553 @@
+"""Studies on the experimenter side: define one, open it (its clips rendered), close it, list it.
+
+- `StudyCreate`: the body of `POST /api/studies` and of `humanlike studies create --file`.
+  Sources are `{"label", "kind": "human"|"bot"|"policy", "demos" | "bot" | "policy",
+  "attention"}`; `attention` ("human" or "machine") makes the source's items attention checks
+  with that known answer.
+- `create_study(session, spec, user_id)`: the draft study (refusals are `StudyError`s).
+- `advance_open(session, study, user_id)`: one step of opening a study. A bot or policy source
+  with no recorded episodes gets a `record_demos` job; a human source's demo selection is frozen;
+  once every source has episodes the clips are rendered by a `render_clips` job; once every source
+  has its clips the study is open. Each call moves on as far as the finished jobs allow and says
+  where it stands (`open_progress`); the page polls it, the command line runs the jobs in
+  process between calls.
+- `close_study`, `list_studies`, `study_dict(session, study)`: counts only while open; the
+  sources and what each got after close (an unblinding, audit-logged by the caller).
+- `TEMPLATES`: the paper's three studies (Apple, Gopher, racer), policy ids left to fill.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.jobs.kinds import DemoSelection, JobParamsError
+from app.models import (
+    Assignment,
+    AuditLog,
+    Clip,
+    EpisodeSource,
+    Job,
+    JobStatus,
+    Label,
+    Policy,
+    Study,
+    StudySource,
+    StudyStatus,
+    utcnow,
+)
+from games import GAMES
+
+SLUG_PATTERN = r"^[a-z0-9][a-z0-9-]{0,62}$"
+PROLIFIC_COMPLETE_URL = "https://app.prolific.com/submissions/complete?cc={code}"
+RENDER_KIND = "render_clips"
+RECORD_KIND = "record_demos"
+SINGLE_QUESTION = "Was this clip played by a human or by a machine?"
+PAIRED_QUESTION = "One of these two clips was played by a human. Which one?"
+
+
+class StudyError(Exception):
+    """A refusal with an HTTP status and the protocol's error code."""
+
+    def __init__(self, status: int, code: str, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code = code
+        self.message = message
+
+
+class SourceSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    label: str = Field(min_length=1, max_length=128)
+    """The experimenter's name for the source; never sent to a participant."""
+    kind: Literal["human", "bot", "policy"]
+    demos: DemoSelection | None = None
+    """The recorded episodes clips are cut from (human sources; default `{"source": "human"}`)."""
+    policy: int | None = Field(default=None, ge=1, le=2**31 - 1)
+    bot: str | None = Field(default=None, max_length=64)
+    attention: Literal["human", "machine"] | None = None
+    """An attention-check source: its items have this known answer."""
+
+    @model_validator(mode="after")
+    def _reference(self) -> SourceSpec:
+        if self.kind == "policy" and self.policy is None:
+            raise ValueError("a policy source needs `policy` (a policy id)")
+        if self.kind == "bot" and not self.bot:
+            raise ValueError("a bot source needs `bot` (a scripted player's name)")
+        if self.kind != "policy" and self.policy is not None:
+            raise ValueError("`policy` is only for a policy source")
+        if self.kind != "bot" and self.bot is not None:
+            raise ValueError("`bot` is only for a bot source")
+        return self
+
+
+class StudyCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    slug: str = Field(pattern=SLUG_PATTERN)
+    title: str = Field(default="", max_length=200)
+    game: str
+    design: Literal["single", "paired"] = "single"
+    clip_seconds: float = Field(default=15.0, gt=0, le=120)
+    clips_per_source: int = Field(default=2, ge=1, le=100)
+    items_per_source: int | None = Field(default=None, ge=1, le=100)
+    """How many of each source's clips one participant judges (default: all of them)."""
+    practice: bool = False
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    target_participants: int | None = Field(default=None, ge=1, le=100_000)
+    completion_code: str | None = Field(default=None, min_length=1, max_length=64)
+    completion_url: str | None = Field(default=None, max_length=1024)
+    consent_text: str = Field(default="", max_length=20_000)
+    instructions: str = Field(default="", max_length=20_000)
+    question: str | None = Field(default=None, max_length=500)
+    description: str = Field(default="", max_length=20_000)
+    sources: list[SourceSpec] = Field(min_length=1, max_length=20)
+
+    @field_validator("game")
+    @classmethod
+    def _known_game(cls, value: str) -> str:
+        if value not in GAMES:
+            raise ValueError(f"no game {value!r}; try one of {sorted(GAMES)}")
+        return value
+
+    @field_validator("completion_url")
+    @classmethod
+    def _web_address(cls, value: str | None) -> str | None:
+        if value is not None and not re.match(r"^https?://[^\s]+$", value):
+            raise ValueError("an http(s) address")
+        return value
+
+    @field_validator("completion_code")
+    @classmethod
+    def _plain_code(cls, value: str | None) -> str | None:
+        if value is not None and not re.match(r"^[A-Za-z0-9_-]+$", value):
+            raise ValueError("letters, digits, - and _ only")
+        return value
+
+    @model_validator(mode="after")
+    def _sources(self) -> StudyCreate:
+        labels = [source.label for source in self.sources]
+        if len(set(labels)) != len(labels):
+            raise ValueError("two sources have the same label")
+        judged = [source for source in self.sources if source.attention is None]
+        if not judged:
+            raise ValueError("every source is an attention check")
+        if self.design == "paired":
+            if not any(source.kind == "human" for source in judged):
+                raise ValueError("a paired study needs a human source")
+            if not any(source.kind != "human" for source in judged):
+                raise ValueError("a paired study needs a machine source")
+        if self.items_per_source is not None and self.items_per_source > self.clips_per_source:
+            raise ValueError("items_per_source is more than clips_per_source")
+        return self
+
+
+def _check_references(session: Session, spec: StudyCreate) -> None:
+    game = GAMES[spec.game]
+    for index, source in enumerate(spec.sources):
+        where = f"sources.{index}"
+        if source.kind == "bot" and source.bot not in game.bots:
+            raise JobParamsError(
+                f"{where}.bot: {spec.game} has no bot {source.bot!r}",
+                [(f"{where}.bot", f"one of {sorted(game.bots)}")],
+            )
+        if source.kind == "policy":
+            policy = session.get(Policy, source.policy)
+            if policy is None:
+                raise JobParamsError(
+                    f"{where}.policy: no policy {source.policy}",
+                    [(f"{where}.policy", "no such policy")],
+                )
+            if policy.game != spec.game:
+                raise JobParamsError(
+                    f"{where}.policy: policy {source.policy} plays {policy.game}",
+                    [(f"{where}.policy", f"plays {policy.game}, not {spec.game}")],
+                )
+
+
+def create_study(session: Session, spec: StudyCreate, user_id: int | None) -> Study:
+    """The draft study (the caller commits). `StudyError` 409 `slug_taken`; `JobParamsError`
+    for a bot or policy that does not exist or plays another game."""
+    if session.scalar(select(Study.id).where(Study.name == spec.slug)) is not None:
+        raise StudyError(409, "slug_taken", f"there is already a study {spec.slug!r}")
+    _check_references(session, spec)
+    code = spec.completion_code
+    url = spec.completion_url or (PROLIFIC_COMPLETE_URL.format(code=code) if code else None)
+    question = spec.question or (PAIRED_QUESTION if spec.design == "paired" else SINGLE_QUESTION)
+    study = Study(
+        name=spec.slug,
+        title=spec.title or spec.slug,
+        game=spec.game,
+        description=spec.description,
+        design=spec.design,
+        clip_seconds=spec.clip_seconds,
+        clips_per_source=spec.clips_per_source,
+        seed=spec.seed,
+        practice=spec.practice,
+        target_participants=spec.target_participants,
+        completion_code=code,
+        completion_url=url,
+        consent_text=spec.consent_text,
+        instructions=spec.instructions,
+        config={"question": question, "items_per_source": spec.items_per_source, "jobs": {}},
+        created_by_id=user_id,
+    )
+    for source in spec.sources:
+        selection: dict[str, Any] = {}
+        if source.kind == "human":
+            demos = source.demos or DemoSelection(source=["human"])
+            selection = demos.model_dump(mode="json", exclude_defaults=True)
+            selection["source"] = ["human"]
+        elif source.demos is not None:
+            selection = source.demos.model_dump(mode="json", exclude_defaults=True)
+        study.sources.append(
+            StudySource(
+                name=source.label,
+                source=EpisodeSource(source.kind),
+                policy_id=source.policy,
+                bot_name=source.bot,
+                selection=selection,
+                attention_answer=source.attention,
+            )
+        )
+    session.add(study)
+    session.flush()
+    return study
+
+
+def get_study(session: Session, slug: str) -> Study:
+    study = session.scalar(select(Study).where(Study.name == slug))
+    if study is None:
+        raise StudyError(404, "no_such_study", f"no study {slug[:64]!r}")
+    return study
+
+
+def list_studies(session: Session) -> list[Study]:
+    return list(session.scalars(select(Study).order_by(Study.created_at.desc(), Study.id.desc())))
+
+
+# -- opening ----------------------------------------------------------------------------------
+
+
+def clips_by_source(session: Session, study: Study) -> dict[int, list[Clip]]:
+    clips: dict[int, list[Clip]] = {source.id: [] for source in study.sources}
+    rows = session.scalars(select(Clip).where(Clip.study_id == study.id).order_by(Clip.id))
+    for clip in rows:
+        clips.setdefault(clip.source_id, []).append(clip)
+    return clips
+
+
+def _job_state(job: Job | None) -> dict[str, Any] | None:
+    if job is None:
+        return None
+    return {
+        "id": job.id,
+        "kind": job.kind,
+        "status": job.status.value,
+        "fraction": float((job.progress or {}).get("fraction") or 0.0),
+        "error": job.error,
+    }
+
+
+def open_progress(session: Session, study: Study) -> dict[str, Any]:
+    """Where opening a draft stands: the jobs it waits on and how many clips there are."""
+    jobs = dict((study.config or {}).get("jobs") or {})
+    states = []
+    for job_id in [*dict(jobs.get("record") or {}).values(), jobs.get("render")]:
+        if job_id is not None:
+            state = _job_state(session.get(Job, job_id))
+            if state is not None:
+                states.append(state)
+    clip_count = session.scalar(select(func.count()).where(Clip.study_id == study.id)) or 0
+    needed = study.clips_per_source * len(study.sources)
+    fractions = [state["fraction"] for state in states] or [0.0]
+    return {
+        "jobs": states,
+        "clips": clip_count,
+        "clips_needed": needed,
+        "fraction": min(1.0, clip_count / needed) if needed else 1.0,
+        "jobs_fraction": sum(fractions) / len(fractions),
+    }
+
+
+def _set_job(study: Study, group: str, key: str | None, job_id: int) -> None:
+    config = dict(study.config or {})
+    jobs = dict(config.get("jobs") or {})
+    if key is None:
+        jobs[group] = job_id
+    else:
+        jobs[group] = {**dict(jobs.get(group) or {}), key: job_id}
+    config["jobs"] = jobs
+    study.config = config
+
+
+def _failed(job: Job) -> bool:
+    return job.status in (JobStatus.FAILED, JobStatus.CANCELLED)
+
+
+def _freeze_human_episodes(session: Session, study: Study, source: StudySource) -> None:
+    from app.demos import DemoError, select_episodes
+
+    selection = DemoSelection.model_validate(source.selection or {"source": ["human"]})
+    try:
+        episodes = select_episodes(
+            session,
+            study.game,
+            sources=selection.source or ["human"],
+            statuses=selection.status,
+            started_after=selection.since,
+            started_before=selection.until,
+            participant_ids=selection.participant,
+            episode_ids=selection.episodes,
+            bot_name=selection.bot,
+            policy_id=selection.policy,
+            exclude_practice=selection.exclude_practice,
+        )
+    except DemoError as error:
+        raise StudyError(409, "no_episodes", f"source {source.name!r}: {error}") from None
+    if not episodes:
+        raise StudyError(
+            409,
+            "no_episodes",
+            f"source {source.name!r}: no recorded episode of {study.game} matches its selection",
+        )
+    source.episode_ids = [episode.id for episode in episodes]
+
+
+def advance_open(session: Session, study: Study, user_id: int | None) -> dict[str, Any]:
+    """Move the opening of `study` on as far as it can go now (the caller commits).
+
+    Returns `{"status": ..., "progress": open_progress(...)}`. Refuses with `StudyError` 409
+    `study_closed` for a closed study and `open_failed` when a job it needs failed."""
+    from app.jobs.submit import submit_job
+
+    if study.status == StudyStatus.OPEN:
+        return {"status": "open", "progress": open_progress(session, study)}
+    if study.status == StudyStatus.CLOSED:
+        raise StudyError(409, "study_closed", f"study {study.name!r} is closed")
+    clips = clips_by_source(session, study)
+    if all(len(clips[source.id]) >= study.clips_per_source for source in study.sources):
+        study.status = StudyStatus.OPEN
+        study.opened_at = utcnow()
+        session.add(AuditLog(user_id=user_id, action="study.open", target=study.name, detail={}))
+        session.flush()
+        return {"status": "open", "progress": open_progress(session, study)}
+    jobs = dict((study.config or {}).get("jobs") or {})
+    render_id = jobs.get("render")
+    if render_id is not None:
+        render = session.get(Job, render_id)
+        if render is not None and not _failed(render) and render.status != JobStatus.SUCCEEDED:
+            return {"status": "rendering", "progress": open_progress(session, study)}
+        if render is not None and _failed(render):
+            raise StudyError(
+                409, "open_failed", f"rendering the clips failed (job {render.id}): {render.error}"
+            )
+        if render is not None and render.status == JobStatus.SUCCEEDED:
+            raise StudyError(
+                409,
+                "open_failed",
+                f"the render job {render.id} made too few clips (fewer than "
+                f"{study.clips_per_source} of some source)",
+            )
+    waiting = False
+    recorded = dict(jobs.get("record") or {})
+    for index, source in enumerate(study.sources):
+        if source.episode_ids:
+            continue
+        if source.source == EpisodeSource.HUMAN or source.selection:
+            _freeze_human_episodes(session, study, source)
+            continue
+        job_id = recorded.get(str(source.id))
+        if job_id is None:
+            params: dict[str, Any] = {
+                "game": study.game,
+                "episodes": study.clips_per_source,
+                "seed": (study.seed * 1000 + index * 100) % 2**31,
+            }
+            if source.source == EpisodeSource.BOT:
+                params["bot"] = source.bot_name
+            else:
+                params["policy"] = source.policy_id
+            job = submit_job(session, RECORD_KIND, params, created_by_id=user_id)
+            _set_job(study, "record", str(source.id), job.id)
+            waiting = True
+            continue
+        job = session.get_one(Job, job_id)
+        if _failed(job):
+            raise StudyError(
+                409,
+                "open_failed",
+                f"recording source {source.name!r} failed (job {job.id}): {job.error}",
+            )
+        if job.status != JobStatus.SUCCEEDED:
+            waiting = True
+            continue
+        source.episode_ids = list((job.result or {}).get("episode_ids") or [])
+    if waiting:
+        session.flush()
+        return {"status": "recording", "progress": open_progress(session, study)}
+    job = submit_job(session, RENDER_KIND, {"study": study.id}, created_by_id=user_id)
+    _set_job(study, "render", None, job.id)
+    session.flush()
+    return {"status": "rendering", "progress": open_progress(session, study)}
+
+
+def close_study(session: Session, study: Study, user_id: int | None) -> None:
+    if study.status == StudyStatus.CLOSED:
+        return
+    if study.status != StudyStatus.OPEN:
+        raise StudyError(409, "study_not_open", f"study {study.name!r} is not open")
+    study.status = StudyStatus.CLOSED
+    study.closed_at = utcnow()
+    session.add(AuditLog(user_id=user_id, action="study.close", target=study.name, detail={}))
+    session.flush()
+
+
+# -- descriptions -----------------------------------------------------------------------------
+
+
+def counts(session: Session, study: Study) -> dict[str, int]:
+    participants = session.scalar(
+        select(func.count()).select_from(Assignment).where(Assignment.study_id == study.id)
+    )
+    completed = session.scalar(
+        select(func.count())
+        .select_from(Assignment)
+        .where(Assignment.study_id == study.id, Assignment.completed_at.is_not(None))
+    )
+    answers = session.scalar(
+        select(func.count())
+        .select_from(Label)
+        .join(Assignment, Label.assignment_id == Assignment.id)
+        .where(Assignment.study_id == study.id)
+    )
+    return {
+        "participants": participants or 0,
+        "completed": completed or 0,
+        "answers": answers or 0,
+    }
+
+
+def source_dict(source: StudySource, clip_count: int | None = None) -> dict[str, Any]:
+    described: dict[str, Any] = {
+        "label": source.name,
+        "kind": source.source.value,
+        "policy": source.policy_id,
+        "bot": source.bot_name,
+        "attention": source.attention_answer,
+        "episodes": len(source.episode_ids or []),
+    }
+    if source.selection:
+        described["demos"] = source.selection
+    if clip_count is not None:
+        described["clips"] = clip_count
+    return described
+
+
+def study_dict(session: Session, study: Study) -> dict[str, Any]:
+    """A study as staff see it: while it is open, counts only (no source, no clip)."""
+    described: dict[str, Any] = {
+        "slug": study.name,
+        "title": study.title,
+        "game": study.game,
+        "design": study.design,
+        "status": study.status.value,
+        "clip_seconds": study.clip_seconds,
+        "clips_per_source": study.clips_per_source,
+        "items_per_source": (study.config or {}).get("items_per_source"),
+        "practice": study.practice,
+        "seed": study.seed,
+        "target_participants": study.target_participants,
+        "completion_code": study.completion_code,
+        "completion_url": study.completion_url,
+        "question": (study.config or {}).get("question"),
+        "url": f"/s/{study.name}",
+        "created_at": study.created_at.isoformat(),
+        "opened_at": study.opened_at.isoformat() if study.opened_at else None,
+        "closed_at": study.closed_at.isoformat() if study.closed_at else None,
+        "counts": counts(session, study),
+    }
+    if study.status == StudyStatus.DRAFT:
+        described["sources"] = [source_dict(source) for source in study.sources]
+        described["opening"] = open_progress(session, study)
+    elif study.status == StudyStatus.CLOSED:
+        clips = clips_by_source(session, study)
+        described["sources"] = [
+            source_dict(source, len(clips.get(source.id, []))) for source in study.sources
+        ]
+    return described
+
+
+def audit(session: Session, user_id: int | None, action: str, study: Study, **detail: Any) -> None:
+    session.add(AuditLog(user_id=user_id, action=action, target=study.name, detail=detail))
+
+
+def sources_in_order(study: Study) -> Sequence[StudySource]:
+    return list(study.sources)
+
+
+# -- templates: the paper's three studies -----------------------------------------------------
+
+
+def _template(slug: str, game: str, policies: list[tuple[str, str]]) -> dict[str, Any]:
+    sources: list[dict[str, Any]] = [
+        {"label": "Human", "kind": "human", "demos": {"source": "human"}}
+    ]
+    sources += [{"label": label, "kind": "policy", "policy": None, "role": role} for label, role
+                in policies]  # fmt: skip
+    return {
+        "slug": slug,
+        "title": f"Human or machine? ({game})",
+        "game": game,
+        "design": "single",
+        "clip_seconds": 15,
+        "clips_per_source": 2,
+        "practice": True,
+        "seed": 7,
+        "target_participants": 50,
+        "completion_code": "",
+        "sources": sources,
+    }
+
+
+TEMPLATES: dict[str, dict[str, Any]] = {
+    "apple": _template(
+        "apple-study",
+        "apple",
+        [("DQN teacher", "teacher"), ("Imitation", "imitation"), ("Hybrid", "hybrid")],
+    ),
+    "gopher": _template(
+        "gopher-study",
+        "gopher",
+        [("DQN teacher", "teacher"), ("Imitation", "imitation"), ("Hybrid", "hybrid")],
+    ),
+    "racer": _template(
+        "racer-study",
+        "racer",
+        [("DDPG teacher", "teacher"), ("GAIL", "imitation"), ("Hybrid GAIL", "hybrid")],
+    ),
+}
+"""The paper's studies: Human against the teacher, the imitation learner and the hybrid. An
+experimenter fills each policy source's `policy` (and the completion code), drops `role`."""
+
+
+def from_template(name: str, policies: dict[str, int], **overrides: Any) -> dict[str, Any]:
+    """A template filled in: `policies` maps a role (teacher, imitation, hybrid) to a policy id."""
+    template = TEMPLATES[name]
+    sources = []
+    for source in template["sources"]:
+        source = dict(source)
+        role = source.pop("role", None)
+        if role is not None:
+            source["policy"] = policies.get(role)
+        sources.append(source)
+    filled = {**template, "sources": sources, **overrides}
+    if not filled.get("completion_code"):
+        filled.pop("completion_code", None)
+    return filled

@@ -1,0 +1,187 @@
+"""Studies, the participant's side (public routes; docs/study.md).
+
+Identity: the participant cookie (the session's `participant_id`, as on the play page), or
+`Authorization: Bearer TOKEN` for a client without cookies (the token `join` answered).
+
+- `GET /s/{slug}`: the study page (consent, instructions, practice, the items, the code).
+  `PROLIFIC_PID`, `STUDY_ID`, `SESSION_ID` and MTurk's `workerId`, `assignmentId`, `hitId` in
+  its URL are handed to the page, which sends them with the consent.
+- `POST /api/s/{slug}/join` → 201 `{"token", "assignment": A}` (and the cookie), 200 when the
+  participant already has an assignment (resume). 400 `consent_required`, 404 `no_such_study`,
+  409 `study_not_open` / `already_completed` / `study_full`.
+- `GET /api/s/{slug}/assignment` → `A` (404 `no_assignment` before joining).
+- `POST /api/s/{slug}/answers` → 201 `{"next", "completion"}`; 409 `already_answered`, 404
+  `no_such_item`, 422 for a bad body.
+
+Nothing here names a clip's source: items and clips are opaque random tokens.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, ConfigDict, Field, StrictBool
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.models import Assignment, Participant, Study, StudyStatus
+from app.study.assignments import (
+    AnswerBody,
+    JoinRequest,
+    answer_item,
+    assignment_view,
+    join_study,
+)
+from app.study.studies import StudyError
+from app.web.deps import PUBLIC, SessionDep, SettingsDep
+from app.web.errors import ApiError
+from app.web.security import hash_token, new_token
+from app.web.templating import render
+
+router = APIRouter(dependencies=[PUBLIC])
+
+Identifier = Annotated[str | None, Field(default=None, max_length=64)]
+
+URL_IDENTIFIERS: dict[str, str] = {
+    "PROLIFIC_PID": "prolific_pid",
+    "STUDY_ID": "study_id",
+    "SESSION_ID": "session_id",
+    "workerId": "worker_id",
+    "assignmentId": "assignment_id",
+    "hitId": "hit_id",
+}
+
+
+class JoinBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    consent: StrictBool
+    prolific_pid: Identifier = None
+    study_id: Identifier = None
+    session_id: Identifier = None
+    worker_id: Identifier = None
+    assignment_id: Identifier = None
+    hit_id: Identifier = None
+
+
+def caller(request: Request, session: Session) -> Participant | None:
+    """The participant of the bearer token, else of the session cookie; None for a stranger."""
+    authorization = request.headers.get("authorization", "")
+    scheme, _, token = authorization.partition(" ")
+    if scheme.lower() == "bearer" and token.strip():
+        return session.scalar(
+            select(Participant).where(Participant.token_hash == hash_token(token.strip()))
+        )
+    participant_id = request.session.get("participant_id")
+    return session.get(Participant, participant_id) if participant_id else None
+
+
+def study_or_404(session: Session, slug: str) -> Study:
+    study = session.scalar(select(Study).where(Study.name == slug[:128]))
+    if study is None or study.status == StudyStatus.DRAFT:
+        raise ApiError(404, "no_such_study", "there is no such study")
+    return study
+
+
+def _mine(session: Session, request: Request, study: Study) -> Assignment:
+    participant = caller(request, session)
+    assignment = (
+        session.scalar(
+            select(Assignment).where(
+                Assignment.study_id == study.id, Assignment.participant_id == participant.id
+            )
+        )
+        if participant is not None
+        else None
+    )
+    if assignment is None:
+        raise ApiError(404, "no_assignment", "join the study first")
+    return assignment
+
+
+@router.get("/s/{slug}")
+def study_page(request: Request, slug: str, session: SessionDep) -> Response:
+    study = study_or_404(session, slug)
+    identifiers = {
+        field: request.query_params[name][:64]
+        for name, field in URL_IDENTIFIERS.items()
+        if request.query_params.get(name)
+    }
+    context: dict[str, Any] = {
+        "slug": study.name,
+        "title": study.title,
+        "open": study.status == StudyStatus.OPEN,
+        "consent_text": study.consent_text,
+        "instructions": study.instructions,
+        "practice": study.practice,
+        "game": study.game,
+        "identifiers": identifiers,
+    }
+    return render(request, "study/participant.html", context)
+
+
+@router.post("/api/s/{slug}/join")
+def join(
+    request: Request, slug: str, body: JoinBody, session: SessionDep, settings: SettingsDep
+) -> JSONResponse:
+    study = study_or_404(session, slug)
+    token = new_token()
+    try:
+        joined = join_study(
+            session,
+            study,
+            caller(request, session),
+            JoinRequest(
+                consent=body.consent,
+                prolific_pid=body.prolific_pid,
+                study_id=body.study_id,
+                session_id=body.session_id,
+                worker_id=body.worker_id,
+                assignment_id=body.assignment_id,
+                hit_id=body.hit_id,
+                user_agent=(request.headers.get("user-agent") or "")[:512] or None,
+                consent_version=settings.consent_version,
+            ),
+            token,
+            hash_token(token),
+        )
+    except StudyError as error:
+        session.rollback()
+        raise ApiError(error.status, error.code, error.message) from None
+    presented = request.headers.get("authorization", "").partition(" ")[2].strip()
+    handed = joined.token or presented
+    if not handed:
+        # A participant known by the cookie alone: a fresh token for a client without cookies.
+        handed = token
+        joined.participant.token_hash = hash_token(token)
+    session.commit()
+    request.session["participant_id"] = joined.participant.id
+    answer = {
+        "token": handed,
+        "assignment": assignment_view(session, study, joined.assignment),
+    }
+    session.commit()
+    return JSONResponse(answer, status_code=201 if joined.created else 200)
+
+
+@router.get("/api/s/{slug}/assignment")
+def assignment(request: Request, slug: str, session: SessionDep) -> dict[str, Any]:
+    study = study_or_404(session, slug)
+    view = assignment_view(session, study, _mine(session, request, study))
+    session.commit()
+    return view
+
+
+@router.post("/api/s/{slug}/answers")
+def answer(request: Request, slug: str, body: AnswerBody, session: SessionDep) -> JSONResponse:
+    study = study_or_404(session, slug)
+    mine = _mine(session, request, study)
+    try:
+        outcome = answer_item(session, study, mine, body)
+    except StudyError as error:
+        session.rollback()
+        raise ApiError(error.status, error.code, error.message) from None
+    session.commit()
+    return JSONResponse(outcome, status_code=201)

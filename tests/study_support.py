@@ -1,0 +1,114 @@
+"""Helpers of the study tests: a study made through the API, its clips stood in for by rows.
+
+`make_study(client, **overrides)` posts a study (Human + a bot + a policy by default) and
+returns its JSON body. `add_clips(engine, slug, per_source)` gives every source recorded
+episodes with known scores and `per_source` clip rows (each a small file under the artifacts
+directory), as the render pipeline would, so a study can be opened without rendering.
+`open_study(client, engine, slug)` does both and opens it.
+"""
+
+from __future__ import annotations
+
+import secrets
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import Engine, select
+
+from app.db import make_session_factory
+from app.models import Clip, Episode, EpisodeSource, EpisodeStatus, Policy, Study
+
+FAKE_MP4 = b"\x00\x00\x00\x18ftypmp42\x00\x00\x00\x00mp42isom" + b"\x00" * 2000
+
+
+def add_policy(engine: Engine, game: str = "apple", name: str = "student") -> int:
+    with make_session_factory(engine)() as session:
+        policy = Policy(name=name, game=game, algorithm="bc", path=f"policies/{name}.pt")
+        session.add(policy)
+        session.commit()
+        return policy.id
+
+
+def study_body(policy_id: int, **overrides: Any) -> dict[str, Any]:
+    body: dict[str, Any] = {
+        "slug": "apple-pilot",
+        "title": "Apple pilot",
+        "game": "apple",
+        "design": "single",
+        "clip_seconds": 15,
+        "clips_per_source": 2,
+        "practice": False,
+        "seed": 7,
+        "target_participants": 50,
+        "completion_code": "C0DE42",
+        "consent_text": "You agree to take part.",
+        "instructions": "Watch each clip, then say who played.",
+        "sources": [
+            {"label": "Human", "kind": "human", "demos": {"source": "human"}},
+            {"label": "DQN", "kind": "policy", "policy": policy_id},
+            {"label": "Scripted", "kind": "bot", "bot": "optimal"},
+        ],
+    }
+    body.update(overrides)
+    return body
+
+
+def add_clips(
+    engine: Engine, slug: str, artifacts_dir: Path, per_source: int | None = None
+) -> list[int]:
+    """Episodes (scores 10, 20, ... per source) and clip rows for every source of `slug`."""
+    clip_ids = []
+    with make_session_factory(engine)() as session:
+        study = session.scalars(select(Study).where(Study.name == slug)).one()
+        count = per_source or study.clips_per_source
+        for index, source in enumerate(study.sources):
+            episode_ids = []
+            for number in range(count):
+                episode = Episode(
+                    game=study.game,
+                    game_version="1",
+                    seed=number,
+                    source=source.source,
+                    bot_name=source.bot_name,
+                    policy_id=source.policy_id,
+                    status=EpisodeStatus.COMPLETED,
+                    score=float(10 * (index + 1) + number),
+                    steps=450,
+                    fps=15,
+                )
+                session.add(episode)
+                session.flush()
+                episode_ids.append(episode.id)
+                token = secrets.token_urlsafe(16)
+                path = artifacts_dir / "clips" / f"{token}.mp4"
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_bytes(FAKE_MP4)
+                clip = Clip(
+                    token=token,
+                    study_id=study.id,
+                    source_id=source.id,
+                    episode_id=episode.id,
+                    frames=225,
+                    path=f"clips/{token}.mp4",
+                )
+                session.add(clip)
+                session.flush()
+                clip_ids.append(clip.id)
+            source.episode_ids = episode_ids
+        session.commit()
+    return clip_ids
+
+
+def human_episode(engine: Engine, game: str = "apple") -> str:
+    with make_session_factory(engine)() as session:
+        episode = Episode(
+            game=game,
+            game_version="1",
+            source=EpisodeSource.HUMAN,
+            status=EpisodeStatus.COMPLETED,
+            score=5.0,
+            steps=10,
+        )
+        session.add(episode)
+        session.commit()
+        return episode.id
