@@ -1,7 +1,12 @@
 """The hub: every live session of one server process, and the WebSocket conversation.
 
 `PlayHub` keeps the live sessions and, for `resume_timeout_s`, the paused sessions of dropped
-sockets for their participant to `resume`; after that they end as `abandoned`. `PlayHub.serve`
+sockets for their participant to `resume`; after that they end as `abandoned`. It bounds them
+(`admit`, `orphan`): one paused game per participant (a new `start` ends it, `ended_by`
+`replaced`), at most `max_paused` paused games in all (the longest waiting ends, `evicted`),
+`games_per_participant` running games per participant (`already_playing`) and `max_games`
+running games in all (`server_busy`); while the recorder is stalled (`recording_stalled`, a
+reason or None) participants' new games are refused with `recording_stalled`. `PlayHub.serve`
 holds one socket's conversation (`_Conversation`): it parses each client message
 (`app.play.protocol`), rate-limits, dispatches, and answers errors with the protocol's codes.
 
@@ -72,13 +77,63 @@ class PlayHub:
         sink: EpisodeSink,
         games: Mapping[str, GameSpec],
         resume_timeout_s: float = 120.0,
+        *,
+        max_games: int | None = None,
+        games_per_participant: int | None = None,
+        max_paused: int | None = None,
+        recording_stalled: Callable[[], str | None] = lambda: None,
     ) -> None:
         self.sink = sink
         self.games = games
         self.resume_timeout_s = resume_timeout_s
+        self.max_games = max_games
+        self.games_per_participant = games_per_participant
+        self.max_paused = max_paused
+        self.recording_stalled = recording_stalled
         self.sessions: dict[str, PlaySession] = {}
+        self.paused: dict[str, PlaySession] = {}
+        """Sessions whose socket dropped, waiting for a resume, the longest waiting first."""
         self._abandon_timers: dict[str, asyncio.TimerHandle] = {}
         self._background: set[asyncio.Task[None]] = set()
+
+    @property
+    def running_games(self) -> int:
+        """Live sessions that have a socket (the paused ones do not tick)."""
+        return len(self.sessions) - len(self.paused)
+
+    async def admit(self, participant_id: int | None) -> None:
+        """Make room for a new game of `participant_id` (None: staff), or refuse it.
+
+        The participant's paused games end first (`abandoned`, `ended_by` `replaced`): a
+        participant keeps at most one paused game, and a new start ends it. Then
+        `already_playing` when the participant has `games_per_participant` games running on
+        other sockets, and `server_busy` when `max_games` games run in all."""
+        if participant_id is not None:
+            for session in [s for s in self.paused.values() if s.participant_id == participant_id]:
+                await session.end(EpisodeStatus.ABANDONED, "replaced")
+            mine = sum(
+                1
+                for session in self.sessions.values()
+                if session.participant_id == participant_id
+                and session.episode_id not in self.paused
+            )
+            if self.games_per_participant is not None and mine >= self.games_per_participant:
+                raise protocol.ProtocolError(
+                    "already_playing",
+                    f"you have {mine} game(s) running on another connection; finish or stop "
+                    "it first",
+                )
+        if self.max_games is not None and self.running_games >= self.max_games:
+            raise protocol.ProtocolError(
+                "server_busy",
+                f"the server runs as many games as it can ({self.max_games}); try again in a "
+                "minute",
+            )
+        stalled = self.recording_stalled()
+        if stalled is not None and participant_id is not None:
+            raise protocol.ProtocolError(
+                "recording_stalled", f"games cannot be recorded right now ({stalled})"
+            )
 
     def create_session(
         self,
@@ -105,6 +160,7 @@ class PlayHub:
 
     def _forget(self, session: PlaySession) -> None:
         self.sessions.pop(session.episode_id, None)
+        self.paused.pop(session.episode_id, None)
         timer = self._abandon_timers.pop(session.episode_id, None)
         if timer is not None:
             timer.cancel()
@@ -118,10 +174,21 @@ class PlayHub:
         self._abandon_timers[session.episode_id] = loop.call_later(
             self.resume_timeout_s, self._abandon, session
         )
+        self.paused[session.episode_id] = session
+        # A participant keeps one paused game; all of them together keep at most `max_paused`
+        # (the longest waiting ends first).
+        for other in list(self.paused.values()):
+            if other is not session and other.participant_id == session.participant_id:
+                self._abandon(other, "replaced")
+        while self.max_paused is not None and len(self.paused) > self.max_paused:
+            self._abandon(next(iter(self.paused.values())), "evicted")
 
-    def _abandon(self, session: PlaySession) -> None:
-        self._abandon_timers.pop(session.episode_id, None)
-        task = asyncio.create_task(session.end(EpisodeStatus.ABANDONED, "disconnect"))
+    def _abandon(self, session: PlaySession, ended_by: str = "disconnect") -> None:
+        timer = self._abandon_timers.pop(session.episode_id, None)
+        if timer is not None:
+            timer.cancel()
+        self.paused.pop(session.episode_id, None)
+        task = asyncio.create_task(session.end(EpisodeStatus.ABANDONED, ended_by))
         self._background.add(task)
         task.add_done_callback(self._background.discard)
 
@@ -155,6 +222,7 @@ class PlayHub:
         timer = self._abandon_timers.pop(episode_id, None)
         if timer is not None:
             timer.cancel()
+        self.paused.pop(episode_id, None)
         session.attach(stream)
         session.record_event("reconnect")
         # A fresh page starts visible; if it is hidden it says so with `visibility`.
@@ -163,10 +231,30 @@ class PlayHub:
         session.announce_resume()
         return session
 
+    async def watch_recorder(self, every_s: float = 1.0) -> None:
+        """Tell every player once when recording stalls (`recording_stalled`, non-fatal: the
+        game goes on, its steps wait in memory), and again after it recovered and stalled anew.
+        Runs until cancelled."""
+        told = False
+        while True:
+            await asyncio.sleep(every_s)
+            reason = self.recording_stalled()
+            if reason is not None and not told:
+                message = protocol.error_message(
+                    "recording_stalled",
+                    f"your game cannot be saved right now ({reason}); it is kept and saved "
+                    "when the server recovers",
+                )
+                for session in list(self.sessions.values()):
+                    if session.stream is not None and session.participant_id is not None:
+                        session.stream.send_json(message)
+            told = reason is not None
+
     async def shutdown(self) -> None:
         for timer in self._abandon_timers.values():
             timer.cancel()
         self._abandon_timers.clear()
+        self.paused.clear()
         for session in list(self.sessions.values()):
             await session.end(EpisodeStatus.INTERRUPTED, "shutdown")
 
@@ -282,6 +370,7 @@ class _Conversation:
                     "consent_required",
                     "create a participant with consent (POST /api/participants) before playing",
                 )
+            await self.hub.admit(self.player.participant_id)
             session = self.hub.create_session(
                 self.spec,
                 HumanActor(self.spec),
@@ -327,6 +416,7 @@ class _WatchConversation(_Conversation):
     async def _dispatch(self, message: protocol.ClientMessage) -> None:
         if isinstance(message, protocol.WatchMessage | protocol.ReplayMessage):
             self._ensure_idle()
+            await self.hub.admit(None)
             actor, seed = await self.opener(message)
             session = self.hub.create_session(self.spec, actor, seed=seed, sink=DiscardSink())
             self.session = session

@@ -83,6 +83,7 @@ class Recorder:
         session_factory: sessionmaker[Session],
         server_instance: str,
         flush_interval_s: float = FLUSH_INTERVAL_S,
+        stall_after_s: float = 10.0,
     ) -> None:
         self.session_factory = session_factory
         self.server_instance = server_instance
@@ -94,6 +95,9 @@ class Recorder:
         self._stopping = threading.Event()
         self._sweep_orphans_first = False
         self.steps_written = 0
+        self.stall_after_s = stall_after_s
+        self._failing_since: float | None = None
+        self._last_error = ""
 
     # -- EpisodeSink ----------------------------------------------------------------------------
 
@@ -108,6 +112,20 @@ class Recorder:
 
     def finish_episode(self, end: EpisodeEnd) -> None:
         self._put(end)
+
+    # -- health ---------------------------------------------------------------------------------
+
+    def stalled(self) -> str | None:
+        """Why the recorder is stalled (its writes have failed for `stall_after_s`), else None."""
+        since = self._failing_since
+        if since is None or time.monotonic() - since < self.stall_after_s:
+            return None
+        return f"writes failing for {time.monotonic() - since:.0f} s: {self._last_error}"
+
+    @property
+    def queued(self) -> int:
+        """Operations waiting to be written."""
+        return self._queue.qsize()
 
     # -- the writer thread ----------------------------------------------------------------------
 
@@ -187,8 +205,10 @@ class Recorder:
     def _write_with_retries(self, batch: Sequence[_Operation]) -> None:
         """Write a batch; wait out a database outage; isolate an episode whose rows are refused.
 
-        While the database is unreachable (`OperationalError`) the batch is retried with a
-        growing pause and new steps queue up in memory: nothing is dropped. Any other error is
+        While the database is unreachable or refuses writes (`OperationalError`: an outage,
+        a full disk) the batch is retried with a growing pause and new steps queue up in memory:
+        nothing is dropped; after `stall_after_s` of failures `stalled()` says why (`/healthz`
+        answers 503, participants' new games are refused, players are told). Any other error is
         a problem of some episode's rows (say, a participant deleted meanwhile): each episode's
         operations are then written on their own, and only a failing episode's are dropped.
         """
@@ -196,10 +216,16 @@ class Recorder:
         while True:
             try:
                 self._write(batch)
+                self._failing_since = None
                 return
-            except OperationalError:
+            except OperationalError as error:
                 attempt += 1
-                log.warning("database unreachable, recorder retrying (attempt %d)", attempt)
+                if self._failing_since is None:
+                    self._failing_since = time.monotonic()
+                self._last_error = str(error.orig)[:200] if error.orig else str(error)[:200]
+                log.warning(
+                    "recorder cannot write (attempt %d), retrying: %s", attempt, self._last_error
+                )
                 time.sleep(min(0.2 * attempt, MAX_RETRY_PAUSE_S))
             except Exception:
                 log.exception("recorder batch refused; writing episode by episode")
@@ -336,7 +362,9 @@ def interrupt_orphaned_episodes(
         return len(orphans)
 
 
-def start_recorder(session_factory: sessionmaker[Session], server_instance: str) -> Recorder:
+def start_recorder(
+    session_factory: sessionmaker[Session], server_instance: str, stall_after_s: float = 10.0
+) -> Recorder:
     """The started recorder of a web server process (call `stop()` at shutdown).
 
     Episodes of dead processes become `interrupted` first; while the database is unreachable
@@ -350,6 +378,6 @@ def start_recorder(session_factory: sessionmaker[Session], server_instance: str)
             "database unreachable at start-up; orphaned episodes are marked when it returns"
         )
         database_was_down = True
-    recorder = Recorder(session_factory, server_instance)
+    recorder = Recorder(session_factory, server_instance, stall_after_s=stall_after_s)
     recorder.start(sweep_orphans_first=database_was_down)
     return recorder

@@ -21,6 +21,8 @@ unauthenticated are the ones marked `PUBLIC`.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -55,10 +57,17 @@ health_router = APIRouter(dependencies=[PUBLIC])
 
 @health_router.get("/healthz")
 def healthz(request: Request) -> JSONResponse:
-    """`{"status":"ok","db":"ok"}`, or 503 with `"db":"down"` while the database is unreachable."""
-    if database_is_up(request.app.state.engine):
-        return JSONResponse({"status": "ok", "db": "ok"})
-    return JSONResponse({"status": "unavailable", "db": "down"}, status_code=503)
+    """`{"status":"ok","db":"ok"}`; 503 with `"db":"down"` while the database is unreachable,
+    or with `"recorder":"stalled"` and its `"reason"` while the recorder's writes fail (a full
+    disk: the database answers, but refuses every write)."""
+    body: dict[str, str] = {"status": "ok", "db": "ok"}
+    recorder = getattr(request.app.state, "recorder", None)
+    stalled = recorder.stalled() if recorder is not None else None
+    if stalled is not None:
+        body.update(status="unavailable", recorder="stalled", reason=stalled)
+    if not database_is_up(request.app.state.engine):
+        body.update(status="unavailable", db="down")
+    return JSONResponse(body, status_code=200 if body["status"] == "ok" else 503)
 
 
 class HumanLikeApp(FastAPI):
@@ -91,12 +100,27 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        recorder = start_recorder(session_factory, instance_id)
-        hub = PlayHub(recorder, GAMES, resume_timeout_s=settings.play_resume_timeout_s)
+        recorder = start_recorder(
+            session_factory, instance_id, stall_after_s=settings.recorder_stall_s
+        )
+        hub = PlayHub(
+            recorder,
+            GAMES,
+            resume_timeout_s=settings.play_resume_timeout_s,
+            max_games=settings.play_max_games,
+            games_per_participant=settings.play_games_per_participant,
+            max_paused=settings.play_max_paused,
+            recording_stalled=recorder.stalled,
+        )
         app.state.play_hub = hub
+        app.state.recorder = recorder
+        watcher = asyncio.create_task(hub.watch_recorder())
         try:
             yield
         finally:
+            watcher.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await watcher
             await hub.shutdown()
             recorder.stop()
         engine.dispose()
