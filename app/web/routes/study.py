@@ -13,7 +13,9 @@ Identity: the participant cookie (the session's `participant_id`, as on the play
 - `POST /api/s/{slug}/answers` → 201 `{"next", "completion"}`; 409 `already_answered`, 404
   `no_such_item`, 422 for a bad body.
 
-Nothing here names a clip's source: items and clips are opaque random tokens.
+Nothing here names a clip's source: items and clips are opaque random tokens. The clip route
+(`app.web.routes.clips`) serves a participant the clips of their own assignment only
+(`assigned_clip`, registered with it).
 """
 
 from __future__ import annotations
@@ -26,17 +28,19 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.models import Assignment, Participant, Study, StudyStatus
+from app.models import Assignment, Clip, Participant, Study, StudyStatus
 from app.study.assignments import (
     AnswerBody,
     JoinRequest,
     answer_item,
     assignment_view,
     join_study,
+    may_see_clip,
 )
 from app.study.studies import StudyError
 from app.web.deps import PUBLIC, SessionDep, SettingsDep
 from app.web.errors import ApiError
+from app.web.routes.clips import register_clip_access
 from app.web.security import hash_token, new_token
 from app.web.templating import render
 
@@ -76,6 +80,13 @@ def caller(request: Request, session: Session) -> Participant | None:
         )
     participant_id = request.session.get("participant_id")
     return session.get(Participant, participant_id) if participant_id else None
+
+
+@register_clip_access
+def assigned_clip(request: Request, session: Session, clip: Clip) -> bool:
+    """The clip route's participant check: the caller's assignment in the clip's study holds it."""
+    participant = caller(request, session)
+    return participant is not None and may_see_clip(session, participant.id, clip)
 
 
 def study_or_404(session: Session, slug: str) -> Study:

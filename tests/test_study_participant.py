@@ -1,0 +1,201 @@
+"""Studies on the participant side: join, resume, the balanced seeded order, answers, clips."""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import Engine, select
+
+from app.db import make_session_factory
+from app.models import Assignment, Clip, StudySource
+from app.settings import Settings
+from app.study.assignments import build_order
+from app.study.studies import clips_by_source, get_study
+from tests.study_support import add_clips, add_policy, study_body
+
+SLUG = "apple-pilot"
+
+
+def open_study(staff: Any, engine: Engine, settings: Settings, **overrides: Any) -> None:
+    policy = add_policy(engine)
+    response = staff.post("/api/studies", json=study_body(policy, **overrides))
+    assert response.status_code == 201, response.text
+    add_clips(engine, overrides.get("slug", SLUG), settings.artifacts_dir)
+    assert staff.post(f"/api/studies/{overrides.get('slug', SLUG)}/open").status_code == 200
+
+
+@pytest.fixture
+def staff(client: Any, experimenter_user: Any, login: Any) -> Any:
+    login(client, experimenter_user)
+    return client
+
+
+def participant(staff: Any) -> TestClient:
+    return TestClient(staff.app)
+
+
+def join(person: TestClient, slug: str = SLUG, **fields: Any) -> Any:
+    return person.post(f"/api/s/{slug}/join", json={"consent": True, **fields})
+
+
+def test_join_resume_and_refusals(staff: Any, migrated_engine: Engine, settings: Settings) -> None:
+    person = participant(staff)
+    assert join(person, "nope").json()["error"]["code"] == "no_such_study"
+    policy = add_policy(migrated_engine)
+    staff.post("/api/studies", json=study_body(policy))
+    assert join(person).status_code == 404  # a draft is not there yet
+    add_clips(migrated_engine, SLUG, settings.artifacts_dir)
+    staff.post(f"/api/studies/{SLUG}/open")
+    refused = person.post(f"/api/s/{SLUG}/join", json={"consent": False})
+    assert refused.status_code == 400 and refused.json()["error"]["code"] == "consent_required"
+    assert person.post(f"/api/s/{SLUG}/join", json={"consent": "yes"}).status_code == 422
+    first = join(person, prolific_pid="P1", study_id="S", session_id="X")
+    assert first.status_code == 201, first.text
+    body = first.json()
+    assignment = body["assignment"]
+    assert body["token"] and set(assignment) == {
+        "assignment", "practice", "question", "answers", "items", "next", "completion",
+    }  # fmt: skip
+    assert assignment["answers"] == ["human", "machine"] and assignment["next"] == 0
+    assert len(assignment["items"]) == 6 and assignment["completion"] is None
+    for item in assignment["items"]:
+        assert item["answered"] is False and len(item["clips"]) == 1
+        assert item["clips"][0].startswith("/clips/") and item["clips"][0].endswith(".mp4")
+    again = join(person)
+    assert again.status_code == 200
+    assert again.json()["assignment"]["assignment"] == assignment["assignment"]
+    # The token alone (no cookie) is the same participant.
+    bearer = TestClient(staff.app, headers={"Authorization": f"Bearer {again.json()['token']}"})
+    assert bearer.get(f"/api/s/{SLUG}/assignment").json()["assignment"] == assignment["assignment"]
+    # The same Prolific id on another device resumes.
+    other_device = participant(staff)
+    resumed = join(other_device, prolific_pid="P1")
+    assert resumed.status_code == 200
+    assert resumed.json()["assignment"]["assignment"] == assignment["assignment"]
+    stranger = participant(staff)
+    assert stranger.get(f"/api/s/{SLUG}/assignment").json()["error"]["code"] == "no_assignment"
+
+
+def test_answers_once_in_order_and_complete(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    open_study(staff, migrated_engine, settings)
+    person, other = participant(staff), participant(staff)
+    items = join(person, prolific_pid="P1").json()["assignment"]["items"]
+    others = join(other).json()["assignment"]["items"]
+    url = f"/api/s/{SLUG}/answers"
+    first = {"item": items[0]["item"], "answer": "human", "comment": "smooth", "response_ms": 900}
+    answered = person.post(url, json={**first, "watched_ms": 15000})
+    assert answered.status_code == 201 and answered.json() == {"next": 1, "completion": None}
+    twice = person.post(url, json=first)
+    assert twice.status_code == 409 and twice.json()["error"]["code"] == "already_answered"
+    foreign = person.post(url, json={"item": others[0]["item"], "answer": "human"})
+    unknown = person.post(url, json={"item": "no-such-token", "answer": "human"})
+    assert foreign.status_code == unknown.status_code == 404
+    assert foreign.json() == unknown.json()
+    assert foreign.json()["error"]["code"] == "no_such_item"
+    long = {"item": items[1]["item"], "answer": "human", "comment": "x" * 2001}
+    assert person.post(url, json=long).status_code == 422
+    assert person.post(url, json={"item": items[1]["item"], "answer": "maybe"}).status_code == 422
+    for item in items[1:]:
+        outcome = person.post(url, json={"item": item["item"], "answer": "machine"}).json()
+    assert outcome["next"] == 6
+    assert outcome["completion"] == {
+        "code": "C0DE42",
+        "redirect": "https://app.prolific.com/submissions/complete?cc=C0DE42",
+    }
+    view = person.get(f"/api/s/{SLUG}/assignment").json()
+    assert all(item["answered"] for item in view["items"]) and view["completion"]
+    # A Prolific id that completed the study is refused on another device.
+    refused = join(participant(staff), prolific_pid="P1")
+    assert refused.status_code == 409 and refused.json()["error"]["code"] == "already_completed"
+
+
+def test_full_and_closed_studies_refuse_newcomers(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    open_study(staff, migrated_engine, settings, target_participants=1)
+    person = participant(staff)
+    assert join(person).status_code == 201
+    full = join(participant(staff))
+    assert full.status_code == 409 and full.json()["error"]["code"] == "study_full"
+    staff.post(f"/api/studies/{SLUG}/close")
+    closed = join(participant(staff))
+    assert closed.status_code == 409 and closed.json()["error"]["code"] == "study_not_open"
+    assert join(person).status_code == 200  # one's own assignment stays readable
+
+
+def test_clips_are_served_only_to_their_participant_and_staff(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    open_study(staff, migrated_engine, settings, items_per_source=1)
+    person, other = participant(staff), participant(staff)
+    mine = join(person).json()["assignment"]["items"][0]["clips"][0]
+    join(other)
+    assert person.get(mine).status_code == 200
+    partial = person.get(mine, headers={"Range": "bytes=0-99"})
+    assert partial.status_code == 206 and len(partial.content) == 100
+    assert staff.get(mine).status_code == 200
+    assert participant(staff).get(mine).status_code == 404
+    with make_session_factory(migrated_engine)() as session:
+        order = session.scalars(select(Assignment.order)).all()
+        tokens = dict(session.execute(select(Clip.id, Clip.token)).all())
+    person_clips = {tokens[clip] for entry in order[0] for clip in entry["clips"]}
+    foreign = [token for token in tokens.values() if token not in person_clips]
+    assert foreign, "every clip is in the first assignment"
+    assert person.get(f"/clips/{foreign[0]}.mp4").status_code == 404
+
+
+def test_orders_are_balanced_seeded_and_rotate_clips(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    open_study(staff, migrated_engine, settings, items_per_source=1)
+    with make_session_factory(migrated_engine)() as session:
+        study = get_study(session, SLUG)
+        clips = clips_by_source(session, study)
+        source_of = {clip.id: clip.source_id for group in clips.values() for clip in group}
+        used: Counter[int] = Counter()
+        for number in range(8):
+            order = build_order(study, clips, number, seed=1234 + number)
+            assert Counter(source_of[entry["clips"][0]] for entry in order) == {
+                source.id: 1 for source in study.sources
+            }
+            used.update(entry["clips"][0] for entry in order)
+            again = build_order(study, clips, number, seed=1234 + number)
+            assert [e["clips"] for e in again] == [e["clips"] for e in order]
+            tokens = [entry["item"] for entry in order]
+            assert len(set(tokens)) == len(tokens) and all(len(t) >= 20 for t in tokens)
+        assert set(used.values()) == {4}  # each of the 6 clips shown to 4 of 8 participants
+        # Balanced positions: over many participants each source is first about equally often.
+        firsts = Counter(
+            source_of[build_order(study, clips, n, seed=n)[0]["clips"][0]] for n in range(300)
+        )
+        assert min(firsts.values()) > 60
+
+
+def test_paired_study_items_hold_a_human_and_a_machine_clip(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    open_study(staff, migrated_engine, settings, design="paired")
+    person = participant(staff)
+    assignment = join(person).json()["assignment"]
+    assert assignment["answers"] == ["left", "right"]
+    assert len(assignment["items"]) == 4 and all(len(i["clips"]) == 2 for i in assignment["items"])
+    with make_session_factory(migrated_engine)() as session:
+        order = session.scalars(select(Assignment.order)).one()
+        kinds = dict(
+            session.execute(
+                select(Clip.id, StudySource.source).join(
+                    StudySource, Clip.source_id == StudySource.id
+                )
+            ).all()
+        )
+    for entry in order:
+        assert sorted(kinds[c].value for c in entry["clips"]).count("human") == 1
+    answer = person.post(
+        f"/api/s/{SLUG}/answers", json={"item": assignment["items"][0]["item"], "answer": "left"}
+    )
+    assert answer.status_code == 201
