@@ -12,8 +12,8 @@
   numbers of ratings (Fleiss' P_i per item, averaged over items rated at least twice).
 - `participants_for_power(p1, p2, items_per_participant)`: how many participants tell two
   judged-human rates apart at α = 0.05 two-sided and 80 % power (Cohen's h, normal
-  approximation, `statsmodels.stats.power.NormalIndPower`), each giving that many answers per
-  source.
+  approximation n = ((z₀.₉₇₅ + z₀.₈) / h)² per group, twice that for two samples), each
+  giving that many answers per source.
 - `score_summary(scores)`: Max, Min, Average, Std (population std, as `agents.evaluate`).
 """
 
@@ -93,7 +93,6 @@ def participants_for_power(
 ) -> int | None:
     """Participants (answers per source: `items_per_participant`) to tell p1 from p2: two
     samples of that size, or (`one_sample`) one sample against the fixed rate p2."""
-    from statsmodels.stats.power import NormalIndPower
     from statsmodels.stats.proportion import proportion_effectsize
 
     if any(math.isnan(p) for p in (p1, p2)) or p1 == p2 or items_per_participant < 1:
@@ -101,9 +100,8 @@ def participants_for_power(
     effect = abs(float(proportion_effectsize(p1, p2)))
     if effect == 0:
         return None
-    answers = NormalIndPower().solve_power(
-        effect_size=effect, alpha=alpha, power=power, ratio=0 if one_sample else 1
-    )
+    z = float(stats.norm.ppf(1 - alpha / 2) + stats.norm.ppf(power))
+    answers = (z / effect) ** 2 * (1 if one_sample else 2)
     return math.ceil(float(answers) / items_per_participant)
 
 
