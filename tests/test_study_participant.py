@@ -199,3 +199,18 @@ def test_paired_study_items_hold_a_human_and_a_machine_clip(
         f"/api/s/{SLUG}/answers", json={"item": assignment["items"][0]["item"], "answer": "left"}
     )
     assert answer.status_code == 201
+
+
+def test_the_study_page_captures_recruiting_ids_and_names_no_source(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    open_study(staff, migrated_engine, settings)
+    person = participant(staff)
+    page = person.get(f"/s/{SLUG}?PROLIFIC_PID=abc123&STUDY_ID=s1&SESSION_ID=x9")
+    assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+    html = page.text
+    assert 'data-id-prolific-pid="abc123"' in html and 'data-id-session-id="x9"' in html
+    assert '<script src="/static/study.js"' in html and "<script>" not in html
+    for secret in ("DQN", "Scripted", "optimal", "policy"):
+        assert secret not in html
+    assert person.get("/s/nope").status_code == 404

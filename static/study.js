@@ -1,0 +1,192 @@
+// The study page: consent, instructions, the items one at a time, the completion code.
+// Every clip is fetched whole (fetch -> Blob -> object URL) before it plays, muted, inline,
+// without controls; the answer buttons come on when it has ended. H / M (or ← / →) answer.
+"use strict";
+(function () {
+  const root = document.getElementById("study");
+  if (!root) return;
+  const slug = root.dataset.slug;
+  const api = "/api/s/" + encodeURIComponent(slug);
+  const $ = (id) => document.getElementById(id);
+  const show = (id) => {
+    for (const step of ["step-consent", "step-instructions", "step-item", "step-done"]) {
+      $(step).hidden = step !== id;
+    }
+  };
+  let assignment = null;
+  let endedAt = null;
+  let startedAt = null;
+  let busy = false;
+
+  async function call(method, path, body) {
+    const response = await fetch(api + path, {
+      method,
+      credentials: "same-origin",
+      headers: body ? { "Content-Type": "application/json" } : {},
+      body: body ? JSON.stringify(body) : undefined,
+    });
+    const data = await response.json().catch(() => ({}));
+    if (!response.ok) throw Object.assign(new Error(data.error ? data.error.message : "error"), { data });
+    return data;
+  }
+
+  function identifiers() {
+    const fields = {};
+    for (const [key, value] of Object.entries(root.dataset)) {
+      if (key.startsWith("id")) {
+        const name = key.slice(2).replace(/[A-Z]/g, (c) => "_" + c.toLowerCase()).replace(/^_/, "");
+        fields[name] = value;
+      }
+    }
+    return fields;
+  }
+
+  async function loadClip(url) {
+    const response = await fetch(url, { credentials: "same-origin" });
+    if (!response.ok) throw new Error("the clip did not load");
+    return URL.createObjectURL(await response.blob());
+  }
+
+  function video(src) {
+    const element = document.createElement("video");
+    element.muted = true;
+    element.playsInline = true;
+    element.setAttribute("playsinline", "");
+    element.setAttribute("muted", "");
+    element.disablePictureInPicture = true;
+    element.setAttribute("disablepictureinpicture", "");
+    element.controls = false;
+    element.preload = "auto";
+    element.src = src;
+    element.addEventListener("contextmenu", (event) => event.preventDefault());
+    return element;
+  }
+
+  async function nextItem() {
+    if (assignment.completion || assignment.next >= assignment.items.length) return finish();
+    const index = assignment.next;
+    const item = assignment.items[index];
+    show("step-item");
+    $("item-progress").textContent = "Item " + (index + 1) + " of " + assignment.items.length;
+    $("item-question").textContent = assignment.question;
+    $("item-comment").value = "";
+    $("item-error").hidden = true;
+    $("item-hint").textContent = "Loading the clip…";
+    const answers = $("item-answers");
+    answers.replaceChildren();
+    for (const answer of assignment.answers) {
+      const button = document.createElement("button");
+      button.type = "button";
+      button.dataset.answer = answer;
+      button.textContent = answer === "human" ? "Human (H)" : answer === "machine" ? "Machine (M)"
+        : answer === "left" ? "Left (←)" : "Right (→)";
+      button.disabled = true;
+      button.addEventListener("click", () => submit(item, answer));
+      answers.append(button);
+    }
+    const clips = $("item-clips");
+    clips.replaceChildren();
+    endedAt = null;
+    let sources;
+    try {
+      sources = await Promise.all(item.clips.map(loadClip));
+    } catch (error) {
+      $("item-hint").textContent = "The clip did not load; reload the page to try again.";
+      return;
+    }
+    const videos = sources.map(video);
+    clips.append(...videos);
+    let left = videos.length;
+    startedAt = performance.now();
+    for (const element of videos) {
+      element.addEventListener("ended", () => {
+        left -= 1;
+        if (left === 0) {
+          endedAt = performance.now();
+          $("item-hint").textContent = "Your answer?";
+          for (const button of answers.querySelectorAll("button")) button.disabled = false;
+        }
+      }, { once: true });
+    }
+    $("item-hint").textContent = "Watch the clip.";
+    for (const element of videos) element.play().catch(() => {});
+  }
+
+  async function submit(item, answer) {
+    if (busy || endedAt === null) return;
+    busy = true;
+    const now = performance.now();
+    try {
+      assignment.next = (await call("POST", "/answers", {
+        item: item.item,
+        answer,
+        comment: $("item-comment").value.slice(0, 2000),
+        response_ms: Math.round(now - endedAt),
+        watched_ms: Math.round(endedAt - startedAt),
+      })).next;
+      assignment = await call("GET", "/assignment");
+    } catch (error) {
+      if (error.data && error.data.error && error.data.error.code === "already_answered") {
+        assignment = await call("GET", "/assignment");
+      } else {
+        $("item-error").textContent = error.message;
+        $("item-error").hidden = false;
+        busy = false;
+        return;
+      }
+    }
+    busy = false;
+    nextItem();
+  }
+
+  function finish() {
+    show("step-done");
+    const completion = assignment.completion;
+    if (!completion) return;
+    if (completion.code) {
+      $("done-code").textContent = completion.code;
+      $("done-code-line").hidden = false;
+    }
+    if (completion.redirect) {
+      const back = $("done-back");
+      back.href = completion.redirect;
+      back.hidden = false;
+      $("done-forward").hidden = false;
+      setTimeout(() => { window.location.assign(completion.redirect); }, 5000);
+    }
+  }
+
+  document.addEventListener("keydown", (event) => {
+    if (["ArrowLeft", "ArrowRight", " ", "Home", "End"].includes(event.key) &&
+        event.target.tagName !== "TEXTAREA") event.preventDefault();
+    if ($("step-item").hidden || event.target.tagName === "TEXTAREA") return;
+    const keys = { h: "human", m: "machine", ArrowLeft: "left", ArrowRight: "right" };
+    const answer = keys[event.key.length === 1 ? event.key.toLowerCase() : event.key];
+    const button = answer && $("item-answers").querySelector('button[data-answer="' + answer + '"]');
+    if (button && !button.disabled) button.click();
+  });
+
+  const box = $("consent-box");
+  if (box) {
+    box.addEventListener("change", () => { $("consent-go").disabled = !box.checked; });
+    $("consent-go").addEventListener("click", async () => {
+      try {
+        assignment = (await call("POST", "/join", { consent: true, ...identifiers() })).assignment;
+      } catch (error) {
+        $("consent-error").textContent = error.message;
+        $("consent-error").hidden = false;
+        return;
+      }
+      if (assignment.next > 0 || assignment.completion) nextItem();
+      else show("step-instructions");
+    });
+  }
+  $("instructions-go").addEventListener("click", () => nextItem());
+
+  // A reload resumes: a participant who has joined goes straight back to their next item.
+  call("GET", "/assignment").then((data) => {
+    assignment = data;
+    if (data.next > 0 || data.completion) nextItem();
+    else show("step-instructions");
+  }).catch(() => {});
+})();
