@@ -155,6 +155,37 @@ def _slope_after_training(weight: float) -> float:
     return gradient.norm(dim=-1).mean().item()
 
 
+def test_gradient_penalty_is_taken_on_the_segments_between_policy_and_demonstrators() -> None:
+    # A discriminator with a hidden layer: its gradient differs from point to point, so the
+    # penalty tells where it was taken (a linear one has one gradient everywhere).
+    discriminator = _discriminator(3)
+    policy, teacher, human = _pairs(16, 0.8, 1), _pairs(16, -0.8, 2), _pairs(16, 0.0, 3)
+    alpha = 0.3
+    got = gradient_penalty(
+        discriminator, policy, teacher, human, alpha, torch.Generator().manual_seed(5)
+    )
+    draws = torch.Generator().manual_seed(5)
+    expected = torch.zeros(())
+    policy_features = discriminator.features(policy)
+    for weight, source in ((alpha, teacher), (1.0 - alpha, human)):
+        mix = torch.rand((16, 1), generator=draws)
+        points = mix * policy_features + (1.0 - mix) * discriminator.features(source)
+        points = points.detach().requires_grad_(True)
+        (gradient,) = torch.autograd.grad(discriminator.logits_of_features(points).sum(), points)
+        expected = expected + weight * (gradient.norm(dim=-1) - 1.0).square().mean()
+    torch.testing.assert_close(got, expected)
+    # The points are drawn from the generator given, not from torch's global one.
+    torch.manual_seed(0)
+    again = gradient_penalty(
+        discriminator, policy, teacher, human, alpha, torch.Generator().manual_seed(5)
+    )
+    torch.testing.assert_close(again, got)
+    other = gradient_penalty(
+        discriminator, policy, teacher, human, alpha, torch.Generator().manual_seed(6)
+    )
+    assert not torch.allclose(other, got)
+
+
 def test_gradient_penalty_keeps_a_separating_discriminator_smooth() -> None:
     unpenalised, penalised = _slope_after_training(0.0), _slope_after_training(10.0)
     assert unpenalised > 3.0  # free to sharpen into a step between the two sources
