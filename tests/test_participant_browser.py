@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from sqlalchemy import create_engine, text
+from sqlalchemy import text
 
 from tests.conftest import LiveServer
 
@@ -93,7 +93,7 @@ def test_every_game_keeps_its_aspect_ratio_on_any_window(
 
 
 def recorded(server: LiveServer) -> tuple[list[Any], list[int], list[str]]:
-    engine = create_engine(f"sqlite:///{server.data_dir / 'humanlike.db'}")
+    engine = server.engine()
     try:
         with engine.connect() as connection:
             episodes = list(connection.execute(text("SELECT id, status, steps FROM episodes")))
