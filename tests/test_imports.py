@@ -20,6 +20,10 @@ PROJECT_ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("app", "agents", "games")
 IMPORT_TIMEOUT_S = 120
 
+# The module-scoped fixture imports every module (each under IMPORT_TIMEOUT_S) inside the first
+# test that asks for it: that test's budget is the whole walk's, larger than the suite default.
+pytestmark = pytest.mark.timeout(900)
+
 
 def module_names() -> list[str]:
     names = []
