@@ -37,6 +37,9 @@ class EpisodeStart:
     """The reset observation (observation 0 of N+1): its dtype and shape hold for the episode."""
     started_at: float
     policy_id: int | None = None
+    assignment_id: int | None = None
+    """A study assignment whose practice game this is: the episode is flagged `"practice":
+    true` and becomes the assignment's `played_episode_id`."""
 
 
 @dataclass(frozen=True)

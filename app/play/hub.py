@@ -46,6 +46,11 @@ class Player:
     consented: bool
 
 
+PracticeLookup = Callable[[int, str, str], Awaitable[int]]
+"""`(participant_id, assignment token, game) -> assignment id`: the assignment of a `start`
+message's `assignment` field, which must be the participant's own, of a study with practice in
+this game; raises `protocol.ProtocolError` (`unknown_assignment`, `wrong_game`) otherwise."""
+
 WatchRequest = protocol.WatchMessage | protocol.ReplayMessage
 WatchOpener = Callable[[WatchRequest], Awaitable[tuple[Actor, int | None]]]
 """Turns a `watch` or `replay` message into the actor and seed of the episode to show; raises
@@ -82,6 +87,7 @@ class PlayHub:
         games_per_participant: int | None = None,
         max_paused: int | None = None,
         recording_stalled: Callable[[], str | None] = lambda: None,
+        practice_lookup: PracticeLookup | None = None,
     ) -> None:
         self.sink = sink
         self.games = games
@@ -90,6 +96,7 @@ class PlayHub:
         self.games_per_participant = games_per_participant
         self.max_paused = max_paused
         self.recording_stalled = recording_stalled
+        self.practice_lookup = practice_lookup
         self.sessions: dict[str, PlaySession] = {}
         self.paused: dict[str, PlaySession] = {}
         """Sessions whose socket dropped, waiting for a resume, the longest waiting first."""
@@ -142,6 +149,7 @@ class PlayHub:
         *,
         seed: int | None = None,
         participant_id: int | None = None,
+        assignment_id: int | None = None,
         clock: Clock | None = None,
         sink: EpisodeSink | None = None,
     ) -> PlaySession:
@@ -152,6 +160,7 @@ class PlayHub:
             sink if sink is not None else self.sink,
             seed=seed,
             participant_id=participant_id,
+            assignment_id=assignment_id,
             clock=clock,
             on_end=self._forget,
         )
@@ -370,12 +379,22 @@ class _Conversation:
                     "consent_required",
                     "create a participant with consent (POST /api/participants) before playing",
                 )
+            assignment_id = None
+            if message.assignment is not None:
+                if self.hub.practice_lookup is None:
+                    raise protocol.ProtocolError(
+                        "unknown_assignment", "this server plays no study practice games"
+                    )
+                assignment_id = await self.hub.practice_lookup(
+                    self.player.participant_id, message.assignment, self.spec.name
+                )
             await self.hub.admit(self.player.participant_id)
             session = self.hub.create_session(
                 self.spec,
                 HumanActor(self.spec),
                 seed=message.seed,
                 participant_id=self.player.participant_id,
+                assignment_id=assignment_id,
             )
             self.session = session
             session.attach(self.stream)

@@ -6,7 +6,8 @@ docs/protocol.md documents the same contract for client authors.
 
 Client → server messages are JSON text of at most `MAX_MESSAGE_BYTES`:
 
-- `{"type": "start", "seed": null}`
+- `{"type": "start", "seed": null}`; `"assignment": "<opaque>"` (a v1 extension, optional) plays
+  a study's practice game for that assignment of the caller's
 - `{"type": "input", "id": 17, "keys": ["ArrowUp"], "axes": null, "seen": 1234}`
 - `{"type": "ack", "seq": 1234}`
 - `{"type": "resume", "episode": "<id>"}`
@@ -66,6 +67,9 @@ class _Message(BaseModel):
 class StartMessage(_Message):
     type: Literal["start"]
     seed: Uint32 | None = None
+    assignment: Annotated[str, Field(min_length=1, max_length=64)] | None = None
+    """Extension of v1: the opaque token of a study assignment of the caller's whose practice
+    game this is (recorded as a practice human demo linked to it); absent: a plain game."""
 
 
 class InputMessage(_Message):

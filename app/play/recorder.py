@@ -34,7 +34,7 @@ from sqlalchemy import Table, insert, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.models import Episode, EpisodeEvent, EpisodeSource, EpisodeStatus, Step
+from app.models import Assignment, Episode, EpisodeEvent, EpisodeSource, EpisodeStatus, Step
 from app.play.episode import EpisodeEnd, EpisodeStart, StepRecord
 from games import GAMES
 
@@ -47,6 +47,7 @@ MAX_RETRY_PAUSE_S = 2.0
 # FromClause; these are Tables).
 _STEPS = cast(Table, Step.__table__)
 _EPISODES = cast(Table, Episode.__table__)
+_ASSIGNMENTS = cast(Table, Assignment.__table__)
 
 
 @dataclass(frozen=True)
@@ -265,12 +266,20 @@ class Recorder:
                         observation_dtype=observation.dtype.str,
                         observation_shape=list(observation.shape),
                         started_at=_timestamp(start.started_at),
-                        flags={"source_name": start.source_name} if start.source_name else {},
+                        flags=_start_flags(start),
                         server_instance=self.server_instance,
                     )
                 )
             if starts:
                 session.flush()
+            for start in starts:
+                if start.assignment_id is not None:
+                    # The practice game of a study assignment: the latest one is its practice.
+                    session.execute(
+                        update(_ASSIGNMENTS)
+                        .where(_ASSIGNMENTS.c.id == start.assignment_id)
+                        .values(played_episode_id=start.episode_id)
+                    )
             if steps:
                 # Core statements on the session's connection: the ORM's bulk insert and update
                 # paths cost several times more CPU per row, taken from the event loop's GIL.
@@ -310,6 +319,15 @@ class Recorder:
                 episode.final_observation = observation_bytes(end.final_observation)
                 episode.flags = {**(episode.flags or {}), **end.flags}
         self.steps_written += len(steps)
+
+
+def _start_flags(start: EpisodeStart) -> dict[str, Any]:
+    flags: dict[str, Any] = {}
+    if start.source_name:
+        flags["source_name"] = start.source_name
+    if start.assignment_id is not None:
+        flags["practice"] = True
+    return flags
 
 
 def _step_row(op: _Steps) -> dict[str, Any]:

@@ -88,6 +88,7 @@ class PlaySession:
         *,
         seed: int | None = None,
         participant_id: int | None = None,
+        assignment_id: int | None = None,
         clock: Clock | None = None,
         on_end: Callable[[PlaySession], Awaitable[None] | None] | None = None,
     ) -> None:
@@ -96,6 +97,8 @@ class PlaySession:
         self.sink = sink
         self.seed = seed if seed is not None else secrets.randbelow(2**31)
         self.participant_id = participant_id
+        self.assignment_id = assignment_id
+        """The study assignment whose practice game this is, if any."""
         self.clock = clock or RealTimeClock()
         self.on_end = on_end
         self.episode_id = str(uuid.uuid4())
@@ -138,6 +141,7 @@ class PlaySession:
                 observation=observation,
                 started_at=time.time(),
                 policy_id=self.actor.policy_id,
+                assignment_id=self.assignment_id,
             )
         )
         self.state = SessionState.RUNNING

@@ -44,6 +44,7 @@ from app.models import (
     StudyStatus,
     utcnow,
 )
+from app.play.protocol import ProtocolError
 from app.study.studies import StudyError, clips_by_source
 
 SINGLE_ANSWERS = ["human", "machine"]
@@ -381,3 +382,23 @@ def may_see_clip(session: Session, participant_id: int | None, clip: Clip) -> bo
         )
     )
     return any(clip.id in entry["clips"] for entry in order or [])
+
+
+def practice_assignment(session: Session, participant_id: int, token: str, game: str) -> int:
+    """The id of the caller's assignment `token` whose practice game is `game` (the play
+    `start` message's `assignment`). Refused with the play protocol's codes: `unknown_assignment`
+    (not the caller's, a study without practice or not open), `wrong_game` (another game)."""
+    row = session.execute(
+        select(Assignment.id, Study.game, Study.practice, Study.status)
+        .join(Study, Study.id == Assignment.study_id)
+        .where(Assignment.token == token, Assignment.participant_id == participant_id)
+    ).one_or_none()
+    if row is None or not row.practice or row.status != StudyStatus.OPEN:
+        raise ProtocolError(
+            "unknown_assignment", "no open study assignment of yours has a practice game"
+        )
+    if row.game != game:
+        raise ProtocolError(
+            "wrong_game", f"this practice game is {row.game}: play it on /ws/play/{row.game}"
+        )
+    return int(row.id)

@@ -32,14 +32,17 @@ from typing import cast
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from sqlalchemy.orm import Session, sessionmaker
+from starlette.concurrency import run_in_threadpool
 from starlette.middleware.sessions import SessionMiddleware
 from starlette.types import ASGIApp
 from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from app.db import database_is_up, make_engine, make_session_factory
-from app.play.hub import PlayHub
+from app.play.hub import PlayHub, PracticeLookup
 from app.play.recorder import start_recorder
 from app.settings import Settings, get_settings
+from app.study.assignments import practice_assignment
 from app.web.deps import PUBLIC
 from app.web.errors import install_error_handlers
 from app.web.limits import LARGER_BODY_ROUTES, BodyLimit, HashSlots, SlidingWindowLimiter
@@ -89,6 +92,19 @@ class HumanLikeApp(FastAPI):
         return app
 
 
+def _practice_lookup(session_factory: sessionmaker[Session]) -> PracticeLookup:
+    """The hub's check of a `start` message's study assignment (a database read, threaded)."""
+
+    def lookup(participant_id: int, token: str, game: str) -> int:
+        with session_factory() as session:
+            return practice_assignment(session, participant_id, token, game)
+
+    async def run(participant_id: int, token: str, game: str) -> int:
+        return await run_in_threadpool(lookup, participant_id, token, game)
+
+    return run
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     settings.ensure_dirs()
@@ -111,6 +127,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             games_per_participant=settings.play_games_per_participant,
             max_paused=settings.play_max_paused,
             recording_stalled=recorder.stalled,
+            practice_lookup=_practice_lookup(session_factory),
         )
         app.state.play_hub = hub
         app.state.recorder = recorder
