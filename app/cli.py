@@ -1,6 +1,7 @@
 """The `humanlike` command line.
 
     humanlike run                       migrate, create the first admin, serve + one worker
+                                        (the worker restarted when it dies)
     humanlike serve                     migrate, create the first admin, serve (no worker)
     humanlike worker [--once]           claim and run jobs until SIGTERM/SIGINT
     humanlike migrate [--revision REV]  apply the database migrations
@@ -30,10 +31,11 @@ import getpass
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from sqlalchemy import select
@@ -45,7 +47,6 @@ from app.db import migrate, open_database
 from app.jobs import commands as job_commands
 from app.models import AuditLog, Role, User
 from app.play import commands as play_commands
-from app.play.protocol import WS_MAX_SIZE
 from app.settings import Settings, SettingsError, get_settings
 from app.study import commands as study_commands
 from app.web.security import (
@@ -59,6 +60,10 @@ from app.web.security import (
 
 PASSWORD_ENV = "HUMANLIKE_USER_PASSWORD"
 STOP_TIMEOUT_S = 15.0
+PR_SET_PDEATHSIG = 1
+WORKER_RESTART_FIRST_S = 1.0
+WORKER_RESTART_MAX_S = 60.0
+WORKER_HEALTHY_AFTER_S = 60.0
 
 log = logging.getLogger("humanlike")
 
@@ -103,29 +108,63 @@ def prepare(settings: Settings) -> None:
         )
 
 
-def uvicorn_command(settings: Settings) -> list[str]:
-    return [
-        sys.executable, "-m", "uvicorn", "app.web.main:create_app", "--factory",
-        "--host", settings.host, "--port", str(settings.port),
-        "--ws-per-message-deflate", "false", "--ws-max-size", str(WS_MAX_SIZE),
-    ]  # fmt: skip
+def web_command() -> list[str]:
+    """The web service (`app.web.server`: uvicorn as `humanlike serve` runs it)."""
+    return [sys.executable, "-m", "app.web.server"]
 
 
-def worker_command() -> list[str]:
-    return [sys.executable, "-m", "app.cli", "worker"]
+def worker_command(worker_id: str | None = None) -> list[str]:
+    return [sys.executable, "-m", "app.cli", "worker", *(["--id", worker_id] if worker_id else [])]
+
+
+def die_with_parent(parent_pid: int) -> Callable[[], None]:
+    """A `preexec_fn`: the child gets SIGTERM when its parent dies, even by SIGKILL (Linux's
+    `PR_SET_PDEATHSIG`, through ctypes), so `humanlike run`'s children never outlive it. On
+    other systems it does nothing."""
+
+    def arrange() -> None:
+        if not sys.platform.startswith("linux"):
+            return
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent_pid:  # the parent died before the prctl
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return arrange
+
+
+def start_child(command: list[str]) -> subprocess.Popen[bytes]:
+    # Own process group: a terminal's Ctrl-C reaches only `humanlike run`, which stops each
+    # child exactly once (a second SIGINT would make uvicorn skip its graceful shutdown).
+    return subprocess.Popen(command, process_group=0, preexec_fn=die_with_parent(os.getpid()))
+
+
+def release_dead_worker(settings: Settings, worker_id: str) -> None:
+    """Requeue (or fail, after max_attempts) the jobs a dead worker held, at once."""
+    from app.jobs.worker import release_jobs_of
+
+    try:
+        with open_database(settings.database_url) as sessions:
+            release_jobs_of(sessions, worker_id)
+    except OperationalError as error:  # the next worker's stale check will do it
+        log.warning("could not release the jobs of worker %s: %s", worker_id, error)
 
 
 def command_run(args: argparse.Namespace) -> int:
-    """Web service and one worker as child processes; Ctrl-C or SIGTERM stops both."""
+    """The web service and one worker as child processes, supervised.
+
+    Ctrl-C or SIGTERM stops both (exit 0). If the web service exits, the worker is stopped and
+    the command exits 1. If the worker dies (killed, out of memory, a native crash inside a job)
+    the web service goes on serving: the dead worker's jobs are requeued or failed at once
+    (`release_jobs_of`, by their `max_attempts`), and a new worker starts after a pause that
+    doubles from 1 s to 60 s while workers keep dying young (under 60 s). Both children get
+    SIGTERM if this process dies, even by SIGKILL (`die_with_parent`)."""
     settings = get_settings()
     prepare(settings)
     print(f"HumanLike on http://{settings.host}:{settings.port} (Ctrl-C stops)", flush=True)
-    commands = {"web service": uvicorn_command(settings)}
-    if not args.no_worker:
-        commands["worker"] = worker_command()
-    # Own process groups: a terminal's Ctrl-C reaches only this process, which stops each child
-    # exactly once (a second SIGINT would make uvicorn skip its graceful shutdown).
-    children = {name: subprocess.Popen(cmd, process_group=0) for name, cmd in commands.items()}
+    web = start_child(web_command())
     stop_requested = False
 
     def request_stop(_signum: int, _frame: Any) -> None:
@@ -134,15 +173,44 @@ def command_run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
-    while not stop_requested and all(child.poll() is None for child in children.values()):
+    worker: subprocess.Popen[bytes] | None = None
+    worker_id = ""
+    generation = 0
+    worker_started_at = 0.0
+    restart_at: float | None = None if args.no_worker else 0.0
+    delay = 0.0
+    while not stop_requested and web.poll() is None:
+        now = time.monotonic()
+        if worker is not None and worker.poll() is not None:
+            lived_s = now - worker_started_at
+            delay = (
+                WORKER_RESTART_FIRST_S
+                if lived_s >= WORKER_HEALTHY_AFTER_S or delay == 0.0
+                else min(delay * 2, WORKER_RESTART_MAX_S)
+            )
+            print(
+                f"humanlike: the worker exited with status {worker.returncode} after "
+                f"{lived_s:.0f} s; a new one starts in {delay:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+            release_dead_worker(settings, worker_id)
+            worker, restart_at = None, now + delay
+        if worker is None and restart_at is not None and now >= restart_at:
+            generation += 1
+            worker_id = f"{socket.gethostname()}:run{os.getpid()}:{generation}"
+            worker, worker_started_at, restart_at = (
+                start_child(worker_command(worker_id)),
+                now,
+                None,
+            )
         time.sleep(0.2)
-    exited = {name: code for name, child in children.items() if (code := child.poll()) is not None}
-    stop_children(list(children.values()))
+    web_status = web.poll()
+    stop_children([child for child in (web, worker) if child is not None])
     if stop_requested:
         print("HumanLike stopped.", flush=True)
         return 0
-    for name, returncode in exited.items():
-        print(f"humanlike: the {name} exited with status {returncode}", file=sys.stderr)
+    print(f"humanlike: the web service exited with status {web_status}", file=sys.stderr)
     return 1
 
 
@@ -161,18 +229,11 @@ def stop_children(children: Sequence[subprocess.Popen[Any]]) -> None:
 
 
 def command_serve(args: argparse.Namespace) -> int:
-    import uvicorn
+    from app.web.server import serve
 
     settings = get_settings()
     prepare(settings)
-    uvicorn.run(
-        "app.web.main:create_app",
-        factory=True,
-        host=settings.host,
-        port=settings.port,
-        ws_per_message_deflate=False,
-        ws_max_size=WS_MAX_SIZE,
-    )
+    serve(settings)
     return 0
 
 

@@ -225,9 +225,9 @@ def test_run_serves_with_a_worker_and_ctrl_c_stops_both(tmp_path: Path) -> None:
         wait_until_healthy(base_url, process)
         children = psutil.Process(process.pid).children()
         command_lines = [" ".join(child.cmdline()) for child in children]
-        assert any(
-            "uvicorn" in line and "--ws-per-message-deflate false" in line for line in command_lines
-        )
+        # The web child is uvicorn as app.web.server configures it (deflate off: see
+        # tests/test_abuse_server.py).
+        assert any("-m app.web.server" in line for line in command_lines)
         assert any("app.cli worker" in line for line in command_lines)
         assert (tmp_path / "data" / "humanlike.db").exists()
         assert (tmp_path / "data" / "artifacts").is_dir()

@@ -19,6 +19,9 @@
    Every final write is conditional on this worker still owning the job, so a worker that was
    presumed dead and requeued cannot overwrite its successor's work.
 
+`release_jobs_of(worker_id)` is for a supervisor that saw its worker die (`humanlike run`): the
+dead worker's running jobs are requeued (or failed after `max_attempts`) at once.
+
 SIGTERM or SIGINT stops the loop: the running job is asked to stop (`should_stop()`), is put back
 in the queue for another worker, and the process exits. While the database is unreachable the
 loop logs and retries.
@@ -325,3 +328,34 @@ class Worker:
 
         signal.signal(signal.SIGTERM, stop)
         signal.signal(signal.SIGINT, stop)
+
+
+def release_jobs_of(session_factory: sessionmaker[Session], worker_id: str) -> tuple[int, int]:
+    """The worker `worker_id` is known dead (its process was killed or crashed: out of memory,
+    a native crash): its running jobs go back to the queue at once, instead of after
+    `HUMANLIKE_WORKER_STALE_S`, or to `failed` once they have used up `max_attempts` (a job that
+    crashes its worker every time ends there). Returns (requeued, failed)."""
+    mine = (Job.status == JobStatus.RUNNING) & (Job.claimed_by == worker_id)
+    with session_factory() as session:
+        failed = _rowcount(
+            session.execute(
+                update(Job)
+                .where(mine, Job.attempts >= Job.max_attempts)
+                .values(
+                    status=JobStatus.FAILED,
+                    finished_at=utcnow(),
+                    error="its worker process died (killed or crashed) on every attempt",
+                )
+            )
+        )
+        requeued = _rowcount(
+            session.execute(
+                update(Job).where(mine).values(status=JobStatus.QUEUED, claimed_by=None)
+            )
+        )
+        session.commit()
+    if failed or requeued:
+        log.warning(
+            "worker %s died: %d of its jobs requeued, %d failed", worker_id, requeued, failed
+        )
+    return requeued, failed
