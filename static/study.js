@@ -1,6 +1,8 @@
 // The study page: consent, instructions, the items one at a time, the completion code.
 // Every clip is fetched whole (fetch -> Blob -> object URL) before it plays, muted, inline,
 // without controls; the answer buttons come on when it has ended. H / M (or ← / →) answer.
+// A study with practice shows its game after the instructions (static/practice.js, on the play
+// socket, recorded as the assignment's practice); it may be skipped, and says so on a phone.
 "use strict";
 (function () {
   const root = document.getElementById("study");
@@ -9,7 +11,7 @@
   const api = "/api/s/" + encodeURIComponent(slug);
   const $ = (id) => document.getElementById(id);
   const show = (id) => {
-    for (const step of ["step-consent", "step-instructions", "step-item", "step-done"]) {
+    for (const step of ["step-consent", "step-instructions", "step-practice", "step-item", "step-done"]) {
       $(step).hidden = step !== id;
     }
   };
@@ -181,7 +183,54 @@
       else show("step-instructions");
     });
   }
-  $("instructions-go").addEventListener("click", () => nextItem());
+  $("instructions-go").addEventListener("click", () => {
+    if (assignment && assignment.practice && !assignment.practice.done) practice();
+    else nextItem();
+  });
+
+  let practiceModule = null;
+  async function practice() {
+    show("step-practice");
+    const phone = window.matchMedia("(hover: none) and (pointer: coarse)").matches;
+    $("practice-phone").hidden = !phone;
+    $("practice-needs").hidden = phone;
+    try {
+      practiceModule = practiceModule || await import("/static/practice.js");
+    } catch (error) {
+      $("practice-status").textContent = "The practice game did not load; you can skip it.";
+      $("practice-go").hidden = true;
+    }
+  }
+
+  $("practice-go").addEventListener("click", () => {
+    if (!practiceModule) return;
+    $("practice-go").hidden = true;
+    $("practice-stage").hidden = false;
+    $("practice-status").textContent = "";
+    practiceModule.playPractice({
+      game: root.dataset.game,
+      assignment: assignment.assignment,
+      keys: (root.dataset.keys || "").split(" ").filter(Boolean),
+      gamepad: root.dataset.gamepad === "true",
+      canvas: $("practice-frame"),
+      onHud: (hud) => {
+        $("practice-score").textContent = String(hud.score);
+        $("practice-time").textContent = hud.time_left.toFixed(1);
+      },
+      onEnd: async (end) => {
+        $("practice-status").textContent = "Practice over: you scored " + end.score + ".";
+        $("practice-skip").hidden = true;
+        $("practice-next").hidden = false;
+        assignment = await call("GET", "/assignment").catch(() => assignment);
+      },
+      onError: (error) => {
+        $("practice-status").textContent = error.message;
+        $("practice-go").hidden = false;
+      },
+    });
+  });
+  $("practice-next").addEventListener("click", () => nextItem());
+  $("practice-skip").addEventListener("click", () => nextItem());
 
   // A reload resumes: a participant who has joined goes straight back to their next item.
   call("GET", "/assignment").then((data) => {

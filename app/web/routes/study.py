@@ -41,8 +41,10 @@ from app.study.studies import StudyError
 from app.web.deps import PUBLIC, SessionDep, SettingsDep
 from app.web.errors import ApiError
 from app.web.routes.clips import register_clip_access
+from app.web.routes.play import INSTRUCTIONS
 from app.web.security import hash_token, new_token
 from app.web.templating import render
+from games import GAMES
 
 router = APIRouter(dependencies=[PUBLIC])
 
@@ -112,6 +114,17 @@ def _mine(session: Session, request: Request, study: Study) -> Assignment:
     return assignment
 
 
+def _game_keys(game: str) -> list[str]:
+    """The key names the practice game's key map understands (none for an unknown game)."""
+    spec = GAMES.get(game)
+    if spec is None:
+        return []
+    try:
+        return sorted(spec.make_key_map().keys)
+    except NotImplementedError:
+        return []
+
+
 @router.get("/s/{slug}")
 def study_page(request: Request, slug: str, session: SessionDep) -> Response:
     study = study_or_404(session, slug)
@@ -128,6 +141,9 @@ def study_page(request: Request, slug: str, session: SessionDep) -> Response:
         "instructions": study.instructions,
         "practice": study.practice,
         "game": study.game,
+        "keys": _game_keys(study.game),
+        "gamepad": study.game == "racer",
+        "game_instructions": INSTRUCTIONS.get(study.game, ""),
         "identifiers": identifiers,
     }
     return render(request, "study/participant.html", context)
