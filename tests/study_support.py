@@ -112,3 +112,51 @@ def human_episode(engine: Engine, game: str = "apple") -> str:
         session.add(episode)
         session.commit()
         return episode.id
+
+
+def render_real_clips(
+    settings: Any, engine: Engine, slug: str, *, width: int = 64, height: int = 64
+) -> None:
+    """Real clips for every source of `slug` (a draft of `study_body`'s three sources, or any
+    study of Apple whose sources are human, bot or policy): `clips_per_source` bot episodes per
+    source recorded by `record_demos`, relabelled as the source's (a person's, the policy's),
+    then cut by the `render_clips` job at `width × height`."""
+    from app.jobs.submit import run_job_in_process, submit_job
+    from app.models import JobStatus
+
+    sessions = make_session_factory(engine)
+
+    def run(kind: str, **params: Any) -> dict[str, Any]:
+        with sessions() as session:
+            job = submit_job(session, kind, params)
+            session.commit()
+            job_id = job.id
+        finished = run_job_in_process(settings, job_id)
+        assert finished.status == JobStatus.SUCCEEDED, finished.error
+        return dict(finished.result or {})
+
+    with sessions() as session:
+        study = session.scalars(select(Study).where(Study.name == slug)).one()
+        plan = [
+            (source.id, source.source, source.bot_name or "humanlike", source.policy_id)
+            for source in study.sources
+        ]
+        game, count = study.game, study.clips_per_source
+    recorded: dict[int, list[str]] = {}
+    for index, (source_id, _, bot, _) in enumerate(plan):
+        result = run("record_demos", game=game, bot=bot, episodes=count, seed=100 + index)
+        recorded[source_id] = list(result["episode_ids"])
+    with sessions() as session:
+        study = session.scalars(select(Study).where(Study.name == slug)).one()
+        for source_id, kind, _, policy_id in plan:
+            for episode_id in recorded[source_id]:
+                episode = session.get_one(Episode, episode_id)
+                if kind != EpisodeSource.BOT:
+                    episode.source = kind
+                    episode.bot_name = None
+                    episode.policy_id = policy_id
+                    episode.flags = {}
+        for source in study.sources:
+            source.episode_ids = recorded[source.id]
+        session.commit()
+    run("render_clips", study=slug, width=width, height=height)
