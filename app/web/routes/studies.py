@@ -20,14 +20,16 @@ close, with the CSV links).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
-from fastapi import APIRouter
-from fastapi.responses import JSONResponse, Response
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse, RedirectResponse, Response
 
 from app.jobs.kinds import JobParamsError
 from app.models import StudyStatus
 from app.study import exports
+from app.study.labels import study_results
 from app.study.studies import (
     TEMPLATES,
     StudyCreate,
@@ -42,6 +44,7 @@ from app.study.studies import (
 )
 from app.web.deps import ExperimenterUser, SessionDep
 from app.web.errors import ApiError
+from app.web.templating import render
 
 router = APIRouter()
 
@@ -144,3 +147,158 @@ def export(slug: str, name: str, user: ExperimenterUser, session: SessionDep) ->
         media_type="text/csv; charset=utf-8",
         headers={"Content-Disposition": f'attachment; filename="{study.name}-{name}.csv"'},
     )
+
+
+# -- pages --------------------------------------------------------------------------------------
+
+
+def _number(value: float | None, digits: int = 3) -> str:
+    """A table cell: empty for a missing value (NaN, None), else rounded."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return ""
+    if isinstance(value, int):
+        return str(value)
+    return f"{value:.{digits}g}" if abs(value) < 1e-3 and value else f"{round(value, digits)}"
+
+
+CHART_BAR_W = 48
+CHART_HEIGHT = 220
+CHART_TOP = 10
+CHART_BASE = 190
+
+
+def _y(rate: float) -> float:
+    return round(CHART_BASE - rate * (CHART_BASE - CHART_TOP), 1)
+
+
+def results_view(session: Any, study: Any) -> dict[str, Any]:
+    """`study_results` laid out for the study page: formatted cells and the bar chart."""
+    results = study_results(session, study)
+    sources = []
+    bars = []
+    for index, row in enumerate(results["sources"]):
+        sources.append(
+            {
+                "label": row.source.name,
+                "kind": row.source.source.value,
+                "score_max": _number(row.score["max"]),
+                "score_min": _number(row.score["min"]),
+                "score_avg": _number(row.score["average"]),
+                "score_std": _number(row.score["std"]),
+                "k": row.judged_human,
+                "n": row.n,
+                "rate": _number(row.rate),
+                "low": _number(row.wilson_low),
+                "high": _number(row.wilson_high),
+                "p_half": _number(row.p_vs_half),
+                "p_human": _number(row.p_vs_human),
+                "ratio": _number(row.humanness_ratio),
+                "median_ms": _number(row.median_response_ms, 0),
+                "needed": "" if row.participants_needed is None else row.participants_needed,
+                "comments": row.comments,
+            }
+        )
+        x = 50 + index * (CHART_BAR_W + 24)
+        rate = row.rate if math.isfinite(row.rate) else 0.0
+        ci = None
+        if math.isfinite(row.wilson_low) and math.isfinite(row.wilson_high):
+            ci = (_y(row.wilson_low), _y(row.wilson_high))
+        bars.append(
+            {
+                "label": row.source.name[:12],
+                "x": x,
+                "w": CHART_BAR_W,
+                "y": _y(rate),
+                "h": round(CHART_BASE - _y(rate), 1),
+                "cx": x + CHART_BAR_W // 2,
+                "ci": ci,
+            }
+        )
+    participants = [
+        {
+            "participant": row.participant,
+            "prolific_pid": row.prolific_pid,
+            "answers": row.answers,
+            "hit_rate": _number(row.hit_rate),
+            "false_alarm_rate": _number(row.false_alarm_rate),
+            "d_prime": _number(row.d_prime),
+            "criterion": _number(row.criterion),
+            "excluded": "yes" if row.excluded else "",
+        }
+        for row in results["participants"]
+    ]
+    return {
+        "sources": sources,
+        "participants": participants,
+        "excluded": results["excluded"],
+        "kappa": _number(results["fleiss_kappa"]),
+        "human_rate": _number(results["human_rate"]),
+        "answers": results["answers"],
+        "chart": {
+            "width": 60 + len(bars) * (CHART_BAR_W + 24),
+            "height": CHART_HEIGHT,
+            "base": CHART_BASE,
+            "half": _y(0.5),
+            "bars": bars,
+        },
+    }
+
+
+@router.get("/experimenter/studies")
+def studies_page(request: Request, user: ExperimenterUser, session: SessionDep) -> Response:
+    studies = [study_dict(session, study) for study in list_studies(session)]
+    return render(request, "experimenter/studies.html", {"studies": studies}, user=user)
+
+
+@router.get("/experimenter/studies/{slug}")
+def study_page(
+    slug: str, request: Request, user: ExperimenterUser, session: SessionDep
+) -> Response:
+    """Status and counts; while a draft, the opening's progress; after close, the results (an
+    unblinding, audit-logged)."""
+    try:
+        study = get_study(session, slug)
+    except StudyError as error:
+        raise api_error(error) from None
+    described = study_dict(session, study)
+    context: dict[str, Any] = {
+        "study": described,
+        "opening": described.get("opening"),
+        "open_error": request.query_params.get("error", "")[:300],
+        "results": None,
+    }
+    if study.status == StudyStatus.CLOSED:
+        context["results"] = results_view(session, study)
+        audit(session, user.id, "unblind", study, view="page")
+        session.commit()
+    return render(request, "experimenter/study.html", context, user=user)
+
+
+@router.post("/experimenter/studies/{slug}/open")
+def open_page(slug: str, user: ExperimenterUser, session: SessionDep) -> Response:
+    """One step of opening (as `POST /api/studies/{slug}/open`), then back to the study page."""
+    where = f"/experimenter/studies/{slug}"
+    try:
+        study = get_study(session, slug)
+        advance_open(session, study, user.id)
+    except StudyError as error:
+        session.rollback()
+        if error.status == 404:
+            raise api_error(error) from None
+        return RedirectResponse(f"{where}?error={error.code}", status_code=303)
+    except JobParamsError:
+        session.rollback()
+        return RedirectResponse(f"{where}?error=open_failed", status_code=303)
+    session.commit()
+    return RedirectResponse(where, status_code=303)
+
+
+@router.post("/experimenter/studies/{slug}/close")
+def close_page(slug: str, user: ExperimenterUser, session: SessionDep) -> Response:
+    try:
+        study = get_study(session, slug)
+        close_study(session, study, user.id)
+    except StudyError as error:
+        raise api_error(error) from None
+    session.commit()
+    return RedirectResponse(f"/experimenter/studies/{slug}", status_code=303)

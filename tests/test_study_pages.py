@@ -1,0 +1,77 @@
+"""The experimenter's study pages: the list, a study's page (counts only while open, the opening's
+buttons), and its results after close (tables, κ, the chart, comments, exclusions, CSV links)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi.testclient import TestClient
+from sqlalchemy import Engine, select
+
+from app.db import make_session_factory
+from app.models import AuditLog
+from app.settings import Settings
+from tests.conftest import form_csrf_token
+from tests.study_support import add_clips, add_policy, study_body
+
+SLUG = "apple-pilot"
+LABELS = ("Human", "DQN", "Scripted")
+
+
+def test_the_pages_need_staff_and_show_counts_only_while_open(
+    client: Any, experimenter_user: Any, login: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    assert client.get("/experimenter/studies").status_code == 401
+    assert client.get(f"/experimenter/studies/{SLUG}").status_code == 401
+    assert client.post(f"/experimenter/studies/{SLUG}/open").status_code in (401, 403)
+    login(client, experimenter_user)
+    body = study_body(add_policy(migrated_engine))
+    assert client.post("/api/studies", json=body).status_code == 201
+    draft = client.get(f"/experimenter/studies/{SLUG}")
+    assert draft.status_code == 200 and 'id="open-study"' in draft.text
+    csrf = client.headers.pop("X-CSRF-Token")
+    assert client.post(f"/experimenter/studies/{SLUG}/open").status_code == 403  # no CSRF
+    client.headers["X-CSRF-Token"] = csrf
+    add_clips(migrated_engine, SLUG, settings.artifacts_dir)
+    token = form_csrf_token(draft.text)
+    opened = client.post(f"/experimenter/studies/{SLUG}/open", data={"csrf_token": token},
+                         follow_redirects=False)  # fmt: skip
+    assert opened.status_code == 303
+    assert client.get("/api/studies/" + SLUG).json()["status"] == "open"
+
+    person = TestClient(client.app)
+    assignment = person.post(f"/api/s/{SLUG}/join", json={"consent": True}).json()["assignment"]
+    for index, item in enumerate(assignment["items"]):
+        answer = {
+            "item": item["item"],
+            "answer": "human" if index % 2 else "machine",
+            "comment": f"note {index}",
+            "response_ms": 800 + index,
+            "watched_ms": 15000,
+        }
+        assert person.post(f"/api/s/{SLUG}/answers", json=answer).status_code == 201
+    listing = client.get("/experimenter/studies")
+    assert listing.status_code == 200 and f'href="/experimenter/studies/{SLUG}"' in listing.text
+    page = client.get(f"/experimenter/studies/{SLUG}")
+    assert page.status_code == 200 and 'id="close-study"' in page.text
+    assert "Answers <strong>6</strong>" in page.text.replace("answers", "Answers")
+    for label in LABELS[1:]:
+        assert label not in page.text
+    assert 'id="results"' not in page.text and "note 0" not in page.text
+
+    closed = client.post(
+        f"/experimenter/studies/{SLUG}/close",
+        data={"csrf_token": form_csrf_token(page.text)},
+        follow_redirects=False,
+    )
+    assert closed.status_code == 303  # fmt: skip
+    results = client.get(f"/experimenter/studies/{SLUG}").text
+    for fragment in ('id="source-table"', 'id="participant-table"', 'id="fleiss-kappa"',
+                     'id="rate-chart"', 'class="ci"', 'id="exclusions"', "note 0", "note 5",
+                     "export/labels.csv", "export/summary.csv", "export/participants.csv",
+                     "1 of 2", "Scripted", "DQN"):  # fmt: skip
+        assert fragment in results, fragment
+    assert results.count('class="bar"') == 3
+    with make_session_factory(migrated_engine)() as session:
+        views = session.scalars(select(AuditLog).where(AuditLog.action == "unblind")).all()
+        assert any((view.detail or {}).get("view") == "page" for view in views)
