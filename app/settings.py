@@ -46,7 +46,7 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
   `127.0.0.1,10.0.0.0/8`) of the reverse proxies whose `X-Forwarded-For` is believed; empty:
   nobody's, and the client address is the TCP peer's (throttles and logs alike).
 - `HUMANLIKE_PLAY_GAMES_PER_PARTICIPANT` (`1`): games one participant may have running at once
-  (then `already_playing`); `HUMANLIKE_PLAY_MAX_GAMES` (`40`): games of all participants at
+  (then `already_playing`); `HUMANLIKE_PLAY_MAX_GAMES` (`24`): games of all participants at
   once (then `server_busy`); `HUMANLIKE_PLAY_MAX_PAUSED` (`100`): games whose socket dropped
   waiting for a resume (beyond it the longest waiting ends `abandoned`). A participant keeps at
   most one such game: a new `start` ends it.
@@ -154,7 +154,7 @@ class Settings(BaseSettings):
     """Comma-separated addresses or networks of reverse proxies whose `X-Forwarded-For` is
     believed; empty: none (`trusted_proxy_list`)."""
     play_games_per_participant: int = Field(default=1, ge=1)
-    play_max_games: int = Field(default=40, ge=1)
+    play_max_games: int = Field(default=24, ge=1)
     play_max_paused: int = Field(default=100, ge=0)
     header_timeout_s: float = Field(default=10.0, gt=0)
     recorder_stall_s: float = Field(default=10.0, gt=0)
