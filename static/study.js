@@ -189,6 +189,7 @@
   });
 
   let practiceModule = null;
+  let practiceRun = null;
   async function practice() {
     show("step-practice");
     const phone = window.matchMedia("(hover: none) and (pointer: coarse)").matches;
@@ -207,7 +208,8 @@
     $("practice-go").hidden = true;
     $("practice-stage").hidden = false;
     $("practice-status").textContent = "";
-    practiceModule.playPractice({
+    $("practice-skip").textContent = "Stop and continue to the clips";
+    practiceRun = practiceModule.playPractice({
       game: root.dataset.game,
       assignment: assignment.assignment,
       keys: (root.dataset.keys || "").split(" ").filter(Boolean),
@@ -218,19 +220,29 @@
         $("practice-time").textContent = hud.time_left.toFixed(1);
       },
       onEnd: async (end) => {
+        practiceRun = null;
         $("practice-status").textContent = "Practice over: you scored " + end.score + ".";
         $("practice-skip").hidden = true;
         $("practice-next").hidden = false;
-        assignment = await call("GET", "/assignment").catch(() => assignment);
+        if (!$("step-practice").hidden) {
+          assignment = await call("GET", "/assignment").catch(() => assignment);
+        }
       },
       onError: (error) => {
+        practiceRun = null;
+        $("practice-skip").textContent = "Skip the practice";
         $("practice-status").textContent = error.message;
         $("practice-go").hidden = false;
       },
     });
   });
   $("practice-next").addEventListener("click", () => nextItem());
-  $("practice-skip").addEventListener("click", () => nextItem());
+  // Skipping a game under way stops it (the server ends and records it as the practice).
+  $("practice-skip").addEventListener("click", () => {
+    if (practiceRun) practiceRun.stop();
+    practiceRun = null;
+    nextItem();
+  });
 
   // A reload resumes: a participant who has joined goes straight back to their next item.
   call("GET", "/assignment").then((data) => {

@@ -27,6 +27,7 @@ CONTENT_SECURITY_POLICY = "; ".join(
         "script-src 'self'",
         "style-src 'self'",
         "img-src 'self' data:",
+        "media-src 'self' blob:",  # the study page plays each clip from a fetched Blob
         "connect-src 'self'",
         "object-src 'none'",
         "base-uri 'none'",

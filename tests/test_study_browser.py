@@ -1,0 +1,243 @@
+"""A participant's whole study in a real browser (Debian's Chromium through Playwright, a uvicorn
+process on SQLite and on PostgreSQL), with real clips rendered by the `render_clips` job (one
+second, 64 × 48) into the live server's artifacts folder.
+
+- On a desktop window: consent, instructions, the practice game (Play, a key press, frames drawn
+  on the canvas, then stopped to go on), every item (the clip plays to its end before the answer
+  buttons come on; answers by click and by the H and M keys, each with a comment), the
+  completion code. Then staff close the study and the exported labels.csv holds exactly those
+  answers and comments.
+- On a phone-sized touch screen: the practice says it needs a keyboard, and every item is
+  answered by tapping.
+
+Every page of both runs is watched for console errors, page errors and Content-Security-Policy
+violations; any one fails the test. `wait_for_function` predicates are functions (the CSP
+forbids evaluating strings).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import httpx
+import pytest
+
+from app.models import Role
+from app.settings import load_settings
+from tests.conftest import TEST_SECRET_KEY, LiveServer, add_account, log_in
+from tests.study_support import add_policy, render_real_clips, study_body
+
+SLUG = "browser-walk"
+CODE = "WALK-42"
+TIMEOUT_MS = 30_000
+PHONE = {"viewport": {"width": 390, "height": 844}, "is_mobile": True, "has_touch": True,
+         "device_scale_factor": 3}  # fmt: skip
+WATCH_CSP = """window.cspViolations = [];
+document.addEventListener("securitypolicyviolation", (event) => {
+  const text = "CSP violation: " + event.violatedDirective + " " + event.blockedURI;
+  window.cspViolations.push(text);
+  console.error(text);
+});"""
+
+
+@pytest.fixture
+def staff(live_server: LiveServer) -> Iterator[httpx.Client]:
+    """An experimenter's HTTP client on the live server, logged in, CSRF header set."""
+    engine = live_server.engine()
+    account = add_account(engine, "experimenter@example.org", Role.EXPERIMENTER)
+    engine.dispose()
+    with httpx.Client(base_url=live_server.base_url, timeout=30.0) as client:
+        log_in(client, account)
+        yield client
+
+
+def open_study(live_server: LiveServer, staff: httpx.Client) -> None:
+    """A study of three sources (people, a policy, a bot), one real clip each, opened."""
+    engine = live_server.engine()
+    try:
+        policy_id = add_policy(engine)
+        body = study_body(policy_id, slug=SLUG, clip_seconds=1.0, clips_per_source=1,
+                          practice=True, completion_code=CODE,
+                          completion_url=f"{live_server.base_url}/?done={CODE}")  # fmt: skip
+        created = staff.post("/api/studies", json=body)
+        assert created.status_code == 201, created.text
+        settings = load_settings(
+            data_dir=live_server.data_dir,
+            database_url=live_server.database_url,
+            secret_key=TEST_SECRET_KEY,
+            artifacts_dir=live_server.data_dir / "artifacts",
+        )
+        # Off the main thread: Playwright's sync API keeps an event loop running on it.
+        with ThreadPoolExecutor(1) as pool:
+            pool.submit(render_real_clips, settings, engine, SLUG, width=64, height=48).result()
+    finally:
+        engine.dispose()
+    opened = staff.post(f"/api/studies/{SLUG}/open")
+    assert opened.status_code == 200 and opened.json()["status"] == "open", opened.text
+
+
+@pytest.fixture
+def watched(browser: Any) -> Iterator[Any]:
+    """`watched(**context_options)`: a page in a new context, and the problems it reports."""
+    contexts: list[Any] = []
+
+    def make(**options: Any) -> tuple[Any, list[str]]:
+        context = browser.new_context(**options)
+        contexts.append(context)
+        context.add_init_script(WATCH_CSP)
+        page = context.new_page()
+        problems: list[str] = []
+
+        def console(message: Any) -> None:
+            url = (message.location or {}).get("url", "")
+            # Before joining, the page asks for an assignment to resume and gets 404.
+            expected = url.endswith(f"/api/s/{SLUG}/assignment") and "404" in message.text
+            if message.type == "error" and not expected:
+                problems.append(f"{message.text} ({url})")
+
+        page.on("console", console)
+        page.on("pageerror", lambda error: problems.append(str(error)))
+        return page, problems
+
+    yield make
+    for context in contexts:
+        context.close()
+
+
+def consent(page: Any, base_url: str, tap: bool) -> None:
+    page.goto(f"{base_url}/s/{SLUG}?PROLIFIC_PID=walker-1")
+    page.wait_for_selector("#step-consent", state="visible")
+    assert page.is_disabled("#consent-go")
+    (page.tap if tap else page.click)("#consent-box")
+    (page.tap if tap else page.click)("#consent-go")
+    page.wait_for_selector("#step-instructions", state="visible", timeout=TIMEOUT_MS)
+    (page.tap if tap else page.click)("#instructions-go")
+    page.wait_for_selector("#step-practice", state="visible", timeout=TIMEOUT_MS)
+
+
+def video_state(page: Any) -> Any:
+    return page.evaluate(
+        "() => { const v = document.querySelector('#item-clips video'); return v && {"
+        " ended: v.ended, paused: v.paused, time: v.currentTime, duration: v.duration,"
+        " error: v.error && v.error.message, problems: window.cspViolations}; }"
+    )
+
+
+def answer_every_item(page: Any, how: list[str]) -> list[tuple[str, str]]:
+    """Answer each item (`how[i]`: "click", "tap", "h" or "m") once its clip has ended, with a
+    comment; the (answer, comment) pairs given."""
+    given = []
+    for index, way in enumerate(how):
+        page.wait_for_selector("#step-item", state="visible", timeout=TIMEOUT_MS)
+        page.wait_for_function(
+            "(k) => document.getElementById('item-progress').textContent.startsWith('Item ' + k)",
+            arg=index + 1,
+            timeout=TIMEOUT_MS,
+        )
+        try:
+            page.wait_for_selector("#item-answers button:not([disabled])", timeout=TIMEOUT_MS)
+        except Exception as error:
+            state = video_state(page)
+            raise AssertionError(f"the clip did not play to its end: {state}") from error
+        clip = page.evaluate(
+            "() => { const v = document.querySelector('#item-clips video');"
+            " return {ended: v.ended, controls: v.controls, muted: v.muted,"
+            " time: v.currentTime, duration: v.duration}; }"
+        )
+        assert clip["ended"] and not clip["controls"] and clip["muted"], clip
+        assert clip["duration"] > 0.5 and clip["time"] >= clip["duration"] - 0.05, clip
+        comment = f"note {index}: {way}, smooth moves"
+        page.fill("#item-comment", comment)
+        answer = {"h": "human", "m": "machine"}.get(way, "human" if index % 2 else "machine")
+        if way in ("h", "m"):
+            page.click("#item-progress")  # out of the comment box: keys answer there
+            page.keyboard.press(way.upper())
+        else:
+            button = f"#item-answers button[data-answer={answer}]"
+            (page.tap if way == "tap" else page.click)(button)
+        given.append((answer, comment))
+        if index + 1 < len(how):
+            page.wait_for_function(
+                "(k) => document.getElementById('item-progress').textContent"
+                ".startsWith('Item ' + k)",
+                arg=index + 2,
+                timeout=TIMEOUT_MS,
+            )
+    page.wait_for_selector("#step-done", state="visible", timeout=TIMEOUT_MS)
+    assert page.text_content("#done-code") == CODE
+    return given
+
+
+def exported_labels(staff: httpx.Client) -> list[dict[str, str]]:
+    closed = staff.post(f"/api/studies/{SLUG}/close")
+    assert closed.status_code == 200 and closed.json()["status"] == "closed", closed.text
+    response = staff.get(f"/api/studies/{SLUG}/export/labels.csv")
+    assert response.status_code == 200, response.text
+    return list(csv.DictReader(io.StringIO(response.text)))
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_a_participant_completes_a_study_in_the_browser(
+    live_server: LiveServer, staff: httpx.Client, watched: Any
+) -> None:
+    open_study(live_server, staff)
+    page, problems = watched(viewport={"width": 1280, "height": 800})
+    consent(page, live_server.base_url, tap=False)
+    assert page.is_visible("#practice-needs") and not page.is_visible("#practice-phone")
+
+    page.click("#practice-go")
+    page.wait_for_function(
+        "() => window.practiceStats && window.practiceStats.episode !== null", timeout=TIMEOUT_MS
+    )
+    page.keyboard.down("ArrowRight")
+    page.wait_for_function("() => window.practiceStats.framesDrawn > 10", timeout=TIMEOUT_MS)
+    page.keyboard.up("ArrowRight")
+    stats = page.evaluate("() => window.practiceStats")
+    assert stats["inputsSent"] >= 2, stats
+    colours = page.evaluate(
+        """() => { const c = document.getElementById('practice-frame');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        const seen = new Set();
+        for (let i = 0; i < d.length; i += 97 * 4) seen.add(d[i] << 16 | d[i+1] << 8 | d[i+2]);
+        return seen.size; }"""
+    )
+    assert colours > 3
+    assert "continue" in (page.text_content("#practice-skip") or "")
+    page.click("#practice-skip")
+
+    given = answer_every_item(page, ["click", "h", "m"])
+    assert page.get_attribute("#done-back", "href") == f"{live_server.base_url}/?done={CODE}"
+    state = page.request.get(f"{live_server.base_url}/api/s/{SLUG}/assignment").json()
+    assert state["practice"]["done"] is True and state["completion"]["code"] == CODE, state
+
+    rows = exported_labels(staff)
+    assert len(rows) == len(given) == 3
+    by_position = sorted(rows, key=lambda row: int(row["position"]))
+    assert [(row["answer"], row["comment"]) for row in by_position] == given
+    assert len({row["participant"] for row in rows}) == 1
+    assert all(int(row["watched_ms"]) > 0 for row in rows)
+    assert problems == []
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_on_a_phone_the_labelling_works_and_the_practice_needs_a_keyboard(
+    live_server: LiveServer, staff: httpx.Client, watched: Any
+) -> None:
+    open_study(live_server, staff)
+    page, problems = watched(**PHONE)
+    consent(page, live_server.base_url, tap=True)
+    assert page.is_visible("#practice-phone") and not page.is_visible("#practice-needs")
+    assert "needs a keyboard" in (page.text_content("#practice-phone") or "")
+    width = page.evaluate("() => document.documentElement.scrollWidth")
+    assert width <= 390, width
+    page.tap("#practice-skip")
+
+    given = answer_every_item(page, ["tap", "tap", "tap"])
+    rows = exported_labels(staff)
+    by_position = sorted(rows, key=lambda row: int(row["position"]))
+    assert [(row["answer"], row["comment"]) for row in by_position] == given
+    assert problems == []
