@@ -75,3 +75,16 @@ def test_the_pages_need_staff_and_show_counts_only_while_open(
     with make_session_factory(migrated_engine)() as session:
         views = session.scalars(select(AuditLog).where(AuditLog.action == "unblind")).all()
         assert any((view.detail or {}).get("view") == "page" for view in views)
+
+
+def test_the_staff_home_pages_link_the_study_list(
+    client: Any, experimenter_user: Any, admin_user: Any, login: Any
+) -> None:
+    link = 'href="/experimenter/studies"'
+    login(client, experimenter_user)
+    assert link in client.get("/experimenter").text
+    other = TestClient(client.app)
+    login(other, admin_user)
+    home = other.get("/admin")
+    assert home.status_code == 200 and link in home.text
+    assert other.get("/experimenter/studies").status_code == 200
