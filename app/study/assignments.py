@@ -282,9 +282,12 @@ def assignment_view(session: Session, study: Study, assignment: Assignment) -> d
     answered = _answered_positions(session, assignment)
     _mark_completed(session, assignment, answered)
     clip_ids = {clip_id for entry in assignment.order for clip_id in entry["clips"]}
-    tokens = dict(
-        session.execute(select(Clip.id, Clip.token).where(Clip.id.in_(clip_ids))).tuples().all()
-    )
+    tokens = {
+        clip_id: token
+        for clip_id, token in session.execute(
+            select(Clip.id, Clip.token).where(Clip.id.in_(clip_ids))
+        )
+    }
     items = [
         {
             "item": entry["item"],
