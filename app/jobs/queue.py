@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 
 from app.jobs.clips import RENDER_CLIPS
 from app.jobs.evaluation import EVALUATE
+from app.jobs.judge import JUDGE
 from app.jobs.kinds import NOOP, SLEEP, JobKind, JobParamsError
 from app.jobs.pipelines import REPRODUCE, SWEEP_ALPHA
 from app.jobs.recording import EXPORT_DEMOS, RECORD_DEMOS
@@ -45,6 +46,7 @@ KINDS: dict[str, JobKind] = _by_name(
         RENDER_CLIPS,
         SWEEP_ALPHA,
         REPRODUCE,
+        JUDGE,
     )
 )
 

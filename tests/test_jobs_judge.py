@@ -1,0 +1,141 @@
+"""The `judge` job kind end to end through `humanlike jobs run` on tiny Apple data: recorded
+`humanlike` bot episodes stand in for people; a tiny policy, both bots and a recorded
+selection are the sources; the result's rates, intervals, pairwise rates and distances, the
+CSV, the frozen selections and the parameter checks."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from sqlalchemy import Engine
+
+from app.cli import main
+from app.db import make_session_factory
+from app.models import Job
+from app.settings import get_settings
+
+pytestmark = [
+    pytest.mark.parametrize("db_url", ["sqlite"], indirect=True),
+    pytest.mark.usefixtures("one_torch_thread"),
+]
+
+
+@pytest.fixture
+def configured(
+    migrated_engine: Engine, db_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> Engine:
+    monkeypatch.setenv("HUMANLIKE_DATABASE_URL", db_url)
+    monkeypatch.setenv("HUMANLIKE_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("HUMANLIKE_DEVICE", "cpu")
+    get_settings.cache_clear()
+    return migrated_engine
+
+
+def jobs_run(capsys: pytest.CaptureFixture[str], kind: str, **params: Any) -> tuple[int, Any]:
+    argv = ["jobs", "run", kind, "--no-progress"]
+    for key, value in params.items():
+        text = value if isinstance(value, str) else json.dumps(value)
+        argv += ["--param", f"{key.replace('__', '.')}={text}"]
+    status = main(argv)
+    captured = capsys.readouterr()
+    out = captured.out.strip().splitlines()
+    return status, json.loads(out[-1]) if out else captured.err
+
+
+def test_the_judge_kind_scores_policies_bots_and_selections_against_human_demos(
+    configured: Engine, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, humans = jobs_run(
+        capsys, "record_demos", game="apple", bot="humanlike", episodes=4, seed=0
+    )
+    assert status == 0, humans
+    status, optimal = jobs_run(
+        capsys, "record_demos", game="apple", bot="optimal", episodes=2, seed=50
+    )
+    assert status == 0, optimal
+    status, trained = jobs_run(
+        capsys, "train_student", game="apple", demos__bot="humanlike", epochs=1,
+        hidden_sizes=[8], name="bc",
+    )  # fmt: skip
+    assert status == 0, trained
+    policy = trained["policy"]
+
+    status, result = jobs_run(
+        capsys,
+        "judge",
+        game="apple",
+        demos__source="bot",
+        demos__bot="humanlike",
+        policies=[policy],
+        bots=["optimal", "humanlike"],
+        selections={"recorded optimal": {"source": "bot", "bot": "optimal"}},
+        episodes=2,
+        window_s=10,
+        bootstrap=20,
+        seed=200,
+    )
+    assert status == 0, result
+    labels = [f"policy {policy}", "bot optimal", "bot humanlike", "recorded optimal"]
+    assert [row["source"] for row in result["sources"]] == labels
+    assert [row["kind"] for row in result["sources"]] == ["policy", "bot", "bot", "demos"]
+    assert result["window_s"] == 10 and result["human"]["episodes"] == 4
+    statistics = result["statistics"]
+    assert "reaction_s" in statistics and "diagonal_share" in statistics
+    for row in result["sources"]:
+        # 30 s episodes: three 10 s windows each.
+        assert row["episodes"] == 2 and row["windows"] == 6
+        assert 0 <= row["interval"][0] <= row["rate"] <= row["interval"][1] <= 1
+        assert 0 <= row["pairwise"] <= 1 and 0 <= row["human_rate"] <= 1
+        assert set(row["trained_against"]) == set(labels) - {row["source"]}
+        assert set(row["distances"]) == set(statistics)
+        share = row["distances"]["diagonal_share"]
+        assert share["wasserstein"] >= 0 and 0 <= share["jensen_shannon"] <= 1
+    assert result["sources"][0]["policy"] == policy and result["sources"][1]["bot"] == "optimal"
+    # A `humanlike` bot episode is judged against humanlike stand-ins, the optimal player
+    # against them too: its diagonals are its own (it moves 8-way and straight at the apple).
+    rows = {row["source"]: row for row in result["sources"]}
+    assert (
+        rows["bot optimal"]["distances"]["diagonal_share"]["wasserstein"]
+        > rows["bot humanlike"]["distances"]["diagonal_share"]["wasserstein"]
+    )
+
+    table = list(csv.DictReader(Path(result["csv_file"]).open()))
+    assert result["csv"] == f"judge/job-{job_id(configured, 'judge')}/apple-judge.csv"
+    assert [row["source"] for row in table] == labels
+    assert float(table[0]["rate"]) == pytest.approx(result["sources"][0]["rate"])
+    assert {f"w_{name}" for name in statistics} <= set(table[0])
+
+    with make_session_factory(configured)() as session:
+        job = session.get_one(Job, job_id(configured, "judge"))
+        frozen = job.params["selections"]["recorded optimal"]["episodes"]
+        assert sorted(frozen) == sorted(optimal["episode_ids"])
+        assert sorted(job.demo_episode_ids) == sorted(humans["episode_ids"])
+
+
+def job_id(engine: Engine, kind: str) -> int:
+    from sqlalchemy import select
+
+    with make_session_factory(engine)() as session:
+        return int(session.scalars(select(Job.id).where(Job.kind == kind)).one())
+
+
+def test_judge_parameters_are_checked_at_submission(
+    configured: Engine, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, _ = jobs_run(capsys, "record_demos", game="apple", bot="humanlike", episodes=2)
+    assert status == 0
+    for params, field in (
+        ({"bots": ["optimal"]}, "policies"),  # one source only
+        ({"bots": ["optimal", "nobody"]}, "bots"),
+        ({"bots": ["optimal"], "policies": [99]}, "policies"),
+        ({"bots": ["optimal"], "selections": {"x": {"source": "policy"}}}, "selections.x"),
+        ({"bots": ["optimal"], "selections": {"human": {"source": "bot"}}}, "selections"),
+        ({"study": "no-such-study"}, "study"),
+    ):
+        status, error = jobs_run(capsys, "judge", demos__source="bot", **params)
+        assert status == 2, (params, error)
+        assert f"{field}:" in error, (params, error)
