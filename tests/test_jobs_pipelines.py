@@ -14,6 +14,7 @@ import pytest
 from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from agents.pipelines.sweep import SWEEP_COLUMNS
 from app.db import make_session_factory
 from app.jobs.kinds import JobParamsError
 from app.jobs.submit import run_job_in_process, submit_job
@@ -114,7 +115,9 @@ def test_a_sweep_fans_out_once_resumes_and_gathers_its_csv_and_plot(
     assert result["children"] == [job.id for job in again]
     assert result["policies"] == [job.result["policy"] for job in again]
     assert result["smallest_alpha_beating_demonstrator"] in (None, 0.0, 0.5)
+    assert "judge" not in result and "judge_rate" not in result["students"][0]
     rows = list(csv.DictReader((fast.artifacts_dir / result["csv"]).open()))
+    assert list(rows[0]) == list(SWEEP_COLUMNS)
     assert [float(row["alpha"]) for row in rows] == [0.0, 0.5]
     assert all(int(row["episodes"]) == 2 for row in rows)
     assert (fast.artifacts_dir / result["plot"]).stat().st_size > 0
@@ -124,6 +127,52 @@ def test_a_sweep_fans_out_once_resumes_and_gathers_its_csv_and_plot(
     with sessions() as session:
         for policy in result["policies"]:
             assert session.get_one(Policy, policy).metrics["evaluation"]["episodes"] == 2
+
+
+@sqlite_only
+def test_a_sweep_with_the_judge_adds_its_rates_distances_and_recommended_alpha(
+    fast: Settings, sessions: sessionmaker[Session], apple_teacher: int
+) -> None:
+    parent = submit(
+        sessions,
+        "sweep_alpha",
+        game="apple",
+        alphas=[0.5],
+        teacher=apple_teacher,
+        demos={"source": "bot"},
+        child={"epochs": 1, "hidden_sizes": [16]},
+        episodes=2,
+        judge=True,
+        judge_episodes=2,
+        judge_window_s=10,
+        judge_bootstrap=10,
+    )
+    done = run(fast, sessions, parent)
+    assert done.status == JobStatus.SUCCEEDED, done.error
+    result = done.result
+    judged = result["judge"]
+    assert [row["alpha"] for row in judged["rows"]] == [0.0, 0.5]
+    assert judged["window_s"] == 10 and judged["episodes"] == 2
+    assert set(judged["human_rate"]) == {"α = 0", "α = 0.5", "teacher"}
+    for row, student in zip(judged["rows"], result["students"], strict=True):
+        assert 0 <= row["judge_low"] <= row["judge_rate"] <= row["judge_high"] <= 1
+        assert 0 <= row["pairwise"] <= 1
+        assert row["average"] == pytest.approx(student["average"])
+        assert student["judge_rate"] == row["judge_rate"]
+        assert row["w_diagonal_share"] is not None and row["w_diagonal_share"] >= 0
+    assert 0 <= judged["teacher"]["judge_rate"] <= 1
+    # The recommendation: the most human-judged student among those beating the demonstrator.
+    beating = [r for r in judged["rows"] if r["average"] > result["demonstrator"]["average"]]
+    if beating:
+        best = max(r["judge_rate"] for r in beating)
+        chosen = next(r for r in beating if r["alpha"] == judged["recommended_alpha"])
+        assert chosen["judge_rate"] == best
+    else:
+        assert judged["recommended_alpha"] is None
+    rows = list(csv.DictReader((fast.artifacts_dir / result["csv"]).open()))
+    assert list(rows[0])[: len(SWEEP_COLUMNS)] == list(SWEEP_COLUMNS)
+    assert {"judge_rate", "judge_low", "judge_high", "pairwise", "w_reaction_s"} <= set(rows[0])
+    assert float(rows[1]["judge_rate"]) == pytest.approx(judged["rows"][1]["judge_rate"])
 
 
 @sqlite_only

@@ -96,6 +96,15 @@ class SweepParams(JobParams):
     name: str | None = Field(default=None, max_length=100)
     """Prefix of the children's policy names (default `{game}-sweep-job{id}`)."""
     device: Device | None = None
+    judge: bool = False
+    """After the scores, judge every student and the teacher against the sweep's demos
+    (`agents.pipelines.sweep_judge.judge_sweep`) and recommend an α."""
+    judge_episodes: int = Field(default=10, gt=0, le=10_000)
+    """Episodes of every student's and the teacher's rollout for the judge."""
+    judge_window_s: float | None = Field(default=None, gt=0)
+    """The judge's window (default: the study length of the game)."""
+    judge_folds: int = Field(default=2, ge=2, le=100)
+    judge_bootstrap: int = Field(default=200, ge=1, le=100_000)
 
     @model_validator(mode="after")
     def _grid(self) -> SweepParams:
@@ -343,7 +352,8 @@ def run_sweep_alpha(context: JobContext, params: SweepParams) -> dict[str, Any]:
     game = params.game
     episodes = params.episodes or EPISODES[game]
     seed = SEEDS[game] if params.evaluation_seed is None else params.evaluation_seed
-    demonstrator = summarize_demonstrations(job_demonstrations(context, game))
+    human = job_demonstrations(context, game)
+    demonstrator = summarize_demonstrations(human)
     total = len(finished) + 1
     context.progress.update(
         phase="evaluation", done=0, total=total, unit="agents", fraction=1 - EVALUATION_SHARE
@@ -394,7 +404,15 @@ def run_sweep_alpha(context: JobContext, params: SweepParams) -> dict[str, Any]:
     }
     png_path = plot_sweep(rows, references, out_dir / f"{name}.png", title=f"{game}: score vs α")
     beating = smallest_alpha_beating(rows, demonstrator.average)
+    judged: dict[str, Any] = {}
+    if params.judge:
+        policies = {student["alpha"]: int(student["policy"]) for student in students}
+        judged = judge_students(context, params, rows, policies, human, demonstrator.average, seed)
+        add_csv_columns(csv_path, judged["rows"])
+        for student, row in zip(students, judged["rows"], strict=True):
+            student.update({key: value for key, value in row.items() if key not in student})
     context.log(f"sweep written to {csv_path.relative_to(context.artifacts_dir)}")
+    extra = {"judge": judged} if judged else {}
     return {
         "game": game,
         "alphas": [row.alpha for row in rows],
@@ -410,7 +428,98 @@ def run_sweep_alpha(context: JobContext, params: SweepParams) -> dict[str, Any]:
         "plot_file": str(png_path.resolve()),
         "episodes": episodes,
         "seed": seed,
+        **extra,
     }
+
+
+def judge_students(
+    context: JobContext,
+    params: SweepParams,
+    rows: list[Any],
+    policies: dict[float, int],
+    human: Any,
+    demonstrator_average: float,
+    seed: int,
+) -> dict[str, Any]:
+    """The judge's rate, interval, pairwise rate and behaviour distances of every student (the
+    teacher judged beside them), and the α it recommends."""
+    from agents.demonstrations import record_policy
+    from agents.pipelines.sweep_judge import judge_sweep, rollout_students
+    from games import GAMES
+
+    context.progress.update(phase="judge", done=0, total=1, unit="sweeps", fraction=1.0)
+    env_id, kwargs = GAMES[params.game].env_id, env_kwargs(params.game) or None
+    students = {alpha: load_policy_of(context, policy) for alpha, policy in policies.items()}
+    rollouts = rollout_students(
+        students, env_id, params.judge_episodes, seed=seed, env_kwargs=kwargs
+    )
+    teacher = record_policy(
+        load_policy_of(context, params.teacher),
+        env_id,
+        params.judge_episodes,
+        seed=seed,
+        env_kwargs=kwargs,
+        policy_id=params.teacher,
+    )
+    if context.should_stop():
+        raise JobStopped
+    judgement = judge_sweep(
+        rows,
+        rollouts,
+        human,
+        demonstrator_average,
+        others={"teacher": teacher},
+        window_s=params.judge_window_s,
+        folds=params.judge_folds,
+        bootstrap=params.judge_bootstrap,
+        seed=seed,
+    )
+    teacher_judged = judgement.report.judgements["teacher"]
+    recommended = judgement.recommended
+    context.log(
+        "judge: recommended α = "
+        + (
+            "none (no student beats the demonstrator)"
+            if recommended is None
+            else f"{recommended.alpha:g}"
+        )
+    )
+    return jsonable(
+        {
+            "rows": [row.csv_row() for row in judgement.rows],
+            "recommended_alpha": None if recommended is None else recommended.alpha,
+            "teacher": {
+                "judge_rate": teacher_judged.rate,
+                "judge_low": teacher_judged.interval[0],
+                "judge_high": teacher_judged.interval[1],
+                "pairwise": teacher_judged.pairwise,
+            },
+            "human_rate": {
+                name: judged.human_rate for name, judged in judgement.report.judgements.items()
+            },
+            "window_s": judgement.report.window_s,
+            "episodes": params.judge_episodes,
+            "folds": params.judge_folds,
+            "bootstrap": params.judge_bootstrap,
+        }
+    )
+
+
+def add_csv_columns(path: Any, extra: list[dict[str, Any]]) -> None:
+    """Append the judge's columns (all but `alpha` and `average`) to the sweep CSV's rows."""
+    import csv
+
+    with path.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        columns = list(reader.fieldnames or [])
+        lines = list(reader)
+    added = [key for key in extra[0] if key not in ("alpha", "average")] if extra else []
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=[*columns, *added])
+        writer.writeheader()
+        for line, row in zip(lines, extra, strict=True):
+            cells = {key: "" if row[key] is None else row[key] for key in added}
+            writer.writerow({**line, **cells})
 
 
 # ---------------------------------------------------------------------------------------------
