@@ -29,8 +29,10 @@ PAIRED_COLUMNS = [
 SUMMARY_COLUMNS = [
     "source_label", "source_kind", "n", "judged_human", "rate", "wilson_low", "wilson_high",
     "p_vs_half", "p_vs_human", "humanness_ratio", "median_response_ms", "score_avg", "score_std",
-    "score_min", "score_max",
+    "score_min", "score_max", "judge_rate", "judge_low", "judge_high",
 ]  # fmt: skip
+"""The protocol's columns, then (an extension, appended) the machine judge's rate and interval
+(empty unless a `judge` job judged the study's sources)."""
 PARTICIPANT_COLUMNS = [
     "participant", "prolific_pid", "started_at", "completed_at", "answers", "hit_rate",
     "false_alarm_rate", "d_prime", "criterion", "excluded", "exclusion_reason",
@@ -110,6 +112,9 @@ def summary_csv(results: dict[str, Any]) -> str:
             "score_std": result.score["std"],
             "score_min": result.score["min"],
             "score_max": result.score["max"],
+            "judge_rate": result.judge_rate,
+            "judge_low": result.judge_low,
+            "judge_high": result.judge_high,
         }
         for result in results["sources"]
     ]

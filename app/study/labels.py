@@ -5,8 +5,10 @@
 - `participant_rows(session, study, labels)`: per participant: answers, hit rate, false-alarm
   rate, d′ and c (2AFC in a paired study), and whether the attention checks exclude them.
 - `study_results(session, study)`: everything the results page and summary.csv show (see
-  `app.study.statistics` for the formulas). Excluded participants' answers and attention-check
-  items are left out of every figure but the exclusion list.
+  `app.study.statistics` for the formulas), with the machine judge's rates and their Spearman
+  correlation with the panel's when a `judge` job judged the study (`app.study.judging`).
+  Excluded participants' answers and attention-check items are left out of every figure but
+  the exclusion list.
 
 A single study's "hit" is answering `human` for a human clip, a "false alarm" answering `human`
 for a machine clip. A paired study's answer is which side the human played: its hit is `left`
@@ -36,6 +38,7 @@ from app.models import (
 )
 from app.study import statistics as st
 from app.study.assignments import shown_answer
+from app.study.judging import judge_beside_panel, study_judge
 
 
 @dataclass(frozen=True)
@@ -223,6 +226,11 @@ class SourceResult:
     participants_needed: int | None = None
     """Participants to tell this source's rate from the human rate at 80 % power (single), or
     from chance (paired)."""
+    judge_rate: float = math.nan
+    """The machine judge's rate of this source, when a `judge` job judged the study's sources
+    (`app.study.judging`); its interval below (none for a human source)."""
+    judge_low: float = math.nan
+    judge_high: float = math.nan
 
 
 def _scores(session: Session, study: Study) -> dict[int, list[float]]:
@@ -310,8 +318,19 @@ def study_results(session: Session, study: Study) -> dict[str, Any]:
                 participants_needed=needed,
             )
         )
+    judge = None
+    judge_job = study_judge(session, study)
+    if judge_job is not None:
+        panel = {result.source.name: result.rate for result in results}
+        judge = judge_beside_panel(judge_job, study, panel)
+        for result in results:
+            judged = judge["rates"].get(result.source.name)
+            if judged is not None:
+                result.judge_rate = judged["rate"]
+                result.judge_low, result.judge_high = judged["low"], judged["high"]
     return {
         "sources": results,
+        "judge": judge,
         "participants": participants,
         "excluded": [row for row in participants if row.excluded],
         "fleiss_kappa": _kappa(kept, paired),

@@ -195,6 +195,9 @@ def results_view(session: Any, study: Any) -> dict[str, Any]:
                 "ratio": _number(row.humanness_ratio),
                 "median_ms": _number(row.median_response_ms, 0),
                 "needed": "" if row.participants_needed is None else row.participants_needed,
+                "judge_rate": _number(row.judge_rate),
+                "judge_low": _number(row.judge_low),
+                "judge_high": _number(row.judge_high),
                 "comments": row.comments,
             }
         )
@@ -227,8 +230,19 @@ def results_view(session: Any, study: Any) -> dict[str, Any]:
         }
         for row in results["participants"]
     ]
+    judge = results.get("judge")
+    correlation = (judge or {}).get("spearman")
     return {
         "sources": sources,
+        "judge": None
+        if judge is None
+        else {
+            "job": judge["job"],
+            "window_s": _number(judge.get("window_s")),
+            "rho": None if correlation is None else _number(correlation["rho"]),
+            "p_value": None if correlation is None else _number(correlation["p_value"]),
+            "n": None if correlation is None else correlation["sources"],
+        },
         "participants": participants,
         "excluded": results["excluded"],
         "kappa": _number(results["fleiss_kappa"]),

@@ -1,0 +1,108 @@
+"""The machine judge beside the panel: a `judge` job (app.jobs.judge) run with `study=SLUG`.
+
+`study_judge(session, study)` finds the newest succeeded `judge` job whose parameters name the
+study and whose frozen episodes are exactly the study's (the human sources' episodes as its
+demos, every other judged source's as the selection of its label); None when there is none.
+`judge_beside_panel(job, study, panel)` gives per study source the judge's rate (a machine
+source's P(judged human) with its interval; a human source's the held-out human windows' rate,
+averaged over the machine sources' judges, without an interval) and Spearman's rank correlation
+(`scipy.stats.spearmanr`, with its two-sided p-value) between the panel's and the judge's rates
+over the sources where both exist; it needs three such sources and rates that are not all
+tied, else it is None.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Mapping
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.models import EpisodeSource, Job, JobStatus, Study
+
+MIN_SOURCES = 3
+
+
+def _ids(values: Any) -> set[str]:
+    return {str(value) for value in values or []}
+
+
+def judges_study(job: Job, study: Study) -> bool:
+    from app.jobs.judge import study_sources
+
+    params = job.params or {}
+    if params.get("study") != study.name:
+        return False
+    human, machines = study_sources(study)
+    selections = params.get("selections") or {}
+    if _ids(job.demo_episode_ids) != _ids(human) or set(selections) != set(machines):
+        return False
+    return all(
+        _ids((selections[name] or {}).get("episodes")) == _ids(ids)
+        for name, ids in machines.items()
+    )
+
+
+def study_judge(session: Session, study: Study) -> Job | None:
+    jobs = session.scalars(
+        select(Job)
+        .where(Job.kind == "judge", Job.status == JobStatus.SUCCEEDED)
+        .order_by(Job.finished_at.desc(), Job.id.desc())
+    )
+    return next((job for job in jobs if judges_study(job, study)), None)
+
+
+def spearman(panel: list[float], judge: list[float]) -> dict[str, Any] | None:
+    from scipy import stats
+
+    pairs = [
+        (a, b) for a, b in zip(panel, judge, strict=True) if math.isfinite(a) and math.isfinite(b)
+    ]
+    if len(pairs) < MIN_SOURCES:
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = stats.spearmanr([a for a, _ in pairs], [b for _, b in pairs])
+    rho, p = float(result.statistic), float(result.pvalue)
+    if not math.isfinite(rho):
+        return None
+    return {"rho": rho, "p_value": p if math.isfinite(p) else None, "sources": len(pairs)}
+
+
+def judge_beside_panel(job: Job, study: Study, panel: Mapping[str, float]) -> dict[str, Any]:
+    """Per source label, the judge's `{"rate", "low", "high"}`; and the Spearman correlation
+    with the panel's rates (`panel`: label → rate)."""
+    result = job.result or {}
+    by_label = {row.get("source"): row for row in result.get("sources") or []}
+    human_rate = (result.get("human") or {}).get("rate")
+    rates: dict[str, dict[str, float]] = {}
+    for source in study.sources:
+        if source.attention_answer is not None:
+            continue
+        if source.source == EpisodeSource.HUMAN:
+            value = math.nan if human_rate is None else float(human_rate)
+            rates[source.name] = {"rate": value, "low": math.nan, "high": math.nan}
+            continue
+        row = by_label.get(source.name) or {}
+        interval = row.get("interval") or [None, None]
+        rates[source.name] = {
+            "rate": _float(row.get("rate")),
+            "low": _float(interval[0]),
+            "high": _float(interval[1]),
+        }
+    labels = [label for label in panel if label in rates]
+    return {
+        "job": job.id,
+        "window_s": result.get("window_s"),
+        "rates": rates,
+        "spearman": spearman(
+            [float(panel[label]) for label in labels], [rates[label]["rate"] for label in labels]
+        ),
+    }
+
+
+def _float(value: Any) -> float:
+    return math.nan if value is None else float(value)

@@ -1,0 +1,145 @@
+"""The machine judge beside the panel on a closed study: a `judge` job submitted with
+`study=SLUG` freezes exactly the study's sources' episodes; with its result (set by hand here) the
+results page and summary.csv show the judge's rate per source and the Spearman correlation with
+the panel's rates, worked by hand; a judge job of other episodes is ignored."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections import Counter
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import Engine, select
+
+from app.db import make_session_factory
+from app.jobs.kinds import JobParamsError
+from app.jobs.submit import submit_job
+from app.models import Clip, Job, JobStatus, StudySource, utcnow
+from app.settings import Settings
+from app.study.exports import SUMMARY_COLUMNS
+from app.study.judging import spearman
+from tests.study_support import add_clips, add_policy, study_body
+
+SLUG = "apple-pilot"
+PROTOCOL_COLUMNS = [
+    "source_label", "source_kind", "n", "judged_human", "rate", "wilson_low", "wilson_high",
+    "p_vs_half", "p_vs_human", "humanness_ratio", "median_response_ms", "score_avg", "score_std",
+    "score_min", "score_max",
+]  # fmt: skip
+# Judged human by the panel, of 4 answers each (2 participants × 2 clips): rates 1, 0, 0.5, 0.75.
+PANEL = {"Human": 4, "DQN": 0, "Scripted": 2, "Bot": 3}
+# The judge's rates: ranks DQN 1, Bot 2, Human 3, Scripted 4 against the panel's DQN 1,
+# Scripted 2, Bot 3, Human 4: Σd² = 0 + 4 + 1 + 1 = 6, ρ = 1 − 6·6 / (4·(16 − 1)) = 0.4;
+# t = ρ√(2 / (1 − ρ²)) with 2 degrees of freedom, where F(t) = ½ + t / (2√(2 + t²)) = 0.7:
+# p = 2 · (1 − 0.7) = 0.6.
+JUDGE = {"DQN": (0.1, 0.05, 0.2), "Scripted": (0.7, 0.5, 0.9), "Bot": (0.4, 0.2, 0.6)}
+HUMAN_JUDGE_RATE = 0.6
+
+
+def test_spearman_by_hand() -> None:
+    found = spearman([1.0, 0.0, 0.5, 0.75], [0.6, 0.1, 0.7, 0.4])
+    assert found is not None and found["sources"] == 4
+    assert found["rho"] == pytest.approx(0.4) and found["p_value"] == pytest.approx(0.6)
+    assert spearman([1.0, 0.0], [0.5, 0.2]) is None  # fewer than three sources
+    assert spearman([1.0, 0.0, 0.5], [0.5, 0.5, 0.5]) is None  # the judge ties them all
+    assert spearman([1.0, 0.0, 0.5, float("nan")], [0.1, 0.2, 0.3, 0.9])["sources"] == 3  # type: ignore[index]
+
+
+def test_the_results_page_and_summary_show_the_judge_beside_the_panel(
+    client: Any, experimenter_user: Any, login: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    login(client, experimenter_user)
+    body = study_body(add_policy(migrated_engine))
+    body["sources"].append({"label": "Bot", "kind": "bot", "bot": "humanlike"})
+    assert client.post("/api/studies", json=body).status_code == 201
+    add_clips(migrated_engine, SLUG, settings.artifacts_dir)
+    assert client.post(f"/api/studies/{SLUG}/open").status_code == 200
+    sessions = make_session_factory(migrated_engine)
+    with sessions() as session:
+        rows = session.execute(
+            select(Clip.token, StudySource.name).join(StudySource, Clip.source_id == StudySource.id)
+        ).all()
+        names = {f"/clips/{token}.mp4": name for token, name in rows}
+    said_human: Counter[str] = Counter()
+    for _ in range(2):
+        person = TestClient(client.app)
+        items = person.post(f"/api/s/{SLUG}/join", json={"consent": True}).json()
+        for item in items["assignment"]["items"]:
+            label = names[item["clips"][0]]
+            answer = "human" if said_human[label] < PANEL[label] else "machine"
+            said_human[label] += answer == "human"
+            reply = person.post(
+                f"/api/s/{SLUG}/answers", json={"item": item["item"], "answer": answer}
+            )
+            assert reply.status_code == 201
+    assert client.post(f"/api/studies/{SLUG}/close").status_code == 200
+
+    page = client.get(f"/experimenter/studies/{SLUG}").text
+    assert 'id="judge-spearman"' not in page and "judge-rate" not in page
+    summary = client.get(f"/api/studies/{SLUG}/export/summary.csv").text
+    assert summary.splitlines()[0].split(",") == SUMMARY_COLUMNS
+    assert SUMMARY_COLUMNS[: len(PROTOCOL_COLUMNS)] == PROTOCOL_COLUMNS
+    assert SUMMARY_COLUMNS[len(PROTOCOL_COLUMNS) :] == ["judge_rate", "judge_low", "judge_high"]
+    assert all(row["judge_rate"] == "" for row in csv.DictReader(io.StringIO(summary)))
+
+    with sessions() as session:
+        with pytest.raises(JobParamsError, match="study"):
+            submit_job(session, "judge", {"study": SLUG, "bots": ["optimal"]})
+        job = submit_job(session, "judge", {"study": SLUG})
+        study_sources = {s.name: s for s in session.scalars(select(StudySource))}
+        # Frozen at submission: exactly the study's episodes, its clip length as the window.
+        assert sorted(job.demo_episode_ids) == sorted(study_sources["Human"].episode_ids)
+        assert set(job.params["selections"]) == {"DQN", "Scripted", "Bot"}
+        for label in ("DQN", "Scripted", "Bot"):
+            frozen = job.params["selections"][label]["episodes"]
+            assert sorted(frozen) == sorted(study_sources[label].episode_ids)
+        assert job.params["window_s"] == 15.0 and job.params["game"] == "apple"
+        job.status, job.finished_at = JobStatus.SUCCEEDED, utcnow()
+        job.result = {
+            "study": SLUG,
+            "window_s": 15.0,
+            "human": {"episodes": 2, "rate": HUMAN_JUDGE_RATE},
+            "sources": [
+                {"source": label, "rate": rate, "interval": [low, high]}
+                for label, (rate, low, high) in JUDGE.items()
+            ],
+        }
+        # A newer judge job of other episodes does not judge this study: it is passed over.
+        other = Job(
+            kind="judge",
+            status=JobStatus.SUCCEEDED,
+            params={
+                **job.params,
+                "selections": {**job.params["selections"], "Bot": {"episodes": ["x"]}},
+            },
+            demo_episode_ids=job.demo_episode_ids,
+            result={"sources": [{"source": "DQN", "rate": 0.99, "interval": [0.9, 1.0]}]},
+            finished_at=utcnow(),
+        )
+        session.add(other)
+        session.commit()
+        judge_id = job.id
+
+    table = {row["source_label"]: row for row in csv.DictReader(io.StringIO(
+        client.get(f"/api/studies/{SLUG}/export/summary.csv").text))}  # fmt: skip
+    assert {label: table[label]["rate"] for label in PANEL} == {
+        "Human": "1", "DQN": "0", "Scripted": "0.5", "Bot": "0.75",
+    }  # fmt: skip
+    for label, (rate, low, high) in JUDGE.items():
+        assert [table[label][c] for c in ("judge_rate", "judge_low", "judge_high")] == [
+            f"{rate:g}",
+            f"{low:g}",
+            f"{high:g}",
+        ]
+    assert table["Human"]["judge_rate"] == "0.6" and table["Human"]["judge_low"] == ""
+
+    page = client.get(f"/experimenter/studies/{SLUG}").text
+    assert page.count('class="judge-rate"') == 4
+    assert '<td class="judge-rate">0.1 (0.05–0.2)</td>' in page
+    assert '<td class="judge-rate">0.6</td>' in page
+    spearman_line = page[page.index('id="judge-spearman"') :].split("</p>")[0]
+    assert f"job {judge_id}" in spearman_line and "15.0 s windows" in spearman_line
+    assert "ρ = 0.4 (p = 0.6)" in spearman_line and "over 4 sources" in spearman_line
