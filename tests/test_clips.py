@@ -290,3 +290,18 @@ def test_a_clip_is_served_in_ranges_to_staff_and_admitted_participants_only(
     login(client, experimenter_user)
     staff = client.get(url, headers={"Range": "bytes=10-19"})
     assert staff.status_code == 206 and staff.content == data[10:20]
+
+
+def test_a_streaming_clip_holds_no_database_connection(
+    client: Any, served_clip: tuple[str, bytes], experimenter_user: Any, login: Any
+) -> None:
+    # Many participants load clips at once: a clip being sent must not keep a connection
+    # checked out of the pool until its last byte.
+    token, data = served_clip
+    login(client, experimenter_user)
+    pool = client.app.state.engine.pool
+    with client.stream("GET", f"/clips/{token}.mp4") as response:
+        assert response.status_code == 200
+        first = next(response.iter_bytes())
+        assert data.startswith(first)
+        assert pool.checkedout() == 0

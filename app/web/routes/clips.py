@@ -134,6 +134,9 @@ def get_clip(
         headers["Content-Range"] = f"bytes {first}-{last}/{size}"
     length = last - first + 1 if size else 0
     headers["Content-Length"] = str(length)
+    # The request's session would otherwise stay checked out of the pool until the last byte
+    # is sent: with many participants loading clips at once the pool runs dry.
+    session.close()
     if request.method == "HEAD":
         return Response(status_code=status, headers=headers, media_type="video/mp4")
     return StreamingResponse(
