@@ -5,6 +5,8 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 CHROMIUM := /usr/bin/chromium
+# The suite runs on two processes (pytest-xdist); `make test PYTEST_ARGS=` runs it on one.
+PYTEST_ARGS ?= -n 2
 
 .PHONY: run test lint format chromium mutate
 
