@@ -20,11 +20,10 @@ Nothing here names a clip's source: items and clips are opaque random tokens. Th
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, ConfigDict, Field, StrictBool
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -41,14 +40,12 @@ from app.study.studies import StudyError
 from app.web.deps import PUBLIC, SessionDep, SettingsDep
 from app.web.errors import ApiError
 from app.web.routes.clips import register_clip_access
-from app.web.routes.play import INSTRUCTIONS
+from app.web.routes.play import INSTRUCTIONS, ParticipantCreate
 from app.web.security import hash_token, new_token
 from app.web.templating import render
 from games import GAMES
 
 router = APIRouter(dependencies=[PUBLIC])
-
-Identifier = Annotated[str | None, Field(default=None, max_length=64)]
 
 URL_IDENTIFIERS: dict[str, str] = {
     "PROLIFIC_PID": "prolific_pid",
@@ -60,16 +57,8 @@ URL_IDENTIFIERS: dict[str, str] = {
 }
 
 
-class JoinBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    consent: StrictBool
-    prolific_pid: Identifier = None
-    study_id: Identifier = None
-    session_id: Identifier = None
-    worker_id: Identifier = None
-    assignment_id: Identifier = None
-    hit_id: Identifier = None
+JoinBody = ParticipantCreate
+"""A join answers the same consent and recruiting ids as a new participant does."""
 
 
 def caller(request: Request, session: Session) -> Participant | None:
