@@ -88,3 +88,28 @@ def test_the_staff_home_pages_link_the_study_list(
     home = other.get("/admin")
     assert home.status_code == 200 and link in home.text
     assert other.get("/experimenter/studies").status_code == 200
+
+
+def test_the_new_study_form_needs_staff_and_is_linked_from_the_list(
+    client: Any, experimenter_user: Any, login: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    assert client.get("/experimenter/studies/new").status_code == 401
+    staff = TestClient(client.app)
+    login(staff, experimenter_user)
+    assert (
+        staff.post("/api/studies", json=study_body(add_policy(migrated_engine))).status_code == 201
+    )
+    add_clips(migrated_engine, SLUG, settings.artifacts_dir)
+    assert staff.post(f"/api/studies/{SLUG}/open").json()["status"] == "open"
+    person = TestClient(client.app)
+    assert person.post(f"/api/s/{SLUG}/join", json={"consent": True}).status_code in (200, 201)
+    assert person.get("/experimenter/studies/new").status_code in (401, 403)
+    assert person.get("/api/studies/templates").status_code in (401, 403)
+
+    page = staff.get("/experimenter/studies/new")
+    assert page.status_code == 200
+    fragments = ('id="study-form"', 'id="study-template"', 'data-field="slug"',
+                 'data-field="completion_url"', 'id="source-row"', "study_new.js")  # fmt: skip
+    for fragment in fragments:
+        assert fragment in page.text, fragment
+    assert 'href="/experimenter/studies/new"' in staff.get("/experimenter/studies").text

@@ -45,6 +45,7 @@ from app.study.studies import (
 from app.web.deps import ExperimenterUser, SessionDep
 from app.web.errors import ApiError
 from app.web.templating import render
+from games import GAMES
 
 router = APIRouter()
 
@@ -262,6 +263,13 @@ def results_view(session: Any, study: Any) -> dict[str, Any]:
 def studies_page(request: Request, user: ExperimenterUser, session: SessionDep) -> Response:
     studies = [study_dict(session, study) for study in list_studies(session)]
     return render(request, "experimenter/studies.html", {"studies": studies}, user=user)
+
+
+@router.get("/experimenter/studies/new")
+def new_study_page(request: Request, user: ExperimenterUser) -> Response:
+    """The form of a new study (static/study_new.js posts it to `POST /api/studies`)."""
+    context = {"games": sorted(GAMES)}
+    return render(request, "experimenter/study_new.html", context, user=user)
 
 
 @router.get("/experimenter/studies/{slug}")

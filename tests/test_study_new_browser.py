@@ -1,0 +1,71 @@
+"""The new-study form in a real browser (Debian's Chromium through Playwright, a uvicorn process
+on SQLite): an experimenter starts from the Apple template, fills the policy ids and a slug, sees
+a bad slug's problem next to the slug, submits, lands on the study's page, and the study is a
+draft. `wait_for_function` predicates are functions (the pages' CSP forbids evaluating strings).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from app.models import Role
+from tests.conftest import LiveServer, add_account
+from tests.study_support import add_policy
+
+pytestmark = pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
+TIMEOUT_MS = 30_000
+
+
+def test_an_experimenter_builds_a_study_from_the_apple_template(
+    live_server: LiveServer, page: Any
+) -> None:
+    engine = live_server.engine()
+    try:
+        account = add_account(engine, "experimenter@example.org", Role.EXPERIMENTER)
+        policy_id = add_policy(engine)
+    finally:
+        engine.dispose()
+    base = live_server.base_url
+    page.goto(f"{base}/login")
+    page.fill("input[name=email]", account.email)
+    page.fill("input[name=password]", account.password)
+    page.click("button[type=submit]")
+    page.wait_for_url(f"{base}/experimenter")
+    page.goto(f"{base}/experimenter/studies")
+    page.click("#new-study")
+    page.wait_for_url(f"{base}/experimenter/studies/new")
+    page.wait_for_function(
+        "() => document.getElementById('study-template').dataset.loaded === 'true'",
+        timeout=TIMEOUT_MS,
+    )
+    page.select_option("#study-template", "apple")
+    assert page.input_value("[data-field=slug]") == "apple-study"
+    assert page.input_value("[data-field=game]") == "apple"
+    assert page.is_checked("[data-field=practice]")
+    rows = page.locator(".source-row")
+    assert rows.count() == 4
+    assert rows.nth(0).locator("[data-source=kind]").input_value() == "human"
+    for index in range(1, 4):
+        row = rows.nth(index)
+        assert row.locator("[data-source=kind]").input_value() == "policy"
+        row.locator("[data-source=policy]").fill(str(policy_id))
+    rows.nth(3).locator(".remove-source").click()
+    assert rows.count() == 3
+
+    page.fill("[data-field=slug]", "Bad Slug!")
+    page.click("#study-form button[type=submit]")
+    error = page.wait_for_selector("[data-error-for=slug]:not([hidden])", timeout=TIMEOUT_MS)
+    assert "pattern" in (error.text_content() or "")
+    assert page.url.endswith("/experimenter/studies/new")
+
+    page.fill("[data-field=slug]", "apple-browser")
+    page.fill("[data-field=completion_code]", "C0DE42")
+    page.click("#study-form button[type=submit]")
+    page.wait_for_url(f"{base}/experimenter/studies/apple-browser", timeout=TIMEOUT_MS)
+    assert page.text_content("#study-status") == "draft"
+    study = page.request.get(f"{base}/api/studies/apple-browser").json()
+    assert study["status"] == "draft" and study["game"] == "apple"
+    assert study["practice"] is True and study["completion_code"] == "C0DE42"
+    assert [source["label"] for source in study["sources"]] == ["Human", "DQN teacher", "Imitation"]
