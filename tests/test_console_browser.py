@@ -24,7 +24,7 @@ import pytest
 from sqlalchemy import Engine, create_engine
 
 from app.db import make_session_factory
-from app.jobs.queue import KINDS, enqueue
+from app.jobs.queue import enqueue
 from app.models import Role
 from tests.conftest import PROJECT_ROOT, TEST_SECRET_KEY, LiveServer, add_account, start_server
 from tests.console_support import cut_episode, record_bot_episodes
@@ -90,11 +90,6 @@ def log_in(page: Any, server: LiveServer, engine: Engine, role: Role) -> None:
     page.wait_for_url(f"{server.base_url}/{role.value}")
 
 
-def has_jobs_api(page: Any, server: LiveServer) -> bool:
-    response = page.request.get(f"{server.base_url}/api/jobs")
-    return response.status not in (404, 405)
-
-
 def test_an_admin_follows_a_sleep_job_to_100_percent_and_sees_an_inline_error(
     server: LiveServer, engine: Engine, worker: Any, page: Any
 ) -> None:
@@ -137,8 +132,6 @@ def test_an_admin_follows_a_sleep_job_to_100_percent_and_sees_an_inline_error(
 
     page.goto(f"{server.base_url}/console/launch/sleep")
     assert page.input_value("[data-field=step_s]") == "0.05"
-    if not has_jobs_api(page, server):
-        pytest.skip("POST /api/jobs is not served by this tree yet")
     page.fill("[data-field=seconds]", "-5")
     page.click("#launch-form button[type=submit]")
     error = page.wait_for_selector("[data-error-for=seconds]:not([hidden])", timeout=TIMEOUT_MS)
@@ -176,16 +169,11 @@ def test_an_experimenter_finds_a_bot_episode_and_replays_it(
     assert colours > 3
 
 
-@pytest.mark.skipif(
-    not {"train_student", "record_demos"} <= set(KINDS), reason="the training kinds are missing"
-)
 def test_an_admin_trains_a_student_on_bot_demos_and_watches_it_play(
     server: LiveServer, engine: Engine, worker: Any, page: Any
 ) -> None:
     record_bot_episodes(engine, count=2, seed=10)
     log_in(page, server, engine, Role.ADMIN)
-    if not has_jobs_api(page, server):
-        pytest.skip("POST /api/jobs is not served by this tree yet")
     page.goto(f"{server.base_url}/console/launch/train_student")
     page.uncheck("[data-field='demos.source'] input[value=human]")
     page.check("[data-field='demos.source'] input[value=bot]")
