@@ -70,6 +70,9 @@ from app.settings import Settings, get_settings, load_settings
 from app.web import security
 from app.web.security import create_user
 
+# The job-kind tests' `configured` fixture.
+pytest_plugins = ["tests.jobs_support"]
+
 # pygame must never look for a screen or a sound card, in tests or in CI. (Nothing imported
 # above loads pygame, so setting them here is early enough.)
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")

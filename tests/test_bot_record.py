@@ -15,16 +15,6 @@ from app.models import Episode, EpisodeSource, EpisodeStatus, Policy, Step
 from app.settings import get_settings
 
 
-@pytest.fixture
-def configured(
-    migrated_engine: Engine, db_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> Engine:
-    monkeypatch.setenv("HUMANLIKE_DATABASE_URL", db_url)
-    monkeypatch.setenv("HUMANLIKE_DATA_DIR", str(tmp_path / "data"))
-    get_settings.cache_clear()
-    return migrated_engine
-
-
 def test_bot_record_stores_bot_episodes_never_taken_for_human(
     configured: Engine, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -6,44 +6,19 @@ CSV, the frozen selections and the parameter checks."""
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
-from typing import Any
 
 import pytest
 from sqlalchemy import Engine
 
-from app.cli import main
 from app.db import make_session_factory
 from app.models import Job
-from app.settings import get_settings
+from tests.jobs_support import jobs_run
 
 pytestmark = [
     pytest.mark.parametrize("db_url", ["sqlite"], indirect=True),
     pytest.mark.usefixtures("one_torch_thread"),
 ]
-
-
-@pytest.fixture
-def configured(
-    migrated_engine: Engine, db_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> Engine:
-    monkeypatch.setenv("HUMANLIKE_DATABASE_URL", db_url)
-    monkeypatch.setenv("HUMANLIKE_DATA_DIR", str(tmp_path / "data"))
-    monkeypatch.setenv("HUMANLIKE_DEVICE", "cpu")
-    get_settings.cache_clear()
-    return migrated_engine
-
-
-def jobs_run(capsys: pytest.CaptureFixture[str], kind: str, **params: Any) -> tuple[int, Any]:
-    argv = ["jobs", "run", kind, "--no-progress"]
-    for key, value in params.items():
-        text = value if isinstance(value, str) else json.dumps(value)
-        argv += ["--param", f"{key.replace('__', '.')}={text}"]
-    status = main(argv)
-    captured = capsys.readouterr()
-    out = captured.out.strip().splitlines()
-    return status, json.loads(out[-1]) if out else captured.err
 
 
 def test_the_judge_kind_scores_policies_bots_and_selections_against_human_demos(

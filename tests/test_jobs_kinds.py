@@ -23,33 +23,12 @@ from app.jobs.submit import run_job_in_process, submit_job
 from app.models import Job, JobStatus, Policy
 from app.settings import Settings, get_settings
 from tests.conftest import PROJECT_ROOT
+from tests.jobs_support import jobs_run
 
 pytestmark = [
     pytest.mark.parametrize("db_url", ["sqlite"], indirect=True),
     pytest.mark.usefixtures("one_torch_thread"),
 ]
-
-
-@pytest.fixture
-def configured(
-    migrated_engine: Engine, db_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> Engine:
-    monkeypatch.setenv("HUMANLIKE_DATABASE_URL", db_url)
-    monkeypatch.setenv("HUMANLIKE_DATA_DIR", str(tmp_path / "data"))
-    monkeypatch.setenv("HUMANLIKE_DEVICE", "cpu")
-    get_settings.cache_clear()
-    return migrated_engine
-
-
-def jobs_run(capsys: pytest.CaptureFixture[str], kind: str, **params: Any) -> tuple[int, Any]:
-    """`humanlike jobs run KIND --param k=v ...`: the exit status and the last stdout line."""
-    argv = ["jobs", "run", kind, "--no-progress"]
-    for key, value in params.items():
-        text = value if isinstance(value, str) else json.dumps(value)
-        argv += ["--param", f"{key.replace('__', '.')}={text}"]
-    status = main(argv)
-    out = capsys.readouterr().out.strip().splitlines()
-    return status, json.loads(out[-1]) if out else None
 
 
 def cli_json(capsys: pytest.CaptureFixture[str], *argv: str) -> Any:
