@@ -34,12 +34,10 @@ import argparse
 import asyncio
 import contextlib
 import multiprocessing
-import os
 import signal
 import socket
 import statistics
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -52,46 +50,21 @@ import psutil
 
 from app.db import migrate
 from app.play.client import PlayClient
+from bench.web_server import start_web_server
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
 MB = 1024 * 1024
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 def start_server(
     data_dir: Path, extra_env: dict[str, str] | None = None
 ) -> tuple[subprocess.Popen[bytes], str]:
-    port = free_port()
+    """The web service on a fresh SQLite database, trusting the bench's loopback proxy so that
+    it can make participants from many addresses."""
     url = f"sqlite:///{data_dir / 'humanlike.db'}"
     migrate(url)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("HUMANLIKE_")}
-    env.update(
-        HUMANLIKE_DATA_DIR=str(data_dir),
-        HUMANLIKE_DATABASE_URL=url,
-        HUMANLIKE_SECRET_KEY="bench",
-        HUMANLIKE_PORT=str(port),
-        HUMANLIKE_TRUSTED_PROXIES="127.0.0.1",
-        **(extra_env or {}),
+    return start_web_server(
+        data_dir, url, {"HUMANLIKE_TRUSTED_PROXIES": "127.0.0.1", **(extra_env or {})}
     )
-    log = (data_dir / "server.log").open("wb")
-    process = subprocess.Popen(
-        [sys.executable, "-m", "app.web.server"], cwd=PROJECT_ROOT, env=env, stdout=log,
-        stderr=subprocess.STDOUT,
-    )  # fmt: skip
-    base_url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        with contextlib.suppress(httpx.TransportError):
-            if httpx.get(f"{base_url}/healthz", timeout=1).status_code == 200:
-                return process, base_url
-        time.sleep(0.2)
-    process.kill()
-    raise SystemExit("the server did not start")
 
 
 class Memory:

@@ -26,12 +26,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import os
 import random
 import secrets
-import subprocess
-import sys
 import tempfile
 import time
 import uuid
@@ -48,22 +45,14 @@ from app.db import make_session_factory, migrate
 from app.models import Clip, Episode, EpisodeStatus, Label, Policy, Role, Study
 from app.web.security import create_user
 from bench.doc_sections import replace_section
+from bench.web_server import start_web_server
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
 MAX_PARTICIPANTS = 500
 MAX_CLIP_S = 30.0
 POSTGRES_ADMIN = os.environ.get(
     "HUMANLIKE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 )
 SLUG = "bench-study"
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 def database(backend: str, data_dir: Path) -> str:
@@ -84,31 +73,6 @@ def drop_database(url: str) -> None:
     with admin.connect() as connection:
         connection.execute(text(f'DROP DATABASE IF EXISTS "{make_url(url).database}" WITH (FORCE)'))
     admin.dispose()
-
-
-def start_server(data_dir: Path, url: str) -> tuple[subprocess.Popen[bytes], str]:
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("HUMANLIKE_")}
-    env.update(
-        HUMANLIKE_DATA_DIR=str(data_dir),
-        HUMANLIKE_DATABASE_URL=url,
-        HUMANLIKE_SECRET_KEY="bench",
-        HUMANLIKE_PORT=str(port),
-    )
-    log = (data_dir / "server.log").open("wb")
-    process = subprocess.Popen(
-        [sys.executable, "-m", "app.web.server"], cwd=PROJECT_ROOT, env=env, stdout=log,
-        stderr=subprocess.STDOUT,
-    )  # fmt: skip
-    base_url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        with contextlib.suppress(httpx.TransportError):
-            if httpx.get(f"{base_url}/healthz", timeout=1).status_code == 200:
-                return process, base_url
-        time.sleep(0.2)
-    process.kill()
-    raise SystemExit("the server did not start")
 
 
 def open_study(base_url: str, url: str, data_dir: Path, participants: int, clip_kib: int) -> None:
@@ -259,7 +223,7 @@ def measure(backend: str, participants: int, clip_s: float, clip_kib: int) -> di
         url = database(backend, data_dir)
         try:
             migrate(url)
-            process, base_url = start_server(data_dir, url)
+            process, base_url = start_web_server(data_dir, url)
             try:
                 open_study(base_url, url, data_dir, participants, clip_kib)
                 server = psutil.Process(process.pid)
