@@ -9,31 +9,20 @@ from pathlib import Path
 
 import pytest
 
-from agents.pipelines.racer import RacerRecipe, RacerResult, plot_sweep, reproduce, write_sweep_csv
+from agents.pipelines.racer import (
+    RacerRecipe,
+    RacerResult,
+    plot_sweep,
+    reproduce,
+    smoke_recipe,
+    write_sweep_csv,
+)
 from agents.training import Progress
 from bench.reproduce_racer import AGENT_LABELS, racer_section
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-TINY = RacerRecipe(
-    demo_episodes=2,
-    teacher_episodes=1,
-    eval_episodes=2,
-    ddpg_steps=1_000,
-    ddpg_num_envs=2,
-    ddpg_learning_starts=500,
-    ddpg_eval_every=0,
-    ddpg_compile=False,
-    gail_steps=256,
-    hybrid_steps=256,
-    bc_steps=20,
-    steps_per_iteration=256,
-    alphas=(0.0, 0.5),
-    gail_eval_every=0,
-    selection_episodes=1,
-    style_episodes=1,
-    device="cpu",
-)
+TINY = smoke_recipe(RacerRecipe(device="cpu"))
 
 
 @pytest.fixture(scope="module")

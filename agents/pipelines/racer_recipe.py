@@ -177,8 +177,8 @@ class RacerRecipe:
 
 
 def smoke_recipe(recipe: RacerRecipe | None = None) -> RacerRecipe:
-    """The racer pipeline at a budget of seconds, to check it end to end (the settings of
-    tests/test_pipelines_racer.py's tiny run)."""
+    """The racer pipeline at a budget of seconds, to check it end to end (the tests' tiny run,
+    and `reproduce` jobs with `smoke`)."""
     return dataclasses.replace(
         recipe or RacerRecipe(),
         demo_episodes=2,
