@@ -11,8 +11,9 @@ from sqlalchemy import Engine, select
 
 from app.cli import main
 from app.db import make_session_factory
-from app.models import Episode, EpisodeSource, EpisodeStatus, Policy, Step
+from app.models import Episode, EpisodeSource, EpisodeStatus, Step
 from app.settings import get_settings
+from tests.console_support import add_untrained_policy
 
 
 def test_bot_record_stores_bot_episodes_never_taken_for_human(
@@ -53,34 +54,10 @@ def test_an_unknown_bot_is_refused_naming_the_known_ones(
 def test_a_trained_policy_records_as_source_policy_with_its_id(
     configured: Engine, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import torch
+    from agents.policy import load_policy
 
-    from agents.networks import build_network, spec_for_observations
-    from agents.policy import load_policy, make_policy, save_policy
-    from games import GAMES
-
-    env = GAMES["apple"].make_play_env()
-    spec = spec_for_observations(env.observation_space, output_dim=9)
-    torch.manual_seed(0)
-    policy = make_policy(
-        build_network(spec),
-        game="apple",
-        env_id="humanlike/Apple-v0",
-        observation_space=env.observation_space,
-        action_space=env.action_space,
-        algorithm="bc",
-        outputs="q_values",
-        network_spec=spec,
-        hyperparameters={},
-    )
-    env.close()
     artifacts = get_settings().artifacts_dir
-    save_policy(policy, artifacts / "policies" / "untrained.pt")
-    with make_session_factory(configured)() as session:
-        row = Policy(name="untrained", game="apple", algorithm="bc", path="policies/untrained.pt")
-        session.add(row)
-        session.commit()
-        policy_id = row.id
+    policy_id = add_untrained_policy(configured, artifacts)
 
     command = ["bot", "record", "--game", "apple", "--policy-id", str(policy_id)]
     assert main([*command, "--episodes", "1", "--seed", "9"]) == 0
