@@ -7,10 +7,11 @@ Tables, in the order the data flows (play, train, judge; see docs/architecture.m
   play-through of one game by a human, a scripted bot or a trained policy), `steps` (one row per
   env step: the observation *before* the action as raw numpy bytes, the action, reward, the
   separate terminated/truncated flags and the latency stamps), `episode_events` (pauses,
-  disconnects, reconnects). Following the Minari standard an episode of N steps has N+1
-  observations: the N in `steps` plus `episodes.final_observation`. Observations are
-  `numpy.ndarray.tobytes()` of dtype `episodes.observation_dtype` and shape
-  `episodes.observation_shape`.
+  disconnects, reconnects), `server_instances` (the live web processes and their heartbeats,
+  so that no process takes another live one's episodes for orphans). Following the Minari
+  standard an episode of N steps has N+1 observations: the N in `steps` plus
+  `episodes.final_observation`. Observations are `numpy.ndarray.tobytes()` of dtype
+  `episodes.observation_dtype` and shape `episodes.observation_shape`.
 - Training: `jobs` (the queue the worker claims from), `policies` (a trained policy file in the
   artifact store, with its metrics).
 - Studies: `studies`, `study_sources` (the agents and humans a study compares), `clips` (rendered
@@ -270,6 +271,20 @@ class Episode(Base):
     )
 
     __table_args__ = (Index("ix_episodes_game_source_status", "game", "source", "status"),)
+
+
+class ServerInstance(Base):
+    """A live web server process: its id (written on the episodes it runs), where it runs, and a
+    heartbeat. Another process tells from this row whether the owner of a `running` episode is
+    alive (`app.play.instances`); a process removes its row when it stops."""
+
+    __tablename__ = "server_instances"
+
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    host: Mapped[str] = mapped_column(String(255))
+    pid: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    heartbeat_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class Step(Base):
