@@ -75,6 +75,13 @@ def test_the_results_page_and_summary_show_the_judge_beside_the_panel(
                 f"/api/s/{SLUG}/answers", json={"item": item["item"], "answer": answer}
             )
             assert reply.status_code == 201
+    with sessions() as session:
+        # While open, a study's judge would show per-source results and freeze each label's
+        # episode ids into the job: refused, and no job is queued.
+        with pytest.raises(JobParamsError, match="study: study_open: study 'apple-pilot' is open"):
+            submit_job(session, "judge", {"study": SLUG})
+        session.rollback()
+        assert session.scalars(select(Job).where(Job.kind == "judge")).first() is None
     assert client.post(f"/api/studies/{SLUG}/close").status_code == 200
 
     page = client.get(f"/experimenter/studies/{SLUG}").text

@@ -52,6 +52,8 @@ if TYPE_CHECKING:
 
 ALL_STATUSES = ["completed", "interrupted", "abandoned", "running"]
 HUMAN = "human"
+STUDY_OPEN = "study_open"
+"""The code that starts the refusal of a study's judge before the study is closed."""
 
 
 class JudgeParams(JobParams):
@@ -160,12 +162,22 @@ def check_judge(session: Session, params: JudgeParams) -> None:
         ]
         if given:
             raise refuse("study", f"a study's judge takes its sources from it, not {given}")
+        from app.models import StudyStatus
         from app.study.studies import StudyError, get_study
 
         try:
             study = get_study(session, params.study)
         except StudyError as error:
             raise refuse("study", error.message) from None
+        if study.status != StudyStatus.CLOSED:
+            # The result names each source's rates and episodes: while the panel is still
+            # blind, that would show the experimenter everything per source (docs/study.md,
+            # "Double-blind rules"), so a study's judge waits for the close.
+            raise refuse(
+                "study",
+                f"{STUDY_OPEN}: study {study.name!r} is {study.status.value}; its judge runs once "
+                "it is closed (its per-source results would unblind the experimenters)",
+            )
         if "game" in params.model_fields_set and params.game != study.game:
             raise refuse("game", f"study {study.name!r} is of {study.game!r}")
         params.game = study.game
@@ -173,7 +185,7 @@ def check_judge(session: Session, params: JudgeParams) -> None:
         empty = [name for name, ids in machines.items() if not ids]
         if not human or empty:
             missing = (["the human sources"] if not human else []) + empty
-            raise refuse("study", f"no recorded episodes yet for {', '.join(missing)}; open it")
+            raise refuse("study", f"no recorded episodes for {', '.join(missing)}")
         if len(machines) < 2:
             raise refuse("study", "the judge needs at least two machine sources")
         params.demos = frozen_selection(study.game, human)
