@@ -6,9 +6,12 @@
 against each mutant (and of those, only the tests that reach the mutated function). Each group
 works in `build/mutation/<group>/`: a scratch project whose app/, agents/, games/, tests/ and
 migrations/ are links to this tree and whose pyproject.toml is the group's mutmut
-configuration; mutmut copies it into `build/mutation/<group>/mutants/`. The summary (killed /
-total per group, the survivors, the time taken) goes to `build/mutation/summary.md`; the
-survivors of a group are shown with `cd build/mutation/<group> && mutmut show <name>`.
+configuration; mutmut copies it into `build/mutation/<group>/mutants/`, which is kept between
+runs: mutmut's cache there makes a second run test only what changed since the first (mutants
+of edited functions, and the survivors of functions that new or edited tests now reach);
+`--fresh` starts a group over. The summary (caught / total per group, the survivors, the time
+taken) goes to `build/mutation/summary.md`; the survivors of a group are shown with
+`cd build/mutation/<group> && mutmut show <name>`.
 
 Not part of `make test` or .ci/run: a full run takes tens of minutes (docs/mutation.md).
 """
@@ -23,11 +26,15 @@ import sys
 import time
 import tomllib
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 BUILD = ROOT / "build" / "mutation"
 LINKED = ["app", "agents", "games", "tests", "migrations", "static", "alembic.ini"]
 MUTMUT = Path(sys.executable).parent / "mutmut"
+# A mutant that makes its tests fail or run past mutmut's CPU-time limit (an endless loop, a
+# wait that never ends) is caught; one that leaves them passing, or that no test reaches, is not.
+CAUGHT = ("killed", "timeout")
 # Logging calls say what happened to an operator; a mutant of one changes no behaviour.
 DO_NOT_MUTATE_PATTERNS = [r"^\s*log\.(debug|info|warning|exception|error)\("]
 
@@ -41,12 +48,17 @@ def toml_list(values: list[str]) -> str:
     return "[" + ", ".join(json.dumps(value) for value in values) + "]"
 
 
-def prepare(name: str, group: dict[str, list[str]]) -> Path:
+def prepare(name: str, group: dict[str, list[str]], fresh: bool) -> Path:
+    """The group's scratch project; mutmut's `mutants/` of an earlier run is kept unless
+    `fresh`."""
     scratch = BUILD / name
-    shutil.rmtree(scratch, ignore_errors=True)
-    scratch.mkdir(parents=True)
+    if fresh:
+        shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir(parents=True, exist_ok=True)
     for entry in LINKED:
-        (scratch / entry).symlink_to(ROOT / entry)
+        link = scratch / entry
+        if not link.is_symlink():
+            link.symlink_to(ROOT / entry)
     (scratch / "pyproject.toml").write_text(
         f"""[tool.mutmut]
 source_paths = ["app", "agents", "games"]
@@ -64,8 +76,8 @@ timeout = 300
     return scratch
 
 
-def run_group(name: str, group: dict[str, list[str]]) -> dict[str, object]:
-    scratch = prepare(name, group)
+def run_group(name: str, group: dict[str, list[str]], fresh: bool) -> dict[str, object]:
+    scratch = prepare(name, group, fresh)
     started = time.monotonic()
     log_path = scratch / "mutmut.log"
     with log_path.open("w") as log_file:
@@ -101,35 +113,67 @@ def run_group(name: str, group: dict[str, list[str]]) -> dict[str, object]:
         "group": name,
         "seconds": round(seconds),
         "counts": counts,
-        "survivors": sorted(m for m, s in statuses.items() if s != "killed"),
+        "survivors": sorted(f"{m}: {s}" for m, s in statuses.items() if s not in CAUGHT),
     }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("groups", nargs="*", help="groups to run (default: all)")
-    names = parser.parse_args().groups
+    parser.add_argument(
+        "--fresh", action="store_true", help="forget the earlier runs' results and start over"
+    )
+    arguments = parser.parse_args()
+    names = arguments.groups
     configured = groups()
     unknown = sorted(set(names) - set(configured))
     if unknown:
         parser.error(f"unknown groups {unknown}; configured: {sorted(configured)}")
     BUILD.mkdir(parents=True, exist_ok=True)
-    summary = ["| group | killed / total | ratio | survivors | minutes |", "|---|---|---|---|---|"]
-    details = []
     for name in names or list(configured):
         print(f"mutating {name} ...", flush=True)
-        result = run_group(name, configured[name])
-        counts: dict[str, int] = result["counts"]  # type: ignore[assignment]
-        total = sum(counts.values())
-        killed = counts.get("killed", 0)
-        ratio = f"{100 * killed / total:.1f} %" if total else "-"
-        survivors: list[str] = result["survivors"]  # type: ignore[assignment]
-        minutes = f"{int(result['seconds']) / 60:.1f}"  # type: ignore[call-overload]
-        line = f"| {name} | {killed} / {total} | {ratio} | {len(survivors)} | {minutes} |"
-        summary.append(line)
-        details.append(f"## {name}\n\n{json.dumps(counts)}\n\n" + "\n".join(survivors) + "\n")
-        print(line, flush=True)
-        (BUILD / "summary.md").write_text("\n".join(summary) + "\n\n" + "\n".join(details))
+        result = run_group(name, configured[name], arguments.fresh)
+        (BUILD / name / "result.json").write_text(json.dumps(result, indent=1))
+        print(summary_line(result), flush=True)
+        write_summary(configured)
+
+
+def summary_line(result: dict[str, Any]) -> str:
+    counts: dict[str, int] = result["counts"]
+    total = sum(counts.values())
+    caught = sum(counts.get(status, 0) for status in CAUGHT)
+    ratio = f"{100 * caught / total:.1f} %" if total else "-"
+    minutes = f"{result['seconds'] / 60:.1f}"
+    timeouts = counts.get("timeout", 0)
+    survivors = len(result["survivors"])
+    name = result["group"]
+    return f"| {name} | {caught} / {total} | {ratio} | {timeouts} | {survivors} | {minutes} |"
+
+
+def write_summary(configured: dict[str, dict[str, list[str]]]) -> None:
+    """`build/mutation/summary.md` from the latest run of every group that has one (groups may
+    be run one at a time, or side by side)."""
+    results = [
+        json.loads(path.read_text())
+        for name in configured
+        if (path := BUILD / name / "result.json").is_file()
+    ]
+    lines = [
+        "| group | caught / total | ratio | timeouts | survivors | minutes |",
+        "|---|---|---|---|---|---|",
+        *(summary_line(result) for result in results),
+        "",
+    ]
+    for result in results:
+        lines += [
+            f"## {result['group']}",
+            "",
+            json.dumps(result["counts"]),
+            "",
+            *result["survivors"],
+            "",
+        ]
+    (BUILD / "summary.md").write_text("\n".join(lines))
 
 
 if __name__ == "__main__":
