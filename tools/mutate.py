@@ -70,7 +70,9 @@ pytest_add_cli_args_test_selection = {toml_list(group["tests"])}
 process_isolation = "forkserver"
 
 [tool.pytest.ini_options]
-timeout = 300
+# A test a mutant leaves hanging (waiting on a lock the failed test left) is cut after a minute
+# and counted as caught, instead of holding one of the two workers for the suite's five.
+timeout = 60
 """
     )
     return scratch
