@@ -22,7 +22,16 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import numpy as np
+
 from games import GameSpec
+
+
+def env_action(stored: Any) -> Any:
+    """A stored action (JSON) as the env takes it: continuous actions back to float32."""
+    if isinstance(stored, list):
+        return np.asarray(stored, dtype=np.float32)
+    return stored
 
 
 @dataclass(frozen=True)

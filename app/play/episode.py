@@ -2,7 +2,8 @@
 
 `EpisodeStart`, `StepRecord` and `EpisodeEnd` are the records of one episode; an `EpisodeSink`
 (`app.play.recorder.Recorder` in the web service) receives them. They carry no reference to the
-session that made them, so a sink depends on these types only.
+session that made them, so a sink depends on these types only. `EpisodeHistory` goes the other
+way: what a session is rebuilt from when its episode resumes on another server process.
 """
 
 from __future__ import annotations
@@ -97,3 +98,26 @@ class DiscardSink:
 
     def finish_episode(self, end: EpisodeEnd) -> None:
         pass
+
+
+@dataclass(frozen=True)
+class EpisodeHistory:
+    """What a recorded, unfinished episode is rebuilt from on another server process (its
+    owner died): the seed and the actions stored so far, replayed by `PlaySession.replay`
+    (the games are deterministic from seed and actions), checked against the stored rewards
+    and the stored observation of the last step."""
+
+    episode_id: str
+    game: str
+    seed: int
+    participant_id: int | None
+    actions: list[Any]
+    rewards: list[float]
+    last_observation: Any
+    """The stored observation of the last step (the one its action was taken in), or None when
+    no step was stored: the replay must reproduce it exactly."""
+    last_input_id: int
+    first_seq: int
+    """Above every frame seq the dead process can have sent, so a client's seqs keep rising."""
+    previous_instance: str | None
+    previous_status: str

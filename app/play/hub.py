@@ -9,6 +9,9 @@ running games in all (`server_busy`); while the recorder is stalled (`recording_
 reason or None) participants' new games are refused with `recording_stalled`. `PlayHub.serve`
 holds one socket's conversation (`_Conversation`): it parses each client message
 (`app.play.protocol`), rate-limits, dispatches, and answers errors with the protocol's codes.
+With a `history_store` (several web processes on one database), a `resume` of an episode this
+process does not hold rebuilds it, when its own process died, by replaying its stored actions
+(`PlayHub.rebuild`, `app.play.rebuild`).
 
 `PlayHub.watch` holds a staff socket's conversation (`_WatchConversation`, `/ws/watch/{game}`):
 the same messages and frames, but episodes start with `watch` (a trained policy plays) or
@@ -29,7 +32,7 @@ from typing import Any, Protocol
 from app.models import EpisodeStatus
 from app.play import protocol
 from app.play.actors import Actor, HumanActor
-from app.play.episode import DiscardSink, EpisodeSink, SessionState
+from app.play.episode import DiscardSink, EpisodeHistory, EpisodeSink, SessionState
 from app.play.frames import FrameStream
 from app.play.session import Clock, PlaySession
 from games import GameSpec
@@ -50,6 +53,17 @@ PracticeLookup = Callable[[int, str, str], Awaitable[int]]
 """`(participant_id, assignment token, game) -> assignment id`: the assignment of a `start`
 message's `assignment` field, which must be the participant's own, of a study with practice in
 this game; raises `protocol.ProtocolError` (`unknown_assignment`, `wrong_game`) otherwise."""
+
+
+class HistoryStore(Protocol):
+    """Where the episodes of dead server processes are found and claimed
+    (`app.play.rebuild.EpisodeStore`); both calls do database I/O (the hub runs them threaded)
+    and refuse with `protocol.ProtocolError`."""
+
+    def load(self, episode_id: str, participant_id: int, spec: GameSpec) -> EpisodeHistory: ...
+
+    def claim(self, history: EpisodeHistory) -> bool: ...
+
 
 WatchRequest = protocol.WatchMessage | protocol.ReplayMessage
 WatchOpener = Callable[[WatchRequest], Awaitable[tuple[Actor, int | None]]]
@@ -88,6 +102,7 @@ class PlayHub:
         max_paused: int | None = None,
         recording_stalled: Callable[[], str | None] = lambda: None,
         practice_lookup: PracticeLookup | None = None,
+        history_store: HistoryStore | None = None,
     ) -> None:
         self.sink = sink
         self.games = games
@@ -97,6 +112,7 @@ class PlayHub:
         self.max_paused = max_paused
         self.recording_stalled = recording_stalled
         self.practice_lookup = practice_lookup
+        self.history_store = history_store
         self.sessions: dict[str, PlaySession] = {}
         self.paused: dict[str, PlaySession] = {}
         """Sessions whose socket dropped, waiting for a resume, the longest waiting first."""
@@ -238,6 +254,74 @@ class PlayHub:
         session.unpause("hidden")
         session.unpause("disconnect")
         session.announce_resume()
+        return session
+
+    async def resume(
+        self, episode_id: str, player: Player, stream: FrameStream, spec: GameSpec
+    ) -> PlaySession:
+        """`resume`: re-attach a paused session of this process (`adopt`), or, with a
+        `history_store`, rebuild an episode another process left when it died (`rebuild`)."""
+        if episode_id in self.sessions or self.history_store is None:
+            return self.adopt(episode_id, player, stream, spec)
+        return await self.rebuild(episode_id, player, stream, spec, self.history_store)
+
+    async def rebuild(
+        self,
+        episode_id: str,
+        player: Player,
+        stream: FrameStream,
+        spec: GameSpec,
+        store: HistoryStore,
+    ) -> PlaySession:
+        """Take over the episode of a dead process: load its history, replay it off the event
+        loop (other players' games keep ticking), claim it, and go on where its stored steps
+        end, on this socket. Refusals are the protocol's (`unknown_episode`, `wrong_game`,
+        `not_replayable`, `server_busy`)."""
+        if player.participant_id is None:
+            raise protocol.ProtocolError(
+                "unknown_episode",
+                f"no episode {episode_id[:64]!r} of yours is waiting to be resumed",
+            )
+        if self.max_games is not None and self.running_games >= self.max_games:
+            raise protocol.ProtocolError(
+                "server_busy",
+                f"the server runs as many games as it can ({self.max_games}); try again in a "
+                "minute",
+            )
+        history = await asyncio.to_thread(store.load, episode_id, player.participant_id, spec)
+        session = PlaySession(
+            spec,
+            HumanActor(spec),
+            self.sink,
+            seed=history.seed,
+            participant_id=player.participant_id,
+            on_end=self._forget,
+            episode_id=history.episode_id,
+        )
+        try:
+            await asyncio.to_thread(session.replay, history)
+        except ValueError as error:
+            session.env.close()
+            raise protocol.ProtocolError(
+                "not_replayable", f"episode {episode_id[:64]!r} cannot be rebuilt: {error}"
+            ) from None
+        if history.episode_id in self.sessions or not await asyncio.to_thread(store.claim, history):
+            session.env.close()
+            raise protocol.ProtocolError(
+                "unknown_episode",
+                f"episode {episode_id[:64]!r} was resumed elsewhere meanwhile",
+            )
+        self.sessions[session.episode_id] = session
+        session.attach(stream)
+        session.record_event(
+            "reconnect",
+            {
+                "rebuilt": True,
+                "from_instance": history.previous_instance,
+                "from_status": history.previous_status,
+            },
+        )
+        session.continue_rebuilt()
         return session
 
     async def watch_recorder(self, every_s: float = 1.0) -> None:
@@ -401,7 +485,9 @@ class _Conversation:
             session.start()
         elif isinstance(message, protocol.ResumeMessage):
             self._ensure_idle()
-            self.session = self.hub.adopt(message.episode, self.player, self.stream, self.spec)
+            self.session = await self.hub.resume(
+                message.episode, self.player, self.stream, self.spec
+            )
         elif isinstance(message, protocol.StopMessage):
             await self._active().end(EpisodeStatus.ABANDONED, "stop")
         elif isinstance(message, protocol.VisibilityMessage):

@@ -13,9 +13,12 @@ row; the N+1-th observation goes to `episodes.final_observation` when the episod
 
 `start_recorder` (the web service's start-up) first runs `interrupt_orphaned_episodes`: episodes
 a dead server process left `running` become `interrupted`, with their step count and score
-recomputed from the stored steps. When the database is unreachable at start-up the service still
-starts (`/healthz` then says `"db":"down"`), and the writer thread runs the hook first thing once
-the database returns.
+recomputed from the stored steps; the episodes of live peer processes (several web processes on
+one PostgreSQL, `app.play.instances`) are left alone. An episode another process took over
+(`app.play.rebuild`) is that process's: this recorder no longer writes its end, and its steps
+would collide with the new owner's on the steps' primary key, so none is recorded twice.
+When the database is unreachable at start-up the service still starts (`/healthz` then says
+`"db":"down"`), and the writer thread runs the hook first thing once the database returns.
 """
 
 from __future__ import annotations
@@ -30,12 +33,21 @@ from datetime import UTC, datetime
 from typing import Any, cast
 
 import numpy as np
-from sqlalchemy import Table, insert, select, update
+from sqlalchemy import Table, delete, insert, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.models import Assignment, Episode, EpisodeEvent, EpisodeSource, EpisodeStatus, Step
+from app.models import (
+    Assignment,
+    Episode,
+    EpisodeEvent,
+    EpisodeSource,
+    EpisodeStatus,
+    ServerInstance,
+    Step,
+)
 from app.play.episode import EpisodeEnd, EpisodeStart, StepRecord
+from app.play.instances import STALE_AFTER_S, live_instances
 from games import GAMES
 
 log = logging.getLogger(__name__)
@@ -312,6 +324,15 @@ class Recorder:
                 episode = session.get(Episode, end.episode_id)
                 if episode is None:
                     raise LookupError(f"episode {end.episode_id} ended before it was recorded")
+                if episode.server_instance != self.server_instance:
+                    # Another process took the episode over (its player resumed there, this
+                    # process having been taken for dead): its end is that process's to write.
+                    log.warning(
+                        "episode %s belongs to server instance %s now; its end here is dropped",
+                        end.episode_id,
+                        episode.server_instance,
+                    )
+                    continue
                 episode.status = EpisodeStatus(end.status)
                 episode.score = end.score
                 episode.steps = end.steps
@@ -348,21 +369,43 @@ def _step_row(op: _Steps) -> dict[str, Any]:
 
 
 def interrupt_orphaned_episodes(
-    session_factory: sessionmaker[Session], server_instance: str
+    session_factory: sessionmaker[Session],
+    server_instance: str,
+    stale_after_s: float = STALE_AFTER_S,
+    *,
+    registered_only: bool = False,
 ) -> int:
-    """Mark `interrupted` the episodes left `running` by other (dead) server processes.
+    """Mark `interrupted` the episodes left `running` by dead server processes.
 
-    Their step count and score are recomputed from the steps that reached the database. Returns
-    how many episodes were marked. One web process per database is assumed: a second live
-    process would see its peer's running episodes as orphans.
+    An episode's owner is dead when no live `server_instances` row names it (`app.play.instances`:
+    no row, a heartbeat older than `stale_after_s`, or a process of this host that no longer
+    runs); the episodes of live processes, this one and its peers, are left alone. Their step
+    count and score are recomputed from the steps that reached the database. Returns how many
+    episodes were marked.
+
+    `registered_only` (the periodic sweep of a running process) marks only the episodes of
+    processes that have a row and are dead, and then deletes those rows: an owner with no row
+    at all may be a recorder that does not beat (a `record_demos` job's), which only a start-up
+    sweep takes for dead, as before several processes shared a database.
     """
     with session_factory() as session, session.begin():
-        orphans = session.scalars(
+        candidates = session.scalars(
             select(Episode).where(
                 Episode.status == EpisodeStatus.RUNNING,
                 (Episode.server_instance != server_instance) | Episode.server_instance.is_(None),
             )
         ).all()
+        owners = {e.server_instance for e in candidates if e.server_instance is not None}
+        alive = live_instances(session, server_instance, stale_after_s, ids=owners)
+        orphans = [episode for episode in candidates if episode.server_instance not in alive]
+        if registered_only:
+            registered = set(
+                session.scalars(select(ServerInstance.id).where(ServerInstance.id.in_(owners)))
+            )
+            orphans = [episode for episode in orphans if episode.server_instance in registered]
+            dead = registered - alive
+            if dead:
+                session.execute(delete(ServerInstance).where(ServerInstance.id.in_(dead)))
         for episode in orphans:
             rows = session.execute(
                 select(Step.reward, Step.info, Step.wall_time)

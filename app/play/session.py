@@ -27,8 +27,15 @@ import numpy as np
 
 from app.models import EpisodeStatus
 from app.play import protocol
-from app.play.actors import Actor
-from app.play.episode import EpisodeEnd, EpisodeSink, EpisodeStart, SessionState, StepRecord
+from app.play.actors import Actor, env_action
+from app.play.episode import (
+    EpisodeEnd,
+    EpisodeHistory,
+    EpisodeSink,
+    EpisodeStart,
+    SessionState,
+    StepRecord,
+)
 from app.play.frames import FrameStream
 from games import GameSpec
 
@@ -91,6 +98,7 @@ class PlaySession:
         assignment_id: int | None = None,
         clock: Clock | None = None,
         on_end: Callable[[PlaySession], Awaitable[None] | None] | None = None,
+        episode_id: str | None = None,
     ) -> None:
         self.spec = spec
         self.actor = actor
@@ -101,7 +109,8 @@ class PlaySession:
         """The study assignment whose practice game this is, if any."""
         self.clock = clock or RealTimeClock()
         self.on_end = on_end
-        self.episode_id = str(uuid.uuid4())
+        self.episode_id = episode_id or str(uuid.uuid4())
+        """New for a new episode; a recorded one's for an episode rebuilt by `replay`."""
         self.env = spec.make_play_env()
         self.max_steps = round(spec.fps * spec.duration_s)
         self.step_index = 0
@@ -147,6 +156,51 @@ class PlaySession:
         self.state = SessionState.RUNNING
         self._unpaused.set()
         self._announce()
+        self._task = asyncio.create_task(self._run(), name=f"game-{self.episode_id[:8]}")
+
+    def replay(self, history: EpisodeHistory) -> None:
+        """Rebuild a recorded, unfinished episode at its first unstored step: reset with its
+        seed, step its stored actions (no frames, nothing recorded), and check the replay
+        against the stored rewards and the stored observation of the last step; ValueError
+        where it differs (then the episode cannot go on here). CPU only: callers run it off
+        the event loop. `continue_rebuilt` then starts the clock."""
+        observation, info = self.env.reset(seed=self.seed)
+        last = len(history.actions) - 1
+        for index, (action, stored_reward) in enumerate(
+            zip(history.actions, history.rewards, strict=True)
+        ):
+            if index == last and history.last_observation is not None:
+                if not np.array_equal(np.asarray(observation), history.last_observation):
+                    raise ValueError(f"step {index}: the replayed observation differs")
+            observation, reward, terminated, truncated, info = self.env.step(env_action(action))
+            if float(reward) != stored_reward:
+                raise ValueError(
+                    f"step {index}: the replayed reward {float(reward)} differs from the stored "
+                    f"{stored_reward}"
+                )
+            if (terminated or truncated) and index != last:
+                raise ValueError(f"step {index}: the replay ended before the stored steps")
+            self._scores.rewards.append(float(reward))
+            self._scores.infos.append(
+                {key: _jsonable(info[key]) for key in self.spec.info_keys if key in info}
+            )
+        self.step_index = len(history.actions)
+        self.seq = history.first_seq
+        self._observation, self._info = observation, dict(info)
+        self.actor.reset(observation, info)
+        if history.last_input_id and self.actor.takes_input:
+            # The client keeps counting its input ids; ids up to the stored one are stale.
+            self.actor.apply_input(history.last_input_id, (), None, 0)
+        self._last_input_id = history.last_input_id
+        rgb = self._render()
+        self.height, self.width = rgb.shape[:2]
+
+    def continue_rebuilt(self) -> None:
+        """Start ticking an episode rebuilt by `replay` (attach its stream first): `episode`
+        with where it stands, a frame flagged `RESUMED`, then the game loop."""
+        self.state = SessionState.RUNNING
+        self._unpaused.set()
+        self.announce_resume()
         self._task = asyncio.create_task(self._run(), name=f"game-{self.episode_id[:8]}")
 
     def attach(self, stream: FrameStream) -> None:

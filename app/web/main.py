@@ -5,12 +5,15 @@ Run it with `humanlike run` (or `uvicorn app.web.main:create_app --factory
 
 `app.state` carries what routes need beyond dependencies: `settings`, `engine`,
 `session_factory`, `login_limiter` and `instance_id`, a random id of this server process that
-the recorder writes on episodes so episodes left `running` by a dead process can be told apart.
+the recorder writes on episodes so episodes left `running` by a dead process can be told apart;
+its `server_instances` row and heartbeat (`app.play.instances.InstanceHeartbeat`) tell the
+other web processes on the same database that it lives.
 
 Routers come from `app.web.routes.ROUTERS`; static files are served under `/static`. The
 lifespan runs the play service: it starts the recorder (`app.play.recorder.start_recorder`,
 which first marks the episodes of dead processes `interrupted`) and the play hub
-(`app.state.play_hub`); at shutdown live episodes end `interrupted`, every queued step is
+(`app.state.play_hub`, which rebuilds a dead process's episode when its participant resumes it
+here, `app.play.rebuild`); at shutdown live episodes end `interrupted`, every queued step is
 written, and the engine is disposed of.
 Tokens and recruiting ids in URLs are redacted from uvicorn's logs (`app.web.logs`).
 Outside everything (`HumanLikeApp`, `app.web.middleware`): the security headers on every HTTP
@@ -40,7 +43,9 @@ from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from app.db import database_is_up, make_engine, make_session_factory
 from app.play.hub import PlayHub, PracticeLookup
-from app.play.recorder import start_recorder
+from app.play.instances import InstanceHeartbeat
+from app.play.rebuild import EpisodeStore
+from app.play.recorder import interrupt_orphaned_episodes, start_recorder
 from app.settings import Settings, get_settings
 from app.study.assignments import practice_assignment
 from app.web.deps import PUBLIC
@@ -116,6 +121,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        heartbeat = InstanceHeartbeat(
+            session_factory,
+            instance_id,
+            sweep=lambda: interrupt_orphaned_episodes(
+                session_factory, instance_id, registered_only=True
+            ),
+        )
+        heartbeat.start()
         recorder = start_recorder(
             session_factory, instance_id, stall_after_s=settings.recorder_stall_s
         )
@@ -128,6 +141,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             max_paused=settings.play_max_paused,
             recording_stalled=recorder.stalled,
             practice_lookup=_practice_lookup(session_factory),
+            history_store=EpisodeStore(
+                session_factory, instance_id, settings.play_resume_timeout_s
+            ),
         )
         app.state.play_hub = hub
         app.state.recorder = recorder
@@ -140,6 +156,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await watcher
             await hub.shutdown()
             recorder.stop()
+            heartbeat.stop()
         engine.dispose()
 
     app = HumanLikeApp(
