@@ -69,6 +69,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial.distance import jensenshannon
@@ -328,6 +329,26 @@ class Distribution:
     def per_episode(self) -> list[np.ndarray]:
         return [self.values[self.episode_index == i] for i in range(self.episodes)]
 
+    def summary(self) -> dict[str, Any]:
+        """The distribution as plain values, to store with a result and show in a table: the
+        number of values and of episodes, the mean, each quantile under `quantile_key` (`q05`,
+        `q25`, `q50`, `q75`, `q95`; NaN without values) and the histogram (`counts` on `edges`,
+        `HISTOGRAM_BINS` bins over the values' range; empty without values)."""
+        counts, edges = self.histogram()
+        return {
+            "unit": self.statistic.unit,
+            "values": len(self.values),
+            "episodes": self.episodes,
+            "mean": self.mean,
+            **{quantile_key(q): value for q, value in self.quantiles.items()},
+            "histogram": {"counts": counts.tolist(), "edges": edges.tolist()},
+        }
+
+
+def quantile_key(quantile: float) -> str:
+    """The name of a quantile in `Distribution.summary` and the CSVs: 0.05 → `q05`."""
+    return f"q{round(quantile * 100):02d}"
+
 
 def behaviour(demos: Demonstrations) -> dict[str, Distribution]:
     """Every statistic of the game over the episodes of `demos`, by statistic name."""
@@ -466,6 +487,7 @@ __all__: Sequence[str] = (
     "behaviour_table",
     "episode_statistics",
     "jensen_shannon",
+    "quantile_key",
     "statistics_of",
     "steps_per_second",
     "summary_row",

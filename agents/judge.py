@@ -25,8 +25,11 @@ Per source it reports the rate of windows judged human with a percentile bootstr
 over the source's episodes (seeded), the same for the held-out human windows under the same
 judges (what a source indistinguishable from people would get), and the pairwise rate: the
 chance that a random source window looks more human than a random held-out human window (0.5
-when the judge cannot tell them apart, 0 when it always can). `JudgeReport.records` lists, per
-trained judge, the episodes it trained on and the ones it scored.
+when the judge cannot tell them apart, 0 when it always can), and the held-out balanced accuracy
+(the mean of the source's windows' share judged machine and the held-out human windows' share
+judged human; 0.5 at chance) with an interval resampling the episodes of both sides.
+`JudgeReport.records` lists, per trained judge, the episodes it trained on and the ones it
+scored.
 """
 
 from __future__ import annotations
@@ -181,6 +184,11 @@ class SourceJudgement:
     human_interval: tuple[float, float]
     pairwise: float
     """P(a source window looks more human than a held-out human window); 0.5 is chance."""
+    accuracy: float
+    """Held-out balanced accuracy: the mean of the share of the source's windows judged machine
+    and the share of the held-out human windows judged human (0.5: the judges cannot tell them
+    apart; 1: they always can)."""
+    accuracy_interval: tuple[float, float]
     windows: int
     episodes: int
     trained_against: tuple[str, ...]
@@ -212,6 +220,30 @@ def _cluster_bootstrap(
         picks = rng.integers(0, len(by_group), len(by_group))
         rates.append(np.concatenate([by_group[i] for i in picks]).mean())
     return float(np.quantile(rates, tail)), float(np.quantile(rates, 1 - tail))
+
+
+def _accuracy_bootstrap(
+    judged: np.ndarray,
+    groups: np.ndarray,
+    human_judged: np.ndarray,
+    human_groups: np.ndarray,
+    draws: int,
+    rng: np.random.Generator,
+    tail: float,
+) -> tuple[float, float]:
+    """Percentile interval of the balanced accuracy, resampling the source's episodes and the
+    human episodes independently, with replacement."""
+    sides = []
+    for values, names in ((1.0 - judged, groups), (human_judged, human_groups)):
+        sides.append([values[names == name] for name in np.unique(names)])
+    accuracies = []
+    for _ in range(draws):
+        shares = [
+            np.concatenate([side[i] for i in rng.integers(0, len(side), len(side))]).mean()
+            for side in sides
+        ]
+        accuracies.append((shares[0] + shares[1]) / 2)
+    return float(np.quantile(accuracies, tail)), float(np.quantile(accuracies, 1 - tail))
 
 
 def judge_sources(
@@ -249,6 +281,8 @@ def judge_sources(
     human_fold = np.array([fold_of[key] for key in human_windows.episodes])
     machine = {name: make_windows(demos, name, seconds) for name, demos in sources.items()}
     tail = (1 - confidence) / 2
+    # The accuracy's draws have their own stream, so the rates' intervals are those of the seed.
+    accuracy_rng = np.random.default_rng([seed, 1])
     judgements, records = {}, []
     for scored_name, scored in machine.items():
         others = [name for name in machine if name != scored_name]
@@ -291,6 +325,10 @@ def judge_sources(
             human_rate=float(human_judged.mean()),
             human_interval=_cluster_bootstrap(human_judged, human_groups, bootstrap, rng, tail),
             pairwise=_pairwise(source_probability, human_probability),
+            accuracy=float(((1.0 - judged).mean() + human_judged.mean()) / 2),
+            accuracy_interval=_accuracy_bootstrap(
+                judged, source_groups, human_judged, human_groups, bootstrap, accuracy_rng, tail
+            ),
             windows=len(scored),
             episodes=len(set(scored.episodes)),
             trained_against=tuple(others),

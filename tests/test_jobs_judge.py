@@ -11,8 +11,13 @@ from pathlib import Path
 import pytest
 from sqlalchemy import Engine
 
+from agents.behaviour import behaviour
+from agents.demonstrations import record_bot
 from app.db import make_session_factory
+from app.jobs.evaluation import env_kwargs
+from app.jobs.helpers import jsonable
 from app.models import Job
+from games import GAMES
 from tests.jobs_support import jobs_run
 
 pytestmark = [
@@ -76,6 +81,36 @@ def test_the_judge_kind_scores_policies_bots_and_selections_against_human_demos(
     assert (
         rows["bot optimal"]["distances"]["diagonal_share"]["wasserstein"]
         > rows["bot humanlike"]["distances"]["diagonal_share"]["wasserstein"]
+    )
+
+    for row in result["sources"]:
+        # The held-out balanced accuracy: machine windows judged machine, human ones human.
+        assert row["accuracy"] == pytest.approx((1 - row["rate"] + row["human_rate"]) / 2)
+        low, high = row["accuracy_interval"]
+        assert 0 <= low <= high <= 1
+    # Each source's behaviour distributions are those of its own episodes: the optimal bot's
+    # rollout, repeated here on the job's seed, gives the same summaries.
+    optimal_rollout = record_bot(GAMES["apple"], "optimal", num_episodes=2, seed=200,
+                                 env_kwargs=env_kwargs("apple"))  # fmt: skip
+    expected = {name: d.summary() for name, d in behaviour(optimal_rollout).items()}
+    assert rows["bot optimal"]["behaviour"] == jsonable(expected)
+    assert set(result["human"]["behaviour"]) == set(statistics)
+    human_reaction = result["human"]["behaviour"]["reaction_s"]
+    assert human_reaction["episodes"] == 4 and human_reaction["values"] > 0
+    assert sum(human_reaction["histogram"]["counts"]) == human_reaction["values"]
+    assert rows["bot optimal"]["behaviour"]["reaction_s"]["q50"] < human_reaction["q50"]
+
+    behaviour_table = list(csv.DictReader(Path(result["behaviour_csv_file"]).open()))
+    assert result["behaviour_csv"] == f"judge/job-{job_id(configured, 'judge')}/apple-behaviour.csv"
+    assert [(row["source"], row["statistic"]) for row in behaviour_table] == [
+        (source, name) for source in ["human", *labels] for name in statistics
+    ]
+    cells = {(row["source"], row["statistic"]): row for row in behaviour_table}
+    assert cells["human", "reaction_s"]["wasserstein"] == ""
+    optimal_reaction = cells["bot optimal", "reaction_s"]
+    assert float(optimal_reaction["q50"]) == pytest.approx(expected["reaction_s"]["q50"])
+    assert float(optimal_reaction["wasserstein"]) == pytest.approx(
+        rows["bot optimal"]["distances"]["reaction_s"]["wasserstein"]
     )
 
     table = list(csv.DictReader(Path(result["csv_file"]).open()))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 from collections import Counter
 from typing import Any
 
@@ -15,6 +16,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import Engine, select
 
 from app.db import make_session_factory
+from app.jobs.judge import BEHAVIOUR_COLUMNS
 from app.jobs.kinds import JobParamsError
 from app.jobs.submit import submit_job
 from app.models import Clip, Job, JobStatus, StudySource, utcnow
@@ -37,6 +39,33 @@ PANEL = {"Human": 4, "DQN": 0, "Scripted": 2, "Bot": 3}
 # p = 2 · (1 − 0.7) = 0.6.
 JUDGE = {"DQN": (0.1, 0.05, 0.2), "Scripted": (0.7, 0.5, 0.9), "Bot": (0.4, 0.2, 0.6)}
 HUMAN_JUDGE_RATE = 0.6
+# The job's behaviour statistics, per source: the median of both statistics and, for a machine
+# source, its Wasserstein distance from the human demos with the interval.
+BEHAVIOUR: dict[str, tuple[float, tuple[float, float, float] | None]] = {
+    "Human": (0.25, None),
+    "DQN": (0.0, (0.25, 0.2, 0.3)),
+    "Scripted": (0.05, (0.2, 0.1, 0.25)),
+    "Bot": (0.22, (0.04, 0.01, 0.08)),
+}
+STATISTICS = ["reaction_s", "idle_share"]
+
+
+def stored_summary(median: float) -> dict[str, Any]:
+    """A stored distribution summary (`Distribution.summary`) around `median`."""
+    steps = (-0.02, -0.01, 0.0, 0.01, 0.02)
+    quantiles = {
+        f"q{q:02d}": median + step for q, step in zip((5, 25, 50, 75, 95), steps, strict=True)
+    }
+    return {"unit": "s", "values": 40, "episodes": 2, "mean": median, **quantiles,
+            "histogram": {"counts": [40], "edges": [median - 0.02, median + 0.02]}}  # fmt: skip
+
+
+def distances(label: str) -> dict[str, Any]:
+    distance = BEHAVIOUR[label][1]
+    assert distance is not None
+    w, low, high = distance
+    return {name: {"wasserstein": w, "wasserstein_interval": [low, high], "jensen_shannon": 0.5,
+                   "jensen_shannon_interval": [0.4, 0.6]} for name in STATISTICS}  # fmt: skip
 
 
 def test_spearman_by_hand() -> None:
@@ -86,6 +115,9 @@ def test_the_results_page_and_summary_show_the_judge_beside_the_panel(
 
     page = client.get(f"/experimenter/studies/{SLUG}").text
     assert 'id="judge-spearman"' not in page and "judge-rate" not in page
+    assert 'id="behaviour-table"' not in page and "behaviour.csv" not in page
+    behaviour = client.get(f"/api/studies/{SLUG}/export/behaviour.csv").text
+    assert behaviour.splitlines() == [",".join(["source_label", "source_kind", *BEHAVIOUR_COLUMNS])]
     summary = client.get(f"/api/studies/{SLUG}/export/summary.csv").text
     assert summary.splitlines()[0].split(",") == SUMMARY_COLUMNS
     assert SUMMARY_COLUMNS[: len(PROTOCOL_COLUMNS)] == PROTOCOL_COLUMNS
@@ -108,9 +140,20 @@ def test_the_results_page_and_summary_show_the_judge_beside_the_panel(
         job.result = {
             "study": SLUG,
             "window_s": 15.0,
-            "human": {"episodes": 2, "rate": HUMAN_JUDGE_RATE},
+            "human": {
+                "episodes": 2,
+                "rate": HUMAN_JUDGE_RATE,
+                "behaviour": {name: stored_summary(BEHAVIOUR["Human"][0]) for name in STATISTICS},
+            },
+            "statistics": STATISTICS,
             "sources": [
-                {"source": label, "rate": rate, "interval": [low, high]}
+                {
+                    "source": label,
+                    "rate": rate,
+                    "interval": [low, high],
+                    "behaviour": {name: stored_summary(BEHAVIOUR[label][0]) for name in STATISTICS},
+                    "distances": distances(label),
+                }
                 for label, (rate, low, high) in JUDGE.items()
             ],
         }
@@ -150,3 +193,45 @@ def test_the_results_page_and_summary_show_the_judge_beside_the_panel(
     spearman_line = page[page.index('id="judge-spearman"') :].split("</p>")[0]
     assert f"job {judge_id}" in spearman_line and "15.0 s windows" in spearman_line
     assert "ρ = 0.4 (p = 0.6)" in spearman_line and "over 4 sources" in spearman_line
+
+    # The behaviour statistics beside them: per statistic (the job's order), a row per source in
+    # the results' order; the human source shows the human demos' values and no distance.
+    rows = re.findall(
+        r'<tr class="behaviour-row" data-statistic="([a-z_]+)" data-source="(\w+)">(.*?)</tr>',
+        page,
+        re.S,
+    )
+    order = ["Human", "DQN", "Scripted", "Bot"]
+    assert [(statistic, label) for statistic, label, _ in rows] == [
+        (statistic, label) for statistic in STATISTICS for label in order
+    ]
+    cells = {(statistic, label): re.findall(r"<td[^>]*>(.*?)</td>", row, re.S)
+             for statistic, label, row in rows}  # fmt: skip
+    assert cells["reaction_s", "DQN"][:9] == [
+        "reaction_s (s)", "DQN", "policy", "40", "-0.02", "-0.01", "0.0", "0.01", "0.02",
+    ]  # fmt: skip
+    assert cells["reaction_s", "DQN"][9:] == ["0.25 (0.2–0.3)", "0.5 (0.4–0.6)"]
+    assert cells["idle_share", "Bot"][6] == "0.22" and cells["idle_share", "Bot"][9] == (
+        "0.04 (0.01–0.08)"
+    )
+    assert cells["reaction_s", "Human"][6] == "0.25" and cells["reaction_s", "Human"][9:] == [
+        "",
+        "",
+    ]
+    assert f"/api/studies/{SLUG}/export/behaviour.csv" in page
+
+    exported = list(csv.DictReader(io.StringIO(
+        client.get(f"/api/studies/{SLUG}/export/behaviour.csv").text)))  # fmt: skip
+    assert [(row["statistic"], row["source_label"]) for row in exported] == [
+        (statistic, label) for statistic in STATISTICS for label in order
+    ]
+    by_key = {(row["statistic"], row["source_label"]): row for row in exported}
+    scripted = by_key["reaction_s", "Scripted"]
+    assert scripted["source_kind"] == "bot" and scripted["q50"] == "0.05"
+    assert [scripted[c] for c in ("wasserstein", "wasserstein_low", "wasserstein_high")] == [
+        "0.2",
+        "0.1",
+        "0.25",
+    ]
+    assert by_key["idle_share", "Human"]["q95"] == "0.27"
+    assert by_key["idle_share", "Human"]["wasserstein"] == ""

@@ -12,9 +12,12 @@ distances (`agents.behaviour.behaviour_distances`) of some sources against human
   under its label, all frozen at submission; `window_s` defaults to the study's clip length. The
   study's results page shows this job's rates beside the panel's (docs/study.md).
 
-The result gives, per source, P(judged human) with its bootstrap interval, the pairwise rate and
-the held-out humans' rate under the same judges, and the distances per behaviour statistic; the
-CSV goes to `artifacts/judge/job-{id}/{game}-judge.csv`.
+The result gives, per source, P(judged human) with its bootstrap interval, the pairwise rate,
+the held-out humans' rate under the same judges and the held-out accuracy, the distances per
+behaviour statistic and each statistic's distribution (`Distribution.summary`: quantiles and
+histogram; the human demos' under `human`), computed here so that a results page only reads
+them. The CSVs go to `artifacts/judge/job-{id}/`: `{game}-judge.csv` (a row per source) and
+`{game}-behaviour.csv` (a row per source and statistic).
 """
 
 from __future__ import annotations
@@ -220,7 +223,13 @@ def load_episodes(context: JobContext, game: str, ids: list[str]) -> Demonstrati
     return demos
 
 
-def _row(label: str, kind: str, judgement: Any, distances: dict[str, Any]) -> dict[str, Any]:
+def _row(
+    label: str,
+    kind: str,
+    judgement: Any,
+    distances: dict[str, Any],
+    behaviour: dict[str, dict[str, Any]],
+) -> dict[str, Any]:
     return {
         "source": label,
         "kind": kind,
@@ -232,6 +241,8 @@ def _row(label: str, kind: str, judgement: Any, distances: dict[str, Any]) -> di
         "mean_probability": judgement.mean_probability,
         "human_rate": judgement.human_rate,
         "human_interval": list(judgement.human_interval),
+        "accuracy": judgement.accuracy,
+        "accuracy_interval": list(judgement.accuracy_interval),
         "trained_against": list(judgement.trained_against),
         "distances": {
             name: {
@@ -244,6 +255,7 @@ def _row(label: str, kind: str, judgement: Any, distances: dict[str, Any]) -> di
             }
             for name, d in distances.items()
         },
+        "behaviour": behaviour,
     }
 
 
@@ -277,6 +289,62 @@ def write_judge_csv(rows: list[dict[str, Any]], statistics: list[str], path: Pat
     return path
 
 
+BEHAVIOUR_COLUMNS = (
+    "statistic", "unit", "values", "episodes", "mean", "q05", "q25", "q50", "q75", "q95",
+    "wasserstein", "wasserstein_low", "wasserstein_high",
+    "jensen_shannon", "jensen_shannon_low", "jensen_shannon_high",
+)  # fmt: skip
+"""Per statistic of a source: its distribution's summary (`Distribution.summary`) and its
+distances from the human demos with their intervals (empty for the human demos themselves)."""
+
+
+def behaviour_cells(
+    statistic: str, summary: dict[str, Any], distance: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The `BEHAVIOUR_COLUMNS` of one statistic of one source, from a stored judge result's
+    `behaviour` and `distances` entries (None: no distance, the human demos' own row)."""
+    distance = distance or {}
+    low_w, high_w = distance.get("wasserstein_interval") or (None, None)
+    low_js, high_js = distance.get("jensen_shannon_interval") or (None, None)
+    return {
+        "statistic": statistic,
+        **{name: summary.get(name) for name in BEHAVIOUR_COLUMNS[1:10]},
+        "wasserstein": distance.get("wasserstein"),
+        "wasserstein_low": low_w,
+        "wasserstein_high": high_w,
+        "jensen_shannon": distance.get("jensen_shannon"),
+        "jensen_shannon_low": low_js,
+        "jensen_shannon_high": high_js,
+    }
+
+
+def write_behaviour_csv(result: dict[str, Any], path: Path) -> Path:
+    """One row per source (the human demos first, as `human`) and statistic: `source, kind`,
+    then `BEHAVIOUR_COLUMNS`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    columns = ["source", "kind", *BEHAVIOUR_COLUMNS]
+    human = result["human"]["behaviour"]
+    rows = [
+        {"source": HUMAN, "kind": HUMAN, **behaviour_cells(name, human[name], None)}
+        for name in result["statistics"]
+    ]
+    for row in result["sources"]:
+        rows += [
+            {
+                "source": row["source"],
+                "kind": row["kind"],
+                **behaviour_cells(name, row["behaviour"][name], row["distances"].get(name)),
+            }
+            for name in result["statistics"]
+        ]
+    with path.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(columns)
+        for cells in rows:
+            writer.writerow([_cell(cells.get(column)) for column in columns])
+    return path
+
+
 def _cell(value: Any) -> Any:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return ""
@@ -284,7 +352,7 @@ def _cell(value: Any) -> Any:
 
 
 def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
-    from agents.behaviour import behaviour_distances, statistics_of
+    from agents.behaviour import behaviour, behaviour_distances, statistics_of
     from agents.demonstrations import record_bot, record_policy
     from agents.judge import WINDOW_S, judge_sources
     from games import GAMES
@@ -336,7 +404,8 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
         distances = behaviour_distances(
             sources[label], human, bootstrap=params.bootstrap, seed=params.seed
         )
-        row = _row(label, kind, report.judgements[label], distances)
+        summaries = {name: d.summary() for name, d in behaviour(sources[label]).items()}
+        row = _row(label, kind, report.judgements[label], distances, summaries)
         if kind in ("policy", "bot"):
             row[kind] = subject
         rows.append(row)
@@ -344,11 +413,9 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
         raise JobStopped
     human_rates = [row["human_rate"] for row in rows]
     statistics = [statistic.name for statistic in statistics_of(game)]
-    out = context.artifacts_dir / "judge" / f"job-{context.job_id}" / f"{game}-judge.csv"
-    write_judge_csv(rows, statistics, out)
-    context.progress.update(phase="judge", done=total, total=total, unit="sources")
-    context.log(f"judge written to {out.relative_to(context.artifacts_dir)}")
-    return jsonable(
+    folder = context.artifacts_dir / "judge" / f"job-{context.job_id}"
+    out = write_judge_csv(rows, statistics, folder / f"{game}-judge.csv")
+    result = jsonable(
         {
             "game": game,
             "study": params.study,
@@ -361,6 +428,7 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
                 "episodes": len(human),
                 "rate": sum(human_rates) / len(human_rates),
                 "rates": {row["source"]: row["human_rate"] for row in rows},
+                "behaviour": {name: d.summary() for name, d in behaviour(human).items()},
             },
             "sources": rows,
             "statistics": statistics,
@@ -368,6 +436,12 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
             "csv_file": str(out.resolve()),
         }
     )
+    behaviour_out = write_behaviour_csv(result, folder / f"{game}-behaviour.csv")
+    result["behaviour_csv"] = str(behaviour_out.relative_to(context.artifacts_dir))
+    result["behaviour_csv_file"] = str(behaviour_out.resolve())
+    context.progress.update(phase="judge", done=total, total=total, unit="sources")
+    context.log(f"judge written to {out.relative_to(context.artifacts_dir)}")
+    return result
 
 
 JUDGE = JobKind(

@@ -1,4 +1,5 @@
-"""A closed study's CSV files: labels, summary, participants (the columns are the protocol's).
+"""A closed study's CSV files: labels, summary, participants (the columns are the protocol's),
+and behaviour (an extension: the machine judge's behaviour statistics per source).
 
 `export_csv(session, study, name, user_id)` writes the audit-log entry and returns the text;
 a study that is not closed is refused (`StudyError` 409 `study_open`; a draft has nothing to
@@ -37,7 +38,11 @@ PARTICIPANT_COLUMNS = [
     "participant", "prolific_pid", "started_at", "completed_at", "answers", "hit_rate",
     "false_alarm_rate", "d_prime", "criterion", "excluded", "exclusion_reason",
 ]  # fmt: skip
-EXPORTS = ("labels", "summary", "participants")
+BEHAVIOUR_SOURCE_COLUMNS = ["source_label", "source_kind"]
+"""behaviour.csv's first columns; `app.jobs.judge.BEHAVIOUR_COLUMNS` follow (an extension: a
+row per judged source and behaviour statistic of the study's `judge` job; only the header when
+no judge job judged the study)."""
+EXPORTS = ("labels", "summary", "participants", "behaviour")
 
 
 def _cell(value: Any) -> Any:
@@ -121,6 +126,23 @@ def summary_csv(results: dict[str, Any]) -> str:
     return _write(SUMMARY_COLUMNS, rows)
 
 
+def behaviour_csv(results: dict[str, Any]) -> str:
+    from app.jobs.judge import BEHAVIOUR_COLUMNS
+
+    judge = results.get("judge") or {"statistics": [], "behaviour": {}}
+    rows = [
+        {
+            "source_label": result.source.name,
+            "source_kind": result.source.source.value,
+            **judge["behaviour"][result.source.name][statistic],
+        }
+        for statistic in judge["statistics"]
+        for result in results["sources"]
+        if statistic in (judge["behaviour"].get(result.source.name) or {})
+    ]
+    return _write(BEHAVIOUR_SOURCE_COLUMNS + list(BEHAVIOUR_COLUMNS), rows)
+
+
 def participants_csv(results: dict[str, Any]) -> str:
     rows = [
         {column: getattr(row, column) for column in PARTICIPANT_COLUMNS}
@@ -146,6 +168,8 @@ def export_csv(session: Session, study: Study, name: str, user_id: int | None) -
         text = labels_csv(study, results)
     elif name == "summary":
         text = summary_csv(results)
+    elif name == "behaviour":
+        text = behaviour_csv(results)
     else:
         text = participants_csv(results)
     audit(session, user_id, "export", study, file=f"{name}.csv", rows=text.count("\n") - 1)

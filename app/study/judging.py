@@ -8,7 +8,10 @@ source's P(judged human) with its interval; a human source's the held-out human 
 averaged over the machine sources' judges, without an interval) and Spearman's rank correlation
 (`scipy.stats.spearmanr`, with its two-sided p-value) between the panel's and the judge's rates
 over the sources where both exist; it needs three such sources and rates that are not all
-tied, else it is None.
+tied, else it is None. Beside them, per source and statistic, the behaviour statistics the job
+stored (its distribution's quantiles and its distance from the human demos with their
+intervals; a human source has the pooled human demos' distribution and no distance), read
+from the result rather than computed at page load.
 """
 
 from __future__ import annotations
@@ -73,20 +76,27 @@ def spearman(panel: list[float], judge: list[float]) -> dict[str, Any] | None:
 
 
 def judge_beside_panel(job: Job, study: Study, panel: Mapping[str, float]) -> dict[str, Any]:
-    """Per source label, the judge's `{"rate", "low", "high"}`; and the Spearman correlation
-    with the panel's rates (`panel`: label → rate)."""
+    """Per source label, the judge's `{"rate", "low", "high"}` (`rates`) and its behaviour
+    statistics (`behaviour`: label → statistic → `app.jobs.judge.behaviour_cells`, in the order
+    of `statistics`); and the Spearman correlation with the panel's rates (`panel`: label →
+    rate)."""
     result = job.result or {}
     by_label = {row.get("source"): row for row in result.get("sources") or []}
-    human_rate = (result.get("human") or {}).get("rate")
+    human = result.get("human") or {}
+    human_rate = human.get("rate")
+    statistics = [name for name in result.get("statistics") or [] if isinstance(name, str)]
     rates: dict[str, dict[str, float]] = {}
+    behaviour: dict[str, dict[str, dict[str, Any]]] = {}
     for source in study.sources:
         if source.attention_answer is not None:
             continue
         if source.source == EpisodeSource.HUMAN:
             value = math.nan if human_rate is None else float(human_rate)
             rates[source.name] = {"rate": value, "low": math.nan, "high": math.nan}
+            behaviour[source.name] = _behaviour(statistics, human.get("behaviour"), None)
             continue
         row = by_label.get(source.name) or {}
+        behaviour[source.name] = _behaviour(statistics, row.get("behaviour"), row.get("distances"))
         interval = row.get("interval") or [None, None]
         rates[source.name] = {
             "rate": _float(row.get("rate")),
@@ -98,6 +108,8 @@ def judge_beside_panel(job: Job, study: Study, panel: Mapping[str, float]) -> di
         "job": job.id,
         "window_s": result.get("window_s"),
         "rates": rates,
+        "statistics": statistics if any(behaviour.values()) else [],
+        "behaviour": behaviour,
         "spearman": spearman(
             [float(panel[label]) for label in labels], [rates[label]["rate"] for label in labels]
         ),
@@ -106,3 +118,17 @@ def judge_beside_panel(job: Job, study: Study, panel: Mapping[str, float]) -> di
 
 def _float(value: Any) -> float:
     return math.nan if value is None else float(value)
+
+
+def _behaviour(statistics: list[str], summaries: Any, distances: Any) -> dict[str, dict[str, Any]]:
+    """A source's statistics as table cells; empty for a judge result stored without them."""
+    if not isinstance(summaries, Mapping):
+        return {}
+    from app.jobs.judge import behaviour_cells
+
+    distances = distances if isinstance(distances, Mapping) else {}
+    return {
+        name: behaviour_cells(name, summaries[name], distances.get(name))
+        for name in statistics
+        if isinstance(summaries.get(name), Mapping)
+    }

@@ -10,8 +10,8 @@ JSON API (docs/study.md):
   clips, open); 200 `{"slug", "status": "open"}` once open, else 202 with `"status"`
   (`recording`, `rendering`) and `"progress"` (call again to go on).
 - `POST /api/studies/{slug}/close` → `{"slug", "status": "closed"}`.
-- `GET /api/studies/{slug}/export/{labels|summary|participants}.csv`: 409 `study_open` unless
-  closed; audit-logged.
+- `GET /api/studies/{slug}/export/{labels|summary|participants|behaviour}.csv`: 409
+  `study_open` unless closed; audit-logged.
 
 Pages: `/experimenter/studies` (the list), `/experimenter/studies/new` (the form),
 `/experimenter/studies/{slug}` (the study: opening progress, counts while open, results after
@@ -172,6 +172,37 @@ def _y(rate: float) -> float:
     return round(CHART_BASE - rate * (CHART_BASE - CHART_TOP), 1)
 
 
+def _interval(cells: dict[str, Any], name: str) -> str:
+    """`value (low–high)`, or the value alone without an interval, or empty."""
+    value, low, high = (_number(cells.get(key)) for key in (name, f"{name}_low", f"{name}_high"))
+    return f"{value} ({low}–{high})" if value and low and high else value
+
+
+def behaviour_view(judge: dict[str, Any], labels: list[tuple[str, str]]) -> list[dict[str, Any]]:
+    """The judge's behaviour statistics as the page's table: per statistic, a row per source
+    (in the results' order) with its quantiles and its distances from the human demos."""
+    groups = []
+    for statistic in judge.get("statistics") or []:
+        rows, unit = [], ""
+        for label, kind in labels:
+            cells = (judge["behaviour"].get(label) or {}).get(statistic)
+            if cells is None:
+                continue
+            unit = cells.get("unit") or unit
+            rows.append(
+                {
+                    "label": label,
+                    "kind": kind,
+                    "count": cells.get("values") or 0,
+                    **{q: _number(cells.get(q)) for q in ("q05", "q25", "q50", "q75", "q95")},
+                    "wasserstein": _interval(cells, "wasserstein"),
+                    "jensen_shannon": _interval(cells, "jensen_shannon"),
+                }
+            )
+        groups.append({"statistic": statistic, "unit": unit, "rows": rows})
+    return groups
+
+
 def results_view(session: Any, study: Any) -> dict[str, Any]:
     """`study_results` laid out for the study page: formatted cells and the bar chart."""
     results = study_results(session, study)
@@ -233,8 +264,10 @@ def results_view(session: Any, study: Any) -> dict[str, Any]:
     ]
     judge = results.get("judge")
     correlation = (judge or {}).get("spearman")
+    labels = [(row.source.name, row.source.source.value) for row in results["sources"]]
     return {
         "sources": sources,
+        "behaviour": [] if judge is None else behaviour_view(judge, labels),
         "judge": None
         if judge is None
         else {
