@@ -3,6 +3,7 @@
     humanlike run                       migrate, create the first admin, serve + one worker
                                         (the worker restarted when it dies)
     humanlike serve                     migrate, create the first admin, serve (no worker)
+    humanlike run|serve --web-processes N    N web processes behind nginx (PostgreSQL only)
     humanlike worker [--once]           claim and run jobs until SIGTERM/SIGINT
     humanlike migrate [--revision REV]  apply the database migrations
     humanlike users add EMAIL --role admin|experimenter [--password-stdin]
@@ -49,6 +50,12 @@ from app.models import AuditLog, Role, User
 from app.play import commands as play_commands
 from app.settings import Settings, SettingsError, get_settings
 from app.study import commands as study_commands
+from app.web.proxy import (
+    find_proxy_binary,
+    nginx_command,
+    with_proxy_trusted,
+    write_nginx_config,
+)
 from app.web.security import (
     AccountError,
     admin_exists,
@@ -64,6 +71,7 @@ PR_SET_PDEATHSIG = 1
 WORKER_RESTART_FIRST_S = 1.0
 WORKER_RESTART_MAX_S = 60.0
 WORKER_HEALTHY_AFTER_S = 60.0
+WEB_RESTART_S = 1.0
 
 log = logging.getLogger("humanlike")
 
@@ -135,10 +143,112 @@ def die_with_parent(parent_pid: int) -> Callable[[], None]:
     return arrange
 
 
-def start_child(command: list[str]) -> subprocess.Popen[bytes]:
+def start_child(command: list[str], env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
     # Own process group: a terminal's Ctrl-C reaches only `humanlike run`, which stops each
     # child exactly once (a second SIGINT would make uvicorn skip its graceful shutdown).
-    return subprocess.Popen(command, process_group=0, preexec_fn=die_with_parent(os.getpid()))
+    return subprocess.Popen(
+        command, process_group=0, preexec_fn=die_with_parent(os.getpid()), env=env
+    )
+
+
+def free_loopback_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def web_processes_wanted(args: argparse.Namespace, settings: Settings) -> int:
+    """`--web-processes`, else `HUMANLIKE_WEB_PROCESSES`; `CommandError` for a number the
+    service cannot run (SQLite is one process's embedded database)."""
+    wanted = args.web_processes if args.web_processes is not None else settings.web_processes
+    if wanted < 1:
+        raise CommandError(f"--web-processes must be at least 1, not {wanted}")
+    if wanted > 1 and settings.is_sqlite:
+        raise CommandError(
+            f"{wanted} web processes need PostgreSQL: SQLite stays one web process's embedded "
+            "database. Set HUMANLIKE_DATABASE_URL to a PostgreSQL URL (e.g. "
+            "postgresql+psycopg://user:pass@host:5432/humanlike) or run one web process"
+        )
+    return wanted
+
+
+class WebTier:
+    """The web service as children of `humanlike run` or `serve`: one web process on
+    `HUMANLIKE_HOST:HUMANLIKE_PORT` as before, or (`processes` > 1) that many web processes on
+    loopback ports behind nginx on that address (`app.web.proxy`). A web process of several that
+    dies is started again on its port (its players resume on the others meanwhile, and there
+    again once it is back); the tier is down when its only web process or its proxy exits."""
+
+    def __init__(self, settings: Settings, processes: int, proxy_binary: str | None) -> None:
+        self.settings = settings
+        self.processes = processes
+        self.proxy_binary = proxy_binary
+        self.web: list[subprocess.Popen[bytes]] = []
+        self.ports: list[int] = []
+        self.proxy: subprocess.Popen[bytes] | None = None
+        self._restart_at: dict[int, float] = {}
+
+    def start(self) -> None:
+        if self.processes == 1:
+            self.web = [start_child(web_command())]
+            return
+        assert self.proxy_binary is not None
+        self.settings.resolved_secret_key()  # made once here, not raced by the web processes
+        self.ports = [free_loopback_port() for _ in range(self.processes)]
+        self.web = [self._start_web(port) for port in self.ports]
+        config = write_nginx_config(
+            self.settings.data_dir,
+            self.settings.host,
+            self.settings.port,
+            [("127.0.0.1", port) for port in self.ports],
+        )
+        self.proxy = start_child(nginx_command(self.proxy_binary, config))
+        for index, (child, port) in enumerate(zip(self.web, self.ports, strict=True)):
+            print(f"web process {index + 1}: pid {child.pid} on 127.0.0.1:{port}", flush=True)
+        print(f"proxy: nginx pid {self.proxy.pid} ({config})", flush=True)
+
+    def _start_web(self, port: int) -> subprocess.Popen[bytes]:
+        env = {
+            **os.environ,
+            "HUMANLIKE_HOST": "127.0.0.1",
+            "HUMANLIKE_PORT": str(port),
+            "HUMANLIKE_TRUSTED_PROXIES": with_proxy_trusted(self.settings.trusted_proxies),
+        }
+        return start_child(web_command(), env)
+
+    def down(self) -> str | None:
+        """Why the tier is down (its only web process or its proxy exited), else None; restarts
+        a dead web process of several, 1 s after it died."""
+        if self.processes == 1:
+            status = self.web[0].poll()
+            return None if status is None else f"the web service exited with status {status}"
+        assert self.proxy is not None
+        if self.proxy.poll() is not None:
+            return f"the proxy exited with status {self.proxy.returncode}"
+        now = time.monotonic()
+        for index, child in enumerate(self.web):
+            if child.poll() is None:
+                continue
+            if index not in self._restart_at:
+                self._restart_at[index] = now + WEB_RESTART_S
+                print(
+                    f"humanlike: web process {index + 1} (pid {child.pid}) exited with status "
+                    f"{child.returncode}; it starts again in {WEB_RESTART_S:.0f} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            elif now >= self._restart_at[index]:
+                del self._restart_at[index]
+                self.web[index] = self._start_web(self.ports[index])
+                print(
+                    f"web process {index + 1}: pid {self.web[index].pid} on "
+                    f"127.0.0.1:{self.ports[index]}",
+                    flush=True,
+                )
+        return None
+
+    def children(self) -> list[subprocess.Popen[bytes]]:
+        return [*self.web, *([self.proxy] if self.proxy is not None else [])]
 
 
 def release_dead_worker(settings: Settings, worker_id: str) -> None:
@@ -160,11 +270,20 @@ def command_run(args: argparse.Namespace) -> int:
     the web service goes on serving: the dead worker's jobs are requeued or failed at once
     (`release_jobs_of`, by their `max_attempts`), and a new worker starts after a pause that
     doubles from 1 s to 60 s while workers keep dying young (under 60 s). Both children get
-    SIGTERM if this process dies, even by SIGKILL (`die_with_parent`)."""
+    SIGTERM if this process dies, even by SIGKILL (`die_with_parent`).
+
+    `--web-processes N` (or `HUMANLIKE_WEB_PROCESSES`) > 1 runs N web processes behind nginx
+    (`WebTier`, `app.web.proxy`): PostgreSQL only, and nginx must be installed (both refused
+    with a message saying so before anything starts)."""
     settings = get_settings()
+    processes = web_processes_wanted(args, settings)
+    proxy_binary = None
+    if processes > 1:
+        proxy_binary = find_proxy_binary(settings.proxy_binary)
     prepare(settings)
     print(f"HumanLike on http://{settings.host}:{settings.port} (Ctrl-C stops)", flush=True)
-    web = start_child(web_command())
+    tier = WebTier(settings, processes, proxy_binary)
+    tier.start()
     stop_requested = False
 
     def request_stop(_signum: int, _frame: Any) -> None:
@@ -179,7 +298,8 @@ def command_run(args: argparse.Namespace) -> int:
     worker_started_at = 0.0
     restart_at: float | None = None if args.no_worker else 0.0
     delay = 0.0
-    while not stop_requested and web.poll() is None:
+    down = tier.down()
+    while not stop_requested and down is None:
         now = time.monotonic()
         if worker is not None and worker.poll() is not None:
             lived_s = now - worker_started_at
@@ -205,12 +325,12 @@ def command_run(args: argparse.Namespace) -> int:
                 None,
             )
         time.sleep(0.2)
-    web_status = web.poll()
-    stop_children([child for child in (web, worker) if child is not None])
+        down = tier.down()
+    stop_children([*tier.children(), *([worker] if worker is not None else [])])
     if stop_requested:
         print("HumanLike stopped.", flush=True)
         return 0
-    print(f"humanlike: the web service exited with status {web_status}", file=sys.stderr)
+    print(f"humanlike: {down}", file=sys.stderr)
     return 1
 
 
@@ -229,9 +349,14 @@ def stop_children(children: Sequence[subprocess.Popen[Any]]) -> None:
 
 
 def command_serve(args: argparse.Namespace) -> int:
+    """The web service alone, in this process; with `--web-processes N` > 1 (or
+    `HUMANLIKE_WEB_PROCESSES`), N web processes behind nginx, supervised as `run` does."""
     from app.web.server import serve
 
     settings = get_settings()
+    if web_processes_wanted(args, settings) > 1:
+        args.no_worker = True
+        return command_run(args)
     prepare(settings)
     serve(settings)
     return 0
@@ -328,6 +453,16 @@ def command_users_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_web_processes_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--web-processes",
+        type=int,
+        metavar="N",
+        help="N web processes behind an nginx reverse proxy on HUMANLIKE_HOST:HUMANLIKE_PORT "
+        "(PostgreSQL only; default HUMANLIKE_WEB_PROCESSES, 1: one process, no proxy)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="humanlike",
@@ -338,9 +473,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = subparsers.add_parser("run", help="migrate, create the first admin, serve + one worker")
     run.add_argument("--no-worker", action="store_true", help="start the web service only")
+    add_web_processes_argument(run)
     run.set_defaults(handler=command_run)
 
     serve = subparsers.add_parser("serve", help="migrate, create the first admin, serve only")
+    add_web_processes_argument(serve)
     serve.set_defaults(handler=command_serve)
 
     worker = subparsers.add_parser("worker", help="claim and run queued jobs")

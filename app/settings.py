@@ -54,6 +54,11 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
   within this many seconds is closed (`app.web.server`).
 - `HUMANLIKE_RECORDER_STALL_S` (`10`): a recorder whose writes have failed for this long is
   stalled: `/healthz` answers 503 and players are told (`recording_stalled`).
+- `HUMANLIKE_WEB_PROCESSES` (`1`): web processes `humanlike run` and `serve` start (the
+  `--web-processes` option wins); more than one run behind an nginx reverse proxy on
+  `HUMANLIKE_HOST:HUMANLIKE_PORT` and need PostgreSQL (docs/scaling.md).
+  `HUMANLIKE_PROXY_BINARY` (`nginx`): the nginx executable, a path or a name looked up on PATH
+  and in /usr/sbin.
 
 A malformed value stops start-up with `SettingsError`, whose message names the variable
 (e.g. `HUMANLIKE_PORT: Input should be a valid integer`).
@@ -158,6 +163,8 @@ class Settings(BaseSettings):
     play_max_paused: int = Field(default=100, ge=0)
     header_timeout_s: float = Field(default=10.0, gt=0)
     recorder_stall_s: float = Field(default=10.0, gt=0)
+    web_processes: int = Field(default=1, ge=1, le=64)
+    proxy_binary: str = "nginx"
 
     @field_validator("allowed_origins")
     @classmethod

@@ -23,6 +23,7 @@ import socket
 import threading
 from collections.abc import Callable, Iterable
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any, cast
 
 from sqlalchemy import CursorResult, Result, delete, select, update
@@ -49,7 +50,9 @@ def this_host() -> str:
 
 
 def process_is_running(pid: int) -> bool:
-    """Whether a process with this id runs on this host (signal 0 checks without sending)."""
+    """Whether a process with this id runs on this host (signal 0 checks without sending). A
+    zombie (dead, not yet reaped by its parent, e.g. `humanlike run` between two polls) is not
+    running: Linux's /proc tells."""
     if pid <= 0:
         return False
     try:
@@ -57,8 +60,13 @@ def process_is_running(pid: int) -> bool:
     except ProcessLookupError:
         return False
     except PermissionError:  # someone else's process: it exists
-        return True
-    return True
+        pass
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:  # no /proc (not Linux), or it went meanwhile
+        return not Path("/proc/self").exists()
+    # "pid (command) state ...": the command may hold spaces and parentheses.
+    return stat.rpartition(")")[2].split()[0] != "Z"
 
 
 def live_instances(

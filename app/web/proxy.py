@@ -1,0 +1,175 @@
+"""The reverse proxy in front of several web processes: nginx, configured by the service.
+
+`humanlike run --web-processes N` (and `serve`) with N > 1 starts N web processes on loopback
+ports and one nginx on `HUMANLIKE_HOST:HUMANLIKE_PORT` (`nginx_config`), so the service stays one
+URL. nginx (Debian's `nginx` package) was chosen over HAProxy and Caddy: it is already what most
+deployments put in front for TLS, it proxies WebSockets with two headers, and its `hash ...
+consistent` balancer gives the participant affinity the play service needs (docs/scaling.md
+has the measurements behind the choice).
+
+What the configuration does:
+
+- **Participant affinity.** Requests are balanced by a consistent hash of the participant: the
+  `?token=` of a client without cookies, else a `humanlike_route` cookie the proxy sets on the
+  first answer to a browser, else the client address. A participant's sockets so reach the
+  process that holds their game while it lives (a dropped socket resumes there, in memory); if
+  that process is down, nginx tries the next one, which rebuilds the game by replay
+  (`app.play.rebuild`).
+- **WebSockets** upgraded (`Upgrade`, `Connection`), per-message deflate off end to end: the
+  client's `Sec-WebSocket-Extensions` offer is dropped, so no hop compresses JPEG frames.
+  Idle sockets are kept an hour (a hidden tab sends nothing).
+- **The client's address** appended to `X-Forwarded-For`; the web processes believe it from
+  127.0.0.1 (`HUMANLIKE_TRUSTED_PROXIES` gets it added), so the per-address throttles see
+  clients, not the proxy. `Host` is passed unchanged (the WebSocket `Origin` check compares
+  against it).
+- **No access log** (tokens travel in socket URLs); errors to stderr. Responses are not buffered
+  to disk (clips stream through); request bodies up to 2 MiB are kept in memory and the web
+  processes apply their own, smaller limits.
+
+The files nginx needs (configuration, pid file, temporary folders) live under
+`DATA_DIR/proxy`, so it runs as any user.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+
+from app.cli_support import CommandError
+
+ROUTE_COOKIE = "humanlike_route"
+PROXY_DIR_NAME = "proxy"
+SYSTEM_BINARY_DIRS = ("/usr/sbin", "/sbin", "/usr/local/sbin")
+
+
+def find_proxy_binary(configured: str) -> str:
+    """The nginx executable: `configured` as a path, else looked up on PATH and in the system
+    binary folders (a non-root PATH often lacks /usr/sbin); `CommandError` naming the fix when
+    there is none."""
+    if os.sep in configured:
+        if os.access(configured, os.X_OK):
+            return configured
+    else:
+        search = os.pathsep.join([os.environ.get("PATH", ""), *SYSTEM_BINARY_DIRS])
+        found = shutil.which(configured, path=search)
+        if found:
+            return found
+    raise CommandError(
+        f"several web processes need the nginx reverse proxy, and {configured!r} is not an "
+        "executable here: install Debian's nginx (`apt-get install nginx`; `make test` does it "
+        "as root) or point HUMANLIKE_PROXY_BINARY at it; one web process (the default) needs "
+        "no proxy"
+    )
+
+
+def nginx_config(
+    listen_host: str, listen_port: int, upstreams: Sequence[tuple[str, int]], run_dir: Path
+) -> str:
+    """The whole nginx.conf for a proxy on `listen_host:listen_port` in front of `upstreams`."""
+    servers = "\n".join(
+        f"        server {host}:{port} max_fails=1 fail_timeout=2s;" for host, port in upstreams
+    )
+    listen = (
+        f"[{listen_host}]:{listen_port}" if ":" in listen_host else f"{listen_host}:{listen_port}"
+    )
+    temp = {name: run_dir / name for name in ("body", "proxy", "fastcgi", "uwsgi", "scgi")}
+    return f"""# Written by `humanlike run --web-processes {len(upstreams)}` (app/web/proxy.py).
+daemon off;
+worker_processes 1;
+pid {run_dir / "nginx.pid"};
+error_log stderr warn;
+
+events {{
+    worker_connections 4096;
+}}
+
+http {{
+    access_log off;
+    server_tokens off;
+    sendfile on;
+    tcp_nodelay on;
+    client_max_body_size 2m;
+    client_body_buffer_size 2m;
+    client_body_temp_path {temp["body"]};
+    proxy_temp_path {temp["proxy"]};
+    fastcgi_temp_path {temp["fastcgi"]};
+    uwsgi_temp_path {temp["uwsgi"]};
+    scgi_temp_path {temp["scgi"]};
+
+    map $http_upgrade $connection_upgrade {{
+        default upgrade;
+        "" "";
+    }}
+    # Who the participant is, for the hash: a cookie-less client's token, else the route
+    # cookie, else the client address.
+    map $cookie_{ROUTE_COOKIE} $route_from_cookie {{
+        "" $remote_addr;
+        default $cookie_{ROUTE_COOKIE};
+    }}
+    map $arg_token $route_key {{
+        "" $route_from_cookie;
+        default $arg_token;
+    }}
+    map $cookie_{ROUTE_COOKIE} $route_cookie {{
+        "" "{ROUTE_COOKIE}=$request_id; Path=/; HttpOnly; SameSite=Lax";
+        default "";
+    }}
+
+    upstream humanlike_web {{
+        hash $route_key consistent;
+{servers}
+        keepalive 16;
+    }}
+
+    server {{
+        listen {listen};
+
+        location / {{
+            proxy_pass http://humanlike_web;
+            proxy_http_version 1.1;
+            proxy_set_header Upgrade $http_upgrade;
+            proxy_set_header Connection $connection_upgrade;
+            proxy_set_header Sec-WebSocket-Extensions "";
+            proxy_set_header Host $http_host;
+            proxy_set_header X-Forwarded-For $proxy_add_x_forwarded_for;
+            proxy_set_header X-Forwarded-Proto $scheme;
+            proxy_buffering off;
+            proxy_request_buffering on;
+            proxy_connect_timeout 2s;
+            proxy_read_timeout 1h;
+            proxy_send_timeout 1h;
+            proxy_next_upstream error timeout;
+            add_header Set-Cookie $route_cookie always;
+        }}
+    }}
+}}
+"""
+
+
+def write_nginx_config(
+    data_dir: Path, listen_host: str, listen_port: int, upstreams: Sequence[tuple[str, int]]
+) -> Path:
+    """Write the configuration (and make nginx's folders) under `data_dir/proxy`; its path."""
+    run_dir = (data_dir / PROXY_DIR_NAME).resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("body", "proxy", "fastcgi", "uwsgi", "scgi"):
+        (run_dir / name).mkdir(exist_ok=True)
+    path = run_dir / "nginx.conf"
+    path.write_text(nginx_config(listen_host, listen_port, upstreams, run_dir))
+    return path
+
+
+def nginx_command(binary: str, config_path: Path) -> list[str]:
+    """nginx in the foreground on `config_path`, its prefix the configuration's folder (so it
+    writes no file outside it)."""
+    return [binary, "-p", str(config_path.parent), "-e", "stderr", "-c", str(config_path)]
+
+
+def with_proxy_trusted(trusted_proxies: str) -> str:
+    """`HUMANLIKE_TRUSTED_PROXIES` for a web process behind the local proxy: 127.0.0.1 added."""
+    items = [item.strip() for item in trusted_proxies.split(",") if item.strip()]
+    if "127.0.0.1" not in items:
+        items.append("127.0.0.1")
+    return ",".join(items)
