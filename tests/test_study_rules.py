@@ -1,0 +1,617 @@
+"""The study's rules below its routes, function by function: the seeded and balanced order of a
+participant's items, joining and resuming, what the participant's view holds, how an answer is
+stored (once, as what), which clips a participant may fetch, the practice game's assignment,
+and how the stored answers are read back (sides, hits, attention checks, exclusions).
+
+Studies, sources and clips are made as rows (no rendering, no HTTP), on SQLite and PostgreSQL;
+the routes over these are tested in test_study_participant.py."""
+
+from __future__ import annotations
+
+import random
+from collections import Counter
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from sqlalchemy import Engine, select
+from sqlalchemy.orm import Session
+from starlette.requests import Request
+
+from app.db import make_session_factory
+from app.models import (
+    Answer,
+    Assignment,
+    Clip,
+    Episode,
+    EpisodeSource,
+    EpisodeStatus,
+    Label,
+    Participant,
+    Study,
+    StudySource,
+    StudyStatus,
+)
+from app.play.protocol import ProtocolError
+from app.study.assignments import (
+    AnswerBody,
+    JoinRequest,
+    answer_item,
+    assignment_view,
+    build_order,
+    join_study,
+    may_see_clip,
+    participant_seed,
+    practice_assignment,
+    shown_answer,
+    stored_answer,
+)
+from app.study.labels import label_rows, participant_rows
+from app.study.studies import StudyError, clips_by_source
+from app.web.routes.study import assigned_clip
+from app.web.security import hash_token
+
+MACHINES = ("policy", "bot")
+
+
+@pytest.fixture
+def session(migrated_engine: Engine) -> Iterator[Session]:
+    with make_session_factory(migrated_engine)() as opened:
+        yield opened
+
+
+def make_study(
+    session: Session,
+    *,
+    name: str = "rules",
+    design: str = "single",
+    clips: int = 2,
+    status: StudyStatus = StudyStatus.OPEN,
+    check: str | None = None,
+    **fields: Any,
+) -> Study:
+    """An open study of a human, a policy and a bot source with `clips` clip rows each, and an
+    attention-check source answered `check` (one clip) when given."""
+    study = Study(
+        name=name,
+        game="apple",
+        design=design,
+        status=status,
+        clip_seconds=5,
+        clips_per_source=clips,
+        seed=11,
+        **fields,
+    )
+    kinds = [("Human", EpisodeSource.HUMAN), ("Policy", EpisodeSource.POLICY)]
+    kinds.append(("Bot", EpisodeSource.BOT))
+    study.sources = [StudySource(name=label, source=kind) for label, kind in kinds]
+    if check is not None:
+        study.sources.append(
+            StudySource(name="Check", source=EpisodeSource.BOT, attention_answer=check)
+        )
+    session.add(study)
+    session.flush()
+    for source in study.sources:
+        for _ in range(1 if source.attention_answer else clips):
+            token = f"t{random.getrandbits(64):x}"
+            session.add(
+                Clip(
+                    token=token,
+                    study_id=study.id,
+                    source_id=source.id,
+                    frames=75,
+                    path=f"clips/{token}.mp4",
+                )
+            )
+    session.commit()
+    return study
+
+
+def source_of(session: Session, study: Study) -> dict[int, StudySource]:
+    sources = {source.id: source for source in study.sources}
+    return {clip.id: sources[clip.source_id] for group in clips_by_source(session, study).values()
+            for clip in group}  # fmt: skip
+
+
+def join(session: Session, study: Study, caller: Participant | None = None, **fields: Any) -> Any:
+    request = JoinRequest(consent=fields.pop("consent", True), **fields)
+    token = f"token-{random.getrandbits(64):x}"
+    joined = join_study(session, study, caller, request, token, hash_token(token))
+    session.commit()
+    return joined
+
+
+def answer(session: Session, study: Study, assignment: Assignment, **fields: Any) -> Any:
+    result = answer_item(session, study, assignment, AnswerBody(**fields))
+    session.commit()
+    return result
+
+
+def refusal(error: pytest.ExceptionInfo[StudyError]) -> tuple[int, str]:
+    return error.value.status, error.value.code
+
+
+# -- the order --------------------------------------------------------------------------------
+
+
+def test_every_block_of_the_order_holds_one_item_of_each_judged_source(session: Session) -> None:
+    study = make_study(session, clips=3)
+    kinds = source_of(session, study)
+    clips = clips_by_source(session, study)
+    for number in range(4):
+        order = build_order(study, clips, number, seed=100 + number)
+        assert len(order) == 9
+        for block in range(3):
+            names = {kinds[entry["clips"][0]].name for entry in order[3 * block : 3 * block + 3]}
+            assert names == {"Human", "Policy", "Bot"}, (number, block, order)
+        assert all(entry["check"] is None and len(entry["clips"]) == 1 for entry in order)
+        assert len({entry["item"] for entry in order}) == 9
+
+
+def test_the_clips_a_participant_sees_rotate_with_their_number(session: Session) -> None:
+    study = make_study(session, clips=4, config={"items_per_source": 2})
+    clips = clips_by_source(session, study)
+    human = study.sources[0]
+    ids = [clip.id for clip in clips[human.id]]
+
+    def humans_seen(number: int) -> set[int]:
+        order = build_order(study, clips, number, seed=number)
+        return {entry["clips"][0] for entry in order} & set(ids)
+
+    assert len(build_order(study, clips, 0, seed=0)) == 6  # items_per_source, not clips_per_source
+    assert humans_seen(0) == {ids[0], ids[1]}
+    assert humans_seen(1) == {ids[2], ids[3]}
+    assert humans_seen(2) == {ids[0], ids[1]}
+
+
+def test_a_participant_is_never_shown_more_items_of_a_source_than_it_has_clips(
+    session: Session,
+) -> None:
+    study = make_study(session, clips=2, config={"items_per_source": 5})
+    order = build_order(study, clips_by_source(session, study), 3, seed=3)
+    assert len(order) == 6
+    assert len({entry["clips"][0] for entry in order}) == 6
+
+
+def test_the_order_is_drawn_from_the_seed(session: Session) -> None:
+    study = make_study(session, clips=4)
+    clips = clips_by_source(session, study)
+
+    def shown(seed: int) -> list[list[int]]:
+        return [entry["clips"] for entry in build_order(study, clips, 0, seed)]
+
+    assert shown(5) == shown(5)
+    assert len({str(shown(seed)) for seed in range(6)}) > 1
+    assert participant_seed(11, 0) == participant_seed(11, 0)
+    assert len({participant_seed(11, number) for number in range(50)}) == 50
+    assert participant_seed(11, 0) != participant_seed(12, 0)
+    assert all(0 <= participant_seed(11, number) < 2**31 for number in range(50))
+
+
+def test_an_attention_check_is_one_item_never_first_with_its_known_answer(
+    session: Session,
+) -> None:
+    study = make_study(session, clips=1, check="machine")
+    kinds = source_of(session, study)
+    clips = clips_by_source(session, study)
+    positions = Counter()
+    for number in range(40):
+        order = build_order(study, clips, number, seed=number)
+        checks = [i for i, entry in enumerate(order) if entry["check"] is not None]
+        assert len(order) == 4 and len(checks) == 1
+        (position,) = checks
+        assert order[position]["check"] == "machine"
+        assert kinds[order[position]["clips"][0]].name == "Check"
+        positions[position] += 1
+    assert 0 not in positions
+    assert set(positions) == {1, 2, 3}  # anywhere after the first item, the last place included
+
+
+def test_a_paired_item_is_a_machine_clip_beside_a_human_clip_on_a_random_side(
+    session: Session,
+) -> None:
+    study = make_study(session, design="paired", clips=2, check="machine")
+    kinds = source_of(session, study)
+    clips = clips_by_source(session, study)
+    sides: Counter[str] = Counter()
+    for number in range(20):
+        order = build_order(study, clips, number, seed=number)
+        assert len(order) == 5  # 2 policy + 2 bot items, and the check
+        humans_used: Counter[int] = Counter()
+        for entry in order:
+            left, right = (kinds[clip].source for clip in entry["clips"])
+            assert sorted([left.value, right.value]).count("human") == 1, entry
+            human_side = "left" if left == EpisodeSource.HUMAN else "right"
+            sides[human_side] += 1
+            humans_used[entry["clips"][0 if human_side == "left" else 1]] += 1
+            if entry["check"] is not None:
+                assert entry["check"] == human_side  # the check's answer is the human's side
+        assert sorted(humans_used.values()) == [2, 3]  # the two human clips take turns
+    assert min(sides.values()) > 30
+
+
+# -- joining ----------------------------------------------------------------------------------
+
+
+def test_joining_needs_consent_and_an_open_study(session: Session) -> None:
+    study = make_study(session)
+    with pytest.raises(StudyError) as refused:
+        join(session, study, consent=False)
+    assert refusal(refused) == (400, "consent_required")
+    closed = make_study(session, name="closed", status=StudyStatus.CLOSED)
+    with pytest.raises(StudyError) as refused:
+        join(session, closed)
+    assert refusal(refused) == (409, "study_not_open")
+    assert session.scalar(select(Assignment.id)) is None
+
+
+def test_a_new_participant_gets_a_token_an_assignment_and_their_recruiting_ids(
+    session: Session,
+) -> None:
+    study = make_study(session)
+    ids = {"prolific_pid": "P1", "study_id": "S1", "session_id": "X1", "worker_id": "W1",
+           "assignment_id": "A1", "hit_id": "H1"}  # fmt: skip
+    joined = join(session, study, user_agent="Browser/1", consent_version="v2", **ids)
+    assert joined.created and joined.token is not None
+    person = joined.participant
+    assert person.token_hash == hash_token(joined.token)
+    assert person.consent_at is not None
+    assert (person.consent_version, person.user_agent) == ("v2", "Browser/1")
+    stored = (person.prolific_pid, person.prolific_study_id, person.prolific_session_id,
+              person.mturk_worker_id, person.mturk_assignment_id, person.mturk_hit_id)  # fmt: skip
+    assert stored == ("P1", "S1", "X1", "W1", "A1", "H1")
+    assignment = joined.assignment
+    assert assignment.seed == participant_seed(study.seed, 0)
+    expected = build_order(study, clips_by_source(session, study), 0, assignment.seed)
+    assert [e["clips"] for e in assignment.order] == [e["clips"] for e in expected]
+    assert assignment.token and assignment.token != joined.token
+    second = join(session, study)
+    assert second.assignment.seed == participant_seed(study.seed, 1)
+
+
+def test_a_participant_who_joined_gets_their_own_assignment_back_even_once_closed(
+    session: Session,
+) -> None:
+    study = make_study(session)
+    first = join(session, study)
+    study.status = StudyStatus.CLOSED
+    session.commit()
+    again = join(session, study, first.participant)
+    assert (again.created, again.token) == (False, None)
+    assert again.assignment.id == first.assignment.id
+    # Another study's assignment is not this one's.
+    other = make_study(session, name="other")
+    elsewhere = join(session, other, first.participant)
+    assert elsewhere.created and elsewhere.assignment.id != first.assignment.id
+    assert elsewhere.participant.id == first.participant.id  # consented: the same person
+    assert elsewhere.token is None
+
+
+def test_a_recruit_on_another_device_resumes_with_a_new_token_until_completed(
+    session: Session,
+) -> None:
+    study = make_study(session, clips=1)
+    first = join(session, study, prolific_pid="P7")
+    for recruit in ({"prolific_pid": "P7"}, {"worker_id": "W7"}):
+        if "worker_id" in recruit:
+            first.participant.mturk_worker_id = "W7"
+            session.commit()
+        resumed = join(session, study, **recruit)
+        assert not resumed.created and resumed.token is not None
+        assert resumed.assignment.id == first.assignment.id
+        assert resumed.participant.token_hash == hash_token(resumed.token)
+    assert join(session, study, prolific_pid="P8").created  # another recruit is another person
+    for entry in first.assignment.order:
+        answer(session, study, first.assignment, item=entry["item"], answer="human")
+    with pytest.raises(StudyError) as refused:
+        join(session, study, prolific_pid="P7")
+    assert refusal(refused) == (409, "already_completed")
+
+
+def test_a_study_takes_its_target_of_participants_and_no_more(session: Session) -> None:
+    study = make_study(session, target_participants=2)
+    join(session, study)
+    join(session, study)
+    with pytest.raises(StudyError) as refused:
+        join(session, study)
+    assert refusal(refused) == (409, "study_full")
+    assert len(session.scalars(select(Assignment)).all()) == 2
+    unlimited = make_study(session, name="unlimited")
+    assert all(join(session, unlimited).created for _ in range(3))
+
+
+# -- the view ---------------------------------------------------------------------------------
+
+
+def test_the_view_names_clips_by_address_and_tells_what_is_answered_and_next(
+    session: Session,
+) -> None:
+    study = make_study(session, clips=1, completion_code="C0DE", completion_url="https://x.y/c",
+                       config={"question": "Who played?"})  # fmt: skip
+    joined = join(session, study)
+    tokens = {clip.id: clip.token for clip in session.scalars(select(Clip))}
+    view = assignment_view(session, study, joined.assignment)
+    assert view["assignment"] == joined.assignment.token
+    assert (view["question"], view["answers"], view["practice"]) == (
+        "Who played?",
+        ["human", "machine"],
+        None,
+    )
+    order = joined.assignment.order
+    assert [item["item"] for item in view["items"]] == [entry["item"] for entry in order]
+    assert [item["clips"] for item in view["items"]] == [
+        [f"/clips/{tokens[clip]}.mp4" for clip in entry["clips"]] for entry in order
+    ]
+    assert (view["next"], view["completion"]) == (0, None)
+    answer(session, study, joined.assignment, item=order[1]["item"], answer="human")
+    view = assignment_view(session, study, joined.assignment)
+    assert [item["answered"] for item in view["items"]] == [False, True, False]
+    assert view["next"] == 0  # the first unanswered item, not the number answered
+    answer(session, study, joined.assignment, item=order[0]["item"], answer="machine")
+    assert assignment_view(session, study, joined.assignment)["next"] == 2
+    answer(session, study, joined.assignment, item=order[2]["item"], answer="machine")
+    view = assignment_view(session, study, joined.assignment)
+    assert view["next"] == 3
+    assert view["completion"] == {"code": "C0DE", "redirect": "https://x.y/c"}
+    assert joined.assignment.completed_at is not None
+
+
+def test_the_view_of_a_study_with_practice_says_whether_it_was_played(session: Session) -> None:
+    study = make_study(session, practice=True)
+    joined = join(session, study)
+    assert assignment_view(session, study, joined.assignment)["practice"] == {
+        "game": "apple",
+        "done": False,
+    }
+    episode = Episode(game="apple", game_version="1", source=EpisodeSource.HUMAN,
+                      status=EpisodeStatus.RUNNING)  # fmt: skip
+    session.add(episode)
+    session.flush()
+    joined.assignment.played_episode_id = episode.id
+    session.commit()
+    assert assignment_view(session, study, joined.assignment)["practice"]["done"] is False
+    episode.status = EpisodeStatus.COMPLETED
+    session.commit()
+    assert assignment_view(session, study, joined.assignment)["practice"]["done"] is True
+
+
+def test_a_paired_view_offers_sides_and_shows_two_clips_an_item(session: Session) -> None:
+    study = make_study(session, design="paired")
+    view = assignment_view(session, study, join(session, study).assignment)
+    assert view["answers"] == ["left", "right"]
+    assert all(len(item["clips"]) == 2 for item in view["items"])
+
+
+# -- answers ----------------------------------------------------------------------------------
+
+
+def test_an_answer_is_stored_once_with_what_it_was_about(session: Session) -> None:
+    study = make_study(session)
+    assignment = join(session, study).assignment
+    entry = assignment.order[2]
+    result = answer(session, study, assignment, item=entry["item"], answer="machine",
+                    comment="jerky", response_ms=1200, watched_ms=5000)  # fmt: skip
+    assert result == {"next": 0, "completion": None}
+    label = session.scalars(select(Label)).one()
+    stored = (label.assignment_id, label.clip_id, label.clip_right_id, label.position, label.item,
+              label.answer, label.comment, label.response_ms, label.watched_ms)  # fmt: skip
+    assert stored == (assignment.id, entry["clips"][0], None, 2, entry["item"], Answer.MACHINE,
+                      "jerky", 1200, 5000)  # fmt: skip
+    with pytest.raises(StudyError) as refused:
+        answer(session, study, assignment, item=entry["item"], answer="human")
+    assert refusal(refused) == (409, "already_answered")
+    assert session.scalars(select(Label.answer)).all() == [Answer.MACHINE]
+
+
+def test_an_answer_is_refused_for_a_foreign_item_a_wrong_word_or_a_closed_study(
+    session: Session,
+) -> None:
+    study = make_study(session)
+    mine, theirs = join(session, study).assignment, join(session, study).assignment
+    with pytest.raises(StudyError) as refused:
+        answer(session, study, mine, item=theirs.order[0]["item"], answer="human")
+    assert refusal(refused) == (404, "no_such_item")
+    with pytest.raises(StudyError) as refused:
+        answer(session, study, mine, item=mine.order[0]["item"], answer="left")
+    assert refusal(refused) == (422, "validation_error")
+    assert "one of ['human', 'machine']" in str(refused.value)
+    study.status = StudyStatus.CLOSED
+    session.commit()
+    with pytest.raises(StudyError) as refused:
+        answer(session, study, mine, item=mine.order[0]["item"], answer="human")
+    assert refusal(refused) == (409, "study_not_open")
+    assert session.scalar(select(Label.id)) is None
+
+
+def test_a_paired_answer_is_stored_as_whether_the_left_clip_was_called_human(
+    session: Session,
+) -> None:
+    study = make_study(session, design="paired")
+    assignment = join(session, study).assignment
+    first, second = assignment.order[0], assignment.order[1]
+    answer(session, study, assignment, item=first["item"], answer="left")
+    answer(session, study, assignment, item=second["item"], answer="right")
+    with pytest.raises(StudyError):
+        answer(session, study, assignment, item=assignment.order[2]["item"], answer="human")
+    labels = session.scalars(select(Label).order_by(Label.position)).all()
+    assert [(label.clip_id, label.clip_right_id) for label in labels] == [
+        tuple(first["clips"]),
+        tuple(second["clips"]),
+    ]
+    assert [label.answer for label in labels] == [Answer.HUMAN, Answer.MACHINE]
+    assert [shown_answer(study, label.answer) for label in labels] == ["left", "right"]
+    single = make_study(session, name="single")
+    for word in ("human", "machine"):
+        assert shown_answer(single, stored_answer(single, word)) == word
+    assert stored_answer(study, "left") == Answer.HUMAN
+    assert stored_answer(study, "right") == Answer.MACHINE
+
+
+# -- who may see a clip -----------------------------------------------------------------------
+
+
+def test_a_participant_may_fetch_the_clips_of_their_own_assignment_only(session: Session) -> None:
+    study = make_study(session, design="paired", config={"items_per_source": 1})
+    me, them = join(session, study), join(session, study)
+    mine = {clip for entry in me.assignment.order for clip in entry["clips"]}
+    every_clip = session.scalars(select(Clip).where(Clip.study_id == study.id)).all()
+    for clip in every_clip:
+        assert may_see_clip(session, me.participant.id, clip) == (clip.id in mine)
+        assert not may_see_clip(session, None, clip)
+    assert any(clip.id not in mine for clip in every_clip)
+    assert len(mine) >= 3  # both clips of a paired item
+    other = make_study(session, name="other")
+    for clip in session.scalars(select(Clip).where(Clip.study_id == other.id)):
+        assert not may_see_clip(session, me.participant.id, clip)
+    assert them.participant.id != me.participant.id
+
+
+def request_of(authorization: str | None = None, participant_id: int | None = None) -> Request:
+    headers = [] if authorization is None else [(b"authorization", authorization.encode())]
+    cookie = {} if participant_id is None else {"participant_id": participant_id}
+    return Request({"type": "http", "headers": headers, "session": cookie})
+
+
+def test_the_clip_route_knows_the_participant_by_bearer_token_or_cookie(session: Session) -> None:
+    study = make_study(session, config={"items_per_source": 1})
+    me, them = join(session, study), join(session, study)
+    assert me.token is not None and them.token is not None
+    mine = session.get_one(Clip, me.assignment.order[0]["clips"][0])
+    assert mine.id not in {clip for entry in them.assignment.order for clip in entry["clips"]}
+    admitted = [
+        request_of(f"Bearer {me.token}"),
+        request_of(f"bearer  {me.token} "),
+        request_of(participant_id=me.participant.id),
+        request_of("Bearer ", participant_id=me.participant.id),  # no token: the cookie counts
+    ]
+    refused = [
+        request_of(),
+        request_of(f"Bearer {them.token}"),
+        request_of(f"Bearer {me.token}x"),
+        request_of(f"Basic {me.token}"),
+        request_of(participant_id=them.participant.id),
+        request_of(f"Bearer {them.token}", participant_id=me.participant.id),  # the token wins
+    ]
+    assert [assigned_clip(request, session, mine) for request in admitted] == [True] * 4
+    assert [assigned_clip(request, session, mine) for request in refused] == [False] * 6
+
+
+def test_the_practice_game_belongs_to_the_callers_open_assignment_of_that_game(
+    session: Session,
+) -> None:
+    study = make_study(session, practice=True)
+    joined = join(session, study)
+    me, token = joined.participant.id, joined.assignment.token
+    assert practice_assignment(session, me, token, "apple") == joined.assignment.id
+    with pytest.raises(ProtocolError) as wrong:
+        practice_assignment(session, me, token, "racer")
+    assert wrong.value.code == "wrong_game" and "/ws/play/apple" in str(wrong.value)
+    stranger = join(session, study).participant.id
+    for caller, asked in ((stranger, token), (me, "no-such-token")):
+        with pytest.raises(ProtocolError) as refused:
+            practice_assignment(session, caller, asked, "apple")
+        assert refused.value.code == "unknown_assignment"
+    study.status = StudyStatus.CLOSED
+    session.commit()
+    with pytest.raises(ProtocolError) as refused:
+        practice_assignment(session, me, token, "apple")
+    assert refused.value.code == "unknown_assignment"
+    plain = make_study(session, name="plain")
+    plain_joined = join(session, plain, joined.participant)
+    with pytest.raises(ProtocolError) as refused:
+        practice_assignment(session, me, plain_joined.assignment.token, "apple")
+    assert refused.value.code == "unknown_assignment"
+
+
+# -- reading the answers back ------------------------------------------------------------------
+
+
+def answer_all(session: Session, study: Study, assignment: Assignment, choose: Any) -> None:
+    kinds = source_of(session, study)
+    for entry in assignment.order:
+        sources = [kinds[clip] for clip in entry["clips"]]
+        answer(session, study, assignment, item=entry["item"], answer=choose(sources, entry),
+               response_ms=700)  # fmt: skip
+
+
+def test_single_answers_read_back_as_hits_false_alarms_and_checks(session: Session) -> None:
+    study = make_study(session, check="machine")
+    careful, careless = join(session, study, prolific_pid="P1"), join(session, study)
+
+    def truthful(sources: list[StudySource], entry: dict[str, Any]) -> str:
+        return "human" if sources[0].source == EpisodeSource.HUMAN else "machine"
+
+    answer_all(session, study, careful.assignment, truthful)
+    answer_all(session, study, careless.assignment, lambda sources, entry: "human")
+    rows = label_rows(session, study)
+    assert len(rows) == 2 * 7
+    assert [row.participant for row in rows] == sorted(row.participant for row in rows)
+    for row in rows:
+        assignment = careful.assignment if row.participant == careful.participant.id else (
+            careless.assignment)  # fmt: skip
+        entry = assignment.order[row.position]
+        assert row.item == entry["item"] and row.assignment == assignment.token
+        assert row.right is None and row.human_side is None and row.machine is row.left
+        assert row.check == entry["check"]
+        assert row.judged_human == (row.answer == "human")
+        assert row.response_ms == 700
+    checks = [row for row in rows if row.check is not None]
+    assert [row.passed_check for row in checks] == [True, False]
+    assert all(row.passed_check is None for row in rows if row.check is None)
+    first, second = participant_rows(session, study, rows)
+    assert (first.participant, first.prolific_pid, first.answers) == (
+        careful.participant.id,
+        "P1",
+        7,
+    )
+    assert (first.hit_rate, first.false_alarm_rate) == (1.0, 0.0)
+    assert (first.excluded, first.exclusion_reason, first.checks_passed, first.checks) == (
+        False, "", 1, 1)  # fmt: skip
+    assert (second.hit_rate, second.false_alarm_rate) == (1.0, 1.0)
+    assert (second.excluded, second.exclusion_reason, second.checks_passed) == (
+        True, "failed 1 of 1 attention checks", 0)  # fmt: skip
+    assert first.d_prime > 1 > second.d_prime
+    assert first.completed_at is not None
+
+
+def test_paired_answers_read_back_as_the_side_picked_against_the_humans_side(
+    session: Session,
+) -> None:
+    study = make_study(session, design="paired", check="machine")
+    picker = join(session, study)
+
+    def human_side(sources: list[StudySource]) -> str:
+        return "left" if sources[0].source == EpisodeSource.HUMAN else "right"
+
+    # Right on every judged item but the first, and on the check.
+    wrong_item = next(entry["item"] for entry in picker.assignment.order if not entry["check"])
+
+    def choose(sources: list[StudySource], entry: dict[str, Any]) -> str:
+        side = human_side(sources)
+        if entry["item"] == wrong_item:
+            return "right" if side == "left" else "left"
+        return side
+
+    answer_all(session, study, picker.assignment, choose)
+    rows = label_rows(session, study)
+    assert len(rows) == 5
+    for row in rows:
+        assert row.right is not None
+        sides = {row.left.source.source.value: "left", row.right.source.source.value: "right"}
+        assert row.human_side == sides["human"]
+        assert row.machine.source.source != EpisodeSource.HUMAN
+        assert row.judged_human == (row.item == wrong_item)  # the machine was picked as human
+        assert row.passed_check is (None if row.check is None else True)
+    (person,) = participant_rows(session, study, rows)
+    judged = [row for row in rows if row.check is None]
+    lefts = sum(row.human_side == "left" for row in judged)
+    rights = len(judged) - lefts
+    wrong = next(row for row in rows if row.item == wrong_item)
+    nan = float("nan")
+    if wrong.human_side == "left":  # a miss: the human was left, "right" was answered
+        expected = ((lefts - 1) / lefts, 0.0 if rights else nan)
+    else:  # a false alarm: the human was right, "left" was answered
+        expected = (1.0 if lefts else nan, 1 / rights)
+    got = (person.hit_rate, person.false_alarm_rate)
+    assert got == pytest.approx(expected, nan_ok=True)
+    assert (person.excluded, person.checks_passed, person.checks) == (False, 1, 1)
