@@ -68,11 +68,14 @@ do_not_mutate_patterns = {toml_list(DO_NOT_MUTATE_PATTERNS)}
 pytest_add_cli_args = ["-p", "no:cacheprovider", "-q"]
 pytest_add_cli_args_test_selection = {toml_list(group["tests"])}
 process_isolation = "forkserver"
+# mutmut calls a mutant a timeout once its tests run 15 times (and 15 × this constant in seconds)
+# longer than without it, by the wall clock. On a shared two-core machine the tests alone can
+# run that much slower; a minute's constant keeps that from being counted as caught.
+timeout_constant = 60
 
 [tool.pytest.ini_options]
-# A test a mutant leaves hanging (waiting on a lock the failed test left) is cut after a minute
-# and counted as caught, instead of holding one of the two workers for the suite's five.
-timeout = 60
+# A test a mutant leaves hanging is failed (caught) after five minutes.
+timeout = 300
 """
     )
     return scratch
