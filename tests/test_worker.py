@@ -13,12 +13,21 @@ from typing import Any
 
 import pytest
 from sqlalchemy import Engine, update
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import make_session_factory
-from app.jobs.kinds import JobContext, JobKind, JobParams, JobParamsError
+from app.jobs.kinds import (
+    LOG_LIMIT,
+    JobContext,
+    JobKind,
+    JobParams,
+    JobParamsError,
+    NoopParams,
+    run_noop,
+)
 from app.jobs.queue import KINDS, enqueue
-from app.jobs.worker import Worker
+from app.jobs.worker import Worker, append_log, release_jobs_of
 from app.models import Job, JobStatus, utcnow
 from app.settings import Settings
 from tests.conftest import PROJECT_ROOT
@@ -298,3 +307,179 @@ def test_a_killed_worker_process_loses_its_job_to_a_survivor(
         None,
         1,
     )
+
+
+def test_the_log_is_cut_to_its_newest_lines_at_a_line_start() -> None:
+    assert append_log("a\n", "b\n") == "a\nb\n"
+    exactly = "x" * (LOG_LIMIT - 2) + "\n"
+    assert append_log(exactly, "\n") == exactly + "\n"  # at the limit: nothing cut
+    old = "".join(f"old {index}\n" for index in range(LOG_LIMIT // 6))
+    kept = append_log(old, "new line\n")
+    assert len(kept) <= LOG_LIMIT and kept.endswith("new line\n")
+    assert kept.startswith("old ")  # a whole line, not the end of a cut one
+    assert kept == (old + "new line\n")[-len(kept) :]
+    one_long_line = "y" * (LOG_LIMIT + 10)
+    assert append_log("", one_long_line) == one_long_line[-LOG_LIMIT:]  # no line start to cut at
+
+
+def test_a_dead_workers_jobs_are_released_at_once_and_failed_after_their_attempts(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    first, second, bystander = (add_job(sessions, "noop") for _ in range(3))
+    dead = Worker(fast_settings, sessions, worker_id="dead")
+    assert (dead.claim(first), dead.claim(second)) == (first, second)
+    assert Worker(fast_settings, sessions, worker_id="alive").claim(bystander) == bystander
+    with sessions() as session:
+        session.execute(update(Job).where(Job.id == second).values(attempts=3, max_attempts=3))
+        session.commit()
+    assert release_jobs_of(sessions, "dead") == (1, 1)
+    released, failed, alive = job(sessions, first), job(sessions, second), job(sessions, bystander)
+    assert (released.status, released.claimed_by, released.attempts) == (JobStatus.QUEUED, None, 1)
+    assert (failed.status, failed.finished_at is not None) == (JobStatus.FAILED, True)
+    assert "died (killed or crashed) on every attempt" in (failed.error or "")
+    assert (alive.status, alive.claimed_by) == (JobStatus.RUNNING, "alive")
+    assert release_jobs_of(sessions, "dead") == (0, 0)
+
+
+def test_a_stale_job_fails_only_once_it_used_its_last_attempt(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    job_id = add_job(sessions, "noop")
+    Worker(fast_settings, sessions, worker_id="dead").claim()
+    long_ago = utcnow() - timedelta(seconds=60)
+    with sessions() as session:
+        session.execute(
+            update(Job)
+            .where(Job.id == job_id)
+            .values(attempts=2, max_attempts=3, heartbeat_at=long_ago)
+        )
+        session.commit()
+    survivor = Worker(fast_settings, sessions, worker_id="survivor")
+    assert survivor.requeue_stale() == 1
+    assert job(sessions, job_id).status == JobStatus.QUEUED  # 2 of 3 attempts: another try
+    assert survivor.claim() == job_id
+    assert job(sessions, job_id).attempts == 3
+    with sessions() as session:
+        session.execute(update(Job).where(Job.id == job_id).values(heartbeat_at=long_ago))
+        session.commit()
+    assert survivor.requeue_stale() == 1
+    failed = job(sessions, job_id)
+    assert (failed.status, failed.finished_at is not None) == (JobStatus.FAILED, True)
+
+
+def test_a_named_job_is_claimed_only_while_queued(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    older, newer = add_job(sessions, "noop"), add_job(sessions, "noop")
+    worker = Worker(fast_settings, sessions, worker_id="w")
+    assert worker.claim(newer) == newer
+    assert worker.claim(newer) is None
+    claimed = job(sessions, newer)
+    assert (claimed.status, claimed.claimed_by, claimed.attempts) == (JobStatus.RUNNING, "w", 1)
+    assert claimed.heartbeat_at is not None and claimed.started_at is not None
+    assert job(sessions, older).status == JobStatus.QUEUED
+
+
+def test_a_job_logs_its_attempt_and_outcome_and_keeps_its_last_progress(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    job_id = add_job(sessions, "sleep", seconds=0.2, step_s=0.02)
+    progress: list[dict[str, Any]] = []
+    worker = Worker(fast_settings, sessions, worker_id="logger")
+    assert worker.claim() == job_id
+    assert worker.execute(job_id, on_progress=progress.append) == JobStatus.SUCCEEDED
+    done = job(sessions, job_id)
+    lines = done.log.splitlines()
+    assert lines[0].endswith("sleep job, attempt 1, on worker logger")
+    assert lines[-1].endswith(" succeeded")
+    assert progress and done.progress == progress[-1]
+
+
+def test_stored_parameters_a_kind_refuses_fail_the_job_naming_them(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    job_id = add_job(sessions, "sleep", seconds=1)
+    with sessions() as session:
+        session.execute(update(Job).where(Job.id == job_id).values(params={"seconds": "long"}))
+        session.commit()
+    assert Worker(fast_settings, sessions).run_once() == JobStatus.FAILED
+    failed = job(sessions, job_id)
+    assert failed.error is not None and failed.error.startswith("bad parameters for a sleep job")
+    assert "seconds" in failed.error and failed.finished_at is not None
+    assert failed.log.splitlines()[-1].endswith(f"failed: {failed.error}")
+
+
+def not_json(context: JobContext, params: JobParams) -> dict[str, Any]:
+    return {"when": object()}
+
+
+def test_a_result_that_is_not_json_fails_the_job(
+    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(KINDS, "not_json", JobKind("not_json", JobParams, not_json))
+    job_id = add_job(sessions, "not_json")
+    assert Worker(fast_settings, sessions).run_once() == JobStatus.FAILED
+    failed = job(sessions, job_id)
+    assert "the not_json job returned a result that is not JSON" in (failed.error or "")
+    assert failed.result is None
+
+
+def test_torch_threads_are_set_once_for_the_kinds_that_use_torch(
+    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import torch
+
+    calls: list[int] = []
+    monkeypatch.setattr(torch, "set_num_threads", calls.append)
+    monkeypatch.setitem(KINDS, "torch_noop", JobKind("torch_noop", NoopParams, run_noop, True))
+    settings = fast_settings.model_copy(update={"torch_threads": 3})
+    worker = Worker(settings, sessions)
+    add_job(sessions, "noop")
+    assert worker.run_once() == JobStatus.SUCCEEDED
+    assert calls == []
+    for _ in range(2):
+        add_job(sessions, "torch_noop")
+        assert worker.run_once() == JobStatus.SUCCEEDED
+    assert calls == [3]
+
+
+def test_the_loop_runs_queued_jobs_waits_out_a_database_outage_and_stops(
+    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    worker = Worker(fast_settings, sessions)
+    outages = [OperationalError("SELECT 1", {}, Exception("connection refused"))] * 2
+    real_requeue = worker.requeue_stale
+
+    def flaky_requeue() -> int:
+        if outages:
+            raise outages.pop()
+        return real_requeue()
+
+    monkeypatch.setattr(worker, "requeue_stale", flaky_requeue)
+    job_id = add_job(sessions, "noop")
+    loop = threading.Thread(target=worker.run_forever)
+    loop.start()
+    try:
+        wait_for(lambda: job(sessions, job_id).status == JobStatus.SUCCEEDED, "the job")
+        assert outages == []
+        later = add_job(sessions, "noop")
+        wait_for(lambda: job(sessions, later).status == JobStatus.SUCCEEDED, "a later job")
+    finally:
+        worker.stopping.set()
+        loop.join(WAIT_S)
+    assert not loop.is_alive()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_sigterm_and_sigint_stop_the_loop(
+    sessions: sessionmaker[Session], fast_settings: Settings, signum: signal.Signals
+) -> None:
+    worker = Worker(fast_settings, sessions)
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        worker.install_signal_handlers()
+        signal.raise_signal(signum)
+        assert worker.stopping.is_set()
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
