@@ -62,7 +62,8 @@ LEFT, UPFIRE, RIGHTFIRE, LEFTFIRE):
 
 The rate is the game's control rate: 30 steps/s for Apple and Racer, 60 for Gopher's play env,
 on which people and bots play, and 15 for Gopher policies, which act on the agent env (frame skip
-4); `Episode.metadata["fps"]` overrides it.
+4); a Gopher episode's `metadata["frame_skip"]` (a demo blocked into agent steps, a bot played on
+the agent env) gives 60 / frame skip, and `Episode.metadata["fps"]` overrides either.
 """
 
 from __future__ import annotations
@@ -137,6 +138,8 @@ def steps_per_second(episode: Episode) -> float:
     """The control rate the episode was recorded at (see the module docstring)."""
     if "fps" in episode.metadata:
         return float(episode.metadata["fps"])
+    if episode.game == "gopher" and "frame_skip" in episode.metadata:
+        return float(gopher.FPS) / int(episode.metadata["frame_skip"])
     if episode.game == "apple":
         return float(apple.FPS)
     if episode.game == "racer":

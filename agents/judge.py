@@ -34,6 +34,7 @@ scored.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -42,6 +43,7 @@ from scipy.optimize import minimize
 
 from agents.behaviour import episode_statistics, statistics_of, steps_per_second
 from agents.demonstrations import Demonstrations, Episode
+from games import gopher
 
 WINDOW_S = {"apple": 15.0, "gopher": 15.0, "racer": 30.0}
 """The study's clip length per game, in seconds."""
@@ -90,6 +92,45 @@ class Windows:
     def of(self, keys: set[EpisodeKey] | frozenset[EpisodeKey]) -> np.ndarray:
         """The mask of the windows of these episodes."""
         return np.array([key in keys for key in self.episodes], dtype=bool)
+
+
+def at_agent_rate(demos: Demonstrations) -> Demonstrations:
+    """Gopher's episodes recorded on the play env (60 steps/s: people, bots through the play
+    session) blocked into agent steps (`games.gopher.demo_to_agent_steps`, frame skip 4, 15
+    steps/s) as its policies play, so that every source's windows hold the same kind of step; an
+    episode already at the agent rate, and every other game's, is returned as it is."""
+    if demos.game != "gopher":
+        return demos
+    episodes = []
+    for episode in demos:
+        if steps_per_second(episode) != gopher.FPS:
+            episodes.append(episode)
+            continue
+        steps = gopher.demo_to_agent_steps(
+            episode.observations,
+            np.asarray(episode.actions).astype(np.int64).reshape(-1),
+            episode.rewards,
+            episode.terminations,
+            episode.truncations,
+        )
+        # The per-frame infos and extras do not survive the blocking; the episode's score does.
+        episodes.append(
+            dataclasses.replace(
+                episode,
+                observations=steps.observations,
+                actions=steps.actions,
+                rewards=steps.rewards,
+                terminations=steps.terminations,
+                truncations=steps.truncations,
+                infos=(),
+                extras={},
+                metadata={
+                    **{key: value for key, value in episode.metadata.items() if key != "fps"},
+                    "frame_skip": gopher.AGENT_FRAME_SKIP,
+                },
+            )
+        )
+    return Demonstrations(tuple(episodes))
 
 
 def window_steps(episode: Episode, window_s: float) -> int:
@@ -343,6 +384,7 @@ __all__: Sequence[str] = (
     "SourceJudgement",
     "TrainingRecord",
     "Windows",
+    "at_agent_rate",
     "judge_sources",
     "make_windows",
     "window_features",

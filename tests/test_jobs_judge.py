@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import Engine
 
-from agents.behaviour import behaviour
+from agents.behaviour import behaviour, statistics_of
 from agents.demonstrations import record_bot
 from app.db import make_session_factory
 from app.jobs.evaluation import env_kwargs
@@ -149,3 +149,75 @@ def test_judge_parameters_are_checked_at_submission(
         status, error = jobs_run(capsys, "judge", demos__source="bot", **params)
         assert status == 2, (params, error)
         assert f"{field}:" in error, (params, error)
+
+
+def test_the_judge_kind_judges_racer_drivers_by_their_driving(
+    configured: Engine, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The racer through the judge: the `humanlike` driver's recorded episodes stand in for
+    people; both drivers are rolled out and judged in 10 s windows of 60 s episodes."""
+    status, humans = jobs_run(
+        capsys, "record_demos", game="racer", bot="humanlike", episodes=2, seed=0
+    )
+    assert status == 0, humans
+    status, result = jobs_run(
+        capsys, "judge", game="racer", demos__source="bot", demos__bot="humanlike",
+        bots=["humanlike", "fast"], episodes=2, window_s=10, bootstrap=20, seed=300,
+    )  # fmt: skip
+    assert status == 0, result
+    assert result["statistics"] == [statistic.name for statistic in statistics_of("racer")]
+    rows = {row["source"]: row for row in result["sources"]}
+    assert set(rows) == {"bot humanlike", "bot fast"}
+    for row in rows.values():
+        assert row["episodes"] == 2 and row["windows"] == 12  # six 10 s windows per episode
+        assert 0 <= row["interval"][0] <= row["rate"] <= row["interval"][1] <= 1
+        assert set(row["behaviour"]) == set(result["statistics"])
+        for name in ("steering_jerk", "steering_side_changes_per_s", "speed_on_straights_mps"):
+            assert row["distances"][name]["wasserstein"] >= 0, (row["source"], name)
+    # The fast driver drives at its full speed, the humanlike one at 75–90 % of it, and
+    # reacts without delay: its straights are faster and it stands further from people.
+    human = result["human"]["behaviour"]
+    fast, like = rows["bot fast"]["behaviour"], rows["bot humanlike"]["behaviour"]
+    assert fast["speed_on_straights_mps"]["q50"] > like["speed_on_straights_mps"]["q50"]
+    assert fast["speed_on_straights_mps"]["q50"] > human["speed_on_straights_mps"]["q50"]
+    fast_w = rows["bot fast"]["distances"]["speed_on_straights_mps"]["wasserstein"]
+    like_w = rows["bot humanlike"]["distances"]["speed_on_straights_mps"]["wasserstein"]
+    assert fast_w > like_w
+
+
+def test_the_judge_kind_judges_gopher_at_the_agent_rate(
+    configured: Engine, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Gopher through the judge: the heuristic bot recorded on the play env (60 steps/s) stands
+    in for people and is also a recorded source; the same bot rolled out on the agent env (frame
+    skip 4) is the other. Everything is judged in agent steps, 15 per second, so the same player
+    measures the same in seconds whichever env it played."""
+    status, humans = jobs_run(
+        capsys, "record_demos", game="gopher", bot="heuristic", episodes=2, seed=0
+    )
+    assert status == 0, humans
+    status, recorded = jobs_run(
+        capsys, "record_demos", game="gopher", bot="heuristic", episodes=2, seed=40
+    )
+    assert status == 0, recorded
+    status, result = jobs_run(
+        capsys, "judge", game="gopher", demos__episodes=humans["episode_ids"],
+        demos__source="bot", bots=["heuristic"],
+        selections={"recorded": {"source": "bot", "episodes": recorded["episode_ids"]}},
+        episodes=2, window_s=5, bootstrap=20, seed=500,
+    )  # fmt: skip
+    assert status == 0, result
+    assert result["statistics"] == [statistic.name for statistic in statistics_of("gopher")]
+    rows = {row["source"]: row for row in result["sources"]}
+    assert set(rows) == {"bot heuristic", "recorded"}
+    for row in rows.values():
+        assert row["episodes"] == 2 and row["windows"] >= 2
+        assert 0 <= row["interval"][0] <= row["rate"] <= row["interval"][1] <= 1
+        assert row["behaviour"]["fire_per_s"]["values"] == 2
+    # Read at one rate, the bot's fire presses and walking runs per second agree between the
+    # agent-env rollout and the play-env recording (read at 60/s, the rollout's would be 4 ×).
+    rollout, played = rows["bot heuristic"]["behaviour"], rows["recorded"]["behaviour"]
+    for name in ("fire_per_s", "run_length_s"):
+        assert 0.5 < rollout[name]["q50"] / played[name]["q50"] < 2, (name, rollout, played)
+    human = result["human"]["behaviour"]
+    assert 0.5 < human["fire_per_s"]["q50"] / played["fire_per_s"]["q50"] < 2

@@ -23,6 +23,7 @@ them. The CSVs go to `artifacts/judge/job-{id}/`: `{game}-judge.csv` (a row per 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -35,7 +36,6 @@ from app.jobs.helpers import (
     GameName,
     check_bot,
     check_policy,
-    job_demonstrations,
     jsonable,
     load_policy_of,
     refuse,
@@ -209,6 +209,8 @@ def check_judge(session: Session, params: JudgeParams) -> None:
 
 
 def load_episodes(context: JobContext, game: str, ids: list[str]) -> Demonstrations:
+    """The recorded episodes `ids`, in this order, each with the rate it was recorded at."""
+    from agents.demonstrations import Demonstrations
     from app.demos import load_demonstrations
     from app.models import Episode
 
@@ -218,9 +220,19 @@ def load_episodes(context: JobContext, game: str, ids: list[str]) -> Demonstrati
         if missing:
             raise ValueError(f"episodes deleted since the job was submitted: {missing[:5]}")
         demos = load_demonstrations(session, [rows[episode_id] for episode_id in ids])
+        # The rate each was recorded at, where the row knows it (the behaviour statistics are
+        # in seconds, and Gopher's are blocked into agent steps from it).
+        rates = {episode_id: rows[episode_id].fps for episode_id in ids}
     if demos.game != game:
         raise ValueError(f"the episodes are of {demos.game!r}, the job judges {game!r}")
-    return demos
+    return Demonstrations(
+        tuple(
+            dataclasses.replace(episode, metadata={**episode.metadata, "fps": rates[episode.id]})
+            if rates.get(episode.id)
+            else episode
+            for episode in demos
+        )
+    )
 
 
 def _row(
@@ -353,12 +365,13 @@ def _cell(value: Any) -> Any:
 
 def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
     from agents.behaviour import behaviour, behaviour_distances, statistics_of
-    from agents.demonstrations import record_bot, record_policy
-    from agents.judge import WINDOW_S, judge_sources
+    from agents.demonstrations import Demonstrations, record_bot, record_policy
+    from agents.judge import WINDOW_S, at_agent_rate, judge_sources
     from games import GAMES
+    from games.gopher import AGENT_FRAME_SKIP
 
     game = params.game
-    human = job_demonstrations(context, game)
+    human = load_episodes(context, game, [str(i) for i in context.demo_episode_ids])
     plan: list[tuple[str, str, Any]] = [
         *((policy_label(p), "policy", p) for p in params.policies),
         *((bot_label(b), "bot", b) for b in params.bots),
@@ -380,15 +393,31 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
                 policy_id=subject,
             )
         elif kind == "bot":
-            sources[label] = record_bot(
+            rollout = record_bot(
                 GAMES[game],
                 subject,
                 num_episodes=params.episodes,
                 seed=params.seed,
                 env_kwargs=env_kwargs(game),
             )
+            # On the game's env, as its policies play: Gopher's agent env, frame skip 4.
+            sources[label] = (
+                Demonstrations(
+                    tuple(
+                        dataclasses.replace(
+                            episode, metadata={**episode.metadata, "frame_skip": AGENT_FRAME_SKIP}
+                        )
+                        for episode in rollout
+                    )
+                )
+                if game == "gopher"
+                else rollout
+            )
         else:
             sources[label] = load_episodes(context, game, list(subject.episodes))
+    # Gopher's people and play-session recordings (60 steps/s) in agent steps, as its policies.
+    human = at_agent_rate(human)
+    sources = {label: at_agent_rate(demos) for label, demos in sources.items()}
     context.progress.update(phase="judge", done=len(plan), total=total, unit="sources")
     window_s = WINDOW_S[game] if params.window_s is None else params.window_s
     report = judge_sources(
