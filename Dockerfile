@@ -11,6 +11,11 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /srv/humanlike
 
+# nginx: the reverse proxy in front of several web processes (`--web-processes`, docs/scaling.md).
+RUN apt-get update \
+    && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends nginx \
+    && rm -rf /var/lib/apt/lists/*
+
 # Dependencies first (a layer that survives code changes), then the project itself, editable so
 # that migrations/ and static/ are found next to the code.
 COPY pyproject.toml README.md ./

@@ -5,10 +5,11 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 CHROMIUM := /usr/bin/chromium
+NGINX := /usr/sbin/nginx
 # The suite runs on two processes (pytest-xdist); `make test PYTEST_ARGS=` runs it on one.
 PYTEST_ARGS ?= -n 2
 
-.PHONY: run test lint format chromium mutate
+.PHONY: run test lint format chromium nginx mutate
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -36,7 +37,18 @@ chromium:
 		fi; \
 	fi
 
-test: $(VENV)/.installed-dev chromium
+# nginx: the reverse proxy of `humanlike run --web-processes N` (tests/test_scaling.py runs it).
+nginx:
+	@if [ ! -x $(NGINX) ]; then \
+		if [ "$$(id -u)" = 0 ]; then \
+			apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y nginx; \
+		else \
+			echo "$(NGINX) is missing and this is not root: install Debian's nginx" \
+				"(apt-get install nginx); the scaling tests fail without it." >&2; \
+		fi; \
+	fi
+
+test: $(VENV)/.installed-dev chromium nginx
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # ruff for lint and format, mypy for the annotations (its settings: pyproject.toml [tool.mypy]).

@@ -1,4 +1,5 @@
-# HumanLike on PostgreSQL: `docker compose up --build` (add `--scale worker=4` for more workers).
+# HumanLike on PostgreSQL: `docker compose up --build` (add `--scale worker=4` for more workers;
+# HUMANLIKE_WEB_PROCESSES=4 for four web processes behind the api's nginx).
 # Configure with the same HUMANLIKE_* variables as everywhere else (an .env file works).
 # Every worker and the api share the artifact store (policies, checkpoints, exports, sweeps) on
 # the app-data volume, so a job a dead worker left is resumed by any other from its checkpoint.
@@ -33,6 +34,8 @@ services:
       retries: 12
 
   api:
+    # HUMANLIKE_WEB_PROCESSES web processes behind nginx in this container, on port 8000
+    # (docs/scaling.md); more hosts: one api per host behind the site's own balancer.
     build: *humanlike-build
     image: humanlike:local
     command: ["humanlike", "serve"]
@@ -40,6 +43,7 @@ services:
       <<: *humanlike-environment
       HUMANLIKE_HOST: 0.0.0.0
       HUMANLIKE_PORT: "8000"
+      HUMANLIKE_WEB_PROCESSES: ${HUMANLIKE_WEB_PROCESSES:-2}
       HUMANLIKE_ADMIN_EMAIL: ${HUMANLIKE_ADMIN_EMAIL:-admin@localhost}
       HUMANLIKE_ADMIN_PASSWORD: ${HUMANLIKE_ADMIN_PASSWORD:-}
     ports:
