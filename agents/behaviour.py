@@ -15,10 +15,12 @@ action i moves by `(i % 3 - 1, i // 3 - 1)` × 5 px, 4 is still):
 
 - `reaction_s`, one value per apple: an apple *appears* at observation t when its position
   differs from observation t − 1 (and at t = 0); the reaction is the number of steps k ≥ 0 until
-  the first action a[t + k] that both differs from the action held before it appeared
-  (a[t − 1]; any action at t = 0) and points toward it (a positive dot product of the move with
-  the avatar-to-apple offset), divided by the rate. An apple that goes before such an action is
-  left out (censored).
+  the first action a[t + k] that both differs from the action before it (a[t + k − 1]; any
+  action at t = 0) and points toward it (a positive dot product of the move with the
+  avatar-to-apple offset), divided by the rate: a player who keeps doing what it did, or stands
+  still, for k steps and then turns to the apple reacts in k steps. A player already moving
+  toward it has no reaction until it changes its move. An apple that goes before such an action
+  is left out (censored).
 - `diagonal_share`, per episode: the share of the moving actions (all but 4) that are diagonal.
 - `action_changes_per_s`, per episode: steps whose action differs from the previous one, per
   second.
@@ -170,9 +172,9 @@ def _apple(
     reactions, efficiencies = [], []
     for number, start in enumerate(appearances):
         end = appearances[number + 1] if number + 1 < len(appearances) else steps
-        before = actions[start - 1] if start > 0 else -1
         offset = target[start] - avatar[start]
         for k in range(start, end):
+            before = actions[k - 1] if k > 0 else -1
             if actions[k] != before and float(_APPLE_MOVES[actions[k]] @ offset) > 0:
                 reactions.append((k - start) / fps)
                 break

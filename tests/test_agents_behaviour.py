@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -12,7 +15,7 @@ from agents.behaviour import (
     jensen_shannon,
     steps_per_second,
 )
-from agents.demonstrations import Demonstrations, Episode, record_bot
+from agents.demonstrations import Demonstrations, Episode, record, record_bot
 from games import GAMES, gopher
 from games.racer import dynamics as racer
 
@@ -195,3 +198,58 @@ def test_statistics_refuse_a_game_they_do_not_know_and_demos_of_two_games() -> N
     )
     with pytest.raises(ValueError, match="the source plays"):
         behaviour_distances(apple_demos, racer_demos)
+
+
+def delayed_player(delay_steps: int) -> Any:
+    """A scripted Apple player: after each apple appears (the env's `apple_index` changes) it
+    stands still for `delay_steps` steps, then walks 8-way straight at the apple."""
+
+    def choose(episode_number: int) -> Any:
+        state = {"apple": -1, "wait": 0}
+
+        def act(observation: Any, info: Any) -> int:
+            if info["apple_index"] != state["apple"]:
+                state["apple"], state["wait"] = info["apple_index"], delay_steps
+            if state["wait"] > 0:
+                state["wait"] -= 1
+                return 4
+            (avatar_x, avatar_y), (apple_x, apple_y) = info["avatar"], info["apple"]
+            dx = int(np.sign(apple_x - avatar_x)) if abs(apple_x - avatar_x) > 2 else 0
+            dy = int(np.sign(apple_y - avatar_y)) if abs(apple_y - avatar_y) > 2 else 0
+            return (dy + 1) * 3 + (dx + 1)
+
+        return act
+
+    return choose
+
+
+@pytest.mark.parametrize("delay_steps", [10, 3])
+def test_a_scripted_reaction_delay_reads_as_that_many_frames(delay_steps: int) -> None:
+    env = gym.make("humanlike/Apple-v0")
+    try:
+        demos = record(env, "apple", "bot", delayed_player(delay_steps), num_episodes=2,
+                       seed=5, seed_every_episode=True, id_prefix="delayed")  # fmt: skip
+    finally:
+        env.close()
+    reaction = behaviour(demos)["reaction_s"]
+    frames = reaction.values * steps_per_second(demos[0])
+    # Every apple it reached: at least a dozen in two 30 s games.
+    assert len(frames) >= 12
+    assert frames == pytest.approx(np.full(len(frames), float(delay_steps)))
+
+
+def test_a_stop_then_the_same_move_again_is_a_reaction() -> None:
+    # Right for 4 steps onto the first apple (collected on step 3); the next apple appears
+    # further right at observation 4; the player stands still for 10 steps, then goes right
+    # again: the same move as before the apple appeared, but after a stop, so a reaction.
+    actions = np.array([5] * 4 + [4] * 10 + [5] * 6)
+    avatar = np.zeros((21, 2)) + 100.0
+    for t in range(1, 21):
+        avatar[t] = avatar[t - 1] + (5.0 * (actions[t - 1] == 5), 0.0)
+    target = np.array([[120.0, 100.0]] * 4 + [[200.0, 100.0]] * 17)
+    rewards = np.zeros(20)
+    rewards[3] = 1.0
+    stats = episode_statistics(
+        episode("apple", apple_observations(avatar, target), actions, rewards=rewards)
+    )
+    assert stats["reaction_s"] * 30 == pytest.approx([0.0, 10.0])
