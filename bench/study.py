@@ -1,6 +1,7 @@
 """Study benchmark: many participants answering and loading clips against one web process.
 
-    python -m bench.study [--participants 200] [--backends sqlite postgresql] [--write]
+    python -m bench.study [--participants 200] [--backends sqlite postgresql]
+                          [--client-processes 2] [--runs 2] [--write]
 
 For each backend it starts the web service as `humanlike run` starts it (`python -m
 app.web.server`, a freshly migrated database: a SQLite file in a temporary directory, or a new
@@ -8,30 +9,41 @@ PostgreSQL database on `HUMANLIKE_TEST_POSTGRES_URL`, default
 `postgresql+psycopg://postgres@127.0.0.1:5432/test`, dropped afterwards), creates and opens a
 study of three sources with two clips each (clip rows over files of `--clip-kib` random bytes,
 the size of a 15 s Apple clip; the server only streams them), then runs two phases, each
-participant with its own HTTP client (its cookie) on one asyncio loop in this process:
+participant with its own HTTP client (its cookie). The participants are spread over
+`--client-processes` processes, each with its own asyncio loop, so that the clients' work is
+not a queue in front of the server's; the processes start each phase together (a barrier).
 
 - answers: `--participants` join at once, then each answers its six items, waiting a uniform
   1–3 s before each answer. Reported: the answer's latency (send to 201) p50 / p99 / max, the
   answers sent, refused or failed, and lost (sent and acknowledged but not in the database).
 - clips: the same participants fetch their clips whole, one after another, for `--clip-s`
-  seconds; reported: clip bytes served per second and requests per second, and the clip
-  request's latency p50 / p99.
+  seconds; reported: clip bytes served per second and requests per second, the clip
+  request's latency p50 / p99, and the requests that failed.
 
-Also the server's CPU (CPU seconds / wall seconds) per phase and the machine's load average.
-Bounded: at most 500 participants, 30 s of clip loading, and every phase stops at a deadline.
-Loopback only.
+Also, per phase, the server's CPU and the client processes' CPU (CPU seconds / wall seconds),
+the machine's load average, and every failed or refused request by its kind (the exception or
+the HTTP status). `--runs` repeats the whole for each backend, one row per run; `--logs DIR`
+keeps each run's server log; `--profile DIR` samples the server with py-spy through each answers
+phase (every thread, waits included: py-spy's raw collapsed stacks, one file per run).
+Bounded: at most 500 participants, 8 client processes, 5 runs, 30 s of clip loading, and every
+phase stops at a deadline. Loopback only.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import multiprocessing
 import os
 import random
 import secrets
+import shutil
+import signal
+import subprocess
 import tempfile
 import time
 import uuid
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +61,11 @@ from bench.web_server import start_web_server
 
 MAX_PARTICIPANTS = 500
 MAX_CLIP_S = 30.0
+MAX_CLIENT_PROCESSES = 8
+MAX_RUNS = 5
+PHASES = ("joins", "answers", "clips")
+PHASE_DEADLINE_S = 120.0
+BARRIER_TIMEOUT_S = 60.0
 POSTGRES_ADMIN = os.environ.get(
     "HUMANLIKE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 )
@@ -134,18 +151,56 @@ def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
-async def run_participants(base_url: str, count: int, clip_s: float) -> dict[str, Any]:
+def _failure(error: Exception) -> str:
+    """A failed request's kind for the report: the exception's class and its first words."""
+    return f"{type(error).__name__}: {str(error)[:80]}"
+
+
+async def _participants(
+    base_url: str, numbers: list[int], clip_s: float, barrier: Any
+) -> dict[str, Any]:
+    """One client process's participants through both phases, on this process's loop; it waits
+    at `barrier` after the joins, the answers and the clips, so that every process starts each
+    phase together and the parent can read the server's CPU at each boundary."""
     limits = httpx.Limits(max_connections=2, max_keepalive_connections=2)
     clients = [httpx.AsyncClient(base_url=base_url, timeout=30, limits=limits)
-               for _ in range(count)]  # fmt: skip
+               for _ in numbers]  # fmt: skip
     latencies: list[float] = []
-    counts = {"sent": 0, "acknowledged": 0, "refused": 0, "failed": 0, "clip_errors": 0}
-    rng = random.Random(1)
+    clip_latencies: list[float] = []
+    counts = {"sent": 0, "acknowledged": 0, "refused": 0, "failed": 0, "clip_requests": 0,
+              "clip_bytes": 0}  # fmt: skip
+    failures: Counter[str] = Counter()
+    resent: Counter[str] = Counter()
+    rng = random.Random(numbers[0] if numbers else 0)
+    cpu: dict[str, float] = {}
+    wall: dict[str, float] = {}
+
+    async def wait_for_everyone() -> None:
+        await asyncio.to_thread(barrier.wait, BARRIER_TIMEOUT_S)
 
     async def join(client: httpx.AsyncClient) -> dict[str, Any]:
         response = await client.post(f"/api/s/{SLUG}/join", json={"consent": True})
         assert response.status_code == 201, response.text
         return dict(response.json()["assignment"])
+
+    idle_since: dict[int, float] = {}
+    resent_idle_s: list[float] = []
+
+    async def send(client: httpx.AsyncClient, kind: str, method: str, url: str,
+                   **kwargs: Any) -> httpx.Response:  # fmt: skip
+        """The request, resent once when the connection closed before any response came back,
+        as browsers resend on a kept-alive connection the server closed meanwhile (the
+        server's keep-alive timeout racing the request); the resends are counted by kind."""
+        idle_s = time.perf_counter() - idle_since.get(id(client), time.perf_counter())
+        try:
+            try:
+                return await client.request(method, url, **kwargs)
+            except (httpx.RemoteProtocolError, httpx.ReadError) as error:
+                resent[f"{kind} {_failure(error)}"] += 1
+                resent_idle_s.append(idle_s)
+                return await client.request(method, url, **kwargs)
+        finally:
+            idle_since[id(client)] = time.perf_counter()
 
     async def answer_all(client: httpx.AsyncClient, assignment: dict[str, Any]) -> None:
         for item in assignment["items"]:
@@ -155,69 +210,184 @@ async def run_participants(base_url: str, count: int, clip_s: float) -> dict[str
             counts["sent"] += 1
             start = time.perf_counter()
             try:
-                response = await client.post(f"/api/s/{SLUG}/answers", json=body)
-            except httpx.HTTPError:
+                response = await send(client, "answer", "POST", f"/api/s/{SLUG}/answers",
+                                      json=body)  # fmt: skip
+            except httpx.HTTPError as error:
                 counts["failed"] += 1
+                failures[f"answer {_failure(error)}"] += 1
                 continue
             if response.status_code == 201:
                 latencies.append((time.perf_counter() - start) * 1000)
                 counts["acknowledged"] += 1
             else:
                 counts["refused"] += 1
-
-    clip_latencies: list[float] = []
-    clip_bytes = 0
+                failures[f"answer HTTP {response.status_code}"] += 1
 
     async def load_clips(client: httpx.AsyncClient, assignment: dict[str, Any], end: float) -> None:
-        nonlocal clip_bytes
         addresses = [address for item in assignment["items"] for address in item["clips"]]
         index = 0
         while time.perf_counter() < end:
             start = time.perf_counter()
+            counts["clip_requests"] += 1
             try:
-                response = await client.get(addresses[index % len(addresses)])
-            except httpx.HTTPError:
-                counts["clip_errors"] += 1
+                response = await send(client, "clip", "GET", addresses[index % len(addresses)])
+            except httpx.HTTPError as error:
+                failures[f"clip {_failure(error)}"] += 1
                 continue
+            finally:
+                index += 1
             if response.status_code == 200:
-                clip_bytes += len(response.content)
+                counts["clip_bytes"] += len(response.content)
                 clip_latencies.append((time.perf_counter() - start) * 1000)
-            index += 1
+            else:
+                failures[f"clip HTTP {response.status_code}"] += 1
+
+    async def phase(name: str, work: Any) -> Any:
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        result = await asyncio.wait_for(work, PHASE_DEADLINE_S)
+        cpu[name], wall[name] = time.process_time() - cpu0, time.perf_counter() - wall0
+        await wait_for_everyone()
+        return result
 
     try:
-        assignments = await asyncio.wait_for(asyncio.gather(*map(join, clients)), 120)
-        answers_start = time.perf_counter()
-        await asyncio.wait_for(
-            asyncio.gather(*(answer_all(c, a) for c, a in zip(clients, assignments, strict=True))),
-            120,
-        )
-        answers_s = time.perf_counter() - answers_start
-        clips_start = time.perf_counter()
-        end = clips_start + clip_s
-        await asyncio.wait_for(
-            asyncio.gather(
-                *(load_clips(c, a, end) for c, a in zip(clients, assignments, strict=True))
-            ),
-            clip_s + 60,
-        )
-        clips_s = time.perf_counter() - clips_start
+        assignments = await phase("joins", asyncio.gather(*map(join, clients)))
+        pairs = list(zip(clients, assignments, strict=True))
+        await phase("answers", asyncio.gather(*(answer_all(c, a) for c, a in pairs)))
+        end = time.perf_counter() + clip_s
+        await phase("clips", asyncio.gather(*(load_clips(c, a, end) for c, a in pairs)))
     finally:
         await asyncio.gather(*(client.aclose() for client in clients))
+    return {**counts, "latencies": latencies, "clip_latencies": clip_latencies,
+            "failures": dict(failures), "resent": dict(resent), "resent_idle_s": resent_idle_s,
+            "cpu": cpu, "wall": wall}  # fmt: skip
+
+
+def client_process(
+    base_url: str, numbers: list[int], clip_s: float, barrier: Any, results: Any
+) -> None:
+    """A client process: its participants on its own asyncio loop; its results on `results`."""
+    try:
+        results.put(asyncio.run(_participants(base_url, numbers, clip_s, barrier)))
+    except BaseException as error:
+        barrier.abort()
+        results.put({"error": repr(error)})
+        raise
+
+
+def _cpu_seconds(process: psutil.Process) -> float:
+    times = process.cpu_times()
+    return float(times.user + times.system)
+
+
+def start_profiler(pid: int, out: Path) -> subprocess.Popen[bytes]:
+    """py-spy sampling every thread of process `pid` (waits included) into `out`, py-spy's
+    raw collapsed stacks, until it is interrupted."""
+    py_spy = shutil.which("py-spy")
+    if py_spy is None:
+        raise SystemExit("--profile needs py-spy on PATH (pip install py-spy)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    command = [py_spy, "record", "--pid", str(pid), "--idle", "--nonblocking", "--rate", "50",
+               "--format", "raw", "--output", str(out)]  # fmt: skip
+    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def stop_profiler(profiler: subprocess.Popen[bytes]) -> None:
+    profiler.send_signal(signal.SIGINT)
+    try:
+        profiler.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        profiler.kill()
+
+
+def run_participants(
+    base_url: str,
+    server: psutil.Process,
+    count: int,
+    clip_s: float,
+    processes: int,
+    profile: Path | None = None,
+) -> dict[str, Any]:
+    """`count` participants spread over `processes` client processes; the merged figures.
+    With `profile`, the server is sampled by py-spy through the answers phase into that file."""
+    context = multiprocessing.get_context("spawn")
+    barrier = context.Barrier(processes + 1)
+    results = context.Queue()
+    shares = [list(range(count))[index::processes] for index in range(processes)]
+    workers = [context.Process(target=client_process,
+                               args=(base_url, share, clip_s, barrier, results))
+               for share in shares]  # fmt: skip
+    for worker in workers:
+        worker.start()
+    server_cpu: dict[str, float] = {}
+    try:
+        marks = []
+        profiler = None
+        for name in PHASES:
+            barrier.wait(PHASE_DEADLINE_S + BARRIER_TIMEOUT_S)
+            marks.append((_cpu_seconds(server), time.perf_counter()))
+            if profiler is not None:
+                stop_profiler(profiler)
+                profiler = None
+            if name == "joins" and profile is not None:
+                profiler = start_profiler(server.pid, profile)
+        # The joins phase starts when the workers are up: its server CPU is not reported.
+        for name, (cpu0, wall0), (cpu1, wall1) in zip(
+            PHASES[1:], marks[:-1], marks[1:], strict=True
+        ):
+            server_cpu[name] = (cpu1 - cpu0) / (wall1 - wall0)
+        parts = [results.get(timeout=BARRIER_TIMEOUT_S) for _ in workers]
+    finally:
+        for worker in workers:
+            worker.join(timeout=10)
+            if worker.is_alive():
+                worker.terminate()
+    errors = [part["error"] for part in parts if "error" in part]
+    if errors:
+        raise SystemExit(f"a client process failed: {errors[0]}")
+    merged: dict[str, Any] = {key: sum(part[key] for part in parts)
+                              for key in ("sent", "acknowledged", "refused", "failed",
+                                          "clip_requests", "clip_bytes")}  # fmt: skip
+    latencies = [value for part in parts for value in part["latencies"]]
+    clip_latencies = [value for part in parts for value in part["clip_latencies"]]
+    failures: Counter[str] = Counter()
+    resent: Counter[str] = Counter()
+    for part in parts:
+        failures.update(part["failures"])
+        resent.update(part["resent"])
+    resent_idle_s = sorted(value for part in parts for value in part["resent_idle_s"])
+    clips_s = max(part["wall"]["clips"] for part in parts)
     return {
-        **counts,
-        "answers_s": answers_s,
+        **merged,
+        "failures": dict(failures),
+        "resent": dict(resent),
+        "resent_idle_s": [round(value, 1) for value in resent_idle_s],
         "p50": percentile(latencies, 50),
         "p99": percentile(latencies, 99),
         "max": max(latencies, default=float("nan")),
-        "clip_mb_s": clip_bytes / clips_s / 1e6,
+        "clip_mb_s": merged["clip_bytes"] / clips_s / 1e6,
         "clip_req_s": len(clip_latencies) / clips_s,
         "clip_p50": percentile(clip_latencies, 50),
         "clip_p99": percentile(clip_latencies, 99),
-        "clips_s": clips_s,
+        "clip_errors": merged["clip_requests"] - len(clip_latencies),
+        "server_cpu": server_cpu,
+        "client_cpu": {
+            name: sum(part["cpu"][name] for part in parts) / max(p["wall"][name] for p in parts)
+            for name in PHASES[1:]
+        },
     }
 
 
-def measure(backend: str, participants: int, clip_s: float, clip_kib: int) -> dict[str, Any]:
+def measure(
+    backend: str,
+    participants: int,
+    clip_s: float,
+    clip_kib: int,
+    processes: int,
+    keep_log: Path | None = None,
+    profile: Path | None = None,
+) -> dict[str, Any]:
+    """One run on `backend`; the server's log is copied to `keep_log` when given, and the
+    server's answers phase is profiled into `profile` when given."""
     with tempfile.TemporaryDirectory(prefix="bench-study-") as directory:
         data_dir = Path(directory)
         url = database(backend, data_dir)
@@ -226,13 +396,9 @@ def measure(backend: str, participants: int, clip_s: float, clip_kib: int) -> di
             process, base_url = start_web_server(data_dir, url)
             try:
                 open_study(base_url, url, data_dir, participants, clip_kib)
-                server = psutil.Process(process.pid)
-                cpu0, wall0 = server.cpu_times(), time.perf_counter()
                 load0 = os.getloadavg()[0]
-                result = asyncio.run(run_participants(base_url, participants, clip_s))
-                cpu1, wall1 = server.cpu_times(), time.perf_counter()
-                result["server_cpu"] = (cpu1.user + cpu1.system - cpu0.user - cpu0.system) / (
-                    wall1 - wall0
+                result = run_participants(
+                    base_url, psutil.Process(process.pid), participants, clip_s, processes, profile
                 )
                 result["load"] = (load0, os.getloadavg()[0])
                 engine = create_engine(url)
@@ -244,34 +410,54 @@ def measure(backend: str, participants: int, clip_s: float, clip_kib: int) -> di
             finally:
                 process.terminate()
                 process.wait(timeout=20)
+                if keep_log is not None:
+                    keep_log.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(data_dir / "server.log", keep_log)
         finally:
             drop_database(url)
     return result
 
 
-def report(rows: dict[str, dict[str, Any]], participants: int, clip_kib: int) -> str:
-    loads = [value for row in rows.values() for value in row["load"]]
+def report(
+    rows: list[tuple[str, dict[str, Any]]], participants: int, clip_kib: int, processes: int
+) -> str:
+    loads = [value for _, row in rows for value in row["load"]]
     lines = [
         f"`python -m bench.study --participants {participants} --write` on "
         f"{os.cpu_count()} cores, run {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
         f"load average {min(loads):.1f}–{max(loads):.1f} (other work beside it). One web "
-        "process as `humanlike run` starts it; the participants are httpx clients on one "
-        "asyncio loop in the bench process (their CPU shares the machine). Each participant "
-        "answers 6 items, one every 1–3 s; then all of them load their clips whole, one after "
-        f"another ({clip_kib} KiB files, the size of a 15 s Apple clip).",
+        "process as `humanlike run` starts it; the participants are httpx clients in "
+        f"{processes} client processes, each with its own asyncio loop (their CPU, in cores, "
+        "beside the server's: both share the machine). Each participant answers 6 items, one "
+        "every 1–3 s; then all of them load their clips whole, one after another "
+        f"({clip_kib} KiB files, the size of a 15 s Apple clip). One row per run.",
         "",
-        "| database | answers acknowledged / sent | lost | answer p50 | p99 | max | server CPU "
-        "| clip bytes/s | clip requests/s | clip p50 | clip p99 | clip errors |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| database | answers acknowledged / sent | lost | answer p50 | p99 | max "
+        "| server CPU | clients' CPU | clip bytes/s | clip requests/s | clip p50 | clip p99 "
+        "| clip errors | server CPU | clients' CPU |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for backend, row in rows.items():
+    for backend, row in rows:
         lines.append(
             f"| {backend} | {row['acknowledged']} / {row['sent']} | {row['lost']} "
             f"| {row['p50']:.0f} ms | {row['p99']:.0f} ms | {row['max']:.0f} ms "
-            f"| {row['server_cpu']:.2f} | {row['clip_mb_s']:.1f} MB/s "
+            f"| {row['server_cpu']['answers']:.2f} | {row['client_cpu']['answers']:.2f} "
+            f"| {row['clip_mb_s']:.1f} MB/s "
             f"| {row['clip_req_s']:.0f} | {row['clip_p50']:.0f} ms | {row['clip_p99']:.0f} ms "
-            f"| {row['clip_errors']} |"
+            f"| {row['clip_errors']} | {row['server_cpu']['clips']:.2f} "
+            f"| {row['client_cpu']['clips']:.2f} |"
         )
+    failures: Counter[str] = Counter()
+    resent: Counter[str] = Counter()
+    for _, row in rows:
+        failures.update(row["failures"])
+        resent.update(row["resent"])
+    lines += ["", "Failed or refused requests over these runs (after one resend): " + (
+        "; ".join(f"{kind} × {number}" for kind, number in failures.most_common()) or "none"
+    ) + ". Resent once, as a browser resends on a kept-alive connection that the server "
+        "closed as the request went out: " + (
+        "; ".join(f"{kind} × {number}" for kind, number in resent.most_common()) or "none"
+    ) + "."]  # fmt: skip
     return "\n".join(lines)
 
 
@@ -281,16 +467,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backends", nargs="+", default=["sqlite", "postgresql"])
     parser.add_argument("--clip-s", type=float, default=10.0)
     parser.add_argument("--clip-kib", type=int, default=25)
+    parser.add_argument("--client-processes", type=int, default=2)
+    parser.add_argument("--runs", type=int, default=2, help="runs of each backend")
     parser.add_argument("--write", action="store_true", help="write docs/benchmarks.md")
+    parser.add_argument("--logs", type=Path, help="keep each run's server log in this folder")
+    parser.add_argument(
+        "--profile",
+        type=Path,
+        help="profile the server's answers phase with py-spy into this folder",
+    )
     args = parser.parse_args(argv)
     participants = min(args.participants, MAX_PARTICIPANTS)
     clip_s = min(args.clip_s, MAX_CLIP_S)
-    rows = {}
-    for backend in args.backends:
-        rows[backend] = measure(backend, participants, clip_s, args.clip_kib)
-        print(backend, {k: round(v, 2) if isinstance(v, float) else v
-                        for k, v in rows[backend].items()}, flush=True)  # fmt: skip
-    text_ = report(rows, participants, args.clip_kib)
+    processes = max(1, min(args.client_processes, MAX_CLIENT_PROCESSES, participants))
+    rows = []
+    for run in range(max(1, min(args.runs, MAX_RUNS))):
+        for backend in args.backends:
+            log = args.logs / f"{backend}-{run + 1}.log" if args.logs else None
+            profile = args.profile / f"{backend}-{run + 1}.txt" if args.profile else None
+            row = measure(backend, participants, clip_s, args.clip_kib, processes, log, profile)
+            rows.append((backend, row))
+            print(backend, {k: round(v, 2) if isinstance(v, float) else v
+                            for k, v in row.items()}, flush=True)  # fmt: skip
+    text_ = report(rows, participants, args.clip_kib, processes)
     print(text_)
     if args.write:
         replace_section("docs/benchmarks.md", "Study", text_, "Benchmarks")
