@@ -1,0 +1,266 @@
+"""Several web processes: 1 process against 2 behind nginx, side by side in one run.
+
+    python -m bench.scaling --players 32 48 64 96 --processes 1 2 --seconds 30
+
+For each process count it starts `humanlike serve --web-processes N` once (N = 1: the uvicorn
+process alone, no proxy; N > 1: N web processes behind nginx) on a fresh PostgreSQL database
+(`--postgres-url`, default the test server's), then for each player count connects that many
+play-protocol clients (`bench.stream.play_one`, over `--client-processes` processes), each
+playing one Apple episode for `--seconds` and changing its held keys every 150-450 ms, every
+client a new participant (so the proxy spreads them by its participant hash). Per run:
+
+- fps per client (frames received / seconds played): median and minimum over clients;
+- key-to-frame latency p50 and p99 over all inputs (`bench.stream`'s definition);
+- CPU per delivered frame: CPU seconds of the web processes and of nginx over the run, divided
+  by the frames all clients received (ms), and nginx's own share (the proxy's cost per frame);
+- players per web process (the hash's spread), and the machine's load average;
+- steps lost: steps each `end` reported minus the rows stored, plus 1 for a gap (must be 0).
+
+Prints one Markdown table row per run, the run's raw numbers as an HTML comment on stderr.
+Loopback only; at most 128 players and 60 s per episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import re
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import numpy as np
+import psutil
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+
+from bench.stream import ClientResult, client_process, free_port
+
+MAX_PLAYERS = 128
+MAX_SECONDS = 60.0
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_POSTGRES_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+WEB_LINE = re.compile(r"^web process (\d+): pid (\d+) on 127\.0\.0\.1:(\d+)$", re.MULTILINE)
+PROXY_LINE = re.compile(r"^proxy: nginx pid (\d+)", re.MULTILINE)
+
+
+@dataclass
+class Tier:
+    processes: int
+    base_url: str
+    supervisor: subprocess.Popen[bytes]
+    web_pids: list[int]
+    proxy_pids: list[int]
+    """nginx's master and its worker (the worker does the proxying)."""
+    database_url: str
+
+
+@dataclass
+class RunResult:
+    processes: int
+    players: int
+    fps_median: float
+    fps_min: float
+    latency_p50_ms: float
+    latency_p99_ms: float
+    cpu_ms_per_frame: float
+    proxy_ms_per_frame: float
+    web_cpu_cores: float
+    players_per_process: list[int]
+    load_average: float
+    steps_lost: int
+
+
+def create_database(admin_url: str) -> str:
+    name = f"bench_scaling_{uuid.uuid4().hex[:10]}"
+    engine = create_engine(admin_url, isolation_level="AUTOCOMMIT")
+    with engine.connect() as connection:
+        connection.execute(text(f'CREATE DATABASE "{name}"'))
+    engine.dispose()
+    return make_url(admin_url).set(database=name).render_as_string(hide_password=False)
+
+
+def drop_database(admin_url: str, url: str) -> None:
+    engine = create_engine(admin_url, isolation_level="AUTOCOMMIT")
+    with engine.connect() as connection:
+        connection.execute(text(f'DROP DATABASE IF EXISTS "{make_url(url).database}" WITH (FORCE)'))
+    engine.dispose()
+
+
+def start_tier(processes: int, database_url: str, data_dir: Path) -> Tier:
+    port = free_port()
+    env = {
+        **{k: v for k, v in os.environ.items() if not k.startswith("HUMANLIKE_")},
+        "HUMANLIKE_DATA_DIR": str(data_dir),
+        "HUMANLIKE_DATABASE_URL": database_url,
+        "HUMANLIKE_SECRET_KEY": "bench-only",
+        "HUMANLIKE_PORT": str(port),
+        "HUMANLIKE_ADMIN_PASSWORD": "bench-only-admin",
+        "HUMANLIKE_PLAY_MAX_GAMES": str(MAX_PLAYERS),
+        "HUMANLIKE_PARTICIPANTS_PER_WINDOW": "100000",
+        "SDL_VIDEODRIVER": "dummy",
+        "SDL_AUDIODRIVER": "dummy",
+    }
+    output = data_dir / "serve.log"
+    command = [sys.executable, "-m", "app.cli", "serve", "--web-processes", str(processes)]
+    with output.open("wb") as log:
+        supervisor = subprocess.Popen(command, cwd=PROJECT_ROOT, env=env, stdout=log, stderr=log)
+    base_url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        if supervisor.poll() is not None:
+            raise RuntimeError(f"serve exited: {output.read_text(errors='replace')[-2000:]}")
+        printed = output.read_text(errors="replace")
+        ports = [int(p) for _, _, p in WEB_LINE.findall(printed)] or [port]
+        if all(_healthy(f"http://127.0.0.1:{p}") for p in ports) and _healthy(base_url):
+            if processes == 1:
+                return Tier(1, base_url, supervisor, [supervisor.pid], [], database_url)
+            proxy = PROXY_LINE.search(printed)
+            assert proxy is not None
+            master = psutil.Process(int(proxy.group(1)))
+            proxy_pids = [master.pid, *(child.pid for child in master.children())]
+            pids = [int(pid) for _, pid, _ in WEB_LINE.findall(printed)]
+            return Tier(processes, base_url, supervisor, pids, proxy_pids, database_url)
+        time.sleep(0.5)
+    supervisor.kill()
+    raise RuntimeError("the service did not start within 180 s")
+
+
+def _healthy(base_url: str) -> bool:
+    try:
+        return httpx.get(f"{base_url}/healthz", timeout=2).status_code == 200
+    except httpx.TransportError:
+        return False
+
+
+def stop_tier(tier: Tier) -> None:
+    tier.supervisor.send_signal(signal.SIGTERM)
+    try:
+        tier.supervisor.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        tier.supervisor.kill()
+
+
+def cpu_seconds(pids: list[int]) -> list[float]:
+    times = [psutil.Process(pid).cpu_times() for pid in pids]
+    return [t.user + t.system for t in times]
+
+
+def run_once(tier: Tier, players: int, seconds: float, client_processes: int) -> RunResult:
+    from app.play.client import create_participant
+
+    tokens = [create_participant(tier.base_url) for _ in range(players)]
+    proxy = tier.proxy_pids
+    web_before, proxy_before = cpu_seconds(tier.web_pids), cpu_seconds(proxy)
+    wall_before = time.monotonic()
+    groups = [tokens[i::client_processes] for i in range(client_processes)]
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(client_processes) as pool:
+        pending = [
+            pool.apply_async(client_process, (tier.base_url, group, seconds, 1000 * i))
+            for i, group in enumerate(groups)
+            if group
+        ]
+        outcomes = [result.get(timeout=seconds + 120) for result in pending]
+    wall = time.monotonic() - wall_before
+    web_cpu = sum(cpu_seconds(tier.web_pids)) - sum(web_before)
+    proxy_cpu = sum(cpu_seconds(proxy)) - sum(proxy_before)
+    load_average = os.getloadavg()[0]
+    time.sleep(1.5)  # longer than the recorders' flush interval
+    results: list[ClientResult] = [result for outcome, _ in outcomes for result in outcome]
+    frames = sum(result.fps * seconds for result in results)
+    fps = [result.fps for result in results]
+    latencies = np.array([ms for result in results for ms in result.latencies_ms])
+    lost, per_process = stored_outcome(tier.database_url, results)
+    return RunResult(
+        processes=tier.processes,
+        players=players,
+        fps_median=statistics.median(fps),
+        fps_min=min(fps),
+        latency_p50_ms=float(np.percentile(latencies, 50)),
+        latency_p99_ms=float(np.percentile(latencies, 99)),
+        cpu_ms_per_frame=1000 * (web_cpu + proxy_cpu) / frames,
+        proxy_ms_per_frame=1000 * proxy_cpu / frames,
+        web_cpu_cores=web_cpu / wall,
+        players_per_process=per_process,
+        load_average=load_average,
+        steps_lost=lost,
+    )
+
+
+def stored_outcome(database_url: str, results: list[ClientResult]) -> tuple[int, list[int]]:
+    """Steps lost over all episodes, and how many episodes each server process ran."""
+    engine = create_engine(database_url)
+    lost = 0
+    owners: dict[str, int] = {}
+    try:
+        with engine.connect() as connection:
+            for result in results:
+                count, last, owner = connection.execute(
+                    text(
+                        'SELECT COUNT(s."index"), MAX(s."index"), e.server_instance '
+                        "FROM episodes e LEFT JOIN steps s ON s.episode_id = e.id WHERE e.id = :id "
+                        "GROUP BY e.server_instance"
+                    ),
+                    {"id": result.episode_id},
+                ).one()
+                contiguous = count == 0 or last == count - 1
+                lost += result.steps_reported - count + (0 if contiguous else 1)
+                owners[owner] = owners.get(owner, 0) + 1
+    finally:
+        engine.dispose()
+    return lost, sorted(owners.values(), reverse=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--players", type=int, nargs="+", default=[32, 48, 64, 96])
+    parser.add_argument("--processes", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--client-processes", type=int, default=2)
+    parser.add_argument("--postgres-url", default=DEFAULT_POSTGRES_URL)
+    args = parser.parse_args(argv)
+    if max(args.players) > MAX_PLAYERS or min(args.players) < 1:
+        parser.error(f"--players must be between 1 and {MAX_PLAYERS}")
+    if not 1 <= args.seconds <= MAX_SECONDS:
+        parser.error(f"--seconds must be between 1 and {MAX_SECONDS}")
+
+    print(
+        "| web processes | players | fps median | fps min | key-to-frame p50 ms | p99 ms "
+        "| CPU ms / frame (all) | proxy CPU ms / frame | web CPU (cores) | players per process "
+        "| load average | steps lost |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for processes in args.processes:
+        database_url = create_database(args.postgres_url)
+        with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmp:
+            tier = start_tier(processes, database_url, Path(tmp))
+            try:
+                for players in args.players:
+                    run = run_once(tier, players, args.seconds, args.client_processes)
+                    print(f"<!-- one run: {run} -->", file=sys.stderr, flush=True)
+                    proxy = f"{run.proxy_ms_per_frame:.3f}" if processes > 1 else "–"
+                    print(
+                        f"| {processes} | {players} | {run.fps_median:.1f} | {run.fps_min:.1f} "
+                        f"| {run.latency_p50_ms:.1f} | {run.latency_p99_ms:.1f} "
+                        f"| {run.cpu_ms_per_frame:.2f} | {proxy} | {run.web_cpu_cores:.2f} "
+                        f"| {'/'.join(str(n) for n in run.players_per_process)} "
+                        f"| {run.load_average:.1f} | {run.steps_lost} |",
+                        flush=True,
+                    )
+            finally:
+                stop_tier(tier)
+                drop_database(args.postgres_url, database_url)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
