@@ -158,3 +158,44 @@ def test_racer_window_features_describe_steering_and_pedal() -> None:
     # 6 statistics × (mean, std) + 2 action dims × (mean, std, mean |change|).
     assert features.shape == (18,)
     assert features[12:14].tolist() == [0.25, 1.0] and features[14:].tolist() == [0.0] * 4
+
+
+@cache
+def optimal_against_humanlike():  # type: ignore[no-untyped-def]
+    """The `optimal` bot against `humanlike` stand-ins; a second optimal recording is what the
+    judge of each learns machine play from (leave-one-source-out)."""
+    human = bot("humanlike", 8, 0)
+    sources = {"optimal": bot("optimal", 5, 100), "optimal-b": bot("optimal", 5, 400)}
+    return judge_sources(human, sources, folds=2, bootstrap=200, seed=0)
+
+
+@cache
+def halves_of_one_source():  # type: ignore[no-untyped-def]
+    """One recording of the `humanlike` bot (18 episodes) cut into the human side (the first 8)
+    and two sources (5 each): to score one half, the judge learns the other as machine play."""
+    recording = bot("humanlike", 18, 700)
+    human = Demonstrations(recording.episodes[:8])
+    sources = {
+        "half a": Demonstrations(recording.episodes[8:13]),
+        "half b": Demonstrations(recording.episodes[13:]),
+    }
+    return judge_sources(human, sources, folds=2, bootstrap=200, seed=0)
+
+
+def test_the_judge_tells_the_optimal_bot_from_the_humanlike_one_held_out() -> None:
+    for name, judgement in optimal_against_humanlike().judgements.items():
+        # Held-out: the scored windows' episodes were never trained on (records, above).
+        assert judgement.accuracy >= 0.9, (name, judgement)
+        low, high = judgement.accuracy_interval
+        assert 0.5 < low <= judgement.accuracy <= high, (name, judgement)
+
+
+def test_the_judge_cannot_tell_two_halves_of_one_source_apart() -> None:
+    separable = optimal_against_humanlike().judgements["optimal"]
+    for name, judgement in halves_of_one_source().judgements.items():
+        low, high = judgement.accuracy_interval
+        # ≈ 0.5: chance lies inside the 95 % bootstrap interval over episodes, and that interval
+        # is narrow enough to exclude the accuracy the judge reaches on a separable pair.
+        assert low <= 0.5 <= high, (name, judgement)
+        assert high < separable.accuracy_interval[0], (name, judgement, separable)
+        assert 0.25 <= judgement.pairwise <= 0.75, (name, judgement)
