@@ -14,20 +14,30 @@ new SQLite file is created readable by its owner only (0600), as the secret key 
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import Engine, create_engine, event, text
-from sqlalchemy.engine import make_url
+from sqlalchemy.engine import URL, make_url
+from sqlalchemy.engine.default import DefaultDialect
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.pool import QueuePool
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 SQLITE_BUSY_TIMEOUT_MS = 10_000
 CONNECT_TIMEOUT_S = 3
+POOL_SIZE = 40
+"""Connections the pool keeps: one for each of the web process's request threads (Starlette runs
+sync routes on anyio's thread pool, 40 threads by default). With fewer, requests queue twice,
+for a thread and then for a connection, and the pool's overflow connections are closed on
+return and opened again under load. Opened on demand: an idle process holds only what it used."""
+POOL_OVERFLOW = 10
+"""Beyond `POOL_SIZE`, for the threads outside the request pool (the recorder, its heartbeat)."""
 
 
 def make_engine(url: str, **kwargs: Any) -> Engine:
@@ -37,14 +47,27 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
         if parsed.database and parsed.database != ":memory:" and not parsed.query.get("uri"):
             _create_private_file(Path(parsed.database))
         connect_args = {"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_MS / 1000}
-        engine = create_engine(url, connect_args=connect_args, **kwargs)
+        engine = create_engine(url, connect_args=connect_args, **_pool_settings(parsed, kwargs))
         event.listen(engine, "connect", _configure_sqlite_connection)
         return engine
     # pool_pre_ping replaces connections the server dropped (restart, network cut) transparently;
     # the connect timeout keeps /healthz answering quickly while the server is unreachable.
     return create_engine(
-        url, pool_pre_ping=True, connect_args={"connect_timeout": CONNECT_TIMEOUT_S}, **kwargs
+        url,
+        pool_pre_ping=True,
+        connect_args={"connect_timeout": CONNECT_TIMEOUT_S},
+        **_pool_settings(parsed, kwargs),
     )
+
+
+def _pool_settings(parsed: URL, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """`kwargs` with the pool's size (`POOL_SIZE`, `POOL_OVERFLOW`) where the dialect pools
+    connections in a `QueuePool` (PostgreSQL, SQLite files) and the caller chose no pool;
+    in-memory SQLite keeps its single-connection pool."""
+    dialect = cast(type[DefaultDialect], parsed.get_dialect())
+    if "poolclass" in kwargs or not issubclass(dialect.get_pool_class(parsed), QueuePool):
+        return kwargs
+    return {"pool_size": POOL_SIZE, "max_overflow": POOL_OVERFLOW, **kwargs}
 
 
 def _create_private_file(path: Path) -> None:
@@ -65,6 +88,30 @@ def _configure_sqlite_connection(dbapi_connection: Any, _record: Any) -> None:
     cursor.execute("PRAGMA foreign_keys=ON")
     cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
     cursor.close()
+
+
+_SQLITE_WRITERS: dict[str, threading.Lock] = {}
+_SQLITE_WRITERS_GUARD = threading.Lock()
+
+
+@contextmanager
+def one_writer(session: Session) -> Iterator[None]:
+    """Hold the block's writes to one writer at a time in this process, when `session` writes to
+    a SQLite file; nothing otherwise (PostgreSQL locks rows, not the database).
+
+    SQLite lets one connection write at a time; the others wait in its busy handler, which
+    sleeps and polls (1, 2, 5 … 100 ms), so under many concurrent writers a waiter can miss
+    its turn again and again, and past the busy timeout its request fails. Threads waiting on
+    a lock instead take their turns as it is released. The block should start at its first
+    write and end with the commit; its reads belong before it."""
+    bind = session.get_bind()
+    if bind.dialect.name != "sqlite":
+        yield
+        return
+    with _SQLITE_WRITERS_GUARD:
+        lock = _SQLITE_WRITERS.setdefault(str(bind.engine.url.database), threading.Lock())
+    with lock:
+        yield
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:

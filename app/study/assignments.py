@@ -349,10 +349,8 @@ def answer_item(
         raise StudyError(409, "study_not_open", "this study is not open")
     entry = assignment.order[position]
     clip_ids = entry["clips"]
-    if session.scalar(
-        select(Label.id).where(Label.assignment_id == assignment.id, Label.position == position)
-    ):
-        raise StudyError(409, "already_answered", "this item has been answered already")
+    # Answered once: the unique (assignment, position) refuses a second row, so no query asks
+    # first (one round trip fewer per answer, and no window between the check and the insert).
     label = Label(
         assignment_id=assignment.id,
         clip_id=clip_ids[0],

@@ -27,6 +27,7 @@ from fastapi.responses import JSONResponse, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.db import one_writer
 from app.models import Assignment, Clip, Participant, Study, StudyStatus
 from app.study.assignments import (
     AnswerBody,
@@ -61,23 +62,39 @@ JoinBody = ParticipantCreate
 """A join answers the same consent and recruiting ids as a new participant does."""
 
 
+def _bearer_token(request: Request) -> str | None:
+    """The token of an `Authorization: Bearer TOKEN` header, else None."""
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    return token.strip() if scheme.lower() == "bearer" and token.strip() else None
+
+
 def caller(request: Request, session: Session) -> Participant | None:
     """The participant of the bearer token, else of the session cookie; None for a stranger."""
-    authorization = request.headers.get("authorization", "")
-    scheme, _, token = authorization.partition(" ")
-    if scheme.lower() == "bearer" and token.strip():
+    token = _bearer_token(request)
+    if token is not None:
         return session.scalar(
-            select(Participant).where(Participant.token_hash == hash_token(token.strip()))
+            select(Participant).where(Participant.token_hash == hash_token(token))
         )
     participant_id = request.session.get("participant_id")
     return session.get(Participant, participant_id) if participant_id else None
 
 
+def caller_id(request: Request, session: Session) -> int | None:
+    """The id of `caller`'s participant; a cookie's id is taken as it is (it is signed), without
+    a query, for the checks that look it up in the assignments anyway."""
+    token = _bearer_token(request)
+    if token is not None:
+        return session.scalar(
+            select(Participant.id).where(Participant.token_hash == hash_token(token))
+        )
+    participant_id = request.session.get("participant_id")
+    return participant_id if isinstance(participant_id, int) else None
+
+
 @register_clip_access
 def assigned_clip(request: Request, session: Session, clip: Clip) -> bool:
     """The clip route's participant check: the caller's assignment in the clip's study holds it."""
-    participant = caller(request, session)
-    return participant is not None and may_see_clip(session, participant.id, clip)
+    return may_see_clip(session, caller_id(request, session), clip)
 
 
 def study_or_404(session: Session, slug: str) -> Study:
@@ -101,6 +118,32 @@ def _mine(session: Session, request: Request, study: Study) -> Assignment:
     if assignment is None:
         raise ApiError(404, "no_assignment", "join the study first")
     return assignment
+
+
+def study_and_mine(session: Session, request: Request, slug: str) -> tuple[Study, Assignment]:
+    """The study and the caller's assignment in it, in one query: every answer asks for both,
+    and each query is a round trip (and, on a busy server, a wait for a pool connection and the
+    interpreter's lock). When the query finds nothing, the separate lookups say why, with the
+    same errors as `study_or_404` and `_mine`."""
+    token = _bearer_token(request)
+    participant_id = request.session.get("participant_id")
+    if token is not None or isinstance(participant_id, int):
+        query = (
+            select(Study, Assignment)
+            .join(Assignment, Assignment.study_id == Study.id)
+            .where(Study.name == slug[:128], Study.status != StudyStatus.DRAFT)
+        )
+        if token is not None:
+            query = query.join(Participant, Participant.id == Assignment.participant_id).where(
+                Participant.token_hash == hash_token(token)
+            )
+        else:
+            query = query.where(Assignment.participant_id == participant_id)
+        row = session.execute(query).one_or_none()
+        if row is not None:
+            return row[0], row[1]
+    study = study_or_404(session, slug)
+    return study, _mine(session, request, study)
 
 
 def _game_keys(game: str) -> list[str]:
@@ -143,36 +186,38 @@ def join(
     request: Request, slug: str, body: JoinBody, session: SessionDep, settings: SettingsDep
 ) -> JSONResponse:
     study = study_or_404(session, slug)
+    participant = caller(request, session)
     token = new_token()
-    try:
-        joined = join_study(
-            session,
-            study,
-            caller(request, session),
-            JoinRequest(
-                consent=body.consent,
-                prolific_pid=body.prolific_pid,
-                study_id=body.study_id,
-                session_id=body.session_id,
-                worker_id=body.worker_id,
-                assignment_id=body.assignment_id,
-                hit_id=body.hit_id,
-                user_agent=(request.headers.get("user-agent") or "")[:512] or None,
-                consent_version=settings.consent_version,
-            ),
-            token,
-            hash_token(token),
-        )
-    except StudyError as error:
-        session.rollback()
-        raise ApiError(error.status, error.code, error.message) from None
-    presented = request.headers.get("authorization", "").partition(" ")[2].strip()
-    handed = joined.token or presented
-    if not handed:
-        # A participant known by the cookie alone: a fresh token for a client without cookies.
-        handed = token
-        joined.participant.token_hash = hash_token(token)
-    session.commit()
+    with one_writer(session):
+        try:
+            joined = join_study(
+                session,
+                study,
+                participant,
+                JoinRequest(
+                    consent=body.consent,
+                    prolific_pid=body.prolific_pid,
+                    study_id=body.study_id,
+                    session_id=body.session_id,
+                    worker_id=body.worker_id,
+                    assignment_id=body.assignment_id,
+                    hit_id=body.hit_id,
+                    user_agent=(request.headers.get("user-agent") or "")[:512] or None,
+                    consent_version=settings.consent_version,
+                ),
+                token,
+                hash_token(token),
+            )
+        except StudyError as error:
+            session.rollback()
+            raise ApiError(error.status, error.code, error.message) from None
+        presented = request.headers.get("authorization", "").partition(" ")[2].strip()
+        handed = joined.token or presented
+        if not handed:
+            # A participant known by the cookie alone: a fresh token for a client without cookies.
+            handed = token
+            joined.participant.token_hash = hash_token(token)
+        session.commit()
     request.session["participant_id"] = joined.participant.id
     answer = {
         "token": handed,
@@ -184,20 +229,20 @@ def join(
 
 @router.get("/api/s/{slug}/assignment")
 def assignment(request: Request, slug: str, session: SessionDep) -> dict[str, Any]:
-    study = study_or_404(session, slug)
-    view = assignment_view(session, study, _mine(session, request, study))
+    study, mine = study_and_mine(session, request, slug)
+    view = assignment_view(session, study, mine)
     session.commit()
     return view
 
 
 @router.post("/api/s/{slug}/answers")
 def answer(request: Request, slug: str, body: AnswerBody, session: SessionDep) -> JSONResponse:
-    study = study_or_404(session, slug)
-    mine = _mine(session, request, study)
-    try:
-        outcome = answer_item(session, study, mine, body)
-    except StudyError as error:
-        session.rollback()
-        raise ApiError(error.status, error.code, error.message) from None
-    session.commit()
+    study, mine = study_and_mine(session, request, slug)
+    with one_writer(session):
+        try:
+            outcome = answer_item(session, study, mine, body)
+        except StudyError as error:
+            session.rollback()
+            raise ApiError(error.status, error.code, error.message) from None
+        session.commit()
     return JSONResponse(outcome, status_code=201)
