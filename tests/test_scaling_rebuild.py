@@ -17,6 +17,7 @@ from sqlalchemy import Engine, text
 from app.db import make_session_factory
 from app.models import Episode, EpisodeStatus, Participant, ServerInstance
 from app.play import protocol
+from app.play.episode import EpisodeEnd, StepRecord
 from app.play.hub import Player, PlayHub
 from app.play.instances import InstanceHeartbeat, live_instances, this_host
 from app.play.rebuild import EpisodeStore
@@ -345,3 +346,40 @@ def test_an_interrupted_episode_resumes_within_the_timeout_and_not_after(
         assert episode is not None
         assert (episode.status, episode.server_instance) == (EpisodeStatus.RUNNING, "in-time")
         assert "ended_by" not in episode.flags and episode.ended_at is None
+
+
+def test_a_process_that_lost_its_episode_writes_neither_its_steps_nor_its_end(
+    migrated_engine: Engine,
+) -> None:
+    factory = make_session_factory(migrated_engine)
+    participant_id = add_participant(migrated_engine)
+
+    async def scenario() -> str:
+        episode_id, _ = await play_then_die(factory, participant_id, 0.4)
+        return episode_id
+
+    episode_id = asyncio.run(scenario())
+    store = EpisodeStore(factory, "new-owner", RESUME_TIMEOUT_S)
+    history = store.load(episode_id, participant_id, APPLE)
+    assert store.claim(history)
+    stored = len(history.actions)
+    # The old owner was only taken for dead: its late writes must not land.
+    zombie = Recorder(factory, "dead-process", flush_interval_s=0.05)
+    zombie.start()
+    observation = history.last_observation
+    zombie.append_step(
+        episode_id,
+        StepRecord(stored - 1, 0, 0.0, False, False, observation, 0, 0, 1.0, {"keys": []}),
+    )
+    assert zombie.wait_idle()  # a batch of its own: the steps' primary key refuses it
+    zombie.finish_episode(
+        EpisodeEnd(episode_id, EpisodeStatus.COMPLETED, 99.0, stored, observation, 2.0, {})
+    )
+    zombie.stop()
+    status, steps, indices = status_and_steps(migrated_engine, episode_id)
+    assert (status, steps) == ("running", stored)
+    assert indices == list(range(stored))
+    with factory() as session:
+        episode = session.get(Episode, episode_id)
+        assert episode is not None and episode.server_instance == "new-owner"
+        assert episode.score != 99.0 and episode.ended_at is None
