@@ -138,7 +138,9 @@ class EpisodeStore:
         sweep because its owner died."""
         status = EpisodeStatus(episode.status)
         if status == EpisodeStatus.RUNNING:
-            if episode.server_instance == self.instance_id or instance_is_alive(
+            if episode.server_instance == self.instance_id:  # ended here, its end not yet written
+                raise _unknown(episode.id, "")
+            if instance_is_alive(
                 session, episode.server_instance, self.instance_id, self.stale_after_s
             ):
                 raise _unknown(episode.id, " here: another server process holds it")
