@@ -10,7 +10,13 @@ import pytest
 import torch
 
 from agents.distill import check_alpha_temperature, mixed_loss
-from agents.gail import weighted_sources
+from agents.gail import (
+    Discriminator,
+    PairBatch,
+    gradient_penalty,
+    pairs_with_absorbing,
+    weighted_sources,
+)
 
 
 @pytest.mark.parametrize(
@@ -81,3 +87,35 @@ def test_the_mixed_loss_is_the_per_state_mean_of_both_terms() -> None:
     sharp = -(np.array([0.1, 0.9]) * log_p).sum(axis=1).mean()
     loss = mixed_loss(logits, human, teacher_q, alpha=1.0, temperature=0.5)
     assert loss.item() == pytest.approx(sharp, rel=1e-5)
+
+
+def _separable_pairs(count: int, action: float, seed: int) -> PairBatch:
+    generator = np.random.default_rng(seed)
+    obs = generator.normal(size=(count, 3)).astype(np.float32)
+    actions = (action + 0.1 * generator.normal(size=(count, 1))).astype(np.float32)
+    return pairs_with_absorbing(obs, actions, np.zeros(count, dtype=bool))
+
+
+def test_the_gradient_penalty_reaches_the_discriminators_weights() -> None:
+    # The penalty is a loss on the discriminator: it must be differentiable in its weights
+    # (a gradient of a gradient), or adding it to the loss changes nothing the optimiser sees.
+    torch.manual_seed(0)
+    discriminator = Discriminator(3, 1, (16,), np.zeros(3), np.ones(3))
+    policy, teacher = _separable_pairs(32, 0.8, 1), _separable_pairs(32, -0.8, 2)
+    penalty = gradient_penalty(
+        discriminator, policy, teacher, None, 1.0, torch.Generator().manual_seed(0)
+    )
+    assert penalty.requires_grad
+    weights = list(discriminator.parameters())
+    # The output layer's bias moves no gradient: unused, so allowed to be.
+    got = torch.autograd.grad(penalty, weights, allow_unused=True, materialize_grads=True)
+    mix = torch.rand((32, 1), generator=torch.Generator().manual_seed(0))
+    points = mix * discriminator.features(policy) + (1 - mix) * discriminator.features(teacher)
+    points = points.detach().requires_grad_(True)
+    logits = discriminator.logits_of_features(points).sum()
+    (gradient,) = torch.autograd.grad(logits, points, create_graph=True)
+    reference = (gradient.norm(dim=-1) - 1.0).square().mean()
+    expected = torch.autograd.grad(reference, weights, allow_unused=True, materialize_grads=True)
+    assert any(grad.abs().sum() > 0 for grad in got)
+    for got_grad, expected_grad in zip(got, expected, strict=True):
+        torch.testing.assert_close(got_grad, expected_grad)

@@ -81,13 +81,16 @@ timeout = 300
     return scratch
 
 
-def run_group(name: str, group: dict[str, list[str]], fresh: bool) -> dict[str, object]:
+def run_group(
+    name: str, group: dict[str, list[str]], fresh: bool, only: list[str]
+) -> dict[str, object]:
+    """Run the group's mutants (`only` those, when given) and count the whole group's results."""
     scratch = prepare(name, group, fresh)
     started = time.monotonic()
     log_path = scratch / "mutmut.log"
     with log_path.open("w") as log_file:
         subprocess.run(
-            [str(MUTMUT), "run", *group.get("mutants", [])],
+            [str(MUTMUT), "run", *(only or group.get("mutants", []))],
             cwd=scratch,
             stdout=log_file,
             stderr=subprocess.STDOUT,
@@ -128,6 +131,13 @@ def main() -> None:
     parser.add_argument(
         "--fresh", action="store_true", help="forget the earlier runs' results and start over"
     )
+    parser.add_argument(
+        "--mutants",
+        nargs="+",
+        default=[],
+        metavar="NAME",
+        help="run only these mutants (names or globs: the survivors, after adding tests)",
+    )
     arguments = parser.parse_args()
     names = arguments.groups
     configured = groups()
@@ -137,7 +147,7 @@ def main() -> None:
     BUILD.mkdir(parents=True, exist_ok=True)
     for name in names or list(configured):
         print(f"mutating {name} ...", flush=True)
-        result = run_group(name, configured[name], arguments.fresh)
+        result = run_group(name, configured[name], arguments.fresh, arguments.mutants)
         (BUILD / name / "result.json").write_text(json.dumps(result, indent=1))
         print(summary_line(result), flush=True)
         write_summary(configured)
