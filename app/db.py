@@ -8,7 +8,9 @@ dependencies and routes in its thread pool, and async code that needs the databa
 
 SQLite gets write-ahead logging (readers never block the one writer), `foreign_keys=ON` (off by
 default in SQLite) and a busy timeout, so the web service and the worker can share the file; a
-new SQLite file is created readable by its owner only (0600), as the secret key is.
+new SQLite file is created readable by its owner only (0600), as the secret key is. Within one
+process, `one_writer(session)` has SQLite writers take turns on a lock (the participants'
+answers and joins use it). The pool keeps a connection for each request thread (`POOL_SIZE`).
 """
 
 from __future__ import annotations
