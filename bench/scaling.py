@@ -3,8 +3,9 @@
     python -m bench.scaling --players 32 48 64 96 --processes 1 2 --seconds 30
 
 For each process count it starts `humanlike serve --web-processes N` once (N = 1: the uvicorn
-process alone, no proxy; N > 1: N web processes behind nginx) on a fresh PostgreSQL database
-(`--postgres-url`, default the test server's), then for each player count connects that many
+process alone, no proxy; N > 1: N web processes behind nginx), each on a fresh PostgreSQL
+database (`--postgres-url`, default the test server's); then, for each player count, runs it on
+every tier in turn (interleaved, so the machine's changing load falls on all alike), connecting
 play-protocol clients (`bench.stream.play_one`, over `--client-processes` processes), each
 playing one Apple episode for `--seconds` and changing its held keys every 150-450 ms, every
 client a new participant (so the proxy spreads them by its participant hash). Per run:
@@ -14,7 +15,8 @@ client a new participant (so the proxy spreads them by its participant hash). Pe
 - CPU per delivered frame: CPU seconds of the web processes and of nginx over the run, divided
   by the frames all clients received (ms), and nginx's own share (the proxy's cost per frame);
 - players per web process (the hash's spread), and the machine's load average;
-- steps lost: steps each `end` reported minus the rows stored, plus 1 for a gap (must be 0).
+- steps lost: steps each `end` reported minus the rows stored, plus 1 for a gap (must be 0);
+- clients failed: clients that missed a deadline of the protocol client (a starved server).
 
 Prints one Markdown table row per run, the run's raw numbers as an HTML comment on stderr.
 Loopback only; at most 128 players and 60 s per episode.
@@ -23,6 +25,7 @@ Loopback only; at most 128 players and 60 s per episode.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import multiprocessing
 import os
 import re
@@ -42,7 +45,7 @@ import psutil
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
-from bench.stream import ClientResult, client_process, free_port
+from bench.stream import ClientResult, free_port, play_one
 
 MAX_PLAYERS = 128
 MAX_SECONDS = 60.0
@@ -77,6 +80,7 @@ class RunResult:
     players_per_process: list[int]
     load_average: float
     steps_lost: int
+    clients_failed: int
 
 
 def create_database(admin_url: str) -> str:
@@ -149,6 +153,24 @@ def stop_tier(tier: Tier) -> None:
         tier.supervisor.kill()
 
 
+def client_process(
+    base_url: str, tokens: list[str], seconds: float, first_seed: int
+) -> tuple[list[ClientResult], int, float]:
+    """`bench.stream.play_one` for each token, together; the results, how many clients failed
+    (a starved server can miss a client's deadlines), and this process's CPU seconds."""
+
+    async def play_all() -> list[ClientResult | BaseException]:
+        return await asyncio.gather(
+            *(play_one(base_url, t, seconds, first_seed + i) for i, t in enumerate(tokens)),
+            return_exceptions=True,
+        )
+
+    started = time.process_time()
+    outcomes = asyncio.run(play_all())
+    results = [outcome for outcome in outcomes if isinstance(outcome, ClientResult)]
+    return results, len(outcomes) - len(results), time.process_time() - started
+
+
 def cpu_seconds(pids: list[int]) -> list[float]:
     times = [psutil.Process(pid).cpu_times() for pid in pids]
     return [t.user + t.system for t in times]
@@ -175,7 +197,8 @@ def run_once(tier: Tier, players: int, seconds: float, client_processes: int) ->
     proxy_cpu = sum(cpu_seconds(proxy)) - sum(proxy_before)
     load_average = os.getloadavg()[0]
     time.sleep(1.5)  # longer than the recorders' flush interval
-    results: list[ClientResult] = [result for outcome, _ in outcomes for result in outcome]
+    results: list[ClientResult] = [result for outcome, _, _ in outcomes for result in outcome]
+    failed = sum(failures for _, failures, _ in outcomes)
     frames = sum(result.fps * seconds for result in results)
     fps = [result.fps for result in results]
     latencies = np.array([ms for result in results for ms in result.latencies_ms])
@@ -193,6 +216,7 @@ def run_once(tier: Tier, players: int, seconds: float, client_processes: int) ->
         players_per_process=per_process,
         load_average=load_average,
         steps_lost=lost,
+        clients_failed=failed,
     )
 
 
@@ -220,6 +244,62 @@ def stored_outcome(database_url: str, results: list[ClientResult]) -> tuple[int,
     return lost, sorted(owners.values(), reverse=True)
 
 
+def replay_ms(game: str, repeats: int = 3) -> tuple[int, float]:
+    """Steps of a full-length episode of `game` (random actions, seeded) and the median time
+    `PlaySession.replay` takes to rebuild it (the CPU a resume on another process costs)."""
+    from app.play.actors import HumanActor
+    from app.play.episode import DiscardSink, EpisodeHistory
+    from app.play.session import PlaySession, _jsonable
+    from games import GAMES
+
+    spec = GAMES[game]
+    env = spec.make_play_env()
+    env.action_space.seed(7)
+    observation, _ = env.reset(seed=7)
+    actions, rewards, last_observation = [], [], observation
+    for _ in range(round(spec.fps * spec.duration_s)):
+        action = env.action_space.sample()
+        last_observation = observation
+        observation, reward, terminated, truncated, _ = env.step(action)
+        actions.append(_jsonable(action))
+        rewards.append(float(reward))
+        if terminated or truncated:
+            break
+    env.close()
+    history = EpisodeHistory(
+        episode_id="bench",
+        game=game,
+        seed=7,
+        participant_id=None,
+        actions=actions,
+        rewards=rewards,
+        last_observation=last_observation,
+        last_input_id=0,
+        first_seq=1,
+        previous_instance=None,
+        previous_status="running",
+    )
+    timings = []
+    for _ in range(repeats):
+        session = PlaySession(spec, HumanActor(spec), DiscardSink(), seed=7)
+        started = time.perf_counter()
+        session.replay(history)
+        timings.append(1000 * (time.perf_counter() - started))
+        session.env.close()
+    return len(actions), statistics.median(timings)
+
+
+def row(run: RunResult) -> str:
+    proxy = f"{run.proxy_ms_per_frame:.3f}" if run.processes > 1 else "–"
+    return (
+        f"| {run.processes} | {run.players} | {run.fps_median:.1f} | {run.fps_min:.1f} "
+        f"| {run.latency_p50_ms:.1f} | {run.latency_p99_ms:.1f} "
+        f"| {run.cpu_ms_per_frame:.2f} | {proxy} | {run.web_cpu_cores:.2f} "
+        f"| {'/'.join(str(n) for n in run.players_per_process)} "
+        f"| {run.load_average:.1f} | {run.steps_lost} | {run.clients_failed} |"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--players", type=int, nargs="+", default=[32, 48, 64, 96])
@@ -227,7 +307,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--client-processes", type=int, default=2)
     parser.add_argument("--postgres-url", default=DEFAULT_POSTGRES_URL)
+    parser.add_argument(
+        "--replay",
+        nargs="+",
+        metavar="GAME",
+        help="instead: the time to rebuild a full episode of each GAME by replay",
+    )
     args = parser.parse_args(argv)
+    if args.replay:
+        print("| game | steps replayed | replay ms (median of 3) |")
+        print("|---|---|---|")
+        for game in args.replay:
+            steps, ms = replay_ms(game)
+            print(f"| {game} | {steps} | {ms:.0f} |", flush=True)
+        return 0
     if max(args.players) > MAX_PLAYERS or min(args.players) < 1:
         parser.error(f"--players must be between 1 and {MAX_PLAYERS}")
     if not 1 <= args.seconds <= MAX_SECONDS:
@@ -236,28 +329,29 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "| web processes | players | fps median | fps min | key-to-frame p50 ms | p99 ms "
         "| CPU ms / frame (all) | proxy CPU ms / frame | web CPU (cores) | players per process "
-        "| load average | steps lost |"
+        "| load average | steps lost | clients failed |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for processes in args.processes:
-        database_url = create_database(args.postgres_url)
-        with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmp:
-            tier = start_tier(processes, database_url, Path(tmp))
-            try:
-                for players in args.players:
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    tiers: list[Tier] = []
+    databases: list[str] = []
+    with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmp:
+        try:
+            for processes in args.processes:
+                databases.append(create_database(args.postgres_url))
+                data_dir = Path(tmp) / f"processes-{processes}"
+                data_dir.mkdir()
+                tiers.append(start_tier(processes, databases[-1], data_dir))
+            # Interleaved: each player count on every tier in turn, so that the machine's
+            # changing load falls on both alike.
+            for players in args.players:
+                for tier in tiers:
                     run = run_once(tier, players, args.seconds, args.client_processes)
                     print(f"<!-- one run: {run} -->", file=sys.stderr, flush=True)
-                    proxy = f"{run.proxy_ms_per_frame:.3f}" if processes > 1 else "–"
-                    print(
-                        f"| {processes} | {players} | {run.fps_median:.1f} | {run.fps_min:.1f} "
-                        f"| {run.latency_p50_ms:.1f} | {run.latency_p99_ms:.1f} "
-                        f"| {run.cpu_ms_per_frame:.2f} | {proxy} | {run.web_cpu_cores:.2f} "
-                        f"| {'/'.join(str(n) for n in run.players_per_process)} "
-                        f"| {run.load_average:.1f} | {run.steps_lost} |",
-                        flush=True,
-                    )
-            finally:
+                    print(row(run), flush=True)
+        finally:
+            for tier in tiers:
                 stop_tier(tier)
+            for database_url in databases:
                 drop_database(args.postgres_url, database_url)
     return 0
 
