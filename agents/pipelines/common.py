@@ -99,3 +99,32 @@ class ShapeCheck:
     holds: bool
     welch: WelchTest | None = None
     """None when one of the two rows is missing (e.g. no α beat the demonstrator)."""
+
+
+@dataclass(frozen=True)
+class SeedInterval:
+    """The mean of one agent's per-seed averages and its confidence interval across seeds."""
+
+    seeds: int
+    mean: float
+    sd: float
+    """Sample standard deviation of the per-seed averages."""
+    low: float
+    high: float
+    """The Student-t interval of the mean at `confidence`: seeds are the repeats, so the
+    interval says how far another five seeds' mean may land, not how episodes vary."""
+    confidence: float = 0.95
+
+
+def seed_interval(averages: list[float], confidence: float = 0.95) -> SeedInterval:
+    """The mean over seeds of `averages` (one per seed) with its t interval; one seed has no
+    interval, which is an error rather than a zero width. Two agents' means over seeds are
+    compared by `welch_test` of their `summarize_scores(averages)` (the seeds as its episodes)."""
+    if len(averages) < 2:
+        raise ValueError(f"an interval across seeds needs at least 2 seeds, got {len(averages)}")
+    summary = scipy.stats.describe(averages)
+    sd = float(summary.variance) ** 0.5
+    half = float(scipy.stats.t.ppf(0.5 + confidence / 2, len(averages) - 1)) * sd
+    half /= len(averages) ** 0.5
+    mean = float(summary.mean)
+    return SeedInterval(len(averages), mean, sd, mean - half, mean + half, confidence)

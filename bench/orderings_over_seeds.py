@@ -1,0 +1,210 @@
+"""The paper's orderings on the mean over seeds: each agent's per-seed averages, their mean with
+a 95 % interval across seeds, and a Welch test of every ordering claim on those means.
+
+    python -m bench.orderings_over_seeds --apple-jobs /tmp/apple-seed-1.json ...
+
+Apple: seed 0 is the table of docs/results.md (`bench.results_discrete apple`); every further
+seed is a `reproduce` job's result (`humanlike jobs show ID --json`, `--apple-jobs`), run with
+`alphas=[0.2]` (BC and the table's hybrid). A seed whose job has not finished adds the rows it
+has none of. The racer's per-seed figures are the runs docs/results.md and docs/benchmarks.md
+already record (`RACER`); nothing here trains. It prints the Markdown docs/results.md quotes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from agents.evaluate import ScoreSummary, summarize_scores
+from agents.pipelines.common import seed_interval, welch_test
+from agents.pipelines.discrete import BC_TOLERANCE
+
+
+@dataclass(frozen=True)
+class Agent:
+    label: str
+    averages: dict[int, float]
+    """Per seed, the agent's average over its scored episodes."""
+    source: str
+
+
+APPLE_SEED_0 = {
+    "demonstrator": 19.18,
+    "teacher": 42.09,
+    "bc": 16.94,
+    "hybrid": 21.10,
+}
+"""docs/results.md's Apple table (2026-12-14, hybrid α = 0.2), the run at seed 0."""
+
+RACER_DEMONSTRATOR = ScoreSummary(episodes=20, max=99.6, min=78.9, average=90.1, std=6.2)
+"""The racer's demonstrator: the same 20 scored bot episodes in every run (no seed spread)."""
+
+RACER: tuple[Agent, ...] = (
+    Agent(
+        "DDPG, 150,000 steps, final actor",
+        dict(enumerate((80.0, 98.8, 97.1, 96.2, 102.9, 76.6, 98.4))),
+        "docs/benchmarks.md, Training (continuous): staggered cars, noisy warm-up",
+    ),
+    Agent(
+        "hybrid α = 0.5",
+        dict(enumerate((95.9, 96.1, 74.5, 75.3, 80.6))),
+        "docs/results.md, Racer: other runs, More seeds",
+    ),
+    Agent(
+        "GAIL (α = 0)",
+        dict(enumerate((89.2, 82.3, 78.0, 83.5, 85.5))),
+        "docs/results.md, Racer: other runs, More seeds",
+    ),
+    Agent(
+        "hybrid α = 0.5, nearest_obstacles 2",
+        dict(enumerate((87.6, 94.4, 101.7, 77.1, 88.9))),
+        "docs/results.md, Racer: other runs, The nearest obstacles in the observation",
+    ),
+    Agent(
+        "GAIL (α = 0), nearest_obstacles 2",
+        dict(enumerate((83.0, 80.4, 78.9))),
+        "docs/results.md, Racer: other runs, The nearest obstacles in the observation",
+    ),
+    Agent(
+        "hybrid α = 0.5, TRPO batches of 8,192",
+        dict(enumerate((83.9, 84.2, 76.7, 77.3, 96.5))),
+        "docs/results.md, Racer: other runs, Larger TRPO batches",
+    ),
+)
+
+
+def apple_agents(job_files: list[Path]) -> dict[str, Agent]:
+    """Apple's per-seed averages: seed 0 from the table, the others from reproduce results."""
+    averages: dict[str, dict[int, float]] = {
+        name: {0: value} for name, value in APPLE_SEED_0.items()
+    }
+    for path in job_files:
+        job = json.loads(path.read_text())
+        if job.get("status") != "succeeded":
+            raise SystemExit(f"{path}: job {job.get('id')} is {job.get('status')}, not succeeded")
+        seed = int(job["params"]["seed"])
+        for row in job["result"]["agents"]:
+            averages.setdefault(row["agent"], {})[seed] = float(row["average"])
+    labels = {
+        "demonstrator": "demonstrator (`humanlike` bot)",
+        "teacher": "DQN",
+        "bc": "BC (α = 0)",
+        "hybrid": "hybrid α = 0.2",
+    }
+    return {
+        name: Agent(labels[name], averages[name], "reproduce jobs")
+        for name in labels
+        if name in averages
+    }
+
+
+def row(agent: Agent) -> str:
+    seeds = sorted(agent.averages)
+    values = ", ".join(f"{agent.averages[seed]:.1f}" for seed in seeds)
+    if len(seeds) < 2:
+        return f"| {agent.label} | {len(seeds)} | {values} | — | — |"
+    interval = seed_interval([agent.averages[seed] for seed in seeds])
+    return (
+        f"| {agent.label} | {interval.seeds} | {values} | {interval.mean:.2f} ± {interval.sd:.2f} "
+        f"| [{interval.low:.1f}, {interval.high:.1f}] |"
+    )
+
+
+def over_seeds(agent: Agent) -> ScoreSummary:
+    return summarize_scores(list(agent.averages.values()))
+
+
+def check(claim: str, first: ScoreSummary, second: ScoreSummary, holds: bool) -> str:
+    test = welch_test(first, second)
+    return (
+        f"- {claim}: {'yes' if holds else 'NO'} (difference {test.difference:+.2f}, Welch t = "
+        f"{test.t:.2f}, p = {test.p_value:.3f}{', significant' if test.significant else ''})"
+    )
+
+
+def table(agents: list[Agent]) -> list[str]:
+    lines = [
+        "| agent | seeds | per-seed averages | mean ± sd over seeds | 95 % interval of the mean |",
+        "|---|---|---|---|---|",
+    ]
+    return lines + [row(agent) for agent in agents]
+
+
+def apple_section(agents: dict[str, Agent]) -> list[str]:
+    lines = table(list(agents.values()))
+    if min(len(agent.averages) for agent in agents.values()) < 2:
+        return [*lines, "", "Fewer than two seeds of some agent: no check on the means."]
+    demonstrator, teacher, bc = (
+        over_seeds(agents[name]) for name in ("demonstrator", "teacher", "bc")
+    )
+    hybrid = over_seeds(agents["hybrid"])
+    gap = (bc.average - demonstrator.average) / demonstrator.average
+    return [
+        *lines,
+        "",
+        check("DQN mean > hybrid mean", teacher, hybrid, teacher.average > hybrid.average),
+        check(
+            "hybrid mean > demonstrator mean",
+            hybrid,
+            demonstrator,
+            hybrid.average > demonstrator.average,
+        ),
+        check(
+            f"BC mean within {BC_TOLERANCE:.0%} of the demonstrator's ({gap:+.1%})",
+            bc,
+            demonstrator,
+            abs(gap) <= BC_TOLERANCE,
+        ),
+    ]
+
+
+def racer_section() -> list[str]:
+    ddpg, hybrid, gail, hybrid_near, gail_near, _ = RACER
+    lines = table(list(RACER))
+    lines += [
+        f"| demonstrator (`humanlike` bot) | every run, the same 20 episodes | "
+        f"{RACER_DEMONSTRATOR.average:.1f} | {RACER_DEMONSTRATOR.average:.2f} ± "
+        f"{RACER_DEMONSTRATOR.std:.2f} (episodes) | — |",
+        "",
+    ]
+    demonstrator = RACER_DEMONSTRATOR
+    for name, student, imitator in (
+        ("plain observation", hybrid, gail),
+        ("nearest_obstacles 2", hybrid_near, gail_near),
+    ):
+        h, g = over_seeds(student), over_seeds(imitator)
+        lines += [
+            f"On the means, {name}:",
+            "",
+            check(
+                "DDPG mean > hybrid α = 0.5 mean",
+                over_seeds(ddpg),
+                h,
+                over_seeds(ddpg).average > h.average,
+            ),
+            check(
+                "hybrid α = 0.5 mean > demonstrator",
+                h,
+                demonstrator,
+                h.average > demonstrator.average,
+            ),
+            check("demonstrator ≥ GAIL mean", demonstrator, g, demonstrator.average >= g.average),
+            check("hybrid α = 0.5 mean > GAIL mean", h, g, h.average > g.average),
+            "",
+        ]
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--apple-jobs", type=Path, nargs="*", default=[])
+    args = parser.parse_args()
+    print("\n".join(["### Apple over seeds", "", *apple_section(apple_agents(args.apple_jobs))]))
+    print()
+    print("\n".join(["### Racer over seeds", "", *racer_section()]))
+
+
+if __name__ == "__main__":
+    main()
