@@ -11,7 +11,16 @@ import pytest
 from agents.distill import DistillConfig
 from agents.dqn import apple_config
 from agents.pipelines.common import PipelineStopped
-from agents.pipelines.discrete import APPLE, DiscreteRecipe, DiscreteResult, reproduce
+from agents.pipelines.discrete import (
+    APPLE,
+    DEMO_SEED,
+    DEMONSTRATOR_SEED,
+    DiscreteRecipe,
+    DiscreteResult,
+    reproduce,
+    run_seeds,
+    score_demonstrator,
+)
 from agents.training import Progress
 from bench.results_discrete import discrete_section
 
@@ -116,3 +125,23 @@ def test_a_stop_ends_the_pipeline_naming_its_phase(tmp_path: Path) -> None:
     with pytest.raises(PipelineStopped) as stopped:
         reproduce(recipe, tmp_path, should_stop=lambda: True)
     assert stopped.value.phase == "teacher"
+
+
+def test_a_run_at_another_seed_repeats_the_whole_experiment(
+    tiny_run: tuple[DiscreteResult, list[Progress]], tmp_path: Path
+) -> None:
+    """Seed 0 keeps the recorded tables' episodes; seed 1 records other demos and scores its
+    demonstrator on other episodes, so the seeds are independent repeats."""
+    assert run_seeds(0) == (DEMO_SEED, DEMONSTRATOR_SEED)
+    with pytest.raises(ValueError, match="at least 0"):
+        run_seeds(-1)
+    seed_0, _ = tiny_run
+    recipe = dataclasses.replace(TINY, dqn=dataclasses.replace(TINY.dqn, seed=1), alphas=(0.0,))
+    seed_1 = reproduce(recipe, tmp_path)
+    demonstrator_0, demonstrator_1 = (
+        run.agent("demonstrator").summary  # type: ignore[union-attr]
+        for run in (seed_0, seed_1)
+    )
+    assert demonstrator_0 == score_demonstrator(TINY, DEMONSTRATOR_SEED)
+    assert demonstrator_1 == score_demonstrator(TINY, run_seeds(1)[1])
+    assert demonstrator_1 != demonstrator_0

@@ -13,7 +13,10 @@ One run does everything the paper did, at a CPU-sized budget (`APPLE`, `GOPHER`)
    demonstrator) and the paper's ordering checked: DQN > hybrid > demonstrator ≈ BC (within
    15 %), each comparison with its Welch test.
 
-`reproduce` runs the stages in order and returns a `DiscreteResult`.
+`reproduce` runs the stages in order and returns a `DiscreteResult`. Its seed is the teacher's
+(`recipe.dqn.seed`): it also picks the demos' and the demonstrator's episodes (`run_seeds`), so
+runs at seeds 0, 1, … are independent repeats whose means and intervals docs/results.md reports
+(`bench/discrete_seeds.py`).
 
 Temperature: the paper does not state T. Softmax(Q/T) depends on the scale of Q, which differs
 by orders of magnitude between games, so T is set from the teacher itself: a fifth of the median
@@ -63,6 +66,19 @@ GOPHER_SESSION_STEPS = int(gopher.PLAY_DURATION_S * gopher.FPS) // gopher.AGENT_
 DEMO_SEED = 0
 DEMONSTRATOR_SEED = 10_000
 EVAL_SEED = 20_000
+RUN_SEED_STRIDE = 1_000
+"""A run at seed s (the teacher's and the students' `seed`) records its demos from episode seed
+DEMO_SEED + s * RUN_SEED_STRIDE and scores its demonstrator from DEMONSTRATOR_SEED + s * stride,
+so that runs at different seeds are independent repeats of the whole experiment (other
+demonstrations, another demonstrator sample), while every run scores its agents on the same
+evaluation episodes (EVAL_SEED)."""
+
+
+def run_seeds(seed: int) -> tuple[int, int]:
+    """The first episode seeds of a run's demos and of its demonstrator's score row."""
+    if seed < 0:
+        raise ValueError(f"a run's seed must be at least 0, got {seed}")
+    return DEMO_SEED + seed * RUN_SEED_STRIDE, DEMONSTRATOR_SEED + seed * RUN_SEED_STRIDE
 
 
 @dataclass
@@ -353,10 +369,11 @@ def reproduce(
     teacher = trained.policy
     teacher_file = save_policy(teacher, out_dir / "dqn.pt")
 
+    demo_seed, demonstrator_seed = run_seeds(recipe.dqn.seed)
     check_stop(should_stop, "demonstrations")
-    demos = record_demonstrations(recipe)
+    demos = record_demonstrations(recipe, seed=demo_seed)
     check_stop(should_stop, "evaluation")
-    demonstrator = score_demonstrator(recipe)
+    demonstrator = score_demonstrator(recipe, seed=demonstrator_seed)
     report_evaluation(progress, 1, 2)
     teacher_score = evaluate_teacher(recipe, teacher)
     report_evaluation(progress, 2, 2)
