@@ -315,6 +315,12 @@ const DEMO_QUERY = {
 function setupDemoPicker(form) {
   const output = $("demo-count");
   if (!output) return;
+  const warning = $("demo-warning");
+  const warns = output.dataset.trainsStudents === "true";
+  const showWarning = (text) => {
+    warning.textContent = text || "";
+    warning.hidden = !text;
+  };
   const group = output.dataset.group;
   let timer = null;
   let generation = 0;
@@ -336,6 +342,7 @@ function setupDemoPicker(form) {
     }
     const mine = ++generation;
     output.textContent = "Counting…";
+    showWarning(null);
     const response = await fetch(`/console/demos/count?${query}`, { credentials: "same-origin" });
     const data = await response.json().catch(() => ({}));
     if (mine !== generation) return;
@@ -347,6 +354,7 @@ function setupDemoPicker(form) {
     output.dataset.episodes = String(data.episodes);
     output.dataset.frames = String(data.frames);
     output.textContent = `${data.episodes} episode${data.episodes === 1 ? "" : "s"}, ${data.frames} frames match (${data.game}).`;
+    if (warns) showWarning(data.warning);
   }
 
   const schedule = () => {

@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 from pydantic import Field
 from sqlalchemy import Engine, func, select
 
+from agents.pipelines.data_sizes import STUDENT_DEMO_FRAMES, shortfall_warning
 from app.db import make_session_factory
 from app.jobs.kinds import JobKind, JobParams, NoopParams, run_noop
 from app.models import Episode, Job, JobStatus, Policy, Step
@@ -104,7 +105,17 @@ def test_recordings_list_filters_and_counts_what_was_recorded(
 
     admin = staff_client(client, admin_user, login)
     counted = admin.get("/console/demos/count", params={"game": "apple", "source": "bot"})
-    assert counted.json() == {"game": "apple", "episodes": 2, "frames": 1800}
+    needed = STUDENT_DEMO_FRAMES["apple"].frames
+    assert counted.json() == {
+        "game": "apple",
+        "episodes": 2,
+        "frames": 1800,
+        "frames_needed": needed,
+        "warning": shortfall_warning("apple", 1800),
+    }
+    assert f"1,800 frames is fewer than a student needs ({needed:,})" in counted.json()["warning"]
+    unmeasured = admin.get("/console/demos/count", params={"game": "racer"}).json()
+    assert unmeasured["frames_needed"] is None and unmeasured["warning"] is None
     none = admin.get("/console/demos/count", params={"game": "apple", "source": "human"})
     assert none.json()["episodes"] == 0
     assert admin.get("/console/demos/count", params={"game": "pong"}).status_code == 400
@@ -386,6 +397,9 @@ def test_a_launch_form_is_generated_from_the_kind_parameter_model(
         assert f'data-error-for="{name}"' in page, name
     assert "passes over the demonstrations" in page and "human, bot or policy." in page
     assert 'id="demo-count"' in page and "≥ 1" in page and "≤ 1" in page
+    assert 'data-trains-students="false"' in page  # not one of console.STUDENT_KINDS
+    student_page = admin.get("/console/launch/train_student").text
+    assert 'data-trains-students="true"' in student_page and 'id="demo-warning"' in student_page
     assert 'value="3"' in page
     sleep_page = admin.get("/console/launch/sleep").text
     assert 'data-field="seconds"' in sleep_page and 'data-field="step_s"' in sleep_page

@@ -174,6 +174,12 @@ def test_an_admin_trains_a_student_on_bot_demos_and_watches_it_play(
 ) -> None:
     record_bot_episodes(engine, count=2, seed=10)
     log_in(page, server, engine, Role.ADMIN)
+    # An export trains no student: the same 1,800 frames are counted without a warning.
+    page.goto(f"{server.base_url}/console/launch/export_demos")
+    page.wait_for_function(
+        "() => document.getElementById('demo-count').dataset.episodes === '2'", timeout=TIMEOUT_MS
+    )
+    assert page.is_hidden("#demo-warning")
     page.goto(f"{server.base_url}/console/launch/train_student")
     page.uncheck("[data-field='demos.source'] input[value=human]")
     page.check("[data-field='demos.source'] input[value=bot]")
@@ -181,6 +187,11 @@ def test_an_admin_trains_a_student_on_bot_demos_and_watches_it_play(
         "() => document.getElementById('demo-count').dataset.episodes === '2'", timeout=TIMEOUT_MS
     )
     assert "1800 frames" in (page.text_content("#demo-count") or "")
+    # 1,800 frames are fewer than the data-size curves say a student needs: the picker warns.
+    page.wait_for_selector("#demo-warning:not([hidden])", timeout=TIMEOUT_MS)
+    assert "1,800 frames is fewer than a student needs" in (
+        page.text_content("#demo-warning") or ""
+    )
     page.fill("[data-field=epochs]", "2")
     page.fill("[data-field=hidden_sizes]", "32")
     page.fill("[data-field=name]", "bot-student")

@@ -24,9 +24,13 @@ JSON for the pages:
   and `policy_id`. A summary's `fraction` is `progress.fraction`, else `done / total` (or the
   sleep kind's `elapsed_s / total_s`), and 1 once the job succeeded.
 - `GET /console/demos/count?game=apple&source=bot&status=completed`: `{"game", "episodes": n,
-  "frames": n}` for a demo selection (`app.demos.select_episodes`: the filters of
-  `GET /api/demos/export` plus `bot`, `policy` and `exclude_practice`, the fields of a job's
-  `demos.*`; status defaults to completed).
+  "frames": n, "frames_needed": n | null, "warning": str | null}` for a demo selection
+  (`app.demos.select_episodes`: the filters of `GET /api/demos/export` plus `bot`, `policy` and
+  `exclude_practice`, the fields of a job's `demos.*`; status defaults to completed).
+  `frames_needed` is what the measured data-size curves say a student of the game needs
+  (`agents.pipelines.data_sizes`, null for a game without curves) and `warning` says so when
+  the selection holds fewer; the launch form of a kind that trains students
+  (`STUDENT_KINDS`) shows it under the demo picker.
 """
 
 from __future__ import annotations
@@ -50,6 +54,8 @@ from games import GAMES
 router = APIRouter()
 
 JOB_LIST_LIMIT = 100
+STUDENT_KINDS = frozenset({"train_student", "sweep_alpha", "train_gail"})
+"""Kinds that train students on the demo selection: their demo picker warns of too few frames."""
 FINAL_STATUSES = frozenset({JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED})
 SCORE_COLUMNS = ("max", "min", "average", "std")
 SCORE_ALIASES = {"mean": "average", "avg": "average"}
@@ -188,6 +194,7 @@ def launch_page(kind: str, request: Request, user: AdminUser) -> Response:
         "summary": getattr(kinds[kind], "description", "") or kind_summary(model),
         "groups": form_for(model),
         "games": sorted(GAMES),
+        "trains_students": kind in STUDENT_KINDS,
     }
     return render(request, "console/launch.html", context, user=user)
 
@@ -207,6 +214,7 @@ def demo_count(
     policy: int | None = None,
     exclude_practice: bool = False,
 ) -> dict[str, Any]:
+    from agents.pipelines.data_sizes import frames_needed, shortfall_warning
     from app.demos import DemoError, select_episodes
 
     try:
@@ -225,10 +233,14 @@ def demo_count(
         )
     except DemoError as error:
         raise ApiError(400, "bad_request", str(error)) from None
+    frames = sum(episode.steps for episode in episodes)
+    needed = frames_needed(game)
     return {
         "game": game,
         "episodes": len(episodes),
-        "frames": sum(episode.steps for episode in episodes),
+        "frames": frames,
+        "frames_needed": None if needed is None else needed.frames,
+        "warning": shortfall_warning(game, frames),
     }
 
 

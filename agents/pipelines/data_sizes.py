@@ -1,0 +1,56 @@
+"""How many demo frames a distilled student needs, read off the measured data-size curves.
+
+docs/results.md ("Imitation across data sizes") records behaviour cloning's gap to its
+demonstrator at several amounts of demo frames (`bench/imitation_data_sizes.py` measures the
+whole grid: 2k to 32k frames, several demonstrator styles, BC and a hybrid).
+`STUDENT_DEMO_FRAMES` keeps, per game with such measurements, the smallest amount at which BC
+came within the pipelines' tolerance (15 %, `BC_TOLERANCE`) of its demonstrator. The
+console's demo picker warns when a selection for a student holds fewer frames: the student
+will likely play worse than the people it copies, so "BC ≈ human" is not to be expected. A
+game without such measurements gets no warning, not a guess.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class FramesNeeded:
+    """The demo frames a game's student needs, and the measurement that says so."""
+
+    game: str
+    frames: int
+    """Recorded frames (the play env's steps) of the selection."""
+    basis: str
+    """One sentence of what the curves showed, shown beside the warning."""
+
+
+STUDENT_DEMO_FRAMES: dict[str, FramesNeeded] = {
+    "apple": FramesNeeded(
+        game="apple",
+        frames=16_000,
+        basis=(
+            "on Apple, behaviour cloning scored 36 % below its demonstrator from 7,200 frames "
+            "and came within 15 % of it from 16,000 (docs/results.md, Imitation across data "
+            "sizes)"
+        ),
+    ),
+}
+
+
+def frames_needed(game: str) -> FramesNeeded | None:
+    """The measured need of `game`'s students, or None where no curve was measured."""
+    return STUDENT_DEMO_FRAMES.get(game)
+
+
+def shortfall_warning(game: str, frames: int) -> str | None:
+    """The warning for a selection of `frames` frames of `game`, None when it holds enough (or
+    the game has no curves)."""
+    needed = frames_needed(game)
+    if needed is None or frames >= needed.frames:
+        return None
+    return (
+        f"{frames:,} frames is fewer than a student needs ({needed.frames:,}): {needed.basis}. "
+        "A student trained on this selection will likely play worse than its demonstrators."
+    )

@@ -1,0 +1,41 @@
+"""The demo frames a student needs (agents.pipelines.data_sizes) and the data-size bench's
+helpers that decide what each point of the curves was trained on (bench.imitation_data_sizes)."""
+
+from __future__ import annotations
+
+from agents.pipelines.data_sizes import STUDENT_DEMO_FRAMES, frames_needed, shortfall_warning
+from bench.imitation_data_sizes import epochs_for, first_frames, record_style
+from games import GAMES
+
+
+def test_a_selection_short_of_the_measured_need_is_warned_about_and_one_at_it_is_not() -> None:
+    needed = STUDENT_DEMO_FRAMES["apple"].frames
+    warning = shortfall_warning("apple", needed - 1)
+    assert warning is not None and f"{needed - 1:,} frames is fewer" in warning
+    assert f"({needed:,})" in warning and STUDENT_DEMO_FRAMES["apple"].basis in warning
+    assert shortfall_warning("apple", needed) is None
+    assert shortfall_warning("apple", needed * 4) is None
+
+
+def test_games_without_curves_get_no_guess() -> None:
+    for game in set(GAMES) - set(STUDENT_DEMO_FRAMES):
+        assert frames_needed(game) is None
+        assert shortfall_warning(game, 0) is None
+
+
+def test_no_student_of_the_curves_makes_more_updates_than_the_full_epochs() -> None:
+    assert epochs_for(2_000, 8_000) == 100 and epochs_for(8_000, 8_000) == 100
+    assert epochs_for(16_000, 8_000) == 50 and epochs_for(32_000, 8_000) == 25
+    assert (
+        epochs_for(24_000, 8_000) * 24_000 >= 100 * 8_000 > (epochs_for(24_000, 8_000) - 1) * 24_000
+    )
+
+
+def test_a_smaller_size_is_a_prefix_of_the_larger() -> None:
+    demos = record_style("hesitant", 2_000)
+    for frames in (1, 900, 1_000, 2_000):
+        subset = first_frames(demos, frames)
+        assert subset.num_steps == frames
+        flat, whole = subset.transitions(), demos.transitions()
+        assert (flat.actions == whole.actions[:frames]).all()
+        assert (flat.observations == whole.observations[:frames]).all()
