@@ -21,6 +21,7 @@ not a queue in front of the server's; the processes start each phase together (a
   request's latency p50 / p99, and the requests that failed.
 
 Also, per phase, the server's CPU and the client processes' CPU (CPU seconds / wall seconds),
+the server's CPU per answer (its CPU seconds through the answers phase / answers sent),
 the machine's load average, and every failed or refused request by its kind (the exception or
 the HTTP status). `--runs` repeats the whole for each backend, one row per run; `--logs DIR`
 keeps each run's server log; `--profile DIR` samples the server with py-spy through each answers
@@ -319,6 +320,7 @@ def run_participants(
     for worker in workers:
         worker.start()
     server_cpu: dict[str, float] = {}
+    server_cpu_s: dict[str, float] = {}
     try:
         marks = []
         profiler = None
@@ -335,6 +337,7 @@ def run_participants(
             PHASES[1:], marks[:-1], marks[1:], strict=True
         ):
             server_cpu[name] = (cpu1 - cpu0) / (wall1 - wall0)
+            server_cpu_s[name] = cpu1 - cpu0
         parts = [results.get(timeout=BARRIER_TIMEOUT_S) for _ in workers]
     finally:
         for worker in workers:
@@ -370,6 +373,7 @@ def run_participants(
         "clip_p99": percentile(clip_latencies, 99),
         "clip_errors": merged["clip_requests"] - len(clip_latencies),
         "server_cpu": server_cpu,
+        "server_cpu_ms_per_answer": server_cpu_s["answers"] * 1000 / max(1, merged["sent"]),
         "client_cpu": {
             name: sum(part["cpu"][name] for part in parts) / max(p["wall"][name] for p in parts)
             for name in PHASES[1:]
@@ -433,15 +437,17 @@ def report(
         f"({clip_kib} KiB files, the size of a 15 s Apple clip). One row per run.",
         "",
         "| database | answers acknowledged / sent | lost | answer p50 | p99 | max "
-        "| server CPU | clients' CPU | clip bytes/s | clip requests/s | clip p50 | clip p99 "
-        "| clip errors | server CPU | clients' CPU |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| server CPU (answers) | server CPU per answer | clients' CPU (answers) | clip bytes/s "
+        "| clip requests/s | clip p50 | clip p99 | clip errors | server CPU (clips) "
+        "| clients' CPU (clips) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for backend, row in rows:
         lines.append(
             f"| {backend} | {row['acknowledged']} / {row['sent']} | {row['lost']} "
             f"| {row['p50']:.0f} ms | {row['p99']:.0f} ms | {row['max']:.0f} ms "
-            f"| {row['server_cpu']['answers']:.2f} | {row['client_cpu']['answers']:.2f} "
+            f"| {row['server_cpu']['answers']:.2f} | {row['server_cpu_ms_per_answer']:.1f} ms "
+            f"| {row['client_cpu']['answers']:.2f} "
             f"| {row['clip_mb_s']:.1f} MB/s "
             f"| {row['clip_req_s']:.0f} | {row['clip_p50']:.0f} ms | {row['clip_p99']:.0f} ms "
             f"| {row['clip_errors']} | {row['server_cpu']['clips']:.2f} "
