@@ -103,9 +103,12 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument(
         "--nearest-obstacles",
         type=int,
-        default=0,
+        default=2,
         help="the racer's nearest_obstacles: append the K nearest stationary cars ahead (arc "
-        "distance, lateral offset) to every agent's observation (0: TORCS' sensors only)",
+        "distance, lateral offset) to every agent's observation (0: TORCS' sensors only, the "
+        "recorded table's). 2 by default: over five seeds it raised the hybrids' mean to the "
+        "demonstrator's and made the teacher crash less (docs/results.md, The orderings over "
+        "seeds). The jobs keep 0, the observation people's recorded racer demos hold",
     )
     parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
     parser.add_argument("--ddpg-gradient-steps", type=int, default=8)
