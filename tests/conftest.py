@@ -92,7 +92,9 @@ CHROMIUM_ARGS = [
     "--no-first-run",
 ]
 TEST_SECRET_KEY = "test-secret-key-not-for-production"
-SERVER_START_TIMEOUT_S = 30.0
+SERVER_START_TIMEOUT_S = 120.0
+"""Long enough for a machine loaded by other work: importing the app alone has taken 29 s at a
+load average of 28 on two cores."""
 
 
 def postgres_admin_url() -> str:
