@@ -22,7 +22,7 @@ from app.db import alembic_config, make_engine, make_session_factory
 from app.models import Role
 from app.settings import Settings, get_settings
 from app.web.security import authenticate
-from tests.conftest import PROJECT_ROOT, form_csrf_token, free_port
+from tests.conftest import PROJECT_ROOT, SERVER_START_TIMEOUT_S, form_csrf_token, free_port
 
 SUBCOMMANDS = ["run", "serve", "worker", "migrate", "users"]
 
@@ -188,7 +188,7 @@ def test_the_first_admin_takes_the_configured_password(settings: Settings) -> No
 
 
 def wait_until_healthy(base_url: str, process: subprocess.Popen[str]) -> None:
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + SERVER_START_TIMEOUT_S
     while time.monotonic() < deadline:
         assert process.poll() is None, f"humanlike run exited with {process.returncode}"
         try:
@@ -197,7 +197,7 @@ def wait_until_healthy(base_url: str, process: subprocess.Popen[str]) -> None:
         except httpx.TransportError:
             pass
         time.sleep(0.2)
-    pytest.fail("humanlike run did not answer /healthz within 60 s")
+    pytest.fail(f"humanlike run did not answer /healthz within {SERVER_START_TIMEOUT_S} s")
 
 
 def _printed_password(process: subprocess.Popen[str]) -> str:
