@@ -162,6 +162,10 @@ class Settings(BaseSettings):
     play_max_games: int = Field(default=24, ge=1)
     play_max_paused: int = Field(default=100, ge=0)
     header_timeout_s: float = Field(default=10.0, gt=0)
+    keep_alive_timeout_s: int = Field(default=30, gt=0)
+    """How long an idle HTTP connection is kept open for the client's next request. uvicorn's
+    5 s default let a participant's next answer or clip request (seconds apart) race the
+    server's close of the connection it was sent on (docs/benchmarks.md, "Study")."""
     recorder_stall_s: float = Field(default=10.0, gt=0)
     web_processes: int = Field(default=1, ge=1, le=64)
     proxy_binary: str = "nginx"

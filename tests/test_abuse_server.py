@@ -279,8 +279,9 @@ def test_the_served_configuration() -> None:
     from app.settings import load_settings
     from app.web.server import HeaderTimeoutProtocol, uvicorn_config
 
-    config = uvicorn_config(load_settings(header_timeout_s=7, port=8123))
+    config = uvicorn_config(load_settings(header_timeout_s=7, keep_alive_timeout_s=45, port=8123))
     assert config.proxy_headers is False
+    assert config.timeout_keep_alive == 45
     assert config.ws_per_message_deflate is False and config.ws_max_size == 64 * 1024
     assert isinstance(config.http, type) and issubclass(config.http, HeaderTimeoutProtocol)
     assert config.http.header_timeout_s == 7 and config.port == 8123

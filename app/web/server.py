@@ -4,7 +4,7 @@
 (`humanlike serve`) run uvicorn with `uvicorn_config(settings)`:
 
 - the ASGI factory `app.web.main:create_app`, per-message deflate off, the play protocol's
-  64 KiB message limit;
+  64 KiB message limit, idle connections kept `HUMANLIKE_KEEP_ALIVE_TIMEOUT_S` (30 s);
 - uvicorn's own proxy-header handling **off**: uvicorn would otherwise believe
   `X-Forwarded-For` from 127.0.0.1 by default. `create_app` believes it only from
   `HUMANLIKE_TRUSTED_PROXIES` (`app.web.limits`), for the throttles and the access log alike;
@@ -86,6 +86,7 @@ def uvicorn_config(settings: Settings) -> uvicorn.Config:
         port=settings.port,
         http=protocol,
         proxy_headers=False,
+        timeout_keep_alive=settings.keep_alive_timeout_s,
         ws_per_message_deflate=False,
         ws_max_size=WS_MAX_SIZE,
     )
