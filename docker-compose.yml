@@ -21,6 +21,9 @@ x-humanlike-build: &humanlike-build
 services:
   db:
     image: postgres:16
+    # Each web process may open 50 connections (app.db: POOL_SIZE + POOL_OVERFLOW), each worker
+    # a few: room for HUMANLIKE_WEB_PROCESSES up to 4 and a dozen workers.
+    command: ["postgres", "-c", "max_connections=300"]
     environment:
       POSTGRES_USER: humanlike
       POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-humanlike}
