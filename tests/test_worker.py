@@ -483,3 +483,57 @@ def test_sigterm_and_sigint_stop_the_loop(
     finally:
         for sig, handler in before.items():
             signal.signal(sig, handler)
+
+
+class ChattyParams(JobParams):
+    lines: int
+
+
+def chatty(context: JobContext, params: ChattyParams) -> dict[str, Any]:
+    """Logs a line, then waits for a heartbeat to store it before the next."""
+    for index in range(params.lines):
+        context.log(f"chatty line {index}")
+        time.sleep(0.2)
+    return {}
+
+
+def test_a_running_jobs_log_keeps_every_line_of_every_beat_and_attempt(
+    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(KINDS, "chatty", JobKind("chatty", ChattyParams, chatty))
+    job_id = add_job(sessions, "chatty", lines=4)
+    with sessions() as session:
+        session.execute(update(Job).where(Job.id == job_id).values(log="an earlier attempt\n"))
+        session.commit()
+    assert Worker(fast_settings, sessions).run_once() == JobStatus.SUCCEEDED
+    lines = job(sessions, job_id).log.splitlines()
+    assert lines[0] == "an earlier attempt"
+    chatter = [line.split(" ", 1)[1] for line in lines if "chatty line" in line]
+    assert chatter == [f"chatty line {index}" for index in range(4)]
+
+
+class CountingEvent(threading.Event):
+    def __init__(self) -> None:
+        super().__init__()
+        self.waits: list[float | None] = []
+
+    def wait(self, timeout: float | None = None) -> bool:
+        self.waits.append(timeout)
+        if len(self.waits) >= 3:
+            self.set()
+        return super().wait(timeout)
+
+
+def test_an_idle_loop_waits_one_poll_between_looks_at_the_queue(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    worker = Worker(fast_settings, sessions)
+    worker.stopping = CountingEvent()
+    loop = threading.Thread(target=worker.run_forever, daemon=True)
+    loop.start()
+    try:
+        loop.join(WAIT_S)
+        assert not loop.is_alive(), "the idle loop never waited"
+    finally:
+        worker.stopping.set()
+    assert worker.stopping.waits == [fast_settings.worker_poll_s] * 3
