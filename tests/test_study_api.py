@@ -12,9 +12,15 @@ import pytest
 from sqlalchemy import Engine, select
 
 from app.db import make_session_factory
+from app.jobs.judge import BEHAVIOUR_COLUMNS
 from app.models import AuditLog, Job
 from app.settings import Settings
-from app.study.exports import LABEL_COLUMNS, PARTICIPANT_COLUMNS, SUMMARY_COLUMNS
+from app.study.exports import (
+    BEHAVIOUR_SOURCE_COLUMNS,
+    LABEL_COLUMNS,
+    PARTICIPANT_COLUMNS,
+    SUMMARY_COLUMNS,
+)
 from tests.study_support import add_clips, add_policy, human_episode, study_body
 
 
@@ -162,3 +168,14 @@ def test_the_command_line_mirrors_the_api(
     capsys.readouterr()
     assert main(["export", "summary", "--study", "cli-study", "--out", str(out)]) == 0
     assert out.read_text().splitlines()[0].split(",") == SUMMARY_COLUMNS
+    assert main(["export", "behaviour", "--study", "cli-study", "--out", str(out)]) == 0
+    assert out.read_text().splitlines() == [
+        ",".join([*BEHAVIOUR_SOURCE_COLUMNS, *BEHAVIOUR_COLUMNS])
+    ]
+
+
+def test_the_command_line_offers_every_study_export() -> None:
+    from app.study.commands import STUDY_EXPORTS
+    from app.study.exports import EXPORTS
+
+    assert STUDY_EXPORTS == EXPORTS

@@ -5,7 +5,7 @@
     humanlike studies close SLUG
     humanlike studies list [--json]
     humanlike studies show SLUG                      counts only while open
-    humanlike export labels|summary|participants --study SLUG --out PATH
+    humanlike export labels|summary|participants|behaviour --study SLUG --out PATH
 
 `studies open` runs the `record_demos` and `render_clips` jobs it needs in this process (a worker
 need not run); `--submit` only queues them and exits 3 while they are pending. The same calls as
@@ -26,6 +26,9 @@ from app.db import open_database
 from app.settings import get_settings
 
 EXIT_PENDING = 3
+STUDY_EXPORTS = ("labels", "summary", "participants", "behaviour")
+"""`app.study.exports.EXPORTS`, written out so that building the command line does not import
+the statistics (tests/test_study_api.py holds the two equal)."""
 
 
 def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -56,7 +59,7 @@ def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
         (action for action in export._actions if isinstance(action, argparse._SubParsersAction)),
         None,
     ) or export.add_subparsers(dest="export_command", required=True)
-    for name in ("labels", "summary", "participants"):
+    for name in STUDY_EXPORTS:
         parser = exports.add_parser(name, help=f"a closed study's {name}.csv")
         parser.add_argument("--study", required=True)
         parser.add_argument("--out", required=True, type=Path)
