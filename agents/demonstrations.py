@@ -20,7 +20,7 @@ a learner that works in another unit (the continuous agents' [-1, 1] box) conver
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gymnasium as gym
@@ -28,7 +28,7 @@ import numpy as np
 
 from agents.continuous import action_to_unit, unit_to_action
 from agents.policy import Policy
-from games import GAMES, GameSpec, spec_for_env
+from games import GAMES, GameSpec, gopher, spec_for_env
 
 SOURCES = ("human", "bot", "policy")
 
@@ -174,6 +174,33 @@ class Demonstrations(Sequence[Episode]):
 def concatenate(parts: Sequence[Demonstrations]) -> Demonstrations:
     """One set of demonstrations from several of the same game."""
     return Demonstrations(tuple(episode for part in parts for episode in part))
+
+
+def gopher_agent_steps(episode: Episode) -> Episode:
+    """A Gopher episode recorded on the play env (60 frames/s: people, bots through the play
+    session) blocked into agent steps (`games.gopher.demo_to_agent_steps`, frame skip 4) as its
+    policies play: what students learn from and what the judge compares with policies' rollouts.
+    The per-frame infos and extras do not survive the blocking; the episode's score does, and
+    its metadata says `frame_skip` (and no longer the play env's `fps`)."""
+    steps = gopher.demo_to_agent_steps(
+        episode.observations,
+        np.asarray(episode.actions).astype(np.int64).reshape(-1),
+        episode.rewards,
+        episode.terminations,
+        episode.truncations,
+    )
+    metadata = {key: value for key, value in episode.metadata.items() if key != "fps"}
+    return replace(
+        episode,
+        observations=steps.observations,
+        actions=steps.actions,
+        rewards=steps.rewards,
+        terminations=steps.terminations,
+        truncations=steps.truncations,
+        infos=(),
+        extras={},
+        metadata={**metadata, "frame_skip": gopher.AGENT_FRAME_SKIP},
+    )
 
 
 def episode_score(

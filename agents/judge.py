@@ -34,7 +34,6 @@ scored.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -42,7 +41,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from agents.behaviour import episode_statistics, statistics_of, steps_per_second
-from agents.demonstrations import Demonstrations, Episode
+from agents.demonstrations import Demonstrations, Episode, gopher_agent_steps
 from games import gopher
 
 WINDOW_S = {"apple": 15.0, "gopher": 15.0, "racer": 30.0}
@@ -101,36 +100,12 @@ def at_agent_rate(demos: Demonstrations) -> Demonstrations:
     episode already at the agent rate, and every other game's, is returned as it is."""
     if demos.game != "gopher":
         return demos
-    episodes = []
-    for episode in demos:
-        if steps_per_second(episode) != gopher.FPS:
-            episodes.append(episode)
-            continue
-        steps = gopher.demo_to_agent_steps(
-            episode.observations,
-            np.asarray(episode.actions).astype(np.int64).reshape(-1),
-            episode.rewards,
-            episode.terminations,
-            episode.truncations,
+    return Demonstrations(
+        tuple(
+            gopher_agent_steps(episode) if steps_per_second(episode) == gopher.FPS else episode
+            for episode in demos
         )
-        # The per-frame infos and extras do not survive the blocking; the episode's score does.
-        episodes.append(
-            dataclasses.replace(
-                episode,
-                observations=steps.observations,
-                actions=steps.actions,
-                rewards=steps.rewards,
-                terminations=steps.terminations,
-                truncations=steps.truncations,
-                infos=(),
-                extras={},
-                metadata={
-                    **{key: value for key, value in episode.metadata.items() if key != "fps"},
-                    "frame_skip": gopher.AGENT_FRAME_SKIP,
-                },
-            )
-        )
-    return Demonstrations(tuple(episodes))
+    )
 
 
 def window_steps(episode: Episode, window_s: float) -> int:

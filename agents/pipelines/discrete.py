@@ -42,7 +42,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents import dqn
-from agents.demonstrations import Demonstrations, record_bot
+from agents.demonstrations import Demonstrations, gopher_agent_steps, record_bot
 from agents.distill import DistillConfig
 from agents.dqn import DQNConfig, apple_config, gopher_config
 from agents.evaluate import ScoreSummary, evaluate_policy, summarize_demonstrations
@@ -228,29 +228,7 @@ def record_demonstrations(recipe: DiscreteRecipe, seed: int = DEMO_SEED) -> Demo
         seed=seed,
         make_env=spec.make_play_env,
     )
-    episodes = []
-    for episode in frames:
-        steps = gopher.demo_to_agent_steps(
-            episode.observations,
-            episode.actions.astype(np.int64),
-            episode.rewards,
-            episode.terminations,
-            episode.truncations,
-        )
-        # The per-frame infos do not survive the blocking; the episode's score does.
-        episodes.append(
-            dataclasses.replace(
-                episode,
-                observations=steps.observations,
-                actions=steps.actions,
-                rewards=steps.rewards,
-                terminations=steps.terminations,
-                truncations=steps.truncations,
-                infos=(),
-                metadata={**episode.metadata, "frame_skip": gopher.AGENT_FRAME_SKIP},
-            )
-        )
-    return Demonstrations(tuple(episodes))
+    return Demonstrations(tuple(gopher_agent_steps(episode) for episode in frames))
 
 
 def score_demonstrator(recipe: DiscreteRecipe, seed: int = DEMONSTRATOR_SEED) -> ScoreSummary:
