@@ -537,3 +537,21 @@ def test_an_idle_loop_waits_one_poll_between_looks_at_the_queue(
     finally:
         worker.stopping.set()
     assert worker.stopping.waits == [fast_settings.worker_poll_s] * 3
+
+
+def test_the_stale_sweep_leaves_live_and_finished_jobs_on_their_last_attempt_alone(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    live, finished = add_job(sessions, "noop"), add_job(sessions, "noop")
+    Worker(fast_settings, sessions, worker_id="alive").claim(live)
+    with sessions() as session:
+        session.execute(update(Job).where(Job.id == live).values(attempts=3, max_attempts=3))
+        session.execute(
+            update(Job)
+            .where(Job.id == finished)
+            .values(status=JobStatus.SUCCEEDED, attempts=3, max_attempts=3)
+        )
+        session.commit()
+    assert Worker(fast_settings, sessions).requeue_stale() == 0
+    assert job(sessions, live).status == JobStatus.RUNNING
+    assert job(sessions, finished).status == JobStatus.SUCCEEDED
