@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import subprocess
 import sys
+import uuid
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -47,7 +48,9 @@ class FrameSocket(FakeSocket):
 
 def add_participant(engine: Engine) -> int:
     with make_session_factory(engine)() as session:
-        participant = Participant(token_hash=f"hash-{id(session)}", consent_at=datetime.now(UTC))
+        participant = Participant(
+            token_hash=f"hash-{uuid.uuid4().hex}", consent_at=datetime.now(UTC)
+        )
         session.add(participant)
         session.commit()
         return participant.id
