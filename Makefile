@@ -6,8 +6,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 CHROMIUM := /usr/bin/chromium
 NGINX := /usr/sbin/nginx
-# The suite runs on two processes (pytest-xdist); `make test PYTEST_ARGS=` runs it on one.
-PYTEST_ARGS ?= -n 2
+# The suite runs on two processes (pytest-xdist; tests marked with one xdist_group share a
+# process); `make test PYTEST_ARGS=` runs it on one.
+PYTEST_ARGS ?= -n 2 --dist loadgroup
 
 .PHONY: run test lint format chromium nginx mutate
 

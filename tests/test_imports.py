@@ -22,7 +22,9 @@ IMPORT_TIMEOUT_S = 120
 
 # The module-scoped fixture imports every module (each under IMPORT_TIMEOUT_S) inside the first
 # test that asks for it: that test's budget is the whole walk's, larger than the suite default.
-pytestmark = pytest.mark.timeout(900)
+# All on one xdist worker (`--dist loadgroup`, the Makefile's): each worker that ran some of them
+# would walk every module again.
+pytestmark = [pytest.mark.timeout(900), pytest.mark.xdist_group("imports")]
 
 
 def module_names() -> list[str]:
