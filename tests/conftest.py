@@ -43,6 +43,7 @@ Environment: pygame runs headless, and `HUMANLIKE_*` variables of the calling sh
 than `HUMANLIKE_TEST_*`) are hidden from tests so they cannot change a test's settings.
 """
 
+import asyncio
 import os
 import re
 import shutil
@@ -65,6 +66,7 @@ from sqlalchemy.engine import make_url
 
 from app.db import make_engine, make_session_factory, migrate
 from app.models import Role
+from app.play.client import PlayClient
 from app.play.protocol import WS_MAX_SIZE
 from app.settings import Settings, get_settings, load_settings
 from app.web import security
@@ -421,3 +423,14 @@ def one_torch_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+async def play_for(client: PlayClient, seconds: float) -> None:
+    """Play Apple for `seconds`: a turn of keys every 0.1 s."""
+    keys = [["ArrowRight"], ["ArrowDown"], ["ArrowLeft"], []]
+    deadline = time.monotonic() + seconds
+    turn = 0
+    while time.monotonic() < deadline:
+        await client.send_input(keys[turn % len(keys)])
+        turn += 1
+        await asyncio.sleep(0.1)

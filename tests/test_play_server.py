@@ -15,7 +15,7 @@ from typing import Any
 from sqlalchemy import text
 
 from app.play.client import PlayClient, create_participant
-from tests.conftest import LiveServer, start_server
+from tests.conftest import LiveServer, play_for, start_server
 
 
 def database(server: LiveServer) -> Any:
@@ -65,16 +65,6 @@ def events(server: LiveServer, episode_id: str) -> list[tuple[str, int]]:
             return [(row.kind, row.step) for row in rows]
     finally:
         engine.dispose()
-
-
-async def play_for(client: PlayClient, seconds: float) -> None:
-    keys = [["ArrowRight"], ["ArrowDown"], ["ArrowLeft"], []]
-    deadline = time.monotonic() + seconds
-    turn = 0
-    while time.monotonic() < deadline:
-        await client.send_input(keys[turn % len(keys)])
-        turn += 1
-        await asyncio.sleep(0.1)
 
 
 def test_sigkill_mid_episode_keeps_every_step_older_than_a_second(

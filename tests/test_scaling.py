@@ -36,6 +36,7 @@ from tests.conftest import (
     create_postgres_database,
     drop_postgres_database,
     free_port,
+    play_for,
 )
 
 START_TIMEOUT_S = 120.0
@@ -183,16 +184,6 @@ def tier(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Tier]:
                 process.wait()
         engine.dispose()
         drop_postgres_database(database_url)
-
-
-async def play_for(client: PlayClient, seconds: float) -> None:
-    keys = [["ArrowRight"], ["ArrowDown"], ["ArrowLeft"], []]
-    deadline = time.monotonic() + seconds
-    turn = 0
-    while time.monotonic() < deadline:
-        await client.send_input(keys[turn % len(keys)])
-        turn += 1
-        await asyncio.sleep(0.1)
 
 
 async def resume_with_retries(client: PlayClient, episode_id: str) -> dict[str, Any]:
