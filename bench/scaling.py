@@ -35,7 +35,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,8 +42,8 @@ import httpx
 import numpy as np
 import psutil
 from sqlalchemy import create_engine, text
-from sqlalchemy.engine import make_url
 
+from bench.databases import create_postgres_database, drop_postgres_database
 from bench.stream import ClientResult, free_port, play_one
 
 MAX_PLAYERS = 128
@@ -81,22 +80,6 @@ class RunResult:
     load_average: float
     steps_lost: int
     clients_failed: int
-
-
-def create_database(admin_url: str) -> str:
-    name = f"bench_scaling_{uuid.uuid4().hex[:10]}"
-    engine = create_engine(admin_url, isolation_level="AUTOCOMMIT")
-    with engine.connect() as connection:
-        connection.execute(text(f'CREATE DATABASE "{name}"'))
-    engine.dispose()
-    return make_url(admin_url).set(database=name).render_as_string(hide_password=False)
-
-
-def drop_database(admin_url: str, url: str) -> None:
-    engine = create_engine(admin_url, isolation_level="AUTOCOMMIT")
-    with engine.connect() as connection:
-        connection.execute(text(f'DROP DATABASE IF EXISTS "{make_url(url).database}" WITH (FORCE)'))
-    engine.dispose()
 
 
 def start_tier(processes: int, database_url: str, data_dir: Path) -> Tier:
@@ -337,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmp:
         try:
             for processes in args.processes:
-                databases.append(create_database(args.postgres_url))
+                databases.append(create_postgres_database(args.postgres_url, "bench_scaling_"))
                 data_dir = Path(tmp) / f"processes-{processes}"
                 data_dir.mkdir()
                 tiers.append(start_tier(processes, databases[-1], data_dir))
@@ -352,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
             for tier in tiers:
                 stop_tier(tier)
             for database_url in databases:
-                drop_database(args.postgres_url, database_url)
+                drop_postgres_database(args.postgres_url, database_url)
     return 0
 
 

@@ -43,7 +43,6 @@ import signal
 import subprocess
 import tempfile
 import time
-import uuid
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -51,12 +50,12 @@ from typing import Any
 import httpx
 import numpy as np
 import psutil
-from sqlalchemy import create_engine, func, select, text
-from sqlalchemy.engine import make_url
+from sqlalchemy import create_engine, func, select
 
 from app.db import make_session_factory, migrate
 from app.models import Clip, Episode, EpisodeStatus, Label, Policy, Role, Study
 from app.web.security import create_user
+from bench.databases import create_postgres_database, drop_postgres_database
 from bench.doc_sections import replace_section
 from bench.web_server import start_web_server
 
@@ -76,21 +75,12 @@ SLUG = "bench-study"
 def database(backend: str, data_dir: Path) -> str:
     if backend == "sqlite":
         return f"sqlite:///{data_dir / 'humanlike.db'}"
-    name = f"humanlike_bench_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(POSTGRES_ADMIN, isolation_level="AUTOCOMMIT")
-    with admin.connect() as connection:
-        connection.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
-    return make_url(POSTGRES_ADMIN).set(database=name).render_as_string(hide_password=False)
+    return create_postgres_database(POSTGRES_ADMIN, "humanlike_bench_")
 
 
 def drop_database(url: str) -> None:
-    if not url.startswith("postgresql"):
-        return
-    admin = create_engine(POSTGRES_ADMIN, isolation_level="AUTOCOMMIT")
-    with admin.connect() as connection:
-        connection.execute(text(f'DROP DATABASE IF EXISTS "{make_url(url).database}" WITH (FORCE)'))
-    admin.dispose()
+    if url.startswith("postgresql"):
+        drop_postgres_database(POSTGRES_ADMIN, url)
 
 
 def open_study(base_url: str, url: str, data_dir: Path, participants: int, clip_kib: int) -> None:
