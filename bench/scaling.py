@@ -59,6 +59,7 @@ class Tier:
     processes: int
     base_url: str
     supervisor: subprocess.Popen[bytes]
+    log: Path
     web_pids: list[int]
     proxy_pids: list[int]
     """nginx's master and its worker (the worker does the proxying)."""
@@ -76,6 +77,8 @@ class RunResult:
     cpu_ms_per_frame: float
     proxy_ms_per_frame: float
     web_cpu_cores: float
+    client_cpu_cores: float
+    """The load generator's own CPU: on this machine it shares the two cores with the tier."""
     players_per_process: list[int]
     load_average: float
     steps_lost: int
@@ -109,13 +112,13 @@ def start_tier(processes: int, database_url: str, data_dir: Path) -> Tier:
         ports = [int(p) for _, _, p in WEB_LINE.findall(printed)] or [port]
         if all(_healthy(f"http://127.0.0.1:{p}") for p in ports) and _healthy(base_url):
             if processes == 1:
-                return Tier(1, base_url, supervisor, [supervisor.pid], [], database_url)
+                return Tier(1, base_url, supervisor, output, [supervisor.pid], [], database_url)
             proxy = PROXY_LINE.search(printed)
             assert proxy is not None
             master = psutil.Process(int(proxy.group(1)))
             proxy_pids = [master.pid, *(child.pid for child in master.children())]
             pids = [int(pid) for _, pid, _ in WEB_LINE.findall(printed)]
-            return Tier(processes, base_url, supervisor, pids, proxy_pids, database_url)
+            return Tier(processes, base_url, supervisor, output, pids, proxy_pids, database_url)
         time.sleep(0.5)
     supervisor.kill()
     raise RuntimeError("the service did not start within 180 s")
@@ -129,11 +132,22 @@ def _healthy(base_url: str) -> bool:
 
 
 def stop_tier(tier: Tier) -> None:
+    """Stop the tier, and show on stderr what its processes and nginx logged as warnings or
+    errors (an uneven spread of players, say, is explained there: nginx marks a web process
+    down for `fail_timeout` after a failed connection and hashes its players elsewhere)."""
     tier.supervisor.send_signal(signal.SIGTERM)
     try:
         tier.supervisor.wait(timeout=30)
     except subprocess.TimeoutExpired:
         tier.supervisor.kill()
+    logged = tier.log.read_text(errors="replace").splitlines()
+    notable = [line for line in logged if re.search(r"\[(warn|error|crit)\]|ERROR|WARNING", line)]
+    print(
+        f"<!-- {tier.processes} web processes logged {len(notable)} warnings or errors -->",
+        file=sys.stderr,
+    )
+    for line in notable[:40]:
+        print(f"<!--   {line[:300]} -->", file=sys.stderr)
 
 
 def client_process(
@@ -196,6 +210,7 @@ def run_once(tier: Tier, players: int, seconds: float, client_processes: int) ->
         cpu_ms_per_frame=1000 * (web_cpu + proxy_cpu) / frames,
         proxy_ms_per_frame=1000 * proxy_cpu / frames,
         web_cpu_cores=web_cpu / wall,
+        client_cpu_cores=sum(cpu for _, _, cpu in outcomes) / wall,
         players_per_process=per_process,
         load_average=load_average,
         steps_lost=lost,
@@ -278,6 +293,7 @@ def row(run: RunResult) -> str:
         f"| {run.processes} | {run.players} | {run.fps_median:.1f} | {run.fps_min:.1f} "
         f"| {run.latency_p50_ms:.1f} | {run.latency_p99_ms:.1f} "
         f"| {run.cpu_ms_per_frame:.2f} | {proxy} | {run.web_cpu_cores:.2f} "
+        f"| {run.client_cpu_cores:.2f} "
         f"| {'/'.join(str(n) for n in run.players_per_process)} "
         f"| {run.load_average:.1f} | {run.steps_lost} | {run.clients_failed} |"
     )
@@ -311,10 +327,11 @@ def main(argv: list[str] | None = None) -> int:
 
     print(
         "| web processes | players | fps median | fps min | key-to-frame p50 ms | p99 ms "
-        "| CPU ms / frame (all) | proxy CPU ms / frame | web CPU (cores) | players per process "
+        "| CPU ms / frame (all) | proxy CPU ms / frame | web CPU (cores) | clients' CPU (cores) "
+        "| players per process "
         "| load average | steps lost | clients failed |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     tiers: list[Tier] = []
     databases: list[str] = []
     with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmp:

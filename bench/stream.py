@@ -95,6 +95,8 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
         "HUMANLIKE_DATA_DIR": str(data_dir),
         "HUMANLIKE_DATABASE_URL": database_url,
         "HUMANLIKE_SECRET_KEY": "bench-only",
+        "HUMANLIKE_PARTICIPANTS_PER_WINDOW": "100000",
+        "HUMANLIKE_PLAY_MAX_GAMES": "1000",
         "SDL_VIDEODRIVER": "dummy",
         "SDL_AUDIODRIVER": "dummy",
     }
