@@ -66,4 +66,4 @@ format: $(VENV)/.installed-dev
 # part of `make test` or .ci/run: it takes tens of minutes. `make mutate MUTATE_GROUPS=auth` runs
 # some groups of pyproject.toml's [tool.humanlike.mutation]; the summary: build/mutation/summary.md.
 mutate: $(VENV)/.installed-dev
-	nice -n 10 $(BIN)/python tools/mutate.py $(MUTATE_GROUPS)
+	nice -n 10 $(BIN)/python tools/mutate.py $(MUTATE_ARGS) $(MUTATE_GROUPS)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -82,10 +83,14 @@ timeout = 300
 
 
 def run_group(
-    name: str, group: dict[str, list[str]], fresh: bool, only: list[str]
+    name: str, group: dict[str, list[str]], fresh: bool, only: list[str], sqlite_only: bool
 ) -> dict[str, object]:
-    """Run the group's mutants (`only` those, when given) and count the whole group's results."""
+    """Run the group's mutants (`only` those, when given) and count the whole group's results.
+    With `sqlite_only` the database tests run on SQLite alone (`HUMANLIKE_TEST_POSTGRES=skip`),
+    which halves a database group's time; a mutant that only PostgreSQL would notice then
+    survives, so the results say which way they were made."""
     scratch = prepare(name, group, fresh)
+    env = {**os.environ, **({"HUMANLIKE_TEST_POSTGRES": "skip"} if sqlite_only else {})}
     started = time.monotonic()
     log_path = scratch / "mutmut.log"
     with log_path.open("w") as log_file:
@@ -94,6 +99,7 @@ def run_group(
             cwd=scratch,
             stdout=log_file,
             stderr=subprocess.STDOUT,
+            env=env,
             check=False,
         )
     seconds = time.monotonic() - started
@@ -122,6 +128,7 @@ def run_group(
         "seconds": round(seconds),
         "counts": counts,
         "survivors": sorted(f"{m}: {s}" for m, s in statuses.items() if s not in CAUGHT),
+        "databases": "sqlite" if sqlite_only else "sqlite and postgresql",
     }
 
 
@@ -138,6 +145,11 @@ def main() -> None:
         metavar="NAME",
         help="run only these mutants (names or globs: the survivors, after adding tests)",
     )
+    parser.add_argument(
+        "--sqlite-only",
+        action="store_true",
+        help="run the database tests on SQLite only (about half the time of a database group)",
+    )
     arguments = parser.parse_args()
     names = arguments.groups
     configured = groups()
@@ -147,7 +159,9 @@ def main() -> None:
     BUILD.mkdir(parents=True, exist_ok=True)
     for name in names or list(configured):
         print(f"mutating {name} ...", flush=True)
-        result = run_group(name, configured[name], arguments.fresh, arguments.mutants)
+        result = run_group(
+            name, configured[name], arguments.fresh, arguments.mutants, arguments.sqlite_only
+        )
         (BUILD / name / "result.json").write_text(json.dumps(result, indent=1))
         print(summary_line(result), flush=True)
         write_summary(configured)
@@ -162,7 +176,11 @@ def summary_line(result: dict[str, Any]) -> str:
     timeouts = counts.get("timeout", 0)
     survivors = len(result["survivors"])
     name = result["group"]
-    return f"| {name} | {caught} / {total} | {ratio} | {timeouts} | {survivors} | {minutes} |"
+    databases = result.get("databases", "sqlite and postgresql")
+    return (
+        f"| {name} | {caught} / {total} | {ratio} | {timeouts} | {survivors} | {minutes} "
+        f"| {databases} |"
+    )
 
 
 def write_summary(configured: dict[str, dict[str, list[str]]]) -> None:
@@ -174,8 +192,8 @@ def write_summary(configured: dict[str, dict[str, list[str]]]) -> None:
         if (path := BUILD / name / "result.json").is_file()
     ]
     lines = [
-        "| group | caught / total | ratio | timeouts | survivors | minutes |",
-        "|---|---|---|---|---|---|",
+        "| group | caught / total | ratio | timeouts | survivors | minutes | databases |",
+        "|---|---|---|---|---|---|---|",
         *(summary_line(result) for result in results),
         "",
     ]
