@@ -104,15 +104,23 @@ def get_clip(
     settings: SettingsDep,
     user: OptionalUser,
 ) -> Response:
+    return serve_clip(token, request, session, settings.artifacts_dir, user is not None)
+
+
+def serve_clip(
+    token: str, request: Request, session: Session, artifacts_dir: Path, staff: bool
+) -> Response:
+    """The clip route's whole answer: who may fetch the clip, and which bytes. (Kept apart from
+    the decorated route so that mutation testing, which skips decorated functions, reaches it.)"""
     if TOKEN_PATTERN.fullmatch(token) is None:
         raise _not_found()
     clip = session.scalar(select(Clip).where(Clip.token == token))
     if clip is None:
         raise _not_found()
-    allowed = user is not None or any(check(request, session, clip) for check in _ACCESS_CHECKS)
+    allowed = staff or any(check(request, session, clip) for check in _ACCESS_CHECKS)
     if not allowed:
         raise _not_found()
-    path = settings.artifacts_dir / clip.path
+    path = artifacts_dir / clip.path
     if not path.is_file():
         raise _not_found()
     size = path.stat().st_size
