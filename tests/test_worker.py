@@ -1,8 +1,11 @@
 """The job queue: validated enqueueing, atomic claims, heartbeats, stale-job recovery,
 cancellation, failures, and a real worker process stopping cleanly on SIGTERM."""
 
+import logging
 import os
+import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -27,7 +30,7 @@ from app.jobs.kinds import (
     run_noop,
 )
 from app.jobs.queue import KINDS, enqueue
-from app.jobs.worker import Worker, append_log, release_jobs_of
+from app.jobs.worker import Worker, _Heartbeat, append_log, default_worker_id, release_jobs_of
 from app.models import Job, JobStatus, utcnow
 from app.settings import Settings
 from tests.conftest import PROJECT_ROOT
@@ -555,3 +558,94 @@ def test_the_stale_sweep_leaves_live_and_finished_jobs_on_their_last_attempt_alo
     assert Worker(fast_settings, sessions).requeue_stale() == 0
     assert job(sessions, live).status == JobStatus.RUNNING
     assert job(sessions, finished).status == JobStatus.SUCCEEDED
+
+
+def test_a_database_outage_is_retried_one_poll_apart_not_in_a_busy_loop(
+    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    worker = Worker(fast_settings, sessions)
+    worker.stopping = CountingEvent()
+
+    def database_down() -> None:
+        raise OperationalError("SELECT 1", {}, Exception("connection refused"))
+
+    monkeypatch.setattr(worker, "run_once", database_down)
+    loop = threading.Thread(target=worker.run_forever, daemon=True)
+    loop.start()
+    try:
+        loop.join(WAIT_S)
+        assert not loop.is_alive(), "the loop never waited between attempts"
+    finally:
+        worker.stopping.set()
+    assert worker.stopping.waits == [fast_settings.worker_poll_s] * 3
+
+
+def test_the_heartbeat_is_a_daemon_thread_named_after_its_job(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    # A non-daemon heartbeat would keep a worker process alive after its main thread returned.
+    heartbeat = _Heartbeat(Worker(fast_settings, sessions), 7)
+    assert heartbeat.daemon is True
+    assert heartbeat.name == "heartbeat-7"
+
+
+def test_the_heartbeat_hands_over_lines_verbatim_and_no_progress_until_one_is_reported(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    heartbeat = _Heartbeat(Worker(fast_settings, sessions), 7)
+    assert heartbeat.take() == (None, "")
+    heartbeat.log("\n  indented, trailing spaces  \n")
+    heartbeat.log("ends in X\n")
+    heartbeat.log("no newline")
+    assert heartbeat.take() == (None, "\n  indented, trailing spaces  \nends in X\nno newline\n")
+    heartbeat.report_progress({"step": 3})
+    assert heartbeat.take() == ({"step": 3}, "")
+    assert heartbeat.take() == (None, "")
+
+
+def test_a_beat_on_a_job_with_an_empty_log_stores_exactly_its_lines(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    job_id = add_job(sessions, "noop")
+    worker = Worker(fast_settings, sessions, worker_id="alive")
+    assert worker.claim(job_id) == job_id
+    with sessions() as session:
+        session.execute(update(Job).where(Job.id == job_id).values(log="", progress=None))
+        session.commit()
+    heartbeat = _Heartbeat(worker, job_id)
+    heartbeat.log("first")
+    heartbeat.beat()
+    stored = job(sessions, job_id)
+    assert (stored.log, stored.progress) == ("first\n", None)
+    assert not heartbeat.lost.is_set()
+
+
+def test_recovered_jobs_are_logged_when_any_was_requeued_or_failed(
+    sessions: sessionmaker[Session], fast_settings: Settings, caplog: pytest.LogCaptureFixture
+) -> None:
+    requeued, failed = add_job(sessions, "noop"), add_job(sessions, "noop")
+    dead = Worker(fast_settings, sessions, worker_id="dead")
+    assert dead.claim(requeued) == requeued
+    with caplog.at_level(logging.WARNING, logger="app.jobs.worker"):
+        assert release_jobs_of(sessions, "dead") == (1, 0)
+    assert "1 of its jobs requeued, 0 failed" in caplog.text
+    caplog.clear()
+    assert dead.claim(failed) == failed
+    long_ago = utcnow() - timedelta(seconds=60)
+    with sessions() as session:
+        session.execute(
+            update(Job)
+            .where(Job.id == failed)
+            .values(attempts=3, max_attempts=3, heartbeat_at=long_ago)
+        )
+        session.commit()
+    with caplog.at_level(logging.WARNING, logger="app.jobs.worker"):
+        assert Worker(fast_settings, sessions).requeue_stale() == 1
+    assert "stale jobs: 0 requeued, 1 failed" in caplog.text
+
+
+def test_a_worker_id_names_the_host_the_process_and_six_random_hex_digits() -> None:
+    first, second = default_worker_id(), default_worker_id()
+    pattern = rf"{re.escape(socket.gethostname())}:{os.getpid()}:[0-9a-f]{{6}}"
+    assert re.fullmatch(pattern, first), first
+    assert first != second
