@@ -83,7 +83,12 @@ timeout = 300
 
 
 def run_group(
-    name: str, group: dict[str, list[str]], fresh: bool, only: list[str], sqlite_only: bool
+    name: str,
+    group: dict[str, list[str]],
+    fresh: bool,
+    only: list[str],
+    sqlite_only: bool,
+    children: int,
 ) -> dict[str, object]:
     """Run the group's mutants (`only` those, when given) and count the whole group's results.
     With `sqlite_only` the database tests run on SQLite alone (`HUMANLIKE_TEST_POSTGRES=skip`),
@@ -95,7 +100,13 @@ def run_group(
     log_path = scratch / "mutmut.log"
     with log_path.open("w") as log_file:
         subprocess.run(
-            [str(MUTMUT), "run", *(only or group.get("mutants", []))],
+            [
+                str(MUTMUT),
+                "run",
+                "--max-children",
+                str(children),
+                *(only or group.get("mutants", [])),
+            ],
             cwd=scratch,
             stdout=log_file,
             stderr=subprocess.STDOUT,
@@ -150,6 +161,13 @@ def main() -> None:
         action="store_true",
         help="run the database tests on SQLite only (about half the time of a database group)",
     )
+    parser.add_argument(
+        "--max-children",
+        type=int,
+        default=2 * (os.cpu_count() or 1),
+        help="mutants tested at once (default: twice the cores: the worker and session tests "
+        "spend much of their time waiting on timers, not computing)",
+    )
     arguments = parser.parse_args()
     names = arguments.groups
     configured = groups()
@@ -160,7 +178,12 @@ def main() -> None:
     for name in names or list(configured):
         print(f"mutating {name} ...", flush=True)
         result = run_group(
-            name, configured[name], arguments.fresh, arguments.mutants, arguments.sqlite_only
+            name,
+            configured[name],
+            arguments.fresh,
+            arguments.mutants,
+            arguments.sqlite_only,
+            arguments.max_children,
         )
         (BUILD / name / "result.json").write_text(json.dumps(result, indent=1))
         print(summary_line(result), flush=True)
