@@ -220,8 +220,9 @@ def test_a_failing_job_records_its_error_and_the_worker_carries_on(
 
 
 def test_a_worker_that_lost_its_job_stops_it_and_does_not_overwrite_the_outcome(
-    sessions: sessionmaker[Session], fast_settings: Settings
+    sessions: sessionmaker[Session], fast_settings: Settings, caplog: pytest.LogCaptureFixture
 ) -> None:
+    caplog.set_level(logging.WARNING, logger="app.jobs.worker")
     job_id = add_job(sessions, "sleep", seconds=30, step_s=0.02)
     slow = Worker(fast_settings, sessions, worker_id="slow")
     runner = threading.Thread(target=slow.run_once)
@@ -248,6 +249,7 @@ def test_a_worker_that_lost_its_job_stops_it_and_does_not_overwrite_the_outcome(
     assert after.progress == {"by": "successor"}
     assert (after.finished_at, after.result, after.error) == (None, None, None)
     assert after.log == taken_over.log
+    assert f"job {job_id} was taken from this worker; its outcome is dropped" in caplog.text
 
 
 def start_worker_process(settings: Settings) -> subprocess.Popen[bytes]:
@@ -649,3 +651,95 @@ def test_a_worker_id_names_the_host_the_process_and_six_random_hex_digits() -> N
     pattern = rf"{re.escape(socket.gethostname())}:{os.getpid()}:[0-9a-f]{{6}}"
     assert re.fullmatch(pattern, first), first
     assert first != second
+
+
+def report_context(context: JobContext, params: NoopParams) -> dict[str, Any]:
+    with context.session_factory() as session:
+        kind = session.get_one(Job, context.job_id).kind
+    return {
+        "job_id": context.job_id,
+        "demo_episode_ids": context.demo_episode_ids,
+        "data_dir": str(context.settings.data_dir),
+        "kind_read_through_its_sessions": kind,
+    }
+
+
+def test_a_job_runs_with_its_own_id_demos_settings_and_database(
+    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(
+        KINDS, "report_context", JobKind("report_context", NoopParams, report_context)
+    )
+    add_job(sessions, "noop")
+    job_id = add_job(sessions, "report_context")
+    with sessions() as session:
+        session.execute(update(Job).where(Job.id == job_id).values(demo_episode_ids=["d1", "d2"]))
+        session.commit()
+    worker = Worker(fast_settings, sessions)
+    assert worker.claim(job_id) == job_id
+    assert worker.execute(job_id) == JobStatus.SUCCEEDED
+    assert job(sessions, job_id).result == {
+        "job_id": job_id,
+        "demo_episode_ids": ["d1", "d2"],
+        "data_dir": str(fast_settings.data_dir),
+        "kind_read_through_its_sessions": "report_context",
+    }
+
+
+def test_a_stopping_worker_hands_its_job_back_without_spending_an_attempt(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    job_id = add_job(sessions, "sleep", seconds=30, step_s=0.02)
+    worker = Worker(fast_settings, sessions, worker_id="stopping")
+    assert worker.claim(job_id) == job_id
+    outcome: list[JobStatus] = []
+    runner = threading.Thread(target=lambda: outcome.append(worker.execute(job_id)))
+    runner.start()
+    wait_for(lambda: job(sessions, job_id).progress.get("elapsed_s", 0) > 0, "the job to run")
+    worker.stopping.set()
+    runner.join(WAIT_S)
+    assert outcome == [JobStatus.QUEUED]
+    handed_back = job(sessions, job_id)
+    assert (handed_back.status, handed_back.claimed_by, handed_back.attempts) == (
+        JobStatus.QUEUED,
+        None,
+        0,
+    )
+    assert handed_back.finished_at is None
+    assert handed_back.log.splitlines()[-1].endswith(" stopped; back in the queue")
+
+
+def test_a_cancelled_job_says_so_last_in_its_log(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    job_id = add_job(sessions, "sleep", seconds=30, step_s=0.02)
+    worker = Worker(fast_settings, sessions)
+    assert worker.claim(job_id) == job_id
+    runner = threading.Thread(target=worker.execute, args=(job_id,))
+    runner.start()
+    wait_for(lambda: job(sessions, job_id).progress.get("elapsed_s", 0) > 0, "the job to run")
+    with sessions() as session:
+        session.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True))
+        session.commit()
+    runner.join(WAIT_S)
+    cancelled = job(sessions, job_id)
+    assert cancelled.status == JobStatus.CANCELLED
+    assert cancelled.log.splitlines()[-1].endswith(" cancelled")
+
+
+def test_a_job_that_ends_before_its_first_beat_logs_exactly_its_lines_and_is_stamped(
+    sessions: sessionmaker[Session], settings: Settings
+) -> None:
+    slow_beats = settings.model_copy(update={"worker_heartbeat_s": 60.0})
+    job_id = add_job(sessions, "noop")
+    worker = Worker(slow_beats, sessions, worker_id="quick")
+    assert worker.claim(job_id) == job_id
+    assert worker.execute(job_id) == JobStatus.SUCCEEDED
+    done = job(sessions, job_id)
+    stamp = r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ"
+    assert re.fullmatch(
+        rf"{stamp} noop job, attempt 1, on worker quick\n{stamp} succeeded\n", done.log
+    ), done.log
+    # The outcome is stamped as the job's last sign of life, after it finished.
+    assert done.heartbeat_at is not None and done.finished_at is not None
+    assert done.heartbeat_at >= done.finished_at

@@ -203,7 +203,7 @@ class Worker:
             session.commit()
         return job_id
 
-    def _finish(self, job_id: int, status: JobStatus, log_lines: str = "", **values: Any) -> bool:
+    def _finish(self, job_id: int, status: JobStatus, log_lines: str = "", **values: Any) -> None:
         with self.session_factory() as session:
             if log_lines:
                 current = session.scalar(select(Job.log).where(Job.id == job_id)) or ""
@@ -218,7 +218,6 @@ class Worker:
             session.commit()
         if not done:
             log.warning("job %s was taken from this worker; its outcome is dropped", job_id)
-        return bool(done)
 
     def configure_torch(self) -> None:
         """Torch's thread count for this worker's jobs (`HUMANLIKE_TORCH_THREADS`), set once."""
