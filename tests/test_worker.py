@@ -743,3 +743,49 @@ def test_a_job_that_ends_before_its_first_beat_logs_exactly_its_lines_and_is_sta
     # The outcome is stamped as the job's last sign of life, after it finished.
     assert done.heartbeat_at is not None and done.finished_at is not None
     assert done.heartbeat_at >= done.finished_at
+
+
+def test_the_log_cut_drops_a_leading_newline_and_never_empties_the_log() -> None:
+    # The kept part starts exactly at a line break: the break goes, the line stays.
+    kept = append_log("head\n", "b" * (LOG_LIMIT - 2) + "\n")
+    assert kept == "b" * (LOG_LIMIT - 2) + "\n"
+    # One line longer than the limit: its end is kept, not an empty log.
+    long_line = "x" * (LOG_LIMIT + 10) + "\n"
+    assert append_log("", long_line) == long_line[-LOG_LIMIT:]
+    # A break just before the last character: only what follows it is a whole line.
+    assert append_log("", "x" * LOG_LIMIT + "\ny") == "y"
+
+
+def test_a_worker_writes_only_to_its_own_running_job(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    first, second = add_job(sessions, "noop"), add_job(sessions, "noop")
+    worker = Worker(fast_settings, sessions, worker_id="owner")
+    assert (worker.claim(first), worker.claim(second)) == (first, second)
+    worker._finish(first, JobStatus.SUCCEEDED, finished_at=utcnow())
+    assert job(sessions, first).status == JobStatus.SUCCEEDED
+    assert job(sessions, second).status == JobStatus.RUNNING  # not every job it ever claimed
+    # A job that was failed behind the worker's back (claimed_by still names it) stays failed.
+    with sessions() as session:
+        session.execute(update(Job).where(Job.id == second).values(status=JobStatus.FAILED))
+        session.commit()
+    worker._finish(second, JobStatus.SUCCEEDED, finished_at=utcnow())
+    assert job(sessions, second).status == JobStatus.FAILED
+
+
+def test_a_claim_takes_the_oldest_by_creation_and_clears_an_earlier_error(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    newer, older = add_job(sessions, "noop"), add_job(sessions, "noop")
+    with sessions() as session:
+        session.execute(
+            update(Job)
+            .where(Job.id == older)
+            .values(created_at=utcnow() - timedelta(hours=1), error="the last attempt's error")
+        )
+        session.commit()
+    worker = Worker(fast_settings, sessions)
+    assert worker.claim() == older  # the lower id was created later
+    claimed = job(sessions, older)
+    assert (claimed.status, claimed.error, claimed.attempts) == (JobStatus.RUNNING, None, 1)
+    assert worker.claim() == newer
