@@ -762,14 +762,14 @@ def test_a_worker_writes_only_to_its_own_running_job(
     first, second = add_job(sessions, "noop"), add_job(sessions, "noop")
     worker = Worker(fast_settings, sessions, worker_id="owner")
     assert (worker.claim(first), worker.claim(second)) == (first, second)
-    worker._finish(first, JobStatus.SUCCEEDED, finished_at=utcnow())
+    worker._finish(first, JobStatus.SUCCEEDED, "", finished_at=utcnow())
     assert job(sessions, first).status == JobStatus.SUCCEEDED
     assert job(sessions, second).status == JobStatus.RUNNING  # not every job it ever claimed
     # A job that was failed behind the worker's back (claimed_by still names it) stays failed.
     with sessions() as session:
         session.execute(update(Job).where(Job.id == second).values(status=JobStatus.FAILED))
         session.commit()
-    worker._finish(second, JobStatus.SUCCEEDED, finished_at=utcnow())
+    worker._finish(second, JobStatus.SUCCEEDED, "", finished_at=utcnow())
     assert job(sessions, second).status == JobStatus.FAILED
 
 
@@ -789,3 +789,33 @@ def test_a_claim_takes_the_oldest_by_creation_and_clears_an_earlier_error(
     claimed = job(sessions, older)
     assert (claimed.status, claimed.error, claimed.attempts) == (JobStatus.RUNNING, None, 1)
     assert worker.claim() == newer
+
+
+KEPT_CONTEXTS: list[JobContext] = []
+
+
+def keep_context(context: JobContext, params: NoopParams) -> dict[str, Any]:
+    KEPT_CONTEXTS.append(context)
+    return {}
+
+
+def test_a_line_logged_after_its_job_ended_goes_nowhere(
+    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(KINDS, "keep_context", JobKind("keep_context", NoopParams, keep_context))
+    job_id = add_job(sessions, "keep_context")
+    worker = Worker(fast_settings, sessions)
+    assert worker.claim(job_id) == job_id
+    assert worker.execute(job_id) == JobStatus.SUCCEEDED
+    KEPT_CONTEXTS.pop().log("a thread of the job, still running after it ended")
+    assert "still running" not in job(sessions, job_id).log
+
+
+def test_a_failed_jobs_log_ends_with_its_traceback_and_one_newline(
+    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(KINDS, "explode", JobKind("explode", ExplodeParams, explode))
+    job_id = add_job(sessions, "explode", message="the reactor melted")
+    assert Worker(fast_settings, sessions).run_once() == JobStatus.FAILED
+    log_text = job(sessions, job_id).log
+    assert log_text.endswith("ValueError: the reactor melted\n"), log_text[-200:]

@@ -203,7 +203,7 @@ class Worker:
             session.commit()
         return job_id
 
-    def _finish(self, job_id: int, status: JobStatus, log_lines: str = "", **values: Any) -> None:
+    def _finish(self, job_id: int, status: JobStatus, log_lines: str, **values: Any) -> None:
         with self.session_factory() as session:
             if log_lines:
                 current = session.scalar(select(Job.log).where(Job.id == job_id)) or ""
