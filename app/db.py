@@ -24,8 +24,8 @@ from typing import Any, cast
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, event, text
-from sqlalchemy.engine import URL, make_url
+from sqlalchemy import Engine, Result, create_engine, event, text
+from sqlalchemy.engine import URL, CursorResult, make_url
 from sqlalchemy.engine.default import DefaultDialect
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import QueuePool
@@ -162,3 +162,9 @@ def migrate(url: str, revision: str = "head") -> None:
 
 def downgrade(url: str, revision: str = "base") -> None:
     command.downgrade(alembic_config(url), revision)
+
+
+def updated_rows(result: Result[*tuple[Any, ...]]) -> int:
+    """The rows an UPDATE or DELETE statement matched: a DML statement's result is a
+    `CursorResult`, though `Session.execute` is typed as returning a plain `Result`."""
+    return cast(CursorResult[*tuple[Any, ...]], result).rowcount

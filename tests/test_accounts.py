@@ -4,6 +4,7 @@ and the login throttle's limits. In-process, on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from datetime import timedelta
 
@@ -187,6 +188,9 @@ def test_a_generated_password_is_long_enough_and_fresh_each_time(session: Sessio
     passwords = {generate_password() for _ in range(20)}
     assert len(passwords) == 20
     assert min(len(password) for password in passwords) >= MIN_PASSWORD_LENGTH
+    # 12 random bytes, URL-safe: 96 bits in 16 characters one can type.
+    assert {len(password) for password in passwords} == {16}
+    assert all(re.fullmatch(r"[A-Za-z0-9_-]{16}", password) for password in passwords)
     create_user(session, "new@example.org", passwords.pop(), Role.EXPERIMENTER)
 
 

@@ -9,7 +9,8 @@ a new private route is checked the day it is added. For each route without `PUBL
 """
 
 import re
-from typing import Any
+from collections.abc import MutableMapping
+from typing import Annotated, Any
 
 import pytest
 from fastapi import APIRouter, Depends, FastAPI, WebSocket
@@ -151,3 +152,54 @@ def test_the_walk_catches_an_unprotected_route_and_a_role_hole(
     assert not any("/logged-in-only" in problem for problem in problems)
     assert not any("admin got" in problem for problem in problems)
     assert len(problems) == 4, problems
+
+
+async def _nothing_received() -> MutableMapping[str, Any]:
+    return {"type": "websocket.disconnect"}
+
+
+async def _ignore_sent(message: MutableMapping[str, Any]) -> None:
+    return None
+
+
+def test_a_wrong_role_is_refused_with_403_over_http_and_1008_over_a_socket() -> None:
+    from starlette.exceptions import WebSocketException
+    from starlette.requests import Request
+
+    from app.web.errors import ApiError
+
+    admins_only = RoleRequirement(Role.ADMIN)
+    experimenter = User(email="e@example.org", role=Role.EXPERIMENTER)
+    request = Request({"type": "http", "method": "GET", "path": "/", "headers": []})
+    with pytest.raises(ApiError) as http_refusal:
+        admins_only(request, experimenter)
+    assert (http_refusal.value.status_code, http_refusal.value.code) == (403, "forbidden")
+    assert http_refusal.value.detail == "this needs the role admin"
+    socket = WebSocket(
+        {"type": "websocket", "path": "/ws", "headers": []}, _nothing_received, _ignore_sent
+    )
+    with pytest.raises(WebSocketException) as socket_refusal:
+        admins_only(socket, experimenter)
+    assert (socket_refusal.value.code, socket_refusal.value.reason) == (1008, "forbidden")
+    admin = User(email="a@example.org", role=Role.ADMIN)
+    assert admins_only(socket, admin) is admin
+    assert RoleRequirement(Role.EXPERIMENTER, Role.ADMIN).describe() == "admin or experimenter"
+
+
+def test_a_routes_roles_are_the_intersection_of_its_requirements() -> None:
+    staff = APIRouter(dependencies=[Depends(RoleRequirement(Role.ADMIN, Role.EXPERIMENTER))])
+
+    @staff.get("/both")
+    def both(user: Annotated[User, Depends(RoleRequirement(Role.ADMIN))]) -> None:
+        return None
+
+    @staff.get("/staff")
+    def staff_only() -> None:
+        return None
+
+    app = FastAPI()
+    app.include_router(staff)
+    by_path = {route.path: route for route in iter_routes(app)}
+    assert route_roles(by_path["/both"]) == {Role.ADMIN}
+    assert route_roles(by_path["/staff"]) == {Role.ADMIN, Role.EXPERIMENTER}
+    assert route_roles(Mount("/files", app=FastAPI())) is None  # no dependencies to read

@@ -40,24 +40,19 @@ import uuid
 from collections.abc import Callable
 from datetime import timedelta
 from types import FrameType
-from typing import Any, cast
+from typing import Any
 
-from sqlalchemy import CursorResult, Result, and_, select, update
+from sqlalchemy import and_, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.db import updated_rows
 from app.jobs.kinds import LOG_LIMIT, JobContext, JobParamsError, JobStopped
 from app.jobs.queue import get_kind
 from app.models import Job, JobStatus, utcnow
 from app.settings import Settings
 
 log = logging.getLogger(__name__)
-
-
-def _rowcount(result: Result[*tuple[Any, ...]]) -> int:
-    """The rows an UPDATE matched: a DML statement's result is a `CursorResult`, though
-    `Session.execute` is typed as returning a plain `Result`."""
-    return cast(CursorResult[*tuple[Any, ...]], result).rowcount
 
 
 def default_worker_id() -> str:
@@ -115,7 +110,7 @@ class _Heartbeat(threading.Thread):
                 current = session.scalar(select(Job.log).where(Job.id == self.job_id)) or ""
                 values["log"] = append_log(current, lines)
             owned = self.worker._owned(Job.id == self.job_id)
-            claimed = _rowcount(session.execute(update(Job).where(owned).values(**values)))
+            claimed = updated_rows(session.execute(update(Job).where(owned).values(**values)))
             cancel = session.scalar(select(Job.cancel_requested).where(Job.id == self.job_id))
             session.commit()
         if not claimed:
@@ -152,7 +147,7 @@ class Worker:
         cutoff = utcnow() - timedelta(seconds=self.settings.worker_stale_s)
         stale = (Job.status == JobStatus.RUNNING) & (Job.heartbeat_at < cutoff)
         with self.session_factory() as session:
-            failed = _rowcount(
+            failed = updated_rows(
                 session.execute(
                     update(Job)
                     .where(stale, Job.attempts >= Job.max_attempts)
@@ -163,7 +158,7 @@ class Worker:
                     )
                 )
             )
-            requeued = _rowcount(
+            requeued = updated_rows(
                 session.execute(
                     update(Job).where(stale).values(status=JobStatus.QUEUED, claimed_by=None)
                 )
@@ -208,7 +203,7 @@ class Worker:
             if log_lines:
                 current = session.scalar(select(Job.log).where(Job.id == job_id)) or ""
                 values["log"] = append_log(current, log_lines)
-            done = _rowcount(
+            done = updated_rows(
                 session.execute(
                     update(Job)
                     .where(self._owned(Job.id == job_id))
@@ -336,7 +331,7 @@ def release_jobs_of(session_factory: sessionmaker[Session], worker_id: str) -> t
     crashes its worker every time ends there). Returns (requeued, failed)."""
     mine = (Job.status == JobStatus.RUNNING) & (Job.claimed_by == worker_id)
     with session_factory() as session:
-        failed = _rowcount(
+        failed = updated_rows(
             session.execute(
                 update(Job)
                 .where(mine, Job.attempts >= Job.max_attempts)
@@ -347,7 +342,7 @@ def release_jobs_of(session_factory: sessionmaker[Session], worker_id: str) -> t
                 )
             )
         )
-        requeued = _rowcount(
+        requeued = updated_rows(
             session.execute(
                 update(Job).where(mine).values(status=JobStatus.QUEUED, claimed_by=None)
             )

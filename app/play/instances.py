@@ -24,12 +24,12 @@ import threading
 from collections.abc import Callable, Iterable
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Any, cast
 
-from sqlalchemy import CursorResult, Result, delete, select, update
+from sqlalchemy import delete, select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.db import updated_rows
 from app.models import ServerInstance
 
 log = logging.getLogger(__name__)
@@ -38,11 +38,6 @@ HEARTBEAT_EVERY_S = 1.0
 STALE_AFTER_S = 5.0
 """A heartbeat older than this marks its process dead (on another host, the only sign)."""
 SWEEP_EVERY_S = 10.0
-
-
-def updated_rows(result: Result[*tuple[Any, ...]]) -> int:
-    """The rows an UPDATE or DELETE statement matched."""
-    return cast(CursorResult[*tuple[Any, ...]], result).rowcount
 
 
 def this_host() -> str:

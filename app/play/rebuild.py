@@ -28,10 +28,11 @@ import numpy as np
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.db import updated_rows
 from app.models import Episode, EpisodeEvent, EpisodeSource, EpisodeStatus, Step
 from app.play import protocol
 from app.play.episode import EpisodeHistory
-from app.play.instances import STALE_AFTER_S, instance_is_alive, updated_rows
+from app.play.instances import STALE_AFTER_S, instance_is_alive
 from app.play.session import MAX_TICKS_BEHIND
 from games import GameSpec
 

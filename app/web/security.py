@@ -33,6 +33,7 @@ from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
+from app.db import updated_rows
 from app.models import LoginSession, Role, User, utcnow
 
 MIN_PASSWORD_LENGTH = 8
@@ -171,8 +172,7 @@ def end_logins(
         query = query.where(LoginSession.user_id == user_id)
     else:
         raise ValueError("end_logins needs a user_id or a token")
-    result = session.execute(query.values(ended_at=utcnow(), ended_by=reason))
-    return int(getattr(result, "rowcount", 0) or 0)
+    return updated_rows(session.execute(query.values(ended_at=utcnow(), ended_by=reason)))
 
 
 def set_password(session: Session, user: User, password: str) -> None:
