@@ -195,6 +195,46 @@ def test_a_logged_in_session_refuses_a_wrong_or_foreign_csrf_token(
     assert "wrong@example.org" in client.get("/admin/users").text
 
 
+def test_a_csrf_token_sent_as_a_file_is_refused_not_an_error(
+    client: TestClient, admin_user: Account, login: Login
+) -> None:
+    login(client, admin_user)
+    token = client.headers.pop("X-CSRF-Token")
+    form = {"email": "file@example.org", "role": "experimenter", "password": "a long password"}
+    response = client.post(
+        "/admin/users", data=form, files={"csrf_token": ("token.txt", token.encode(), "text/plain")}
+    )
+    assert response.status_code == 403, response.text
+    assert response.json()["error"]["code"] == "csrf_failed"
+    assert "file@example.org" not in client.get("/admin/users").text
+
+
+def test_a_stranger_is_refused_401_not_authenticated_over_http_and_1008_over_a_socket() -> None:
+    from starlette.exceptions import WebSocketException
+    from starlette.requests import Request
+    from starlette.websockets import WebSocket
+
+    from app.web.deps import get_current_user
+    from app.web.errors import ApiError
+
+    request = Request({"type": "http", "method": "GET", "path": "/", "headers": []})
+    with pytest.raises(ApiError) as http_refusal:
+        get_current_user(request, None, None)
+    assert (http_refusal.value.status_code, http_refusal.value.code) == (401, "not_authenticated")
+    assert http_refusal.value.detail == "log in first"
+
+    async def receive() -> dict[str, str]:
+        return {"type": "websocket.disconnect"}
+
+    async def send(message: object) -> None:
+        return None
+
+    socket = WebSocket({"type": "websocket", "path": "/ws", "headers": []}, receive, send)
+    with pytest.raises(WebSocketException) as socket_refusal:
+        get_current_user(socket, None, None)
+    assert (socket_refusal.value.code, socket_refusal.value.reason) == (1008, "not_authenticated")
+
+
 def test_admin_adds_a_user_through_the_form(
     client: TestClient, admin_user: Account, login: Login, migrated_engine: Engine
 ) -> None:
