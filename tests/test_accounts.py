@@ -245,3 +245,16 @@ def test_the_throttle_refuses_from_the_limit_on_until_the_oldest_failure_leaves(
     assert limiter.retry_after("k") == pytest.approx(1)
     limiter.reset("k")
     assert limiter.retry_after("k") == 0
+
+
+def test_a_new_token_is_32_random_bytes_url_safe() -> None:
+    tokens = {security.new_token() for _ in range(20)}
+    assert len(tokens) == 20
+    assert all(re.fullmatch(r"[A-Za-z0-9_-]{43}", token) for token in tokens)
+
+
+def test_a_created_account_is_active(session: Session) -> None:
+    user = create_user(session, "active@example.org", "a long password", Role.EXPERIMENTER)
+    session.commit()
+    session.expire_all()
+    assert session.get_one(User, user.id).active is True

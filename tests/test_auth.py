@@ -45,8 +45,11 @@ def test_create_user_rejects_bad_input(migrated_engine: Engine, admin_user: Acco
     with make_session_factory(migrated_engine)() as session:
         with pytest.raises(AccountError, match="e-mail"):
             create_user(session, "not-an-address", "long enough", "admin")
-        with pytest.raises(AccountError, match="role"):
+        with pytest.raises(AccountError) as unknown_role:
             create_user(session, "a@b.org", "long enough", "superuser")
+        assert str(unknown_role.value) == (
+            "unknown role 'superuser': choose one of admin, experimenter"
+        )
         with pytest.raises(AccountError, match="too short"):
             create_user(session, "a@b.org", "short", "admin")
         with pytest.raises(AccountError, match="already exists"):

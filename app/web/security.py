@@ -114,7 +114,7 @@ def create_user(session: Session, email: str, password: str, role: Role | str) -
         raise AccountError(f"password too short: at least {MIN_PASSWORD_LENGTH} characters")
     if session.scalar(select(User.id).where(User.email == email)) is not None:
         raise DuplicateAccountError(f"an account for {email} already exists")
-    user = User(email=email, password_hash=hash_password(password), role=role, active=True)
+    user = User(email=email, password_hash=hash_password(password), role=role)  # active by default
     session.add(user)
     session.flush()
     return user
