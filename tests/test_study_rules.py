@@ -48,6 +48,7 @@ from app.study.assignments import (
 )
 from app.study.labels import label_rows, participant_rows
 from app.study.studies import StudyError, clips_by_source
+from app.web.routes import study as study_routes
 from app.web.routes.study import assigned_clip
 from app.web.security import hash_token
 
@@ -494,6 +495,44 @@ def test_the_clip_route_knows_the_participant_by_bearer_token_or_cookie(session:
     ]
     assert [assigned_clip(request, session, mine) for request in admitted] == [True] * 4
     assert [assigned_clip(request, session, mine) for request in refused] == [False] * 6
+
+
+def test_the_caller_is_the_participant_of_the_bearer_token_else_of_the_cookie(
+    session: Session,
+) -> None:
+    study = make_study(session)
+    me, them = join(session, study), join(session, study)
+    assert me.token is not None and them.token is not None
+    found = {
+        "token": study_routes.caller(request_of(f"Bearer {me.token}"), session),
+        "cookie": study_routes.caller(request_of(participant_id=me.participant.id), session),
+        "token over cookie": study_routes.caller(
+            request_of(f"Bearer {them.token}", participant_id=me.participant.id), session
+        ),
+    }
+    assert {name: participant.id for name, participant in found.items() if participant} == {
+        "token": me.participant.id,
+        "cookie": me.participant.id,
+        "token over cookie": them.participant.id,
+    }
+    assert study_routes.caller(request_of(), session) is None
+    assert study_routes.caller(request_of(f"Bearer {me.token}x"), session) is None
+    assert study_routes.caller(request_of(participant_id=10**9), session) is None
+
+
+def test_the_view_marks_an_assignment_whose_items_are_all_answered_completed(
+    session: Session,
+) -> None:
+    study = make_study(session, clips=1)
+    joined = join(session, study)
+    for entry in joined.assignment.order:
+        answer(session, study, joined.assignment, item=entry["item"], answer="human")
+    joined.assignment.completed_at = None  # as an assignment answered before completion was kept
+    session.commit()
+    assignment_view(session, study, joined.assignment)
+    session.commit()
+    session.expire_all()
+    assert session.get_one(Assignment, joined.assignment.id).completed_at is not None
 
 
 def test_the_practice_game_belongs_to_the_callers_open_assignment_of_that_game(
