@@ -8,6 +8,7 @@ the routes over these are tested in test_study_participant.py."""
 
 from __future__ import annotations
 
+import math
 import random
 from collections import Counter
 from collections.abc import Iterator
@@ -654,3 +655,86 @@ def test_paired_answers_read_back_as_the_side_picked_against_the_humans_side(
     got = (person.hit_rate, person.false_alarm_rate)
     assert got == pytest.approx(expected, nan_ok=True)
     assert (person.excluded, person.checks_passed, person.checks) == (False, 1, 1)
+
+
+def test_every_field_of_an_answer_reads_back_in_order_of_participant_and_position(
+    session: Session,
+) -> None:
+    study = make_study(session)
+    first, second = join(session, study), join(session, study)
+    clips = {clip.id: clip for clip in session.scalars(select(Clip))}
+    for clip in clips.values():  # each clip cut from an episode of its own
+        episode = Episode(game="apple", game_version="1", source=EpisodeSource.BOT,
+                          status=EpisodeStatus.COMPLETED)  # fmt: skip
+        session.add(episode)
+        session.flush()
+        clip.episode_id = episode.id
+    session.commit()
+    for joined, comment in ((second, "too smooth"), (first, "")):
+        for entry in reversed(joined.assignment.order):  # answered last item first
+            answer(session, study, joined.assignment, item=entry["item"], answer="human",
+                   comment=comment, response_ms=700, watched_ms=5000)  # fmt: skip
+    rows = label_rows(session, study)
+    by_participant = [(row.participant, row.position) for row in rows]
+    assert by_participant == sorted(by_participant)
+    assert {row.participant for row in rows} == {first.participant.id, second.participant.id}
+    for row in rows:
+        joined = first if row.participant == first.participant.id else second
+        (clip_id,) = joined.assignment.order[row.position]["clips"]
+        clip = clips[clip_id]
+        assert (row.left.token, row.left.episode_id) == (clip.token, clip.episode_id)
+        assert row.left.episode_id is not None
+        assert row.comment == ("" if joined is first else "too smooth")
+        assert (row.response_ms, row.watched_ms) == (700, 5000)
+        assert row.answered_at is not None
+    people = participant_rows(session, study, rows)
+    assert [person.participant for person in people] == [
+        first.participant.id,
+        second.participant.id,
+    ]  # in the order they joined
+    assert [person.started_at for person in people] == [
+        first.assignment.created_at,
+        second.assignment.created_at,
+    ]
+    # Everyone said "human": every machine a false alarm, a liberal criterion (c < 0).
+    assert all(person.false_alarm_rate == 1.0 and person.criterion < 0 for person in people)
+    # A participant none of whose answers are given has a row of no answers; rates with no
+    # items to count over are undefined, not a division by zero.
+    humans_only = [row for row in rows if row.left.source.source == EpisodeSource.HUMAN]
+    mine_only = [row for row in humans_only if row.participant == first.participant.id]
+    me, them = participant_rows(session, study, mine_only)
+    assert (me.answers, me.hit_rate) == (len(mine_only), 1.0)
+    assert math.isnan(me.false_alarm_rate)
+    assert (them.answers, math.isnan(them.hit_rate), math.isnan(them.false_alarm_rate)) == (
+        0,
+        True,
+        True,
+    )
+
+
+def test_paired_false_alarms_count_left_picks_when_the_human_was_right(session: Session) -> None:
+    study = make_study(session, design="paired", clips=3)
+    pickers = [join(session, study) for _ in range(3)]
+    for picker in pickers:
+        answer_all(session, study, picker.assignment, lambda sources, entry: "left")
+    rows = label_rows(session, study)
+    people = participant_rows(session, study, rows)
+    sides = Counter(row.human_side for row in rows)
+    assert sides["left"] and sides["right"], sides  # both sides occur among the items
+    for person in people:
+        mine = [row for row in rows if row.participant == person.participant]
+        lefts = sum(row.human_side == "left" for row in mine)
+        rights = len(mine) - lefts
+        assert person.hit_rate == pytest.approx(1.0 if lefts else math.nan, nan_ok=True)
+        assert person.false_alarm_rate == pytest.approx(1.0 if rights else math.nan, nan_ok=True)
+    only_lefts = [row for row in rows if row.human_side == "left"]
+    for person in participant_rows(session, study, only_lefts):
+        assert math.isnan(person.false_alarm_rate)
+    only_rights = [row for row in rows if row.human_side == "right"]
+    for person in participant_rows(session, study, only_rights):
+        assert math.isnan(person.hit_rate)
+
+
+def test_a_study_without_a_question_asks_none(session: Session) -> None:
+    study = make_study(session)
+    assert assignment_view(session, study, join(session, study).assignment)["question"] == ""
