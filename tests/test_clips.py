@@ -282,7 +282,14 @@ def test_a_clip_is_served_in_ranges_to_staff_and_admitted_participants_only(
         ignored = client.get(url, headers={"Range": "bytes=0-1,5-9"})
         assert ignored.status_code == 200 and ignored.content == data
         stale = client.get(url, headers={"Range": "bytes=0-9", "If-Range": '"other"'})
-        assert stale.status_code == 200
+        assert stale.status_code == 200 and stale.content == data
+        current = client.get(url, headers={"Range": "bytes=0-9", "If-Range": whole.headers["etag"]})
+        assert current.status_code == 206 and current.content == data[:10]
+        assert whole.headers["content-length"] == str(size)
+        assert part.headers["content-length"] == "100"
+        head = client.head(url)
+        assert head.status_code == 200 and head.content == b""
+        assert head.headers["content-length"] == str(size)
     finally:
         clip_routes.unregister_clip_access(admit)
     assert client.get(url).status_code == 404
