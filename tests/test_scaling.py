@@ -30,6 +30,7 @@ from sqlalchemy import Engine, create_engine, text
 from websockets.asyncio.client import connect
 
 from app.play.client import PlayClient, create_participant
+from app.settings import Settings
 from tests.conftest import (
     PROJECT_ROOT,
     TEST_SECRET_KEY,
@@ -249,6 +250,24 @@ def test_the_proxy_serves_pages_and_sockets_on_one_url_with_deflate_off(tier: Ti
     extensions, frame_bytes = asyncio.run(handshake())
     assert extensions is None  # offered deflate, and no hop accepted it
     assert frame_bytes > 16
+
+
+def test_a_forged_forwarded_for_does_not_escape_the_participant_throttle(tier: Tier) -> None:
+    # nginx appends the address it saw to the client's X-Forwarded-For, and the web processes
+    # believe only that last hop: a client naming a new address each time stays one address.
+    # The client connects from 127.0.0.7 (a loopback address other than the proxy's own).
+    limit = Settings.model_fields["participants_per_window"].default  # the tier's: not overridden
+    transport = httpx.HTTPTransport(local_address="127.0.0.7")
+    with httpx.Client(transport=transport, base_url=tier.base_url, timeout=10) as client:
+        statuses = [
+            client.post(
+                "/api/participants",
+                json={"consent": True},
+                headers={"X-Forwarded-For": f"10.0.{attempt // 256}.{attempt % 256}"},
+            ).status_code
+            for attempt in range(limit + 1)
+        ]
+    assert statuses == [201] * limit + [429]
 
 
 def test_a_dropped_socket_resumes_in_memory_on_the_process_that_holds_the_game(
