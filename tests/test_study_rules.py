@@ -299,7 +299,7 @@ def test_a_recruit_on_another_device_resumes_with_a_new_token_until_completed(
             first.participant.mturk_worker_id = "W7"
             session.commit()
         resumed = join(session, study, **recruit)
-        assert not resumed.created and resumed.token is not None
+        assert resumed.created is False and resumed.token is not None
         assert resumed.assignment.id == first.assignment.id
         assert resumed.participant.token_hash == hash_token(resumed.token)
     assert join(session, study, prolific_pid="P8").created  # another recruit is another person
@@ -320,6 +320,33 @@ def test_a_study_takes_its_target_of_participants_and_no_more(session: Session) 
     assert len(session.scalars(select(Assignment)).all()) == 2
     unlimited = make_study(session, name="unlimited")
     assert all(join(session, unlimited).created for _ in range(3))
+
+
+def test_a_caller_who_joins_again_gets_their_own_assignment_not_another_callers(
+    session: Session,
+) -> None:
+    study = make_study(session)
+    first, second = join(session, study), join(session, study)
+    again = join(session, study, second.participant)
+    assert (again.created, again.participant.id) == (False, second.participant.id)
+    assert again.assignment.id == second.assignment.id != first.assignment.id
+
+
+def test_a_recruit_of_another_study_starts_this_one_afresh(session: Session) -> None:
+    earlier = make_study(session, name="earlier")
+    join(session, earlier, prolific_pid="P9")
+    later = make_study(session, name="later")
+    joined = join(session, later, prolific_pid="P9")
+    assert joined.created is True
+    assert joined.assignment.study_id == later.id
+
+
+def test_a_study_of_one_participant_takes_its_first(session: Session) -> None:
+    study = make_study(session, target_participants=1)
+    assert join(session, study).created is True
+    with pytest.raises(StudyError) as refused:
+        join(session, study)
+    assert refusal(refused) == (409, "study_full")
 
 
 # -- the view ---------------------------------------------------------------------------------
