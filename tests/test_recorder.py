@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
@@ -14,7 +15,7 @@ from sqlalchemy import Engine, event, func, select
 from sqlalchemy.exc import OperationalError
 
 from app.db import make_session_factory
-from app.models import Episode, EpisodeEvent, EpisodeStatus, Step
+from app.models import Episode, EpisodeEvent, EpisodeSource, EpisodeStatus, Policy, Step
 from app.play.actors import BotActor
 from app.play.episode import EpisodeEnd, EpisodeStart, StepRecord
 from app.play.recorder import Recorder, interrupt_orphaned_episodes
@@ -60,6 +61,54 @@ def test_steps_reach_the_database_while_the_episode_runs(migrated_engine: Engine
         (event,) = session.scalars(select(EpisodeEvent)).all()
         assert (event.kind, event.step, event.detail) == ("pause", 40, {"reason": "hidden"})
     recorder.stop()
+
+
+def test_an_episode_row_starts_with_every_field_of_its_start(migrated_engine: Engine) -> None:
+    factory = make_session_factory(migrated_engine)
+    with factory() as session:
+        policy = Policy(name="p", game="apple", algorithm="dqn", path="policies/p.pt")
+        session.add(policy)
+        session.commit()
+        policy_id = policy.id
+    recorder = Recorder(factory, server_instance="this", flush_interval_s=0.05)
+    recorder.start()
+    observation = np.zeros(8, dtype=np.float32)
+    started = 1_700_000_000.0
+    recorder.start_episode(
+        EpisodeStart("bot-1", "apple", "0", 5, "bot", "humanlike", None, 30, observation, started)
+    )
+    recorder.start_episode(
+        EpisodeStart(
+            "policy-1",
+            "apple",
+            "0",
+            6,
+            "policy",
+            "p",
+            None,
+            60,
+            observation,
+            started + 1,
+            policy_id=policy_id,
+        )  # fmt: skip
+    )
+    assert recorder.wait_idle()
+    recorder.stop()
+
+    def utc(moment: datetime) -> datetime:
+        return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
+
+    with factory() as session:
+        bot, played = session.get_one(Episode, "bot-1"), session.get_one(Episode, "policy-1")
+        assert (bot.source, bot.bot_name, bot.policy_id, bot.fps, bot.seed) == (
+            EpisodeSource.BOT, "humanlike", None, 30, 5)  # fmt: skip
+        assert (played.source, played.bot_name, played.policy_id, played.fps) == (
+            EpisodeSource.POLICY, None, policy_id, 60)  # fmt: skip
+        for episode in (bot, played):
+            assert (episode.status, episode.steps) == (EpisodeStatus.RUNNING, 0)
+        assert utc(bot.started_at).timestamp() == pytest.approx(started)
+        assert utc(played.started_at).timestamp() == pytest.approx(started + 1)
+        assert (bot.flags, played.flags) == ({"source_name": "humanlike"}, {"source_name": "p"})
 
 
 def test_a_finished_session_has_its_final_fields(migrated_engine: Engine) -> None:
