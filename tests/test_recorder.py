@@ -4,6 +4,7 @@ fields when it ends, and the start-up hook that marks a dead server's episodes i
 from __future__ import annotations
 
 import asyncio
+import re
 import time
 from collections.abc import Iterator
 from datetime import UTC, datetime
@@ -16,6 +17,7 @@ from sqlalchemy.exc import OperationalError
 
 from app.db import make_session_factory
 from app.models import Episode, EpisodeEvent, EpisodeSource, EpisodeStatus, Policy, Step
+from app.play import recorder as recorder_module
 from app.play.actors import BotActor
 from app.play.episode import EpisodeEnd, EpisodeStart, StepRecord
 from app.play.recorder import Recorder, interrupt_orphaned_episodes
@@ -298,3 +300,37 @@ def test_what_queues_within_one_interval_is_written_in_one_transaction_and_one_i
         event.remove(migrated_engine, "before_cursor_execute", on_execute)
         event.remove(migrated_engine, "commit", on_commit)
     assert step_count(migrated_engine, "first") == step_count(migrated_engine, "second") == 40
+
+
+def test_a_stalled_recorder_says_why_backs_off_step_by_step_and_recovers(
+    migrated_engine: Engine, outage: Outage, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    factory = make_session_factory(migrated_engine)
+    recorder = Recorder(factory, server_instance="this", flush_interval_s=0.05, stall_after_s=0.0)
+    real_sleep = time.sleep
+    pauses: list[float] = []
+
+    def quick_sleep(seconds: float) -> None:  # the retry pauses, recorded and cut short
+        if seconds >= 0.2:
+            pauses.append(seconds)
+        real_sleep(0.01)
+
+    monkeypatch.setattr(recorder_module.time, "sleep", quick_sleep)
+    assert recorder.stalled() is None
+    queue_episode(recorder, "stalling", 5)
+    outage.failures_left = 12
+    reasons: list[str] = []
+    recorder.start()
+    deadline = time.monotonic() + 20
+    while outage.failures_left > 0 and time.monotonic() < deadline:
+        reason = recorder.stalled()
+        if reason is not None:
+            reasons.append(reason)
+        real_sleep(0.002)
+    assert recorder.wait_idle(timeout=20)
+    recorder.stop()
+    assert reasons, "stalled() never said the writes were failing"
+    assert all(re.fullmatch(r"writes failing for \d+ s: database is down", r) for r in reasons)
+    assert recorder.stalled() is None  # written again: no longer stalled
+    assert pauses[:12] == pytest.approx([min(0.2 * n, 2.0) for n in range(1, 13)])
+    assert step_count(migrated_engine, "stalling") == 5
