@@ -258,15 +258,17 @@ def test_a_forged_forwarded_for_does_not_escape_the_participant_throttle(tier: T
     # The client connects from 127.0.0.7 (a loopback address other than the proxy's own).
     limit = Settings.model_fields["participants_per_window"].default  # the tier's: not overridden
     transport = httpx.HTTPTransport(local_address="127.0.0.7")
+    # Without cookies, as a script would send them: nginx then hashes every request by the
+    # address it saw, so they all reach one web process (each process counts its own).
+    statuses = []
     with httpx.Client(transport=transport, base_url=tier.base_url, timeout=10) as client:
-        statuses = [
-            client.post(
-                "/api/participants",
-                json={"consent": True},
-                headers={"X-Forwarded-For": f"10.0.{attempt // 256}.{attempt % 256}"},
-            ).status_code
-            for attempt in range(limit + 1)
-        ]
+        for attempt in range(limit + 1):
+            client.cookies.clear()
+            forged = f"10.0.{attempt // 256}.{attempt % 256}"
+            response = client.post(
+                "/api/participants", json={"consent": True}, headers={"X-Forwarded-For": forged}
+            )
+            statuses.append(response.status_code)
     assert statuses == [201] * limit + [429]
 
 
