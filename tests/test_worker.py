@@ -529,19 +529,24 @@ class CountingEvent(threading.Event):
         return super().wait(timeout)
 
 
-def test_an_idle_loop_waits_one_poll_between_looks_at_the_queue(
-    sessions: sessionmaker[Session], fast_settings: Settings
-) -> None:
-    worker = Worker(fast_settings, sessions)
+def waits_of_the_loop(worker: Worker) -> list[float | None]:
+    """The timeouts of the loop's first three waits (`CountingEvent` stops it at the third)."""
     worker.stopping = CountingEvent()
     loop = threading.Thread(target=worker.run_forever, daemon=True)
     loop.start()
     try:
         loop.join(WAIT_S)
-        assert not loop.is_alive(), "the idle loop never waited"
+        assert not loop.is_alive(), "the loop never waited"
     finally:
         worker.stopping.set()
-    assert worker.stopping.waits == [fast_settings.worker_poll_s] * 3
+    return worker.stopping.waits
+
+
+def test_an_idle_loop_waits_one_poll_between_looks_at_the_queue(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    worker = Worker(fast_settings, sessions)
+    assert waits_of_the_loop(worker) == [fast_settings.worker_poll_s] * 3
 
 
 def test_the_stale_sweep_leaves_live_and_finished_jobs_on_their_last_attempt_alone(
@@ -566,20 +571,12 @@ def test_a_database_outage_is_retried_one_poll_apart_not_in_a_busy_loop(
     sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     worker = Worker(fast_settings, sessions)
-    worker.stopping = CountingEvent()
 
     def database_down() -> None:
         raise OperationalError("SELECT 1", {}, Exception("connection refused"))
 
     monkeypatch.setattr(worker, "run_once", database_down)
-    loop = threading.Thread(target=worker.run_forever, daemon=True)
-    loop.start()
-    try:
-        loop.join(WAIT_S)
-        assert not loop.is_alive(), "the loop never waited between attempts"
-    finally:
-        worker.stopping.set()
-    assert worker.stopping.waits == [fast_settings.worker_poll_s] * 3
+    assert waits_of_the_loop(worker) == [fast_settings.worker_poll_s] * 3
 
 
 def test_the_heartbeat_is_a_daemon_thread_named_after_its_job(
