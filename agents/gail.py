@@ -345,11 +345,12 @@ def behaviour_cloning_warm_start(
         # now drives like the demonstrators would explore with σ ≈ 0.6 in the unit box, crash,
         # and unlearn the warm start in the first adversarial iterations.
         with torch.no_grad():
-            squared = sum(
+            weighted = [
                 weight
                 * (policy.mean(pairs.obs.to(device)) - pairs.actions.to(device)).square().mean(0)
                 for weight, pairs in sources
-            ) / sum(weight for weight, _ in sources)
+            ]
+            squared = torch.stack(weighted).sum(0) / sum(weight for weight, _ in sources)
             policy.log_std.copy_(squared.sqrt().clamp(min=MIN_BC_STD).log())
     return loss.item()
 
