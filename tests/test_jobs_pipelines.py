@@ -234,6 +234,7 @@ def test_a_smoke_reproduction_gives_the_table_and_registers_its_policies(
         demo_steps=300,
         episodes=2,
         alphas=[0.9],
+        teacher_eval_every=500,
     )
     seen: list[dict[str, Any]] = []
     done = run(fast, sessions, job_id, on_progress=seen.append)
@@ -247,6 +248,9 @@ def test_a_smoke_reproduction_gives_the_table_and_registers_its_policies(
         "bc_near_demonstrator",
     ]
     assert [student["alpha"] for student in result["students"]] == [0.0, 0.9]
+    # The smoke teacher logs once, at its end: its one checkpoint was scored there.
+    [(steps, score)] = result["teacher_evaluations"]
+    assert steps >= 1_000 and isinstance(score, float)
     with sessions() as session:
         teacher = session.get_one(Policy, result["teacher"])
         assert (teacher.algorithm, teacher.job_id) == ("dqn", job_id)
@@ -284,3 +288,14 @@ def test_the_racer_kinds_and_the_reproduction_share_one_recipe() -> None:
     assert racer_recipe(ReproduceParams(game="racer"), "cpu") == recipe
     smoke = racer_recipe(ReproduceParams(game="racer", smoke=True, episodes=3), "cpu")
     assert smoke.eval_episodes == 3 and smoke.ddpg_steps == smoke_recipe().ddpg_steps
+    kept_last = racer_recipe(ReproduceParams(game="racer", teacher_eval_every=0), "cpu")
+    assert recipe.ddpg_eval_every > 0 and kept_last.ddpg_eval_every == 0
+
+
+def test_the_discrete_teacher_can_be_chosen_among_its_checkpoints() -> None:
+    from agents.pipelines.discrete import APPLE
+    from app.jobs.pipelines import ReproduceParams, discrete_recipe
+
+    assert discrete_recipe(ReproduceParams(game="apple"), "cpu").dqn.eval_every == 0
+    chosen = discrete_recipe(ReproduceParams(game="gopher", teacher_eval_every=100_000), "cpu")
+    assert chosen.dqn.eval_every == 100_000 and APPLE.dqn.eval_every == 0

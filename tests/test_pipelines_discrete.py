@@ -10,16 +10,21 @@ import pytest
 
 from agents.distill import DistillConfig
 from agents.dqn import apple_config
+from agents.evaluate import evaluate_policy
 from agents.pipelines.common import PipelineStopped
 from agents.pipelines.discrete import (
     APPLE,
     DEMO_SEED,
     DEMONSTRATOR_SEED,
+    EVAL_SEED,
+    SELECTION_SEED,
     DiscreteRecipe,
     DiscreteResult,
     reproduce,
     run_seeds,
     score_demonstrator,
+    teacher_selection_score,
+    train_teacher,
 )
 from agents.training import Progress
 from bench.results_discrete import discrete_section
@@ -145,3 +150,25 @@ def test_a_run_at_another_seed_repeats_the_whole_experiment(
     assert demonstrator_0 == score_demonstrator(TINY, DEMONSTRATOR_SEED)
     assert demonstrator_1 == score_demonstrator(TINY, run_seeds(1)[1])
     assert demonstrator_1 != demonstrator_0
+
+
+def test_a_teacher_with_eval_every_is_its_best_checkpoint_on_episodes_of_its_own() -> None:
+    """With `dqn.eval_every` the teacher is the checkpoint that scored best on the selection
+    episodes (SELECTION_SEED), not the last iterate, and those episodes are not the rows'."""
+    recipe = dataclasses.replace(
+        TINY,
+        dqn=dataclasses.replace(TINY.dqn, eval_every=500, log_interval=500),
+        teacher_selection_episodes=6,
+    )
+    trained = train_teacher(recipe)
+    evaluations = trained.metrics["evaluations"]
+    assert [steps for steps, _ in evaluations] == [504, 1_000, 1_504, 2_000]
+    best_steps, best_score = trained.metrics["best_evaluation"]
+    assert best_score == max(score for _, score in evaluations)
+    # The returned policy is the checkpoint that scored it: scoring it again gives its score.
+    assert teacher_selection_score(recipe, trained.policy) == pytest.approx(best_score)
+    on_selection = evaluate_policy(
+        trained.policy, "apple", num_episodes=6, num_envs=6, seed=SELECTION_SEED
+    )
+    assert on_selection.average == pytest.approx(best_score)
+    assert SELECTION_SEED not in run_seeds(0) and SELECTION_SEED != EVAL_SEED

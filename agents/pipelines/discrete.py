@@ -32,6 +32,7 @@ length.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -66,6 +67,10 @@ GOPHER_SESSION_STEPS = int(gopher.PLAY_DURATION_S * gopher.FPS) // gopher.AGENT_
 DEMO_SEED = 0
 DEMONSTRATOR_SEED = 10_000
 EVAL_SEED = 20_000
+SELECTION_SEED = 30_000
+"""The teacher's checkpoints are scored on episodes of their own (`teacher_selection_score`),
+never on the evaluation episodes every row is reported on: picking the best of several noisy
+scores on the reported episodes would report the luck of the pick."""
 RUN_SEED_STRIDE = 1_000
 """A run at seed s (the teacher's and the students' `seed`) records its demos from episode seed
 DEMO_SEED + s * RUN_SEED_STRIDE and scores its demonstrator from DEMONSTRATOR_SEED + s * stride,
@@ -101,6 +106,10 @@ class DiscreteRecipe:
     eval_env_kwargs: dict[str, Any] = field(default_factory=dict)
     paper_note: str = ""
     """The paper's figures for this table, in words."""
+    teacher_selection_episodes: int = 20
+    """Episodes (from `SELECTION_SEED`) each checkpoint of the teacher is scored on when
+    `dqn.eval_every` is set; the teacher is then the best-scoring checkpoint, not the last
+    iterate (DQN's greedy policy swings between nearby updates, as Gopher's did)."""
 
     def evaluation(self) -> dict[str, Any]:
         """Keyword arguments of `agents.evaluate.evaluate_policy` for every agent's row."""
@@ -173,6 +182,7 @@ def smoke_recipe(recipe: DiscreteRecipe) -> DiscreteRecipe:
         distill=dataclasses.replace(recipe.distill, epochs=1),
         episodes=4,
         eval_num_envs=2,
+        teacher_selection_episodes=2,
     )
 
 
@@ -207,12 +217,30 @@ def train_teacher(
 ) -> TrainResult:
     """The DQN teacher, reported in the phase "teacher"; raises `PipelineStopped` if stopped."""
     check_stop(should_stop, "teacher")
+    select = recipe.dqn.eval_every > 0
     result = dqn.train(
-        recipe.dqn, progress=phase_progress(progress, "teacher"), should_stop=should_stop
+        recipe.dqn,
+        progress=phase_progress(progress, "teacher"),
+        should_stop=should_stop,
+        evaluate=functools.partial(teacher_selection_score, recipe) if select else None,
     )
     if result.stopped:
         raise PipelineStopped("teacher")
     return result
+
+
+def teacher_selection_score(recipe: DiscreteRecipe, policy: Policy) -> float:
+    """The score the teacher's checkpoints are chosen by: the average over
+    `teacher_selection_episodes` episodes from `SELECTION_SEED`, the rows' env settings."""
+    evaluation = {
+        **recipe.evaluation(),
+        "seed": SELECTION_SEED,
+        "num_envs": min(recipe.eval_num_envs, recipe.teacher_selection_episodes),
+    }
+    summary = evaluate_policy(
+        policy, recipe.game, num_episodes=recipe.teacher_selection_episodes, **evaluation
+    )
+    return summary.average
 
 
 def record_demonstrations(recipe: DiscreteRecipe, seed: int = DEMO_SEED) -> Demonstrations:

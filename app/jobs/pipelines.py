@@ -537,6 +537,10 @@ class ReproduceParams(JobParams):
     """Episodes of every score row (default: the recipe's: 400 Apple, 30 Gopher, 20 racer)."""
     teacher_steps: int | None = Field(default=None, gt=0)
     """The teacher's env steps (DQN's total_steps, the racer's ddpg_steps)."""
+    teacher_eval_every: int | None = Field(default=None, ge=0)
+    """Env steps between scorings of the teacher's checkpoints; the teacher is then the best
+    one rather than the last (DQN's eval_every, on selection episodes of their own; the racer's
+    ddpg_eval_every). 0 keeps the last; default: the recipe's (Apple and Gopher 0, racer 25,000)."""
     demo_steps: int | None = Field(default=None, gt=0)
     """Apple, Gopher: agent steps of bot demonstrations."""
     epochs: int | None = Field(default=None, gt=0)
@@ -590,6 +594,8 @@ def discrete_recipe(params: ReproduceParams, device: str) -> Any:
             total_steps=params.teacher_steps,
             learning_starts=min(dqn.learning_starts, params.teacher_steps // 2),
         )
+    if params.teacher_eval_every is not None:
+        dqn = dataclasses.replace(dqn, eval_every=params.teacher_eval_every)
     if params.seed is not None:
         dqn = dataclasses.replace(dqn, seed=params.seed)
     distill = dataclasses.replace(recipe.distill, device=device)
@@ -617,6 +623,7 @@ def racer_recipe(params: ReproduceParams, device: str) -> Any:
     changes: dict[str, Any] = {"device": device, "ddpg_compile": params.compile_updates}
     for name, field in (
         ("teacher_steps", "ddpg_steps"),
+        ("teacher_eval_every", "ddpg_eval_every"),
         ("episodes", "eval_episodes"),
         ("demo_episodes", "demo_episodes"),
         ("teacher_episodes", "teacher_episodes"),
@@ -766,6 +773,7 @@ def reproduce_discrete(
         "agents": agent_rows(result.agents),
         "checks": [check_row(check) for check in result.checks],
         "teacher": teacher_id,
+        "teacher_evaluations": [list(point) for point in result.teacher.metrics["evaluations"]],
         "students": students,
         "policies": [teacher_id, *(student["policy"] for student in students)],
         "hybrid_alpha": None if hybrid is None else hybrid.alpha,
