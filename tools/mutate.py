@@ -40,7 +40,7 @@ CAUGHT = ("killed", "timeout")
 DO_NOT_MUTATE_PATTERNS = [r"^\s*log\.(debug|info|warning|exception|error)\("]
 
 
-def groups() -> dict[str, dict[str, list[str]]]:
+def groups() -> dict[str, dict[str, Any]]:
     config = tomllib.loads((ROOT / "pyproject.toml").read_text())
     return dict(config["tool"]["humanlike"]["mutation"])
 
@@ -49,7 +49,7 @@ def toml_list(values: list[str]) -> str:
     return "[" + ", ".join(json.dumps(value) for value in values) + "]"
 
 
-def prepare(name: str, group: dict[str, list[str]], fresh: bool) -> Path:
+def prepare(name: str, group: dict[str, Any], fresh: bool) -> Path:
     """The group's scratch project; mutmut's `mutants/` of an earlier run is kept unless
     `fresh`."""
     scratch = BUILD / name
@@ -75,8 +75,9 @@ process_isolation = "forkserver"
 timeout_constant = 60
 
 [tool.pytest.ini_options]
-# A test a mutant leaves hanging is failed (caught) after five minutes.
-timeout = 300
+# A test a mutant leaves hanging is failed (caught) after `test_timeout` seconds (the group's,
+# default five minutes).
+timeout = {int(group.get("test_timeout", 300))}
 """
     )
     return scratch
@@ -84,7 +85,7 @@ timeout = 300
 
 def run_group(
     name: str,
-    group: dict[str, list[str]],
+    group: dict[str, Any],
     fresh: bool,
     only: list[str],
     sqlite_only: bool,
@@ -206,7 +207,7 @@ def summary_line(result: dict[str, Any]) -> str:
     )
 
 
-def write_summary(configured: dict[str, dict[str, list[str]]]) -> None:
+def write_summary(configured: dict[str, dict[str, Any]]) -> None:
     """`build/mutation/summary.md` from the latest run of every group that has one (groups may
     be run one at a time, or side by side)."""
     results = [
