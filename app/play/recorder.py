@@ -233,9 +233,10 @@ class Recorder:
                 return
             except OperationalError as error:
                 attempt += 1
+                # The reason first: `stalled()` (another thread) reads it once the stamp is set.
+                self._last_error = str(error.orig)[:200] if error.orig else str(error)[:200]
                 if self._failing_since is None:
                     self._failing_since = time.monotonic()
-                self._last_error = str(error.orig)[:200] if error.orig else str(error)[:200]
                 log.warning(
                     "recorder cannot write (attempt %d), retrying: %s", attempt, self._last_error
                 )
