@@ -18,7 +18,8 @@ makes more updates than one of 100 epochs on that many frames (`epochs_for`); th
 the grid, stated beside the curves in docs/results.md.
 
 Rows are appended to `--csv` (one per style, α and size, `COLUMNS`) as they finish, so a stopped
-run keeps what it measured; `--plot` redraws the figure from the whole CSV.
+run keeps what it measured and a rerun with the same `--csv` measures only the rows it lacks;
+`--plot-only` redraws the figure from the whole CSV.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
+import torch
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -180,6 +182,17 @@ def plot(csv_path: Path, png_path: Path) -> Path:
     return png_path
 
 
+def measured(path: Path) -> set[tuple[str, float, int]]:
+    """The (style, α, frames) rows `path` already holds: a rerun after a stop skips them."""
+    if not path.exists():
+        return set()
+    with path.open() as handle:
+        return {
+            (row["style"], float(row["alpha"]), int(row["frames"]))
+            for row in csv.DictReader(handle)
+        }
+
+
 def run(
     styles: Sequence[str],
     alphas: Sequence[float],
@@ -191,13 +204,18 @@ def run(
     full_epochs_frames: int,
     csv_path: Path,
 ) -> None:
+    done = measured(csv_path)
     for style in styles:
+        if all((style, alpha, frames) in done for alpha in alphas for frames in sizes):
+            continue
         started = time.perf_counter()
         demos = record_style(style, max(sizes))
         demonstrator, demonstrator_std = score_style(style, demonstrator_episodes)
         print(f"{style}: demonstrator {demonstrator:.2f} ± {demonstrator_std:.2f}", flush=True)
         for alpha in alphas:
             for frames in sorted(sizes):
+                if (style, alpha, frames) in done:
+                    continue
                 subset = first_frames(demos, frames)
                 temperature = 1.0
                 if alpha > 0:
@@ -252,7 +270,15 @@ def main() -> None:
     parser.add_argument("--full-epochs-frames", type=int, default=8000)
     parser.add_argument("--csv", type=Path, default=FIGURES / "apple-data-sizes.csv")
     parser.add_argument("--plot-only", action="store_true", help="only redraw the figure")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default 1: run one process per style to use more cores; several "
+        "multi-threaded processes on a shared machine spin against each other)",
+    )
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
 
     png_path = args.csv.with_suffix(".png")
     if not args.plot_only:

@@ -3,8 +3,17 @@ helpers that decide what each point of the curves was trained on (bench.imitatio
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from agents.pipelines.data_sizes import STUDENT_DEMO_FRAMES, frames_needed, shortfall_warning
-from bench.imitation_data_sizes import epochs_for, first_frames, record_style
+from bench.imitation_data_sizes import (
+    append_row,
+    epochs_for,
+    first_frames,
+    measured,
+    record_style,
+    run,
+)
 from games import GAMES
 
 
@@ -39,3 +48,36 @@ def test_a_smaller_size_is_a_prefix_of_the_larger() -> None:
         flat, whole = subset.transitions(), demos.transitions()
         assert (flat.actions == whole.actions[:frames]).all()
         assert (flat.observations == whole.observations[:frames]).all()
+
+
+def test_a_rerun_measures_only_the_rows_its_csv_lacks(tmp_path: Path) -> None:
+    """A stopped grid goes on where it stopped: rows already in the CSV are not trained again."""
+    csv_path = tmp_path / "sizes.csv"
+    assert measured(csv_path) == set()
+    row = {"style": "hesitant", "alpha": 0.0, "frames": 400}
+    append_row(csv_path, row)
+    assert measured(csv_path) == {("hesitant", 0.0, 400)}
+    run(
+        ["hesitant"],
+        [0.0],
+        [200, 400],
+        teacher=None,
+        episodes=2,
+        demonstrator_episodes=2,
+        full_epochs_frames=10,  # 5 epochs at 200 frames: seconds, not a minute
+        csv_path=csv_path,
+    )
+    lines = csv_path.read_text().splitlines()
+    assert len(lines) == 3  # the header, the row that was there, the one it lacked
+    assert measured(csv_path) == {("hesitant", 0.0, 400), ("hesitant", 0.0, 200)}
+    run(
+        ["hesitant"],
+        [0.0],
+        [200, 400],
+        teacher=None,
+        episodes=2,
+        demonstrator_episodes=2,
+        full_epochs_frames=10,  # 5 epochs at 200 frames: seconds, not a minute
+        csv_path=csv_path,
+    )
+    assert csv_path.read_text().splitlines() == lines
