@@ -13,9 +13,11 @@ hesitation). For every style it records `max(frames)` demo frames once (episode 
 first `frames` frames (`agents.distill`, the Apple table's students: MLP [256, 256], dropout
 0.5, Adam 1e-4, batch 64) and scores it on `--episodes` episodes (seed 20,000, the pipeline's).
 
-Epochs: 100 (the paper's) up to `--full-epochs-frames` frames, then fewer, so that no student
-makes more updates than one of 100 epochs on that many frames (`epochs_for`); the CPU budget of
-the grid, stated beside the curves in docs/results.md.
+Epochs: 100 (the paper's) up to `--full-epochs-frames` frames (default 32,000: every size of
+the grid), then fewer, so that no student makes more updates than one of 100 epochs on that many
+frames (`epochs_for`). A cap below the largest size saves CPU but measures the update budget,
+not the data: with the cap at 8,000 frames, BC of the `humanlike` bot scored 11.7 at 16,000
+frames and 12.7 at 32,000, against 17.1 and 17.7 with 100 epochs (docs/results.md).
 
 Rows are appended to `--csv` (one per style, α and size, `COLUMNS`) as they finish, so a stopped
 run keeps what it measured and a rerun with the same `--csv` measures only the rows it lacks;
@@ -155,6 +157,8 @@ def plot(csv_path: Path, png_path: Path) -> Path:
         rows = list(csv.DictReader(handle))
     figure, axes = plt.subplots(figsize=(7, 4.5))
     curves = sorted({(row["style"], float(row["alpha"])) for row in rows})
+    styles = sorted({style for style, _ in curves})
+    colours = {style: f"C{index}" for index, style in enumerate(styles)}
     for style, alpha in curves:
         points = sorted(
             (int(row["frames"]), 100 * float(row["gap"]))
@@ -166,13 +170,14 @@ def plot(csv_path: Path, png_path: Path) -> Path:
             [frames for frames, _ in points],
             [gap for _, gap in points],
             marker="o",
+            color=colours[style],
             linestyle="-" if alpha == 0 else "--",
             label=label,
         )
     axes.axhspan(-15, 15, color="grey", alpha=0.15, label="within 15 % of the demonstrator")
     axes.axhline(0, color="black", linewidth=0.8)
     axes.set_xscale("log", base=2)
-    axes.set_xlabel("demo frames")
+    axes.set_xlabel("demo frames (100 epochs each)")
     axes.set_ylabel("student − demonstrator (% of the demonstrator)")
     axes.set_title("Apple: imitation against demo frames")
     axes.legend(fontsize=8)
@@ -267,7 +272,7 @@ def main() -> None:
     parser.add_argument("--teacher", type=Path, help="an Apple DQN policy file")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--demonstrator-episodes", type=int, default=100)
-    parser.add_argument("--full-epochs-frames", type=int, default=8000)
+    parser.add_argument("--full-epochs-frames", type=int, default=32_000)
     parser.add_argument("--csv", type=Path, default=FIGURES / "apple-data-sizes.csv")
     parser.add_argument("--plot-only", action="store_true", help="only redraw the figure")
     parser.add_argument(

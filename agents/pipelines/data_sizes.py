@@ -4,7 +4,8 @@ docs/results.md ("Imitation across data sizes") records behaviour cloning's gap 
 demonstrator at several amounts of demo frames (`bench/imitation_data_sizes.py` measures the
 whole grid: 2k to 32k frames, several demonstrator styles, BC and a hybrid).
 `STUDENT_DEMO_FRAMES` keeps, per game with such measurements, the smallest amount at which BC
-came within the pipelines' tolerance (15 %, `BC_TOLERANCE`) of its demonstrator. The
+came within the pipelines' tolerance (15 %, `BC_TOLERANCE`) of every demonstrator style
+measured (people differ more than the styles do, so the least forgiving style sets it). The
 console's demo picker warns when a selection for a student holds fewer frames: the student
 will likely play worse than the people it copies, so "BC ≈ human" is not to be expected. A
 game without such measurements gets no warning, not a guess.
@@ -29,11 +30,12 @@ class FramesNeeded:
 STUDENT_DEMO_FRAMES: dict[str, FramesNeeded] = {
     "apple": FramesNeeded(
         game="apple",
-        frames=16_000,
+        frames=32_000,
         basis=(
-            "on Apple, behaviour cloning scored 36 % below its demonstrator from 7,200 frames "
-            "and came within 15 % of it from 16,000 (docs/results.md, Imitation across data "
-            "sizes)"
+            "on Apple, behaviour cloning came within 15 % of all three demonstrator styles "
+            "measured only from 32,000 frames; at 16,000 it was 12 % short of the game's bot "
+            "but 30 % and 38 % short of a quick, imprecise player and a slow, hesitant one "
+            "(docs/results.md, Imitation across data sizes)"
         ),
     ),
 }
