@@ -295,6 +295,69 @@ def test_a_stalled_recorder_tells_each_player_once_per_stall_and_no_staff_or_dro
     assert outcome["ends"] == [] and len(outcome["paused"]) == 1
 
 
+def test_a_player_who_comes_back_during_a_stall_is_told_on_the_new_socket_once(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A stall's notice belongs to the socket it was sent on: a game that resumes on a new
+    socket while the stall lasts (a reload, a dropped connection) is told there, once; one that
+    dropped before the stall began is told when it comes back."""
+
+    async def scenario() -> dict[str, list[list[dict[str, Any]]]]:
+        sleeper = SteppedSleep()
+        monkeypatch.setattr(hub_module, "asyncio", sleeper)
+        stalled: list[str | None] = [None]
+        hub = PlayHub(
+            MemorySink(), GAMES, resume_timeout_s=30, recording_stalled=lambda: stalled[0]
+        )
+        first = {"early": FakeSocket(), "told": FakeSocket()}
+        served = {
+            "early": asyncio.create_task(hub.serve(first["early"], APPLE, PLAYER)),
+            "told": asyncio.create_task(hub.serve(first["told"], APPLE, Player(2, True))),
+        }
+        for socket in first.values():
+            socket.send(START)
+        await until(lambda: all(s.frame_headers for s in first.values()), "both games' frames")
+        episodes = {name: episode_id(socket) for name, socket in first.items()}
+        first["early"].drop()  # gone before the stall begins
+        await served.pop("early")
+        watchdog = asyncio.create_task(hub.watch_recorder(every_s=0.25))
+        await until(lambda: bool(sleeper.delays), "the watchdog's first sleep")
+
+        async def check() -> None:
+            await sleeper.tick()
+            for session in hub.sessions.values():
+                if session.stream is not None:
+                    await session.stream.flush()
+
+        stalled[0] = "the disk is full"
+        await check()  # "told" is told; "early" has no socket
+        first["told"].drop()
+        await served.pop("told")
+        again = {"early": FakeSocket(), "told": FakeSocket()}
+        players = {"early": PLAYER, "told": Player(2, True)}
+        for name, socket in again.items():
+            served[name] = asyncio.create_task(hub.serve(socket, APPLE, players[name]))
+            socket.send({"type": "resume", "episode": episodes[name]})
+        await until(lambda: all(s.frame_headers for s in again.values()), "the resumed frames")
+        await check()  # both back on new sockets, still stalled: each told there
+        await check()  # and not again
+        errors = {
+            name: [first[name].of_type("error"), again[name].of_type("error")] for name in first
+        }
+        watchdog.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await watchdog
+        for socket in again.values():
+            socket.drop()
+        await asyncio.gather(*served.values())
+        await hub.shutdown()
+        return errors
+
+    errors = asyncio.run(scenario())
+    full = stalled_message("the disk is full")
+    assert errors == {"early": [[], [full]], "told": [[full], [full]]}
+
+
 def test_the_recorder_watchdog_checks_every_second_by_default_until_it_is_cancelled(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

@@ -327,21 +327,29 @@ class PlayHub:
     async def watch_recorder(self, every_s: float = 1.0) -> None:
         """Tell every player once when recording stalls (`recording_stalled`, non-fatal: the
         game goes on, its steps wait in memory), and again after it recovered and stalled anew.
+        The notice belongs to the socket it went to: a game that comes back on a new socket
+        while the stall lasts (a reload, a resume after a dropped connection) is told there.
         Runs until cancelled."""
-        told = False
+        told: dict[str, FrameStream] = {}  # episode id → the stream told in this stall
         while True:
             await asyncio.sleep(every_s)
             reason = self.recording_stalled()
-            if reason is not None and not told:
-                message = protocol.error_message(
-                    "recording_stalled",
-                    f"your game cannot be saved right now ({reason}); it is kept and saved "
-                    "when the server recovers",
-                )
-                for session in list(self.sessions.values()):
-                    if session.stream is not None and session.participant_id is not None:
-                        session.stream.send_json(message)
-            told = reason is not None
+            if reason is None:
+                told.clear()
+                continue
+            told = {episode: stream for episode, stream in told.items() if episode in self.sessions}
+            message = protocol.error_message(
+                "recording_stalled",
+                f"your game cannot be saved right now ({reason}); it is kept and saved "
+                "when the server recovers",
+            )
+            for session in list(self.sessions.values()):
+                stream = session.stream
+                if stream is None or session.participant_id is None:
+                    continue
+                if told.get(session.episode_id) is not stream:
+                    stream.send_json(message)
+                    told[session.episode_id] = stream
 
     async def shutdown(self) -> None:
         for timer in self._abandon_timers.values():
