@@ -299,3 +299,8 @@ def test_the_discrete_teacher_can_be_chosen_among_its_checkpoints() -> None:
     assert discrete_recipe(ReproduceParams(game="apple"), "cpu").dqn.eval_every == 0
     chosen = discrete_recipe(ReproduceParams(game="gopher", teacher_eval_every=100_000), "cpu")
     assert chosen.dqn.eval_every == 100_000 and APPLE.dqn.eval_every == 0
+    assert not chosen.dqn.double_q
+    double = discrete_recipe(ReproduceParams(game="gopher", teacher_double_q=True), "cpu")
+    assert double.dqn.double_q
+    with pytest.raises(ValueError, match="teacher_double_q is not a setting of the racer"):
+        ReproduceParams(game="racer", teacher_double_q=True)

@@ -557,13 +557,15 @@ class ReproduceParams(JobParams):
     """Racer: the students' behaviour-cloning warm start."""
     compile_updates: bool = False
     """Racer: torch.compile the teacher's updates (needs a C compiler; the bench turns it on)."""
+    teacher_double_q: bool | None = None
+    """Apple, Gopher: Double DQN targets for the teacher (default: the recipe's, plain DQN)."""
     seed: int | None = None
     """Default: the recipe's (0)."""
     device: Device | None = None
 
     @model_validator(mode="after")
     def _fits_the_game(self) -> ReproduceParams:
-        discrete_only = ("demo_steps", "epochs")
+        discrete_only = ("demo_steps", "epochs", "teacher_double_q")
         racer_only = ("demo_episodes", "teacher_episodes", "gail_steps", "hybrid_steps", "bc_steps")
         wrong = racer_only if self.game != "racer" else discrete_only
         for name in wrong:
@@ -596,6 +598,8 @@ def discrete_recipe(params: ReproduceParams, device: str) -> Any:
         )
     if params.teacher_eval_every is not None:
         dqn = dataclasses.replace(dqn, eval_every=params.teacher_eval_every)
+    if params.teacher_double_q is not None:
+        dqn = dataclasses.replace(dqn, double_q=params.teacher_double_q)
     if params.seed is not None:
         dqn = dataclasses.replace(dqn, seed=params.seed)
     distill = dataclasses.replace(recipe.distill, device=device)
