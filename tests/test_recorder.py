@@ -84,6 +84,31 @@ def test_steps_reach_the_database_while_the_episode_runs(migrated_engine: Engine
     recorder.stop()
 
 
+def test_each_episodes_step_count_counts_its_own_steps_only(migrated_engine: Engine) -> None:
+    """A write of one episode's steps moves only that episode's count: a game with fewer
+    steps, or none yet, written in the same or a later batch keeps its own."""
+    factory = make_session_factory(migrated_engine)
+    recorder = Recorder(factory, server_instance="this", flush_interval_s=0.05)
+    recorder.start()
+    observation = np.zeros(8, dtype=np.float32)
+    for episode_id in ("long", "short", "none"):
+        recorder.start_episode(
+            EpisodeStart(episode_id, "apple", "0", 1, "human", None, None, 30, observation, 0.0)
+        )
+    for index in range(12):
+        record = StepRecord(index, 1, 0.0, False, False, observation, 0, 0, 1.0, {})
+        recorder.append_step("long", record)
+        if index < 3:
+            recorder.append_step("short", record)
+    assert recorder.wait_idle()
+    counts = {e: step_count(migrated_engine, e) for e in ("long", "short", "none")}
+    with factory() as session:
+        stored = {e: session.get_one(Episode, e).steps for e in ("long", "short", "none")}
+    recorder.stop()
+    assert counts == {"long": 12, "short": 3, "none": 0}
+    assert stored == counts
+
+
 def test_an_episode_row_starts_with_every_field_of_its_start(migrated_engine: Engine) -> None:
     factory = make_session_factory(migrated_engine)
     with factory() as session:
