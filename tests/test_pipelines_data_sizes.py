@@ -53,31 +53,26 @@ def test_a_smaller_size_is_a_prefix_of_the_larger() -> None:
 def test_a_rerun_measures_only_the_rows_its_csv_lacks(tmp_path: Path) -> None:
     """A stopped grid goes on where it stopped: rows already in the CSV are not trained again."""
     csv_path = tmp_path / "sizes.csv"
+
+    def grid() -> None:
+        run(
+            ["hesitant"],
+            [0.0],
+            [200, 400],
+            teacher=None,
+            episodes=2,
+            demonstrator_episodes=2,
+            full_epochs_frames=10,  # 5 epochs at 200 frames: seconds, not a minute
+            csv_path=csv_path,
+        )
+
     assert measured(csv_path) == set()
     row = {"style": "hesitant", "alpha": 0.0, "frames": 400}
     append_row(csv_path, row)
     assert measured(csv_path) == {("hesitant", 0.0, 400)}
-    run(
-        ["hesitant"],
-        [0.0],
-        [200, 400],
-        teacher=None,
-        episodes=2,
-        demonstrator_episodes=2,
-        full_epochs_frames=10,  # 5 epochs at 200 frames: seconds, not a minute
-        csv_path=csv_path,
-    )
+    grid()
     lines = csv_path.read_text().splitlines()
     assert len(lines) == 3  # the header, the row that was there, the one it lacked
     assert measured(csv_path) == {("hesitant", 0.0, 400), ("hesitant", 0.0, 200)}
-    run(
-        ["hesitant"],
-        [0.0],
-        [200, 400],
-        teacher=None,
-        episodes=2,
-        demonstrator_episodes=2,
-        full_epochs_frames=10,  # 5 epochs at 200 frames: seconds, not a minute
-        csv_path=csv_path,
-    )
+    grid()
     assert csv_path.read_text().splitlines() == lines

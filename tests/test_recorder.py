@@ -342,20 +342,28 @@ def test_what_queues_within_one_interval_is_written_in_one_transaction_and_one_i
     assert step_count(migrated_engine, "first") == step_count(migrated_engine, "second") == 40
 
 
-def test_a_stalled_recorder_says_why_backs_off_step_by_step_and_recovers(
-    migrated_engine: Engine, outage: Outage, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    factory = make_session_factory(migrated_engine)
-    recorder = Recorder(factory, server_instance="this", flush_interval_s=0.05, stall_after_s=0.0)
+def retry_pauses(monkeypatch: pytest.MonkeyPatch) -> list[float]:
+    """The recorder's retry pauses (0.2 s and longer) from now on, each recorded and cut short
+    to 10 ms."""
     real_sleep = time.sleep
     pauses: list[float] = []
 
-    def quick_sleep(seconds: float) -> None:  # the retry pauses, recorded and cut short
+    def quick_sleep(seconds: float) -> None:
         if seconds >= 0.2:
             pauses.append(seconds)
         real_sleep(0.01)
 
     monkeypatch.setattr(recorder_module.time, "sleep", quick_sleep)
+    return pauses
+
+
+def test_a_stalled_recorder_says_why_backs_off_step_by_step_and_recovers(
+    migrated_engine: Engine, outage: Outage, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    factory = make_session_factory(migrated_engine)
+    recorder = Recorder(factory, server_instance="this", flush_interval_s=0.05, stall_after_s=0.0)
+    real_sleep = time.sleep  # the recorder's sleeps are cut short, this test's are not
+    pauses = retry_pauses(monkeypatch)
     assert recorder.stalled() is None
     queue_episode(recorder, "stalling", 5)
     outage.failures_left = 12
@@ -573,15 +581,7 @@ def test_a_sweep_put_off_by_an_outage_is_retried_with_growing_pauses_until_it_ru
     factory = make_session_factory(migrated_engine)
     stored_episode(factory, "orphan", "dead")
     sweep = FlakySweep(monkeypatch, failures=12)
-    real_sleep = time.sleep
-    pauses: list[float] = []
-
-    def quick_sleep(seconds: float) -> None:  # the retry pauses, recorded and cut short
-        if seconds >= 0.2:
-            pauses.append(seconds)
-        real_sleep(0.01)
-
-    monkeypatch.setattr(recorder_module.time, "sleep", quick_sleep)
+    pauses = retry_pauses(monkeypatch)
     recorder = Recorder(factory, server_instance="me", flush_interval_s=0.05)
     with caplog.at_level(logging.INFO, logger=recorder_module.__name__):
         recorder.start(sweep_orphans_first=True)
