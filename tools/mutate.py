@@ -78,6 +78,9 @@ timeout_constant = 60
 # A test a mutant leaves hanging is failed (caught) after `test_timeout` seconds (the group's,
 # default five minutes).
 timeout = {int(group.get("test_timeout", 300))}
+# By a watchdog thread that ends the test process: the default (a signal) does not end a test
+# hung in an event loop that will not stop, which held mutants for many minutes past the limit.
+timeout_method = "thread"
 """
     )
     return scratch
