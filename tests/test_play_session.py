@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from app.models import EpisodeStatus
-from app.play.actors import BotActor, HumanActor
+from app.play.actors import BotActor, Decision, HumanActor, ReplayActor
 from app.play.session import FastClock, PlaySession
 from games import GAMES, GameSpec
 from tests.test_play_streaming import MemorySink, run
@@ -114,3 +114,45 @@ def test_pauses_and_resumes_are_recorded_under_the_sessions_episode() -> None:
     sink, session = run(scenario())
     assert [kind for kind, _, _ in sink.events] == ["pause", "resume"]
     assert sink.event_episodes == [session.episode_id] * 2
+
+
+def ended(actor: Any, sink: MemorySink | None = None) -> tuple[MemorySink, PlaySession]:
+    async def scenario() -> tuple[MemorySink, PlaySession]:
+        kept = sink if sink is not None else MemorySink()
+        session = PlaySession(APPLE, actor, kept, seed=8, clock=FastClock())
+        session.start()
+        await asyncio.wait_for(session.done.wait(), 30)
+        return kept, session
+
+    result: tuple[MemorySink, PlaySession] = run(scenario())
+    return result
+
+
+def test_a_replay_shorter_than_its_game_ends_completed_when_its_actions_run_out() -> None:
+    sink, session = ended(ReplayActor([0, 1, 2, 3, 4, 0, 1], name="short"))
+    assert [step.action for step in sink.steps] == [0, 1, 2, 3, 4, 0, 1]
+    (end,) = sink.ends
+    assert (end.status, end.steps, end.flags) == ("completed", 7, {"ended_by": "actor_exhausted"})
+    assert session.done.is_set()
+
+
+class FailingActor(HumanActor):
+    """Plays a few steps, then its decision raises, as a broken policy would."""
+
+    def __init__(self, steps: int) -> None:
+        super().__init__(APPLE)
+        self.left = steps
+
+    def decide(self, observation: Any, info: Any) -> Decision:
+        if self.left == 0:
+            raise ValueError("the policy broke")
+        self.left -= 1
+        return super().decide(observation, info)
+
+
+def test_a_game_loop_that_fails_ends_its_episode_interrupted_by_error_with_its_steps() -> None:
+    sink, session = ended(FailingActor(steps=5))
+    assert [step.index for step in sink.steps] == list(range(5))
+    (end,) = sink.ends
+    assert (end.status, end.steps, end.flags) == ("interrupted", 5, {"ended_by": "error"})
+    assert session.done.is_set()
