@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from app.models import EpisodeStatus
-from app.play.actors import BotActor, Decision, HumanActor, ReplayActor
+from app.play.actors import Actor, BotActor, Decision, HumanActor, ReplayActor
 from app.play.session import FastClock, PlaySession
 from games import GAMES, GameSpec
 from tests.test_play_streaming import MemorySink, run
@@ -34,12 +34,12 @@ class EventSink(MemorySink):
         super().add_event(episode_id, kind, step, detail)
 
 
-def played(spec: GameSpec, bot: str, seed: int) -> tuple[MemorySink, PlaySession]:
+def played(spec: GameSpec, actor: Actor, seed: int) -> tuple[MemorySink, PlaySession]:
+    """`actor` plays one episode of `spec` on `seed` to its end."""
+
     async def scenario() -> tuple[MemorySink, PlaySession]:
         sink = MemorySink()
-        session = PlaySession(
-            spec, BotActor(spec, bot, seed=seed), sink, seed=seed, clock=FastClock()
-        )
+        session = PlaySession(spec, actor, sink, seed=seed, clock=FastClock())
         session.start()
         await asyncio.wait_for(session.done.wait(), 60)
         return sink, session
@@ -52,7 +52,7 @@ def test_a_session_ends_at_its_own_length_even_where_the_game_would_go_on() -> N
     """A game of 1 s on an env whose own limit is 30 s: exactly 30 steps, the last truncated,
     none terminated."""
     short = dataclasses.replace(APPLE, duration_s=1.0)
-    sink, _ = played(short, "humanlike", seed=4)
+    sink, _ = played(short, BotActor(short, "humanlike", seed=4), seed=4)
     assert [step.index for step in sink.steps] == list(range(round(short.fps)))
     assert [step.truncated for step in sink.steps] == [False] * 29 + [True]
     assert not any(step.terminated for step in sink.steps)
@@ -63,7 +63,7 @@ def test_a_session_ends_at_its_own_length_even_where_the_game_would_go_on() -> N
 def test_a_session_longer_than_its_game_ends_where_the_game_truncates() -> None:
     """The env's own 30 s limit still ends a session allowed 60 s."""
     long = dataclasses.replace(APPLE, duration_s=60.0)
-    sink, _ = played(long, "humanlike", seed=4)
+    sink, _ = played(long, BotActor(long, "humanlike", seed=4), seed=4)
     env_limit = round(APPLE.fps * APPLE.duration_s)
     assert len(sink.steps) == env_limit and sink.steps[-1].truncated
     assert not any(step.truncated for step in sink.steps[:-1])
@@ -73,7 +73,7 @@ def test_each_step_keeps_the_games_infos_and_the_score_is_made_from_them() -> No
     """The racer scores from its steps' `incident` infos: every step records it, as the game
     reported it, and the end's score is the game's score of the recorded steps."""
     short = dataclasses.replace(RACER, duration_s=10.0)  # two of the score's 5 s windows
-    sink, session = played(short, "humanlike", seed=2)
+    sink, session = played(short, BotActor(short, "humanlike", seed=2), seed=2)
     env = short.make_play_env()
     env.reset(seed=session.seed)
     expected: list[dict[str, Any]] = []
@@ -89,7 +89,8 @@ def test_each_step_keeps_the_games_infos_and_the_score_is_made_from_them() -> No
 
 
 def test_the_end_records_the_observation_after_the_last_step() -> None:
-    sink, session = played(dataclasses.replace(APPLE, duration_s=2.0), "humanlike", seed=6)
+    short = dataclasses.replace(APPLE, duration_s=2.0)
+    sink, session = played(short, BotActor(short, "humanlike", seed=6), seed=6)
     env = APPLE.make_play_env()
     observation, _ = env.reset(seed=session.seed)
     for step in sink.steps:
@@ -116,20 +117,8 @@ def test_pauses_and_resumes_are_recorded_under_the_sessions_episode() -> None:
     assert sink.event_episodes == [session.episode_id] * 2
 
 
-def ended(actor: Any, sink: MemorySink | None = None) -> tuple[MemorySink, PlaySession]:
-    async def scenario() -> tuple[MemorySink, PlaySession]:
-        kept = sink if sink is not None else MemorySink()
-        session = PlaySession(APPLE, actor, kept, seed=8, clock=FastClock())
-        session.start()
-        await asyncio.wait_for(session.done.wait(), 30)
-        return kept, session
-
-    result: tuple[MemorySink, PlaySession] = run(scenario())
-    return result
-
-
 def test_a_replay_shorter_than_its_game_ends_completed_when_its_actions_run_out() -> None:
-    sink, session = ended(ReplayActor([0, 1, 2, 3, 4, 0, 1], name="short"))
+    sink, session = played(APPLE, ReplayActor([0, 1, 2, 3, 4, 0, 1], name="short"), seed=8)
     assert [step.action for step in sink.steps] == [0, 1, 2, 3, 4, 0, 1]
     (end,) = sink.ends
     assert (end.status, end.steps, end.flags) == ("completed", 7, {"ended_by": "actor_exhausted"})
@@ -151,7 +140,7 @@ class FailingActor(HumanActor):
 
 
 def test_a_game_loop_that_fails_ends_its_episode_interrupted_by_error_with_its_steps() -> None:
-    sink, session = ended(FailingActor(steps=5))
+    sink, session = played(APPLE, FailingActor(steps=5), seed=8)
     assert [step.index for step in sink.steps] == list(range(5))
     (end,) = sink.ends
     assert (end.status, end.steps, end.flags) == ("interrupted", 5, {"ended_by": "error"})
