@@ -14,6 +14,14 @@ steps per vector step. Everything else is the textbook algorithm:
   termination; a truncation, e.g. Apple's 30 s limit, still bootstraps); with `double_q`, the
   Double DQN target of van Hasselt et al. 2016, r + γ · Q_target(s', argmax_a' Q(s', a')), which
   curbs the max operator's overestimation (off by default: the paper's teacher is plain DQN);
+- with `n_step` n > 1, the multi-step target of Sutton 1988 that Rainbow (Hessel et al. 2018)
+  found among DQN's most useful extensions: Σ_{k<n} γ^k r_{t+k} + γ^n · max_a' Q_target(s_{t+n},
+  a'), the sum cut short where the episode ends (`NStepTransitions`); the buffer stores each
+  transition's bootstrap factor (γ^m, 0 after a termination) instead of a termination flag;
+- `reward_scale` multiplies the rewards the network learns from (not the returns reported):
+  Gopher pays 20 and 100 points, which puts the TD errors far past the Huber loss's quadratic
+  zone of ±1; scaling keeps the objective (unlike the Nature DQN's clipping to ±1, which would
+  value a filled hole like a bonked gopher) and brings the errors back into it;
 - a target network copied from the online one every `target_update_interval` env steps;
 - Adam (torch's fused kernel), gradients clipped to `max_grad_norm`.
 
@@ -97,6 +105,10 @@ class DQNConfig:
     max_grad_norm: float = 10.0
     double_q: bool = False
     """Double DQN targets: the online network picks a', the target network values it."""
+    n_step: int = 1
+    """Steps of reward summed before the bootstrap (1: the one-step target of plain DQN)."""
+    reward_scale: float = 1.0
+    """Factor on the rewards learned from (the reported returns stay in the game's points)."""
     hidden_sizes: tuple[int, ...] = (64, 64)
     seed: int = 0
     device: str = "auto"
@@ -108,7 +120,14 @@ class DQNConfig:
     end)."""
 
     def __post_init__(self) -> None:
-        positive = ("num_envs", "total_steps", "buffer_size", "batch_size", "updates_per_step")
+        positive = (
+            "num_envs",
+            "total_steps",
+            "buffer_size",
+            "batch_size",
+            "updates_per_step",
+            "n_step",
+        )
         for name in positive + ("target_update_interval", "log_interval"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -125,6 +144,8 @@ class DQNConfig:
             )
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
+        if not self.reward_scale > 0.0:
+            raise ValueError(f"reward_scale must be positive, got {self.reward_scale}")
         resolve_device(self.device)
 
     @property
@@ -170,7 +191,7 @@ class ReplayBuffer:
         self.next_observations = torch.zeros(shape, dtype=dtype, device=device)
         self.actions = torch.zeros(capacity, dtype=torch.int64, device=device)
         self.rewards = torch.zeros(capacity, dtype=torch.float32, device=device)
-        self.terminations = torch.zeros(capacity, dtype=torch.float32, device=device)
+        self.discounts = torch.zeros(capacity, dtype=torch.float32, device=device)
         self.capacity = capacity
         self.device = device
         self.position = 0
@@ -182,17 +203,16 @@ class ReplayBuffer:
         next_observations: np.ndarray,
         actions: np.ndarray,
         rewards: np.ndarray,
-        terminations: np.ndarray,
+        discounts: np.ndarray,
     ) -> None:
+        """Store transitions; `discounts` are their bootstrap factors (γ^m, 0 if terminated)."""
         count = len(actions)
         slots = (self.position + torch.arange(count, device=self.device)) % self.capacity
         self.observations[slots] = torch.as_tensor(observations, device=self.device)
         self.next_observations[slots] = torch.as_tensor(next_observations, device=self.device)
         self.actions[slots] = torch.as_tensor(actions, device=self.device)
         self.rewards[slots] = torch.as_tensor(rewards, dtype=torch.float32, device=self.device)
-        self.terminations[slots] = torch.as_tensor(
-            terminations, dtype=torch.float32, device=self.device
-        )
+        self.discounts[slots] = torch.as_tensor(discounts, dtype=torch.float32, device=self.device)
         self.position = (self.position + count) % self.capacity
         self.size = min(self.size + count, self.capacity)
 
@@ -204,7 +224,7 @@ class ReplayBuffer:
             "next_observations": self.next_observations[filled].clone(),
             "actions": self.actions[filled].clone(),
             "rewards": self.rewards[filled].clone(),
-            "terminations": self.terminations[filled].clone(),
+            "discounts": self.discounts[filled].clone(),
             "position": self.position,
             "size": self.size,
         }
@@ -213,7 +233,7 @@ class ReplayBuffer:
         size = state["size"]
         if size > self.capacity:
             raise ValueError(f"{size} stored transitions do not fit a buffer of {self.capacity}")
-        for name in ("observations", "next_observations", "actions", "rewards", "terminations"):
+        for name in ("observations", "next_observations", "actions", "rewards", "discounts"):
             getattr(self, name)[:size] = state[name].to(self.device)
         self.position, self.size = state["position"], size
 
@@ -224,20 +244,93 @@ class ReplayBuffer:
             self.actions[index],
             self.rewards[index],
             self.next_observations[index],
-            self.terminations[index],
+            self.discounts[index],
         )
+
+
+class NStepTransitions:
+    """Each game's steps as n-step transitions: (s_t, a_t, Σ_{k<m} γ^k r_{t+k}, s_{t+m}, γ^m),
+    with m = n, or fewer where the episode ends first; after a termination the bootstrap
+    factor is 0, after a truncation it stays γ^m (the game did not end, the clock did).
+
+    A step enters a game's queue; once the queue holds n steps its oldest leaves as a
+    transition, and when the episode ends the whole queue leaves. With n = 1 every valid step
+    leaves at once, the one-step transitions of plain DQN. Hand-written: gymnasium and
+    Stable-Baselines3 2.9 have no n-step buffer for a batched env with NEXT_STEP autoreset."""
+
+    def __init__(self, n: int, gamma: float, num_envs: int) -> None:
+        self.n, self.gamma = n, gamma
+        self.queues: list[list[tuple[np.ndarray, int, float]]] = [[] for _ in range(num_envs)]
+
+    def add(
+        self,
+        observations: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_observations: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        valid: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One batched step in; the transitions it completes out, as (observations, actions,
+        returns, next observations, discounts). Games whose step is not `valid` (the reset
+        after an episode's end) are skipped."""
+        if self.n == 1:
+            discounts = np.where(terminated, 0.0, self.gamma)
+            return (
+                observations[valid],
+                actions[valid],
+                rewards[valid],
+                next_observations[valid],
+                discounts[valid],
+            )
+        out: list[tuple[np.ndarray, int, float, np.ndarray, float]] = []
+        for game in np.flatnonzero(valid):
+            queue = self.queues[game]
+            queue.append((observations[game], int(actions[game]), float(rewards[game])))
+            ended = bool(terminated[game] or truncated[game])
+            if not ended and len(queue) < self.n:
+                continue
+            leaving = queue if ended else queue[:1]
+            for start in range(len(leaving)):
+                steps = queue[start:]
+                ret = sum(self.gamma**k * reward for k, (_, _, reward) in enumerate(steps))
+                discount = 0.0 if terminated[game] else self.gamma ** len(steps)
+                first_obs, first_action, _ = steps[0]
+                out.append((first_obs, first_action, ret, next_observations[game], discount))
+            del queue[: len(leaving)]
+        if not out:
+            empty = np.zeros((0, *observations.shape[1:]), dtype=observations.dtype)
+            none = np.zeros(0)
+            return empty, np.zeros(0, dtype=actions.dtype), none, empty.copy(), none.copy()
+        obs, acts, rets, nexts, discounts = zip(*out, strict=True)
+        return (
+            np.stack(obs),
+            np.asarray(acts, dtype=actions.dtype),
+            np.asarray(rets),
+            np.stack(nexts),
+            np.asarray(discounts),
+        )
+
+    def state(self) -> list[list[tuple[np.ndarray, int, float]]]:
+        return [list(queue) for queue in self.queues]
+
+    def restore(self, queues: list[list[tuple[np.ndarray, int, float]]]) -> None:
+        if len(queues) != len(self.queues):
+            raise ValueError(f"{len(queues)} saved n-step queues for {len(self.queues)} games")
+        self.queues = [list(queue) for queue in queues]
 
 
 def td_targets(
     target_network: nn.Module,
     rewards: torch.Tensor,
     next_observations: torch.Tensor,
-    terminations: torch.Tensor,
-    gamma: float,
+    discounts: torch.Tensor,
     online_network: nn.Module | None = None,
 ) -> torch.Tensor:
-    """r + γ · max_a' Q_target(s', a'), without the bootstrap term after a termination; given
-    `online_network`, the Double DQN target r + γ · Q_target(s', argmax_a' Q_online(s', a'))."""
+    """r + d · max_a' Q_target(s', a'), d the transition's bootstrap factor (γ^m, 0 after a
+    termination); given `online_network`, the Double DQN target
+    r + d · Q_target(s', argmax_a' Q_online(s', a'))."""
     with torch.no_grad():
         next_q = target_network(next_observations)
         if online_network is None:
@@ -245,7 +338,7 @@ def td_targets(
         else:
             chosen = online_network(next_observations).argmax(dim=1, keepdim=True)
             next_values = next_q.gather(1, chosen).squeeze(1)
-    return rewards + gamma * (1.0 - terminations) * next_values
+    return rewards + discounts * next_values
 
 
 def train(
@@ -294,6 +387,7 @@ def train(
     # The fused kernel is torch's fastest Adam on both CPU and CUDA; same update rule.
     optimizer = torch.optim.Adam(q_network.parameters(), lr=config.learning_rate, fused=True)
     buffer = ReplayBuffer(config.buffer_size, observation_space, device)
+    n_step = NStepTransitions(config.n_step, config.gamma, config.num_envs)
 
     def greedy_policy(network: nn.Module) -> Policy:
         return make_policy(
@@ -329,6 +423,7 @@ def train(
         target_network.load_state_dict(saved["target_network"])
         optimizer.load_state_dict(saved["optimizer"])
         buffer.load_state_dict(saved["buffer"])
+        n_step.restore(saved["n_step"])
         restore_generators(saved["generators"], rng, generator)
         observations = saved["observations"]
         episode_returns = saved["episode_returns"]
@@ -355,13 +450,16 @@ def train(
         step = stepper.step(actions)
         # A game that ended on the previous step was reset by this one: not a transition.
         stored = step.valid
-        buffer.add(
-            observations[stored],
-            step.obs[stored],
-            actions[stored] - int(action_space.start),
-            step.rewards[stored],
-            step.terminated[stored],
+        new_obs, new_actions, new_returns, new_next_obs, new_discounts = n_step.add(
+            observations,
+            actions - int(action_space.start),
+            step.rewards * config.reward_scale,
+            step.obs,
+            step.terminated,
+            step.truncated,
+            stored,
         )
+        buffer.add(new_obs, new_next_obs, new_actions, new_returns, new_discounts)
         episode_returns += np.where(stored, step.rewards, 0.0)
         for game in np.flatnonzero(step.terminated | step.truncated):
             finished_returns.append(float(episode_returns[game]))
@@ -372,15 +470,14 @@ def train(
 
         if env_steps >= config.learning_starts:
             for _ in range(config.updates_per_step):
-                batch_obs, batch_actions, batch_rewards, batch_next_obs, batch_terms = (
+                batch_obs, batch_actions, batch_rewards, batch_next_obs, batch_discounts = (
                     buffer.sample(config.batch_size, generator)
                 )
                 targets = td_targets(
                     target_network,
                     batch_rewards,
                     batch_next_obs,
-                    batch_terms,
-                    config.gamma,
+                    batch_discounts,
                     online_network=q_network if config.double_q else None,
                 )
                 predicted = q_network(batch_obs).gather(1, batch_actions[:, None]).squeeze(1)
@@ -431,6 +528,7 @@ def train(
                         "target_network": target_network.state_dict(),
                         "optimizer": optimizer.state_dict(),
                         "buffer": buffer.state_dict(),
+                        "n_step": n_step.state(),
                         "generators": generator_states(rng, generator),
                         "config": config_dict(config),
                         "stepper": stepper.state(),

@@ -13,6 +13,7 @@ from torch import nn
 
 from agents.dqn import (
     DQNConfig,
+    NStepTransitions,
     ReplayBuffer,
     apple_config,
     gopher_config,
@@ -57,11 +58,112 @@ def test_replay_buffer_keeps_the_latest_transitions() -> None:
     assert buffer.observations.dtype == torch.uint8
     assert sorted(buffer.actions.tolist()) == [2, 3, 4, 5, 6]
     sampled = buffer.sample(64, torch.Generator().manual_seed(0))
-    observations, actions, rewards, next_observations, terminations = sampled
+    observations, actions, rewards, next_observations, discounts = sampled
     torch.testing.assert_close(observations[:, 0].long(), actions)
     torch.testing.assert_close(next_observations[:, 0].long(), actions + 1)
     torch.testing.assert_close(rewards, actions.float())
-    torch.testing.assert_close(terminations, (actions % 2).float())
+    torch.testing.assert_close(discounts, (actions % 2).float())
+
+
+def _steps_of_one_game(
+    n: int, rewards: list[float], ends: str
+) -> tuple[list[tuple[np.ndarray, ...]], NStepTransitions]:
+    """Feed one game's steps (observation t is [t]) through `NStepTransitions`; the last step
+    terminates, truncates or (ends="none") neither. Returns what each step let out, and the
+    transitions object."""
+    transitions = NStepTransitions(n, gamma=0.5, num_envs=1)
+    out = []
+    for t, reward in enumerate(rewards):
+        last = t == len(rewards) - 1
+        out.append(
+            transitions.add(
+                observations=np.array([[t]]),
+                actions=np.array([t % 3]),
+                rewards=np.array([reward]),
+                next_observations=np.array([[t + 1]]),
+                terminated=np.array([last and ends == "terminated"]),
+                truncated=np.array([last and ends == "truncated"]),
+                valid=np.array([True]),
+            )
+        )
+    return out, transitions
+
+
+def test_n_step_transitions_sum_n_rewards_and_bootstrap_with_gamma_to_the_n() -> None:
+    out, transitions = _steps_of_one_game(3, [1.0, 2.0, 4.0, 8.0, 16.0], ends="none")
+    assert [len(actions) for _, actions, *_ in out] == [0, 0, 1, 1, 1]
+    observations, actions, returns, next_observations, discounts = (
+        np.concatenate(column) for column in zip(*out, strict=True)
+    )
+    assert observations[:, 0].tolist() == [0, 1, 2]
+    assert actions.tolist() == [0, 1, 2]
+    assert returns.tolist() == [
+        1 + 0.5 * 2 + 0.25 * 4,
+        2 + 0.5 * 4 + 0.25 * 8,
+        4 + 0.5 * 8 + 0.25 * 16,
+    ]
+    assert next_observations[:, 0].tolist() == [3, 4, 5]
+    assert discounts.tolist() == [0.125, 0.125, 0.125]
+    assert [len(queue) for queue in transitions.state()] == [2]  # steps 3 and 4 wait
+
+
+@pytest.mark.parametrize(("ends", "bootstrap"), [("terminated", False), ("truncated", True)])
+def test_an_episode_end_lets_the_whole_queue_out_with_shorter_sums(
+    ends: str, bootstrap: bool
+) -> None:
+    out, transitions = _steps_of_one_game(3, [1.0, 2.0, 4.0, 8.0], ends=ends)
+    assert [len(actions) for _, actions, *_ in out] == [0, 0, 1, 3]
+    observations, _, returns, next_observations, discounts = out[-1]
+    # The last step's queue held steps 1, 2, 3: sums of 3, 2 and 1 rewards, all from s_4.
+    assert observations[:, 0].tolist() == [1, 2, 3]
+    assert returns.tolist() == [2 + 2 + 2, 4 + 4, 8]
+    assert next_observations[:, 0].tolist() == [4, 4, 4]
+    expected = [0.125, 0.25, 0.5] if bootstrap else [0.0, 0.0, 0.0]
+    assert discounts.tolist() == expected
+    assert transitions.state() == [[]]  # nothing is left over for the next episode
+
+
+def test_n_step_queues_are_per_game_and_skip_the_reset_step() -> None:
+    transitions = NStepTransitions(2, gamma=0.5, num_envs=2)
+    kept = []
+    for t in range(4):
+        # Game 1's step 1 is the reset after an end: not a transition.
+        valid = np.array([True, t != 1])
+        kept.append(
+            transitions.add(
+                observations=np.array([[10 + t], [20 + t]]),
+                actions=np.array([0, 1]),
+                rewards=np.array([1.0, 10.0]),
+                next_observations=np.array([[11 + t], [21 + t]]),
+                terminated=np.zeros(2, dtype=bool),
+                truncated=np.zeros(2, dtype=bool),
+                valid=valid,
+            )
+        )
+    observations = np.concatenate([obs for obs, *_ in kept])[:, 0].tolist()
+    assert observations == [10, 11, 20, 12, 22]
+    returns = np.concatenate([rets for _, _, rets, *_ in kept]).tolist()
+    assert returns == [1.5, 1.5, 15.0, 1.5, 15.0]
+    # Game 1's pair (20, 22) skipped step 21, so it bootstraps from s = 24 after steps 20, 22.
+    nexts = np.concatenate([nxt for _, _, _, nxt, _ in kept])[:, 0].tolist()
+    assert nexts == [12, 13, 23, 14, 24]
+    assert [len(queue) for queue in transitions.state()] == [1, 1]
+
+
+def test_one_step_transitions_are_the_valid_steps_with_gamma_or_zero() -> None:
+    transitions = NStepTransitions(1, gamma=0.9, num_envs=3)
+    observations, actions, returns, nexts, discounts = transitions.add(
+        observations=np.array([[0], [1], [2]]),
+        actions=np.array([0, 1, 2]),
+        rewards=np.array([1.0, 2.0, 3.0]),
+        next_observations=np.array([[5], [6], [7]]),
+        terminated=np.array([False, False, True]),
+        truncated=np.array([True, False, False]),
+        valid=np.array([True, False, True]),
+    )
+    assert observations[:, 0].tolist() == [0, 2] and actions.tolist() == [0, 2]
+    assert returns.tolist() == [1.0, 3.0] and nexts[:, 0].tolist() == [5, 7]
+    assert discounts.tolist() == [0.9, 0.0]
 
 
 class _ConstantQ(nn.Module):
@@ -79,8 +181,7 @@ def test_td_targets_bootstrap_from_the_target_network_unless_terminated() -> Non
         target,
         rewards=torch.tensor([1.0, 1.0]),
         next_observations=torch.zeros(2, 4),
-        terminations=torch.tensor([0.0, 1.0]),
-        gamma=0.9,
+        discounts=torch.tensor([0.9, 0.0]),
     )
     torch.testing.assert_close(targets, torch.tensor([1.0 + 0.9 * 5.0, 1.0]))
 
@@ -91,8 +192,7 @@ def test_double_q_targets_value_the_online_networks_choice_with_the_target_netwo
         target,
         rewards=torch.tensor([1.0, 1.0]),
         next_observations=torch.zeros(2, 4),
-        terminations=torch.tensor([0.0, 1.0]),
-        gamma=0.9,
+        discounts=torch.tensor([0.9, 0.0]),
         online_network=online,
     )
     # The online network picks action 2; the target network's value of it (2.0) is used,
@@ -182,10 +282,11 @@ def _without_wall_time(curve: list[dict[str, float]]) -> list[dict[str, float]]:
     return [{k: v for k, v in row.items() if k not in WALL_TIME_COLUMNS} for row in curve]
 
 
+@pytest.mark.parametrize("n_step", [1, 3])
 def test_a_stopped_run_resumed_from_its_checkpoint_ends_as_an_uninterrupted_run(
-    tmp_path: Path,
+    tmp_path: Path, n_step: int
 ) -> None:
-    config = _apple_run()
+    config = _apple_run(n_step=n_step)
     uninterrupted = train(config)
 
     checkpoint = Checkpoint(tmp_path / "ckpt", every_s=0)
@@ -229,6 +330,8 @@ def test_demonstrations_are_refused() -> None:
         ({"start_epsilon": 0.1, "end_epsilon": 0.5}, "epsilon must decay"),
         ({"exploration_fraction": 0.0}, "exploration_fraction"),
         ({"gamma": 1.5}, "gamma"),
+        ({"n_step": 0}, "n_step must be positive"),
+        ({"reward_scale": 0.0}, "reward_scale must be positive"),
         ({"device": "tpu"}, "device must be one of"),
     ],
 )
@@ -261,3 +364,21 @@ def test_gopher_frames_option_trains_a_cnn() -> None:
     assert np.isfinite(history[-1]["loss"])
     frames = np.zeros((3, 4, 84, 84), dtype=np.uint8)
     assert policy.act(frames).shape == (3,)
+
+
+def test_reward_scale_scales_the_stored_rewards_not_the_reported_returns(tmp_path: Path) -> None:
+    """Stopped after its first block, before any update, a run's buffer holds the same play
+    at every scale; only the rewards it learns from differ."""
+    buffers, curves = {}, {}
+    for scale in (1.0, 0.25):
+        checkpoint = Checkpoint(tmp_path / f"scale-{scale}", every_s=0)
+        config = _cartpole_config(reward_scale=scale, learning_starts=6_000, total_steps=8_000)
+        result = train(config, should_stop=lambda: True, checkpoint=checkpoint)
+        state = checkpoint.load()
+        assert result.stopped and state is not None
+        buffers[scale], curves[scale] = state["buffer"], result.curve
+    plain, scaled = buffers[1.0], buffers[0.25]
+    assert plain["size"] == scaled["size"] > 3_000  # the first block's steps, less resets
+    torch.testing.assert_close(scaled["rewards"], 0.25 * plain["rewards"])
+    torch.testing.assert_close(scaled["observations"], plain["observations"])
+    assert curves[0.25][0]["mean_return"] == curves[1.0][0]["mean_return"] > 0

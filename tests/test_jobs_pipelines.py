@@ -304,3 +304,14 @@ def test_the_discrete_teacher_can_be_chosen_among_its_checkpoints() -> None:
     assert double.dqn.double_q
     with pytest.raises(ValueError, match="teacher_double_q is not a setting of the racer"):
         ReproduceParams(game="racer", teacher_double_q=True)
+    assert (chosen.dqn.n_step, chosen.dqn.reward_scale) == (1, 1.0)
+    multi = discrete_recipe(
+        ReproduceParams(game="gopher", teacher_n_step=3, teacher_reward_scale=0.01), "cpu"
+    )
+    assert (multi.dqn.n_step, multi.dqn.reward_scale) == (3, 0.01)
+    for name, value in (("teacher_n_step", 3), ("teacher_reward_scale", 0.5)):
+        with pytest.raises(ValueError, match=f"{name} is not a setting of the racer"):
+            ReproduceParams(game="racer", **{name: value})
+    for name, value in (("teacher_n_step", 0), ("teacher_reward_scale", 0.0)):
+        with pytest.raises(ValueError, match=name):
+            ReproduceParams(game="gopher", **{name: value})

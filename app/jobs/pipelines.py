@@ -559,13 +559,24 @@ class ReproduceParams(JobParams):
     """Racer: torch.compile the teacher's updates (needs a C compiler; the bench turns it on)."""
     teacher_double_q: bool | None = None
     """Apple, Gopher: Double DQN targets for the teacher (default: the recipe's, plain DQN)."""
+    teacher_n_step: int | None = Field(default=None, gt=0)
+    """Apple, Gopher: the teacher's n-step returns (DQN's n_step; default the recipe's, 1)."""
+    teacher_reward_scale: float | None = Field(default=None, gt=0)
+    """Apple, Gopher: factor on the rewards the teacher learns from (DQN's reward_scale;
+    default the recipe's, 1)."""
     seed: int | None = None
     """Default: the recipe's (0)."""
     device: Device | None = None
 
     @model_validator(mode="after")
     def _fits_the_game(self) -> ReproduceParams:
-        discrete_only = ("demo_steps", "epochs", "teacher_double_q")
+        discrete_only = (
+            "demo_steps",
+            "epochs",
+            "teacher_double_q",
+            "teacher_n_step",
+            "teacher_reward_scale",
+        )
         racer_only = ("demo_episodes", "teacher_episodes", "gail_steps", "hybrid_steps", "bc_steps")
         wrong = racer_only if self.game != "racer" else discrete_only
         for name in wrong:
@@ -600,6 +611,10 @@ def discrete_recipe(params: ReproduceParams, device: str) -> Any:
         dqn = dataclasses.replace(dqn, eval_every=params.teacher_eval_every)
     if params.teacher_double_q is not None:
         dqn = dataclasses.replace(dqn, double_q=params.teacher_double_q)
+    if params.teacher_n_step is not None:
+        dqn = dataclasses.replace(dqn, n_step=params.teacher_n_step)
+    if params.teacher_reward_scale is not None:
+        dqn = dataclasses.replace(dqn, reward_scale=params.teacher_reward_scale)
     if params.seed is not None:
         dqn = dataclasses.replace(dqn, seed=params.seed)
     distill = dataclasses.replace(recipe.distill, device=device)
