@@ -315,3 +315,22 @@ def test_the_discrete_teacher_can_be_chosen_among_its_checkpoints() -> None:
     for name, value in (("teacher_n_step", 0), ("teacher_reward_scale", 0.0)):
         with pytest.raises(ValueError, match=name):
             ReproduceParams(game="gopher", **{name: value})
+
+
+def test_train_dqn_starts_from_the_recipe_teacher_and_takes_the_extensions() -> None:
+    import dataclasses
+
+    from agents.pipelines.discrete import GOPHER
+    from app.jobs.training import TrainDQNParams, dqn_config
+
+    plain = dqn_config(TrainDQNParams(game="gopher"), "cpu")
+    assert plain == dataclasses.replace(GOPHER.dqn, device="cpu")
+    assert plain.env_kwargs == {"max_episode_steps": GOPHER.eval_env_kwargs["max_episode_steps"]}
+    extended = dqn_config(
+        TrainDQNParams(game="gopher", double_q=True, n_step=3, reward_scale=0.01, seed=2), "cpu"
+    )
+    assert (extended.double_q, extended.n_step, extended.reward_scale) == (True, 3, 0.01)
+    assert extended.seed == 2 and extended.total_steps == GOPHER.dqn.total_steps
+    for name in ("n_step", "reward_scale"):
+        with pytest.raises(ValueError, match=name):
+            TrainDQNParams(game="gopher", **{name: 0})

@@ -59,11 +59,11 @@ def check_evaluate(session: Session, params: EvaluateParams) -> None:
 
 
 def env_kwargs(game: str) -> dict[str, Any]:
-    if game == "gopher":
-        from app.jobs.training import gopher_session_steps
+    """The env settings every score of `game` is taken with (Gopher's episodes end at a play
+    session's length), the discrete recipes' `eval_env_kwargs`."""
+    from agents.pipelines.discrete import RECIPES
 
-        return {"max_episode_steps": gopher_session_steps()}
-    return {}
+    return dict(RECIPES[game].eval_env_kwargs) if game in RECIPES else {}
 
 
 def run_evaluate(context: JobContext, params: EvaluateParams) -> dict[str, Any]:

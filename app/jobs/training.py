@@ -4,8 +4,8 @@ Each is a pydantic parameter model (defaults: the paper's settings at the CPU bu
 docs/results.md, i.e. `agents.pipelines`' recipes) and a `run` of a few lines: build the
 trainer's config, call its `train` with the job's progress, stop and checkpoint, and register
 the policy (`app.jobs.helpers.finish_training`). A hyperparameter left at None takes the game's
-preset (`DQN_PRESETS`, `STUDENT_EPOCHS`, ...), so one kind serves Apple and Gopher with each
-game's own settings. docs/jobs.md lists every parameter.
+preset (the discrete recipes' teacher, `STUDENT_EPOCHS`, ...), so one kind serves Apple and
+Gopher with each game's own settings. docs/jobs.md lists every parameter.
 
 A stopped run (the worker shutting down, the job cancelled) keeps its checkpoint under
 `artifacts/checkpoints/job-{id}.ckpt`; the job's next attempt resumes from it and ends with the
@@ -50,36 +50,6 @@ class TrainingParams(JobParams):
 # train_dqn
 
 
-def gopher_session_steps() -> int:
-    from games import gopher
-
-    return int(gopher.PLAY_DURATION_S * gopher.FPS) // gopher.AGENT_FRAME_SKIP
-
-
-DQN_PRESETS: dict[str, dict[str, Any]] = {
-    # agents.dqn.apple_config at docs/results.md's budget (the discrete pipeline's recipe)
-    "apple": {
-        "num_envs": 64,
-        "total_steps": 1_500_000,
-        "exploration_fraction": 0.2,
-        "log_interval": 100_000,
-    },
-    # agents.dqn.gopher_config at docs/results.md's budget; episodes cut at a play session's length
-    "gopher": {
-        "num_envs": 16,
-        "total_steps": 300_000,
-        "buffer_size": 300_000,
-        "learning_starts": 10_000,
-        "exploration_fraction": 0.25,
-        "target_update_interval": 8_000,
-        "batch_size": 128,
-        "learning_rate": 2.5e-4,
-        "hidden_sizes": (128, 128),
-        "log_interval": 50_000,
-    },
-}
-
-
 class TrainDQNParams(TrainingParams):
     game: Literal["apple", "gopher"] = "apple"
     total_steps: int | None = Field(default=None, gt=0)
@@ -92,19 +62,23 @@ class TrainDQNParams(TrainingParams):
     target_update_interval: int | None = Field(default=None, gt=0)
     hidden_sizes: list[int] | None = None
     log_interval: int | None = Field(default=None, gt=0)
+    double_q: bool | None = None
+    n_step: int | None = Field(default=None, gt=0)
+    reward_scale: float | None = Field(default=None, gt=0)
 
 
 def dqn_config(params: TrainDQNParams, device: str) -> Any:
-    from agents.dqn import apple_config, gopher_config
+    """The game's teacher of the discrete pipeline (`agents.pipelines.discrete.RECIPES`, the
+    budget of docs/results.md) with the job's settings over it."""
+    import dataclasses
 
-    preset = dict(DQN_PRESETS[params.game])
-    if params.game == "gopher":
-        preset["env_kwargs"] = {"max_episode_steps": gopher_session_steps()}
+    from agents.pipelines.discrete import RECIPES
+
     chosen = params.model_dump(exclude={"game", "seed", "name", "device"}, exclude_none=True)
     if "hidden_sizes" in chosen:
         chosen["hidden_sizes"] = tuple(chosen["hidden_sizes"])
-    make = apple_config if params.game == "apple" else gopher_config
-    return make(**{**preset, **chosen, "seed": params.seed, "device": device})
+    preset = RECIPES[params.game].dqn
+    return dataclasses.replace(preset, **chosen, seed=params.seed, device=device)
 
 
 def run_train_dqn(context: JobContext, params: TrainDQNParams) -> dict[str, Any]:
