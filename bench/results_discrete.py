@@ -151,6 +151,15 @@ def _dqn_settings(recipe: DiscreteRecipe) -> str:
         f"the steps, MLP {list(config.hidden_sizes)}, lr {config.learning_rate:g}, batch "
         f"{config.batch_size}, γ {config.gamma}, target copied every "
         f"{config.target_update_interval:,} steps"
+        + (", Double DQN targets" if config.double_q else "")
+        + (f", {config.n_step}-step returns" if config.n_step > 1 else "")
+        + (f", rewards scaled by {config.reward_scale:g}" if config.reward_scale != 1 else "")
+        + (
+            f", the best of its checkpoints every {config.eval_every:,} steps on "
+            f"{recipe.teacher_selection_episodes} selection episodes"
+            if config.eval_every
+            else ""
+        )
     )
 
 

@@ -140,9 +140,12 @@ APPLE = DiscreteRecipe(
 GOPHER = DiscreteRecipe(
     game="gopher",
     heading="Gopher",
+    # Double DQN with 3-step returns on rewards scaled by 1/100, the best of its checkpoints:
+    # plain DQN levelled off near the bot's score even at the paper's 2.5e6 steps, this teacher
+    # passes it from 1e6 (docs/results.md, Gopher over seeds).
     dqn=gopher_config(
         num_envs=16,
-        total_steps=300_000,
+        total_steps=1_000_000,
         buffer_size=300_000,
         learning_starts=10_000,
         exploration_fraction=0.25,
@@ -151,13 +154,17 @@ GOPHER = DiscreteRecipe(
         learning_rate=2.5e-4,
         hidden_sizes=(128, 128),
         log_interval=50_000,
+        double_q=True,
+        n_step=3,
+        reward_scale=0.01,
+        eval_every=100_000,
         env_kwargs={"max_episode_steps": GOPHER_SESSION_STEPS},
     ),
     bot="heuristic",
     demo_steps=16_000,
     alphas=(0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0),
     distill=DistillConfig(epochs=40),
-    episodes=30,
+    episodes=100,
     eval_num_envs=10,
     eval_env_kwargs={"max_episode_steps": GOPHER_SESSION_STEPS},
     paper_note=(

@@ -540,7 +540,8 @@ class ReproduceParams(JobParams):
     teacher_eval_every: int | None = Field(default=None, ge=0)
     """Env steps between scorings of the teacher's checkpoints; the teacher is then the best
     one rather than the last (DQN's eval_every, on selection episodes of their own; the racer's
-    ddpg_eval_every). 0 keeps the last; default: the recipe's (Apple and Gopher 0, racer 25,000)."""
+    ddpg_eval_every). 0 keeps the last; default: the recipe's (Apple 0, Gopher 100,000, racer
+    25,000)."""
     demo_steps: int | None = Field(default=None, gt=0)
     """Apple, Gopher: agent steps of bot demonstrations."""
     epochs: int | None = Field(default=None, gt=0)

@@ -62,6 +62,7 @@ class TrainDQNParams(TrainingParams):
     target_update_interval: int | None = Field(default=None, gt=0)
     hidden_sizes: list[int] | None = None
     log_interval: int | None = Field(default=None, gt=0)
+    eval_every: int | None = Field(default=None, ge=0)
     double_q: bool | None = None
     n_step: int | None = Field(default=None, gt=0)
     reward_scale: float | None = Field(default=None, gt=0)
@@ -83,14 +84,18 @@ def dqn_config(params: TrainDQNParams, device: str) -> Any:
 
 def run_train_dqn(context: JobContext, params: TrainDQNParams) -> dict[str, Any]:
     from agents import dqn
+    from agents.pipelines.discrete import RECIPES, teacher_selection_score
 
     config = dqn_config(params, device_of(context, params.device))
     context.log(f"DQN on {config.env_id}, {config.total_steps} env steps")
+    # With eval_every, the policy is the best checkpoint on the recipe's selection episodes.
+    select = functools.partial(teacher_selection_score, RECIPES[params.game])
     result = dqn.train(
         config,
         progress=context.trainer_progress("training"),
         should_stop=context.should_stop,
         checkpoint=checkpoint_of(context),
+        evaluate=select if config.eval_every else None,
     )
     default = f"{params.game}-dqn-job{context.job_id}"
     return finish_training(context, result, name=params.name, default_name=default)
