@@ -3,11 +3,12 @@ a 95 % interval across seeds, and a Welch test of every ordering claim on those 
 
     python -m bench.orderings_over_seeds --apple-jobs /tmp/apple-seed-1.json ...
 
-Apple: seed 0 is the table of docs/results.md (`bench.results_discrete apple`); every further
-seed is a `reproduce` job's result (`humanlike jobs show ID --json`, `--apple-jobs`), run with
-`alphas=[0.2]` (BC and the table's hybrid). A seed whose job has not finished adds the rows it
-has none of. The racer's per-seed figures are the runs docs/results.md and docs/benchmarks.md
-already record (`RACER`); nothing here trains. It prints the Markdown docs/results.md quotes.
+Apple and Gopher: seed 0 is the game's table in docs/results.md (`bench.results_discrete`);
+every further seed is a `reproduce` job's result (`humanlike jobs show ID --json`,
+`--apple-jobs`, `--gopher-jobs`), run with an α grid holding the table's hybrid α (Apple's
+`alphas=[0.2]`). A seed whose job has not finished adds the rows it has none of. The racer's
+per-seed figures are the runs docs/results.md and docs/benchmarks.md already record (`RACER`);
+nothing here trains. It prints the Markdown docs/results.md quotes.
 """
 
 from __future__ import annotations
@@ -75,23 +76,35 @@ RACER: tuple[Agent, ...] = (
 )
 
 
-def apple_agents(job_files: list[Path]) -> dict[str, Agent]:
-    """Apple's per-seed averages: seed 0 from the table, the others from reproduce results."""
-    averages: dict[str, dict[int, float]] = {
-        name: {0: value} for name, value in APPLE_SEED_0.items()
-    }
+GOPHER_SEED_0: dict[str, float] = {}
+"""docs/results.md's Gopher table, the run at seed 0 (filled in below once measured)."""
+
+GOPHER_HYBRID_ALPHA = 0.2
+"""The Gopher table's hybrid: the smallest α of its grid beating the demonstrator at seed 0."""
+
+
+def discrete_agents(
+    seed_0: dict[str, float], job_files: list[Path], bot: str, hybrid_alpha: float
+) -> dict[str, Agent]:
+    """Per-seed averages of a discrete game: seed 0 from its table, the others from reproduce
+    results, the hybrid being each run's student at the table's `hybrid_alpha`."""
+    averages: dict[str, dict[int, float]] = {name: {0: value} for name, value in seed_0.items()}
     for path in job_files:
         job = json.loads(path.read_text())
         if job.get("status") != "succeeded":
             raise SystemExit(f"{path}: job {job.get('id')} is {job.get('status')}, not succeeded")
         seed = int(job["params"]["seed"])
         for row in job["result"]["agents"]:
-            averages.setdefault(row["agent"], {})[seed] = float(row["average"])
+            if row["agent"] != "hybrid":
+                averages.setdefault(row["agent"], {})[seed] = float(row["average"])
+        for student in job["result"]["students"]:
+            if student["alpha"] == hybrid_alpha:
+                averages.setdefault("hybrid", {})[seed] = float(student["average"])
     labels = {
-        "demonstrator": "demonstrator (`humanlike` bot)",
+        "demonstrator": f"demonstrator (`{bot}` bot)",
         "teacher": "DQN",
         "bc": "BC (α = 0)",
-        "hybrid": "hybrid α = 0.2",
+        "hybrid": f"hybrid α = {hybrid_alpha:g}",
     }
     return {
         name: Agent(labels[name], averages[name], "reproduce jobs")
@@ -132,7 +145,7 @@ def table(agents: list[Agent]) -> list[str]:
     return lines + [row(agent) for agent in agents]
 
 
-def apple_section(agents: dict[str, Agent]) -> list[str]:
+def discrete_section(agents: dict[str, Agent]) -> list[str]:
     lines = table(list(agents.values()))
     if min(len(agent.averages) for agent in agents.values()) < 2:
         return [*lines, "", "Fewer than two seeds of some agent: no check on the means."]
@@ -200,10 +213,16 @@ def racer_section() -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--apple-jobs", type=Path, nargs="*", default=[])
+    parser.add_argument("--gopher-jobs", type=Path, nargs="*", default=[])
     args = parser.parse_args()
-    print("\n".join(["### Apple over seeds", "", *apple_section(apple_agents(args.apple_jobs))]))
+    apple = discrete_agents(APPLE_SEED_0, args.apple_jobs, "humanlike", 0.2)
+    print("\n".join(["### Apple over seeds", "", *discrete_section(apple)]))
     print()
     print("\n".join(["### Racer over seeds", "", *racer_section()]))
+    if GOPHER_SEED_0 or args.gopher_jobs:
+        gopher = discrete_agents(GOPHER_SEED_0, args.gopher_jobs, "heuristic", GOPHER_HYBRID_ALPHA)
+        print()
+        print("\n".join(["### Gopher over seeds", "", *discrete_section(gopher)]))
 
 
 if __name__ == "__main__":
