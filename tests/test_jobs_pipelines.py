@@ -299,24 +299,16 @@ def test_the_discrete_teacher_can_be_chosen_among_its_checkpoints() -> None:
     assert discrete_recipe(ReproduceParams(game="apple"), "cpu").dqn.eval_every == 0
     chosen = discrete_recipe(ReproduceParams(game="gopher", teacher_eval_every=100_000), "cpu")
     assert chosen.dqn.eval_every == 100_000 and APPLE.dqn.eval_every == 0
-    apple = discrete_recipe(ReproduceParams(game="apple"), "cpu").dqn
-    assert (apple.double_q, apple.n_step, apple.reward_scale) == (False, 1, 1.0)
-    extended = discrete_recipe(
-        ReproduceParams(
-            game="apple", teacher_double_q=True, teacher_n_step=3, teacher_reward_scale=0.01
-        ),
-        "cpu",
-    ).dqn
-    assert (extended.double_q, extended.n_step, extended.reward_scale) == (True, 3, 0.01)
-    # Gopher's recipe has the extensions on; a job can turn them off, back to plain DQN.
-    assert (chosen.dqn.double_q, chosen.dqn.n_step, chosen.dqn.reward_scale) == (True, 3, 0.01)
-    plain = discrete_recipe(
-        ReproduceParams(
-            game="gopher", teacher_double_q=False, teacher_n_step=1, teacher_reward_scale=1
-        ),
-        "cpu",
-    ).dqn
-    assert (plain.double_q, plain.n_step, plain.reward_scale) == (False, 1, 1.0)
+
+    def extensions(game: str, **params: Any) -> tuple[bool, int, float]:
+        dqn = discrete_recipe(ReproduceParams(game=game, **params), "cpu").dqn
+        return dqn.double_q, dqn.n_step, dqn.reward_scale
+
+    on = {"teacher_double_q": True, "teacher_n_step": 3, "teacher_reward_scale": 0.01}
+    off = {"teacher_double_q": False, "teacher_n_step": 1, "teacher_reward_scale": 1}
+    # Apple's recipe is plain DQN, Gopher's has the extensions on; a job can turn either way.
+    assert extensions("apple") == extensions("gopher", **off) == (False, 1, 1.0)
+    assert extensions("gopher") == extensions("apple", **on) == (True, 3, 0.01)
     with pytest.raises(ValueError, match="teacher_double_q is not a setting of the racer"):
         ReproduceParams(game="racer", teacher_double_q=True)
     for name, value in (("teacher_n_step", 3), ("teacher_reward_scale", 0.5)):
