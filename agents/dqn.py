@@ -13,7 +13,8 @@ steps per vector step. Everything else is the textbook algorithm:
 - the Huber loss between Q(s, a) and r + γ · max_a' Q_target(s', a') (no bootstrap past a
   termination; a truncation, e.g. Apple's 30 s limit, still bootstraps); with `double_q`, the
   Double DQN target of van Hasselt et al. 2016, r + γ · Q_target(s', argmax_a' Q(s', a')), which
-  curbs the max operator's overestimation (off by default: the paper's teacher is plain DQN);
+  curbs the max operator's overestimation (off by default: the paper's teacher is plain DQN;
+  Gopher's recipe, `agents.pipelines.discrete.GOPHER`, turns on this and the next two);
 - with `n_step` n > 1, the multi-step target of Sutton 1988 that Rainbow (Hessel et al. 2018)
   found among DQN's most useful extensions: Σ_{k<n} γ^k r_{t+k} + γ^n · max_a' Q_target(s_{t+n},
   a'), the sum cut short where the episode ends (`NStepTransitions`); the buffer stores each

@@ -42,6 +42,11 @@ APPLE_SEED_0 = {
 RACER_DEMONSTRATOR = ScoreSummary(episodes=20, max=99.6, min=78.9, average=90.1, std=6.2)
 """The racer's demonstrator: the same 20 scored bot episodes in every run (no seed spread)."""
 
+RACER_DDPG_NEAR = (113.1, 115.9)
+"""The Racer table's teacher recipe (`bench.reproduce_racer --train-teacher-only --ddpg-steps
+400000 --nearest-obstacles 2 --seed N`), scored on the 20 scored episodes: seed 0 is the table's
+teacher, the others trained on 2026-12-23."""
+
 RACER: tuple[Agent, ...] = (
     Agent(
         "DDPG, 150,000 steps, final actor",
@@ -67,6 +72,11 @@ RACER: tuple[Agent, ...] = (
         "GAIL (α = 0), nearest_obstacles 2",
         dict(enumerate((83.0, 80.4, 78.9))),
         "docs/results.md, Racer: other runs, The nearest obstacles in the observation",
+    ),
+    Agent(
+        "DDPG, 400,000 steps, best checkpoint, nearest_obstacles 2",
+        dict(enumerate(RACER_DDPG_NEAR)),
+        "docs/results.md, Racer (seed 0) and Racer over seeds (seeds 1–4)",
     ),
     Agent(
         "hybrid α = 0.5, TRPO batches of 8,192",
@@ -174,7 +184,7 @@ def discrete_section(agents: dict[str, Agent]) -> list[str]:
 
 
 def racer_section() -> list[str]:
-    ddpg, hybrid, gail, hybrid_near, gail_near, _ = RACER
+    ddpg, hybrid, gail, hybrid_near, gail_near, ddpg_near, _ = RACER
     lines = table(list(RACER))
     lines += [
         f"| demonstrator (`humanlike` bot) | every run, the same 20 episodes | "
@@ -183,20 +193,15 @@ def racer_section() -> list[str]:
         "",
     ]
     demonstrator = RACER_DEMONSTRATOR
-    for name, student, imitator in (
-        ("plain observation", hybrid, gail),
-        ("nearest_obstacles 2", hybrid_near, gail_near),
+    for name, teacher, student, imitator in (
+        ("plain observation", ddpg, hybrid, gail),
+        ("nearest_obstacles 2", ddpg_near, hybrid_near, gail_near),
     ):
-        h, g = over_seeds(student), over_seeds(imitator)
+        t, h, g = over_seeds(teacher), over_seeds(student), over_seeds(imitator)
         lines += [
             f"On the means, {name}:",
             "",
-            check(
-                "DDPG mean > hybrid α = 0.5 mean",
-                over_seeds(ddpg),
-                h,
-                over_seeds(ddpg).average > h.average,
-            ),
+            check("DDPG mean > hybrid α = 0.5 mean", t, h, t.average > h.average),
             check(
                 "hybrid α = 0.5 mean > demonstrator",
                 h,
