@@ -86,11 +86,17 @@ RACER: tuple[Agent, ...] = (
 )
 
 
-GOPHER_SEED_0: dict[str, float] = {}
-"""docs/results.md's Gopher table, the run at seed 0 (filled in below once measured)."""
+GOPHER_SEED_0 = {
+    "demonstrator": 960.40,
+    "teacher": 2124.40,
+    "bc": 151.80,
+    "hybrid": 848.20,
+}
+"""docs/results.md's Gopher table (2026-12-23), the run at seed 0; its hybrid is α = 0.4."""
 
-GOPHER_HYBRID_ALPHA = 0.2
-"""The Gopher table's hybrid: the smallest α of its grid beating the demonstrator at seed 0."""
+GOPHER_HYBRID_ALPHA = 0.4
+"""Gopher's hybrid over seeds: no α of the seed-0 grid beat the demonstrator, so the paper's
+rule (the smallest α that does) picks none; α = 0.4 scored highest of the grid."""
 
 
 def discrete_agents(
