@@ -99,6 +99,15 @@ GOPHER_HYBRID_ALPHA = 0.4
 rule (the smallest α that does) picks none; α = 0.4 scored highest of the grid."""
 
 
+GOPHER_HYBRID_64K = Agent(
+    "hybrid α = 0.4 from 64,000 demo steps",
+    dict(enumerate((1021.0, 863.6, 860.0, 878.4, 989.2))),
+    "bench.gopher_demo_frames --demo-steps 64000 --alphas 0.4 with each seed's teacher",
+)
+"""Gopher's hybrid from four times the recipe's demo frames, each seed's own teacher, demos and
+evaluation episodes (2026-12-23); its demonstrator is the seed's `reproduce` row."""
+
+
 def discrete_agents(
     seed_0: dict[str, float], job_files: list[Path], bot: str, hybrid_alpha: float
 ) -> dict[str, Agent]:
@@ -161,8 +170,10 @@ def table(agents: list[Agent]) -> list[str]:
     return lines + [row(agent) for agent in agents]
 
 
-def discrete_section(agents: dict[str, Agent]) -> list[str]:
-    lines = table(list(agents.values()))
+def discrete_section(agents: dict[str, Agent], more: tuple[Agent, ...] = ()) -> list[str]:
+    """The table and the paper's three claims on the means; each of `more` (a further student)
+    is a row of the table and checked against the demonstrator."""
+    lines = table([*agents.values(), *more])
     if min(len(agent.averages) for agent in agents.values()) < 2:
         return [*lines, "", "Fewer than two seeds of some agent: no check on the means."]
     demonstrator, teacher, bc = (
@@ -185,6 +196,15 @@ def discrete_section(agents: dict[str, Agent]) -> list[str]:
             bc,
             demonstrator,
             abs(gap) <= BC_TOLERANCE,
+        ),
+        *(
+            check(
+                f"{student.label} mean > demonstrator mean",
+                over_seeds(student),
+                demonstrator,
+                over_seeds(student).average > demonstrator.average,
+            )
+            for student in more
         ),
     ]
 
@@ -233,7 +253,8 @@ def main() -> None:
     if GOPHER_SEED_0 or args.gopher_jobs:
         gopher = discrete_agents(GOPHER_SEED_0, args.gopher_jobs, "heuristic", GOPHER_HYBRID_ALPHA)
         print()
-        print("\n".join(["### Gopher over seeds", "", *discrete_section(gopher)]))
+        lines = discrete_section(gopher, more=(GOPHER_HYBRID_64K,))
+        print("\n".join(["### Gopher over seeds", "", *lines]))
 
 
 if __name__ == "__main__":
