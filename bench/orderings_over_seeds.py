@@ -42,7 +42,7 @@ APPLE_SEED_0 = {
 RACER_DEMONSTRATOR = ScoreSummary(episodes=20, max=99.6, min=78.9, average=90.1, std=6.2)
 """The racer's demonstrator: the same 20 scored bot episodes in every run (no seed spread)."""
 
-RACER_DDPG_NEAR = (113.1, 115.9)
+RACER_DDPG_NEAR = (113.1, 115.9, 122.2, 118.3, 125.5)
 """The Racer table's teacher recipe (`bench.reproduce_racer --train-teacher-only --ddpg-steps
 400000 --nearest-obstacles 2 --seed N`), scored on the 20 scored episodes: seed 0 is the table's
 teacher, the others trained on 2026-12-23."""
