@@ -49,13 +49,7 @@ class AgentStepBot:
         actions = []
         for ram in observations:
             self.steps += 1
-            offset = int(ram[gopher.GOPHER_X_RAM]) - int(ram[gopher.FARMER_X_RAM])
-            keys = set()
-            if offset > gopher.HeuristicBot.WALK_DEAD_ZONE:
-                keys.add("ArrowRight")
-            elif offset < -gopher.HeuristicBot.WALK_DEAD_ZONE:
-                keys.add("ArrowLeft")
-            close = abs(offset) < gopher.HeuristicBot.FIRE_DISTANCE
+            keys, close = gopher.HeuristicBot.walk_and_reach(ram)
             if close and (self.fire == "held" or (self.fire == "alternate" and self.steps % 2)):
                 keys.add(" ")
             actions.append(self.key_map(frozenset(keys)))

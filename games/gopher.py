@@ -180,16 +180,24 @@ class HeuristicBot:
         if ram.shape != (128,):
             raise ValueError(f"the Gopher bot reads 128 bytes of RAM, got shape {ram.shape}")
         self._frame += 1
-        offset = int(ram[GOPHER_X_RAM]) - int(ram[FARMER_X_RAM])
-        keys = set()
-        if offset > self.WALK_DEAD_ZONE:
-            keys.add("ArrowRight")
-        elif offset < -self.WALK_DEAD_ZONE:
-            keys.add("ArrowLeft")
+        keys, in_reach = self.walk_and_reach(ram)
         pulse_on = (self._frame // self.FIRE_PULSE_FRAMES) % 2 == 0
-        if abs(offset) < self.FIRE_DISTANCE and pulse_on:
+        if in_reach and pulse_on:
             keys.add(" ")
         return frozenset(keys)
+
+    @classmethod
+    def walk_and_reach(cls, ram: np.ndarray) -> tuple[set[str], bool]:
+        """The bot's rule without its fire timing: the arrow key that walks the farmer under
+        the gopher (none inside the dead zone), and whether the gopher is in the shovel's
+        reach."""
+        offset = int(ram[GOPHER_X_RAM]) - int(ram[FARMER_X_RAM])
+        keys = set()
+        if offset > cls.WALK_DEAD_ZONE:
+            keys.add("ArrowRight")
+        elif offset < -cls.WALK_DEAD_ZONE:
+            keys.add("ArrowLeft")
+        return keys, abs(offset) < cls.FIRE_DISTANCE
 
 
 def score(rewards: Sequence[float], infos: Sequence[Mapping[str, Any]]) -> float:

@@ -593,6 +593,16 @@ class ReproduceParams(JobParams):
         return self
 
 
+TEACHER_SETTINGS = {
+    "teacher_eval_every": "eval_every",
+    "teacher_double_q": "double_q",
+    "teacher_n_step": "n_step",
+    "teacher_reward_scale": "reward_scale",
+    "seed": "seed",
+}
+"""`reproduce`'s settings that go to the DQN teacher as they are: job parameter → DQNConfig."""
+
+
 def discrete_recipe(params: ReproduceParams, device: str) -> Any:
     import dataclasses
 
@@ -608,16 +618,12 @@ def discrete_recipe(params: ReproduceParams, device: str) -> Any:
             total_steps=params.teacher_steps,
             learning_starts=min(dqn.learning_starts, params.teacher_steps // 2),
         )
-    if params.teacher_eval_every is not None:
-        dqn = dataclasses.replace(dqn, eval_every=params.teacher_eval_every)
-    if params.teacher_double_q is not None:
-        dqn = dataclasses.replace(dqn, double_q=params.teacher_double_q)
-    if params.teacher_n_step is not None:
-        dqn = dataclasses.replace(dqn, n_step=params.teacher_n_step)
-    if params.teacher_reward_scale is not None:
-        dqn = dataclasses.replace(dqn, reward_scale=params.teacher_reward_scale)
-    if params.seed is not None:
-        dqn = dataclasses.replace(dqn, seed=params.seed)
+    chosen = {
+        setting: getattr(params, name)
+        for name, setting in TEACHER_SETTINGS.items()
+        if getattr(params, name) is not None
+    }
+    dqn = dataclasses.replace(dqn, **chosen)
     distill = dataclasses.replace(recipe.distill, device=device)
     if params.epochs is not None:
         distill = dataclasses.replace(distill, epochs=params.epochs)
