@@ -413,10 +413,12 @@ def page(browser: Any) -> Iterator[Any]:
     context.close()
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def one_torch_thread() -> Iterator[None]:
-    """Torch on one thread for the test, restored after: on two shared cores, more torch threads
-    than free cores make training many times slower. Agent tests use it module-wide."""
+    """Torch on one thread for the module, restored after: on two shared cores, more torch
+    threads than free cores make training many times slower. Module-scoped, so that a module's
+    own module-scoped fixtures that train can ask for it and train on one thread too (pytest sets
+    up wider-scoped fixtures first, so a function-scoped one would come after them)."""
     import torch  # here, so that tests which never train do not pay for importing torch
 
     threads = torch.get_num_threads()

@@ -51,7 +51,9 @@ TINY = dataclasses.replace(
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[DiscreteResult, list[Progress]]:
+def tiny_run(
+    one_torch_thread: None, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[DiscreteResult, list[Progress]]:
     updates: list[Progress] = []
     out_dir = tmp_path_factory.mktemp("apple")
     return reproduce(TINY, out_dir, progress=updates.append), updates
