@@ -15,6 +15,7 @@ docs/results/racer-alpha-sweep.csv and .png (Fig. 8), and the trained policies u
 
     nice -n 10 python -m bench.reproduce_racer --train-teacher-only   # DDPG: ~25 min on a CPU core
     nice -n 10 python -m bench.reproduce_racer --teacher bench/out/racer/ddpg.pt --jobs 2
+    nice -n 10 python -m bench.reproduce_racer --gail-only --seed 3   # GAIL alone: no teacher
 """
 
 from __future__ import annotations
@@ -34,7 +35,9 @@ from agents.pipelines.racer import (
     RacerStudent,
     RacerTeacher,
     plot_sweep,
+    record_human,
     reproduce,
+    train_student,
     train_teacher,
     write_sweep_csv,
 )
@@ -176,6 +179,12 @@ def parse_args() -> argparse.Namespace:
         "--train-teacher-only",
         action="store_true",
         help="train and save the DDPG teacher (under --artifacts), then stop",
+    )
+    parser.add_argument(
+        "--gail-only",
+        action="store_true",
+        help="train and score plain GAIL (α = 0) alone from the human stand-in's demos, print "
+        "its row and stop (it needs no teacher); --results and the sweep files are left alone",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--artifacts", type=Path, default=Path("bench/out/racer"))
@@ -442,6 +451,16 @@ def main() -> None:
     if args.train_teacher_only:
         teacher = train_teacher(recipe, args.artifacts, progress=print_progress)
         print(teacher_origin(recipe, teacher))
+        return
+    if args.gail_only:
+        student = train_student(recipe, 0.0, record_human(recipe), None, args.artifacts)
+        print(
+            f"GAIL (α = 0) at seed {args.seed}: {student.summary}, {student.wall_s:.0f} s, "
+            f"kept {student.kept}, {student.style}",
+            "selection curve",
+            student.evaluations,
+            flush=True,
+        )
         return
     result = reproduce(recipe, args.artifacts, jobs=args.jobs, progress=print_progress)
     for student in result.students:

@@ -13,8 +13,10 @@ from agents.pipelines.racer import (
     RacerRecipe,
     RacerResult,
     plot_sweep,
+    record_human,
     reproduce,
     smoke_recipe,
+    train_student,
     write_sweep_csv,
 )
 from agents.training import Progress
@@ -26,7 +28,9 @@ TINY = smoke_recipe(RacerRecipe(device="cpu"))
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[RacerResult, list[Progress]]:
+def tiny_run(
+    one_torch_thread: None, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[RacerResult, list[Progress]]:
     updates: list[Progress] = []
     out_dir = tmp_path_factory.mktemp("racer")
     return reproduce(TINY, out_dir, progress=updates.append), updates
@@ -117,6 +121,20 @@ def test_a_saved_teacher_is_loaded_not_trained(
         sweep_png=tmp_path / "s.png",
     )
     assert f"loaded from `{trained.teacher.policy_file}`" in section
+
+
+def test_plain_gail_alone_is_the_runs_gail(
+    tiny_run: tuple[RacerResult, list[Progress]], tmp_path: Path
+) -> None:
+    """`reproduce_racer --gail-only` trains GAIL without a teacher: the same student as the
+    whole run's, since α = 0 never reads τ_RL; a hybrid without τ_RL is refused."""
+    trained, _ = tiny_run
+    human = record_human(TINY)
+    alone = train_student(TINY, 0.0, human, None, tmp_path)
+    assert alone.summary == trained.student(0.0).summary
+    assert alone.evaluations == trained.student(0.0).evaluations
+    with pytest.raises(ValueError, match="α = 0.5 learns from τ_RL"):
+        train_student(TINY, 0.5, human, None, tmp_path)
 
 
 def test_the_recipe_needs_the_papers_alphas() -> None:

@@ -274,7 +274,7 @@ def train_student(
     recipe: RacerRecipe,
     alpha: float,
     human: Demonstrations,
-    teacher_demos: Demonstrations,
+    teacher_demos: Demonstrations | None,
     out_dir: str | Path,
     *,
     progress: ProgressCallback | None = None,
@@ -282,7 +282,10 @@ def train_student(
 ) -> RacerStudent:
     """Train, save and score the student of one α, reported in the phase "α = <α>"; it is saved
     as `out_dir/gail_alpha<α>.pt`, with its selection curve beside it (`-evaluations.json`: was
-    it still improving when it stopped?). Raises `PipelineStopped` if stopped."""
+    it still improving when it stopped?). Plain GAIL (α = 0) learns from `human` alone and needs
+    no `teacher_demos`. Raises `PipelineStopped` if stopped."""
+    if alpha > 0.0 and teacher_demos is None:
+        raise ValueError(f"the student of α = {alpha:g} learns from τ_RL: give teacher_demos")
     phase = alpha_phase(alpha)
     check_stop(should_stop, phase)
     out_dir = Path(out_dir)
