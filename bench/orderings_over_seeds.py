@@ -70,8 +70,8 @@ RACER: tuple[Agent, ...] = (
     ),
     Agent(
         "GAIL (α = 0), nearest_obstacles 2",
-        dict(enumerate((83.0, 80.4, 78.9))),
-        "docs/results.md, Racer: other runs, The nearest obstacles in the observation",
+        dict(enumerate((86.2, 86.2, 80.7, 86.3, 87.0))),
+        "bench.reproduce_racer --gail-only --nearest-obstacles 2 --seed N (2026-12-23)",
     ),
     Agent(
         "DDPG, 400,000 steps, best checkpoint, nearest_obstacles 2",
@@ -156,9 +156,21 @@ def over_seeds(agent: Agent) -> ScoreSummary:
 
 def check(claim: str, first: ScoreSummary, second: ScoreSummary, holds: bool) -> str:
     test = welch_test(first, second)
+    p_text = "p < 0.001" if test.p_value < 0.001 else f"p = {test.p_value:.3f}"
     return (
         f"- {claim}: {'yes' if holds else 'NO'} (difference {test.difference:+.2f}, Welch t = "
-        f"{test.t:.2f}, p = {test.p_value:.3f}{', significant' if test.significant else ''})"
+        f"{test.t:.2f}, {p_text}{', significant' if test.significant else ''})"
+    )
+
+
+def bc_check(label: str, bc: ScoreSummary, demonstrator: ScoreSummary) -> str:
+    """The paper's "BC ≈ demonstrator": within `BC_TOLERANCE` of it on the means."""
+    gap = (bc.average - demonstrator.average) / demonstrator.average
+    return check(
+        f"{label} mean within {BC_TOLERANCE:.0%} of the demonstrator's ({gap:+.1%})",
+        bc,
+        demonstrator,
+        abs(gap) <= BC_TOLERANCE,
     )
 
 
@@ -170,17 +182,19 @@ def table(agents: list[Agent]) -> list[str]:
     return lines + [row(agent) for agent in agents]
 
 
-def discrete_section(agents: dict[str, Agent], more: tuple[Agent, ...] = ()) -> list[str]:
-    """The table and the paper's three claims on the means; each of `more` (a further student)
-    is a row of the table and checked against the demonstrator."""
-    lines = table([*agents.values(), *more])
+def discrete_section(
+    agents: dict[str, Agent], more: tuple[Agent, ...] = (), more_bc: tuple[Agent, ...] = ()
+) -> list[str]:
+    """The table and the paper's three claims on the means; each of `more` (a further hybrid)
+    is a row of the table checked to beat the demonstrator, each of `more_bc` (a further BC) a
+    row checked to come within `BC_TOLERANCE` of it."""
+    lines = table([*agents.values(), *more_bc, *more])
     if min(len(agent.averages) for agent in agents.values()) < 2:
         return [*lines, "", "Fewer than two seeds of some agent: no check on the means."]
     demonstrator, teacher, bc = (
         over_seeds(agents[name]) for name in ("demonstrator", "teacher", "bc")
     )
     hybrid = over_seeds(agents["hybrid"])
-    gap = (bc.average - demonstrator.average) / demonstrator.average
     return [
         *lines,
         "",
@@ -191,12 +205,8 @@ def discrete_section(agents: dict[str, Agent], more: tuple[Agent, ...] = ()) -> 
             demonstrator,
             hybrid.average > demonstrator.average,
         ),
-        check(
-            f"BC mean within {BC_TOLERANCE:.0%} of the demonstrator's ({gap:+.1%})",
-            bc,
-            demonstrator,
-            abs(gap) <= BC_TOLERANCE,
-        ),
+        bc_check("BC", bc, demonstrator),
+        *(bc_check(student.label, over_seeds(student), demonstrator) for student in more_bc),
         *(
             check(
                 f"{student.label} mean > demonstrator mean",
