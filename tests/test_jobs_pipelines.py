@@ -7,10 +7,13 @@ recipe."""
 from __future__ import annotations
 
 import csv
+import platform
 import threading
 from typing import Any
 
+import numpy
 import pytest
+import torch
 from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -259,6 +262,10 @@ def test_a_smoke_reproduction_gives_the_table_and_registers_its_policies(
             assert row.teacher_id == teacher.id and row.alpha == student["alpha"]
     assert (fast.artifacts_dir / result["csv"]).is_file()
     assert (fast.artifacts_dir / result["plot"]).is_file()
+    # The result names the install it was computed with.
+    assert result["software"]["torch"] == torch.__version__
+    assert result["software"]["numpy"] == numpy.__version__
+    assert result["software"]["python"] == platform.python_version()
     phases = [report["phase"] for report in seen]
     assert phases[0] == "teacher" and "evaluation" in phases and "α = 0.9" in phases
     fractions = [report["fraction"] for report in seen]

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
+import platform
 from dataclasses import dataclass
+from pathlib import Path
 
 import scipy.stats
 
@@ -128,3 +131,38 @@ def seed_interval(averages: list[float], confidence: float = 0.95) -> SeedInterv
     half /= len(averages) ** 0.5
     mean = float(summary.mean)
     return SeedInterval(len(averages), mean, sd, mean - half, mean + half, confidence)
+
+
+RESULT_PACKAGES = ("torch", "numpy", "gymnasium", "ale-py", "pygame", "scipy")
+"""The installed distributions a reproduction's scores depend on."""
+
+
+def software_versions() -> dict[str, str]:
+    """What a result was computed with: Python, the machine and CPU model, and the version of
+    each of `RESULT_PACKAGES` ("absent" where one is not installed). At one install the
+    pipelines are bitwise repeatable; across installs the students' scores moved by about the
+    spread between seeds (docs/results.md), so a result names its install."""
+    versions = {
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpu": cpu_model(),
+    }
+    for package in RESULT_PACKAGES:
+        try:
+            versions[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            versions[package] = "absent"
+    return versions
+
+
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The CPU's model name from Linux's `/proc/cpuinfo` (the standard library's
+    `platform.processor()` is empty on Linux), else `platform.processor()` or "unknown"."""
+    try:
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"

@@ -743,18 +743,20 @@ def relative(context: JobContext, path: Any) -> str:
 
 
 def run_reproduce(context: JobContext, params: ReproduceParams) -> dict[str, Any]:
-    from agents.pipelines.common import PipelineStopped
+    from agents.pipelines.common import PipelineStopped, software_versions
 
     device = device_of(context, params.device)
     out_dir = context.artifacts_dir / "reproductions" / f"job-{context.job_id}"
     prefix = f"{params.game}-reproduce-job{context.job_id}"
     try:
         if params.game == "racer":
-            return reproduce_racer(context, params, device, out_dir, prefix)
-        return reproduce_discrete(context, params, device, out_dir, prefix)
+            result = reproduce_racer(context, params, device, out_dir, prefix)
+        else:
+            result = reproduce_discrete(context, params, device, out_dir, prefix)
     except PipelineStopped as stopped:
         context.log(f"stopped in phase {stopped.phase!r}; the next attempt starts over")
         raise JobStopped from None
+    return {**result, "software": software_versions()}
 
 
 def reproduce_discrete(
