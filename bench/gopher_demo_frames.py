@@ -8,7 +8,8 @@ The demos are the run's own (the bot's episodes from `run_seeds(seed)`, as many 
 `--demo-steps` agent steps need), and the students are the pipeline's own sweep
 (`discrete.train_students`: T from the teacher on the demos, BC always among them), each scored
 on the recipe's 100 evaluation episodes; the demonstrator's row of the same seed is the
-`reproduce` run's (the same episodes). It prints one line per student.
+`reproduce` run's (the same episodes). It prints the install (`software_versions`, as a
+`reproduce` result names it) and one line per student.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 import torch
 
 from agents.pipelines import discrete
+from agents.pipelines.common import software_versions
 from agents.policy import load_policy
 
 
@@ -34,6 +36,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(1)
+    print(software_versions(), flush=True)
     distill = dataclasses.replace(discrete.GOPHER.distill, seed=args.seed, device="cpu")
     recipe = dataclasses.replace(discrete.GOPHER, demo_steps=args.demo_steps, distill=distill)
     teacher = load_policy(args.teacher, game="gopher")
