@@ -107,6 +107,25 @@ GOPHER_HYBRID_64K = Agent(
 """Gopher's hybrid from four times the recipe's demo frames, each seed's own teacher, demos and
 evaluation episodes (2026-12-23); its demonstrator is the seed's `reproduce` row."""
 
+GOPHER_128K_SOURCE = (
+    "bench.gopher_demo_frames --demo-steps 128000 --alphas 0.4 with each seed's teacher"
+)
+
+GOPHER_HYBRID_128K = Agent(
+    "hybrid α = 0.4 from 128,000 demo steps",
+    dict(enumerate((1214.4, 923.4, 1060.8, 892.6, 1020.8))),
+    GOPHER_128K_SOURCE,
+)
+"""Gopher's hybrid from eight times the recipe's demo frames (2026-12-23, the same install as the
+`reproduce` jobs: their students at 16,000 steps came out as before at every seed)."""
+
+GOPHER_BC_128K = Agent(
+    "BC (α = 0) from 128,000 demo steps",
+    dict(enumerate((386.8, 492.6, 410.0, 402.6, 440.0))),
+    GOPHER_128K_SOURCE,
+)
+"""Gopher's behaviour cloning from the same 128,000 demo steps as `GOPHER_HYBRID_128K`."""
+
 
 def discrete_agents(
     seed_0: dict[str, float], job_files: list[Path], bot: str, hybrid_alpha: float
@@ -263,7 +282,9 @@ def main() -> None:
     if GOPHER_SEED_0 or args.gopher_jobs:
         gopher = discrete_agents(GOPHER_SEED_0, args.gopher_jobs, "heuristic", GOPHER_HYBRID_ALPHA)
         print()
-        lines = discrete_section(gopher, more=(GOPHER_HYBRID_64K,))
+        lines = discrete_section(
+            gopher, more=(GOPHER_HYBRID_64K, GOPHER_HYBRID_128K), more_bc=(GOPHER_BC_128K,)
+        )
         print("\n".join(["### Gopher over seeds", "", *lines]))
 
 

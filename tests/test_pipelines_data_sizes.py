@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from agents.pipelines.data_sizes import STUDENT_DEMO_FRAMES, frames_needed, shortfall_warning
 from bench.imitation_data_sizes import (
     append_row,
@@ -17,13 +19,22 @@ from bench.imitation_data_sizes import (
 from games import GAMES
 
 
-def test_a_selection_short_of_the_measured_need_is_warned_about_and_one_at_it_is_not() -> None:
-    needed = STUDENT_DEMO_FRAMES["apple"].frames
-    warning = shortfall_warning("apple", needed - 1)
+@pytest.mark.parametrize("game", sorted(STUDENT_DEMO_FRAMES))
+def test_a_selection_short_of_the_measured_need_is_warned_about_and_one_at_it_is_not(
+    game: str,
+) -> None:
+    needed = STUDENT_DEMO_FRAMES[game].frames
+    warning = shortfall_warning(game, needed - 1)
     assert warning is not None and f"{needed - 1:,} frames is fewer" in warning
-    assert f"({needed:,})" in warning and STUDENT_DEMO_FRAMES["apple"].basis in warning
-    assert shortfall_warning("apple", needed) is None
-    assert shortfall_warning("apple", needed * 4) is None
+    assert f"({needed:,})" in warning and STUDENT_DEMO_FRAMES[game].basis in warning
+    assert shortfall_warning(game, needed) is None
+    assert shortfall_warning(game, needed * 4) is None
+
+
+def test_gophers_need_is_counted_in_the_frames_people_record() -> None:
+    # The curves count agent steps of 4 frames; a selection counts the play env's frames.
+    assert STUDENT_DEMO_FRAMES["gopher"].frames == 128_000 * 4
+    assert shortfall_warning("gopher", 128_000) is not None
 
 
 def test_games_without_curves_get_no_guess() -> None:

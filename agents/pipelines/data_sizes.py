@@ -5,7 +5,9 @@ demonstrator at several amounts of demo frames (`bench/imitation_data_sizes.py` 
 whole grid: 2k to 32k frames, several demonstrator styles, BC and a hybrid).
 `STUDENT_DEMO_FRAMES` keeps, per game with such measurements, the smallest amount at which BC
 came within the pipelines' tolerance (15 %, `BC_TOLERANCE`) of every demonstrator style
-measured (people differ more than the styles do, so the least forgiving style sets it). The
+measured (people differ more than the styles do, so the least forgiving style sets it); on
+Gopher, where BC came within it at no amount measured, the smallest at which the hybrid beat
+the demonstrator on the mean over seeds ("Gopher over seeds"). The
 console's demo picker warns when a selection for a student holds fewer frames: the student
 will likely play worse than the people it copies, so "BC ≈ human" is not to be expected. A
 game without such measurements gets no warning, not a guess.
@@ -14,6 +16,8 @@ game without such measurements gets no warning, not a guess.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from games.gopher import AGENT_FRAME_SKIP as GOPHER_FRAME_SKIP
 
 
 @dataclass(frozen=True)
@@ -36,6 +40,17 @@ STUDENT_DEMO_FRAMES: dict[str, FramesNeeded] = {
             "measured only from 32,000 frames; at 16,000 it was 12 % short of the game's bot "
             "but 30 % and 38 % short of a quick, imprecise player and a slow, hesitant one "
             "(docs/results.md, Imitation across data sizes)"
+        ),
+    ),
+    "gopher": FramesNeeded(
+        game="gopher",
+        frames=128_000 * GOPHER_FRAME_SKIP,
+        basis=(
+            "on Gopher, the hybrid student (α = 0.4) beat the game's bot on the mean over five "
+            "seeds only from 128,000 agent steps of demos (512,000 frames, 2.4 h of play at "
+            "60 frames/s); from 64,000 steps it tied the bot and from 16,000 it trailed it by a "
+            "quarter, and behaviour cloning stayed more than 15 % short of the bot at every "
+            "amount measured, up to 256,000 steps (docs/results.md, Gopher over seeds)"
         ),
     ),
 }
