@@ -126,6 +126,24 @@ GOPHER_BC_128K = Agent(
 )
 """Gopher's behaviour cloning from the same 128,000 demo steps as `GOPHER_HYBRID_128K`."""
 
+GOPHER_256K_SOURCE = (
+    "bench.gopher_demo_frames --demo-steps 256000 --alphas 0.4 with each seed's teacher"
+)
+
+GOPHER_HYBRID_256K = Agent(
+    "hybrid α = 0.4 from 256,000 demo steps (seeds 0–2)",
+    dict(enumerate((1222.0, 1038.2, 1018.6))),
+    GOPHER_256K_SOURCE,
+)
+"""Gopher's hybrid from sixteen times the recipe's demo frames, at three seeds (2026-12-23)."""
+
+GOPHER_BC_256K = Agent(
+    "BC (α = 0) from 256,000 demo steps (seeds 0–2)",
+    dict(enumerate((609.0, 587.8, 641.8))),
+    GOPHER_256K_SOURCE,
+)
+"""Gopher's behaviour cloning from the same 256,000 demo steps as `GOPHER_HYBRID_256K`."""
+
 
 def discrete_agents(
     seed_0: dict[str, float], job_files: list[Path], bot: str, hybrid_alpha: float
@@ -283,7 +301,9 @@ def main() -> None:
         gopher = discrete_agents(GOPHER_SEED_0, args.gopher_jobs, "heuristic", GOPHER_HYBRID_ALPHA)
         print()
         lines = discrete_section(
-            gopher, more=(GOPHER_HYBRID_64K, GOPHER_HYBRID_128K), more_bc=(GOPHER_BC_128K,)
+            gopher,
+            more=(GOPHER_HYBRID_64K, GOPHER_HYBRID_128K, GOPHER_HYBRID_256K),
+            more_bc=(GOPHER_BC_128K, GOPHER_BC_256K),
         )
         print("\n".join(["### Gopher over seeds", "", *lines]))
 
