@@ -131,15 +131,15 @@ GOPHER_256K_SOURCE = (
 )
 
 GOPHER_HYBRID_256K = Agent(
-    "hybrid α = 0.4 from 256,000 demo steps (seeds 0–2)",
-    dict(enumerate((1222.0, 1038.2, 1018.6))),
+    "hybrid α = 0.4 from 256,000 demo steps",
+    dict(enumerate((1222.0, 1038.2, 1018.6, 863.0, 1008.2))),
     GOPHER_256K_SOURCE,
 )
-"""Gopher's hybrid from sixteen times the recipe's demo frames, at three seeds (2026-12-23)."""
+"""Gopher's hybrid from sixteen times the recipe's demo frames (2026-12-23)."""
 
 GOPHER_BC_256K = Agent(
-    "BC (α = 0) from 256,000 demo steps (seeds 0–2)",
-    dict(enumerate((609.0, 587.8, 641.8))),
+    "BC (α = 0) from 256,000 demo steps",
+    dict(enumerate((609.0, 587.8, 641.8, 526.0, 523.6))),
     GOPHER_256K_SOURCE,
 )
 """Gopher's behaviour cloning from the same 256,000 demo steps as `GOPHER_HYBRID_256K`."""
