@@ -99,50 +99,33 @@ GOPHER_HYBRID_ALPHA = 0.4
 rule (the smallest α that does) picks none; α = 0.4 scored highest of the grid."""
 
 
-GOPHER_HYBRID_64K = Agent(
-    "hybrid α = 0.4 from 64,000 demo steps",
-    dict(enumerate((1021.0, 863.6, 860.0, 878.4, 989.2))),
-    "bench.gopher_demo_frames --demo-steps 64000 --alphas 0.4 with each seed's teacher",
-)
-"""Gopher's hybrid from four times the recipe's demo frames, each seed's own teacher, demos and
-evaluation episodes (2026-12-23); its demonstrator is the seed's `reproduce` row."""
+def gopher_from_demo_steps(student: str, demo_steps: int, averages: tuple[float, ...]) -> Agent:
+    """A Gopher `student` ("hybrid" at `GOPHER_HYBRID_ALPHA`, or "bc") from `demo_steps` demo
+    steps instead of the recipe's 16,000, per seed with that seed's own teacher, demos and
+    evaluation episodes (`bench.gopher_demo_frames`); its demonstrator is the seed's `reproduce`
+    row."""
+    labels = {"hybrid": f"hybrid α = {GOPHER_HYBRID_ALPHA:g}", "bc": "BC (α = 0)"}
+    return Agent(
+        f"{labels[student]} from {demo_steps:,} demo steps",
+        dict(enumerate(averages)),
+        f"bench.gopher_demo_frames --demo-steps {demo_steps} --alphas {GOPHER_HYBRID_ALPHA:g} "
+        "with each seed's teacher",
+    )
 
-GOPHER_128K_SOURCE = (
-    "bench.gopher_demo_frames --demo-steps 128000 --alphas 0.4 with each seed's teacher"
-)
 
-GOPHER_HYBRID_128K = Agent(
-    "hybrid α = 0.4 from 128,000 demo steps",
-    dict(enumerate((1214.4, 923.4, 1060.8, 892.6, 1020.8))),
-    GOPHER_128K_SOURCE,
+GOPHER_MORE_DEMOS_HYBRID = (
+    gopher_from_demo_steps("hybrid", 64_000, (1021.0, 863.6, 860.0, 878.4, 989.2)),
+    gopher_from_demo_steps("hybrid", 128_000, (1214.4, 923.4, 1060.8, 892.6, 1020.8)),
+    gopher_from_demo_steps("hybrid", 256_000, (1222.0, 1038.2, 1018.6, 863.0, 1008.2)),
 )
-"""Gopher's hybrid from eight times the recipe's demo frames (2026-12-23, the same install as the
-`reproduce` jobs: their students at 16,000 steps came out as before at every seed)."""
+"""Gopher's hybrid from 4, 8 and 16 times the recipe's demo frames (2026-12-23, the same install
+as the `reproduce` jobs: their students at 16,000 steps came out as before at every seed)."""
 
-GOPHER_BC_128K = Agent(
-    "BC (α = 0) from 128,000 demo steps",
-    dict(enumerate((386.8, 492.6, 410.0, 402.6, 440.0))),
-    GOPHER_128K_SOURCE,
+GOPHER_MORE_DEMOS_BC = (
+    gopher_from_demo_steps("bc", 128_000, (386.8, 492.6, 410.0, 402.6, 440.0)),
+    gopher_from_demo_steps("bc", 256_000, (609.0, 587.8, 641.8, 526.0, 523.6)),
 )
-"""Gopher's behaviour cloning from the same 128,000 demo steps as `GOPHER_HYBRID_128K`."""
-
-GOPHER_256K_SOURCE = (
-    "bench.gopher_demo_frames --demo-steps 256000 --alphas 0.4 with each seed's teacher"
-)
-
-GOPHER_HYBRID_256K = Agent(
-    "hybrid α = 0.4 from 256,000 demo steps",
-    dict(enumerate((1222.0, 1038.2, 1018.6, 863.0, 1008.2))),
-    GOPHER_256K_SOURCE,
-)
-"""Gopher's hybrid from sixteen times the recipe's demo frames (2026-12-23)."""
-
-GOPHER_BC_256K = Agent(
-    "BC (α = 0) from 256,000 demo steps",
-    dict(enumerate((609.0, 587.8, 641.8, 526.0, 523.6))),
-    GOPHER_256K_SOURCE,
-)
-"""Gopher's behaviour cloning from the same 256,000 demo steps as `GOPHER_HYBRID_256K`."""
+"""Gopher's behaviour cloning from the same 128,000 and 256,000 demo steps as the hybrids."""
 
 
 def discrete_agents(
@@ -302,8 +285,8 @@ def main() -> None:
         print()
         lines = discrete_section(
             gopher,
-            more=(GOPHER_HYBRID_64K, GOPHER_HYBRID_128K, GOPHER_HYBRID_256K),
-            more_bc=(GOPHER_BC_128K, GOPHER_BC_256K),
+            more=GOPHER_MORE_DEMOS_HYBRID,
+            more_bc=GOPHER_MORE_DEMOS_BC,
         )
         print("\n".join(["### Gopher over seeds", "", *lines]))
 
