@@ -17,9 +17,11 @@ from sqlalchemy.orm import Session
 from starlette.requests import Request
 
 from app.db import make_engine, make_session_factory, one_writer
-from app.models import StudyStatus
+from app.models import Clip, Participant, StudyStatus, utcnow
+from app.study.assignments import may_see_clip
 from app.web.errors import ApiError
 from app.web.routes.study import _mine, study_and_mine, study_or_404
+from app.web.security import hash_token
 from tests.conftest import create_postgres_database, drop_postgres_database
 from tests.test_study_rules import join, make_study, request_of
 
@@ -74,6 +76,30 @@ def test_one_query_finds_what_the_separate_lookups_find(session: Session) -> Non
     assert (study.id, me.assignment.id) in seen and (study.id, them.assignment.id) in seen
     assert (other.id, elsewhere.assignment.id) in seen
     assert (404, "no_assignment") in seen and (404, "no_such_study") in seen
+
+
+def test_a_caller_gets_their_own_assignment_when_its_id_is_not_their_participant_id(
+    session: Session,
+) -> None:
+    """Players of the play page join no study, so participants' ids run ahead of assignments':
+    a lookup that matched a participant to the assignment of the same id (rather than to the
+    assignment whose `participant_id` is theirs) would hand a caller someone else's."""
+    for number in range(3):
+        session.add(Participant(token_hash=hash_token(f"player-{number}"), consent_at=utcnow()))
+    session.commit()
+    study = make_study(session, config={"items_per_source": 1})
+    joined = [join(session, study) for _ in range(5)]
+    assert all(one.participant.id != one.assignment.id for one in joined)
+    ids = {one.assignment.id for one in joined} & {one.participant.id for one in joined}
+    assert ids, "some participant's id is another's assignment id"
+    for one in joined:
+        mine = (study.id, one.assignment.id)
+        assert outcome(study_and_mine, session, request_of(f"Bearer {one.token}"), "rules") == mine
+        cookie = request_of(participant_id=one.participant.id)
+        assert outcome(study_and_mine, session, cookie, "rules") == mine
+        clips = {clip for entry in one.assignment.order for clip in entry["clips"]}
+        for clip in session.scalars(select(Clip).where(Clip.study_id == study.id)):
+            assert may_see_clip(session, one.participant.id, clip) == (clip.id in clips)
 
 
 def writes_at_once(engine: Engine) -> list[str]:
