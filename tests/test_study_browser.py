@@ -6,7 +6,8 @@ second, 64 × 48) into the live server's artifacts folder.
   on the canvas, then stopped to go on), every item (the clip plays to its end before the answer
   buttons come on; answers by click and by the H and M keys, each with a comment), the
   completion code. Then staff close the study and the exported labels.csv holds exactly those
-  answers and comments.
+  answers and comments, and the results page's chart draws each source's bar as tall as its
+  rate.
 - On a phone-sized touch screen: the practice says it needs a keyboard, and every item is
   answered by tapping.
 
@@ -180,6 +181,27 @@ def exported_labels(staff: httpx.Client) -> list[dict[str, str]]:
     return list(csv.DictReader(io.StringIO(response.text)))
 
 
+def assert_the_chart_follows_the_rates(page: Any) -> None:
+    """Each bar of the results chart is as wide as drawn and as tall as its source's rate of the
+    results table (0 to 1 over the chart's 180 px), standing on the base line."""
+    rates = page.eval_on_selector_all(
+        "#source-table tbody tr", "(rows) => rows.map((row) => row.cells[7].textContent)"
+    )
+    bars = page.eval_on_selector_all(
+        "#rate-chart rect.bar",
+        "(bars) => bars.map((bar) => { const box = bar.getBoundingClientRect();"
+        " const chart = bar.ownerSVGElement.getBoundingClientRect();"
+        " return {width: box.width, height: box.height, bottom: box.bottom - chart.top}; })",
+    )
+    assert len(bars) == len(rates) == 3, (bars, rates)
+    for bar, cell in zip(bars, rates, strict=True):
+        rate = float(cell.split(" ")[0] or 0)
+        assert bar["width"] == pytest.approx(48, abs=0.5), (bar, cell)
+        assert bar["height"] == pytest.approx(180 * rate, abs=0.5), (bar, cell)
+        assert bar["bottom"] == pytest.approx(190, abs=0.5), (bar, cell)
+    assert {round(bar["height"]) for bar in bars} == {0, 180}, bars  # answers 0 and 1 per source
+
+
 @pytest.mark.usefixtures("one_torch_thread")
 def test_a_participant_completes_a_study_in_the_browser(
     live_server: LiveServer, staff: httpx.Client, watched: Any
@@ -216,11 +238,16 @@ def test_a_participant_completes_a_study_in_the_browser(
 
     rows = exported_labels(staff)
     assert len(rows) == len(given) == 3
+    staff_page, staff_problems = watched(viewport={"width": 1280, "height": 800})
+    staff_page.context.add_cookies([{"name": "humanlike_session", "url": live_server.base_url,
+                                     "value": staff.cookies["humanlike_session"]}])  # fmt: skip
+    staff_page.goto(f"{live_server.base_url}/experimenter/studies/{SLUG}")
+    assert_the_chart_follows_the_rates(staff_page)
     by_position = sorted(rows, key=lambda row: int(row["position"]))
     assert [(row["answer"], row["comment"]) for row in by_position] == given
     assert len({row["participant"] for row in rows}) == 1
     assert all(int(row["watched_ms"]) > 0 for row in rows)
-    assert problems == []
+    assert problems == [] and staff_problems == []
 
 
 @pytest.mark.usefixtures("one_torch_thread")
