@@ -33,9 +33,9 @@ import torch
 
 from app.db import make_engine, make_session_factory, migrate
 from app.jobs.submit import run_job_in_process, submit_job
-from app.jobs.training import TrainDQNParams, dqn_config
 from app.models import JobStatus
 from app.settings import load_settings
+from app.tasks.training import TrainDQNParams, dqn_config
 from bench.doc_sections import replace_section
 
 BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"

@@ -285,7 +285,7 @@ def test_reproduce_parameters_fit_the_game(sessions: sessionmaker[Session]) -> N
 def test_the_racer_kinds_and_the_reproduction_share_one_recipe() -> None:
     from agents.pipelines.racer_recipe import RacerRecipe, smoke_recipe
     from app.jobs.pipelines import ReproduceParams, racer_recipe
-    from app.jobs.training import TrainDDPGParams, TrainGAILParams, ddpg_recipe, gail_recipe
+    from app.tasks.training import TrainDDPGParams, TrainGAILParams, ddpg_recipe, gail_recipe
 
     recipe = RacerRecipe(ddpg_compile=False, device="cpu")
     assert ddpg_recipe(TrainDDPGParams(), "cpu").ddpg_config() == recipe.ddpg_config()
@@ -330,7 +330,7 @@ def test_train_dqn_starts_from_the_recipe_teacher_and_takes_the_extensions() -> 
     import dataclasses
 
     from agents.pipelines.discrete import GOPHER
-    from app.jobs.training import TrainDQNParams, dqn_config
+    from app.tasks.training import TrainDQNParams, dqn_config
 
     plain = dqn_config(TrainDQNParams(game="gopher"), "cpu")
     assert plain == dataclasses.replace(GOPHER.dqn, device="cpu")

@@ -40,8 +40,8 @@ from app.jobs.kinds import (
     JobStopped,
 )
 from app.jobs.progress import ProgressReporter
-from app.jobs.training import Device
 from app.models import Job, JobStatus
+from app.tasks.training import Device
 
 if TYPE_CHECKING:
     from agents.evaluate import ScoreSummary

@@ -19,8 +19,8 @@ from app.jobs.judge import JUDGE
 from app.jobs.kinds import NOOP, SLEEP, JobKind, JobParamsError
 from app.jobs.pipelines import REPRODUCE, SWEEP_ALPHA
 from app.jobs.recording import EXPORT_DEMOS, RECORD_DEMOS
-from app.jobs.training import TRAIN_DDPG, TRAIN_DQN, TRAIN_GAIL, TRAIN_STUDENT
 from app.models import Job, JobStatus
+from app.tasks.training import TRAIN_DDPG, TRAIN_DQN, TRAIN_GAIL, TRAIN_STUDENT
 
 
 def _by_name(kinds: Iterable[JobKind]) -> dict[str, JobKind]:
