@@ -10,8 +10,8 @@
     humanlike users list
     humanlike users deactivate EMAIL    deactivate an account, ending its logins
     humanlike users set-password EMAIL [--password-stdin]   (ends its logins)
-    humanlike jobs run|submit|list|show|wait|cancel|kinds ...    (app.jobs.commands)
-    humanlike policies list|show|import|export ...               (app.jobs.commands)
+    humanlike jobs run|submit|list|show|wait|cancel|kinds ...    (app.tasks.commands)
+    humanlike policies list|show|import|export ...               (app.tasks.commands)
     humanlike studies create|open|close|list|show ...             (app.study.commands)
     humanlike export labels|summary|participants --study S --out P  (app.study.commands)
 
@@ -21,7 +21,7 @@ a message naming the variable (exit status 2).
 Adding commands: a capability's `commands` module has `add_commands(subparsers)` (it adds its
 parsers, each with `set_defaults(handler=function)`; a handler takes the parsed
 `argparse.Namespace`, returns an exit status and raises `app.cli_support.CommandError` for a
-refusal); `build_parser` imports it and calls it (`app.play.commands`, `app.jobs.commands`).
+refusal); `build_parser` imports it and calls it (`app.play.commands`, `app.tasks.commands`).
 Keep heavy imports (torch) inside the handlers so `humanlike --help` stays fast.
 """
 
@@ -45,11 +45,11 @@ from sqlalchemy.exc import OperationalError
 
 from app.cli_support import CommandError
 from app.db import migrate, open_database
-from app.jobs import commands as job_commands
 from app.models import AuditLog, Role, User
 from app.play import commands as play_commands
 from app.settings import Settings, SettingsError, get_settings
 from app.study import commands as study_commands
+from app.tasks import commands as job_commands
 from app.web.proxy import (
     find_proxy_binary,
     nginx_command,

@@ -133,7 +133,7 @@ def test_policies_are_listed_and_described(
 
     from agents.networks import build_network, spec_for_observations
     from agents.policy import make_policy, save_policy
-    from app.jobs.policies import import_policy
+    from app.policies import import_policy
     from games import GAMES
 
     env = GAMES["apple"].make_play_env()

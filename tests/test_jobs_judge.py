@@ -14,9 +14,9 @@ from sqlalchemy import Engine
 from agents.behaviour import behaviour, statistics_of
 from agents.demonstrations import record_bot
 from app.db import make_session_factory
-from app.jobs.evaluation import env_kwargs
-from app.jobs.helpers import jsonable
 from app.models import Job
+from app.tasks.common import jsonable
+from app.tasks.evaluation import env_kwargs
 from games import GAMES
 from tests.jobs_support import jobs_run
 

@@ -284,7 +284,7 @@ def test_reproduce_parameters_fit_the_game(sessions: sessionmaker[Session]) -> N
 
 def test_the_racer_kinds_and_the_reproduction_share_one_recipe() -> None:
     from agents.pipelines.racer_recipe import RacerRecipe, smoke_recipe
-    from app.jobs.pipelines import ReproduceParams, racer_recipe
+    from app.tasks.reproduce import ReproduceParams, racer_recipe
     from app.tasks.training import TrainDDPGParams, TrainGAILParams, ddpg_recipe, gail_recipe
 
     recipe = RacerRecipe(ddpg_compile=False, device="cpu")
@@ -301,7 +301,7 @@ def test_the_racer_kinds_and_the_reproduction_share_one_recipe() -> None:
 
 def test_the_discrete_teacher_can_be_chosen_among_its_checkpoints() -> None:
     from agents.pipelines.discrete import APPLE
-    from app.jobs.pipelines import ReproduceParams, discrete_recipe
+    from app.tasks.reproduce import ReproduceParams, discrete_recipe
 
     assert discrete_recipe(ReproduceParams(game="apple"), "cpu").dqn.eval_every == 0
     chosen = discrete_recipe(ReproduceParams(game="gopher", teacher_eval_every=100_000), "cpu")

@@ -12,7 +12,6 @@ import pytest
 from sqlalchemy import Engine, select
 
 from app.db import make_session_factory
-from app.jobs.judge import BEHAVIOUR_COLUMNS
 from app.models import AuditLog, Job
 from app.settings import Settings
 from app.study.exports import (
@@ -21,6 +20,7 @@ from app.study.exports import (
     PARTICIPANT_COLUMNS,
     SUMMARY_COLUMNS,
 )
+from app.study.judging import BEHAVIOUR_COLUMNS
 from tests.study_support import add_clips, add_policy, human_episode, study_body
 
 

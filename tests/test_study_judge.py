@@ -16,13 +16,12 @@ from fastapi.testclient import TestClient
 from sqlalchemy import Engine, select
 
 from app.db import make_session_factory
-from app.jobs.judge import BEHAVIOUR_COLUMNS
 from app.jobs.kinds import JobParamsError
 from app.jobs.submit import submit_job
 from app.models import Clip, Job, JobStatus, StudySource, utcnow
 from app.settings import Settings
 from app.study.exports import SUMMARY_COLUMNS
-from app.study.judging import spearman
+from app.study.judging import BEHAVIOUR_COLUMNS, spearman
 from tests.study_support import add_clips, add_policy, study_body
 
 SLUG = "apple-pilot"

@@ -13,13 +13,14 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from app.jobs.clips import RENDER_CLIPS
-from app.jobs.evaluation import EVALUATE
-from app.jobs.judge import JUDGE
 from app.jobs.kinds import NOOP, SLEEP, JobKind, JobParamsError
-from app.jobs.pipelines import REPRODUCE, SWEEP_ALPHA
-from app.jobs.recording import EXPORT_DEMOS, RECORD_DEMOS
 from app.models import Job, JobStatus
+from app.tasks.clips import RENDER_CLIPS
+from app.tasks.evaluation import EVALUATE
+from app.tasks.judge import JUDGE
+from app.tasks.recording import EXPORT_DEMOS, RECORD_DEMOS
+from app.tasks.reproduce import REPRODUCE
+from app.tasks.sweep import SWEEP_ALPHA
 from app.tasks.training import TRAIN_DDPG, TRAIN_DQN, TRAIN_GAIL, TRAIN_STUDENT
 
 

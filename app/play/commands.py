@@ -6,7 +6,7 @@
         [--status completed ...] [--since 2026-01-01] [--until 2026-02-01]
         [--participant ID ...] [--episode ID ...]
 
-`bot record` is a shortcut for the `record_demos` job kind (`app.jobs.recording`), run in this
+`bot record` is a shortcut for the `record_demos` job kind (`app.tasks.recording`), run in this
 process: it plays a game's scripted demonstrator (`GameSpec.bots`) through the very
 session code people play through (`app.play.session.PlaySession`: the game's key map, the step
 loop, the recorder), only on a clock that does not wait for wall time. The bot needs the env's

@@ -16,6 +16,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from app.models import Study, StudyStatus
+from app.study.judging import BEHAVIOUR_COLUMNS
 from app.study.labels import study_results
 from app.study.studies import StudyError, audit
 
@@ -39,7 +40,7 @@ PARTICIPANT_COLUMNS = [
     "false_alarm_rate", "d_prime", "criterion", "excluded", "exclusion_reason",
 ]  # fmt: skip
 BEHAVIOUR_SOURCE_COLUMNS = ["source_label", "source_kind"]
-"""behaviour.csv's first columns; `app.jobs.judge.BEHAVIOUR_COLUMNS` follow (an extension: a
+"""behaviour.csv's first columns; `app.study.judging.BEHAVIOUR_COLUMNS` follow (an extension: a
 row per judged source and behaviour statistic of the study's `judge` job; only the header when
 no judge job judged the study)."""
 EXPORTS = ("labels", "summary", "participants", "behaviour")
@@ -127,8 +128,6 @@ def summary_csv(results: dict[str, Any]) -> str:
 
 
 def behaviour_csv(results: dict[str, Any]) -> str:
-    from app.jobs.judge import BEHAVIOUR_COLUMNS
-
     judge = results.get("judge") or {"statistics": [], "behaviour": {}}
     rows = [
         {

@@ -1,4 +1,4 @@
-"""The machine judge beside the panel: a `judge` job (app.jobs.judge) run with `study=SLUG`.
+"""The machine judge beside the panel: a `judge` job (`app.tasks.judge`) run with `study=SLUG`.
 
 `study_judge(session, study)` finds the newest succeeded `judge` job whose parameters name the
 study and whose frozen episodes are exactly the study's (the human sources' episodes as its
@@ -12,6 +12,11 @@ tied, else it is None. Beside them, per source and statistic, the behaviour stat
 stored (its distribution's quantiles and its distance from the human demos with their
 intervals; a human source has the pooled human demos' distribution and no distance), read
 from the result rather than computed at page load.
+
+`study_sources(study)` (the episodes a study's `judge` job is given) and `behaviour_cells` (a
+stored judge result's statistic as the `BEHAVIOUR_COLUMNS` cells of the results page, the
+behaviour CSV export and the job's own behaviour CSV) are the study's, and the job kind reads
+them from here.
 """
 
 from __future__ import annotations
@@ -33,9 +38,51 @@ def _ids(values: Any) -> set[str]:
     return {str(value) for value in values or []}
 
 
-def judges_study(job: Job, study: Study) -> bool:
-    from app.jobs.judge import study_sources
+def study_sources(study: Any) -> tuple[list[Any], dict[str, list[Any]]]:
+    """A study's human episode ids, and each other judged source's, by label (attention checks
+    left out)."""
+    human: list[Any] = []
+    machines: dict[str, list[Any]] = {}
+    for source in study.sources:
+        if source.attention_answer is not None:
+            continue
+        if source.source == EpisodeSource.HUMAN:
+            human += list(source.episode_ids or [])
+        else:
+            machines[source.name] = list(source.episode_ids or [])
+    return human, machines
 
+
+BEHAVIOUR_COLUMNS = (
+    "statistic", "unit", "values", "episodes", "mean", "q05", "q25", "q50", "q75", "q95",
+    "wasserstein", "wasserstein_low", "wasserstein_high",
+    "jensen_shannon", "jensen_shannon_low", "jensen_shannon_high",
+)  # fmt: skip
+"""Per statistic of a source: its distribution's summary (`Distribution.summary`) and its
+distances from the human demos with their intervals (empty for the human demos themselves)."""
+
+
+def behaviour_cells(
+    statistic: str, summary: dict[str, Any], distance: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The `BEHAVIOUR_COLUMNS` of one statistic of one source, from a stored judge result's
+    `behaviour` and `distances` entries (None: no distance, the human demos' own row)."""
+    distance = distance or {}
+    low_w, high_w = distance.get("wasserstein_interval") or (None, None)
+    low_js, high_js = distance.get("jensen_shannon_interval") or (None, None)
+    return {
+        "statistic": statistic,
+        **{name: summary.get(name) for name in BEHAVIOUR_COLUMNS[1:10]},
+        "wasserstein": distance.get("wasserstein"),
+        "wasserstein_low": low_w,
+        "wasserstein_high": high_w,
+        "jensen_shannon": distance.get("jensen_shannon"),
+        "jensen_shannon_low": low_js,
+        "jensen_shannon_high": high_js,
+    }
+
+
+def judges_study(job: Job, study: Study) -> bool:
     params = job.params or {}
     if params.get("study") != study.name:
         return False
@@ -77,7 +124,7 @@ def spearman(panel: list[float], judge: list[float]) -> dict[str, Any] | None:
 
 def judge_beside_panel(job: Job, study: Study, panel: Mapping[str, float]) -> dict[str, Any]:
     """Per source label, the judge's `{"rate", "low", "high"}` (`rates`) and its behaviour
-    statistics (`behaviour`: label → statistic → `app.jobs.judge.behaviour_cells`, in the order
+    statistics (`behaviour`: label → statistic → `behaviour_cells`, in the order
     of `statistics`); and the Spearman correlation with the panel's rates (`panel`: label →
     rate)."""
     result = job.result or {}
@@ -124,8 +171,6 @@ def _behaviour(statistics: list[str], summaries: Any, distances: Any) -> dict[st
     """A source's statistics as table cells; empty for a judge result stored without them."""
     if not isinstance(summaries, Mapping):
         return {}
-    from app.jobs.judge import behaviour_cells
-
     distances = distances if isinstance(distances, Mapping) else {}
     return {
         name: behaviour_cells(name, summaries[name], distances.get(name))

@@ -3,7 +3,7 @@
 Each is a pydantic parameter model (defaults: the paper's settings at the CPU budgets of
 docs/results.md, i.e. `agents.pipelines`' recipes) and a `run` of a few lines: build the
 trainer's config, call its `train` with the job's progress, stop and checkpoint, and register
-the policy (`app.jobs.helpers.finish_training`). A hyperparameter left at None takes the game's
+the policy (`app.tasks.common.finish_training`). A hyperparameter left at None takes the game's
 preset (the discrete recipes' teacher, `STUDENT_EPOCHS`, ...), so one kind serves Apple and
 Gopher with each game's own settings. docs/jobs.md lists every parameter.
 
@@ -21,7 +21,8 @@ from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
 from agents.pipelines.racer_recipe import ENV_ID, RacerRecipe
-from app.jobs.helpers import (
+from app.jobs.kinds import DemoSelection, FieldError, JobContext, JobKind, JobParams
+from app.tasks.common import (
     check_policy,
     checkpoint_of,
     device_of,
@@ -29,7 +30,6 @@ from app.jobs.helpers import (
     job_demonstrations,
     load_policy_of,
 )
-from app.jobs.kinds import DemoSelection, FieldError, JobContext, JobKind, JobParams
 
 Device = Literal["auto", "cpu", "cuda"]
 

@@ -12,7 +12,7 @@ route of a cookie session):
 - `POST /api/jobs/{id}/cancel` → the job: a queued job is cancelled at once, a running one is
   asked to stop.
 - `GET /api/policies[?game=]` → `{"policies": [...]}`; `GET /api/policies/{id}` → the policy
-  (`app.jobs.policies.policy_dict`).
+  (`app.policies.policy_dict`).
 
 The same calls as `humanlike jobs ...` (`app.jobs.submit`); docs/jobs.md is the reference.
 """
@@ -27,10 +27,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 
 from app.jobs.kinds import JobParamsError
-from app.jobs.policies import policy_dict
 from app.jobs.queue import KINDS
 from app.jobs.submit import cancel_job, job_dict, submit_job
 from app.models import AuditLog, Job, JobStatus, Policy
+from app.policies import policy_dict
 from app.web.deps import AdminUser, SessionDep, SettingsDep
 from app.web.errors import ApiError, error_body
 

@@ -31,15 +31,6 @@ from typing import TYPE_CHECKING, Any
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
-from app.jobs.evaluation import env_kwargs
-from app.jobs.helpers import (
-    GameName,
-    check_bot,
-    check_policy,
-    jsonable,
-    load_policy_of,
-    refuse,
-)
 from app.jobs.kinds import (
     DemoSelection,
     FieldError,
@@ -49,6 +40,16 @@ from app.jobs.kinds import (
     JobParamsError,
     JobStopped,
 )
+from app.study.judging import BEHAVIOUR_COLUMNS, behaviour_cells, study_sources
+from app.tasks.common import (
+    GameName,
+    check_bot,
+    check_policy,
+    jsonable,
+    load_policy_of,
+    refuse,
+)
+from app.tasks.evaluation import env_kwargs
 
 if TYPE_CHECKING:
     from agents.demonstrations import Demonstrations
@@ -138,23 +139,6 @@ def _freeze(session: Session, game: str, label: str, selection: DemoSelection) -
         message = "; ".join(text for _, text in error.problems) or str(error)
         raise refuse(f"selections.{label}", message) from None
     return frozen_selection(game, ids)
-
-
-def study_sources(study: Any) -> tuple[list[Any], dict[str, list[Any]]]:
-    """A study's human episode ids, and each other judged source's, by label (attention checks
-    left out)."""
-    from app.models import EpisodeSource
-
-    human: list[Any] = []
-    machines: dict[str, list[Any]] = {}
-    for source in study.sources:
-        if source.attention_answer is not None:
-            continue
-        if source.source == EpisodeSource.HUMAN:
-            human += list(source.episode_ids or [])
-        else:
-            machines[source.name] = list(source.episode_ids or [])
-    return human, machines
 
 
 def check_judge(session: Session, params: JudgeParams) -> None:
@@ -299,35 +283,6 @@ def write_judge_csv(rows: list[dict[str, Any]], statistics: list[str], path: Pat
                 cells[f"js_{name}"] = distance.get("jensen_shannon")
             writer.writerow([_cell(cells.get(column)) for column in columns])
     return path
-
-
-BEHAVIOUR_COLUMNS = (
-    "statistic", "unit", "values", "episodes", "mean", "q05", "q25", "q50", "q75", "q95",
-    "wasserstein", "wasserstein_low", "wasserstein_high",
-    "jensen_shannon", "jensen_shannon_low", "jensen_shannon_high",
-)  # fmt: skip
-"""Per statistic of a source: its distribution's summary (`Distribution.summary`) and its
-distances from the human demos with their intervals (empty for the human demos themselves)."""
-
-
-def behaviour_cells(
-    statistic: str, summary: dict[str, Any], distance: dict[str, Any] | None
-) -> dict[str, Any]:
-    """The `BEHAVIOUR_COLUMNS` of one statistic of one source, from a stored judge result's
-    `behaviour` and `distances` entries (None: no distance, the human demos' own row)."""
-    distance = distance or {}
-    low_w, high_w = distance.get("wasserstein_interval") or (None, None)
-    low_js, high_js = distance.get("jensen_shannon_interval") or (None, None)
-    return {
-        "statistic": statistic,
-        **{name: summary.get(name) for name in BEHAVIOUR_COLUMNS[1:10]},
-        "wasserstein": distance.get("wasserstein"),
-        "wasserstein_low": low_w,
-        "wasserstein_high": high_w,
-        "jensen_shannon": distance.get("jensen_shannon"),
-        "jensen_shannon_low": low_js,
-        "jensen_shannon_high": high_js,
-    }
 
 
 def write_behaviour_csv(result: dict[str, Any], path: Path) -> Path:

@@ -331,8 +331,8 @@ def command_jobs_kinds(args: argparse.Namespace) -> int:
 def command_policies_list(args: argparse.Namespace) -> int:
     from sqlalchemy import select
 
-    from app.jobs.policies import policy_dict
     from app.models import Policy
+    from app.policies import policy_dict
 
     settings = get_settings()
     query = select(Policy).order_by(Policy.id)
@@ -352,7 +352,7 @@ def command_policies_list(args: argparse.Namespace) -> int:
 
 
 def command_policies_show(args: argparse.Namespace) -> int:
-    from app.jobs.policies import PolicyStoreError, get_policy_row, policy_dict
+    from app.policies import PolicyStoreError, get_policy_row, policy_dict
 
     settings = get_settings()
     with open_database(settings.database_url) as sessions, sessions() as session:
@@ -370,7 +370,7 @@ def command_policies_show(args: argparse.Namespace) -> int:
 
 
 def command_policies_import(args: argparse.Namespace) -> int:
-    from app.jobs.policies import PolicyStoreError, import_policy
+    from app.policies import PolicyStoreError, import_policy
 
     settings = get_settings()
     settings.ensure_dirs()
@@ -385,7 +385,7 @@ def command_policies_import(args: argparse.Namespace) -> int:
 
 
 def command_policies_export(args: argparse.Namespace) -> int:
-    from app.jobs.policies import PolicyStoreError, export_policy
+    from app.policies import PolicyStoreError, export_policy
 
     settings = get_settings()
     with open_database(settings.database_url) as sessions, sessions() as session:

@@ -30,9 +30,9 @@ from pydantic import Field, field_validator, model_validator
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.jobs.helpers import refuse
 from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, JobStopped
 from app.models import Clip, Episode, Study, StudySource
+from app.tasks.common import refuse
 
 
 class RenderClipsParams(JobParams):

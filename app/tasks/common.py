@@ -55,7 +55,7 @@ def check_policy(session: Session, policy_id: int | None, game: str, field: str)
 
 
 def load_policy_of(context: JobContext, policy_id: int) -> Policy:
-    from app.jobs.policies import load_stored_policy
+    from app.policies import load_stored_policy
 
     with context.session_factory() as session:
         return load_stored_policy(session, context.settings, policy_id)
@@ -130,7 +130,7 @@ def finish_training(
     """A training's end: raise `JobStopped` if it was stopped (its checkpoint kept for the
     next attempt), else register the policy, drop the checkpoint, and answer the result
     `{"policy": id, "name": ..., <summary metrics>}`."""
-    from app.jobs.policies import register_policy
+    from app.policies import register_policy
 
     if result.stopped:
         context.log("stopped; the checkpoint is kept for the next attempt")

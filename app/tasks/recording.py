@@ -25,7 +25,6 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
-from app.jobs.helpers import GameName, check_bot, check_policy, job_demonstrations
 from app.jobs.kinds import (
     DemoSelection,
     FieldError,
@@ -36,6 +35,7 @@ from app.jobs.kinds import (
 )
 from app.models import Episode, EpisodeSource, EpisodeStatus
 from app.play.episode import EpisodeEnd, EpisodeSink, EpisodeStart, StepRecord
+from app.tasks.common import GameName, check_bot, check_policy, job_demonstrations
 from games import GAMES
 
 JOB_FLAG = "job"
@@ -74,7 +74,7 @@ def actor_factory(
     if params.bot is not None:
         bot = params.bot
         return (lambda seed: BotActor(spec, bot, seed=seed)), bot
-    from app.jobs.policies import get_policy_row, load_stored_policy
+    from app.policies import get_policy_row, load_stored_policy
 
     assert params.policy is not None
     with context.session_factory() as session:

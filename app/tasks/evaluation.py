@@ -21,8 +21,8 @@ from typing import Any
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
-from app.jobs.helpers import GameName, check_bot, check_policy, job_demonstrations, load_policy_of
 from app.jobs.kinds import DemoSelection, FieldError, JobContext, JobKind, JobParams
+from app.tasks.common import GameName, check_bot, check_policy, job_demonstrations, load_policy_of
 
 EPISODES = {"apple": 400, "gopher": 30, "racer": 20}
 SEEDS = {"apple": 20_000, "gopher": 20_000, "racer": 10_000}
@@ -69,7 +69,7 @@ def env_kwargs(game: str) -> dict[str, Any]:
 def run_evaluate(context: JobContext, params: EvaluateParams) -> dict[str, Any]:
     from agents.demonstrations import record_bot
     from agents.evaluate import evaluate_policy, summarize_demonstrations
-    from app.jobs.policies import get_policy_row, record_evaluation
+    from app.policies import get_policy_row, record_evaluation
     from games import GAMES
 
     game = params.game
