@@ -9,6 +9,11 @@ terminations and truncations are kept apart, and the seed and score stay with th
 those inputs were made on and the steps' wall times. `load_demonstrations` gives a selection as
 one `agents.demonstrations.Demonstrations`, the set a trainer takes.
 
+A job's `demos.*` parameters are a `DemoSelection`; `resolve_demos(session, params)` gives the
+ids of the episodes it matches (a `JobParamsError` naming `demos` when none does), which
+`submit_job` freezes into the job. The module loads no torch (`agents.demonstrations` is
+imported where episodes are built), so the web process and the job parameter models may use it.
+
 An episode that ended early without its final observation (its server died: `interrupted`)
 keeps N-1 of its N stored steps, the N-th step's observation becoming the final one; an episode
 whose last stored step is neither terminated nor truncated (interrupted, abandoned, stopped) gets
@@ -24,24 +29,29 @@ Exports:
 
 from __future__ import annotations
 
+import json
 import os
 import threading
 import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from datetime import datetime
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import gymnasium as gym
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from agents import demonstrations
-from agents.demonstrations import Demonstrations
+from app.jobs.kinds import JobParams, JobParamsError
 from app.models import Episode, EpisodeSource, EpisodeStatus, Step
 from games import GAMES
+
+if TYPE_CHECKING:
+    from agents import demonstrations
+    from agents.demonstrations import Demonstrations
 
 NPZ_ARRAYS = {
     "observations": "all episodes' observations, N+1 per episode, concatenated",
@@ -109,6 +119,97 @@ def select_episodes(
     return episodes
 
 
+EpisodeSourceName = Literal["human", "bot", "policy"]
+EpisodeStatusName = Literal["completed", "interrupted", "abandoned", "running"]
+
+
+def _completed() -> list[EpisodeStatusName]:
+    return ["completed"]
+
+
+def _as_list(value: Any) -> Any:
+    return [value] if isinstance(value, str | int) and not isinstance(value, bool) else value
+
+
+class DemoSelection(BaseModel):
+    """Which recorded episodes a job learns from or scores (`demos.*` parameters).
+
+    Every filter given must match; the game defaults to the job's `game`. When the job is
+    submitted the matching episode ids are frozen into `jobs.demo_episode_ids`; a selection that
+    matches nothing is refused (naming `demos`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    game: str | None = None
+    source: list[EpisodeSourceName] = Field(default_factory=list)
+    """human, bot or policy (one or a list; empty: any)."""
+    status: list[EpisodeStatusName] = Field(default_factory=_completed)
+    bot: str | None = None
+    """Only episodes of this scripted bot."""
+    policy: int | None = None
+    """Only episodes played by this policy id."""
+    participant: list[int] = Field(default_factory=list)
+    since: datetime | None = None
+    """Started at or after (ISO date or time; UTC unless it says otherwise)."""
+    until: datetime | None = None
+    """Started before."""
+    episodes: list[str] = Field(default_factory=list)
+    """Explicit episode ids."""
+    exclude_practice: bool = True
+    """Leave out practice episodes (those whose `flags` say `"practice": true`)."""
+
+    _lists = field_validator("source", "status", "participant", "episodes", mode="before")(_as_list)
+
+    @field_validator("since", "until")
+    @classmethod
+    def _utc(cls, value: datetime | None) -> datetime | None:
+        if value is not None and value.tzinfo is None:
+            return value.replace(tzinfo=UTC)
+        return value
+
+
+def demo_selection(params: JobParams) -> DemoSelection | None:
+    selection = getattr(params, "demos", None)
+    return selection if isinstance(selection, DemoSelection) else None
+
+
+def resolve_demos(session: Session, params: JobParams) -> list[str]:
+    """The ids of the recorded episodes the job's `demos` selection matches (oldest first)."""
+    selection = demo_selection(params)
+    if selection is None:
+        return []
+    game = getattr(params, "game", None)
+    if selection.game is not None and game is not None and selection.game != game:
+        message = f"the demonstrations' game {selection.game!r} is not the job's game {game!r}"
+        raise JobParamsError(f"demos.game: {message}", [("demos.game", message)])
+    game = selection.game or game
+    if game is None:
+        raise JobParamsError("demos.game: which game?", [("demos.game", "which game?")])
+    try:
+        episodes = select_episodes(
+            session,
+            game,
+            sources=selection.source,
+            statuses=selection.status,
+            started_after=selection.since,
+            started_before=selection.until,
+            participant_ids=selection.participant,
+            episode_ids=selection.episodes,
+            bot_name=selection.bot,
+            policy_id=selection.policy,
+            exclude_practice=selection.exclude_practice,
+        )
+    except DemoError as error:
+        raise JobParamsError(f"demos: {error}", [("demos", str(error))]) from None
+    if not episodes:
+        message = "no recorded episode matches the selection"
+        filters = selection.model_dump(mode="json", exclude_defaults=True)
+        raise JobParamsError(
+            f"demos: {message} (game {game!r}, {json.dumps(filters)})", [("demos", message)]
+        )
+    return [episode.id for episode in episodes]
+
+
 def _enum(enum_class: type[EpisodeSource] | type[EpisodeStatus], value: str) -> Any:
     try:
         return enum_class(value)
@@ -119,6 +220,8 @@ def _enum(enum_class: type[EpisodeSource] | type[EpisodeStatus], value: str) -> 
 
 def load_demo(session: Session, episode: Episode) -> demonstrations.Episode | None:
     """The episode's steps (None when fewer than one step survives)."""
+    from agents import demonstrations  # here: it loads torch, which the web process never needs
+
     rows = session.execute(
         select(
             Step.observation,
@@ -190,6 +293,8 @@ def load_demos(session: Session, episodes: Sequence[Episode]) -> list[demonstrat
 
 def load_demonstrations(session: Session, episodes: Sequence[Episode]) -> Demonstrations:
     """A selection (`select_episodes`) as the demonstrations a trainer takes."""
+    from agents.demonstrations import Demonstrations
+
     loaded = load_demos(session, episodes)
     _single_game(loaded)
     try:

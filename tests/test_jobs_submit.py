@@ -8,9 +8,9 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import make_session_factory
+from app.demos import DemoSelection, resolve_demos
 from app.jobs.kinds import (
     LOG_LIMIT,
-    DemoSelection,
     JobContext,
     JobKind,
     JobParams,
@@ -24,7 +24,6 @@ from app.jobs.submit import (
     job_dict,
     nest_params,
     parse_param,
-    resolve_demos,
     run_job_in_process,
     submit_job,
 )

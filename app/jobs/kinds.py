@@ -20,8 +20,8 @@ same for every attempt of the job, so a requeued job resumes where the last atte
 
 Parameters shared by every kind have the same names everywhere: `game`, `seed`, `name` (of the
 policy made), `policy` (a policy id), `bot` (a scripted player's name), `teacher` (a policy id),
-`episodes` (how many) and `demos` (a `DemoSelection`, frozen into the job's demo episode ids when
-it is submitted, `app.jobs.submit`).
+`episodes` (how many) and `demos` (an `app.demos.DemoSelection`, frozen into the job's demo
+episode ids when it is submitted, `app.jobs.submit`).
 
 Built-in kinds: `noop` (returns its `echo` parameter) and `sleep` (sleeps `seconds` in small
 steps, reporting progress and honouring `should_stop()`), used to exercise the queue end to end.
@@ -34,9 +34,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.jobs.progress import ProgressReporter, TrainerProgressCallback
@@ -80,55 +80,6 @@ class JobStopped(Exception):
 
 class JobParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
-
-
-EpisodeSourceName = Literal["human", "bot", "policy"]
-EpisodeStatusName = Literal["completed", "interrupted", "abandoned", "running"]
-
-
-def _completed() -> list[EpisodeStatusName]:
-    return ["completed"]
-
-
-def _as_list(value: Any) -> Any:
-    return [value] if isinstance(value, str | int) and not isinstance(value, bool) else value
-
-
-class DemoSelection(BaseModel):
-    """Which recorded episodes a job learns from or scores (`demos.*` parameters).
-
-    Every filter given must match; the game defaults to the job's `game`. When the job is
-    submitted the matching episode ids are frozen into `jobs.demo_episode_ids`; a selection that
-    matches nothing is refused (naming `demos`)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    game: str | None = None
-    source: list[EpisodeSourceName] = Field(default_factory=list)
-    """human, bot or policy (one or a list; empty: any)."""
-    status: list[EpisodeStatusName] = Field(default_factory=_completed)
-    bot: str | None = None
-    """Only episodes of this scripted bot."""
-    policy: int | None = None
-    """Only episodes played by this policy id."""
-    participant: list[int] = Field(default_factory=list)
-    since: datetime | None = None
-    """Started at or after (ISO date or time; UTC unless it says otherwise)."""
-    until: datetime | None = None
-    """Started before."""
-    episodes: list[str] = Field(default_factory=list)
-    """Explicit episode ids."""
-    exclude_practice: bool = True
-    """Leave out practice episodes (those whose `flags` say `"practice": true`)."""
-
-    _lists = field_validator("source", "status", "participant", "episodes", mode="before")(_as_list)
-
-    @field_validator("since", "until")
-    @classmethod
-    def _utc(cls, value: datetime | None) -> datetime | None:
-        if value is not None and value.tzinfo is None:
-            return value.replace(tzinfo=UTC)
-        return value
 
 
 @dataclass

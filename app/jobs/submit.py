@@ -28,7 +28,8 @@ from typing import Any
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import open_database
-from app.jobs.kinds import DemoSelection, JobParams, JobParamsError
+from app.demos import resolve_demos
+from app.jobs.kinds import JobParamsError
 from app.jobs.queue import enqueue, get_kind
 from app.jobs.worker import Worker, default_worker_id
 from app.models import Job, JobStatus, utcnow
@@ -70,50 +71,6 @@ def nest_params(params: Mapping[str, Any] | Iterable[tuple[str, Any]]) -> dict[s
         else:
             target[leaf] = nest_params(value) if isinstance(value, Mapping) else value
     return nested
-
-
-def demo_selection(params: JobParams) -> DemoSelection | None:
-    selection = getattr(params, "demos", None)
-    return selection if isinstance(selection, DemoSelection) else None
-
-
-def resolve_demos(session: Session, params: JobParams) -> list[str]:
-    """The ids of the recorded episodes the job's `demos` selection matches (oldest first)."""
-    from app.demos import DemoError, select_episodes
-
-    selection = demo_selection(params)
-    if selection is None:
-        return []
-    game = getattr(params, "game", None)
-    if selection.game is not None and game is not None and selection.game != game:
-        message = f"the demonstrations' game {selection.game!r} is not the job's game {game!r}"
-        raise JobParamsError(f"demos.game: {message}", [("demos.game", message)])
-    game = selection.game or game
-    if game is None:
-        raise JobParamsError("demos.game: which game?", [("demos.game", "which game?")])
-    try:
-        episodes = select_episodes(
-            session,
-            game,
-            sources=selection.source,
-            statuses=selection.status,
-            started_after=selection.since,
-            started_before=selection.until,
-            participant_ids=selection.participant,
-            episode_ids=selection.episodes,
-            bot_name=selection.bot,
-            policy_id=selection.policy,
-            exclude_practice=selection.exclude_practice,
-        )
-    except DemoError as error:
-        raise JobParamsError(f"demos: {error}", [("demos", str(error))]) from None
-    if not episodes:
-        message = "no recorded episode matches the selection"
-        filters = selection.model_dump(mode="json", exclude_defaults=True)
-        raise JobParamsError(
-            f"demos: {message} (game {game!r}, {json.dumps(filters)})", [("demos", message)]
-        )
-    return [episode.id for episode in episodes]
 
 
 def submit_job(

@@ -26,7 +26,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.jobs.kinds import DemoSelection, JobParamsError
+from app.demos import DemoSelection
+from app.jobs.kinds import JobParamsError
 from app.models import (
     Assignment,
     AuditLog,

@@ -21,7 +21,8 @@ from typing import Any
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
-from app.jobs.kinds import DemoSelection, FieldError, JobContext, JobKind, JobParams
+from app.demos import DemoSelection
+from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams
 from app.tasks.common import GameName, check_bot, check_policy, job_demonstrations, load_policy_of
 
 EPISODES = {"apple": 400, "gopher": 30, "racer": 20}

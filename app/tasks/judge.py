@@ -31,8 +31,8 @@ from typing import TYPE_CHECKING, Any
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
+from app.demos import DemoSelection, resolve_demos
 from app.jobs.kinds import (
-    DemoSelection,
     FieldError,
     JobContext,
     JobKind,
@@ -130,8 +130,6 @@ def frozen_selection(game: str, episode_ids: list[Any]) -> DemoSelection:
 
 
 def _freeze(session: Session, game: str, label: str, selection: DemoSelection) -> DemoSelection:
-    from app.jobs.submit import resolve_demos
-
     probe = JudgeParams.model_construct(game=game, demos=selection)
     try:
         ids = resolve_demos(session, probe)

@@ -25,8 +25,8 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
+from app.demos import DemoSelection
 from app.jobs.kinds import (
-    DemoSelection,
     FieldError,
     JobContext,
     JobKind,

@@ -21,8 +21,8 @@ from pydantic import Field, model_validator
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.demos import DemoSelection
 from app.jobs.kinds import (
-    DemoSelection,
     FieldError,
     JobContext,
     JobKind,

@@ -21,7 +21,8 @@ from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
 from agents.pipelines.racer_recipe import ENV_ID, RacerRecipe
-from app.jobs.kinds import DemoSelection, FieldError, JobContext, JobKind, JobParams
+from app.demos import DemoSelection
+from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams
 from app.tasks.common import (
     check_policy,
     checkpoint_of,
