@@ -13,6 +13,9 @@
   process between calls.
 - `close_study`, `list_studies`, `study_dict(session, study)`: counts only while open; the
   sources and what each got after close (an unblinding, audit-logged by the caller).
+- Ownership: `get_study` and `list_studies` given a user find only the studies that user may
+  see: an experimenter their own (`created_by_id`), an admin all; another's study is
+  `no_such_study`. The command line passes no user and sees all.
 - `TEMPLATES`: the paper's three studies (Apple, Gopher, racer), policy ids left to fill.
 """
 
@@ -23,11 +26,10 @@ from collections.abc import Sequence
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
-from sqlalchemy import func, select
+from sqlalchemy import ColumnElement, func, select, true
 from sqlalchemy.orm import Session
 
-from app.demos import DemoSelection
-from app.jobs.kinds import JobParamsError
+from app.jobs.kinds import DemoSelection, JobParamsError
 from app.models import (
     Assignment,
     AuditLog,
@@ -37,9 +39,11 @@ from app.models import (
     JobStatus,
     Label,
     Policy,
+    Role,
     Study,
     StudySource,
     StudyStatus,
+    User,
     utcnow,
 )
 from games import GAMES
@@ -222,15 +226,32 @@ def create_study(session: Session, spec: StudyCreate, user_id: int | None) -> St
     return study
 
 
-def get_study(session: Session, slug: str) -> Study:
-    study = session.scalar(select(Study).where(Study.name == slug))
+def _visible_to(user: User | None) -> ColumnElement[bool]:
+    """Which studies `user` may see: an experimenter, the studies they created; an admin, and
+    the command line (`user` None: whoever runs it holds the database), every study."""
+    if user is None or user.role == Role.ADMIN:
+        return true()
+    return Study.created_by_id == user.id
+
+
+def get_study(session: Session, slug: str, user: User | None = None) -> Study:
+    """The study `slug`, if `user` may see it (`_visible_to`). Another experimenter's study is
+    refused as one that does not exist (404 `no_such_study`), so a slug tells nothing."""
+    study = session.scalar(select(Study).where(Study.name == slug, _visible_to(user)))
     if study is None:
         raise StudyError(404, "no_such_study", f"no study {slug[:64]!r}")
     return study
 
 
-def list_studies(session: Session) -> list[Study]:
-    return list(session.scalars(select(Study).order_by(Study.created_at.desc(), Study.id.desc())))
+def list_studies(session: Session, user: User | None = None) -> list[Study]:
+    """The studies `user` may see (`_visible_to`), the newest first."""
+    return list(
+        session.scalars(
+            select(Study)
+            .where(_visible_to(user))
+            .order_by(Study.created_at.desc(), Study.id.desc())
+        )
+    )
 
 
 # -- opening ----------------------------------------------------------------------------------

@@ -13,6 +13,10 @@ JSON API (docs/study.md):
 - `GET /api/studies/{slug}/export/{labels|summary|participants|behaviour}.csv`: 409
   `study_open` unless closed; audit-logged.
 
+A study is its creator's and the admins': the list holds only those an experimenter created,
+and every call and page on another experimenter's study answers 404 `no_such_study`
+(`app.study.studies.get_study` with the user).
+
 Pages: `/experimenter/studies` (the list), `/experimenter/studies/new` (the form),
 `/experimenter/studies/{slug}` (the study: opening progress, counts while open, results after
 close, with the CSV links).
@@ -85,7 +89,7 @@ def index(user: ExperimenterUser, session: SessionDep) -> dict[str, Any]:
                 "status": study.status.value,
                 "url": f"/s/{study.name}",
             }
-            for study in list_studies(session)
+            for study in list_studies(session, user)
         ]
     }
 
@@ -98,7 +102,7 @@ def templates(user: ExperimenterUser) -> dict[str, Any]:
 @router.get("/api/studies/{slug}")
 def show(slug: str, user: ExperimenterUser, session: SessionDep) -> dict[str, Any]:
     try:
-        study = get_study(session, slug)
+        study = get_study(session, slug, user)
     except StudyError as error:
         raise api_error(error) from None
     described = study_dict(session, study)
@@ -111,7 +115,7 @@ def show(slug: str, user: ExperimenterUser, session: SessionDep) -> dict[str, An
 @router.post("/api/studies/{slug}/open")
 def open_(slug: str, user: ExperimenterUser, session: SessionDep) -> Response:
     try:
-        study = get_study(session, slug)
+        study = get_study(session, slug, user)
         step = advance_open(session, study, user.id)
     except StudyError as error:
         session.rollback()
@@ -127,7 +131,7 @@ def open_(slug: str, user: ExperimenterUser, session: SessionDep) -> Response:
 @router.post("/api/studies/{slug}/close")
 def close(slug: str, user: ExperimenterUser, session: SessionDep) -> dict[str, Any]:
     try:
-        study = get_study(session, slug)
+        study = get_study(session, slug, user)
         close_study(session, study, user.id)
     except StudyError as error:
         raise api_error(error) from None
@@ -138,7 +142,7 @@ def close(slug: str, user: ExperimenterUser, session: SessionDep) -> dict[str, A
 @router.get("/api/studies/{slug}/export/{name}.csv")
 def export(slug: str, name: str, user: ExperimenterUser, session: SessionDep) -> Response:
     try:
-        study = get_study(session, slug)
+        study = get_study(session, slug, user)
         text = exports.export_csv(session, study, name, user.id)
     except StudyError as error:
         raise api_error(error) from None
@@ -294,7 +298,7 @@ def results_view(session: Any, study: Any) -> dict[str, Any]:
 
 @router.get("/experimenter/studies")
 def studies_page(request: Request, user: ExperimenterUser, session: SessionDep) -> Response:
-    studies = [study_dict(session, study) for study in list_studies(session)]
+    studies = [study_dict(session, study) for study in list_studies(session, user)]
     return render(request, "experimenter/studies.html", {"studies": studies}, user=user)
 
 
@@ -312,7 +316,7 @@ def study_page(
     """Status and counts; while a draft, the opening's progress; after close, the results (an
     unblinding, audit-logged)."""
     try:
-        study = get_study(session, slug)
+        study = get_study(session, slug, user)
     except StudyError as error:
         raise api_error(error) from None
     described = study_dict(session, study)
@@ -334,7 +338,7 @@ def open_page(slug: str, user: ExperimenterUser, session: SessionDep) -> Respons
     """One step of opening (as `POST /api/studies/{slug}/open`), then back to the study page."""
     where = f"/experimenter/studies/{slug}"
     try:
-        study = get_study(session, slug)
+        study = get_study(session, slug, user)
         advance_open(session, study, user.id)
     except StudyError as error:
         session.rollback()
@@ -351,7 +355,7 @@ def open_page(slug: str, user: ExperimenterUser, session: SessionDep) -> Respons
 @router.post("/experimenter/studies/{slug}/close")
 def close_page(slug: str, user: ExperimenterUser, session: SessionDep) -> Response:
     try:
-        study = get_study(session, slug)
+        study = get_study(session, slug, user)
         close_study(session, study, user.id)
     except StudyError as error:
         raise api_error(error) from None
