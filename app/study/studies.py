@@ -29,7 +29,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from sqlalchemy import ColumnElement, func, select, true
 from sqlalchemy.orm import Session
 
-from app.jobs.kinds import DemoSelection, JobParamsError
+from app.demos import DemoSelection
+from app.jobs.kinds import JobParamsError
 from app.models import (
     Assignment,
     AuditLog,
