@@ -193,7 +193,8 @@ function fieldValue(input) {
       return { value: number };
     }
     case "list": {
-      if (text === "") return { value: [] };
+      // Empty means the default (the kind's, often the game's preset): left out, never `[]`.
+      if (text === "") return { omit: true };
       const items = text.split(",").map((item) => item.trim()).filter(Boolean);
       const values = items.map((item) => coerceItem(item, input.dataset.itemKind));
       if (values.some((value) => value === undefined)) return { problem: "a list of numbers" };

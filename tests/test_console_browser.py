@@ -2,8 +2,9 @@
 a worker process on one SQLite database). `wait_for_function` predicates are functions, not
 expressions: the pages' Content-Security-Policy forbids evaluating strings.
 
-- An admin follows a running `sleep` job on the job list until its bar reads 100 %, and sees a
-  launch form's inline error for a bad value.
+- An admin follows a running `sleep` job on the job list until its bar reads 100 %, sees a
+  launch form's inline error for a bad value, and a list field left empty is left out of the
+  launch request (the default), not sent as `[]`.
 - An experimenter finds a recorded bot episode on the recordings page and replays it: frames are
   drawn on the canvas.
 - The full flow: an admin picks bot demos on the `train_student` form (the picker counts them),
@@ -137,6 +138,22 @@ def test_an_admin_follows_a_sleep_job_to_100_percent_and_sees_an_inline_error(
     error = page.wait_for_selector("[data-error-for=seconds]:not([hidden])", timeout=TIMEOUT_MS)
     assert "greater than or equal to 0" in (error.text_content() or "")
     assert page.url.endswith("/console/launch/sleep")
+
+    # A list field left empty is left out (the kind's default, the game's preset), never `[]`.
+    posted: list[Any] = []
+
+    def hold_back(route: Any) -> None:
+        posted.append(route.request.post_data_json)
+        body = '{"error": {"code": "validation_error", "message": "held back"}}'
+        route.fulfill(status=422, content_type="application/json", body=body)
+
+    page.route("**/api/jobs", hold_back)
+    page.goto(f"{server.base_url}/console/launch/train_dqn")
+    assert page.input_value("[data-field=hidden_sizes]") == ""
+    page.click("#launch-form button[type=submit]")
+    page.wait_for_selector("#launch-error:not([hidden])", timeout=TIMEOUT_MS)
+    assert [body["kind"] for body in posted] == ["train_dqn"], posted
+    assert "hidden_sizes" not in posted[0]["params"], posted
 
 
 def test_an_experimenter_finds_a_bot_episode_and_replays_it(

@@ -25,6 +25,7 @@ ROUTES = [
     ("GET", "/api/policies"),
     ("GET", "/api/policies/1"),
 ]
+EMPTY_LIST = "an empty list is no setting: leave the field out for its default"
 
 
 @pytest.mark.parametrize(("method", "path"), ROUTES)
@@ -101,6 +102,14 @@ def test_bad_parameters_are_a_422_naming_the_field(
         {"loc": ["params", "demos"], "msg": "no recorded episode matches the selection"}
     ]
     assert problem("record_demos", {"bot": "nobody"})["details"][0]["loc"] == ["params", "bot"]
+    # An empty list is no setting: a field whose default is a preset refuses it, naming it.
+    for kind, params in (("train_dqn", {"hidden_sizes": []}), ("train_ddpg", {"hidden_sizes": []}),
+                         ("train_student", {"hidden_sizes": []}),
+                         ("sweep_alpha", {"alphas": [], "teacher": 1}),
+                         ("reproduce", {"game": "racer", "alphas": []})):  # fmt: skip
+        name = next(key for key, value in params.items() if value == [])
+        details = problem(kind, params)["details"]
+        assert details == [{"loc": ["params", name], "msg": EMPTY_LIST}], (kind, details)
 
     with make_session_factory(migrated_engine)() as session:
         episode = Episode(

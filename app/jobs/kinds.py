@@ -34,9 +34,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.jobs.progress import ProgressReporter, TrainerProgressCallback
@@ -78,8 +78,25 @@ class JobStopped(Exception):
     """Raised by a job's `run` when `context.should_stop()` turned true."""
 
 
+EMPTY_LIST = "an empty list is no setting: leave the field out for its default"
+
+
 class JobParams(BaseModel):
+    """The parameters of a kind. A list given empty (`[]`) for a field whose default is not an
+    empty list (None, the game's preset, or a list of its own) is refused, naming the field: it
+    would stand for "none" (no hidden layers, an empty α grid) where the caller, a launch form
+    left empty above all, meant the default (docs/console.md)."""
+
     model_config = ConfigDict(extra="forbid")
+
+    @model_validator(mode="after")
+    def _no_empty_list_for_a_default(self) -> Self:
+        for name, info in type(self).model_fields.items():
+            value = getattr(self, name)
+            if name in self.model_fields_set and isinstance(value, list) and not value:
+                if info.get_default(call_default_factory=True) != []:
+                    raise FieldError(name, EMPTY_LIST)
+        return self
 
 
 @dataclass

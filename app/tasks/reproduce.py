@@ -80,8 +80,6 @@ class ReproduceParams(JobParams):
                 raise FieldError("alphas", "every α must be in [0, 1]")
             if self.game == "racer" and not {0.0, 0.5} <= set(self.alphas):
                 raise FieldError("alphas", "the racer's alphas must include 0 and 0.5")
-            if not self.alphas:
-                raise FieldError("alphas", "the α grid is empty")
         return self
 
 

@@ -102,8 +102,6 @@ class SweepParams(JobParams):
     @model_validator(mode="after")
     def _grid(self) -> SweepParams:
         if self.alphas is not None:
-            if not self.alphas:
-                raise FieldError("alphas", "the α grid is empty")
             if any(not 0.0 <= alpha <= 1.0 for alpha in self.alphas):
                 raise FieldError("alphas", "every α must be in [0, 1]")
         reserved = sorted({"game", "alpha", "teacher", "demos", "name"} & set(self.child))
