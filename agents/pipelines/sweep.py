@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.csv_cells import safe_cell
 from agents.demonstrations import Demonstrations
 from agents.distill import DistillConfig, train
 from agents.evaluate import ScoreSummary, evaluate_policy
@@ -165,7 +166,8 @@ def write_sweep_csv(rows: Sequence[SweepRow], path: str | Path) -> Path:
     with path.open("w", newline="") as file:
         writer = csv.DictWriter(file, fieldnames=SWEEP_COLUMNS)
         writer.writeheader()
-        writer.writerows(row.csv_row() for row in rows)
+        for row in rows:
+            writer.writerow({column: safe_cell(value) for column, value in row.csv_row().items()})
     return path
 
 

@@ -3,7 +3,9 @@ and behaviour (an extension: the machine judge's behaviour statistics per source
 
 `export_csv(session, study, name, user_id)` writes the audit-log entry and returns the text;
 a study that is not closed is refused (`StudyError` 409 `study_open`; a draft has nothing to
-export either, and gets the same refusal). Empty cells are NaN figures and missing values.
+export either, and gets the same refusal). Empty cells are NaN figures and missing values; a
+text cell a spreadsheet would run as a formula (a comment `=...`) is written behind a single
+quote (`agents.csv_cells`).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from agents.csv_cells import safe_cell
 from app.models import Study, StudyStatus
 from app.study.judging import BEHAVIOUR_COLUMNS
 from app.study.labels import study_results
@@ -47,6 +50,8 @@ EXPORTS = ("labels", "summary", "participants", "behaviour")
 
 
 def _cell(value: Any) -> Any:
+    """A value as its CSV cell: figures formatted, text made safe to open in a spreadsheet
+    (`agents.csv_cells.safe_cell`)."""
     if value is None:
         return ""
     if isinstance(value, float):
@@ -55,12 +60,14 @@ def _cell(value: Any) -> Any:
         return "true" if value else "false"
     if hasattr(value, "isoformat"):
         return value.isoformat()
-    return value
+    return safe_cell(value)
 
 
 def _write(columns: list[str], rows: list[dict[str, Any]]) -> str:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
+    """The CSV text of `rows` (RFC 4180: lines end in CRLF, so a cell holding a CR or a newline
+    is quoted, and a comment's CR cannot end its row)."""
+    buffer = io.StringIO(newline="")
+    writer = csv.writer(buffer, lineterminator="\r\n")
     writer.writerow(columns)
     for row in rows:
         writer.writerow([_cell(row.get(column)) for column in columns])

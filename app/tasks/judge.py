@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
+from agents.csv_cells import safe_cell
 from app.demos import DemoSelection, resolve_demos
 from app.jobs.kinds import (
     FieldError,
@@ -311,9 +312,11 @@ def write_behaviour_csv(result: dict[str, Any], path: Path) -> Path:
 
 
 def _cell(value: Any) -> Any:
+    """A value as its CSV cell: empty for a missing or non-finite figure, text made safe to
+    open in a spreadsheet (`agents.csv_cells.safe_cell`: a label may start with `=`)."""
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return ""
-    return value
+    return safe_cell(value)
 
 
 def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:

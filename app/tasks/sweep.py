@@ -500,6 +500,8 @@ def add_csv_columns(path: Any, extra: list[dict[str, Any]]) -> None:
     """Append the judge's columns (all but `alpha` and `average`) to the sweep CSV's rows."""
     import csv
 
+    from agents.csv_cells import safe_cell
+
     with path.open(newline="") as handle:
         reader = csv.DictReader(handle)
         columns = list(reader.fieldnames or [])
@@ -509,7 +511,7 @@ def add_csv_columns(path: Any, extra: list[dict[str, Any]]) -> None:
         writer = csv.DictWriter(handle, fieldnames=[*columns, *added])
         writer.writeheader()
         for line, row in zip(lines, extra, strict=True):
-            cells = {key: "" if row[key] is None else row[key] for key in added}
+            cells = {key: "" if row[key] is None else safe_cell(row[key]) for key in added}
             writer.writerow({**line, **cells})
 
 
