@@ -13,7 +13,8 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
 - `HUMANLIKE_DEVICE` (`auto`): torch device for training, `auto`, `cpu` or `cuda`; training code
   asks `Settings.torch_device()` for the device to use.
 - `HUMANLIKE_CONSENT_TEXT`, `HUMANLIKE_CONSENT_VERSION` (`1`): the consent screen shown before
-  play, and the version stored with each participant's consent.
+  play (and on the page of a study without a consent text of its own), and the version stored
+  with each participant's consent.
 - `HUMANLIKE_SESSION_MAX_AGE_S` (`43200`): lifetime of a login session;
   `HUMANLIKE_COOKIE_SECURE` (`false`): send the session cookie over HTTPS only.
 - `HUMANLIKE_LOGIN_ATTEMPTS_PER_WINDOW` (`5`), `HUMANLIKE_LOGIN_WINDOW_S` (`300`): failed logins

@@ -214,3 +214,14 @@ def test_the_study_page_captures_recruiting_ids_and_names_no_source(
     for secret in ("DQN", "Scripted", "optimal", "policy"):
         assert secret not in html
     assert person.get("/s/nope").status_code == 404
+
+
+def test_a_study_without_consent_text_shows_the_services_consent(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    open_study(staff, migrated_engine, settings, consent_text="  ")
+    html = participant(staff).get(f"/s/{SLUG}").text
+    consent = html.split('class="consent-text">', 1)[1].split("</div>", 1)[0]
+    assert consent == settings.consent_text and len(consent) > 100
+    page = staff.get(f"/experimenter/studies/{SLUG}").text
+    assert settings.consent_text in page and "the service's consent text" in page

@@ -46,8 +46,9 @@ from app.study.studies import (
     list_studies,
     study_dict,
 )
-from app.web.deps import ExperimenterUser, SessionDep
+from app.web.deps import ExperimenterUser, SessionDep, SettingsDep
 from app.web.errors import ApiError
+from app.web.routes.study import consent_text
 from app.web.templating import render
 from games import GAMES
 
@@ -311,10 +312,11 @@ def new_study_page(request: Request, user: ExperimenterUser) -> Response:
 
 @router.get("/experimenter/studies/{slug}")
 def study_page(
-    slug: str, request: Request, user: ExperimenterUser, session: SessionDep
+    slug: str, request: Request, user: ExperimenterUser, session: SessionDep, settings: SettingsDep
 ) -> Response:
-    """Status and counts; while a draft, the opening's progress; after close, the results (an
-    unblinding, audit-logged)."""
+    """Status and counts, and the consent text participants agree to (the study's, or the
+    service's when it has none); while a draft, the opening's progress; after close, the results
+    (an unblinding, audit-logged)."""
     try:
         study = get_study(session, slug, user)
     except StudyError as error:
@@ -325,6 +327,8 @@ def study_page(
         "opening": described.get("opening"),
         "open_error": request.query_params.get("error", "")[:300],
         "results": None,
+        "consent_text": consent_text(study, settings),
+        "consent_is_the_services": not study.consent_text.strip(),
     }
     if study.status == StudyStatus.CLOSED:
         context["results"] = results_view(session, study)

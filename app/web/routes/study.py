@@ -3,7 +3,8 @@
 Identity: the participant cookie (the session's `participant_id`, as on the play page), or
 `Authorization: Bearer TOKEN` for a client without cookies (the token `join` answered).
 
-- `GET /s/{slug}`: the study page (consent, instructions, practice, the items, the code).
+- `GET /s/{slug}`: the study page (consent, instructions, practice, the items, the code). The
+  consent text is the study's, or the service's (`HUMANLIKE_CONSENT_TEXT`) when it has none.
   `PROLIFIC_PID`, `STUDY_ID`, `SESSION_ID` and MTurk's `workerId`, `assignmentId`, `hitId` in
   its URL are handed to the page, which sends them with the consent.
 - `POST /api/s/{slug}/join` → 201 `{"token", "assignment": A}` (and the cookie), 200 when the
@@ -29,6 +30,7 @@ from sqlalchemy.orm import Session
 
 from app.db import one_writer
 from app.models import Assignment, Clip, Participant, Study, StudyStatus
+from app.settings import Settings
 from app.study.assignments import (
     AnswerBody,
     JoinRequest,
@@ -146,6 +148,12 @@ def study_and_mine(session: Session, request: Request, slug: str) -> tuple[Study
     return study, _mine(session, request, study)
 
 
+def consent_text(study: Study, settings: Settings) -> str:
+    """What participants agree to: the study's consent text, else (empty or blank) the
+    service's, so that nobody ticks "I agree" with nothing to agree to."""
+    return study.consent_text.strip() or settings.consent_text
+
+
 def _game_keys(game: str) -> list[str]:
     """The key names the practice game's key map understands (none for an unknown game)."""
     spec = GAMES.get(game)
@@ -158,7 +166,9 @@ def _game_keys(game: str) -> list[str]:
 
 
 @router.get("/s/{slug}")
-def study_page(request: Request, slug: str, session: SessionDep) -> Response:
+def study_page(request: Request, slug: str, session: SessionDep, settings: SettingsDep) -> Response:
+    """The study page; its consent text is the study's, or the service's
+    (`HUMANLIKE_CONSENT_TEXT`) for a study that has none (`consent_text`)."""
     study = study_or_404(session, slug)
     identifiers = {
         field: request.query_params[name][:64]
@@ -169,7 +179,7 @@ def study_page(request: Request, slug: str, session: SessionDep) -> Response:
         "slug": study.name,
         "title": study.title,
         "open": study.status == StudyStatus.OPEN,
-        "consent_text": study.consent_text,
+        "consent_text": consent_text(study, settings),
         "instructions": study.instructions,
         "practice": study.practice,
         "game": study.game,
