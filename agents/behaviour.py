@@ -29,6 +29,8 @@ action i moves by `(i % 3 - 1, i // 3 - 1)` × 5 px, 4 is still):
   the path it travelled in between (1 = a straight line; the shortest path with these moves is
   diagonal then straight, so even the optimal player is below 1 off the diagonals).
 - `idle_share`, per episode: the share of steps with action 4.
+- `hold_s`, one value per hold: the length of each run of steps with the same action, in
+  seconds (a run cut by the end of the episode or of the window counts as far as it goes).
 
 Racer (observation layout `games.racer.dynamics.OBS_*`; action `[steering, pedal]`):
 
@@ -45,6 +47,15 @@ Racer (observation layout `games.racer.dynamics.OBS_*`; action `[steering, pedal
   nearest stationary car's centre (the smallest of the 36 obstacle sensors `OBS_OBSTACLE_SECTORS`,
   × 200 m) is within `ENCOUNTER_M`; its value is the smallest such distance in it, the gap kept
   while passing (the sensors measure centre to centre, so a crash reads about 2 m).
+- `steering_rate`, per step: |first difference of the steering| × rate, in 1/s: how fast the
+  wheel turns.
+- `reaction_s`, one value per obstacle coming into range: a car comes into range at the first
+  step of a run of steps on which the nearest stationary car's centre is within `SIGHT_M`; the
+  reaction is the steps until the steering first differs from its value at that step by more
+  than `STEER_REACTION`, over the rate. Cars passed with no such change are left out.
+- `speed_into_turns_mps`, one value per turn entered: the speed at the first step of a run of
+  turn steps minus the speed `TURN_APPROACH_S` earlier (negative: it slowed down before the
+  turn). Turns entered in the first `TURN_APPROACH_S` are left out.
 
 Gopher (RAM observations of the play env or the RAM agent env; actions NOOP, FIRE, UP, RIGHT,
 LEFT, UPFIRE, RIGHTFIRE, LEFTFIRE):
@@ -61,6 +72,7 @@ LEFT, UPFIRE, RIGHTFIRE, LEFTFIRE):
 - `run_length_s`, one value per run: the length of each run of steps walking the same way
   (left, right or not at all), in seconds.
 - `fire_per_s`, per episode: presses of fire (a step with fire after one without) per second.
+- `action_changes_per_s` and `hold_s`: as Apple's, over the eight actions.
 
 The rate is the game's control rate: 30 steps/s for Apple and Racer, 60 for Gopher's play env,
 on which people and bots play, and 15 for Gopher policies, which act on the agent env (frame skip
@@ -91,6 +103,10 @@ STEER_DEAD_BAND = 0.05
 FULL_LOCK = 0.95
 ENCOUNTER_M = 20.0
 GOPHER_SIDE_PX = 8
+SIGHT_M = 60.0
+"""A stationary car is in range (for the racer's reaction) when its centre is this near."""
+STEER_REACTION = 0.1
+TURN_APPROACH_S = 1.0
 OBSTACLE_SENSOR_RANGE_M = 200.0
 SPEED_SCALE_MPS = 50.0
 CURVATURE_SCALE_M = 10.0
@@ -110,6 +126,7 @@ STATISTICS: dict[str, tuple[Statistic, ...]] = {
         Statistic("action_changes_per_s", "1/s", "changes of action per second"),
         Statistic("path_efficiency", "ratio", "straight distance / path length per apple"),
         Statistic("idle_share", "share", "steps standing still"),
+        Statistic("hold_s", "s", "length of each run of one action"),
     ),
     "racer": (
         Statistic("speed_in_turns_mps", "m/s", "speed along the heading in turns"),
@@ -118,6 +135,9 @@ STATISTICS: dict[str, tuple[Statistic, ...]] = {
         Statistic("steering_side_changes_per_s", "1/s", "steering sign flips per second"),
         Statistic("full_lock_share", "share", "steps at full steering lock"),
         Statistic("passing_distance_m", "m", "closest approach to a stationary car"),
+        Statistic("steering_rate", "1/s", "|first difference of steering| × rate"),
+        Statistic("reaction_s", "s", "steps from a car coming into range to steering"),
+        Statistic("speed_into_turns_mps", "m/s", "speed change over the second before a turn"),
     ),
     "gopher": (
         Statistic("reaction_s", "s", "steps from the gopher changing side to walking toward it"),
@@ -126,6 +146,8 @@ STATISTICS: dict[str, tuple[Statistic, ...]] = {
         Statistic("idle_share", "share", "steps not walking"),
         Statistic("run_length_s", "s", "length of runs walking the same way"),
         Statistic("fire_per_s", "1/s", "presses of fire per second"),
+        Statistic("action_changes_per_s", "1/s", "changes of action per second"),
+        Statistic("hold_s", "s", "length of each run of one action"),
     ),
 }
 
@@ -194,6 +216,7 @@ def _apple(
         "action_changes_per_s": _scalar(np.count_nonzero(np.diff(actions)) / (steps / fps)),
         "path_efficiency": np.asarray(efficiencies, dtype=np.float64),
         "idle_share": _scalar(np.mean(~moving)),
+        "hold_s": _holds(actions, fps),
     }
 
 
@@ -214,6 +237,17 @@ def _racer(
     nearest = seen[:, racer.OBS_OBSTACLE_SECTORS].min(axis=1) * OBSTACLE_SENSOR_RANGE_M
     close = nearest <= ENCOUNTER_M
     passing = [float(nearest[a:b].min()) for a, b in _runs(close)]
+    reactions = []
+    for start, end in _runs(nearest <= SIGHT_M):
+        turned = np.flatnonzero(np.abs(steering[start:end] - steering[start]) > STEER_REACTION)
+        if len(turned):
+            reactions.append(float(turned[0]) / fps)
+    approach = round(TURN_APPROACH_S * fps)
+    into_turns = [
+        float(speed[start] - speed[start - approach])
+        for start, _ in _runs(in_turn)
+        if start >= approach
+    ]
     return {
         "speed_in_turns_mps": speed[in_turn],
         "speed_on_straights_mps": speed[~in_turn],
@@ -221,6 +255,9 @@ def _racer(
         "steering_side_changes_per_s": _scalar(np.count_nonzero(np.diff(sides)) / (steps / fps)),
         "full_lock_share": _scalar(np.mean(np.abs(steering) >= FULL_LOCK)),
         "passing_distance_m": np.asarray(passing, dtype=np.float64),
+        "steering_rate": np.abs(np.diff(steering)) * fps,
+        "reaction_s": np.asarray(reactions, dtype=np.float64),
+        "speed_into_turns_mps": np.asarray(into_turns, dtype=np.float64),
     }
 
 
@@ -264,12 +301,20 @@ def _gopher(
         "idle_share": _scalar(np.mean(walk == 0)),
         "run_length_s": np.asarray(runs, dtype=np.float64),
         "fire_per_s": _scalar(presses / (steps / fps)),
+        "action_changes_per_s": _scalar(np.count_nonzero(np.diff(actions)) / (steps / fps)),
+        "hold_s": _holds(actions, fps),
     }
 
 
 def _scalar(value: float | np.floating) -> np.ndarray:
     value = float(value)
     return np.array([value]) if np.isfinite(value) else np.zeros(0)
+
+
+def _holds(actions: np.ndarray, fps: float) -> np.ndarray:
+    """The length in seconds of each run of one action."""
+    edges = np.concatenate([[0], np.flatnonzero(np.diff(actions)) + 1, [len(actions)]])
+    return np.diff(edges).astype(np.float64) / fps
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:

@@ -368,6 +368,10 @@ def record_policy(
             action = unit_to_action(unit + noise.normal(0.0, action_noise, unit.shape), space)
         return action
 
+    def start_episode(episode: int) -> ChooseAction:
+        policy.reset()  # a timed student starts each episode with nothing held
+        return act
+
     spec = spec_for_env(env_id)
     game = spec.name if spec is not None else env_id
     algorithm = policy.metadata["algorithm"]
@@ -376,7 +380,7 @@ def record_policy(
             env,
             game,
             "policy",
-            lambda episode: act,
+            start_episode,
             num_episodes=num_episodes,
             seed=seed,
             seed_every_episode=True,

@@ -45,8 +45,9 @@ import torch
 import torch.nn.functional as F
 from gymnasium import spaces
 
+from agents import timing
 from agents.demonstrations import Demonstrations
-from agents.networks import build_network, resolve_device, spec_for_observations
+from agents.networks import build_network, mlp_spec, resolve_device, spec_for_observations
 from agents.policy import Policy, make_policy
 from agents.training import (
     Checkpoint,
@@ -96,9 +97,14 @@ class DistillConfig:
     test_fraction: float = PAPER_TEST_FRACTION
     seed: int = 0
     device: str = "auto"
+    timing: str = "hold"
+    """`"hold"` (the default) or `"context"`: a student that sees what it did at the previous
+    step and for how long, so that it can hold keys and wait as people do (`agents.timing`);
+    `"markov"`: the paper's π(a | s), sampled afresh at every step."""
 
     def __post_init__(self) -> None:
         check_alpha_temperature(self.alpha, self.temperature)
+        timing.check_design(self.timing)
         if not 0.0 < self.test_fraction < 1.0:
             raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
         for name in ("batch_size", "epochs"):
@@ -168,6 +174,52 @@ def _student_spaces(
         env.close()
 
 
+def _observation_scale(observation_space: spaces.Space) -> float:
+    """What a timed student multiplies its observations by before the context joins them (the
+    MLP's own input scale: 1/255 for bytes)."""
+    return 1.0 / 255.0 if observation_space.dtype == np.uint8 else 1.0
+
+
+def _policy_timing(config: DistillConfig, observation_space: spaces.Space) -> dict[str, Any]:
+    """The `timing` entry of a timed student's policy file (`agents.policy`)."""
+    return {
+        "design": config.timing,
+        "observation_scale": _observation_scale(observation_space),
+        "max_hold_steps": timing.MAX_HOLD_STEPS,
+    }
+
+
+def _timed_inputs(
+    config: DistillConfig,
+    observation_space: spaces.Space,
+    num_actions: int,
+    observations: np.ndarray,
+    labels: np.ndarray,
+    episode_index: np.ndarray,
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    """A timed student's inputs (each observation, scaled, then the person's context before that
+    step), the previous actions, and its network's spec: an MLP over both."""
+    shape = observation_space.shape or ()
+    if len(shape) != 1:
+        raise ValueError(
+            f"a timed student ({config.timing!r}) reads vector observations, got shape "
+            f"{shape}; train it on the game's vector or RAM observations, or "
+            "set timing to 'markov'"
+        )
+    previous, held = timing.demo_context(labels, episode_index)
+    context = timing.hold_features(previous, held, num_actions)
+    scaled = observations.astype(np.float32) * np.float32(_observation_scale(observation_space))
+    observation_dim, context_dim = int(shape[0]), timing.context_size(num_actions)
+    spec = mlp_spec(
+        input_dim=observation_dim + context_dim,
+        output_dim=timing.output_size(config.timing, num_actions),
+        hidden_sizes=config.hidden_sizes,
+        dropout=config.dropout,
+    )
+    inputs = torch.as_tensor(np.concatenate([scaled, context], axis=1))
+    return inputs, torch.as_tensor(previous), spec
+
+
 def train(
     config: DistillConfig,
     demos: Demonstrations,
@@ -213,13 +265,38 @@ def train(
     device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     generator = torch.Generator(device="cpu").manual_seed(config.seed)
-    all_observations = torch.as_tensor(observations, device=device)
+    timed = config.timing in timing.TIMED_DESIGNS
     all_labels = torch.as_tensor(labels, device=device)
     if teacher is not None:
         all_teacher_q = teacher.outputs(observations).to(device)
     else:
         # At α = 0 the teacher's term weighs nothing; uniform labels stand in for it.
         all_teacher_q = torch.zeros(len(observations), num_actions, device=device)
+    if timed:
+        all_inputs, all_previous, network_spec = _timed_inputs(
+            config, observation_space, num_actions, observations, labels, frames.episode_index
+        )
+        all_inputs, all_previous = all_inputs.to(device), all_previous.to(device)
+    else:
+        all_inputs = torch.as_tensor(observations, device=device)
+        all_previous = torch.full((len(observations),), timing.NO_ACTION, device=device)
+        network_spec = spec_for_observations(
+            observation_space, num_actions, config.hidden_sizes, config.dropout
+        )
+
+    def loss_of(outputs: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        human, teacher_q = all_labels[index], all_teacher_q[index]
+        if timed:
+            return timing.timed_loss(
+                outputs,
+                all_previous[index],
+                human,
+                teacher_q,
+                config.alpha,
+                config.temperature,
+                config.timing,
+            )
+        return mixed_loss(outputs, human, teacher_q, config.alpha, config.temperature)
 
     train_index = torch.as_tensor(train_frames, device=device)
     test_index = torch.as_tensor(test_frames, device=device)
@@ -228,14 +305,17 @@ def train(
     )
     test_teacher_actions = all_teacher_q[test_index].argmax(dim=1)
 
-    network_spec = spec_for_observations(
-        observation_space, num_actions, config.hidden_sizes, config.dropout
-    )
     student = build_network(network_spec).to(device)
     optimizer = torch.optim.Adam(student.parameters(), lr=config.learning_rate, fused=True)
 
     history: list[dict[str, float]] = []
-    best_accuracy = -1.0
+
+    def selection_of(row: dict[str, float]) -> float:
+        """What the kept checkpoint is the best of: a Markov student's test accuracy, a timed
+        one's test loss (its arg-max action is mostly "keep going" and says little of its fit)."""
+        return -row["test_loss"] if timed else row["test_accuracy"]
+
+    best_selection = -math.inf
     best_state: dict[str, Any] = {}
     first_epoch, seconds_before = 0, 0.0
     saved = load_checkpoint(checkpoint, config)
@@ -244,7 +324,7 @@ def train(
         optimizer.load_state_dict(saved["optimizer"])
         # Dropout on CUDA draws from the device's own generator, restored with the others.
         restore_generators(saved["generators"], generator=generator, device=device)
-        best_state, best_accuracy = saved["best_state"], saved["best_accuracy"]
+        best_state, best_selection = saved["best_state"], saved["best_selection"]
         history, first_epoch, seconds_before = saved["history"], saved["epoch"], saved["seconds"]
     started = time.perf_counter()
     stopped = False
@@ -257,7 +337,7 @@ def train(
             "optimizer": optimizer.state_dict(),
             "generators": generator_states(generator=generator, device=device),
             "best_state": best_state,
-            "best_accuracy": best_accuracy,
+            "best_selection": best_selection,
             "history": history,
             "epoch": epoch + 1,
             "seconds": history[-1]["seconds"],
@@ -268,13 +348,7 @@ def train(
         shuffled = train_index[torch.randperm(len(train_index), generator=generator).to(device)]
         train_losses = []
         for batch in shuffled.split(config.batch_size):
-            loss = mixed_loss(
-                student(all_observations[batch]),
-                all_labels[batch],
-                all_teacher_q[batch],
-                config.alpha,
-                config.temperature,
-            )
+            loss = loss_of(student(all_inputs[batch]), batch)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -282,15 +356,14 @@ def train(
 
         student.eval()
         with torch.no_grad():
-            test_logits = student(all_observations[test_index])
-            test_loss = mixed_loss(
-                test_logits,
-                all_labels[test_index],
-                all_teacher_q[test_index],
-                config.alpha,
-                config.temperature,
-            ).item()
-        predicted = test_logits.argmax(dim=1)
+            test_outputs = student(all_inputs[test_index])
+            test_loss = loss_of(test_outputs, test_index).item()
+            test_log_probs = (
+                timing.action_log_probs(test_outputs, all_previous[test_index], config.timing)
+                if timed
+                else test_outputs
+            )
+        predicted = test_log_probs.argmax(dim=1)
         test_accuracy = (predicted == test_targets).float().mean().item()
         teacher_agreement = (
             (predicted == test_teacher_actions).float().mean().item()
@@ -307,8 +380,8 @@ def train(
             "seconds": seconds_before + time.perf_counter() - started,
         }
         history.append(row)
-        if test_accuracy > best_accuracy:
-            best_accuracy = test_accuracy
+        if selection_of(row) > best_selection:
+            best_selection = selection_of(row)
             best_state = copy.deepcopy(student.state_dict())
         if progress is not None:
             progress(
@@ -335,6 +408,7 @@ def train(
         algorithm="distill",
         outputs="logits",
         network_spec=network_spec,
+        timing=_policy_timing(config, observation_space) if timed else None,
         hyperparameters=dataclasses.asdict(config) | teacher_metadata,
         alpha=config.alpha,
         temperature=config.temperature,
@@ -347,7 +421,9 @@ def train(
             "epochs": len(history),
             "frames": len(observations),
             "wall_s": history[-1]["seconds"] if history else 0.0,
-            "best_test_accuracy": best_accuracy,
+            "best_test_accuracy": max(history, key=selection_of)["test_accuracy"]
+            if history
+            else float("nan"),
         },
         curve=history,
         stopped=stopped,

@@ -89,6 +89,7 @@ def run_episodes(
     envs = make_vector_env(env_id, num_envs, env_kwargs)
     if isinstance(actor, Policy):
         actor.seed(seed)
+        actor.reset()
     quota = np.full(num_envs, num_episodes // num_envs)
     quota[: num_episodes % num_envs] += 1
     rewards: list[list[float]] = [[] for _ in range(num_envs)]
@@ -99,6 +100,8 @@ def run_episodes(
     while (quota > 0).any():
         step = stepper.step(np.asarray(actor.act(observations)))
         observations = step.obs
+        if isinstance(actor, Policy):
+            actor.start_episodes(~step.valid)
         recording = step.valid & (quota > 0)
         for game in np.flatnonzero(recording):
             rewards[game].append(float(step.rewards[game]))

@@ -30,17 +30,39 @@ when the judge cannot tell them apart, 0 when it always can), and the held-out b
 judged human; 0.5 at chance) with an interval resampling the episodes of both sides.
 `JudgeReport.records` lists, per trained judge, the episodes it trained on and the ones it
 scored.
+
+Synthetic machines (`synthetic=True`, the default). A judge learns machine play only from the
+machines in its pool; a pool of skilled bots teaches it nothing about timing, and a student that
+jitters is then judged human. So every judge also learns from machines made of the human
+episodes themselves (`synthetic_machines`), each keeping the people's observations and action
+mix and destroying one thing about *when* they acted:
+
+- `SYNTHETIC_RESAMPLED`, timing removed: each step's action is drawn from the actions people
+  took in the most similar states (one of the `NEIGHBOURS` nearest human steps, by the
+  standardised observations reduced to their first principal components): a Markov player of
+  the people's state-conditional actions, which is what a Markov student learns to be;
+- `SYNTHETIC_SHUFFLED`, holds kept but placed at random: the episode's holds (runs of one action;
+  the racer's half-second pieces) in a random order: the hold lengths are the people's, their
+  timing against the game is not;
+- `SYNTHETIC_NO_DELAY`, reactions removed: the episode's actions moved earlier by the people's
+  median reaction (the game's `reaction_s`), so each change comes as the game changes, not a
+  reaction time later.
+
+They are built per fold from the human episodes the judge trains on, never from the held-out
+ones it scores; each is also reported as a source ("synthetic: …"), scored on the synthetic
+versions of the held-out human episodes: a judge that rates them human cannot see time.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import minimize
+from scipy.spatial import cKDTree
 
-from agents.behaviour import episode_statistics, statistics_of, steps_per_second
+from agents.behaviour import behaviour, episode_statistics, statistics_of, steps_per_second
 from agents.demonstrations import Demonstrations, Episode, gopher_agent_steps
 from games import gopher
 
@@ -49,6 +71,16 @@ WINDOW_S = {"apple": 15.0, "gopher": 15.0, "racer": 30.0}
 DISCRETE_ACTIONS = {"apple": 9, "gopher": 8}
 HUMAN = "human"
 """The label of the human windows; no source may be called so."""
+
+SYNTHETIC_RESAMPLED = "synthetic: resampled actions"
+SYNTHETIC_SHUFFLED = "synthetic: shuffled holds"
+SYNTHETIC_NO_DELAY = "synthetic: no reaction delay"
+SYNTHETIC = (SYNTHETIC_RESAMPLED, SYNTHETIC_SHUFFLED, SYNTHETIC_NO_DELAY)
+NEIGHBOURS = 8
+NEIGHBOUR_COMPONENTS = 8
+DEFAULT_REACTION_S = 0.25
+"""The reaction removed when the people's episodes show none."""
+RACER_PIECE_S = 0.5
 
 EpisodeKey = tuple[str, str]
 """(source name, episode id): what identifies an episode across sources."""
@@ -125,6 +157,63 @@ def make_windows(demos: Demonstrations, source: str, window_s: float | None = No
     if not rows:
         raise ValueError(f"{source}: no episode is as long as one {seconds:g} s window")
     return Windows(np.stack(rows), tuple(keys), np.asarray(starts))
+
+
+def _holds(actions: np.ndarray, continuous: bool, piece: int) -> list[tuple[int, int]]:
+    """[start, end) of each hold: a run of one action, or a racer's fixed-length piece."""
+    if continuous:
+        return [
+            (start, min(start + piece, len(actions))) for start in range(0, len(actions), piece)
+        ]
+    changes = np.flatnonzero(np.any(np.diff(actions, axis=0) != 0, axis=1)) + 1
+    edges = np.concatenate([[0], changes, [len(actions)]])
+    return list(zip(edges[:-1].tolist(), edges[1:].tolist(), strict=True))
+
+
+def synthetic_machines(people: Demonstrations, seed: int = 0) -> dict[str, Demonstrations]:
+    """The three synthetic machines of the module docstring, made of `people`'s episodes."""
+    rng = np.random.default_rng(seed)
+    continuous = people.game not in DISCRETE_ACTIONS
+    frames = people.transitions()
+    observations = frames.observations.reshape(len(frames.observations), -1).astype(np.float64)
+    actions = np.asarray(frames.actions)
+    scale = observations.std(axis=0)
+    standard = (observations - observations.mean(axis=0)) / np.where(scale > 1e-12, scale, 1.0)
+    components = min(NEIGHBOUR_COMPONENTS, standard.shape[1])
+    _, _, axes = np.linalg.svd(standard[:: max(1, len(standard) // 5000)], full_matrices=False)
+    reduced = standard @ axes[:components].T
+    neighbours = min(NEIGHBOURS, len(reduced))
+    _, nearest = cKDTree(reduced).query(reduced, k=neighbours)
+    nearest = nearest.reshape(len(reduced), neighbours)
+    picks = nearest[np.arange(len(reduced)), rng.integers(0, neighbours, len(reduced))]
+    resampled_actions = actions[picks]
+    reactions = behaviour(people)["reaction_s"]
+    reaction_s = float(np.median(reactions.values)) if len(reactions.values) else DEFAULT_REACTION_S
+    made: dict[str, list[Episode]] = {name: [] for name in SYNTHETIC}
+    first = 0
+    for episode in people:
+        steps = len(episode)
+        own = np.asarray(episode.actions)
+        made[SYNTHETIC_RESAMPLED].append(
+            replace(
+                episode,
+                id=f"{episode.id}~resampled",
+                actions=resampled_actions[first : first + steps],
+            )
+        )
+        first += steps
+        rate = steps_per_second(episode)
+        flat = own.reshape(steps, -1)
+        holds = _holds(flat, continuous, max(1, round(RACER_PIECE_S * rate)))
+        order = rng.permutation(len(holds))
+        shuffled = np.concatenate([own[holds[i][0] : holds[i][1]] for i in order])
+        made[SYNTHETIC_SHUFFLED].append(
+            replace(episode, id=f"{episode.id}~shuffled", actions=shuffled)
+        )
+        delay = min(steps - 1, round(reaction_s * rate))
+        early = np.concatenate([own[delay:], np.repeat(own[-1:], delay, axis=0)])
+        made[SYNTHETIC_NO_DELAY].append(replace(episode, id=f"{episode.id}~early", actions=early))
+    return {name: Demonstrations(tuple(episodes)) for name, episodes in made.items()}
 
 
 class LogisticJudge:
@@ -272,14 +361,16 @@ def judge_sources(
     bootstrap: int = 200,
     confidence: float = 0.95,
     seed: int = 0,
+    synthetic: bool = True,
 ) -> JudgeReport:
     """P(judged human) of each named source's windows, leave-one-source-out and split by
-    episode (see the module docstring). At least two sources are needed (one is scored, the
-    others are what the judge learns machine play from) and `folds` ≥ 2 human episodes."""
-    if len(sources) < 2:
+    episode (see the module docstring). The others are what the judge learns machine play from,
+    with the synthetic machines unless `synthetic` is False (then at least two sources are
+    needed); `folds` ≥ 2 human episodes."""
+    if len(sources) < (1 if synthetic else 2):
         raise ValueError("leave-one-source-out needs at least two sources")
-    if HUMAN in sources:
-        raise ValueError(f"no source may be called {HUMAN!r}")
+    if HUMAN in sources or any(name in sources for name in SYNTHETIC):
+        raise ValueError(f"no source may be called {HUMAN!r} or after a synthetic machine")
     if folds < 2 or len(human) < folds:
         raise ValueError(f"{folds} folds need at least {max(folds, 2)} human episodes")
     for name, demos in sources.items():
@@ -296,23 +387,60 @@ def judge_sources(
     human_windows = make_windows(human, HUMAN, seconds)
     human_fold = np.array([fold_of[key] for key in human_windows.episodes])
     machine = {name: make_windows(demos, name, seconds) for name, demos in sources.items()}
+    # Per fold, the synthetic machines made of the training folds' people (what its judges learn
+    # from) and of the held-out fold's (what is scored as the synthetic sources).
+    trained_synthetic: list[dict[str, Windows]] = []
+    scored_synthetic: list[dict[str, Windows]] = []
+    for fold in range(folds):
+        if not synthetic:
+            trained_synthetic.append({})
+            scored_synthetic.append({})
+            continue
+        sides = []
+        for held in (False, True):
+            people = Demonstrations(
+                tuple(e for e in human if (fold_of[(HUMAN, e.id)] == fold) == held)
+            )
+            sides.append(
+                {
+                    name: make_windows(demos, name, seconds)
+                    for name, demos in synthetic_machines(people, seed=seed + fold).items()
+                }
+            )
+        trained_synthetic.append(sides[0])
+        scored_synthetic.append(sides[1])
     tail = (1 - confidence) / 2
     # The accuracy's draws have their own stream, so the rates' intervals are those of the seed.
     accuracy_rng = np.random.default_rng([seed, 1])
     judgements, records = {}, []
-    for scored_name, scored in machine.items():
+    for scored_name in [*machine, *(SYNTHETIC if synthetic else ())]:
         others = [name for name in machine if name != scored_name]
-        negatives = np.concatenate([machine[name].features for name in others])
-        negative_keys = {key for name in others for key in machine[name].episodes}
-        source_probability = np.zeros(len(scored))
+        trained_against = [*others, *(n for n in SYNTHETIC if synthetic and n != scored_name)]
+        parts: list[Windows] = []
+        source_probability_parts: list[np.ndarray] = []
         human_probability = np.full(len(human_windows), np.nan)
         for fold in range(folds):
+            negatives_of = [machine[name] for name in others] + [
+                windows for name, windows in trained_synthetic[fold].items() if name != scored_name
+            ]
+            negatives = np.concatenate([windows.features for windows in negatives_of])
             train_human = human_fold != fold
             judge = LogisticJudge(l2).fit(
                 np.concatenate([human_windows.features[train_human], negatives]),
                 np.concatenate([np.ones(train_human.sum()), np.zeros(len(negatives))]),
             )
-            source_probability += judge.probability(scored.features) / folds
+            if scored_name in machine:
+                scored = machine[scored_name]
+                probability = judge.probability(scored.features) / folds
+                if source_probability_parts:
+                    source_probability_parts[0] = source_probability_parts[0] + probability
+                else:
+                    parts.append(scored)
+                    source_probability_parts.append(probability)
+            else:
+                scored = scored_synthetic[fold][scored_name]
+                parts.append(scored)
+                source_probability_parts.append(judge.probability(scored.features))
             held_out = ~train_human
             human_probability[held_out] = judge.probability(human_windows.features[held_out])
             records.append(
@@ -321,7 +449,7 @@ def judge_sources(
                     fold=fold,
                     trained_on=frozenset(
                         {k for k, t in zip(human_windows.episodes, train_human, strict=True) if t}
-                        | negative_keys
+                        | {key for windows in negatives_of for key in windows.episodes}
                     ),
                     scored=frozenset(
                         set(scored.episodes)
@@ -329,9 +457,11 @@ def judge_sources(
                     ),
                 )
             )
+        source_probability = np.concatenate(source_probability_parts)
+        scored_episodes = tuple(key for part in parts for key in part.episodes)
         judged = (source_probability >= 0.5).astype(np.float64)
         human_judged = (human_probability >= 0.5).astype(np.float64)
-        source_groups = np.array([key[1] for key in scored.episodes])
+        source_groups = np.array([key[1] for key in scored_episodes])
         human_groups = np.array([key[1] for key in human_windows.episodes])
         judgements[scored_name] = SourceJudgement(
             source=scored_name,
@@ -345,9 +475,9 @@ def judge_sources(
             accuracy_interval=_accuracy_bootstrap(
                 judged, source_groups, human_judged, human_groups, bootstrap, accuracy_rng, tail
             ),
-            windows=len(scored),
-            episodes=len(set(scored.episodes)),
-            trained_against=tuple(others),
+            windows=len(source_probability),
+            episodes=len(set(scored_episodes)),
+            trained_against=tuple(trained_against),
         )
     return JudgeReport(judgements=judgements, records=tuple(records), window_s=seconds)
 
@@ -362,5 +492,6 @@ __all__: Sequence[str] = (
     "at_agent_rate",
     "judge_sources",
     "make_windows",
+    "synthetic_machines",
     "window_features",
 )

@@ -20,6 +20,8 @@ A policy file is one `torch.save` archive holding
 | `temperature`       | distillation temperature T, else null                                   |
 | `hyperparameters`   | the training configuration, as a JSON object                            |
 | `demo_episode_ids`  | ids of the demonstration episodes trained on (empty for pure RL)        |
+| `timing`            | a timed student's design, observation scale and longest hold counted    |
+|                     | (`agents.timing`); null (or absent, in older files) for Markov policies |
 | `code_version`      | `git describe` of the code that trained it, else the package version    |
 | `created_at`        | UTC time of saving, ISO 8601                                            |
 
@@ -30,6 +32,11 @@ seeded by `Policy.seed`; for Box actions, `"actions"` networks answer the action
 clipped and rescaled to the action bounds: the DDPG actor's μ(s), a Gaussian policy's mean).
 A policy acts in any env of its game whose spaces match its own (`Policy.check_spaces`); loading
 it for another game is an error.
+
+A timed student (`timing` set) carries its previous action and how long it has held it from one
+`act` to the next, one context per row of the batch (`agents.timing.TimedState`): `reset()`
+forgets every row's context, `start_episodes(mask)` those of the rows whose episodes start at the
+next `act`. Whoever plays it across episodes says so; every runner here does.
 """
 
 from __future__ import annotations
@@ -50,6 +57,7 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
+from agents import timing
 from agents.networks import build_network, resolve_device
 
 FORMAT_VERSION = 1
@@ -121,14 +129,30 @@ class Policy:
         self.generator = torch.Generator(device=self.device).manual_seed(0)
         self.observation_space = space_from_dict(self.metadata["observation_space"])
         self.action_space = space_from_dict(self.metadata["action_space"])
+        self._timed_state: timing.TimedState | None = None
 
     @property
     def game(self) -> str:
         return self.metadata["game"]
 
+    @property
+    def timing(self) -> dict[str, Any] | None:
+        """The timed student's settings (module docstring), None for a Markov policy."""
+        return self.metadata.get("timing")
+
     def seed(self, seed: int) -> None:
         """Seed the sampling of a `"logits"` policy's actions."""
         self.generator.manual_seed(seed)
+
+    def reset(self) -> None:
+        """Forget a timed student's context: the next `act` starts every row's episode."""
+        self._timed_state = None
+
+    def start_episodes(self, starting: np.ndarray) -> None:
+        """Forget the context of the rows (a boolean mask over the batch) whose episodes start
+        at the next `act`."""
+        if self._timed_state is not None and len(self._timed_state.previous) == len(starting):
+            self._timed_state.start_episodes(np.asarray(starting, dtype=bool))
 
     def check_spaces(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
         """Raise ValueError unless an env with these single-env spaces can be played."""
@@ -152,7 +176,12 @@ class Policy:
 
     def outputs(self, observations: np.ndarray | torch.Tensor) -> torch.Tensor:
         """The network's outputs (Q-values or logits) for a batch of observations, without
-        gradient."""
+        gradient; a timed student has none without its context."""
+        if self.timing is not None:
+            raise ValueError(
+                f"policy for {self.game!r} is a timed student ({self.timing['design']!r}): its "
+                "outputs depend on what it did before, so it can act but not be a teacher"
+            )
         batch = torch.as_tensor(np.asarray(observations), device=self.device)
         with torch.no_grad():
             return self.network(batch)
@@ -180,6 +209,8 @@ class Policy:
             return (low + (unit + 1.0) * (high - low) / 2).astype(self.action_space.dtype)
         if not isinstance(self.action_space, spaces.Discrete):
             raise ValueError(f"acting in {self.action_space} is not supported")
+        if self.timing is not None:
+            return self._act_timed(observation) + int(self.action_space.start)
         outputs = self.outputs(observation)
         if self.metadata["outputs"] == "logits":
             probabilities = torch.softmax(outputs, dim=1)
@@ -187,6 +218,26 @@ class Policy:
         else:
             chosen = outputs.argmax(dim=1)
         return chosen.cpu().numpy() + int(self.action_space.start)
+
+    def _act_timed(self, observation: np.ndarray) -> np.ndarray:
+        """A timed student's actions (indices from 0): sampled from its distribution given each
+        row's context, which then takes them in."""
+        assert isinstance(self.action_space, spaces.Discrete) and self.timing is not None
+        num_actions = int(self.action_space.n)
+        state = self._timed_state
+        if state is None or len(state.previous) != len(observation):
+            state = self._timed_state = timing.TimedState.fresh(num_actions, len(observation))
+        scaled = np.asarray(observation, dtype=np.float32).reshape(len(observation), -1)
+        scaled = scaled * np.float32(self.timing["observation_scale"])
+        inputs = np.concatenate([scaled, state.context()], axis=1)
+        with torch.no_grad():
+            outputs = self.network(torch.as_tensor(inputs, device=self.device))
+            previous = torch.as_tensor(state.previous, device=self.device)
+            log_probs = timing.action_log_probs(outputs, previous, self.timing["design"])
+            chosen = torch.multinomial(log_probs.exp(), 1, generator=self.generator).squeeze(1)
+        actions = chosen.cpu().numpy()
+        state.advance(actions)
+        return actions
 
 
 def make_policy(
@@ -204,6 +255,7 @@ def make_policy(
     temperature: float | None = None,
     demo_episode_ids: Sequence[str | int] = (),
     device: str = "cpu",
+    timing: Mapping[str, Any] | None = None,
 ) -> Policy:
     """A trained network with its metadata (see the module docstring), ready to act or save."""
     if not game:
@@ -223,6 +275,7 @@ def make_policy(
         "temperature": temperature,
         "hyperparameters": json.loads(json.dumps(dict(hyperparameters))),
         "demo_episode_ids": list(demo_episode_ids),
+        "timing": dict(timing) if timing is not None else None,
         "code_version": code_version(),
         "created_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }

@@ -253,3 +253,41 @@ def test_a_stop_then_the_same_move_again_is_a_reaction() -> None:
         episode("apple", apple_observations(avatar, target), actions, rewards=rewards)
     )
     assert stats["reaction_s"] * 30 == pytest.approx([0.0, 10.0])
+
+
+def test_holds_and_action_changes_are_the_runs_of_one_action() -> None:
+    # Apple: 5 × right, 10 × still, 3 × right: holds of 5, 10 and 3 steps, two changes.
+    actions = np.array([5] * 5 + [4] * 10 + [5] * 3)
+    stats = episode_statistics(episode("apple", np.zeros((19, 8), np.float32), actions))
+    assert sorted(stats["hold_s"] * 30) == pytest.approx([3.0, 5.0, 10.0])
+    assert stats["action_changes_per_s"].tolist() == [pytest.approx(2 / (18 / 30))]
+    # Gopher: a hold of each action, whichever way it walks (FIRE then UPFIRE is a change).
+    gopher_actions = np.array([1] * 6 + [5] * 2 + [3] * 4)
+    stats = episode_statistics(episode("gopher", np.zeros((13, 128), np.uint8), gopher_actions))
+    assert sorted(stats["hold_s"] * 60) == pytest.approx([2.0, 4.0, 6.0])
+    assert stats["action_changes_per_s"].tolist() == [pytest.approx(2 / (12 / 60))]
+    # A window cuts a hold where it ends.
+    window = episode_statistics(episode("apple", np.zeros((19, 8), np.float32), actions), stop=8)
+    assert sorted(window["hold_s"] * 30) == pytest.approx([3.0, 5.0])
+
+
+def test_racer_steering_rate_reaction_and_speed_into_turns_are_known() -> None:
+    steps = 90
+    observations = racer_observations(steps)
+    # A car comes into range (50 m) at observation 20 and stays until 40; the driver keeps the
+    # wheel straight for 6 steps, then steers 0.03 a step to 0.3 and holds it.
+    observations[20:40, racer.OBS_OBSTACLE_SECTORS.start + 3] = 0.25
+    steering = np.zeros(steps)
+    steering[26:] = np.minimum(0.3, 0.03 * np.arange(1, steps - 25))
+    # Speed 30 m/s until step 50, then 20 m/s; a turn starts at observation 60.
+    observations[:50, racer.OBS_SPEED_FORWARD] = 0.6
+    observations[50:, racer.OBS_SPEED_FORWARD] = 0.4
+    observations[60:80, racer.OBS_CURVATURE.start] = 0.2
+    actions = np.stack([steering, np.ones(steps)], axis=1).astype(np.float32)
+    stats = episode_statistics(episode("racer", observations, actions))
+    # The steering first differs from its value at the car's appearance by > 0.1 at step 29.
+    assert stats["reaction_s"] * 30 == pytest.approx([9.0])
+    assert stats["steering_rate"].max() == pytest.approx(0.03 * 30)
+    assert np.count_nonzero(stats["steering_rate"]) == 10
+    # Into the turn at observation 60: 20 m/s there, 30 m/s a second (30 steps) before.
+    assert stats["speed_into_turns_mps"] == pytest.approx([-10.0])

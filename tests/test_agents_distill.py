@@ -140,7 +140,7 @@ def test_training_leaves_the_teacher_untouched_and_keeps_best_checkpoint() -> No
     observations, actions, teacher = _toy_demos()
     before = {name: tensor.clone() for name, tensor in teacher.network.state_dict().items()}
     config = DistillConfig(
-        alpha=0.0, epochs=8, learning_rate=3e-3, hidden_sizes=(32,), device="cpu"
+        alpha=0.0, epochs=8, learning_rate=3e-3, hidden_sizes=(32,), device="cpu", timing="markov"
     )
     result = train(config, _demonstrations(observations, actions), teacher=teacher)
     student, history = result.policy, result.curve
@@ -167,7 +167,13 @@ def test_training_leaves_the_teacher_untouched_and_keeps_best_checkpoint() -> No
 def test_alpha_one_student_follows_the_teacher_not_the_human() -> None:
     observations, actions, teacher = _toy_demos()
     config = DistillConfig(
-        alpha=1.0, temperature=0.05, epochs=8, learning_rate=3e-3, hidden_sizes=(32,), device="cpu"
+        alpha=1.0,
+        temperature=0.05,
+        epochs=8,
+        learning_rate=3e-3,
+        hidden_sizes=(32,),
+        device="cpu",
+        timing="markov",
     )
     result = train(config, _demonstrations(observations, actions), teacher=teacher)
     student, history = result.policy, result.curve
@@ -211,7 +217,13 @@ def test_the_hybrid_label_is_the_argmax_of_the_mix_at_temperature_t() -> None:
 def test_a_hybrids_test_accuracy_is_measured_against_the_mixed_label_at_t() -> None:
     observations, actions, teacher = _toy_demos()
     config = DistillConfig(
-        alpha=0.7, temperature=0.05, epochs=1, learning_rate=3e-3, hidden_sizes=(32,), device="cpu"
+        alpha=0.7,
+        temperature=0.05,
+        epochs=1,
+        learning_rate=3e-3,
+        hidden_sizes=(32,),
+        device="cpu",
+        timing="markov",
     )
     result = train(config, _demonstrations(observations, actions), teacher=teacher)
     _, test_index = split_demo_frames(len(observations), config.test_fraction, config.seed)

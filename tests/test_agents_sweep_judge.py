@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from agents.evaluate import ScoreSummary
+from agents.judge import SYNTHETIC
 from agents.pipelines.sweep import SweepRow
 from agents.pipelines.sweep_judge import AlphaJudgement, judge_sweep, recommend_alpha
 from tests.test_agents_judge import bot, random_player
@@ -58,7 +59,8 @@ def test_a_sweep_is_judged_beside_its_scores_and_an_alpha_recommended() -> None:
     by_alpha = {row.alpha: row for row in result.rows}
     assert by_alpha[0.5].judge_rate > 0.6 > 0.2 > by_alpha[1.0].judge_rate
     assert by_alpha[0.5].distances["reaction_s"] < by_alpha[1.0].distances["reaction_s"]
-    assert set(result.report.judgements) == {"α = 0", "α = 0.5", "α = 0.75", "α = 1", "random"}
+    sources = {"α = 0", "α = 0.5", "α = 0.75", "α = 1", "random"}
+    assert set(result.report.judgements) == sources | set(SYNTHETIC)
     row = by_alpha[0.5].csv_row()
     assert row["alpha"] == 0.5 and np.isfinite(row["w_path_efficiency"])
     with pytest.raises(ValueError, match="no rollout"):

@@ -13,6 +13,7 @@ from sqlalchemy import Engine
 
 from agents.behaviour import behaviour, statistics_of
 from agents.demonstrations import record_bot
+from agents.judge import SYNTHETIC
 from app.db import make_session_factory
 from app.models import Job
 from app.tasks.common import jsonable
@@ -70,11 +71,12 @@ def test_the_judge_kind_scores_policies_bots_and_selections_against_human_demos(
         assert row["episodes"] == 2 and row["windows"] == 6
         assert 0 <= row["interval"][0] <= row["rate"] <= row["interval"][1] <= 1
         assert 0 <= row["pairwise"] <= 1 and 0 <= row["human_rate"] <= 1
-        assert set(row["trained_against"]) == set(labels) - {row["source"]}
+        assert set(row["trained_against"]) == set(labels) - {row["source"]} | set(SYNTHETIC)
         assert set(row["distances"]) == set(statistics)
         share = row["distances"]["diagonal_share"]
         assert share["wasserstein"] >= 0 and 0 <= share["jensen_shannon"] <= 1
     assert result["sources"][0]["policy"] == policy and result["sources"][1]["bot"] == "optimal"
+    assert [row["source"] for row in result["synthetic"]] == list(SYNTHETIC)
     # A `humanlike` bot episode is judged against humanlike stand-ins, the optimal player
     # against them too: its diagonals are its own (it moves 8-way and straight at the apple).
     rows = {row["source"]: row for row in result["sources"]}
@@ -139,7 +141,8 @@ def test_judge_parameters_are_checked_at_submission(
     status, _ = jobs_run(capsys, "record_demos", game="apple", bot="humanlike", episodes=2)
     assert status == 0
     for params, field in (
-        ({"bots": ["optimal"]}, "policies"),  # one source only
+        ({"bots": ["optimal"], "synthetic": False}, "policies"),  # one source, no synthetic
+        ({}, "policies"),  # no source at all
         ({"bots": ["optimal", "nobody"]}, "bots"),
         ({"bots": ["optimal"], "policies": [99]}, "policies"),
         ({"bots": ["optimal"], "selections": {"x": {"source": "policy"}}}, "selections.x"),

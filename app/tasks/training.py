@@ -33,6 +33,8 @@ from app.tasks.common import (
 )
 
 Device = Literal["auto", "cpu", "cuda"]
+Timing = Literal["hold", "context", "markov"]
+"""A student's design in time (`agents.timing.TIMING_DESIGNS`)."""
 
 
 def _human_demos() -> DemoSelection:
@@ -199,6 +201,10 @@ class StudentParams(TrainingParams):
     batch_size: int = Field(default=64, gt=0)
     dropout: float = Field(default=0.5, ge=0, lt=1)
     hidden_sizes: list[int] = Field(default_factory=lambda: [256, 256])
+    timing: Timing = "hold"
+    """`hold`: a student that sees what it did at the previous step and for how long, and holds
+    keys, waits and changes as its demonstrators do (`agents.timing`); `context`: the same
+    context without the explicit hold/change decision; `markov`: the paper's π(a | s)."""
 
     @model_validator(mode="after")
     def _teacher_for_alpha(self) -> StudentParams:
@@ -233,8 +239,12 @@ def run_train_student(context: JobContext, params: StudentParams) -> dict[str, A
         epochs=params.epochs or STUDENT_EPOCHS[params.game],
         seed=params.seed,
         device=device_of(context, params.device),
+        timing=params.timing,
     )
-    context.log(f"student α = {params.alpha:g}, T = {temperature:g}, {demos.num_steps} frames")
+    context.log(
+        f"student α = {params.alpha:g}, T = {temperature:g}, timing {params.timing}, "
+        f"{demos.num_steps} frames"
+    )
     result = distill.train(
         config,
         demos,
@@ -244,7 +254,7 @@ def run_train_student(context: JobContext, params: StudentParams) -> dict[str, A
         checkpoint=checkpoint_of(context),
     )
     default = f"{params.game}-student-a{params.alpha:g}-job{context.job_id}"
-    extra = {"alpha": params.alpha, "temperature": temperature}
+    extra = {"alpha": params.alpha, "temperature": temperature, "timing": params.timing}
     return finish_training(
         context,
         result,
