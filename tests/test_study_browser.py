@@ -238,10 +238,18 @@ def test_a_participant_completes_a_study_in_the_browser(
 
     rows = exported_labels(staff)
     assert len(rows) == len(given) == 3
-    staff_page, staff_problems = watched(viewport={"width": 1280, "height": 800})
+    clipboard = ["clipboard-read", "clipboard-write"]
+    staff_page, staff_problems = watched(viewport={"width": 1280, "height": 800},
+                                         permissions=clipboard)  # fmt: skip
     staff_page.context.add_cookies([{"name": "humanlike_session", "url": live_server.base_url,
                                      "value": staff.cookies["humanlike_session"]}])  # fmt: skip
     staff_page.goto(f"{live_server.base_url}/experimenter/studies/{SLUG}")
+    staff_page.click("[data-copy=participant-url]")
+    staff_page.wait_for_function(
+        "() => document.getElementById('copy-status').textContent === 'Copied.'"
+    )
+    copied = staff_page.evaluate("() => navigator.clipboard.readText()")
+    assert copied == f"{live_server.base_url}/s/{SLUG}"
     assert_the_chart_follows_the_rates(staff_page)
     by_position = sorted(rows, key=lambda row: int(row["position"]))
     assert [(row["answer"], row["comment"]) for row in by_position] == given

@@ -55,6 +55,13 @@ def test_the_pages_need_staff_and_show_counts_only_while_open(
     page = client.get(f"/experimenter/studies/{SLUG}")
     assert page.status_code == 200 and 'id="close-study"' in page.text
     assert "Answers <strong>6</strong>" in page.text.replace("answers", "Answers")
+    # The participants' link in full, and the one to give Prolific, each with a copy button.
+    link = f"http://testserver/s/{SLUG}"
+    prolific = (f"{link}?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&amp;STUDY_ID={{{{%STUDY_ID%}}}}"
+                "&amp;SESSION_ID={{%SESSION_ID%}}")  # fmt: skip
+    assert f'id="participant-url" value="{link}"' in page.text
+    assert f'id="prolific-url" value="{prolific}"' in page.text
+    assert page.text.count('data-copy="') == 2 and "/static/study_page.js" in page.text
     for label in LABELS[1:]:
         assert label not in page.text
     assert 'id="results"' not in page.text and "note 0" not in page.text

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 from collections import Counter
 from typing import Any
 
@@ -214,6 +216,23 @@ def test_the_study_page_captures_recruiting_ids_and_names_no_source(
     for secret in ("DQN", "Scripted", "optimal", "policy"):
         assert secret not in html
     assert person.get("/s/nope").status_code == 404
+
+
+def test_participants_csv_ends_with_the_prolific_study_and_session_ids(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    open_study(staff, migrated_engine, settings)
+    join(participant(staff), prolific_pid="P1", study_id="S-1", session_id="X-9")
+    join(participant(staff))
+    staff.post(f"/api/studies/{SLUG}/close")
+    text = staff.get(f"/api/studies/{SLUG}/export/participants.csv").text
+    header, *rows = csv.reader(io.StringIO(text))
+    # An extension: the protocol's columns first, unchanged, the new ones appended.
+    assert header[:11] == ["participant", "prolific_pid", "started_at", "completed_at", "answers",
+                           "hit_rate", "false_alarm_rate", "d_prime", "criterion", "excluded",
+                           "exclusion_reason"]  # fmt: skip
+    assert header[11:] == ["prolific_study_id", "prolific_session_id"]
+    assert [(row[1], *row[11:]) for row in rows] == [("P1", "S-1", "X-9"), ("", "", "")]
 
 
 def test_a_study_without_consent_text_shows_the_services_consent(

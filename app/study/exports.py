@@ -41,7 +41,10 @@ SUMMARY_COLUMNS = [
 PARTICIPANT_COLUMNS = [
     "participant", "prolific_pid", "started_at", "completed_at", "answers", "hit_rate",
     "false_alarm_rate", "d_prime", "criterion", "excluded", "exclusion_reason",
+    "prolific_study_id", "prolific_session_id",
 ]  # fmt: skip
+"""The protocol's columns, then (an extension, appended) Prolific's STUDY_ID and SESSION_ID
+the participant came with."""
 BEHAVIOUR_SOURCE_COLUMNS = ["source_label", "source_kind"]
 """behaviour.csv's first columns; `app.study.judging.BEHAVIOUR_COLUMNS` follow (an extension: a
 row per judged source and behaviour statistic of the study's `judge` job; only the header when

@@ -141,6 +141,8 @@ def label_rows(session: Session, study: Study) -> list[LabelRow]:
 class ParticipantRow:
     participant: int
     prolific_pid: str | None
+    prolific_study_id: str | None
+    prolific_session_id: str | None
     started_at: datetime
     completed_at: datetime | None
     answers: int
@@ -193,6 +195,8 @@ def participant_rows(
             ParticipantRow(
                 participant=participant.id,
                 prolific_pid=participant.prolific_pid,
+                prolific_study_id=participant.prolific_study_id,
+                prolific_session_id=participant.prolific_session_id,
                 started_at=assignment.created_at,
                 completed_at=assignment.completed_at,
                 answers=len(mine),

@@ -18,8 +18,8 @@ and every call and page on another experimenter's study answers 404 `no_such_stu
 (`app.study.studies.get_study` with the user).
 
 Pages: `/experimenter/studies` (the list), `/experimenter/studies/new` (the form),
-`/experimenter/studies/{slug}` (the study: opening progress, counts while open, results after
-close, with the CSV links).
+`/experimenter/studies/{slug}` (the study: its participants' link in full and the one for
+Prolific, opening progress, counts while open, results after close, with the CSV links).
 """
 
 from __future__ import annotations
@@ -297,6 +297,19 @@ def results_view(session: Any, study: Any) -> dict[str, Any]:
     }
 
 
+PROLIFIC_QUERY = (
+    "PROLIFIC_PID={{%PROLIFIC_PID%}}&STUDY_ID={{%STUDY_ID%}}&SESSION_ID={{%SESSION_ID%}}"
+)
+"""Prolific's placeholders: it puts each participant's ids in their study link."""
+
+
+def study_links(request: Request, study: Any) -> dict[str, str]:
+    """The participants' link in full (at the address this page was reached at, so one that
+    works from elsewhere), and the same link with Prolific's placeholders, to paste there."""
+    participant = f"{str(request.base_url).rstrip('/')}/s/{study.name}"
+    return {"participant": participant, "prolific": f"{participant}?{PROLIFIC_QUERY}"}
+
+
 @router.get("/experimenter/studies")
 def studies_page(request: Request, user: ExperimenterUser, session: SessionDep) -> Response:
     studies = [study_dict(session, study) for study in list_studies(session, user)]
@@ -329,6 +342,7 @@ def study_page(
         "results": None,
         "consent_text": consent_text(study, settings),
         "consent_is_the_services": not study.consent_text.strip(),
+        "links": study_links(request, study),
     }
     if study.status == StudyStatus.CLOSED:
         context["results"] = results_view(session, study)
