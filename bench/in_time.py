@@ -1,0 +1,201 @@
+"""How the students play in time beside their demonstrators, Markov and timed, over seeds.
+
+    OMP_NUM_THREADS=1 python -m bench.in_time apple --seeds 0 1 2
+    OMP_NUM_THREADS=1 python -m bench.in_time gopher --seeds 0 1 2
+
+Each seed repeats the `reproduce` job's experiment at the recipe's settings (its stages are the
+pipeline's own functions, `agents.pipelines.discrete`): the seed's demos and demonstrator
+episodes (`run_seeds`), and on Apple the seed's DQN teacher. From the same demos and teacher it
+trains BC and the hybrid twice, once Markov (`timing="markov"`, the paper's student) and once
+timed (`timing="hold"`, the default), scores every row on the recipe's evaluation episodes, and
+rolls each agent out for the judge (`--timings` picks the designs, `--bc-only` leaves the teacher
+and the hybrid out). Gopher trains BC only (its teacher takes hours on this CPU;
+docs/results.md) and scores on `--gopher-episodes` episodes.
+
+Per agent it writes the timing statistics (`agents.behaviour`: action changes per second,
+median hold, median reaction) of its rollouts, and the machine judge's rate with the default
+pool (`agents.judge.judge_sources`, synthetic machines on): the Markov agents judged together
+(the pool before timed students), the timed ones together (after), each against held-out
+demonstrator episodes. One JSON per game and seed under `--out`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from agents import distill
+from agents.behaviour import behaviour
+from agents.demonstrations import Demonstrations, record_bot, record_policy
+from agents.evaluate import ScoreSummary, evaluate_policy
+from agents.judge import at_agent_rate, judge_sources
+from agents.pipelines import discrete
+from agents.pipelines.common import software_versions
+from agents.policy import Policy
+from games import GAMES
+
+HYBRID_ALPHA = 0.2
+"""The Apple table's hybrid (the smallest α of the grid beating the demonstrator)."""
+JUDGE_EPISODES = 20
+JUDGE_SEED = 50_000
+HELD_OUT_SEED = 60_000
+TIMINGS = ("markov", "hold")
+
+
+def in_time(demos: Demonstrations) -> dict[str, float]:
+    """The timing row of a source: action changes per second (mean over episodes), median hold
+    and median reaction, in seconds."""
+    stats = behaviour(demos)
+    return {
+        "action_changes_per_s": stats["action_changes_per_s"].mean,
+        "hold_median_s": stats["hold_s"].quantiles[0.5],
+        "reaction_median_s": stats["reaction_s"].quantiles[0.5],
+    }
+
+
+def rollout(recipe: discrete.DiscreteRecipe, policy: Policy) -> Demonstrations:
+    spec = GAMES[recipe.game]
+    return record_policy(
+        policy,
+        spec.env_id,
+        JUDGE_EPISODES,
+        seed=JUDGE_SEED,
+        env_kwargs=recipe.eval_env_kwargs or None,
+    )
+
+
+def bot_episodes(recipe: discrete.DiscreteRecipe, seed: int, episodes: int) -> Demonstrations:
+    spec = GAMES[recipe.game]
+    make_env = spec.make_play_env if recipe.game == "gopher" else None
+    recorded = record_bot(spec, recipe.bot, num_episodes=episodes, seed=seed, make_env=make_env)
+    return at_agent_rate(recorded)
+
+
+def summary_dict(summary: ScoreSummary) -> dict[str, float]:
+    return dataclasses.asdict(summary)
+
+
+def run_seed(
+    game: str,
+    seed: int,
+    gopher_episodes: int,
+    smoke: bool,
+    timings: tuple[str, ...] = TIMINGS,
+    teacher_wanted: bool = True,
+) -> dict[str, Any]:
+    started = time.perf_counter()
+    recipe = discrete.RECIPES[game]
+    if smoke:
+        recipe = discrete.smoke_recipe(recipe)
+    recipe = dataclasses.replace(
+        recipe,
+        dqn=dataclasses.replace(recipe.dqn, seed=seed, device="cpu"),
+        distill=dataclasses.replace(recipe.distill, seed=seed, device="cpu"),
+    )
+    if game == "gopher" and not smoke:
+        recipe = dataclasses.replace(
+            recipe, episodes=gopher_episodes, eval_num_envs=min(10, gopher_episodes)
+        )
+    demo_seed, demonstrator_seed = discrete.run_seeds(seed)
+    demos = discrete.record_demonstrations(recipe, seed=demo_seed)
+    demonstrator = discrete.score_demonstrator(recipe, seed=demonstrator_seed)
+    held_out = bot_episodes(recipe, HELD_OUT_SEED + seed, JUDGE_EPISODES)
+    rows: dict[str, dict[str, Any]] = {
+        "demonstrator": {"score": summary_dict(demonstrator), "in_time": in_time(demos)}
+    }
+    rollouts: dict[str, Demonstrations] = {}
+    teacher: Policy | None = None
+    temperature = 1.0
+    if game == "apple" and teacher_wanted:
+        teacher = discrete.train_teacher(recipe).policy
+        temperature = discrete.teacher_temperature(teacher, demos.transitions().observations)
+        rollouts["DQN"] = rollout(recipe, teacher)
+        rows["DQN"] = {
+            "score": summary_dict(discrete.evaluate_teacher(recipe, teacher)),
+            "in_time": in_time(rollouts["DQN"]),
+        }
+    alphas = (0.0, HYBRID_ALPHA) if teacher is not None else (0.0,)
+    for timing in timings:
+        for alpha in alphas:
+            name = f"{'BC' if alpha == 0 else f'hybrid α = {alpha:g}'} ({timing})"
+            config = dataclasses.replace(
+                recipe.distill, alpha=alpha, temperature=temperature, timing=timing
+            )
+            trained = distill.train(config, demos, teacher=teacher if alpha > 0 else None)
+            score = evaluate_policy(trained.policy, game, recipe.episodes, **recipe.evaluation())
+            rollouts[name] = rollout(recipe, trained.policy)
+            rows[name] = {
+                "score": summary_dict(score),
+                "in_time": in_time(rollouts[name]),
+                "train_s": trained.metrics["wall_s"],
+            }
+            print(f"  {name}: {score.average:.2f}, {rows[name]['in_time']}", flush=True)
+    for timing in timings:
+        pool = {
+            name: episodes
+            for name, episodes in rollouts.items()
+            if name == "DQN" or name.endswith(f"({timing})")
+        }
+        report = judge_sources(held_out, pool, bootstrap=200, seed=seed)
+        for name, judgement in report.judgements.items():
+            entry = rows.setdefault(name, {}) if name in pool else None
+            record = {
+                "rate": judgement.rate,
+                "interval": list(judgement.interval),
+                "human_rate": judgement.human_rate,
+                "pairwise": judgement.pairwise,
+            }
+            if entry is not None:
+                entry.setdefault("judge", {})[timing] = record
+            else:
+                rows.setdefault(f"{name} ({timing} pool)", {"judge": {timing: record}})
+    return {
+        "game": game,
+        "seed": seed,
+        "demo_steps": demos.num_steps,
+        "temperature": temperature,
+        "evaluation_episodes": recipe.episodes,
+        "judge_episodes": JUDGE_EPISODES,
+        "held_out_in_time": in_time(held_out),
+        "rows": rows,
+        "wall_s": time.perf_counter() - started,
+        "software": software_versions(),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("game", choices=sorted(discrete.RECIPES))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--gopher-episodes", type=int, default=30)
+    parser.add_argument("--out", type=Path, default=Path("docs/results/in-time"))
+    parser.add_argument("--smoke", action="store_true", help="the smoke recipe: a check in seconds")
+    parser.add_argument("--timings", nargs="+", default=list(TIMINGS), help="student designs")
+    parser.add_argument("--bc-only", action="store_true", help="no teacher, no hybrid")
+    parser.add_argument("--tag", default="", help="added to the JSON files' names")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for seed in args.seeds:
+        print(f"{args.game} seed {seed}", flush=True)
+        result = run_seed(
+            args.game,
+            seed,
+            args.gopher_episodes,
+            args.smoke,
+            tuple(args.timings),
+            teacher_wanted=not args.bc_only,
+        )
+        path = args.out / f"{args.game}{args.tag}-seed-{seed}.json"
+        path.write_text(json.dumps(result, indent=1, default=float) + "\n")
+        print(f"  wrote {path} ({result['wall_s']:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
