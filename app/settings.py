@@ -38,6 +38,9 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
   demo episode ids); beyond it 413 `payload_too_large` (`app.web.limits`).
 - `HUMANLIKE_PARTICIPANTS_PER_WINDOW` (`30`), `HUMANLIKE_PARTICIPANTS_WINDOW_S` (`60`): new
   participants one client address may create within the window (then 429).
+- `HUMANLIKE_JOINS_PER_WINDOW` (`30`), `HUMANLIKE_JOINS_WINDOW_S` (`60`): study joins
+  (`POST /api/s/{slug}/join`, refused ones included) one client address may make within the
+  window (then 429); a lab whose participants share one address may need more.
 - `HUMANLIKE_LOGIN_FAILURES_PER_ADDRESS` (`20`): failed logins one client address may make
   within `HUMANLIKE_LOGIN_WINDOW_S`, whatever the e-mails (then 429).
 - `HUMANLIKE_PASSWORD_HASH_CONCURRENCY` (`2`), `HUMANLIKE_PASSWORD_HASH_WAIT_S` (`3`): password
@@ -50,7 +53,10 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
   (then `already_playing`); `HUMANLIKE_PLAY_MAX_GAMES` (`24`): games of all participants at
   once (then `server_busy`); `HUMANLIKE_PLAY_MAX_PAUSED` (`100`): games whose socket dropped
   waiting for a resume (beyond it the longest waiting ends `abandoned`). A participant keeps at
-  most one such game: a new `start` ends it.
+  most one such game: a new `start` ends it. `HUMANLIKE_PLAY_GAMES_PER_ADDRESS` (`8`): games
+  of participants of one client address at once (then `server_busy`);
+  `HUMANLIKE_PLAY_PAUSED_PER_ADDRESS` (`10`): paused games of one address (beyond it, and
+  beyond the global bound, that address's own longest waiting game ends first).
 - `HUMANLIKE_HEADER_TIMEOUT_S` (`10`): a connection that has not sent a whole request head
   within this many seconds is closed (`app.web.server`).
 - `HUMANLIKE_RECORDER_STALL_S` (`10`): a recorder whose writes have failed for this long is
@@ -153,6 +159,8 @@ class Settings(BaseSettings):
     max_job_body_bytes: int = Field(default=1024 * 1024, ge=1024)
     participants_per_window: int = Field(default=30, gt=0)
     participants_window_s: float = Field(default=60.0, gt=0)
+    joins_per_window: int = Field(default=30, gt=0)
+    joins_window_s: float = Field(default=60.0, gt=0)
     login_failures_per_address: int = Field(default=20, gt=0)
     password_hash_concurrency: int = Field(default=2, ge=1)
     password_hash_wait_s: float = Field(default=3.0, ge=0)
@@ -162,6 +170,8 @@ class Settings(BaseSettings):
     play_games_per_participant: int = Field(default=1, ge=1)
     play_max_games: int = Field(default=24, ge=1)
     play_max_paused: int = Field(default=100, ge=0)
+    play_games_per_address: int = Field(default=8, ge=1)
+    play_paused_per_address: int = Field(default=10, ge=1)
     header_timeout_s: float = Field(default=10.0, gt=0)
     keep_alive_timeout_s: int = Field(default=30, gt=0)
     """How long an idle HTTP connection is kept open for the client's next request. uvicorn's

@@ -1,7 +1,8 @@
 """The abuse the play service holds, in-process: start-and-drop churn on one token (one paused
-game per participant, a global bound on paused games), concurrent games per participant and in
-all (`already_playing`, `server_busy`), and a recorder whose writes fail (a full SQLite file):
-`/healthz` answers 503 with the reason, players are told (`recording_stalled`)."""
+game per participant, a global bound on paused games), concurrent games per participant, per
+client address and in all (`already_playing`, `server_busy`), and a recorder whose writes fail
+(a full SQLite file): `/healthz` answers 503 with the reason, players are told
+(`recording_stalled`)."""
 
 from __future__ import annotations
 
@@ -152,6 +153,23 @@ def test_a_global_cap_refuses_new_games_server_busy(make_client: Any) -> None:
         open_sockets.append(context)
         assert refused["type"] == "error" and refused["code"] == "server_busy", refused
         assert "try again" in refused["message"]
+    finally:
+        for context in open_sockets:
+            context.__exit__(None, None, None)
+
+
+def test_one_address_runs_at_most_its_share_of_games_server_busy(make_client: Any) -> None:
+    client = make_client(play_max_games=10, play_games_per_address=2)
+    open_sockets = []
+    try:
+        for _ in range(2):
+            context, answer = _start(client, _token(client))
+            assert answer["type"] == "episode", answer
+            open_sockets.append(context)
+        context, refused = _start(client, _token(client))  # a third participant, same address
+        open_sockets.append(context)
+        assert refused["type"] == "error" and refused["code"] == "server_busy", refused
+        assert "one address may (2)" in refused["message"]
     finally:
         for context in open_sockets:
             context.__exit__(None, None, None)

@@ -363,21 +363,30 @@ async def refusal_of(
     return answer
 
 
-def running_game(hub: PlayHub, participant_id: int | None) -> PlaySession:
-    """A game of `participant_id` (None: staff) on a socket; created, never started."""
-    return hub.create_session(APPLE, HumanActor(APPLE), seed=1, participant_id=participant_id)
+def running_game(
+    hub: PlayHub, participant_id: int | None, address: str | None = None
+) -> PlaySession:
+    """A game of `participant_id` (None: staff) from `address` on a socket; created, never
+    started."""
+    return hub.create_session(
+        APPLE, HumanActor(APPLE), seed=1, participant_id=participant_id, address=address
+    )
 
 
-def paused_game(hub: PlayHub, participant_id: int | None) -> PlaySession:
-    """A game of `participant_id` whose socket dropped: it waits for a resume."""
-    session = running_game(hub, participant_id)
+def paused_game(
+    hub: PlayHub, participant_id: int | None, address: str | None = None
+) -> PlaySession:
+    """A game of `participant_id` from `address` whose socket dropped: it waits for a resume."""
+    session = running_game(hub, participant_id, address)
     hub.orphan(session)
     return session
 
 
-async def refused_admission(hub: PlayHub, participant_id: int | None) -> dict[str, str]:
+async def refused_admission(
+    hub: PlayHub, participant_id: int | None, address: str | None = None
+) -> dict[str, str]:
     with pytest.raises(protocol.ProtocolError) as refused:
-        await hub.admit(participant_id)
+        await hub.admit(participant_id, address)
     return refused.value.to_message()
 
 
@@ -800,6 +809,45 @@ def test_a_participant_keeps_one_paused_game_and_beyond_max_paused_the_longest_w
     assert list(hub._abandon_timers) == kept
     assert timers[first.episode_id].cancelled() and timers[theirs.episode_id].cancelled()
     assert not any(hub._abandon_timers[episode].cancelled() for episode in kept)
+
+
+def test_one_address_runs_at_most_games_per_address_whoever_its_participants_are() -> None:
+    async def scenario() -> None:
+        hub = PlayHub(MemorySink(), GAMES, max_games=10, games_per_address=2)
+        running_game(hub, 1, "10.0.0.1")
+        running_game(hub, 2, "10.0.0.1")
+        paused_game(hub, 3, "10.0.0.1")  # a paused game does not run
+        assert await refused_admission(hub, 4, "10.0.0.1") == error(
+            "server_busy",
+            "10.0.0.1 runs as many games at once as one address may (2); try again when one "
+            "of them has ended",
+        )
+        await hub.admit(4, "10.0.0.2")  # another address
+        await hub.admit(None, "10.0.0.1")  # staff are not counted by address
+
+    asyncio.run(scenario())
+
+
+def test_an_address_keeps_paused_per_address_games_and_its_own_wait_evicted_first() -> None:
+    async def scenario() -> tuple[MemorySink, PlayHub, dict[str, PlaySession]]:
+        sink = MemorySink()
+        hub = PlayHub(sink, GAMES, max_paused=4, paused_per_address=2)
+        games = {"b1": paused_game(hub, 1, "b"), "a1": paused_game(hub, 2, "a")}
+        games["a2"] = paused_game(hub, 3, "a")
+        games["a3"] = paused_game(hub, 4, "a")  # a's third: a's longest waiting ends
+        await until(lambda: len(sink.ends) == 1, "a's first paused game evicted")
+        games["b2"] = paused_game(hub, 5, "b")
+        games["c1"] = paused_game(hub, 6, "c")  # five waiting: c has no other, b1 waited longest
+        await until(lambda: len(sink.ends) == 2, "the longest waiting evicted")
+        games["c2"] = paused_game(hub, 7, "c")  # five again: c's own waits, and ends first
+        await until(lambda: len(sink.ends) == 3, "c's own paused game evicted")
+        return sink, hub, games
+
+    sink, hub, games = asyncio.run(scenario())
+    assert endings(sink) == [
+        (games[name].episode_id, "abandoned", "evicted") for name in ("a1", "b1", "c1")
+    ]
+    assert list(hub.paused) == [games[name].episode_id for name in ("a2", "a3", "b2", "c2")]
 
 
 def test_a_shutdown_interrupts_running_and_paused_games_and_stops_their_timers() -> None:

@@ -121,7 +121,8 @@ def test_full_and_closed_studies_refuse_newcomers(
 ) -> None:
     open_study(staff, migrated_engine, settings, target_participants=1)
     person = participant(staff)
-    assert join(person).status_code == 201
+    item = join(person).json()["assignment"]["items"][0]["item"]
+    assert person.post(f"/api/s/{SLUG}/answers", json={"item": item, "answer": "human"}).is_success
     full = join(participant(staff))
     assert full.status_code == 409 and full.json()["error"]["code"] == "study_full"
     staff.post(f"/api/studies/{SLUG}/close")

@@ -310,14 +310,22 @@ def test_a_recruit_on_another_device_resumes_with_a_new_token_until_completed(
     assert refusal(refused) == (409, "already_completed")
 
 
-def test_a_study_takes_its_target_of_participants_and_no_more(session: Session) -> None:
+def test_a_study_takes_its_target_of_participants_who_answered_and_no_more(
+    session: Session,
+) -> None:
     study = make_study(session, target_participants=2)
-    join(session, study)
-    join(session, study)
+    first, second = join(session, study), join(session, study)
+    assert join(session, study).created  # nobody answered yet: no place is taken
+    for entry in first.assignment.order[:2]:  # two answers of one participant: one place
+        answer(session, study, first.assignment, item=entry["item"], answer="human")
+    assert join(session, study).created
+    entry = second.assignment.order[0]
+    answer(session, study, second.assignment, item=entry["item"], answer="machine")
     with pytest.raises(StudyError) as refused:
         join(session, study)
     assert refusal(refused) == (409, "study_full")
-    assert len(session.scalars(select(Assignment)).all()) == 2
+    assert len(session.scalars(select(Assignment)).all()) == 4
+    assert join(session, study, second.participant).assignment.id == second.assignment.id
     unlimited = make_study(session, name="unlimited")
     assert all(join(session, unlimited).created for _ in range(3))
 
@@ -343,7 +351,9 @@ def test_a_recruit_of_another_study_starts_this_one_afresh(session: Session) -> 
 
 def test_a_study_of_one_participant_takes_its_first(session: Session) -> None:
     study = make_study(session, target_participants=1)
-    assert join(session, study).created is True
+    first = join(session, study)
+    assert first.created is True
+    answer(session, study, first.assignment, item=first.assignment.order[0]["item"], answer="human")
     with pytest.raises(StudyError) as refused:
         join(session, study)
     assert refusal(refused) == (409, "study_full")

@@ -3,11 +3,15 @@
 `PlayHub` keeps the live sessions and, for `resume_timeout_s`, the paused sessions of dropped
 sockets for their participant to `resume`; after that they end as `abandoned`. It bounds them
 (`admit`, `orphan`): one paused game per participant (a new `start` ends it, `ended_by`
-`replaced`), at most `max_paused` paused games in all (the longest waiting ends, `evicted`),
-`games_per_participant` running games per participant (`already_playing`) and `max_games`
-running games in all (`server_busy`); while the recorder is stalled (`recording_stalled`, a
-reason or None) participants' new games are refused with `recording_stalled`. `PlayHub.serve`
-holds one socket's conversation (`_Conversation`): it parses each client message
+`replaced`), at most `paused_per_address` paused games of one client address and `max_paused`
+in all (beyond either, a paused game ends, `evicted`: the longest waiting of the same address
+if it has another, else the longest waiting of all, so one address's churn ends its own games
+first), `games_per_participant` running games per participant (`already_playing`),
+`games_per_address` running games of one client address and `max_games` in all (both
+`server_busy`), so that one address holds neither every game nor every paused place; while the
+recorder is stalled (`recording_stalled`, a reason or None) participants' new games are refused
+with `recording_stalled`. The address caps count participants' games only (staff's are not).
+`PlayHub.serve` holds one socket's conversation (`_Conversation`): it parses each client message
 (`app.play.protocol`), rate-limits, dispatches, and answers errors with the protocol's codes.
 With a `history_store` (several web processes on one database), a `resume` of an episode this
 process does not hold rebuilds it, when its own process died, by replaying its stored actions
@@ -43,10 +47,12 @@ MAX_ERRORS_PER_CONNECTION = 50
 
 @dataclass(frozen=True)
 class Player:
-    """Who is on the other end of a socket: a participant, and whether they consented."""
+    """Who is on the other end of a socket: a participant, whether they consented, and the
+    client address the socket came from (`app.web.limits.client_address`; None: unknown)."""
 
     participant_id: int | None
     consented: bool
+    address: str | None = None
 
 
 PracticeLookup = Callable[[int, str, str], Awaitable[int]]
@@ -100,6 +106,8 @@ class PlayHub:
         max_games: int | None = None,
         games_per_participant: int | None = None,
         max_paused: int | None = None,
+        games_per_address: int | None = None,
+        paused_per_address: int | None = None,
         recording_stalled: Callable[[], str | None] = lambda: None,
         practice_lookup: PracticeLookup | None = None,
         history_store: HistoryStore | None = None,
@@ -110,12 +118,16 @@ class PlayHub:
         self.max_games = max_games
         self.games_per_participant = games_per_participant
         self.max_paused = max_paused
+        self.games_per_address = games_per_address
+        self.paused_per_address = paused_per_address
         self.recording_stalled = recording_stalled
         self.practice_lookup = practice_lookup
         self.history_store = history_store
         self.sessions: dict[str, PlaySession] = {}
         self.paused: dict[str, PlaySession] = {}
         """Sessions whose socket dropped, waiting for a resume, the longest waiting first."""
+        self.addresses: dict[str, str] = {}
+        """The client address of each participant's session (by episode id), where known."""
         self._abandon_timers: dict[str, asyncio.TimerHandle] = {}
         self._background: set[asyncio.Task[None]] = set()
 
@@ -124,13 +136,22 @@ class PlayHub:
         """Live sessions that have a socket (the paused ones do not tick)."""
         return len(self.sessions) - len(self.paused)
 
-    async def admit(self, participant_id: int | None) -> None:
-        """Make room for a new game of `participant_id` (None: staff), or refuse it.
+    def _running_from(self, address: str) -> int:
+        return sum(
+            1
+            for episode, known in self.addresses.items()
+            if known == address and episode in self.sessions and episode not in self.paused
+        )
+
+    async def admit(self, participant_id: int | None, address: str | None = None) -> None:
+        """Make room for a new game of `participant_id` (None: staff) from `address`, or refuse
+        it.
 
         The participant's paused games end first (`abandoned`, `ended_by` `replaced`): a
         participant keeps at most one paused game, and a new start ends it. Then
         `already_playing` when the participant has `games_per_participant` games running on
-        other sockets, and `server_busy` when `max_games` games run in all."""
+        other sockets, `server_busy` when `address` runs `games_per_address` participants'
+        games, and `server_busy` when `max_games` games run in all."""
         if participant_id is not None:
             for session in [s for s in self.paused.values() if s.participant_id == participant_id]:
                 await session.end(EpisodeStatus.ABANDONED, "replaced")
@@ -145,6 +166,16 @@ class PlayHub:
                     "already_playing",
                     f"you have {mine} game(s) running on another connection; finish or stop "
                     "it first",
+                )
+            if (
+                address is not None
+                and self.games_per_address is not None
+                and self._running_from(address) >= self.games_per_address
+            ):
+                raise protocol.ProtocolError(
+                    "server_busy",
+                    f"{address} runs as many games at once as one address may "
+                    f"({self.games_per_address}); try again when one of them has ended",
                 )
         if self.max_games is not None and self.running_games >= self.max_games:
             raise protocol.ProtocolError(
@@ -166,10 +197,12 @@ class PlayHub:
         seed: int | None = None,
         participant_id: int | None = None,
         assignment_id: int | None = None,
+        address: str | None = None,
         clock: Clock | None = None,
         sink: EpisodeSink | None = None,
     ) -> PlaySession:
-        """A session in this hub; `sink` overrides the hub's recorder (watched episodes)."""
+        """A session in this hub, played from `address`; `sink` overrides the hub's recorder
+        (watched episodes)."""
         session = PlaySession(
             spec,
             actor,
@@ -181,11 +214,14 @@ class PlayHub:
             on_end=self._forget,
         )
         self.sessions[session.episode_id] = session
+        if address is not None and participant_id is not None:
+            self.addresses[session.episode_id] = address
         return session
 
     def _forget(self, session: PlaySession) -> None:
         self.sessions.pop(session.episode_id, None)
         self.paused.pop(session.episode_id, None)
+        self.addresses.pop(session.episode_id, None)
         timer = self._abandon_timers.pop(session.episode_id, None)
         if timer is not None:
             timer.cancel()
@@ -200,13 +236,25 @@ class PlayHub:
             self.resume_timeout_s, self._abandon, session
         )
         self.paused[session.episode_id] = session
-        # A participant keeps one paused game; all of them together keep at most `max_paused`
-        # (the longest waiting ends first).
+        # A participant keeps one paused game; an address at most `paused_per_address`, all of
+        # them together at most `max_paused`. Beyond a bound the address's own longest waiting
+        # game ends first, so one address's churn cannot end everyone else's.
         for other in list(self.paused.values()):
             if other is not session and other.participant_id == session.participant_id:
                 self._abandon(other, "replaced")
+        address = self.addresses.get(session.episode_id)
+        same_address = [
+            other
+            for other in self.paused.values()
+            if other is not session
+            and address is not None
+            and self.addresses.get(other.episode_id) == address
+        ]
+        while self.paused_per_address is not None and len(same_address) >= self.paused_per_address:
+            self._abandon(same_address.pop(0), "evicted")
         while self.max_paused is not None and len(self.paused) > self.max_paused:
-            self._abandon(next(iter(self.paused.values())), "evicted")
+            victim = same_address.pop(0) if same_address else next(iter(self.paused.values()))
+            self._abandon(victim, "evicted")
 
     def _abandon(self, session: PlaySession, ended_by: str = "disconnect") -> None:
         timer = self._abandon_timers.pop(session.episode_id, None)
@@ -312,6 +360,8 @@ class PlayHub:
                 f"episode {episode_id[:64]!r} was resumed elsewhere meanwhile",
             )
         self.sessions[session.episode_id] = session
+        if player.address is not None:
+            self.addresses[session.episode_id] = player.address
         session.attach(stream)
         session.record_event(
             "reconnect",
@@ -480,13 +530,14 @@ class _Conversation:
                 assignment_id = await self.hub.practice_lookup(
                     self.player.participant_id, message.assignment, self.spec.name
                 )
-            await self.hub.admit(self.player.participant_id)
+            await self.hub.admit(self.player.participant_id, self.player.address)
             session = self.hub.create_session(
                 self.spec,
                 HumanActor(self.spec),
                 seed=message.seed,
                 participant_id=self.player.participant_id,
                 assignment_id=assignment_id,
+                address=self.player.address,
             )
             self.session = session
             session.attach(self.stream)

@@ -8,7 +8,8 @@
   item. In a paired study an item is a machine clip beside a human clip, the side drawn at
   random. Everything is drawn from `random.Random(seed)`, and the seed and the order are stored.
 - `join_study(...)`: a participant's assignment, new (201) or resumed (200); refusals are
-  `StudyError`s with the protocol's codes.
+  `StudyError`s with the protocol's codes. A study is full once `target_participants` of its
+  participants have answered at least once (`_answering`): joining alone takes no place.
 - `assignment_view(session, assignment)`: the `A` object the participant sees: opaque tokens and
   clip addresses only.
 - `answer_item(session, participant, study, body)`: store one answer (once).
@@ -166,6 +167,17 @@ def _same_recruit(session: Session, study: Study, request: JoinRequest) -> Assig
     )
 
 
+def _answering(session: Session, study: Study) -> int:
+    """The participants of `study` who stored at least one answer: only they take a place of
+    `target_participants`, so joins that never answer (squatting) cannot fill a study."""
+    answered = session.scalar(
+        select(func.count(func.distinct(Label.assignment_id)))
+        .join(Assignment, Label.assignment_id == Assignment.id)
+        .where(Assignment.study_id == study.id)
+    )
+    return answered or 0
+
+
 def join_study(
     session: Session,
     study: Study,
@@ -199,7 +211,9 @@ def join_study(
     taken = session.scalar(
         select(func.count()).select_from(Assignment).where(Assignment.study_id == study.id)
     )
-    if study.target_participants is not None and (taken or 0) >= study.target_participants:
+    if study.target_participants is not None and (
+        _answering(session, study) >= study.target_participants
+    ):
         raise StudyError(409, "study_full", "this study has all the participants it needs")
     token: str | None = None
     if caller is not None and caller.consent_at is not None:

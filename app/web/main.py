@@ -139,6 +139,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             max_games=settings.play_max_games,
             games_per_participant=settings.play_games_per_participant,
             max_paused=settings.play_max_paused,
+            games_per_address=settings.play_games_per_address,
+            paused_per_address=settings.play_paused_per_address,
             recording_stalled=recorder.stalled,
             practice_lookup=_practice_lookup(session_factory),
             history_store=EpisodeStore(
@@ -176,6 +178,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.participant_limiter = SlidingWindowLimiter(
         settings.participants_per_window, settings.participants_window_s
+    )
+    app.state.join_limiter = SlidingWindowLimiter(
+        settings.joins_per_window, settings.joins_window_s
     )
     app.state.login_address_limiter = SlidingWindowLimiter(
         settings.login_failures_per_address, settings.login_window_s

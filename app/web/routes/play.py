@@ -152,7 +152,11 @@ def _find_player(websocket: WebSocket) -> Player:
             participant = session.get(Participant, participant_id) if participant_id else None
         if participant is None:
             return Player(participant_id=None, consented=False)
-        return Player(participant_id=participant.id, consented=participant.consent_at is not None)
+        return Player(
+            participant_id=participant.id,
+            consented=participant.consent_at is not None,
+            address=client_address(websocket),
+        )
 
 
 @router.websocket("/ws/play/{game}")

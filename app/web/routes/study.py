@@ -9,7 +9,9 @@ Identity: the participant cookie (the session's `participant_id`, as on the play
   its URL are handed to the page, which sends them with the consent.
 - `POST /api/s/{slug}/join` → 201 `{"token", "assignment": A}` (and the cookie), 200 when the
   participant already has an assignment (resume). 400 `consent_required`, 404 `no_such_study`,
-  409 `study_not_open` / `already_completed` / `study_full`.
+  409 `study_not_open` / `already_completed` / `study_full`. One client address may join
+  `HUMANLIKE_JOINS_PER_WINDOW` times per `HUMANLIKE_JOINS_WINDOW_S` (refused joins count too);
+  beyond that 429 `rate_limited` with `Retry-After`.
 - `GET /api/s/{slug}/assignment` → `A` (404 `no_assignment` before joining).
 - `POST /api/s/{slug}/answers` → 201 `{"next", "completion"}`; 409 `already_answered`, 404
   `no_such_item`, 422 for a bad body.
@@ -42,6 +44,7 @@ from app.study.assignments import (
 from app.study.studies import StudyError
 from app.web.deps import PUBLIC, SessionDep, SettingsDep
 from app.web.errors import ApiError
+from app.web.limits import SlidingWindowLimiter, client_address, rate_limited
 from app.web.routes.clips import register_clip_access
 from app.web.routes.play import INSTRUCTIONS, ParticipantCreate
 from app.web.security import hash_token, new_token
@@ -195,6 +198,10 @@ def study_page(request: Request, slug: str, session: SessionDep, settings: Setti
 def join(
     request: Request, slug: str, body: JoinBody, session: SessionDep, settings: SettingsDep
 ) -> JSONResponse:
+    limiter: SlidingWindowLimiter = request.app.state.join_limiter
+    wait_s = limiter.take(client_address(request))
+    if wait_s > 0:
+        raise rate_limited(wait_s, "too many study joins from this address")
     study = study_or_404(session, slug)
     participant = caller(request, session)
     token = new_token()
