@@ -9,6 +9,8 @@
     humanlike users add EMAIL --role admin|experimenter [--password-stdin]
     humanlike users list
     humanlike users deactivate EMAIL    deactivate an account, ending its logins
+    humanlike users activate EMAIL      reactivate it (it logs in afresh)
+    humanlike users set-role EMAIL --role admin|experimenter
     humanlike users set-password EMAIL [--password-stdin]   (ends its logins)
     humanlike jobs run|submit|list|show|wait|cancel|kinds ...    (app.tasks.commands)
     humanlike policies list|show|import|export ...               (app.tasks.commands)
@@ -58,11 +60,13 @@ from app.web.proxy import (
 )
 from app.web.security import (
     AccountError,
+    activate_user,
     admin_exists,
     create_user,
     deactivate_user,
     generate_password,
     set_password,
+    set_role,
 )
 
 PASSWORD_ENV = "HUMANLIKE_USER_PASSWORD"
@@ -431,6 +435,31 @@ def command_users_deactivate(args: argparse.Namespace) -> int:
     return 0
 
 
+def command_users_activate(args: argparse.Namespace) -> int:
+    with open_database(get_settings().database_url) as sessions, sessions() as session:
+        user = _account(session, args.email)
+        activate_user(user)
+        session.add(AuditLog(action="user.activate", target=user.email, detail={"cli": True}))
+        session.commit()
+        print(f"reactivated {user.email}; it logs in afresh")
+    return 0
+
+
+def command_users_set_role(args: argparse.Namespace) -> int:
+    with open_database(get_settings().database_url) as sessions, sessions() as session:
+        user = _account(session, args.email)
+        before = user.role.value
+        try:
+            set_role(session, user, args.role)
+        except AccountError as error:
+            raise CommandError(str(error)) from None
+        detail = {"cli": True, "from": before, "to": args.role}
+        session.add(AuditLog(action="user.role", target=user.email, detail=detail))
+        session.commit()
+        print(f"{user.email} is now {args.role} (was {before})")
+    return 0
+
+
 def command_users_set_password(args: argparse.Namespace) -> int:
     password = read_new_password(args)
     with open_database(get_settings().database_url) as sessions, sessions() as session:
@@ -506,6 +535,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     deactivate.add_argument("email")
     deactivate.set_defaults(handler=command_users_deactivate)
+    activate = users_commands.add_parser(
+        "activate", help="reactivate a deactivated account (it logs in afresh)"
+    )
+    activate.add_argument("email")
+    activate.set_defaults(handler=command_users_activate)
+    set_role_parser = users_commands.add_parser(
+        "set-role", help="give an account another role (never away from the last active admin)"
+    )
+    set_role_parser.add_argument("email")
+    set_role_parser.add_argument("--role", required=True, choices=[role.value for role in Role])
+    set_role_parser.set_defaults(handler=command_users_set_role)
     set_pw = users_commands.add_parser(
         "set-password", help="change an account's password and end its logins"
     )

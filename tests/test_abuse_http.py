@@ -267,16 +267,24 @@ def test_deactivating_an_account_ends_its_logins_even_once_it_is_active_again(
     page = admin.get("/admin/users")
     assert f"/admin/users/{experimenter_user.id}/deactivate" in page.text
     assert f"/admin/users/{admin_user.id}/deactivate" not in page.text  # not oneself
-    answer = admin.post(f"/admin/users/{experimenter_user.id}/deactivate", follow_redirects=False)
+    where = f"/admin/users/{experimenter_user.id}"
+    # Without the confirmation the form asks for it and changes nothing.
+    asked = admin.post(f"{where}/deactivate", follow_redirects=False)
+    assert asked.status_code == 200 and 'id="confirm-deactivate"' in asked.text
+    assert experimenter_user.email in asked.text and 'name="confirm" value="yes"' in asked.text
+    assert staff.get("/api/me").status_code == 200
+    answer = admin.post(f"{where}/deactivate", data={"confirm": "yes"}, follow_redirects=False)
     assert answer.status_code == 303, answer.text
     assert staff.get("/api/me").status_code == 401
+    assert f"{where}/activate" in admin.get("/admin/users").text
+    reactivated = admin.post(f"{where}/activate", follow_redirects=False)
+    assert reactivated.status_code == 303, reactivated.text
     with make_session_factory(migrated_engine)() as session:
-        user = session.get_one(User, experimenter_user.id)
-        assert user.active is False
-        user.active = True  # reactivated: the old cookie must still not work
-        session.commit()
-    assert staff.get("/api/me").status_code == 401
-    assert admin.post(f"/admin/users/{admin_user.id}/deactivate").status_code == 400
+        assert session.get_one(User, experimenter_user.id).active is True
+    assert staff.get("/api/me").status_code == 401  # reactivated: the old cookie still ends
+    log_in(make_client(), experimenter_user)  # a fresh login works again
+    refused = admin.post(f"/admin/users/{admin_user.id}/deactivate", data={"confirm": "yes"})
+    assert refused.status_code == 400
 
 
 def test_the_cli_deactivates_and_changes_passwords_ending_logins(
@@ -305,3 +313,12 @@ def test_the_cli_deactivates_and_changes_passwords_ending_logins(
         reasons = set(session.scalars(select(LoginSession.ended_by)).all())
     assert reasons == {"password_changed", "deactivated"}
     assert cli.main(["users", "deactivate", "nobody@example.org"]) == 1
+    # Reactivated and given another role: the account logs in again, with that role.
+    assert cli.main(["users", "activate", experimenter_user.email]) == 0
+    assert cli.main(["users", "set-role", experimenter_user.email, "--role", "admin"]) == 0
+    log_in(staff, renewed)
+    assert staff.get("/api/me").json()["role"] == "admin"
+    # The one active admin keeps the role: nobody could administer the accounts then.
+    assert cli.main(["users", "set-role", experimenter_user.email, "--role", "experimenter"]) == 1
+    assert staff.get("/api/me").json()["role"] == "admin"
+    assert cli.main(["users", "activate", "nobody@example.org"]) == 1

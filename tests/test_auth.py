@@ -16,6 +16,7 @@ from app.web.security import (
     LoginRateLimiter,
     create_user,
     hash_password,
+    set_role,
     verify_password,
 )
 from tests.conftest import Account, LiveServer, add_account, form_csrf_token
@@ -257,6 +258,40 @@ def test_admin_adds_a_user_through_the_form(
     assert post_login(fresh, "new@example.org", "a long password").headers["location"] == (
         "/experimenter"
     )
+
+
+def test_admin_changes_a_role_but_not_their_own_nor_away_the_last_admin(
+    client: TestClient,
+    admin_user: Account,
+    experimenter_user: Account,
+    login: Login,
+    migrated_engine: Engine,
+) -> None:
+    login(client, admin_user)
+    staff = TestClient(client.app)
+    login(staff, experimenter_user)
+    assert staff.get("/admin/users").status_code == 403
+    demote = {"role": "experimenter"}
+    assert staff.post(f"/admin/users/{admin_user.id}/role", data=demote).status_code == 403
+    page = client.get("/admin/users").text
+    assert f'action="/admin/users/{experimenter_user.id}/role"' in page
+    assert f'action="/admin/users/{admin_user.id}/role"' not in page  # not one's own
+    where = f"/admin/users/{experimenter_user.id}/role"
+    changed = client.post(where, data={"role": "admin"}, follow_redirects=False)
+    assert changed.status_code == 303, changed.text
+    assert staff.get("/api/me").json()["role"] == "admin"  # at once, the same login
+    assert staff.get("/admin/users").status_code == 200
+    assert client.post(where, data={"role": "nobody"}).status_code == 422
+    own = client.post(f"/admin/users/{admin_user.id}/role", data={"role": "experimenter"})
+    assert own.status_code == 400 and "your own role" in own.json()["error"]["message"]
+    assert client.post(where, data=demote, follow_redirects=False).status_code == 303
+    with make_session_factory(migrated_engine)() as session:
+        assert session.get_one(User, experimenter_user.id).role == Role.EXPERIMENTER
+        actions = session.scalars(select(AuditLog.action).where(AuditLog.action == "user.role"))
+        assert len(actions.all()) == 2
+        # The last active admin keeps the role: no account could administer the others.
+        with pytest.raises(AccountError, match="last active admin"):
+            set_role(session, session.get_one(User, admin_user.id), Role.EXPERIMENTER)
 
 
 def test_landing_pages_show_who_is_logged_in(

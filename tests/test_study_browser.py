@@ -236,21 +236,31 @@ def test_a_participant_completes_a_study_in_the_browser(
     state = page.request.get(f"{live_server.base_url}/api/s/{SLUG}/assignment").json()
     assert state["practice"]["done"] is True and state["completion"]["code"] == CODE, state
 
-    rows = exported_labels(staff)
-    assert len(rows) == len(given) == 3
+    # The experimenter copies the participants' link, then closes the study (confirming it).
     clipboard = ["clipboard-read", "clipboard-write"]
     staff_page, staff_problems = watched(viewport={"width": 1280, "height": 800},
                                          permissions=clipboard)  # fmt: skip
     staff_page.context.add_cookies([{"name": "humanlike_session", "url": live_server.base_url,
                                      "value": staff.cookies["humanlike_session"]}])  # fmt: skip
-    staff_page.goto(f"{live_server.base_url}/experimenter/studies/{SLUG}")
+    study_url = f"{live_server.base_url}/experimenter/studies/{SLUG}"
+    staff_page.goto(study_url)
     staff_page.click("[data-copy=participant-url]")
     staff_page.wait_for_function(
         "() => document.getElementById('copy-status').textContent === 'Copied.'"
     )
     copied = staff_page.evaluate("() => navigator.clipboard.readText()")
     assert copied == f"{live_server.base_url}/s/{SLUG}"
+    staff_page.click("#close-study")
+    staff_page.wait_for_selector("#confirm-close", timeout=TIMEOUT_MS)
+    assert "cannot be opened again" in (staff_page.text_content("main") or "")
+    assert staff.get(f"/api/studies/{SLUG}").json()["status"] == "open"
+    staff_page.click("#confirm-close")
+    staff_page.wait_for_url(study_url, timeout=TIMEOUT_MS)
+    assert staff_page.text_content("#study-status") == "closed"
     assert_the_chart_follows_the_rates(staff_page)
+
+    rows = exported_labels(staff)
+    assert len(rows) == len(given) == 3
     by_position = sorted(rows, key=lambda row: int(row["position"]))
     assert [(row["answer"], row["comment"]) for row in by_position] == given
     assert len({row["participant"] for row in rows}) == 1

@@ -66,12 +66,16 @@ def test_the_pages_need_staff_and_show_counts_only_while_open(
         assert label not in page.text
     assert 'id="results"' not in page.text and "note 0" not in page.text
 
-    closed = client.post(
-        f"/experimenter/studies/{SLUG}/close",
-        data={"csrf_token": form_csrf_token(page.text)},
-        follow_redirects=False,
-    )
-    assert closed.status_code == 303  # fmt: skip
+    # Closing asks to confirm first (what it does, and that it cannot be undone).
+    where = f"/experimenter/studies/{SLUG}/close"
+    token = form_csrf_token(page.text)
+    asked = client.post(where, data={"csrf_token": token}, follow_redirects=False)
+    assert asked.status_code == 200 and 'id="confirm-close"' in asked.text
+    assert "cannot be opened again" in asked.text and 'name="confirm" value="yes"' in asked.text
+    assert client.get("/api/studies/" + SLUG).json()["status"] == "open"
+    closed = client.post(where, data={"csrf_token": token, "confirm": "yes"},
+                         follow_redirects=False)  # fmt: skip
+    assert closed.status_code == 303
     results = client.get(f"/experimenter/studies/{SLUG}").text
     for fragment in ('id="source-table"', 'id="participant-table"', 'id="fleiss-kappa"',
                      'id="rate-chart"', 'class="ci"', 'id="exclusions"', "note 0", "note 5",

@@ -189,6 +189,32 @@ def deactivate_user(session: Session, user: User) -> int:
     return end_logins(session, "deactivated", user_id=user.id)
 
 
+def activate_user(user: User) -> None:
+    """Let a deactivated account log in again (the caller commits). Its old logins stay ended:
+    it logs in afresh."""
+    user.active = True
+
+
+def set_role(session: Session, user: User, role: Role | str) -> None:
+    """Give an account another role (the caller commits); it applies to the account's live
+    logins at once, since each request reads the role. `AccountError` for an unknown role, and
+    for taking the role away from the last active admin (nobody could administer then)."""
+    try:
+        role = Role(role)
+    except ValueError:
+        choices = ", ".join(r.value for r in Role)
+        raise AccountError(f"unknown role {role!r}: choose one of {choices}") from None
+    if user.role == Role.ADMIN and role != Role.ADMIN and user.active:
+        admins = session.scalar(
+            select(func.count())
+            .select_from(User)
+            .where(User.role == Role.ADMIN, User.active.is_(True), User.id != user.id)
+        )
+        if not admins:
+            raise AccountError(f"{user.email} is the last active admin and keeps the role")
+    user.role = role
+
+
 def admin_exists(session: Session) -> bool:
     count = session.scalar(select(func.count()).select_from(User).where(User.role == Role.ADMIN))
     return bool(count)

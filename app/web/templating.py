@@ -1,8 +1,8 @@
 """The HTML side of the service: the Jinja templates of `app/web/templates` and `render`.
 
 `render(request, name, context, user=...)` gives a page the current user and the session's CSRF
-token (`app.web.security.csrf_token`) that every page's forms need. Error pages
-(`app.web.errors`) use `templates` directly.
+token (`app.web.security.csrf_token`) that every page's forms need; `confirm_page` asks before
+an irreversible action. Error pages (`app.web.errors`) use `templates` directly.
 """
 
 from __future__ import annotations
@@ -31,3 +31,26 @@ def render(
     """A page from `app/web/templates` with `user` and `csrf_token` in its context."""
     page_context = {"user": user, "csrf_token": csrf_token(request), **(context or {})}
     return templates.TemplateResponse(request, name, page_context, status_code=status_code)
+
+
+CONFIRMED = "yes"
+"""The `confirm` form field of a confirmed irreversible action (`confirm_page`)."""
+
+
+def confirm_page(
+    request: Request,
+    user: User,
+    *,
+    title: str,
+    lines: list[str],
+    button: str,
+    button_id: str,
+    back: str,
+) -> Response:
+    """The page that asks before an action that cannot be undone (closing a study, deactivating
+    an account): what it does, a button posting the same form again with `confirm=yes` to the
+    same address, and a way back. The action's route shows it for a post without `confirm`, so
+    no single click, stray or replayed, does it."""
+    context = {"title": title, "lines": lines, "button": button, "button_id": button_id,
+               "back": back, "action": request.url.path}  # fmt: skip
+    return render(request, "confirm.html", context, user=user)

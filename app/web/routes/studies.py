@@ -25,9 +25,9 @@ Prolific, opening progress, counts while open, results after close, with the CSV
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Form, Request
 from fastapi.responses import JSONResponse, RedirectResponse, Response
 
 from app.jobs.kinds import JobParamsError
@@ -41,6 +41,7 @@ from app.study.studies import (
     advance_open,
     audit,
     close_study,
+    counts,
     create_study,
     get_study,
     list_studies,
@@ -49,7 +50,7 @@ from app.study.studies import (
 from app.web.deps import ExperimenterUser, SessionDep, SettingsDep
 from app.web.errors import ApiError
 from app.web.routes.study import consent_text
-from app.web.templating import render
+from app.web.templating import CONFIRMED, confirm_page, render
 from games import GAMES
 
 router = APIRouter()
@@ -371,9 +372,29 @@ def open_page(slug: str, user: ExperimenterUser, session: SessionDep) -> Respons
 
 
 @router.post("/experimenter/studies/{slug}/close")
-def close_page(slug: str, user: ExperimenterUser, session: SessionDep) -> Response:
+def close_page(
+    request: Request,
+    slug: str,
+    user: ExperimenterUser,
+    session: SessionDep,
+    confirm: Annotated[str, Form(max_length=8)] = "",
+) -> Response:
+    """Close the study once confirmed (`confirm=yes`); before that, the page asking (closing
+    cannot be undone)."""
     try:
         study = get_study(session, slug, user)
+        if confirm != CONFIRMED and study.status == StudyStatus.OPEN:
+            done = counts(session, study)
+            lines = [
+                "Nobody can join it or answer any more once it is closed: "
+                f"{done['participants']} participants have given {done['answers']} answers "
+                f"({done['completed']} completed).",
+                "The results, with the source of every clip, are shown once it is closed. "
+                "A closed study cannot be opened again.",
+            ]
+            return confirm_page(request, user, title=f"Close the study {study.name}?",
+                                lines=lines, button="Close the study", button_id="confirm-close",
+                                back=f"/experimenter/studies/{slug}")  # fmt: skip
         close_study(session, study, user.id)
     except StudyError as error:
         raise api_error(error) from None
