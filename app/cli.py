@@ -47,10 +47,12 @@ from sqlalchemy.exc import OperationalError
 
 from app.cli_support import CommandError
 from app.db import migrate, open_database
+from app.jobs.worker import Worker, release_jobs_of
 from app.models import AuditLog, Role, User
 from app.play import commands as play_commands
 from app.settings import Settings, SettingsError, get_settings
 from app.study import commands as study_commands
+from app.tasks import KINDS
 from app.tasks import commands as job_commands
 from app.web.proxy import (
     find_proxy_binary,
@@ -68,6 +70,7 @@ from app.web.security import (
     set_password,
     set_role,
 )
+from app.web.server import serve
 
 PASSWORD_ENV = "HUMANLIKE_USER_PASSWORD"
 STOP_TIMEOUT_S = 15.0
@@ -257,8 +260,6 @@ class WebTier:
 
 def release_dead_worker(settings: Settings, worker_id: str) -> None:
     """Requeue (or fail, after max_attempts) the jobs a dead worker held, at once."""
-    from app.jobs.worker import release_jobs_of
-
     try:
         with open_database(settings.database_url) as sessions:
             release_jobs_of(sessions, worker_id)
@@ -355,8 +356,6 @@ def stop_children(children: Sequence[subprocess.Popen[Any]]) -> None:
 def command_serve(args: argparse.Namespace) -> int:
     """The web service alone, in this process; with `--web-processes N` > 1 (or
     `HUMANLIKE_WEB_PROCESSES`), N web processes behind nginx, supervised as `run` does."""
-    from app.web.server import serve
-
     settings = get_settings()
     if web_processes_wanted(args, settings) > 1:
         args.no_worker = True
@@ -367,12 +366,10 @@ def command_serve(args: argparse.Namespace) -> int:
 
 
 def command_worker(args: argparse.Namespace) -> int:
-    from app.jobs.worker import Worker
-
     settings = get_settings()
     settings.ensure_dirs()
     with open_database(settings.database_url) as sessions:
-        worker = Worker(settings, sessions, worker_id=args.id)
+        worker = Worker(settings, sessions, KINDS, worker_id=args.id)
         if args.once:
             worker.run_once()
         else:

@@ -333,7 +333,7 @@ class Job(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     kind: Mapped[str] = mapped_column(String(64))
-    """A key of `app.jobs.queue.KINDS`."""
+    """A key of `app.tasks.KINDS`."""
     status: Mapped[JobStatus] = mapped_column(
         string_enum(JobStatus, "job_status"), default=JobStatus.QUEUED
     )

@@ -35,6 +35,7 @@ from app.db import make_engine, make_session_factory, migrate
 from app.jobs.submit import run_job_in_process, submit_job
 from app.models import JobStatus
 from app.settings import load_settings
+from app.tasks import KINDS
 from app.tasks.training import TrainDQNParams, dqn_config
 from bench.doc_sections import replace_section
 
@@ -68,9 +69,9 @@ def run_as_job(settings: Any, sessions: Any, params: dict[str, Any]) -> tuple[fl
     """Wall and CPU seconds."""
     started, cpu = time.perf_counter(), time.process_time()
     with sessions() as session:
-        job_id = submit_job(session, "train_dqn", params).id
+        job_id = submit_job(session, KINDS, "train_dqn", params).id
         session.commit()
-    job = run_job_in_process(settings, job_id, session_factory=sessions)
+    job = run_job_in_process(settings, KINDS, job_id, session_factory=sessions)
     elapsed = time.perf_counter() - started, time.process_time() - cpu
     if job.status != JobStatus.SUCCEEDED:
         raise RuntimeError(f"the job ended {job.status.value}: {job.error}")

@@ -123,15 +123,16 @@ def render_real_clips(
     then cut by the `render_clips` job at `width × height`."""
     from app.jobs.submit import run_job_in_process, submit_job
     from app.models import JobStatus
+    from app.tasks import KINDS
 
     sessions = make_session_factory(engine)
 
     def run(kind: str, **params: Any) -> dict[str, Any]:
         with sessions() as session:
-            job = submit_job(session, kind, params)
+            job = submit_job(session, KINDS, kind, params)
             session.commit()
             job_id = job.id
-        finished = run_job_in_process(settings, job_id)
+        finished = run_job_in_process(settings, KINDS, job_id)
         assert finished.status == JobStatus.SUCCEEDED, finished.error
         return dict(finished.result or {})
 

@@ -24,6 +24,7 @@ from sqlalchemy import select
 from app.db import open_database
 from app.jobs.queue import enqueue
 from app.models import Job, JobStatus
+from app.tasks import KINDS
 from tests.conftest import PROJECT_ROOT, TEST_SECRET_KEY, free_port
 
 
@@ -217,8 +218,8 @@ def test_a_sigkilled_worker_is_restarted_its_job_requeued_and_the_web_goes_on(
     stoppable.append(running)
     assert _wait_for(lambda: "worker" in _children(running), 20)
     with open_database(running.database_url) as sessions, sessions() as session:
-        retried = enqueue(session, "sleep", {"seconds": 3}).id
-        doomed = enqueue(session, "sleep", {"seconds": 30}, max_attempts=1).id
+        retried = enqueue(session, KINDS["sleep"], {"seconds": 3}).id
+        doomed = enqueue(session, KINDS["sleep"], {"seconds": 30}, max_attempts=1).id
         session.commit()
     assert _wait_for(lambda: _job(running, retried).status == JobStatus.RUNNING, 20)
     first_worker = _children(running)["worker"]

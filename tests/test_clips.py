@@ -30,6 +30,7 @@ from app.study.clips import (
     new_clip_path,
     replay,
 )
+from app.tasks import KINDS
 from app.web.routes import clips as clip_routes
 
 sqlite_only = pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
@@ -37,10 +38,10 @@ sqlite_only = pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
 
 def run_kind(settings: Settings, engine: Engine, kind: str, **params: Any) -> Job:
     with make_session_factory(engine)() as session:
-        job = submit_job(session, kind, params)
+        job = submit_job(session, KINDS, kind, params)
         session.commit()
         job_id = job.id
-    finished = run_job_in_process(settings, job_id)
+    finished = run_job_in_process(settings, KINDS, job_id)
     assert finished.status == JobStatus.SUCCEEDED, finished.error
     return finished
 
@@ -198,11 +199,13 @@ def test_listed_episodes_get_one_clip_each_and_the_hud_only_when_asked(
     [episode_id] = record(settings, migrated_engine, "apple", "humanlike")
     sessions = make_session_factory(migrated_engine)
     with sessions() as session, pytest.raises(JobParamsError) as refused:
-        submit_job(session, "render_clips", {"episode_ids": [episode_id], "clip_seconds": 31})
+        submit_job(
+            session, KINDS, "render_clips", {"episode_ids": [episode_id], "clip_seconds": 31}
+        )
     assert refused.value.problems[0][0] == "episode_ids"
     assert "fewer than" in refused.value.problems[0][1]
     with sessions() as session, pytest.raises(JobParamsError) as refused:
-        submit_job(session, "render_clips", {"episode_ids": [episode_id], "study": 1})
+        submit_job(session, KINDS, "render_clips", {"episode_ids": [episode_id], "study": 1})
     assert refused.value.problems[0][0] == "study"
 
     plain = run_kind(settings, migrated_engine, "render_clips", episode_ids=[episode_id],

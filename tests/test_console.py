@@ -446,7 +446,7 @@ def test_policy_pages_show_the_score_table_and_serve_the_file(
 
 
 def test_the_real_kinds_forms_keep_their_group_defaults_and_optional_groups() -> None:
-    from app.jobs.queue import KINDS
+    from app.tasks import KINDS
 
     student = {group.name: group for group in form_for(KINDS["train_student"].params_model)}
     fields = {field.name: field for field in student["demos"].fields}

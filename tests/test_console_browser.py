@@ -27,6 +27,7 @@ from sqlalchemy import Engine, create_engine
 from app.db import make_session_factory
 from app.jobs.queue import enqueue
 from app.models import Role
+from app.tasks import KINDS
 from tests.conftest import PROJECT_ROOT, TEST_SECRET_KEY, LiveServer, add_account, start_server
 from tests.console_support import cut_episode, record_bot_episodes
 
@@ -98,7 +99,7 @@ def test_an_admin_follows_a_sleep_job_to_100_percent_and_sees_an_inline_error(
     page.click("nav >> text=Jobs")
     page.wait_for_url(f"{server.base_url}/console/jobs")
     with make_session_factory(engine)() as session:
-        job_id = enqueue(session, "sleep", {"seconds": 3.0}).id
+        job_id = enqueue(session, KINDS["sleep"], {"seconds": 3.0}).id
         session.commit()
     row = f'tr[data-job-id="{job_id}"]'
     page.wait_for_selector(row, timeout=TIMEOUT_MS)  # the list picks up the new job by itself

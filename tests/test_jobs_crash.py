@@ -27,6 +27,7 @@ from app.jobs.queue import enqueue
 from app.jobs.submit import run_job_in_process, submit_job
 from app.models import Episode, Job, JobStatus, Policy
 from app.settings import Settings
+from app.tasks import KINDS
 from tests.conftest import PROJECT_ROOT
 
 WAIT_S = 90.0
@@ -108,9 +109,9 @@ def test_four_worker_processes_run_forty_jobs_each_exactly_once(
 ) -> None:
     with sessions() as session:
         ids = [
-            enqueue(session, "sleep", {"seconds": 0.05, "step_s": 0.01}).id
+            enqueue(session, KINDS["sleep"], {"seconds": 0.05, "step_s": 0.01}).id
             if index % 2
-            else enqueue(session, "noop", {"echo": index}).id
+            else enqueue(session, KINDS["noop"], {"echo": index}).id
             for index in range(40)
         ]
         session.commit()
@@ -154,13 +155,15 @@ def test_a_sigkilled_training_resumes_on_another_worker_to_the_same_policy(
 ) -> None:
     local = settings.model_copy(update={"device": "cpu"})
     with sessions() as session:
-        recording = submit_job(session, "record_demos", {"bot": "humanlike", "episodes": 2}).id
+        recording = submit_job(
+            session, KINDS, "record_demos", {"bot": "humanlike", "episodes": 2}
+        ).id
         session.commit()
-    assert run_job_in_process(local, recording, session_factory=sessions).status == (
+    assert run_job_in_process(local, KINDS, recording, session_factory=sessions).status == (
         JobStatus.SUCCEEDED
     )
     with sessions() as session:
-        crashed = submit_job(session, "train_student", student_params()).id
+        crashed = submit_job(session, KINDS, "train_student", student_params()).id
         session.commit()
     checkpoint = settings.artifacts_dir / "checkpoints" / f"job-{crashed}.ckpt"
 
@@ -185,9 +188,9 @@ def test_a_sigkilled_training_resumes_on_another_worker_to_the_same_policy(
     workers.stop_all()  # the uninterrupted run below is this process's alone
 
     with sessions() as session:
-        whole = submit_job(session, "train_student", student_params()).id
+        whole = submit_job(session, KINDS, "train_student", student_params()).id
         session.commit()
-    uninterrupted = run_job_in_process(local, whole, session_factory=sessions)
+    uninterrupted = run_job_in_process(local, KINDS, whole, session_factory=sessions)
     assert uninterrupted.status == JobStatus.SUCCEEDED
     a, b = state_dict(settings, sessions, resumed), state_dict(settings, sessions, uninterrupted)
     assert a.keys() == b.keys()
@@ -202,8 +205,8 @@ def test_a_job_that_raises_fails_with_its_traceback_and_the_worker_serves_the_ne
         row = Policy(name="gone", game="apple", algorithm="dqn", path="policies/gone.pt")
         session.add(row)
         session.flush()
-        broken = submit_job(session, "evaluate", {"policy": row.id, "episodes": 1}).id
-        after = submit_job(session, "noop", {"echo": "next"}).id
+        broken = submit_job(session, KINDS, "evaluate", {"policy": row.id, "episodes": 1}).id
+        after = submit_job(session, KINDS, "noop", {"echo": "next"}).id
         session.commit()
     process = workers.start("steady")
     wait_for(lambda: one(sessions, after).status == JobStatus.SUCCEEDED, "the next job")
@@ -222,7 +225,7 @@ def test_a_stopped_recording_resumes_without_recording_twice(
 ) -> None:
     with sessions() as session:
         job_id = submit_job(
-            session, "record_demos", {"bot": "humanlike", "episodes": 4, "seed": 7}
+            session, KINDS, "record_demos", {"bot": "humanlike", "episodes": 4, "seed": 7}
         ).id
         session.commit()
     stop = threading.Event()
@@ -232,14 +235,14 @@ def test_a_stopped_recording_resumes_without_recording_twice(
             stop.set()
 
     stopped = run_job_in_process(
-        settings, job_id, stop_after_two, session_factory=sessions, stop=stop
+        settings, KINDS, job_id, stop_after_two, session_factory=sessions, stop=stop
     )
     assert stopped.status == JobStatus.QUEUED
     with sessions() as session:
         before = {row.seed: row.id for row in session.scalars(select(Episode))}
     assert sorted(before) == [7, 8]
 
-    done = run_job_in_process(settings, job_id, session_factory=sessions)
+    done = run_job_in_process(settings, KINDS, job_id, session_factory=sessions)
     assert done.status == JobStatus.SUCCEEDED, done.error
     result = done.result
     assert result["episodes"] == 4 and result["seeds"] == [7, 8, 9, 10]

@@ -22,6 +22,7 @@ from app.db import make_session_factory
 from app.jobs.submit import run_job_in_process, submit_job
 from app.models import Job, JobStatus, Policy
 from app.settings import Settings, get_settings
+from app.tasks import KINDS
 from tests.conftest import PROJECT_ROOT
 from tests.jobs_support import jobs_run
 
@@ -202,7 +203,7 @@ def test_the_real_command_line_prints_json_last_and_exits_0_1_2(
 def student_job(settings: Settings, sessions: Any) -> int:
     with sessions() as session:
         params = {"game": "apple", "demos.source": "bot", "epochs": 4, "learning_rate": 1e-3}
-        job_id = submit_job(session, "train_student", params).id
+        job_id = submit_job(session, KINDS, "train_student", params).id
         session.commit()
     return job_id
 
@@ -213,9 +214,11 @@ def test_a_stopped_training_job_resumes_from_its_checkpoint_to_the_same_policy(
     settings = get_settings()
     sessions = make_session_factory(configured)
     with sessions() as session:
-        recording = submit_job(session, "record_demos", {"bot": "humanlike", "episodes": 2}).id
+        recording = submit_job(
+            session, KINDS, "record_demos", {"bot": "humanlike", "episodes": 2}
+        ).id
         session.commit()
-    assert run_job_in_process(settings, recording, session_factory=sessions).status == (
+    assert run_job_in_process(settings, KINDS, recording, session_factory=sessions).status == (
         JobStatus.SUCCEEDED
     )
 
@@ -227,18 +230,18 @@ def test_a_stopped_training_job_resumes_from_its_checkpoint_to_the_same_policy(
             stop.set()
 
     job = run_job_in_process(
-        settings, interrupted, stop_after_two_epochs, session_factory=sessions, stop=stop
+        settings, KINDS, interrupted, stop_after_two_epochs, session_factory=sessions, stop=stop
     )
     assert job.status == JobStatus.QUEUED and job.attempts == 0
     checkpoint = settings.artifacts_dir / "checkpoints" / f"job-{interrupted}.ckpt"
     assert checkpoint.is_file()
     seen: list[dict[str, Any]] = []
-    job = run_job_in_process(settings, interrupted, seen.append, session_factory=sessions)
+    job = run_job_in_process(settings, KINDS, interrupted, seen.append, session_factory=sessions)
     assert job.status == JobStatus.SUCCEEDED and seen[0]["done"] == 3  # resumed at epoch 3
     assert not checkpoint.exists()
 
     uninterrupted = student_job(settings, sessions)
-    whole = run_job_in_process(settings, uninterrupted, session_factory=sessions)
+    whole = run_job_in_process(settings, KINDS, uninterrupted, session_factory=sessions)
     assert whole.status == JobStatus.SUCCEEDED
     with sessions() as session:
         resumed_row = session.get_one(Policy, job.result["policy"])

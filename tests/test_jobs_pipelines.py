@@ -23,6 +23,7 @@ from app.jobs.kinds import JobParamsError
 from app.jobs.submit import run_job_in_process, submit_job
 from app.models import Job, JobStatus, Policy
 from app.settings import Settings
+from app.tasks import KINDS
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 sqlite_only = pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
@@ -42,13 +43,13 @@ def sessions(migrated_engine: Engine) -> sessionmaker[Session]:
 
 def submit(sessions: sessionmaker[Session], kind: str, **params: Any) -> int:
     with sessions() as session:
-        job_id = submit_job(session, kind, params).id
+        job_id = submit_job(session, KINDS, kind, params).id
         session.commit()
     return job_id
 
 
 def run(settings: Settings, sessions: sessionmaker[Session], job_id: int, **options: Any) -> Job:
-    return run_job_in_process(settings, job_id, session_factory=sessions, **options)
+    return run_job_in_process(settings, KINDS, job_id, session_factory=sessions, **options)
 
 
 def children(sessions: sessionmaker[Session], parent: int) -> list[Job]:

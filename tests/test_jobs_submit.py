@@ -15,9 +15,9 @@ from app.jobs.kinds import (
     JobKind,
     JobParams,
     JobParamsError,
+    Registry,
 )
 from app.jobs.progress import ProgressReporter
-from app.jobs.queue import KINDS
 from app.jobs.submit import (
     JobNotQueued,
     cancel_job,
@@ -30,6 +30,7 @@ from app.jobs.submit import (
 from app.jobs.worker import append_log
 from app.models import Episode, EpisodeSource, EpisodeStatus, Job, JobStatus
 from app.settings import Settings
+from app.tasks import KINDS
 
 
 class WithDemos(JobParams):
@@ -75,11 +76,11 @@ def test_parameters_parse_as_json_else_strings_and_dotted_keys_nest() -> None:
 def test_submit_validates_and_names_the_field(sessions: sessionmaker[Session]) -> None:
     with sessions() as session:
         with pytest.raises(JobParamsError, match="seconds") as caught:
-            submit_job(session, "sleep", {"seconds": -1})
+            submit_job(session, KINDS, "sleep", {"seconds": -1})
         assert caught.value.problems[0][0] == "seconds"
         with pytest.raises(JobParamsError, match="unknown job kind"):
-            submit_job(session, "nothing", {})
-        job = submit_job(session, "noop", {"echo.a": 1}, parent_id=None)
+            submit_job(session, KINDS, "nothing", {})
+        job = submit_job(session, KINDS, "noop", {"echo.a": 1}, parent_id=None)
         session.commit()
         assert (job.status, job.params, job.demo_episode_ids) == (
             JobStatus.QUEUED,
@@ -117,29 +118,29 @@ def test_run_in_process_logs_reports_and_finishes(
     sessions: sessionmaker[Session], settings: Settings
 ) -> None:
     with sessions() as session:
-        job_id = submit_job(session, "sleep", {"seconds": 0.2, "step_s": 0.02}).id
+        job_id = submit_job(session, KINDS, "sleep", {"seconds": 0.2, "step_s": 0.02}).id
         session.commit()
     seen: list[dict[str, Any]] = []
-    job = run_job_in_process(settings, job_id, seen.append, session_factory=sessions)
+    job = run_job_in_process(settings, KINDS, job_id, seen.append, session_factory=sessions)
     assert job.status == JobStatus.SUCCEEDED
     assert seen and "elapsed_s" in seen[0]
     assert "sleep job, attempt 1" in job.log and job.log.rstrip().endswith("succeeded")
     with pytest.raises(JobNotQueued, match="succeeded"):
-        run_job_in_process(settings, job_id, session_factory=sessions)
+        run_job_in_process(settings, KINDS, job_id, session_factory=sessions)
 
 
 def test_a_raising_job_fails_with_its_traceback_in_the_log(
-    sessions: sessionmaker[Session], settings: Settings, monkeypatch: pytest.MonkeyPatch
+    sessions: sessionmaker[Session], settings: Settings
 ) -> None:
     def explode(context: JobContext, params: JobParams) -> dict[str, Any]:
         context.log("about to fail")
         raise RuntimeError("the reactor melted")
 
-    monkeypatch.setitem(KINDS, "explode", JobKind("explode", JobParams, explode))
+    kinds = Registry((*KINDS.values(), JobKind("explode", JobParams, explode)))
     with sessions() as session:
-        job_id = submit_job(session, "explode", {}).id
+        job_id = submit_job(session, kinds, "explode", {}).id
         session.commit()
-    job = run_job_in_process(settings, job_id, session_factory=sessions)
+    job = run_job_in_process(settings, kinds, job_id, session_factory=sessions)
     assert job.status == JobStatus.FAILED
     assert "about to fail" in job.log
     assert "Traceback" in job.log and "RuntimeError: the reactor melted" in job.log
@@ -150,7 +151,7 @@ def test_a_raising_job_fails_with_its_traceback_in_the_log(
 
 def test_cancel_a_queued_job(sessions: sessionmaker[Session]) -> None:
     with sessions() as session:
-        job = submit_job(session, "noop", {})
+        job = submit_job(session, KINDS, "noop", {})
         cancel_job(session, job)
         session.commit()
         assert session.get_one(Job, job.id).status == JobStatus.CANCELLED

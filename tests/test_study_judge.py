@@ -22,6 +22,7 @@ from app.models import Clip, Job, JobStatus, StudySource, utcnow
 from app.settings import Settings
 from app.study.exports import SUMMARY_COLUMNS
 from app.study.judging import BEHAVIOUR_COLUMNS, spearman
+from app.tasks import KINDS
 from tests.study_support import add_clips, add_policy, study_body
 
 SLUG = "apple-pilot"
@@ -107,7 +108,7 @@ def test_the_results_page_and_summary_show_the_judge_beside_the_panel(
         # While open, a study's judge would show per-source results and freeze each label's
         # episode ids into the job: refused, and no job is queued.
         with pytest.raises(JobParamsError, match="study: study_open: study 'apple-pilot' is open"):
-            submit_job(session, "judge", {"study": SLUG})
+            submit_job(session, KINDS, "judge", {"study": SLUG})
         session.rollback()
         assert session.scalars(select(Job).where(Job.kind == "judge")).first() is None
     assert client.post(f"/api/studies/{SLUG}/close").status_code == 200
@@ -125,8 +126,8 @@ def test_the_results_page_and_summary_show_the_judge_beside_the_panel(
 
     with sessions() as session:
         with pytest.raises(JobParamsError, match="study"):
-            submit_job(session, "judge", {"study": SLUG, "bots": ["optimal"]})
-        job = submit_job(session, "judge", {"study": SLUG})
+            submit_job(session, KINDS, "judge", {"study": SLUG, "bots": ["optimal"]})
+        job = submit_job(session, KINDS, "judge", {"study": SLUG})
         study_sources = {s.name: s for s in session.scalars(select(StudySource))}
         # Frozen at submission: exactly the study's episodes, its clip length as the window.
         assert sorted(job.demo_episode_ids) == sorted(study_sources["Human"].episode_ids)

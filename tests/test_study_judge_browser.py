@@ -58,6 +58,7 @@ def judge_closed_study(live_server: LiveServer, client: httpx.Client) -> dict[st
     from app.db import make_session_factory
     from app.jobs.submit import run_job_in_process, submit_job
     from app.models import JobStatus
+    from app.tasks import KINDS
 
     settings = server_settings(live_server)
     engine = live_server.engine()
@@ -73,7 +74,9 @@ def judge_closed_study(live_server: LiveServer, client: httpx.Client) -> dict[st
         closed = client.post(f"/api/studies/{SLUG}/close")
         assert closed.status_code == 200, closed.text
         with make_session_factory(engine)() as session:
-            job = submit_job(session, "judge", {"study": SLUG, "window_s": 10, "bootstrap": 20})
+            job = submit_job(
+                session, KINDS, "judge", {"study": SLUG, "window_s": 10, "bootstrap": 20}
+            )
             session.commit()
             job_id = job.id
         with ThreadPoolExecutor(1) as pool:

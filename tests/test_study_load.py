@@ -14,6 +14,7 @@ from sqlalchemy import func, select
 from app.db import make_engine, make_session_factory
 from app.models import Assignment, Label
 from app.study.studies import StudyCreate, advance_open, create_study, get_study
+from app.tasks import KINDS
 from tests.conftest import start_server
 from tests.study_support import add_clips, add_policy, study_body
 
@@ -61,7 +62,9 @@ def test_200_participants_answering_at_once(tmp_path: Path) -> None:
             session.commit()
         add_clips(engine, "load", server.data_dir / "artifacts")
         with make_session_factory(engine)() as session:
-            assert advance_open(session, get_study(session, "load"), None)["status"] == "open"
+            assert (
+                advance_open(session, get_study(session, "load"), None, KINDS)["status"] == "open"
+            )
             session.commit()
         deadline = time.monotonic() + DEADLINE_S
         with ThreadPoolExecutor(THREADS) as pool:

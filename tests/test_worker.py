@@ -22,14 +22,17 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.db import make_session_factory
 from app.jobs.kinds import (
     LOG_LIMIT,
+    NOOP,
+    SLEEP,
     JobContext,
     JobKind,
     JobParams,
     JobParamsError,
     NoopParams,
+    Registry,
     run_noop,
 )
-from app.jobs.queue import KINDS, enqueue
+from app.jobs.queue import enqueue
 from app.jobs.worker import Worker, _Heartbeat, append_log, default_worker_id, release_jobs_of
 from app.models import Job, JobStatus, utcnow
 from app.settings import Settings
@@ -50,9 +53,20 @@ def fast_settings(settings: Settings) -> Settings:
     )
 
 
-def add_job(sessions: sessionmaker[Session], kind: str, **params: Any) -> int:
+KINDS = Registry((NOOP, SLEEP))
+"""The engine's built-in kinds: the worker is tested apart from the product's (`app.tasks`)."""
+
+
+def with_kind(kind: JobKind) -> Registry:
+    """The built-in kinds and `kind`."""
+    return Registry((*KINDS.values(), kind))
+
+
+def add_job(
+    sessions: sessionmaker[Session], kind: str, kinds: Registry = KINDS, **params: Any
+) -> int:
     with sessions() as session:
-        job = enqueue(session, kind, params)
+        job = enqueue(session, kinds.get_kind(kind), params)
         session.commit()
         return job.id
 
@@ -73,12 +87,12 @@ def wait_for(condition: Callable[[], bool], what: str) -> None:
 def test_enqueue_validates_kind_and_parameters(sessions: sessionmaker[Session]) -> None:
     with sessions() as session:
         with pytest.raises(JobParamsError, match="unknown job kind 'train_everything'"):
-            enqueue(session, "train_everything", {})
+            KINDS.get_kind("train_everything")
         with pytest.raises(JobParamsError, match="seconds"):
-            enqueue(session, "sleep", {"seconds": -1})
+            enqueue(session, SLEEP, {"seconds": -1})
         with pytest.raises(JobParamsError, match="colour"):
-            enqueue(session, "sleep", {"seconds": 1, "colour": "red"})
-        queued = enqueue(session, "noop", {"echo": {"a": 1}}, demo_episode_ids=["e1", "e2"])
+            enqueue(session, SLEEP, {"seconds": 1, "colour": "red"})
+        queued = enqueue(session, NOOP, {"echo": {"a": 1}}, demo_episode_ids=["e1", "e2"])
         session.commit()
         assert (queued.status, queued.attempts, queued.demo_episode_ids) == (
             JobStatus.QUEUED,
@@ -91,7 +105,7 @@ def test_a_job_runs_to_success_with_its_result(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     job_id = add_job(sessions, "noop", echo=[1, "two"])
-    worker = Worker(fast_settings, sessions, worker_id="w1")
+    worker = Worker(fast_settings, sessions, KINDS, worker_id="w1")
     assert worker.run_once() == JobStatus.SUCCEEDED
     done = job(sessions, job_id)
     assert done.status == JobStatus.SUCCEEDED
@@ -110,7 +124,7 @@ def test_jobs_are_claimed_oldest_first_and_each_exactly_once(
     start = threading.Barrier(3)
 
     def claim_all(worker_id: str) -> None:
-        worker = Worker(fast_settings, sessions, worker_id=worker_id)
+        worker = Worker(fast_settings, sessions, KINDS, worker_id=worker_id)
         start.wait()
         mine = claims.setdefault(worker_id, [])
         while (claimed := worker.claim()) is not None:
@@ -133,7 +147,7 @@ def test_a_running_job_heartbeats_and_reports_progress(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     job_id = add_job(sessions, "sleep", seconds=0.6, step_s=0.02)
-    worker = Worker(fast_settings, sessions)
+    worker = Worker(fast_settings, sessions, KINDS)
     runner = threading.Thread(target=worker.run_once)
     runner.start()
     wait_for(lambda: job(sessions, job_id).progress.get("elapsed_s", 0) > 0, "progress")
@@ -147,14 +161,14 @@ def test_a_job_of_a_dead_worker_is_requeued_then_failed_after_its_attempts(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     job_id = add_job(sessions, "noop")
-    dead = Worker(fast_settings, sessions, worker_id="dead")
+    dead = Worker(fast_settings, sessions, KINDS, worker_id="dead")
     assert dead.claim() == job_id
     long_ago = utcnow() - timedelta(seconds=60)
     with sessions() as session:
         session.execute(update(Job).where(Job.id == job_id).values(heartbeat_at=long_ago))
         session.commit()
 
-    survivor = Worker(fast_settings, sessions, worker_id="survivor")
+    survivor = Worker(fast_settings, sessions, KINDS, worker_id="survivor")
     assert survivor.requeue_stale() == 1
     requeued = job(sessions, job_id)
     assert (requeued.status, requeued.claimed_by, requeued.attempts) == (JobStatus.QUEUED, None, 1)
@@ -176,14 +190,14 @@ def test_a_fresh_heartbeat_is_not_stale(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     job_id = add_job(sessions, "noop")
-    Worker(fast_settings, sessions, worker_id="alive").claim()
-    assert Worker(fast_settings, sessions).requeue_stale() == 0
+    Worker(fast_settings, sessions, KINDS, worker_id="alive").claim()
+    assert Worker(fast_settings, sessions, KINDS).requeue_stale() == 0
     assert job(sessions, job_id).status == JobStatus.RUNNING
 
 
 def test_cancelling_a_running_job(sessions: sessionmaker[Session], fast_settings: Settings) -> None:
     job_id = add_job(sessions, "sleep", seconds=30)
-    worker = Worker(fast_settings, sessions)
+    worker = Worker(fast_settings, sessions, KINDS)
     outcome: list[JobStatus | None] = []
     runner = threading.Thread(target=lambda: outcome.append(worker.run_once()))
     runner.start()
@@ -205,12 +219,12 @@ def explode(context: JobContext, params: ExplodeParams) -> dict[str, Any]:
 
 
 def test_a_failing_job_records_its_error_and_the_worker_carries_on(
-    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+    sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
-    monkeypatch.setitem(KINDS, "explode", JobKind("explode", ExplodeParams, explode))
-    bad = add_job(sessions, "explode", message="the reactor melted")
+    kinds = with_kind(JobKind("explode", ExplodeParams, explode))
+    bad = add_job(sessions, "explode", kinds, message="the reactor melted")
     good = add_job(sessions, "noop")
-    worker = Worker(fast_settings, sessions)
+    worker = Worker(fast_settings, sessions, kinds)
     assert worker.run_once() == JobStatus.FAILED
     assert worker.run_once() == JobStatus.SUCCEEDED
     failed = job(sessions, bad)
@@ -224,7 +238,7 @@ def test_a_worker_that_lost_its_job_stops_it_and_does_not_overwrite_the_outcome(
 ) -> None:
     caplog.set_level(logging.WARNING, logger="app.jobs.worker")
     job_id = add_job(sessions, "sleep", seconds=30, step_s=0.02)
-    slow = Worker(fast_settings, sessions, worker_id="slow")
+    slow = Worker(fast_settings, sessions, KINDS, worker_id="slow")
     runner = threading.Thread(target=slow.run_once)
     runner.start()
     wait_for(lambda: job(sessions, job_id).progress.get("elapsed_s", 0) > 0, "the job to run")
@@ -304,7 +318,7 @@ def test_a_killed_worker_process_loses_its_job_to_a_survivor(
     finally:
         if process.poll() is None:
             process.kill()
-    survivor = Worker(fast_settings, sessions, worker_id="survivor")
+    survivor = Worker(fast_settings, sessions, KINDS, worker_id="survivor")
     wait_for(lambda: survivor.requeue_stale() > 0, "the dead worker's job to go stale")
     recovered = job(sessions, job_id)
     assert (recovered.status, recovered.claimed_by, recovered.attempts) == (
@@ -331,9 +345,9 @@ def test_a_dead_workers_jobs_are_released_at_once_and_failed_after_their_attempt
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     first, second, bystander = (add_job(sessions, "noop") for _ in range(3))
-    dead = Worker(fast_settings, sessions, worker_id="dead")
+    dead = Worker(fast_settings, sessions, KINDS, worker_id="dead")
     assert (dead.claim(first), dead.claim(second)) == (first, second)
-    assert Worker(fast_settings, sessions, worker_id="alive").claim(bystander) == bystander
+    assert Worker(fast_settings, sessions, KINDS, worker_id="alive").claim(bystander) == bystander
     with sessions() as session:
         session.execute(update(Job).where(Job.id == second).values(attempts=3, max_attempts=3))
         session.commit()
@@ -350,7 +364,7 @@ def test_a_stale_job_fails_only_once_it_used_its_last_attempt(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     job_id = add_job(sessions, "noop")
-    Worker(fast_settings, sessions, worker_id="dead").claim()
+    Worker(fast_settings, sessions, KINDS, worker_id="dead").claim()
     long_ago = utcnow() - timedelta(seconds=60)
     with sessions() as session:
         session.execute(
@@ -359,7 +373,7 @@ def test_a_stale_job_fails_only_once_it_used_its_last_attempt(
             .values(attempts=2, max_attempts=3, heartbeat_at=long_ago)
         )
         session.commit()
-    survivor = Worker(fast_settings, sessions, worker_id="survivor")
+    survivor = Worker(fast_settings, sessions, KINDS, worker_id="survivor")
     assert survivor.requeue_stale() == 1
     assert job(sessions, job_id).status == JobStatus.QUEUED  # 2 of 3 attempts: another try
     assert survivor.claim() == job_id
@@ -376,7 +390,7 @@ def test_a_named_job_is_claimed_only_while_queued(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     older, newer = add_job(sessions, "noop"), add_job(sessions, "noop")
-    worker = Worker(fast_settings, sessions, worker_id="w")
+    worker = Worker(fast_settings, sessions, KINDS, worker_id="w")
     assert worker.claim(newer) == newer
     assert worker.claim(newer) is None
     claimed = job(sessions, newer)
@@ -390,7 +404,7 @@ def test_a_job_logs_its_attempt_and_outcome_and_keeps_its_last_progress(
 ) -> None:
     job_id = add_job(sessions, "sleep", seconds=0.2, step_s=0.02)
     progress: list[dict[str, Any]] = []
-    worker = Worker(fast_settings, sessions, worker_id="logger")
+    worker = Worker(fast_settings, sessions, KINDS, worker_id="logger")
     assert worker.claim() == job_id
     assert worker.execute(job_id, on_progress=progress.append) == JobStatus.SUCCEEDED
     done = job(sessions, job_id)
@@ -407,7 +421,7 @@ def test_stored_parameters_a_kind_refuses_fail_the_job_naming_them(
     with sessions() as session:
         session.execute(update(Job).where(Job.id == job_id).values(params={"seconds": "long"}))
         session.commit()
-    assert Worker(fast_settings, sessions).run_once() == JobStatus.FAILED
+    assert Worker(fast_settings, sessions, KINDS).run_once() == JobStatus.FAILED
     failed = job(sessions, job_id)
     assert failed.error is not None and failed.error.startswith("bad parameters for a sleep job")
     assert "seconds" in failed.error and failed.finished_at is not None
@@ -419,11 +433,11 @@ def not_json(context: JobContext, params: JobParams) -> dict[str, Any]:
 
 
 def test_a_result_that_is_not_json_fails_the_job(
-    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+    sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
-    monkeypatch.setitem(KINDS, "not_json", JobKind("not_json", JobParams, not_json))
-    job_id = add_job(sessions, "not_json")
-    assert Worker(fast_settings, sessions).run_once() == JobStatus.FAILED
+    kinds = with_kind(JobKind("not_json", JobParams, not_json))
+    job_id = add_job(sessions, "not_json", kinds)
+    assert Worker(fast_settings, sessions, kinds).run_once() == JobStatus.FAILED
     failed = job(sessions, job_id)
     assert "the not_json job returned a result that is not JSON" in (failed.error or "")
     assert failed.result is None
@@ -436,14 +450,14 @@ def test_torch_threads_are_set_once_for_the_kinds_that_use_torch(
 
     calls: list[int] = []
     monkeypatch.setattr(torch, "set_num_threads", calls.append)
-    monkeypatch.setitem(KINDS, "torch_noop", JobKind("torch_noop", NoopParams, run_noop, True))
+    kinds = with_kind(JobKind("torch_noop", NoopParams, run_noop, True))
     settings = fast_settings.model_copy(update={"torch_threads": 3})
-    worker = Worker(settings, sessions)
+    worker = Worker(settings, sessions, kinds)
     add_job(sessions, "noop")
     assert worker.run_once() == JobStatus.SUCCEEDED
     assert calls == []
     for _ in range(2):
-        add_job(sessions, "torch_noop")
+        add_job(sessions, "torch_noop", kinds)
         assert worker.run_once() == JobStatus.SUCCEEDED
     assert calls == [3]
 
@@ -451,7 +465,7 @@ def test_torch_threads_are_set_once_for_the_kinds_that_use_torch(
 def test_the_loop_runs_queued_jobs_waits_out_a_database_outage_and_stops(
     sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    worker = Worker(fast_settings, sessions)
+    worker = Worker(fast_settings, sessions, KINDS)
     outages = [OperationalError("SELECT 1", {}, Exception("connection refused"))] * 2
     real_requeue = worker.requeue_stale
 
@@ -479,7 +493,7 @@ def test_the_loop_runs_queued_jobs_waits_out_a_database_outage_and_stops(
 def test_sigterm_and_sigint_stop_the_loop(
     sessions: sessionmaker[Session], fast_settings: Settings, signum: signal.Signals
 ) -> None:
-    worker = Worker(fast_settings, sessions)
+    worker = Worker(fast_settings, sessions, KINDS)
     before = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         worker.install_signal_handlers()
@@ -503,14 +517,14 @@ def chatty(context: JobContext, params: ChattyParams) -> dict[str, Any]:
 
 
 def test_a_running_jobs_log_keeps_every_line_of_every_beat_and_attempt(
-    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+    sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
-    monkeypatch.setitem(KINDS, "chatty", JobKind("chatty", ChattyParams, chatty))
-    job_id = add_job(sessions, "chatty", lines=4)
+    kinds = with_kind(JobKind("chatty", ChattyParams, chatty))
+    job_id = add_job(sessions, "chatty", kinds, lines=4)
     with sessions() as session:
         session.execute(update(Job).where(Job.id == job_id).values(log="an earlier attempt\n"))
         session.commit()
-    assert Worker(fast_settings, sessions).run_once() == JobStatus.SUCCEEDED
+    assert Worker(fast_settings, sessions, kinds).run_once() == JobStatus.SUCCEEDED
     lines = job(sessions, job_id).log.splitlines()
     assert lines[0] == "an earlier attempt"
     chatter = [line.split(" ", 1)[1] for line in lines if "chatty line" in line]
@@ -545,7 +559,7 @@ def waits_of_the_loop(worker: Worker) -> list[float | None]:
 def test_an_idle_loop_waits_one_poll_between_looks_at_the_queue(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
-    worker = Worker(fast_settings, sessions)
+    worker = Worker(fast_settings, sessions, KINDS)
     assert waits_of_the_loop(worker) == [fast_settings.worker_poll_s] * 3
 
 
@@ -553,7 +567,7 @@ def test_the_stale_sweep_leaves_live_and_finished_jobs_on_their_last_attempt_alo
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     live, finished = add_job(sessions, "noop"), add_job(sessions, "noop")
-    Worker(fast_settings, sessions, worker_id="alive").claim(live)
+    Worker(fast_settings, sessions, KINDS, worker_id="alive").claim(live)
     with sessions() as session:
         session.execute(update(Job).where(Job.id == live).values(attempts=3, max_attempts=3))
         session.execute(
@@ -562,7 +576,7 @@ def test_the_stale_sweep_leaves_live_and_finished_jobs_on_their_last_attempt_alo
             .values(status=JobStatus.SUCCEEDED, attempts=3, max_attempts=3)
         )
         session.commit()
-    assert Worker(fast_settings, sessions).requeue_stale() == 0
+    assert Worker(fast_settings, sessions, KINDS).requeue_stale() == 0
     assert job(sessions, live).status == JobStatus.RUNNING
     assert job(sessions, finished).status == JobStatus.SUCCEEDED
 
@@ -570,7 +584,7 @@ def test_the_stale_sweep_leaves_live_and_finished_jobs_on_their_last_attempt_alo
 def test_a_database_outage_is_retried_one_poll_apart_not_in_a_busy_loop(
     sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    worker = Worker(fast_settings, sessions)
+    worker = Worker(fast_settings, sessions, KINDS)
 
     def database_down() -> None:
         raise OperationalError("SELECT 1", {}, Exception("connection refused"))
@@ -583,7 +597,7 @@ def test_the_heartbeat_is_a_daemon_thread_named_after_its_job(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     # A non-daemon heartbeat would keep a worker process alive after its main thread returned.
-    heartbeat = _Heartbeat(Worker(fast_settings, sessions), 7)
+    heartbeat = _Heartbeat(Worker(fast_settings, sessions, KINDS), 7)
     assert heartbeat.daemon is True
     assert heartbeat.name == "heartbeat-7"
 
@@ -591,7 +605,7 @@ def test_the_heartbeat_is_a_daemon_thread_named_after_its_job(
 def test_the_heartbeat_hands_over_lines_verbatim_and_no_progress_until_one_is_reported(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
-    heartbeat = _Heartbeat(Worker(fast_settings, sessions), 7)
+    heartbeat = _Heartbeat(Worker(fast_settings, sessions, KINDS), 7)
     assert heartbeat.take() == (None, "")
     heartbeat.log("\n  indented, trailing spaces  \n")
     heartbeat.log("ends in X\n")
@@ -606,7 +620,7 @@ def test_a_beat_on_a_job_with_an_empty_log_stores_exactly_its_lines(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     job_id = add_job(sessions, "noop")
-    worker = Worker(fast_settings, sessions, worker_id="alive")
+    worker = Worker(fast_settings, sessions, KINDS, worker_id="alive")
     assert worker.claim(job_id) == job_id
     with sessions() as session:
         session.execute(update(Job).where(Job.id == job_id).values(log="", progress=None))
@@ -623,7 +637,7 @@ def test_recovered_jobs_are_logged_when_any_was_requeued_or_failed(
     sessions: sessionmaker[Session], fast_settings: Settings, caplog: pytest.LogCaptureFixture
 ) -> None:
     requeued, failed = add_job(sessions, "noop"), add_job(sessions, "noop")
-    dead = Worker(fast_settings, sessions, worker_id="dead")
+    dead = Worker(fast_settings, sessions, KINDS, worker_id="dead")
     assert dead.claim(requeued) == requeued
     with caplog.at_level(logging.WARNING, logger="app.jobs.worker"):
         assert release_jobs_of(sessions, "dead") == (1, 0)
@@ -639,7 +653,7 @@ def test_recovered_jobs_are_logged_when_any_was_requeued_or_failed(
         )
         session.commit()
     with caplog.at_level(logging.WARNING, logger="app.jobs.worker"):
-        assert Worker(fast_settings, sessions).requeue_stale() == 1
+        assert Worker(fast_settings, sessions, KINDS).requeue_stale() == 1
     assert "stale jobs: 0 requeued, 1 failed" in caplog.text
 
 
@@ -662,17 +676,15 @@ def report_context(context: JobContext, params: NoopParams) -> dict[str, Any]:
 
 
 def test_a_job_runs_with_its_own_id_demos_settings_and_database(
-    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+    sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
-    monkeypatch.setitem(
-        KINDS, "report_context", JobKind("report_context", NoopParams, report_context)
-    )
+    kinds = with_kind(JobKind("report_context", NoopParams, report_context))
     add_job(sessions, "noop")
-    job_id = add_job(sessions, "report_context")
+    job_id = add_job(sessions, "report_context", kinds)
     with sessions() as session:
         session.execute(update(Job).where(Job.id == job_id).values(demo_episode_ids=["d1", "d2"]))
         session.commit()
-    worker = Worker(fast_settings, sessions)
+    worker = Worker(fast_settings, sessions, kinds)
     assert worker.claim(job_id) == job_id
     assert worker.execute(job_id) == JobStatus.SUCCEEDED
     assert job(sessions, job_id).result == {
@@ -687,7 +699,7 @@ def test_a_stopping_worker_hands_its_job_back_without_spending_an_attempt(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     job_id = add_job(sessions, "sleep", seconds=30, step_s=0.02)
-    worker = Worker(fast_settings, sessions, worker_id="stopping")
+    worker = Worker(fast_settings, sessions, KINDS, worker_id="stopping")
     assert worker.claim(job_id) == job_id
     outcome: list[JobStatus] = []
     runner = threading.Thread(target=lambda: outcome.append(worker.execute(job_id)))
@@ -710,7 +722,7 @@ def test_a_cancelled_job_says_so_last_in_its_log(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     job_id = add_job(sessions, "sleep", seconds=30, step_s=0.02)
-    worker = Worker(fast_settings, sessions)
+    worker = Worker(fast_settings, sessions, KINDS)
     assert worker.claim(job_id) == job_id
     runner = threading.Thread(target=worker.execute, args=(job_id,))
     runner.start()
@@ -729,7 +741,7 @@ def test_a_job_that_ends_before_its_first_beat_logs_exactly_its_lines_and_is_sta
 ) -> None:
     slow_beats = settings.model_copy(update={"worker_heartbeat_s": 60.0})
     job_id = add_job(sessions, "noop")
-    worker = Worker(slow_beats, sessions, worker_id="quick")
+    worker = Worker(slow_beats, sessions, KINDS, worker_id="quick")
     assert worker.claim(job_id) == job_id
     assert worker.execute(job_id) == JobStatus.SUCCEEDED
     done = job(sessions, job_id)
@@ -757,7 +769,7 @@ def test_a_worker_writes_only_to_its_own_running_job(
     sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
     first, second = add_job(sessions, "noop"), add_job(sessions, "noop")
-    worker = Worker(fast_settings, sessions, worker_id="owner")
+    worker = Worker(fast_settings, sessions, KINDS, worker_id="owner")
     assert (worker.claim(first), worker.claim(second)) == (first, second)
     worker._finish(first, JobStatus.SUCCEEDED, "", finished_at=utcnow())
     assert job(sessions, first).status == JobStatus.SUCCEEDED
@@ -781,7 +793,7 @@ def test_a_claim_takes_the_oldest_by_creation_and_clears_an_earlier_error(
             .values(created_at=utcnow() - timedelta(hours=1), error="the last attempt's error")
         )
         session.commit()
-    worker = Worker(fast_settings, sessions)
+    worker = Worker(fast_settings, sessions, KINDS)
     assert worker.claim() == older  # the lower id was created later
     claimed = job(sessions, older)
     assert (claimed.status, claimed.error, claimed.attempts) == (JobStatus.RUNNING, None, 1)
@@ -797,11 +809,11 @@ def keep_context(context: JobContext, params: NoopParams) -> dict[str, Any]:
 
 
 def test_a_line_logged_after_its_job_ended_goes_nowhere(
-    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+    sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
-    monkeypatch.setitem(KINDS, "keep_context", JobKind("keep_context", NoopParams, keep_context))
-    job_id = add_job(sessions, "keep_context")
-    worker = Worker(fast_settings, sessions)
+    kinds = with_kind(JobKind("keep_context", NoopParams, keep_context))
+    job_id = add_job(sessions, "keep_context", kinds)
+    worker = Worker(fast_settings, sessions, kinds)
     assert worker.claim(job_id) == job_id
     assert worker.execute(job_id) == JobStatus.SUCCEEDED
     KEPT_CONTEXTS.pop().log("a thread of the job, still running after it ended")
@@ -809,10 +821,10 @@ def test_a_line_logged_after_its_job_ended_goes_nowhere(
 
 
 def test_a_failed_jobs_log_ends_with_its_traceback_and_one_newline(
-    sessions: sessionmaker[Session], fast_settings: Settings, monkeypatch: pytest.MonkeyPatch
+    sessions: sessionmaker[Session], fast_settings: Settings
 ) -> None:
-    monkeypatch.setitem(KINDS, "explode", JobKind("explode", ExplodeParams, explode))
-    job_id = add_job(sessions, "explode", message="the reactor melted")
-    assert Worker(fast_settings, sessions).run_once() == JobStatus.FAILED
+    kinds = with_kind(JobKind("explode", ExplodeParams, explode))
+    job_id = add_job(sessions, "explode", kinds, message="the reactor melted")
+    assert Worker(fast_settings, sessions, kinds).run_once() == JobStatus.FAILED
     log_text = job(sessions, job_id).log
     assert log_text.endswith("ValueError: the reactor melted\n"), log_text[-200:]

@@ -1,16 +1,18 @@
-"""What a job is: a kind, its parameters, the context it runs in; and the built-in kinds.
+"""What a job is: a kind, its parameters, the context it runs in, the registry of kinds; and the
+built-in kinds.
 
 A job kind is a `JobKind`: a name, a pydantic model of its parameters (checked when the job is
 enqueued, so a bad request fails at once with a message naming the field, and again when it
-runs) and a `run(context, params)` function returning the job's result (a JSON-able dict). The
-kinds a worker can run are listed in `app.jobs.queue.KINDS`; a kind defined in a module of its
-own (training, clip rendering) is imported there explicitly.
+runs) and a `run(context, params)` function returning the job's result (a JSON-able dict). A
+`Registry` holds kinds by name; the engine imports no kind: the one list of them is built above
+it (`app.tasks.KINDS`) and handed to the worker and to `submit_job`.
 
-`run` receives a `JobContext`: the job's id, frozen demo episode ids, settings and a session
-factory, plus `report_progress(...)` (stored on the job for the admin pages) and
-`should_stop()`: true once the job was cancelled or the worker is shutting down. A long job
-checks it between units of work and raises `JobStopped`; the worker then marks the job
-cancelled, or puts it back in the queue when the worker itself is stopping.
+`run` receives a `JobContext`: the job's id, frozen demo episode ids, settings, a session
+factory and the registry its worker runs (a kind that fans out submits its children there),
+plus `report_progress(...)` (stored on the job for the admin pages) and `should_stop()`: true
+once the job was cancelled or the worker is shutting down. A long job checks it between units
+of work and raises `JobStopped`; the worker then marks the job cancelled, or puts it back in the
+queue when the worker itself is stopping.
 
 It also has `log(message)` (a timestamped line in `jobs.log`), `artifacts_dir` (the artifact
 store, `HUMANLIKE_ARTIFACTS_DIR`), `checkpoint_path` (`artifacts/checkpoints/job-{id}.ckpt`, the
@@ -30,7 +32,7 @@ steps, reporting progress and honouring `should_stop()`), used to exercise the q
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -105,6 +107,8 @@ class JobContext:
     demo_episode_ids: list[Any]
     settings: Settings
     session_factory: sessionmaker[Session]
+    kinds: Registry
+    """The kinds the job's worker runs (`app.jobs.children` submits and runs children of them)."""
     report_progress: Callable[[dict[str, Any]], None]
     should_stop: Callable[[], bool]
     write_log: Callable[[str], None] | None = None
@@ -157,6 +161,33 @@ class JobKind:
             text = "; ".join(f"{name}: {message}" for name, message in problems)
             message = f"bad parameters for a {self.name} job: {text}"
             raise JobParamsError(message, problems) from None
+
+
+class Registry(Mapping[str, JobKind]):
+    """Job kinds by name, built once from an explicit list (procrastinate's `App.tasks`)."""
+
+    def __init__(self, kinds: Iterable[JobKind]) -> None:
+        self._kinds: dict[str, JobKind] = {}
+        for kind in kinds:
+            if kind.name in self._kinds:
+                raise ValueError(f"job kind {kind.name!r} is listed twice")
+            self._kinds[kind.name] = kind
+
+    def __getitem__(self, name: str) -> JobKind:
+        return self._kinds[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._kinds)
+
+    def __len__(self) -> int:
+        return len(self._kinds)
+
+    def get_kind(self, name: str) -> JobKind:
+        """The kind `name`, or a `JobParamsError` naming `kind` that lists the known ones."""
+        if name not in self._kinds:
+            message = f"unknown job kind {name!r}; known: {', '.join(sorted(self._kinds))}"
+            raise JobParamsError(message, [("kind", message)])
+        return self._kinds[name]
 
 
 class NoopParams(JobParams):

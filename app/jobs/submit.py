@@ -1,16 +1,17 @@
 """The calls the three faces of the job system share (the JSON API, the command line, the admin
 console): submit a job, run one in this process, cancel one, describe one.
 
-- `submit_job(session, kind, params, created_by_id=None, parent_id=None)` checks `params`
-  against the kind's pydantic model (a `JobParamsError` naming the field when they do not fit),
-  resolves the demo selection (`demos.*`) into the episode ids it matches *now* and freezes them
+- `submit_job(session, kinds, kind, params, created_by_id=None, parent_id=None)` finds `kind` in
+  the registry `kinds` (`app.tasks.KINDS`), checks `params` against its pydantic model (a
+  `JobParamsError` naming the field when they do not fit), resolves the demo selection
+  (`demos.*`, `app.demos.resolve_demos`) into the episode ids it matches *now* and freezes them
   into `jobs.demo_episode_ids` (a selection matching nothing is a `JobParamsError` naming
   `demos`), runs the kind's own checks (a policy id that exists, of the right game), and queues
   the job. The caller commits. `params` may be nested (`{"demos": {"source": "human"}}`) or
   use dotted keys (`{"demos.source": "human"}`), as the command line and HTML forms send them.
-- `run_job_in_process(settings, job_id, on_progress=None)` claims that queued job and runs it
-  here exactly as a worker would (`app.jobs.worker.Worker.execute`: heartbeat, progress, log,
-  outcome), returning the finished `Job` row.
+- `run_job_in_process(settings, kinds, job_id, on_progress=None)` claims that queued job and
+  runs it here exactly as a worker would (`app.jobs.worker.Worker.execute`: heartbeat, progress,
+  log, outcome), returning the finished `Job` row.
 - `cancel_job(session, job)`: a queued job is cancelled at once, a running one is asked to stop
   (its worker notices at the next heartbeat).
 - `job_dict(job)`: the JSON a job is described by (`GET /api/jobs/{id}`, `jobs show --json`).
@@ -29,8 +30,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import open_database
 from app.demos import resolve_demos
-from app.jobs.kinds import JobParamsError
-from app.jobs.queue import enqueue, get_kind
+from app.jobs.kinds import JobParamsError, Registry
+from app.jobs.queue import enqueue
 from app.jobs.worker import Worker, default_worker_id
 from app.models import Job, JobStatus, utcnow
 from app.settings import Settings
@@ -75,6 +76,7 @@ def nest_params(params: Mapping[str, Any] | Iterable[tuple[str, Any]]) -> dict[s
 
 def submit_job(
     session: Session,
+    kinds: Registry,
     kind: str,
     params: Mapping[str, Any],
     created_by_id: int | None = None,
@@ -85,14 +87,14 @@ def submit_job(
 
     Raises `JobParamsError` (its `problems` name the fields) for an unknown kind, parameters
     that do not fit, a selection matching no episode, or a reference the kind's check refuses."""
-    job_kind = get_kind(kind)
+    job_kind = kinds.get_kind(kind)
     parsed = job_kind.parse_params(nest_params(params))
     if job_kind.check is not None:
         job_kind.check(session, parsed)
     demo_ids = resolve_demos(session, parsed)
     return enqueue(
         session,
-        kind,
+        job_kind,
         parsed.model_dump(mode="json"),
         demo_episode_ids=demo_ids,
         created_by_id=created_by_id,
@@ -107,6 +109,7 @@ class JobNotQueued(RuntimeError):
 
 def run_job_in_process(
     settings: Settings,
+    kinds: Registry,
     job_id: int,
     on_progress: Callable[[dict[str, Any]], None] | None = None,
     *,
@@ -119,9 +122,9 @@ def run_job_in_process(
     if session_factory is None:
         with open_database(settings.database_url) as sessions:
             return run_job_in_process(
-                settings, job_id, on_progress, session_factory=sessions, stop=stop
+                settings, kinds, job_id, on_progress, session_factory=sessions, stop=stop
             )
-    worker = Worker(settings, session_factory, worker_id=f"{default_worker_id()}:in-process")
+    worker = Worker(settings, session_factory, kinds, worker_id=f"{default_worker_id()}:in-process")
     if stop is not None:
         worker.stopping = stop
     if worker.claim(job_id) is None:

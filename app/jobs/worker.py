@@ -11,8 +11,9 @@
    status='queued' RETURNING id`. On PostgreSQL `SKIP LOCKED` lets concurrent workers pass each
    other's candidate rows; SQLite ignores `FOR UPDATE` but runs one writer at a time, and the
    repeated `status='queued'` condition makes a lost race claim nothing.
-3. Run the job's kind (`app.jobs.queue.KINDS`) while a heartbeat thread stamps `heartbeat_at` every
-   `HUMANLIKE_WORKER_HEARTBEAT_S`, stores reported progress, and watches `cancel_requested`.
+3. Run the job's kind (from the `Registry` the worker was given, `app.tasks.KINDS`) while a
+   heartbeat thread stamps `heartbeat_at` every `HUMANLIKE_WORKER_HEARTBEAT_S`, stores reported
+   progress, and watches `cancel_requested`.
 4. Record the outcome: `succeeded` with the result, `failed` with the error (the traceback, also
    appended to the job's log), or `cancelled`. The lines a job logs (`JobContext.log`) are
    appended to `jobs.log` at each heartbeat and at the end.
@@ -47,8 +48,7 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import updated_rows
-from app.jobs.kinds import LOG_LIMIT, JobContext, JobParamsError, JobStopped
-from app.jobs.queue import get_kind
+from app.jobs.kinds import LOG_LIMIT, JobContext, JobParamsError, JobStopped, Registry
 from app.models import Job, JobStatus, utcnow
 from app.settings import Settings
 
@@ -131,10 +131,12 @@ class Worker:
         self,
         settings: Settings,
         session_factory: sessionmaker[Session],
+        kinds: Registry,
         worker_id: str | None = None,
     ) -> None:
         self.settings = settings
         self.session_factory = session_factory
+        self.kinds = kinds
         self.worker_id = worker_id or default_worker_id()
         self.stopping = threading.Event()
         self._torch_configured = False
@@ -244,6 +246,7 @@ class Worker:
             demo_episode_ids=demo_ids,
             settings=self.settings,
             session_factory=self.session_factory,
+            kinds=self.kinds,
             report_progress=report_progress,
             should_stop=lambda: (
                 self.stopping.is_set() or heartbeat.cancelled.is_set() or heartbeat.lost.is_set()
@@ -254,7 +257,7 @@ class Worker:
         heartbeat.start()
         status, values, tail = JobStatus.FAILED, dict[str, Any](), ""
         try:
-            kind = get_kind(kind_name)
+            kind = self.kinds.get_kind(kind_name)
             if kind.uses_torch:
                 self.configure_torch()
             result = kind.run(context, kind.parse_params(params))

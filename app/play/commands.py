@@ -28,7 +28,12 @@ from pathlib import Path
 
 from app.cli_support import CommandError
 from app.db import open_database
+from app.demos import DemoError, export_minari, export_npz, load_demos, select_episodes
+from app.jobs.kinds import JobParamsError
+from app.jobs.submit import run_job_in_process, submit_job
+from app.models import JobStatus
 from app.settings import get_settings
+from app.tasks import KINDS
 from games import GAMES
 
 
@@ -82,21 +87,17 @@ def _date(value: str) -> datetime:
 
 def command_bot_record(args: argparse.Namespace) -> int:
     """A shortcut for `humanlike jobs run record_demos ...` (one code path for recordings)."""
-    from app.jobs.kinds import JobParamsError
-    from app.jobs.submit import run_job_in_process, submit_job
-    from app.models import JobStatus
-
     settings = get_settings()
     player = {"bot": args.bot} if args.bot is not None else {"policy": args.policy_id}
     params = {"game": args.game, "episodes": args.episodes, "seed": args.seed, **player}
     with open_database(settings.database_url) as factory:
         with factory() as session:
             try:
-                job_id = submit_job(session, "record_demos", params).id
+                job_id = submit_job(session, KINDS, "record_demos", params).id
             except JobParamsError as error:
                 raise CommandError(str(error)) from None
             session.commit()
-        job = run_job_in_process(settings, job_id, session_factory=factory)
+        job = run_job_in_process(settings, KINDS, job_id, session_factory=factory)
     if job.status != JobStatus.SUCCEEDED or job.result is None:
         raise CommandError(f"recording job {job_id} {job.status.value}: {job.error}")
     result = job.result
@@ -117,8 +118,6 @@ def command_bot_record(args: argparse.Namespace) -> int:
 
 
 def command_export_demos(args: argparse.Namespace) -> int:
-    from app.demos import DemoError, export_minari, export_npz, load_demos, select_episodes
-
     settings = get_settings()
     try:
         with open_database(settings.database_url) as sessions, sessions() as session:

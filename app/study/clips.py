@@ -44,6 +44,8 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from agents import demonstrations
+from app.demos import load_demo
+from app.models import Episode
 from games import GAMES, GameSpec
 
 CLIPS_DIR = "clips"
@@ -140,9 +142,6 @@ def _spec(game: str) -> GameSpec:
 
 def load_episode(session: Session, episode_id: str) -> demonstrations.Episode:
     """A recorded episode (`app.demos.load_demo`), or `ClipError` saying why it cannot be."""
-    from app.demos import load_demo
-    from app.models import Episode
-
     row = session.get(Episode, episode_id)
     if row is None:
         raise ClipError(f"no recorded episode {episode_id!r}")

@@ -23,7 +23,23 @@ from typing import Any
 
 from app.cli_support import CommandError
 from app.db import open_database
+from app.jobs.kinds import JobParamsError
+from app.jobs.submit import run_job_in_process
+from app.models import Job, JobStatus, StudyStatus
 from app.settings import get_settings
+from app.study.exports import export_csv
+from app.study.studies import (
+    StudyCreate,
+    StudyError,
+    advance_open,
+    audit,
+    close_study,
+    create_study,
+    get_study,
+    list_studies,
+    study_dict,
+)
+from app.tasks import KINDS
 
 EXIT_PENDING = 3
 STUDY_EXPORTS = ("labels", "summary", "participants", "behaviour")
@@ -77,9 +93,6 @@ def _refused(error: Any) -> CommandError:
 def command_create(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
-    from app.jobs.kinds import JobParamsError
-    from app.study.studies import StudyCreate, StudyError, audit, create_study
-
     try:
         spec = StudyCreate.model_validate(json.loads(args.file.read_text()))
     except (OSError, ValueError) as error:
@@ -108,18 +121,13 @@ def command_create(args: argparse.Namespace) -> int:
 
 
 def command_open(args: argparse.Namespace) -> int:
-    from app.jobs.kinds import JobParamsError
-    from app.jobs.submit import run_job_in_process
-    from app.models import Job, JobStatus
-    from app.study.studies import StudyError, advance_open, get_study
-
     settings = get_settings()
     with open_database(settings.database_url) as sessions:
         while True:
             with sessions() as session:
                 try:
                     study = get_study(session, args.slug)
-                    step = advance_open(session, study, None)
+                    step = advance_open(session, study, None, KINDS)
                 except StudyError as error:
                     raise _refused(error) from None
                 except JobParamsError as error:
@@ -148,14 +156,12 @@ def command_open(args: argparse.Namespace) -> int:
                 continue
             for job_id in pending:
                 print(f"humanlike: running job {job_id}", file=sys.stderr, flush=True)
-                job: Job = run_job_in_process(settings, job_id, session_factory=sessions)
+                job: Job = run_job_in_process(settings, KINDS, job_id, session_factory=sessions)
                 if job.status != JobStatus.SUCCEEDED:
                     raise CommandError(f"open_failed: job {job_id} {job.status.value}: {job.error}")
 
 
 def command_close(args: argparse.Namespace) -> int:
-    from app.study.studies import StudyError, close_study, get_study
-
     settings = get_settings()
     with open_database(settings.database_url) as sessions, sessions() as session:
         try:
@@ -169,8 +175,6 @@ def command_close(args: argparse.Namespace) -> int:
 
 
 def command_list(args: argparse.Namespace) -> int:
-    from app.study.studies import list_studies
-
     settings = get_settings()
     with open_database(settings.database_url) as sessions, sessions() as session:
         rows = [
@@ -186,9 +190,6 @@ def command_list(args: argparse.Namespace) -> int:
 
 
 def command_show(args: argparse.Namespace) -> int:
-    from app.models import StudyStatus
-    from app.study.studies import StudyError, audit, get_study, study_dict
-
     settings = get_settings()
     with open_database(settings.database_url) as sessions, sessions() as session:
         try:
@@ -204,9 +205,6 @@ def command_show(args: argparse.Namespace) -> int:
 
 
 def command_export(args: argparse.Namespace) -> int:
-    from app.study.exports import export_csv
-    from app.study.studies import StudyError, get_study
-
     settings = get_settings()
     with open_database(settings.database_url) as sessions, sessions() as session:
         try:

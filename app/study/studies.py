@@ -5,12 +5,13 @@
   "attention"}`; `attention` ("human" or "machine") makes the source's items attention checks
   with that known answer.
 - `create_study(session, spec, user_id)`: the draft study (refusals are `StudyError`s).
-- `advance_open(session, study, user_id)`: one step of opening a study. A bot or policy source
-  with no recorded episodes gets a `record_demos` job; a human source's demo selection is frozen;
-  once every source has episodes the clips are rendered by a `render_clips` job; once every source
-  has its clips the study is open. Each call moves on as far as the finished jobs allow and says
-  where it stands (`open_progress`); the page polls it, the command line runs the jobs in
-  process between calls.
+- `advance_open(session, study, user_id, kinds)`: one step of opening a study, submitting its
+  jobs to the registry `kinds` (`app.tasks.KINDS`, handed down by the caller: the study sits
+  below the job kinds). A bot or policy source with no recorded episodes gets a `record_demos`
+  job; a human source's demo selection is frozen; once every source has episodes the clips are
+  rendered by a `render_clips` job; once every source has its clips the study is open. Each call
+  moves on as far as the finished jobs allow and says where it stands (`open_progress`); the
+  page polls it, the command line runs the jobs in process between calls.
 - `close_study`, `list_studies`, `study_dict(session, study)`: counts only while open; the
   sources and what each got after close (an unblinding, audit-logged by the caller).
 - Ownership: `get_study` and `list_studies` given a user find only the studies that user may
@@ -29,8 +30,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from sqlalchemy import ColumnElement, func, select, true
 from sqlalchemy.orm import Session
 
-from app.demos import DemoSelection
-from app.jobs.kinds import JobParamsError
+from app.demos import DemoError, DemoSelection, select_episodes
+from app.jobs.kinds import JobParamsError, Registry
+from app.jobs.submit import submit_job
 from app.models import (
     Assignment,
     AuditLog,
@@ -315,8 +317,6 @@ def _failed(job: Job) -> bool:
 
 
 def _freeze_human_episodes(session: Session, study: Study, source: StudySource) -> None:
-    from app.demos import DemoError, select_episodes
-
     selection = DemoSelection.model_validate(source.selection or {"source": ["human"]})
     try:
         episodes = select_episodes(
@@ -343,13 +343,13 @@ def _freeze_human_episodes(session: Session, study: Study, source: StudySource) 
     source.episode_ids = [episode.id for episode in episodes]
 
 
-def advance_open(session: Session, study: Study, user_id: int | None) -> dict[str, Any]:
+def advance_open(
+    session: Session, study: Study, user_id: int | None, kinds: Registry
+) -> dict[str, Any]:
     """Move the opening of `study` on as far as it can go now (the caller commits).
 
     Returns `{"status": ..., "progress": open_progress(...)}`. Refuses with `StudyError` 409
     `study_closed` for a closed study and `open_failed` when a job it needs failed."""
-    from app.jobs.submit import submit_job
-
     if study.status == StudyStatus.OPEN:
         return {"status": "open", "progress": open_progress(session, study)}
     if study.status == StudyStatus.CLOSED:
@@ -397,7 +397,7 @@ def advance_open(session: Session, study: Study, user_id: int | None) -> dict[st
                 params["bot"] = source.bot_name
             else:
                 params["policy"] = source.policy_id
-            job = submit_job(session, RECORD_KIND, params, created_by_id=user_id)
+            job = submit_job(session, kinds, RECORD_KIND, params, created_by_id=user_id)
             _set_job(study, "record", str(source.id), job.id)
             waiting = True
             continue
@@ -415,7 +415,7 @@ def advance_open(session: Session, study: Study, user_id: int | None) -> dict[st
     if waiting:
         session.flush()
         return {"status": "recording", "progress": open_progress(session, study)}
-    job = submit_job(session, RENDER_KIND, {"study": study.id}, created_by_id=user_id)
+    job = submit_job(session, kinds, RENDER_KIND, {"study": study.id}, created_by_id=user_id)
     _set_job(study, "render", None, job.id)
     session.flush()
     return {"status": "rendering", "progress": open_progress(session, study)}

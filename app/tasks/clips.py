@@ -33,6 +33,7 @@ from sqlalchemy.orm import Session
 from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, JobStopped
 from app.models import Clip, Episode, Study, StudySource
 from app.tasks.common import refuse
+from games import GAMES
 
 
 class RenderClipsParams(JobParams):
@@ -93,7 +94,6 @@ def _format(game: str, params: RenderClipsParams, clip_seconds: float | None) ->
 
 def check_render(session: Session, params: RenderClipsParams) -> None:
     from app.study.clips import ClipError
-    from games import GAMES
 
     if params.study is not None:
         study = find_study(session, params.study)
@@ -205,8 +205,6 @@ def _source_plan(session: Session, source: StudySource, window: int, seed: int) 
 
 
 def run_render_clips(context: JobContext, params: RenderClipsParams) -> dict[str, Any]:
-    from games import GAMES
-
     started = time.perf_counter()
     made: list[int] = []
     with context.session_factory() as session:

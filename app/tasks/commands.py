@@ -34,7 +34,20 @@ from typing import Any
 
 from app.cli_support import CommandError
 from app.db import open_database
+from app.jobs.kinds import JobParamsError
+from app.jobs.submit import (
+    FINISHED,
+    cancel_job,
+    job_dict,
+    nest_params,
+    parse_param,
+    run_job_in_process,
+    submit_job,
+)
+from app.models import Job, JobStatus, Policy
+from app.policies import PolicyStoreError, export_policy, get_policy_row, import_policy, policy_dict
 from app.settings import get_settings
+from app.tasks import KINDS
 
 EXIT_FAILED = 1
 EXIT_BAD_PARAMS = 2
@@ -123,11 +136,9 @@ def _bad_params(error: Exception) -> int:
 
 def _submit(args: argparse.Namespace) -> int:
     """Submit the job the arguments describe; its id (raises JobParamsError)."""
-    from app.jobs.submit import nest_params, parse_param, submit_job
-
     params = nest_params([parse_param(text) for text in args.param])
     with open_database(get_settings().database_url) as sessions, sessions() as session:
-        job = submit_job(session, args.kind, params)
+        job = submit_job(session, KINDS, args.kind, params)
         session.commit()
         return job.id
 
@@ -175,8 +186,6 @@ class ProgressBar:
 
 def _outcome(job: Any) -> int:
     """Print a finished job's result (or its failure) as the last stdout line; the exit status."""
-    from app.models import JobStatus
-
     if job.status == JobStatus.SUCCEEDED:
         print(f"job {job.id} succeeded", file=sys.stderr)
         _print_json(job.result)
@@ -191,9 +200,6 @@ def _outcome(job: Any) -> int:
 
 
 def command_jobs_run(args: argparse.Namespace) -> int:
-    from app.jobs.kinds import JobParamsError
-    from app.jobs.submit import run_job_in_process
-
     settings = get_settings()
     settings.ensure_dirs()
     try:
@@ -209,15 +215,13 @@ def command_jobs_run(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGINT, interrupt)
     try:
         with ProgressBar(not args.no_progress) as bar:
-            job = run_job_in_process(settings, job_id, bar.update, stop=stop)
+            job = run_job_in_process(settings, KINDS, job_id, bar.update, stop=stop)
     finally:
         signal.signal(signal.SIGINT, previous)
     return _outcome(job)
 
 
 def command_jobs_submit(args: argparse.Namespace) -> int:
-    from app.jobs.kinds import JobParamsError
-
     try:
         job_id = _submit(args)
     except JobParamsError as error:
@@ -227,8 +231,6 @@ def command_jobs_submit(args: argparse.Namespace) -> int:
 
 
 def _get_job(session: Any, job_id: int) -> Any:
-    from app.models import Job
-
     job = session.get(Job, job_id)
     if job is None:
         raise CommandError(f"no job with id {job_id}")
@@ -237,9 +239,6 @@ def _get_job(session: Any, job_id: int) -> Any:
 
 def command_jobs_list(args: argparse.Namespace) -> int:
     from sqlalchemy import select
-
-    from app.jobs.submit import job_dict
-    from app.models import Job
 
     query = select(Job).order_by(Job.id.desc()).limit(args.limit)
     if args.status:
@@ -259,8 +258,6 @@ def command_jobs_list(args: argparse.Namespace) -> int:
 
 
 def command_jobs_show(args: argparse.Namespace) -> int:
-    from app.jobs.submit import job_dict
-
     with open_database(get_settings().database_url) as sessions, sessions() as session:
         described = job_dict(_get_job(session, args.id))
     if args.json:
@@ -281,9 +278,6 @@ def command_jobs_show(args: argparse.Namespace) -> int:
 
 
 def command_jobs_wait(args: argparse.Namespace) -> int:
-    from app.jobs.submit import FINISHED
-    from app.models import Job
-
     deadline = None if args.timeout is None else time.monotonic() + args.timeout
     with open_database(get_settings().database_url) as sessions:
         with ProgressBar(not args.no_progress) as bar:
@@ -303,8 +297,6 @@ def command_jobs_wait(args: argparse.Namespace) -> int:
 
 
 def command_jobs_cancel(args: argparse.Namespace) -> int:
-    from app.jobs.submit import cancel_job
-
     with open_database(get_settings().database_url) as sessions, sessions() as session:
         job = cancel_job(session, _get_job(session, args.id))
         session.commit()
@@ -315,8 +307,6 @@ def command_jobs_cancel(args: argparse.Namespace) -> int:
 
 
 def command_jobs_kinds(args: argparse.Namespace) -> int:
-    from app.jobs.queue import KINDS
-
     if args.json:
         _print_json(
             {name: kind.params_model.model_json_schema() for name, kind in sorted(KINDS.items())}
@@ -330,9 +320,6 @@ def command_jobs_kinds(args: argparse.Namespace) -> int:
 
 def command_policies_list(args: argparse.Namespace) -> int:
     from sqlalchemy import select
-
-    from app.models import Policy
-    from app.policies import policy_dict
 
     settings = get_settings()
     query = select(Policy).order_by(Policy.id)
@@ -352,8 +339,6 @@ def command_policies_list(args: argparse.Namespace) -> int:
 
 
 def command_policies_show(args: argparse.Namespace) -> int:
-    from app.policies import PolicyStoreError, get_policy_row, policy_dict
-
     settings = get_settings()
     with open_database(settings.database_url) as sessions, sessions() as session:
         try:
@@ -370,8 +355,6 @@ def command_policies_show(args: argparse.Namespace) -> int:
 
 
 def command_policies_import(args: argparse.Namespace) -> int:
-    from app.policies import PolicyStoreError, import_policy
-
     settings = get_settings()
     settings.ensure_dirs()
     with open_database(settings.database_url) as sessions, sessions() as session:
@@ -385,8 +368,6 @@ def command_policies_import(args: argparse.Namespace) -> int:
 
 
 def command_policies_export(args: argparse.Namespace) -> int:
-    from app.policies import PolicyStoreError, export_policy
-
     settings = get_settings()
     with open_database(settings.database_url) as sessions, sessions() as session:
         try:

@@ -13,8 +13,11 @@ from typing import TYPE_CHECKING, Annotated, Any
 from pydantic import AfterValidator
 from sqlalchemy.orm import Session
 
+from app.demos import load_demonstrations
 from app.jobs.kinds import JobContext, JobParamsError, JobStopped
+from app.models import Episode
 from app.models import Policy as PolicyRow
+from app.policies import load_stored_policy, register_policy
 from games import GAMES
 
 if TYPE_CHECKING:
@@ -55,17 +58,12 @@ def check_policy(session: Session, policy_id: int | None, game: str, field: str)
 
 
 def load_policy_of(context: JobContext, policy_id: int) -> Policy:
-    from app.policies import load_stored_policy
-
     with context.session_factory() as session:
         return load_stored_policy(session, context.settings, policy_id)
 
 
 def job_demonstrations(context: JobContext, game: str) -> Demonstrations:
     """The job's frozen demo episodes (whatever their status now), in their frozen order."""
-    from app.demos import load_demonstrations
-    from app.models import Episode
-
     ids = [str(episode_id) for episode_id in context.demo_episode_ids]
     with context.session_factory() as session:
         rows = {row.id: row for row in session.query(Episode).filter(Episode.id.in_(ids))}
@@ -130,8 +128,6 @@ def finish_training(
     """A training's end: raise `JobStopped` if it was stopped (its checkpoint kept for the
     next attempt), else register the policy, drop the checkpoint, and answer the result
     `{"policy": id, "name": ..., <summary metrics>}`."""
-    from app.policies import register_policy
-
     if result.stopped:
         context.log("stopped; the checkpoint is kept for the next attempt")
         raise JobStopped

@@ -23,7 +23,9 @@ from sqlalchemy.orm import Session
 
 from app.demos import DemoSelection
 from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams
+from app.policies import get_policy_row, record_evaluation
 from app.tasks.common import GameName, check_bot, check_policy, job_demonstrations, load_policy_of
+from games import GAMES
 
 EPISODES = {"apple": 400, "gopher": 30, "racer": 20}
 SEEDS = {"apple": 20_000, "gopher": 20_000, "racer": 10_000}
@@ -70,8 +72,6 @@ def env_kwargs(game: str) -> dict[str, Any]:
 def run_evaluate(context: JobContext, params: EvaluateParams) -> dict[str, Any]:
     from agents.demonstrations import record_bot
     from agents.evaluate import evaluate_policy, summarize_demonstrations
-    from app.policies import get_policy_row, record_evaluation
-    from games import GAMES
 
     game = params.game
     episodes = params.episodes or EPISODES[game]

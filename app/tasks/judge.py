@@ -32,7 +32,7 @@ from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
 from agents.csv_cells import safe_cell
-from app.demos import DemoSelection, resolve_demos
+from app.demos import DemoSelection, load_demonstrations, resolve_demos
 from app.jobs.kinds import (
     FieldError,
     JobContext,
@@ -41,7 +41,9 @@ from app.jobs.kinds import (
     JobParamsError,
     JobStopped,
 )
+from app.models import Episode, StudyStatus
 from app.study.judging import BEHAVIOUR_COLUMNS, behaviour_cells, study_sources
+from app.study.studies import StudyError, get_study
 from app.tasks.common import (
     GameName,
     check_bot,
@@ -51,6 +53,8 @@ from app.tasks.common import (
     refuse,
 )
 from app.tasks.evaluation import env_kwargs
+from games import GAMES
+from games.gopher import AGENT_FRAME_SKIP
 
 if TYPE_CHECKING:
     from agents.demonstrations import Demonstrations
@@ -148,8 +152,6 @@ def check_judge(session: Session, params: JudgeParams) -> None:
         ]
         if given:
             raise refuse("study", f"a study's judge takes its sources from it, not {given}")
-        from app.models import StudyStatus
-        from app.study.studies import StudyError, get_study
 
         try:
             study = get_study(session, params.study)
@@ -194,8 +196,6 @@ def check_judge(session: Session, params: JudgeParams) -> None:
 def load_episodes(context: JobContext, game: str, ids: list[str]) -> Demonstrations:
     """The recorded episodes `ids`, in this order, each with the rate it was recorded at."""
     from agents.demonstrations import Demonstrations
-    from app.demos import load_demonstrations
-    from app.models import Episode
 
     with context.session_factory() as session:
         rows = {row.id: row for row in session.query(Episode).filter(Episode.id.in_(ids))}
@@ -323,8 +323,6 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
     from agents.behaviour import behaviour, behaviour_distances, statistics_of
     from agents.demonstrations import Demonstrations, record_bot, record_policy
     from agents.judge import WINDOW_S, at_agent_rate, judge_sources
-    from games import GAMES
-    from games.gopher import AGENT_FRAME_SKIP
 
     game = params.game
     human = load_episodes(context, game, [str(i) for i in context.demo_episode_ids])

@@ -25,7 +25,7 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
-from app.demos import DemoSelection
+from app.demos import DemoSelection, export_minari, export_npz
 from app.jobs.kinds import (
     FieldError,
     JobContext,
@@ -34,7 +34,11 @@ from app.jobs.kinds import (
     JobStopped,
 )
 from app.models import Episode, EpisodeSource, EpisodeStatus
+from app.play.actors import BotActor, PolicyActor
 from app.play.episode import EpisodeEnd, EpisodeSink, EpisodeStart, StepRecord
+from app.play.recorder import Recorder
+from app.play.session import FastClock, PlaySession
+from app.policies import get_policy_row, load_stored_policy
 from app.tasks.common import GameName, check_bot, check_policy, job_demonstrations
 from games import GAMES
 
@@ -68,13 +72,10 @@ def actor_factory(
     context: JobContext, params: RecordDemosParams
 ) -> tuple[Callable[[int], Any], str]:
     """How to make each episode's actor, and the player's name."""
-    from app.play.actors import BotActor, PolicyActor
-
     spec = GAMES[params.game]
     if params.bot is not None:
         bot = params.bot
         return (lambda seed: BotActor(spec, bot, seed=seed)), bot
-    from app.policies import get_policy_row, load_stored_policy
 
     assert params.policy is not None
     with context.session_factory() as session:
@@ -137,9 +138,6 @@ def recorded_by_job(context: JobContext, params: RecordDemosParams) -> dict[int,
 
 
 def run_record_demos(context: JobContext, params: RecordDemosParams) -> dict[str, Any]:
-    from app.play.recorder import Recorder
-    from app.play.session import FastClock, PlaySession
-
     recorded = recorded_by_job(context, params)
     if recorded:
         context.log(f"resuming: {len(recorded)} episodes were recorded by an earlier attempt")
@@ -194,8 +192,6 @@ class ExportDemosParams(JobParams):
 
 
 def run_export_demos(context: JobContext, params: ExportDemosParams) -> dict[str, Any]:
-    from app.demos import export_minari, export_npz
-
     demos = job_demonstrations(context, params.game)
     out_dir = context.artifacts_dir / "exports" / f"job-{context.job_id}"
     result: dict[str, Any] = {

@@ -12,7 +12,9 @@ from typing import Any
 
 from pydantic import Field, model_validator
 
+from agents.pipelines.racer_recipe import RacerRecipe, smoke_recipe
 from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, JobStopped
+from app.policies import register_policy
 from app.tasks.common import device_of, jsonable
 from app.tasks.sweep import SweepGame, alpha_phase, summary_dict
 from app.tasks.training import Device
@@ -133,8 +135,6 @@ def discrete_recipe(params: ReproduceParams, device: str) -> Any:
 def racer_recipe(params: ReproduceParams, device: str) -> Any:
     import dataclasses
 
-    from agents.pipelines.racer_recipe import RacerRecipe, smoke_recipe
-
     recipe = smoke_recipe() if params.smoke else RacerRecipe()
     changes: dict[str, Any] = {"device": device, "ddpg_compile": params.compile_updates}
     for name, field in (
@@ -212,8 +212,6 @@ def register(
     teacher_id: int | None = None,
     metrics: dict[str, Any] | None = None,
 ) -> int:
-    from app.policies import register_policy
-
     with context.session_factory() as session:
         row = register_policy(
             session,

@@ -13,15 +13,15 @@ too, and the sweep's CSV and plot (`agents.pipelines.sweep`) go to `artifacts/sw
 
 from __future__ import annotations
 
-import threading
-import time
+import functools
 from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import Field, model_validator
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from agents.csv_cells import safe_cell
 from app.demos import DemoSelection
+from app.jobs.children import children_of, wait_for_children
 from app.jobs.kinds import (
     FieldError,
     JobContext,
@@ -31,17 +31,20 @@ from app.jobs.kinds import (
     JobStopped,
 )
 from app.jobs.progress import ProgressReporter
+from app.jobs.submit import FINISHED, submit_job
 from app.models import Job, JobStatus
+from app.policies import get_policy_row, record_evaluation
 from app.tasks.common import check_policy, job_demonstrations, jsonable, load_policy_of
 from app.tasks.evaluation import EPISODES, NUM_ENVS, SEEDS, env_kwargs
-from app.tasks.training import Device
+from app.tasks.training import TRAIN_GAIL, TRAIN_STUDENT, Device
+from games import GAMES
 
 if TYPE_CHECKING:
     from agents.evaluate import ScoreSummary
-    from app.jobs.worker import Worker
 
 SweepGame = Literal["apple", "gopher", "racer"]
-CHILD_KIND = {"apple": "train_student", "gopher": "train_student", "racer": "train_gail"}
+CHILD_KIND = {"apple": TRAIN_STUDENT, "gopher": TRAIN_STUDENT, "racer": TRAIN_GAIL}
+"""The kind of a sweep's children, by game."""
 DEFAULT_ALPHAS: dict[str, tuple[float, ...]] = {
     # agents.pipelines.discrete.APPLE / GOPHER and agents.pipelines.racer_recipe.RacerRecipe
     "apple": (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 0.93, 0.96, 1.0),
@@ -50,7 +53,6 @@ DEFAULT_ALPHAS: dict[str, tuple[float, ...]] = {
 }
 EVALUATION_SHARE = 0.1
 """The part of a sweep's progress its final evaluations take."""
-FINISHED = (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
 ALL_STATUSES = ["completed", "interrupted", "abandoned", "running"]
 
 
@@ -138,10 +140,8 @@ def child_params(
 
 
 def check_sweep(session: Session, params: SweepParams) -> None:
-    from app.jobs.queue import get_kind
-
     check_policy(session, params.teacher, params.game, "teacher")
-    kind = get_kind(CHILD_KIND[params.game])
+    kind = CHILD_KIND[params.game]
     for alpha in params.grid():
         child = child_params(params, alpha, ["-"], "sweep")
         try:
@@ -153,15 +153,9 @@ def check_sweep(session: Session, params: SweepParams) -> None:
             raise JobParamsError(message, problems) from None
 
 
-def children_of(session: Session, parent_id: int) -> list[Job]:
-    return list(session.scalars(select(Job).where(Job.parent_id == parent_id).order_by(Job.id)))
-
-
 def submit_children(context: JobContext, params: SweepParams) -> dict[float, int]:
     """α → child job id: the children an earlier attempt submitted, else new ones (one
     transaction, so an attempt that dies midway leaves all of them or none)."""
-    from app.jobs.submit import submit_job
-
     prefix = params.name or f"{params.game}-sweep-job{context.job_id}"
     with context.session_factory() as session:
         existing = children_of(session, context.job_id)
@@ -173,7 +167,8 @@ def submit_children(context: JobContext, params: SweepParams) -> dict[float, int
         for alpha in params.grid():
             child = submit_job(
                 session,
-                CHILD_KIND[params.game],
+                context.kinds,
+                CHILD_KIND[params.game].name,
                 child_params(params, alpha, context.demo_episode_ids, prefix),
                 created_by_id=parent.created_by_id,
                 parent_id=context.job_id,
@@ -185,21 +180,6 @@ def submit_children(context: JobContext, params: SweepParams) -> dict[float, int
     return children
 
 
-def cancel_children(context: JobContext, children: dict[float, int]) -> None:
-    from app.jobs.submit import cancel_job
-
-    with context.session_factory() as session:
-        for job in children_of(session, context.job_id):
-            if job.status not in FINISHED:
-                cancel_job(session, job)
-        session.commit()
-
-
-def cancel_requested(context: JobContext) -> bool:
-    with context.session_factory() as session:
-        return bool(session.scalar(select(Job.cancel_requested).where(Job.id == context.job_id)))
-
-
 def child_fraction(job: Job) -> float:
     if job.status == JobStatus.SUCCEEDED:
         return 1.0
@@ -207,8 +187,7 @@ def child_fraction(job: Job) -> float:
     return float(fraction) if isinstance(fraction, int | float) else 0.0
 
 
-def report_children(context: JobContext, children: dict[float, int], jobs: dict[int, Job]) -> None:
-    by_alpha = {alpha: jobs[job_id] for alpha, job_id in children.items()}
+def report_children(context: JobContext, by_alpha: dict[float, Job]) -> None:
     fractions = {alpha: child_fraction(job) for alpha, job in by_alpha.items()}
     running = [alpha for alpha, job in by_alpha.items() if job.status == JobStatus.RUNNING]
     waiting = [alpha for alpha, job in by_alpha.items() if job.status not in FINISHED]
@@ -218,9 +197,9 @@ def report_children(context: JobContext, children: dict[float, int], jobs: dict[
     report = ProgressReporter(lambda _report: None).update(
         phase=alpha_phase(shown),
         done=round(done, 6),
-        total=len(children),
+        total=len(by_alpha),
         unit="students",
-        fraction=(1 - EVALUATION_SHARE) * done / len(children),
+        fraction=(1 - EVALUATION_SHARE) * done / len(by_alpha),
     )
     children_rows = [
         {
@@ -232,87 +211,6 @@ def report_children(context: JobContext, children: dict[float, int], jobs: dict[
         for alpha, job in sorted(by_alpha.items())
     ]
     context.report_progress({**report, "children": children_rows})
-
-
-def child_jobs(context: JobContext) -> dict[int, Job]:
-    with context.session_factory() as session:
-        jobs = {job.id: job for job in children_of(session, context.job_id)}
-        session.expunge_all()
-    return jobs
-
-
-def helper_worker(context: JobContext) -> Worker:
-    """A worker in this process for the parent's children."""
-    from app.jobs.worker import Worker, default_worker_id
-
-    return Worker(
-        context.settings,
-        context.session_factory,
-        worker_id=f"{default_worker_id()}:for-job-{context.job_id}",
-    )
-
-
-def run_child_here(context: JobContext, children: dict[float, int], job_id: int) -> None:
-    """Claim the queued child `job_id` and run it in this process as a worker would; a stop of
-    the parent stops it too (it goes back to the queue, its checkpoint kept)."""
-    helper = helper_worker(context)
-    if helper.claim(job_id) is None:
-        return  # another worker took it first
-    finished = threading.Event()
-
-    def watch() -> None:
-        last_report = time.monotonic()
-        while not finished.wait(0.2):
-            if context.should_stop():
-                helper.stopping.set()
-                return
-            if time.monotonic() - last_report >= context.settings.worker_heartbeat_s:
-                report_children(context, children, child_jobs(context))
-                last_report = time.monotonic()
-
-    watcher = threading.Thread(target=watch, name=f"parent-{context.job_id}", daemon=True)
-    watcher.start()
-    try:
-        helper.execute(job_id)
-    finally:
-        finished.set()
-        watcher.join()
-
-
-def wait_for_children(context: JobContext, children: dict[float, int]) -> dict[float, Job]:
-    """Every child, once all succeeded; runs queued ones here meanwhile. Raises `JobStopped`
-    (cancelling the children when the parent was cancelled) or `RuntimeError` if a child failed
-    or was cancelled."""
-    poll_s = min(1.0, context.settings.worker_poll_s)
-    while True:
-        if context.should_stop():
-            if cancel_requested(context):
-                cancel_children(context, children)
-                context.log("cancelled, and so are its unfinished children")
-            raise JobStopped
-        jobs = child_jobs(context)
-        report_children(context, children, jobs)
-        by_alpha = {alpha: jobs[job_id] for alpha, job_id in children.items()}
-        broken = [
-            (alpha, job)
-            for alpha, job in by_alpha.items()
-            if job.status in (JobStatus.FAILED, JobStatus.CANCELLED)
-        ]
-        if broken:
-            alpha, job = broken[0]
-            raise RuntimeError(
-                f"child job {job.id} (α = {alpha:g}) {job.status.value}: {job.error or ''}"
-            )
-        if all(job.status == JobStatus.SUCCEEDED for job in by_alpha.values()):
-            return by_alpha
-        queued = [job.id for _, job in sorted(by_alpha.items()) if job.status == JobStatus.QUEUED]
-        if queued and not context.should_stop():
-            run_child_here(context, children, queued[0])
-        else:
-            # A child whose worker died goes back to the queue even when this worker is the
-            # only one (busy with the parent, it does not look for stale jobs otherwise).
-            helper_worker(context).requeue_stale()
-            time.sleep(poll_s)
 
 
 def score_policy(context: JobContext, policy_id: int, game: str, episodes: int, seed: int) -> Any:
@@ -335,10 +233,10 @@ def summary_dict(summary: ScoreSummary) -> dict[str, Any]:
 def run_sweep_alpha(context: JobContext, params: SweepParams) -> dict[str, Any]:
     from agents.evaluate import summarize_demonstrations
     from agents.pipelines.sweep import SweepRow, plot_sweep, smallest_alpha_beating, write_sweep_csv
-    from app.policies import get_policy_row, record_evaluation
 
     children = submit_children(context, params)
-    finished = wait_for_children(context, children)
+    report = functools.partial(report_children, context)
+    finished = wait_for_children(context, children, report, alpha_phase)
 
     game = params.game
     episodes = params.episodes or EPISODES[game]
@@ -436,7 +334,6 @@ def judge_students(
     teacher judged beside them), and the α it recommends."""
     from agents.demonstrations import record_policy
     from agents.pipelines.sweep_judge import judge_sweep, rollout_students
-    from games import GAMES
 
     context.progress.update(phase="judge", done=0, total=1, unit="sweeps", fraction=1.0)
     env_id, kwargs = GAMES[params.game].env_id, env_kwargs(params.game) or None
@@ -499,8 +396,6 @@ def judge_students(
 def add_csv_columns(path: Any, extra: list[dict[str, Any]]) -> None:
     """Append the judge's columns (all but `alpha` and `average`) to the sweep CSV's rows."""
     import csv
-
-    from agents.csv_cells import safe_cell
 
     with path.open(newline="") as handle:
         reader = csv.DictReader(handle)

@@ -35,6 +35,7 @@ JSON for the pages:
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any
@@ -43,7 +44,11 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import FileResponse, RedirectResponse, Response
 from sqlalchemy import select
 
+from agents.pipelines.data_sizes import frames_needed, shortfall_warning
+from app.demos import DemoError, select_episodes
+from app.jobs.kinds import JobKind
 from app.models import AuditLog, Job, JobStatus, Policy, User
+from app.tasks import KINDS
 from app.web.deps import AdminUser, SessionDep, SettingsDep
 from app.web.errors import ApiError
 from app.web.job_forms import form_for, kind_summary
@@ -61,9 +66,7 @@ SCORE_COLUMNS = ("max", "min", "average", "std")
 SCORE_ALIASES = {"mean": "average", "avg": "average"}
 
 
-def _kinds() -> dict[str, Any]:
-    from app.jobs.queue import KINDS
-
+def _kinds() -> Mapping[str, JobKind]:
     return KINDS
 
 
@@ -214,9 +217,6 @@ def demo_count(
     policy: int | None = None,
     exclude_practice: bool = False,
 ) -> dict[str, Any]:
-    from agents.pipelines.data_sizes import frames_needed, shortfall_warning
-    from app.demos import DemoError, select_episodes
-
     try:
         episodes = select_episodes(
             session,

@@ -20,6 +20,7 @@ from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse
 from starlette.background import BackgroundTask
 
+from app.demos import DemoError, export_minari, export_npz, load_demos, select_episodes
 from app.models import AuditLog
 from app.web.deps import ExperimenterUser, RowId, SessionDep
 from app.web.errors import ApiError
@@ -46,8 +47,6 @@ def export_demos(
     since: datetime | None = None,
     until: datetime | None = None,
 ) -> FileResponse:
-    from app.demos import DemoError, export_minari, export_npz, load_demos, select_episodes
-
     try:
         episodes = select_episodes(
             session,

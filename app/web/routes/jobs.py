@@ -27,10 +27,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 
 from app.jobs.kinds import JobParamsError
-from app.jobs.queue import KINDS
 from app.jobs.submit import cancel_job, job_dict, submit_job
 from app.models import AuditLog, Job, JobStatus, Policy
 from app.policies import policy_dict
+from app.tasks import KINDS
 from app.web.deps import AdminUser, SessionDep, SettingsDep
 from app.web.errors import ApiError, error_body
 
@@ -60,7 +60,7 @@ def create_job(
     request: JobRequest, user: AdminUser, session: SessionDep
 ) -> dict[str, int] | JSONResponse:
     try:
-        job = submit_job(session, request.kind, request.params, created_by_id=user.id)
+        job = submit_job(session, KINDS, request.kind, request.params, created_by_id=user.id)
     except JobParamsError as error:
         session.rollback()
         return _params_error(error)

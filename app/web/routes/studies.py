@@ -47,6 +47,7 @@ from app.study.studies import (
     list_studies,
     study_dict,
 )
+from app.tasks import KINDS
 from app.web.deps import ExperimenterUser, SessionDep, SettingsDep
 from app.web.errors import ApiError
 from app.web.routes.study import consent_text
@@ -118,7 +119,7 @@ def show(slug: str, user: ExperimenterUser, session: SessionDep) -> dict[str, An
 def open_(slug: str, user: ExperimenterUser, session: SessionDep) -> Response:
     try:
         study = get_study(session, slug, user)
-        step = advance_open(session, study, user.id)
+        step = advance_open(session, study, user.id, KINDS)
     except StudyError as error:
         session.rollback()
         raise api_error(error) from None
@@ -358,7 +359,7 @@ def open_page(slug: str, user: ExperimenterUser, session: SessionDep) -> Respons
     where = f"/experimenter/studies/{slug}"
     try:
         study = get_study(session, slug, user)
-        advance_open(session, study, user.id)
+        advance_open(session, study, user.id, KINDS)
     except StudyError as error:
         session.rollback()
         if error.status == 404:
