@@ -190,6 +190,9 @@ class Participant(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     """SHA-256 hex of the bearer token handed to the participant (the token itself is not kept)."""
+    replaced_token_hash: Mapped[str | None] = mapped_column(String(64), index=True)
+    """The token a resume of the participant's assignment on another device ended: a request
+    with it is told `resumed_elsewhere` (docs/study.md)."""
     consent_at: Mapped[datetime | None]
     consent_version: Mapped[str | None] = mapped_column(String(32))
     prolific_pid: Mapped[str | None] = mapped_column(String(64), index=True)

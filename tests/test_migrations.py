@@ -3,7 +3,7 @@
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Engine, inspect
+from sqlalchemy import Engine, inspect, text
 
 from app.db import alembic_config, downgrade, make_engine, migrate
 from app.models import Base
@@ -40,6 +40,35 @@ def test_downgrade_to_base_removes_every_table_and_upgrade_again_works(db_url: s
         assert set(inspect(engine).get_table_names()) <= {"alembic_version"}
         migrate(db_url)
         assert schema_differences(engine) == []
+    finally:
+        engine.dispose()
+
+
+def test_0007_adds_the_replaced_token_to_participants_kept_as_they_were(db_url: str) -> None:
+    migrate(db_url, "0006")
+    engine = make_engine(db_url)
+    try:
+        with engine.begin() as connection:
+            connection.execute(
+                text("INSERT INTO participants (token_hash, created_at) VALUES ('h', :at)"),
+                {"at": "2026-01-01 00:00:00"},
+            )
+        migrate(db_url)
+        assert "replaced_token_hash" in {
+            column["name"] for column in inspect(engine).get_columns("participants")
+        }
+        with engine.connect() as connection:
+            rows = connection.execute(
+                text("SELECT token_hash, replaced_token_hash FROM participants")
+            ).all()
+        assert [tuple(row) for row in rows] == [("h", None)]
+        downgrade(db_url, "0006")
+        engine.dispose()
+        assert "replaced_token_hash" not in {
+            column["name"] for column in inspect(engine).get_columns("participants")
+        }
+        with engine.connect() as connection:
+            assert connection.execute(text("SELECT token_hash FROM participants")).all() == [("h",)]
     finally:
         engine.dispose()
 

@@ -1,6 +1,8 @@
 """Abuse of a study's participant routes, in-process: a flood of joins from one address (429
 `rate_limited`), anonymous joins squatting the places of a study with a target (only
-participants who answered take a place)."""
+participants who answered take a place), and a Prolific or MTurk id taking over someone's
+assignment (refused without the attempt's SESSION_ID or assignmentId; a resume elsewhere ends
+the first device's token with `resumed_elsewhere`, never silently, and is audit-logged)."""
 
 from __future__ import annotations
 
@@ -10,8 +12,10 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import Engine
+from sqlalchemy import Engine, select
 
+from app.db import make_session_factory
+from app.models import AuditLog
 from app.settings import load_settings
 from app.web.main import create_app
 from tests.conftest import TEST_SECRET_KEY, Account, log_in
@@ -74,3 +78,56 @@ def test_participants_who_never_answered_hold_no_place_in_a_study(
     full = join(newcomer(staff))
     assert full.status_code == 409 and full.json()["error"]["code"] == "study_full"
     assert staff.get(f"/api/studies/{SLUG}").json()["counts"]["participants"] == 5
+
+
+def audit_log(engine: Engine) -> list[tuple[str, str | None, dict[str, Any]]]:
+    with make_session_factory(engine)() as session:
+        rows = session.execute(select(AuditLog.action, AuditLog.target, AuditLog.detail))
+        return [(action, target, detail) for action, target, detail in rows]
+
+
+def bearer(staff: TestClient, token: str) -> TestClient:
+    return TestClient(staff.app, headers={"Authorization": f"Bearer {token}"})
+
+
+@pytest.mark.parametrize(
+    ("recruit", "attempt"),
+    [
+        ({"prolific_pid": "P1", "study_id": "S1"}, {"session_id": "SESSION-1"}),
+        ({"worker_id": "W1", "hit_id": "H1"}, {"assignment_id": "ASSIGNMENT-1"}),
+    ],
+)
+def test_a_recruiting_id_alone_does_not_take_over_an_assignment(
+    make_staff: Any, migrated_engine: Engine, recruit: dict[str, str], attempt: dict[str, str]
+) -> None:
+    staff = make_staff()
+    open_study(staff, migrated_engine, staff.app.state.settings)
+    first = join(newcomer(staff), **recruit, **attempt)
+    assert first.status_code == 201
+    victim = bearer(staff, first.json()["token"])
+    mine = first.json()["assignment"]["assignment"]
+    guesses = [{}, {key: "a guess" for key in attempt}]
+    for guess in guesses:
+        refused = join(newcomer(staff), **recruit, **guess)
+        assert refused.status_code == 409, refused.text
+        assert refused.json()["error"]["code"] == "resume_refused"
+    assert victim.get(f"/api/s/{SLUG}/assignment").json()["assignment"] == mine
+    assert not [entry for entry in audit_log(migrated_engine) if entry[0] == "participant.resume"]
+    # The same person on another device, with the attempt's id from the recruiter's link.
+    resumed = join(newcomer(staff), **recruit, **attempt)
+    assert resumed.status_code == 200, resumed.text
+    assert resumed.json()["assignment"]["assignment"] == mine
+    other_device = bearer(staff, resumed.json()["token"])
+    assert other_device.get(f"/api/s/{SLUG}/assignment").json()["assignment"] == mine
+    # The first device's token has ended, and it is told so rather than left to guess.
+    for told in (
+        victim.get(f"/api/s/{SLUG}/assignment"),
+        victim.post(f"/api/s/{SLUG}/answers", json={"item": "x", "answer": "human"}),
+    ):
+        assert told.status_code == 409, told.text
+        assert told.json()["error"]["code"] == "resumed_elsewhere"
+    ((action, target, detail),) = [
+        entry for entry in audit_log(migrated_engine) if entry[0] == "participant.resume"
+    ]
+    assert target == SLUG and detail["by"] == next(iter(attempt))
+    assert detail["participant"] > 0 and detail["assignment"] > 0

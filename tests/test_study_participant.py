@@ -72,9 +72,10 @@ def test_join_resume_and_refusals(staff: Any, migrated_engine: Engine, settings:
     # The token alone (no cookie) is the same participant.
     bearer = TestClient(staff.app, headers={"Authorization": f"Bearer {again.json()['token']}"})
     assert bearer.get(f"/api/s/{SLUG}/assignment").json()["assignment"] == assignment["assignment"]
-    # The same Prolific id on another device resumes.
+    # The same Prolific id on another device resumes, with the attempt's SESSION_ID.
     other_device = participant(staff)
-    resumed = join(other_device, prolific_pid="P1")
+    assert join(other_device, prolific_pid="P1").json()["error"]["code"] == "resume_refused"
+    resumed = join(other_device, prolific_pid="P1", session_id="X")
     assert resumed.status_code == 200
     assert resumed.json()["assignment"]["assignment"] == assignment["assignment"]
     stranger = participant(staff)

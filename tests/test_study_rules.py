@@ -23,6 +23,7 @@ from app.db import make_session_factory
 from app.models import (
     Answer,
     Assignment,
+    AuditLog,
     Clip,
     Episode,
     EpisodeSource,
@@ -289,19 +290,37 @@ def test_a_participant_who_joined_gets_their_own_assignment_back_even_once_close
     assert elsewhere.token is None
 
 
-def test_a_recruit_on_another_device_resumes_with_a_new_token_until_completed(
+def test_a_recruit_on_another_device_resumes_with_the_attempts_id_until_completed(
     session: Session,
 ) -> None:
     study = make_study(session, clips=1)
-    first = join(session, study, prolific_pid="P7")
-    for recruit in ({"prolific_pid": "P7"}, {"worker_id": "W7"}):
-        if "worker_id" in recruit:
-            first.participant.mturk_worker_id = "W7"
-            session.commit()
+    first = join(session, study, prolific_pid="P7", session_id="X7", worker_id="W7",
+                 assignment_id="A7")  # fmt: skip
+    refused_ones = [
+        {"prolific_pid": "P7"},
+        {"prolific_pid": "P7", "session_id": "X8"},
+        {"prolific_pid": "P7", "assignment_id": "A7"},  # another recruiter's attempt id
+        {"worker_id": "W7", "session_id": "X7"},
+        {"worker_id": "W7"},
+    ]
+    for recruit in refused_ones:
+        with pytest.raises(StudyError) as refused:
+            join(session, study, **recruit)
+        assert refusal(refused) == (409, "resume_refused"), recruit
+    tokens = [first.participant.token_hash]
+    for recruit in ({"prolific_pid": "P7", "session_id": "X7"},
+                    {"worker_id": "W7", "assignment_id": "A7"}):  # fmt: skip
         resumed = join(session, study, **recruit)
         assert resumed.created is False and resumed.token is not None
         assert resumed.assignment.id == first.assignment.id
         assert resumed.participant.token_hash == hash_token(resumed.token)
+        assert resumed.participant.replaced_token_hash == tokens[-1]  # the ended one, kept
+        tokens.append(resumed.participant.token_hash)
+    resumes = session.scalars(select(AuditLog).where(AuditLog.action == "participant.resume"))
+    assert [(entry.target, entry.detail) for entry in resumes] == [
+        ("rules", {"participant": first.participant.id, "assignment": first.assignment.id,
+                   "by": by}) for by in ("session_id", "assignment_id")
+    ]  # fmt: skip
     assert join(session, study, prolific_pid="P8").created  # another recruit is another person
     for entry in first.assignment.order:
         answer(session, study, first.assignment, item=entry["item"], answer="human")

@@ -8,7 +8,10 @@
   item. In a paired study an item is a machine clip beside a human clip, the side drawn at
   random. Everything is drawn from `random.Random(seed)`, and the seed and the order are stored.
 - `join_study(...)`: a participant's assignment, new (201) or resumed (200); refusals are
-  `StudyError`s with the protocol's codes. A study is full once `target_participants` of its
+  `StudyError`s with the protocol's codes. A recruit's resume from a new device needs the
+  attempt's own id (`_attempt_proof`), ends the first device's token (kept as
+  `replaced_token_hash`, so that device is told `resumed_elsewhere`) and is audit-logged
+  (`participant.resume`). A study is full once `target_participants` of its
   participants have answered at least once (`_answering`): joining alone takes no place.
 - `assignment_view(session, assignment)`: the `A` object the participant sees: opaque tokens and
   clip addresses only.
@@ -34,6 +37,7 @@ from sqlalchemy.orm import Session
 from app.models import (
     Answer,
     Assignment,
+    AuditLog,
     Clip,
     Episode,
     EpisodeSource,
@@ -178,6 +182,29 @@ def _answering(session: Session, study: Study) -> int:
     return answered or 0
 
 
+def _attempt_proof(participant: Participant, request: JoinRequest) -> str | None:
+    """How a join from a new device shows it is the recruit's own attempt, or None: the
+    recruiter's per-attempt id in its link, as stored at the first join (Prolific's
+    `SESSION_ID` with the same `PROLIFIC_PID`, MTurk's `assignmentId` with the same
+    `workerId`). A recruiting id alone is no proof: anyone may learn one."""
+    attempts = [
+        ("session_id", request.prolific_pid, participant.prolific_pid, request.session_id,
+         participant.prolific_session_id),
+        ("assignment_id", request.worker_id, participant.mturk_worker_id, request.assignment_id,
+         participant.mturk_assignment_id),
+    ]  # fmt: skip
+    for name, recruit, stored_recruit, attempt, stored_attempt in attempts:
+        if (
+            recruit
+            and recruit == stored_recruit
+            and attempt
+            and stored_attempt
+            and secrets.compare_digest(attempt.encode(), stored_attempt.encode())
+        ):
+            return name
+    return None
+
+
 def join_study(
     session: Session,
     study: Study,
@@ -205,7 +232,23 @@ def join_study(
         if earlier.completed_at is not None:
             raise StudyError(409, "already_completed", "you have already completed this study")
         participant = session.get_one(Participant, earlier.participant_id)
+        proof = _attempt_proof(participant, request)
+        if proof is None:
+            raise StudyError(
+                409,
+                "resume_refused",
+                "this Prolific or MTurk id already takes part in this study on another device: "
+                "go on there, or open the study from the recruiting site's link again",
+            )
+        participant.replaced_token_hash = participant.token_hash
         participant.token_hash = token_hash
+        session.add(
+            AuditLog(
+                action="participant.resume",
+                target=study.name,
+                detail={"participant": participant.id, "assignment": earlier.id, "by": proof},
+            )
+        )
         session.flush()
         return Joined(participant, earlier, created=False, token=new_token)
     taken = session.scalar(

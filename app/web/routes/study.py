@@ -9,10 +9,13 @@ Identity: the participant cookie (the session's `participant_id`, as on the play
   its URL are handed to the page, which sends them with the consent.
 - `POST /api/s/{slug}/join` → 201 `{"token", "assignment": A}` (and the cookie), 200 when the
   participant already has an assignment (resume). 400 `consent_required`, 404 `no_such_study`,
-  409 `study_not_open` / `already_completed` / `study_full`. One client address may join
+  409 `study_not_open` / `already_completed` / `study_full` / `resume_refused` (a Prolific or
+  MTurk id that takes part already, without the attempt's `SESSION_ID` or `assignmentId` as
+  stored). One client address may join
   `HUMANLIKE_JOINS_PER_WINDOW` times per `HUMANLIKE_JOINS_WINDOW_S` (refused joins count too);
   beyond that 429 `rate_limited` with `Retry-After`.
-- `GET /api/s/{slug}/assignment` → `A` (404 `no_assignment` before joining).
+- `GET /api/s/{slug}/assignment` → `A` (404 `no_assignment` before joining; 409
+  `resumed_elsewhere` with a token that a resume on another device ended, here and on answers).
 - `POST /api/s/{slug}/answers` → 201 `{"next", "completion"}`; 409 `already_answered`, 404
   `no_such_item`, 422 for a bad body.
 
@@ -110,7 +113,17 @@ def study_or_404(session: Session, slug: str) -> Study:
 
 
 def _mine(session: Session, request: Request, study: Study) -> Assignment:
+    """The caller's assignment in `study`; 404 `no_assignment` before joining, 409
+    `resumed_elsewhere` for a token that a resume on another device ended."""
     participant = caller(request, session)
+    token = _bearer_token(request)
+    if participant is None and token is not None and _replaced(session, token):
+        raise ApiError(
+            409,
+            "resumed_elsewhere",
+            "this assignment was resumed on another device, which ended this device's token: "
+            "go on there, or open the study from the recruiting site's link again",
+        )
     assignment = (
         session.scalar(
             select(Assignment).where(
@@ -123,6 +136,15 @@ def _mine(session: Session, request: Request, study: Study) -> Assignment:
     if assignment is None:
         raise ApiError(404, "no_assignment", "join the study first")
     return assignment
+
+
+def _replaced(session: Session, token: str) -> bool:
+    """Whether `token` is one that a resume on another device ended."""
+    hashed = hash_token(token)
+    found = session.scalar(
+        select(Participant.id).where(Participant.replaced_token_hash == hashed).limit(1)
+    )
+    return found is not None
 
 
 def study_and_mine(session: Session, request: Request, slug: str) -> tuple[Study, Assignment]:
