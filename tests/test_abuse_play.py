@@ -141,35 +141,28 @@ def test_one_running_game_per_participant_by_default(make_client: Any) -> None:
         first.__exit__(None, None, None)
 
 
-def test_a_global_cap_refuses_new_games_server_busy(make_client: Any) -> None:
-    client = make_client(play_max_games=2, play_games_per_participant=5)
+@pytest.mark.parametrize(
+    ("caps", "said"),
+    [
+        ({"play_max_games": 2, "play_games_per_participant": 5}, "as many games as it can (2)"),
+        ({"play_max_games": 10, "play_games_per_address": 2}, "as one address may (2)"),
+    ],
+    ids=["in all", "per address"],
+)
+def test_beyond_a_game_cap_a_third_participants_game_is_refused_server_busy(
+    make_client: Any, caps: dict[str, int], said: str
+) -> None:
+    client = make_client(**caps)
     open_sockets = []
     try:
         for _ in range(2):
             context, answer = _start(client, _token(client))
             assert answer["type"] == "episode", answer
             open_sockets.append(context)
-        context, refused = _start(client, _token(client))
+        context, refused = _start(client, _token(client))  # every client has one address
         open_sockets.append(context)
         assert refused["type"] == "error" and refused["code"] == "server_busy", refused
-        assert "try again" in refused["message"]
-    finally:
-        for context in open_sockets:
-            context.__exit__(None, None, None)
-
-
-def test_one_address_runs_at_most_its_share_of_games_server_busy(make_client: Any) -> None:
-    client = make_client(play_max_games=10, play_games_per_address=2)
-    open_sockets = []
-    try:
-        for _ in range(2):
-            context, answer = _start(client, _token(client))
-            assert answer["type"] == "episode", answer
-            open_sockets.append(context)
-        context, refused = _start(client, _token(client))  # a third participant, same address
-        open_sockets.append(context)
-        assert refused["type"] == "error" and refused["code"] == "server_busy", refused
-        assert "one address may (2)" in refused["message"]
+        assert said in refused["message"] and "try again" in refused["message"]
     finally:
         for context in open_sockets:
             context.__exit__(None, None, None)
