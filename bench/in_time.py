@@ -9,7 +9,9 @@ episodes (`run_seeds`), and on Apple the seed's DQN teacher. From the same demos
 trains BC and the hybrid twice, once Markov (`timing="markov"`, the paper's student) and once
 timed (`timing="hold"`, the default), scores every row on the recipe's evaluation episodes, and
 rolls each agent out for the judge (`--timings` picks the designs, `--bc-only` leaves the teacher
-and the hybrid out). Gopher trains BC only (its teacher takes hours on this CPU;
+and the hybrid out; `--play-rate` has Gopher's students learn from the bot's 60 decisions a
+second and act at that rate on the play env, instead of the 4-frame agent steps). Gopher trains
+BC only (its teacher takes hours on this CPU;
 docs/results.md) and scores on `--gopher-episodes` episodes.
 
 Per agent it writes the timing statistics (`agents.behaviour`: action changes per second,
@@ -28,6 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import torch
 
 from agents import distill
@@ -38,7 +41,7 @@ from agents.judge import at_agent_rate, judge_sources
 from agents.pipelines import discrete
 from agents.pipelines.common import software_versions
 from agents.policy import Policy
-from games import GAMES
+from games import GAMES, gopher
 
 HYBRID_ALPHA = 0.2
 """The Apple table's hybrid (the smallest α of the grid beating the demonstrator)."""
@@ -59,22 +62,39 @@ def in_time(demos: Demonstrations) -> dict[str, float]:
     }
 
 
-def rollout(recipe: discrete.DiscreteRecipe, policy: Policy) -> Demonstrations:
+GOPHER_PLAY_ID = "bench/GopherPlay-v0"
+"""Gopher's play env (60 steps/s, the session's 120 s), for students that act at that rate."""
+gym.register(GOPHER_PLAY_ID, entry_point=lambda: gopher.make_play_env(render_mode=None))
+
+
+def rollout(recipe: discrete.DiscreteRecipe, policy: Policy, at_play_rate: bool) -> Demonstrations:
     spec = GAMES[recipe.game]
     return record_policy(
         policy,
-        spec.env_id,
+        GOPHER_PLAY_ID if at_play_rate else spec.env_id,
         JUDGE_EPISODES,
         seed=JUDGE_SEED,
-        env_kwargs=recipe.eval_env_kwargs or None,
+        env_kwargs=None if at_play_rate else recipe.eval_env_kwargs or None,
     )
 
 
-def bot_episodes(recipe: discrete.DiscreteRecipe, seed: int, episodes: int) -> Demonstrations:
+def bot_episodes(
+    recipe: discrete.DiscreteRecipe, seed: int, episodes: int, at_play_rate: bool
+) -> Demonstrations:
     spec = GAMES[recipe.game]
     make_env = spec.make_play_env if recipe.game == "gopher" else None
     recorded = record_bot(spec, recipe.bot, num_episodes=episodes, seed=seed, make_env=make_env)
-    return at_agent_rate(recorded)
+    return recorded if at_play_rate else at_agent_rate(recorded)
+
+
+def on_play_env(demos: Demonstrations) -> Demonstrations:
+    """Rollouts on `GOPHER_PLAY_ID` as Gopher episodes played at its 60 steps per second."""
+    return Demonstrations(
+        tuple(
+            dataclasses.replace(e, game="gopher", metadata={**e.metadata, "fps": gopher.FPS})
+            for e in demos
+        )
+    )
 
 
 def summary_dict(summary: ScoreSummary) -> dict[str, float]:
@@ -88,6 +108,7 @@ def run_seed(
     smoke: bool,
     timings: tuple[str, ...] = TIMINGS,
     teacher_wanted: bool = True,
+    at_play_rate: bool = False,
 ) -> dict[str, Any]:
     started = time.perf_counter()
     recipe = discrete.RECIPES[game]
@@ -103,9 +124,20 @@ def run_seed(
             recipe, episodes=gopher_episodes, eval_num_envs=min(10, gopher_episodes)
         )
     demo_seed, demonstrator_seed = discrete.run_seeds(seed)
-    demos = discrete.record_demonstrations(recipe, seed=demo_seed)
+    if at_play_rate:
+        # The bot's episodes as it played them, 60 decisions a second, as many frames as the
+        # recipe's agent steps span.
+        demos = record_bot(
+            GAMES[game],
+            recipe.bot,
+            num_steps=recipe.demo_steps * gopher.AGENT_FRAME_SKIP,
+            seed=demo_seed,
+            make_env=GAMES[game].make_play_env,
+        )
+    else:
+        demos = discrete.record_demonstrations(recipe, seed=demo_seed)
     demonstrator = discrete.score_demonstrator(recipe, seed=demonstrator_seed)
-    held_out = bot_episodes(recipe, HELD_OUT_SEED + seed, JUDGE_EPISODES)
+    held_out = bot_episodes(recipe, HELD_OUT_SEED + seed, JUDGE_EPISODES, at_play_rate)
     rows: dict[str, dict[str, Any]] = {
         "demonstrator": {"score": summary_dict(demonstrator), "in_time": in_time(demos)}
     }
@@ -115,7 +147,7 @@ def run_seed(
     if game == "apple" and teacher_wanted:
         teacher = discrete.train_teacher(recipe).policy
         temperature = discrete.teacher_temperature(teacher, demos.transitions().observations)
-        rollouts["DQN"] = rollout(recipe, teacher)
+        rollouts["DQN"] = rollout(recipe, teacher, at_play_rate)
         rows["DQN"] = {
             "score": summary_dict(discrete.evaluate_teacher(recipe, teacher)),
             "in_time": in_time(rollouts["DQN"]),
@@ -128,8 +160,13 @@ def run_seed(
                 recipe.distill, alpha=alpha, temperature=temperature, timing=timing
             )
             trained = distill.train(config, demos, teacher=teacher if alpha > 0 else None)
-            score = evaluate_policy(trained.policy, game, recipe.episodes, **recipe.evaluation())
-            rollouts[name] = rollout(recipe, trained.policy)
+            evaluation = recipe.evaluation()
+            if at_play_rate:
+                evaluation = {**evaluation, "env_id": GOPHER_PLAY_ID, "env_kwargs": None}
+            score = evaluate_policy(trained.policy, game, recipe.episodes, **evaluation)
+            rollouts[name] = rollout(recipe, trained.policy, at_play_rate)
+            if at_play_rate:
+                rollouts[name] = on_play_env(rollouts[name])
             rows[name] = {
                 "score": summary_dict(score),
                 "in_time": in_time(rollouts[name]),
@@ -159,6 +196,7 @@ def run_seed(
         "game": game,
         "seed": seed,
         "demo_steps": demos.num_steps,
+        "steps_per_second": gopher.FPS if at_play_rate else None,
         "temperature": temperature,
         "evaluation_episodes": recipe.episodes,
         "judge_episodes": JUDGE_EPISODES,
@@ -179,6 +217,11 @@ def main() -> None:
     parser.add_argument("--timings", nargs="+", default=list(TIMINGS), help="student designs")
     parser.add_argument("--bc-only", action="store_true", help="no teacher, no hybrid")
     parser.add_argument("--tag", default="", help="added to the JSON files' names")
+    parser.add_argument(
+        "--play-rate",
+        action="store_true",
+        help="Gopher: students learn from and act at the play env's 60 steps/s, not agent steps",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -191,6 +234,7 @@ def main() -> None:
             args.smoke,
             tuple(args.timings),
             teacher_wanted=not args.bc_only,
+            at_play_rate=args.play_rate,
         )
         path = args.out / f"{args.game}{args.tag}-seed-{seed}.json"
         path.write_text(json.dumps(result, indent=1, default=float) + "\n")
