@@ -39,7 +39,7 @@ from agents.demonstrations import Demonstrations, record_bot, record_policy
 from agents.evaluate import ScoreSummary, evaluate_policy
 from agents.judge import at_agent_rate, judge_sources
 from agents.pipelines import discrete
-from agents.pipelines.common import software_versions
+from agents.pipelines.common import seed_interval, software_versions
 from agents.policy import Policy
 from games import GAMES, gopher
 
@@ -207,9 +207,76 @@ def run_seed(
     }
 
 
+def _cell(values: list[float], digits: int) -> str:
+    """The mean over seeds, with its 95 % t interval when there are two seeds or more."""
+    finite = [value for value in values if value == value]
+    if not finite:
+        return "—"
+    if len(finite) == 1:
+        return f"{finite[0]:.{digits}f}"
+    interval = seed_interval(finite)
+    return f"{interval.mean:.{digits}f} [{interval.low:.{digits}f}, {interval.high:.{digits}f}]"
+
+
+def table(paths: list[Path]) -> str:
+    """The "In time" table of the results page from the JSONs `main` writes: per agent, the mean
+    over seeds of its score, action changes per second, median hold and median reaction (each
+    with its ratio to the demonstrator's, per seed, then averaged), and the judge's rate."""
+    results = [json.loads(path.read_text()) for path in sorted(paths)]
+    names = list(dict.fromkeys(name for result in results for name in result["rows"]))
+    lines = [
+        "| agent | seeds | score | changes/s (× demonstrator) | median hold s (×) "
+        "| median reaction s (×) | P(judged human), its pool | held-out demonstrator |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    keys = ("action_changes_per_s", "hold_median_s", "reaction_median_s")
+    for name in names:
+        rows = [result["rows"][name] for result in results if name in result["rows"]]
+        demonstrators = [
+            result["rows"]["demonstrator"]["in_time"]
+            for result in results
+            if name in result["rows"]
+        ]
+        cells = [name, str(len(rows))]
+        scores = [row["score"]["average"] for row in rows if "score" in row]
+        cells.append(_cell(scores, 2) if scores else "—")
+        for key in keys:
+            values = [row["in_time"][key] for row in rows if "in_time" in row]
+            if not values:
+                cells.append("—")
+                continue
+            ratios = [
+                row["in_time"][key] / demonstrator[key]
+                for row, demonstrator in zip(rows, demonstrators, strict=True)
+                if demonstrator[key] > 0
+            ]
+            ratio = f" ({_cell(ratios, 2)}×)" if ratios and name != "demonstrator" else ""
+            cells.append(_cell(values, 2) + ratio)
+        judged = [(pool, row["judge"][pool]) for row in rows for pool in row.get("judge", {})]
+        pools = sorted({pool for pool, _ in judged})
+        cells.append(
+            "; ".join(
+                f"{_cell([j['rate'] for p, j in judged if p == pool], 2)} ({pool})"
+                for pool in pools
+            )
+            or "—"
+        )
+        cells.append(
+            "; ".join(
+                f"{_cell([j['human_rate'] for p, j in judged if p == pool], 2)}" for pool in pools
+            )
+            or "—"
+        )
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("game", choices=sorted(discrete.RECIPES))
+    parser.add_argument(
+        "--table", nargs="+", type=Path, help="print the results page's table of these JSONs"
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--gopher-episodes", type=int, default=30)
     parser.add_argument("--out", type=Path, default=Path("docs/results/in-time"))
@@ -223,6 +290,9 @@ def main() -> None:
         help="Gopher: students learn from and act at the play env's 60 steps/s, not agent steps",
     )
     args = parser.parse_args()
+    if args.table:
+        print(table(args.table))
+        return
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     for seed in args.seeds:
