@@ -64,7 +64,13 @@ def in_time(demos: Demonstrations) -> dict[str, float]:
 
 GOPHER_PLAY_ID = "bench/GopherPlay-v0"
 """Gopher's play env (60 steps/s, the session's 120 s), for students that act at that rate."""
-gym.register(GOPHER_PLAY_ID, entry_point=lambda: gopher.make_play_env(render_mode=None))
+
+
+def _gopher_play_env(**kwargs: Any) -> gym.Env:
+    return gopher.make_play_env(render_mode=None)
+
+
+gym.register(GOPHER_PLAY_ID, entry_point=_gopher_play_env)
 
 
 def rollout(recipe: discrete.DiscreteRecipe, policy: Policy, at_play_rate: bool) -> Demonstrations:
