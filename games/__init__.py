@@ -7,7 +7,7 @@ the bots and the agents read a game's facts from. The contracts a game fulfils (
 """
 
 from games import apple, gopher, racer
-from games.spec import GAMES, Bot, GameSpec, KeyMap, register_game, spec_for_env
+from games.spec import GAMES, Bot, GameSpec, KeyMap, no_such_game, register_game, spec_for_env
 
 __all__ = [
     "GAMES",
@@ -16,6 +16,7 @@ __all__ = [
     "KeyMap",
     "apple",
     "gopher",
+    "no_such_game",
     "racer",
     "register_game",
     "spec_for_env",

@@ -61,6 +61,14 @@ GAMES: dict[str, GameSpec] = {}
 """Every registered game by name, filled as the game modules are imported."""
 
 
+def no_such_game(name: str) -> str:
+    """What a person is told for a game name that is none of `GAMES` (a mistyped address, a
+    study file): the games there are, as a sentence."""
+    names = sorted(GAMES)
+    listed = ", ".join(names[:-1]) + f" and {names[-1]}" if len(names) > 1 else "".join(names)
+    return f"There is no game called “{name[:40]}”. The games are {listed}."
+
+
 def register_game(spec: GameSpec, **gym_kwargs: Any) -> None:
     """Add `spec` to `GAMES` and register its env id with Gymnasium (once per process)."""
     GAMES[spec.name] = spec

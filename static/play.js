@@ -7,7 +7,8 @@
 // socket is reopened and the episode resumed where it stopped; so is a reloaded page: the tab's
 // sessionStorage keeps the running episode's id and the last input id, and the page sends
 // `resume` when it loads. The frame is shown at its own aspect ratio, in whole multiples of its
-// size wherever one fits the window.
+// size wherever one fits the window. Stop ends the game early; a refused start (another tab
+// plays already, the server is full) is said in words on the start panel.
 
 import { FrameSocket } from "/static/stream.js";
 
@@ -35,6 +36,20 @@ let axes = null;
 let reconnectDelay = 250;
 let wantStart = false;
 let resumeRetries = 0;
+let stopped = false; // this page asked the server to stop the episode
+
+// What a person is told when the server refuses, in words (docs/protocol.md, "Errors"). A
+// refused start goes back to the start panel with the sentence; the other codes (an input a
+// moment stale, an unknown key) are the page's own business and are not shown.
+const REFUSED_START = {
+  already_playing: "You are already playing in another tab or window. Finish or stop that game first, then press Start here.",
+  server_busy: "The server is running as many games as it can just now. Please try again in a minute.",
+  recording_stalled: "Games cannot be saved just now. Please try again in a few minutes.",
+};
+const ENDED_BY = {
+  rate_limited: "The connection was closed: too many messages. Reload the page to play again.",
+  too_many_errors: "The connection was closed after too many errors. Reload the page to play again.",
+};
 
 // The running episode of this tab, kept across reloads (never across tabs or browser restarts).
 const storageKey = `humanlike.play.${config.game}`;
@@ -157,8 +172,9 @@ function onText(message) {
       forget();
       releaseKeys();
       $("final-score").textContent = String(message.score);
-      $("end-note").textContent =
-        message.status === "completed" ? "" : "The game ended early.";
+      $("end-note").textContent = message.status === "completed" ? ""
+        : stopped ? "You stopped the game." : "The game ended early.";
+      stopped = false;
       show("end");
       break;
     case "error":
@@ -170,12 +186,19 @@ function onText(message) {
         break;
       }
       stats.errors.push(message.code);
-      $("status").textContent = `${message.code}: ${message.message}`;
-      if (message.code === "unknown_episode" || message.code === "wrong_game") {
+      if (message.code === "consent_required") {
+        show("consent");
+      } else if (REFUSED_START[message.code] && !playing) {
+        $("notice").textContent = REFUSED_START[message.code];
+        $("notice").hidden = false;
+        show("intro");
+      } else if (["unknown_episode", "wrong_game", "not_replayable"].includes(message.code)) {
         playing = false;
         forget();
         $("end-note").textContent = "The game could not be resumed.";
         show("end");
+      } else if (ENDED_BY[message.code]) {
+        $("status").textContent = ENDED_BY[message.code];
       }
       break;
   }
@@ -239,6 +262,7 @@ function clamp(value) {
 }
 
 function countdownThenStart() {
+  $("notice").hidden = true;
   show("stage");
   const overlay = $("countdown");
   overlay.hidden = false;
@@ -285,6 +309,11 @@ $("start").addEventListener("click", () => {
   countdownThenStart();
 });
 $("again").addEventListener("click", countdownThenStart);
+$("stop").addEventListener("click", () => {
+  if (!playing) return;
+  stopped = true;
+  send({ type: "stop" });
+});
 if (config.gamepad) requestAnimationFrame(pollGamepad);
 
 const saved = config.consented ? remembered() : null;

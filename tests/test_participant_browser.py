@@ -50,6 +50,21 @@ def test_each_panel_shows_alone(live_server: LiveServer, watched_page: Any) -> N
     page.click("#start")
     wait_for_panel(page, "stage")
     page.wait_for_function("() => window.playStats.framesDrawn > 3", timeout=15_000)
+    # A second tab of the same person is told why it cannot start, in words, on the start panel
+    # (not beside an empty frame).
+    second = page.context.new_page()
+    second.goto(f"{live_server.base_url}/play/apple")
+    wait_for_panel(second, "intro")
+    second.click("#start")
+    second.wait_for_selector("#notice:not([hidden])", timeout=15_000)
+    assert visible_panels(second) == ["intro"]
+    notice = second.text_content("#notice") or ""
+    assert "another tab or window" in notice and "already_playing" not in notice, notice
+    second.close()
+    # Stop ends the game there and then, on the end card.
+    page.click("#stop")
+    wait_for_panel(page, "end")
+    assert page.text_content("#end-note") == "You stopped the game."
     # An episode that cannot be resumed ends on the end card, alone.
     gone = "JSON.stringify({episode: 'gone', inputId: 0})"
     page.evaluate(f"sessionStorage.setItem('humanlike.play.apple', {gone})")

@@ -34,7 +34,13 @@ def test_every_game_has_a_page_with_consent_first(client: Any, game: str) -> Non
 def test_unknown_game_page_is_404(client: Any) -> None:
     response = client.get("/play/chess")
     assert response.status_code == 404
-    assert response.json()["error"]["code"] == "unknown_game"
+    assert response.json()["error"] == {
+        "code": "unknown_game",
+        "message": "There is no game called “chess”. The games are apple, gopher and racer.",
+    }
+    page = client.get("/play/chess", headers={"accept": "text/html"})
+    assert page.status_code == 404 and "The games are apple, gopher and racer." in page.text
+    assert "[" not in page.text.split("<main", 1)[1]
 
 
 def test_consent_creates_a_participant_with_the_recruiting_ids(

@@ -69,6 +69,24 @@ def test_a_bad_study_is_a_422_naming_the_field(
     assert loc in json.dumps(response.json()["error"]["details"])
 
 
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"slug": "Bad Slug"}, "The slug may hold only lower-case letters (a-z), digits and "
+         "hyphens, starting with a letter or a digit, at most 63 characters (e.g. apple-pilot)."),
+        ({"game": "chess"}, "There is no game called “chess”. The games are apple, gopher and "
+         "racer."),
+        ({"sources": [{"label": "DQN", "kind": "policy"}]},
+         "A policy source needs `policy`, the id of a trained policy."),
+    ],
+)  # fmt: skip
+def test_a_bad_studys_problems_are_sentences_a_person_understands(
+    staff: Any, migrated_engine: Engine, change: dict[str, Any], message: str
+) -> None:
+    details = staff.post("/api/studies", json=study_body(1, **change)).json()["error"]["details"]
+    assert [detail["msg"] for detail in details] == [message]
+
+
 def test_unknown_policy_and_bot_are_refused(staff: Any, migrated_engine: Engine) -> None:
     body = study_body(99)
     response = staff.post("/api/studies", json=body)

@@ -57,7 +57,7 @@ def test_an_experimenter_builds_a_study_from_the_apple_template(
     page.fill("[data-field=slug]", "Bad Slug!")
     page.click("#study-form button[type=submit]")
     error = page.wait_for_selector("[data-error-for=slug]:not([hidden])", timeout=TIMEOUT_MS)
-    assert "pattern" in (error.text_content() or "")
+    assert (error.text_content() or "").startswith("The slug may hold only lower-case letters")
     assert page.url.endswith("/experimenter/studies/new")
 
     page.fill("[data-field=slug]", "apple-browser")

@@ -49,7 +49,7 @@ from app.models import (
     User,
     utcnow,
 )
-from games import GAMES
+from games import GAMES, no_such_game
 
 SLUG_PATTERN = r"^[a-z0-9][a-z0-9-]{0,62}$"
 PROLIFIC_COMPLETE_URL = "https://app.prolific.com/submissions/complete?cc={code}"
@@ -85,20 +85,21 @@ class SourceSpec(BaseModel):
     @model_validator(mode="after")
     def _reference(self) -> SourceSpec:
         if self.kind == "policy" and self.policy is None:
-            raise ValueError("a policy source needs `policy` (a policy id)")
+            raise ValueError("A policy source needs `policy`, the id of a trained policy.")
         if self.kind == "bot" and not self.bot:
-            raise ValueError("a bot source needs `bot` (a scripted player's name)")
+            raise ValueError("A bot source needs `bot`, the name of a scripted player.")
         if self.kind != "policy" and self.policy is not None:
-            raise ValueError("`policy` is only for a policy source")
+            raise ValueError("`policy` is only for a policy source.")
         if self.kind != "bot" and self.bot is not None:
-            raise ValueError("`bot` is only for a bot source")
+            raise ValueError("`bot` is only for a bot source.")
         return self
 
 
 class StudyCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    slug: str = Field(pattern=SLUG_PATTERN)
+    slug: str
+    """The study's name in its address (`/s/SLUG`): `SLUG_PATTERN`."""
     title: str = Field(default="", max_length=200)
     game: str
     design: Literal["single", "paired"] = "single"
@@ -117,42 +118,52 @@ class StudyCreate(BaseModel):
     description: str = Field(default="", max_length=20_000)
     sources: list[SourceSpec] = Field(min_length=1, max_length=20)
 
+    @field_validator("slug")
+    @classmethod
+    def _plain_slug(cls, value: str) -> str:
+        if not re.match(SLUG_PATTERN, value):
+            raise ValueError(
+                "The slug may hold only lower-case letters (a-z), digits and hyphens, starting "
+                "with a letter or a digit, at most 63 characters (e.g. apple-pilot)."
+            )
+        return value
+
     @field_validator("game")
     @classmethod
     def _known_game(cls, value: str) -> str:
         if value not in GAMES:
-            raise ValueError(f"no game {value!r}; try one of {sorted(GAMES)}")
+            raise ValueError(no_such_game(value))
         return value
 
     @field_validator("completion_url")
     @classmethod
     def _web_address(cls, value: str | None) -> str | None:
         if value is not None and not re.match(r"^https?://[^\s]+$", value):
-            raise ValueError("an http(s) address")
+            raise ValueError("The completion address must be a web address (http:// or https://).")
         return value
 
     @field_validator("completion_code")
     @classmethod
     def _plain_code(cls, value: str | None) -> str | None:
         if value is not None and not re.match(r"^[A-Za-z0-9_-]+$", value):
-            raise ValueError("letters, digits, - and _ only")
+            raise ValueError("The completion code may hold only letters, digits, - and _.")
         return value
 
     @model_validator(mode="after")
     def _sources(self) -> StudyCreate:
         labels = [source.label for source in self.sources]
         if len(set(labels)) != len(labels):
-            raise ValueError("two sources have the same label")
+            raise ValueError("Two sources have the same label: give each its own.")
         judged = [source for source in self.sources if source.attention is None]
         if not judged:
-            raise ValueError("every source is an attention check")
+            raise ValueError("Every source is an attention check: at least one must be judged.")
         if self.design == "paired":
             if not any(source.kind == "human" for source in judged):
-                raise ValueError("a paired study needs a human source")
+                raise ValueError("A paired study needs a human source.")
             if not any(source.kind != "human" for source in judged):
-                raise ValueError("a paired study needs a machine source")
+                raise ValueError("A paired study needs a machine source (a bot or a policy).")
         if self.items_per_source is not None and self.items_per_source > self.clips_per_source:
-            raise ValueError("items_per_source is more than clips_per_source")
+            raise ValueError("items_per_source may be at most clips_per_source.")
         return self
 
 

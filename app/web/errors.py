@@ -1,7 +1,8 @@
 """One error format for the whole service.
 
 Every API error is JSON `{"error": {"code": "...", "message": "..."}}` with the matching HTTP
-status; validation errors add `"details"` (one entry per problem, FastAPI's `loc`/`msg`). Raise
+status; validation errors add `"details"` (one entry per problem, FastAPI's `loc` and a `msg`
+a person understands: a validator's own sentence, without pydantic's "Value error, "). Raise
 `ApiError(status, code, message)` from routes and dependencies for errors with a specific code;
 a plain `HTTPException` gets the generic code of its status (`STATUS_CODES`).
 
@@ -99,10 +100,19 @@ async def http_error(request: Request, exc: Exception) -> Response:
     return _respond(request, exc.status_code, code, message, headers=exc.headers)
 
 
+def problem_text(item: Mapping[str, Any]) -> str:
+    """A validation problem as people read it: a validator's own message as it wrote it
+    (pydantic puts "Value error, " before it), else pydantic's."""
+    error = (item.get("ctx") or {}).get("error")
+    if item.get("type") == "value_error" and isinstance(error, ValueError):
+        return str(error)
+    return str(item.get("msg", ""))
+
+
 async def validation_error(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, RequestValidationError)
     details = [
-        {"loc": [str(part) for part in item.get("loc", ())], "msg": item.get("msg", "")}
+        {"loc": [str(part) for part in item.get("loc", ())], "msg": problem_text(item)}
         for item in exc.errors()
     ]
     message = "; ".join(f"{'.'.join(d['loc'])}: {d['msg']}" for d in details) or "invalid request"

@@ -1,7 +1,8 @@
 """Participants play: the play page, the play socket and anonymous participants (all public).
 
 - `GET /play/{game}`: the page (consent screen first, then instructions, countdown, the frame on
-  a canvas with score and time beside it, the end screen). `PROLIFIC_PID`, `STUDY_ID`,
+  a canvas with score, time and a Stop button beside it, the end screen); an unknown game is a
+  404 whose message names the games there are. `PROLIFIC_PID`, `STUDY_ID`,
   `SESSION_ID` and MTurk's `workerId`, `assignmentId`, `hitId` in the URL are handed to the
   page, which sends them along with the consent.
 - `POST /api/participants`: `{"consent": true, ...}` creates an anonymous participant, keeps it
@@ -33,7 +34,7 @@ from app.web.errors import ApiError
 from app.web.limits import SlidingWindowLimiter, client_address, rate_limited
 from app.web.security import hash_token, new_token
 from app.web.templating import render
-from games import GAMES, GameSpec
+from games import GAMES, GameSpec, no_such_game
 
 router = APIRouter(dependencies=[PUBLIC])
 
@@ -76,7 +77,7 @@ class ParticipantCreate(BaseModel):
 def game_or_404(game: str) -> GameSpec:
     spec = GAMES.get(game)
     if spec is None:
-        raise ApiError(404, "unknown_game", f"no game {game!r}; try one of {sorted(GAMES)}")
+        raise ApiError(404, "unknown_game", no_such_game(game))
     return spec
 
 
