@@ -418,6 +418,61 @@ def behaviour(demos: Demonstrations) -> dict[str, Distribution]:
     return result
 
 
+TIMING_STATISTICS: dict[str, tuple[str, ...]] = {
+    "apple": ("hold_s", "reaction_s", "action_changes_per_s"),
+    "gopher": ("hold_s", "reaction_s", "action_changes_per_s"),
+    "racer": ("steering_rate", "reaction_s"),
+}
+"""The statistics of each game that say how a source plays in time, drawn beside its
+demonstrators' on the staff pages (`timing_histograms`)."""
+TIMING_TOP_QUANTILE = 0.95
+
+
+def timing_histograms(
+    policy: Demonstrations, demonstrators: Demonstrations, bins: int = HISTOGRAM_BINS
+) -> dict[str, dict[str, Any]]:
+    """Each `TIMING_STATISTICS` statistic of a policy's episodes and of its demonstrators',
+    as two histograms on shared bin edges, so that the two can be drawn side by side.
+
+    The `bins` bins run from the smallest value of either side to the larger of the two sides'
+    95th percentiles, and the last bin also counts every value above it: a few long holds
+    would otherwise squeeze the bulk of both sides into the first bin. Per statistic:
+    `{"unit", "description", "edges", "policy": side, "demonstrators": side}`, each side
+    `{"counts", "median", "values", "episodes"}` with the median of its raw values (NaN
+    without values); `edges` and `counts` are empty when neither side has a value."""
+    if policy.game != demonstrators.game:
+        raise ValueError(f"the policy plays {policy.game}, its demonstrators {demonstrators.game}")
+    ours, theirs = behaviour(policy), behaviour(demonstrators)
+    result = {}
+    for name in TIMING_STATISTICS[policy.game]:
+        sides = {"policy": ours[name], "demonstrators": theirs[name]}
+        pooled = np.concatenate([side.values for side in sides.values()])
+        edges = np.zeros(0)
+        if len(pooled):
+            top = max(
+                float(np.quantile(side.values, TIMING_TOP_QUANTILE))
+                for side in sides.values()
+                if len(side.values)
+            )
+            edges = np.histogram_bin_edges(pooled, bins=bins, range=(float(pooled.min()), top))
+        entry: dict[str, Any] = {
+            "unit": ours[name].statistic.unit,
+            "description": ours[name].statistic.description,
+            "edges": edges.tolist(),
+        }
+        for key, side in sides.items():
+            clipped = np.clip(side.values, edges[0], edges[-1]) if len(edges) else side.values
+            counts = np.histogram(clipped, bins=edges)[0] if len(edges) else np.zeros(0)
+            entry[key] = {
+                "counts": counts.astype(int).tolist(),
+                "median": side.quantiles[0.5],
+                "values": len(side.values),
+                "episodes": side.episodes,
+            }
+        result[name] = entry
+    return result
+
+
 def jensen_shannon(a: np.ndarray, b: np.ndarray, bins: int = HISTOGRAM_BINS) -> float:
     """Jensen–Shannon distance (base 2, in [0, 1]) of two samples' histograms on shared bins
     spanning both."""
@@ -529,6 +584,7 @@ def summary_row(distributions: Mapping[str, Distribution]) -> dict[str, float]:
 
 __all__: Sequence[str] = (
     "STATISTICS",
+    "TIMING_STATISTICS",
     "DistanceEstimate",
     "Distribution",
     "Statistic",
@@ -541,4 +597,5 @@ __all__: Sequence[str] = (
     "statistics_of",
     "steps_per_second",
     "summary_row",
+    "timing_histograms",
 )

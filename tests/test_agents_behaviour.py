@@ -14,6 +14,7 @@ from agents.behaviour import (
     episode_statistics,
     jensen_shannon,
     steps_per_second,
+    timing_histograms,
 )
 from agents.demonstrations import Demonstrations, Episode, record, record_bot
 from games import GAMES, gopher
@@ -291,3 +292,33 @@ def test_racer_steering_rate_reaction_and_speed_into_turns_are_known() -> None:
     assert np.count_nonzero(stats["steering_rate"]) == 10
     # Into the turn at observation 60: 20 m/s there, 30 m/s a second (30 steps) before.
     assert stats["speed_into_turns_mps"] == pytest.approx([-10.0])
+
+
+def test_timing_histograms_share_their_bins_and_count_every_value_of_each_side() -> None:
+    # At 30 steps/s the policy holds every action 1 step (1/30 s), its demonstrators 6 steps
+    # (0.2 s) nineteen times and 30 steps (1 s) once.
+    jitter = np.array([5, 3] * 18)
+    steady = np.concatenate([np.full(6, 5 if k % 2 else 3) for k in range(19)] + [np.full(30, 5)])
+    policy = Demonstrations((episode("apple", np.zeros((37, 8), np.float32), jitter),))
+    people = Demonstrations((episode("apple", np.zeros((145, 8), np.float32), steady),))
+    histograms = timing_histograms(policy, people, bins=4)
+    assert set(histograms) == {"hold_s", "reaction_s", "action_changes_per_s"}
+    hold = histograms["hold_s"]
+    assert hold["unit"] == "s" and len(hold["edges"]) == 5
+    # The bins run from the shortest hold to the larger of the two sides' 95th percentiles.
+    assert hold["edges"][0] == pytest.approx(1 / 30)
+    assert hold["edges"][-1] == pytest.approx(0.2 + 0.05 * 0.8)
+    assert hold["policy"]["counts"] == [36, 0, 0, 0]
+    # The 1 s hold lies beyond the top edge: the last bin counts it.
+    assert hold["demonstrators"]["counts"] == [0, 0, 0, 20]
+    assert hold["policy"]["median"] == pytest.approx(1 / 30)
+    assert hold["demonstrators"]["median"] == pytest.approx(0.2)
+    assert hold["policy"]["values"] == 36 and hold["demonstrators"]["episodes"] == 1
+    # No move toward the apple: neither side has a reaction, and there is nothing to bin.
+    reaction = histograms["reaction_s"]
+    assert reaction["edges"] == [] and reaction["policy"]["counts"] == []
+    assert np.isnan(reaction["policy"]["median"])
+    still = Demonstrations((episode("racer", racer_observations(10), np.zeros((10, 2))),))
+    assert set(timing_histograms(still, still)) == {"steering_rate", "reaction_s"}
+    with pytest.raises(ValueError, match="apple.*racer"):
+        timing_histograms(policy, still)
