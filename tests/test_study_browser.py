@@ -8,8 +8,9 @@ second, 64 × 48) into the live server's artifacts folder.
   completion code. Then staff close the study and the exported labels.csv holds exactly those
   answers and comments, and the results page's chart draws each source's bar as tall as its
   rate.
-- On a phone-sized touch screen: the practice says it needs a keyboard, and every item is
-  answered by tapping.
+- On a phone-sized touch screen, in a paired study: the practice says it needs a keyboard, and
+  every item is answered by tapping Left or Right, the two clips side by side (as the buttons
+  say) and, with the question and the buttons, on one screen.
 
 Every page of both runs is watched for console errors, page errors and Content-Security-Policy
 violations; any one fails the test. `wait_for_function` predicates are functions (the CSP
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -56,14 +57,16 @@ def staff(live_server: LiveServer) -> Iterator[httpx.Client]:
         yield client
 
 
-def open_study(live_server: LiveServer, staff: httpx.Client) -> None:
-    """A study of three sources (people, a policy, a bot), one real clip each, opened."""
+def open_study(live_server: LiveServer, staff: httpx.Client, **overrides: Any) -> None:
+    """A study of three sources (people, a policy, a bot), one real clip each, opened;
+    `overrides` change the study's fields (`design`)."""
     engine = live_server.engine()
     try:
         policy_id = add_policy(engine)
         body = study_body(policy_id, slug=SLUG, clip_seconds=1.0, clips_per_source=1,
                           practice=True, completion_code=CODE,
-                          completion_url=f"{live_server.base_url}/?done={CODE}")  # fmt: skip
+                          completion_url=f"{live_server.base_url}/?done={CODE}",
+                          **overrides)  # fmt: skip
         created = staff.post("/api/studies", json=body)
         assert created.status_code == 201, created.text
         settings = load_settings(
@@ -128,9 +131,12 @@ def video_state(page: Any) -> Any:
     )
 
 
-def answer_every_item(page: Any, how: list[str]) -> list[tuple[str, str]]:
+def answer_every_item(
+    page: Any, how: list[str], each: Callable[[Any], None] | None = None
+) -> list[tuple[str, str]]:
     """Answer each item (`how[i]`: "click", "tap", "h" or "m") once its clip has ended, with a
-    comment; the (answer, comment) pairs given."""
+    comment, after `each(page)` looked at it; the (answer, comment) pairs given. A click or a
+    tap answers the second button on even items, the first on odd ones."""
     given = []
     for index, way in enumerate(how):
         page.wait_for_selector("#step-item", state="visible", timeout=TIMEOUT_MS)
@@ -151,9 +157,14 @@ def answer_every_item(page: Any, how: list[str]) -> list[tuple[str, str]]:
         )
         assert clip["ended"] and not clip["controls"] and clip["muted"], clip
         assert clip["duration"] > 0.5 and clip["time"] >= clip["duration"] - 0.05, clip
+        if each is not None:
+            each(page)
         comment = f"note {index}: {way}, smooth moves"
         page.fill("#item-comment", comment)
-        answer = {"h": "human", "m": "machine"}.get(way, "human" if index % 2 else "machine")
+        options = page.eval_on_selector_all(
+            "#item-answers button", "(buttons) => buttons.map((button) => button.dataset.answer)"
+        )
+        answer = {"h": "human", "m": "machine"}.get(way) or options[(index + 1) % 2]
         if way in ("h", "m"):
             page.click("#item-progress")  # out of the comment box: keys answer there
             page.keyboard.press(way.upper())
@@ -268,11 +279,33 @@ def test_a_participant_completes_a_study_in_the_browser(
     assert problems == [] and staff_problems == []
 
 
+def assert_the_pair_fits_the_phone(page: Any) -> None:
+    """The two clips side by side, left and right as the buttons say, inside the screen's width;
+    the question, both clips and the answer buttons on one screen (scrolled to the item)."""
+    page.evaluate("() => document.getElementById('item-progress').scrollIntoView()")
+    box = page.evaluate(
+        """() => { const rect = (element) => element.getBoundingClientRect();
+        const clips = [...document.querySelectorAll('#item-clips video')].map(rect);
+        return {clips: clips.map((r) => ({left: r.left, right: r.right, top: r.top,
+                                          bottom: r.bottom})),
+                top: rect(document.getElementById('item-progress')).top,
+                bottom: rect(document.getElementById('item-answers')).bottom,
+                width: innerWidth, height: innerHeight,
+                scroll: document.documentElement.scrollWidth}; }"""
+    )
+    left, right = box["clips"]
+    assert abs(left["top"] - right["top"]) < 1 and left["right"] <= right["left"], box
+    assert left["left"] >= 0 and right["right"] <= box["width"] and box["scroll"] <= 390, box
+    assert right["right"] - left["left"] > 0.7 * box["width"], box  # scaled, not tiny
+    assert box["top"] >= 0 and box["bottom"] <= box["height"], box
+    assert page.text_content("#item-answers button[data-answer=left]") == "Left (←)"
+
+
 @pytest.mark.usefixtures("one_torch_thread")
 def test_on_a_phone_the_labelling_works_and_the_practice_needs_a_keyboard(
     live_server: LiveServer, staff: httpx.Client, watched: Any
 ) -> None:
-    open_study(live_server, staff)
+    open_study(live_server, staff, design="paired")
     page, problems = watched(**PHONE)
     consent(page, live_server.base_url, tap=True)
     assert page.is_visible("#practice-phone") and not page.is_visible("#practice-needs")
@@ -281,7 +314,8 @@ def test_on_a_phone_the_labelling_works_and_the_practice_needs_a_keyboard(
     assert width <= 390, width
     page.tap("#practice-skip")
 
-    given = answer_every_item(page, ["tap", "tap", "tap"])
+    given = answer_every_item(page, ["tap", "tap"], each=assert_the_pair_fits_the_phone)
+    assert {answer for answer, _ in given} == {"left", "right"}
     rows = exported_labels(staff)
     by_position = sorted(rows, key=lambda row: int(row["position"]))
     assert [(row["answer"], row["comment"]) for row in by_position] == given
