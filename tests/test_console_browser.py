@@ -4,7 +4,7 @@ expressions: the pages' Content-Security-Policy forbids evaluating strings.
 
 - An admin follows a running `sleep` job on the job list until its bar reads 100 %, sees a
   launch form's inline error for a bad value, and a list field left empty is left out of the
-  launch request (the default), not sent as `[]`.
+  launch request (the default), not sent as `[]`, as is a yes-or-no setting left at its default.
 - An experimenter finds a recorded bot episode on the recordings page and replays it: frames are
   drawn on the canvas.
 - The full flow: an admin picks bot demos on the `train_student` form (the picker counts them),
@@ -154,7 +154,8 @@ def test_an_admin_follows_a_sleep_job_to_100_percent_and_sees_an_inline_error(
     page.click("#launch-form button[type=submit]")
     page.wait_for_selector("#launch-error:not([hidden])", timeout=TIMEOUT_MS)
     assert [body["kind"] for body in posted] == ["train_dqn"], posted
-    assert "hidden_sizes" not in posted[0]["params"], posted
+    # Nor is a yes-or-no setting whose default is the preset (Gopher's teacher uses Double DQN).
+    assert not {"hidden_sizes", "double_q"} & set(posted[0]["params"]), posted
 
 
 def test_an_experimenter_finds_a_bot_episode_and_replays_it(

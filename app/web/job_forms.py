@@ -7,7 +7,8 @@ fields in a group of their own, each nested model (`demos: DemoSelection`) as a 
 names (`demos.game`, `demos.source`) whose defaults are the group's own default.
 
 A field's `kind` says which input it gets: `integer`, `number` (number inputs with the model's
-bounds), `boolean` (a checkbox), `choice` (a select), `choices` (a list of choices: checkboxes),
+bounds), `boolean` (a checkbox; a select of "(default)", true and false when it may be null with
+a null default, the game's preset), `choice` (a select), `choices` (a list of choices: checkboxes),
 `list` (comma-separated values of `item_kind`), `string`, or `json` (anything else, typed as
 JSON). A nested model that may be null (`demos: DemoSelection | None`) is an `optional` group
 with a switch; switched off, the form leaves it out. `static/console.js` turns the form back
@@ -172,6 +173,9 @@ def _describe(
             described.kind, described.choices = "choices", item_choices
         elif items.get("type") in ("integer", "number", "string"):
             described.kind, described.item_kind = "list", str(items["type"])
+    elif kind == "boolean" and nullable and described.default is None:
+        # A checkbox cannot say "the default" (None: the game's preset); a select can.
+        described.kind, described.choices = "choice", ["true", "false"]
     elif isinstance(kind, str) and kind in SCALAR_KINDS:
         described.kind = SCALAR_KINDS[kind]
     for key, attribute in (
