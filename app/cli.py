@@ -422,39 +422,48 @@ def _account(session: Any, email: str) -> User:
     return user
 
 
-def command_users_deactivate(args: argparse.Namespace) -> int:
+def change_account(
+    email: str, action: str, change: Callable[[Any, User, dict[str, Any]], str]
+) -> int:
+    """One change to the account `email`: `change(session, user, detail)` makes it and returns
+    the line to print (adding to `detail` what the audit log should keep); then the change is
+    audit-logged as `action`, from the command line, and committed. An `AccountError` the change
+    raises is the command's refusal."""
     with open_database(get_settings().database_url) as sessions, sessions() as session:
-        user = _account(session, args.email)
-        ended = deactivate_user(session, user)
-        session.add(AuditLog(action="user.deactivate", target=user.email, detail={"cli": True}))
+        user = _account(session, email)
+        detail: dict[str, Any] = {"cli": True}
+        try:
+            line = change(session, user, detail)
+        except AccountError as error:
+            raise CommandError(str(error)) from None
+        session.add(AuditLog(action=action, target=user.email, detail=detail))
         session.commit()
-        print(f"deactivated {user.email} ({ended} logins ended)")
+        print(line)
     return 0
+
+
+def command_users_deactivate(args: argparse.Namespace) -> int:
+    def deactivate(session: Any, user: User, detail: dict[str, Any]) -> str:
+        return f"deactivated {user.email} ({deactivate_user(session, user)} logins ended)"
+
+    return change_account(args.email, "user.deactivate", deactivate)
 
 
 def command_users_activate(args: argparse.Namespace) -> int:
-    with open_database(get_settings().database_url) as sessions, sessions() as session:
-        user = _account(session, args.email)
+    def activate(session: Any, user: User, detail: dict[str, Any]) -> str:
         activate_user(user)
-        session.add(AuditLog(action="user.activate", target=user.email, detail={"cli": True}))
-        session.commit()
-        print(f"reactivated {user.email}; it logs in afresh")
-    return 0
+        return f"reactivated {user.email}; it logs in afresh"
+
+    return change_account(args.email, "user.activate", activate)
 
 
 def command_users_set_role(args: argparse.Namespace) -> int:
-    with open_database(get_settings().database_url) as sessions, sessions() as session:
-        user = _account(session, args.email)
-        before = user.role.value
-        try:
-            set_role(session, user, args.role)
-        except AccountError as error:
-            raise CommandError(str(error)) from None
-        detail = {"cli": True, "from": before, "to": args.role}
-        session.add(AuditLog(action="user.role", target=user.email, detail=detail))
-        session.commit()
-        print(f"{user.email} is now {args.role} (was {before})")
-    return 0
+    def change_role(session: Any, user: User, detail: dict[str, Any]) -> str:
+        detail.update({"from": user.role.value, "to": args.role})
+        set_role(session, user, args.role)
+        return f"{user.email} is now {args.role} (was {detail['from']})"
+
+    return change_account(args.email, "user.role", change_role)
 
 
 def command_users_set_password(args: argparse.Namespace) -> int:

@@ -102,6 +102,10 @@ def test_bad_parameters_are_a_422_naming_the_field(
         {"loc": ["params", "demos"], "msg": "no recorded episode matches the selection"}
     ]
     assert problem("record_demos", {"bot": "nobody"})["details"][0]["loc"] == ["params", "bot"]
+    # A validator's own sentence, without pydantic's "Value error, " before it.
+    assert problem("render_clips", {"study": 1, "width": 63})["details"] == [
+        {"loc": ["params", "width"], "msg": "must be even (yuv420p halves both sides)"}
+    ]
     # An empty list is no setting: a field whose default is a preset refuses it, naming it.
     for kind, params in (("train_dqn", {"hidden_sizes": []}), ("train_ddpg", {"hidden_sizes": []}),
                          ("train_student", {"hidden_sizes": []}),

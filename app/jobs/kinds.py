@@ -70,10 +70,14 @@ class FieldError(ValueError):
 
 
 def _problem(item: Any) -> tuple[str, str]:
+    """A validation problem as (field, message): a validator's own message as it wrote it
+    (pydantic puts "Value error, " before it), else pydantic's."""
     error = (item.get("ctx") or {}).get("error")
     if isinstance(error, FieldError):
         return error.field, error.message
-    return ".".join(str(part) for part in item["loc"]) or "params", item["msg"]
+    own = item["type"] == "value_error" and isinstance(error, ValueError)
+    field = ".".join(str(part) for part in item["loc"]) or "params"
+    return field, str(error) if own else item["msg"]
 
 
 class JobStopped(Exception):
