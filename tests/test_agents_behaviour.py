@@ -7,6 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from scipy.stats import wasserstein_distance
 
 from agents.behaviour import (
     behaviour,
@@ -182,6 +183,26 @@ def test_distances_are_zero_to_itself_seeded_and_larger_for_the_optimal_player()
         assert low <= first[name].wasserstein <= high
         assert first[name].wasserstein > 3 * near[name].wasserstein
     assert first["reaction_s"].source_mean < 0.05 < first["reaction_s"].human_mean
+
+
+def test_the_wasserstein_distance_is_of_every_value_of_both_sides() -> None:
+    """One source episode against three human ones: the humans have more values of a statistic
+    than the source, and the distance is of all of them (the first ones alone, as many as the
+    source has, would give another distance)."""
+    human = record_bot(GAMES["apple"], "humanlike", num_episodes=3, seed=0)
+    source = record_bot(GAMES["apple"], "optimal", num_episodes=1, seed=5)
+    ours, theirs = behaviour(source), behaviour(human)
+    distances = behaviour_distances(source, human, bootstrap=2)
+    longer = 0
+    for name, estimate in distances.items():
+        mine, other = ours[name].values, theirs[name].values
+        if len(mine) == 0 or len(other) == 0:
+            continue
+        assert estimate.wasserstein == pytest.approx(wasserstein_distance(mine, other)), name
+        if len(other) > len(mine):
+            cut = wasserstein_distance(mine, other[: len(mine)])
+            longer += cut != pytest.approx(wasserstein_distance(mine, other))
+    assert longer >= 2
 
 
 def test_jensen_shannon_is_zero_for_one_sample_and_one_for_disjoint_ones() -> None:

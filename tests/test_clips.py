@@ -158,7 +158,7 @@ def test_a_study_gets_clips_of_one_format_under_random_tokens(
     assert job.result is not None and job.result["clips"] == 6
     assert job.result["frames"] == 60 and job.result["fps"] == 30
     assert job.progress["done"] == job.progress["total"] == 6
-    assert job.progress["unit"] == "clips"
+    assert (job.progress["unit"], job.progress["fraction"]) == ("clips", 1.0)
     with sessions() as session:
         clips = session.scalars(select(Clip).where(Clip.study_id == study_id)).all()
         episode_ids = {str(episode.id) for episode in session.scalars(select(Episode))}
@@ -213,6 +213,9 @@ def test_listed_episodes_get_one_clip_each_and_the_hud_only_when_asked(
     hud = run_kind(settings, migrated_engine, "render_clips", episode_ids=[episode_id],
                    clip_seconds=1, seed=3, hud=True)  # fmt: skip
     assert plain.result is not None and hud.result is not None
+    for job in (plain, hud):  # one clip each, and each run reports it all done
+        progress = job.progress
+        assert (progress["done"], progress["total"], progress["fraction"]) == (1, 1, 1.0)
     with sessions() as session:
         without = session.get_one(Clip, plain.result["clip_ids"][0])
         with_hud = session.get_one(Clip, hud.result["clip_ids"][0])

@@ -8,9 +8,13 @@ the routes over these are tested in test_study_participant.py."""
 
 from __future__ import annotations
 
+import base64
+import csv
+import io
 import math
 import random
-from collections import Counter
+import re
+from collections import Counter, defaultdict
 from collections.abc import Iterator
 from typing import Any
 
@@ -30,6 +34,7 @@ from app.models import (
     EpisodeStatus,
     Label,
     Participant,
+    Policy,
     Study,
     StudySource,
     StudyStatus,
@@ -48,7 +53,8 @@ from app.study.assignments import (
     shown_answer,
     stored_answer,
 )
-from app.study.labels import label_rows, participant_rows
+from app.study.exports import export_csv
+from app.study.labels import label_rows, participant_rows, study_results
 from app.study.studies import StudyError, clips_by_source
 from app.web.routes import study as study_routes
 from app.web.routes.study import assigned_clip
@@ -135,6 +141,37 @@ def refusal(error: pytest.ExceptionInfo[StudyError]) -> tuple[int, str]:
 
 
 # -- the order --------------------------------------------------------------------------------
+
+
+def test_an_item_token_is_fresh_randomness_that_carries_nothing_of_its_source(
+    session: Session,
+) -> None:
+    """The item token a participant answers by is 128 random bits (22 URL-safe characters),
+    unique over everyone's items: no part of it is shared by the items of one source (as a part
+    made of the source's id would be), and drawing the same order again, same seed, same clips,
+    gives new tokens (a token derived from the source, clip or seed would come back)."""
+    study = make_study(session, clips=3, check="machine")
+    kinds = source_of(session, study)
+    clips = clips_by_source(session, study)
+    by_source: dict[int, list[str]] = defaultdict(list)
+    tokens = []
+    for number in range(12):
+        order = build_order(study, clips, number, seed=number)
+        again = build_order(study, clips, number, seed=number)
+        assert [entry["clips"] for entry in again] == [entry["clips"] for entry in order]
+        assert not {entry["item"] for entry in again} & {entry["item"] for entry in order}
+        for entry in order:
+            tokens.append(entry["item"])
+            by_source[kinds[entry["clips"][0]].id].append(entry["item"])
+    assert len(set(tokens)) == len(tokens)
+    for token in tokens:
+        assert re.fullmatch(r"[A-Za-z0-9_-]{22}", token), token
+        assert len(base64.urlsafe_b64decode(token + "==")) == 16
+    assert len(by_source) == 4  # three judged sources and the check
+    for items in by_source.values():
+        assert len(items) >= 12
+        for position in range(22):
+            assert len({item[position] for item in items}) > 1, (position, items)
 
 
 def test_every_block_of_the_order_holds_one_item_of_each_judged_source(session: Session) -> None:
@@ -461,6 +498,26 @@ def test_an_answer_is_stored_once_with_what_it_was_about(session: Session) -> No
     assert session.scalars(select(Label.answer)).all() == [Answer.MACHINE]
 
 
+def test_the_completion_code_comes_with_the_last_answer_and_not_one_before(
+    session: Session,
+) -> None:
+    study = make_study(session, clips=2, check="machine", completion_code="C0DE",
+                       completion_url="https://x.y/c")  # fmt: skip
+    assignment = join(session, study).assignment
+    order = list(assignment.order)
+    assert len(order) == 7
+    for entry in order[:-1]:  # every item but the last: no code, not completed
+        result = answer(session, study, assignment, item=entry["item"], answer="human")
+        assert result["completion"] is None
+        assert assignment_view(session, study, assignment)["completion"] is None
+        assert assignment.completed_at is None
+    result = answer(session, study, assignment, item=order[-1]["item"], answer="machine")
+    expected = {"code": "C0DE", "redirect": "https://x.y/c"}
+    assert result == {"next": 7, "completion": expected}
+    assert assignment_view(session, study, assignment)["completion"] == expected
+    assert assignment.completed_at is not None
+
+
 def test_an_answer_is_refused_for_a_foreign_item_a_wrong_word_or_a_closed_study(
     session: Session,
 ) -> None:
@@ -766,6 +823,73 @@ def test_every_field_of_an_answer_reads_back_in_order_of_participant_and_positio
         True,
         True,
     )
+
+
+def test_the_humanness_ratio_is_a_sources_rate_over_the_human_rate(session: Session) -> None:
+    """Of four clips each, the human ones are called human twice (0.5), the policy's once
+    (0.25), the bot's never: ratios 1, 0.5 and 0, in the results and in summary.csv."""
+    study = make_study(session, clips=4)
+    called_human = {"Human": 2, "Policy": 1, "Bot": 0}
+    seen: Counter[str] = Counter()
+
+    def choose(sources: list[StudySource], entry: dict[str, Any]) -> str:
+        name = sources[0].name
+        seen[name] += 1
+        return "human" if seen[name] <= called_human[name] else "machine"
+
+    answer_all(session, study, join(session, study).assignment, choose)
+    results = {result.source.name: result for result in study_results(session, study)["sources"]}
+    assert {name: result.rate for name, result in results.items()} == {
+        "Human": 0.5, "Policy": 0.25, "Bot": 0.0}  # fmt: skip
+    assert {name: result.humanness_ratio for name, result in results.items()} == {
+        "Human": 1.0, "Policy": 0.5, "Bot": 0.0}  # fmt: skip
+    study.status = StudyStatus.CLOSED
+    session.commit()
+    summary = csv.DictReader(io.StringIO(export_csv(session, study, "summary", None)))
+    assert {row["source_label"]: row["humanness_ratio"] for row in summary} == {
+        "Human": "1", "Policy": "0.5", "Bot": "0"}  # fmt: skip
+
+
+def test_a_paired_studys_labels_csv_gives_each_side_its_own_clips_source(
+    session: Session,
+) -> None:
+    study = make_study(session, design="paired", clips=2)
+    policy = Policy(name="student", game="apple", algorithm="bc", path="policies/student.pt")
+    session.add(policy)
+    session.flush()
+    study.sources[1].policy_id = policy.id
+    clips = {clip.token: clip for clip in session.scalars(select(Clip))}
+    for clip in clips.values():  # each clip cut from an episode of its own
+        episode = Episode(game="apple", game_version="1", source=EpisodeSource.BOT,
+                          status=EpisodeStatus.COMPLETED)  # fmt: skip
+        session.add(episode)
+        session.flush()
+        clip.episode_id = episode.id
+    session.commit()
+    for _ in range(2):
+        answer_all(session, study, join(session, study).assignment, lambda sources, entry: "left")
+    study.status = StudyStatus.CLOSED
+    session.commit()
+    sources = {source.id: source for source in study.sources}
+
+    def described(token: str) -> tuple[str, str, str, str]:
+        source = sources[clips[token].source_id]
+        policy_id = "" if source.policy_id is None else str(source.policy_id)
+        return source.name, source.source.value, policy_id, str(clips[token].episode_id)
+
+    rows = list(csv.DictReader(io.StringIO(export_csv(session, study, "labels", None))))
+    assert len(rows) == 2 * 4
+    sides = Counter()
+    for row in rows:
+        left = (row["source_label"], row["source_kind"], row["policy_id"], row["episode_id"])
+        right = (row["source_label_right"], row["source_kind_right"], row["policy_id_right"],
+                 row["episode_id_right"])  # fmt: skip
+        assert left == described(row["clip"])
+        assert right == described(row["clip_right"])
+        assert sorted([left[1], right[1]]).count("human") == 1  # the two sides differ
+        sides["left" if left[1] == "human" else "right"] += 1
+    assert sides["left"] and sides["right"]  # the human clip on either side
+    assert any(row["policy_id_right"] for row in rows) and any(row["policy_id"] for row in rows)
 
 
 def test_paired_false_alarms_count_left_picks_when_the_human_was_right(session: Session) -> None:
