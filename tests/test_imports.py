@@ -263,6 +263,8 @@ DEFERRED_FOR_TORCH: frozenset[tuple[str, str]] = frozenset(
         ("app.tasks.evaluation", "agents.demonstrations"),
         ("app.tasks.evaluation", "agents.evaluate"),
         ("app.tasks.evaluation", "agents.pipelines.discrete"),
+        ("app.tasks.in_time", "agents.behaviour"),
+        ("app.tasks.in_time", "agents.demonstrations"),
         ("app.tasks.judge", "agents.behaviour"),
         ("app.tasks.judge", "agents.demonstrations"),
         ("app.tasks.judge", "agents.judge"),

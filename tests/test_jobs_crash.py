@@ -139,6 +139,7 @@ def student_params() -> dict[str, Any]:
         "epochs": 12,
         "learning_rate": 1e-3,
         "hidden_sizes": [64, 64],
+        "timing_episodes": 0,
     }
 
 

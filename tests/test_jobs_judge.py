@@ -40,7 +40,7 @@ def test_the_judge_kind_scores_policies_bots_and_selections_against_human_demos(
     assert status == 0, optimal
     status, trained = jobs_run(
         capsys, "train_student", game="apple", demos__bot="humanlike", epochs=1,
-        hidden_sizes=[8], name="bc",
+        hidden_sizes=[8], name="bc", timing_episodes=0,
     )  # fmt: skip
     assert status == 0, trained
     policy = trained["policy"]

@@ -50,11 +50,22 @@ def test_discrete_kinds_record_train_evaluate_export_and_policies_round_trip(
     assert status == 0 and recorded["episodes"] == 2 and len(recorded["episode_ids"]) == 2
 
     status, student = jobs_run(
-        capsys, "train_student", game="apple", demos__source="bot", epochs=2, name="bc"
-    )
+        capsys, "train_student", game="apple", demos__source="bot", epochs=2, name="bc",
+        timing_episodes=1,
+    )  # fmt: skip
     assert status == 0, student
     assert student["name"] == "bc" and student["alpha"] == 0.0 and student["epochs"] == 2
     bc = student["policy"]
+    # The student's timing beside its demonstrators': one rollout against the two bot episodes.
+    timing = student["timing_histograms"]
+    assert timing["episodes"] == 1 and timing["seed"] == 20_000
+    assert set(timing["statistics"]) == {"hold_s", "reaction_s", "action_changes_per_s"}
+    for entry in timing["statistics"].values():
+        for side, episodes in (("policy", 1), ("demonstrators", 2)):
+            assert entry[side]["episodes"] == episodes and entry[side]["values"] > 0, entry
+            assert sum(entry[side]["counts"]) == entry[side]["values"], entry
+            assert len(entry[side]["counts"]) == len(entry["edges"]) - 1 == 20
+            assert entry["edges"][0] <= entry[side]["median"], entry
 
     status, teacher = jobs_run(
         capsys,
@@ -68,6 +79,7 @@ def test_discrete_kinds_record_train_evaluate_export_and_policies_round_trip(
         log_interval=128,
     )
     assert status == 0 and isinstance(teacher["policy"], int) and teacher["env_steps"] >= 512
+    assert "timing_histograms" not in teacher  # a teacher has no demonstrators to compare with
 
     status, hybrid = jobs_run(
         capsys,
@@ -78,6 +90,7 @@ def test_discrete_kinds_record_train_evaluate_export_and_policies_round_trip(
         demos__source="bot",
         demos__bot="humanlike",
         epochs=1,
+        timing_episodes=0,
     )
     assert status == 0 and hybrid["alpha"] == 0.5 and hybrid["temperature"] > 0
 
@@ -95,7 +108,10 @@ def test_discrete_kinds_record_train_evaluate_export_and_policies_round_trip(
     assert shown["temperature"] == hybrid["temperature"] and shown["algorithm"] == "distill"
     assert sorted(shown["demo_episode_ids"]) == sorted(recorded["episode_ids"])
     assert Path(shown["file"]).is_file()
-    assert cli_json(capsys, "policies", "show", str(bc), "--json")["evaluation"]["episodes"] == 3
+    bc_shown = cli_json(capsys, "policies", "show", str(bc), "--json")
+    assert bc_shown["evaluation"]["episodes"] == 3
+    assert bc_shown["metrics"]["timing_histograms"] == timing
+    assert "timing_histograms" not in shown["metrics"]  # the hybrid was asked for none
     listed = cli_json(capsys, "policies", "list", "--json")
     assert {row["id"] for row in listed} == {bc, teacher["policy"], hybrid["policy"]}
 
@@ -136,9 +152,14 @@ def test_racer_kinds_train_ddpg_then_a_hybrid_gail_on_its_noisy_rollouts(
         steps_per_iteration=128,
         bc_steps=4,
         eval_every=0,
+        timing_episodes=1,
     )
     assert status == 0, student
     assert student["alpha"] == 0.5 and student["env_steps"] >= 256
+    steering = student["timing_histograms"]["statistics"]["steering_rate"]
+    assert set(student["timing_histograms"]["statistics"]) == {"steering_rate", "reaction_s"}
+    assert steering["unit"] == "1/s" and steering["demonstrators"]["episodes"] == 1
+    assert sum(steering["policy"]["counts"]) == steering["policy"]["values"] > 0
     status, scored = jobs_run(
         capsys, "evaluate", game="racer", policy=student["policy"], episodes=1
     )
@@ -202,7 +223,13 @@ def test_the_real_command_line_prints_json_last_and_exits_0_1_2(
 
 def student_job(settings: Settings, sessions: Any) -> int:
     with sessions() as session:
-        params = {"game": "apple", "demos.source": "bot", "epochs": 4, "learning_rate": 1e-3}
+        params = {
+            "game": "apple",
+            "demos.source": "bot",
+            "epochs": 4,
+            "learning_rate": 1e-3,
+            "timing_episodes": 0,
+        }
         job_id = submit_job(session, KINDS, "train_student", params).id
         session.commit()
     return job_id

@@ -86,7 +86,7 @@ def sweep(sessions: sessionmaker[Session], teacher: int, epochs: int = 1) -> int
         alphas=[0.5],
         teacher=teacher,
         demos={"source": "bot"},
-        child={"epochs": epochs, "hidden_sizes": [16]},
+        child={"epochs": epochs, "hidden_sizes": [16], "timing_episodes": 0},
         episodes=2,
     )
 
@@ -144,7 +144,7 @@ def test_a_sweep_with_the_judge_adds_its_rates_distances_and_recommended_alpha(
         alphas=[0.5],
         teacher=apple_teacher,
         demos={"source": "bot"},
-        child={"epochs": 1, "hidden_sizes": [16]},
+        child={"epochs": 1, "hidden_sizes": [16], "timing_episodes": 0},
         episodes=2,
         judge=True,
         judge_episodes=2,

@@ -31,6 +31,7 @@ from app.tasks.common import (
     job_demonstrations,
     load_policy_of,
 )
+from app.tasks.in_time import TIMING_EPISODES, TimingEpisodes, timing_of
 
 Device = Literal["auto", "cpu", "cuda"]
 Timing = Literal["hold", "context", "markov"]
@@ -205,6 +206,9 @@ class StudentParams(TrainingParams):
     """`hold`: a student that sees what it did at the previous step and for how long, and holds
     keys, waits and changes as its demonstrators do (`agents.timing`); `context`: the same
     context without the explicit hold/change decision; `markov`: the paper's π(a | s)."""
+    timing_episodes: TimingEpisodes = TIMING_EPISODES
+    """Episodes of the student rolled out to store its timing beside its demonstrators'
+    (`app.tasks.in_time`); 0 stores none."""
 
     @model_validator(mode="after")
     def _teacher_for_alpha(self) -> StudentParams:
@@ -255,6 +259,7 @@ def run_train_student(context: JobContext, params: StudentParams) -> dict[str, A
     )
     default = f"{params.game}-student-a{params.alpha:g}-job{context.job_id}"
     extra = {"alpha": params.alpha, "temperature": temperature, "timing": params.timing}
+    extra |= timing_of(context, result, demos, params.timing_episodes)
     return finish_training(
         context,
         result,
@@ -297,6 +302,9 @@ class TrainGAILParams(TrainingParams):
     policy_averaging: float = Field(default=RACER.policy_averaging, ge=0, lt=1)
     eval_every: int = Field(default=RACER.gail_eval_every, ge=0)
     selection_episodes: int = Field(default=RACER.selection_episodes, gt=0)
+    timing_episodes: TimingEpisodes = TIMING_EPISODES
+    """Episodes of the student rolled out to store its timing beside the human demonstrators'
+    (`app.tasks.in_time`; none at α = 1); 0 stores none."""
 
     @model_validator(mode="after")
     def _sources(self) -> TrainGAILParams:
@@ -371,7 +379,7 @@ def run_train_gail(context: JobContext, params: TrainGAILParams) -> dict[str, An
         name=params.name,
         default_name=default,
         teacher_id=params.teacher,
-        extra={"alpha": params.alpha},
+        extra={"alpha": params.alpha, **timing_of(context, result, human, params.timing_episodes)},
     )
 
 
