@@ -4,22 +4,24 @@ counts, the job feed, and replays and policies watched through the staff socket.
 from __future__ import annotations
 
 import asyncio
+import re
 from typing import Any
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from pydantic import Field
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine, func, select, update
 
 from agents.pipelines.data_sizes import STUDENT_DEMO_FRAMES, shortfall_warning
 from app.db import make_session_factory
 from app.jobs.kinds import JobKind, JobParams, NoopParams, run_noop
-from app.models import Episode, Job, JobStatus, Policy, Step
+from app.models import Episode, EpisodeSource, Job, JobStatus, Policy, Step
 from app.play import protocol
 from app.play.actors import BotActor, ReplayActor
 from app.play.episode import EpisodeEnd, EpisodeStart, StepRecord
 from app.play.session import FastClock, PlaySession
+from app.web import timing
 from app.web.job_forms import form_for
 from app.web.routes import console
 from app.web.routes.recordings import load_replay
@@ -129,6 +131,70 @@ def test_a_recorded_episode_page_offers_its_replay(
     page = experimenter.get(f"/recordings/{episode_id}").text
     assert '"mode": "replay"' in page and episode_id in page and 'id="watch-start"' in page
     assert experimenter.get("/recordings/nope").status_code == 404
+
+
+STORED_TIMING = {
+    "episodes": 5,
+    "seed": 20_000,
+    "statistics": {
+        "hold_s": {
+            "unit": "s",
+            "description": "length of each run of one action",
+            "edges": [0.0, 0.5, 1.0],
+            "policy": {"counts": [8, 2], "median": 0.1, "values": 10, "episodes": 5},
+            "demonstrators": {"counts": [1, 3], "median": 0.7, "values": 4, "episodes": 2},
+        }
+    },
+}
+
+
+def test_the_recordings_of_one_policy_show_its_timing_beside_its_demonstrators(
+    client: TestClient, migrated_engine: Engine, experimenter_user: Account, login: Any
+) -> None:
+    ids = record_bot_episodes(migrated_engine, count=2)
+    with make_session_factory(migrated_engine)() as session:
+        rows = [
+            Policy(name=name, game="apple", algorithm=algorithm, path="policies/none.pt",
+                   params={"demo_episode_ids": demos}, metrics=metrics)
+            for name, algorithm, demos, metrics in (
+                ("student", "distill", ids, {"timing_histograms": STORED_TIMING}),
+                ("teacher", "dqn", [], {}),
+                ("older", "distill", ids, {}),
+            )
+        ]  # fmt: skip
+        session.add_all(rows)
+        session.flush()
+        student, teacher, older = (row.id for row in rows)
+        played = update(Episode).where(Episode.id == ids[0])
+        session.execute(played.values(source=EpisodeSource.POLICY, policy_id=student))
+        session.commit()
+    experimenter = staff_client(client, experimenter_user, login)
+    listing = experimenter.get("/recordings").text
+    assert f'href="/recordings?policy={student}"' in listing and 'id="timing"' not in listing
+    page = experimenter.get(f"/recordings?policy={student}").text
+    assert "<strong>1</strong> episodes" in page and "and no policy, to export" in page
+    assert f'<input type="hidden" name="policy" value="{student}">' in page
+    # Per bin a policy bar beside a demonstrators' bar, each its side's share of values, on one
+    # scale: the policy's 8 of 10 in the first bin is the tallest.
+    bars = re.findall(
+        r'class="timing-bar (\w+)" data-bin="(\d)" data-count="(\d+)".*? height="([\d.]+)"', page
+    )
+    shares = [("policy", 0.8), ("demonstrators", 0.25), ("policy", 0.2), ("demonstrators", 0.75)]
+    assert [(side, count) for side, _, count, _ in bars] == [
+        ("policy", "8"), ("demonstrators", "1"), ("policy", "2"), ("demonstrators", "3")
+    ]  # fmt: skip
+    for (side, _, _, height), (expected_side, share) in zip(bars, shares, strict=True):
+        assert side == expected_side and float(height) == pytest.approx(
+            timing.PLOT_H * share / 0.8, abs=0.01
+        )
+    assert 'data-side="policy">0.1</span> s' in page and "10 values over 5 episodes" in page
+    assert 'data-side="demonstrators">0.7</span> s' in page and "≥ 0.5 s" in page
+    for other, why in (
+        (teacher, "learnt from no human demonstrations"),
+        (older, "has no stored timing"),
+        (999_999, "There is no such policy"),
+    ):
+        assert why in experimenter.get(f"/recordings?policy={other}").text
 
 
 # -- replays ------------------------------------------------------------------------------------

@@ -8,7 +8,8 @@ expressions: the pages' Content-Security-Policy forbids evaluating strings.
 - An experimenter finds a recorded bot episode on the recordings page and replays it: frames are
   drawn on the canvas.
 - The full flow: an admin picks bot demos on the `train_student` form (the picker counts them),
-  launches a short job, watches its bar reach 100 %, opens the policy and watches it play.
+  launches a short job, watches its bar reach 100 %, opens the policy, sees its timing
+  histograms drawn beside its demonstrators' as the job stored them, and watches it play.
 """
 
 from __future__ import annotations
@@ -26,8 +27,9 @@ from sqlalchemy import Engine, create_engine
 
 from app.db import make_session_factory
 from app.jobs.queue import enqueue
-from app.models import Role
+from app.models import Policy, Role
 from app.tasks import KINDS
+from app.web.timing import PLOT_H
 from tests.conftest import PROJECT_ROOT, TEST_SECRET_KEY, LiveServer, add_account, start_server
 from tests.console_support import cut_episode, record_bot_episodes
 
@@ -214,6 +216,7 @@ def test_an_admin_trains_a_student_on_bot_demos_and_watches_it_play(
     page.fill("[data-field=epochs]", "2")
     page.fill("[data-field=hidden_sizes]", "32")
     page.fill("[data-field=name]", "bot-student")
+    page.fill("[data-field=timing_episodes]", "1")
     page.click("#launch-form button[type=submit]")
     page.wait_for_url(f"{server.base_url}/console/jobs/*", timeout=TIMEOUT_MS)
     page.wait_for_selector("#job-page[data-status=succeeded]", timeout=120_000)
@@ -223,6 +226,27 @@ def test_an_admin_trains_a_student_on_bot_demos_and_watches_it_play(
     page.click("#policy-link")
     page.wait_for_url(f"{server.base_url}/console/policies/*")
     assert "bot-student" in (page.text_content("h1") or "")
+    # Its timing beside its demonstrators': per statistic and bin a policy bar and a
+    # demonstrators' bar, each as tall as its side's share of values, both on one scale.
+    with make_session_factory(engine)() as session:
+        policy = session.get_one(Policy, int(page.url.rsplit("/", 1)[-1]))
+        stored = policy.metrics["timing_histograms"]["statistics"]
+    drawn = page.eval_on_selector_all(
+        "rect.timing-bar",
+        """bars => bars.map(bar => [bar.closest('figure').dataset.statistic,
+                                    bar.classList[1], Number(bar.getAttribute('height'))])""",
+    )
+    expected = []
+    for name, entry in stored.items():
+        shares = {
+            side: [count / sum(entry[side]["counts"]) for count in entry[side]["counts"]]
+            for side in ("policy", "demonstrators")
+        }
+        top = max(max(values) for values in shares.values())
+        for index in range(len(entry["edges"]) - 1):
+            for side, values in shares.items():
+                expected.append([name, side, pytest.approx(PLOT_H * values[index] / top, abs=0.01)])
+    assert {"hold_s", "reaction_s"} <= {name for name, _, _ in drawn} and drawn == expected
     page.click("#watch-start")
     page.wait_for_function("() => window.watchStats.framesDrawn > 10", timeout=TIMEOUT_MS)
     assert page.evaluate("window.watchStats.errors") == []

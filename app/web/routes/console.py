@@ -14,8 +14,8 @@ Pages (rendered from `app/web/templates/console/`, scripts in `static/console.js
   (`POST /api/jobs/{id}/cancel`) and retry (the same kind and parameters, `POST /api/jobs`).
 - `GET /console/policies`, `GET /console/policies/{id}`: the trained policies; a policy's page
   shows its metrics as a score table, lets the admin watch it play live (the `watch` message of
-  `/ws/watch/{game}`, see docs/protocol.md; not recorded) and download its file
-  (`GET /console/policies/{id}/file`).
+  `/ws/watch/{game}`, see docs/protocol.md; not recorded), draws its stored timing beside its
+  demonstrators' (`app.web.timing`) and downloads its file (`GET /console/policies/{id}/file`).
 
 JSON for the pages:
 
@@ -54,6 +54,7 @@ from app.web.errors import ApiError
 from app.web.job_forms import form_for, kind_summary
 from app.web.routes.demos import utc
 from app.web.templating import render
+from app.web.timing import timing_view
 from games import GAMES
 
 router = APIRouter()
@@ -341,6 +342,7 @@ def policy_page(policy_id: int, request: Request, user: AdminUser, session: Sess
         "policy": policy_row(policy, {job.id: job} if job else {}),
         "params": policy.params or {},
         "metrics": other_metrics(policy.metrics),
+        "timing": timing_view(policy),
         "watch": {
             "game": policy.game,
             "mode": "watch",

@@ -1,10 +1,13 @@
 """What has been recorded, replays, and the staff watch socket (experimenters and admins).
 
 - `GET /recordings`: the recorded episodes, filtered by the query parameters `game`, `source`,
-  `status`, `participant` (repeatable) and `since` / `until` (ISO dates, UTC): counts per game,
-  source and status (episodes, frames, mean score), then the newest `RECORDINGS_LIMIT` episodes
-  with their steps, score and duration, each with a replay link; and export buttons (Minari,
-  npz) for the selection (`GET /api/demos/export`, one game at a time).
+  `status`, `participant`, `policy` (repeatable) and `since` / `until` (ISO dates, UTC): counts
+  per game, source and status (episodes, frames, mean score), then the newest
+  `RECORDINGS_LIMIT` episodes with their steps, score and duration, each with a replay link
+  (a policy's episodes link to the page filtered to that policy); and export buttons (Minari,
+  npz) for the selection (`GET /api/demos/export`, one game at a time, not by policy).
+  Filtered to one policy, the page also draws that policy's stored timing beside its
+  demonstrators' (`app.web.timing`).
 - `GET /recordings/{episode_id}`: one episode and its replay in the browser.
 - `WS /ws/watch/{game}`: the play protocol for staff (docs/protocol.md): `replay` plays a
   recorded episode again (its seed and recorded actions through the same session code, with a
@@ -33,6 +36,7 @@ from app.web.deps import ExperimenterUser, SessionDep
 from app.web.errors import ApiError
 from app.web.routes.demos import utc
 from app.web.templating import render
+from app.web.timing import timing_view
 from games import GAMES, GameSpec
 
 router = APIRouter()
@@ -46,6 +50,7 @@ def _filtered(
     source: list[str],
     status: list[str],
     participant: list[int],
+    policy: list[int],
     since: datetime | None,
     until: datetime | None,
 ) -> Any:
@@ -57,6 +62,8 @@ def _filtered(
         query = query.where(Episode.status.in_([_member(EpisodeStatus, s) for s in status]))
     if participant:
         query = query.where(Episode.participant_id.in_(participant))
+    if policy:
+        query = query.where(Episode.policy_id.in_(policy))
     if since is not None:
         query = query.where(Episode.started_at >= since)
     if until is not None:
@@ -95,11 +102,12 @@ def recordings_page(
     source: Annotated[list[str], Query()] = [],  # noqa: B006
     status: Annotated[list[str], Query()] = [],  # noqa: B006
     participant: Annotated[list[int], Query()] = [],  # noqa: B006
+    policy: Annotated[list[int], Query()] = [],  # noqa: B006
     since: datetime | None = None,
     until: datetime | None = None,
 ) -> Response:
     game = [name for name in game if name]
-    filters = (game, source, status, participant, utc(since), utc(until))
+    filters = (game, source, status, participant, policy, utc(since), utc(until))
     groups = session.execute(
         _filtered(
             select(
@@ -136,7 +144,7 @@ def recordings_page(
     total = sum(row["episodes"] for row in counts)
     export_statuses = status or [member.value for member in EpisodeStatus]
     exports = {}
-    if len(game) == 1:
+    if len(game) == 1 and not policy:
         base: list[tuple[str, Any]] = [("game", game[0])]
         base += [("source", value) for value in source]
         base += [("status", value) for value in export_statuses]
@@ -157,6 +165,7 @@ def recordings_page(
         ],
         "limit": RECORDINGS_LIMIT,
         "exports": exports,
+        "timing": timing_view(session.get(Policy, policy[0])) if len(policy) == 1 else None,
         "games": sorted(GAMES),
         "sources": [member.value for member in EpisodeSource],
         "statuses": [member.value for member in EpisodeStatus],
@@ -165,6 +174,7 @@ def recordings_page(
             "source": source,
             "status": status,
             "participant": ", ".join(str(value) for value in participant),
+            "policy": policy,
             "since": since.date().isoformat() if since else "",
             "until": until.date().isoformat() if until else "",
         },
