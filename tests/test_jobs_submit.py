@@ -1,10 +1,11 @@
 """Submitting jobs (validation, dotted parameters, frozen demo selections), running one in this
 process as a worker would, the job's log and the progress report shape."""
 
+import threading
 from typing import Any
 
 import pytest
-from sqlalchemy import Engine
+from sqlalchemy import Engine, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import make_session_factory
@@ -19,7 +20,7 @@ from app.jobs.kinds import (
 )
 from app.jobs.progress import ProgressReporter
 from app.jobs.submit import (
-    JobNotQueued,
+    NoSuchJob,
     cancel_job,
     job_dict,
     nest_params,
@@ -27,7 +28,7 @@ from app.jobs.submit import (
     run_job_in_process,
     submit_job,
 )
-from app.jobs.worker import append_log
+from app.jobs.worker import Worker, append_log
 from app.models import Episode, EpisodeSource, EpisodeStatus, Job, JobStatus
 from app.settings import Settings
 from app.tasks import KINDS
@@ -125,8 +126,61 @@ def test_run_in_process_logs_reports_and_finishes(
     assert job.status == JobStatus.SUCCEEDED
     assert seen and "elapsed_s" in seen[0]
     assert "sleep job, attempt 1" in job.log and job.log.rstrip().endswith("succeeded")
-    with pytest.raises(JobNotQueued, match="succeeded"):
-        run_job_in_process(settings, KINDS, job_id, session_factory=sessions)
+    again = run_job_in_process(settings, KINDS, job_id, session_factory=sessions)
+    assert (again.status, again.attempts, again.log) == (JobStatus.SUCCEEDED, 1, job.log)
+    with pytest.raises(NoSuchJob, match="no job with id 999"):
+        run_job_in_process(settings, KINDS, 999, session_factory=sessions)
+
+
+def test_a_job_a_worker_claimed_first_is_followed_to_its_end_never_run_twice(
+    sessions: sessionmaker[Session], settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("app.jobs.submit.FOLLOW_POLL_S", 0.02)
+    with sessions() as session:
+        job_id = submit_job(session, KINDS, "noop", {}).id
+        session.commit()
+    elsewhere = Worker(settings, sessions, KINDS, worker_id="elsewhere")
+    assert elsewhere.claim(job_id) == job_id
+    progress = {"fraction": 0.5, "phase": "halfway"}
+    with sessions() as session:
+        session.execute(update(Job).where(Job.id == job_id).values(progress=progress))
+        session.commit()
+    # Asked to stop while following: the job goes on on its worker, untouched.
+    stopped = threading.Event()
+    stopped.set()
+    seen: list[dict[str, Any]] = []
+    left = run_job_in_process(settings, KINDS, job_id, seen.append, session_factory=sessions,
+                              stop=stopped)  # fmt: skip
+    assert (left.status, left.claimed_by, seen) == (JobStatus.RUNNING, "elsewhere", [progress])
+
+    shown = threading.Event()
+    followed: list[Job] = []
+    finished: list[Job] = []
+
+    def on_progress(report: dict[str, Any]) -> None:
+        seen.append(report)
+        shown.set()
+
+    def follow() -> None:
+        job = run_job_in_process(
+            settings,
+            KINDS,
+            job_id,
+            on_progress,
+            session_factory=sessions,
+            on_follow=followed.append,
+        )
+        finished.append(job)
+
+    follower = threading.Thread(target=follow)
+    follower.start()
+    assert shown.wait(30)  # following it, the stored progress shown
+    assert elsewhere.execute(job_id) == JobStatus.SUCCEEDED
+    follower.join(30)
+    (job,) = finished
+    assert (job.status, job.claimed_by, job.attempts) == (JobStatus.SUCCEEDED, "elsewhere", 1)
+    assert [row.claimed_by for row in followed] == ["elsewhere"]
+    assert job.log.count("noop job, attempt") == 1 and "in-process" not in job.log
 
 
 def test_a_raising_job_fails_with_its_traceback_in_the_log(

@@ -3,16 +3,30 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
+import threading
 from pathlib import Path
 from typing import Any
 
 import pytest
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, event, select
+from sqlalchemy.orm import Session
 
 from app.db import make_session_factory
-from app.models import AuditLog, Job
+from app.jobs.kinds import JobContext, Registry
+from app.jobs.worker import Worker
+from app.models import (
+    AuditLog,
+    Clip,
+    Episode,
+    EpisodeSource,
+    EpisodeStatus,
+    Job,
+    JobStatus,
+    Study,
+)
 from app.settings import Settings
 from app.study.exports import (
     BEHAVIOUR_SOURCE_COLUMNS,
@@ -21,7 +35,8 @@ from app.study.exports import (
     SUMMARY_COLUMNS,
 )
 from app.study.judging import BEHAVIOUR_COLUMNS
-from tests.study_support import add_clips, add_policy, human_episode, study_body
+from app.tasks import KINDS
+from tests.study_support import FAKE_MP4, add_clips, add_policy, human_episode, study_body
 
 
 @pytest.fixture
@@ -190,6 +205,114 @@ def test_the_command_line_mirrors_the_api(
     assert out.read_text().splitlines() == [
         ",".join([*BEHAVIOUR_SOURCE_COLUMNS, *BEHAVIOUR_COLUMNS])
     ]
+
+
+def quick_opening_kinds(fail_record: bool = False) -> Registry:
+    """`KINDS` with record_demos and render_clips standing in for the real ones (same names and
+    parameters): rows for the recorded episodes, clip rows with a small file each."""
+
+    def record(context: JobContext, params: Any) -> dict[str, Any]:
+        if fail_record:
+            raise RuntimeError("the recorder broke")
+        with context.session_factory() as session:
+            source = EpisodeSource.BOT if params.bot else EpisodeSource.POLICY
+            episodes = [Episode(game=params.game, game_version="1", source=source, seed=number,
+                                bot_name=params.bot, policy_id=params.policy,
+                                status=EpisodeStatus.COMPLETED, steps=450)
+                        for number in range(params.episodes)]  # fmt: skip
+            session.add_all(episodes)
+            session.commit()
+            return {"episode_ids": [episode.id for episode in episodes]}
+
+    def render(context: JobContext, params: Any) -> dict[str, Any]:
+        with context.session_factory() as session:
+            study = session.get_one(Study, params.study)
+            for source in study.sources:
+                for number in range(study.clips_per_source):
+                    episode_id = source.episode_ids[number % len(source.episode_ids)]
+                    token = f"clip-{source.id}-{number}"
+                    path = context.artifacts_dir / "clips" / f"{token}.mp4"
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    path.write_bytes(FAKE_MP4)
+                    session.add(Clip(token=token, study_id=study.id, source_id=source.id,
+                                     episode_id=episode_id, frames=450,
+                                     path=f"clips/{token}.mp4"))  # fmt: skip
+            session.commit()
+        return {"clips": study.clips_per_source * len(study.sources)}
+
+    quick = {"record_demos": record, "render_clips": render}
+    return Registry(
+        dataclasses.replace(kind, run=quick[name]) if name in quick else kind
+        for name, kind in KINDS.items()
+    )
+
+
+@pytest.mark.parametrize("fails", [False, True], ids=["succeeds", "fails"])
+def test_studies_open_follows_a_job_a_worker_claimed_first_instead_of_racing_it(
+    migrated_engine: Engine, settings: Settings, monkeypatch: Any, capsys: Any, fails: bool
+) -> None:
+    """A worker claims a recording job between the moment `studies open` queues it and the
+    moment the command would claim it (as `humanlike run`'s worker does): the command runs the
+    other job itself, follows the worker's to its end, renders and opens, exit 0; or, when the
+    worker's job fails, says `open_failed` and exits 1, as for a job run here."""
+    from app.cli import main
+
+    monkeypatch.setenv("HUMANLIKE_DATABASE_URL", settings.database_url)
+    monkeypatch.setenv("HUMANLIKE_DATA_DIR", str(settings.data_dir))
+    kinds = quick_opening_kinds(fail_record=fails)
+    monkeypatch.setattr("app.study.commands.KINDS", kinds)
+    monkeypatch.setattr("app.jobs.submit.FOLLOW_POLL_S", 0.02)
+    human_episode(migrated_engine)
+    spec = settings.data_dir / "study.json"
+    spec.parent.mkdir(parents=True, exist_ok=True)
+    spec.write_text(json.dumps(study_body(add_policy(migrated_engine))))
+    assert main(["studies", "create", "--file", str(spec)]) == 0
+    sessions = make_session_factory(migrated_engine)
+    elsewhere = Worker(settings, sessions, kinds, worker_id="elsewhere")
+    claimed: list[int] = []
+    runs: list[threading.Thread] = []
+
+    def claim_the_first_queued_recording(_session: Session) -> None:
+        if claimed:
+            return
+        with sessions() as session:
+            job_id = session.scalar(select(Job.id).where(Job.kind == "record_demos",
+                                    Job.status == JobStatus.QUEUED).order_by(Job.id))  # fmt: skip
+        if job_id is None:
+            return
+        claimed.append(job_id)
+        assert elsewhere.claim(job_id) == job_id
+        runs.append(threading.Thread(target=elsewhere.execute, args=(job_id,)))
+        runs[0].start()
+
+    event.listen(Session, "after_commit", claim_the_first_queued_recording)
+    try:
+        status = main(["studies", "open", "apple-pilot", "--no-progress"])
+    finally:
+        event.remove(Session, "after_commit", claim_the_first_queued_recording)
+        for run in runs:
+            run.join(30)
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err
+    assert f"job {claimed[0]} runs on worker elsewhere: following it" in captured.err
+    with sessions() as session:
+        jobs = {job.id: job for job in session.scalars(select(Job))}
+        study = session.scalars(select(Study)).one()
+    followed = jobs[claimed[0]]
+    assert (followed.claimed_by, followed.attempts) == ("elsewhere", 1)
+    others = [job for job in jobs.values() if job.id != claimed[0]]
+    if fails:
+        assert status == 1
+        assert f"open_failed: job {claimed[0]} failed" in captured.err
+        assert followed.status == JobStatus.FAILED and study.status.value == "draft"
+        return
+    assert status == 0, captured.err
+    assert json.loads(captured.out.strip().splitlines()[-1]) == {
+        "slug": "apple-pilot", "status": "open"}  # fmt: skip
+    assert followed.status == JobStatus.SUCCEEDED
+    assert sorted(job.kind for job in others) == ["record_demos", "render_clips"]
+    assert all(job.status == JobStatus.SUCCEEDED and job.claimed_by != "elsewhere"
+               and job.attempts == 1 for job in others)  # fmt: skip
 
 
 def test_the_command_line_offers_every_study_export() -> None:

@@ -9,9 +9,11 @@ console): submit a job, run one in this process, cancel one, describe one.
   `demos`), runs the kind's own checks (a policy id that exists, of the right game), and queues
   the job. The caller commits. `params` may be nested (`{"demos": {"source": "human"}}`) or
   use dotted keys (`{"demos.source": "human"}`), as the command line and HTML forms send them.
-- `run_job_in_process(settings, kinds, job_id, on_progress=None)` claims that queued job and
-  runs it here exactly as a worker would (`app.jobs.worker.Worker.execute`: heartbeat, progress,
-  log, outcome), returning the finished `Job` row.
+- `run_job_in_process(settings, kinds, job_id, on_progress=None)` runs that job to its end and
+  returns the finished `Job` row: here, exactly as a worker would (`app.jobs.worker.Worker.execute`:
+  heartbeat, progress, log, outcome), when this process claims it; else, when a worker claimed it
+  first (a `humanlike run` next to the command), it follows that worker's run, handing the
+  stored progress to `on_progress`, and never runs the job a second time.
 - `cancel_job(session, job)`: a queued job is cancelled at once, a running one is asked to stop
   (its worker notices at the next heartbeat).
 - `job_dict(job)`: the JSON a job is described by (`GET /api/jobs/{id}`, `jobs show --json`).
@@ -103,8 +105,15 @@ def submit_job(
     )
 
 
-class JobNotQueued(RuntimeError):
-    """`run_job_in_process` was given a job that is not waiting in the queue."""
+FINISHED = frozenset({JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED})
+
+
+class NoSuchJob(LookupError):
+    """`run_job_in_process` was given the id of no job."""
+
+
+FOLLOW_POLL_S = 0.5
+"""How often a job that a worker runs is read back while it is followed."""
 
 
 def run_job_in_process(
@@ -115,26 +124,56 @@ def run_job_in_process(
     *,
     session_factory: sessionmaker[Session] | None = None,
     stop: threading.Event | None = None,
+    on_follow: Callable[[Job], None] | None = None,
 ) -> Job:
-    """Claim the queued job `job_id` and run it in this process as a worker would; the finished
-    `Job` row. `stop`, once set, stops the job as a worker's shutdown does (it goes back to the
-    queue, its checkpoint kept for whoever runs it next)."""
+    """Run the job `job_id` to its end; its `Job` row then.
+
+    The job runs here, as a worker would, only if this process claims it. A job that some
+    worker claimed first (or that had ended already) is followed instead: read back every
+    `FOLLOW_POLL_S`, its stored progress handed to `on_progress` as it changes (`on_follow`
+    told once, with the row, when following starts), until it ends; should it go back to the
+    queue meanwhile (its worker stopped), it is claimed again. So a command beside a worker
+    never races it into a failure, and no job runs twice.
+
+    `stop`, once set, stops the job as a worker's shutdown does when it runs here (it goes back
+    to the queue, its checkpoint kept for whoever runs it next), and stops following one that a
+    worker runs (it goes on there): the row returned then is not finished. Raises `NoSuchJob`."""
     if session_factory is None:
         with open_database(settings.database_url) as sessions:
             return run_job_in_process(
-                settings, kinds, job_id, on_progress, session_factory=sessions, stop=stop
+                settings,
+                kinds,
+                job_id,
+                on_progress,
+                session_factory=sessions,
+                stop=stop,
+                on_follow=on_follow,
             )
     worker = Worker(settings, session_factory, kinds, worker_id=f"{default_worker_id()}:in-process")
-    if stop is not None:
-        worker.stopping = stop
-    if worker.claim(job_id) is None:
+    stopping = stop if stop is not None else threading.Event()
+    worker.stopping = stopping
+    followed = False
+    shown: dict[str, Any] | None = None
+    while True:
+        if worker.claim(job_id) is not None:
+            worker.execute(job_id, on_progress)
+            with session_factory() as session:
+                return session.get_one(Job, job_id)
         with session_factory() as session:
             job = session.get(Job, job_id)
-            state = "does not exist" if job is None else f"is {job.status.value}"
-        raise JobNotQueued(f"job {job_id} {state}, not queued")
-    worker.execute(job_id, on_progress)
-    with session_factory() as session:
-        return session.get_one(Job, job_id)
+        if job is None:
+            raise NoSuchJob(f"no job with id {job_id}")
+        if job.status in FINISHED:
+            return job
+        if job.status == JobStatus.RUNNING:
+            if not followed and on_follow is not None:
+                on_follow(job)
+            followed = True
+            if job.progress and job.progress != shown and on_progress is not None:
+                on_progress(job.progress)
+            shown = job.progress
+        if stopping.wait(FOLLOW_POLL_S):
+            return job
 
 
 def cancel_job(session: Session, job: Job) -> Job:
@@ -148,9 +187,6 @@ def cancel_job(session: Session, job: Job) -> Job:
         job.cancel_requested = True
     session.flush()
     return job
-
-
-FINISHED = frozenset({JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED})
 
 
 def job_dict(job: Job, *, with_log: bool = True) -> dict[str, Any]:

@@ -26,7 +26,7 @@ import argparse
 from datetime import UTC, datetime
 from pathlib import Path
 
-from app.cli_support import CommandError
+from app.cli_support import CommandError, say_following
 from app.db import open_database
 from app.demos import DemoError, export_minari, export_npz, load_demos, select_episodes
 from app.jobs.kinds import JobParamsError
@@ -97,7 +97,9 @@ def command_bot_record(args: argparse.Namespace) -> int:
             except JobParamsError as error:
                 raise CommandError(str(error)) from None
             session.commit()
-        job = run_job_in_process(settings, KINDS, job_id, session_factory=factory)
+        job = run_job_in_process(
+            settings, KINDS, job_id, session_factory=factory, on_follow=say_following
+        )
     if job.status != JobStatus.SUCCEEDED or job.result is None:
         raise CommandError(f"recording job {job_id} {job.status.value}: {job.error}")
     result = job.result

@@ -1,16 +1,19 @@
 """`humanlike studies ...` and `humanlike export ...`: the experimenter's calls on the command line.
 
     humanlike studies create --file study.json       the draft study: {"slug", "status"}
-    humanlike studies open SLUG [--submit]           record, render (jobs run here), open
+    humanlike studies open SLUG [--submit] [--no-progress]   record, render (jobs run here), open
     humanlike studies close SLUG
     humanlike studies list [--json]
     humanlike studies show SLUG                      counts only while open
     humanlike export labels|summary|participants|behaviour --study SLUG --out PATH
 
 `studies open` runs the `record_demos` and `render_clips` jobs it needs in this process (a worker
-need not run); `--submit` only queues them and exits 3 while they are pending. The same calls as
-`POST /api/studies...` (`app.study.studies`); a refusal prints the protocol's code and exits 1
-(2 for a bad file).
+need not run), each only if it claims it: one a worker claimed first (`humanlike run` beside it)
+is followed to its end instead, never run twice (`app.jobs.submit.run_job_in_process`); progress
+on stderr either way (`--no-progress` for none). `--submit` only queues them and exits 3 while
+they are pending. The same calls as `POST /api/studies...` (`app.study.studies`); a refusal
+prints the protocol's code and exits 1 (2 for a bad file), as does a job that failed, whoever
+ran it (`open_failed`).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.cli_support import CommandError
+from app.cli_support import CommandError, ProgressBar, say_following
 from app.db import open_database
 from app.jobs.kinds import JobParamsError
 from app.jobs.submit import run_job_in_process
@@ -56,6 +59,7 @@ def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
     opening = commands.add_parser("open", help="render the clips if needed, then open")
     opening.add_argument("slug")
     opening.add_argument("--submit", action="store_true", help="queue the jobs, do not run them")
+    opening.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     opening.set_defaults(handler=command_open)
     close = commands.add_parser("close", help="close a study (its results become visible)")
     close.add_argument("slug")
@@ -136,29 +140,35 @@ def command_open(args: argparse.Namespace) -> int:
                 if step["status"] == "open":
                     _print({"slug": study.name, "status": "open"})
                     return 0
-                pending = [
-                    state["id"]
-                    for state in step["progress"]["jobs"]
-                    if state["status"] == JobStatus.QUEUED.value
-                ]
-                running = [
-                    state["id"]
-                    for state in step["progress"]["jobs"]
-                    if state["status"] == JobStatus.RUNNING.value
-                ]
             if args.submit:
                 _print({"slug": args.slug, **step})
                 return EXIT_PENDING
-            if not pending and running:
-                import time
+            # The queued jobs first, run here when this process claims them; then those a
+            # worker runs, followed.
+            waiting = [
+                state["id"]
+                for status in (JobStatus.QUEUED, JobStatus.RUNNING)
+                for state in step["progress"]["jobs"]
+                if state["status"] == status.value
+            ]
+            for job_id in waiting:
+                _run_or_follow(settings, sessions, job_id, not args.no_progress)
 
-                time.sleep(1.0)
-                continue
-            for job_id in pending:
-                print(f"humanlike: running job {job_id}", file=sys.stderr, flush=True)
-                job: Job = run_job_in_process(settings, KINDS, job_id, session_factory=sessions)
-                if job.status != JobStatus.SUCCEEDED:
-                    raise CommandError(f"open_failed: job {job_id} {job.status.value}: {job.error}")
+
+def _run_or_follow(settings: Any, sessions: Any, job_id: int, progress: bool) -> None:
+    """Run the job here, or follow the worker that claimed it first, to its end; `open_failed`
+    when it did not succeed."""
+    print(f"humanlike: job {job_id}", file=sys.stderr, flush=True)
+    with ProgressBar(progress) as bar:
+        job: Job = run_job_in_process(
+            settings, KINDS, job_id, bar.update, session_factory=sessions, on_follow=say_following
+        )
+    if job.status != JobStatus.SUCCEEDED:
+        reason = (job.error or "").strip().splitlines()[-1:] or ["no error recorded"]
+        raise CommandError(
+            f"open_failed: job {job_id} {job.status.value}: {reason[0]} "
+            f"(humanlike jobs show {job_id} has its log)"
+        )
 
 
 def command_close(args: argparse.Namespace) -> int:

@@ -15,9 +15,11 @@
 
 Parameters are `--param key=value`, dotted keys for nested fields (`--param demos.source=human`);
 a value is parsed as JSON when it parses (`alpha=0.5`, `alphas=[0,0.5,1]`), else kept as a
-string. Exit status of `run` and `wait`: 0 when the job succeeded, 1 when it failed or was
-cancelled, 2 for bad parameters (the message names the field), 130 when interrupted (Ctrl-C:
-the job goes back to the queue, its checkpoint kept). These are the calls of
+string. `run` runs the job here unless a worker claims it first; then it follows the worker's
+run (its progress on stderr). Exit status of `run` and `wait`: 0 when the job succeeded, 1 when
+it failed or was cancelled, 2 for bad parameters (the message names the field), 130 when
+interrupted (Ctrl-C: a job run here goes back to the queue, its checkpoint kept; one a worker
+runs goes on there). These are the calls of
 `app.jobs.submit`, the same the JSON API and the console make; docs/jobs.md has every kind.
 """
 
@@ -32,7 +34,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from app.cli_support import CommandError
+from app.cli_support import CommandError, ProgressBar, say_following
 from app.db import open_database
 from app.jobs.kinds import JobParamsError
 from app.jobs.submit import (
@@ -143,47 +145,6 @@ def _submit(args: argparse.Namespace) -> int:
         return job.id
 
 
-class ProgressBar:
-    """A rich progress bar on stderr fed with the job's progress reports."""
-
-    def __init__(self, enabled: bool) -> None:
-        from rich.console import Console
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.bar = Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            TextColumn("{task.percentage:>5.1f}%"),
-            TextColumn("{task.fields[detail]}"),
-            TimeElapsedColumn(),
-            console=Console(stderr=True),
-            disable=not enabled,
-        )
-        self.task = self.bar.add_task("starting", total=1.0, detail="")
-
-    def __enter__(self) -> ProgressBar:
-        self.bar.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.bar.stop()
-
-    def update(self, report: dict[str, Any]) -> None:
-        fraction = report.get("fraction")
-        detail = ""
-        if report.get("total") is not None and report.get("done") is not None:
-            detail = f"{report['done']:,.0f}/{report['total']:,.0f} {report.get('unit', '')}"
-        speed = report.get("steps_per_second")
-        if speed:
-            detail += f" {speed:,.0f} steps/s"
-        self.bar.update(
-            self.task,
-            completed=float(fraction) if isinstance(fraction, int | float) else None,
-            description=str(report.get("phase", "running")),
-            detail=detail,
-        )
-
-
 def _outcome(job: Any) -> int:
     """Print a finished job's result (or its failure) as the last stdout line; the exit status."""
     if job.status == JobStatus.SUCCEEDED:
@@ -192,6 +153,13 @@ def _outcome(job: Any) -> int:
         return 0
     if job.status == JobStatus.QUEUED:
         print(f"job {job.id} was interrupted and is back in the queue", file=sys.stderr)
+        _print_json({"id": job.id, "status": job.status.value})
+        return EXIT_INTERRUPTED
+    if job.status == JobStatus.RUNNING:
+        print(
+            f"job {job.id} goes on on worker {job.claimed_by} (humanlike jobs wait {job.id})",
+            file=sys.stderr,
+        )
         _print_json({"id": job.id, "status": job.status.value})
         return EXIT_INTERRUPTED
     print(f"job {job.id} {job.status.value}: {job.error or ''}".rstrip(), file=sys.stderr)
@@ -209,13 +177,15 @@ def command_jobs_run(args: argparse.Namespace) -> int:
     stop = threading.Event()
 
     def interrupt(_signum: int, _frame: Any) -> None:
-        print("stopping (the job goes back to the queue)…", file=sys.stderr)
+        print("stopping (a job run here goes back to the queue)…", file=sys.stderr)
         stop.set()
 
     previous = signal.signal(signal.SIGINT, interrupt)
     try:
         with ProgressBar(not args.no_progress) as bar:
-            job = run_job_in_process(settings, KINDS, job_id, bar.update, stop=stop)
+            job = run_job_in_process(
+                settings, KINDS, job_id, bar.update, stop=stop, on_follow=say_following
+            )
     finally:
         signal.signal(signal.SIGINT, previous)
     return _outcome(job)
