@@ -91,6 +91,7 @@ from scipy.spatial.distance import jensenshannon
 from scipy.stats import wasserstein_distance
 
 from agents.demonstrations import Demonstrations, Episode
+from agents.timing import GOPHER_SIDE_PX, OBSTACLE_SENSOR_RANGE_M, SIGHT_M
 from games import apple, gopher
 from games.racer import dynamics as racer
 
@@ -102,12 +103,8 @@ TURN_CURVATURE = 0.1
 STEER_DEAD_BAND = 0.05
 FULL_LOCK = 0.95
 ENCOUNTER_M = 20.0
-GOPHER_SIDE_PX = 8
-SIGHT_M = 60.0
-"""A stationary car is in range (for the racer's reaction) when its centre is this near."""
 STEER_REACTION = 0.1
 TURN_APPROACH_S = 1.0
-OBSTACLE_SENSOR_RANGE_M = 200.0
 SPEED_SCALE_MPS = 50.0
 CURVATURE_SCALE_M = 10.0
 

@@ -190,6 +190,7 @@ def _policy_timing(config: DistillConfig, observation_space: spaces.Space) -> di
 
 
 def _timed_inputs(
+    game: str,
     config: DistillConfig,
     observation_space: spaces.Space,
     num_actions: int,
@@ -206,8 +207,8 @@ def _timed_inputs(
             f"{shape}; train it on the game's vector or RAM observations, or "
             "set timing to 'markov'"
         )
-    previous, held = timing.demo_context(labels, episode_index)
-    context = timing.hold_features(previous, held, num_actions)
+    previous, held, since_target = timing.demo_context(game, observations, labels, episode_index)
+    context = timing.hold_features(previous, held, since_target, num_actions)
     scaled = observations.astype(np.float32) * np.float32(_observation_scale(observation_space))
     observation_dim, context_dim = int(shape[0]), timing.context_size(num_actions)
     spec = mlp_spec(
@@ -274,7 +275,7 @@ def train(
         all_teacher_q = torch.zeros(len(observations), num_actions, device=device)
     if timed:
         all_inputs, all_previous, network_spec = _timed_inputs(
-            config, observation_space, num_actions, observations, labels, frames.episode_index
+            game, config, observation_space, num_actions, observations, labels, frames.episode_index
         )
         all_inputs, all_previous = all_inputs.to(device), all_previous.to(device)
     else:

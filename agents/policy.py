@@ -226,10 +226,11 @@ class Policy:
         num_actions = int(self.action_space.n)
         state = self._timed_state
         if state is None or len(state.previous) != len(observation):
-            state = self._timed_state = timing.TimedState.fresh(num_actions, len(observation))
+            state = timing.TimedState.fresh(self.game, num_actions, len(observation))
+            self._timed_state = state
         scaled = np.asarray(observation, dtype=np.float32).reshape(len(observation), -1)
         scaled = scaled * np.float32(self.timing["observation_scale"])
-        inputs = np.concatenate([scaled, state.context()], axis=1)
+        inputs = np.concatenate([scaled, state.context(observation)], axis=1)
         with torch.no_grad():
             outputs = self.network(torch.as_tensor(inputs, device=self.device))
             previous = torch.as_tensor(state.previous, device=self.device)

@@ -4,10 +4,12 @@ A Markov policy π(a | s), sampled afresh at every step, cannot hold a key: wher
 are near-equally likely it flips between them from one step to the next, and it turns to a new
 target at once. People hold a key for a while, wait a moment after something appears, and then
 change. A *timed* student sees, beside the observation, its **context**: the action it took at
-the previous step (one-hot; zeros at an episode's first step) and how many steps it has held
-that action (`hold_features`). With the context it can learn from the demonstrations when a
-person keeps going and when they change, and it acts with the same context at run time, carried
-from one step to the next by `TimedState`.
+the previous step (one-hot; zeros at an episode's first step), how many steps it has held that
+action, and how many steps ago a new target last appeared (`agents.behaviour.target_appeared`:
+Apple's new apple, the gopher changing side; an episode's start counts as one), so that it can
+learn a person's reaction time as well as their holds (`hold_features`). With the context it
+learns from the demonstrations when a person keeps going and when they change, and it acts with
+the same context at run time, carried from one step to the next by `TimedState`.
 
 Two designs, compared side by side in docs/results.md ("Students that carry time"):
 
@@ -22,10 +24,11 @@ Both are read as one distribution over the actions given the context (`action_lo
 they share the loss and the sampling. The loss (`timed_loss`) is the paper's L_mix with both
 terms seeing the same inputs: the human term is the negative log-likelihood of the person's
 action; the teacher term is cross-entropy against the teacher's softmax(Q/T) *given the
-context* (`teacher_targets`): the student's own (detached) probability of keeping its previous
-action, the rest spread over the other actions as the teacher's labels spread it. Its gradient on
-the keep probability is zero, so the teacher says where to go and never pulls the student back to
-jitter; when to go comes from the person alone.
+context* (`teacher_targets`): keep the previous action as often as the student itself would
+while the teacher finds that action as good as its best, less often as the teacher finds it
+worse, and otherwise go where the teacher's labels point. A held key the teacher agrees with is
+never cut short, so the teacher pulls the student toward jitter only where the person's key is
+the wrong one, and α weighs how much (docs/results.md, "Students that carry time").
 
 The context holds no more than `MAX_HOLD_STEPS` of holding (longer holds read as that many).
 """
@@ -38,6 +41,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from games import gopher
+from games.racer import dynamics as racer
+
 TIMING_DESIGNS = ("markov", "context", "hold")
 """`"markov"`: the paper's student, π(a | s) alone; the other two are timed (module docstring)."""
 TIMED_DESIGNS = ("context", "hold")
@@ -45,6 +51,38 @@ MAX_HOLD_STEPS = 120
 """Holds longer than this many steps (4 s of Apple, 8 s of Gopher's agent steps) read as it."""
 NO_ACTION = -1
 """The previous action at an episode's first step."""
+GOPHER_SIDE_PX = 8
+"""The gopher is on a side of the farmer when it is more than this far from him."""
+SIGHT_M = 60.0
+"""A stationary car is in range when its centre is this near (the racer's reaction)."""
+OBSTACLE_SENSOR_RANGE_M = 200.0
+
+
+def target_appeared(game: str, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Per row of two batches of observations, one step apart, whether a new target appeared
+    between them, as `agents.behaviour` counts reactions: Apple a new apple (its position changed),
+    Gopher the gopher beyond `GOPHER_SIDE_PX` on another side of the farmer than before (RAM
+    observations), the racer a stationary car coming within `SIGHT_M`. Other games, and
+    Gopher's frame observations, have no such events (all False)."""
+    before, after = np.asarray(before), np.asarray(after)
+    if game == "apple":
+        return np.any(np.abs(after[:, 2:4] - before[:, 2:4]) > 1e-3, axis=1)
+    if game == "gopher" and after.ndim == 2 and after.shape[1] == 128:
+
+        def side(ram: np.ndarray) -> np.ndarray:
+            offset = ram[:, gopher.GOPHER_X_RAM].astype(np.int64) - ram[:, gopher.FARMER_X_RAM]
+            return np.where(offset > GOPHER_SIDE_PX, 1, np.where(offset < -GOPHER_SIDE_PX, -1, 0))
+
+        now = side(after)
+        return (now != 0) & (now != side(before))
+    if game == "racer":
+
+        def nearest(observations: np.ndarray) -> np.ndarray:
+            sensors = observations[:, racer.OBS_OBSTACLE_SECTORS].astype(np.float64)
+            return sensors.min(axis=1) * OBSTACLE_SENSOR_RANGE_M
+
+        return (nearest(after) <= SIGHT_M) & (nearest(before) > SIGHT_M)
+    return np.zeros(len(after), dtype=bool)
 
 
 def check_design(design: str) -> None:
@@ -53,40 +91,59 @@ def check_design(design: str) -> None:
 
 
 def context_size(num_actions: int) -> int:
-    """Entries of the context: the previous action one-hot, and two of holding."""
-    return num_actions + 2
+    """Entries of the context: the previous action one-hot, two of holding, two of the time
+    since a new target."""
+    return num_actions + 4
+
+
+def _steps(count: np.ndarray, max_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """A count of steps as a share of `max_steps` and as log(1 + k) / log(1 + max), which tells
+    short counts apart finely; longer counts read as `max_steps`."""
+    capped = np.minimum(np.asarray(count, dtype=np.float64), max_steps)
+    return capped / max_steps, np.log1p(capped) / np.log1p(max_steps)
 
 
 def hold_features(
-    previous: np.ndarray, held: np.ndarray, num_actions: int, max_hold_steps: int = MAX_HOLD_STEPS
+    previous: np.ndarray,
+    held: np.ndarray,
+    since_target: np.ndarray,
+    num_actions: int,
+    max_hold_steps: int = MAX_HOLD_STEPS,
 ) -> np.ndarray:
     """The context of a batch: (n, `context_size`) float32 from the previous actions (n,) (or
-    `NO_ACTION`) and the steps each was held (n,): the one-hot previous action, the hold as a
-    share of `max_hold_steps`, and its logarithm log(1 + k) / log(1 + max), which tells short
-    holds apart finely."""
+    `NO_ACTION`), the steps each was held (n,) and the steps since a new target appeared (n,)."""
     previous = np.asarray(previous, dtype=np.int64)
-    held = np.minimum(np.asarray(held, dtype=np.float64), max_hold_steps)
     context = np.zeros((len(previous), context_size(num_actions)), dtype=np.float32)
     some = previous != NO_ACTION
     context[np.flatnonzero(some), previous[some]] = 1.0
-    context[:, num_actions] = held / max_hold_steps
-    context[:, num_actions + 1] = np.log1p(held) / np.log1p(max_hold_steps)
+    context[:, num_actions : num_actions + 2] = np.stack(_steps(held, max_hold_steps), axis=1)
+    context[:, num_actions + 2 :] = np.stack(_steps(since_target, max_hold_steps), axis=1)
     return context
 
 
-def demo_context(actions: np.ndarray, episode_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(previous action, steps it was held) before each step of flat demonstrations (the
-    `Transitions` arrays): what the person was doing when they chose each action."""
+def demo_context(
+    game: str, observations: np.ndarray, actions: np.ndarray, episode_index: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(previous action, steps it was held, steps since a new target) before each step of flat
+    demonstrations (the `Transitions` arrays): what the person was doing, and what they had
+    seen, when they chose each action."""
     actions = np.asarray(actions, dtype=np.int64).reshape(-1)
     episode_index = np.asarray(episode_index).reshape(-1)
+    observations = np.asarray(observations).reshape(len(actions), -1)
     previous = np.full(len(actions), NO_ACTION, dtype=np.int64)
     held = np.zeros(len(actions), dtype=np.int64)
+    since = np.zeros(len(actions), dtype=np.int64)
+    same_episode = np.zeros(len(actions), dtype=bool)
+    same_episode[1:] = episode_index[1:] == episode_index[:-1]
+    appeared = np.zeros(len(actions), dtype=bool)
+    appeared[1:] = target_appeared(game, observations[:-1], observations[1:])
     for step in range(1, len(actions)):
-        if episode_index[step] != episode_index[step - 1]:
+        if not same_episode[step]:
             continue
         previous[step] = actions[step - 1]
         held[step] = held[step - 1] + 1 if actions[step - 1] == previous[step - 1] else 1
-    return previous, held
+        since[step] = 0 if appeared[step] else since[step - 1] + 1
+    return previous, held, since
 
 
 def output_size(design: str, num_actions: int) -> int:
@@ -115,15 +172,21 @@ def teacher_targets(
     teacher_q_values: torch.Tensor,
     temperature: float,
 ) -> torch.Tensor:
-    """The teacher's labels given the context (module docstring): the student's own detached
-    probability of keeping the previous action, the rest shared as softmax(Q/T) shares it among
-    the other actions; softmax(Q/T) itself at an episode's first step."""
-    teacher = F.softmax(teacher_q_values.detach() / temperature, dim=1)
+    """The teacher's labels given the context (module docstring): keep the previous action with
+    the student's own (detached) probability of keeping it, times how good the teacher finds it
+    (its softmax(Q/T) share over its best action's, 1 for its best); the rest shared as
+    softmax(Q/T) shares it among the other actions. softmax(Q/T) itself at an episode's first
+    step."""
+    scaled = teacher_q_values.detach() / temperature
+    teacher = F.softmax(scaled, dim=1)
     has_previous = previous != NO_ACTION
     keep_mask = F.one_hot(previous.clamp(min=0), teacher.shape[1]).bool() & has_previous[:, None]
-    others = teacher.masked_fill(keep_mask, 0.0)
-    others = others / others.sum(dim=1, keepdim=True).clamp(min=1e-12)
-    keep = (log_probs.detach().exp() * keep_mask).sum(dim=1, keepdim=True)
+    # exp((Q(s, previous) − max Q(s, ·)) / T): the held action's share over the best one's.
+    held_share = torch.exp(
+        (scaled * keep_mask).sum(dim=1, keepdim=True) - scaled.max(dim=1, keepdim=True).values
+    )
+    others = F.softmax(scaled.masked_fill(keep_mask, float("-inf")), dim=1)
+    keep = (log_probs.detach().exp() * keep_mask).sum(dim=1, keepdim=True) * held_share
     timed = keep_mask * keep + (1.0 - keep) * others
     return torch.where(has_previous[:, None], timed, teacher)
 
@@ -150,27 +213,43 @@ def timed_loss(
 
 @dataclass
 class TimedState:
-    """What a timed student carries from one step to the next, for a batch of episodes."""
+    """What a timed student carries from one step to the next, for a batch of episodes: its
+    previous actions and how long it held them, the steps since a new target, and the last
+    observations (to see the next target appear)."""
 
+    game: str
     num_actions: int
     previous: np.ndarray
     held: np.ndarray
+    since_target: np.ndarray
+    last_observations: np.ndarray | None = None
 
     @classmethod
-    def fresh(cls, num_actions: int, batch: int) -> TimedState:
+    def fresh(cls, game: str, num_actions: int, batch: int) -> TimedState:
         return cls(
+            game,
             num_actions,
             np.full(batch, NO_ACTION, dtype=np.int64),
             np.zeros(batch, dtype=np.int64),
+            np.zeros(batch, dtype=np.int64),
         )
 
-    def context(self) -> np.ndarray:
-        return hold_features(self.previous, self.held, self.num_actions)
+    def context(self, observations: np.ndarray) -> np.ndarray:
+        """The context before acting on these observations (the steps since a new target
+        counted up to them)."""
+        flat = np.asarray(observations).reshape(len(observations), -1)
+        if self.last_observations is not None:
+            appeared = target_appeared(self.game, self.last_observations, flat)
+            started = self.previous == NO_ACTION
+            self.since_target = np.where(appeared | started, 0, self.since_target + 1)
+        self.last_observations = flat.copy()
+        return hold_features(self.previous, self.held, self.since_target, self.num_actions)
 
     def start_episodes(self, starting: np.ndarray) -> None:
         """Forget the context of the rows whose episodes start at the next step."""
         self.previous[starting] = NO_ACTION
         self.held[starting] = 0
+        self.since_target[starting] = 0
 
     def advance(self, actions: np.ndarray) -> None:
         """Take the actions just chosen (indices from 0) into the context."""
@@ -191,6 +270,7 @@ __all__ = [
     "demo_context",
     "hold_features",
     "output_size",
+    "target_appeared",
     "teacher_targets",
     "timed_loss",
 ]

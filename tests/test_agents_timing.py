@@ -120,19 +120,30 @@ def test_a_timed_policy_file_keeps_its_design_and_is_no_teacher(tmp_path: Any) -
         loaded.outputs(observations)
 
 
-def test_the_context_is_what_the_person_was_doing_before_each_step() -> None:
+def test_the_context_is_what_the_person_was_doing_and_had_seen_before_each_step() -> None:
     actions = np.array([4, 4, 5, 5, 5, 1, 2, 2])
     episodes = np.array([0, 0, 0, 0, 0, 0, 1, 1])
-    previous, held = timing.demo_context(actions, episodes)
+    observations = np.zeros((8, 8), np.float32)
+    observations[3:, 2] = 0.5  # a new apple at step 3 of the first episode
+    previous, held, since = timing.demo_context("apple", observations, actions, episodes)
     assert previous.tolist() == [-1, 4, 4, 5, 5, 5, -1, 2]
     assert held.tolist() == [0, 1, 2, 1, 2, 3, 0, 1]
-    context = timing.hold_features(previous, held, 9)
-    assert context.shape == (8, 11)
+    assert since.tolist() == [0, 1, 2, 0, 1, 2, 0, 1]
+    context = timing.hold_features(previous, held, since, 9)
+    assert context.shape == (8, 13)
     assert context[1, 4] == 1.0 and context[0, :9].sum() == 0.0
     assert context[5, 9] == pytest.approx(3 / timing.MAX_HOLD_STEPS)
+    assert context[5, 11] == pytest.approx(2 / timing.MAX_HOLD_STEPS)
+    # Acting, the state counts the same from the observations it is given.
+    state = timing.TimedState.fresh("apple", 9, 1)
+    seen = []
+    for step in range(6):
+        seen.append(state.context(observations[step : step + 1])[0, 11] * timing.MAX_HOLD_STEPS)
+        state.advance(actions[step : step + 1])
+    assert np.round(seen).tolist() == [0, 1, 2, 0, 1, 2]
 
 
-def test_the_hold_designs_distribution_sums_to_one_and_the_teacher_leaves_the_keep_alone() -> None:
+def test_the_hold_designs_distribution_sums_to_one_and_the_teacher_cuts_only_bad_holds() -> None:
     generator = torch.Generator().manual_seed(0)
     outputs = torch.randn(5, 10, generator=generator, requires_grad=True)
     previous = torch.tensor([-1, 0, 3, 8, 4])
@@ -141,10 +152,14 @@ def test_the_hold_designs_distribution_sums_to_one_and_the_teacher_leaves_the_ke
     # Keeping is σ(−h), whatever the action logits say.
     keep = torch.sigmoid(-outputs[1:, 0])
     assert torch.allclose(log_probs[torch.arange(1, 5), previous[1:]].exp(), keep, atol=1e-6)
-    # The teacher's term moves where the student goes, not whether it keeps going.
-    teacher_q = torch.randn(5, 9, generator=generator)
-    loss = timing.timed_loss(outputs, previous, torch.tensor([2, 0, 3, 1, 4]), teacher_q, 1.0, 1.0,
-                             "hold")  # fmt: skip
+    # A sharp teacher whose best action is the held one in rows 1 and 2, another in rows 3, 4.
+    teacher_q = torch.zeros(5, 9)
+    teacher_q[1, 0] = teacher_q[2, 3] = teacher_q[3, 1] = teacher_q[4, 7] = 1.0
+    human = torch.tensor([2, 0, 3, 1, 4])
+    loss = timing.timed_loss(outputs, previous, human, teacher_q, 1.0, 0.01, "hold")
     (gradient,) = torch.autograd.grad(loss, outputs)
-    assert torch.allclose(gradient[1:, 0], torch.zeros(4), atol=1e-7)
+    # It leaves alone a hold it agrees with, and pushes to change one it does not (a larger
+    # change logit h lowers the loss), always telling where to go.
+    assert torch.allclose(gradient[1:3, 0], torch.zeros(2), atol=1e-6)
+    assert (gradient[3:, 0] < 0).all()
     assert gradient[1:, 1:].abs().sum() > 0

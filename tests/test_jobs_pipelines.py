@@ -17,6 +17,7 @@ import torch
 from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from agents.judge import SYNTHETIC
 from agents.pipelines.sweep import SWEEP_COLUMNS
 from app.db import make_session_factory
 from app.jobs.kinds import JobParamsError
@@ -157,7 +158,8 @@ def test_a_sweep_with_the_judge_adds_its_rates_distances_and_recommended_alpha(
     judged = result["judge"]
     assert [row["alpha"] for row in judged["rows"]] == [0.0, 0.5]
     assert judged["window_s"] == 10 and judged["episodes"] == 2
-    assert set(judged["human_rate"]) == {"α = 0", "α = 0.5", "teacher"}
+    # Every judged source's held-out human rate, the synthetic machines' too (docs/judge.md).
+    assert set(judged["human_rate"]) == {"α = 0", "α = 0.5", "teacher", *SYNTHETIC}
     for row, student in zip(judged["rows"], result["students"], strict=True):
         assert 0 <= row["judge_low"] <= row["judge_rate"] <= row["judge_high"] <= 1
         assert 0 <= row["pairwise"] <= 1

@@ -85,6 +85,11 @@ class JudgeParams(JobParams):
     folds: int = Field(default=2, ge=2, le=100)
     bootstrap: int = Field(default=200, ge=1, le=100_000)
     seed: int = 0
+    synthetic: bool = True
+    """Also learn machine play from the synthetic machines made of the human demos (timing
+    resampled, holds shuffled, reactions removed; `agents.judge.synthetic_machines`), and report
+    how each is judged, so that a source that jitters is never judged human for want of a
+    jittering machine in the pool. With it, one source may be judged alone."""
 
     @model_validator(mode="after")
     def _sources(self) -> JudgeParams:
@@ -101,9 +106,14 @@ class JudgeParams(JobParams):
         if self.study is None:
             if self.demos is None:
                 self.demos = DemoSelection(source=["human"])
-            if len(self.labels()) < 2:
+            needed = 1 if self.synthetic else 2
+            if len(self.labels()) < needed:
                 raise FieldError(
-                    "policies", "judge at least two sources (policies, bots, selections)"
+                    "policies",
+                    "judge at least one source (policies, bots, selections)"
+                    if self.synthetic
+                    else "judge at least two sources (policies, bots, selections), or set "
+                    "synthetic",
                 )
         return self
 
@@ -381,6 +391,7 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
         folds=params.folds,
         bootstrap=params.bootstrap,
         seed=params.seed,
+        synthetic=params.synthetic,
     )
     rows = []
     for label, kind, subject in plan:
@@ -414,6 +425,15 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
                 "behaviour": {name: d.summary() for name, d in behaviour(human).items()},
             },
             "sources": rows,
+            "synthetic": [
+                {
+                    key: value
+                    for key, value in dataclasses.asdict(judgement).items()
+                    if key != "trained_against"
+                }
+                for name, judgement in report.judgements.items()
+                if name not in sources
+            ],
             "statistics": statistics,
             "csv": str(out.relative_to(context.artifacts_dir)),
             "csv_file": str(out.resolve()),

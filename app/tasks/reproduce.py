@@ -17,7 +17,7 @@ from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, JobStoppe
 from app.policies import register_policy
 from app.tasks.common import device_of, jsonable
 from app.tasks.sweep import SweepGame, alpha_phase, summary_dict
-from app.tasks.training import Device
+from app.tasks.training import Device, Timing
 
 
 class ReproduceParams(JobParams):
@@ -40,6 +40,9 @@ class ReproduceParams(JobParams):
     """Apple, Gopher: agent steps of bot demonstrations."""
     epochs: int | None = Field(default=None, gt=0)
     """Apple, Gopher: every student's epochs."""
+    timing: Timing | None = None
+    """Apple, Gopher: the students' design (`train_student`'s `timing`); default `hold`, the
+    students that hold keys and wait as their demonstrators do; `markov` is the paper's."""
     demo_episodes: int | None = Field(default=None, gt=0)
     """Racer: episodes of the human stand-in's demonstrations."""
     teacher_episodes: int | None = Field(default=None, gt=0)
@@ -68,6 +71,7 @@ class ReproduceParams(JobParams):
         discrete_only = (
             "demo_steps",
             "epochs",
+            "timing",
             "teacher_double_q",
             "teacher_n_step",
             "teacher_reward_scale",
@@ -121,6 +125,8 @@ def discrete_recipe(params: ReproduceParams, device: str) -> Any:
         distill = dataclasses.replace(distill, epochs=params.epochs)
     if params.seed is not None:
         distill = dataclasses.replace(distill, seed=params.seed)
+    if params.timing is not None:
+        distill = dataclasses.replace(distill, timing=params.timing)
     changes: dict[str, Any] = {"dqn": dqn, "distill": distill}
     if params.alphas is not None:
         changes["alphas"] = tuple(params.alphas)
