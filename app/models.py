@@ -345,6 +345,10 @@ class Job(Base):
     """Frozen when the job is created, so a rerun trains on exactly the same demonstrations."""
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     max_attempts: Mapped[int] = mapped_column(Integer, default=3)
+    priority: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    """Workers claim the queued job of the highest priority first, the oldest among equals:
+    0 for a job submitted by hand, `app.study.studies.OPENING_PRIORITY` (lower) for the jobs
+    that opening a study queues."""
     claimed_by: Mapped[str | None] = mapped_column(String(128))
     heartbeat_at: Mapped[datetime | None]
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)

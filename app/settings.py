@@ -57,6 +57,8 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
   of participants of one client address at once (then `server_busy`);
   `HUMANLIKE_PLAY_PAUSED_PER_ADDRESS` (`10`): paused games of one address (beyond it, and
   beyond the global bound, that address's own longest waiting game ends first).
+- `HUMANLIKE_STUDY_OPEN_MAX_CLIPS` (`100`): the most clips opening one study may queue to record
+  and render (`clips_per_source` × its sources); a larger study is refused (`too_many_clips`).
 - `HUMANLIKE_HEADER_TIMEOUT_S` (`10`): a connection that has not sent a whole request head
   within this many seconds is closed (`app.web.server`).
 - `HUMANLIKE_RECORDER_STALL_S` (`10`): a recorder whose writes have failed for this long is
@@ -172,6 +174,8 @@ class Settings(BaseSettings):
     play_max_paused: int = Field(default=100, ge=0)
     play_games_per_address: int = Field(default=8, ge=1)
     play_paused_per_address: int = Field(default=10, ge=1)
+    study_open_max_clips: int = Field(default=100, ge=1)
+    """The most clips opening one study may queue, recorded and rendered by the worker."""
     header_timeout_s: float = Field(default=10.0, gt=0)
     keep_alive_timeout_s: int = Field(default=30, gt=0)
     """How long an idle HTTP connection is kept open for the client's next request. uvicorn's

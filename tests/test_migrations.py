@@ -73,6 +73,33 @@ def test_0007_adds_the_replaced_token_to_participants_kept_as_they_were(db_url: 
         engine.dispose()
 
 
+def test_0008_adds_a_priority_to_jobs_kept_as_they_were_at_the_default(db_url: str) -> None:
+    migrate(db_url, "0007")
+    engine = make_engine(db_url)
+    try:
+        with engine.begin() as connection:
+            connection.execute(
+                text(
+                    "INSERT INTO jobs (kind, status, params, demo_episode_ids, attempts, "
+                    "max_attempts, cancel_requested, progress, log, created_at) VALUES ('noop', "
+                    "'queued', '{}', '[]', 0, 3, false, '{}', '', :at)"
+                ),
+                {"at": "2026-01-01 00:00:00"},
+            )
+        migrate(db_url, "0008")
+        engine.dispose()
+        with engine.connect() as connection:
+            rows = connection.execute(text("SELECT kind, status, priority FROM jobs")).all()
+        assert [tuple(row) for row in rows] == [("noop", "queued", 0)]
+        downgrade(db_url, "0007")
+        engine.dispose()
+        assert "priority" not in {column["name"] for column in inspect(engine).get_columns("jobs")}
+        with engine.connect() as connection:
+            assert connection.execute(text("SELECT kind FROM jobs")).all() == [("noop",)]
+    finally:
+        engine.dispose()
+
+
 def test_migration_history_is_one_linear_chain() -> None:
     script = ScriptDirectory.from_config(alembic_config("sqlite://"))
     assert len(script.get_heads()) == 1

@@ -35,6 +35,7 @@ from app.study.exports import (
     SUMMARY_COLUMNS,
 )
 from app.study.judging import BEHAVIOUR_COLUMNS
+from app.study.studies import OPENING_PRIORITY
 from app.tasks import KINDS
 from tests.study_support import FAKE_MP4, add_clips, add_policy, human_episode, study_body
 
@@ -205,6 +206,38 @@ def test_the_command_line_mirrors_the_api(
     assert out.read_text().splitlines() == [
         ",".join([*BEHAVIOUR_SOURCE_COLUMNS, *BEHAVIOUR_COLUMNS])
     ]
+
+
+def test_opening_queues_no_more_clips_than_the_cap_and_below_jobs_submitted_by_hand(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    from app.jobs.submit import submit_job
+
+    policy = add_policy(migrated_engine)
+    human_episode(migrated_engine)
+    staff.post("/api/studies", json=study_body(policy))  # 3 sources × 2 clips
+    settings.study_open_max_clips = 5
+    refused = staff.post("/api/studies/apple-pilot/open")
+    assert refused.status_code == 409, refused.text
+    error = refused.json()["error"]
+    assert error["code"] == "too_many_clips"
+    assert (
+        "6 clips" in error["message"] and "HUMANLIKE_STUDY_OPEN_MAX_CLIPS (5)" in error["message"]
+    )
+    sessions = make_session_factory(migrated_engine)
+    with sessions() as session:
+        assert session.scalars(select(Job)).all() == []  # nothing queued
+    settings.study_open_max_clips = 6
+    assert staff.post("/api/studies/apple-pilot/open").status_code == 202
+    with sessions() as session:
+        opening = session.scalars(select(Job).order_by(Job.id)).all()
+        by_hand = submit_job(session, KINDS, "noop", {}).id  # an admin's, queued after them
+        session.commit()
+    assert [job.kind for job in opening] == ["record_demos", "record_demos"]
+    assert {job.priority for job in opening} == {OPENING_PRIORITY} and OPENING_PRIORITY < 0
+    worker = Worker(settings, sessions, KINDS)
+    assert worker.claim() == by_hand
+    assert [worker.claim(), worker.claim()] == [job.id for job in opening]
 
 
 def quick_opening_kinds(fail_record: bool = False) -> Registry:

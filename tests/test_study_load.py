@@ -62,9 +62,8 @@ def test_200_participants_answering_at_once(tmp_path: Path) -> None:
             session.commit()
         add_clips(engine, "load", server.data_dir / "artifacts")
         with make_session_factory(engine)() as session:
-            assert (
-                advance_open(session, get_study(session, "load"), None, KINDS)["status"] == "open"
-            )
+            step = advance_open(session, get_study(session, "load"), None, KINDS, max_clips=100)
+            assert step["status"] == "open"
             session.commit()
         deadline = time.monotonic() + DEADLINE_S
         with ThreadPoolExecutor(THREADS) as pool:

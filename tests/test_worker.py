@@ -800,6 +800,21 @@ def test_a_claim_takes_the_oldest_by_creation_and_clears_an_earlier_error(
     assert worker.claim() == newer
 
 
+def test_a_claim_takes_the_highest_priority_first_then_the_oldest(
+    sessions: sessionmaker[Session], fast_settings: Settings
+) -> None:
+    with sessions() as session:
+        kind = KINDS.get_kind("noop")
+        low_old = enqueue(session, kind, {}, priority=-1).id
+        plain = enqueue(session, kind, {}).id
+        low_new = enqueue(session, kind, {}, priority=-1).id
+        high = enqueue(session, kind, {}, priority=5).id
+        session.commit()
+    assert job(sessions, plain).priority == 0  # the default
+    worker = Worker(fast_settings, sessions, KINDS)
+    assert [worker.claim() for _ in range(5)] == [high, plain, low_old, low_new, None]
+
+
 KEPT_CONTEXTS: list[JobContext] = []
 
 

@@ -1,6 +1,7 @@
 """Enqueueing: the `jobs` row a worker (`app.jobs.worker`) will claim.
 
-`enqueue(session, kind, params)` checks a job's parameters against its kind and adds the row;
+`enqueue(session, kind, params, priority=0)` checks a job's parameters against its kind and adds
+the row (workers claim the highest `priority` first, the oldest among equals);
 `app.jobs.submit.submit_job` is the entry point the API, the command line and the console call
 (it finds the kind in the registry it is given and freezes the demo selection first).
 """
@@ -24,6 +25,7 @@ def enqueue(
     created_by_id: int | None = None,
     max_attempts: int = 3,
     parent_id: int | None = None,
+    priority: int = 0,
 ) -> Job:
     """Validate and queue a job (the caller commits). Raises `JobParamsError`."""
     parsed = kind.parse_params(params or {})
@@ -35,6 +37,7 @@ def enqueue(
         created_by_id=created_by_id,
         max_attempts=max_attempts,
         parent_id=parent_id,
+        priority=priority,
     )
     session.add(job)
     session.flush()

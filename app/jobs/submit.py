@@ -1,7 +1,8 @@
 """The calls the three faces of the job system share (the JSON API, the command line, the admin
 console): submit a job, run one in this process, cancel one, describe one.
 
-- `submit_job(session, kinds, kind, params, created_by_id=None, parent_id=None)` finds `kind` in
+- `submit_job(session, kinds, kind, params, created_by_id=None, parent_id=None, priority=0)` finds
+  `kind` in
   the registry `kinds` (`app.tasks.KINDS`), checks `params` against its pydantic model (a
   `JobParamsError` naming the field when they do not fit), resolves the demo selection
   (`demos.*`, `app.demos.resolve_demos`) into the episode ids it matches *now* and freezes them
@@ -84,6 +85,7 @@ def submit_job(
     created_by_id: int | None = None,
     parent_id: int | None = None,
     max_attempts: int = 3,
+    priority: int = 0,
 ) -> Job:
     """Validate, freeze the demo selection, and queue a job (the caller commits).
 
@@ -102,6 +104,7 @@ def submit_job(
         created_by_id=created_by_id,
         max_attempts=max_attempts,
         parent_id=parent_id,
+        priority=priority,
     )
 
 
@@ -202,6 +205,7 @@ def job_dict(job: Job, *, with_log: bool = True) -> dict[str, Any]:
         "error": job.error,
         "attempts": job.attempts,
         "max_attempts": job.max_attempts,
+        "priority": job.priority,
         "cancel_requested": job.cancel_requested,
         "claimed_by": job.claimed_by,
         "parent_id": job.parent_id,

@@ -6,11 +6,13 @@
 1. Requeue stale jobs: a `running` job whose heartbeat is older than `HUMANLIKE_WORKER_STALE_S`
    lost its worker (killed, machine gone). It goes back to `queued`, or to `failed` once it has
    used up `max_attempts`.
-2. Claim the oldest queued job atomically: one `UPDATE jobs SET status='running' ... WHERE id =
-   (SELECT id ... WHERE status='queued' ORDER BY created_at LIMIT 1 FOR UPDATE SKIP LOCKED) AND
-   status='queued' RETURNING id`. On PostgreSQL `SKIP LOCKED` lets concurrent workers pass each
-   other's candidate rows; SQLite ignores `FOR UPDATE` but runs one writer at a time, and the
-   repeated `status='queued'` condition makes a lost race claim nothing.
+2. Claim the queued job of the highest `priority`, the oldest among equals, atomically: one
+   `UPDATE jobs SET status='running' ... WHERE id = (SELECT id ... WHERE status='queued' ORDER BY
+   priority DESC, created_at LIMIT 1 FOR UPDATE SKIP LOCKED) AND status='queued' RETURNING id`
+   (the jobs opening a study queues sit below those submitted by hand). On PostgreSQL `SKIP
+   LOCKED` lets concurrent workers pass each other's candidate rows; SQLite ignores `FOR UPDATE`
+   but runs one writer at a time, and the repeated `status='queued'` condition makes a lost race
+   claim nothing.
 3. Run the job's kind (from the `Registry` the worker was given, `app.tasks.KINDS`) while a
    heartbeat thread stamps `heartbeat_at` every `HUMANLIKE_WORKER_HEARTBEAT_S`, stores reported
    progress, and watches `cancel_requested`.
@@ -171,13 +173,13 @@ class Worker:
         return requeued + failed
 
     def claim(self, job_id: int | None = None) -> int | None:
-        """Atomically take the oldest queued job (or the job `job_id`, if it is queued); its id,
-        or None when there is none to take."""
+        """Atomically take the queued job of the highest priority, the oldest among equals (or the
+        job `job_id`, if it is queued); its id, or None when there is none to take."""
         query = select(Job.id).where(Job.status == JobStatus.QUEUED)
         if job_id is not None:
             query = query.where(Job.id == job_id)
         candidate = (
-            query.order_by(Job.created_at, Job.id)
+            query.order_by(Job.priority.desc(), Job.created_at, Job.id)
             .limit(1)
             .with_for_update(skip_locked=True)
             .scalar_subquery()

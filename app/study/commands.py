@@ -131,7 +131,9 @@ def command_open(args: argparse.Namespace) -> int:
             with sessions() as session:
                 try:
                     study = get_study(session, args.slug)
-                    step = advance_open(session, study, None, KINDS)
+                    step = advance_open(
+                        session, study, None, KINDS, max_clips=settings.study_open_max_clips
+                    )
                 except StudyError as error:
                     raise _refused(error) from None
                 except JobParamsError as error:

@@ -5,13 +5,16 @@
   "attention"}`; `attention` ("human" or "machine") makes the source's items attention checks
   with that known answer.
 - `create_study(session, spec, user_id)`: the draft study (refusals are `StudyError`s).
-- `advance_open(session, study, user_id, kinds)`: one step of opening a study, submitting its
-  jobs to the registry `kinds` (`app.tasks.KINDS`, handed down by the caller: the study sits
-  below the job kinds). A bot or policy source with no recorded episodes gets a `record_demos`
-  job; a human source's demo selection is frozen; once every source has episodes the clips are
-  rendered by a `render_clips` job; once every source has its clips the study is open. Each call
-  moves on as far as the finished jobs allow and says where it stands (`open_progress`); the
-  page polls it, the command line runs the jobs in process between calls.
+- `advance_open(session, study, user_id, kinds, max_clips=...)`: one step of opening a study,
+  submitting its jobs to the registry `kinds` (`app.tasks.KINDS`, handed down by the caller: the
+  study sits below the job kinds) at `OPENING_PRIORITY`, below every job submitted by hand (an
+  admin's training runs first), and refusing a study whose clips (`clips_per_source` × its sources)
+  are more than `max_clips` (`HUMANLIKE_STUDY_OPEN_MAX_CLIPS`) before it queues any. A bot or policy
+  source with no recorded episodes gets a `record_demos` job; a human source's demo selection is
+  frozen; once every source has episodes the clips are rendered by a `render_clips` job; once every
+  source has its clips the study is open. Each call moves on as far as the finished jobs allow and
+  says where it stands (`open_progress`); the page polls it, the command line runs the jobs in
+  process between calls (or follows the worker that claimed one first).
 - `close_study`, `list_studies`, `study_dict(session, study)`: counts only while open; the
   sources and what each got after close (an unblinding, audit-logged by the caller).
 - Ownership: `get_study` and `list_studies` given a user find only the studies that user may
@@ -55,6 +58,9 @@ SLUG_PATTERN = r"^[a-z0-9][a-z0-9-]{0,62}$"
 PROLIFIC_COMPLETE_URL = "https://app.prolific.com/submissions/complete?cc={code}"
 RENDER_KIND = "render_clips"
 RECORD_KIND = "record_demos"
+OPENING_PRIORITY = -10
+"""The priority of the jobs opening a study queues: below the default 0 of a job submitted by
+hand, so that an experimenter's study waits for the trainings admins launched."""
 SINGLE_QUESTION = "Was this clip played by a human or by a machine?"
 PAIRED_QUESTION = "One of these two clips was played by a human. Which one?"
 
@@ -355,12 +361,13 @@ def _freeze_human_episodes(session: Session, study: Study, source: StudySource) 
 
 
 def advance_open(
-    session: Session, study: Study, user_id: int | None, kinds: Registry
+    session: Session, study: Study, user_id: int | None, kinds: Registry, *, max_clips: int
 ) -> dict[str, Any]:
     """Move the opening of `study` on as far as it can go now (the caller commits).
 
     Returns `{"status": ..., "progress": open_progress(...)}`. Refuses with `StudyError` 409
-    `study_closed` for a closed study and `open_failed` when a job it needs failed."""
+    `study_closed` for a closed study, `open_failed` when a job it needs failed, and
+    `too_many_clips` for a study of more than `max_clips` clips, before it queues a job."""
     if study.status == StudyStatus.OPEN:
         return {"status": "open", "progress": open_progress(session, study)}
     if study.status == StudyStatus.CLOSED:
@@ -372,6 +379,16 @@ def advance_open(
         session.add(AuditLog(user_id=user_id, action="study.open", target=study.name, detail={}))
         session.flush()
         return {"status": "open", "progress": open_progress(session, study)}
+    needed = study.clips_per_source * len(study.sources)
+    if needed > max_clips:
+        raise StudyError(
+            409,
+            "too_many_clips",
+            f"opening this study would record and render {needed} clips ({study.clips_per_source} "
+            f"per source × {len(study.sources)} sources); this service opens studies of at most "
+            f"HUMANLIKE_STUDY_OPEN_MAX_CLIPS ({max_clips}): ask for fewer clips per source or "
+            "fewer sources",
+        )
     jobs = dict((study.config or {}).get("jobs") or {})
     render_id = jobs.get("render")
     if render_id is not None:
@@ -408,7 +425,14 @@ def advance_open(
                 params["bot"] = source.bot_name
             else:
                 params["policy"] = source.policy_id
-            job = submit_job(session, kinds, RECORD_KIND, params, created_by_id=user_id)
+            job = submit_job(
+                session,
+                kinds,
+                RECORD_KIND,
+                params,
+                created_by_id=user_id,
+                priority=OPENING_PRIORITY,
+            )
             _set_job(study, "record", str(source.id), job.id)
             waiting = True
             continue
@@ -426,7 +450,14 @@ def advance_open(
     if waiting:
         session.flush()
         return {"status": "recording", "progress": open_progress(session, study)}
-    job = submit_job(session, kinds, RENDER_KIND, {"study": study.id}, created_by_id=user_id)
+    job = submit_job(
+        session,
+        kinds,
+        RENDER_KIND,
+        {"study": study.id},
+        created_by_id=user_id,
+        priority=OPENING_PRIORITY,
+    )
     _set_job(study, "render", None, job.id)
     session.flush()
     return {"status": "rendering", "progress": open_progress(session, study)}

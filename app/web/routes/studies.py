@@ -8,7 +8,8 @@ JSON API (docs/study.md):
   the sources after close (an unblinding, audit-logged); `GET /api/studies/templates`.
 - `POST /api/studies/{slug}/open`: one step of opening (record the bots and policies, render the
   clips, open); 200 `{"slug", "status": "open"}` once open, else 202 with `"status"`
-  (`recording`, `rendering`) and `"progress"` (call again to go on).
+  (`recording`, `rendering`) and `"progress"` (call again to go on); 409 `too_many_clips` for a
+  study of more clips than `HUMANLIKE_STUDY_OPEN_MAX_CLIPS`.
 - `POST /api/studies/{slug}/close` → `{"slug", "status": "closed"}`.
 - `GET /api/studies/{slug}/export/{labels|summary|participants|behaviour}.csv`: 409
   `study_open` unless closed; audit-logged.
@@ -116,10 +117,12 @@ def show(slug: str, user: ExperimenterUser, session: SessionDep) -> dict[str, An
 
 
 @router.post("/api/studies/{slug}/open")
-def open_(slug: str, user: ExperimenterUser, session: SessionDep) -> Response:
+def open_(
+    slug: str, user: ExperimenterUser, session: SessionDep, settings: SettingsDep
+) -> Response:
     try:
         study = get_study(session, slug, user)
-        step = advance_open(session, study, user.id, KINDS)
+        step = advance_open(session, study, user.id, KINDS, max_clips=settings.study_open_max_clips)
     except StudyError as error:
         session.rollback()
         raise api_error(error) from None
@@ -354,12 +357,14 @@ def study_page(
 
 
 @router.post("/experimenter/studies/{slug}/open")
-def open_page(slug: str, user: ExperimenterUser, session: SessionDep) -> Response:
+def open_page(
+    slug: str, user: ExperimenterUser, session: SessionDep, settings: SettingsDep
+) -> Response:
     """One step of opening (as `POST /api/studies/{slug}/open`), then back to the study page."""
     where = f"/experimenter/studies/{slug}"
     try:
         study = get_study(session, slug, user)
-        advance_open(session, study, user.id, KINDS)
+        advance_open(session, study, user.id, KINDS, max_clips=settings.study_open_max_clips)
     except StudyError as error:
         session.rollback()
         if error.status == 404:
