@@ -115,6 +115,8 @@ def run_seed(
     timings: tuple[str, ...] = TIMINGS,
     teacher_wanted: bool = True,
     at_play_rate: bool = False,
+    hybrid_alphas: tuple[float, ...] = (HYBRID_ALPHA,),
+    label: str = "",
 ) -> dict[str, Any]:
     started = time.perf_counter()
     recipe = discrete.RECIPES[game]
@@ -158,10 +160,10 @@ def run_seed(
             "score": summary_dict(discrete.evaluate_teacher(recipe, teacher)),
             "in_time": in_time(rollouts["DQN"]),
         }
-    alphas = (0.0, HYBRID_ALPHA) if teacher is not None else (0.0,)
+    alphas = (0.0, *hybrid_alphas) if teacher is not None else (0.0,)
     for timing in timings:
         for alpha in alphas:
-            name = f"{'BC' if alpha == 0 else f'hybrid α = {alpha:g}'} ({timing})"
+            name = f"{'BC' if alpha == 0 else f'hybrid α = {alpha:g}'} ({label or timing})"
             config = dataclasses.replace(
                 recipe.distill, alpha=alpha, temperature=temperature, timing=timing
             )
@@ -183,7 +185,7 @@ def run_seed(
         pool = {
             name: episodes
             for name, episodes in rollouts.items()
-            if name == "DQN" or name.endswith(f"({timing})")
+            if name == "DQN" or name.endswith(f"({label or timing})")
         }
         report = judge_sources(held_out, pool, bootstrap=200, seed=seed)
         for name, judgement in report.judgements.items():
@@ -290,6 +292,8 @@ def main() -> None:
     parser.add_argument("--timings", nargs="+", default=list(TIMINGS), help="student designs")
     parser.add_argument("--bc-only", action="store_true", help="no teacher, no hybrid")
     parser.add_argument("--tag", default="", help="added to the JSON files' names")
+    parser.add_argument("--alphas", type=float, nargs="+", default=[HYBRID_ALPHA], help="hybrids")
+    parser.add_argument("--label", default="", help="the students' label (default: the design)")
     parser.add_argument(
         "--play-rate",
         action="store_true",
@@ -311,6 +315,8 @@ def main() -> None:
             tuple(args.timings),
             teacher_wanted=not args.bc_only,
             at_play_rate=args.play_rate,
+            hybrid_alphas=tuple(args.alphas),
+            label=args.label,
         )
         path = args.out / f"{args.game}{args.tag}-seed-{seed}.json"
         path.write_text(json.dumps(result, indent=1, default=float) + "\n")
