@@ -25,6 +25,12 @@ A policy file is one `torch.save` archive holding
 | `code_version`      | `git describe` of the code that trained it, else the package version    |
 | `created_at`        | UTC time of saving, ISO 8601                                            |
 
+Reading a file (`read_policy_metadata`, `load_policy`) checks every field of its metadata
+(`METADATA_FIELDS`, `OPTIONAL_FIELDS`, the spaces), and loading builds the network its spec
+describes on torch's meta device first and compares it with the stored weights: a file that is
+not what this code writes (hand-made, damaged or hostile) is a ValueError naming the field,
+before any memory is spent on it.
+
 `load_policy(path)` returns a `Policy` whose `act(observation)` takes one observation or a batch
 as the env returns it and answers one action or an array of actions (`"q_values"`: the greedy
 arg-max; `"logits"`: a sample of softmax(logits), the stochastic policy a distilled student is,
@@ -45,7 +51,7 @@ import datetime as dt
 import io
 import json
 import subprocess
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import metadata as package_metadata
 from pathlib import Path
@@ -308,13 +314,65 @@ def _read_archive(path: str | Path) -> dict[str, Any]:
     return archive
 
 
+def _number_or_null(value: Any) -> bool:
+    return value is None or (isinstance(value, int | float) and not isinstance(value, bool))
+
+
+METADATA_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "game": ("a game's name", lambda value: isinstance(value, str) and bool(value)),
+    "env_id": ("a Gymnasium id", lambda value: isinstance(value, str)),
+    "algorithm": ("a name", lambda value: isinstance(value, str)),
+    "outputs": (f"one of {NETWORK_OUTPUTS}", lambda value: value in NETWORK_OUTPUTS),
+    "network": ("a network spec (an object)", lambda value: isinstance(value, dict)),
+    "observation_space": ("a space (an object)", lambda value: isinstance(value, dict)),
+    "action_space": ("a space (an object)", lambda value: isinstance(value, dict)),
+    "alpha": ("a number or null", _number_or_null),
+    "temperature": ("a number or null", _number_or_null),
+    "hyperparameters": ("an object", lambda value: isinstance(value, dict)),
+    "demo_episode_ids": (
+        "a list of ids",
+        lambda value: (
+            isinstance(value, list)
+            and all(isinstance(item, str | int) and not isinstance(item, bool) for item in value)
+        ),
+    ),
+}
+"""The fields every policy file's metadata has, what each must be, and its check; `timing`
+(an object or null) and `code_version` and `created_at` (text or null) may be absent."""
+OPTIONAL_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "timing": ("an object or null", lambda value: value is None or isinstance(value, dict)),
+    "code_version": ("text or null", lambda value: value is None or isinstance(value, str)),
+    "created_at": ("text or null", lambda value: value is None or isinstance(value, str)),
+}
+
+
 def _metadata_of(archive: Mapping[str, Any], path: str | Path) -> dict[str, Any]:
-    policy_metadata = json.loads(archive["metadata"])
+    """The archive's metadata, checked field by field: a file whose metadata is not what this
+    code writes (hand-made, damaged or hostile) is a ValueError naming the field, never a
+    `KeyError` or `TypeError` deep inside whatever read it."""
+    text = archive["metadata"]
+    try:
+        policy_metadata = json.loads(text) if isinstance(text, str) else None
+    except ValueError:
+        policy_metadata = None
+    if not isinstance(policy_metadata, dict):
+        raise ValueError(f"{path} is not a policy file: its metadata is not a JSON object")
     if policy_metadata.get("format_version") != FORMAT_VERSION:
         raise ValueError(
-            f"{path} has policy format {policy_metadata.get('format_version')!r}, "
+            f"{path} has policy format {str(policy_metadata.get('format_version'))[:40]!r}, "
             f"this code reads {FORMAT_VERSION}"
         )
+    for name, (wanted, fits) in METADATA_FIELDS.items():
+        if name not in policy_metadata or not fits(policy_metadata[name]):
+            raise ValueError(f"{path}: metadata field {name} must be {wanted}")
+    for name, (wanted, fits) in OPTIONAL_FIELDS.items():
+        if not fits(policy_metadata.get(name)):
+            raise ValueError(f"{path}: metadata field {name} must be {wanted}")
+    for name in ("observation_space", "action_space"):
+        try:
+            space_from_dict(policy_metadata[name])
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"{path}: metadata field {name} is no space: {error!r}") from None
     return policy_metadata
 
 
@@ -333,6 +391,29 @@ def load_policy(path: str | Path, *, game: str | None = None, device: str = "cpu
             f"policy {Path(path).name} was trained for game {policy_metadata['game']!r}, "
             f"not {game!r}"
         )
-    network = build_network(policy_metadata["network"])
-    network.load_state_dict(archive["state_dict"])
+    network = _network_of(policy_metadata["network"], archive["state_dict"], path)
     return Policy(network=network, metadata=policy_metadata, device=resolve_device(device))
+
+
+def _network_of(spec: dict[str, Any], weights: Any, path: str | Path) -> nn.Module:
+    """The network `spec` describes, holding `weights`. Built first on torch's meta device (no
+    memory), so that a spec that does not fit the file's weights (a hand-made or hostile one,
+    say of a billion units) is refused before anything is allocated."""
+    try:
+        with torch.device("meta"):
+            shapes = {
+                name: tuple(tensor.shape)
+                for name, tensor in build_network(spec).state_dict().items()
+            }
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        raise ValueError(f"{path}: metadata field network is no network spec: {error!r}") from None
+    stored = (
+        {name: tuple(tensor.shape) for name, tensor in weights.items()}
+        if isinstance(weights, dict) and all(isinstance(t, torch.Tensor) for t in weights.values())
+        else None
+    )
+    if stored != shapes:
+        raise ValueError(f"{path}: the weights are not those of the network its metadata describes")
+    network = build_network(spec)
+    network.load_state_dict(weights)
+    return network

@@ -9,8 +9,9 @@
   a stored file out.
 - `record_evaluation(session, row, evaluation)` keeps the newest evaluation (an `evaluate` job's
   result) in `metrics["evaluation"]`.
-- `policy_dict(row, settings)` is what `humanlike policies show --json` and
-  `GET /api/policies/{id}` answer.
+- `policy_dict(row)` is what `GET /api/policies/{id}` answers (and `humanlike policies show
+  --json`, which adds `file`, the absolute path on this machine): the file by its `path` in the
+  store, never where the store lies on the server.
 
 The row's `path` is relative to `Settings.artifacts_dir`.
 """
@@ -28,6 +29,7 @@ from sqlalchemy.orm import Session
 
 from app.models import Policy as PolicyRow
 from app.settings import Settings
+from games import GAMES, no_such_game
 
 if TYPE_CHECKING:
     from agents.policy import Policy
@@ -122,8 +124,10 @@ def import_policy(session: Session, settings: Settings, file: Path, name: str) -
 
     try:
         metadata = read_policy_metadata(file)
-    except (OSError, ValueError, KeyError) as error:
+    except (OSError, ValueError) as error:
         raise PolicyStoreError(f"cannot import {file}: {error}") from None
+    if metadata["game"] not in GAMES:
+        raise PolicyStoreError(f"cannot import {file}: {no_such_game(metadata['game'])}")
     row = _row_from_metadata(metadata, name=name, job_id=None, teacher_id=None, metrics=None)
     session.add(row)
     session.flush()
@@ -163,8 +167,8 @@ def record_evaluation(session: Session, row: PolicyRow, evaluation: Mapping[str,
     session.flush()
 
 
-def policy_dict(row: PolicyRow, settings: Settings) -> dict[str, Any]:
-    """A policy as `policies show --json` and `GET /api/policies/{id}` describe it."""
+def policy_dict(row: PolicyRow) -> dict[str, Any]:
+    """A policy as `GET /api/policies/{id}` describes it (`path` relative to the store)."""
     params = row.params or {}
     metrics = row.metrics or {}
     return {
@@ -177,7 +181,6 @@ def policy_dict(row: PolicyRow, settings: Settings) -> dict[str, Any]:
         "teacher": row.teacher_id,
         "job": row.job_id,
         "path": row.path,
-        "file": str(policy_file(settings, row).resolve()),
         "demo_episode_ids": params.get("demo_episode_ids", []),
         "evaluation": metrics.get("evaluation"),
         "metrics": {key: value for key, value in metrics.items() if key != "evaluation"},

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -97,6 +99,53 @@ def test_file_that_is_not_a_policy_is_refused(tmp_path: Path) -> None:
         load_policy(junk)
     with pytest.raises(FileNotFoundError, match="no policy file"):
         load_policy(tmp_path / "missing.pt")
+
+
+HOSTILE_METADATA: list[tuple[str, Any, str]] = [
+    ("not JSON", "{not json", "is not a JSON object"),
+    ("a list", "[1, 2]", "is not a JSON object"),
+    ("not text", 5, "is not a JSON object"),
+    ("game", {"game": 5}, "game must be a game's name"),
+    ("missing", {"algorithm": None}, "algorithm must be a name"),
+    ("outputs", {"outputs": "bananas"}, "outputs must be one of"),
+    ("network", {"network": "mlp"}, "network must be a network spec"),
+    ("network spec", {"network": {"kind": "mlp"}}, "network is no network spec"),
+    ("huge network", {"network": "huge"}, "not those of the network"),
+    ("space", {"observation_space": {"type": "Box"}}, "observation_space is no space"),
+    ("demo ids", {"demo_episode_ids": 5}, "demo_episode_ids must be a list of ids"),
+    ("hyperparameters", {"hyperparameters": []}, "hyperparameters must be an object"),
+    ("alpha", {"alpha": "half"}, "alpha must be a number or null"),
+    ("timing", {"timing": "hold"}, "timing must be an object or null"),
+]
+
+
+@pytest.mark.parametrize(
+    ("change", "problem"),
+    [(change, problem) for _, change, problem in HOSTILE_METADATA],
+    ids=[name for name, _, _ in HOSTILE_METADATA],
+)
+def test_a_file_whose_metadata_is_not_what_this_code_writes_is_refused_naming_the_field(
+    tmp_path: Path, change: Any, problem: str
+) -> None:
+    good, _, envs = _cartpole_policy_file(tmp_path / "good.pt")
+    envs.close()
+    archive = torch.load(good, weights_only=True)
+    metadata = json.loads(archive["metadata"])
+    if isinstance(change, dict):
+        metadata.update(change)
+        if metadata["network"] == "huge":  # a spec that allocates ~40 GB, beside small weights
+            metadata["network"] = {**json.loads(archive["metadata"])["network"],
+                                   "hidden_sizes": [100_000, 100_000]}  # fmt: skip
+        archive["metadata"] = json.dumps(metadata)
+    else:
+        archive["metadata"] = change
+    hostile = tmp_path / "hostile.pt"
+    torch.save(archive, hostile)
+    # The network is checked against the weights when it is built, on loading.
+    built = "network is no" in problem or "not those" in problem
+    for read in (load_policy,) if built else (read_policy_metadata, load_policy):
+        with pytest.raises(ValueError, match=problem):
+            read(hostile)
 
 
 def test_spaces_round_trip_including_byte_frames() -> None:

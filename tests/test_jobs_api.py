@@ -4,15 +4,16 @@ and the policies."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
-from sqlalchemy import Engine
+from sqlalchemy import Engine, func, select
 
 from app.db import make_session_factory
-from app.models import Episode, EpisodeSource, EpisodeStatus
+from app.models import Episode, EpisodeSource, EpisodeStatus, Policy
 from app.settings import Settings
 from tests.conftest import Account
 
@@ -134,19 +135,12 @@ def test_bad_parameters_are_a_422_naming_the_field(
     assert shown["params"]["demos"]["source"] == ["human"]
 
 
-def test_policies_are_listed_and_described(
-    client: Any,
-    admin_user: Account,
-    login: Callable[[Any, Account], None],
-    migrated_engine: Engine,
-    settings: Settings,
-    tmp_path: Path,
-) -> None:
+def apple_policy_file(path: Path) -> Path:
+    """A small Apple policy (a hybrid: α 0.25, T 0.5, two demo episodes) saved at `path`."""
     import torch
 
     from agents.networks import build_network, spec_for_observations
     from agents.policy import make_policy, save_policy
-    from app.policies import import_policy
     from games import GAMES
 
     env = GAMES["apple"].make_play_env()
@@ -167,16 +161,72 @@ def test_policies_are_listed_and_described(
         demo_episode_ids=["a", "b"],
     )
     env.close()
+    return save_policy(policy, path)
+
+
+def test_policies_are_listed_and_described(
+    client: Any,
+    admin_user: Account,
+    login: Callable[[Any, Account], None],
+    migrated_engine: Engine,
+    settings: Settings,
+    tmp_path: Path,
+) -> None:
+    from app.policies import import_policy
+
     with make_session_factory(migrated_engine)() as session:
-        row = import_policy(session, settings, save_policy(policy, tmp_path / "p.pt"), "hybrid")
+        row = import_policy(session, settings, apple_policy_file(tmp_path / "p.pt"), "hybrid")
         session.commit()
         policy_id = row.id
     login(client, admin_user)
-    listed = client.get("/api/policies").json()["policies"]
+    listing = client.get("/api/policies")
+    listed = listing.json()["policies"]
     assert [entry["id"] for entry in listed] == [policy_id]
-    shown = client.get(f"/api/policies/{policy_id}").json()
+    answer = client.get(f"/api/policies/{policy_id}")
+    shown = answer.json()
+    # The file by its path in the store: where the store lies on the server is not told.
+    root = str(settings.artifacts_dir.resolve())
+    assert root not in listing.text and root not in answer.text and "file" not in shown
+    assert (settings.artifacts_dir / shown["path"]).is_file()
     assert (shown["name"], shown["game"], shown["algorithm"]) == ("hybrid", "apple", "distill")
     assert (shown["alpha"], shown["temperature"], shown["teacher"]) == (0.25, 0.5, None)
-    assert shown["demo_episode_ids"] == ["a", "b"] and Path(shown["file"]).is_file()
+    assert shown["demo_episode_ids"] == ["a", "b"]
     assert shown["path"] == f"policies/policy-{policy_id}.pt" and shown["evaluation"] is None
     assert client.get("/api/policies/999").status_code == 404
+
+
+@pytest.mark.parametrize(
+    ("change", "problem"),
+    [
+        ({"game": "pong"}, "There is no game called “pong”"),
+        ({"hyperparameters": 5}, "hyperparameters must be"),
+    ],
+)
+def test_importing_a_policy_whose_metadata_is_hostile_is_refused_with_a_sentence(
+    migrated_engine: Engine,
+    settings: Settings,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    change: dict[str, Any],
+    problem: str,
+) -> None:
+    import torch
+
+    from app.cli import main
+    from app.policies import PolicyStoreError, import_policy
+
+    archive = torch.load(apple_policy_file(tmp_path / "p.pt"), weights_only=True)
+    archive["metadata"] = json.dumps({**json.loads(archive["metadata"]), **change})
+    hostile = tmp_path / "hostile.pt"
+    torch.save(archive, hostile)
+    with make_session_factory(migrated_engine)() as session:
+        with pytest.raises(PolicyStoreError, match=problem):
+            import_policy(session, settings, hostile, "hostile")
+    monkeypatch.setenv("HUMANLIKE_DATABASE_URL", settings.database_url)
+    monkeypatch.setenv("HUMANLIKE_DATA_DIR", str(settings.data_dir))
+    assert main(["policies", "import", str(hostile), "--name", "hostile"]) == 1
+    err = capsys.readouterr().err
+    assert problem in err and "Traceback" not in err
+    with make_session_factory(migrated_engine)() as session:
+        assert session.scalar(select(func.count()).select_from(Policy)) == 0

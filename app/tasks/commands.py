@@ -47,7 +47,14 @@ from app.jobs.submit import (
     submit_job,
 )
 from app.models import Job, JobStatus, Policy
-from app.policies import PolicyStoreError, export_policy, get_policy_row, import_policy, policy_dict
+from app.policies import (
+    PolicyStoreError,
+    export_policy,
+    get_policy_row,
+    import_policy,
+    policy_dict,
+    policy_file,
+)
 from app.settings import get_settings
 from app.tasks import KINDS
 
@@ -288,6 +295,12 @@ def command_jobs_kinds(args: argparse.Namespace) -> int:
     return 0
 
 
+def described_here(row: Policy, settings: Any) -> dict[str, Any]:
+    """`policy_dict` and, for whoever runs the command on this machine, `file`: the policy
+    file's absolute path (the API gives the path in the store only)."""
+    return {**policy_dict(row), "file": str(policy_file(settings, row).resolve())}
+
+
 def command_policies_list(args: argparse.Namespace) -> int:
     from sqlalchemy import select
 
@@ -298,7 +311,7 @@ def command_policies_list(args: argparse.Namespace) -> int:
     with open_database(settings.database_url) as sessions, sessions() as session:
         rows = list(session.scalars(query))
         if args.json:
-            _print_json([policy_dict(row, settings) for row in rows])
+            _print_json([described_here(row, settings) for row in rows])
             return 0
         for row in rows:
             alpha = "-" if row.alpha is None else f"{row.alpha:g}"
@@ -312,7 +325,7 @@ def command_policies_show(args: argparse.Namespace) -> int:
     settings = get_settings()
     with open_database(settings.database_url) as sessions, sessions() as session:
         try:
-            described = policy_dict(get_policy_row(session, args.id), settings)
+            described = described_here(get_policy_row(session, args.id), settings)
         except PolicyStoreError as error:
             raise CommandError(str(error)) from None
     if args.json:

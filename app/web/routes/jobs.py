@@ -12,7 +12,7 @@ route of a cookie session):
 - `POST /api/jobs/{id}/cancel` → the job: a queued job is cancelled at once, a running one is
   asked to stop.
 - `GET /api/policies[?game=]` → `{"policies": [...]}`; `GET /api/policies/{id}` → the policy
-  (`app.policies.policy_dict`).
+  (`app.policies.policy_dict`: its file by the path in the store, never the server's).
 
 The same calls as `humanlike jobs ...` (`app.jobs.submit`); docs/jobs.md is the reference.
 """
@@ -31,7 +31,7 @@ from app.jobs.submit import cancel_job, job_dict, submit_job
 from app.models import AuditLog, Job, JobStatus, Policy
 from app.policies import policy_dict
 from app.tasks import KINDS
-from app.web.deps import AdminUser, SessionDep, SettingsDep
+from app.web.deps import AdminUser, SessionDep
 from app.web.errors import ApiError, error_body
 
 router = APIRouter()
@@ -125,20 +125,16 @@ def cancel(job_id: int, user: AdminUser, session: SessionDep) -> dict[str, Any]:
 
 
 @router.get("/api/policies")
-def list_policies(
-    user: AdminUser, session: SessionDep, settings: SettingsDep, game: str | None = None
-) -> dict[str, Any]:
+def list_policies(user: AdminUser, session: SessionDep, game: str | None = None) -> dict[str, Any]:
     query = select(Policy).order_by(Policy.id)
     if game is not None:
         query = query.where(Policy.game == game)
-    return {"policies": [policy_dict(row, settings) for row in session.scalars(query)]}
+    return {"policies": [policy_dict(row) for row in session.scalars(query)]}
 
 
 @router.get("/api/policies/{policy_id}")
-def get_policy(
-    policy_id: int, user: AdminUser, session: SessionDep, settings: SettingsDep
-) -> dict[str, Any]:
+def get_policy(policy_id: int, user: AdminUser, session: SessionDep) -> dict[str, Any]:
     row = session.get(Policy, policy_id)
     if row is None:
         raise ApiError(404, "not_found", f"no policy with id {policy_id}")
-    return policy_dict(row, settings)
+    return policy_dict(row)
