@@ -21,7 +21,11 @@ Every trainer (`agents.dqn`, `agents.ddpg`, `agents.trpo`, `agents.distill`, `ag
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import hmac
+import io
 import os
+import secrets
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -68,16 +72,44 @@ class TrainResult:
     """True when `should_stop` ended the run before its budget."""
 
 
+CHECKPOINT_MAGIC = b"HLCKPT1\n"
+MAC_BYTES = 32
+_PROCESS_KEY = secrets.token_bytes(32)
+"""The key of a `Checkpoint` given none: its checkpoints are trusted by this process only."""
+
+
+class CheckpointRefused(ValueError):
+    """A checkpoint file that this code did not write with this key: it is never unpickled."""
+
+
 class Checkpoint:
     """A trainer's saved state at `path`: written every `every_s` seconds of training (and when
     the run is stopped), read back to resume. Written to a temporary file and renamed, so a
-    crash while saving leaves the previous checkpoint whole."""
+    crash while saving leaves the previous checkpoint whole.
 
-    def __init__(self, path: str | Path, every_s: float = 300.0) -> None:
+    A checkpoint holds pickled envs, closures and generators, which no allow-list of types can
+    bound, and unpickling runs whatever a pickle says. So the file is signed: `CHECKPOINT_MAGIC`,
+    then the HMAC-SHA256 under `key` of the `torch.save` payload that follows, and `load`
+    unpickles only a file whose signature is right; any other (planted in a shared artifact
+    store, damaged, signed with another key) is a `CheckpointRefused`, its bytes never
+    unpickled. The service signs with a key of its secret (`app.tasks.common.checkpoint_of`);
+    without `key`, with a key of this process alone. `on_resume(path)` is called once a saved
+    state is read back (the job writes the resume in its log)."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        every_s: float = 300.0,
+        *,
+        key: bytes | None = None,
+        on_resume: Callable[[Path], None] | None = None,
+    ) -> None:
         if every_s < 0:
             raise ValueError(f"every_s must be >= 0, got {every_s}")
         self.path = Path(path)
         self.every_s = every_s
+        self._key = _PROCESS_KEY if key is None else key
+        self._on_resume = on_resume
         self._last = time.monotonic()
         self.saves = 0
 
@@ -87,8 +119,17 @@ class Checkpoint:
     def save(self, state: Mapping[str, Any]) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         partial = self.path.with_name(self.path.name + ".partial")
-        with open(partial, "wb") as file:
+        header = len(CHECKPOINT_MAGIC) + MAC_BYTES
+        with open(partial, "w+b") as file:
+            file.write(CHECKPOINT_MAGIC + bytes(MAC_BYTES))
             torch.save(dict(state), file)
+            file.flush()
+            file.seek(header)
+            mac = hmac.new(self._key, digestmod=hashlib.sha256)
+            for block in iter(lambda: file.read(1 << 20), b""):
+                mac.update(block)
+            file.seek(len(CHECKPOINT_MAGIC))
+            file.write(mac.digest())
             file.flush()
             os.fsync(file.fileno())
         os.replace(partial, self.path)
@@ -96,11 +137,26 @@ class Checkpoint:
         self.saves += 1
 
     def load(self) -> dict[str, Any] | None:
-        """The saved state, or None when there is none yet."""
+        """The saved state, or None when there is none yet; `CheckpointRefused` for a file that
+        is not signed with this checkpoint's key (read whole first, so that the bytes checked
+        are the bytes unpickled)."""
         if not self.path.exists():
             return None
-        # A checkpoint holds pickled envs and generators: it is trusted, written by this code.
-        state: dict[str, Any] = torch.load(self.path, weights_only=False)
+        data = self.path.read_bytes()
+        header = len(CHECKPOINT_MAGIC) + MAC_BYTES
+        payload = memoryview(data)[header:]
+        expected = hmac.new(self._key, payload, digestmod=hashlib.sha256).digest()
+        if not data.startswith(CHECKPOINT_MAGIC) or not hmac.compare_digest(
+            data[len(CHECKPOINT_MAGIC) : header], expected
+        ):
+            raise CheckpointRefused(
+                f"{self.path} is not a checkpoint signed with this service's key (planted, "
+                "damaged, or written with another HUMANLIKE_SECRET_KEY): it is not read; delete "
+                "it to start the job afresh"
+            )
+        state: dict[str, Any] = torch.load(io.BytesIO(payload), weights_only=False)
+        if self._on_resume is not None:
+            self._on_resume(self.path)
         return state
 
 

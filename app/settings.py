@@ -5,8 +5,9 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
 - `HUMANLIKE_DATA_DIR` (`./data`): the SQLite file, artifacts (policies, clips, exports).
 - `HUMANLIKE_DATABASE_URL` (SQLite at `DATA_DIR/humanlike.db`): any SQLAlchemy URL, e.g.
   `postgresql+psycopg://user:pass@host:5432/humanlike`.
-- `HUMANLIKE_SECRET_KEY` (generated once, kept in `DATA_DIR/secret_key`): signs session cookies
-  and CSRF tokens; set it when several web processes must accept each other's cookies.
+- `HUMANLIKE_SECRET_KEY` (generated once, kept in `DATA_DIR/secret_key`): signs session cookies,
+  CSRF tokens and training checkpoints; set it when several web processes must accept each
+  other's cookies, or workers not sharing `DATA_DIR` resume each other's checkpoints.
 - `HUMANLIKE_HOST` (`127.0.0.1`), `HUMANLIKE_PORT` (`8000`): where the web service listens.
 - `HUMANLIKE_ADMIN_EMAIL` (`admin@localhost`), `HUMANLIKE_ADMIN_PASSWORD` (unset: generated and
   printed once): the first admin account, created by `humanlike run` when there is none.

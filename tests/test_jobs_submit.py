@@ -1,6 +1,7 @@
 """Submitting jobs (validation, dotted parameters, frozen demo selections), running one in this
 process as a worker would, the job's log and the progress report shape."""
 
+import re
 import threading
 from typing import Any
 
@@ -16,6 +17,7 @@ from app.jobs.kinds import (
     JobKind,
     JobParams,
     JobParamsError,
+    JobStopped,
     Registry,
 )
 from app.jobs.progress import ProgressReporter
@@ -181,6 +183,34 @@ def test_a_job_a_worker_claimed_first_is_followed_to_its_end_never_run_twice(
     assert (job.status, job.claimed_by, job.attempts) == (JobStatus.SUCCEEDED, "elsewhere", 1)
     assert [row.claimed_by for row in followed] == ["elsewhere"]
     assert job.log.count("noop job, attempt") == 1 and "in-process" not in job.log
+
+
+def test_a_job_resumed_from_its_checkpoint_says_so_in_its_log(
+    sessions: sessionmaker[Session], settings: Settings
+) -> None:
+    from app.tasks.common import checkpoint_of
+
+    stop = threading.Event()
+
+    def resumable(context: JobContext, params: JobParams) -> dict[str, Any]:
+        checkpoint = checkpoint_of(context)
+        state = checkpoint.load()
+        if state is None:  # the first attempt saves and is stopped
+            checkpoint.save({"done": 2})
+            stop.set()
+            raise JobStopped
+        return {"resumed_at": state["done"]}
+
+    kinds = Registry((*KINDS.values(), JobKind("resumable", JobParams, resumable)))
+    with sessions() as session:
+        job_id = submit_job(session, kinds, "resumable", {}).id
+        session.commit()
+    stopped = run_job_in_process(settings, kinds, job_id, session_factory=sessions, stop=stop)
+    assert stopped.status == JobStatus.QUEUED and "resumed" not in stopped.log
+    job = run_job_in_process(settings, kinds, job_id, session_factory=sessions)
+    assert job.status == JobStatus.SUCCEEDED and job.result == {"resumed_at": 2}
+    (line,) = [line for line in job.log.splitlines() if "resumed from its checkpoint" in line]
+    assert re.search(rf"job-{job_id}\.ckpt, saved \d{{4}}-\d\d-\d\dT\d\d:\d\d:\d\dZ$", line)
 
 
 def test_a_raising_job_fails_with_its_traceback_in_the_log(

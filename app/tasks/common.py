@@ -5,6 +5,8 @@ Each kind's `run` stays a few lines of library calls on top of these."""
 
 from __future__ import annotations
 
+import datetime as dt
+import hashlib
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -77,9 +79,24 @@ def job_demonstrations(context: JobContext, game: str) -> Demonstrations:
 
 
 def checkpoint_of(context: JobContext) -> Checkpoint:
+    """The job's checkpoint: signed with a key of the service's secret (`HUMANLIKE_SECRET_KEY`,
+    so every worker sharing it resumes another's, and nothing else is unpickled), its resume
+    written in the job's log."""
     from agents.training import Checkpoint
 
-    return Checkpoint(context.checkpoint_path, every_s=context.settings.checkpoint_every_s)
+    def resumed(path: Path) -> None:
+        saved = dt.datetime.fromtimestamp(path.stat().st_mtime, dt.UTC)
+        context.log(f"resumed from its checkpoint {path.name}, saved {saved:%Y-%m-%dT%H:%M:%SZ}")
+
+    key = hashlib.sha256(
+        b"humanlike checkpoint\0" + context.settings.resolved_secret_key().encode()
+    )
+    return Checkpoint(
+        context.checkpoint_path,
+        every_s=context.settings.checkpoint_every_s,
+        key=key.digest(),
+        on_resume=resumed,
+    )
 
 
 def device_of(context: JobContext, device: str | None) -> str:
