@@ -55,6 +55,8 @@ def test_discrete_kinds_record_train_evaluate_export_and_policies_round_trip(
     )  # fmt: skip
     assert status == 0, student
     assert student["name"] == "bc" and student["alpha"] == 0.0 and student["epochs"] == 2
+    # The default student is timed; `timing=markov` keeps the paper's.
+    assert student["timing"] == "hold"
     bc = student["policy"]
     # The student's timing beside its demonstrators': one rollout against the two bot episodes.
     timing = student["timing_histograms"]
@@ -91,8 +93,10 @@ def test_discrete_kinds_record_train_evaluate_export_and_policies_round_trip(
         demos__bot="humanlike",
         epochs=1,
         timing_episodes=0,
+        timing="markov",
     )
     assert status == 0 and hybrid["alpha"] == 0.5 and hybrid["temperature"] > 0
+    assert hybrid["timing"] == "markov"
 
     for subject in ({"policy": bc}, {"bot": "humanlike"}, {"demos__source": "bot"}):
         status, scored = jobs_run(capsys, "evaluate", game="apple", episodes=3, **subject)
