@@ -111,7 +111,11 @@ def ensure_first_admin(settings: Settings) -> str | None:
 
 
 def prepare(settings: Settings) -> None:
-    """What every server start does first: data directories, migrations, the first admin."""
+    """What every server start does first: data directories, migrations, the first admin, and
+    the warning of insecure login cookies (`Settings.cookie_warning`)."""
+    warning = settings.cookie_warning()
+    if warning is not None:
+        print(f"humanlike: warning: {warning}", file=sys.stderr, flush=True)
     settings.ensure_dirs()
     migrate_database(settings)
     generated = ensure_first_admin(settings)

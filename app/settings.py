@@ -17,7 +17,8 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
   play (and on the page of a study without a consent text of its own), and the version stored
   with each participant's consent.
 - `HUMANLIKE_SESSION_MAX_AGE_S` (`43200`): lifetime of a login session;
-  `HUMANLIKE_COOKIE_SECURE` (`false`): send the session cookie over HTTPS only.
+  `HUMANLIKE_COOKIE_SECURE` (`false`): send the session cookie over HTTPS only. Off while
+  `HUMANLIKE_HOST` is not a loopback address, every server start warns (`cookie_warning`).
 - `HUMANLIKE_LOGIN_ATTEMPTS_PER_WINDOW` (`5`), `HUMANLIKE_LOGIN_WINDOW_S` (`300`): failed logins
   allowed per client address and e-mail within the window.
 - `HUMANLIKE_WORKER_POLL_S` (`1`), `HUMANLIKE_WORKER_HEARTBEAT_S` (`5`),
@@ -214,6 +215,25 @@ class Settings(BaseSettings):
         if not self.database_url:
             self.database_url = f"sqlite:///{(self.data_dir / 'humanlike.db').resolve()}"
         return self
+
+    def cookie_warning(self) -> str | None:
+        """What a server start warns of when the service listens beyond this machine while its
+        login cookies may travel over plain HTTP (None on a loopback address, or once
+        `cookie_secure` is on). Not on by default there: behind no TLS (`docker compose up` on
+        a laptop) a secure cookie is never sent back, and no one could log in."""
+        if self.cookie_secure:
+            return None
+        try:
+            loopback = ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            loopback = self.host == "localhost"
+        if loopback:
+            return None
+        return (
+            f"HUMANLIKE_HOST={self.host} is reachable from other machines and "
+            f"{ENV_PREFIX}COOKIE_SECURE is off: login cookies also travel over plain HTTP. Serve "
+            f"it behind TLS and set {ENV_PREFIX}COOKIE_SECURE=true."
+        )
 
     @property
     def is_sqlite(self) -> bool:

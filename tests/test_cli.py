@@ -17,7 +17,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine
 
-from app.cli import build_parser, ensure_first_admin, main
+from app.cli import build_parser, ensure_first_admin, main, prepare
 from app.db import alembic_config, make_engine, make_session_factory
 from app.models import Role
 from app.settings import Settings, get_settings
@@ -185,6 +185,21 @@ def test_the_first_admin_takes_the_configured_password(settings: Settings) -> No
             assert authenticate(session, settings.admin_email, "from the environment")
     finally:
         engine.dispose()
+
+
+@pytest.mark.parametrize(
+    ("host", "secure", "warned"),
+    [("0.0.0.0", False, True), ("192.0.2.7", False, True), ("0.0.0.0", True, False),
+     ("127.0.0.1", False, False), ("localhost", False, False), ("::1", False, False)],
+)  # fmt: skip
+def test_a_server_start_warns_of_session_cookies_over_plain_http_beyond_this_machine(
+    settings: Settings, capsys: pytest.CaptureFixture[str], host: str, secure: bool, warned: bool
+) -> None:
+    prepare(settings.model_copy(update={"host": host, "cookie_secure": secure}))
+    err = capsys.readouterr().err
+    assert ("HUMANLIKE_COOKIE_SECURE" in err) is warned, err
+    if warned:
+        assert f"HUMANLIKE_HOST={host}" in err and "HUMANLIKE_COOKIE_SECURE=true" in err
 
 
 def wait_until_healthy(base_url: str, process: subprocess.Popen[str]) -> None:
