@@ -14,7 +14,7 @@ from typing import Any
 import av
 import numpy as np
 import pytest
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, event, select
 
 from app.db import make_session_factory
 from app.jobs.kinds import JobParamsError
@@ -241,6 +241,47 @@ def served_clip(settings: Settings, migrated_engine: Engine) -> Iterator[tuple[s
                          sha256=hashlib.sha256(data).hexdigest()))  # fmt: skip
         session.commit()
     yield token, data
+
+
+def test_a_refused_clip_costs_the_same_work_whether_its_token_exists_or_not(
+    client: Any, served_clip: tuple[str, bytes], migrated_engine: Engine
+) -> None:
+    """A participant refused a study's clip: the same access checks run and the same statements
+    reach the database for a token that exists and for one that does not, so the time of the
+    404 tells nothing of the token (it did: 15.0 against 7.9 ms)."""
+    token, _ = served_clip
+    with make_session_factory(migrated_engine)() as session:
+        study = Study(name="timing", game="apple", clip_seconds=1.0, seed=0)
+        session.add(study)
+        session.flush()
+        session.scalars(select(Clip).where(Clip.token == token)).one().study_id = study.id
+        session.commit()
+    assert client.post("/api/participants", json={"consent": True}).status_code == 201
+    asked: list[str] = []
+    statements: list[str] = []
+
+    def refuse(request: Any, session: Any, clip: Clip) -> bool:
+        asked.append(clip.token)
+        return False
+
+    def count(connection: Any, cursor: Any, statement: str, *rest: Any) -> None:
+        statements.append(statement)
+
+    clip_routes.register_clip_access(refuse)
+    event.listen(Engine, "before_cursor_execute", count)
+    work = {}
+    try:
+        for name, wanted in (("exists", token), ("missing", "B" * len(token))):
+            asked.clear()
+            statements.clear()
+            refused = client.get(f"/clips/{wanted}.mp4")
+            assert (refused.status_code, refused.json()["error"]["code"]) == (404, "not_found")
+            work[name] = (len(asked), list(statements))
+    finally:
+        event.remove(Engine, "before_cursor_execute", count)
+        clip_routes.unregister_clip_access(refuse)
+    assert work["exists"][0] == 1 and work["exists"][1]
+    assert work["missing"] == work["exists"]
 
 
 def test_a_clip_is_served_in_ranges_to_staff_and_admitted_participants_only(

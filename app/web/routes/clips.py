@@ -3,7 +3,8 @@
 Who may fetch a clip: staff (any logged-in experimenter or admin) always; a participant only when
 a registered access check says the clip is theirs (`register_clip_access`: the studies code
 supplies the assignment lookup). Everyone else gets the same 404 whether or not the token
-exists, so a token cannot be probed.
+exists, so a token cannot be probed: by the answer nor by its time (the access checks run for
+a token that matches no clip too).
 
 Nothing in the response hints at the source: no `Content-Disposition` file name, no ids; the
 `ETag` is a prefix of the SHA-256 of the file's bytes (`clips.sha256`), `Cache-Control` is
@@ -115,10 +116,11 @@ def serve_clip(
     if TOKEN_PATTERN.fullmatch(token) is None:
         raise _not_found()
     clip = session.scalar(select(Clip).where(Clip.token == token))
-    if clip is None:
-        raise _not_found()
-    allowed = staff or any(check(request, session, clip) for check in _ACCESS_CHECKS)
-    if not allowed:
+    # The access checks run for a token that matches no clip too, on a clip of no study that
+    # nobody holds: a refusal does the same work either way, and its time tells nothing.
+    checked = clip if clip is not None else Clip(id=0, study_id=0, token=token, path="")
+    allowed = staff or any(check(request, session, checked) for check in _ACCESS_CHECKS)
+    if clip is None or not allowed:
         raise _not_found()
     path = artifacts_dir / clip.path
     if not path.is_file():
