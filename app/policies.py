@@ -84,6 +84,7 @@ def _row_from_metadata(
             "demo_episode_ids": list(metadata.get("demo_episode_ids", [])),
             "hyperparameters": metadata.get("hyperparameters", {}),
             "env_id": metadata.get("env_id"),
+            "observation_space": metadata.get("observation_space"),
             "code_version": metadata.get("code_version"),
         },
         metrics=dict(metrics or {}),

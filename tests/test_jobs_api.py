@@ -230,3 +230,60 @@ def test_importing_a_policy_whose_metadata_is_hostile_is_refused_with_a_sentence
     assert problem in err and "Traceback" not in err
     with make_session_factory(migrated_engine)() as session:
         assert session.scalar(select(func.count()).select_from(Policy)) == 0
+
+
+def test_a_hybrid_student_takes_only_a_teacher_of_its_game_and_observations(
+    client: Any,
+    admin_user: Account,
+    login: Callable[[Any, Account], None],
+    migrated_engine: Engine,
+) -> None:
+    """A hybrid's teacher is an RL teacher (DQN on Apple and Gopher, DDPG on the racer) that
+    sees the observations its student's demonstrations hold: a behaviour-cloning student, a
+    GAIL student or a teacher of other observations is refused at submission, naming
+    `teacher`."""
+    from agents.policy import space_to_dict
+    from games import GAMES
+
+    def observations(game: str) -> dict[str, Any]:
+        env = GAMES[game].make_play_env()
+        try:
+            return space_to_dict(env.observation_space)
+        finally:
+            env.close()
+
+    frames = {"type": "Box", "low": 0, "high": 255, "shape": [4, 84, 84], "dtype": "uint8"}
+    rows = {
+        "bc": Policy(name="bc", game="apple", algorithm="distill", path="policies/bc.pt",
+                     params={"observation_space": observations("apple")}),
+        "gail": Policy(name="gail", game="racer", algorithm="gail", path="policies/gail.pt",
+                       params={"observation_space": observations("racer")}),
+        "frames": Policy(name="frames", game="gopher", algorithm="dqn", path="policies/f.pt",
+                         params={"observation_space": frames}),
+        "dqn": Policy(name="dqn", game="apple", algorithm="dqn", path="policies/dqn.pt",
+                      params={"observation_space": observations("apple")}),
+    }  # fmt: skip
+    with make_session_factory(migrated_engine)() as session:
+        session.add_all(rows.values())
+        session.commit()
+        ids = {name: row.id for name, row in rows.items()}
+    login(client, admin_user)
+
+    def refused(kind: str, params: dict[str, Any]) -> str:
+        response = client.post("/api/jobs", json={"kind": kind, "params": params})
+        assert response.status_code == 422, response.text
+        (detail,) = response.json()["error"]["details"]
+        return f"{'.'.join(detail['loc'])}: {detail['msg']}"
+
+    student = refused("train_student", {"alpha": 0.5, "teacher": ids["bc"]})
+    assert student.startswith("params.teacher: ") and "'distill'" in student
+    assert "'dqn'" in student
+    gail = refused("train_gail", {"alpha": 0.5, "teacher": ids["gail"]})
+    assert gail.startswith("params.teacher: ") and "'gail'" in gail and "'ddpg'" in gail
+    sweep = refused("sweep_alpha", {"game": "apple", "teacher": ids["bc"]})
+    assert sweep.startswith("params.teacher: ")
+    gopher = refused("train_student", {"game": "gopher", "alpha": 0.5, "teacher": ids["frames"]})
+    assert gopher.startswith("params.teacher: ") and "(4, 84, 84)" in gopher
+    # The right teacher passes its check; what is refused next is the empty demo selection.
+    accepted = refused("train_student", {"alpha": 0.5, "teacher": ids["dqn"]})
+    assert accepted.startswith("params.demos: ")

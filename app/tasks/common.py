@@ -6,6 +6,7 @@ Each kind's `run` stays a few lines of library calls on top of these."""
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import hashlib
 import math
 from collections.abc import Mapping
@@ -48,15 +49,68 @@ def check_bot(game: str, bot: str | None, field: str = "bot") -> None:
         raise refuse(field, f"game {game!r} has no bot {bot!r}; it has {known}")
 
 
-def check_policy(session: Session, policy_id: int | None, game: str, field: str) -> None:
-    """The policy row exists and plays `game` (else a `JobParamsError` naming `field`)."""
+def check_policy(
+    session: Session, policy_id: int | None, game: str, field: str
+) -> PolicyRow | None:
+    """The policy row (None for no id), which exists and plays `game` (else a
+    `JobParamsError` naming `field`)."""
     if policy_id is None:
-        return
+        return None
     row = session.get(PolicyRow, policy_id)
     if row is None:
         raise refuse(field, f"no policy with id {policy_id}")
     if row.game != game:
         raise refuse(field, f"policy {policy_id} plays {row.game!r}, not {game!r}")
+    return row
+
+
+TEACHER_ALGORITHMS = {"apple": "dqn", "gopher": "dqn", "racer": "ddpg"}
+"""The algorithm of each game's RL teacher, the only policies a hybrid student learns from."""
+
+
+@functools.cache
+def demo_observation_space(game: str) -> dict[str, Any]:
+    """The observation space of `game`'s demonstrations (its play env's), as a policy file
+    describes it (`agents.policy.space_to_dict`)."""
+    from agents.policy import space_to_dict
+
+    env = GAMES[game].make_play_env()
+    try:
+        return space_to_dict(env.observation_space)
+    finally:
+        env.close()
+
+
+def _observations(space: Mapping[str, Any]) -> str:
+    shape = space.get("shape")
+    if space.get("type") == "Box" and isinstance(shape, list):
+        return f"{tuple(shape)} {space.get('dtype')}"
+    return str(space)
+
+
+def check_teacher(session: Session, policy_id: int | None, game: str, field: str) -> None:
+    """The policy is an RL teacher of `game` (`TEACHER_ALGORITHMS`) seeing the observations
+    of the game's demonstrations, else a `JobParamsError` naming `field`: a student distilled
+    from another student, or from a teacher of other observations, would learn from labels
+    that are no teacher's (or fail at its first frame)."""
+    row = check_policy(session, policy_id, game, field)
+    if row is None:
+        return
+    expected = TEACHER_ALGORITHMS[game]
+    if row.algorithm != expected:
+        raise refuse(
+            field,
+            f"policy {policy_id} is a {row.algorithm!r} policy, not a teacher: the {game} "
+            f"teacher is a {expected!r} policy",
+        )
+    seen = (row.params or {}).get("observation_space")
+    wanted = demo_observation_space(game)
+    if seen is not None and seen != wanted:
+        raise refuse(
+            field,
+            f"policy {policy_id} sees observations {_observations(seen)}, the {game} "
+            f"demonstrations hold {_observations(wanted)}",
+        )
 
 
 def load_policy_of(context: JobContext, policy_id: int) -> Policy:

@@ -34,7 +34,7 @@ from app.jobs.progress import ProgressReporter
 from app.jobs.submit import FINISHED, submit_job
 from app.models import Job, JobStatus
 from app.policies import get_policy_row, record_evaluation
-from app.tasks.common import check_policy, job_demonstrations, jsonable, load_policy_of
+from app.tasks.common import check_teacher, job_demonstrations, jsonable, load_policy_of
 from app.tasks.evaluation import EPISODES, NUM_ENVS, SEEDS, env_kwargs
 from app.tasks.training import TRAIN_GAIL, TRAIN_STUDENT, Device
 from games import GAMES
@@ -140,7 +140,7 @@ def child_params(
 
 
 def check_sweep(session: Session, params: SweepParams) -> None:
-    check_policy(session, params.teacher, params.game, "teacher")
+    check_teacher(session, params.teacher, params.game, "teacher")
     kind = CHILD_KIND[params.game]
     for alpha in params.grid():
         child = child_params(params, alpha, ["-"], "sweep")

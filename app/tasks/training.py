@@ -24,7 +24,7 @@ from agents.pipelines.racer_recipe import ENV_ID, RacerRecipe
 from app.demos import DemoSelection
 from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams
 from app.tasks.common import (
-    check_policy,
+    check_teacher,
     checkpoint_of,
     device_of,
     finish_training,
@@ -218,7 +218,7 @@ class StudentParams(TrainingParams):
 
 
 def check_student(session: Session, params: StudentParams) -> None:
-    check_policy(session, params.teacher, params.game, "teacher")
+    check_teacher(session, params.teacher, params.game, "teacher")
 
 
 def run_train_student(context: JobContext, params: StudentParams) -> dict[str, Any]:
@@ -316,7 +316,7 @@ class TrainGAILParams(TrainingParams):
 
 
 def check_gail(session: Session, params: TrainGAILParams) -> None:
-    check_policy(session, params.teacher, params.game, "teacher")
+    check_teacher(session, params.teacher, params.game, "teacher")
 
 
 def gail_recipe(params: TrainGAILParams, device: str) -> RacerRecipe:
