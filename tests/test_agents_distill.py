@@ -311,11 +311,18 @@ def test_a_stopped_run_resumed_from_its_checkpoint_ends_as_an_uninterrupted_run(
         checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0),
     )
     assert first.stopped and len(first.curve) == 2
+    reports: list[Progress] = []
     resumed = train(
-        config, demos, teacher=teacher, checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0)
+        config,
+        demos,
+        teacher=teacher,
+        progress=reports.append,
+        checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0),
     )
 
     assert not resumed.stopped
+    # A resume, not a seeded restart to the same end: it trained only the epochs after the two.
+    assert [report.done for report in reports] == list(range(3, config.epochs + 1))
     expected = uninterrupted.policy.network.state_dict()
     weights = resumed.policy.network.state_dict()
     assert weights.keys() == expected.keys()

@@ -293,9 +293,16 @@ def test_a_stopped_run_resumed_from_its_checkpoint_ends_as_an_uninterrupted_run(
     blocks = iter(range(100))
     first = train(config, should_stop=lambda: next(blocks) == 1, checkpoint=checkpoint)
     assert first.stopped and len(first.curve) == 2 and checkpoint.saves >= 1
-    resumed = train(config, checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0))
+    reports: list[Progress] = []
+    resumed = train(
+        config, progress=reports.append, checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0)
+    )
 
     assert not resumed.stopped
+    # A resume, not a seeded restart to the same end: it did only the rows after the saved two.
+    assert [report.done for report in reports] == [
+        row["env_steps"] for row in uninterrupted.curve[2:]
+    ]
     expected = uninterrupted.policy.network.state_dict()
     weights = resumed.policy.network.state_dict()
     assert weights.keys() == expected.keys()

@@ -477,14 +477,23 @@ def test_a_stopped_and_resumed_hybrid_ends_with_the_uninterrupted_runs_policy(
     )
     assert stopped.stopped and stopped.metrics["env_steps"] == 400
     assert [iteration.phase for iteration in iterations] == ["gail", "gail"]
+    reports: list[Progress] = []
     resumed = train(
         config,
         human,
         teacher_demos=teacher,
+        progress=reports.append,
         checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0),
         evaluate=_score,
     )
     assert not resumed.stopped and resumed.metrics["env_steps"] == 1_000
+    # A resume, not a seeded restart to the same end: no warm start again, only the last three
+    # iterations.
+    assert [(report.phase, report.done) for report in reports] == [
+        ("gail", 600),
+        ("gail", 800),
+        ("gail", 1_000),
+    ]
     assert resumed.metrics["evaluations"] == uninterrupted.metrics["evaluations"]
     assert resumed.metrics["bc_loss"] == uninterrupted.metrics["bc_loss"]
     np.testing.assert_equal(resumed.curve, uninterrupted.curve)

@@ -138,8 +138,13 @@ def test_a_stopped_and_resumed_run_ends_with_the_uninterrupted_runs_policy(
         checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0),
     )
     assert stopped.stopped and stopped.metrics["env_steps"] == 600
-    resumed = train(config, checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0))
+    reports: list[Progress] = []
+    resumed = train(
+        config, progress=reports.append, checkpoint=Checkpoint(tmp_path / "ckpt", every_s=0)
+    )
     assert not resumed.stopped and resumed.metrics["env_steps"] == 1_500
+    # A resume, not a seeded restart to the same end: it ran only the iterations after the two.
+    assert [report.done for report in reports] == [900, 1_200, 1_500]
     assert resumed.metrics["episode_returns"] == uninterrupted.metrics["episode_returns"]
     np.testing.assert_equal(resumed.curve, uninterrupted.curve)
     expected = uninterrupted.policy.network.state_dict()

@@ -196,6 +196,13 @@ def test_a_sigkilled_training_resumes_on_another_worker_to_the_same_policy(
     a, b = state_dict(settings, sessions, resumed), state_dict(settings, sessions, uninterrupted)
     assert a.keys() == b.keys()
     assert all(torch.equal(a[name], b[name]) for name in a)
+    # A resume, not a seeded restart to the same end: the survivor's curve (its own reports)
+    # holds only the epochs after those the doomed worker had checkpointed.
+    survived = [point["epoch"] for point in resumed.progress["curve"]]
+    whole_run = [point["epoch"] for point in uninterrupted.progress["curve"]]
+    assert len(whole_run) == 12 and 12 - len(survived) >= 2
+    assert survived == whole_run[12 - len(survived) :]
+    assert f"resumed from its checkpoint job-{crashed}.ckpt" in resumed.log
 
 
 @pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
