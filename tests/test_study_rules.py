@@ -77,10 +77,11 @@ def make_study(
     clips: int = 2,
     status: StudyStatus = StudyStatus.OPEN,
     check: str | None = None,
+    check_clips: int = 1,
     **fields: Any,
 ) -> Study:
     """An open study of a human, a policy and a bot source with `clips` clip rows each, and an
-    attention-check source answered `check` (one clip) when given."""
+    attention-check source answered `check` (`check_clips` clips) when given."""
     study = Study(
         name=name,
         game="apple",
@@ -101,7 +102,7 @@ def make_study(
     session.add(study)
     session.flush()
     for source in study.sources:
-        for _ in range(1 if source.attention_answer else clips):
+        for _ in range(check_clips if source.attention_answer else clips):
             token = f"t{random.getrandbits(64):x}"
             session.add(
                 Clip(
@@ -245,6 +246,39 @@ def test_an_attention_check_is_one_item_never_first_with_its_known_answer(
         positions[position] += 1
     assert 0 not in positions
     assert set(positions) == {1, 2, 3}  # anywhere after the first item, the last place included
+
+
+@pytest.mark.parametrize(
+    ("design", "clips", "items_per_source", "checks"),
+    [("single", 2, None, 1), ("single", 4, 2, 1), ("single", 3, 2, 2), ("paired", 4, 2, 1)],
+)
+def test_attention_check_clips_are_in_as_many_assignments_as_the_judged_clips(
+    session: Session, design: str, clips: int, items_per_source: int | None, checks: int
+) -> None:
+    """Participants comparing their studies cannot spot a check by how often its clip comes
+    round: every clip shown is in the same number of assignments, the checks' too, with as few
+    check items as that allows (`checks` per participant)."""
+    config = {"items_per_source": items_per_source} if items_per_source else {}
+    study = make_study(
+        session, design=design, clips=clips, check="machine", check_clips=clips, config=config
+    )
+    kinds = source_of(session, study)
+    clips_of = clips_by_source(session, study)
+    assignments: Counter[int] = Counter()
+    for number in range(12):
+        order = build_order(study, clips_of, number, seed=number)
+        assert sum(entry["check"] is not None for entry in order) == checks
+        shown = {
+            clip
+            for entry in order
+            for clip in entry["clips"]
+            if design == "single" or kinds[clip].source != EpisodeSource.HUMAN
+        }
+        assignments.update(shown)
+    by_kind: dict[str, set[int]] = defaultdict(set)
+    for clip, count in assignments.items():
+        by_kind["check" if kinds[clip].attention_answer else "judged"].add(count)
+    assert by_kind["check"] == by_kind["judged"] and len(by_kind["judged"]) == 1, by_kind
 
 
 def test_a_paired_item_is_a_machine_clip_beside_a_human_clip_on_a_random_side(

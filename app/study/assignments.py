@@ -5,8 +5,9 @@
   a participant sees rotates with the participant's number, so clips are used evenly. The items
   are laid out in blocks holding one item of each source, each block shuffled, so every source is
   spread evenly over the positions; attention checks are put at random places after the first
-  item. In a paired study an item is a machine clip beside a human clip, the side drawn at
-  random. Everything is drawn from `random.Random(seed)`, and the seed and the order are stored.
+  item, drawn so that a check clip is in as many assignments as a judged clip (`check_draw`).
+  In a paired study an item is a machine clip beside a human clip, the side drawn at random.
+  Everything is drawn from `random.Random(seed)`, and the seed and the order are stored.
 - `join_study(...)`: a participant's assignment, new (201) or resumed (200); refusals are
   `StudyError`s with the protocol's codes. A recruit's resume from a new device needs the
   attempt's own id (`_attempt_proof`), ends the first device's token (kept as
@@ -23,6 +24,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 import random
 import secrets
 from collections.abc import Sequence
@@ -77,6 +79,18 @@ def _rotated(clips: Sequence[Clip], count: int, start: int) -> list[Clip]:
     return [clips[(start + offset) % len(clips)] for offset in range(min(count, len(clips)))]
 
 
+def check_draw(study: Study, per_source: int) -> tuple[int, int]:
+    """How each attention-check source is drawn: `count` items for every participant, rotated
+    over a pool of the source's first `pool` clips, with count / pool the share of a judged
+    source's clips each participant sees (items_per_source / clips_per_source, in lowest
+    terms). So every check clip shown is in as many assignments as every judged clip (were it
+    in fewer, participants comparing their studies would spot it), with as few check items as
+    that allows: one clip, the same for everyone, when everyone sees every clip."""
+    shown = max(1, min(per_source, study.clips_per_source))
+    common = math.gcd(shown, study.clips_per_source)
+    return shown // common, study.clips_per_source // common
+
+
 def build_order(
     study: Study, clips: dict[int, list[Clip]], number: int, seed: int
 ) -> list[dict[str, Any]]:
@@ -121,8 +135,9 @@ def build_order(
         block = [lane[index] for lane in lanes if index < len(lane)]
         rng.shuffle(block)
         order.extend(block)
+    count, pool = check_draw(study, per_source)
     for source in checks:
-        for clip in chosen(source, 1):
+        for clip in _rotated(clips.get(source.id, [])[:pool], count, number * count):
             check_item = item(clip, source.attention_answer)
             position = rng.randint(1, len(order)) if order else 0
             order.insert(position, check_item)
