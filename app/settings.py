@@ -61,6 +61,9 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
   beyond the global bound, that address's own longest waiting game ends first).
 - `HUMANLIKE_STUDY_OPEN_MAX_CLIPS` (`100`): the most clips opening one study may queue to record
   and render (`clips_per_source` × its sources); a larger study is refused (`too_many_clips`).
+- `HUMANLIKE_STUDY_PLACE_EXPIRY_S` (`3600`): how long after their last answer a participant who
+  has not finished keeps their place toward a study's `target_participants`; then the place is
+  given back to newcomers (`app.study.assignments.places_taken`).
 - `HUMANLIKE_HEADER_TIMEOUT_S` (`10`): a connection that has not sent a whole request head
   within this many seconds is closed (`app.web.server`).
 - `HUMANLIKE_RECORDER_STALL_S` (`10`): a recorder whose writes have failed for this long is
@@ -178,6 +181,9 @@ class Settings(BaseSettings):
     play_paused_per_address: int = Field(default=10, ge=1)
     study_open_max_clips: int = Field(default=100, ge=1)
     """The most clips opening one study may queue, recorded and rendered by the worker."""
+    study_place_expiry_s: float = Field(default=3600.0, gt=0)
+    """How long after their last answer an unfinished participant keeps their place toward a
+    study's `target_participants`; then the place is given back to newcomers."""
     header_timeout_s: float = Field(default=10.0, gt=0)
     keep_alive_timeout_s: int = Field(default=30, gt=0)
     """How long an idle HTTP connection is kept open for the client's next request. uvicorn's

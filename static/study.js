@@ -175,6 +175,11 @@
       try {
         assignment = (await call("POST", "/join", { consent: true, ...identifiers() })).assignment;
       } catch (error) {
+        if (error.data && error.data.error && error.data.error.code === "study_full") {
+          // Filled since the page was loaded: the page now says so, with the way back.
+          window.location.reload();
+          return;
+        }
         $("consent-error").textContent = error.message;
         $("consent-error").hidden = false;
         return;

@@ -246,3 +246,27 @@ def test_a_study_without_consent_text_shows_the_services_consent(
     assert consent == settings.consent_text and len(consent) > 100
     page = staff.get(f"/experimenter/studies/{SLUG}").text
     assert settings.consent_text in page and "the service's consent text" in page
+
+
+def test_a_full_study_says_so_before_consent_with_the_way_back_to_the_recruiter(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    """A newcomer to a full study is told so on the study page, before consenting, with a
+    link to the study's `return_url` (a recruiter's address that pays nothing, not the
+    completion URL); whoever holds a place goes on as before."""
+    back = "https://app.prolific.com/submissions/complete?cc=FULL01"
+    bad = staff.post("/api/studies", json=study_body(add_policy(migrated_engine), slug="bad",
+                                                     return_url="javascript:alert(1)"))  # fmt: skip
+    assert bad.status_code == 422 and "return_url" in bad.text
+    open_study(staff, migrated_engine, settings, target_participants=1, return_url=back)
+    assert staff.get(f"/api/studies/{SLUG}").json()["return_url"] == back
+    person = participant(staff)
+    assert 'id="consent-box"' in person.get(f"/s/{SLUG}").text  # a place is free
+    item = join(person).json()["assignment"]["items"][0]["item"]
+    assert person.post(f"/api/s/{SLUG}/answers", json={"item": item, "answer": "human"}).is_success
+    page = participant(staff).get(f"/s/{SLUG}?PROLIFIC_PID=P2&STUDY_ID=S&SESSION_ID=X")
+    assert page.status_code == 200
+    assert "has all the participants it needs" in page.text
+    assert 'id="consent-box"' not in page.text
+    assert f'href="{back}"' in page.text
+    assert 'id="consent-box"' in person.get(f"/s/{SLUG}").text  # the one who answered goes on

@@ -16,6 +16,7 @@ import random
 import re
 from collections import Counter, defaultdict
 from collections.abc import Iterator
+from datetime import timedelta
 from typing import Any
 
 import pytest
@@ -38,6 +39,7 @@ from app.models import (
     Study,
     StudySource,
     StudyStatus,
+    utcnow,
 )
 from app.play.protocol import ProtocolError
 from app.study.assignments import (
@@ -123,10 +125,15 @@ def source_of(session: Session, study: Study) -> dict[int, StudySource]:
             for clip in group}  # fmt: skip
 
 
+PLACE_EXPIRY_S = 3600.0
+
+
 def join(session: Session, study: Study, caller: Participant | None = None, **fields: Any) -> Any:
     request = JoinRequest(consent=fields.pop("consent", True), **fields)
     token = f"token-{random.getrandbits(64):x}"
-    joined = join_study(session, study, caller, request, token, hash_token(token))
+    joined = join_study(
+        session, study, caller, request, token, hash_token(token), place_expiry_s=PLACE_EXPIRY_S
+    )
     session.commit()
     return joined
 
@@ -418,6 +425,41 @@ def test_a_study_takes_its_target_of_participants_who_answered_and_no_more(
     assert join(session, study, second.participant).assignment.id == second.assignment.id
     unlimited = make_study(session, name="unlimited")
     assert all(join(session, unlimited).created for _ in range(3))
+
+
+def test_an_abandoned_place_expires_and_is_given_back_a_completed_one_never(
+    session: Session,
+) -> None:
+    """A participant who answered and left holds their place for `place_expiry_s` after their
+    last answer, then no longer: a newcomer takes it. Coming back, they go on where they were
+    (and hold a place again); a completed assignment holds its place for good."""
+    study = make_study(session, target_participants=1)
+    left = join(session, study)
+    answer(session, study, left.assignment, item=left.assignment.order[0]["item"], answer="human")
+    with pytest.raises(StudyError) as refused:
+        join(session, study)
+    assert refusal(refused) == (409, "study_full")
+
+    def age_answers(seconds: float) -> None:
+        for label in session.scalars(select(Label)):
+            label.created_at = utcnow() - timedelta(seconds=seconds)
+        session.commit()
+
+    age_answers(PLACE_EXPIRY_S - 60)
+    with pytest.raises(StudyError) as refused:
+        join(session, study)
+    assert refusal(refused) == (409, "study_full")
+    age_answers(PLACE_EXPIRY_S + 60)
+    newcomer = join(session, study)
+    assert newcomer.created
+    back = join(session, study, left.participant)
+    assert (back.created, back.assignment.id) == (False, left.assignment.id)
+    for entry in newcomer.assignment.order:
+        answer(session, study, newcomer.assignment, item=entry["item"], answer="machine")
+    age_answers(10 * PLACE_EXPIRY_S)
+    with pytest.raises(StudyError) as refused:
+        join(session, study)
+    assert refusal(refused) == (409, "study_full")  # the completed assignment keeps its place
 
 
 def test_a_caller_who_joins_again_gets_their_own_assignment_not_another_callers(

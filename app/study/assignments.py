@@ -12,8 +12,10 @@
   `StudyError`s with the protocol's codes. A recruit's resume from a new device needs the
   attempt's own id (`_attempt_proof`), ends the first device's token (kept as
   `replaced_token_hash`, so that device is told `resumed_elsewhere`) and is audit-logged
-  (`participant.resume`). A study is full once `target_participants` of its
-  participants have answered at least once (`_answering`): joining alone takes no place.
+  (`participant.resume`). A study is full once `target_participants` of its places are
+  taken (`places_taken`: completed assignments, and those whose last answer is younger than
+  `HUMANLIKE_STUDY_PLACE_EXPIRY_S`): joining alone takes no place, and an abandoned one is
+  given back.
 - `assignment_view(session, assignment)`: the `A` object the participant sees: opaque tokens and
   clip addresses only.
 - `answer_item(session, participant, study, body)`: store one answer (once).
@@ -29,6 +31,7 @@ import random
 import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -186,15 +189,29 @@ def _same_recruit(session: Session, study: Study, request: JoinRequest) -> Assig
     )
 
 
-def _answering(session: Session, study: Study) -> int:
-    """The participants of `study` who stored at least one answer: only they take a place of
-    `target_participants`, so joins that never answer (squatting) cannot fill a study."""
-    answered = session.scalar(
+def places_taken(session: Session, study: Study, place_expiry_s: float) -> int:
+    """The places of `target_participants` taken in `study`: its completed assignments, and
+    those that stored an answer in the last `place_expiry_s` seconds. A join that never
+    answers takes none (squatting cannot fill a study), and a participant who answered and
+    left gives theirs back once their last answer is that old (they may still come back and go
+    on, taking a place again with their next answer)."""
+    cutoff = utcnow() - timedelta(seconds=place_expiry_s)
+    taken = session.scalar(
         select(func.count(func.distinct(Label.assignment_id)))
         .join(Assignment, Label.assignment_id == Assignment.id)
-        .where(Assignment.study_id == study.id)
+        .where(
+            Assignment.study_id == study.id,
+            or_(Assignment.completed_at.is_not(None), Label.created_at >= cutoff),
+        )
     )
-    return answered or 0
+    return taken or 0
+
+
+def study_full(session: Session, study: Study, place_expiry_s: float) -> bool:
+    """Whether `study` has all the participants it needs (`places_taken`), so that a newcomer
+    is turned away, before consenting, with the way back to the recruiter."""
+    target = study.target_participants
+    return target is not None and places_taken(session, study, place_expiry_s) >= target
 
 
 def _attempt_proof(participant: Participant, request: JoinRequest) -> str | None:
@@ -227,6 +244,8 @@ def join_study(
     request: JoinRequest,
     new_token: str,
     token_hash: str,
+    *,
+    place_expiry_s: float,
 ) -> Joined:
     """The caller's assignment in `study` (the caller commits). `new_token`/`token_hash` are used
     when a participant is made or a resumed one needs a token for this device."""
@@ -269,9 +288,7 @@ def join_study(
     taken = session.scalar(
         select(func.count()).select_from(Assignment).where(Assignment.study_id == study.id)
     )
-    if study.target_participants is not None and (
-        _answering(session, study) >= study.target_participants
-    ):
+    if study_full(session, study, place_expiry_s):
         raise StudyError(409, "study_full", "this study has all the participants it needs")
     token: str | None = None
     if caller is not None and caller.consent_at is not None:

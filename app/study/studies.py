@@ -29,7 +29,14 @@ import re
 from collections.abc import Sequence
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from sqlalchemy import ColumnElement, func, select, true
 from sqlalchemy.orm import Session
 
@@ -118,6 +125,9 @@ class StudyCreate(BaseModel):
     target_participants: int | None = Field(default=None, ge=1, le=100_000)
     completion_code: str | None = Field(default=None, min_length=1, max_length=64)
     completion_url: str | None = Field(default=None, max_length=1024)
+    return_url: str | None = Field(default=None, max_length=1024)
+    """Where a newcomer to a full study is sent back to the recruiter (a web address that
+    completes nothing: never the completion URL, which would pay them)."""
     consent_text: str = Field(default="", max_length=20_000)
     instructions: str = Field(default="", max_length=20_000)
     question: str | None = Field(default=None, max_length=500)
@@ -141,11 +151,12 @@ class StudyCreate(BaseModel):
             raise ValueError(no_such_game(value))
         return value
 
-    @field_validator("completion_url")
+    @field_validator("completion_url", "return_url")
     @classmethod
-    def _web_address(cls, value: str | None) -> str | None:
+    def _web_address(cls, value: str | None, info: ValidationInfo) -> str | None:
         if value is not None and not re.match(r"^https?://[^\s]+$", value):
-            raise ValueError("The completion address must be a web address (http:// or https://).")
+            what = "completion" if info.field_name == "completion_url" else "return"
+            raise ValueError(f"The {what} address must be a web address (http:// or https://).")
         return value
 
     @field_validator("completion_code")
@@ -220,7 +231,12 @@ def create_study(session: Session, spec: StudyCreate, user_id: int | None) -> St
         completion_url=url,
         consent_text=spec.consent_text,
         instructions=spec.instructions,
-        config={"question": question, "items_per_source": spec.items_per_source, "jobs": {}},
+        config={
+            "question": question,
+            "items_per_source": spec.items_per_source,
+            "return_url": spec.return_url,
+            "jobs": {},
+        },
         created_by_id=user_id,
     )
     for source in spec.sources:
@@ -531,6 +547,7 @@ def study_dict(session: Session, study: Study) -> dict[str, Any]:
         "target_participants": study.target_participants,
         "completion_code": study.completion_code,
         "completion_url": study.completion_url,
+        "return_url": (study.config or {}).get("return_url"),
         "question": (study.config or {}).get("question"),
         "url": f"/s/{study.name}",
         "created_at": study.created_at.isoformat(),

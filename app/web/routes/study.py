@@ -5,6 +5,8 @@ Identity: the participant cookie (the session's `participant_id`, as on the play
 
 - `GET /s/{slug}`: the study page (consent, instructions, practice, the items, the code). The
   consent text is the study's, or the service's (`HUMANLIKE_CONSENT_TEXT`) when it has none.
+  A full study (`study_full`) tells a newcomer so instead of asking for consent, with a link to
+  the study's `return_url` when it has one.
   `PROLIFIC_PID`, `STUDY_ID`, `SESSION_ID` and MTurk's `workerId`, `assignmentId`, `hitId` in
   its URL are handed to the page, which sends them with the consent.
 - `POST /api/s/{slug}/join` → 201 `{"token", "assignment": A}` (and the cookie), 200 when the
@@ -43,6 +45,7 @@ from app.study.assignments import (
     assignment_view,
     join_study,
     may_see_clip,
+    study_full,
 )
 from app.study.studies import StudyError
 from app.web.deps import PUBLIC, SessionDep, SettingsDep
@@ -190,6 +193,24 @@ def _game_keys(game: str) -> list[str]:
         return []
 
 
+def _full_for(session: Session, request: Request, study: Study, settings: Settings) -> bool:
+    """Whether the page turns the caller away before consent: the study is full
+    (`study_full`) and the caller holds no assignment in it (who does goes on)."""
+    if not study_full(session, study, settings.study_place_expiry_s):
+        return False
+    participant_id = caller_id(request, session)
+    mine = (
+        session.scalar(
+            select(Assignment.id).where(
+                Assignment.study_id == study.id, Assignment.participant_id == participant_id
+            )
+        )
+        if participant_id is not None
+        else None
+    )
+    return mine is None
+
+
 @router.get("/s/{slug}")
 def study_page(request: Request, slug: str, session: SessionDep, settings: SettingsDep) -> Response:
     """The study page; its consent text is the study's, or the service's
@@ -200,10 +221,13 @@ def study_page(request: Request, slug: str, session: SessionDep, settings: Setti
         for name, field in URL_IDENTIFIERS.items()
         if request.query_params.get(name)
     }
+    is_open = study.status == StudyStatus.OPEN
     context: dict[str, Any] = {
         "slug": study.name,
         "title": study.title,
-        "open": study.status == StudyStatus.OPEN,
+        "open": is_open,
+        "full": is_open and _full_for(session, request, study, settings),
+        "return_url": (study.config or {}).get("return_url"),
         "consent_text": consent_text(study, settings),
         "instructions": study.instructions,
         "practice": study.practice,
@@ -246,6 +270,7 @@ def join(
                 ),
                 token,
                 hash_token(token),
+                place_expiry_s=settings.study_place_expiry_s,
             )
         except StudyError as error:
             session.rollback()
