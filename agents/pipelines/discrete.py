@@ -163,7 +163,9 @@ GOPHER = DiscreteRecipe(
     bot="heuristic",
     demo_steps=16_000,
     alphas=(0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0),
-    distill=DistillConfig(epochs=40),
+    # The paper's Markov students: on Gopher's 4-frame agent steps the timed ones lost 60 % of
+    # BC's score (docs/results.md, "In time").
+    distill=DistillConfig(epochs=40, timing="markov"),
     episodes=100,
     eval_num_envs=10,
     eval_env_kwargs={"max_episode_steps": GOPHER_SESSION_STEPS},

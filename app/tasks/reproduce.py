@@ -41,8 +41,8 @@ class ReproduceParams(JobParams):
     epochs: int | None = Field(default=None, gt=0)
     """Apple, Gopher: every student's epochs."""
     timing: Timing | None = None
-    """Apple, Gopher: the students' design (`train_student`'s `timing`); default `hold`, the
-    students that hold keys and wait as their demonstrators do; `markov` is the paper's."""
+    """Apple, Gopher: the students' design (`train_student`'s `timing`); default the game's
+    (`app.tasks.training.DEFAULT_TIMING`: Apple `hold`, Gopher `markov`, the paper's)."""
     demo_episodes: int | None = Field(default=None, gt=0)
     """Racer: episodes of the human stand-in's demonstrations."""
     teacher_episodes: int | None = Field(default=None, gt=0)

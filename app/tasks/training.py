@@ -184,6 +184,11 @@ def run_train_ddpg(context: JobContext, params: TrainDDPGParams) -> dict[str, An
 # train_student
 
 STUDENT_EPOCHS = {"apple": 100, "gopher": 40}
+DEFAULT_TIMING: dict[str, Timing] = {"apple": "hold", "gopher": "markov"}
+"""Each game's default student design, the better by measurement (docs/results.md, "In time"):
+on Apple the timed student holds and reacts as its demonstrator at the Markov student's score;
+on Gopher, whose play the agent steps block into 4-frame decisions, it lost 60 % of BC's score,
+so the paper's student stays the default there."""
 
 
 class StudentParams(TrainingParams):
@@ -202,10 +207,11 @@ class StudentParams(TrainingParams):
     batch_size: int = Field(default=64, gt=0)
     dropout: float = Field(default=0.5, ge=0, lt=1)
     hidden_sizes: list[int] = Field(default_factory=lambda: [256, 256])
-    timing: Timing = "hold"
-    """`hold`: a student that sees what it did at the previous step and for how long, and holds
-    keys, waits and changes as its demonstrators do (`agents.timing`); `context`: the same
-    context without the explicit hold/change decision; `markov`: the paper's π(a | s)."""
+    timing: Timing | None = None
+    """`hold`: a student that sees what it did at the previous step, for how long, and how long
+    ago a new target appeared, and holds keys, waits and changes as its demonstrators do
+    (`agents.timing`); `context`: the same context without the explicit hold/change decision;
+    `markov`: the paper's π(a | s). Default: the game's (`DEFAULT_TIMING`)."""
     timing_episodes: TimingEpisodes = TIMING_EPISODES
     """Episodes of the student rolled out to store its timing beside its demonstrators'
     (`app.tasks.in_time`); 0 stores none."""
@@ -233,6 +239,7 @@ def run_train_student(context: JobContext, params: StudentParams) -> dict[str, A
             temperature = 1.0
         else:
             temperature = teacher_temperature(teacher, demos.transitions().observations)
+    timing = params.timing or DEFAULT_TIMING[params.game]
     config = distill.DistillConfig(
         alpha=params.alpha,
         temperature=temperature,
@@ -243,10 +250,10 @@ def run_train_student(context: JobContext, params: StudentParams) -> dict[str, A
         epochs=params.epochs or STUDENT_EPOCHS[params.game],
         seed=params.seed,
         device=device_of(context, params.device),
-        timing=params.timing,
+        timing=timing,
     )
     context.log(
-        f"student α = {params.alpha:g}, T = {temperature:g}, timing {params.timing}, "
+        f"student α = {params.alpha:g}, T = {temperature:g}, timing {timing}, "
         f"{demos.num_steps} frames"
     )
     result = distill.train(
@@ -258,7 +265,7 @@ def run_train_student(context: JobContext, params: StudentParams) -> dict[str, A
         checkpoint=checkpoint_of(context),
     )
     default = f"{params.game}-student-a{params.alpha:g}-job{context.job_id}"
-    extra = {"alpha": params.alpha, "temperature": temperature, "timing": params.timing}
+    extra = {"alpha": params.alpha, "temperature": temperature, "timing": timing}
     extra |= timing_of(context, result, demos, params.timing_episodes)
     return finish_training(
         context,
