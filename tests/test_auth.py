@@ -10,6 +10,7 @@ from sqlalchemy import Engine, select
 from app.db import make_engine, make_session_factory
 from app.jobs.queue import enqueue
 from app.models import AuditLog, Role, User
+from app.tasks import KINDS
 from app.web.main import SESSION_COOKIE
 from app.web.security import (
     AccountError,
@@ -308,8 +309,8 @@ def test_landing_pages_show_who_is_logged_in(
     assert client.get("/admin").status_code == 403
 
     with make_session_factory(migrated_engine)() as session:
-        enqueue(session, "noop")
-        enqueue(session, "noop")
+        enqueue(session, KINDS["noop"])
+        enqueue(session, KINDS["noop"])
         session.commit()
     admin = TestClient(client.app)
     login(admin, admin_user)
