@@ -259,6 +259,7 @@ DEFERRED_FOR_TORCH: frozenset[tuple[str, str]] = frozenset(
         ("app.demos", "agents.demonstrations"),
         ("app.policies", "agents.policy"),
         ("app.tasks.clips", "app.study.clips"),
+        ("app.tasks.common", "agents.policy"),
         ("app.tasks.common", "agents.training"),
         ("app.tasks.evaluation", "agents.demonstrations"),
         ("app.tasks.evaluation", "agents.evaluate"),
