@@ -14,6 +14,7 @@ import pytest
 from sqlalchemy import Engine, event, select
 from sqlalchemy.orm import Session
 
+from app.cli_support import say_following
 from app.db import make_session_factory
 from app.jobs.kinds import JobContext, Registry
 from app.jobs.worker import Worker
@@ -304,6 +305,19 @@ def test_studies_open_follows_a_job_a_worker_claimed_first_instead_of_racing_it(
     elsewhere = Worker(settings, sessions, kinds, worker_id="elsewhere")
     claimed: list[int] = []
     runs: list[threading.Thread] = []
+    # The other worker runs its claimed job once the command follows it: were it done first,
+    # the command would find it finished and have nothing to follow.
+    followed_now = threading.Event()
+
+    def say_and_release(job: Job) -> None:
+        say_following(job)
+        followed_now.set()
+
+    monkeypatch.setattr("app.study.commands.say_following", say_and_release)
+
+    def run_once_followed(job_id: int) -> None:
+        followed_now.wait(30)
+        elsewhere.execute(job_id)
 
     def claim_the_first_queued_recording(_session: Session) -> None:
         if claimed:
@@ -315,7 +329,7 @@ def test_studies_open_follows_a_job_a_worker_claimed_first_instead_of_racing_it(
             return
         claimed.append(job_id)
         assert elsewhere.claim(job_id) == job_id
-        runs.append(threading.Thread(target=elsewhere.execute, args=(job_id,)))
+        runs.append(threading.Thread(target=run_once_followed, args=(job_id,)))
         runs[0].start()
 
     event.listen(Session, "after_commit", claim_the_first_queued_recording)

@@ -18,6 +18,7 @@ from typing import Any
 import httpx
 import pytest
 
+from agents.behaviour import statistics_of
 from app.models import Role
 from app.settings import Settings, load_settings
 from tests.conftest import TEST_SECRET_KEY, LiveServer, add_account, log_in
@@ -80,7 +81,7 @@ def judge_closed_study(live_server: LiveServer, client: httpx.Client) -> dict[st
             session.commit()
             job_id = job.id
         with ThreadPoolExecutor(1) as pool:
-            finished = pool.submit(run_job_in_process, settings, job_id).result()
+            finished = pool.submit(run_job_in_process, settings, KINDS, job_id).result()
         assert finished.status == JobStatus.SUCCEEDED, finished.error
         return dict(finished.result or {})
     finally:
@@ -93,7 +94,8 @@ def test_the_results_page_shows_the_judges_behaviour_statistics_in_chromium(
     client, account = staff
     result = judge_closed_study(live_server, client)
     statistics = result["statistics"]
-    assert "reaction_s" in statistics and len(statistics) == 5
+    assert statistics == [statistic.name for statistic in statistics_of("apple")]
+    assert "reaction_s" in statistics and "hold_s" in statistics
     stored = {row["source"]: row for row in result["sources"]}
     assert set(stored) == {"DQN", "Scripted"}
 

@@ -50,7 +50,9 @@ def one_participant(base_url: str, number: int, deadline: float) -> dict[str, An
 
 
 def test_200_participants_answering_at_once(tmp_path: Path) -> None:
-    server = start_server(tmp_path / "load")
+    # Every participant joins from this one address: the per-address join limit (30 a minute by
+    # default) would refuse the 31st, which is not what this test measures.
+    server = start_server(tmp_path / "load", env={"HUMANLIKE_JOINS_PER_WINDOW": "1000"})
     try:
         engine = make_engine(f"sqlite:///{server.data_dir / 'humanlike.db'}")
         policy = add_policy(engine)
