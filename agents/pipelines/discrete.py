@@ -127,7 +127,9 @@ APPLE = DiscreteRecipe(
     ),
     bot="humanlike",
     demo_steps=16_000,
-    alphas=(0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 0.93, 0.96, 1.0),
+    # 0.05 and 0.1: the timed students' hybrids beat the demonstrator from there, and their
+    # holds shorten with α (docs/results.md, "In time").
+    alphas=(0.0, 0.05, 0.1, 0.2, 0.4, 0.6, 0.8, 0.9, 0.93, 0.96, 1.0),
     distill=DistillConfig(epochs=100),
     episodes=400,
     eval_num_envs=100,

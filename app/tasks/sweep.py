@@ -47,7 +47,7 @@ CHILD_KIND = {"apple": TRAIN_STUDENT, "gopher": TRAIN_STUDENT, "racer": TRAIN_GA
 """The kind of a sweep's children, by game."""
 DEFAULT_ALPHAS: dict[str, tuple[float, ...]] = {
     # agents.pipelines.discrete.APPLE / GOPHER and agents.pipelines.racer_recipe.RacerRecipe
-    "apple": (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 0.93, 0.96, 1.0),
+    "apple": (0.0, 0.05, 0.1, 0.2, 0.4, 0.6, 0.8, 0.9, 0.93, 0.96, 1.0),
     "gopher": (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0),
     "racer": (0.0, 0.25, 0.5, 0.75, 1.0),
 }
