@@ -33,7 +33,7 @@ ADMIN_PAGES = [
     "/console/jobs",
     "/console/jobs.json",
     "/console/launch/sleep",
-    "/console/policies",
+    "/console/policies/1",
     "/console/demos/count?game=apple",
 ]
 
@@ -77,7 +77,7 @@ def test_staff_landing_pages_and_navigation_link_the_new_pages(
     experimenter = staff_client(client, experimenter_user, login)
     page = experimenter.get("/experimenter").text
     assert 'href="/recordings"' in page and "Nothing has been recorded yet" in page
-    assert 'href="/console/jobs"' not in page
+    assert 'href="/console/jobs"' not in page and 'href="/console/policies"' in page
 
 
 # -- recordings and counts ----------------------------------------------------------------------

@@ -1,6 +1,6 @@
-"""The jobs API: admins only on every route (401 anonymous, 403 experimenters), 201 `{"id": N}`,
-422 naming the field for bad parameters and an empty demo selection, listing, detail, cancel,
-and the policies."""
+"""The jobs API: admins only on every jobs route (401 anonymous, 403 experimenters), 201
+`{"id": N}`, 422 naming the field for bad parameters and an empty demo selection, listing, detail,
+cancel, and the policies (read by experimenters too: their study form asks for policy ids)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from app.db import make_session_factory
 from app.models import Episode, EpisodeSource, EpisodeStatus, Policy
 from app.settings import Settings
 from tests.conftest import Account
+from tests.study_support import add_policy
 
 ROUTES = [
     ("POST", "/api/jobs"),
@@ -23,8 +24,6 @@ ROUTES = [
     ("GET", "/api/jobs/kinds"),
     ("GET", "/api/jobs/1"),
     ("POST", "/api/jobs/1/cancel"),
-    ("GET", "/api/policies"),
-    ("GET", "/api/policies/1"),
 ]
 EMPTY_LIST = "an empty list is no setting: leave the field out for its default"
 
@@ -178,6 +177,7 @@ def test_policies_are_listed_and_described(
         row = import_policy(session, settings, apple_policy_file(tmp_path / "p.pt"), "hybrid")
         session.commit()
         policy_id = row.id
+    assert client.get("/api/policies").status_code == 401
     login(client, admin_user)
     listing = client.get("/api/policies")
     listed = listing.json()["policies"]
@@ -193,6 +193,27 @@ def test_policies_are_listed_and_described(
     assert shown["demo_episode_ids"] == ["a", "b"]
     assert shown["path"] == f"policies/policy-{policy_id}.pt" and shown["evaluation"] is None
     assert client.get("/api/policies/999").status_code == 404
+
+
+def test_experimenters_read_the_policies_but_launch_nothing(
+    client: Any,
+    experimenter_user: Account,
+    login: Callable[[Any, Account], None],
+    migrated_engine: Engine,
+) -> None:
+    """The study form asks for policy ids: an experimenter reads the list and a policy's
+    description (`GET` only); the jobs that train them stay the admins'."""
+    policy_id = add_policy(migrated_engine)
+    login(client, experimenter_user)
+    assert [row["id"] for row in client.get("/api/policies").json()["policies"]] == [policy_id]
+    assert client.get(f"/api/policies/{policy_id}").json()["name"] == "student"
+    page = client.get("/console/policies")
+    assert page.status_code == 200 and f'data-policy-id="{policy_id}"' in page.text
+    # Read-only: no link to the admins' pages (jobs, a policy's file), no launching.
+    assert "/console/jobs" not in page.text and f"/console/policies/{policy_id}" not in page.text
+    assert client.get(f"/console/policies/{policy_id}").status_code == 403
+    assert client.get(f"/console/policies/{policy_id}/file").status_code == 403
+    assert client.post("/api/jobs", json={"kind": "noop", "params": {}}).status_code == 403
 
 
 @pytest.mark.parametrize(

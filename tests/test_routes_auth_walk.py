@@ -108,8 +108,22 @@ def test_the_walk_sees_the_staff_routes_and_the_public_ones(client: TestClient) 
     public = {route.path for route in iter_routes(client.app) if is_public(route)}
     assert {"/admin", "/admin/users", "/experimenter", "/logout", "/api/me"} <= private
     assert {"/healthz", "/login", "/"} <= public
-    admin_only = next(r for r in iter_routes(client.app) if r.path == "/admin/users")
-    assert route_roles(admin_only) == {Role.ADMIN}
+    by_path = {route.path: route for route in iter_routes(client.app)}
+    assert route_roles(by_path["/admin/users"]) == {Role.ADMIN}
+    # Experimenters read the policies (their study form asks for policy ids), read-only; the
+    # jobs, the launching and a policy's page and file stay the admins'.
+    staff = {Role.ADMIN, Role.EXPERIMENTER}
+    for path in ("/api/policies", "/api/policies/{policy_id}", "/console/policies"):
+        assert route_roles(by_path[path]) == staff, path
+    admin_paths = [
+        "/api/jobs",
+        "/api/jobs/{job_id}",
+        "/console/jobs",
+        "/console/policies/{policy_id}",
+        "/console/policies/{policy_id}/file",
+    ]
+    for path in admin_paths:
+        assert route_roles(by_path[path]) == {Role.ADMIN}, path
 
 
 def test_the_walk_catches_an_unprotected_route_and_a_role_hole(

@@ -1,4 +1,5 @@
-"""The admin console: launch jobs, follow them, and look at the policies they made (admins only).
+"""The admin console: launch jobs, follow them, and look at the policies they made (admins only,
+but for the list of policies, which experimenters read too).
 
 Pages (rendered from `app/web/templates/console/`, scripts in `static/console.js`):
 
@@ -16,6 +17,8 @@ Pages (rendered from `app/web/templates/console/`, scripts in `static/console.js
   shows its metrics as a score table, lets the admin watch it play live (the `watch` message of
   `/ws/watch/{game}`, see docs/protocol.md; not recorded), draws its stored timing beside its
   demonstrators' (`app.web.timing`) and downloads its file (`GET /console/policies/{id}/file`).
+  Experimenters see the list read-only (their study form asks for policy ids), without the
+  links to the jobs and a policy's page, which stay the admins'.
 
 JSON for the pages:
 
@@ -49,7 +52,7 @@ from app.demos import DemoError, select_episodes
 from app.jobs.kinds import JobKind
 from app.models import AuditLog, Job, JobStatus, Policy, User
 from app.tasks import KINDS
-from app.web.deps import AdminUser, SessionDep, SettingsDep
+from app.web.deps import AdminUser, ExperimenterUser, SessionDep, SettingsDep
 from app.web.errors import ApiError
 from app.web.job_forms import form_for, kind_summary
 from app.web.routes.demos import utc
@@ -325,7 +328,9 @@ def _policy_or_404(session: Any, policy_id: int) -> Policy:
 
 
 @router.get("/console/policies")
-def policies_page(request: Request, user: AdminUser, session: SessionDep) -> Response:
+def policies_page(request: Request, user: ExperimenterUser, session: SessionDep) -> Response:
+    """The trained policies, for admins and, read-only, for experimenters (whose study form asks
+    for policy ids): their rows without the links to the admins' pages (jobs, a policy's own)."""
     policies = list(session.scalars(select(Policy).order_by(Policy.id.desc())))
     job_ids = {policy.job_id for policy in policies if policy.job_id is not None}
     jobs = {job.id: job for job in session.scalars(select(Job).where(Job.id.in_(job_ids)))}

@@ -1,5 +1,6 @@
 """The jobs API (admins only; 401 anonymous, 403 for experimenters; CSRF as every state-changing
-route of a cookie session):
+route of a cookie session), and the policies, which experimenters read too (their study form asks
+for policy ids; reading them launches nothing):
 
 - `POST /api/jobs` `{"kind": "train_student", "params": {...}}` → 201 `{"id": N}`; parameters
   nest (`{"demos": {"source": "human"}}`) or use dotted keys (`{"demos.source": "human"}`). Bad
@@ -12,7 +13,8 @@ route of a cookie session):
 - `POST /api/jobs/{id}/cancel` → the job: a queued job is cancelled at once, a running one is
   asked to stop.
 - `GET /api/policies[?game=]` → `{"policies": [...]}`; `GET /api/policies/{id}` → the policy
-  (`app.policies.policy_dict`: its file by the path in the store, never the server's).
+  (`app.policies.policy_dict`: its file by the path in the store, never the server's); admins
+  and experimenters.
 
 The same calls as `humanlike jobs ...` (`app.jobs.submit`); docs/jobs.md is the reference.
 """
@@ -31,7 +33,7 @@ from app.jobs.submit import cancel_job, job_dict, submit_job
 from app.models import AuditLog, Job, JobStatus, Policy
 from app.policies import policy_dict
 from app.tasks import KINDS
-from app.web.deps import AdminUser, SessionDep
+from app.web.deps import AdminUser, ExperimenterUser, SessionDep
 from app.web.errors import ApiError, error_body
 
 router = APIRouter()
@@ -125,7 +127,9 @@ def cancel(job_id: int, user: AdminUser, session: SessionDep) -> dict[str, Any]:
 
 
 @router.get("/api/policies")
-def list_policies(user: AdminUser, session: SessionDep, game: str | None = None) -> dict[str, Any]:
+def list_policies(
+    user: ExperimenterUser, session: SessionDep, game: str | None = None
+) -> dict[str, Any]:
     query = select(Policy).order_by(Policy.id)
     if game is not None:
         query = query.where(Policy.game == game)
@@ -133,7 +137,7 @@ def list_policies(user: AdminUser, session: SessionDep, game: str | None = None)
 
 
 @router.get("/api/policies/{policy_id}")
-def get_policy(policy_id: int, user: AdminUser, session: SessionDep) -> dict[str, Any]:
+def get_policy(policy_id: int, user: ExperimenterUser, session: SessionDep) -> dict[str, Any]:
     row = session.get(Policy, policy_id)
     if row is None:
         raise ApiError(404, "not_found", f"no policy with id {policy_id}")
