@@ -1,5 +1,6 @@
 """The experimenter's study pages: the list, a study's page (counts only while open, the opening's
-buttons), and its results after close (tables, κ, the chart, comments, exclusions, CSV links)."""
+buttons and its jobs' pages), and its results after close (tables, κ, the chart, comments,
+exclusions, CSV links)."""
 
 from __future__ import annotations
 
@@ -9,10 +10,10 @@ from fastapi.testclient import TestClient
 from sqlalchemy import Engine, select
 
 from app.db import make_session_factory
-from app.models import AuditLog
+from app.models import AuditLog, Job, JobStatus, Role
 from app.settings import Settings
-from tests.conftest import form_csrf_token
-from tests.study_support import add_clips, add_policy, study_body
+from tests.conftest import add_account, form_csrf_token
+from tests.study_support import add_clips, add_policy, human_episode, study_body
 
 SLUG = "apple-pilot"
 LABELS = ("Human", "DQN", "Scripted")
@@ -124,3 +125,39 @@ def test_the_new_study_form_needs_staff_and_is_linked_from_the_list(
     for fragment in fragments:
         assert fragment in page.text, fragment
     assert 'href="/experimenter/studies/new"' in staff.get("/experimenter/studies").text
+
+
+def test_an_experimenter_follows_the_jobs_their_studys_opening_queued_and_no_others(
+    client: Any, experimenter_user: Any, login: Any, migrated_engine: Engine
+) -> None:
+    """The console's job pages are the admins': an experimenter's study page links each job its
+    opening queued to a read-only page of its status and progress, on their own study only."""
+    login(client, experimenter_user)
+    human_episode(migrated_engine)
+    assert (
+        client.post("/api/studies", json=study_body(add_policy(migrated_engine))).status_code == 201
+    )
+    assert client.post(f"/api/studies/{SLUG}/open").status_code == 202
+    with make_session_factory(migrated_engine)() as session:
+        job = session.scalars(select(Job).order_by(Job.id)).first()
+        assert job is not None
+        job.status, job.progress = JobStatus.RUNNING, {"fraction": 0.25, "done": 1, "total": 4}
+        stranger = Job(kind="sleep", params={}, demo_episode_ids=[])
+        session.add(stranger)
+        session.commit()
+        job_id, stranger_id = job.id, stranger.id
+    where = f"/experimenter/studies/{SLUG}/jobs/{job_id}"
+    page = client.get(f"/experimenter/studies/{SLUG}")
+    assert f'href="{where}"' in page.text and "/console/jobs/" not in page.text
+    shown = client.get(where)
+    assert shown.status_code == 200
+    for fragment in ('id="job-status"', "running", "record_demos", "25 %"):
+        assert fragment in shown.text, fragment
+    assert "cancel" not in shown.text.lower()  # read-only
+    assert client.get(f"/console/jobs/{job_id}").status_code == 403
+    # A job the opening did not queue, and another experimenter's study: 404 as for no job.
+    refused = client.get(f"/experimenter/studies/{SLUG}/jobs/{stranger_id}")
+    assert refused.status_code == 404
+    other = TestClient(client.app)
+    login(other, add_account(migrated_engine, "other@example.org", Role.EXPERIMENTER))
+    assert other.get(where).status_code == 404

@@ -313,15 +313,38 @@ def _job_state(job: Job | None) -> dict[str, Any] | None:
     }
 
 
+def opening_job_ids(study: Study) -> list[int]:
+    """The jobs opening `study` queued (recordings, then the rendering), as its config keeps
+    them: what its experimenter may follow, though the jobs API is the admins'."""
+    jobs = dict((study.config or {}).get("jobs") or {})
+    queued = [*dict(jobs.get("record") or {}).values(), jobs.get("render")]
+    return [int(job_id) for job_id in queued if job_id is not None]
+
+
+def opening_job(session: Session, study: Study, job_id: int) -> dict[str, Any]:
+    """One job of `study`'s opening as its experimenter sees it (read-only: status, progress,
+    error, times); 404 `no_such_job` for a job the opening did not queue, as for no job."""
+    job = session.get(Job, job_id) if job_id in opening_job_ids(study) else None
+    state = _job_state(job)
+    if job is None or state is None:
+        raise StudyError(404, "no_such_job", f"study {study.name!r} queued no job {job_id}")
+    times = {"created_at": job.created_at, "started_at": job.started_at,
+             "finished_at": job.finished_at}  # fmt: skip
+    return {
+        **state,
+        "done": (job.progress or {}).get("done"),
+        "total": (job.progress or {}).get("total"),
+        **{name: when.isoformat() if when else None for name, when in times.items()},
+    }
+
+
 def open_progress(session: Session, study: Study) -> dict[str, Any]:
     """Where opening a draft stands: the jobs it waits on and how many clips there are."""
-    jobs = dict((study.config or {}).get("jobs") or {})
     states = []
-    for job_id in [*dict(jobs.get("record") or {}).values(), jobs.get("render")]:
-        if job_id is not None:
-            state = _job_state(session.get(Job, job_id))
-            if state is not None:
-                states.append(state)
+    for job_id in opening_job_ids(study):
+        state = _job_state(session.get(Job, job_id))
+        if state is not None:
+            states.append(state)
     clip_count = session.scalar(select(func.count()).where(Clip.study_id == study.id)) or 0
     needed = study.clips_per_source * len(study.sources)
     fractions = [state["fraction"] for state in states] or [0.0]

@@ -20,7 +20,9 @@ and every call and page on another experimenter's study answers 404 `no_such_stu
 
 Pages: `/experimenter/studies` (the list), `/experimenter/studies/new` (the form),
 `/experimenter/studies/{slug}` (the study: its participants' link in full and the one for
-Prolific, opening progress, counts while open, results after close, with the CSV links).
+Prolific, opening progress, counts while open, results after close, with the CSV links),
+`/experimenter/studies/{slug}/jobs/{id}` (a job the study's opening queued, read-only: its
+status and progress, for the experimenter, to whom the console's job pages are closed).
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from app.study.studies import (
     create_study,
     get_study,
     list_studies,
+    opening_job,
     study_dict,
 )
 from app.tasks import KINDS
@@ -354,6 +357,22 @@ def study_page(
         audit(session, user.id, "unblind", study, view="page")
         session.commit()
     return render(request, "experimenter/study.html", context, user=user)
+
+
+@router.get("/experimenter/studies/{slug}/jobs/{job_id}")
+def opening_job_page(
+    slug: str, job_id: int, request: Request, user: ExperimenterUser, session: SessionDep
+) -> Response:
+    """A job the study's opening queued, read-only (status, progress, error): the console's job
+    pages are the admins', and an experimenter follows only their own study's jobs (404 for any
+    other, as for no job)."""
+    try:
+        study = get_study(session, slug, user)
+        job = opening_job(session, study, job_id)
+    except StudyError as error:
+        raise api_error(error) from None
+    context = {"study": {"slug": study.name, "title": study.title}, "job": job}
+    return render(request, "experimenter/job.html", context, user=user)
 
 
 @router.post("/experimenter/studies/{slug}/open")
