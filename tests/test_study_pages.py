@@ -4,13 +4,14 @@ exclusions, CSV links)."""
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 from fastapi.testclient import TestClient
 from sqlalchemy import Engine, select
 
 from app.db import make_session_factory
-from app.models import AuditLog, Job, JobStatus, Role
+from app.models import AuditLog, Clip, Job, JobStatus, Role, StudySource
 from app.settings import Settings
 from tests.conftest import add_account, form_csrf_token
 from tests.study_support import add_clips, add_policy, human_episode, study_body
@@ -66,6 +67,8 @@ def test_the_pages_need_staff_and_show_counts_only_while_open(
     for label in LABELS[1:]:
         assert label not in page.text
     assert 'id="results"' not in page.text and "note 0" not in page.text
+    # No clip preview while open (nor before): counts only, as the double-blind rules say.
+    assert "/clips/" not in draft.text and "/clips/" not in page.text and "<video" not in page.text
 
     # Closing asks to confirm first (what it does, and that it cannot be undone).
     where = f"/experimenter/studies/{SLUG}/close"
@@ -84,6 +87,15 @@ def test_the_pages_need_staff_and_show_counts_only_while_open(
                      "1 of 2", "Scripted", "DQN"):  # fmt: skip
         assert fragment in results, fragment
     assert results.count('class="bar"') == 3
+    # After close staff preview every clip under its source's label.
+    with make_session_factory(migrated_engine)() as session:
+        sources = {source.id: source.name for source in session.scalars(select(StudySource))}
+        clips = session.scalars(select(Clip).where(Clip.study_id.is_not(None))).all()
+        expected = {(sources[clip.source_id], clip.token) for clip in clips}
+    previews = re.findall(
+        r'data-clip-source="([^"]+)">.*?<video[^>]*src="/clips/([^"]+)\.mp4"', results, re.S
+    )
+    assert set(previews) == expected and len(expected) == 6
     with make_session_factory(migrated_engine)() as session:
         views = session.scalars(select(AuditLog).where(AuditLog.action == "unblind")).all()
         assert any((view.detail or {}).get("view") == "page" for view in views)

@@ -20,7 +20,8 @@ and every call and page on another experimenter's study answers 404 `no_such_stu
 
 Pages: `/experimenter/studies` (the list), `/experimenter/studies/new` (the form),
 `/experimenter/studies/{slug}` (the study: its participants' link in full and the one for
-Prolific, opening progress, counts while open, results after close, with the CSV links),
+Prolific, opening progress, counts while open, results after close, with the CSV links and
+every clip to preview under its source's label),
 `/experimenter/studies/{slug}/jobs/{id}` (a job the study's opening queued, read-only: its
 status and progress, for the experimenter, to whom the console's job pages are closed).
 """
@@ -43,6 +44,7 @@ from app.study.studies import (
     StudyError,
     advance_open,
     audit,
+    clips_by_source,
     close_study,
     counts,
     create_study,
@@ -318,6 +320,18 @@ def study_links(request: Request, study: Any) -> dict[str, str]:
     return {"participant": participant, "prolific": f"{participant}?{PROLIFIC_QUERY}"}
 
 
+def clip_previews(session: Any, study: Any) -> list[dict[str, str]]:
+    """Every clip of a closed study with its source's label, for staff to watch what the panel
+    judged. Only after close: while open the page shows counts only (docs/study.md, "Double-blind
+    rules"), as even unlabelled clips in the study's order would tell their sources apart."""
+    labels = {source.id: source.name for source in study.sources}
+    return [
+        {"label": labels[source_id], "url": f"/clips/{clip.token}.mp4"}
+        for source_id, clips in clips_by_source(session, study).items()
+        for clip in clips
+    ]
+
+
 @router.get("/experimenter/studies")
 def studies_page(request: Request, user: ExperimenterUser, session: SessionDep) -> Response:
     studies = [study_dict(session, study) for study in list_studies(session, user)]
@@ -348,12 +362,14 @@ def study_page(
         "opening": described.get("opening"),
         "open_error": request.query_params.get("error", "")[:300],
         "results": None,
+        "previews": [],
         "consent_text": consent_text(study, settings),
         "consent_is_the_services": not study.consent_text.strip(),
         "links": study_links(request, study),
     }
     if study.status == StudyStatus.CLOSED:
         context["results"] = results_view(session, study)
+        context["previews"] = clip_previews(session, study)
         audit(session, user.id, "unblind", study, view="page")
         session.commit()
     return render(request, "experimenter/study.html", context, user=user)
