@@ -117,6 +117,36 @@ def test_answers_once_in_order_and_complete(
     assert refused.status_code == 409 and refused.json()["error"]["code"] == "already_completed"
 
 
+def test_an_answer_watched_short_of_the_clips_length_is_refused_and_may_be_given_again(
+    staff: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    """The clip's length is its frames over its rate (else the study's `clip_seconds`: 15 s
+    here); `watched_ms` more than 250 ms short of it is refused 422 `not_watched` and nothing is
+    stored, so the same item may be answered once watched; an answer without `watched_ms` (a
+    client that does not measure) is taken."""
+    open_study(staff, migrated_engine, settings)
+    person = participant(staff)
+    items = join(person).json()["assignment"]["items"]
+    url = f"/api/s/{SLUG}/answers"
+    first = {"item": items[0]["item"], "answer": "human"}
+    seek = person.post(url, json={**first, "watched_ms": 1396})
+    assert seek.status_code == 422, seek.text
+    assert seek.json()["error"]["code"] == "not_watched"
+    assert "1396 ms of 15000 ms" in seek.json()["error"]["message"]
+    short = person.post(url, json={**first, "watched_ms": 14749})
+    assert short.json()["error"]["code"] == "not_watched"
+    assert person.get(f"/api/s/{SLUG}/assignment").json()["next"] == 0
+    assert person.post(url, json={**first, "watched_ms": 14750}).status_code == 201
+    with make_session_factory(migrated_engine)() as session:
+        token = items[1]["clips"][0].removeprefix("/clips/").removesuffix(".mp4")
+        session.scalars(select(Clip).where(Clip.token == token)).one().fps = 30  # 7,500 ms
+        session.commit()
+    second = {"item": items[1]["item"], "answer": "machine"}
+    assert person.post(url, json={**second, "watched_ms": 7249}).status_code == 422
+    assert person.post(url, json={**second, "watched_ms": 7250}).status_code == 201
+    assert person.post(url, json={"item": items[2]["item"], "answer": "human"}).status_code == 201
+
+
 def test_full_and_closed_studies_refuse_newcomers(
     staff: Any, migrated_engine: Engine, settings: Settings
 ) -> None:

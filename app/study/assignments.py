@@ -18,7 +18,10 @@
   given back.
 - `assignment_view(session, assignment)`: the `A` object the participant sees: opaque tokens and
   clip addresses only.
-- `answer_item(session, participant, study, body)`: store one answer (once).
+- `answer_item(session, participant, study, body)`: store one answer (once); one whose
+  `watched_ms` falls short of the item's clip length (`clip_length_ms`) by more than
+  `WATCH_TOLERANCE_MS` is refused `not_watched`, and nothing is stored, so the page plays the
+  clip again and the item may be answered then.
 - `may_see_clip(session, participant_id, clip)`: whether the participant's assignment holds it
   (the clip route's check).
 """
@@ -60,6 +63,10 @@ from app.study.studies import StudyError, clips_by_source
 SINGLE_ANSWERS = ["human", "machine"]
 PAIRED_ANSWERS = ["left", "right"]
 MAX_RESPONSE_MS = 24 * 3600 * 1000
+WATCH_TOLERANCE_MS = 250
+"""How far `watched_ms` may fall short of the clip's length: the page's timer starts when it
+asks the clips to play and stops at their `ended`, and both are rounded to the browser's timer
+granularity, which may cut a whole watch by a frame or a few milliseconds."""
 
 
 def new_opaque() -> str:
@@ -406,6 +413,18 @@ class AnswerBody(BaseModel):
     watched_ms: int | None = Field(default=None, ge=0, le=MAX_RESPONSE_MS)
 
 
+def clip_length_ms(session: Session, study: Study, clip_ids: Sequence[int]) -> float:
+    """How long the item of `clip_ids` plays: its longest clip's frames over its rate (a paired
+    item's two play together), or the study's `clip_seconds` for a clip without a rate."""
+    lengths = [
+        1000 * frames / fps if fps else 1000 * study.clip_seconds
+        for frames, fps in session.execute(
+            select(Clip.frames, Clip.fps).where(Clip.id.in_(clip_ids))
+        )
+    ]
+    return max(lengths, default=1000 * study.clip_seconds)
+
+
 def stored_answer(study: Study, answer: str) -> Answer:
     """A paired study's `left` is stored as `human` (the left clip picked as the human one)."""
     if study.design == "paired":
@@ -438,6 +457,15 @@ def answer_item(
         raise StudyError(409, "study_not_open", "this study is not open")
     entry = assignment.order[position]
     clip_ids = entry["clips"]
+    if body.watched_ms is not None:
+        length = clip_length_ms(session, study, clip_ids)
+        if body.watched_ms < length - WATCH_TOLERANCE_MS:
+            raise StudyError(
+                422,
+                "not_watched",
+                f"the clip was watched {body.watched_ms} ms of {round(length)} ms: "
+                "answer once it has played to its end",
+            )
     # Answered once: the unique (assignment, position) refuses a second row, so no query asks
     # first (one round trip fewer per answer, and no window between the check and the insert).
     label = Label(

@@ -19,7 +19,8 @@ Identity: the participant cookie (the session's `participant_id`, as on the play
 - `GET /api/s/{slug}/assignment` → `A` (404 `no_assignment` before joining; 409
   `resumed_elsewhere` with a token that a resume on another device ended, here and on answers).
 - `POST /api/s/{slug}/answers` → 201 `{"next", "completion"}`; 409 `already_answered`, 404
-  `no_such_item`, 422 for a bad body.
+  `no_such_item`, 422 for a bad body, 422 `not_watched` for a `watched_ms` short of the clip's
+  length (nothing stored: the item may be answered once watched).
 
 Nothing here names a clip's source: items and clips are opaque random tokens. The clip route
 (`app.web.routes.clips`) serves a participant the clips of their own assignment only
