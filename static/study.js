@@ -1,6 +1,9 @@
 // The study page: consent, instructions, the items one at a time, the completion code.
 // Every clip is fetched whole (fetch -> Blob -> object URL) before it plays, muted, inline,
 // without controls; the answer buttons come on when it has ended. H / M (or ← / →) answer.
+// While an item plays, the next item's clips are fetched (preloaded) so that it starts at once;
+// the bar (role=progressbar) counts the items answered. An answer the server refuses as not
+// watched to the end (`not_watched`, docs/study.md) plays the clip again and may then be given.
 // A study with practice shows its game after the instructions (static/practice.js, on the play
 // socket, recorded as the assignment's practice); it may be skipped, and says so on a phone.
 "use strict";
@@ -49,6 +52,26 @@
     return URL.createObjectURL(await response.blob());
   }
 
+  // Item token -> the promise of its clips' object URLs, fetched ahead while another item plays.
+  const preloaded = new Map();
+  let shownSources = [];
+
+  function itemSources(item) {
+    const ahead = preloaded.get(item.item);
+    preloaded.delete(item.item);
+    return ahead || Promise.all(item.clips.map(loadClip));
+  }
+
+  // The first unanswered item after `index`, fetched now; a failed fetch is forgotten, so that
+  // the item loads again (and says so) when it comes.
+  function preloadAfter(index) {
+    const item = assignment.items.slice(index + 1).find((entry) => !entry.answered);
+    if (!item || preloaded.has(item.item)) return;
+    const loading = Promise.all(item.clips.map(loadClip));
+    loading.catch(() => preloaded.delete(item.item));
+    preloaded.set(item.item, loading);
+  }
+
   function video(src) {
     const element = document.createElement("video");
     element.muted = true;
@@ -70,6 +93,12 @@
     const item = assignment.items[index];
     show("step-item");
     $("item-progress").textContent = "Item " + (index + 1) + " of " + assignment.items.length;
+    const answered = assignment.items.filter((entry) => entry.answered).length;
+    const bar = $("item-bar");
+    bar.setAttribute("aria-valuenow", String(answered));
+    bar.setAttribute("aria-valuemax", String(assignment.items.length));
+    bar.setAttribute("aria-valuetext", answered + " of " + assignment.items.length + " answered");
+    bar.firstElementChild.style.width = (100 * answered / assignment.items.length) + "%";
     $("item-question").textContent = assignment.question;
     $("item-comment").value = "";
     $("item-error").hidden = true;
@@ -89,15 +118,27 @@
     const clips = $("item-clips");
     clips.replaceChildren();
     endedAt = null;
+    for (const source of shownSources) URL.revokeObjectURL(source);
+    shownSources = [];
     let sources;
     try {
-      sources = await Promise.all(item.clips.map(loadClip));
+      sources = await itemSources(item);
     } catch (error) {
       $("item-hint").textContent = "The clip did not load; reload the page to try again.";
       return;
     }
-    const videos = sources.map(video);
-    clips.append(...videos);
+    shownSources = sources;
+    clips.append(...sources.map(video));
+    play();
+    preloadAfter(index);
+  }
+
+  // Plays the item's clips from their start; the answer buttons come on once all have ended.
+  function play() {
+    const videos = [...$("item-clips").querySelectorAll("video")];
+    const buttons = $("item-answers").querySelectorAll("button");
+    for (const button of buttons) button.disabled = true;
+    endedAt = null;
     let left = videos.length;
     startedAt = performance.now();
     for (const element of videos) {
@@ -106,9 +147,10 @@
         if (left === 0) {
           endedAt = performance.now();
           $("item-hint").textContent = "Your answer?";
-          for (const button of answers.querySelectorAll("button")) button.disabled = false;
+          for (const button of buttons) button.disabled = false;
         }
       }, { once: true });
+      element.currentTime = 0;
     }
     $("item-hint").textContent = "Watch the clip.";
     for (const element of videos) element.play().catch(() => {});
@@ -128,8 +170,15 @@
       })).next;
       assignment = await call("GET", "/assignment");
     } catch (error) {
-      if (error.data && error.data.error && error.data.error.code === "already_answered") {
+      const code = error.data && error.data.error && error.data.error.code;
+      if (code === "already_answered") {
         assignment = await call("GET", "/assignment");
+      } else if (code === "not_watched") {
+        $("item-error").textContent = "The clip has to be watched to its end: it plays again.";
+        $("item-error").hidden = false;
+        busy = false;
+        play();
+        return;
       } else {
         $("item-error").textContent = error.message;
         $("item-error").hidden = false;

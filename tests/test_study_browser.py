@@ -112,7 +112,11 @@ def watched(browser: Any) -> Iterator[Any]:
         context.close()
 
 
-def consent(page: Any, base_url: str, tap: bool) -> None:
+def consent(page: Any, base_url: str, tap: bool) -> list[str]:
+    """Consent, read the instructions, reach the practice; the URLs the page requests from here
+    on (for `answer_every_item`)."""
+    requested: list[str] = []
+    page.on("request", lambda request: requested.append(request.url))
     page.goto(f"{base_url}/s/{SLUG}?PROLIFIC_PID=walker-1")
     page.wait_for_selector("#step-consent", state="visible")
     assert page.is_disabled("#consent-go")
@@ -121,6 +125,7 @@ def consent(page: Any, base_url: str, tap: bool) -> None:
     page.wait_for_selector("#step-instructions", state="visible", timeout=TIMEOUT_MS)
     (page.tap if tap else page.click)("#instructions-go")
     page.wait_for_selector("#step-practice", state="visible", timeout=TIMEOUT_MS)
+    return requested
 
 
 def video_state(page: Any) -> Any:
@@ -132,11 +137,15 @@ def video_state(page: Any) -> Any:
 
 
 def answer_every_item(
-    page: Any, how: list[str], each: Callable[[Any], None] | None = None
+    page: Any, requested: list[str], how: list[str], each: Callable[[Any], None] | None = None
 ) -> list[tuple[str, str]]:
     """Answer each item (`how[i]`: "click", "tap", "h" or "m") once its clip has ended, with a
     comment, after `each(page)` looked at it; the (answer, comment) pairs given. A click or a
-    tap answers the second button on even items, the first on odd ones."""
+    tap answers the second button on even items, the first on odd ones. On each item the
+    progress bar's value is the number answered, and the next item's clips have been requested
+    (preloaded: in `requested`, the page's requests) by the time it is answered."""
+    origin = page.evaluate("() => location.origin")
+    items = page.request.get(f"{origin}/api/s/{SLUG}/assignment").json()["items"]
     given = []
     for index, way in enumerate(how):
         page.wait_for_selector("#step-item", state="visible", timeout=TIMEOUT_MS)
@@ -145,6 +154,10 @@ def answer_every_item(
             arg=index + 1,
             timeout=TIMEOUT_MS,
         )
+        bar = page.locator("#item-bar")
+        assert bar.get_attribute("role") == "progressbar"
+        values = [bar.get_attribute(f"aria-value{name}") for name in ("min", "now", "max")]
+        assert values == ["0", str(index), str(len(how))], values
         try:
             page.wait_for_selector("#item-answers button:not([disabled])", timeout=TIMEOUT_MS)
         except Exception as error:
@@ -157,6 +170,9 @@ def answer_every_item(
         )
         assert clip["ended"] and not clip["controls"] and clip["muted"], clip
         assert clip["duration"] > 0.5 and clip["time"] >= clip["duration"] - 0.05, clip
+        if index + 1 < len(how):
+            for address in items[index + 1]["clips"]:
+                assert f"{origin}{address}" in requested, (address, requested)
         if each is not None:
             each(page)
         comment = f"note {index}: {way}, smooth moves"
@@ -219,7 +235,7 @@ def test_a_participant_completes_a_study_in_the_browser(
 ) -> None:
     open_study(live_server, staff)
     page, problems = watched(viewport={"width": 1280, "height": 800})
-    consent(page, live_server.base_url, tap=False)
+    requested = consent(page, live_server.base_url, tap=False)
     assert page.is_visible("#practice-needs") and not page.is_visible("#practice-phone")
 
     page.click("#practice-go")
@@ -242,7 +258,7 @@ def test_a_participant_completes_a_study_in_the_browser(
     assert "continue" in (page.text_content("#practice-skip") or "")
     page.click("#practice-skip")
 
-    given = answer_every_item(page, ["click", "h", "m"])
+    given = answer_every_item(page, requested, ["click", "h", "m"])
     assert page.get_attribute("#done-back", "href") == f"{live_server.base_url}/?done={CODE}"
     state = page.request.get(f"{live_server.base_url}/api/s/{SLUG}/assignment").json()
     assert state["practice"]["done"] is True and state["completion"]["code"] == CODE, state
@@ -307,14 +323,14 @@ def test_on_a_phone_the_labelling_works_and_the_practice_needs_a_keyboard(
 ) -> None:
     open_study(live_server, staff, design="paired")
     page, problems = watched(**PHONE)
-    consent(page, live_server.base_url, tap=True)
+    requested = consent(page, live_server.base_url, tap=True)
     assert page.is_visible("#practice-phone") and not page.is_visible("#practice-needs")
     assert "needs a keyboard" in (page.text_content("#practice-phone") or "")
     width = page.evaluate("() => document.documentElement.scrollWidth")
     assert width <= 390, width
     page.tap("#practice-skip")
 
-    given = answer_every_item(page, ["tap", "tap"], each=assert_the_pair_fits_the_phone)
+    given = answer_every_item(page, requested, ["tap", "tap"], each=assert_the_pair_fits_the_phone)
     assert {answer for answer, _ in given} == {"left", "right"}
     rows = exported_labels(staff)
     by_position = sorted(rows, key=lambda row: int(row["position"]))
