@@ -1,7 +1,8 @@
 // The new-study form (app/web/routes/studies.py, /experimenter/studies/new): the study JSON's
 // fields and a list of sources, optionally started from a template of GET /api/studies/templates,
 // posted to POST /api/studies; a 422's problems are shown next to the fields they name, a 201
-// goes on to the study's page.
+// goes on to the study's page. A source may be an attention check (its `attention`: the answer
+// its items must get), as in the study file.
 
 const $ = (id) => document.getElementById(id);
 const form = $("study-form");
@@ -25,6 +26,7 @@ function addSource(source = {}) {
   row.querySelector("[data-source=kind]").value = source.kind ?? "human";
   row.querySelector("[data-source=policy]").value = source.policy ?? "";
   row.querySelector("[data-source=bot]").value = source.bot ?? "";
+  row.querySelector("[data-source=attention]").value = source.attention ?? "";
   const demos = source.demos?.source;
   row.querySelector("[data-source=demos]").value = (Array.isArray(demos) ? demos[0] : demos) || "human";
   row.querySelector("[data-source=kind]").addEventListener("change", () => showKind(row));
@@ -70,6 +72,8 @@ function studyBody() {
     if (kind === "policy") source.policy = numberOr(row.querySelector("[data-source=policy]").value);
     if (kind === "bot") source.bot = row.querySelector("[data-source=bot]").value.trim();
     if (kind === "human") source.demos = { source: row.querySelector("[data-source=demos]").value };
+    const attention = row.querySelector("[data-source=attention]").value;
+    if (attention) source.attention = attention;
     return source;
   });
   return body;

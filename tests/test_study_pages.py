@@ -31,6 +31,7 @@ def test_the_pages_need_staff_and_show_counts_only_while_open(
     assert client.post("/api/studies", json=body).status_code == 201
     draft = client.get(f"/experimenter/studies/{SLUG}")
     assert draft.status_code == 200 and 'id="open-study"' in draft.text
+    assert "data-poll-ms" not in draft.text  # nothing to poll before the first step
     csrf = client.headers.pop("X-CSRF-Token")
     assert client.post(f"/experimenter/studies/{SLUG}/open").status_code == 403  # no CSRF
     client.headers["X-CSRF-Token"] = csrf
@@ -161,6 +162,8 @@ def test_an_experimenter_follows_the_jobs_their_studys_opening_queued_and_no_oth
     where = f"/experimenter/studies/{SLUG}/jobs/{job_id}"
     page = client.get(f"/experimenter/studies/{SLUG}")
     assert f'href="{where}"' in page.text and "/console/jobs/" not in page.text
+    # Opening is under way: the page polls it (static/study_page.js), every 3 s.
+    assert f'id="opening" data-slug="{SLUG}" data-poll-ms="3000"' in page.text
     shown = client.get(where)
     assert shown.status_code == 200
     for fragment in ('id="job-status"', "running", "record_demos", "25 %"):
