@@ -134,7 +134,8 @@ def test_the_new_study_form_needs_staff_and_is_linked_from_the_list(
     page = staff.get("/experimenter/studies/new")
     assert page.status_code == 200
     fragments = ('id="study-form"', 'id="study-template"', 'data-field="slug"',
-                 'data-field="completion_url"', 'id="source-row"', "study_new.js")  # fmt: skip
+                 'data-field="completion_url"', 'id="source-row"', "study_new.js",
+                 'id="policy-list" href="/console/policies"')  # fmt: skip
     for fragment in fragments:
         assert fragment in page.text, fragment
     assert 'href="/experimenter/studies/new"' in staff.get("/experimenter/studies").text
