@@ -102,6 +102,12 @@ def test_recordings_list_filters_and_counts_what_was_recorded(
     assert "/api/demos/export?game=apple&amp;source=bot&amp;status=running" in chosen
     assert "status=completed" in chosen and "format=npz" in chosen and "format=minari" in chosen
     assert experimenter.get("/recordings?source=alien").status_code == 400
+    # The filter form sends its empty boxes as empty values: they filter nothing.
+    blank = experimenter.get("/recordings?game=apple&participant=&since=&until=")
+    assert blank.status_code == 200 and "<strong>2</strong> episodes" in blank.text
+    for query, name in (("participant=x", "participant"), ("since=yesterday", "since")):
+        refused = experimenter.get(f"/recordings?{query}")
+        assert refused.status_code == 400 and name in refused.text, refused.text
     home = experimenter.get("/experimenter").text
     assert "<td>2</td><td>1800</td>" in home
 

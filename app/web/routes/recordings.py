@@ -71,6 +71,26 @@ def _filtered(
     return query
 
 
+def _ids(values: list[str], name: str) -> list[int]:
+    """The ids of a filter box: its empty values are no filter (a form sends empty boxes)."""
+    try:
+        return [int(value) for value in values if value.strip()]
+    except ValueError:
+        raise ApiError(400, "bad_request", f"{name} takes whole numbers (ids)") from None
+
+
+def _moment(value: str | None, name: str) -> datetime | None:
+    """A filter box's date or time (ISO 8601), None when it was left empty."""
+    if value is None or not value.strip():
+        return None
+    try:
+        return datetime.fromisoformat(value.strip())
+    except ValueError:
+        raise ApiError(
+            400, "bad_request", f"{name} takes a date or time such as 2026-12-24"
+        ) from None
+
+
 def _member(enum_class: type[EpisodeSource] | type[EpisodeStatus], value: str) -> Any:
     try:
         return enum_class(value)
@@ -101,13 +121,15 @@ def recordings_page(
     game: Annotated[list[str], Query()] = [],  # noqa: B006 (FastAPI reads, never mutates)
     source: Annotated[list[str], Query()] = [],  # noqa: B006
     status: Annotated[list[str], Query()] = [],  # noqa: B006
-    participant: Annotated[list[int], Query()] = [],  # noqa: B006
+    participant: Annotated[list[str], Query()] = [],  # noqa: B006
     policy: Annotated[list[int], Query()] = [],  # noqa: B006
-    since: datetime | None = None,
-    until: datetime | None = None,
+    since: str | None = None,
+    until: str | None = None,
 ) -> Response:
     game = [name for name in game if name]
-    filters = (game, source, status, participant, policy, utc(since), utc(until))
+    participants = _ids(participant, "participant")
+    start, end = utc(_moment(since, "since")), utc(_moment(until, "until"))
+    filters = (game, source, status, participants, policy, start, end)
     groups = session.execute(
         _filtered(
             select(
@@ -148,9 +170,9 @@ def recordings_page(
         base: list[tuple[str, Any]] = [("game", game[0])]
         base += [("source", value) for value in source]
         base += [("status", value) for value in export_statuses]
-        base += [("participant", value) for value in participant]
-        base += [("since", value.isoformat()) for value in (since,) if value]
-        base += [("until", value.isoformat()) for value in (until,) if value]
+        base += [("participant", value) for value in participants]
+        base += [("since", value.isoformat()) for value in (start,) if value]
+        base += [("until", value.isoformat()) for value in (end,) if value]
         exports = {
             fmt: "/api/demos/export?" + urlencode([*base, ("format", fmt)])
             for fmt in ("minari", "npz")
@@ -173,10 +195,10 @@ def recordings_page(
             "game": game,
             "source": source,
             "status": status,
-            "participant": ", ".join(str(value) for value in participant),
+            "participant": ", ".join(str(value) for value in participants),
             "policy": policy,
-            "since": since.date().isoformat() if since else "",
-            "until": until.date().isoformat() if until else "",
+            "since": start.date().isoformat() if start else "",
+            "until": end.date().isoformat() if end else "",
         },
     }
     return render(request, "recordings/list.html", context, user=user)
