@@ -97,6 +97,19 @@ def test_bad_parameters_are_a_422_naming_the_field(
     error = problem("train_student", {"alpha": 0.5, "teacher": 42})
     assert "no policy with id 42" in error["message"]
     assert problem("nothing", {})["details"][0]["loc"] == ["kind"]
+    # No NaN or infinity (JSON's Infinity, or 1e400 read as one), and seeds a run can use.
+    for body, field in (
+        ('{"kind": "train_dqn", "params": {"learning_rate": Infinity}}', "learning_rate"),
+        ('{"kind": "train_dqn", "params": {"learning_rate": 1e400}}', "learning_rate"),
+        ('{"kind": "train_student", "params": {"temperature": NaN}}', "temperature"),
+        ('{"kind": "train_student", "params": {"seed": 36893488147419103232}}', "seed"),
+        ('{"kind": "evaluate", "params": {"bot": "humanlike", "seed": -1}}', "seed"),
+    ):
+        response = client.post(
+            "/api/jobs", content=body, headers={"Content-Type": "application/json"}
+        )
+        assert response.status_code == 422, (body, response.text)
+        assert response.json()["error"]["details"][0]["loc"] == ["params", field], body
     error = problem("train_student", {"demos": {"source": "human"}})
     assert error["details"] == [
         {"loc": ["params", "demos"], "msg": "no recorded episode matches the selection"}

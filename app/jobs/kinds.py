@@ -36,7 +36,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Self
+from typing import Annotated, Any, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from sqlalchemy.orm import Session, sessionmaker
@@ -87,13 +87,21 @@ class JobStopped(Exception):
 EMPTY_LIST = "an empty list is no setting: leave the field out for its default"
 
 
+SEED_LIMIT = 2**63
+"""Seeds lie in [0, SEED_LIMIT): torch refuses seeds from 2^64, and a run adds offsets to its
+seed (episode k plays seed + k), so a seed this far below 2^64 never overflows at run time."""
+Seed = Annotated[int, Field(ge=0, lt=SEED_LIMIT)]
+"""The type of every kind's seed parameters."""
+
+
 class JobParams(BaseModel):
     """The parameters of a kind. A list given empty (`[]`) for a field whose default is not an
     empty list (None, the game's preset, or a list of its own) is refused, naming the field: it
     would stand for "none" (no hidden layers, an empty α grid) where the caller, a launch form
-    left empty above all, meant the default (docs/console.md)."""
+    left empty above all, meant the default (docs/console.md). No number may be NaN or infinite
+    (JSON's `Infinity` or `1e400` from the command line): each is refused, naming its field."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _no_empty_list_for_a_default(self) -> Self:

@@ -30,7 +30,7 @@ from pydantic import Field, field_validator, model_validator
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, JobStopped
+from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, JobStopped, Seed
 from app.models import Clip, Episode, Study, StudySource
 from app.tasks.common import refuse
 from games import GAMES
@@ -43,7 +43,7 @@ class RenderClipsParams(JobParams):
     """Or an explicit list of recorded episodes (one game), one clip each."""
     clip_seconds: float | None = Field(default=None, gt=0, le=600)
     """Default: the study's; with `episode_ids`, the paper's (15 s Apple and Gopher, 30 s racer)."""
-    seed: int | None = None
+    seed: Seed | None = None
     """Of the episode order and windows; default: the study's seed, else 0."""
     width: int | None = Field(default=None, ge=16, le=4096)
     """Even; default: the game's (`app.study.clips.DEFAULT_SIZES`)."""

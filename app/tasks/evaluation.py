@@ -22,7 +22,7 @@ from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
 from app.demos import DemoSelection
-from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams
+from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, Seed
 from app.policies import get_policy_row, record_evaluation
 from app.tasks.common import GameName, check_bot, check_policy, job_demonstrations, load_policy_of
 from games import GAMES
@@ -45,7 +45,7 @@ class EvaluateParams(JobParams):
     """Score recorded episodes instead of playing fresh ones."""
     episodes: int | None = Field(default=None, gt=0)
     """Default: 400 on Apple, 30 on Gopher, 20 on the racer (ignored for demos)."""
-    seed: int | None = None
+    seed: Seed | None = None
     """Episode seeds start here (default: 20,000 on Apple and Gopher, 10,000 on the racer)."""
 
     @model_validator(mode="after")

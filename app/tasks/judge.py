@@ -40,6 +40,7 @@ from app.jobs.kinds import (
     JobParams,
     JobParamsError,
     JobStopped,
+    Seed,
 )
 from app.models import Episode, StudyStatus
 from app.study.judging import BEHAVIOUR_COLUMNS, behaviour_cells, study_sources
@@ -84,7 +85,7 @@ class JudgeParams(JobParams):
     Gopher, 30 s racer)."""
     folds: int = Field(default=2, ge=2, le=100)
     bootstrap: int = Field(default=200, ge=1, le=100_000)
-    seed: int = 0
+    seed: Seed = 0
     synthetic: bool = True
     """Also learn machine play from the synthetic machines made of the human demos (timing
     resampled, holds shuffled, reactions removed; `agents.judge.synthetic_machines`), and report

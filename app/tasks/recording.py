@@ -32,6 +32,7 @@ from app.jobs.kinds import (
     JobKind,
     JobParams,
     JobStopped,
+    Seed,
 )
 from app.models import Episode, EpisodeSource, EpisodeStatus
 from app.play.actors import BotActor, PolicyActor
@@ -53,7 +54,7 @@ class RecordDemosParams(JobParams):
     policy: int | None = None
     """A trained policy's id."""
     episodes: int = Field(default=20, gt=0, le=100_000)
-    seed: int = 0
+    seed: Seed = 0
     """Episode i is seeded seed + i."""
 
     @model_validator(mode="after")

@@ -13,7 +13,7 @@ from typing import Any
 from pydantic import Field, model_validator
 
 from agents.pipelines.racer_recipe import RacerRecipe, smoke_recipe
-from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, JobStopped
+from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, JobStopped, Seed
 from app.policies import register_policy
 from app.tasks.common import device_of, jsonable
 from app.tasks.sweep import SweepGame, alpha_phase, summary_dict
@@ -62,7 +62,7 @@ class ReproduceParams(JobParams):
     teacher_reward_scale: float | None = Field(default=None, gt=0)
     """Apple, Gopher: factor on the rewards the teacher learns from (DQN's reward_scale;
     default the recipe's, 1)."""
-    seed: int | None = None
+    seed: Seed | None = None
     """Default: the recipe's (0)."""
     device: Device | None = None
 

@@ -29,6 +29,7 @@ from app.jobs.kinds import (
     JobParams,
     JobParamsError,
     JobStopped,
+    Seed,
 )
 from app.jobs.progress import ProgressReporter
 from app.jobs.submit import FINISHED, submit_job
@@ -84,9 +85,9 @@ class SweepParams(JobParams):
     episodes: int | None = Field(default=None, gt=0)
     """Episodes of every score row; default: the `evaluate` kind's (400 Apple, 30 Gopher, 20
     racer)."""
-    evaluation_seed: int | None = None
+    evaluation_seed: Seed | None = None
     """Default: the `evaluate` kind's (20,000 on Apple and Gopher, 10,000 on the racer)."""
-    seed: int = 0
+    seed: Seed = 0
     """Every child's seed."""
     name: str | None = Field(default=None, max_length=100)
     """Prefix of the children's policy names (default `{game}-sweep-job{id}`)."""

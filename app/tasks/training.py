@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session
 
 from agents.pipelines.racer_recipe import ENV_ID, RacerRecipe
 from app.demos import DemoSelection
-from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams
+from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, Seed
 from app.tasks.common import (
     check_teacher,
     checkpoint_of,
@@ -43,7 +43,7 @@ def _human_demos() -> DemoSelection:
 
 
 class TrainingParams(JobParams):
-    seed: int = 0
+    seed: Seed = 0
     name: str | None = Field(default=None, max_length=128)
     """The policy's name (default `{game}-{algorithm}-job{id}`)."""
     device: Device | None = None
