@@ -91,7 +91,7 @@ from scipy.spatial.distance import jensenshannon
 from scipy.stats import wasserstein_distance
 
 from agents.demonstrations import Demonstrations, Episode
-from agents.timing import GOPHER_SIDE_PX, OBSTACLE_SENSOR_RANGE_M, SIGHT_M
+from agents.timing import SIGHT_M, gopher_side, nearest_car_m
 from games import apple, gopher
 from games.racer import dynamics as racer
 
@@ -231,7 +231,7 @@ def _racer(
     in_turn = np.abs(curvature) >= TURN_CURVATURE
     jerk = np.abs(np.diff(steering, n=2)) * fps**2
     sides = np.sign(steering[np.abs(steering) > STEER_DEAD_BAND])
-    nearest = seen[:, racer.OBS_OBSTACLE_SECTORS].min(axis=1) * OBSTACLE_SENSOR_RANGE_M
+    nearest = nearest_car_m(seen)
     close = nearest <= ENCOUNTER_M
     passing = [float(nearest[a:b].min()) for a, b in _runs(close)]
     reactions = []
@@ -274,9 +274,7 @@ def _gopher(
     walk = np.where(right, 1, np.where(left, -1, 0))
     reactions: list[float] = []
     if observations.ndim == 2 and observations.shape[1] == 128:
-        ram = observations[:-1].astype(np.int64)
-        offset = ram[:, gopher.GOPHER_X_RAM] - ram[:, gopher.FARMER_X_RAM]
-        side = np.where(offset > GOPHER_SIDE_PX, 1, np.where(offset < -GOPHER_SIDE_PX, -1, 0))
+        side = gopher_side(observations[:-1])
         events: list[tuple[int, int]] = []
         last = 0
         for t in np.flatnonzero(side):
@@ -308,10 +306,18 @@ def _scalar(value: float | np.floating) -> np.ndarray:
     return np.array([value]) if np.isfinite(value) else np.zeros(0)
 
 
+def hold_bounds(actions: np.ndarray) -> list[tuple[int, int]]:
+    """The [start, end) of each hold, a run of steps with one action (a discrete index or a
+    whole action vector)."""
+    flat = np.asarray(actions).reshape(len(actions), -1)
+    changes = np.flatnonzero(np.any(np.diff(flat, axis=0) != 0, axis=1)) + 1
+    edges = np.concatenate([[0], changes, [len(actions)]])
+    return list(zip(edges[:-1].tolist(), edges[1:].tolist(), strict=True))
+
+
 def _holds(actions: np.ndarray, fps: float) -> np.ndarray:
     """The length in seconds of each run of one action."""
-    edges = np.concatenate([[0], np.flatnonzero(np.diff(actions)) + 1, [len(actions)]])
-    return np.diff(edges).astype(np.float64) / fps
+    return np.asarray([end - start for start, end in hold_bounds(actions)], np.float64) / fps
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -589,6 +595,7 @@ __all__: Sequence[str] = (
     "behaviour_distances",
     "behaviour_table",
     "episode_statistics",
+    "hold_bounds",
     "jensen_shannon",
     "quantile_key",
     "statistics_of",

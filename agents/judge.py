@@ -62,7 +62,13 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
-from agents.behaviour import behaviour, episode_statistics, statistics_of, steps_per_second
+from agents.behaviour import (
+    behaviour,
+    episode_statistics,
+    hold_bounds,
+    statistics_of,
+    steps_per_second,
+)
 from agents.demonstrations import Demonstrations, Episode, gopher_agent_steps
 from games import gopher
 
@@ -165,9 +171,7 @@ def _holds(actions: np.ndarray, continuous: bool, piece: int) -> list[tuple[int,
         return [
             (start, min(start + piece, len(actions))) for start in range(0, len(actions), piece)
         ]
-    changes = np.flatnonzero(np.any(np.diff(actions, axis=0) != 0, axis=1)) + 1
-    edges = np.concatenate([[0], changes, [len(actions)]])
-    return list(zip(edges[:-1].tolist(), edges[1:].tolist(), strict=True))
+    return hold_bounds(actions)
 
 
 def synthetic_machines(people: Demonstrations, seed: int = 0) -> dict[str, Demonstrations]:
@@ -416,8 +420,11 @@ def judge_sources(
     for scored_name in [*machine, *(SYNTHETIC if synthetic else ())]:
         others = [name for name in machine if name != scored_name]
         trained_against = [*others, *(n for n in SYNTHETIC if synthetic and n != scored_name)]
+        # A real source's windows are scored by every fold's judge and their probabilities
+        # averaged; a synthetic one's are each fold's own (made of that fold's held-out people).
+        real = scored_name in machine
         parts: list[Windows] = []
-        source_probability_parts: list[np.ndarray] = []
+        fold_probabilities: list[np.ndarray] = []
         human_probability = np.full(len(human_windows), np.nan)
         for fold in range(folds):
             negatives_of = [machine[name] for name in others] + [
@@ -429,18 +436,10 @@ def judge_sources(
                 np.concatenate([human_windows.features[train_human], negatives]),
                 np.concatenate([np.ones(train_human.sum()), np.zeros(len(negatives))]),
             )
-            if scored_name in machine:
-                scored = machine[scored_name]
-                probability = judge.probability(scored.features) / folds
-                if source_probability_parts:
-                    source_probability_parts[0] = source_probability_parts[0] + probability
-                else:
-                    parts.append(scored)
-                    source_probability_parts.append(probability)
-            else:
-                scored = scored_synthetic[fold][scored_name]
+            scored = machine[scored_name] if real else scored_synthetic[fold][scored_name]
+            if not real or not parts:
                 parts.append(scored)
-                source_probability_parts.append(judge.probability(scored.features))
+            fold_probabilities.append(judge.probability(scored.features))
             held_out = ~train_human
             human_probability[held_out] = judge.probability(human_windows.features[held_out])
             records.append(
@@ -457,7 +456,9 @@ def judge_sources(
                     ),
                 )
             )
-        source_probability = np.concatenate(source_probability_parts)
+        source_probability = (
+            np.mean(fold_probabilities, axis=0) if real else np.concatenate(fold_probabilities)
+        )
         scored_episodes = tuple(key for part in parts for key in part.episodes)
         judged = (source_probability >= 0.5).astype(np.float64)
         human_judged = (human_probability >= 0.5).astype(np.float64)

@@ -58,6 +58,20 @@ SIGHT_M = 60.0
 OBSTACLE_SENSOR_RANGE_M = 200.0
 
 
+def gopher_side(ram: np.ndarray) -> np.ndarray:
+    """Per row of Gopher RAM observations, the side of the farmer the gopher is on: 1 right, −1
+    left, 0 within `GOPHER_SIDE_PX` of him."""
+    offset = ram[:, gopher.GOPHER_X_RAM].astype(np.int64) - ram[:, gopher.FARMER_X_RAM]
+    return np.where(offset > GOPHER_SIDE_PX, 1, np.where(offset < -GOPHER_SIDE_PX, -1, 0))
+
+
+def nearest_car_m(observations: np.ndarray) -> np.ndarray:
+    """Per row of racer observations, the distance in metres to the nearest stationary car's
+    centre, by the smallest of its obstacle sensors."""
+    sensors = observations[:, racer.OBS_OBSTACLE_SECTORS].astype(np.float64)
+    return sensors.min(axis=1) * OBSTACLE_SENSOR_RANGE_M
+
+
 def target_appeared(game: str, before: np.ndarray, after: np.ndarray) -> np.ndarray:
     """Per row of two batches of observations, one step apart, whether a new target appeared
     between them, as `agents.behaviour` counts reactions: Apple a new apple (its position changed),
@@ -68,20 +82,10 @@ def target_appeared(game: str, before: np.ndarray, after: np.ndarray) -> np.ndar
     if game == "apple":
         return np.any(np.abs(after[:, 2:4] - before[:, 2:4]) > 1e-3, axis=1)
     if game == "gopher" and after.ndim == 2 and after.shape[1] == 128:
-
-        def side(ram: np.ndarray) -> np.ndarray:
-            offset = ram[:, gopher.GOPHER_X_RAM].astype(np.int64) - ram[:, gopher.FARMER_X_RAM]
-            return np.where(offset > GOPHER_SIDE_PX, 1, np.where(offset < -GOPHER_SIDE_PX, -1, 0))
-
-        now = side(after)
-        return (now != 0) & (now != side(before))
+        now = gopher_side(after)
+        return (now != 0) & (now != gopher_side(before))
     if game == "racer":
-
-        def nearest(observations: np.ndarray) -> np.ndarray:
-            sensors = observations[:, racer.OBS_OBSTACLE_SECTORS].astype(np.float64)
-            return sensors.min(axis=1) * OBSTACLE_SENSOR_RANGE_M
-
-        return (nearest(after) <= SIGHT_M) & (nearest(before) > SIGHT_M)
+        return (nearest_car_m(after) <= SIGHT_M) & (nearest_car_m(before) > SIGHT_M)
     return np.zeros(len(after), dtype=bool)
 
 
@@ -151,6 +155,15 @@ def output_size(design: str, num_actions: int) -> int:
     return num_actions + 1 if design == "hold" else num_actions
 
 
+def _kept(previous: torch.Tensor, num_actions: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which rows had a previous action (n,), and the one-hot of it (n, actions; all False at
+    an episode's first step)."""
+    has_previous = previous != NO_ACTION
+    return has_previous, F.one_hot(previous.clamp(min=0), num_actions).bool() & has_previous[
+        :, None
+    ]
+
+
 def action_log_probs(outputs: torch.Tensor, previous: torch.Tensor, design: str) -> torch.Tensor:
     """(n, actions) log-probabilities of each action given the context, from the network's
     outputs and the previous actions (n,) (`NO_ACTION` at an episode's first step)."""
@@ -159,8 +172,7 @@ def action_log_probs(outputs: torch.Tensor, previous: torch.Tensor, design: str)
     if design != "hold":
         raise ValueError(f"no timed design {design!r}; timed designs are {TIMED_DESIGNS}")
     change, logits = outputs[:, 0], outputs[:, 1:]
-    has_previous = previous != NO_ACTION
-    keep_mask = F.one_hot(previous.clamp(min=0), logits.shape[1]).bool() & has_previous[:, None]
+    has_previous, keep_mask = _kept(previous, logits.shape[1])
     choice = F.log_softmax(logits.masked_fill(keep_mask, float("-inf")), dim=1)
     changed = torch.where(has_previous[:, None], F.logsigmoid(change)[:, None] + choice, choice)
     return torch.where(keep_mask, F.logsigmoid(-change)[:, None].expand_as(changed), changed)
@@ -179,8 +191,7 @@ def teacher_targets(
     step."""
     scaled = teacher_q_values.detach() / temperature
     teacher = F.softmax(scaled, dim=1)
-    has_previous = previous != NO_ACTION
-    keep_mask = F.one_hot(previous.clamp(min=0), teacher.shape[1]).bool() & has_previous[:, None]
+    has_previous, keep_mask = _kept(previous, teacher.shape[1])
     # exp((Q(s, previous) − max Q(s, ·)) / T): the held action's share over the best one's.
     held_share = torch.exp(
         (scaled * keep_mask).sum(dim=1, keepdim=True) - scaled.max(dim=1, keepdim=True).values
@@ -269,6 +280,8 @@ __all__ = [
     "context_size",
     "demo_context",
     "hold_features",
+    "gopher_side",
+    "nearest_car_m",
     "output_size",
     "target_appeared",
     "teacher_targets",
