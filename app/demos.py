@@ -173,6 +173,26 @@ def demo_selection(params: JobParams) -> DemoSelection | None:
     return selection if isinstance(selection, DemoSelection) else None
 
 
+def select_selected(
+    session: Session, game: str, selection: DemoSelection, sources: Sequence[str] = ()
+) -> list[Episode]:
+    """`select_episodes` with the filters of a demo selection; `sources` stand in for the
+    selection's when it names none."""
+    return select_episodes(
+        session,
+        game,
+        sources=selection.source or list(sources),
+        statuses=selection.status,
+        started_after=selection.since,
+        started_before=selection.until,
+        participant_ids=selection.participant,
+        episode_ids=selection.episodes,
+        bot_name=selection.bot,
+        policy_id=selection.policy,
+        exclude_practice=selection.exclude_practice,
+    )
+
+
 def resolve_demos(session: Session, params: JobParams) -> list[str]:
     """The ids of the recorded episodes the job's `demos` selection matches (oldest first)."""
     selection = demo_selection(params)
@@ -186,19 +206,7 @@ def resolve_demos(session: Session, params: JobParams) -> list[str]:
     if game is None:
         raise JobParamsError("demos.game: which game?", [("demos.game", "which game?")])
     try:
-        episodes = select_episodes(
-            session,
-            game,
-            sources=selection.source,
-            statuses=selection.status,
-            started_after=selection.since,
-            started_before=selection.until,
-            participant_ids=selection.participant,
-            episode_ids=selection.episodes,
-            bot_name=selection.bot,
-            policy_id=selection.policy,
-            exclude_practice=selection.exclude_practice,
-        )
+        episodes = select_selected(session, game, selection)
     except DemoError as error:
         raise JobParamsError(f"demos: {error}", [("demos", str(error))]) from None
     if not episodes:

@@ -40,7 +40,7 @@ from pydantic import (
 from sqlalchemy import ColumnElement, func, select, true
 from sqlalchemy.orm import Session
 
-from app.demos import DemoError, DemoSelection, select_episodes
+from app.demos import DemoError, DemoSelection, select_selected
 from app.jobs.kinds import JobParamsError, Registry
 from app.jobs.submit import submit_job
 from app.models import (
@@ -375,19 +375,7 @@ def _failed(job: Job) -> bool:
 def _freeze_human_episodes(session: Session, study: Study, source: StudySource) -> None:
     selection = DemoSelection.model_validate(source.selection or {"source": ["human"]})
     try:
-        episodes = select_episodes(
-            session,
-            study.game,
-            sources=selection.source or ["human"],
-            statuses=selection.status,
-            started_after=selection.since,
-            started_before=selection.until,
-            participant_ids=selection.participant,
-            episode_ids=selection.episodes,
-            bot_name=selection.bot,
-            policy_id=selection.policy,
-            exclude_practice=selection.exclude_practice,
-        )
+        episodes = select_selected(session, study.game, selection, ["human"])
     except DemoError as error:
         raise StudyError(409, "no_episodes", f"source {source.name!r}: {error}") from None
     if not episodes:
