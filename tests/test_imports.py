@@ -278,7 +278,6 @@ DEFERRED_FOR_TORCH: frozenset[tuple[str, str]] = frozenset(
         ("app.tasks.sweep", "agents.pipelines.sweep"),
         ("app.tasks.sweep", "agents.pipelines.sweep_judge"),
         ("app.tasks.training", "agents.ddpg"),
-        ("app.tasks.training", "agents.demonstrations"),
         ("app.tasks.training", "agents.distill"),
         ("app.tasks.training", "agents.dqn"),
         ("app.tasks.training", "agents.gail"),

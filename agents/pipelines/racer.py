@@ -258,8 +258,11 @@ def score_demonstrator(recipe: RacerRecipe) -> tuple[ScoreSummary, SteeringStyle
     return summarize_scores(episodes.scores()), style
 
 
-def record_teacher_demos(recipe: RacerRecipe, teacher: Policy) -> Demonstrations:
-    """τ_RL: `teacher_episodes` episodes of the teacher with `teacher_noise` on its actions."""
+def record_teacher_demos(
+    recipe: RacerRecipe, teacher: Policy, policy_id: int | None = None
+) -> Demonstrations:
+    """τ_RL: `teacher_episodes` episodes of the teacher with `teacher_noise` on its actions
+    (`policy_id`: the teacher's id in the policy store, recorded with the episodes)."""
     return record_policy(
         teacher,
         ENV_ID,
@@ -267,6 +270,7 @@ def record_teacher_demos(recipe: RacerRecipe, teacher: Policy) -> Demonstrations
         seed=recipe.seed,
         env_kwargs=recipe.env_kwargs(),
         action_noise=recipe.teacher_noise,
+        policy_id=policy_id,
     )
 
 

@@ -20,7 +20,7 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
-from agents.pipelines.racer_recipe import ENV_ID, RacerRecipe
+from agents.pipelines.racer_recipe import RacerRecipe
 from app.demos import DemoSelection
 from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, Seed
 from app.tasks.common import (
@@ -353,22 +353,14 @@ def gail_recipe(params: TrainGAILParams, device: str) -> RacerRecipe:
 
 def run_train_gail(context: JobContext, params: TrainGAILParams) -> dict[str, Any]:
     from agents import gail
-    from agents.demonstrations import record_policy
+    from agents.pipelines.racer import record_teacher_demos
 
     recipe = gail_recipe(params, device_of(context, params.device))
     human = job_demonstrations(context, params.game) if params.alpha < 1 else None
     teacher_demos = None
     if params.alpha > 0 and params.teacher is not None:
         teacher = load_policy_of(context, params.teacher)
-        teacher_demos = record_policy(
-            teacher,
-            ENV_ID,
-            recipe.teacher_episodes,
-            seed=recipe.seed,
-            env_kwargs=recipe.env_kwargs(),
-            action_noise=recipe.teacher_noise,
-            policy_id=params.teacher,
-        )
+        teacher_demos = record_teacher_demos(recipe, teacher, policy_id=params.teacher)
         context.log(f"τ_RL: {len(teacher_demos)} episodes of policy {params.teacher}")
     result = gail.train(
         recipe.gail_config(params.alpha),
