@@ -189,17 +189,14 @@ def run_seed(
         }
         report = judge_sources(held_out, pool, bootstrap=200, seed=seed)
         for name, judgement in report.judgements.items():
-            entry = rows.setdefault(name, {}) if name in pool else None
-            record = {
+            # The synthetic machines get a row per pool; every other source has its own row.
+            row = rows.setdefault(name if name in pool else f"{name} ({timing} pool)", {})
+            row.setdefault("judge", {})[timing] = {
                 "rate": judgement.rate,
                 "interval": list(judgement.interval),
                 "human_rate": judgement.human_rate,
                 "pairwise": judgement.pairwise,
             }
-            if entry is not None:
-                entry.setdefault("judge", {})[timing] = record
-            else:
-                rows.setdefault(f"{name} ({timing} pool)", {"judge": {timing: record}})
     return {
         "game": game,
         "seed": seed,
