@@ -17,7 +17,8 @@ Three measurements, each repeated, medians reported:
    The two runs of a repeat are interleaved in one process.
 2. Wall time for our DQN to reach 1.5× the `humanlike` bot's average on Apple: the greedy policy
    is scored every `CHECK_INTERVAL` env steps (scoring time excluded).
-3. Student training time on 16,000 demo frames (`agents.distill`, its default configuration).
+3. Student training time on 16,000 demo frames (`agents.distill` at the paper's settings: the
+   Markov student; the timed one beside it is `bench/timed_students.py`).
 """
 
 from __future__ import annotations
@@ -184,7 +185,7 @@ def student_seconds(seed: int) -> float:
     )
     teacher = train(teacher_config).policy
     result = distill.train(
-        DistillConfig(alpha=0.93, seed=seed, device="cpu"), demos, teacher=teacher
+        DistillConfig(alpha=0.93, seed=seed, device="cpu", timing="markov"), demos, teacher=teacher
     )
     return result.curve[-1]["seconds"]
 
