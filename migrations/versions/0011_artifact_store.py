@@ -1,4 +1,4 @@
-"""artifact store: artifacts kept in the database, chunked, so every host that has the database URL has them
+"""artifact store: artifacts kept in the database, chunked, so every host with its URL has them
 
 Revision ID: 0011
 Revises: 0010
