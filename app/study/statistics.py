@@ -1,6 +1,6 @@
 """The statistics of a closed study (scipy and statsmodels; hand-checked in tests).
 
-- `wilson(k, n)`: the Wilson score 95 % interval of a proportion.
+- `wilson(k, n)`: the Wilson score 95 % interval of a proportion (statsmodels').
 - `binomial_p(k, n, p)`: the exact two-sided binomial test of k of n against p.
 - `dprime_yes_no(hits, signals, false_alarms, noises)`: d′ = z(H) − z(F) and c = −(z(H)+z(F))/2
   with the log-linear correction (0.5 added to each count, 1 to each total), so rates of 0 and 1
@@ -25,18 +25,15 @@ from typing import Any
 
 import numpy as np
 from scipy import stats
+from statsmodels.stats.proportion import proportion_confint, proportion_effectsize
 
-Z95 = float(stats.norm.ppf(0.975))
 
-
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+def wilson(k: int, n: int) -> tuple[float, float]:
+    """The Wilson score 95 % interval of k of n (statsmodels'); (nan, nan) when n is 0."""
     if n == 0:
         return (math.nan, math.nan)
-    p = k / n
-    denominator = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denominator
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    low, high = proportion_confint(k, n, alpha=0.05, method="wilson")
+    return (max(0.0, float(low)), min(1.0, float(high)))
 
 
 def binomial_p(k: int, n: int, p: float) -> float:
@@ -93,8 +90,6 @@ def participants_for_power(
 ) -> int | None:
     """Participants (answers per source: `items_per_participant`) to tell p1 from p2: two
     samples of that size, or (`one_sample`) one sample against the fixed rate p2."""
-    from statsmodels.stats.proportion import proportion_effectsize
-
     if any(math.isnan(p) for p in (p1, p2)) or p1 == p2 or items_per_participant < 1:
         return None
     effect = abs(float(proportion_effectsize(p1, p2)))
