@@ -10,10 +10,12 @@
   was left and F is "left" when the human was right.
 - `fleiss_kappa(table)`: Fleiss' κ of an items × categories count table; items may have different
   numbers of ratings (Fleiss' P_i per item, averaged over items rated at least twice).
-- `participants_for_power(p1, p2, items_per_participant)`: how many participants tell two
-  judged-human rates apart at α = 0.05 two-sided and 80 % power (Cohen's h, normal
-  approximation n = ((z₀.₉₇₅ + z₀.₈) / h)² per group, twice that for two samples), each
-  giving that many answers per source.
+- `answers_for_power(p1, p2)`: the answers per source that tell two judged-human rates apart
+  at α = 0.05 two-sided and 80 % power: statsmodels' `NormalIndPower` on Cohen's h (the normal
+  approximation n = ((z₀.₉₇₅ + z₀.₈) / h)² for one sample against a fixed rate, twice that per
+  group for two samples, plus the far tail's sliver of power). `detectable_h(answers)` is the
+  inverse: the smallest |h| those answers detect. `participants_for_power(p1, p2,
+  items_per_participant)`: the participants giving that many answers per source.
 - `score_summary(scores)`: Max, Min, Average, Std (population std, as `agents.evaluate`).
 """
 
@@ -25,6 +27,7 @@ from typing import Any
 
 import numpy as np
 from scipy import stats
+from statsmodels.stats.power import NormalIndPower
 from statsmodels.stats.proportion import proportion_confint, proportion_effectsize
 
 
@@ -80,6 +83,38 @@ def fleiss_kappa(table: Sequence[Sequence[int]]) -> float:
     return (p_bar - p_e) / (1 - p_e)
 
 
+def _power_ratio(one_sample: bool) -> float:
+    """statsmodels' `ratio`: 0 for one sample against a fixed rate, 1 for two equal samples."""
+    return 0.0 if one_sample else 1.0
+
+
+def answers_for_power(
+    p1: float, p2: float, power: float = 0.8, alpha: float = 0.05, one_sample: bool = False
+) -> float | None:
+    """Answers per source to tell p1 from p2 (two samples of that size, or, `one_sample`, one
+    against the fixed rate p2), unrounded; None when the rates are equal or missing."""
+    if any(math.isnan(p) for p in (p1, p2)) or p1 == p2:
+        return None
+    effect = abs(float(proportion_effectsize(p1, p2)))
+    if effect == 0:
+        return None
+    answers = NormalIndPower().solve_power(
+        effect_size=effect, alpha=alpha, power=power, ratio=_power_ratio(one_sample)
+    )
+    return float(answers)
+
+
+def detectable_h(
+    answers: float, power: float = 0.8, alpha: float = 0.05, one_sample: bool = False
+) -> float:
+    """The smallest Cohen's |h| that `answers` per source detect (the inverse of
+    `answers_for_power`)."""
+    effect = NormalIndPower().solve_power(
+        effect_size=None, nobs1=answers, alpha=alpha, power=power, ratio=_power_ratio(one_sample)
+    )
+    return float(effect)
+
+
 def participants_for_power(
     p1: float,
     p2: float,
@@ -90,14 +125,12 @@ def participants_for_power(
 ) -> int | None:
     """Participants (answers per source: `items_per_participant`) to tell p1 from p2: two
     samples of that size, or (`one_sample`) one sample against the fixed rate p2."""
-    if any(math.isnan(p) for p in (p1, p2)) or p1 == p2 or items_per_participant < 1:
+    if items_per_participant < 1:
         return None
-    effect = abs(float(proportion_effectsize(p1, p2)))
-    if effect == 0:
+    answers = answers_for_power(p1, p2, power, alpha, one_sample)
+    if answers is None:
         return None
-    z = float(stats.norm.ppf(1 - alpha / 2) + stats.norm.ppf(power))
-    answers = (z / effect) ** 2 * (1 if one_sample else 2)
-    return math.ceil(float(answers) / items_per_participant)
+    return math.ceil(answers / items_per_participant)
 
 
 def score_summary(scores: Sequence[float]) -> dict[str, float]:
