@@ -26,6 +26,8 @@ COPY static ./static
 COPY app ./app
 COPY agents ./agents
 COPY games ./games
+# The measured results the product reads (the demo picker's warnings, agents.pipelines.measured).
+COPY docs/results ./docs/results
 RUN pip install --no-deps -e . \
     && useradd --create-home --uid 1000 humanlike \
     && mkdir -p /data && chown humanlike /data

@@ -6,21 +6,22 @@ a 95 % interval across seeds, and a Welch test of every ordering claim on those 
 Apple and Gopher: seed 0 is the game's table in docs/results.md (`bench.results_discrete`);
 every further seed is a `reproduce` job's result (`humanlike jobs show ID --json`,
 `--apple-jobs`, `--gopher-jobs`), run with an α grid holding the table's hybrid α (Apple's
-`alphas=[0.2]`). A seed whose job has not finished adds the rows it has none of. The racer's
-per-seed figures are the runs docs/results.md and docs/benchmarks.md already record (`RACER`);
+`alphas=[0.2]`). A seed whose job has not finished adds the rows it has none of. The seed-0
+tables, Gopher's students from more demo steps and the racer's per-seed figures (the runs
+docs/results.md and docs/benchmarks.md record) are read from docs/results/over-seeds.json;
 nothing here trains. It prints the Markdown docs/results.md quotes.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 from agents.evaluate import ScoreSummary, summarize_scores
 from agents.pipelines.common import seed_interval, welch_test
-from agents.pipelines.discrete import BC_TOLERANCE
+from agents.pipelines.data_sizes import BC_TOLERANCE
+from agents.pipelines.measured import discrete_seed_averages, over_seeds
 
 
 @dataclass(frozen=True)
@@ -31,120 +32,53 @@ class Agent:
     source: str
 
 
-APPLE_SEED_0 = {
-    "demonstrator": 19.18,
-    "teacher": 42.09,
-    "bc": 16.94,
-    "hybrid": 21.10,
-}
-"""docs/results.md's Apple table (2026-12-14, hybrid α = 0.2), the run at seed 0."""
-
-RACER_DEMONSTRATOR = ScoreSummary(episodes=20, max=99.6, min=78.9, average=90.1, std=6.2)
-"""The racer's demonstrator: the same 20 scored bot episodes in every run (no seed spread)."""
-
-RACER_DDPG_NEAR = (113.1, 115.9, 122.2, 118.3, 125.5)
-"""The Racer table's teacher recipe (`bench.reproduce_racer --train-teacher-only --ddpg-steps
-400000 --nearest-obstacles 2 --seed N`), scored on the 20 scored episodes: seed 0 is the table's
-teacher, the others trained on 2026-12-23."""
-
-RACER: tuple[Agent, ...] = (
-    Agent(
-        "DDPG, 150,000 steps, final actor",
-        dict(enumerate((80.0, 98.8, 97.1, 96.2, 102.9, 76.6, 98.4))),
-        "docs/benchmarks.md, Training (continuous): staggered cars, noisy warm-up",
-    ),
-    Agent(
-        "hybrid α = 0.5",
-        dict(enumerate((95.9, 96.1, 74.5, 75.3, 80.6))),
-        "docs/results.md, Racer: other runs, More seeds",
-    ),
-    Agent(
-        "GAIL (α = 0)",
-        dict(enumerate((89.2, 82.3, 78.0, 83.5, 85.5))),
-        "docs/results.md, Racer: other runs, More seeds",
-    ),
-    Agent(
-        "hybrid α = 0.5, nearest_obstacles 2",
-        dict(enumerate((87.6, 94.4, 101.7, 77.1, 88.9))),
-        "docs/results.md, Racer: other runs, The nearest obstacles in the observation",
-    ),
-    Agent(
-        "GAIL (α = 0), nearest_obstacles 2",
-        dict(enumerate((86.2, 86.2, 80.7, 86.3, 87.0))),
-        "bench.reproduce_racer --gail-only --nearest-obstacles 2 --seed N (2026-12-23)",
-    ),
-    Agent(
-        "DDPG, 400,000 steps, best checkpoint, nearest_obstacles 2",
-        dict(enumerate(RACER_DDPG_NEAR)),
-        "docs/results.md, Racer (seed 0) and Racer over seeds (seeds 1–4)",
-    ),
-    Agent(
-        "hybrid α = 0.5, TRPO batches of 8,192",
-        dict(enumerate((83.9, 84.2, 76.7, 77.3, 96.5))),
-        "docs/results.md, Racer: other runs, Larger TRPO batches",
-    ),
-)
+MEASURED = over_seeds()
+"""docs/results/over-seeds.json: each discrete game's run at seed 0 (its table in
+docs/results.md), Gopher's students from more demo steps, the racer's runs."""
 
 
-GOPHER_SEED_0 = {
-    "demonstrator": 960.40,
-    "teacher": 2124.40,
-    "bc": 151.80,
-    "hybrid": 848.20,
-}
-"""docs/results.md's Gopher table (2026-12-23), the run at seed 0; its hybrid is α = 0.4."""
-
-GOPHER_HYBRID_ALPHA = 0.4
-"""Gopher's hybrid over seeds: no α of the seed-0 grid beat the demonstrator, so the paper's
-rule (the smallest α that does) picks none; α = 0.4 scored highest of the grid."""
+def racer_demonstrator() -> ScoreSummary:
+    """The racer's demonstrator: the same scored bot episodes in every run (no seed spread)."""
+    return ScoreSummary(**MEASURED["racer"]["demonstrator"])
 
 
-def gopher_from_demo_steps(student: str, demo_steps: int, averages: tuple[float, ...]) -> Agent:
-    """A Gopher `student` ("hybrid" at `GOPHER_HYBRID_ALPHA`, or "bc") from `demo_steps` demo
-    steps instead of the recipe's 16,000, per seed with that seed's own teacher, demos and
-    evaluation episodes (`bench.gopher_demo_frames`); its demonstrator is the seed's `reproduce`
-    row."""
-    labels = {"hybrid": f"hybrid α = {GOPHER_HYBRID_ALPHA:g}", "bc": "BC (α = 0)"}
-    return Agent(
-        f"{labels[student]} from {demo_steps:,} demo steps",
-        dict(enumerate(averages)),
-        f"bench.gopher_demo_frames --demo-steps {demo_steps} --alphas {GOPHER_HYBRID_ALPHA:g} "
-        "with each seed's teacher",
+def racer_agents() -> tuple[Agent, ...]:
+    """The racer's per-seed figures, from the runs docs/results.md and docs/benchmarks.md
+    record."""
+    return tuple(
+        Agent(agent["label"], dict(enumerate(agent["averages"])), agent["source"])
+        for agent in MEASURED["racer"]["agents"]
     )
 
 
-GOPHER_MORE_DEMOS_HYBRID = (
-    gopher_from_demo_steps("hybrid", 64_000, (1021.0, 863.6, 860.0, 878.4, 989.2)),
-    gopher_from_demo_steps("hybrid", 128_000, (1214.4, 923.4, 1060.8, 892.6, 1020.8)),
-    gopher_from_demo_steps("hybrid", 256_000, (1222.0, 1038.2, 1018.6, 863.0, 1008.2)),
-)
-"""Gopher's hybrid from 4, 8 and 16 times the recipe's demo frames (2026-12-23, the same install
-as the `reproduce` jobs: their students at 16,000 steps came out as before at every seed)."""
+def gopher_more_demos(student: str) -> tuple[Agent, ...]:
+    """Gopher's `student` ("hybrid" at the table's α, or "bc") from more demo steps than the
+    recipe's, per seed with that seed's own teacher, demos and evaluation episodes
+    (`bench.gopher_demo_frames`); its demonstrator is the seed's `reproduce` row."""
+    gopher = MEASURED["gopher"]
+    alpha = float(gopher["hybrid_alpha"])
+    labels = {"hybrid": f"hybrid α = {alpha:g}", "bc": "BC (α = 0)"}
+    return tuple(
+        Agent(
+            f"{labels[student]} from {row['demo_steps']:,} demo steps",
+            dict(enumerate(row["averages"])),
+            f"bench.gopher_demo_frames --demo-steps {row['demo_steps']} --alphas {alpha:g} "
+            "with each seed's teacher",
+        )
+        for row in gopher["more_demos"]
+        if row["student"] == student
+    )
 
-GOPHER_MORE_DEMOS_BC = (
-    gopher_from_demo_steps("bc", 128_000, (386.8, 492.6, 410.0, 402.6, 440.0)),
-    gopher_from_demo_steps("bc", 256_000, (609.0, 587.8, 641.8, 526.0, 523.6)),
-)
-"""Gopher's behaviour cloning from the same 128,000 and 256,000 demo steps as the hybrids."""
 
-
-def discrete_agents(
-    seed_0: dict[str, float], job_files: list[Path], bot: str, hybrid_alpha: float
-) -> dict[str, Agent]:
+def discrete_agents(game: str, job_files: list[Path], bot: str) -> dict[str, Agent]:
     """Per-seed averages of a discrete game: seed 0 from its table, the others from reproduce
-    results, the hybrid being each run's student at the table's `hybrid_alpha`."""
-    averages: dict[str, dict[int, float]] = {name: {0: value} for name, value in seed_0.items()}
-    for path in job_files:
-        job = json.loads(path.read_text())
-        if job.get("status") != "succeeded":
-            raise SystemExit(f"{path}: job {job.get('id')} is {job.get('status')}, not succeeded")
-        seed = int(job["params"]["seed"])
-        for row in job["result"]["agents"]:
-            if row["agent"] != "hybrid":
-                averages.setdefault(row["agent"], {})[seed] = float(row["average"])
-        for student in job["result"]["students"]:
-            if student["alpha"] == hybrid_alpha:
-                averages.setdefault("hybrid", {})[seed] = float(student["average"])
+    results, the hybrid being each run's student at the table's hybrid α."""
+    measured = MEASURED[game]
+    hybrid_alpha = float(measured["hybrid_alpha"])
+    try:
+        averages = discrete_seed_averages(measured["seed_0"], job_files, hybrid_alpha)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
     labels = {
         "demonstrator": f"demonstrator (`{bot}` bot)",
         "teacher": "DQN",
@@ -240,15 +174,16 @@ def discrete_section(
 
 
 def racer_section() -> list[str]:
-    ddpg, hybrid, gail, hybrid_near, gail_near, ddpg_near, _ = RACER
-    lines = table(list(RACER))
+    racer = racer_agents()
+    ddpg, hybrid, gail, hybrid_near, gail_near, ddpg_near, _ = racer
+    demonstrator = racer_demonstrator()
+    lines = table(list(racer))
     lines += [
         f"| demonstrator (`humanlike` bot) | every run, the same 20 episodes | "
-        f"{RACER_DEMONSTRATOR.average:.1f} | {RACER_DEMONSTRATOR.average:.2f} ± "
-        f"{RACER_DEMONSTRATOR.std:.2f} (episodes) | — |",
+        f"{demonstrator.average:.1f} | {demonstrator.average:.2f} ± "
+        f"{demonstrator.std:.2f} (episodes) | — |",
         "",
     ]
-    demonstrator = RACER_DEMONSTRATOR
     for name, teacher, student, imitator in (
         ("plain observation", ddpg, hybrid, gail),
         ("nearest_obstacles 2", ddpg_near, hybrid_near, gail_near),
@@ -276,17 +211,15 @@ def main() -> None:
     parser.add_argument("--apple-jobs", type=Path, nargs="*", default=[])
     parser.add_argument("--gopher-jobs", type=Path, nargs="*", default=[])
     args = parser.parse_args()
-    apple = discrete_agents(APPLE_SEED_0, args.apple_jobs, "humanlike", 0.2)
+    apple = discrete_agents("apple", args.apple_jobs, "humanlike")
     print("\n".join(["### Apple over seeds", "", *discrete_section(apple)]))
     print()
     print("\n".join(["### Racer over seeds", "", *racer_section()]))
-    if GOPHER_SEED_0 or args.gopher_jobs:
-        gopher = discrete_agents(GOPHER_SEED_0, args.gopher_jobs, "heuristic", GOPHER_HYBRID_ALPHA)
+    if MEASURED["gopher"]["seed_0"] or args.gopher_jobs:
+        gopher = discrete_agents("gopher", args.gopher_jobs, "heuristic")
         print()
         lines = discrete_section(
-            gopher,
-            more=GOPHER_MORE_DEMOS_HYBRID,
-            more_bc=GOPHER_MORE_DEMOS_BC,
+            gopher, more=gopher_more_demos("hybrid"), more_bc=gopher_more_demos("bc")
         )
         print("\n".join(["### Gopher over seeds", "", *lines]))
 

@@ -3,11 +3,20 @@ helpers that decide what each point of the curves was trained on (bench.imitatio
 
 from __future__ import annotations
 
+import copy
+import csv
 from pathlib import Path
 
 import pytest
 
-from agents.pipelines.data_sizes import STUDENT_DEMO_FRAMES, frames_needed, shortfall_warning
+from agents.pipelines.data_sizes import (
+    STUDENT_DEMO_FRAMES,
+    apple_need,
+    frames_needed,
+    gopher_need,
+    shortfall_warning,
+)
+from agents.pipelines.measured import APPLE_DATA_SIZES, csv_rows, over_seeds
 from bench.imitation_data_sizes import (
     append_row,
     epochs_for,
@@ -87,3 +96,33 @@ def test_a_rerun_measures_only_the_rows_its_csv_lacks(tmp_path: Path) -> None:
     assert measured(csv_path) == {("hesitant", 0.0, 400), ("hesitant", 0.0, 200)}
     grid()
     assert csv_path.read_text().splitlines() == lines
+
+
+def test_the_needs_and_their_reasons_are_read_from_the_measured_results(tmp_path: Path) -> None:
+    # Apple: the curves' CSV; BC made within the tolerance at 16,000 frames moves the need there.
+    rows = csv_rows(APPLE_DATA_SIZES)
+    for row in rows:
+        if row["alpha"] == "0.0" and row["frames"] == "16000":
+            row["gap"] = "-0.1"
+    curves = tmp_path / "curves.csv"
+    with curves.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    moved = apple_need(curves)
+    assert moved is not None and moved.frames == 16_000
+    assert (
+        "only from 16,000 frames; at 8,000 it was 25 % short of a quick, imprecise player, "
+        "42 % short of the game's bot and 69 % short" in moved.basis
+    )
+    assert apple_need() == STUDENT_DEMO_FRAMES["apple"]
+    # Gopher: over-seeds.json; a hybrid from 64,000 steps above the bot's mean moves it there.
+    gopher = copy.deepcopy(over_seeds()["gopher"])
+    for row in gopher["more_demos"]:
+        if (row["student"], row["demo_steps"]) == ("hybrid", 64_000):
+            row["averages"] = [1_000.0] * len(row["averages"])
+    earlier = gopher_need(gopher)
+    assert earlier is not None and earlier.frames == 64_000 * 4
+    assert "from 64,000 agent steps of demos (256,000 frames" in earlier.basis
+    assert "it was 25 % short from 16,000 steps" in earlier.basis
+    assert gopher_need() == STUDENT_DEMO_FRAMES["gopher"]

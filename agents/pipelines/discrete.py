@@ -56,13 +56,12 @@ from agents.pipelines.common import (
     report_evaluation,
     welch_test,
 )
+from agents.pipelines.data_sizes import BC_TOLERANCE
 from agents.pipelines.sweep import SweepResult, SweepRow, run_sweep, smallest_alpha_beating
 from agents.policy import Policy, save_policy
 from agents.training import ProgressCallback, StopCallback, TrainResult
 from games import GAMES, gopher
 
-BC_TOLERANCE = 0.15
-"""How near the demonstrator BC must score (relative gap of the averages) to count as equal."""
 GOPHER_SESSION_STEPS = int(gopher.PLAY_DURATION_S * gopher.FPS) // gopher.AGENT_FRAME_SKIP
 DEMO_SEED = 0
 DEMONSTRATOR_SEED = 10_000
