@@ -290,6 +290,21 @@ class ServerInstance(Base):
     heartbeat_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class LimitEvent(Base):
+    """One counted event of a sliding-window limiter (`app.web.limits.DatabaseWindowLimiter`):
+    which limiter (`scope`), whose (the SHA-256 of the key: an address, an address and
+    e-mail), and when (seconds since the epoch). Every web process and host counts these rows,
+    so N processes allow the limit once; rows older than their window are deleted."""
+
+    __tablename__ = "limit_events"
+    __table_args__ = (Index("ix_limit_events_scope_key_hash_at", "scope", "key_hash", "at"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    scope: Mapped[str] = mapped_column(String(32))
+    key_hash: Mapped[str] = mapped_column(String(64))
+    at: Mapped[float] = mapped_column(Float)
+
+
 class Step(Base):
     __tablename__ = "steps"
 

@@ -19,7 +19,6 @@ from app.web import security
 from app.web.security import (
     MIN_PASSWORD_LENGTH,
     AccountError,
-    LoginRateLimiter,
     admin_exists,
     authenticate,
     create_user,
@@ -227,24 +226,6 @@ def test_a_sessions_csrf_token_is_made_once_and_kept() -> None:
     assert csrf_token(request) == first
     request.session["csrf"] = "kept"
     assert csrf_token(request) == "kept"
-
-
-def test_the_throttle_refuses_from_the_limit_on_until_the_oldest_failure_leaves() -> None:
-    clock = [0.0]
-    limiter = LoginRateLimiter(max_failures=3, window_s=10, clock=lambda: clock[0])
-    for _ in range(2):
-        limiter.record_failure("k")
-        clock[0] += 1
-    assert limiter.retry_after("k") == 0  # two failures of three allowed
-    limiter.record_failure("k")
-    assert limiter.retry_after("k") == pytest.approx(8)  # the first failure leaves at t = 10
-    assert limiter.retry_after("other") == 0
-    clock[0] = 10.0  # the first failure is exactly one window old: it has left
-    assert limiter.retry_after("k") == 0
-    limiter.record_failure("k")
-    assert limiter.retry_after("k") == pytest.approx(1)
-    limiter.reset("k")
-    assert limiter.retry_after("k") == 0
 
 
 def test_a_new_token_is_32_random_bytes_url_safe() -> None:

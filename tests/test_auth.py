@@ -14,7 +14,6 @@ from app.tasks import KINDS
 from app.web.main import SESSION_COOKIE
 from app.web.security import (
     AccountError,
-    LoginRateLimiter,
     create_user,
     hash_password,
     set_role,
@@ -339,18 +338,3 @@ def test_logging_in_with_a_real_browser(live_server: LiveServer, page: Any) -> N
     page.wait_for_url(f"{live_server.base_url}/login")
     page.goto(f"{live_server.base_url}/experimenter")
     assert "/login?next=" in page.url
-
-
-def test_the_rate_limiter_forgets_failures_after_the_window() -> None:
-    clock = [1000.0]
-    limiter = LoginRateLimiter(max_failures=2, window_s=60, clock=lambda: clock[0])
-    limiter.record_failure("ip|a")
-    clock[0] += 30
-    limiter.record_failure("ip|a")
-    assert limiter.retry_after("ip|a") == pytest.approx(30)
-    assert limiter.retry_after("ip|b") == 0
-    clock[0] += 31
-    assert limiter.retry_after("ip|a") == 0  # the first failure left the window
-    clock[0] += 60
-    assert limiter.retry_after("ip|a") == 0
-    assert limiter._failures == {}

@@ -8,7 +8,9 @@ concurrent password hashes, and the client address they are all keyed on.
   one (chunked) is counted while the application reads it, and the chunk that crosses the limit
   raises the same 413 (`BodyTooLarge`, an `ApiError`), so no more than the limit is ever held.
 - `SlidingWindowLimiter`: at most `limit` events per key within `window_s` (new participants
-  per address, failed logins per address and per address and e-mail).
+  and study joins per address, failed logins per address and per address and e-mail); counted
+  in the database where several processes share it (`DatabaseWindowLimiter`, PostgreSQL), in
+  memory where one process serves it (`MemoryWindowLimiter`, SQLite); `make_limiter` picks.
 - `HashSlots`: at most `HUMANLIKE_PASSWORD_HASH_CONCURRENCY` password hashes at once (argon2
   takes 64 MiB each); a login waits up to `HUMANLIKE_PASSWORD_HASH_WAIT_S` for a slot, then is
   answered 503 `server_busy` with `Retry-After`.
@@ -26,13 +28,22 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import AsyncIterator, Callable
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Callable, Iterator
+from contextlib import asynccontextmanager, contextmanager
+from typing import Protocol, cast
 
+from sqlalchemy import ColumnElement, Engine, String, and_, delete, func, insert, select
+from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.db import one_writer
+from app.models import LimitEvent
 from app.web.errors import ApiError
+from app.web.security import hash_token
+
+SCOPE_LENGTH: int = cast(String, LimitEvent.__table__.c.scope.type).length or 0
+"""The longest name of a limiter (the `limit_events.scope` column's)."""
 
 LARGER_BODY_ROUTES: dict[tuple[str, str], str] = {("POST", "/api/jobs"): "max_job_body_bytes"}
 """(method, path) of the routes allowed a larger body, and the setting that sizes it."""
@@ -116,8 +127,43 @@ def client_address(connection: HTTPConnection) -> str:
     return connection.client.host if connection.client else "unknown"
 
 
-class SlidingWindowLimiter:
-    """At most `limit` events per key within `window_s` seconds (in this process)."""
+class SlidingWindowLimiter(Protocol):
+    """At most `limit` events per key within `window_s` seconds: new participants and study joins
+    per address (`take`), failed logins per address and per address and e-mail (`retry_after`,
+    `record`, `reset`). An event leaves the window exactly `window_s` after it happened.
+
+    Two implementations (`make_limiter` picks): `MemoryWindowLimiter` counts in this process
+    (SQLite: one web process), `DatabaseWindowLimiter` in the `limit_events` table, so every web
+    process and host on one PostgreSQL database counts the same events."""
+
+    limit: int
+    window_s: float
+
+    def retry_after(self, key: str) -> float:
+        """Seconds until `key` may act again; 0 when it may act now."""
+        ...
+
+    def record(self, key: str) -> None:
+        """Count an event of `key`, over its limit or not."""
+        ...
+
+    def take(self, key: str) -> float:
+        """Count an event unless `key` is over its limit; the wait (0 when counted)."""
+        ...
+
+    def reset(self, key: str) -> None:
+        """Forget every event of `key` (a successful login forgets its failures)."""
+        ...
+
+
+def _wait(first: float, window_s: float, now: float) -> float:
+    """The wait until the oldest event in the window leaves it (at least 1 ms: not 0)."""
+    return max(first + window_s - now, 0.001)
+
+
+class MemoryWindowLimiter:
+    """`SlidingWindowLimiter` in this process's memory (deques of event times, keys forgotten
+    once their events all left the window)."""
 
     def __init__(
         self, limit: int, window_s: float, clock: Callable[[], float] = time.monotonic
@@ -137,13 +183,12 @@ class SlidingWindowLimiter:
         return events
 
     def retry_after(self, key: str) -> float:
-        """Seconds until `key` may act again; 0 when it may act now."""
         now = self.clock()
         with self._lock:
             events = self._recent(key, now)
             if len(events) < self.limit:
                 return 0.0
-            return max(events[0] + self.window_s - now, 0.001)
+            return _wait(events[0], self.window_s, now)
 
     def record(self, key: str) -> None:
         now = self.clock()
@@ -152,12 +197,11 @@ class SlidingWindowLimiter:
             self._events[key].append(now)
 
     def take(self, key: str) -> float:
-        """Record an event unless the key is over its limit; the wait (0 when recorded)."""
         now = self.clock()
         with self._lock:
             events = self._recent(key, now)
             if len(events) >= self.limit:
-                return max(events[0] + self.window_s - now, 0.001)
+                return _wait(events[0], self.window_s, now)
             self._events[key] = events
             events.append(now)
             return 0.0
@@ -165,6 +209,109 @@ class SlidingWindowLimiter:
     def reset(self, key: str) -> None:
         with self._lock:
             self._events.pop(key, None)
+
+
+class DatabaseWindowLimiter:
+    """`SlidingWindowLimiter` in the `limit_events` table: one row per event (`scope`, the key's
+    SHA-256, the time), so every process on the database counts the same events.
+
+    `take` is one transaction whose first statement serialises the key: on PostgreSQL a
+    transaction-scoped advisory lock on the key's hash (two processes taking the last place of
+    one key take turns, and the second sees the first's row); on SQLite a write (deleting the
+    key's expired events), which holds the database's one write lock until the commit, taken in
+    turns within the process (`app.db.one_writer`). Keys are stored hashed (addresses and
+    e-mails stay out of the table). Times are the hosts' wall clocks (`time.time`), compared
+    across hosts as the heartbeats are: keep them synchronised. Each limiter also deletes its
+    scope's events that left the window, at most once a window, in the transaction of an
+    event."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        scope: str,
+        limit: int,
+        window_s: float,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        if not 0 < len(scope) <= SCOPE_LENGTH:
+            raise ValueError(f"a limiter's scope is 1 to {SCOPE_LENGTH} characters, not {scope!r}")
+        self.engine = engine
+        self.scope = scope
+        self.limit = limit
+        self.window_s = window_s
+        self.clock = clock
+        self._postgresql = engine.dialect.name == "postgresql"
+        self._cleaned_at = -math.inf
+
+    def _of(self, key_hash: str) -> ColumnElement[bool]:
+        return and_(LimitEvent.scope == self.scope, LimitEvent.key_hash == key_hash)
+
+    def _recent(self, session: Session, key_hash: str, now: float) -> tuple[int, float]:
+        """How many events of the key lie in the window, and the time of the oldest."""
+        count, first = session.execute(
+            select(func.count(), func.min(LimitEvent.at)).where(
+                self._of(key_hash), LimitEvent.at > now - self.window_s
+            )
+        ).one()
+        return int(count), float(first) if first is not None else now
+
+    def _insert(self, session: Session, key_hash: str, now: float) -> None:
+        session.execute(insert(LimitEvent).values(scope=self.scope, key_hash=key_hash, at=now))
+        if now - self._cleaned_at >= self.window_s:
+            session.execute(
+                delete(LimitEvent).where(
+                    LimitEvent.scope == self.scope, LimitEvent.at <= now - self.window_s
+                )
+            )
+            self._cleaned_at = now
+
+    @contextmanager
+    def _writing(self) -> Iterator[Session]:
+        """A session whose block is one transaction, committed at its end."""
+        with Session(self.engine) as session, one_writer(session), session.begin():
+            yield session
+
+    def retry_after(self, key: str) -> float:
+        now = self.clock()
+        with Session(self.engine) as session:
+            count, first = self._recent(session, hash_token(key), now)
+        return 0.0 if count < self.limit else _wait(first, self.window_s, now)
+
+    def record(self, key: str) -> None:
+        with self._writing() as session:
+            self._insert(session, hash_token(key), self.clock())
+
+    def take(self, key: str) -> float:
+        key_hash = hash_token(key)
+        with self._writing() as session:
+            if self._postgresql:
+                lock_id = int.from_bytes(bytes.fromhex(key_hash[:16]), "big", signed=True)
+                session.execute(select(func.pg_advisory_xact_lock(lock_id)))
+                now = self.clock()
+            else:
+                now = self.clock()
+                session.execute(
+                    delete(LimitEvent).where(
+                        self._of(key_hash), LimitEvent.at <= now - self.window_s
+                    )
+                )
+            count, first = self._recent(session, key_hash, now)
+            if count >= self.limit:
+                return _wait(first, self.window_s, now)
+            self._insert(session, key_hash, now)
+            return 0.0
+
+    def reset(self, key: str) -> None:
+        with self._writing() as session:
+            session.execute(delete(LimitEvent).where(self._of(hash_token(key))))
+
+
+def make_limiter(engine: Engine, scope: str, limit: int, window_s: float) -> SlidingWindowLimiter:
+    """The limiter a web process uses on `engine`'s database: shared through the database where
+    several processes may serve it (PostgreSQL), in memory where one does (SQLite)."""
+    if engine.dialect.name == "sqlite":
+        return MemoryWindowLimiter(limit, window_s)
+    return DatabaseWindowLimiter(engine, scope, limit, window_s)
 
 
 def rate_limited(wait_s: float, what: str) -> ApiError:

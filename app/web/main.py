@@ -4,7 +4,8 @@ Run it with `humanlike run` (or `uvicorn app.web.main:create_app --factory
 --ws-per-message-deflate false`, an ASGI factory so each process reads its settings at start-up).
 
 `app.state` carries what routes need beyond dependencies: `settings`, `engine`,
-`session_factory`, `login_limiter` and `instance_id`, a random id of this server process that
+`session_factory`, the limiters (`login_limiter`, `login_address_limiter`, `participant_limiter`,
+`join_limiter`: `app.web.limits`) and `instance_id`, a random id of this server process that
 the recorder writes on episodes so episodes left `running` by a dead process can be told apart;
 its `server_instances` row and heartbeat (`app.play.instances.InstanceHeartbeat`) tell the
 other web processes on the same database that it lives.
@@ -50,11 +51,10 @@ from app.settings import Settings, get_settings
 from app.study.assignments import practice_assignment
 from app.web.deps import PUBLIC
 from app.web.errors import install_error_handlers
-from app.web.limits import LARGER_BODY_ROUTES, BodyLimit, HashSlots, SlidingWindowLimiter
+from app.web.limits import LARGER_BODY_ROUTES, BodyLimit, HashSlots, make_limiter
 from app.web.logs import install_log_redaction
 from app.web.middleware import SecurityHeaders, WebSocketOrigins
 from app.web.routes import ROUTERS
-from app.web.security import LoginRateLimiter
 from games import GAMES
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
@@ -173,17 +173,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.engine = engine
     app.state.session_factory = session_factory
-    app.state.login_limiter = LoginRateLimiter(
-        settings.login_attempts_per_window, settings.login_window_s
+    # Shared by every web process and host on PostgreSQL (app.web.limits.make_limiter).
+    app.state.login_limiter = make_limiter(
+        engine, "login", settings.login_attempts_per_window, settings.login_window_s
     )
-    app.state.participant_limiter = SlidingWindowLimiter(
-        settings.participants_per_window, settings.participants_window_s
+    app.state.participant_limiter = make_limiter(
+        engine, "participants", settings.participants_per_window, settings.participants_window_s
     )
-    app.state.join_limiter = SlidingWindowLimiter(
-        settings.joins_per_window, settings.joins_window_s
+    app.state.join_limiter = make_limiter(
+        engine, "joins", settings.joins_per_window, settings.joins_window_s
     )
-    app.state.login_address_limiter = SlidingWindowLimiter(
-        settings.login_failures_per_address, settings.login_window_s
+    app.state.login_address_limiter = make_limiter(
+        engine, "login_address", settings.login_failures_per_address, settings.login_window_s
     )
     app.state.hash_slots = HashSlots(
         settings.password_hash_concurrency, settings.password_hash_wait_s

@@ -10,9 +10,8 @@
   is logged in only while its row is live (`start_login`, `login_user_id`); `end_logins` ends
   one (logout) or all of a user's (`deactivate_user`, `set_password`), so a copied cookie stops
   working then.
-- `LoginRateLimiter`: failed logins per (client address, e-mail) in a sliding window. It is
-  in-process on purpose: one web process serves the product, and a restart forgetting the
-  counters costs an attacker nothing they would not get by waiting out the window.
+- Failed logins are throttled per (client address, e-mail) and per address by the sliding-window
+  limiters of `app.web.limits`.
 """
 
 from __future__ import annotations
@@ -20,10 +19,6 @@ from __future__ import annotations
 import hashlib
 import re
 import secrets
-import threading
-import time
-from collections import deque
-from collections.abc import Callable
 from datetime import timedelta
 from functools import lru_cache
 
@@ -218,44 +213,3 @@ def set_role(session: Session, user: User, role: Role | str) -> None:
 def admin_exists(session: Session) -> bool:
     count = session.scalar(select(func.count()).select_from(User).where(User.role == Role.ADMIN))
     return bool(count)
-
-
-class LoginRateLimiter:
-    """At most `max_failures` failed logins per key within `window_s` seconds."""
-
-    def __init__(
-        self, max_failures: int, window_s: float, clock: Callable[[], float] = time.monotonic
-    ) -> None:
-        self.max_failures = max_failures
-        self.window_s = window_s
-        self.clock = clock
-        self._failures: dict[str, deque[float]] = {}
-        self._lock = threading.Lock()
-
-    def _recent(self, key: str, now: float) -> deque[float]:
-        """The failures of `key` inside the window; forgets keys whose failures all expired."""
-        failures = self._failures.get(key, deque())
-        while failures and failures[0] <= now - self.window_s:
-            failures.popleft()
-        if not failures:
-            self._failures.pop(key, None)
-        return failures
-
-    def retry_after(self, key: str) -> float:
-        """Seconds until `key` may try again; 0 when it may try now."""
-        now = self.clock()
-        with self._lock:
-            failures = self._recent(key, now)
-            if len(failures) < self.max_failures:
-                return 0.0
-            return failures[0] + self.window_s - now
-
-    def record_failure(self, key: str) -> None:
-        now = self.clock()
-        with self._lock:
-            self._failures[key] = self._recent(key, now)
-            self._failures[key].append(now)
-
-    def reset(self, key: str) -> None:
-        with self._lock:
-            self._failures.pop(key, None)

@@ -30,7 +30,6 @@ from app.models import AuditLog, Role, User
 from app.web.deps import PUBLIC, CurrentUser, OptionalUser, SessionDep, verify_csrf
 from app.web.limits import HashSlots, SlidingWindowLimiter, client_address, rate_limited
 from app.web.security import (
-    LoginRateLimiter,
     authenticate,
     csrf_token,
     end_logins,
@@ -86,25 +85,29 @@ async def login(
     next: Annotated[str, Form(max_length=2048)] = "",
 ) -> Response:
     await verify_csrf(request)
-    limiter: LoginRateLimiter = request.app.state.login_limiter
+    limiter: SlidingWindowLimiter = request.app.state.login_limiter
     address_limiter: SlidingWindowLimiter = request.app.state.login_address_limiter
     client = client_address(request)
     key = f"{client}|{email.strip().lower()}"
-    wait_s = max(limiter.retry_after(key), address_limiter.retry_after(client))
+    # The limiters may count in the database: off the event loop, as the hash is.
+    wait_s = max(
+        await run_in_threadpool(limiter.retry_after, key),
+        await run_in_threadpool(address_limiter.retry_after, client),
+    )
     if wait_s > 0:
         raise rate_limited(wait_s, "too many failed logins")
     hash_slots: HashSlots = request.app.state.hash_slots
     async with hash_slots.slot():
         user, login_token = await _authenticate_in_thread(request, email, password)
     if user is None or login_token is None:
-        limiter.record_failure(key)
-        address_limiter.record(client)
+        await run_in_threadpool(limiter.record, key)
+        await run_in_threadpool(address_limiter.record, client)
         context: dict[str, Any] = {
             "next": safe_next(next) or "",
             "error": "Wrong e-mail or password.",
         }
         return render(request, "login.html", context, status_code=400)
-    limiter.reset(key)
+    await run_in_threadpool(limiter.reset, key)
     request.session.clear()
     request.session["user_id"] = user.id
     request.session["login"] = login_token
