@@ -10,7 +10,7 @@ NGINX := /usr/sbin/nginx
 # process); `make test PYTEST_ARGS=` runs it on one.
 PYTEST_ARGS ?= -n 2 --dist loadgroup
 
-.PHONY: run test lint format chromium nginx mutate
+.PHONY: run test lint format chromium nginx axe mutate
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -49,7 +49,26 @@ nginx:
 		fi; \
 	fi
 
-test: $(VENV)/.installed-dev chromium nginx
+# axe-core, the accessibility checks of the browser tests (tests/axe_support.py): the version
+# pinned in tests/axe/package-lock.json, installed by npm (Debian's, installed when missing and
+# root) into tests/axe/node_modules.
+AXE := tests/axe/node_modules/axe-core/axe.min.js
+axe: $(AXE)
+
+$(AXE): tests/axe/package.json tests/axe/package-lock.json
+	@if ! command -v npm >/dev/null; then \
+		if [ "$$(id -u)" = 0 ]; then \
+			apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y npm; \
+		else \
+			echo "npm is missing and this is not root: install Debian's npm" \
+				"(apt-get install npm); the accessibility checks fail without axe-core." >&2; \
+		fi; \
+	fi
+	@if command -v npm >/dev/null; then \
+		npm ci --prefix tests/axe --no-audit --no-fund && touch $@; \
+	fi
+
+test: $(VENV)/.installed-dev chromium nginx axe
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # ruff for lint and format, mypy for the annotations (its settings: pyproject.toml [tool.mypy]).

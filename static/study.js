@@ -13,10 +13,17 @@
   const slug = root.dataset.slug;
   const api = "/api/s/" + encodeURIComponent(slug);
   const $ = (id) => document.getElementById(id);
+  // Shows one step and moves the focus into it, so that a keyboard or a screen reader goes on
+  // there: to its first enabled control, else to its heading (or, on an item, to "Item k of n":
+  // the answer buttons are off until the clip has ended, and then take the focus themselves).
   const show = (id) => {
     for (const step of ["step-consent", "step-instructions", "step-practice", "step-item", "step-done"]) {
       $(step).hidden = step !== id;
     }
+    const step = $(id);
+    const control = id === "step-item" ? null : [...step.querySelectorAll("button, a[href], input")]
+      .find((element) => !element.disabled && element.offsetParent !== null);
+    (control || step.querySelector("[tabindex='-1']") || step).focus();
   };
   let assignment = null;
   let endedAt = null;
@@ -148,6 +155,8 @@
           endedAt = performance.now();
           $("item-hint").textContent = "Your answer?";
           for (const button of buttons) button.disabled = false;
+          // The first answer takes the focus, unless the person is writing a comment.
+          if (buttons.length && document.activeElement !== $("item-comment")) buttons[0].focus();
         }
       }, { once: true });
       element.currentTime = 0;

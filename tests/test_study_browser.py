@@ -13,7 +13,11 @@ second, 64 × 48) into the live server's artifacts folder.
   say) and, with the question and the buttons, on one screen.
 
 Every page of both runs is watched for console errors, page errors and Content-Security-Policy
-violations; any one fails the test. `wait_for_function` predicates are functions (the CSP
+violations; any one fails the test. Every step of both runs, and the experimenter's study page
+open, its close confirmation and its results, pass axe-core with no serious or critical
+violation (`tests/axe_support.py`); after consent and on each step the focus moves on to the
+step's first control (an item's first answer once its clip has ended), and the answer prompt
+is a status region, so that it is announced. `wait_for_function` predicates are functions (the CSP
 forbids evaluating strings).
 """
 
@@ -30,6 +34,7 @@ import pytest
 
 from app.models import Role
 from app.settings import load_settings
+from tests.axe_support import assert_accessible
 from tests.conftest import TEST_SECRET_KEY, LiveServer, add_account, log_in
 from tests.study_support import add_policy, render_real_clips, study_body
 
@@ -112,19 +117,32 @@ def watched(browser: Any) -> Iterator[Any]:
         context.close()
 
 
-def consent(page: Any, base_url: str, tap: bool) -> list[str]:
-    """Consent, read the instructions, reach the practice; the URLs the page requests from here
-    on (for `answer_every_item`)."""
+def focused(page: Any) -> str:
+    return str(page.evaluate("() => document.activeElement && document.activeElement.id"))
+
+
+def consent(
+    page: Any, base_url: str, tap: bool, pid: str = "walker-1", practice: bool = True
+) -> list[str]:
+    """Consent, read the instructions, reach the practice (or the first item); the URLs the
+    page requests from here on (for `answer_every_item`). Each step passes axe-core, and the
+    focus moves on to the next step's first control."""
     requested: list[str] = []
     page.on("request", lambda request: requested.append(request.url))
-    page.goto(f"{base_url}/s/{SLUG}?PROLIFIC_PID=walker-1")
+    page.goto(f"{base_url}/s/{SLUG}?PROLIFIC_PID={pid}")
     page.wait_for_selector("#step-consent", state="visible")
     assert page.is_disabled("#consent-go")
+    assert_accessible(page, "the consent step")
     (page.tap if tap else page.click)("#consent-box")
     (page.tap if tap else page.click)("#consent-go")
     page.wait_for_selector("#step-instructions", state="visible", timeout=TIMEOUT_MS)
+    assert focused(page) == "instructions-go"
+    assert_accessible(page, "the instructions")
     (page.tap if tap else page.click)("#instructions-go")
-    page.wait_for_selector("#step-practice", state="visible", timeout=TIMEOUT_MS)
+    if practice:
+        page.wait_for_selector("#step-practice", state="visible", timeout=TIMEOUT_MS)
+        assert focused(page) == "practice-go"
+        assert_accessible(page, "the practice step")
     return requested
 
 
@@ -162,7 +180,13 @@ def answer_every_item(
             page.wait_for_selector("#item-answers button:not([disabled])", timeout=TIMEOUT_MS)
         except Exception as error:
             state = video_state(page)
-            raise AssertionError(f"the clip did not play to its end: {state}") from error
+            hint = page.text_content("#item-hint")
+            raise AssertionError(f"the clip did not play to its end: {state}, {hint}") from error
+        # The prompt is announced (a status region) and the first answer has the focus.
+        assert page.get_attribute("#item-hint", "role") == "status"
+        assert page.text_content("#item-hint") == "Your answer?"
+        assert page.evaluate("() => document.activeElement.dataset.answer") == options_of(page)[0]
+        assert_accessible(page, f"item {index + 1}")
         clip = page.evaluate(
             "() => { const v = document.querySelector('#item-clips video');"
             " return {ended: v.ended, controls: v.controls, muted: v.muted,"
@@ -177,9 +201,7 @@ def answer_every_item(
             each(page)
         comment = f"note {index}: {way}, smooth moves"
         page.fill("#item-comment", comment)
-        options = page.eval_on_selector_all(
-            "#item-answers button", "(buttons) => buttons.map((button) => button.dataset.answer)"
-        )
+        options = options_of(page)
         answer = {"h": "human", "m": "machine"}.get(way) or options[(index + 1) % 2]
         if way in ("h", "m"):
             page.click("#item-progress")  # out of the comment box: keys answer there
@@ -197,7 +219,16 @@ def answer_every_item(
             )
     page.wait_for_selector("#step-done", state="visible", timeout=TIMEOUT_MS)
     assert page.text_content("#done-code") == CODE
+    assert_accessible(page, "the completion step")
     return given
+
+
+def options_of(page: Any) -> list[str]:
+    """The answers of the item's buttons, in their order."""
+    options: list[str] = page.eval_on_selector_all(
+        "#item-answers button", "(buttons) => buttons.map((button) => button.dataset.answer)"
+    )
+    return options
 
 
 def exported_labels(staff: httpx.Client) -> list[dict[str, str]]:
@@ -271,6 +302,7 @@ def test_a_participant_completes_a_study_in_the_browser(
                                      "value": staff.cookies["humanlike_session"]}])  # fmt: skip
     study_url = f"{live_server.base_url}/experimenter/studies/{SLUG}"
     staff_page.goto(study_url)
+    assert_accessible(staff_page, "the open study's page")
     staff_page.click("[data-copy=participant-url]")
     staff_page.wait_for_function(
         "() => document.getElementById('copy-status').textContent === 'Copied.'"
@@ -279,11 +311,13 @@ def test_a_participant_completes_a_study_in_the_browser(
     assert copied == f"{live_server.base_url}/s/{SLUG}"
     staff_page.click("#close-study")
     staff_page.wait_for_selector("#confirm-close", timeout=TIMEOUT_MS)
+    assert_accessible(staff_page, "the close confirmation")
     assert "cannot be opened again" in (staff_page.text_content("main") or "")
     assert staff.get(f"/api/studies/{SLUG}").json()["status"] == "open"
     staff_page.click("#confirm-close")
     staff_page.wait_for_url(study_url, timeout=TIMEOUT_MS)
     assert staff_page.text_content("#study-status") == "closed"
+    assert_accessible(staff_page, "the results page")
     assert_the_chart_follows_the_rates(staff_page)
 
     rows = exported_labels(staff)
