@@ -10,13 +10,17 @@ SQLite gets write-ahead logging (readers never block the one writer), `foreign_k
 default in SQLite) and a busy timeout, so the web service and the worker can share the file; a
 new SQLite file is created readable by its owner only (0600), as the secret key is. Within one
 process, `one_writer(session)` has SQLite writers take turns on a lock (the participants'
-answers and joins use it). The pool keeps a connection for each request thread (`POOL_SIZE`).
+answers and joins use it). The pool keeps a connection for each request thread (`POOL_SIZE`);
+PostgreSQL connections are pinged before use only after they sat idle (`IDLE_PING_S`), and
+recycled after `POOL_RECYCLE_S`.
 """
 
 from __future__ import annotations
 
+import functools
 import os
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -24,11 +28,12 @@ from typing import Any, cast
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, Result, create_engine, event, text
+from sqlalchemy import Dialect, Engine, Result, create_engine, event, text
 from sqlalchemy.engine import URL, CursorResult, make_url
 from sqlalchemy.engine.default import DefaultDialect
+from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import Session, sessionmaker
-from sqlalchemy.pool import QueuePool
+from sqlalchemy.pool import ConnectionPoolEntry, PoolProxiedConnection, QueuePool
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 SQLITE_BUSY_TIMEOUT_MS = 10_000
@@ -40,6 +45,13 @@ for a thread and then for a connection, and the pool's overflow connections are 
 return and opened again under load. Opened on demand: an idle process holds only what it used."""
 POOL_OVERFLOW = 10
 """Beyond `POOL_SIZE`, for the threads outside the request pool (the recorder, its heartbeat)."""
+IDLE_PING_S = 0.5
+"""A PostgreSQL connection idle this long is pinged before use (`_ping_if_idle`); one in steady
+use is not: a ping on every checkout (`pool_pre_ping`) was a round trip of every request, the
+answer's included (docs/benchmarks.md, "Study")."""
+POOL_RECYCLE_S = 1800
+"""PostgreSQL connections older than this are replaced at checkout (server-side and firewall
+idle timeouts, memory a long-lived backend holds)."""
 
 
 def make_engine(url: str, **kwargs: Any) -> Engine:
@@ -52,14 +64,43 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
         engine = create_engine(url, connect_args=connect_args, **_pool_settings(parsed, kwargs))
         event.listen(engine, "connect", _configure_sqlite_connection)
         return engine
-    # pool_pre_ping replaces connections the server dropped (restart, network cut) transparently;
-    # the connect timeout keeps /healthz answering quickly while the server is unreachable.
-    return create_engine(
-        url,
-        pool_pre_ping=True,
-        connect_args={"connect_timeout": CONNECT_TIMEOUT_S},
-        **_pool_settings(parsed, kwargs),
-    )
+    # The connect timeout keeps /healthz answering quickly while the server is unreachable.
+    pool = _pool_settings(parsed, kwargs)
+    if "poolclass" not in kwargs:
+        # The most recently used connection first: the busy ones stay busy (and unpinged),
+        # the rest idle and are pinged when a burst needs them.
+        pool = {"pool_recycle": POOL_RECYCLE_S, "pool_use_lifo": True, **pool}
+    engine = create_engine(url, connect_args={"connect_timeout": CONNECT_TIMEOUT_S}, **pool)
+    event.listen(engine, "checkin", _note_checkin)
+    event.listen(engine, "checkout", functools.partial(_ping_if_idle, engine.dialect))
+    return engine
+
+
+def _note_checkin(_dbapi_connection: Any, record: ConnectionPoolEntry) -> None:
+    record.info["idle_since"] = time.monotonic()
+
+
+def _ping_if_idle(
+    dialect: Dialect,
+    dbapi_connection: Any,
+    record: ConnectionPoolEntry,
+    _proxy: PoolProxiedConnection,
+) -> None:
+    """Ping (the dialect's own ping) a pooled connection that sat idle for `IDLE_PING_S` before
+    handing it out; a dead one raises `DisconnectionError`, on which the pool discards it and
+    checks out a fresh one, so a server restart or a network cut costs no request that starts
+    after it. A connection that dies while in use fails its request (503
+    `database_unavailable`, nothing half-written: the transaction never committed), and the
+    pool replaces every connection opened before that failure."""
+    idle_since = record.info.get("idle_since")
+    if idle_since is None or time.monotonic() - idle_since < IDLE_PING_S:
+        return
+    try:
+        alive = dialect.do_ping(dbapi_connection)
+    except Exception as error:
+        raise DisconnectionError(f"a pooled connection is dead: {error}") from error
+    if not alive:
+        raise DisconnectionError("a pooled connection is dead")
 
 
 def _pool_settings(parsed: URL, kwargs: dict[str, Any]) -> dict[str, Any]:

@@ -72,6 +72,13 @@ POSTGRES_ADMIN = os.environ.get(
 SLUG = "bench-study"
 
 
+def one_address_lab(participants: int) -> dict[str, str]:
+    """The settings of a lab whose `participants` share one address: their joins and new
+    participants within the throttles' window."""
+    allowed = str(2 * participants)
+    return {"HUMANLIKE_JOINS_PER_WINDOW": allowed, "HUMANLIKE_PARTICIPANTS_PER_WINDOW": allowed}
+
+
 def database(backend: str, data_dir: Path) -> str:
     if backend == "sqlite":
         return f"sqlite:///{data_dir / 'humanlike.db'}"
@@ -387,7 +394,9 @@ def measure(
         url = database(backend, data_dir)
         try:
             migrate(url)
-            process, base_url = start_web_server(data_dir, url)
+            # Every participant comes from 127.0.0.1, as a lab behind one address would: the
+            # per-address throttles are raised past the participants (docs/study.md).
+            process, base_url = start_web_server(data_dir, url, one_address_lab(participants))
             try:
                 open_study(base_url, url, data_dir, participants, clip_kib)
                 load0 = os.getloadavg()[0]

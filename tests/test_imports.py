@@ -277,6 +277,7 @@ DEFERRED_FOR_TORCH: frozenset[tuple[str, str]] = frozenset(
         ("app.tasks.sweep", "agents.evaluate"),
         ("app.tasks.sweep", "agents.pipelines.sweep"),
         ("app.tasks.sweep", "agents.pipelines.sweep_judge"),
+        ("app.tasks.themes", "agents.behaviour"),
         ("app.tasks.training", "agents.ddpg"),
         ("app.tasks.training", "agents.distill"),
         ("app.tasks.training", "agents.dqn"),
@@ -337,9 +338,14 @@ def test_the_job_engine_imports_no_kind_and_nothing_above_it() -> None:
     assert not upward, f"the job engine imports from above it: {upward}"
 
 
+HEAVY = ("torch", "sentence_transformers", "sklearn")
+"""What the web process never loads: torch, and the `themes` extra's libraries (the comment
+themes are a job's; the results page only reads them)."""
+
+
 def test_the_web_process_loads_no_torch() -> None:
     assert not GRAPH.loads_torch("app.web.main")
-    code = "import sys, app.web.main; sys.exit('torch' in sys.modules)"
+    code = f"import sys, app.web.main; sys.exit(any(m in sys.modules for m in {HEAVY!r}))"
     result = subprocess.run(
         [sys.executable, "-c", code],
         cwd=PROJECT_ROOT,
@@ -347,4 +353,4 @@ def test_the_web_process_loads_no_torch() -> None:
         text=True,
         timeout=IMPORT_TIMEOUT_S,
     )
-    assert result.returncode == 0, f"importing app.web.main loads torch:\n{result.stderr[-3000:]}"
+    assert result.returncode == 0, f"importing app.web.main loads {HEAVY}:\n{result.stderr[-3000:]}"

@@ -1,5 +1,6 @@
 """A closed study's CSV files: labels, summary, participants (the columns are the protocol's),
-and behaviour (an extension: the machine judge's behaviour statistics per source).
+behaviour (an extension: the machine judge's behaviour statistics per source) and themes (an
+extension: the comment themes per source, `app.study.themes`).
 
 `export_csv(session, study, name, user_id)` writes the audit-log entry and returns the text;
 a study that is not closed is refused (`StudyError` 409 `study_open`; a draft has nothing to
@@ -22,6 +23,7 @@ from app.models import Study, StudyStatus
 from app.study.judging import BEHAVIOUR_COLUMNS
 from app.study.labels import study_results
 from app.study.studies import StudyError, audit
+from app.study.themes import THEME_COLUMNS, study_themes, theme_rows
 
 LABEL_COLUMNS = [
     "study", "participant", "assignment", "position", "item", "clip", "source_label",
@@ -49,7 +51,7 @@ BEHAVIOUR_SOURCE_COLUMNS = ["source_label", "source_kind"]
 """behaviour.csv's first columns; `app.study.judging.BEHAVIOUR_COLUMNS` follow (an extension: a
 row per judged source and behaviour statistic of the study's `judge` job; only the header when
 no judge job judged the study)."""
-EXPORTS = ("labels", "summary", "participants", "behaviour")
+EXPORTS = ("labels", "summary", "participants", "behaviour", "themes")
 
 
 def _cell(value: Any) -> Any:
@@ -152,6 +154,14 @@ def behaviour_csv(results: dict[str, Any]) -> str:
     return _write(BEHAVIOUR_SOURCE_COLUMNS + list(BEHAVIOUR_COLUMNS), rows)
 
 
+def themes_csv(session: Session, study: Study) -> str:
+    """themes.csv (an extension, `app.study.themes.THEME_COLUMNS`): the study's newest succeeded
+    `comment_themes` result, a row per source and theme; only the header without one (an
+    export never submits the job: the results page does)."""
+    job = study_themes(session, study, succeeded=True)
+    return _write(THEME_COLUMNS, theme_rows(job.result or {}) if job is not None else [])
+
+
 def participants_csv(results: dict[str, Any]) -> str:
     rows = [
         {column: getattr(row, column) for column in PARTICIPANT_COLUMNS}
@@ -179,6 +189,8 @@ def export_csv(session: Session, study: Study, name: str, user_id: int | None) -
         text = summary_csv(results)
     elif name == "behaviour":
         text = behaviour_csv(results)
+    elif name == "themes":
+        text = themes_csv(session, study)
     else:
         text = participants_csv(results)
     audit(session, user_id, "export", study, file=f"{name}.csv", rows=text.count("\n") - 1)

@@ -275,11 +275,14 @@ def themes_result(
     }
 
 
-def study_themes(session: Session, study: Study) -> Job | None:
-    """The newest `comment_themes` job of the study (any status; a succeeded one's result is of
-    this very study, not of an older one of the same slug), None when none was submitted."""
-    jobs = session.scalars(select(Job).where(Job.kind == KIND).order_by(Job.id.desc()))
-    for job in jobs:
+def study_themes(session: Session, study: Study, *, succeeded: bool = False) -> Job | None:
+    """The newest `comment_themes` job of the study (with `succeeded`, the newest that
+    succeeded), None when there is none; a succeeded job counts only when its result is of this
+    very study, not of an older one of the same slug."""
+    query = select(Job).where(Job.kind == KIND).order_by(Job.id.desc())
+    if succeeded:
+        query = query.where(Job.status == JobStatus.SUCCEEDED)
+    for job in session.scalars(query):
         if (job.params or {}).get("study") != study.name:
             continue
         if job.status == JobStatus.SUCCEEDED and (job.result or {}).get("study_id") != study.id:

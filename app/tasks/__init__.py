@@ -13,6 +13,7 @@ from app.tasks.judge import JUDGE
 from app.tasks.recording import EXPORT_DEMOS, RECORD_DEMOS
 from app.tasks.reproduce import REPRODUCE
 from app.tasks.sweep import SWEEP_ALPHA
+from app.tasks.themes import COMMENT_THEMES
 from app.tasks.training import TRAIN_DDPG, TRAIN_DQN, TRAIN_GAIL, TRAIN_STUDENT
 
 KINDS = Registry(
@@ -30,5 +31,6 @@ KINDS = Registry(
         SWEEP_ALPHA,
         REPRODUCE,
         JUDGE,
+        COMMENT_THEMES,
     )
 )

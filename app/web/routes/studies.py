@@ -53,6 +53,7 @@ from app.study.studies import (
     opening_job,
     study_dict,
 )
+from app.study.themes import themes_panel
 from app.tasks import KINDS
 from app.web.deps import ExperimenterUser, SessionDep, SettingsDep
 from app.web.errors import ApiError
@@ -363,6 +364,7 @@ def study_page(
         "open_error": request.query_params.get("error", "")[:300],
         "results": None,
         "previews": [],
+        "themes": None,
         "consent_text": consent_text(study, settings),
         "consent_is_the_services": not study.consent_text.strip(),
         "links": study_links(request, study),
@@ -370,6 +372,7 @@ def study_page(
     if study.status == StudyStatus.CLOSED:
         context["results"] = results_view(session, study)
         context["previews"] = clip_previews(session, study)
+        context["themes"] = themes_panel(session, study, KINDS, user.id)
         audit(session, user.id, "unblind", study, view="page")
         session.commit()
     return render(request, "experimenter/study.html", context, user=user)
