@@ -94,7 +94,8 @@ class Checkpoint:
     store, damaged, signed with another key) is a `CheckpointRefused`, its bytes never
     unpickled. The service signs with a key of its secret (`app.tasks.common.checkpoint_of`);
     without `key`, with a key of this process alone. `on_resume(path)` is called once a saved
-    state is read back (the job writes the resume in its log)."""
+    state is read back (the job writes the resume in its log), `on_save(path)` once a save is
+    in place (the service copies it into its artifact store, where another host resumes it)."""
 
     def __init__(
         self,
@@ -103,6 +104,7 @@ class Checkpoint:
         *,
         key: bytes | None = None,
         on_resume: Callable[[Path], None] | None = None,
+        on_save: Callable[[Path], None] | None = None,
     ) -> None:
         if every_s < 0:
             raise ValueError(f"every_s must be >= 0, got {every_s}")
@@ -110,6 +112,7 @@ class Checkpoint:
         self.every_s = every_s
         self._key = _PROCESS_KEY if key is None else key
         self._on_resume = on_resume
+        self._on_save = on_save
         self._last = time.monotonic()
         self.saves = 0
 
@@ -133,6 +136,8 @@ class Checkpoint:
             file.flush()
             os.fsync(file.fileno())
         os.replace(partial, self.path)
+        if self._on_save is not None:
+            self._on_save(self.path)
         self._last = time.monotonic()
         self.saves += 1
 

@@ -45,6 +45,8 @@ from sqlalchemy import select
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 
+from app import artifact_commands
+from app.artifacts import served_root
 from app.cli_support import CommandError
 from app.db import migrate, open_database
 from app.jobs.worker import Worker, release_jobs_of
@@ -212,6 +214,7 @@ class WebTier:
             self.settings.host,
             self.settings.port,
             [("127.0.0.1", port) for port in self.ports],
+            served_root(self.settings),
         )
         self.proxy = start_child(nginx_command(self.proxy_binary, config))
         for index, (child, port) in enumerate(zip(self.web, self.ports, strict=True)):
@@ -224,6 +227,7 @@ class WebTier:
             "HUMANLIKE_HOST": "127.0.0.1",
             "HUMANLIKE_PORT": str(port),
             "HUMANLIKE_TRUSTED_PROXIES": with_proxy_trusted(self.settings.trusted_proxies),
+            "HUMANLIKE_ACCEL_REDIRECT": "true",
         }
         return start_child(web_command(), env)
 
@@ -569,6 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     play_commands.add_commands(subparsers)
     job_commands.add_commands(subparsers)
+    artifact_commands.add_commands(subparsers)
     study_commands.add_commands(subparsers)
     return parser
 

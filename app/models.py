@@ -220,7 +220,7 @@ class Policy(Base):
     teacher_id: Mapped[int | None] = mapped_column(ForeignKey("policies.id", ondelete="SET NULL"))
     job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"))
     path: Mapped[str] = mapped_column(String(512))
-    """Relative to `Settings.artifacts_dir`."""
+    """The policy file's name in the artifact store (`app.artifacts`)."""
     params: Mapped[dict[str, Any]] = mapped_column(default=dict)
     metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -468,7 +468,7 @@ class Clip(Base):
     """The episode state (steps taken) the clip's first frame shows."""
     frames: Mapped[int] = mapped_column(Integer)
     path: Mapped[str] = mapped_column(String(512))
-    """Relative to `Settings.artifacts_dir` (`clips/{token}.mp4`)."""
+    """The clip's name in the artifact store (`clips/{token}.mp4`, `app.artifacts`)."""
     width: Mapped[int | None] = mapped_column(Integer)
     height: Mapped[int | None] = mapped_column(Integer)
     fps: Mapped[int | None] = mapped_column(Integer)
@@ -545,3 +545,29 @@ class AuditLog(Base):
     """e.g. login, unblind, export, job.create, job.cancel."""
     target: Mapped[str | None] = mapped_column(String(255))
     detail: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class Artifact(Base):
+    """One artifact of the database store (`app.artifacts.DatabaseStore`): its bytes are the
+    `artifact_chunks` rows of its id, in `seq` order."""
+
+    __tablename__ = "artifacts"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(512), unique=True)
+    """The relative name rows point to (`policies/policy-7.pt`, `clips/{token}.mp4`)."""
+    size: Mapped[int] = mapped_column(BigInteger)
+    sha256: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ArtifactChunk(Base):
+    """`CHUNK_BYTES` (the last one fewer) of an artifact's bytes."""
+
+    __tablename__ = "artifact_chunks"
+
+    artifact_id: Mapped[int] = mapped_column(
+        ForeignKey("artifacts.id", ondelete="CASCADE"), primary_key=True
+    )
+    seq: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    data: Mapped[bytes] = mapped_column(LargeBinary)

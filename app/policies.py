@@ -1,19 +1,23 @@
 """Trained policies in the artifact store: a `policies` row plus its file.
 
 - `register_policy(session, settings, policy, name=..., ...)` writes an `agents.policy.Policy`
-  to `artifacts/policies/policy-{id}.pt` (a temporary file renamed into place, so a reader never
-  sees half a file) and adds its row: game, algorithm, α, teacher, job, and in `params` the
-  file's temperature, demo episode ids, hyperparameters and code version.
+  to the artifact `policies/policy-{id}.pt` (`app.artifacts`: in the database on PostgreSQL,
+  written in the session's transaction so the row and its bytes commit together; a file
+  renamed into place in the directory store, so a reader never sees half a file) and adds its
+  row: game, algorithm, α, teacher, job, and in `params` the file's temperature, demo episode
+  ids, hyperparameters and code version.
 - `import_policy(session, settings, file, name)` checks a policy file (`read_policy_metadata`)
-  and copies it into the store the same way; `export_policy(session, settings, id, out)` copies
-  a stored file out.
+  and stores it the same way; `export_policy(session, settings, id, out)` copies a stored
+  policy out to a file.
+- `policy_file(session, settings, row)`: a local file of the policy's bytes (the directory
+  store's own file, or this host's cached copy of the database's), for `torch.load`.
 - `record_evaluation(session, row, evaluation)` keeps the newest evaluation (an `evaluate` job's
   result) in `metrics["evaluation"]`.
 - `policy_dict(row)` is what `GET /api/policies/{id}` answers (and `humanlike policies show
-  --json`, which adds `file`, the absolute path on this machine): the file by its `path` in the
+  --json`, which adds `file`, the local path on this machine): the policy by its `path` in the
   store, never where the store lies on the server.
 
-The row's `path` is relative to `Settings.artifacts_dir`.
+The row's `path` is the artifact's name in the store.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.orm import Session
 
+from app.artifacts import CHUNK_BYTES, ArtifactError, artifact_store
 from app.models import Policy as PolicyRow
 from app.settings import Settings
 from games import GAMES, no_such_game
@@ -41,22 +46,12 @@ class PolicyStoreError(ValueError):
     """A policy cannot be stored, found, imported or exported as asked."""
 
 
-def policy_file(settings: Settings, row: PolicyRow) -> Path:
-    return settings.artifacts_dir / row.path
-
-
-def _atomic_copy(source: Path, target: Path) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    handle, partial = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
-    os.close(handle)
+def policy_file(session: Session, settings: Settings, row: PolicyRow) -> Path:
+    """A local file holding policy `row`'s bytes; `PolicyStoreError` when the store lacks it."""
     try:
-        shutil.copyfile(source, partial)
-        with open(partial, "rb+") as file:
-            os.fsync(file.fileno())
-        os.replace(partial, target)
-    except BaseException:
-        Path(partial).unlink(missing_ok=True)
-        raise
+        return artifact_store(settings, session).local_path(row.path)
+    except ArtifactError as error:
+        raise PolicyStoreError(f"policy {row.id}'s file is missing: {error}") from None
 
 
 def _store_path(row_id: int) -> str:
@@ -110,11 +105,10 @@ def register_policy(
     session.add(row)
     session.flush()
     row.path = _store_path(row.id)
-    target = policy_file(settings, row)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=target.parent, prefix=".saving-") as scratch:
-        written = save_policy(policy, Path(scratch) / target.name)
-        _atomic_copy(written, target)
+    store = artifact_store(settings, session)
+    with tempfile.TemporaryDirectory(dir=store.scratch_dir(), prefix=".saving-") as scratch:
+        written = save_policy(policy, Path(scratch) / Path(row.path).name)
+        store.put(row.path, written)
     session.flush()
     return row
 
@@ -133,7 +127,7 @@ def import_policy(session: Session, settings: Settings, file: Path, name: str) -
     session.add(row)
     session.flush()
     row.path = _store_path(row.id)
-    _atomic_copy(Path(file), policy_file(settings, row))
+    artifact_store(settings, session).put(row.path, Path(file))
     session.flush()
     return row
 
@@ -146,12 +140,26 @@ def get_policy_row(session: Session, policy_id: int) -> PolicyRow:
 
 
 def export_policy(session: Session, settings: Settings, policy_id: int, out: Path) -> Path:
-    """Copy policy `policy_id`'s file to `out`; the path written."""
-    source = policy_file(settings, get_policy_row(session, policy_id))
-    if not source.is_file():
-        raise PolicyStoreError(f"policy {policy_id}'s file {source} is missing")
-    _atomic_copy(source, Path(out))
-    return Path(out)
+    """Copy policy `policy_id`'s file to `out` (a temporary file renamed into place); the path
+    written."""
+    row = get_policy_row(session, policy_id)
+    target = Path(out)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        source = artifact_store(settings, session).open(row.path)
+    except ArtifactError:
+        raise PolicyStoreError(f"policy {policy_id}'s file {row.path} is missing") from None
+    handle, partial = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
+    try:
+        with source, os.fdopen(handle, "wb") as file:
+            shutil.copyfileobj(source, file, CHUNK_BYTES)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(partial, target)
+    except BaseException:
+        Path(partial).unlink(missing_ok=True)
+        raise
+    return target
 
 
 def load_stored_policy(session: Session, settings: Settings, policy_id: int) -> Policy:
@@ -159,7 +167,7 @@ def load_stored_policy(session: Session, settings: Settings, policy_id: int) -> 
     from agents.policy import load_policy
 
     row = get_policy_row(session, policy_id)
-    return load_policy(policy_file(settings, row), game=row.game)
+    return load_policy(policy_file(session, settings, row), game=row.game)
 
 
 def record_evaluation(session: Session, row: PolicyRow, evaluation: Mapping[str, Any]) -> None:

@@ -24,8 +24,17 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
 - `HUMANLIKE_WORKER_POLL_S` (`1`), `HUMANLIKE_WORKER_HEARTBEAT_S` (`5`),
   `HUMANLIKE_WORKER_STALE_S` (`60`): how often an idle worker looks for jobs, how often a busy one
   heartbeats, and after how long without a heartbeat a running job is requeued.
-- `HUMANLIKE_ARTIFACTS_DIR` (`DATA_DIR/artifacts`): policy files, checkpoints, exports, clips;
-  on several machines, a volume every worker and the web service share.
+- `HUMANLIKE_ARTIFACT_STORE` (`auto`): where artifacts (policy files, checkpoints, exports,
+  clips) live: `database` (in the database, so every host with its URL has them; the default
+  on PostgreSQL) or `directory` (under `HUMANLIKE_ARTIFACTS_DIR`; the default on SQLite).
+- `HUMANLIKE_ARTIFACTS_DIR` (`DATA_DIR/artifacts`): the directory store's folder (and what
+  `humanlike artifacts migrate` reads from).
+- `HUMANLIKE_ARTIFACT_CACHE_DIR` (`DATA_DIR/artifact-cache`), `HUMANLIKE_ARTIFACT_CACHE_BYTES`
+  (2 GiB): this host's read cache of database artifacts and its bound (least recently used
+  copies go first).
+- `HUMANLIKE_ACCEL_REDIRECT` (`false`): hand clip bytes to the nginx in front with
+  `X-Accel-Redirect` (`run`/`serve --web-processes N` set it for the web processes behind
+  their own nginx).
 - `HUMANLIKE_TORCH_THREADS` (`1`): torch's intra-op threads in a worker (`torch.set_num_threads`),
   so that several workers on one machine do not fight over its cores.
 - `HUMANLIKE_CHECKPOINT_EVERY_S` (`300`): how often a long training job saves its checkpoint
@@ -157,6 +166,15 @@ class Settings(BaseSettings):
     artifacts_dir: Path = Path("./data/artifacts")
     """Policy files, checkpoints, clips and exports: everything the database points to by path.
     Unset: `data_dir/artifacts`."""
+    artifact_store: Literal["auto", "database", "directory"] = "auto"
+    """Where artifacts live (`artifact_backend`): `auto` is `database` on PostgreSQL and
+    `directory` on SQLite (`app.artifacts`)."""
+    artifact_cache_dir: Path = Path("./data/artifact-cache")
+    """This host's copies of database artifacts. Unset: `data_dir/artifact-cache`."""
+    artifact_cache_bytes: int = Field(default=2 * 1024**3, ge=1024 * 1024)
+    accel_redirect: bool = False
+    """Answer clips with `X-Accel-Redirect` to the proxy's internal location
+    (`app.web.proxy.ACCEL_LOCATION`) instead of sending their bytes."""
     torch_threads: int = Field(default=1, ge=1)
     checkpoint_every_s: float = Field(default=300.0, ge=0)
     allowed_origins: str = ""
@@ -218,6 +236,8 @@ class Settings(BaseSettings):
     def _derive_defaults(self) -> Settings:
         if "artifacts_dir" not in self.model_fields_set:
             self.artifacts_dir = self.data_dir / "artifacts"
+        if "artifact_cache_dir" not in self.model_fields_set:
+            self.artifact_cache_dir = self.data_dir / "artifact-cache"
         if not self.database_url:
             self.database_url = f"sqlite:///{(self.data_dir / 'humanlike.db').resolve()}"
         return self
@@ -244,6 +264,13 @@ class Settings(BaseSettings):
     @property
     def is_sqlite(self) -> bool:
         return self.database_url.startswith("sqlite")
+
+    @property
+    def artifact_backend(self) -> Literal["database", "directory"]:
+        """The artifact store in use: `HUMANLIKE_ARTIFACT_STORE`, `auto` resolved."""
+        if self.artifact_store == "auto":
+            return "directory" if self.is_sqlite else "database"
+        return self.artifact_store
 
     def torch_device(self) -> str:
         """The torch device to train on: `auto` picks `cuda` when torch sees a GPU, else `cpu`.

@@ -62,7 +62,7 @@ function jobRow(job) {
     <td class="kind"></td>
     <td class="status"></td>
     <td class="progress-cell">
-      <div class="bar" role="progressbar" aria-valuemin="0" aria-valuemax="100"><div class="fill"></div></div>
+      <div class="bar" role="progressbar" aria-label="Progress of job ${job.id}" aria-valuemin="0" aria-valuemax="100"><div class="fill"></div></div>
       <span class="pct"></span> <span class="detail"></span>
     </td>
     <td class="created"></td>`;

@@ -14,10 +14,7 @@ expressions: the pages' Content-Security-Policy forbids evaluating strings.
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -30,8 +27,9 @@ from app.jobs.queue import enqueue
 from app.models import Policy, Role
 from app.tasks import KINDS
 from app.web.timing import PLOT_H
-from tests.conftest import PROJECT_ROOT, TEST_SECRET_KEY, LiveServer, add_account, start_server
+from tests.conftest import LiveServer, add_account, start_server
 from tests.console_support import cut_episode, record_bot_episodes
+from tests.worker_support import running_worker
 
 TIMEOUT_MS = 60_000
 
@@ -52,37 +50,8 @@ def engine(server: LiveServer) -> Iterator[Engine]:
 
 @pytest.fixture
 def worker(server: LiveServer) -> Iterator[subprocess.Popen[bytes]]:
-    env = {
-        key: value
-        for key, value in os.environ.items()
-        if not key.startswith("HUMANLIKE_") or key.startswith("HUMANLIKE_TEST_")
-    }
-    env.update(
-        {
-            "HUMANLIKE_DATA_DIR": str(server.data_dir),
-            "HUMANLIKE_DATABASE_URL": f"sqlite:///{server.data_dir / 'humanlike.db'}",
-            "HUMANLIKE_SECRET_KEY": TEST_SECRET_KEY,
-            "HUMANLIKE_WORKER_HEARTBEAT_S": "0.2",
-            "HUMANLIKE_WORKER_POLL_S": "0.2",
-            "HUMANLIKE_TORCH_THREADS": "1",
-        }
-    )
-    log = (server.data_dir / "worker.log").open("wb")
-    process = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "worker"],
-        cwd=PROJECT_ROOT,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    yield process
-    process.send_signal(signal.SIGTERM)
-    try:
-        process.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
-    log.close()
+    with running_worker(server) as process:
+        yield process
 
 
 def log_in(page: Any, server: LiveServer, engine: Engine, role: Role) -> None:

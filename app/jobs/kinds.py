@@ -14,9 +14,10 @@ once the job was cancelled or the worker is shutting down. A long job checks it 
 of work and raises `JobStopped`; the worker then marks the job cancelled, or puts it back in the
 queue when the worker itself is stopping.
 
-It also has `log(message)` (a timestamped line in `jobs.log`), `artifacts_dir` (the artifact
-store, `HUMANLIKE_ARTIFACTS_DIR`), `checkpoint_path` (`artifacts/checkpoints/job-{id}.ckpt`, the
-same for every attempt of the job, so a requeued job resumes where the last attempt saved) and
+It also has `log(message)` (a timestamped line in `jobs.log`), `artifacts` (the artifact store,
+`app.artifacts`: what a job makes goes there, written through `artifacts.staging(prefix)`),
+`checkpoint_name` (`checkpoints/job-{id}.ckpt`, the same for every attempt of the job, so a
+requeued job resumes where the last attempt saved, on whichever host it runs) and
 `trainer_progress(phase, start, end)`, the callback a trainer's `progress=` takes, turning its
 `agents.training.Progress` into the report stored on `jobs.progress` (`app.jobs.progress`).
 
@@ -35,12 +36,12 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from pathlib import Path
 from typing import Annotated, Any, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.artifacts import ArtifactStore, artifact_store
 from app.jobs.progress import ProgressReporter, TrainerProgressCallback
 from app.settings import Settings
 
@@ -138,13 +139,14 @@ class JobContext:
             self.write_log(line)
 
     @property
-    def artifacts_dir(self) -> Path:
-        return self.settings.artifacts_dir
+    def artifacts(self) -> ArtifactStore:
+        """The artifact store this job's outputs go to (`HUMANLIKE_ARTIFACT_STORE`)."""
+        return artifact_store(self.settings, self.session_factory.kw["bind"])
 
     @property
-    def checkpoint_path(self) -> Path:
-        """Where a training job keeps its checkpoint; the same path on every attempt."""
-        return self.artifacts_dir / "checkpoints" / f"job-{self.job_id}.ckpt"
+    def checkpoint_name(self) -> str:
+        """The artifact a training job keeps its checkpoint in; the same on every attempt."""
+        return f"checkpoints/job-{self.job_id}.ckpt"
 
     def trainer_progress(
         self, phase: str | None = None, start: float = 0.0, end: float = 1.0

@@ -392,11 +392,11 @@ def encode_mp4(frames: Iterable[np.ndarray], path: Path, width: int, height: int
 # -- one clip -----------------------------------------------------------------------------------
 
 
-def new_clip_path(artifacts_dir: Path) -> tuple[str, Path]:
-    """A fresh random token (`secrets.token_urlsafe`, derived from nothing) and the clip file it
-    names: `artifacts_dir/clips/{token}.mp4`."""
+def new_clip_name() -> tuple[str, str]:
+    """A fresh random token (`secrets.token_urlsafe`, derived from nothing) and the artifact it
+    names: `clips/{token}.mp4`."""
     token = secrets.token_urlsafe(24)
-    return token, artifacts_dir / CLIPS_DIR / f"{token}.mp4"
+    return token, f"{CLIPS_DIR}/{token}.mp4"
 
 
 def render_clip(

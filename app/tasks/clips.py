@@ -20,7 +20,7 @@ Rendering is `app.study.clips.render_clip`; the token (the file's name) is
 
 from __future__ import annotations
 
-import hashlib
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -149,20 +149,23 @@ def _write_clip(
     study_id: int | None,
     source_id: int | None,
 ) -> Clip:
-    from app.study.clips import load_episode, new_clip_path, render_clip
+    from app.study.clips import load_episode, new_clip_name, render_clip
 
     episode = load_episode(session, episode_id)
-    token, path = new_clip_path(context.artifacts_dir)
-    rendered = render_clip(
-        episode,
-        path,
-        clip_seconds=clip.clip_seconds,
-        width=clip.width,
-        height=clip.height,
-        fps=clip.fps,
-        hud=clip.hud,
-        seed=window_seed,
-    )
+    token, name = new_clip_name()
+    store = context.artifacts
+    with tempfile.TemporaryDirectory(dir=store.scratch_dir(), prefix=".clip-") as scratch:
+        rendered = render_clip(
+            episode,
+            Path(scratch) / f"{token}.mp4",
+            clip_seconds=clip.clip_seconds,
+            width=clip.width,
+            height=clip.height,
+            fps=clip.fps,
+            hud=clip.hud,
+            seed=window_seed,
+        )
+        stored = store.put(name, rendered.path)
     row = Clip(
         token=token,
         study_id=study_id,
@@ -170,25 +173,17 @@ def _write_clip(
         episode_id=episode_id,
         start_step=rendered.window_start,
         frames=rendered.frames,
-        path=str(path.relative_to(context.artifacts_dir)),
+        path=name,
         width=clip.width,
         height=clip.height,
         fps=clip.fps,
         hud=clip.hud,
-        sha256=_sha256(path),
+        sha256=stored.sha256,
         job_id=context.job_id,
     )
     session.add(row)
     session.commit()
     return row
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _source_plan(session: Session, source: StudySource, window: int, seed: int) -> list[str]:

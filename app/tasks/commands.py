@@ -296,9 +296,14 @@ def command_jobs_kinds(args: argparse.Namespace) -> int:
 
 
 def described_here(row: Policy, settings: Any) -> dict[str, Any]:
-    """`policy_dict` and, for whoever runs the command on this machine, `file`: the policy
-    file's absolute path (the API gives the path in the store only)."""
-    return {**policy_dict(row), "file": str(policy_file(settings, row).resolve())}
+    """`policy_dict` and, for whoever runs the command on this machine, `file`: the absolute
+    path of a local file of the policy (the directory store's own, or this host's cached copy
+    of the database's; the API gives the path in the store only)."""
+    from sqlalchemy.orm import object_session
+
+    session = object_session(row)
+    assert session is not None
+    return {**policy_dict(row), "file": str(policy_file(session, settings, row).resolve())}
 
 
 def command_policies_list(args: argparse.Namespace) -> int:

@@ -145,12 +145,20 @@ def checkpoint_of(context: JobContext) -> Checkpoint:
     key = hashlib.sha256(
         b"humanlike checkpoint\0" + context.settings.resolved_secret_key().encode()
     )
+    store = context.artifacts
+    name = context.checkpoint_name
     return Checkpoint(
-        context.checkpoint_path,
+        store.working_copy(name),
         every_s=context.settings.checkpoint_every_s,
         key=key.digest(),
         on_resume=resumed,
+        on_save=lambda path: store.save_working_copy(name, path),
     )
+
+
+def drop_checkpoint(context: JobContext) -> None:
+    """Delete the job's checkpoint from the store (and its working copy on this host)."""
+    context.artifacts.delete(context.checkpoint_name)
 
 
 def device_of(context: JobContext, device: str | None) -> str:
@@ -217,6 +225,6 @@ def finish_training(
         )
         session.commit()
         policy_id = row.id
-    context.checkpoint_path.unlink(missing_ok=True)
+    drop_checkpoint(context)
     context.log(f"policy {policy_id} ({policy_name}) registered")
     return {"policy": policy_id, "name": policy_name, **summary, **jsonable(dict(extra or {}))}

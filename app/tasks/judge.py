@@ -408,8 +408,10 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
         raise JobStopped
     human_rates = [row["human_rate"] for row in rows]
     statistics = [statistic.name for statistic in statistics_of(game)]
-    folder = context.artifacts_dir / "judge" / f"job-{context.job_id}"
-    out = write_judge_csv(rows, statistics, folder / f"{game}-judge.csv")
+    prefix = f"judge/job-{context.job_id}"
+    store = context.artifacts
+    csv_name = f"{prefix}/{game}-judge.csv"
+    behaviour_name = f"{prefix}/{game}-behaviour.csv"
     result = jsonable(
         {
             "game": game,
@@ -436,15 +438,17 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
                 if name not in sources
             ],
             "statistics": statistics,
-            "csv": str(out.relative_to(context.artifacts_dir)),
-            "csv_file": str(out.resolve()),
+            "csv": csv_name,
         }
     )
-    behaviour_out = write_behaviour_csv(result, folder / f"{game}-behaviour.csv")
-    result["behaviour_csv"] = str(behaviour_out.relative_to(context.artifacts_dir))
-    result["behaviour_csv_file"] = str(behaviour_out.resolve())
+    with store.staging(prefix) as folder:
+        write_judge_csv(rows, statistics, folder / f"{game}-judge.csv")
+        write_behaviour_csv(result, folder / f"{game}-behaviour.csv")
+    result["csv_file"] = str(store.local_path(csv_name).resolve())
+    result["behaviour_csv"] = behaviour_name
+    result["behaviour_csv_file"] = str(store.local_path(behaviour_name).resolve())
     context.progress.update(phase="judge", done=total, total=total, unit="sources")
-    context.log(f"judge written to {out.relative_to(context.artifacts_dir)}")
+    context.log(f"judge written to {csv_name}")
     return result
 
 

@@ -25,6 +25,7 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
+from app.artifacts import DirectoryStore
 from app.demos import DemoSelection, export_minari, export_npz
 from app.jobs.kinds import (
     FieldError,
@@ -194,19 +195,26 @@ class ExportDemosParams(JobParams):
 
 def run_export_demos(context: JobContext, params: ExportDemosParams) -> dict[str, Any]:
     demos = job_demonstrations(context, params.game)
-    out_dir = context.artifacts_dir / "exports" / f"job-{context.job_id}"
+    prefix = f"exports/job-{context.job_id}"
     result: dict[str, Any] = {
         "format": params.format,
         "episodes": len(demos),
         "steps": demos.num_steps,
     }
+    store = context.artifacts
+    with store.staging(prefix) as out_dir:
+        if params.format == "npz":
+            path = export_npz(list(demos), out_dir / f"{params.game}-demos.npz")
+        else:
+            result["dataset_id"] = export_minari(list(demos), out_dir / "minari")
+            path = out_dir / "minari"
+        result["path"] = f"{prefix}/{path.relative_to(out_dir).as_posix()}"
+    # A local copy for whoever runs the job here: a Minari dataset is a folder, which only the
+    # directory store keeps as one.
     if params.format == "npz":
-        path = export_npz(list(demos), out_dir / f"{params.game}-demos.npz")
-    else:
-        result["dataset_id"] = export_minari(list(demos), out_dir / "minari")
-        path = out_dir / "minari"
-    result["path"] = str(path.relative_to(context.artifacts_dir))
-    result["file"] = str(path.resolve())
+        result["file"] = str(store.local_path(result["path"]).resolve())
+    elif isinstance(store, DirectoryStore):
+        result["file"] = str((store.root / result["path"]).resolve())
     context.log(f"exported {len(demos)} episodes to {result['path']}")
     return result
 

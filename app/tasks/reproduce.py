@@ -8,6 +8,7 @@ policies. A pipeline keeps no checkpoint: a stopped `reproduce` starts over on i
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from pydantic import Field, model_validator
@@ -232,21 +233,29 @@ def register(
         return row.id
 
 
-def relative(context: JobContext, path: Any) -> str:
-    return str(path.resolve().relative_to(context.artifacts_dir.resolve()))
+OUTPUT_PREFIX = "reproductions/job-{job}"
+"""Where a reproduction's files (CSV, plot, its working files) go in the artifact store."""
+
+
+def relative(context: JobContext, path: Any, out_dir: Any) -> str:
+    """The artifact name `path`, a file or folder written under the staging folder `out_dir`,
+    has once stored."""
+    inside = Path(path).resolve().relative_to(Path(out_dir).resolve()).as_posix()
+    prefix = OUTPUT_PREFIX.format(job=context.job_id)
+    return prefix if inside == "." else f"{prefix}/{inside}"
 
 
 def run_reproduce(context: JobContext, params: ReproduceParams) -> dict[str, Any]:
     from agents.pipelines.common import PipelineStopped, software_versions
 
     device = device_of(context, params.device)
-    out_dir = context.artifacts_dir / "reproductions" / f"job-{context.job_id}"
     prefix = f"{params.game}-reproduce-job{context.job_id}"
     try:
-        if params.game == "racer":
-            result = reproduce_racer(context, params, device, out_dir, prefix)
-        else:
-            result = reproduce_discrete(context, params, device, out_dir, prefix)
+        with context.artifacts.staging(OUTPUT_PREFIX.format(job=context.job_id)) as out_dir:
+            if params.game == "racer":
+                result = reproduce_racer(context, params, device, out_dir, prefix)
+            else:
+                result = reproduce_discrete(context, params, device, out_dir, prefix)
     except PipelineStopped as stopped:
         context.log(f"stopped in phase {stopped.phase!r}; the next attempt starts over")
         raise JobStopped from None
@@ -302,9 +311,9 @@ def reproduce_discrete(
         "temperature": result.temperature,
         "demo_steps": result.num_demo_steps,
         "demo_episodes": result.num_demo_episodes,
-        "csv": relative(context, result.sweep.csv_path),
-        "plot": relative(context, result.sweep.png_path),
-        "out_dir": relative(context, out_dir),
+        "csv": relative(context, result.sweep.csv_path, out_dir),
+        "plot": relative(context, result.sweep.png_path, out_dir),
+        "out_dir": relative(context, out_dir, out_dir),
         "wall_s": result.wall_s,
     }
 
@@ -358,9 +367,9 @@ def reproduce_racer(
             name: {"full_lock": style.full_lock, "side_changes_per_s": style.side_changes_per_s}
             for name, style in result.styles.items()
         },
-        "csv": relative(context, csv_path),
-        "plot": relative(context, png_path),
-        "out_dir": relative(context, out_dir),
+        "csv": relative(context, csv_path, out_dir),
+        "plot": relative(context, png_path, out_dir),
+        "out_dir": relative(context, out_dir, out_dir),
         "wall_s": result.wall_s,
     }
 

@@ -282,9 +282,9 @@ def run_sweep_alpha(context: JobContext, params: SweepParams) -> dict[str, Any]:
             fraction=1 - EVALUATION_SHARE + EVALUATION_SHARE * done / total,
         )
 
-    out_dir = context.artifacts_dir / "sweeps" / f"job-{context.job_id}"
+    prefix = f"sweeps/job-{context.job_id}"
     name = f"{game}-alpha-sweep"
-    csv_path = write_sweep_csv(rows, out_dir / f"{name}.csv")
+    csv_name, png_name = f"{prefix}/{name}.csv", f"{prefix}/{name}.png"
     teacher_label = "DDPG" if game == "racer" else "DQN"
     bc_label = "GAIL" if game == "racer" else "BC"
     references = {
@@ -292,16 +292,21 @@ def run_sweep_alpha(context: JobContext, params: SweepParams) -> dict[str, Any]:
         teacher_label: teacher.average,
         bc_label: rows[0].average,
     }
-    png_path = plot_sweep(rows, references, out_dir / f"{name}.png", title=f"{game}: score vs α")
     beating = smallest_alpha_beating(rows, demonstrator.average)
     judged: dict[str, Any] = {}
-    if params.judge:
-        policies = {student["alpha"]: int(student["policy"]) for student in students}
-        judged = judge_students(context, params, rows, policies, human, demonstrator.average, seed)
-        add_csv_columns(csv_path, judged["rows"])
-        for student, row in zip(students, judged["rows"], strict=True):
-            student.update({key: value for key, value in row.items() if key not in student})
-    context.log(f"sweep written to {csv_path.relative_to(context.artifacts_dir)}")
+    store = context.artifacts
+    with store.staging(prefix) as out_dir:
+        csv_path = write_sweep_csv(rows, out_dir / f"{name}.csv")
+        plot_sweep(rows, references, out_dir / f"{name}.png", title=f"{game}: score vs α")
+        if params.judge:
+            policies = {student["alpha"]: int(student["policy"]) for student in students}
+            judged = judge_students(
+                context, params, rows, policies, human, demonstrator.average, seed
+            )
+            add_csv_columns(csv_path, judged["rows"])
+            for student, row in zip(students, judged["rows"], strict=True):
+                student.update({key: value for key, value in row.items() if key not in student})
+    context.log(f"sweep written to {csv_name}")
     extra = {"judge": judged} if judged else {}
     return {
         "game": game,
@@ -312,10 +317,10 @@ def run_sweep_alpha(context: JobContext, params: SweepParams) -> dict[str, Any]:
         "demonstrator": summary_dict(demonstrator),
         "teacher": {"policy": params.teacher, **summary_dict(teacher)},
         "smallest_alpha_beating_demonstrator": None if beating is None else beating.alpha,
-        "csv": str(csv_path.relative_to(context.artifacts_dir)),
-        "plot": str(png_path.relative_to(context.artifacts_dir)),
-        "csv_file": str(csv_path.resolve()),
-        "plot_file": str(png_path.resolve()),
+        "csv": csv_name,
+        "plot": png_name,
+        "csv_file": str(store.local_path(csv_name).resolve()),
+        "plot_file": str(store.local_path(png_name).resolve()),
         "episodes": episodes,
         "seed": seed,
         **extra,

@@ -22,6 +22,10 @@ What the configuration does:
   127.0.0.1 (`HUMANLIKE_TRUSTED_PROXIES` gets it added), so the per-address throttles see
   clients, not the proxy. `Host` is passed unchanged (the WebSocket `Origin` check compares
   against it).
+- **Clips at file-server cost.** An internal location, `ACCEL_LOCATION`, serves this host's
+  artifact files (the artifact store's local copies, `ArtifactStore.served_root`): a web
+  process that has decided who may fetch a clip answers `X-Accel-Redirect` there and nginx
+  sends the file (sendfile, ranges, `HEAD`). No client reaches that location by its URL.
 - **No access log** (tokens travel in socket URLs); errors to stderr. Responses are not buffered
   to disk (clips stream through); request bodies up to 2 MiB are kept in memory and the web
   processes apply their own, smaller limits.
@@ -40,6 +44,8 @@ from pathlib import Path
 from app.cli_support import CommandError
 
 ROUTE_COOKIE = "humanlike_route"
+ACCEL_LOCATION = "/_artifacts/"
+"""The proxy's internal location of this host's artifact files (`X-Accel-Redirect` targets)."""
 PROXY_DIR_NAME = "proxy"
 SYSTEM_BINARY_DIRS = ("/usr/sbin", "/sbin", "/usr/local/sbin")
 
@@ -65,9 +71,14 @@ def find_proxy_binary(configured: str) -> str:
 
 
 def nginx_config(
-    listen_host: str, listen_port: int, upstreams: Sequence[tuple[str, int]], run_dir: Path
+    listen_host: str,
+    listen_port: int,
+    upstreams: Sequence[tuple[str, int]],
+    run_dir: Path,
+    served_root: Path,
 ) -> str:
-    """The whole nginx.conf for a proxy on `listen_host:listen_port` in front of `upstreams`."""
+    """The whole nginx.conf for a proxy on `listen_host:listen_port` in front of `upstreams`,
+    its `ACCEL_LOCATION` serving the files under `served_root`."""
     servers = "\n".join(
         f"        server {host}:{port} max_fails=1 fail_timeout=2s;" for host, port in upstreams
     )
@@ -75,9 +86,12 @@ def nginx_config(
         f"[{listen_host}]:{listen_port}" if ":" in listen_host else f"{listen_host}:{listen_port}"
     )
     temp = {name: run_dir / name for name in ("body", "proxy", "fastcgi", "uwsgi", "scgi")}
+    # Started by root, nginx's workers would run as `nobody`, who may not read the artifact
+    # files the service wrote (its data directory is its own): they run as the service does.
+    user = "user root;\n" if os.geteuid() == 0 else ""
     return f"""# Written by `humanlike run --web-processes {len(upstreams)}` (app/web/proxy.py).
 daemon off;
-worker_processes 1;
+{user}worker_processes 1;
 pid {run_dir / "nginx.pid"};
 error_log stderr warn;
 
@@ -126,6 +140,14 @@ http {{
     server {{
         listen {listen};
 
+        location {ACCEL_LOCATION} {{
+            internal;
+            alias {served_root.resolve()}/;
+            types {{ }}
+            default_type video/mp4;
+            add_header Set-Cookie $route_cookie always;
+        }}
+
         location / {{
             proxy_pass http://humanlike_web;
             proxy_http_version 1.1;
@@ -149,7 +171,11 @@ http {{
 
 
 def write_nginx_config(
-    data_dir: Path, listen_host: str, listen_port: int, upstreams: Sequence[tuple[str, int]]
+    data_dir: Path,
+    listen_host: str,
+    listen_port: int,
+    upstreams: Sequence[tuple[str, int]],
+    served_root: Path,
 ) -> Path:
     """Write the configuration (and make nginx's folders) under `data_dir/proxy`; its path."""
     run_dir = (data_dir / PROXY_DIR_NAME).resolve()
@@ -157,7 +183,8 @@ def write_nginx_config(
     for name in ("body", "proxy", "fastcgi", "uwsgi", "scgi"):
         (run_dir / name).mkdir(exist_ok=True)
     path = run_dir / "nginx.conf"
-    path.write_text(nginx_config(listen_host, listen_port, upstreams, run_dir))
+    served_root.mkdir(parents=True, exist_ok=True)
+    path.write_text(nginx_config(listen_host, listen_port, upstreams, run_dir, served_root))
     return path
 
 

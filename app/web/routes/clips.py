@@ -6,13 +6,24 @@ supplies the assignment lookup). Everyone else gets the same 404 whether or not 
 exists, so a token cannot be probed: by the answer nor by its time (the access checks run for
 a token that matches no clip too).
 
+The bytes come from the artifact store (`app.artifacts`) through this host's local copy
+(`local_path`, found by the clip's SHA-256 without asking the database once cached). Behind the
+nginx that `humanlike run --web-processes N` starts (`HUMANLIKE_ACCEL_REDIRECT`), the route
+only decides who may fetch the clip and answers with `X-Accel-Redirect` to the proxy's internal
+location (`app.web.proxy.ACCEL_LOCATION`): nginx sends the file itself (sendfile), ranges and
+`HEAD` included. Otherwise the route streams the bytes itself, as below.
+
 Nothing in the response hints at the source: no `Content-Disposition` file name, no ids; the
 `ETag` is a prefix of the SHA-256 of the file's bytes (`clips.sha256`), `Cache-Control` is
-`private` (no shared cache keeps it). Byte ranges as browsers' video elements use them: one
-range `bytes=a-b`, `bytes=a-` or the suffix `bytes=-n` is answered 206 with `Content-Range`;
-a range that starts past the end (or an empty suffix) is 416 with `Content-Range: bytes */size`;
-a malformed or multi-range header is ignored (200, the whole file), as RFC 9110 allows, and so
-is a `Range` whose `If-Range` does not match the ETag.
+`private` (no shared cache keeps it). Through nginx the headers are nginx's for a static file
+whose modification time is the same fixed one for every clip (`app.artifacts.FIXED_MTIME`): its
+`Last-Modified` and `ETag` tell clips apart by their size only, as `Content-Length` does.
+
+Byte ranges as browsers' video elements use them (the route's own; nginx's alike): one range
+`bytes=a-b`, `bytes=a-` or the suffix `bytes=-n` is answered 206 with `Content-Range`; a range
+that starts past the end (or an empty suffix) is 416 with `Content-Range: bytes */size`; a
+malformed or multi-range header is ignored (200, the whole file), as RFC 9110 allows, and so is
+a `Range` whose `If-Range` does not match the ETag.
 """
 
 from __future__ import annotations
@@ -26,9 +37,12 @@ from fastapi.responses import Response, StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.artifacts import ArtifactError, artifact_store
 from app.models import Clip
+from app.settings import Settings
 from app.web.deps import PUBLIC, OptionalUser, SessionDep, SettingsDep
 from app.web.errors import ApiError
+from app.web.proxy import ACCEL_LOCATION
 
 router = APIRouter(dependencies=[PUBLIC])
 
@@ -105,11 +119,11 @@ def get_clip(
     settings: SettingsDep,
     user: OptionalUser,
 ) -> Response:
-    return serve_clip(token, request, session, settings.artifacts_dir, user is not None)
+    return serve_clip(token, request, session, settings, user is not None)
 
 
 def serve_clip(
-    token: str, request: Request, session: Session, artifacts_dir: Path, staff: bool
+    token: str, request: Request, session: Session, settings: Settings, staff: bool
 ) -> Response:
     """The clip route's whole answer: who may fetch the clip, and which bytes. (Kept apart from
     the decorated route so that mutation testing, which skips decorated functions, reaches it.)"""
@@ -122,9 +136,16 @@ def serve_clip(
     allowed = staff or any(check(request, session, checked) for check in _ACCESS_CHECKS)
     if clip is None or not allowed:
         raise _not_found()
-    path = artifacts_dir / clip.path
-    if not path.is_file():
-        raise _not_found()
+    store = artifact_store(settings, session)
+    try:
+        path = store.local_path(clip.path, sha256=clip.sha256)
+    except ArtifactError:
+        raise _not_found() from None
+    if settings.accel_redirect:
+        session.close()
+        internal = ACCEL_LOCATION + path.relative_to(store.served_root).as_posix()
+        headers = {"Cache-Control": CACHE_CONTROL, "X-Accel-Redirect": internal}
+        return Response(status_code=200, headers=headers, media_type="video/mp4")
     size = path.stat().st_size
     headers = {"Accept-Ranges": "bytes", "Cache-Control": CACHE_CONTROL}
     if clip.sha256:

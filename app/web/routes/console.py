@@ -48,6 +48,7 @@ from fastapi.responses import FileResponse, RedirectResponse, Response
 from sqlalchemy import select
 
 from agents.pipelines.data_sizes import frames_needed, shortfall_warning
+from app.artifacts import ArtifactError, artifact_store
 from app.demos import DemoError, select_episodes
 from app.jobs.kinds import JobKind
 from app.models import AuditLog, Job, JobStatus, Policy, User
@@ -363,12 +364,14 @@ def policy_file(
     policy_id: int, user: AdminUser, session: SessionDep, settings: SettingsDep
 ) -> FileResponse:
     policy = _policy_or_404(session, policy_id)
-    root = settings.artifacts_dir.resolve()
-    path = (root / policy.path).resolve()
-    if not path.is_relative_to(root) or not path.is_file():
-        raise ApiError(404, "not_found", f"the file of policy {policy_id} is missing")
+    try:
+        path = artifact_store(settings, session).local_path(policy.path)
+    except ArtifactError:
+        raise ApiError(404, "not_found", f"the file of policy {policy_id} is missing") from None
     session.add(
         AuditLog(user_id=user.id, action="policy.download", target=str(policy.id), detail={})
     )
     session.commit()
-    return FileResponse(path, media_type="application/octet-stream", filename=Path(path).name)
+    return FileResponse(
+        path, media_type="application/octet-stream", filename=Path(policy.path).name
+    )
