@@ -322,6 +322,12 @@ class LiveServer:
         """A new engine on the server's database (the caller disposes of it)."""
         return create_engine(self.database_url)
 
+    def settings(self) -> Settings:
+        """The server's settings, as a process beside it (same data directory) reads them."""
+        return load_settings(
+            data_dir=self.data_dir, database_url=self.database_url, secret_key=TEST_SECRET_KEY
+        )
+
 
 def start_server(
     data_dir: Path,

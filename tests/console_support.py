@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import tempfile
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -10,11 +11,13 @@ from typing import Any
 
 from sqlalchemy import Engine, delete, update
 
+from app.artifacts import artifact_store
 from app.db import make_session_factory
 from app.models import Episode, EpisodeStatus, Policy, Step
 from app.play.actors import BotActor
 from app.play.recorder import Recorder
 from app.play.session import FastClock, PlaySession
+from app.settings import Settings
 from games import GAMES
 
 
@@ -59,8 +62,9 @@ def cut_episode(engine: Engine, episode_id: str, steps: int) -> None:
         session.commit()
 
 
-def add_untrained_policy(engine: Engine, artifacts_dir: Path, **columns: Any) -> int:
-    """An untrained Apple policy file under `artifacts_dir` and its `policies` row; its id."""
+def add_untrained_policy(engine: Engine, settings: Settings, **columns: Any) -> int:
+    """An untrained Apple policy file in the artifact store `settings` configure and its
+    `policies` row; its id."""
     import torch
 
     from agents.networks import build_network, spec_for_observations
@@ -81,7 +85,9 @@ def add_untrained_policy(engine: Engine, artifacts_dir: Path, **columns: Any) ->
         hyperparameters={},
     )
     env.close()
-    save_policy(policy, artifacts_dir / "policies" / "untrained.pt")
+    with tempfile.TemporaryDirectory() as scratch:
+        written = save_policy(policy, Path(scratch) / "untrained.pt")
+        artifact_store(settings, engine).put("policies/untrained.pt", written)
     with make_session_factory(engine)() as session:
         row = Policy(
             name=columns.pop("name", "untrained"),

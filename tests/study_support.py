@@ -9,14 +9,16 @@ directory), as the render pipeline would, so a study can be opened without rende
 
 from __future__ import annotations
 
+import io
 import secrets
-from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine, select
 
+from app.artifacts import artifact_store
 from app.db import make_session_factory
 from app.models import Clip, Episode, EpisodeSource, EpisodeStatus, Policy, Study
+from app.settings import Settings
 
 FAKE_MP4 = b"\x00\x00\x00\x18ftypmp42\x00\x00\x00\x00mp42isom" + b"\x00" * 2000
 
@@ -54,9 +56,11 @@ def study_body(policy_id: int, **overrides: Any) -> dict[str, Any]:
 
 
 def add_clips(
-    engine: Engine, slug: str, artifacts_dir: Path, per_source: int | None = None
+    engine: Engine, slug: str, settings: Settings, per_source: int | None = None
 ) -> list[int]:
-    """Episodes (scores 10, 20, ... per source) and clip rows for every source of `slug`."""
+    """Episodes (scores 10, 20, ... per source) and clip rows for every source of `slug`, each
+    clip's bytes in the artifact store `settings` configure."""
+    store = artifact_store(settings, engine)
     clip_ids = []
     with make_session_factory(engine)() as session:
         study = session.scalars(select(Study).where(Study.name == slug)).one()
@@ -80,9 +84,7 @@ def add_clips(
                 session.flush()
                 episode_ids.append(episode.id)
                 token = secrets.token_urlsafe(16)
-                path = artifacts_dir / "clips" / f"{token}.mp4"
-                path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_bytes(FAKE_MP4)
+                store.put_stream(f"clips/{token}.mp4", io.BytesIO(FAKE_MP4))
                 clip = Clip(
                     token=token,
                     study_id=study.id,

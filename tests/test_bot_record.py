@@ -13,6 +13,7 @@ from app.cli import main
 from app.db import make_session_factory
 from app.models import Episode, EpisodeSource, EpisodeStatus, Step
 from app.settings import get_settings
+from tests.artifact_support import stored_path
 from tests.console_support import add_untrained_policy
 
 
@@ -56,8 +57,7 @@ def test_a_trained_policy_records_as_source_policy_with_its_id(
 ) -> None:
     from agents.policy import load_policy
 
-    artifacts = get_settings().artifacts_dir
-    policy_id = add_untrained_policy(configured, artifacts)
+    policy_id = add_untrained_policy(configured, get_settings())
 
     command = ["bot", "record", "--game", "apple", "--policy-id", str(policy_id)]
     assert main([*command, "--episodes", "1", "--seed", "9"]) == 0
@@ -71,7 +71,7 @@ def test_a_trained_policy_records_as_source_policy_with_its_id(
         None,
     )
     assert episode.status == EpisodeStatus.COMPLETED and episode.seed == 9
-    loaded = load_policy(artifacts / "policies" / "untrained.pt")
+    loaded = load_policy(stored_path(get_settings(), "policies/untrained.pt"))
     for step in steps:
         observation = np.frombuffer(step.observation, dtype=episode.observation_dtype)
         assert step.action == int(loaded.act(observation))

@@ -27,11 +27,12 @@ from app.study.clips import (
     encode_mp4,
     fit_frame,
     load_episode,
-    new_clip_path,
+    new_clip_name,
     replay,
 )
 from app.tasks import KINDS
 from app.web.routes import clips as clip_routes
+from tests.artifact_support import store_bytes, stored_path
 
 sqlite_only = pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
 
@@ -166,7 +167,7 @@ def test_a_study_gets_clips_of_one_format_under_random_tokens(
     assert len({clip.token for clip in clips}) == 6
     probes = []
     for clip in clips:
-        path = settings.artifacts_dir / clip.path
+        path = stored_path(settings, clip.path)
         assert clip.path == f"clips/{clip.token}.mp4" and len(clip.token) >= 32
         assert not any(episode_id in clip.token for episode_id in episode_ids)
         assert clip.sha256 == hashlib.sha256(path.read_bytes()).hexdigest()
@@ -221,8 +222,8 @@ def test_listed_episodes_get_one_clip_each_and_the_hud_only_when_asked(
         with_hud = session.get_one(Clip, hud.result["clip_ids"][0])
     assert without.study_id is None and without.source_id is None
     assert without.start_step == with_hud.start_step and without.frames == 30
-    a = first_frame(settings.artifacts_dir / without.path).astype(int)
-    b = first_frame(settings.artifacts_dir / with_hud.path).astype(int)
+    a = first_frame(stored_path(settings, without.path)).astype(int)
+    b = first_frame(stored_path(settings, with_hud.path)).astype(int)
     assert np.abs(a[:14, :120] - b[:14, :120]).mean() > 20  # the HUD's corner
     assert np.abs(a[64:, :] - b[64:, :]).mean() < 3  # the same game below it
 
@@ -231,14 +232,16 @@ def test_listed_episodes_get_one_clip_each_and_the_hud_only_when_asked(
 
 
 @pytest.fixture
-def served_clip(settings: Settings, migrated_engine: Engine) -> Iterator[tuple[str, bytes]]:
-    token, path = new_clip_path(settings.artifacts_dir)
+def served_clip(
+    settings: Settings, migrated_engine: Engine, tmp_path: Path
+) -> Iterator[tuple[str, bytes]]:
+    token, name = new_clip_name()
     frames = [np.full((64, 64, 3), 10 * k, dtype=np.uint8) for k in range(20)]
-    encode_mp4(frames, path, 64, 64, 30)
-    data = path.read_bytes()
+    encode_mp4(frames, tmp_path / "clip.mp4", 64, 64, 30)
+    data = (tmp_path / "clip.mp4").read_bytes()
+    sha256 = store_bytes(settings, name, data)
     with make_session_factory(migrated_engine)() as session:
-        session.add(Clip(token=token, frames=20, path=f"clips/{token}.mp4",
-                         sha256=hashlib.sha256(data).hexdigest()))  # fmt: skip
+        session.add(Clip(token=token, frames=20, path=name, sha256=sha256))
         session.commit()
     yield token, data
 

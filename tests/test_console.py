@@ -364,7 +364,7 @@ def test_the_watch_socket_refuses_strangers_and_other_sites(
 def test_an_admin_watches_a_policy_play_live_unrecorded(
     client: TestClient, migrated_engine: Engine, admin_user: Account, login: Any, settings: Any
 ) -> None:
-    policy_id = add_untrained_policy(migrated_engine, settings.artifacts_dir)
+    policy_id = add_untrained_policy(migrated_engine, settings)
     admin = staff_client(client, admin_user, login)
     with admin.websocket_connect("/ws/watch/apple") as socket:
         socket.send_text(protocol.dumps({"type": "watch", "policy": policy_id, "seed": 4}))
@@ -493,10 +493,10 @@ def test_policy_pages_show_the_score_table_and_serve_the_file(
     client: TestClient, migrated_engine: Engine, admin_user: Account, login: Any, settings: Any
 ) -> None:
     job_id = add_job(migrated_engine, kind="train_student", demo_episode_ids=["a", "b", "c"])
-    teacher = add_untrained_policy(migrated_engine, settings.artifacts_dir, name="teacher")
+    teacher = add_untrained_policy(migrated_engine, settings, name="teacher")
     student = add_untrained_policy(
         migrated_engine,
-        settings.artifacts_dir,
+        settings,
         name="student",
         alpha=0.5,
         teacher_id=teacher,

@@ -43,7 +43,7 @@ def test_exports_neutralise_formulas_in_text_and_keep_negative_numbers(
     body = study_body(policy)
     body["sources"][0]["label"] = LABEL
     staff.post("/api/studies", json=body)
-    add_clips(migrated_engine, "apple-pilot", settings.artifacts_dir)
+    add_clips(migrated_engine, "apple-pilot", settings)
     staff.post("/api/studies/apple-pilot/open")
     person = TestClient(staff.app)
     joined = person.post("/api/s/apple-pilot/join", json={"consent": True, "prolific_pid": "@P1"})

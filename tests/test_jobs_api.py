@@ -15,6 +15,7 @@ from sqlalchemy import Engine, func, select
 from app.db import make_session_factory
 from app.models import Episode, EpisodeSource, EpisodeStatus, Policy
 from app.settings import Settings
+from tests.artifact_support import is_stored
 from tests.conftest import Account
 from tests.study_support import add_policy
 
@@ -198,9 +199,9 @@ def test_policies_are_listed_and_described(
     answer = client.get(f"/api/policies/{policy_id}")
     shown = answer.json()
     # The file by its path in the store: where the store lies on the server is not told.
-    root = str(settings.artifacts_dir.resolve())
-    assert root not in listing.text and root not in answer.text and "file" not in shown
-    assert (settings.artifacts_dir / shown["path"]).is_file()
+    for root in (str(settings.artifacts_dir.resolve()), str(settings.artifact_cache_dir.resolve())):
+        assert root not in listing.text and root not in answer.text and "file" not in shown
+    assert is_stored(settings, shown["path"])
     assert (shown["name"], shown["game"], shown["algorithm"]) == ("hybrid", "apple", "distill")
     assert (shown["alpha"], shown["temperature"], shown["teacher"]) == (0.25, 0.5, None)
     assert shown["demo_episode_ids"] == ["a", "b"]

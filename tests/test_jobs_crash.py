@@ -28,6 +28,7 @@ from app.jobs.submit import run_job_in_process, submit_job
 from app.models import Episode, Job, JobStatus, Policy
 from app.settings import Settings
 from app.tasks import KINDS
+from tests.artifact_support import is_stored, stored_path
 from tests.conftest import PROJECT_ROOT
 
 WAIT_S = 90.0
@@ -145,7 +146,7 @@ def student_params() -> dict[str, Any]:
 
 def state_dict(settings: Settings, sessions: sessionmaker[Session], job: Job) -> Any:
     with sessions() as session:
-        path = settings.artifacts_dir / session.get_one(Policy, job.result["policy"]).path
+        path = stored_path(settings, session.get_one(Policy, job.result["policy"]).path)
     return torch.load(path, weights_only=True)["state_dict"]
 
 
@@ -166,11 +167,13 @@ def test_a_sigkilled_training_resumes_on_another_worker_to_the_same_policy(
     with sessions() as session:
         crashed = submit_job(session, KINDS, "train_student", student_params()).id
         session.commit()
-    checkpoint = settings.artifacts_dir / "checkpoints" / f"job-{crashed}.ckpt"
+    checkpoint = f"checkpoints/job-{crashed}.ckpt"
 
     first = workers.start("doomed", HUMANLIKE_CHECKPOINT_EVERY_S="0")
     wait_for(
-        lambda: one(sessions, crashed).progress.get("done", 0) >= 3 and checkpoint.is_file(),
+        lambda: (
+            one(sessions, crashed).progress.get("done", 0) >= 3 and is_stored(settings, checkpoint)
+        ),
         "a few epochs and a checkpoint",
     )
     first.send_signal(signal.SIGKILL)
@@ -185,7 +188,7 @@ def test_a_sigkilled_training_resumes_on_another_worker_to_the_same_policy(
     assert (resumed.attempts, resumed.claimed_by) == (2, "survivor")
     assert "attempt 1, on worker doomed" in resumed.log
     assert "attempt 2, on worker survivor" in resumed.log
-    assert not checkpoint.exists()
+    assert not is_stored(settings, checkpoint)
     workers.stop_all()  # the uninterrupted run below is this process's alone
 
     with sessions() as session:

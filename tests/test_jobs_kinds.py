@@ -23,6 +23,7 @@ from app.jobs.submit import run_job_in_process, submit_job
 from app.models import Job, JobStatus, Policy
 from app.settings import Settings, get_settings
 from app.tasks import KINDS
+from tests.artifact_support import is_stored, stored_path
 from tests.conftest import PROJECT_ROOT
 from tests.jobs_support import jobs_run
 
@@ -264,12 +265,12 @@ def test_a_stopped_training_job_resumes_from_its_checkpoint_to_the_same_policy(
         settings, KINDS, interrupted, stop_after_two_epochs, session_factory=sessions, stop=stop
     )
     assert job.status == JobStatus.QUEUED and job.attempts == 0
-    checkpoint = settings.artifacts_dir / "checkpoints" / f"job-{interrupted}.ckpt"
-    assert checkpoint.is_file()
+    checkpoint = f"checkpoints/job-{interrupted}.ckpt"
+    assert is_stored(settings, checkpoint)
     seen: list[dict[str, Any]] = []
     job = run_job_in_process(settings, KINDS, interrupted, seen.append, session_factory=sessions)
     assert job.status == JobStatus.SUCCEEDED and seen[0]["done"] == 3  # resumed at epoch 3
-    assert not checkpoint.exists()
+    assert not is_stored(settings, checkpoint)
 
     uninterrupted = student_job(settings, sessions)
     whole = run_job_in_process(settings, KINDS, uninterrupted, session_factory=sessions)
@@ -279,5 +280,5 @@ def test_a_stopped_training_job_resumes_from_its_checkpoint_to_the_same_policy(
         whole_row = session.get_one(Policy, whole.result["policy"])
         assert session.get_one(Job, interrupted).log.count("train_student job, attempt 1") == 2
     assert state_dicts_equal(
-        settings.artifacts_dir / resumed_row.path, settings.artifacts_dir / whole_row.path
+        stored_path(settings, resumed_row.path), stored_path(settings, whole_row.path)
     )

@@ -25,6 +25,7 @@ from app.jobs.submit import run_job_in_process, submit_job
 from app.models import Job, JobStatus, Policy
 from app.settings import Settings
 from app.tasks import KINDS
+from tests.artifact_support import stored_path
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 sqlite_only = pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
@@ -121,11 +122,11 @@ def test_a_sweep_fans_out_once_resumes_and_gathers_its_csv_and_plot(
     assert result["policies"] == [job.result["policy"] for job in again]
     assert result["smallest_alpha_beating_demonstrator"] in (None, 0.0, 0.5)
     assert "judge" not in result and "judge_rate" not in result["students"][0]
-    rows = list(csv.DictReader((fast.artifacts_dir / result["csv"]).open()))
+    rows = list(csv.DictReader(stored_path(fast, result["csv"]).open()))
     assert list(rows[0]) == list(SWEEP_COLUMNS)
     assert [float(row["alpha"]) for row in rows] == [0.0, 0.5]
     assert all(int(row["episodes"]) == 2 for row in rows)
-    assert (fast.artifacts_dir / result["plot"]).stat().st_size > 0
+    assert stored_path(fast, result["plot"]).stat().st_size > 0
     phases = {report["phase"] for report in seen}
     assert {"α = 0", "evaluation"} <= phases
     assert seen[-1]["fraction"] == 1.0
@@ -175,7 +176,7 @@ def test_a_sweep_with_the_judge_adds_its_rates_distances_and_recommended_alpha(
         assert chosen["judge_rate"] == best
     else:
         assert judged["recommended_alpha"] is None
-    rows = list(csv.DictReader((fast.artifacts_dir / result["csv"]).open()))
+    rows = list(csv.DictReader(stored_path(fast, result["csv"]).open()))
     assert list(rows[0])[: len(SWEEP_COLUMNS)] == list(SWEEP_COLUMNS)
     assert {"judge_rate", "judge_low", "judge_high", "pairwise", "w_reaction_s"} <= set(rows[0])
     assert float(rows[1]["judge_rate"]) == pytest.approx(judged["rows"][1]["judge_rate"])
@@ -263,8 +264,8 @@ def test_a_smoke_reproduction_gives_the_table_and_registers_its_policies(
         for student in result["students"]:
             row = session.get_one(Policy, student["policy"])
             assert row.teacher_id == teacher.id and row.alpha == student["alpha"]
-    assert (fast.artifacts_dir / result["csv"]).is_file()
-    assert (fast.artifacts_dir / result["plot"]).is_file()
+    assert stored_path(fast, result["csv"]).is_file()
+    assert stored_path(fast, result["plot"]).is_file()
     # The result names the install it was computed with.
     assert result["software"]["torch"] == torch.__version__
     assert result["software"]["numpy"] == numpy.__version__

@@ -146,7 +146,7 @@ def test_open_close_and_export_lifecycle(
 ) -> None:
     policy = add_policy(migrated_engine)
     staff.post("/api/studies", json=study_body(policy))
-    add_clips(migrated_engine, "apple-pilot", settings.artifacts_dir)
+    add_clips(migrated_engine, "apple-pilot", settings)
     opened = staff.post("/api/studies/apple-pilot/open")
     assert opened.status_code == 200 and opened.json()["status"] == "open"
     shown = staff.get("/api/studies/apple-pilot").json()
@@ -189,7 +189,7 @@ def test_the_command_line_mirrors_the_api(
     bad.write_text(json.dumps(study_body(policy, slug="Bad")))
     assert main(["studies", "create", "--file", str(bad)]) == 2
     assert "slug" in capsys.readouterr().err
-    add_clips(migrated_engine, "cli-study", settings.artifacts_dir)
+    add_clips(migrated_engine, "cli-study", settings)
     assert main(["studies", "open", "cli-study"]) == 0
     assert json.loads(capsys.readouterr().out.strip())["status"] == "open"
     assert main(["studies", "list"]) == 0
@@ -265,9 +265,7 @@ def quick_opening_kinds(fail_record: bool = False) -> Registry:
                 for number in range(study.clips_per_source):
                     episode_id = source.episode_ids[number % len(source.episode_ids)]
                     token = f"clip-{source.id}-{number}"
-                    path = context.artifacts_dir / "clips" / f"{token}.mp4"
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    path.write_bytes(FAKE_MP4)
+                    context.artifacts.put_stream(f"clips/{token}.mp4", io.BytesIO(FAKE_MP4))
                     session.add(Clip(token=token, study_id=study.id, source_id=source.id,
                                      episode_id=episode_id, frames=450,
                                      path=f"clips/{token}.mp4"))  # fmt: skip

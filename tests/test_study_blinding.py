@@ -21,6 +21,7 @@ from sqlalchemy import Engine, select
 from app.db import make_session_factory
 from app.models import Clip, Episode, Policy, Study
 from app.settings import Settings
+from tests.artifact_support import stored_path
 from tests.study_support import render_real_clips, study_body
 
 SLUG = "blind-walk"
@@ -97,7 +98,7 @@ def test_a_participant_receives_nothing_that_names_a_source(
         clips = session.scalars(select(Clip).where(Clip.study_id == study.id)).all()
         episode_ids = [str(clip.episode_id) for clip in clips]
         episode_ids += [str(episode.id) for episode in session.scalars(select(Episode))]
-        paths = [settings.artifacts_dir / clip.path for clip in clips]
+        paths = [stored_path(settings, clip.path) for clip in clips]
     assert len(clips) == 6
 
     # Every clip of the study has one format (read by PyAV from the files themselves).

@@ -84,7 +84,7 @@ def test_the_results_page_and_summary_show_the_judge_beside_the_panel(
     body = study_body(add_policy(migrated_engine))
     body["sources"].append({"label": "Bot", "kind": "bot", "bot": "humanlike"})
     assert client.post("/api/studies", json=body).status_code == 201
-    add_clips(migrated_engine, SLUG, settings.artifacts_dir)
+    add_clips(migrated_engine, SLUG, settings)
     assert client.post(f"/api/studies/{SLUG}/open").status_code == 200
     sessions = make_session_factory(migrated_engine)
     with sessions() as session:

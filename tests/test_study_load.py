@@ -62,7 +62,7 @@ def test_200_participants_answering_at_once(tmp_path: Path) -> None:
             )
             create_study(session, spec, None)
             session.commit()
-        add_clips(engine, "load", server.data_dir / "artifacts")
+        add_clips(engine, "load", server.settings())
         with make_session_factory(engine)() as session:
             step = advance_open(session, get_study(session, "load"), None, KINDS, max_clips=100)
             assert step["status"] == "open"

@@ -63,7 +63,7 @@ def test_another_experimenter_gets_404_for_every_call_on_a_study_and_admins_do_n
 ) -> None:
     policy = add_policy(migrated_engine)
     assert owner.post("/api/studies", json=study_body(policy)).status_code == 201
-    add_clips(migrated_engine, SLUG, settings.artifacts_dir)
+    add_clips(migrated_engine, SLUG, settings)
     theirs = study_body(policy, slug="rival-pilot")
     assert rival.post("/api/studies", json=theirs).status_code == 201
     assert listed(owner) == [SLUG]

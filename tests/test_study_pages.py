@@ -35,7 +35,7 @@ def test_the_pages_need_staff_and_show_counts_only_while_open(
     csrf = client.headers.pop("X-CSRF-Token")
     assert client.post(f"/experimenter/studies/{SLUG}/open").status_code == 403  # no CSRF
     client.headers["X-CSRF-Token"] = csrf
-    add_clips(migrated_engine, SLUG, settings.artifacts_dir)
+    add_clips(migrated_engine, SLUG, settings)
     token = form_csrf_token(draft.text)
     opened = client.post(f"/experimenter/studies/{SLUG}/open", data={"csrf_token": token},
                          follow_redirects=False)  # fmt: skip
@@ -124,7 +124,7 @@ def test_the_new_study_form_needs_staff_and_is_linked_from_the_list(
     assert (
         staff.post("/api/studies", json=study_body(add_policy(migrated_engine))).status_code == 201
     )
-    add_clips(migrated_engine, SLUG, settings.artifacts_dir)
+    add_clips(migrated_engine, SLUG, settings)
     assert staff.post(f"/api/studies/{SLUG}/open").json()["status"] == "open"
     person = TestClient(client.app)
     assert person.post(f"/api/s/{SLUG}/join", json={"consent": True}).status_code in (200, 201)

@@ -25,7 +25,7 @@ def open_study(staff: Any, engine: Engine, settings: Settings, **overrides: Any)
     policy = add_policy(engine)
     response = staff.post("/api/studies", json=study_body(policy, **overrides))
     assert response.status_code == 201, response.text
-    add_clips(engine, overrides.get("slug", SLUG), settings.artifacts_dir)
+    add_clips(engine, overrides.get("slug", SLUG), settings)
     assert staff.post(f"/api/studies/{overrides.get('slug', SLUG)}/open").status_code == 200
 
 
@@ -49,7 +49,7 @@ def test_join_resume_and_refusals(staff: Any, migrated_engine: Engine, settings:
     policy = add_policy(migrated_engine)
     staff.post("/api/studies", json=study_body(policy))
     assert join(person).status_code == 404  # a draft is not there yet
-    add_clips(migrated_engine, SLUG, settings.artifacts_dir)
+    add_clips(migrated_engine, SLUG, settings)
     staff.post(f"/api/studies/{SLUG}/open")
     refused = person.post(f"/api/s/{SLUG}/join", json={"consent": False})
     assert refused.status_code == 400 and refused.json()["error"]["code"] == "consent_required"

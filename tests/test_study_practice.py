@@ -23,7 +23,7 @@ SLUG = "apple-pilot"
 def open_practice_study(staff: Any, engine: Engine, settings: Settings) -> None:
     response = staff.post("/api/studies", json=study_body(add_policy(engine), practice=True))
     assert response.status_code == 201, response.text
-    add_clips(engine, SLUG, settings.artifacts_dir)
+    add_clips(engine, SLUG, settings)
     assert staff.post(f"/api/studies/{SLUG}/open").status_code == 200
 
 
@@ -89,7 +89,7 @@ def test_a_study_without_practice_refuses_a_practice_game(
 ) -> None:
     login(client, experimenter_user)
     client.post("/api/studies", json=study_body(add_policy(migrated_engine)))
-    add_clips(migrated_engine, SLUG, settings.artifacts_dir)
+    add_clips(migrated_engine, SLUG, settings)
     assert client.post(f"/api/studies/{SLUG}/open").status_code == 200
     person = TestClient(client.app)
     token = person.post(f"/api/s/{SLUG}/join", json={"consent": True}).json()["assignment"]

@@ -79,7 +79,7 @@ def test_a_closed_study_summary_and_participants(
         {"label": "Check", "kind": "bot", "bot": "humanlike", "attention": "machine"}
     )
     assert client.post("/api/studies", json=body).status_code == 201
-    add_clips(migrated_engine, "apple-pilot", settings.artifacts_dir)
+    add_clips(migrated_engine, "apple-pilot", settings)
     assert client.post("/api/studies/apple-pilot/open").status_code == 200
     kinds = {}
     from sqlalchemy import select

@@ -27,6 +27,7 @@ from fastapi.responses import Response
 from sqlalchemy import func, select
 from starlette.concurrency import run_in_threadpool
 
+from app.artifacts import ArtifactError, artifact_store
 from app.models import Episode, EpisodeSource, EpisodeStatus, Policy, Role, Step
 from app.play import protocol
 from app.play.actors import Actor, PolicyActor, ReplayActor
@@ -278,12 +279,12 @@ def load_policy_actor(
     row = session.get(Policy, policy_id)
     if row is None or row.game != spec.name:
         raise protocol.ProtocolError("unknown_policy", f"no trained {spec.name} policy {policy_id}")
-    root = settings.artifacts_dir.resolve()
-    path = (root / row.path).resolve()
-    if not path.is_relative_to(root) or not path.is_file():
+    try:
+        path = artifact_store(settings, session).local_path(row.path)
+    except ArtifactError:
         raise protocol.ProtocolError(
             "policy_unavailable", f"the file of policy {policy_id} is missing"
-        )
+        ) from None
     try:
         policy = load_policy(path, game=spec.name)
     except (ValueError, KeyError, OSError) as error:
