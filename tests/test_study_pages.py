@@ -177,3 +177,29 @@ def test_an_experimenter_follows_the_jobs_their_studys_opening_queued_and_no_oth
     other = TestClient(client.app)
     login(other, add_account(migrated_engine, "other@example.org", Role.EXPERIMENTER))
     assert other.get(where).status_code == 404
+
+
+def test_a_study_too_big_to_open_is_told_in_a_sentence_on_its_page(
+    client: Any, experimenter_user: Any, login: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    """The page's Open button on a study of more clips than the service opens: the page says
+    how many it asks and the bound, in words; the code `too_many_clips` never shows, nor does
+    any other text put in the page's address."""
+    login(client, experimenter_user)
+    body = study_body(add_policy(migrated_engine), clips_per_source=40)  # 3 sources × 40
+    assert client.post("/api/studies", json=body).status_code == 201
+    draft = client.get(f"/experimenter/studies/{SLUG}")
+    refused = client.post(f"/experimenter/studies/{SLUG}/open",
+                          data={"csrf_token": form_csrf_token(draft.text)})  # fmt: skip
+    assert refused.status_code == 200 and refused.url.path == f"/experimenter/studies/{SLUG}"
+    error = re.search(r'id="opening-error" role="alert">([^<]*)<', refused.text)
+    assert error, refused.text
+    assert error.group(1) == (
+        "Opening this study would record and render 120 clips (40 per source × 3 sources); "
+        "this service opens studies of at most HUMANLIKE_STUDY_OPEN_MAX_CLIPS "
+        f"({settings.study_open_max_clips}): ask for fewer clips per source or fewer sources."
+    )
+    assert "too_many_clips" not in refused.text
+    made_up = client.get(f"/experimenter/studies/{SLUG}?error=<b>anything</b>")
+    assert "anything" not in made_up.text
+    assert "Opening stopped; try again, or ask an admin." in made_up.text

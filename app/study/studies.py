@@ -387,6 +387,41 @@ def _freeze_human_episodes(session: Session, study: Study, source: StudySource) 
     source.episode_ids = [episode.id for episode in episodes]
 
 
+def too_many_clips(study: Study, max_clips: int) -> StudyError | None:
+    """The refusal (409 `too_many_clips`) of opening `study`, whose clips (`clips_per_source` ×
+    its sources) are more than `max_clips`; None when it asks no more."""
+    needed = study.clips_per_source * len(study.sources)
+    if needed <= max_clips:
+        return None
+    return StudyError(
+        409,
+        "too_many_clips",
+        f"opening this study would record and render {needed} clips ({study.clips_per_source} "
+        f"per source × {len(study.sources)} sources); this service opens studies of at most "
+        f"HUMANLIKE_STUDY_OPEN_MAX_CLIPS ({max_clips}): ask for fewer clips per source or "
+        "fewer sources",
+    )
+
+
+OPEN_REFUSALS = {
+    "open_failed": "Opening stopped: a job it needs failed (its error is beside it in the list).",
+    "study_closed": "This study is closed; a closed study cannot be opened again.",
+}
+"""What the study page says when opening was refused with each code (`too_many_clips` says
+its numbers: `open_refusal`)."""
+
+
+def open_refusal(code: str, study: Study, max_clips: int) -> str:
+    """The sentence the experimenter's study page shows for an opening refused with `code` (the
+    code itself never reaches the page); empty for none."""
+    if not code:
+        return ""
+    refusal = too_many_clips(study, max_clips) if code == "too_many_clips" else None
+    if refusal is not None:
+        return refusal.message[0].upper() + refusal.message[1:] + "."
+    return OPEN_REFUSALS.get(code, "Opening stopped; try again, or ask an admin.")
+
+
 def advance_open(
     session: Session, study: Study, user_id: int | None, kinds: Registry, *, max_clips: int
 ) -> dict[str, Any]:
@@ -406,16 +441,9 @@ def advance_open(
         session.add(AuditLog(user_id=user_id, action="study.open", target=study.name, detail={}))
         session.flush()
         return {"status": "open", "progress": open_progress(session, study)}
-    needed = study.clips_per_source * len(study.sources)
-    if needed > max_clips:
-        raise StudyError(
-            409,
-            "too_many_clips",
-            f"opening this study would record and render {needed} clips ({study.clips_per_source} "
-            f"per source × {len(study.sources)} sources); this service opens studies of at most "
-            f"HUMANLIKE_STUDY_OPEN_MAX_CLIPS ({max_clips}): ask for fewer clips per source or "
-            "fewer sources",
-        )
+    refusal = too_many_clips(study, max_clips)
+    if refusal is not None:
+        raise refusal
     jobs = dict((study.config or {}).get("jobs") or {})
     render_id = jobs.get("render")
     if render_id is not None:

@@ -50,6 +50,7 @@ from app.study.studies import (
     create_study,
     get_study,
     list_studies,
+    open_refusal,
     opening_job,
     study_dict,
 )
@@ -361,7 +362,9 @@ def study_page(
     context: dict[str, Any] = {
         "study": described,
         "opening": described.get("opening"),
-        "open_error": request.query_params.get("error", "")[:300],
+        "open_error": open_refusal(
+            request.query_params.get("error", ""), study, settings.study_open_max_clips
+        ),
         "results": None,
         "previews": [],
         "themes": None,
