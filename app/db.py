@@ -18,6 +18,7 @@ recycled after `POOL_RECYCLE_S`.
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 import threading
 import time
@@ -28,7 +29,7 @@ from typing import Any, cast
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Dialect, Engine, Result, create_engine, event, text
+from sqlalchemy import Dialect, Engine, Result, create_engine, event, func, select, text
 from sqlalchemy.engine import URL, CursorResult, make_url
 from sqlalchemy.engine.default import DefaultDialect
 from sqlalchemy.exc import DisconnectionError
@@ -155,6 +156,19 @@ def one_writer(session: Session) -> Iterator[None]:
         lock = _SQLITE_WRITERS.setdefault(str(bind.engine.url.database), threading.Lock())
     with lock:
         yield
+
+
+def lock_for_transaction(session: Session, key: str) -> bool:
+    """On PostgreSQL, hold a transaction-scoped advisory lock named by `key` (a 64-bit hash of
+    it) until the session's transaction ends, so transactions of every process and host that
+    lock the same key take turns (True). On SQLite nothing is locked (False): its writers take
+    turns on the database's one write lock, which a transaction holds from its first write, so
+    a caller that must serialise writes first."""
+    if session.get_bind().dialect.name != "postgresql":
+        return False
+    lock_id = int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "big", signed=True)
+    session.execute(select(func.pg_advisory_xact_lock(lock_id)))
+    return True
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:

@@ -305,6 +305,24 @@ class LimitEvent(Base):
     at: Mapped[float] = mapped_column(Float)
 
 
+class GamePlace(Base):
+    """A participant's game that runs (or waits paused for a resume) on a web process, by the
+    SHA-256 of its client address (`app.play.places.SharedPlaces`): every process counts one
+    address's games on all of them against `HUMANLIKE_PLAY_GAMES_PER_ADDRESS` and
+    `HUMANLIKE_PLAY_PAUSED_PER_ADDRESS`. A place goes with its process's `server_instances` row,
+    and counts only while that process's heartbeat is fresh."""
+
+    __tablename__ = "game_places"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    server_instance: Mapped[str] = mapped_column(
+        ForeignKey("server_instances.id", ondelete="CASCADE"), index=True
+    )
+    address_hash: Mapped[str] = mapped_column(String(64), index=True)
+    paused_at: Mapped[float | None] = mapped_column(Float)
+    """When its socket dropped (seconds since the epoch); None while it runs."""
+
+
 class Step(Base):
     __tablename__ = "steps"
 

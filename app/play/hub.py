@@ -10,7 +10,9 @@ first), `games_per_participant` running games per participant (`already_playing`
 `games_per_address` running games of one client address and `max_games` in all (both
 `server_busy`), so that one address holds neither every game nor every paused place; while the
 recorder is stalled (`recording_stalled`, a reason or None) participants' new games are refused
-with `recording_stalled`. The address caps count participants' games only (staff's are not).
+with `recording_stalled`. The address caps count participants' games only (staff's are not);
+with `places` (several web processes on one PostgreSQL database) they count the address's games
+on every live process (`app.play.places`), the other caps stay this process's own.
 `PlayHub.serve` holds one socket's conversation (`_Conversation`): it parses each client message
 (`app.play.protocol`), rate-limits, dispatches, and answers errors with the protocol's codes.
 With a `history_store` (several web processes on one database), a `resume` of an episode this
@@ -28,18 +30,25 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import time
 from collections.abc import Awaitable, Callable, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Protocol
+
+from sqlalchemy.exc import SQLAlchemyError
 
 from app.models import EpisodeStatus
 from app.play import protocol
 from app.play.actors import Actor, HumanActor
 from app.play.episode import DiscardSink, EpisodeHistory, EpisodeSink, SessionState
 from app.play.frames import FrameStream
+from app.play.places import SharedPlaces, new_place
 from app.play.session import Clock, PlaySession
 from games import GameSpec
+
+log = logging.getLogger(__name__)
 
 MAX_ERRORS_PER_CONNECTION = 50
 """Non-fatal protocol errors a connection may make before it is closed (1008)."""
@@ -111,6 +120,7 @@ class PlayHub:
         recording_stalled: Callable[[], str | None] = lambda: None,
         practice_lookup: PracticeLookup | None = None,
         history_store: HistoryStore | None = None,
+        places: SharedPlaces | None = None,
     ) -> None:
         self.sink = sink
         self.games = games
@@ -130,6 +140,14 @@ class PlayHub:
         """The client address of each participant's session (by episode id), where known."""
         self._abandon_timers: dict[str, asyncio.TimerHandle] = {}
         self._background: set[asyncio.Task[None]] = set()
+        self.places = places
+        """Where the address caps are counted across processes (None: in this process)."""
+        self._place_of: dict[str, str] = {}
+        """The shared place of each participant's session that has one (by episode id)."""
+        self._place_writer = (
+            ThreadPoolExecutor(1, thread_name_prefix="game-places") if places is not None else None
+        )
+        """One thread for the places' database I/O, so a game's updates apply in order."""
 
     @property
     def running_games(self) -> int:
@@ -143,15 +161,23 @@ class PlayHub:
             if known == address and episode in self.sessions and episode not in self.paused
         )
 
-    async def admit(self, participant_id: int | None, address: str | None = None) -> None:
+    async def admit(self, participant_id: int | None, address: str | None = None) -> str | None:
         """Make room for a new game of `participant_id` (None: staff) from `address`, or refuse
-        it.
+        it; the game's shared place (for `create_session`), when `places` counts the address.
 
         The participant's paused games end first (`abandoned`, `ended_by` `replaced`): a
         participant keeps at most one paused game, and a new start ends it. Then
         `already_playing` when the participant has `games_per_participant` games running on
         other sockets, `server_busy` when `address` runs `games_per_address` participants'
-        games, and `server_busy` when `max_games` games run in all."""
+        games (on every live process, with `places`), and `server_busy` when `max_games` games
+        run in this process. With `places` the address's place is taken last, once nothing else
+        refuses the game; should the database fail, this process's own count decides."""
+        shared = (
+            self.places is not None
+            and participant_id is not None
+            and address is not None
+            and self.games_per_address is not None
+        )
         if participant_id is not None:
             for session in [s for s in self.paused.values() if s.participant_id == participant_id]:
                 await session.end(EpisodeStatus.ABANDONED, "replaced")
@@ -168,15 +194,12 @@ class PlayHub:
                     "it first",
                 )
             if (
-                address is not None
+                not shared
+                and address is not None
                 and self.games_per_address is not None
                 and self._running_from(address) >= self.games_per_address
             ):
-                raise protocol.ProtocolError(
-                    "server_busy",
-                    f"{address} runs as many games at once as one address may "
-                    f"({self.games_per_address}); try again when one of them has ended",
-                )
+                raise self._address_busy(address)
         if self.max_games is not None and self.running_games >= self.max_games:
             raise protocol.ProtocolError(
                 "server_busy",
@@ -188,6 +211,44 @@ class PlayHub:
             raise protocol.ProtocolError(
                 "recording_stalled", f"games cannot be recorded right now ({stalled})"
             )
+        if not shared or self.places is None or address is None:
+            return None
+        place = new_place()
+        try:
+            taken = await self._on_place_writer(
+                self.places.take, place, address, self.games_per_address
+            )
+        except SQLAlchemyError as error:
+            log.warning("game places unavailable, counting this process's games: %s", error)
+            if self.games_per_address is not None:
+                if self._running_from(address) >= self.games_per_address:
+                    raise self._address_busy(address) from None
+            return None
+        if not taken:
+            raise self._address_busy(address)
+        return place
+
+    def _address_busy(self, address: str) -> protocol.ProtocolError:
+        return protocol.ProtocolError(
+            "server_busy",
+            f"{address} runs as many games at once as one address may "
+            f"({self.games_per_address}); try again when one of them has ended",
+        )
+
+    async def _on_place_writer(self, call: Callable[..., Any], *args: Any) -> Any:
+        """`call(*args)` on the places' thread, awaited."""
+        assert self._place_writer is not None
+        return await asyncio.wrap_future(self._place_writer.submit(call, *args))
+
+    def _place_later(self, call: Callable[..., Any], *args: Any) -> None:
+        """`call(*args)` on the places' thread, not awaited (a failure is logged)."""
+        if self._place_writer is None:
+            return
+        try:
+            future = self._place_writer.submit(call, *args)
+        except RuntimeError:  # after `shutdown`: the process's places go with its instance row
+            return
+        future.add_done_callback(_log_place_failure)
 
     def create_session(
         self,
@@ -200,9 +261,10 @@ class PlayHub:
         address: str | None = None,
         clock: Clock | None = None,
         sink: EpisodeSink | None = None,
+        place: str | None = None,
     ) -> PlaySession:
-        """A session in this hub, played from `address`; `sink` overrides the hub's recorder
-        (watched episodes)."""
+        """A session in this hub, played from `address`, holding the shared `place` that
+        `admit` took; `sink` overrides the hub's recorder (watched episodes)."""
         session = PlaySession(
             spec,
             actor,
@@ -216,12 +278,17 @@ class PlayHub:
         self.sessions[session.episode_id] = session
         if address is not None and participant_id is not None:
             self.addresses[session.episode_id] = address
+        if place is not None:
+            self._place_of[session.episode_id] = place
         return session
 
     def _forget(self, session: PlaySession) -> None:
         self.sessions.pop(session.episode_id, None)
         self.paused.pop(session.episode_id, None)
         self.addresses.pop(session.episode_id, None)
+        place = self._place_of.pop(session.episode_id, None)
+        if place is not None and self.places is not None:
+            self._place_later(self.places.release, place)
         timer = self._abandon_timers.pop(session.episode_id, None)
         if timer is not None:
             timer.cancel()
@@ -255,6 +322,27 @@ class PlayHub:
         while self.max_paused is not None and len(self.paused) > self.max_paused:
             victim = same_address.pop(0) if same_address else next(iter(self.paused.values()))
             self._abandon(victim, "evicted")
+        place = self._place_of.get(session.episode_id)
+        if place is not None and self.places is not None and address is not None:
+            self._place_later(self.places.pause, place)
+            task = asyncio.create_task(self._bound_paused_across_processes(address))
+            self._background.add(task)
+            task.add_done_callback(self._background.discard)
+
+    async def _bound_paused_across_processes(self, address: str) -> None:
+        """Keep `paused_per_address` over every live process: while the address's paused games
+        here and elsewhere are more, its longest waiting game here ends (`evicted`), the one
+        just paused last (this process cannot end another's)."""
+        if self.places is None or self.paused_per_address is None:
+            return
+        try:
+            elsewhere = await self._on_place_writer(self.places.paused_elsewhere, address)
+        except SQLAlchemyError as error:
+            log.warning("game places unavailable, bounding this process's paused games: %s", error)
+            return
+        mine = [s for s in self.paused.values() if self.addresses.get(s.episode_id) == address]
+        while mine and elsewhere + len(mine) > self.paused_per_address:
+            self._abandon(mine.pop(0), "evicted")
 
     def _abandon(self, session: PlaySession, ended_by: str = "disconnect") -> None:
         timer = self._abandon_timers.pop(session.episode_id, None)
@@ -297,6 +385,9 @@ class PlayHub:
             timer.cancel()
         self.paused.pop(episode_id, None)
         session.attach(stream)
+        place = self._place_of.get(episode_id)
+        if place is not None and self.places is not None:
+            self._place_later(self.places.resume, place)
         session.record_event("reconnect")
         # A fresh page starts visible; if it is hidden it says so with `visibility`.
         session.unpause("hidden")
@@ -362,6 +453,11 @@ class PlayHub:
         self.sessions[session.episode_id] = session
         if player.address is not None:
             self.addresses[session.episode_id] = player.address
+            if self.places is not None:
+                # It ran before under the address's cap: it takes its place unasked.
+                place = new_place()
+                self._place_of[session.episode_id] = place
+                self._place_later(self.places.take, place, player.address, None)
         session.attach(stream)
         session.record_event(
             "reconnect",
@@ -408,6 +504,8 @@ class PlayHub:
         self.paused.clear()
         for session in list(self.sessions.values()):
             await session.end(EpisodeStatus.INTERRUPTED, "shutdown")
+        if self._place_writer is not None:
+            await asyncio.to_thread(self._place_writer.shutdown)
 
     async def serve(self, websocket: WebSocketLike, spec: GameSpec, player: Player) -> None:
         """Hold the conversation of one accepted WebSocket until it closes."""
@@ -530,7 +628,7 @@ class _Conversation:
                 assignment_id = await self.hub.practice_lookup(
                     self.player.participant_id, message.assignment, self.spec.name
                 )
-            await self.hub.admit(self.player.participant_id, self.player.address)
+            place = await self.hub.admit(self.player.participant_id, self.player.address)
             session = self.hub.create_session(
                 self.spec,
                 HumanActor(self.spec),
@@ -538,6 +636,7 @@ class _Conversation:
                 participant_id=self.player.participant_id,
                 assignment_id=assignment_id,
                 address=self.player.address,
+                place=place,
             )
             self.session = session
             session.attach(self.stream)
@@ -596,3 +695,9 @@ class _WatchConversation(_Conversation):
     async def _socket_dropped(self, session: PlaySession) -> None:
         """Nobody is watching any more, and nothing waits to be resumed: end the episode."""
         await session.end(EpisodeStatus.ABANDONED, "disconnect")
+
+
+def _log_place_failure(future: Future[Any]) -> None:
+    error = future.exception()
+    if error is not None:
+        log.warning("a game place was not updated: %s", error)

@@ -37,7 +37,7 @@ from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.db import one_writer
+from app.db import lock_for_transaction, one_writer
 from app.models import LimitEvent
 from app.web.errors import ApiError
 from app.web.security import hash_token
@@ -216,14 +216,14 @@ class DatabaseWindowLimiter:
     SHA-256, the time), so every process on the database counts the same events.
 
     `take` is one transaction whose first statement serialises the key: on PostgreSQL a
-    transaction-scoped advisory lock on the key's hash (two processes taking the last place of
-    one key take turns, and the second sees the first's row); on SQLite a write (deleting the
-    key's expired events), which holds the database's one write lock until the commit, taken in
-    turns within the process (`app.db.one_writer`). Keys are stored hashed (addresses and
-    e-mails stay out of the table). Times are the hosts' wall clocks (`time.time`), compared
-    across hosts as the heartbeats are: keep them synchronised. Each limiter also deletes its
-    scope's events that left the window, at most once a window, in the transaction of an
-    event."""
+    transaction-scoped advisory lock on it (`app.db.lock_for_transaction`: two processes taking
+    the last place of one key take turns, and the second sees the first's row); on SQLite a
+    write (deleting the key's expired events), which holds the database's one write lock until
+    the commit, taken in turns within the process (`app.db.one_writer`). Keys are stored hashed
+    (addresses and e-mails stay out of the table). Times are the hosts' wall clocks
+    (`time.time`), compared across hosts as the heartbeats are: keep them synchronised. Each
+    limiter also deletes its scope's events that left the window, at most once a window, in the
+    transaction of an event."""
 
     def __init__(
         self,
@@ -240,7 +240,6 @@ class DatabaseWindowLimiter:
         self.limit = limit
         self.window_s = window_s
         self.clock = clock
-        self._postgresql = engine.dialect.name == "postgresql"
         self._cleaned_at = -math.inf
 
     def _of(self, key_hash: str) -> ColumnElement[bool]:
@@ -284,9 +283,7 @@ class DatabaseWindowLimiter:
     def take(self, key: str) -> float:
         key_hash = hash_token(key)
         with self._writing() as session:
-            if self._postgresql:
-                lock_id = int.from_bytes(bytes.fromhex(key_hash[:16]), "big", signed=True)
-                session.execute(select(func.pg_advisory_xact_lock(lock_id)))
+            if lock_for_transaction(session, f"{self.scope}|{key_hash}"):
                 now = self.clock()
             else:
                 now = self.clock()

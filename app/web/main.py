@@ -45,6 +45,7 @@ from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 from app.db import database_is_up, make_engine, make_session_factory
 from app.play.hub import PlayHub, PracticeLookup
 from app.play.instances import InstanceHeartbeat
+from app.play.places import SharedPlaces
 from app.play.rebuild import EpisodeStore
 from app.play.recorder import interrupt_orphaned_episodes, start_recorder
 from app.settings import Settings, get_settings
@@ -145,6 +146,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             practice_lookup=_practice_lookup(session_factory),
             history_store=EpisodeStore(
                 session_factory, instance_id, settings.play_resume_timeout_s
+            ),
+            # The address caps across processes where several may share the database; SQLite
+            # serves one web process, whose own counts are all there is.
+            places=(
+                SharedPlaces(session_factory, instance_id)
+                if engine.dialect.name != "sqlite"
+                else None
             ),
         )
         app.state.play_hub = hub

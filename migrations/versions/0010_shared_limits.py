@@ -1,4 +1,5 @@
-"""shared limits: sliding-window counters every web process and host counts in
+"""shared limits: sliding-window counters every web process and host counts in, and the
+places of participants' games by client address (the per-address game caps)
 
 Revision ID: 0010
 Revises: 0009
@@ -31,8 +32,31 @@ def upgrade() -> None:
         ["scope", "key_hash", "at"],
         unique=False,
     )
+    op.create_table(
+        "game_places",
+        sa.Column("id", sa.String(length=32), nullable=False),
+        sa.Column("server_instance", sa.String(length=64), nullable=False),
+        sa.Column("address_hash", sa.String(length=64), nullable=False),
+        sa.Column("paused_at", sa.Float(), nullable=True),
+        sa.ForeignKeyConstraint(
+            ["server_instance"],
+            ["server_instances.id"],
+            name=op.f("fk_game_places_server_instance_server_instances"),
+            ondelete="CASCADE",
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_game_places")),
+    )
+    op.create_index(
+        op.f("ix_game_places_address_hash"), "game_places", ["address_hash"], unique=False
+    )
+    op.create_index(
+        op.f("ix_game_places_server_instance"), "game_places", ["server_instance"], unique=False
+    )
 
 
 def downgrade() -> None:
+    op.drop_index(op.f("ix_game_places_server_instance"), table_name="game_places")
+    op.drop_index(op.f("ix_game_places_address_hash"), table_name="game_places")
+    op.drop_table("game_places")
     op.drop_index("ix_limit_events_scope_key_hash_at", table_name="limit_events")
     op.drop_table("limit_events")
