@@ -1,7 +1,7 @@
 """Study benchmark: many participants answering and loading clips against one web process.
 
     python -m bench.study [--participants 200] [--backends sqlite postgresql]
-                          [--client-processes 2] [--runs 2] [--write]
+                          [--client-processes 2] [--runs 2] [--proxy] [--write]
 
 For each backend it starts the web service as `humanlike run` starts it (`python -m
 app.web.server`, a freshly migrated database: a SQLite file in a temporary directory, or a new
@@ -26,6 +26,9 @@ the machine's load average, and every failed or refused request by its kind (the
 the HTTP status). `--runs` repeats the whole for each backend, one row per run; `--logs DIR`
 keeps each run's server log; `--profile DIR` samples the server with py-spy through each answers
 phase (every thread, waits included: py-spy's raw collapsed stacks, one file per run).
+`--proxy` puts the web process behind nginx as `humanlike run --web-processes N` configures it
+(PostgreSQL only): the web process checks each clip's fetcher and nginx sends the bytes
+(`X-Accel-Redirect`); the server's CPU is then the web process's and nginx's together.
 Bounded: at most 500 participants, 8 client processes, 5 runs, 30 s of clip loading, and every
 phase stops at a deadline. Loopback only.
 """
@@ -34,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import io
 import multiprocessing
 import os
 import random
@@ -52,12 +56,15 @@ import numpy as np
 import psutil
 from sqlalchemy import create_engine, func, select
 
+from app.artifacts import artifact_store, served_root
 from app.db import make_session_factory, migrate
 from app.models import Clip, Episode, EpisodeStatus, Label, Policy, Role, Study
+from app.settings import load_settings
+from app.web.proxy import find_proxy_binary, nginx_command, write_nginx_config
 from app.web.security import create_user
 from bench.databases import create_postgres_database, drop_postgres_database
 from bench.doc_sections import replace_section
-from bench.web_server import start_web_server
+from bench.web_server import free_port, start_web_server
 
 MAX_PARTICIPANTS = 500
 MAX_CLIP_S = 30.0
@@ -118,7 +125,7 @@ def open_study(base_url: str, url: str, data_dir: Path, participants: int, clip_
     }  # fmt: skip
     created = staff.post("/api/studies", json=body)
     assert created.status_code == 201, created.text
-    (data_dir / "artifacts" / "clips").mkdir(parents=True, exist_ok=True)
+    store = artifact_store(load_settings(data_dir=data_dir, database_url=url), engine)
     with sessions() as session:
         study = session.scalars(select(Study).where(Study.name == SLUG)).one()
         for source in study.sources:
@@ -132,11 +139,12 @@ def open_study(base_url: str, url: str, data_dir: Path, participants: int, clip_
                 session.flush()
                 ids.append(episode.id)
                 token = secrets.token_urlsafe(16)
-                path = data_dir / "artifacts" / "clips" / f"{token}.mp4"
-                path.write_bytes(os.urandom(clip_kib * 1024))
+                stored = store.put_stream(
+                    f"clips/{token}.mp4", io.BytesIO(os.urandom(clip_kib * 1024))
+                )
                 session.add(Clip(token=token, study_id=study.id, source_id=source.id,
-                                 episode_id=episode.id, frames=450,
-                                 path=f"clips/{token}.mp4"))  # fmt: skip
+                                 episode_id=episode.id, frames=450, path=stored.name,
+                                 sha256=stored.sha256))  # fmt: skip
             source.episode_ids = ids
         session.commit()
     opened = staff.post(f"/api/studies/{SLUG}/open")
@@ -272,9 +280,12 @@ def client_process(
         raise
 
 
-def _cpu_seconds(process: psutil.Process) -> float:
-    times = process.cpu_times()
-    return float(times.user + times.system)
+def _cpu_seconds(processes: list[psutil.Process]) -> float:
+    total = 0.0
+    for process in processes:
+        times = process.cpu_times()
+        total += float(times.user + times.system)
+    return total
 
 
 def start_profiler(pid: int, out: Path) -> subprocess.Popen[bytes]:
@@ -299,7 +310,7 @@ def stop_profiler(profiler: subprocess.Popen[bytes]) -> None:
 
 def run_participants(
     base_url: str,
-    server: psutil.Process,
+    server: list[psutil.Process],
     count: int,
     clip_s: float,
     processes: int,
@@ -328,7 +339,7 @@ def run_participants(
                 stop_profiler(profiler)
                 profiler = None
             if name == "joins" and profile is not None:
-                profiler = start_profiler(server.pid, profile)
+                profiler = start_profiler(server[0].pid, profile)
         # The joins phase starts when the workers are up: its server CPU is not reported.
         for name, (cpu0, wall0), (cpu1, wall1) in zip(
             PHASES[1:], marks[:-1], marks[1:], strict=True
@@ -378,6 +389,32 @@ def run_participants(
     }
 
 
+def start_proxy(data_dir: Path, url: str, upstream: str) -> tuple[subprocess.Popen[bytes], str]:
+    """nginx in front of the web process at `upstream`, configured as `humanlike run` does
+    (`app.web.proxy`, its internal location over the host's artifact files); its process and
+    URL once `/healthz` answers through it."""
+    port = free_port()
+    settings = load_settings(data_dir=data_dir, database_url=url)
+    host, upstream_port = upstream.removeprefix("http://").rsplit(":", 1)
+    config = write_nginx_config(
+        data_dir, "127.0.0.1", port, [(host, int(upstream_port))], served_root(settings)
+    )
+    binary = find_proxy_binary(settings.proxy_binary)
+    log = (data_dir / "proxy.log").open("wb")
+    process = subprocess.Popen(nginx_command(binary, config), stdout=log, stderr=log)
+    base_url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"{base_url}/healthz", timeout=1).status_code == 200:
+                return process, base_url
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    process.kill()
+    raise SystemExit(f"nginx did not start: {(data_dir / 'proxy.log').read_text()}")
+
+
 def measure(
     backend: str,
     participants: int,
@@ -386,9 +423,11 @@ def measure(
     processes: int,
     keep_log: Path | None = None,
     profile: Path | None = None,
+    proxy: bool = False,
 ) -> dict[str, Any]:
-    """One run on `backend`; the server's log is copied to `keep_log` when given, and the
-    server's answers phase is profiled into `profile` when given."""
+    """One run on `backend` (behind nginx with `proxy`); the server's log is copied to
+    `keep_log` when given, and the server's answers phase is profiled into `profile` when
+    given."""
     with tempfile.TemporaryDirectory(prefix="bench-study-") as directory:
         data_dir = Path(directory)
         url = database(backend, data_dir)
@@ -396,12 +435,22 @@ def measure(
             migrate(url)
             # Every participant comes from 127.0.0.1, as a lab behind one address would: the
             # per-address throttles are raised past the participants (docs/study.md).
-            process, base_url = start_web_server(data_dir, url, one_address_lab(participants))
+            behind = {"HUMANLIKE_ACCEL_REDIRECT": "true", "HUMANLIKE_TRUSTED_PROXIES": "127.0.0.1"}
+            extra = {**one_address_lab(participants), **(behind if proxy else {})}
+            process, base_url = start_web_server(data_dir, url, extra)
+            nginx = start_proxy(data_dir, url, base_url) if proxy else None
             try:
+                server = [psutil.Process(process.pid)]
+                if nginx is not None:
+                    base_url = nginx[1]
+                    server += [
+                        psutil.Process(nginx[0].pid),
+                        *psutil.Process(nginx[0].pid).children(),
+                    ]
                 open_study(base_url, url, data_dir, participants, clip_kib)
                 load0 = os.getloadavg()[0]
                 result = run_participants(
-                    base_url, psutil.Process(process.pid), participants, clip_s, processes, profile
+                    base_url, server, participants, clip_s, processes, profile
                 )
                 result["load"] = (load0, os.getloadavg()[0])
                 engine = create_engine(url)
@@ -411,6 +460,9 @@ def measure(
                 result["stored"] = int(stored or 0)
                 result["lost"] = result["acknowledged"] - result["stored"]
             finally:
+                if nginx is not None:
+                    nginx[0].terminate()
+                    nginx[0].wait(timeout=20)
                 process.terminate()
                 process.wait(timeout=20)
                 if keep_log is not None:
@@ -429,7 +481,9 @@ def report(
         f"`python -m bench.study --participants {participants} --write` on "
         f"{os.cpu_count()} cores, run {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
         f"load average {min(loads):.1f}–{max(loads):.1f} (other work beside it). One web "
-        "process as `humanlike run` starts it; the participants are httpx clients in "
+        "process as `humanlike run` starts it (rows marked nginx: behind nginx, `--proxy`, "
+        "clips sent by nginx on the web process's `X-Accel-Redirect`, the server's CPU the web "
+        "process's and nginx's together); the participants are httpx clients in "
         f"{processes} client processes, each with its own asyncio loop (their CPU, in cores, "
         "beside the server's: both share the machine). Each participant answers 6 items, one "
         "every 1–3 s; then all of them load their clips whole, one after another "
@@ -475,6 +529,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--client-processes", type=int, default=2)
     parser.add_argument("--runs", type=int, default=2, help="runs of each backend")
     parser.add_argument("--write", action="store_true", help="write docs/benchmarks.md")
+    parser.add_argument(
+        "--proxy", action="store_true", help="the web process behind nginx (PostgreSQL only)"
+    )
     parser.add_argument("--logs", type=Path, help="keep each run's server log in this folder")
     parser.add_argument(
         "--profile",
@@ -490,8 +547,12 @@ def main(argv: list[str] | None = None) -> int:
         for backend in args.backends:
             log = args.logs / f"{backend}-{run + 1}.log" if args.logs else None
             profile = args.profile / f"{backend}-{run + 1}.txt" if args.profile else None
-            row = measure(backend, participants, clip_s, args.clip_kib, processes, log, profile)
-            rows.append((backend, row))
+            if args.proxy and backend != "postgresql":
+                raise SystemExit("--proxy runs on PostgreSQL only: --backends postgresql")
+            row = measure(
+                backend, participants, clip_s, args.clip_kib, processes, log, profile, args.proxy
+            )
+            rows.append((f"{backend}, nginx" if args.proxy else backend, row))
             print(backend, {k: round(v, 2) if isinstance(v, float) else v
                             for k, v in row.items()}, flush=True)  # fmt: skip
     text_ = report(rows, participants, args.clip_kib, processes)
