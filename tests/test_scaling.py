@@ -36,6 +36,7 @@ from tests.conftest import (
     TEST_SECRET_KEY,
     create_postgres_database,
     drop_postgres_database,
+    form_csrf_token,
     free_port,
     play_for,
 )
@@ -259,7 +260,7 @@ def test_a_forged_forwarded_for_does_not_escape_the_participant_throttle(tier: T
     limit = Settings.model_fields["participants_per_window"].default  # the tier's: not overridden
     transport = httpx.HTTPTransport(local_address="127.0.0.7")
     # Without cookies, as a script would send them: nginx then hashes every request by the
-    # address it saw, so they all reach one web process (each process counts its own).
+    # address it saw, so they all reach one web process.
     statuses = []
     with httpx.Client(transport=transport, base_url=tier.base_url, timeout=10) as client:
         for attempt in range(limit + 1):
@@ -270,6 +271,40 @@ def test_a_forged_forwarded_for_does_not_escape_the_participant_throttle(tier: T
             )
             statuses.append(response.status_code)
     assert statuses == [201] * limit + [429]
+
+
+def test_the_throttles_count_across_web_processes(tier: Tier) -> None:
+    # Straight to each web process's own port in turn, as one client: the processes believe
+    # 127.0.0.1's X-Forwarded-For (it is their proxy's address), so every request comes from
+    # 203.0.113.20. Counted in the database, the two processes together allow each documented
+    # limit once, not once each.
+    ports = sorted(port for _, port in tier.web_processes().values())
+    assert len(ports) == 2
+    client_headers = {"X-Forwarded-For": "203.0.113.20"}
+    limit = Settings.model_fields["participants_per_window"].default
+    statuses = []
+    with httpx.Client(headers=client_headers, timeout=20) as client:
+        for attempt in range(2 * limit):
+            response = client.post(
+                f"http://127.0.0.1:{ports[attempt % 2]}/api/participants", json={"consent": True}
+            )
+            statuses.append(response.status_code)
+        assert statuses == [201] * limit + [429] * limit
+        assert response.json()["error"]["code"] == "rate_limited"
+        assert 1 <= int(response.headers["retry-after"]) <= 60
+
+        # Failed logins of one address and e-mail: the session cookie (one secret key) and its
+        # CSRF token hold on both processes.
+        attempts = Settings.model_fields["login_attempts_per_window"].default
+        token = form_csrf_token(client.get(f"http://127.0.0.1:{ports[0]}/login").text)
+        form = {"email": "admin@localhost", "password": "not-the-password", "csrf_token": token}
+        logins = [
+            client.post(
+                f"http://127.0.0.1:{ports[attempt % 2]}/login", data=form, follow_redirects=False
+            ).status_code
+            for attempt in range(attempts + 2)
+        ]
+    assert logins == [400] * attempts + [429, 429]
 
 
 def test_a_dropped_socket_resumes_in_memory_on_the_process_that_holds_the_game(

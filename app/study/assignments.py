@@ -29,7 +29,6 @@
 from __future__ import annotations
 
 import hashlib
-import math
 import random
 import secrets
 from collections.abc import Sequence
@@ -60,6 +59,7 @@ from app.models import (
 from app.play.protocol import ProtocolError
 from app.study.studies import StudyError, clips_by_source
 
+from app.study.planning import check_pool
 SINGLE_ANSWERS = ["human", "machine"]
 PAIRED_ANSWERS = ["left", "right"]
 MAX_RESPONSE_MS = 24 * 3600 * 1000
@@ -95,10 +95,9 @@ def check_draw(study: Study, per_source: int) -> tuple[int, int]:
     source's clips each participant sees (items_per_source / clips_per_source, in lowest
     terms). So every check clip shown is in as many assignments as every judged clip (were it
     in fewer, participants comparing their studies would spot it), with as few check items as
-    that allows: one clip, the same for everyone, when everyone sees every clip."""
-    shown = max(1, min(per_source, study.clips_per_source))
-    common = math.gcd(shown, study.clips_per_source)
-    return shown // common, study.clips_per_source // common
+    that allows: one clip, the same for everyone, when everyone sees every clip
+    (`app.study.planning.check_pool`, which the sample-size plan counts with too)."""
+    return check_pool(per_source, study.clips_per_source)
 
 
 def build_order(
