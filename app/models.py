@@ -431,6 +431,11 @@ class Study(Base):
     config: Mapped[dict[str, Any]] = mapped_column(default=dict)
     """The rest of the study's definition (`app.study.studies.StudyConfig`: the question, the
     items a participant sees per source, ...) and the progress of opening it (its jobs)."""
+    plan: Mapped[dict[str, Any] | None] = mapped_column()
+    """The sample-size plan made when the study was created (`app.study.planning.plan_study`:
+    the difference it is powered to detect, the answers and participants that takes, the
+    minimum detectable difference of its target), kept unchanged once it opens; None for a
+    study made before plans were kept."""
     created_by_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     opened_at: Mapped[datetime | None]

@@ -2,7 +2,10 @@
 // fields and a list of sources, optionally started from a template of GET /api/studies/templates,
 // posted to POST /api/studies; a 422's problems are shown next to the fields they name, a 201
 // goes on to the study's page. A source may be an attention check (its `attention`: the answer
-// its items must get), as in the study file.
+// its items must get), as in the study file. The plan's fields (the difference in judged-human
+// rate to detect, power, α) go with it as `plan`; as any field changes the planner asks
+// GET /api/studies/plan for the participants and answers that takes and the minimum detectable
+// difference of target_participants, and shows them under the fields.
 
 const $ = (id) => document.getElementById(id);
 const form = $("study-form");
@@ -30,9 +33,13 @@ function addSource(source = {}) {
   const demos = source.demos?.source;
   row.querySelector("[data-source=demos]").value = (Array.isArray(demos) ? demos[0] : demos) || "human";
   row.querySelector("[data-source=kind]").addEventListener("change", () => showKind(row));
-  row.querySelector(".remove-source").addEventListener("click", () => row.remove());
+  row.querySelector(".remove-source").addEventListener("click", () => {
+    row.remove();
+    schedulePlan();
+  });
   showKind(row);
   rows.append(row);
+  schedulePlan();
 }
 
 function fillFrom(template) {
@@ -76,7 +83,93 @@ function studyBody() {
     if (attention) source.attention = attention;
     return source;
   });
+  body.plan = planInputs();
   return body;
+}
+
+function planInputs() {
+  const plan = {};
+  for (const input of form.querySelectorAll("[data-plan]")) {
+    const value = numberOr(input.value);
+    if (value !== null) plan[input.dataset.plan] = value;
+  }
+  return plan;
+}
+
+// The planner's question: the study's shape from the form, and the plan's fields.
+function planQuery() {
+  const body = studyBody();
+  const judged = body.sources.filter((source) => !source.attention);
+  const params = new URLSearchParams();
+  const set = (name, value) => {
+    if (value !== undefined && value !== null && value !== "") params.set(name, String(value));
+  };
+  for (const name of ["design", "clips_per_source", "items_per_source", "target_participants"]) {
+    set(name, body[name]);
+  }
+  set("judged_sources", Math.max(judged.length, 1));
+  set("human_sources", judged.filter((source) => source.kind === "human").length);
+  set("check_sources", body.sources.length - judged.length);
+  for (const [name, value] of Object.entries(body.plan)) set(name, value);
+  return params;
+}
+
+let planTimer = null;
+let planAsked = 0;
+
+function schedulePlan() {
+  clearTimeout(planTimer);
+  planTimer = setTimeout(updatePlan, 200);
+}
+
+function percent(value) {
+  return `${Math.round(value * 100)} %`;
+}
+
+function rounded(value) {
+  return value == null ? "none" : String(Math.round(value * 1000) / 1000);
+}
+
+async function updatePlan() {
+  const asked = ++planAsked;
+  const output = $("plan-output");
+  const problem = form.querySelector('[data-error-for="plan"]');
+  let data;
+  let response;
+  try {
+    response = await fetch(`/api/studies/plan?${planQuery()}`, { credentials: "same-origin" });
+    data = await response.json().catch(() => ({}));
+  } catch (error) {
+    data = { error: { message: String(error) } };
+  }
+  if (asked !== planAsked) return; // a newer question is on its way
+  problem.hidden = true;
+  problem.textContent = "";
+  if (!response || !response.ok) {
+    for (const id of ["plan-participants", "plan-answers", "plan-per-source", "plan-per-participant"]) {
+      $(id).textContent = "—";
+    }
+    const details = data?.error?.details || [];
+    show(problem, details.map((detail) => `${(detail.loc || []).slice(-1)[0]}: ${detail.msg}`).join("; ")
+      || data?.error?.message || "the plan could not be made");
+    output.dataset.state = "error";
+    return;
+  }
+  $("plan-participants").textContent = String(data.participants);
+  $("plan-answers").textContent = String(data.answers);
+  $("plan-per-source").textContent = String(data.answers_per_source);
+  $("plan-per-participant").textContent = String(data.answers_per_participant);
+  const [first, second] = data.rates.map(rounded);
+  $("plan-test").textContent = data.design === "paired"
+    ? `A machine picked as the human at ${first} against chance (0.5), a one-sample test at ${percent(data.power)} power, α = ${data.alpha}.`
+    : `Judged-human rates ${first} against ${second}, a two-sample test at ${percent(data.power)} power, α = ${data.alpha}.`;
+  const detectable = data.detectable_difference;
+  $("plan-detectable").textContent = detectable == null
+    ? "set target_participants"
+    : data.design === "paired"
+      ? rounded(detectable.below)
+      : `${rounded(detectable.below)} below the reference rate, ${rounded(detectable.above)} above`;
+  output.dataset.state = "ready";
 }
 
 function clearErrors() {
@@ -174,5 +267,7 @@ $("study-template").addEventListener("change", (event) => {
 });
 $("add-source").addEventListener("click", () => addSource());
 form.addEventListener("submit", submit);
+form.addEventListener("input", schedulePlan);
+form.addEventListener("change", schedulePlan);
 addSource({ label: "Human", kind: "human" });
 loadTemplates();

@@ -5,7 +5,9 @@
     humanlike studies close SLUG
     humanlike studies list [--json]
     humanlike studies show SLUG                      counts only while open
-    humanlike export labels|summary|participants|behaviour --study SLUG --out PATH
+    humanlike export labels|summary|participants|behaviour|themes|ranking|plan --study SLUG
+        --out PATH
+    humanlike export leaderboard --game GAME --out PATH   agents by humanness ratio, closed studies
 
 `studies open` runs the `record_demos` and `render_clips` jobs it needs in this process (a worker
 need not run), each only if it claims it: one a worker claimed first (`humanlike run` beside it)
@@ -30,7 +32,7 @@ from app.jobs.kinds import JobParamsError
 from app.jobs.submit import run_job_in_process
 from app.models import Job, JobStatus, StudyStatus
 from app.settings import get_settings
-from app.study.exports import export_csv
+from app.study.exports import export_csv, export_leaderboard
 from app.study.studies import (
     StudyCreate,
     StudyError,
@@ -45,7 +47,7 @@ from app.study.studies import (
 from app.tasks import KINDS
 
 EXIT_PENDING = 3
-STUDY_EXPORTS = ("labels", "summary", "participants", "behaviour")
+STUDY_EXPORTS = ("labels", "summary", "participants", "behaviour", "themes", "ranking", "plan")
 """`app.study.exports.EXPORTS`, written out so that building the command line does not import
 the statistics (tests/test_study_api.py holds the two equal)."""
 
@@ -84,6 +86,10 @@ def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
         parser.add_argument("--study", required=True)
         parser.add_argument("--out", required=True, type=Path)
         parser.set_defaults(handler=command_export, name=name)
+    board = exports.add_parser("leaderboard", help="a game's leaderboard over its closed studies")
+    board.add_argument("--game", required=True)
+    board.add_argument("--out", required=True, type=Path)
+    board.set_defaults(handler=command_export_leaderboard)
 
 
 def _print(value: Any) -> None:
@@ -224,6 +230,17 @@ def command_export(args: argparse.Namespace) -> int:
             text = export_csv(session, study, args.name, None)
         except StudyError as error:
             raise _refused(error) from None
+        args.out.write_text(text)
+        session.commit()
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+def command_export_leaderboard(args: argparse.Namespace) -> int:
+    """leaderboard-GAME.csv over every closed study of the game (`app.study.exports`)."""
+    settings = get_settings()
+    with open_database(settings.database_url) as sessions, sessions() as session:
+        text = export_leaderboard(session, args.game, None)
         args.out.write_text(text)
         session.commit()
     print(f"wrote {args.out}", file=sys.stderr)

@@ -19,9 +19,11 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from agents.csv_cells import safe_cell
-from app.models import Study, StudyStatus
+from app.models import Study, StudyStatus, User
 from app.study.judging import BEHAVIOUR_COLUMNS
 from app.study.labels import study_results
+from app.study.leaderboard import closed_studies, leaderboard, leaderboard_rows
+from app.study.planning import preregistration
 from app.study.studies import StudyError, audit
 from app.study.themes import THEME_COLUMNS, study_themes, theme_rows
 
@@ -51,7 +53,22 @@ BEHAVIOUR_SOURCE_COLUMNS = ["source_label", "source_kind"]
 """behaviour.csv's first columns; `app.study.judging.BEHAVIOUR_COLUMNS` follow (an extension: a
 row per judged source and behaviour statistic of the study's `judge` job; only the header when
 no judge job judged the study)."""
-EXPORTS = ("labels", "summary", "participants", "behaviour", "themes")
+EXPORTS = ("labels", "summary", "participants", "behaviour", "themes", "ranking", "plan")
+RANKING_COLUMNS = [
+    "rank", "source_label", "source_kind", "wins", "comparisons", "strength", "strength_low",
+    "strength_high", "p_vs_human", "p_low", "p_high", "rank_low", "rank_high",
+]  # fmt: skip
+"""ranking.csv (an extension): a paired study's Bradley–Terry ranking (`app.study.ranking`), a
+row per judged source, the most human-looking first; only the header for a single study."""
+PLAN_COLUMNS = ["section", "name", "value"]
+"""plan.csv (an extension): the preregistration-style summary (`app.study.planning`), a row per
+fact: study, design, source, exclusions, size, plan, test, record."""
+LEADERBOARD_COLUMNS = [
+    "rank", "agent", "agent_kind", "policy_id", "bot", "estimate", "design", "source_label",
+    "studies", "n", "judged_human", "humanness_ratio", "ratio_low", "ratio_high", "tau2",
+]  # fmt: skip
+"""leaderboard-GAME.csv (an extension, `app.study.leaderboard`): per agent its pooled row
+(`estimate` "pooled", or "single study"), then a row per study (`estimate` the study's slug)."""
 
 
 def _cell(value: Any) -> Any:
@@ -191,7 +208,75 @@ def export_csv(session: Session, study: Study, name: str, user_id: int | None) -
         text = behaviour_csv(results)
     elif name == "themes":
         text = themes_csv(session, study)
+    elif name == "ranking":
+        text = ranking_csv(results)
+    elif name == "plan":
+        text = plan_csv(study)
     else:
         text = participants_csv(results)
     audit(session, user_id, "export", study, file=f"{name}.csv", rows=text.count("\n") - 1)
+    return text
+
+
+def ranking_csv(results: dict[str, Any]) -> str:
+    labels = {result.source.id: result.source for result in results["sources"]}
+    rows = [
+        {
+            "source_label": labels[row.source].name,
+            "source_kind": labels[row.source].source.value,
+            **{column: getattr(row, column) for column in RANKING_COLUMNS[3:]},
+            "rank": row.rank,
+        }
+        for row in results.get("ranking") or []
+    ]
+    return _write(RANKING_COLUMNS, rows)
+
+
+def plan_rows(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """`app.study.planning.preregistration` as plan.csv's rows."""
+    rows: list[dict[str, Any]] = [
+        {"section": "study", "name": name, "value": summary[name]}
+        for name in ("study", "title", "game")
+    ]
+    rows += [
+        {"section": "design", "name": name, "value": summary[name]}
+        for name in ("design", "question", "clip_seconds", "clips_per_source", "items_per_source")
+    ]
+    for source in summary["sources"]:
+        what = [source["kind"]]
+        what += [f"policy {source['policy']}"] if source["policy"] is not None else []
+        what += [f"bot {source['bot']}"] if source["bot"] else []
+        what += [f"attention check, answer {source['attention']}"] if source["attention"] else []
+        rows.append({"section": "source", "name": source["label"], "value": "; ".join(what)})
+    rows.append({"section": "exclusions", "name": "rule", "value": summary["exclusions"]})
+    rows.append(
+        {"section": "size", "name": "target_participants", "value": summary["target_participants"]}
+    )
+    for name, value in (summary["plan"] or {}).items():
+        if isinstance(value, dict):
+            rows += [{"section": "plan", "name": f"{name}_{key}", "value": inner}
+                     for key, inner in value.items()]  # fmt: skip
+        elif isinstance(value, list):
+            rows.append({"section": "plan", "name": name, "value": " ".join(map(str, value))})
+        else:
+            rows.append({"section": "plan", "name": name, "value": value})
+    rows += [{"section": "test", "name": str(number), "value": test}
+             for number, test in enumerate(summary["tests"], start=1)]  # fmt: skip
+    rows += [{"section": "record", "name": name, "value": summary[name]}
+             for name in ("created_at", "opened_at")]  # fmt: skip
+    return rows
+
+
+def plan_csv(study: Study) -> str:
+    return _write(PLAN_COLUMNS, plan_rows(preregistration(study)))
+
+
+def export_leaderboard(session: Session, game: str, user: User | None) -> str:
+    """leaderboard-GAME.csv over the closed studies of `game` that `user` may see (the caller
+    commits): an export of each of them, audit-logged on each."""
+    studies = closed_studies(session, game, user)
+    text = _write(LEADERBOARD_COLUMNS, leaderboard_rows(leaderboard(session, studies)))
+    for study in studies:
+        audit(session, user.id if user else None, "export", study,
+              file=f"leaderboard-{game}.csv", rows=text.count("\n") - 1)  # fmt: skip
     return text

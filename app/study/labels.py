@@ -8,7 +8,8 @@
   `app.study.statistics` for the formulas), with the machine judge's rates and their Spearman
   correlation with the panel's when a `judge` job judged the study (`app.study.judging`).
   Excluded participants' answers and attention-check items are left out of every figure but
-  the exclusion list.
+  the exclusion list. A paired study's results hold its sources' Bradley–Terry ranking
+  (`paired_ranking`, `app.study.ranking`), bootstrapped over participants from the study's seed.
 
 A single study's "hit" is answering `human` for a human clip, a "false alarm" answering `human`
 for a machine clip. A paired study's answer is which side the human played: its hit is `left`
@@ -39,6 +40,7 @@ from app.models import (
 from app.study import statistics as st
 from app.study.assignments import shown_answer
 from app.study.judging import judge_beside_panel, study_judge
+from app.study.ranking import Comparison, RankedSource, rank_sources
 
 
 @dataclass(frozen=True)
@@ -341,7 +343,24 @@ def study_results(session: Session, study: Study) -> dict[str, Any]:
         "human_rate": human_rate,
         "labels": labels,
         "answers": len(kept),
+        "ranking": paired_ranking(study, kept) if paired else [],
     }
+
+
+def paired_ranking(study: Study, kept: list[LabelRow]) -> list[RankedSource]:
+    """The judged sources of a paired study ranked by how often their clip was picked as the
+    human's (Bradley–Terry, `app.study.ranking`), from the answers `study_results` counts."""
+    comparisons = []
+    for row in kept:
+        if row.human_side is None or row.right is None:
+            continue
+        human = row.left if row.human_side == "left" else row.right
+        machine, people = row.machine.source.id, human.source.id
+        winner, loser = (machine, people) if row.judged_human else (people, machine)
+        comparisons.append(Comparison(row.participant, winner, loser))
+    judged = [source for source in study.sources if source.attention_answer is None]
+    humans = [source.id for source in judged if source.source == EpisodeSource.HUMAN]
+    return rank_sources(comparisons, [source.id for source in judged], humans, seed=study.seed)
 
 
 def _kappa(rows: list[LabelRow], paired: bool) -> float:

@@ -3,8 +3,10 @@
 - `StudyCreate`: the body of `POST /api/studies` and of `humanlike studies create --file`.
   Sources are `{"label", "kind": "human"|"bot"|"policy", "demos" | "bot" | "policy",
   "attention"}`; `attention` ("human" or "machine") makes the source's items attention checks
-  with that known answer.
-- `create_study(session, spec, user_id)`: the draft study (refusals are `StudyError`s).
+  with that known answer. `plan` (`app.study.planning.PlanInputs`, optional: its defaults
+  otherwise) is the difference the study is powered to detect.
+- `create_study(session, spec, user_id)`: the draft study (refusals are `StudyError`s), with its
+  sample-size plan (`app.study.planning.plan_study`) kept in `Study.plan`.
 - `advance_open(session, study, user_id, kinds, max_clips=...)`: one step of opening a study,
   submitting its jobs to the registry `kinds` (`app.tasks.KINDS`, handed down by the caller: the
   study sits below the job kinds) at `OPENING_PRIORITY`, below every job submitted by hand (an
@@ -59,6 +61,7 @@ from app.models import (
     User,
     utcnow,
 )
+from app.study.planning import PlanError, PlanInputs, plan_study, study_query
 from games import GAMES, no_such_game
 
 SLUG_PATTERN = r"^[a-z0-9][a-z0-9-]{0,62}$"
@@ -133,6 +136,9 @@ class StudyCreate(BaseModel):
     question: str | None = Field(default=None, max_length=500)
     description: str = Field(default="", max_length=20_000)
     sources: list[SourceSpec] = Field(min_length=1, max_length=20)
+    plan: PlanInputs | None = None
+    """The difference in judged-human rate the study is planned to detect (defaults: 0.2 from a
+    reference rate of 0.5, 80 % power, α = 0.05)."""
 
     @field_validator("slug")
     @classmethod
@@ -257,6 +263,11 @@ def create_study(session: Session, spec: StudyCreate, user_id: int | None) -> St
                 attention_answer=source.attention,
             )
         )
+    try:
+        study.plan = plan_study(study_query(study, spec.plan))
+    except PlanError as error:
+        where = f"plan.{error.field}"
+        raise JobParamsError(f"{where}: {error}", [(where, str(error))]) from None
     session.add(study)
     session.flush()
     return study
@@ -593,6 +604,7 @@ def study_dict(session: Session, study: Study) -> dict[str, Any]:
         "opened_at": study.opened_at.isoformat() if study.opened_at else None,
         "closed_at": study.closed_at.isoformat() if study.closed_at else None,
         "counts": counts(session, study),
+        "plan": study.plan,
     }
     if study.status == StudyStatus.DRAFT:
         described["sources"] = [source_dict(source) for source in study.sources]

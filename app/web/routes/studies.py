@@ -11,8 +11,12 @@ JSON API (docs/study.md):
   (`recording`, `rendering`) and `"progress"` (call again to go on); 409 `too_many_clips` for a
   study of more clips than `HUMANLIKE_STUDY_OPEN_MAX_CLIPS`.
 - `POST /api/studies/{slug}/close` → `{"slug", "status": "closed"}`.
-- `GET /api/studies/{slug}/export/{labels|summary|participants|behaviour}.csv`: 409
-  `study_open` unless closed; audit-logged.
+- `GET /api/studies/{slug}/export/{labels|summary|participants|behaviour|themes|ranking|plan}.csv`:
+  409 `study_open` unless closed; audit-logged.
+- `GET /api/studies/plan?design=…&difference=…` (`app.study.planning.PlanQuery`): the sample-size
+  plan the new-study form shows as its fields change; 422 naming the field.
+- `GET /api/leaderboard/{game}.csv`: the game's agents by humanness ratio over its closed studies
+  the caller may see (`app.study.leaderboard`), an export of each, audit-logged.
 
 A study is its creator's and the admins': the list holds only those an experimenter created,
 and every call and page on another experimenter's study answers 404 `no_such_study`
@@ -23,7 +27,9 @@ Pages: `/experimenter/studies` (the list), `/experimenter/studies/new` (the form
 Prolific, opening progress, counts while open, results after close, with the CSV links and
 every clip to preview under its source's label),
 `/experimenter/studies/{slug}/jobs/{id}` (a job the study's opening queued, read-only: its
-status and progress, for the experimenter, to whom the console's job pages are closed).
+status and progress, for the experimenter, to whom the console's job pages are closed),
+`/experimenter/leaderboard/{game}` (the game's leaderboard over its closed studies, linked from
+the list; `/experimenter/leaderboard` goes to the first game).
 """
 
 from __future__ import annotations
@@ -31,13 +37,15 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Form, Request
+from fastapi import APIRouter, Form, Query, Request
 from fastapi.responses import JSONResponse, RedirectResponse, Response
 
 from app.jobs.kinds import JobParamsError
 from app.models import StudyStatus
 from app.study import exports
 from app.study.labels import study_results
+from app.study.leaderboard import METHOD, closed_studies, leaderboard
+from app.study.planning import PlanError, PlanQuery, plan_study
 from app.study.studies import (
     TEMPLATES,
     StudyCreate,
@@ -60,7 +68,7 @@ from app.web.deps import ExperimenterUser, SessionDep, SettingsDep
 from app.web.errors import ApiError
 from app.web.routes.study import consent_text
 from app.web.templating import CONFIRMED, confirm_page, render
-from games import GAMES
+from games import GAMES, no_such_game
 
 router = APIRouter()
 
@@ -108,6 +116,18 @@ def index(user: ExperimenterUser, session: SessionDep) -> dict[str, Any]:
 @router.get("/api/studies/templates")
 def templates(user: ExperimenterUser) -> dict[str, Any]:
     return {"templates": TEMPLATES}
+
+
+@router.get("/api/studies/plan")
+def plan(query: Annotated[PlanQuery, Query()], user: ExperimenterUser) -> Response:
+    """The sample-size plan of a study of this shape (`app.study.planning.plan_study`)."""
+    try:
+        return JSONResponse(plan_study(query))
+    except PlanError as error:
+        details = [{"loc": ["query", error.field], "msg": str(error)}]
+        message = f"{error.field}: {error}"
+        body = {"error": {"code": "validation_error", "message": message, "details": details}}
+        return JSONResponse(body, status_code=422)
 
 
 @router.get("/api/studies/{slug}")
@@ -164,6 +184,23 @@ def export(slug: str, name: str, user: ExperimenterUser, session: SessionDep) ->
         text,
         media_type="text/csv; charset=utf-8",
         headers={"Content-Disposition": f'attachment; filename="{study.name}-{name}.csv"'},
+    )
+
+
+def known_game(game: str) -> str:
+    if game not in GAMES:
+        raise ApiError(404, "unknown_game", no_such_game(game[:32]))
+    return game
+
+
+@router.get("/api/leaderboard/{game}.csv")
+def leaderboard_export(game: str, user: ExperimenterUser, session: SessionDep) -> Response:
+    text = exports.export_leaderboard(session, known_game(game), user)
+    session.commit()
+    return Response(
+        text,
+        media_type="text/csv; charset=utf-8",
+        headers={"Content-Disposition": f'attachment; filename="leaderboard-{game}.csv"'},
     )
 
 
@@ -281,6 +318,25 @@ def results_view(session: Any, study: Any) -> dict[str, Any]:
     ]
     judge = results.get("judge")
     correlation = (judge or {}).get("spearman")
+    by_id = {row.source.id: row.source for row in results["sources"]}
+    ranking = [
+        {
+            "rank": row.rank,
+            "label": by_id[row.source].name,
+            "kind": by_id[row.source].source.value,
+            "wins": row.wins,
+            "comparisons": row.comparisons,
+            "strength": _number(row.strength),
+            "strength_low": _number(row.strength_low),
+            "strength_high": _number(row.strength_high),
+            "p": _number(row.p_vs_human),
+            "p_low": _number(row.p_low),
+            "p_high": _number(row.p_high),
+            "rank_low": row.rank_low,
+            "rank_high": row.rank_high,
+        }
+        for row in results["ranking"]
+    ]
     labels = [(row.source.name, row.source.source.value) for row in results["sources"]]
     return {
         "sources": sources,
@@ -299,6 +355,7 @@ def results_view(session: Any, study: Any) -> dict[str, Any]:
         "kappa": _number(results["fleiss_kappa"]),
         "human_rate": _number(results["human_rate"]),
         "answers": results["answers"],
+        "ranking": ranking,
         "chart": {
             "width": 60 + len(bars) * (CHART_BAR_W + 24),
             "height": CHART_HEIGHT,
@@ -338,6 +395,58 @@ def clip_previews(session: Any, study: Any) -> list[dict[str, str]]:
 def studies_page(request: Request, user: ExperimenterUser, session: SessionDep) -> Response:
     studies = [study_dict(session, study) for study in list_studies(session, user)]
     return render(request, "experimenter/studies.html", {"studies": studies}, user=user)
+
+
+@router.get("/experimenter/leaderboard")
+def leaderboard_index(user: ExperimenterUser) -> Response:
+    """The leaderboard of the first game (each page links the others)."""
+    return RedirectResponse(f"/experimenter/leaderboard/{sorted(GAMES)[0]}", status_code=303)
+
+
+@router.get("/experimenter/leaderboard/{game}")
+def leaderboard_page(
+    game: str, request: Request, user: ExperimenterUser, session: SessionDep
+) -> Response:
+    """The game's agents ranked by humanness ratio over its closed studies that the user may
+    see (`app.study.leaderboard`): per-source results of each, so an unblinding of each,
+    audit-logged."""
+    studies = closed_studies(session, known_game(game), user)
+    agents = [
+        {
+            "rank": agent.rank,
+            "name": agent.name,
+            "kind": agent.kind,
+            "ratio": _number(agent.ratio),
+            "low": _number(agent.low),
+            "high": _number(agent.high),
+            "tau2": _number(agent.tau2),
+            "studies": [
+                {
+                    "slug": row.study,
+                    "design": row.design,
+                    "label": row.label,
+                    "k": row.judged_human,
+                    "n": row.n,
+                    "ratio": _number(row.ratio),
+                    "low": _number(row.low),
+                    "high": _number(row.high),
+                }
+                for row in agent.studies
+            ],
+        }
+        for agent in leaderboard(session, studies)
+    ]
+    for study in studies:
+        audit(session, user.id, "unblind", study, view="leaderboard")
+    session.commit()
+    context = {
+        "game": game,
+        "games": sorted(GAMES),
+        "agents": agents,
+        "studies": [study.name for study in studies],
+        "method": METHOD,
+    }
+    return render(request, "experimenter/leaderboard.html", context, user=user)
 
 
 @router.get("/experimenter/studies/new")
