@@ -42,7 +42,6 @@ import copy
 import functools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -50,6 +49,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from agents.configs import DDPGConfig
 from agents.continuous import box_spaces, game_name, make_box_vector_env, unit_to_action
 from agents.demonstrations import Demonstrations
 from agents.envs import VectorStepper
@@ -73,71 +73,6 @@ from agents.training import (
 
 LOG_EVERY = 100
 """Vector steps per point of the learning curve (each point keeps one critic loss)."""
-
-
-@dataclass
-class DDPGConfig:
-    env_id: str = "humanlike/Racer-v0"
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    num_envs: int = 8
-    """Cars driven at once; one vector step is `num_envs` environment steps."""
-    total_steps: int = 10_000_000
-    """Environment steps, summed over the cars (the paper's 1e7)."""
-    buffer_size: int = 1_000_000
-    learning_starts: int = 10_000
-    """Environment steps of uniform random actions before learning starts."""
-    batch_size: int = 256
-    gradient_steps: int = 1
-    """Updates per vector step."""
-    gamma: float = 0.99
-    tau: float = 0.005
-    actor_lr: float = 1e-3
-    critic_lr: float = 1e-4
-    hidden_sizes: tuple[int, ...] = (256, 256)
-    layer_norm: bool = False
-    """Normalise every hidden layer of actor and critic, as OpenAI Baselines' DDPG does by default:
-    it keeps the critic's scale in check when the actor learns faster than the critic."""
-    exploration_noise: float = 0.1
-    """Standard deviation of the Gaussian exploration noise in the unit action box."""
-    exploration_bias: tuple[float, ...] = ()
-    """Mean of the exploration noise per action dimension (empty: zero); e.g. (0.0, 0.3) biases
-    the racer's pedal forward, as DDPG drivers for TORCS do, so that exploring means driving."""
-    warm_up_noise: bool = False
-    """Add the exploration noise to the random actions of the first `learning_starts` steps too
-    (as Stable-Baselines3 does), so that biased random cars drive off rather than jitter; off by
-    default, as the racer's documented teacher was trained."""
-    action_smoothness: float = 0.0
-    """Weight λ_T of a smoothness term λ_T·E‖μ(s) − μ(s′)‖² in the actor's loss (CAPS, Mysore et
-    al. 2021; 0: plain DDPG), against the bang-bang steering a Gaussian student cannot follow."""
-    eval_every: int = 0
-    """Environment steps between evaluations of the actor (0: none); with an `evaluate` callback
-    the best evaluated actor is returned, since DDPG's return swings between nearby updates."""
-    compile_updates: bool = False
-    """Compile the update's gradients with `torch.compile` (inductor; a C++ compiler on a CPU):
-    seconds of compilation first, faster updates after; off for short runs."""
-    stagger_episodes: bool = False
-    """Spread the cars' episodes over the episode's length at the start (the racer's
-    `staggered_reset`): cars that reset together and never terminate stay in lockstep, and the
-    replay buffer then gets each part of the lap in bursts of `num_envs` cars."""
-    seed: int = 0
-    device: str = "auto"
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
-        if self.eval_every < 0:
-            raise ValueError(f"eval_every must be >= 0, got {self.eval_every}")
-        for name in ("num_envs", "total_steps", "buffer_size", "batch_size", "gradient_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.action_smoothness < 0:
-            raise ValueError(f"action_smoothness must be >= 0, got {self.action_smoothness}")
-        if self.exploration_noise < 0:
-            raise ValueError(f"exploration_noise must be >= 0, got {self.exploration_noise}")
-        if any(abs(bias) > 1 for bias in self.exploration_bias):
-            raise ValueError(f"exploration_bias must lie in [-1, 1], got {self.exploration_bias}")
 
 
 class Critic(nn.Module):

@@ -34,9 +34,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import numbers
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -46,6 +44,7 @@ import torch.nn.functional as F
 from gymnasium import spaces
 
 from agents import timing
+from agents.configs import DistillConfig, check_alpha_temperature
 from agents.demonstrations import Demonstrations
 from agents.networks import build_network, mlp_spec, resolve_device, spec_for_observations
 from agents.policy import Policy, make_policy
@@ -62,55 +61,6 @@ from agents.training import (
     restore_generators,
 )
 from games import GAMES
-
-PAPER_TEST_FRACTION = 1_500 / 16_000
-
-
-def _is_finite_number(value: object) -> bool:
-    """A finite real number of any type (NumPy scalars included), but not a bool."""
-    return (
-        isinstance(value, numbers.Real)
-        and not isinstance(value, bool | np.bool_)
-        and math.isfinite(value)
-    )
-
-
-def check_alpha_temperature(alpha: float, temperature: float) -> None:
-    """Raise ValueError unless α ∈ [0, 1] and T > 0, both finite."""
-    if not (_is_finite_number(alpha) and 0.0 <= alpha <= 1.0):
-        raise ValueError(f"alpha must be a number in [0, 1], got {alpha!r}")
-    if not (_is_finite_number(temperature) and temperature > 0):
-        raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}")
-
-
-@dataclass
-class DistillConfig:
-    alpha: float = 0.0
-    """Weight of the RL teacher; 0 is behaviour cloning, 1 pure distillation of the teacher."""
-    temperature: float = 1.0
-    """Softness of the teacher's labels softmax(Q / T)."""
-    hidden_sizes: tuple[int, ...] = (256, 256)
-    dropout: float = 0.5
-    learning_rate: float = 1e-4
-    batch_size: int = 64
-    epochs: int = 100
-    test_fraction: float = PAPER_TEST_FRACTION
-    seed: int = 0
-    device: str = "auto"
-    timing: str = "hold"
-    """`"hold"` (the default) or `"context"`: a student that sees what it did at the previous
-    step and for how long, so that it can hold keys and wait as people do (`agents.timing`);
-    `"markov"`: the paper's π(a | s), sampled afresh at every step."""
-
-    def __post_init__(self) -> None:
-        check_alpha_temperature(self.alpha, self.temperature)
-        timing.check_design(self.timing)
-        if not 0.0 < self.test_fraction < 1.0:
-            raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
-        for name in ("batch_size", "epochs"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        resolve_device(self.device)
 
 
 def mixed_loss(

@@ -52,7 +52,6 @@ import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -61,6 +60,7 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from torch import nn
 
+from agents.configs import DQNConfig
 from agents.demonstrations import Demonstrations
 from agents.envs import VectorStepper, make_vector_env
 from agents.evaluate import CheckpointSelection
@@ -78,82 +78,6 @@ from agents.training import (
     restore_generators,
     stop_requested,
 )
-from games import spec_for_env
-
-
-@dataclass
-class DQNConfig:
-    env_id: str = "humanlike/Apple-v0"
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    num_envs: int = 32
-    """Games stepped at once in the batched env."""
-    total_steps: int = 1_000_000
-    """Env steps summed over all games."""
-    buffer_size: int = 200_000
-    learning_rate: float = 5e-4
-    batch_size: int = 256
-    gamma: float = 0.99
-    start_epsilon: float = 1.0
-    end_epsilon: float = 0.1
-    exploration_fraction: float = 0.5
-    """Fraction of `total_steps` over which ε decays."""
-    learning_starts: int = 10_000
-    """Env steps of pure exploration before the first update."""
-    updates_per_step: int = 1
-    """Gradient steps per vector step (one vector step = `num_envs` env steps)."""
-    target_update_interval: int = 10_000
-    """Env steps between copies of the online network into the target network."""
-    max_grad_norm: float = 10.0
-    double_q: bool = False
-    """Double DQN targets: the online network picks a', the target network values it."""
-    n_step: int = 1
-    """Steps of reward summed before the bootstrap (1: the one-step target of plain DQN)."""
-    reward_scale: float = 1.0
-    """Factor on the rewards learned from (the reported returns stay in the game's points)."""
-    hidden_sizes: tuple[int, ...] = (64, 64)
-    seed: int = 0
-    device: str = "auto"
-    """"auto" (CUDA when available), "cpu" or "cuda"."""
-    log_interval: int = 20_000
-    """Env steps between rows of the metrics history."""
-    eval_every: int = 0
-    """Env steps between scorings of the greedy policy by `train`'s `evaluate` (0: only at the
-    end)."""
-
-    def __post_init__(self) -> None:
-        positive = (
-            "num_envs",
-            "total_steps",
-            "buffer_size",
-            "batch_size",
-            "updates_per_step",
-            "n_step",
-        )
-        for name in positive + ("target_update_interval", "log_interval"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.eval_every < 0:
-            raise ValueError(f"eval_every must be >= 0, got {self.eval_every}")
-        if not 0.0 <= self.end_epsilon <= self.start_epsilon <= 1.0:
-            raise ValueError(
-                "epsilon must decay within [0, 1]: need 0 <= end_epsilon <= start_epsilon <= 1, "
-                f"got {self.start_epsilon} -> {self.end_epsilon}"
-            )
-        if not 0.0 < self.exploration_fraction <= 1.0:
-            raise ValueError(
-                f"exploration_fraction must be in (0, 1], got {self.exploration_fraction}"
-            )
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
-        if not self.reward_scale > 0.0:
-            raise ValueError(f"reward_scale must be positive, got {self.reward_scale}")
-        resolve_device(self.device)
-
-    @property
-    def game(self) -> str:
-        """The `games.GAMES` name of `env_id`; an env outside the registry goes by its id."""
-        spec = spec_for_env(self.env_id)
-        return spec.name if spec is not None else self.env_id
 
 
 def apple_config(**overrides: Any) -> DQNConfig:

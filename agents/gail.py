@@ -69,7 +69,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import gymnasium as gym
@@ -77,6 +77,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from agents.configs import GAILConfig
 from agents.continuous import action_to_unit, box_spaces, game_name, make_box_vector_env
 from agents.demonstrations import Demonstrations
 from agents.evaluate import CheckpointSelection
@@ -95,59 +96,13 @@ from agents.training import (
     restore_generators,
     training_metrics,
 )
-from agents.trpo import TRPO, GaussianPolicy, Rollout, RolloutCollector, TRPOConfig, iteration_row
+from agents.trpo import TRPO, GaussianPolicy, Rollout, RolloutCollector, iteration_row
 
 MIN_BC_STD = 0.05
 """Floor of the policy's σ after a behaviour-cloning warm start (a deterministic demonstrator's
 residuals can be near zero, and TRPO still needs to explore)."""
 MIN_FEATURE_STD = 1e-2
 """Floor of the per-feature standard deviation the discriminator standardises with."""
-
-
-@dataclass
-class GAILConfig:
-    alpha: float = 0.0
-    """Trade-off between the RL teacher (α) and the human expert (1 − α); 0 is plain GAIL."""
-    trpo: TRPOConfig = field(default_factory=TRPOConfig)
-    """The generator; its `total_steps` is the training length."""
-    discriminator_lr: float = 1e-3
-    discriminator_hidden_sizes: tuple[int, ...] = (100, 100)
-    discriminator_epochs: int = 1
-    """Passes over each rollout's policy samples per iteration."""
-    discriminator_batch_size: int = 512
-    """Policy samples per discriminator batch, with as many from each weighted demonstrator."""
-    reward_clip: float = 10.0
-    gradient_penalty: float = 0.0
-    """Weight λ of DAC's gradient penalty (`gradient_penalty`; DAC uses 10, the paper 0)."""
-    bc_warm_start_steps: int = 0
-    """Behaviour-cloning steps on both demonstrators, α-weighted, before the adversarial phase."""
-    bc_lr: float = 1e-3
-    bc_batch_size: int = 256
-    policy_averaging: float = 0.0
-    """Decay β of a moving average θ̄ ← βθ̄ + (1 − β)θ of the policy's mean network over the TRPO
-    iterations (0: none, as in the paper); with β > 0 the average is evaluated and returned while
-    training goes on with θ: GAN generators oscillate around the equilibrium, and an average of
-    their iterates lies nearer it (Yazıcı et al. 2019)."""
-    eval_every: int = 0
-    """Environment steps between evaluations of the policy (0: none); with an `evaluate` callback
-    the best one is returned (a behaviour-cloned start counts, as the iterate of 0 steps), since
-    the adversarial game does not settle on a point."""
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.alpha <= 1.0:
-            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
-        if self.gradient_penalty < 0:
-            raise ValueError(f"gradient_penalty must be >= 0, got {self.gradient_penalty}")
-        if self.reward_clip <= 0:
-            raise ValueError(f"reward_clip must be positive, got {self.reward_clip}")
-        if self.discriminator_batch_size < 1 or self.discriminator_epochs < 1:
-            raise ValueError("discriminator_batch_size and discriminator_epochs must be >= 1")
-        if self.eval_every < 0:
-            raise ValueError(f"eval_every must be >= 0, got {self.eval_every}")
-        if not 0.0 <= self.policy_averaging < 1.0:
-            raise ValueError(f"policy_averaging must be in [0, 1), got {self.policy_averaging}")
-        if self.bc_warm_start_steps < 0 or self.bc_batch_size < 1:
-            raise ValueError("bc_warm_start_steps must be >= 0 and bc_batch_size >= 1")
 
 
 @dataclass

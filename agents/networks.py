@@ -32,6 +32,8 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
+from agents.configs import DEVICES
+
 OUTPUT_ACTIVATIONS = (None, "tanh")
 
 
@@ -207,9 +209,6 @@ def build_network(spec: Mapping[str, Any]) -> nn.Module:
             input_scale=spec["input_scale"],
         )
     raise ValueError(f"unknown network kind {kind!r}; expected 'mlp' or 'cnn'")
-
-
-DEVICES = ("auto", "cpu", "cuda")
 
 
 def resolve_device(device: str) -> torch.device:

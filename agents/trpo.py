@@ -34,7 +34,7 @@ import copy
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -43,6 +43,7 @@ import torch
 from torch import nn
 from torch.distributions import Normal, kl_divergence
 
+from agents.configs import TRPOConfig
 from agents.continuous import box_spaces, game_name, make_box_vector_env, unit_to_action
 from agents.demonstrations import Demonstrations
 from agents.envs import VectorStepper
@@ -61,52 +62,6 @@ from agents.training import (
     restore_generators,
     training_metrics,
 )
-
-
-@dataclass
-class TRPOConfig:
-    env_id: str = "humanlike/Racer-v0"
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    num_envs: int = 8
-    steps_per_iteration: int = 2048
-    """Environment steps (summed over the cars) collected for each policy update."""
-    total_steps: int = 1_000_000
-    gamma: float = 0.99
-    gae_lambda: float = 0.97
-    max_kl: float = 1e-2
-    cg_iterations: int = 10
-    cg_damping: float = 0.1
-    line_search_steps: int = 10
-    line_search_shrink: float = 0.5
-    entropy_coef: float = 0.0
-    hidden_sizes: tuple[int, ...] = (100, 100)
-    init_log_std: float = -0.5
-    value_lr: float = 1e-3
-    value_epochs: int = 5
-    value_batch_size: int = 128
-    stagger_episodes: bool = False
-    """Spread the cars' episodes over the episode's length at the start (the racer's
-    `staggered_reset`): cars reset together stay in lockstep, and each rollout (and a GAIL
-    discriminator's batch) would then hold the same short slice of the episode in every car."""
-    seed: int = 0
-    device: str = "auto"
-
-    def __post_init__(self) -> None:
-        if self.max_kl <= 0:
-            raise ValueError(f"max_kl must be positive, got {self.max_kl}")
-        if not 0.0 < self.line_search_shrink < 1.0:
-            raise ValueError(f"line_search_shrink must be in (0, 1), got {self.line_search_shrink}")
-        for name in ("num_envs", "total_steps", "cg_iterations", "line_search_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.steps_per_iteration < self.num_envs:
-            raise ValueError(
-                f"steps_per_iteration ({self.steps_per_iteration}) must cover every one of the "
-                f"{self.num_envs} cars at least once"
-            )
-        for name in ("gamma", "gae_lambda"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
 
 
 class GaussianPolicy(nn.Module):

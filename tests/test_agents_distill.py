@@ -82,7 +82,7 @@ def test_no_gradient_reaches_the_teacher_outputs() -> None:
 @pytest.mark.parametrize("alpha", [-0.1, 1.5, math.nan, math.inf, "0.5", None])
 def test_bad_alpha_is_rejected(alpha: object) -> None:
     logits, human_actions, teacher_q = _batch()
-    with pytest.raises(ValueError, match="alpha must be a number in \\[0, 1\\]"):
+    with pytest.raises(ValueError, match="alpha must be a finite number in \\[0, 1\\]"):
         mixed_loss(logits, human_actions, teacher_q, alpha=alpha, temperature=1.0)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="alpha"):
         DistillConfig(alpha=alpha)  # type: ignore[arg-type]

@@ -333,12 +333,12 @@ def test_demonstrations_are_refused() -> None:
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        ({"total_steps": 0}, "total_steps must be positive"),
+        ({"total_steps": 0}, "total_steps must be a finite number in \\(0, "),
         ({"start_epsilon": 0.1, "end_epsilon": 0.5}, "epsilon must decay"),
         ({"exploration_fraction": 0.0}, "exploration_fraction"),
         ({"gamma": 1.5}, "gamma"),
-        ({"n_step": 0}, "n_step must be positive"),
-        ({"reward_scale": 0.0}, "reward_scale must be positive"),
+        ({"n_step": 0}, "n_step must be a finite number in \\(0, "),
+        ({"reward_scale": 0.0}, "reward_scale must be a finite number > 0"),
         ({"device": "tpu"}, "device must be one of"),
     ],
 )

@@ -253,9 +253,6 @@ GRAPH = read_import_graph()
 
 DEFERRED_FOR_TORCH: frozenset[tuple[str, str]] = frozenset(
     {
-        ("agents.pipelines.racer_recipe", "agents.ddpg"),
-        ("agents.pipelines.racer_recipe", "agents.gail"),
-        ("agents.pipelines.racer_recipe", "agents.trpo"),
         ("app.demos", "agents.demonstrations"),
         ("app.policies", "agents.policy"),
         ("app.tasks.clips", "app.study.clips"),

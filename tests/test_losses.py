@@ -65,7 +65,7 @@ def test_any_finite_positive_temperature_is_taken(temperature: float) -> None:
 
 @pytest.mark.parametrize("flag", [True, False, np.bool_(True)])
 def test_a_bool_is_not_an_alpha_or_a_temperature(flag: bool) -> None:
-    with pytest.raises(ValueError, match="alpha must be a number"):
+    with pytest.raises(ValueError, match="alpha must be a finite number"):
         check_alpha_temperature(flag, 1.0)
     with pytest.raises(ValueError, match="temperature must be a finite number"):
         check_alpha_temperature(0.5, flag)

@@ -43,9 +43,9 @@ import gymnasium as gym
 import numpy as np
 
 from agents import dqn
+from agents.configs import DistillConfig, DQNConfig, EnvSteps, Episodes, NumEnvs, Unit, check_fields
 from agents.demonstrations import Demonstrations, gopher_agent_steps, record_bot
-from agents.distill import DistillConfig
-from agents.dqn import DQNConfig, apple_config, gopher_config
+from agents.dqn import apple_config, gopher_config
 from agents.evaluate import ScoreSummary, evaluate_policy, summarize_demonstrations
 from agents.pipelines.common import (
     AgentScore,
@@ -95,20 +95,23 @@ class DiscreteRecipe:
     dqn: DQNConfig
     bot: str
     """The `games.GAMES[game].bots` entry standing in for the human."""
-    demo_steps: int
-    alphas: tuple[float, ...]
+    demo_steps: EnvSteps
+    alphas: tuple[Unit, ...]
     distill: DistillConfig
     """The students' settings; α and T are set per student and from the teacher."""
-    episodes: int
+    episodes: Episodes
     """Episodes per score row."""
-    eval_num_envs: int
+    eval_num_envs: NumEnvs
     eval_env_kwargs: dict[str, Any] = field(default_factory=dict)
     paper_note: str = ""
     """The paper's figures for this table, in words."""
-    teacher_selection_episodes: int = 20
+    teacher_selection_episodes: Episodes = 20
     """Episodes (from `SELECTION_SEED`) each checkpoint of the teacher is scored on when
     `dqn.eval_every` is set; the teacher is then the best-scoring checkpoint, not the last
     iterate (DQN's greedy policy swings between nearby updates, as Gopher's did)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
     def evaluation(self) -> dict[str, Any]:
         """Keyword arguments of `agents.evaluate.evaluate_policy` for every agent's row."""

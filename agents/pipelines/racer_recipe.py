@@ -3,9 +3,9 @@ the racer's training defaults live.
 
 A module of its own, free of torch: the job kinds' parameter models (`train_ddpg`,
 `train_gail`, `reproduce`), which the web service imports to check and describe a request, take
-their defaults from it without loading the trainers. `ddpg_config()` and `gail_config(α)` build
-the trainers' configs; they import the trainers when called. `agents.pipelines.racer` re-exports
-everything here.
+their defaults from it without loading the trainers. Its fields carry the bounds of
+`agents.configs`; `ddpg_config()` and `gail_config(α)` build the trainers' configs.
+`agents.pipelines.racer` re-exports everything here.
 """
 
 from __future__ import annotations
@@ -13,11 +13,28 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from agents.ddpg import DDPGConfig
-    from agents.gail import GAILConfig
+from agents.configs import (
+    Bias,
+    DDPGConfig,
+    Decay,
+    DeviceName,
+    EnvSteps,
+    Episodes,
+    Epochs,
+    GAILConfig,
+    HiddenSizes,
+    NonNegative,
+    NumEnvs,
+    Positive,
+    Repeats,
+    Seed,
+    StepCount,
+    TRPOConfig,
+    Unit,
+    check_fields,
+)
 
 ENV_ID = "humanlike/Racer-v0"
 EVAL_SEED = 10_000
@@ -36,79 +53,78 @@ PAPER_HYBRID_ALPHA = 0.5
 class RacerRecipe:
     """Every setting of the racer's reproduction (defaults: `bench.reproduce_racer`'s)."""
 
-    demo_episodes: int = 100
-    teacher_episodes: int = 100
-    eval_episodes: int = 20
-    ddpg_steps: int = 400_000
-    ddpg_num_envs: int = 8
-    gail_steps: int = 1_500_000
+    demo_episodes: Episodes = 100
+    teacher_episodes: Episodes = 100
+    eval_episodes: Episodes = 20
+    ddpg_steps: EnvSteps = 400_000
+    ddpg_num_envs: NumEnvs = 8
+    gail_steps: EnvSteps = 1_500_000
     """Plain GAIL's (α = 0) env steps."""
-    hybrid_steps: int | None = None
+    hybrid_steps: EnvSteps | None = None
     """Each hybrid's (α > 0); None: 1.5 × `gail_steps`, the paper's 7.5e6 against 5e6."""
-    bc_steps: int = 20_000
+    bc_steps: StepCount = 20_000
     """Behaviour-cloning warm start of the students."""
-    gradient_penalty: float = 10.0
+    gradient_penalty: NonNegative = 10.0
     """Weight of the discriminator's gradient penalty (DAC's 10; 0: the paper's unregularised
     discriminator)."""
-    teacher_noise: float = 0.2
+    teacher_noise: NonNegative = 0.2
     """σ of the Gaussian noise on the teacher's actions while τ_RL is recorded (unit box)."""
-    policy_averaging: float = 0.0
+    policy_averaging: Decay = 0.0
     """`GAILConfig.policy_averaging` of every student (0: the iterate itself)."""
     stagger: bool = True
     """Spread the students' cars over the lap's clock at the start (`TRPOConfig.stagger_episodes`);
     without it the 8 cars drive in lockstep."""
-    steps_per_iteration: int = 2_048
+    steps_per_iteration: EnvSteps = 2_048
     """Env steps (over the 8 cars) in each TRPO batch of the students."""
-    gail_num_envs: int = 8
+    gail_num_envs: NumEnvs = 8
     """Cars of each student's TRPO batch."""
-    max_kl: float = 0.01
+    max_kl: Positive = 0.01
     """TRPO's trust region of the students."""
-    gamma: float = 0.995
-    gae_lambda: float = 0.97
-    discriminator_lr: float = 1e-3
-    discriminator_epochs: int = 1
+    gamma: Unit = 0.995
+    gae_lambda: Unit = 0.97
+    discriminator_lr: Positive = 1e-3
+    discriminator_epochs: Epochs = 1
     nearest_obstacles: int = 0
     """The racer's `nearest_obstacles` for every env of the run (0: TORCS' sensors only)."""
-    alphas: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
+    alphas: tuple[Unit, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
     """The students' α; must hold 0 (plain GAIL) and 0.5 (the paper's hybrid)."""
-    ddpg_gradient_steps: int = 8
-    ddpg_noise: float = 0.2
+    ddpg_gradient_steps: Repeats = 8
+    ddpg_noise: NonNegative = 0.2
     """The teacher's exploration noise σ."""
-    ddpg_learning_starts: int = 5_000
-    ddpg_pedal_bias: float = 0.3
+    ddpg_learning_starts: StepCount = 5_000
+    ddpg_pedal_bias: Bias = 0.3
     """Mean of the pedal's exploration noise."""
-    ddpg_hidden_sizes: tuple[int, ...] = (64, 64)
+    ddpg_hidden_sizes: HiddenSizes = (64, 64)
     ddpg_layer_norm: bool = True
-    ddpg_action_smoothness: float = 0.0
+    ddpg_action_smoothness: NonNegative = 0.0
     ddpg_stagger: bool = True
     ddpg_warm_up_noise: bool = True
     ddpg_compile: bool = True
     """Compile the teacher's updates (`DDPGConfig.compile_updates`)."""
-    ddpg_eval_every: int = 25_000
+    ddpg_eval_every: StepCount = 25_000
     """Env steps between evaluations of the teacher; the best one is kept (0: the last)."""
-    gail_eval_every: int = 100_000
+    gail_eval_every: StepCount = 100_000
     """Env steps between evaluations of each student; the best one is kept (0: the last)."""
     teacher: Path | None = None
     """A saved DDPG policy to use as the teacher instead of training one."""
-    teacher_steps: int | None = None
+    teacher_steps: StepCount | None = None
     """Env steps `teacher` had trained for when it was saved, if its run was stopped before its
     total_steps."""
-    seed: int = 0
-    selection_episodes: int = SELECTION_EPISODES
-    style_episodes: int = 5
+    seed: Seed = 0
+    selection_episodes: Episodes = SELECTION_EPISODES
+    style_episodes: Episodes = 5
     """Episodes of each policy its steering style is measured on."""
-    device: str = "auto"
+    device: DeviceName = "auto"
     """Of the trainers ("auto": CUDA when available)."""
 
     def __post_init__(self) -> None:
         self.alphas = tuple(sorted({float(alpha) for alpha in self.alphas}))
         if 0.0 not in self.alphas or PAPER_HYBRID_ALPHA not in self.alphas:
             raise ValueError("alphas must include 0 (plain GAIL) and 0.5 (the paper's hybrid)")
-        if any(not 0.0 <= alpha <= 1.0 for alpha in self.alphas):
-            raise ValueError("every alpha must be in [0, 1]")
         if self.teacher is not None:
             self.teacher = Path(self.teacher)
         self.ddpg_hidden_sizes = tuple(self.ddpg_hidden_sizes)
+        check_fields(self)
 
     @property
     def hybrid_total_steps(self) -> int:
@@ -125,8 +141,6 @@ class RacerRecipe:
         return {"nearest_obstacles": self.nearest_obstacles} if self.nearest_obstacles else {}
 
     def ddpg_config(self) -> DDPGConfig:
-        from agents.ddpg import DDPGConfig
-
         return DDPGConfig(
             env_id=ENV_ID,
             num_envs=self.ddpg_num_envs,
@@ -149,9 +163,6 @@ class RacerRecipe:
         )
 
     def gail_config(self, alpha: float) -> GAILConfig:
-        from agents.gail import GAILConfig
-        from agents.trpo import TRPOConfig
-
         return GAILConfig(
             alpha=alpha,
             bc_warm_start_steps=self.bc_steps,

@@ -36,11 +36,15 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Annotated, Any, Self
+from typing import Any, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic.fields import FieldInfo
+from pydantic_core import PydanticUndefined
 from sqlalchemy.orm import Session, sessionmaker
 
+from agents.configs import Seed as Seed  # every kind's seed parameters
+from agents.configs import field_bounds
 from app.artifacts import ArtifactStore, artifact_store
 from app.jobs.progress import ProgressReporter, TrainerProgressCallback
 from app.settings import Settings
@@ -88,11 +92,30 @@ class JobStopped(Exception):
 EMPTY_LIST = "an empty list is no setting: leave the field out for its default"
 
 
-SEED_LIMIT = 2**63
-"""Seeds lie in [0, SEED_LIMIT): torch refuses seeds from 2^64, and a run adds offsets to its
-seed (episode k plays seed + k), so a seed this far below 2^64 never overflows at run time."""
-Seed = Annotated[int, Field(ge=0, lt=SEED_LIMIT)]
-"""The type of every kind's seed parameters."""
+@dataclass(frozen=True)
+class FromConfig:
+    """Marks a parameter as the field `name` of the trainer config `config` (its bounds)."""
+
+    config: type
+    name: str
+
+
+def config_field(
+    config: type,
+    name: str,
+    default: Any = PydanticUndefined,
+    *,
+    default_factory: Callable[[], Any] | None = None,
+) -> Any:
+    """A kind's parameter that sets `config`'s field `name`: pydantic checks it against that
+    field's bounds (`agents.configs`), which are written nowhere else. Items of a list keep
+    their own type's bounds (`list[Width]`)."""
+    if default_factory is not None:
+        info: FieldInfo = Field(default_factory=default_factory)
+    else:
+        info = Field(default=default)
+    info.metadata.extend([*field_bounds(config, name), FromConfig(config, name)])
+    return info
 
 
 class JobParams(BaseModel):

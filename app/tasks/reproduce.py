@@ -11,10 +11,19 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, model_validator
+from pydantic import model_validator
 
+from agents.configs import DistillConfig, DQNConfig, EnvSteps, describe, field_bounds, within
 from agents.pipelines.racer_recipe import RacerRecipe, smoke_recipe
-from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, JobStopped, Seed
+from app.jobs.kinds import (
+    FieldError,
+    JobContext,
+    JobKind,
+    JobParams,
+    JobStopped,
+    Seed,
+    config_field,
+)
 from app.policies import register_policy
 from app.tasks.common import device_of, jsonable
 from app.tasks.sweep import SweepGame, alpha_phase, summary_dict
@@ -28,39 +37,39 @@ class ReproduceParams(JobParams):
     of the paper's."""
     alphas: list[float] | None = None
     """The students' α (default: the recipe's; the racer's must hold 0 and 0.5)."""
-    episodes: int | None = Field(default=None, gt=0)
+    episodes: int | None = config_field(RacerRecipe, "eval_episodes", None)
     """Episodes of every score row (default: the recipe's: 400 Apple, 30 Gopher, 20 racer)."""
-    teacher_steps: int | None = Field(default=None, gt=0)
+    teacher_steps: int | None = config_field(DQNConfig, "total_steps", None)
     """The teacher's env steps (DQN's total_steps, the racer's ddpg_steps)."""
-    teacher_eval_every: int | None = Field(default=None, ge=0)
+    teacher_eval_every: int | None = config_field(DQNConfig, "eval_every", None)
     """Env steps between scorings of the teacher's checkpoints; the teacher is then the best
     one rather than the last (DQN's eval_every, on selection episodes of their own; the racer's
     ddpg_eval_every). 0 keeps the last; default: the recipe's (Apple 0, Gopher 100,000, racer
     25,000)."""
-    demo_steps: int | None = Field(default=None, gt=0)
+    demo_steps: EnvSteps | None = None
     """Apple, Gopher: agent steps of bot demonstrations."""
-    epochs: int | None = Field(default=None, gt=0)
+    epochs: int | None = config_field(DistillConfig, "epochs", None)
     """Apple, Gopher: every student's epochs."""
     timing: Timing | None = None
     """Apple, Gopher: the students' design (`train_student`'s `timing`); default the game's
     (`app.tasks.training.DEFAULT_TIMING`: Apple `hold`, Gopher `markov`, the paper's)."""
-    demo_episodes: int | None = Field(default=None, gt=0)
+    demo_episodes: int | None = config_field(RacerRecipe, "demo_episodes", None)
     """Racer: episodes of the human stand-in's demonstrations."""
-    teacher_episodes: int | None = Field(default=None, gt=0)
+    teacher_episodes: int | None = config_field(RacerRecipe, "teacher_episodes", None)
     """Racer: episodes of τ_RL."""
-    gail_steps: int | None = Field(default=None, gt=0)
+    gail_steps: int | None = config_field(RacerRecipe, "gail_steps", None)
     """Racer: plain GAIL's env steps."""
-    hybrid_steps: int | None = Field(default=None, gt=0)
+    hybrid_steps: int | None = config_field(RacerRecipe, "hybrid_steps", None)
     """Racer: each hybrid's env steps (default 1.5 × gail_steps)."""
-    bc_steps: int | None = Field(default=None, ge=0)
+    bc_steps: int | None = config_field(RacerRecipe, "bc_steps", None)
     """Racer: the students' behaviour-cloning warm start."""
     compile_updates: bool = False
     """Racer: torch.compile the teacher's updates (needs a C compiler; the bench turns it on)."""
     teacher_double_q: bool | None = None
     """Apple, Gopher: Double DQN targets for the teacher (default: the recipe's, plain DQN)."""
-    teacher_n_step: int | None = Field(default=None, gt=0)
+    teacher_n_step: int | None = config_field(DQNConfig, "n_step", None)
     """Apple, Gopher: the teacher's n-step returns (DQN's n_step; default the recipe's, 1)."""
-    teacher_reward_scale: float | None = Field(default=None, gt=0)
+    teacher_reward_scale: float | None = config_field(DQNConfig, "reward_scale", None)
     """Apple, Gopher: factor on the rewards the teacher learns from (DQN's reward_scale;
     default the recipe's, 1)."""
     seed: Seed | None = None
@@ -83,8 +92,9 @@ class ReproduceParams(JobParams):
             if getattr(self, name) is not None:
                 raise FieldError(name, f"{name} is not a setting of the {self.game} pipeline")
         if self.alphas is not None:
-            if any(not 0.0 <= alpha <= 1.0 for alpha in self.alphas):
-                raise FieldError("alphas", "every α must be in [0, 1]")
+            bounds = field_bounds(DistillConfig, "alpha")
+            if not all(within(alpha, bounds) for alpha in self.alphas):
+                raise FieldError("alphas", f"every α must be {describe(bounds)}")
             if self.game == "racer" and not {0.0, 0.5} <= set(self.alphas):
                 raise FieldError("alphas", "the racer's alphas must include 0 and 0.5")
         return self

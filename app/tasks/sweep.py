@@ -19,7 +19,9 @@ from typing import TYPE_CHECKING, Any, Literal
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
+from agents.configs import DistillConfig, describe, field_bounds, within
 from agents.csv_cells import safe_cell
+from agents.pipelines.racer_recipe import RacerRecipe
 from app.demos import DemoSelection
 from app.jobs.children import children_of, wait_for_children
 from app.jobs.kinds import (
@@ -30,6 +32,7 @@ from app.jobs.kinds import (
     JobParamsError,
     JobStopped,
     Seed,
+    config_field,
 )
 from app.jobs.progress import ProgressReporter
 from app.jobs.submit import FINISHED, submit_job
@@ -82,7 +85,7 @@ class SweepParams(JobParams):
     child: dict[str, Any] = Field(default_factory=dict)
     """More parameters of every child job (`train_student`'s or `train_gail`'s: epochs,
     total_steps, learning_rate, ...); not game, alpha, teacher, demos or name."""
-    episodes: int | None = Field(default=None, gt=0)
+    episodes: int | None = config_field(RacerRecipe, "eval_episodes", None)
     """Episodes of every score row; default: the `evaluate` kind's (400 Apple, 30 Gopher, 20
     racer)."""
     evaluation_seed: Seed | None = None
@@ -104,9 +107,9 @@ class SweepParams(JobParams):
 
     @model_validator(mode="after")
     def _grid(self) -> SweepParams:
-        if self.alphas is not None:
-            if any(not 0.0 <= alpha <= 1.0 for alpha in self.alphas):
-                raise FieldError("alphas", "every α must be in [0, 1]")
+        bounds = field_bounds(DistillConfig, "alpha")
+        if self.alphas is not None and not all(within(alpha, bounds) for alpha in self.alphas):
+            raise FieldError("alphas", f"every α must be {describe(bounds)}")
         reserved = sorted({"game", "alpha", "teacher", "demos", "name"} & set(self.child))
         if reserved:
             raise FieldError("child", f"the sweep sets {', '.join(reserved)} itself")

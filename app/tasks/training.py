@@ -20,9 +20,18 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
+from agents.configs import (
+    DDPGConfig,
+    Device,
+    DistillConfig,
+    DQNConfig,
+    GAILConfig,
+    TRPOConfig,
+    Width,
+)
 from agents.pipelines.racer_recipe import RacerRecipe
 from app.demos import DemoSelection
-from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, Seed
+from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, Seed, config_field
 from app.tasks.common import (
     check_teacher,
     checkpoint_of,
@@ -33,7 +42,6 @@ from app.tasks.common import (
 )
 from app.tasks.in_time import TIMING_EPISODES, TimingEpisodes, timing_of
 
-Device = Literal["auto", "cpu", "cuda"]
 Timing = Literal["hold", "context", "markov"]
 """A student's design in time (`agents.timing.TIMING_DESIGNS`)."""
 
@@ -56,20 +64,20 @@ class TrainingParams(JobParams):
 
 class TrainDQNParams(TrainingParams):
     game: Literal["apple", "gopher"] = "apple"
-    total_steps: int | None = Field(default=None, gt=0)
-    num_envs: int | None = Field(default=None, gt=0)
-    buffer_size: int | None = Field(default=None, gt=0)
-    learning_starts: int | None = Field(default=None, ge=0)
-    learning_rate: float | None = Field(default=None, gt=0)
-    batch_size: int | None = Field(default=None, gt=0)
-    exploration_fraction: float | None = Field(default=None, gt=0, le=1)
-    target_update_interval: int | None = Field(default=None, gt=0)
-    hidden_sizes: list[int] | None = None
-    log_interval: int | None = Field(default=None, gt=0)
-    eval_every: int | None = Field(default=None, ge=0)
+    total_steps: int | None = config_field(DQNConfig, "total_steps", None)
+    num_envs: int | None = config_field(DQNConfig, "num_envs", None)
+    buffer_size: int | None = config_field(DQNConfig, "buffer_size", None)
+    learning_starts: int | None = config_field(DQNConfig, "learning_starts", None)
+    learning_rate: float | None = config_field(DQNConfig, "learning_rate", None)
+    batch_size: int | None = config_field(DQNConfig, "batch_size", None)
+    exploration_fraction: float | None = config_field(DQNConfig, "exploration_fraction", None)
+    target_update_interval: int | None = config_field(DQNConfig, "target_update_interval", None)
+    hidden_sizes: list[Width] | None = config_field(DQNConfig, "hidden_sizes", None)
+    log_interval: int | None = config_field(DQNConfig, "log_interval", None)
+    eval_every: int | None = config_field(DQNConfig, "eval_every", None)
     double_q: bool | None = None
-    n_step: int | None = Field(default=None, gt=0)
-    reward_scale: float | None = Field(default=None, gt=0)
+    n_step: int | None = config_field(DQNConfig, "n_step", None)
+    reward_scale: float | None = config_field(DQNConfig, "reward_scale", None)
 
 
 def dqn_config(params: TrainDQNParams, device: str) -> Any:
@@ -115,25 +123,31 @@ RACER = RacerRecipe()
 
 class TrainDDPGParams(TrainingParams):
     game: Literal["racer"] = "racer"
-    total_steps: int = Field(default=RACER.ddpg_steps, gt=0)
-    num_envs: int = Field(default=RACER.ddpg_num_envs, gt=0)
-    gradient_steps: int = Field(default=RACER.ddpg_gradient_steps, gt=0)
+    total_steps: int = config_field(DDPGConfig, "total_steps", RACER.ddpg_steps)
+    num_envs: int = config_field(DDPGConfig, "num_envs", RACER.ddpg_num_envs)
+    gradient_steps: int = config_field(DDPGConfig, "gradient_steps", RACER.ddpg_gradient_steps)
     """Updates per batched step."""
-    learning_starts: int = Field(default=RACER.ddpg_learning_starts, ge=0)
-    exploration_noise: float = Field(default=RACER.ddpg_noise, ge=0)
-    pedal_bias: float = Field(default=RACER.ddpg_pedal_bias, ge=-1, le=1)
+    learning_starts: int = config_field(DDPGConfig, "learning_starts", RACER.ddpg_learning_starts)
+    exploration_noise: float = config_field(DDPGConfig, "exploration_noise", RACER.ddpg_noise)
+    pedal_bias: float = config_field(RacerRecipe, "ddpg_pedal_bias", RACER.ddpg_pedal_bias)
     """Mean of the pedal's exploration noise (the steering's is 0)."""
-    hidden_sizes: list[int] = Field(default_factory=lambda: list(RACER.ddpg_hidden_sizes))
+    hidden_sizes: list[Width] = config_field(
+        DDPGConfig, "hidden_sizes", default_factory=lambda: list(RACER.ddpg_hidden_sizes)
+    )
     layer_norm: bool = RACER.ddpg_layer_norm
-    action_smoothness: float = Field(default=RACER.ddpg_action_smoothness, ge=0)
+    action_smoothness: float = config_field(
+        DDPGConfig, "action_smoothness", RACER.ddpg_action_smoothness
+    )
     stagger: bool = RACER.ddpg_stagger
     """Cars start staggered over the episode's clock, as the bench trains them."""
     warm_up_noise: bool = RACER.ddpg_warm_up_noise
     compile_updates: bool = False
     """torch.compile the updates (faster, needs a C compiler; the bench turns it on)."""
-    eval_every: int = Field(default=RACER.ddpg_eval_every, ge=0)
+    eval_every: int = config_field(DDPGConfig, "eval_every", RACER.ddpg_eval_every)
     """Env steps between evaluations on the selection episodes; the best actor is kept."""
-    selection_episodes: int = Field(default=RACER.selection_episodes, gt=0)
+    selection_episodes: int = config_field(
+        RacerRecipe, "selection_episodes", RACER.selection_episodes
+    )
 
 
 def ddpg_recipe(params: TrainDDPGParams, device: str) -> RacerRecipe:
@@ -193,20 +207,22 @@ so the paper's student stays the default there."""
 
 class StudentParams(TrainingParams):
     game: Literal["apple", "gopher"] = "apple"
-    alpha: float = Field(default=0.0, ge=0, le=1)
+    alpha: float = config_field(DistillConfig, "alpha", 0.0)
     """Weight of the teacher; 0 is behaviour cloning (no teacher needed)."""
-    temperature: float | None = Field(default=None, gt=0)
+    temperature: float | None = config_field(DistillConfig, "temperature", None)
     """Softness T of the teacher's labels; default: a fifth of the teacher's median gap between
     a state's best and median Q-value on the demo frames (the pipelines' rule)."""
     teacher: int | None = None
     """The teacher policy's id (needed for α > 0)."""
     demos: DemoSelection = Field(default_factory=_human_demos)
-    epochs: int | None = Field(default=None, gt=0)
+    epochs: int | None = config_field(DistillConfig, "epochs", None)
     """Default: 100 on Apple, 40 on Gopher."""
-    learning_rate: float = Field(default=1e-4, gt=0)
-    batch_size: int = Field(default=64, gt=0)
-    dropout: float = Field(default=0.5, ge=0, lt=1)
-    hidden_sizes: list[int] = Field(default_factory=lambda: [256, 256])
+    learning_rate: float = config_field(DistillConfig, "learning_rate", 1e-4)
+    batch_size: int = config_field(DistillConfig, "batch_size", 64)
+    dropout: float = config_field(DistillConfig, "dropout", 0.5)
+    hidden_sizes: list[Width] = config_field(
+        DistillConfig, "hidden_sizes", default_factory=lambda: [256, 256]
+    )
     timing: Timing | None = None
     """`hold`: a student that sees what it did at the previous step, for how long, and how long
     ago a new target appeared, and holds keys, waits and changes as its demonstrators do
@@ -283,32 +299,38 @@ def run_train_student(context: JobContext, params: StudentParams) -> dict[str, A
 
 class TrainGAILParams(TrainingParams):
     game: Literal["racer"] = "racer"
-    alpha: float = Field(default=0.0, ge=0, le=1)
+    alpha: float = config_field(GAILConfig, "alpha", 0.0)
     """Weight of the teacher's demonstrations τ_RL; 0 is plain GAIL (no teacher needed)."""
     teacher: int | None = None
     """The RL teacher's policy id, recorded for τ_RL (needed for α > 0)."""
     demos: DemoSelection | None = Field(default_factory=_human_demos)
     """The human demonstrations (unused, and may be null, at α = 1)."""
-    teacher_episodes: int = Field(default=RACER.teacher_episodes, gt=0)
+    teacher_episodes: int = config_field(RacerRecipe, "teacher_episodes", RACER.teacher_episodes)
     """Episodes of τ_RL."""
-    teacher_noise: float = Field(default=RACER.teacher_noise, ge=0)
+    teacher_noise: float = config_field(RacerRecipe, "teacher_noise", RACER.teacher_noise)
     """σ of the Gaussian noise on the teacher's actions (unit box) while τ_RL is recorded."""
-    total_steps: int | None = Field(default=None, gt=0)
+    total_steps: int | None = config_field(TRPOConfig, "total_steps", None)
     """Default: 1,500,000 for α = 0, 2,250,000 for a hybrid (the paper's 5e6 : 7.5e6)."""
-    num_envs: int = Field(default=RACER.gail_num_envs, gt=0)
-    steps_per_iteration: int = Field(default=RACER.steps_per_iteration, gt=0)
-    max_kl: float = Field(default=RACER.max_kl, gt=0)
-    gamma: float = Field(default=RACER.gamma, ge=0, le=1)
-    gae_lambda: float = Field(default=RACER.gae_lambda, ge=0, le=1)
+    num_envs: int = config_field(TRPOConfig, "num_envs", RACER.gail_num_envs)
+    steps_per_iteration: int = config_field(
+        TRPOConfig, "steps_per_iteration", RACER.steps_per_iteration
+    )
+    max_kl: float = config_field(TRPOConfig, "max_kl", RACER.max_kl)
+    gamma: float = config_field(TRPOConfig, "gamma", RACER.gamma)
+    gae_lambda: float = config_field(TRPOConfig, "gae_lambda", RACER.gae_lambda)
     stagger: bool = RACER.stagger
-    discriminator_lr: float = Field(default=RACER.discriminator_lr, gt=0)
-    discriminator_epochs: int = Field(default=RACER.discriminator_epochs, gt=0)
-    gradient_penalty: float = Field(default=RACER.gradient_penalty, ge=0)
-    bc_steps: int = Field(default=RACER.bc_steps, ge=0)
+    discriminator_lr: float = config_field(GAILConfig, "discriminator_lr", RACER.discriminator_lr)
+    discriminator_epochs: int = config_field(
+        GAILConfig, "discriminator_epochs", RACER.discriminator_epochs
+    )
+    gradient_penalty: float = config_field(GAILConfig, "gradient_penalty", RACER.gradient_penalty)
+    bc_steps: int = config_field(GAILConfig, "bc_warm_start_steps", RACER.bc_steps)
     """Behaviour-cloning warm start (α-weighted demonstrators)."""
-    policy_averaging: float = Field(default=RACER.policy_averaging, ge=0, lt=1)
-    eval_every: int = Field(default=RACER.gail_eval_every, ge=0)
-    selection_episodes: int = Field(default=RACER.selection_episodes, gt=0)
+    policy_averaging: float = config_field(GAILConfig, "policy_averaging", RACER.policy_averaging)
+    eval_every: int = config_field(GAILConfig, "eval_every", RACER.gail_eval_every)
+    selection_episodes: int = config_field(
+        RacerRecipe, "selection_episodes", RACER.selection_episodes
+    )
     timing_episodes: TimingEpisodes = TIMING_EPISODES
     """Episodes of the student rolled out to store its timing beside the human demonstrators'
     (`app.tasks.in_time`; none at α = 1); 0 stores none."""
