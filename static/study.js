@@ -4,6 +4,9 @@
 // While an item plays, the next item's clips are fetched (preloaded) so that it starts at once;
 // the bar (role=progressbar) counts the items answered. An answer the server refuses as not
 // watched to the end (`not_watched`, docs/study.md) plays the clip again and may then be given.
+// A participant whose link carries no attempt id (Prolific's SESSION_ID, MTurk's assignmentId)
+// is shown the assignment's resume code on each item; entered on another device's consent step
+// (with the consent ticked), it goes on with the same assignment there.
 // A study with practice shows its game after the instructions (static/practice.js, on the play
 // socket, recorded as the assignment's practice); it may be skipped, and says so on a phone.
 "use strict";
@@ -109,6 +112,9 @@
     $("item-question").textContent = assignment.question;
     $("item-comment").value = "";
     $("item-error").hidden = true;
+    const ids = identifiers();
+    $("resume-line").hidden = Boolean(ids.session_id || ids.assignment_id) || !assignment.resume_code;
+    $("resume-shown").textContent = assignment.resume_code || "";
     $("item-hint").textContent = "Loading the clip…";
     const answers = $("item-answers");
     answers.replaceChildren();
@@ -217,9 +223,11 @@
   }
 
   document.addEventListener("keydown", (event) => {
-    if (["ArrowLeft", "ArrowRight", " ", "Home", "End"].includes(event.key) &&
-        event.target.tagName !== "TEXTAREA") event.preventDefault();
-    if ($("step-item").hidden || event.target.tagName === "TEXTAREA") return;
+    const typing = ["TEXTAREA", "INPUT"].includes(event.target.tagName);
+    if (["ArrowLeft", "ArrowRight", " ", "Home", "End"].includes(event.key) && !typing) {
+      event.preventDefault();
+    }
+    if ($("step-item").hidden || typing) return;
     const keys = { h: "human", m: "machine", ArrowLeft: "left", ArrowRight: "right" };
     const answer = keys[event.key.length === 1 ? event.key.toLowerCase() : event.key];
     const button = answer && $("item-answers").querySelector('button[data-answer="' + answer + '"]');
@@ -228,23 +236,34 @@
 
   const box = $("consent-box");
   if (box) {
-    box.addEventListener("change", () => { $("consent-go").disabled = !box.checked; });
-    $("consent-go").addEventListener("click", async () => {
-      try {
-        assignment = (await call("POST", "/join", { consent: true, ...identifiers() })).assignment;
-      } catch (error) {
-        if (error.data && error.data.error && error.data.error.code === "study_full") {
-          // Filled since the page was loaded: the page now says so, with the way back.
-          window.location.reload();
-          return;
-        }
-        $("consent-error").textContent = error.message;
-        $("consent-error").hidden = false;
+    const code = $("resume-code");
+    const enable = () => {
+      $("consent-go").disabled = !box.checked;
+      $("resume-go").disabled = !box.checked || !code.value.trim();
+    };
+    box.addEventListener("change", enable);
+    code.addEventListener("input", enable);
+    $("consent-go").addEventListener("click", () => join({}));
+    $("resume-go").addEventListener("click", () => join({ resume_code: code.value.trim() }));
+  }
+  // Consent (and, with `extra.resume_code`, the resume of an assignment begun elsewhere).
+  async function join(extra) {
+    $("consent-error").hidden = true;
+    try {
+      const body = { consent: true, ...identifiers(), ...extra };
+      assignment = (await call("POST", "/join", body)).assignment;
+    } catch (error) {
+      if (error.data && error.data.error && error.data.error.code === "study_full") {
+        // Filled since the page was loaded: the page now says so, with the way back.
+        window.location.reload();
         return;
       }
-      if (assignment.next > 0 || assignment.completion) nextItem();
-      else show("step-instructions");
-    });
+      $("consent-error").textContent = error.message;
+      $("consent-error").hidden = false;
+      return;
+    }
+    if (assignment.next > 0 || assignment.completion) nextItem();
+    else show("step-instructions");
   }
   $("instructions-go").addEventListener("click", () => {
     if (assignment && assignment.practice && !assignment.practice.done) practice();

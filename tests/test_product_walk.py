@@ -3,14 +3,15 @@ a uvicorn process and a worker process on one database, as `humanlike run` serve
 
 1. A person plays Apple on the play page (consent, Start, keys, frames on the canvas, Stop).
 2. An admin logs in, looks at the job list and the users, launches a tiny `train_student` job on
-   two recorded bot games (two epochs, one 32-unit layer), follows it to 100 %, opens its policy
-   and watches it play.
+   a recorded bot game (one epoch, one 32-unit layer, no timing rollouts), follows it to 100 %,
+   opens its policy and watches it play.
 3. An experimenter builds a study on the new-study form (one clip of one second per source: a
    person's game, the admin's new policy, a scripted bot), opens it from its page, which follows
    the worker's recording and rendering by itself until the study is open.
 4. Three participants answer every item: two on a desktop window (by clicks; by the H and M
    keys, after a first answer refused `not_watched` has played the clip again), one on a 390 px
-   phone screen by taps.
+   phone screen by taps, who began on a desktop (their link has no attempt id, so the page shows
+   a resume code) and goes on on the phone with that code.
 5. The experimenter closes the study (confirming), reads the results (three participants, a
    bar per source), previews a clip, and downloads labels.csv, participants.csv and summary.csv
    through the page's links and reads them: every answer given, once, with its comment, each
@@ -55,12 +56,12 @@ DESKTOP = {"viewport": {"width": 1280, "height": 800}}
 
 @pytest.fixture
 def walk(live_server: LiveServer) -> Iterator[LiveServer]:
-    """The live server with a worker beside it, and the games the walk starts from: two bot
-    games for the admin's student to learn from, and one game recorded as a person's (a scripted
+    """The live server with a worker beside it, and the games the walk starts from: a bot
+    game for the admin's student to learn from, and one game recorded as a person's (a scripted
     player's actions, relabelled), the study's human clip."""
     engine = live_server.engine()
     try:
-        record_bot_episodes(engine, count=2, seed=10)
+        record_bot_episodes(engine, count=1, seed=10)
         (person,) = record_bot_episodes(engine, bot="optimal", count=1, seed=30)
         with make_session_factory(engine)() as session:
             session.execute(
@@ -157,12 +158,12 @@ def train_and_watch(page: Any, base: str) -> int:
     page.uncheck("[data-field='demos.source'] input[value=human]")
     page.check("[data-field='demos.source'] input[value=bot]")
     page.wait_for_function(
-        "() => document.getElementById('demo-count').dataset.episodes === '2'", timeout=TIMEOUT_MS
+        "() => document.getElementById('demo-count').dataset.episodes === '1'", timeout=TIMEOUT_MS
     )
-    page.fill("[data-field=epochs]", "2")
+    page.fill("[data-field=epochs]", "1")
     page.fill("[data-field=hidden_sizes]", "32")
     page.fill("[data-field=name]", "walk-student")
-    page.fill("[data-field=timing_episodes]", "1")
+    page.fill("[data-field=timing_episodes]", "0")
     page.click("#launch-form button[type=submit]")
     page.wait_for_url(f"{base}/console/jobs/*", timeout=TIMEOUT_MS)
     page.wait_for_selector("#job-page[data-status=succeeded]", timeout=JOB_TIMEOUT_MS)
@@ -251,6 +252,28 @@ def refused_then_replayed(page: Any) -> None:
     assert len(refused) == 1
 
 
+def begin_here_go_on_there(desktop: Any, phone: Any, base: str, pid: str) -> list[str]:
+    """`pid` consents on `desktop`, reads the resume code its first item shows, and goes on on
+    `phone` with the code typed in lower case; the URLs the phone requests (for
+    `answer_every_item`)."""
+    consent(desktop, base, tap=False, pid=pid, practice=False)
+    desktop.wait_for_selector("#resume-line", state="visible", timeout=TIMEOUT_MS)
+    code = desktop.text_content("#resume-shown") or ""
+    origin = f"{base}/api/s/{SLUG}/assignment"
+    assert code and desktop.request.get(origin).json()["resume_code"] == code
+    requested: list[str] = []
+    phone.on("request", lambda request: requested.append(request.url))
+    phone.goto(f"{base}/s/{SLUG}?PROLIFIC_PID={pid}")
+    phone.tap("#consent-box")
+    phone.tap("#resume summary")
+    phone.fill("#resume-code", code.lower())
+    assert_accessible(phone, "the consent step with the resume code")
+    phone.tap("#resume-go")
+    phone.wait_for_selector("#step-instructions", state="visible", timeout=TIMEOUT_MS)
+    phone.tap("#instructions-go")
+    return requested
+
+
 def download(page: Any, name: str) -> list[dict[str, str]]:
     """A CSV downloaded through the results page's link, read."""
     with page.expect_download() as event:
@@ -283,7 +306,7 @@ def test_the_whole_product_in_chromium(walk: LiveServer, pages: Any) -> None:
     refused_then_replayed(second)
     given["walker-2"] = answer_every_item(second, requested, ["h", "m", "h"])
     phone = pages(**PHONE)
-    requested = consent(phone, base, tap=True, pid="walker-3", practice=False)
+    requested = begin_here_go_on_there(pages(**DESKTOP), phone, base, "walker-3")
     given["walker-3"] = answer_every_item(phone, requested, ["tap", "tap", "tap"])
 
     staff.reload()

@@ -131,3 +131,63 @@ def test_a_recruiting_id_alone_does_not_take_over_an_assignment(
     ]
     assert target == SLUG and detail["by"] == next(iter(attempt))
     assert detail["participant"] > 0 and detail["assignment"] > 0
+
+
+def test_a_resume_code_takes_an_assignment_to_another_device_and_nothing_else_does(
+    make_staff: Any, migrated_engine: Engine
+) -> None:
+    """A participant whose link has no attempt id (here none at all, or a Prolific id alone)
+    goes on from another device with the resume code their assignment shows: typed in any
+    case, without dashes, with O for 0. A wrong code, another study's code or another
+    assignment's is refused `resume_refused`; the first device is told `resumed_elsewhere`;
+    the resume is audit-logged; a completed assignment's code is `already_completed`."""
+    staff = make_staff()
+    settings = staff.app.state.settings
+    open_study(staff, migrated_engine, settings)
+    open_study(staff, migrated_engine, settings, slug="other-study")
+    first = join(newcomer(staff))
+    assert first.status_code == 201, first.text
+    victim = bearer(staff, first.json()["token"])
+    mine = first.json()["assignment"]
+    code = mine["resume_code"]
+    assert len(code) == 14 and code.count("-") == 2, code
+    assert victim.get(f"/api/s/{SLUG}/assignment").json()["resume_code"] == code
+    recruit = join(newcomer(staff), prolific_pid="P-ALONE").json()["assignment"]
+    elsewhere = join(newcomer(staff), "other-study").json()["assignment"]["resume_code"]
+    first_wrong = ("0" if code[0] != "0" else "1") + code[1:]
+    last_wrong = code[:-1] + ("0" if code[-1] != "0" else "1")
+    for guess in (first_wrong, last_wrong, code + "0", elsewhere, "", " "):
+        refused = join(newcomer(staff), resume_code=guess)
+        if guess.strip():
+            assert refused.status_code == 409, (guess, refused.text)
+            assert refused.json()["error"]["code"] == "resume_refused", guess
+        else:  # no code: a newcomer, as before
+            assert refused.status_code == 201, refused.text
+            assert refused.json()["assignment"]["assignment"] != mine["assignment"]
+    assert victim.get(f"/api/s/{SLUG}/assignment").status_code == 200
+    assert not [entry for entry in audit_log(migrated_engine) if entry[0] == "participant.resume"]
+
+    typed = code.lower().replace("-", "").replace("0", "o")
+    resumed = join(newcomer(staff), resume_code=typed)
+    assert resumed.status_code == 200, resumed.text
+    assert resumed.json()["assignment"]["assignment"] == mine["assignment"]
+    other_device = bearer(staff, resumed.json()["token"])
+    items = other_device.get(f"/api/s/{SLUG}/assignment").json()["items"]
+    told = victim.get(f"/api/s/{SLUG}/assignment")
+    assert told.status_code == 409 and told.json()["error"]["code"] == "resumed_elsewhere"
+    ((_, target, detail),) = [
+        entry for entry in audit_log(migrated_engine) if entry[0] == "participant.resume"
+    ]
+    assert target == SLUG and detail["by"] == "resume_code"
+    # The recruit with a Prolific id alone resumes by their code too (their id alone would not).
+    assert join(newcomer(staff), prolific_pid="P-ALONE").status_code == 409
+    again = join(newcomer(staff), prolific_pid="P-ALONE", resume_code=recruit["resume_code"])
+    assert (
+        again.status_code == 200
+        and again.json()["assignment"]["assignment"] == (recruit["assignment"])
+    )
+    for item in items:
+        answer = {"item": item["item"], "answer": "human"}
+        assert other_device.post(f"/api/s/{SLUG}/answers", json=answer).status_code == 201
+    done = join(newcomer(staff), resume_code=code)
+    assert done.status_code == 409 and done.json()["error"]["code"] == "already_completed"

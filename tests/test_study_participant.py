@@ -60,6 +60,7 @@ def test_join_resume_and_refusals(staff: Any, migrated_engine: Engine, settings:
     assignment = body["assignment"]
     assert body["token"] and set(assignment) == {
         "assignment", "practice", "question", "answers", "items", "next", "completion",
+        "resume_code",
     }  # fmt: skip
     assert assignment["answers"] == ["human", "machine"] and assignment["next"] == 0
     assert len(assignment["items"]) == 6 and assignment["completion"] is None

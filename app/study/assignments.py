@@ -12,10 +12,11 @@
   `StudyError`s with the protocol's codes. A recruit's resume from a new device needs the
   attempt's own id (`_attempt_proof`), ends the first device's token (kept as
   `replaced_token_hash`, so that device is told `resumed_elsewhere`) and is audit-logged
-  (`participant.resume`). A study is full once `target_participants` of its places are
-  taken (`places_taken`: completed assignments, and those whose last answer is younger than
-  `HUMANLIKE_STUDY_PLACE_EXPIRY_S`): joining alone takes no place, and an abandoned one is
-  given back.
+  (`participant.resume`). So does a resume by the assignment's resume code (`resume_code`,
+  shown to the participant, for those whose link carries no attempt id). A study is full once
+  `target_participants` of its places are taken (`places_taken`: completed assignments, and
+  those whose last answer is younger than `HUMANLIKE_STUDY_PLACE_EXPIRY_S`): joining alone
+  takes no place, and an abandoned one is given back.
 - `assignment_view(session, assignment)`: the `A` object the participant sees: opaque tokens and
   clip addresses only.
 - `answer_item(session, participant, study, body)`: store one answer (once); one whose
@@ -29,6 +30,7 @@
 from __future__ import annotations
 
 import hashlib
+import hmac
 import random
 import secrets
 from collections.abc import Sequence
@@ -167,6 +169,7 @@ class JoinRequest:
     hit_id: str | None = None
     user_agent: str | None = None
     consent_version: str | None = None
+    resume_code: str | None = None
 
 
 @dataclass
@@ -243,6 +246,71 @@ def _attempt_proof(participant: Participant, request: JoinRequest) -> str | None
     return None
 
 
+RESUME_ALPHABET = "0123456789ABCDEFGHJKMNPQRSTVWXYZ"
+"""Crockford's base 32: no I, L, O or U, so that a code read off a screen is typed back right
+(`normalise_resume_code` reads I and L as 1, O as 0)."""
+RESUME_DIGITS = 12
+"""60 bits: guessing one among a study's codes at the join limit of one address
+(`HUMANLIKE_JOINS_PER_WINDOW`) would take longer than any study is open."""
+
+
+def resume_code(secret_key: str, assignment_token: str) -> str:
+    """The resume code of the assignment `assignment_token`, as `XXXX-XXXX-XXXX`: an HMAC of
+    its token under the service's secret key, so that it is stored nowhere, names nothing and
+    cannot be made without the key."""
+    digest = hmac.new(secret_key.encode(), b"resume:" + assignment_token.encode(), "sha256")
+    bits = int.from_bytes(digest.digest()[:8], "big") >> (64 - 5 * RESUME_DIGITS)
+    digits = "".join(
+        RESUME_ALPHABET[(bits >> (5 * place)) & 31] for place in reversed(range(RESUME_DIGITS))
+    )
+    return "-".join(digits[start : start + 4] for start in range(0, RESUME_DIGITS, 4))
+
+
+def normalise_resume_code(text: str) -> str:
+    """`text` as typed (any case, spaces and dashes, I/L for 1 and O for 0) in the shape
+    `resume_code` gives; what is left over is kept, so that it matches no code."""
+    kept = "".join(text.upper().split()).replace("-", "")
+    kept = kept.translate(str.maketrans({"I": "1", "L": "1", "O": "0"}))
+    return "-".join(kept[start : start + 4] for start in range(0, len(kept), 4))
+
+
+def assignment_by_resume_code(
+    session: Session, study: Study, code: str, secret_key: str
+) -> Assignment | None:
+    """The assignment of `study` whose resume code is `code` (as typed), else None. Every
+    assignment's code is made and compared in constant time: codes are stored nowhere."""
+    wanted = normalise_resume_code(code).encode()
+    found = None
+    for assignment_id, token in session.execute(
+        select(Assignment.id, Assignment.token).where(Assignment.study_id == study.id)
+    ):
+        if hmac.compare_digest(resume_code(secret_key, token).encode(), wanted):
+            found = assignment_id
+    return session.get(Assignment, found) if found is not None else None
+
+
+def _resume(
+    session: Session, study: Study, earlier: Assignment, by: str, token_hash: str, new_token: str
+) -> Joined:
+    """`earlier` resumed on the caller's device, shown to be its owner `by` an attempt id or
+    the resume code: a new token for this device, the first device's ended (and told so),
+    written to the audit log."""
+    if earlier.completed_at is not None:
+        raise StudyError(409, "already_completed", "you have already completed this study")
+    participant = session.get_one(Participant, earlier.participant_id)
+    participant.replaced_token_hash = participant.token_hash
+    participant.token_hash = token_hash
+    session.add(
+        AuditLog(
+            action="participant.resume",
+            target=study.name,
+            detail={"participant": participant.id, "assignment": earlier.id, "by": by},
+        )
+    )
+    session.flush()
+    return Joined(participant, earlier, created=False, token=new_token)
+
+
 def join_study(
     session: Session,
     study: Study,
@@ -252,9 +320,11 @@ def join_study(
     token_hash: str,
     *,
     place_expiry_s: float,
+    secret_key: str = "",
 ) -> Joined:
     """The caller's assignment in `study` (the caller commits). `new_token`/`token_hash` are used
-    when a participant is made or a resumed one needs a token for this device."""
+    when a participant is made or a resumed one needs a token for this device; `secret_key`
+    makes the resume codes (`resume_code`) a join may carry."""
     if not request.consent:
         raise StudyError(400, "consent_required", "a participant must consent to take part")
     if caller is not None:
@@ -267,12 +337,25 @@ def join_study(
             return Joined(caller, mine, created=False, token=None)
     if study.status != StudyStatus.OPEN:
         raise StudyError(409, "study_not_open", "this study is not open")
+    if (request.resume_code or "").strip():  # a blank code is none
+        coded = (
+            assignment_by_resume_code(session, study, request.resume_code or "", secret_key)
+            if secret_key
+            else None
+        )
+        if coded is None:
+            raise StudyError(
+                409,
+                "resume_refused",
+                "this resume code is not one of this study's: check it against the one your "
+                "first device shows, or leave it empty to take part afresh",
+            )
+        return _resume(session, study, coded, "resume_code", token_hash, new_token)
     earlier = _same_recruit(session, study, request)
     if earlier is not None:
         if earlier.completed_at is not None:
             raise StudyError(409, "already_completed", "you have already completed this study")
-        participant = session.get_one(Participant, earlier.participant_id)
-        proof = _attempt_proof(participant, request)
+        proof = _attempt_proof(session.get_one(Participant, earlier.participant_id), request)
         if proof is None:
             raise StudyError(
                 409,
@@ -280,17 +363,7 @@ def join_study(
                 "this Prolific or MTurk id already takes part in this study on another device: "
                 "go on there, or open the study from the recruiting site's link again",
             )
-        participant.replaced_token_hash = participant.token_hash
-        participant.token_hash = token_hash
-        session.add(
-            AuditLog(
-                action="participant.resume",
-                target=study.name,
-                detail={"participant": participant.id, "assignment": earlier.id, "by": proof},
-            )
-        )
-        session.flush()
-        return Joined(participant, earlier, created=False, token=new_token)
+        return _resume(session, study, earlier, proof, token_hash, new_token)
     taken = session.scalar(
         select(func.count()).select_from(Assignment).where(Assignment.study_id == study.id)
     )

@@ -13,7 +13,7 @@ Identity: the participant cookie (the session's `participant_id`, as on the play
   participant already has an assignment (resume). 400 `consent_required`, 404 `no_such_study`,
   409 `study_not_open` / `already_completed` / `study_full` / `resume_refused` (a Prolific or
   MTurk id that takes part already, without the attempt's `SESSION_ID` or `assignmentId` as
-  stored). One client address may join
+  stored; or a `resume_code` that is none of the study's). One client address may join
   `HUMANLIKE_JOINS_PER_WINDOW` times per `HUMANLIKE_JOINS_WINDOW_S` (refused joins count too);
   beyond that 429 `rate_limited` with `Retry-After`.
 - `GET /api/s/{slug}/assignment` → `A` (404 `no_assignment` before joining; 409
@@ -33,6 +33,7 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
+from pydantic import Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -46,6 +47,7 @@ from app.study.assignments import (
     assignment_view,
     join_study,
     may_see_clip,
+    resume_code,
     study_full,
 )
 from app.study.studies import StudyError
@@ -70,8 +72,21 @@ URL_IDENTIFIERS: dict[str, str] = {
 }
 
 
-JoinBody = ParticipantCreate
-"""A join answers the same consent and recruiting ids as a new participant does."""
+class JoinBody(ParticipantCreate):
+    """A join answers the same consent and recruiting ids as a new participant does, and may
+    carry the resume code of an assignment begun on another device (an extension)."""
+
+    resume_code: str | None = Field(default=None, max_length=32)
+
+
+def participant_view(
+    session: Session, study: Study, assignment: Assignment, settings: Settings
+) -> dict[str, Any]:
+    """`A` as the participant gets it: `assignment_view`, and (an extension) the assignment's
+    `resume_code`, for going on from another device."""
+    view = assignment_view(session, study, assignment)
+    view["resume_code"] = resume_code(settings.resolved_secret_key(), assignment.token)
+    return view
 
 
 def _bearer_token(request: Request) -> str | None:
@@ -268,10 +283,12 @@ def join(
                     hit_id=body.hit_id,
                     user_agent=(request.headers.get("user-agent") or "")[:512] or None,
                     consent_version=settings.consent_version,
+                    resume_code=body.resume_code,
                 ),
                 token,
                 hash_token(token),
                 place_expiry_s=settings.study_place_expiry_s,
+                secret_key=settings.resolved_secret_key(),
             )
         except StudyError as error:
             session.rollback()
@@ -286,16 +303,18 @@ def join(
     request.session["participant_id"] = joined.participant.id
     answer = {
         "token": handed,
-        "assignment": assignment_view(session, study, joined.assignment),
+        "assignment": participant_view(session, study, joined.assignment, settings),
     }
     session.commit()
     return JSONResponse(answer, status_code=201 if joined.created else 200)
 
 
 @router.get("/api/s/{slug}/assignment")
-def assignment(request: Request, slug: str, session: SessionDep) -> dict[str, Any]:
+def assignment(
+    request: Request, slug: str, session: SessionDep, settings: SettingsDep
+) -> dict[str, Any]:
     study, mine = study_and_mine(session, request, slug)
-    view = assignment_view(session, study, mine)
+    view = participant_view(session, study, mine, settings)
     session.commit()
     return view
 
