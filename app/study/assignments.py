@@ -59,9 +59,9 @@ from app.models import (
     utcnow,
 )
 from app.play.protocol import ProtocolError
+from app.study.planning import check_pool
 from app.study.studies import StudyError, clips_by_source
 
-from app.study.planning import check_pool
 SINGLE_ANSWERS = ["human", "machine"]
 PAIRED_ANSWERS = ["left", "right"]
 MAX_RESPONSE_MS = 24 * 3600 * 1000
