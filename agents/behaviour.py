@@ -74,10 +74,11 @@ LEFT, UPFIRE, RIGHTFIRE, LEFTFIRE):
 - `fire_per_s`, per episode: presses of fire (a step with fire after one without) per second.
 - `action_changes_per_s` and `hold_s`: as Apple's, over the eight actions.
 
-The rate is the game's control rate: 30 steps/s for Apple and Racer, 60 for Gopher's play env,
-on which people and bots play, and 15 for Gopher policies, which act on the agent env (frame skip
-4); a Gopher episode's `metadata["frame_skip"]` (a demo blocked into agent steps, a bot played on
-the agent env) gives 60 / frame skip, and `Episode.metadata["fps"]` overrides either.
+The rate is the rate the episode was decided at (`agents.control_rate.steps_per_second`): 30
+steps/s for Apple and Racer, 60 for Gopher's play env, on which people and bots play, and for a
+Gopher policy 60 / its frame skip (15 on the agent env); a Gopher episode's
+`metadata["frame_skip"]` (a demo blocked into agent steps, a rollout of a policy or a bot on the
+agent env) gives 60 / frame skip, and `Episode.metadata["fps"]` overrides either.
 """
 
 from __future__ import annotations
@@ -90,9 +91,10 @@ import numpy as np
 from scipy.spatial.distance import jensenshannon
 from scipy.stats import wasserstein_distance
 
+from agents.control_rate import steps_per_second
 from agents.demonstrations import Demonstrations, Episode
 from agents.timing import SIGHT_M, gopher_side, nearest_car_m
-from games import apple, gopher
+from games import apple
 from games.racer import dynamics as racer
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -153,23 +155,6 @@ def statistics_of(game: str) -> tuple[Statistic, ...]:
     if game not in STATISTICS:
         raise ValueError(f"no behaviour statistics for {game!r}; known: {sorted(STATISTICS)}")
     return STATISTICS[game]
-
-
-def steps_per_second(episode: Episode) -> float:
-    """The control rate the episode was recorded at (see the module docstring)."""
-    if "fps" in episode.metadata:
-        return float(episode.metadata["fps"])
-    if episode.game == "gopher" and "frame_skip" in episode.metadata:
-        return float(gopher.FPS) / int(episode.metadata["frame_skip"])
-    if episode.game == "apple":
-        return float(apple.FPS)
-    if episode.game == "racer":
-        return float(racer.FPS)
-    if episode.game == "gopher":
-        if episode.source == "policy":
-            return float(gopher.FPS) / gopher.AGENT_FRAME_SKIP
-        return float(gopher.FPS)
-    raise ValueError(f"no control rate known for {episode.game!r}")
 
 
 # --- Apple ---------------------------------------------------------------------------------

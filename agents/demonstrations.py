@@ -27,6 +27,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents.continuous import action_to_unit, unit_to_action
+from agents.control_rate import policy_env
 from agents.policy import Policy
 from games import GAMES, GameSpec, gopher, spec_for_env
 
@@ -176,18 +177,20 @@ def concatenate(parts: Sequence[Demonstrations]) -> Demonstrations:
     return Demonstrations(tuple(episode for part in parts for episode in part))
 
 
-def gopher_agent_steps(episode: Episode) -> Episode:
+def gopher_agent_steps(episode: Episode, frame_skip: int = gopher.AGENT_FRAME_SKIP) -> Episode:
     """A Gopher episode recorded on the play env (60 frames/s: people, bots through the play
-    session) blocked into agent steps (`games.gopher.demo_to_agent_steps`, frame skip 4) as its
-    policies play: what students learn from and what the judge compares with policies' rollouts.
-    The per-frame infos and extras do not survive the blocking; the episode's score does, and
-    its metadata says `frame_skip` (and no longer the play env's `fps`)."""
+    session) blocked into agent steps (`games.gopher.demo_to_agent_steps`, frame skip 4 unless
+    told) as its policies play: what students of agent steps learn from and what the judge
+    compares with such policies' rollouts. The per-frame infos and extras do not survive the
+    blocking; the episode's score does, and its metadata says `frame_skip` (and no longer the
+    play env's `fps`)."""
     steps = gopher.demo_to_agent_steps(
         episode.observations,
         np.asarray(episode.actions).astype(np.int64).reshape(-1),
         episode.rewards,
         episode.terminations,
         episode.truncations,
+        frame_skip=frame_skip,
     )
     metadata = {key: value for key, value in episode.metadata.items() if key != "fps"}
     return replace(
@@ -199,7 +202,7 @@ def gopher_agent_steps(episode: Episode) -> Episode:
         truncations=steps.truncations,
         infos=(),
         extras={},
-        metadata={**metadata, "frame_skip": gopher.AGENT_FRAME_SKIP},
+        metadata={**metadata, "frame_skip": frame_skip},
     )
 
 
@@ -353,7 +356,10 @@ def record_policy(
         raise ValueError(f"num_episodes must be at least 1, got {num_episodes}")
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
-    env = gym.make(env_id, **dict(env_kwargs or {}))
+    # At the policy's own rate (`agents.control_rate`): a Gopher student of 60 Hz demos decides
+    # every frame, one of agent steps every 4.
+    env_id, kwargs = policy_env(policy, env_id, env_kwargs)
+    env = gym.make(env_id, **kwargs)
     policy.check_env(env)
     if action_noise > 0 and not isinstance(env.action_space, gym.spaces.Box):
         env.close()
@@ -385,7 +391,12 @@ def record_policy(
             seed=seed,
             seed_every_episode=True,
             id_prefix=f"{game}-{algorithm}-seed{seed}",
-            metadata={"policy": policy_id, "algorithm": algorithm, "action_noise": action_noise},
+            metadata={
+                "policy": policy_id,
+                "algorithm": algorithm,
+                "action_noise": action_noise,
+                "frame_skip": kwargs.get("frame_skip", 1),
+            },
         )
     finally:
         env.close()

@@ -18,6 +18,10 @@ checkpoint with the best test accuracy kept. Test accuracy is agreement of the s
 with the arg-max of the mixed target α · softmax(Q/T) + (1 − α) · onehot(human action), which is
 the human's action at α = 0 and the teacher's greedy action at α = 1.
 
+The student acts at the rate its demonstrations were decided at (`agents.control_rate`): a
+Gopher student of the play env's 60 Hz frames at frame skip 1, one of demos blocked into agent
+steps at 4; its policy file says which (`frame_skip`).
+
 The teacher is frozen: its Q-values are computed once, without gradient, before training. The
 frames are the demonstrations' transitions (`agents.demonstrations.Demonstrations`), and the
 student's policy file names the episodes it learnt from. `train` follows the trainer contract of
@@ -45,6 +49,7 @@ from gymnasium import spaces
 
 from agents import timing
 from agents.configs import DistillConfig, check_alpha_temperature
+from agents.control_rate import demos_frame_skip
 from agents.demonstrations import Demonstrations
 from agents.networks import build_network, mlp_spec, resolve_device, spec_for_observations
 from agents.policy import Policy, make_policy
@@ -190,6 +195,8 @@ def train(
     if teacher is None and config.alpha > 0:
         raise ValueError(f"alpha = {config.alpha} needs a teacher; only alpha = 0 trains without")
     game, env_id, observation_space, action_space = _student_spaces(demos, teacher)
+    # The student acts at the rate its demos were decided at (`agents.control_rate`).
+    frame_skip = demos_frame_skip(demos)
     reader = "the teacher reads" if teacher is not None else f"{env_id} has"
     if not isinstance(action_space, spaces.Discrete):
         raise ValueError(f"distillation needs Discrete actions, {reader} {action_space}")
@@ -365,6 +372,7 @@ def train(
         temperature=config.temperature,
         demo_episode_ids=demos.episode_ids,
         device=str(device),
+        frame_skip=frame_skip,
     )
     return TrainResult(
         policy=policy,

@@ -326,6 +326,8 @@ def train(
             network_spec=network_spec,
             hyperparameters=dataclasses.asdict(config),
             device=str(device),
+            # The rate of the env it trained on (Gopher's agent env: 4 unless its kwargs say).
+            frame_skip=config.env_kwargs.get("frame_skip"),
         )
 
     def snapshot() -> Policy:

@@ -9,7 +9,9 @@
   (DDPG and GAIL use it).
 
 All are generic over games: the score function and the info keys it needs come from
-`games.GAMES[name]` unless given, so the racer's score works the same way as Apple's.
+`games.GAMES[name]` unless given, so the racer's score works the same way as Apple's. A
+`Policy` plays at its own control rate (`agents.control_rate.policy_env`: a Gopher student of
+60 Hz demos on the agent env at frame skip 1, its 120 s session then 7,200 steps).
 
 Episodes are spread evenly over the batched env's games (game i gets seed `seed + i`) so that
 every env contributes whole episodes and short episodes are not over-counted. Std is the
@@ -25,6 +27,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from agents.control_rate import policy_env
 from agents.demonstrations import Demonstrations
 from agents.envs import VectorStepper, make_vector_env
 from agents.policy import Policy
@@ -86,6 +89,9 @@ def run_episodes(
     if num_episodes <= 0:
         raise ValueError(f"num_episodes must be positive, got {num_episodes}")
     num_envs = min(num_envs, num_episodes)
+    if isinstance(actor, Policy):
+        # At the policy's own rate (`agents.control_rate`), whatever env settings were asked.
+        env_id, env_kwargs = policy_env(actor, env_id, env_kwargs)
     envs = make_vector_env(env_id, num_envs, env_kwargs)
     if isinstance(actor, Policy):
         actor.seed(seed)

@@ -131,16 +131,22 @@ class Windows:
         return np.array([key in keys for key in self.episodes], dtype=bool)
 
 
-def at_agent_rate(demos: Demonstrations) -> Demonstrations:
-    """Gopher's episodes recorded on the play env (60 steps/s: people, bots through the play
-    session) blocked into agent steps (`games.gopher.demo_to_agent_steps`, frame skip 4, 15
-    steps/s) as its policies play, so that every source's windows hold the same kind of step; an
-    episode already at the agent rate, and every other game's, is returned as it is."""
-    if demos.game != "gopher":
+def at_agent_rate(
+    demos: Demonstrations, frame_skip: int = gopher.AGENT_FRAME_SKIP
+) -> Demonstrations:
+    """Gopher's episodes recorded on the play env (60 steps/s: people, bots and policies through
+    the play session) blocked into steps of `frame_skip` frames
+    (`games.gopher.demo_to_agent_steps`; the agent env's 4, 15 steps/s, unless told) as the
+    policies judged beside them act, so that every source's windows hold the same kind of step;
+    at frame skip 1 nothing is blocked. An episode already at that rate, and every other game's,
+    is returned as it is."""
+    if demos.game != "gopher" or frame_skip == 1:
         return demos
     return Demonstrations(
         tuple(
-            gopher_agent_steps(episode) if steps_per_second(episode) == gopher.FPS else episode
+            gopher_agent_steps(episode, frame_skip)
+            if steps_per_second(episode) == gopher.FPS
+            else episode
             for episode in demos
         )
     )

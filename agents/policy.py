@@ -22,6 +22,8 @@ A policy file is one `torch.save` archive holding
 | `demo_episode_ids`  | ids of the demonstration episodes trained on (empty for pure RL)        |
 | `timing`            | a timed student's design, observation scale and longest hold counted    |
 |                     | (`agents.timing`); null (or absent, in older files) for Markov policies |
+| `frame_skip`        | the game's frames each decision lasts, the rate it learnt at            |
+|                     | (`agents.control_rate`); absent in older files: 4 on Gopher, else 1     |
 | `code_version`      | `git describe` of the code that trained it, else the package version    |
 | `created_at`        | UTC time of saving, ISO 8601                                            |
 
@@ -64,6 +66,7 @@ from gymnasium import spaces
 from torch import nn
 
 from agents import timing
+from agents.control_rate import check_frame_skip, default_frame_skip, frame_skip_of
 from agents.networks import build_network, resolve_device
 
 FORMAT_VERSION = 1
@@ -140,6 +143,11 @@ class Policy:
     @property
     def game(self) -> str:
         return self.metadata["game"]
+
+    @property
+    def frame_skip(self) -> int:
+        """The game's frames each of its decisions lasts (`agents.control_rate.frame_skip_of`)."""
+        return frame_skip_of(self.metadata)
 
     @property
     def timing(self) -> dict[str, Any] | None:
@@ -263,10 +271,15 @@ def make_policy(
     demo_episode_ids: Sequence[str | int] = (),
     device: str = "cpu",
     timing: Mapping[str, Any] | None = None,
+    frame_skip: int | None = None,
 ) -> Policy:
-    """A trained network with its metadata (see the module docstring), ready to act or save."""
+    """A trained network with its metadata (see the module docstring), ready to act or save;
+    `frame_skip` is the rate it learnt at (default: its game's, `default_frame_skip`)."""
     if not game:
         raise ValueError("a policy needs the name of its game")
+    frame_skip = check_frame_skip(
+        game, default_frame_skip(game) if frame_skip is None else frame_skip
+    )
     if outputs not in NETWORK_OUTPUTS:
         raise ValueError(f"outputs must be one of {NETWORK_OUTPUTS}, got {outputs!r}")
     policy_metadata = {
@@ -283,6 +296,7 @@ def make_policy(
         "hyperparameters": json.loads(json.dumps(dict(hyperparameters))),
         "demo_episode_ids": list(demo_episode_ids),
         "timing": dict(timing) if timing is not None else None,
+        "frame_skip": frame_skip,
         "code_version": code_version(),
         "created_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }
@@ -338,9 +352,14 @@ METADATA_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     ),
 }
 """The fields every policy file's metadata has, what each must be, and its check; `timing`
-(an object or null) and `code_version` and `created_at` (text or null) may be absent."""
+(an object or null), `frame_skip` (a positive integer or null) and `code_version` and
+`created_at` (text or null) may be absent."""
 OPTIONAL_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "timing": ("an object or null", lambda value: value is None or isinstance(value, dict)),
+    "frame_skip": (
+        "a positive integer or null",
+        lambda value: value is None or (isinstance(value, int) and not isinstance(value, bool)),
+    ),
     "code_version": ("text or null", lambda value: value is None or isinstance(value, str)),
     "created_at": ("text or null", lambda value: value is None or isinstance(value, str)),
 }
@@ -368,6 +387,11 @@ def _metadata_of(archive: Mapping[str, Any], path: str | Path) -> dict[str, Any]
     for name, (wanted, fits) in OPTIONAL_FIELDS.items():
         if not fits(policy_metadata.get(name)):
             raise ValueError(f"{path}: metadata field {name} must be {wanted}")
+    if policy_metadata.get("frame_skip") is not None:
+        try:
+            check_frame_skip(policy_metadata["game"], policy_metadata["frame_skip"])
+        except ValueError as error:
+            raise ValueError(f"{path}: metadata field {error}") from None
     for name in ("observation_space", "action_space"):
         try:
             space_from_dict(policy_metadata[name])

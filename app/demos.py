@@ -289,7 +289,13 @@ def load_demo(session: Session, episode: Episode) -> demonstrations.Episode | No
             "seen_seqs": np.array([row.seen_seq or 0 for row in rows], dtype=np.int64),
             "wall_times": np.array([row.wall_time for row in rows], dtype=np.float64),
         },
-        metadata={"status": episode.status.value, "participant_id": episode.participant_id},
+        # The rate it was played at, where the row knows it: the behaviour statistics are in
+        # seconds, and a Gopher student learns (and acts) at the rate its demos were decided at.
+        metadata={
+            "status": episode.status.value,
+            "participant_id": episode.participant_id,
+            **({"fps": episode.fps} if episode.fps else {}),
+        },
     )
 
 

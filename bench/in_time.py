@@ -10,7 +10,8 @@ trains BC and the hybrid twice, once Markov (`timing="markov"`, the paper's stud
 timed (`timing="hold"`, the default), scores every row on the recipe's evaluation episodes, and
 rolls each agent out for the judge (`--timings` picks the designs, `--bc-only` leaves the teacher
 and the hybrid out; `--play-rate` has Gopher's students learn from the bot's 60 decisions a
-second and act at that rate on the play env, instead of the 4-frame agent steps). Gopher trains
+second, and so act at that rate, frame skip 1, everywhere the product plays them
+(`agents.control_rate`), instead of the 4-frame agent steps). Gopher trains
 BC only (its teacher takes hours on this CPU;
 docs/results.md) and scores on `--gopher-episodes` episodes.
 
@@ -30,7 +31,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import torch
 
 from agents import distill
@@ -62,25 +62,16 @@ def in_time(demos: Demonstrations) -> dict[str, float]:
     }
 
 
-GOPHER_PLAY_ID = "bench/GopherPlay-v0"
-"""Gopher's play env (60 steps/s, the session's 120 s), for students that act at that rate."""
-
-
-def _gopher_play_env(**kwargs: Any) -> gym.Env:
-    return gopher.make_play_env(render_mode=None)
-
-
-gym.register(GOPHER_PLAY_ID, entry_point=_gopher_play_env)
-
-
-def rollout(recipe: discrete.DiscreteRecipe, policy: Policy, at_play_rate: bool) -> Demonstrations:
+def rollout(recipe: discrete.DiscreteRecipe, policy: Policy) -> Demonstrations:
+    """The judge's episodes of a policy, at its own rate (`agents.control_rate`: a student of
+    the 60 Hz play-env frames on the agent env at frame skip 1, its 120 s session 7,200 steps)."""
     spec = GAMES[recipe.game]
     return record_policy(
         policy,
-        GOPHER_PLAY_ID if at_play_rate else spec.env_id,
+        spec.env_id,
         JUDGE_EPISODES,
         seed=JUDGE_SEED,
-        env_kwargs=None if at_play_rate else recipe.eval_env_kwargs or None,
+        env_kwargs=recipe.eval_env_kwargs or None,
     )
 
 
@@ -91,16 +82,6 @@ def bot_episodes(
     make_env = spec.make_play_env if recipe.game == "gopher" else None
     recorded = record_bot(spec, recipe.bot, num_episodes=episodes, seed=seed, make_env=make_env)
     return recorded if at_play_rate else at_agent_rate(recorded)
-
-
-def on_play_env(demos: Demonstrations) -> Demonstrations:
-    """Rollouts on `GOPHER_PLAY_ID` as Gopher episodes played at its 60 steps per second."""
-    return Demonstrations(
-        tuple(
-            dataclasses.replace(e, game="gopher", metadata={**e.metadata, "fps": gopher.FPS})
-            for e in demos
-        )
-    )
 
 
 def summary_dict(summary: ScoreSummary) -> dict[str, float]:
@@ -155,7 +136,7 @@ def run_seed(
     if game == "apple" and teacher_wanted:
         teacher = discrete.train_teacher(recipe).policy
         temperature = discrete.teacher_temperature(teacher, demos.transitions().observations)
-        rollouts["DQN"] = rollout(recipe, teacher, at_play_rate)
+        rollouts["DQN"] = rollout(recipe, teacher)
         rows["DQN"] = {
             "score": summary_dict(discrete.evaluate_teacher(recipe, teacher)),
             "in_time": in_time(rollouts["DQN"]),
@@ -168,13 +149,9 @@ def run_seed(
                 recipe.distill, alpha=alpha, temperature=temperature, timing=timing
             )
             trained = distill.train(config, demos, teacher=teacher if alpha > 0 else None)
-            evaluation = recipe.evaluation()
-            if at_play_rate:
-                evaluation = {**evaluation, "env_id": GOPHER_PLAY_ID, "env_kwargs": None}
-            score = evaluate_policy(trained.policy, game, recipe.episodes, **evaluation)
-            rollouts[name] = rollout(recipe, trained.policy, at_play_rate)
-            if at_play_rate:
-                rollouts[name] = on_play_env(rollouts[name])
+            # Each student plays at the rate it learnt (the demos'), as the product plays it.
+            score = evaluate_policy(trained.policy, game, recipe.episodes, **recipe.evaluation())
+            rollouts[name] = rollout(recipe, trained.policy)
             rows[name] = {
                 "score": summary_dict(score),
                 "in_time": in_time(rollouts[name]),

@@ -14,6 +14,9 @@ gopher when it surfaces. The game ends when the gopher has eaten all three carro
   `Box(0, 255, (4, 84, 84), uint8)`, built by gymnasium's `AtariPreprocessing` (max over the last
   two frames of each skip, no no-op starts) and `FrameStackObservation` over a frame-skip-1 base,
   for a CNN on a GPU. Episodes are truncated at ALE's 108,000 frames (30 minutes).
+  `gym.make("humanlike/Gopher-v0", frame_skip=1)` is the same env deciding every frame, the
+  rate of a policy that learnt from the play env's 60 decisions a second
+  (`agents.control_rate`).
 - The play env (`make_play_env`), the one people play and bots demonstrate on: frame skip 1 at
   `FPS` = 60 steps per second, RAM observations, `render()` the native 210x160 RGB frame, and a
   session cap of `PLAY_DURATION_S` (truncation). It keeps sticky actions at 0.25 on purpose:
@@ -97,14 +100,22 @@ def _atari_env(
     )
 
 
-def make_agent_env(obs_type: str = "ram", render_mode: RenderMode | None = None) -> gym.Env:
-    """The env agents train on (`humanlike/Gopher-v0`); see the module docstring."""
+def make_agent_env(
+    obs_type: str = "ram",
+    render_mode: RenderMode | None = None,
+    frame_skip: int = AGENT_FRAME_SKIP,
+) -> gym.Env:
+    """The env agents train on (`humanlike/Gopher-v0`); see the module docstring. `frame_skip`
+    is the emulator frames each step lasts: 4 by default, 1 for a policy that learnt from
+    the play env's 60 decisions a second (`agents.control_rate`)."""
+    if not (isinstance(frame_skip, int) and not isinstance(frame_skip, bool) and frame_skip >= 1):
+        raise ValueError(f"frame_skip must be a positive integer, got {frame_skip!r}")
     if obs_type == "ram":
-        return _atari_env("ram", AGENT_FRAME_SKIP, ALE_MAX_FRAMES, render_mode)
+        return _atari_env("ram", frame_skip, ALE_MAX_FRAMES, render_mode)
     if obs_type == "frames":
         base = _atari_env("grayscale", 1, ALE_MAX_FRAMES, render_mode)
         preprocessed = AtariPreprocessing(
-            base, noop_max=0, frame_skip=AGENT_FRAME_SKIP, screen_size=FRAME_SIZE
+            base, noop_max=0, frame_skip=frame_skip, screen_size=FRAME_SIZE
         )
         return FrameStackObservation(preprocessed, stack_size=FRAME_STACK)
     raise ValueError(f"obs_type must be 'ram' or 'frames', got {obs_type!r}")

@@ -172,7 +172,7 @@ def test_a_selection_loads_as_the_demonstrations_a_trainer_takes(
     assert demos.game == "apple" and demos.episode_ids == [ids["human"], ids["bot"]]
     human, bot = demos
     assert (human.source, human.seed, bot.source, bot.seed) == ("human", 21, "bot", 22)
-    assert human.metadata == {"status": "completed", "participant_id": participant_id}
+    assert human.metadata == {"status": "completed", "participant_id": participant_id, "fps": 30}
     assert bot.metadata["participant_id"] is None
     assert set(human.extras) == {"input_ids", "seen_seqs", "wall_times"}
     assert (human.extras["input_ids"] == 1).all() and len(human.extras["wall_times"]) == STEPS

@@ -279,6 +279,7 @@ DEFERRED_FOR_TORCH: frozenset[tuple[str, str]] = frozenset(
         ("app.tasks.training", "agents.distill"),
         ("app.tasks.training", "agents.dqn"),
         ("app.tasks.training", "agents.gail"),
+        ("app.tasks.training", "agents.judge"),
         ("app.tasks.training", "agents.pipelines.discrete"),
         ("app.tasks.training", "agents.pipelines.racer"),
         ("app.web.routes.recordings", "agents.policy"),

@@ -5,7 +5,7 @@ on):
 
 - `HumanActor`: the keys a person holds (set by `input` messages), through the game's key map;
 - `BotActor`: a scripted demonstrator's held keys, through the same key map;
-- `PolicyActor`: a trained policy's `act(observation)`;
+- `PolicyActor`: a trained policy's `act(observation)`, at the policy's own control rate;
 - `ReplayActor`: the actions of a recorded episode, one per tick, in order (the games are
   deterministic from seed and actions, so a session reset with the episode's seed shows the
   recorded play again).
@@ -24,6 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from agents.control_rate import play_ticks_per_decision
 from games import GameSpec
 
 
@@ -169,7 +170,11 @@ class BotActor(_NoInput):
 
 
 class PolicyActor(_NoInput):
-    """A trained policy (an object with `act(observation)`, e.g. `agents.policy.load_policy`)."""
+    """A trained policy (an object with `act(observation)`, e.g. `agents.policy.load_policy`),
+    at its own control rate: it decides at every `ticks_per_decision`-th tick of the play env
+    and holds that action in between (`agents.control_rate.play_ticks_per_decision`: a Gopher
+    policy of agent steps decides every 4 frames, as on its agent env; one that learnt from 60 Hz
+    demos every frame). An object without policy metadata decides every tick."""
 
     source = "policy"
 
@@ -177,14 +182,24 @@ class PolicyActor(_NoInput):
         self.policy = policy
         self.name: str | None = name
         self.policy_id = policy_id
+        metadata = getattr(policy, "metadata", None)
+        self.ticks_per_decision = (
+            play_ticks_per_decision(policy) if isinstance(metadata, Mapping) else 1
+        )
+        self._tick = 0
+        self._action: Any = None
 
     def reset(self, observation: Any, info: Mapping[str, Any]) -> None:
+        self._tick = 0
         reset = getattr(self.policy, "reset", None)
         if callable(reset):
             reset()
 
     def decide(self, observation: Any, info: Mapping[str, Any]) -> Decision:
-        return Decision(self.policy.act(observation))
+        if self._tick % self.ticks_per_decision == 0:
+            self._action = self.policy.act(observation)
+        self._tick += 1
+        return Decision(self._action)
 
 
 class ReplayActor(_NoInput):

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
+from agents.control_rate import default_frame_skip, rate_env
 from agents.csv_cells import safe_cell
 from app.demos import DemoSelection, load_demonstrations, resolve_demos
 from app.jobs.kinds import (
@@ -55,10 +56,10 @@ from app.tasks.common import (
 )
 from app.tasks.evaluation import env_kwargs
 from games import GAMES
-from games.gopher import AGENT_FRAME_SKIP
 
 if TYPE_CHECKING:
     from agents.demonstrations import Demonstrations
+    from agents.policy import Policy
 
 ALL_STATUSES = ["completed", "interrupted", "abandoned", "running"]
 HUMAN = "human"
@@ -205,28 +206,18 @@ def check_judge(session: Session, params: JudgeParams) -> None:
 
 
 def load_episodes(context: JobContext, game: str, ids: list[str]) -> Demonstrations:
-    """The recorded episodes `ids`, in this order, each with the rate it was recorded at."""
-    from agents.demonstrations import Demonstrations
-
+    """The recorded episodes `ids`, in this order, each with the rate it was recorded at
+    (`app.demos.load_demo`'s `fps`: the behaviour statistics are in seconds, and Gopher's are
+    blocked into the judged policies' steps from it)."""
     with context.session_factory() as session:
         rows = {row.id: row for row in session.query(Episode).filter(Episode.id.in_(ids))}
         missing = [episode_id for episode_id in ids if episode_id not in rows]
         if missing:
             raise ValueError(f"episodes deleted since the job was submitted: {missing[:5]}")
         demos = load_demonstrations(session, [rows[episode_id] for episode_id in ids])
-        # The rate each was recorded at, where the row knows it (the behaviour statistics are
-        # in seconds, and Gopher's are blocked into agent steps from it).
-        rates = {episode_id: rows[episode_id].fps for episode_id in ids}
     if demos.game != game:
         raise ValueError(f"the episodes are of {demos.game!r}, the job judges {game!r}")
-    return Demonstrations(
-        tuple(
-            dataclasses.replace(episode, metadata={**episode.metadata, "fps": rates[episode.id]})
-            if rates.get(episode.id)
-            else episode
-            for episode in demos
-        )
-    )
+    return demos
 
 
 def _row(
@@ -330,6 +321,14 @@ def _cell(value: Any) -> Any:
     return safe_cell(value)
 
 
+def judge_frame_skip(game: str, policies: list[Policy]) -> int:
+    """The frame skip every source's windows are built at: the coarsest rate among the judged
+    policies (each acts at its own, `agents.control_rate`; recordings at the play env's rate
+    are blocked to it), else the game's default policy rate (Gopher's agent steps). A policy that
+    learnt from 60 Hz demos is so judged at 60 Hz, like the people it learnt from."""
+    return max((policy.frame_skip for policy in policies), default=default_frame_skip(game))
+
+
 def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
     from agents.behaviour import behaviour, behaviour_distances, statistics_of
     from agents.demonstrations import Demonstrations, record_bot, record_policy
@@ -337,6 +336,9 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
 
     game = params.game
     human = load_episodes(context, game, [str(i) for i in context.demo_episode_ids])
+    policies = {policy: load_policy_of(context, policy) for policy in params.policies}
+    frame_skip = judge_frame_skip(game, list(policies.values()))
+    _, bot_env_kwargs = rate_env(GAMES[game].env_id, frame_skip, env_kwargs(game))
     plan: list[tuple[str, str, Any]] = [
         *((policy_label(p), "policy", p) for p in params.policies),
         *((bot_label(b), "bot", b) for b in params.bots),
@@ -350,7 +352,7 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
         context.progress.update(phase="rollouts", done=done, total=total, unit="sources")
         if kind == "policy":
             sources[label] = record_policy(
-                load_policy_of(context, subject),
+                policies[subject],
                 GAMES[game].env_id,
                 params.episodes,
                 seed=params.seed,
@@ -363,14 +365,14 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
                 subject,
                 num_episodes=params.episodes,
                 seed=params.seed,
-                env_kwargs=env_kwargs(game),
+                env_kwargs=bot_env_kwargs,
             )
-            # On the game's env, as its policies play: Gopher's agent env, frame skip 4.
+            # On the game's env at the judge's rate, as its policies play.
             sources[label] = (
                 Demonstrations(
                     tuple(
                         dataclasses.replace(
-                            episode, metadata={**episode.metadata, "frame_skip": AGENT_FRAME_SKIP}
+                            episode, metadata={**episode.metadata, "frame_skip": frame_skip}
                         )
                         for episode in rollout
                     )
@@ -380,9 +382,9 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
             )
         else:
             sources[label] = load_episodes(context, game, list(subject.episodes))
-    # Gopher's people and play-session recordings (60 steps/s) in agent steps, as its policies.
-    human = at_agent_rate(human)
-    sources = {label: at_agent_rate(demos) for label, demos in sources.items()}
+    # Gopher's people and play-session recordings (60 steps/s) at the rate its policies act.
+    human = at_agent_rate(human, frame_skip)
+    sources = {label: at_agent_rate(demos, frame_skip) for label, demos in sources.items()}
     context.progress.update(phase="judge", done=len(plan), total=total, unit="sources")
     window_s = WINDOW_S[game] if params.window_s is None else params.window_s
     report = judge_sources(
@@ -417,6 +419,7 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
             "game": game,
             "study": params.study,
             "window_s": report.window_s,
+            "frame_skip": frame_skip,
             "folds": params.folds,
             "bootstrap": params.bootstrap,
             "seed": params.seed,

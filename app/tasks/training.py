@@ -29,6 +29,7 @@ from agents.configs import (
     TRPOConfig,
     Width,
 )
+from agents.control_rate import check_frame_skip
 from agents.pipelines.racer_recipe import RacerRecipe
 from app.demos import DemoSelection
 from app.jobs.kinds import FieldError, JobContext, JobKind, JobParams, Seed, config_field
@@ -201,8 +202,17 @@ STUDENT_EPOCHS = {"apple": 100, "gopher": 40}
 DEFAULT_TIMING: dict[str, Timing] = {"apple": "hold", "gopher": "markov"}
 """Each game's default student design, the better by measurement (docs/results.md, "In time"):
 on Apple the timed student holds and reacts as its demonstrator at the Markov student's score;
-on Gopher, whose play the agent steps block into 4-frame decisions, it lost 60 % of BC's score,
-so the paper's student stays the default there."""
+on Gopher it lost 57 % of BC's score at the play env's 60 steps/s and 60 % at agent steps (the
+`heuristic` bot is itself a Markov player of the RAM), so the paper's student stays the
+default there."""
+
+
+DEFAULT_FRAME_SKIP = {"apple": 1, "gopher": 1}
+"""Each game's default control rate of a behaviour-cloned student (frame skip: the game's frames
+per decision), the better by measurement (docs/results.md, "In time", Gopher): Gopher's BC
+learning and acting at its demos' 60 decisions a second scores 3.7× BC of 4-frame agent steps.
+A hybrid's default is its teacher's rate (Gopher's DQN: agent steps), where its scores were
+measured."""
 
 
 class StudentParams(TrainingParams):
@@ -231,11 +241,25 @@ class StudentParams(TrainingParams):
     timing_episodes: TimingEpisodes = TIMING_EPISODES
     """Episodes of the student rolled out to store its timing beside its demonstrators'
     (`app.tasks.in_time`); 0 stores none."""
+    frame_skip: int | None = None
+    """The student's control rate, the game's frames per decision: it learns from its demos at
+    that rate and acts at it everywhere (`agents.control_rate`). Gopher: 1 learns the play env's
+    60 Hz recordings as decided, 4 blocks them into the agent env's steps first; Apple: 1.
+    Default: `DEFAULT_FRAME_SKIP` for behaviour cloning, the teacher's for a hybrid."""
 
     @model_validator(mode="after")
     def _teacher_for_alpha(self) -> StudentParams:
         if self.alpha > 0 and self.teacher is None:
             raise FieldError("teacher", f"alpha = {self.alpha} needs a teacher (a policy id)")
+        return self
+
+    @model_validator(mode="after")
+    def _frame_skip_of_game(self) -> StudentParams:
+        if self.frame_skip is not None:
+            try:
+                check_frame_skip(self.game, self.frame_skip)
+            except ValueError as error:
+                raise FieldError("frame_skip", str(error)) from None
         return self
 
 
@@ -245,10 +269,15 @@ def check_student(session: Session, params: StudentParams) -> None:
 
 def run_train_student(context: JobContext, params: StudentParams) -> dict[str, Any]:
     from agents import distill
+    from agents.judge import at_agent_rate
     from agents.pipelines.discrete import teacher_temperature
 
-    demos = job_demonstrations(context, params.game)
     teacher = load_policy_of(context, params.teacher) if params.teacher is not None else None
+    frame_skip = params.frame_skip
+    if frame_skip is None:
+        frame_skip = DEFAULT_FRAME_SKIP[params.game] if teacher is None else teacher.frame_skip
+    # The demos read at the student's rate (Gopher's 60 Hz recordings blocked into its steps).
+    demos = at_agent_rate(job_demonstrations(context, params.game), frame_skip)
     temperature = params.temperature
     if temperature is None:
         if teacher is None:
@@ -270,7 +299,7 @@ def run_train_student(context: JobContext, params: StudentParams) -> dict[str, A
     )
     context.log(
         f"student α = {params.alpha:g}, T = {temperature:g}, timing {timing}, "
-        f"{demos.num_steps} frames"
+        f"frame skip {frame_skip}, {demos.num_steps} frames"
     )
     result = distill.train(
         config,
@@ -281,7 +310,12 @@ def run_train_student(context: JobContext, params: StudentParams) -> dict[str, A
         checkpoint=checkpoint_of(context),
     )
     default = f"{params.game}-student-a{params.alpha:g}-job{context.job_id}"
-    extra = {"alpha": params.alpha, "temperature": temperature, "timing": timing}
+    extra = {
+        "alpha": params.alpha,
+        "temperature": temperature,
+        "timing": timing,
+        "frame_skip": result.policy.frame_skip,
+    }
     extra |= timing_of(context, result, demos, params.timing_episodes)
     return finish_training(
         context,
