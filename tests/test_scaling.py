@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import json
 import os
 import re
 import signal
@@ -305,6 +306,53 @@ def test_the_throttles_count_across_web_processes(tier: Tier) -> None:
             for attempt in range(attempts + 2)
         ]
     assert logins == [400] * attempts + [429, 429]
+
+
+def test_one_address_s_games_are_capped_across_web_processes(tier: Tier) -> None:
+    # One address's participants start games on each web process in turn (their own ports, the
+    # address in X-Forwarded-For as above): the two processes together run the address's
+    # documented number of games, and the next start is refused server_busy.
+    ports = sorted(port for _, port in tier.web_processes().values())
+    address = {"X-Forwarded-For": "203.0.113.21"}
+    cap = Settings.model_fields["play_games_per_address"].default
+    tokens = [
+        httpx.post(
+            f"http://127.0.0.1:{ports[0]}/api/participants",
+            json={"consent": True},
+            headers=address,
+            timeout=20,
+        ).json()["token"]
+        for _ in range(cap + 1)
+    ]
+
+    async def first_answer(socket: Any) -> dict[str, Any]:
+        while True:
+            message = await asyncio.wait_for(socket.recv(), 20)
+            if isinstance(message, str):
+                answer: dict[str, Any] = json.loads(message)
+                if answer["type"] in ("episode", "error"):
+                    return answer
+
+    async def scenario() -> list[dict[str, Any]]:
+        answers, sockets = [], []
+        try:
+            for number, token in enumerate(tokens):
+                url = f"ws://127.0.0.1:{ports[number % 2]}/ws/play/apple?token={token}"
+                socket = await connect(
+                    url, additional_headers=address, compression=None, open_timeout=20
+                )
+                sockets.append(socket)
+                await socket.send('{"type":"start","seed":1}')
+                answers.append(await first_answer(socket))
+        finally:
+            for socket in sockets:
+                await socket.send('{"type":"stop"}')
+                await socket.close()
+        return answers
+
+    answers = asyncio.run(scenario())
+    assert [answer["type"] for answer in answers] == ["episode"] * cap + ["error"]
+    assert answers[-1]["code"] == "server_busy" and f"({cap})" in answers[-1]["message"]
 
 
 def test_a_dropped_socket_resumes_in_memory_on_the_process_that_holds_the_game(
