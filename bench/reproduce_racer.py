@@ -42,6 +42,7 @@ from agents.pipelines.racer import (
     write_sweep_csv,
 )
 from agents.training import Progress
+from bench.cli import add_fields, from_args
 from bench.doc_sections import replace_section
 from games import GAMES
 
@@ -54,126 +55,27 @@ AGENT_LABELS = {
 }
 
 
-def parse_args() -> argparse.Namespace:
+NEAREST_OBSTACLES_HELP = (
+    "the racer's nearest_obstacles: append the K nearest stationary cars ahead (arc distance, "
+    "lateral offset) to every agent's observation (0: TORCS' sensors only, the recorded "
+    "table's). 2 by default here: over five seeds it raised the hybrids' mean to the "
+    "demonstrator's and made the teacher crash less (docs/results.md, The orderings over "
+    "seeds). The jobs keep 0, the observation people's recorded racer demos hold"
+)
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command line: every `RacerRecipe` field as a flag (`bench.cli`), and this script's
+    own."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--demo-episodes", type=int, default=100)
-    parser.add_argument("--teacher-episodes", type=int, default=100)
-    parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--ddpg-steps", type=int, default=400_000)
-    parser.add_argument("--ddpg-num-envs", type=int, default=8)
-    parser.add_argument("--gail-steps", type=int, default=1_500_000, help="plain GAIL's (α = 0)")
-    parser.add_argument(
-        "--hybrid-steps",
-        type=int,
-        help="each hybrid's (α > 0); default 1.5 × --gail-steps, the paper's 7.5e6 against 5e6",
-    )
-    parser.add_argument(
-        "--bc-steps", type=int, default=20_000, help="behaviour-cloning warm start of the students"
-    )
-    parser.add_argument(
-        "--gradient-penalty",
-        type=float,
-        default=10.0,
-        help="weight of the discriminator's gradient penalty (DAC's 10; 0: the paper's "
-        "unregularised discriminator)",
-    )
-    parser.add_argument(
-        "--teacher-noise",
-        type=float,
-        default=0.2,
-        help="σ of the Gaussian noise on the teacher's actions while τ_RL is recorded (unit box)",
-    )
-    parser.add_argument(
-        "--policy-averaging",
-        type=float,
-        default=0.0,
-        help="decay of the moving average of each student's iterates that is scored and kept "
-        "(agents.gail GAILConfig.policy_averaging; 0: the iterate itself)",
-    )
-    parser.add_argument(
-        "--stagger",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="spread the students' cars over the lap's clock at the start (agents.trpo "
-        "TRPOConfig.stagger_episodes); without it the 8 cars drive in lockstep",
-    )
-    parser.add_argument(
-        "--steps-per-iteration",
-        type=int,
-        default=2_048,
-        help="env steps (over the 8 cars) in each TRPO batch of the students",
-    )
-    parser.add_argument(
-        "--nearest-obstacles",
-        type=int,
-        default=2,
-        help="the racer's nearest_obstacles: append the K nearest stationary cars ahead (arc "
-        "distance, lateral offset) to every agent's observation (0: TORCS' sensors only, the "
-        "recorded table's). 2 by default: over five seeds it raised the hybrids' mean to the "
-        "demonstrator's and made the teacher crash less (docs/results.md, The orderings over "
-        "seeds). The jobs keep 0, the observation people's recorded racer demos hold",
-    )
-    parser.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
-    parser.add_argument("--ddpg-gradient-steps", type=int, default=8)
-    parser.add_argument("--ddpg-noise", type=float, default=0.2, help="exploration noise σ")
-    parser.add_argument("--ddpg-learning-starts", type=int, default=5_000)
-    parser.add_argument(
-        "--ddpg-pedal-bias", type=float, default=0.3, help="mean of the pedal's exploration noise"
-    )
-    parser.add_argument(
-        "--ddpg-layer-norm",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="normalise the hidden layers of actor and critic (Baselines' default)",
-    )
-    parser.add_argument(
-        "--ddpg-action-smoothness",
-        type=float,
-        default=0.0,
-        help="weight of the teacher's temporal action smoothness term (CAPS; 0: plain DDPG)",
-    )
-    parser.add_argument(
-        "--ddpg-stagger",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="spread the teacher's cars over the lap's clock at the start (agents.ddpg "
-        "DDPGConfig.stagger_episodes)",
-    )
-    parser.add_argument(
-        "--ddpg-warm-up-noise",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="add the exploration noise to the teacher's random warm-up actions "
-        "(DDPGConfig.warm_up_noise)",
-    )
-    parser.add_argument(
-        "--ddpg-compile",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="compile the teacher's updates (agents.ddpg compile_updates); --no-ddpg-compile "
-        "trains bitwise like the eager trainer",
-    )
-    parser.add_argument(
-        "--ddpg-eval-every",
-        type=int,
-        default=25_000,
-        help="env steps between evaluations of the teacher; the best one is kept (0: the last)",
-    )
-    parser.add_argument(
-        "--gail-eval-every",
-        type=int,
-        default=100_000,
-        help="env steps between evaluations of each student; the best one is kept (0: the last)",
+    add_fields(
+        parser,
+        RacerRecipe,
+        defaults={"nearest_obstacles": 2},
+        helps={"nearest_obstacles": NEAREST_OBSTACLES_HELP},
     )
     parser.add_argument(
         "--jobs", type=int, default=1, help="students trained at once, one process and CPU each"
-    )
-    parser.add_argument("--teacher", type=Path, help="a saved DDPG policy to use as the teacher")
-    parser.add_argument(
-        "--teacher-steps",
-        type=int,
-        help="env steps the --teacher had trained for when it was saved, if its run was stopped "
-        "before its total_steps (a checkpoint of a longer run)",
     )
     parser.add_argument(
         "--train-teacher-only",
@@ -186,7 +88,6 @@ def parse_args() -> argparse.Namespace:
         help="train and score plain GAIL (α = 0) alone from the human stand-in's demos, print "
         "its row and stop (it needs no teacher); --results and the sweep files are left alone",
     )
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--artifacts", type=Path, default=Path("bench/out/racer"))
     parser.add_argument("--results", type=Path, default=Path("docs/results.md"))
     parser.add_argument(
@@ -195,24 +96,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument(
         "--sweep-png", type=Path, default=Path("docs/results/racer-alpha-sweep.png")
     )
-    args = parser.parse_args()
-    args.alpha_values = sorted({float(value) for value in args.alphas.split(",")})
-    if 0.0 not in args.alpha_values or 0.5 not in args.alpha_values:
-        parser.error("--alphas must include 0 (plain GAIL) and 0.5 (the paper's hybrid)")
-    if any(not 0.0 <= alpha <= 1.0 for alpha in args.alpha_values):
-        parser.error("every alpha must be in [0, 1]")
-    return args
-
-
-RECIPE_FIELDS = {field.name for field in dataclasses.fields(RacerRecipe)}
-
-
-def recipe_of(args: argparse.Namespace) -> RacerRecipe:
-    """The recipe of the command line: every option of the same name, `--alphas` as numbers."""
-    settings = {
-        name: value for name, value in vars(args).items() if name in RECIPE_FIELDS - {"alphas"}
-    }
-    return RacerRecipe(**settings, alphas=tuple(args.alpha_values))
+    return parser
 
 
 def teacher_origin(recipe: RacerRecipe, teacher: RacerTeacher) -> str:
@@ -444,10 +328,11 @@ def print_progress(update: Progress) -> None:
 
 
 def main() -> None:
-    args = parse_args()
+    command_line = parser()
+    args = command_line.parse_args()
+    recipe = from_args(RacerRecipe, args, command_line)
     torch.set_num_threads(1)
     args.artifacts.mkdir(parents=True, exist_ok=True)
-    recipe = recipe_of(args)
     if args.train_teacher_only:
         teacher = train_teacher(recipe, args.artifacts, progress=print_progress)
         print(teacher_origin(recipe, teacher))
@@ -479,7 +364,6 @@ def main() -> None:
         results=args.results,
         sweep_csv=args.sweep_csv,
         sweep_png=args.sweep_png,
-        alphas_text=args.alphas,
     )
     replace_section(args.results, "Racer", body, title="Results")
     print(body)

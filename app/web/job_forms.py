@@ -18,6 +18,7 @@ into the JSON `params` object, and maps the fields a 422 names back to their inp
 from __future__ import annotations
 
 import ast
+import dataclasses
 import inspect
 import json
 import textwrap
@@ -116,12 +117,15 @@ def _choices(schema: dict[str, Any]) -> list[Any] | None:
 
 
 @cache
-def attribute_docs(model: type[BaseModel]) -> dict[str, str]:
-    """The docstrings written under a model's fields (`x: int = 0` then `\"\"\"...\"\"\"`), of the
-    model and its bases: help text for fields without a `Field(description=...)`."""
+def attribute_docs(model: type) -> dict[str, str]:
+    """The docstrings written under a model's or a dataclass's fields (`x: int = 0` then
+    `\"\"\"...\"\"\"`), of the class and its bases: help text for fields without a
+    `Field(description=...)` (and for the bench's flags, `bench.cli`)."""
     docs: dict[str, str] = {}
     for cls in reversed(model.__mro__):
-        if cls is BaseModel or not (isinstance(cls, type) and issubclass(cls, BaseModel)):
+        if cls is BaseModel or not (
+            dataclasses.is_dataclass(cls) or (isinstance(cls, type) and issubclass(cls, BaseModel))
+        ):
             continue
         try:
             tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
