@@ -7,7 +7,8 @@ second, 64 × 48) into the live server's artifacts folder.
   buttons come on; answers by click and by the H and M keys, each with a comment), the
   completion code. Then staff close the study and the exported labels.csv holds exactly those
   answers and comments, and the results page's chart draws each source's bar as tall as its
-  rate.
+  rate. The results page submitted the study's `comment_themes` job; run, its themes show per
+  source with their counts and ties to behaviour, and themes.csv holds the same rows.
 - On a phone-sized touch screen, in a paired study: the practice says it needs a keyboard, and
   every item is answered by tapping Left or Right, the two clips side by side (as the buttons
   say) and, with the question and the buttons, on one screen.
@@ -260,6 +261,62 @@ def assert_the_chart_follows_the_rates(page: Any) -> None:
     assert {round(bar["height"]) for bar in bars} == {0, 180}, bars  # answers 0 and 1 per source
 
 
+def assert_the_themes_show_once_their_job_ran(live_server: LiveServer, page: Any) -> None:
+    """The results page submitted the study's `comment_themes` job; once it has run, the page
+    shows its themes per source as the job stored them (counts by answer, the tie to behaviour
+    with the real clips' values), and themes.csv holds a row per source and theme shown."""
+    from sqlalchemy import select
+
+    from app.db import make_session_factory
+    from app.jobs.submit import run_job_in_process
+    from app.models import Job, JobStatus
+    from app.tasks import KINDS
+
+    assert page.get_attribute("#themes", "data-state") == "pending"
+    engine = live_server.engine()
+    try:
+        with make_session_factory(engine)() as session:
+            job_id = session.scalars(select(Job.id).where(Job.kind == "comment_themes")).one()
+    finally:
+        engine.dispose()
+    with ThreadPoolExecutor(1) as pool:
+        run = pool.submit(run_job_in_process, live_server.settings(), KINDS, job_id)
+        finished = run.result()
+    assert finished.status == JobStatus.SUCCEEDED, finished.error
+    result = dict(finished.result or {})
+    assert result["comments"] == 3
+    # Real clips of real episodes: the human source's behaviour is measured.
+    assert result["human"]["reaction_s"] is not None and result["human"]["hold_s"] is not None
+    page.reload()
+    page.wait_for_selector("#themes-summary", state="visible", timeout=TIMEOUT_MS)
+    shown = page.eval_on_selector_all(
+        "#themes table.themes-table tr.theme-row",
+        "(rows) => rows.map((row) => ({source: row.closest('table').dataset.source,"
+        " theme: row.dataset.theme, cells: [...row.cells].map((cell) => cell.textContent)}))",
+    )
+    themes = {theme["key"]: theme for theme in result["themes"]}
+    expected = [
+        (source["label"], theme["key"])
+        for source in result["sources"]
+        for theme in result["themes"]
+        if source["label"] in theme["counts"]
+    ]
+    assert [(row["source"], row["theme"]) for row in shown] == expected and expected
+    ties = {(tie["theme"], tie["source"]): tie for tie in result["ties"]}
+    for row in shown:
+        cell = themes[row["theme"]]["counts"][row["source"]]
+        assert row["cells"][2:4] == [str(cell["human"]), str(cell["machine"])], row
+        tie = ties.get((row["theme"], row["source"]))
+        assert row["cells"][4] == ("" if tie is None else tie["sentence"]), row
+    assert any("against the humans'" in tie["sentence"] for tie in ties.values()), ties
+    link = page.get_attribute("#themes-csv", "href")
+    exported = list(
+        csv.DictReader(io.StringIO(page.request.get(f"{live_server.base_url}{link}").text()))
+    )
+    assert [(row["source_label"], row["theme"]) for row in exported] == expected
+    assert_accessible(page, "the results page with its themes")
+
+
 @pytest.mark.usefixtures("one_torch_thread")
 def test_a_participant_completes_a_study_in_the_browser(
     live_server: LiveServer, staff: httpx.Client, watched: Any
@@ -319,6 +376,7 @@ def test_a_participant_completes_a_study_in_the_browser(
     assert staff_page.text_content("#study-status") == "closed"
     assert_accessible(staff_page, "the results page")
     assert_the_chart_follows_the_rates(staff_page)
+    assert_the_themes_show_once_their_job_ran(live_server, staff_page)
 
     rows = exported_labels(staff)
     assert len(rows) == len(given) == 3
