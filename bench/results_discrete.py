@@ -29,6 +29,7 @@ from agents.pipelines.discrete import (
     reproduce,
     smoke_recipe,
 )
+from agents.pipelines.measured import GOPHER_RATES, results_json
 from agents.training import Progress
 from bench.doc_sections import replace_section
 from games import gopher
@@ -41,12 +42,6 @@ ARTIFACTS = ROOT / "bench" / "out"
 PAPER_GOPHER_FRAMES = 10_010_000
 ASSUMED_GPU_UPDATE_S = 0.002
 """Not measured (no GPU here): a Nature-CNN DQN update at batch 32 on one current GPU."""
-ALE_STEPS_PER_CORE = 1_900
-"""ALE/Gopher-v5 steps per second on one core of this 2-core machine (docs/benchmarks.md,
-"Gopher at the paper's budget")."""
-SB3_CNN_DQN_STEPS_PER_S = (24, 78)
-"""Stable-Baselines3's CNN DQN on Gopher's frames, env steps per second on this CPU, lowest and
-highest of its measurements (docs/benchmarks.md, "Gopher at the paper's budget")."""
 
 
 def _table_row(label: str, summary: ScoreSummary) -> str:
@@ -118,11 +113,14 @@ def discrete_section(result: DiscreteResult, figures: Path) -> str:
 
 
 def paper_budget_note(steps_per_second: float) -> str:
-    """What the paper's Gopher budget costs: measured rate here, estimated rate on a GPU."""
+    """What the paper's Gopher budget costs: measured rate here, estimated rate on a GPU (the
+    measured rates of ALE and SB3 from docs/results/gopher-rates.json)."""
     paper_steps = PAPER_GOPHER_FRAMES // gopher.AGENT_FRAME_SKIP
     updates = paper_steps // 4
-    gpu_minutes = (updates * ASSUMED_GPU_UPDATE_S + paper_steps / (8 * ALE_STEPS_PER_CORE)) / 60
-    slowest, fastest = SB3_CNN_DQN_STEPS_PER_S
+    rates = results_json(GOPHER_RATES)
+    ale = rates["ale_steps_per_s_per_core"]
+    slowest, fastest = (rates["sb3_cnn_dqn_steps_per_s"][end] for end in ("lowest", "highest"))
+    gpu_minutes = (updates * ASSUMED_GPU_UPDATE_S + paper_steps / (8 * ale)) / 60
     return (
         f"The paper's {PAPER_GOPHER_FRAMES:.4g} frames are {paper_steps:,} agent steps: at this "
         f"run's {steps_per_second:,.0f} env steps/s (RAM, MLP, this CPU) that is "
@@ -131,7 +129,7 @@ def paper_budget_note(steps_per_second: float) -> str:
         f"project's own DQN existed), {paper_steps / fastest / 3600:.0f}–"
         f"{paper_steps / slowest / 3600:.0f} h. Estimate for one GPU "
         f"(not measured, no GPU here): {updates:,} updates (one per 4 steps) at an assumed "
-        f"{ASSUMED_GPU_UPDATE_S * 1e3:.0f} ms plus ALE at {ALE_STEPS_PER_CORE:,} steps/s per "
+        f"{ASSUMED_GPU_UPDATE_S * 1e3:.0f} ms plus ALE at {ale:,} steps/s per "
         f"core on 8 cores: about {gpu_minutes:.0f} min."
     )
 

@@ -6,7 +6,9 @@
 - `{game}-seeds/seed-N.json`: a `reproduce` job's result at seed N (`humanlike jobs show ID
   --json`);
 - `apple-data-sizes.csv`: behaviour cloning's and a hybrid's gap to each demonstrator style
-  against the demo frames (`bench.imitation_data_sizes`).
+  against the demo frames (`bench.imitation_data_sizes`);
+- `gopher-rates.json`: ALE's and Stable-Baselines3's env steps per second on Gopher, which price
+  the paper's budget (`bench.results_discrete`).
 
 Torch-free: the web process reads them (`agents.pipelines.data_sizes`' warnings).
 """
@@ -21,6 +23,7 @@ from typing import Any
 
 RESULTS_DIR = Path(__file__).resolve().parents[2] / "docs" / "results"
 OVER_SEEDS = RESULTS_DIR / "over-seeds.json"
+GOPHER_RATES = RESULTS_DIR / "gopher-rates.json"
 APPLE_DATA_SIZES = RESULTS_DIR / "apple-data-sizes.csv"
 
 SeedAverages = dict[int, float]
@@ -35,10 +38,15 @@ def _read(path: Path) -> str:
 
 
 @cache
-def over_seeds(path: Path = OVER_SEEDS) -> dict[str, Any]:
-    """The per-seed figures of `over-seeds.json`, by game."""
+def results_json(path: Path) -> dict[str, Any]:
+    """A results file of JSON."""
     data: dict[str, Any] = json.loads(_read(path))
     return data
+
+
+def over_seeds(path: Path = OVER_SEEDS) -> dict[str, Any]:
+    """The per-seed figures of `over-seeds.json`, by game."""
+    return results_json(path)
 
 
 def seed_job_files(game: str) -> list[Path]:
