@@ -67,7 +67,10 @@ Every process (web service, worker, CLI) reads its configuration through `get_se
   most one such game: a new `start` ends it. `HUMANLIKE_PLAY_GAMES_PER_ADDRESS` (`8`): games
   of participants of one client address at once (then `server_busy`);
   `HUMANLIKE_PLAY_PAUSED_PER_ADDRESS` (`10`): paused games of one address (beyond it, and
-  beyond the global bound, that address's own longest waiting game ends first).
+  beyond the global bound, that address's own longest waiting game ends first). On PostgreSQL
+  the per-address throttles above and these two address caps count over every web process and
+  host (`app.web.limits`, `app.play.places`); the other game caps and the password-hash slots
+  are each web process's own.
 - `HUMANLIKE_STUDY_OPEN_MAX_CLIPS` (`100`): the most clips opening one study may queue to record
   and render (`clips_per_source` × its sources); a larger study is refused (`too_many_clips`).
 - `HUMANLIKE_STUDY_PLACE_EXPIRY_S` (`3600`): how long after their last answer a participant who
