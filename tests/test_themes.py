@@ -19,7 +19,6 @@ few dozen comments here in well under a second.
 from __future__ import annotations
 
 import csv
-import inspect
 import io
 from typing import Any
 
@@ -248,9 +247,7 @@ def closed_study_with_comments(
     `COMMENTS` in turn by two participants, closed; the comments given per source label."""
     body = study_body(add_policy(engine))
     assert client.post("/api/studies", json=body).status_code == 201
-    # add_clips takes the settings where clips go to the artifact store, else their folder.
-    where = "settings" in inspect.signature(add_clips).parameters
-    add_clips(engine, SLUG, settings if where else settings.artifacts_dir)  # type: ignore[arg-type]
+    add_clips(engine, SLUG, settings)
     assert client.post(f"/api/studies/{SLUG}/open").status_code == 200
     with make_session_factory(engine)() as session:
         with pytest.raises(JobParamsError, match="study: study_open: study 'apple-pilot' is open"):
