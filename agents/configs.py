@@ -80,13 +80,15 @@ class OneOf:
 Device = Literal["auto", "cpu", "cuda"]
 """A torch device: "auto" (CUDA when available), "cpu" or "cuda"."""
 DEVICES: tuple[str, ...] = typing.get_args(Device)
-TIMING_DESIGNS = ("markov", "context", "hold")
-"""A discrete student's designs in time (`agents.timing`)."""
-CONTINUOUS_TIMING_DESIGNS = ("markov", "previous_action")
-"""A continuous student's designs in time (`agents.timing`, "Continuous students")."""
 DeviceName = Annotated[str, OneOf(DEVICES)]
-TimingDesign = Annotated[str, OneOf(TIMING_DESIGNS)]
-ContinuousTimingDesign = Annotated[str, OneOf(CONTINUOUS_TIMING_DESIGNS)]
+"""A config's device: any text for its type (a setting may pass one), one of `DEVICES` when
+checked."""
+TimingDesign = Literal["markov", "context", "hold"]
+ContinuousTimingDesign = Literal["markov", "previous_action"]
+TIMING_DESIGNS: tuple[str, ...] = typing.get_args(TimingDesign)
+"""A discrete student's designs in time (`agents.timing`)."""
+CONTINUOUS_TIMING_DESIGNS: tuple[str, ...] = typing.get_args(ContinuousTimingDesign)
+"""A continuous student's designs in time (`agents.timing`, "Continuous students")."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -140,6 +142,10 @@ def check_value(name: str, value: Any, hint: Any) -> None:
             return
         hint = next(arm for arm in arms if arm is not type(None))
         origin = typing.get_origin(hint)
+    if origin is Literal:
+        if value not in typing.get_args(hint):
+            raise ValueError(f"{name} must be one of {typing.get_args(hint)}, got {value!r}")
+        return
     base: Any = hint
     metadata: list[Any] = []
     if origin is Annotated:
