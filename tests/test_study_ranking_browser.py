@@ -1,0 +1,218 @@
+"""The ranking, the leaderboard and the planner in a real browser (Debian's Chromium through
+Playwright, a uvicorn process on SQLite and on PostgreSQL).
+
+Two closed studies of Apple answered by made-up panels (`tests.ranking_support`): a paired one
+whose sources have a planted Bradley–Terry ordering, and a single one judging two of the same
+agents. The paired study's results page ranks its sources in the planted order, as its
+ranking.csv does; the list of studies links the leaderboard, whose rows and CSV agree; plan.csv
+holds the plan the page shows. On the new-study form the planner follows the fields (the
+participants statsmodels' power function gives, a refusal named, the minimum detectable
+difference of the target), and the study it creates keeps the plan the form showed. Every page
+is watched for console errors; `wait_for_function` predicates are functions (the CSP forbids
+evaluating strings).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import pytest
+
+from app.models import Role
+from app.settings import Settings, load_settings
+from app.study.planning import PlanQuery, plan_study
+from tests.conftest import TEST_SECRET_KEY, Account, LiveServer, add_account, log_in
+from tests.ranking_support import panel_answers
+from tests.study_support import add_clips, add_policy, study_body
+
+TIMEOUT_MS = 30_000
+PLANTED = {"Human": 0.0, "Alpha": 0.6, "Beta": -0.8, "Gamma": -2.5}
+
+
+@pytest.fixture
+def staff(live_server: LiveServer) -> Iterator[tuple[httpx.Client, Account]]:
+    engine = live_server.engine()
+    account = add_account(engine, "experimenter@example.org", Role.EXPERIMENTER)
+    engine.dispose()
+    with httpx.Client(base_url=live_server.base_url, timeout=30.0) as client:
+        log_in(client, account)
+        yield client, account
+
+
+def server_settings(live_server: LiveServer) -> Settings:
+    return load_settings(
+        data_dir=live_server.data_dir,
+        database_url=live_server.database_url,
+        secret_key=TEST_SECRET_KEY,
+        artifacts_dir=live_server.data_dir / "artifacts",
+    )
+
+
+def closed_studies(live_server: LiveServer, client: httpx.Client) -> None:
+    settings = server_settings(live_server)
+    engine = live_server.engine()
+    try:
+        alpha, beta = add_policy(engine, name="alpha"), add_policy(engine, name="beta")
+        paired = study_body(alpha, slug="pairs", design="paired", clips_per_source=3,
+                            target_participants=None)  # fmt: skip
+        paired["sources"] = [
+            {"label": "Human", "kind": "human", "demos": {"source": "human"}},
+            {"label": "Alpha", "kind": "policy", "policy": alpha},
+            {"label": "Beta", "kind": "policy", "policy": beta},
+            {"label": "Gamma", "kind": "bot", "bot": "optimal"},
+        ]
+        single = study_body(alpha, slug="single", clips_per_source=3, target_participants=None)
+        single["sources"] = [
+            {"label": "People", "kind": "human", "demos": {"source": "human"}},
+            {"label": "Student", "kind": "policy", "policy": alpha},
+        ]
+        for body, worths, seed in ((paired, PLANTED, 11),
+                                   (single, {"People": 0.7, "Student": 0.55}, 12)):  # fmt: skip
+            created = client.post("/api/studies", json=body)
+            assert created.status_code == 201, created.text
+            add_clips(engine, body["slug"], settings)
+            opened = client.post(f"/api/studies/{body['slug']}/open")
+            assert opened.status_code == 200, opened.text
+            panel_answers(engine, body["slug"], worths, participants=24, seed=seed)
+            closed = client.post(f"/api/studies/{body['slug']}/close")
+            assert closed.status_code == 200, closed.text
+    finally:
+        engine.dispose()
+
+
+def logged_in(page: Any, base: str, account: Account) -> list[str]:
+    problems: list[str] = []
+
+    def console(message: Any) -> None:
+        url = (message.location or {}).get("url", "")
+        # The planner asked for a plan that plans nothing, on purpose: a 422, shown.
+        expected = "/api/studies/plan?" in url and "422" in message.text
+        if message.type == "error" and not expected:
+            problems.append(f"{message.text} ({url})")
+
+    page.on("console", console)
+    page.on("pageerror", lambda error: problems.append(str(error)))
+    page.goto(f"{base}/login")
+    page.fill("input[name=email]", account.email)
+    page.fill("input[name=password]", account.password)
+    page.click("button[type=submit]")
+    page.wait_for_url(f"{base}/experimenter")
+    return problems
+
+
+def csv_rows(page: Any, address: str) -> list[dict[str, str]]:
+    response = page.request.get(address)
+    assert response.status == 200, response.text()
+    assert response.headers["content-type"].startswith("text/csv")
+    return list(csv.DictReader(io.StringIO(response.text())))
+
+
+def cells(page: Any, selector: str) -> list[list[str]]:
+    return page.eval_on_selector_all(
+        selector, "(rows) => rows.map((row) => [...row.cells].map((cell) => cell.textContent))"
+    )
+
+
+def test_the_ranking_leaderboard_and_planner_in_chromium(
+    live_server: LiveServer, staff: tuple[httpx.Client, Account], page: Any
+) -> None:
+    client, account = staff
+    closed_studies(live_server, client)
+    base = live_server.base_url
+    problems = logged_in(page, base, account)
+
+    # The paired study's ranking, beside its rates, as ranking.csv has it.
+    page.goto(f"{base}/experimenter/studies/pairs")
+    page.wait_for_selector("#ranking-table", state="visible", timeout=TIMEOUT_MS)
+    shown = cells(page, "#ranking-table tr.ranking-row")
+    assert [row[1] for row in shown] == ["Alpha", "Human", "Beta", "Gamma"]
+    assert [row[0] for row in shown] == ["1", "2", "3", "4"]
+    link = page.get_attribute("#ranking-downloads a", "href")
+    assert link == "/api/studies/pairs/export/ranking.csv"
+    exported = csv_rows(page, f"{base}{link}")
+    assert [row["source_label"] for row in exported] == [row[1] for row in shown]
+    for row, cell in zip(exported, shown, strict=True):
+        assert cell[4].split(" (")[0] == str(round(float(row["strength"]), 3))
+        low, high = cell[4].split(" (")[1].rstrip(")").split("–")
+        assert float(low) == pytest.approx(float(row["strength_low"]), abs=1e-3)
+        assert float(high) == pytest.approx(float(row["strength_high"]), abs=1e-3)
+        assert cell[3] == f"{row['wins']} of {row['comparisons']}"
+        assert float(low) <= PLANTED[row["source_label"]] <= float(high)
+    # Its plan, shown and in plan.csv.
+    assert page.is_visible("#study-plan")
+    planned = client.get("/api/studies/pairs").json()["plan"]
+    assert f"Plan: {planned['participants']} participants" in page.text_content(
+        "#study-plan summary"
+    )
+    plan_link = page.get_attribute("#study-plan a", "href")
+    facts = {
+        (row["section"], row["name"]): row["value"] for row in csv_rows(page, f"{base}{plan_link}")
+    }
+    assert facts["plan", "participants"] == str(planned["participants"])
+    assert facts["design", "design"] == "paired" and facts["source", "Gamma"] == "bot; bot optimal"
+    # A single study has no ranking.
+    page.goto(f"{base}/experimenter/studies/single")
+    page.wait_for_selector("#source-table", timeout=TIMEOUT_MS)
+    assert page.locator("#ranking-table").count() == 0
+
+    # The leaderboard, from the list of studies.
+    page.goto(f"{base}/experimenter/studies")
+    page.click("#leaderboard-link")
+    page.wait_for_url(f"{base}/experimenter/leaderboard/apple", timeout=TIMEOUT_MS)
+    rows = cells(page, "#leaderboard-table tr.leaderboard-row")
+    assert [row[1] for row in rows] == ["alpha (policy 1)", "beta (policy 2)", "bot optimal"]
+    assert "DerSimonian–Laird" in page.text_content("#leaderboard-method")
+    studies = page.eval_on_selector_all(
+        "#leaderboard-table tr.leaderboard-row:first-child li",
+        "(items) => items.map((i) => i.dataset.study)",
+    )
+    assert studies == ["pairs", "single"]
+    board = csv_rows(page, f"{base}{page.get_attribute('#leaderboard-downloads a', 'href')}")
+    pooled = [row for row in board if row["estimate"] in ("pooled", "single study")]
+    assert [row["agent"] for row in pooled] == [row[1] for row in rows]
+    for row, cell in zip(pooled, rows, strict=True):
+        assert cell[3].split(" (")[0] == str(round(float(row["humanness_ratio"]), 3))
+    assert pooled[0]["estimate"] == "pooled" and pooled[1]["estimate"] == "single study"
+
+    # The planner on the new-study form follows its fields.
+    page.goto(f"{base}/experimenter/studies/new")
+    page.fill("[data-field=slug]", "planned")
+    page.fill("[data-field=target_participants]", "60")
+
+    def planned_participants(expected: str) -> None:
+        page.wait_for_function(
+            "(n) => document.getElementById('plan-output').dataset.state === 'ready'"
+            " && document.getElementById('plan-participants').textContent === n",
+            arg=expected,
+            timeout=TIMEOUT_MS,
+        )
+
+    one_source = {"clips_per_source": 2, "judged_sources": 1, "target_participants": 60}
+    expected = plan_study(PlanQuery(**one_source))
+    planned_participants(str(expected["participants"]))
+    assert page.text_content("#plan-answers") == str(expected["answers"])
+    below = str(round(expected["detectable_difference"]["below"], 3))
+    page.wait_for_function(
+        "(d) => document.getElementById('plan-detectable').textContent.startsWith(d)",
+        arg=below,
+        timeout=TIMEOUT_MS,
+    )
+    page.fill("[data-plan=difference]", "0.7")
+    page.wait_for_function(
+        "() => document.getElementById('plan-output').dataset.state === 'error'",
+        timeout=TIMEOUT_MS,
+    )
+    assert "reference_rate − difference" in page.text_content('[data-error-for="plan"]')
+    page.fill("[data-plan=difference]", "0.1")
+    finer = plan_study(PlanQuery(**one_source, difference=0.1))
+    planned_participants(str(finer["participants"]))
+    assert finer["participants"] > expected["participants"]
+    page.click("#study-form button[type=submit]")
+    page.wait_for_url(f"{base}/experimenter/studies/planned", timeout=TIMEOUT_MS)
+    assert client.get("/api/studies/planned").json()["plan"] == finer
+    assert f"Plan: {finer['participants']} participants" in page.text_content("#study-plan summary")
+    assert problems == []
