@@ -43,7 +43,7 @@ from app.jobs.kinds import (
     JobStopped,
     Seed,
 )
-from app.models import Episode, StudyStatus
+from app.models import Episode, Study, StudyStatus
 from app.study.judging import BEHAVIOUR_COLUMNS, behaviour_cells, study_sources
 from app.study.studies import StudyError, get_study
 from app.tasks.common import (
@@ -156,6 +156,18 @@ def _freeze(session: Session, game: str, label: str, selection: DemoSelection) -
     return frozen_selection(game, ids)
 
 
+def closed_study(session: Session, slug: str, why: str) -> Study:
+    """The study `slug` of a job's `study` parameter, refused (naming `study`, the message
+    starting `study_open:` and ending `why`) unless it is closed."""
+    try:
+        study = get_study(session, slug)
+    except StudyError as error:
+        raise refuse("study", error.message) from None
+    if study.status != StudyStatus.CLOSED:
+        raise refuse("study", f"{STUDY_OPEN}: study {study.name!r} is {study.status.value}; {why}")
+    return study
+
+
 def check_judge(session: Session, params: JudgeParams) -> None:
     """References exist; `selections` and the study's episodes frozen into explicit ids."""
     if params.study is not None:
@@ -165,19 +177,13 @@ def check_judge(session: Session, params: JudgeParams) -> None:
         if given:
             raise refuse("study", f"a study's judge takes its sources from it, not {given}")
 
-        try:
-            study = get_study(session, params.study)
-        except StudyError as error:
-            raise refuse("study", error.message) from None
-        if study.status != StudyStatus.CLOSED:
-            # The result names each source's rates and episodes: while the panel is still
-            # blind, that would show the experimenter everything per source (docs/study.md,
-            # "Double-blind rules"), so a study's judge waits for the close.
-            raise refuse(
-                "study",
-                f"{STUDY_OPEN}: study {study.name!r} is {study.status.value}; its judge runs once "
-                "it is closed (its per-source results would unblind the experimenters)",
-            )
+        # The result names each source's rates and episodes: while the panel is still blind,
+        # that would show the experimenter everything per source (docs/study.md, "Double-blind
+        # rules"), so a study's judge waits for the close.
+        study = closed_study(
+            session, params.study, "its judge runs once it is closed (its per-source results "
+            "would unblind the experimenters)",
+        )  # fmt: skip
         if "game" in params.model_fields_set and params.game != study.game:
             raise refuse("game", f"study {study.name!r} is of {study.game!r}")
         params.game = study.game

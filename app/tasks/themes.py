@@ -20,11 +20,10 @@ from pydantic import Field
 from agents.themes import load_embedder, theme_comments
 from app.demos import DemoError
 from app.jobs.kinds import JobContext, JobKind, JobParams, Seed
-from app.models import StudyStatus
-from app.study.studies import StudyError, get_study
+from app.study.studies import get_study
 from app.study.themes import KIND, study_clips, study_comments, themes_result
-from app.tasks.common import jsonable, refuse
-from app.tasks.judge import STUDY_OPEN, load_episodes
+from app.tasks.common import jsonable
+from app.tasks.judge import closed_study, load_episodes
 from games import GAMES
 
 if TYPE_CHECKING:
@@ -39,16 +38,9 @@ class CommentThemesParams(JobParams):
 
 
 def check_comment_themes(session: Session, params: CommentThemesParams) -> None:
-    try:
-        study = get_study(session, params.study)
-    except StudyError as error:
-        raise refuse("study", error.message) from None
-    if study.status != StudyStatus.CLOSED:
-        raise refuse(
-            "study",
-            f"{STUDY_OPEN}: study {study.name!r} is {study.status.value}; its comment themes "
-            "are made once it is closed (they are per source)",
-        )
+    closed_study(
+        session, params.study, "its comment themes are made once it is closed (they are per source)"
+    )
 
 
 def run_comment_themes(context: JobContext, params: CommentThemesParams) -> dict[str, Any]:
