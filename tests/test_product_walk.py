@@ -131,6 +131,7 @@ def visit(page: Any, url: str, where: str) -> None:
 
 def play_on_the_play_page(page: Any, base: str) -> None:
     """A person consents, plays Apple for a moment and stops."""
+    visit(page, f"{base}/", "the landing page")
     page.goto(f"{base}/play/apple?PROLIFIC_PID=player-1")
     page.wait_for_selector("#consent:not([hidden])")
     assert_accessible(page, "the play page's consent")
@@ -186,6 +187,7 @@ def train_and_watch(page: Any, base: str) -> int:
 def build_and_open(page: Any, base: str, policy_id: int) -> None:
     """The experimenter's part before the participants: the study built on the form and opened
     from its page."""
+    visit(page, f"{base}/recordings", "the recordings")
     visit(page, f"{base}/experimenter/studies", "the list of studies")
     page.click("#new-study")
     page.wait_for_url(f"{base}/experimenter/studies/new")
