@@ -208,3 +208,32 @@ def test_a_paired_study_ranks_its_planted_sources_and_the_leaderboard_pools_stud
         ).all()
     assert sorted(exported) == ["apple-pairs", "apple-single"]
     assert client.get("/api/leaderboard/chess.csv").json()["error"]["code"] == "unknown_game"
+
+
+def test_the_leaderboard_holds_only_the_studies_its_viewer_may_see(
+    client: Any, experimenter_user: Any, login: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    from fastapi.testclient import TestClient
+
+    from app.models import Role
+    from tests.conftest import add_account
+
+    login(client, experimenter_user)
+    closed_paired_study(client, migrated_engine, settings)
+    assert len(rows_of(client, "/api/leaderboard/apple.csv")) == 3 * 2  # an agent and its study
+    other = TestClient(client.app)
+    login(other, add_account(migrated_engine, "other@example.org", Role.EXPERIMENTER))
+    assert rows_of(other, "/api/leaderboard/apple.csv") == []
+    page = other.get("/experimenter/leaderboard/apple")
+    assert page.status_code == 200 and "No closed study of apple has judged an agent" in page.text
+    assert "apple-pairs" not in page.text and "Alpha" not in page.text
+    admin = TestClient(client.app)
+    login(admin, add_account(migrated_engine, "admin@example.org", Role.ADMIN))
+    assert len(rows_of(admin, "/api/leaderboard/apple.csv")) == 3 * 2
+    assert "apple-pairs" in admin.get("/experimenter/leaderboard/apple").text
+    with make_session_factory(migrated_engine)() as session:
+        views = session.scalars(
+            select(AuditLog).where(AuditLog.action == "unblind", AuditLog.target == "apple-pairs")
+        ).all()
+    assert [entry.detail for entry in views] == [{"view": "leaderboard"}] * 1
+    assert other.get("/api/leaderboard/chess.csv").status_code == 404
