@@ -17,8 +17,9 @@ from sqlalchemy.orm import Session
 from starlette.requests import Request
 
 from app.db import make_engine, make_session_factory, one_writer
-from app.models import Clip, Participant, StudyStatus, utcnow
-from app.study.assignments import may_see_clip
+from app.models import Clip, Label, Participant, StudyStatus, utcnow
+from app.study.assignments import AnswerBody, answer_item, may_see_clip
+from app.study.studies import StudyError
 from app.web.errors import ApiError
 from app.web.routes.study import _mine, study_and_mine, study_or_404
 from app.web.security import hash_token
@@ -132,6 +133,51 @@ def writes_at_once(engine: Engine) -> list[str]:
         stored = connection.execute(select(func.count()).select_from(table)).scalar()
     assert stored == 120 - len(errors)
     return errors
+
+
+def test_an_answer_reads_its_clip_length_with_the_answered_positions(
+    session: Session, migrated_engine: Engine
+) -> None:
+    # Two statements of the answer's own: the insert, then the answered positions and the
+    # clip's length together (one round trip fewer than a separate clip lookup). Too short a
+    # watch is refused after the insert, which is rolled back: nothing is stored.
+    study = make_study(session)
+    joined = join(session, study)
+    assignment = joined.assignment
+    first, second = assignment.order[0], assignment.order[1]
+    statements: list[str] = []
+
+    def note(_conn: Any, _cursor: Any, statement: str, *_args: Any) -> None:
+        statements.append(statement)
+
+    event.listen(migrated_engine, "before_cursor_execute", note)
+    try:
+        with pytest.raises(StudyError) as refused:
+            answer_item(
+                session,
+                study,
+                assignment,
+                AnswerBody(item=first["item"], answer="human", watched_ms=4000),  # fmt: skip
+            )
+        assert refused.value.code == "not_watched" and "4000 ms of 5000 ms" in refused.value.message
+        assert session.scalar(select(func.count()).select_from(Label)) == 0
+        session.refresh(study)  # the rollback expired them (a request would end here)
+        session.refresh(assignment)
+        statements.clear()
+        outcome = answer_item(
+            session,
+            study,
+            assignment,
+            AnswerBody(item=first["item"], answer="human", watched_ms=4750),  # fmt: skip
+        )
+        session.commit()
+    finally:
+        event.remove(migrated_engine, "before_cursor_execute", note)
+    assert outcome["next"] == 1
+    assert [statement.split()[0] for statement in statements] == ["INSERT", "SELECT"]
+    assert "FROM clips" in statements[1] and "FROM labels" in statements[1]
+    assert session.scalars(select(Label.item)).all() == [first["item"]]
+    assert second["item"] != first["item"]
 
 
 def test_sqlite_writers_take_turns_and_none_fails_on_the_lock(tmp_path: Path) -> None:

@@ -39,7 +39,7 @@ from datetime import timedelta
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import func, or_, select
+from sqlalchemy import ScalarSelect, case, func, or_, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -485,16 +485,33 @@ class AnswerBody(BaseModel):
     watched_ms: int | None = Field(default=None, ge=0, le=MAX_RESPONSE_MS)
 
 
-def clip_length_ms(session: Session, study: Study, clip_ids: Sequence[int]) -> float:
-    """How long the item of `clip_ids` plays: its longest clip's frames over its rate (a paired
-    item's two play together), or the study's `clip_seconds` for a clip without a rate."""
-    lengths = [
-        1000 * frames / fps if fps else 1000 * study.clip_seconds
-        for frames, fps in session.execute(
-            select(Clip.frames, Clip.fps).where(Clip.id.in_(clip_ids))
+def clip_length_ms(study: Study, clip_ids: Sequence[int]) -> ScalarSelect[float]:
+    """How long the item of `clip_ids` plays, as a scalar subquery: its longest clip's frames
+    over its rate (a paired item's two play together), or the study's `clip_seconds` for a clip
+    without a rate (NULL when no clip matches)."""
+    length = case(
+        (Clip.fps > 0, 1000.0 * Clip.frames / Clip.fps), else_=1000.0 * study.clip_seconds
+    )
+    return select(func.max(length)).where(Clip.id.in_(clip_ids)).scalar_subquery()
+
+
+def _answered_and_length(
+    session: Session, study: Study, assignment: Assignment, clip_ids: Sequence[int] | None
+) -> tuple[set[int], float | None]:
+    """The assignment's answered positions and, given `clip_ids`, how long their item plays
+    (`clip_length_ms`), in one query: an answer asks for both, and each query is a round trip
+    (docs/benchmarks.md, "Answers on PostgreSQL")."""
+    if clip_ids is None:
+        return _answered_positions(session, assignment), None
+    rows = session.execute(
+        select(Label.position, clip_length_ms(study, clip_ids)).where(
+            Label.assignment_id == assignment.id
         )
-    ]
-    return max(lengths, default=1000 * study.clip_seconds)
+    ).all()
+    lengths = [length for _, length in rows if length is not None]
+    return {position for position, _ in rows}, (
+        float(lengths[0]) if lengths else 1000.0 * study.clip_seconds
+    )
 
 
 def stored_answer(study: Study, answer: str) -> Answer:
@@ -529,17 +546,10 @@ def answer_item(
         raise StudyError(409, "study_not_open", "this study is not open")
     entry = assignment.order[position]
     clip_ids = entry["clips"]
-    if body.watched_ms is not None:
-        length = clip_length_ms(session, study, clip_ids)
-        if body.watched_ms < length - WATCH_TOLERANCE_MS:
-            raise StudyError(
-                422,
-                "not_watched",
-                f"the clip was watched {body.watched_ms} ms of {round(length)} ms: "
-                "answer once it has played to its end",
-            )
     # Answered once: the unique (assignment, position) refuses a second row, so no query asks
     # first (one round trip fewer per answer, and no window between the check and the insert).
+    # The clip's length is read with the answered positions, after the insert: an answer
+    # watched too short is refused then, and the caller's rollback stores nothing.
     label = Label(
         assignment_id=assignment.id,
         clip_id=clip_ids[0],
@@ -557,7 +567,18 @@ def answer_item(
     except IntegrityError:
         session.rollback()
         raise StudyError(409, "already_answered", "this item has been answered already") from None
-    answered = _answered_positions(session, assignment)
+    answered, length = _answered_and_length(
+        session, study, assignment, clip_ids if body.watched_ms is not None else None
+    )
+    if body.watched_ms is not None and length is not None:
+        if body.watched_ms < length - WATCH_TOLERANCE_MS:
+            session.rollback()
+            raise StudyError(
+                422,
+                "not_watched",
+                f"the clip was watched {body.watched_ms} ms of {round(length)} ms: "
+                "answer once it has played to its end",
+            )
     _mark_completed(session, assignment, answered)
     return {"next": _next(assignment.order, answered), "completion": completion(study, assignment)}
 
