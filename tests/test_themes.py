@@ -371,3 +371,45 @@ def test_without_the_extra_the_page_says_so_and_the_job_fails_saying_so(
     assert "comment themes need the optional 'themes' extra" in (finished.error or "")
     page = client.get(f"/experimenter/studies/{SLUG}").text
     assert 'id="themes-failed"' in page and "sentence_transformers not installed" in page
+
+
+def test_a_paired_studys_comments_speak_of_the_machine_clip(
+    client: Any, experimenter_user: Any, login: Any, migrated_engine: Engine, settings: Settings
+) -> None:
+    """In a paired study a comment is the machine clip's, and its answer says whether that clip
+    was picked as the human's."""
+    from app.models import Clip
+    from app.study.themes import study_comments
+
+    login(client, experimenter_user)
+    body = study_body(add_policy(migrated_engine), design="paired")
+    assert client.post("/api/studies", json=body).status_code == 201
+    add_clips(migrated_engine, SLUG, settings)
+    assert client.post(f"/api/studies/{SLUG}/open").status_code == 200
+    sessions = make_session_factory(migrated_engine)
+    with sessions() as session:
+        rows = session.execute(
+            select(Clip.token, StudySource.name).join(StudySource, Clip.source_id == StudySource.id)
+        ).all()
+        names = {f"/clips/{token}.mp4": name for token, name in rows}
+    person = TestClient(client.app)
+    items = person.post(f"/api/s/{SLUG}/join", json={"consent": True}).json()
+    expected = []
+    for number, item in enumerate(items["assignment"]["items"]):
+        left, right = (names[clip] for clip in item["clips"])
+        machine, machine_side = (right, "right") if left == "Human" else (left, "left")
+        human_side = "left" if machine_side == "right" else "right"
+        answer = machine_side if number % 2 == 0 else human_side
+        comment = f"comment {number}"
+        reply = person.post(
+            f"/api/s/{SLUG}/answers",
+            json={"item": item["item"], "answer": answer, "comment": comment},
+        )
+        assert reply.status_code == 201, reply.text
+        expected.append((comment, machine, "human" if answer == machine_side else "machine"))
+    assert client.post(f"/api/studies/{SLUG}/close").status_code == 200
+    with sessions() as session:
+        study = session.scalars(select(Study).where(Study.name == SLUG)).one()
+        found = [(row.text, row.source, row.answer) for row in study_comments(session, study)]
+    assert sorted(found) == sorted(expected) and {m for _, m, _ in expected} == {"DQN", "Scripted"}
+    assert {a for _, _, a in expected} == {"human", "machine"}
