@@ -12,8 +12,8 @@
   when missing, its themes on the page and in themes.csv (formula-safe, audit-logged); without
   the `themes` extra the page says so and the job fails saying so.
 
-The model loads once per test session (`agents.themes.load_embedder` keeps it) and embeds the
-few dozen comments here in well under a second.
+The model loads once per test session (`agents.themes.load_embedder` keeps it), and the
+corpus is kept small: embedding is the slow part on a CPU.
 """
 
 from __future__ import annotations
