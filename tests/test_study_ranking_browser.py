@@ -1,9 +1,9 @@
 """The ranking, the leaderboard and the planner in a real browser (Debian's Chromium through
 Playwright, a uvicorn process on SQLite and on PostgreSQL).
 
-Two closed studies of Apple answered by made-up panels (`tests.ranking_support`): a paired one
-whose sources have a planted Bradley–Terry ordering, and a single one judging two of the same
-agents. The paired study's results page ranks its sources in the planted order, as its
+Two closed studies of Apple answered by made-up panels (tests/test_study_ranking.py's): a
+paired one whose sources have a planted Bradley–Terry ordering, and a single one judging two of
+the same agents. The paired study's results page ranks its sources in the planted order, as its
 ranking.csv does; the list of studies links the leaderboard, whose rows and CSV agree; plan.csv
 holds the plan the page shows. On the new-study form the planner follows the fields (the
 participants statsmodels' power function gives, a refusal named, the minimum detectable
@@ -16,70 +16,26 @@ from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Iterator
 from typing import Any
 
 import httpx
 import pytest
 
-from app.models import Role
-from app.settings import Settings, load_settings
 from app.study.planning import PlanQuery, plan_study
-from tests.conftest import TEST_SECRET_KEY, Account, LiveServer, add_account, log_in
-from tests.ranking_support import panel_answers
-from tests.study_support import add_clips, add_policy, study_body
+from tests.conftest import Account, LiveServer
+from tests.test_study_judge_browser import server_settings
+from tests.test_study_judge_browser import staff as staff  # the fixture, shared
+from tests.test_study_ranking import PLANTED, closed_paired_study, closed_single_study
 
 TIMEOUT_MS = 30_000
-PLANTED = {"Human": 0.0, "Alpha": 0.6, "Beta": -0.8, "Gamma": -2.5}
-
-
-@pytest.fixture
-def staff(live_server: LiveServer) -> Iterator[tuple[httpx.Client, Account]]:
-    engine = live_server.engine()
-    account = add_account(engine, "experimenter@example.org", Role.EXPERIMENTER)
-    engine.dispose()
-    with httpx.Client(base_url=live_server.base_url, timeout=30.0) as client:
-        log_in(client, account)
-        yield client, account
-
-
-def server_settings(live_server: LiveServer) -> Settings:
-    return load_settings(
-        data_dir=live_server.data_dir,
-        database_url=live_server.database_url,
-        secret_key=TEST_SECRET_KEY,
-        artifacts_dir=live_server.data_dir / "artifacts",
-    )
 
 
 def closed_studies(live_server: LiveServer, client: httpx.Client) -> None:
-    settings = server_settings(live_server)
+    """tests/test_study_ranking.py's two closed studies, on the live server's database."""
     engine = live_server.engine()
     try:
-        alpha, beta = add_policy(engine, name="alpha"), add_policy(engine, name="beta")
-        paired = study_body(alpha, slug="pairs", design="paired", clips_per_source=3,
-                            target_participants=None)  # fmt: skip
-        paired["sources"] = [
-            {"label": "Human", "kind": "human", "demos": {"source": "human"}},
-            {"label": "Alpha", "kind": "policy", "policy": alpha},
-            {"label": "Beta", "kind": "policy", "policy": beta},
-            {"label": "Gamma", "kind": "bot", "bot": "optimal"},
-        ]
-        single = study_body(alpha, slug="single", clips_per_source=3, target_participants=None)
-        single["sources"] = [
-            {"label": "People", "kind": "human", "demos": {"source": "human"}},
-            {"label": "Student", "kind": "policy", "policy": alpha},
-        ]
-        for body, worths, seed in ((paired, PLANTED, 11),
-                                   (single, {"People": 0.7, "Student": 0.55}, 12)):  # fmt: skip
-            created = client.post("/api/studies", json=body)
-            assert created.status_code == 201, created.text
-            add_clips(engine, body["slug"], settings)
-            opened = client.post(f"/api/studies/{body['slug']}/open")
-            assert opened.status_code == 200, opened.text
-            panel_answers(engine, body["slug"], worths, participants=24, seed=seed)
-            closed = client.post(f"/api/studies/{body['slug']}/close")
-            assert closed.status_code == 200, closed.text
+        closed_paired_study(client, engine, server_settings(live_server))
+        closed_single_study(client, engine, server_settings(live_server))
     finally:
         engine.dispose()
 
@@ -120,19 +76,20 @@ def cells(page: Any, selector: str) -> list[list[str]]:
 def test_the_ranking_leaderboard_and_planner_in_chromium(
     live_server: LiveServer, staff: tuple[httpx.Client, Account], page: Any
 ) -> None:
+    """(`staff` and `server_settings` are tests/test_study_judge_browser.py's.)"""
     client, account = staff
     closed_studies(live_server, client)
     base = live_server.base_url
     problems = logged_in(page, base, account)
 
     # The paired study's ranking, beside its rates, as ranking.csv has it.
-    page.goto(f"{base}/experimenter/studies/pairs")
+    page.goto(f"{base}/experimenter/studies/apple-pairs")
     page.wait_for_selector("#ranking-table", state="visible", timeout=TIMEOUT_MS)
     shown = cells(page, "#ranking-table tr.ranking-row")
     assert [row[1] for row in shown] == ["Alpha", "Human", "Beta", "Gamma"]
     assert [row[0] for row in shown] == ["1", "2", "3", "4"]
     link = page.get_attribute("#ranking-downloads a", "href")
-    assert link == "/api/studies/pairs/export/ranking.csv"
+    assert link == "/api/studies/apple-pairs/export/ranking.csv"
     exported = csv_rows(page, f"{base}{link}")
     assert [row["source_label"] for row in exported] == [row[1] for row in shown]
     for row, cell in zip(exported, shown, strict=True):
@@ -144,7 +101,7 @@ def test_the_ranking_leaderboard_and_planner_in_chromium(
         assert float(low) <= PLANTED[row["source_label"]] <= float(high)
     # Its plan, shown and in plan.csv.
     assert page.is_visible("#study-plan")
-    planned = client.get("/api/studies/pairs").json()["plan"]
+    planned = client.get("/api/studies/apple-pairs").json()["plan"]
     assert f"Plan: {planned['participants']} participants" in page.text_content(
         "#study-plan summary"
     )
@@ -155,7 +112,7 @@ def test_the_ranking_leaderboard_and_planner_in_chromium(
     assert facts["plan", "participants"] == str(planned["participants"])
     assert facts["design", "design"] == "paired" and facts["source", "Gamma"] == "bot; bot optimal"
     # A single study has no ranking.
-    page.goto(f"{base}/experimenter/studies/single")
+    page.goto(f"{base}/experimenter/studies/apple-single")
     page.wait_for_selector("#source-table", timeout=TIMEOUT_MS)
     assert page.locator("#ranking-table").count() == 0
 
@@ -170,7 +127,7 @@ def test_the_ranking_leaderboard_and_planner_in_chromium(
         "#leaderboard-table tr.leaderboard-row:first-child li",
         "(items) => items.map((i) => i.dataset.study)",
     )
-    assert studies == ["pairs", "single"]
+    assert studies == ["apple-pairs", "apple-single"]
     board = csv_rows(page, f"{base}{page.get_attribute('#leaderboard-downloads a', 'href')}")
     pooled = [row for row in board if row["estimate"] in ("pooled", "single study")]
     assert [row["agent"] for row in pooled] == [row[1] for row in rows]
