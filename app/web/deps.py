@@ -57,8 +57,9 @@ CSRF_HEADER = "X-CSRF-Token"
 FORM_CONTENT_TYPES = ("application/x-www-form-urlencoded", "multipart/form-data")
 
 
-def public_route() -> None:
-    """The marker of a route that anyone may call; does nothing when it runs."""
+async def public_route() -> None:
+    """The marker of a route that anyone may call; does nothing when it runs (on the event
+    loop: a sync marker would cost every public request a hop to a worker thread)."""
 
 
 PUBLIC = Depends(public_route)

@@ -36,11 +36,12 @@ from fastapi import APIRouter, Request
 from fastapi.responses import Response, StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from app.artifacts import ArtifactError, artifact_store
 from app.models import Clip
 from app.settings import Settings
-from app.web.deps import PUBLIC, OptionalUser, SessionDep, SettingsDep
+from app.web.deps import PUBLIC, get_settings_dep, optional_user
 from app.web.errors import ApiError
 from app.web.proxy import ACCEL_LOCATION
 
@@ -52,6 +53,7 @@ ClipAccessCheck = Callable[[Request, Session, Clip], bool]
 _ACCESS_CHECKS: list[ClipAccessCheck] = []
 
 CHUNK_BYTES = 256 * 1024
+"""The route's reads; a clip (or range) of at most this many bytes is sent in one piece."""
 CACHE_CONTROL = "private, max-age=3600"
 TOKEN_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _RANGE = re.compile(r"bytes=(\d*)-(\d*)")
@@ -112,14 +114,18 @@ def _read(path: Path, first: int, length: int) -> Iterator[bytes]:
 
 
 @router.api_route("/clips/{token}.mp4", methods=["GET", "HEAD"])
-def get_clip(
-    token: str,
-    request: Request,
-    session: SessionDep,
-    settings: SettingsDep,
-    user: OptionalUser,
-) -> Response:
-    return serve_clip(token, request, session, settings, user is not None)
+async def get_clip(token: str, request: Request) -> Response:
+    """The clip route, in one hop to a worker thread: the session, the login check and the
+    answer together. (As sync dependencies each would take its own hop there and back, and
+    under load those hand-offs were most of a small clip's server time.)"""
+    return await run_in_threadpool(_answer_clip, token, request)
+
+
+def _answer_clip(token: str, request: Request) -> Response:
+    settings = get_settings_dep(request)
+    with request.app.state.session_factory() as session:
+        staff = optional_user(request, session) is not None
+        return serve_clip(token, request, session, settings, staff)
 
 
 def serve_clip(
@@ -170,6 +176,11 @@ def serve_clip(
     session.close()
     if request.method == "HEAD":
         return Response(status_code=status, headers=headers, media_type="video/mp4")
+    if length <= CHUNK_BYTES:
+        # One read here, on the request's thread: streaming it would cost a hop to a thread and
+        # back per chunk, which under load is most of a small clip's server time.
+        body = b"".join(_read(path, first, length))
+        return Response(body, status_code=status, headers=headers, media_type="video/mp4")
     return StreamingResponse(
         _read(path, first, length), status_code=status, headers=headers, media_type="video/mp4"
     )
