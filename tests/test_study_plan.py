@@ -157,3 +157,14 @@ def test_the_plan_is_kept_from_creation_through_opening_into_the_export(
         files = [entry.detail.get("file") for entry in session.scalars(
             select(AuditLog).where(AuditLog.action == "export"))]  # fmt: skip
     assert files == ["plan.csv"]
+
+
+def test_sizes_below_statsmodels_solver_floor_are_the_normal_approximation() -> None:
+    from app.study import statistics as st
+
+    # 0 against 1: h = π, ((z₀.₉₇₅ + z₀.₈) / π)² = 0.795 answers (twice that for two samples),
+    # below the 2 answers from which statsmodels' solver looks (it answers NaN there).
+    assert st.answers_for_power(0.0, 1.0, one_sample=True) == pytest.approx((Z / math.pi) ** 2)
+    assert st.answers_for_power(0.0, 1.0) == pytest.approx(2 * (Z / math.pi) ** 2)
+    assert st.participants_for_power(0.0, 1.0, 2) == 1
+    assert st.answers_for_power(0.5, 0.5) is None and st.answers_for_power(math.nan, 0.5) is None

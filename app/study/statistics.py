@@ -83,6 +83,12 @@ def fleiss_kappa(table: Sequence[Sequence[int]]) -> float:
     return (p_bar - p_e) / (1 - p_e)
 
 
+SOLVER_FLOOR = 2.0
+"""statsmodels' `solve_power` looks for a sample size from 2 up and gives NaN below; under 2
+answers `answers_for_power` gives the normal approximation's ((z₀.₉₇₅ + z₀.₈) / h)² (twice that
+for two samples), which leaves out only the far tail's sliver of power."""
+
+
 def _power_ratio(one_sample: bool) -> float:
     """statsmodels' `ratio`: 0 for one sample against a fixed rate, 1 for two equal samples."""
     return 0.0 if one_sample else 1.0
@@ -98,6 +104,10 @@ def answers_for_power(
     effect = abs(float(proportion_effectsize(p1, p2)))
     if effect == 0:
         return None
+    z = float(stats.norm.ppf(1 - alpha / 2) + stats.norm.ppf(power))
+    approximate = (z / effect) ** 2 * (1 if one_sample else 2)
+    if approximate < SOLVER_FLOOR:
+        return approximate
     answers = NormalIndPower().solve_power(
         effect_size=effect, alpha=alpha, power=power, ratio=_power_ratio(one_sample)
     )
