@@ -6,6 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 CHROMIUM := /usr/bin/chromium
 NGINX := /usr/sbin/nginx
+NPM := /usr/bin/npm
 # The suite runs on two processes (pytest-xdist; tests marked with one xdist_group share a
 # process); `make test PYTEST_ARGS=` runs it on one.
 PYTEST_ARGS ?= -n 2 --dist loadgroup
@@ -28,26 +29,25 @@ $(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
 run: $(VENV)/.installed
 	$(BIN)/humanlike run
 
-chromium:
-	@if [ ! -x $(CHROMIUM) ]; then \
+# $(call debian,PATH,PACKAGE,WHAT NEEDS IT): Debian's PACKAGE installed when PATH is missing and
+# this is root; else a line saying what fails without it.
+define debian
+	@if [ ! -x $(1) ]; then \
 		if [ "$$(id -u)" = 0 ]; then \
-			apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y chromium; \
+			apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y $(2); \
 		else \
-			echo "$(CHROMIUM) is missing and this is not root: install Debian's chromium" \
-				"(apt-get install chromium); the browser tests fail without it." >&2; \
+			echo "$(1) is missing and this is not root: install Debian's $(2)" \
+				"(apt-get install $(2)); $(3) fail without it." >&2; \
 		fi; \
 	fi
+endef
+
+chromium:
+	$(call debian,$(CHROMIUM),chromium,the browser tests)
 
 # nginx: the reverse proxy of `humanlike run --web-processes N` (tests/test_scaling.py runs it).
 nginx:
-	@if [ ! -x $(NGINX) ]; then \
-		if [ "$$(id -u)" = 0 ]; then \
-			apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y nginx; \
-		else \
-			echo "$(NGINX) is missing and this is not root: install Debian's nginx" \
-				"(apt-get install nginx); the scaling tests fail without it." >&2; \
-		fi; \
-	fi
+	$(call debian,$(NGINX),nginx,the scaling tests)
 
 # axe-core, the accessibility checks of the browser tests (tests/axe_support.py): the version
 # pinned in tests/axe/package-lock.json, installed by npm (Debian's, installed when missing and
@@ -56,17 +56,8 @@ AXE := tests/axe/node_modules/axe-core/axe.min.js
 axe: $(AXE)
 
 $(AXE): tests/axe/package.json tests/axe/package-lock.json
-	@if ! command -v npm >/dev/null; then \
-		if [ "$$(id -u)" = 0 ]; then \
-			apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y npm; \
-		else \
-			echo "npm is missing and this is not root: install Debian's npm" \
-				"(apt-get install npm); the accessibility checks fail without axe-core." >&2; \
-		fi; \
-	fi
-	@if command -v npm >/dev/null; then \
-		npm ci --prefix tests/axe --no-audit --no-fund && touch $@; \
-	fi
+	$(call debian,$(NPM),npm,the accessibility checks (axe-core))
+	@if [ -x $(NPM) ]; then $(NPM) ci --prefix tests/axe --no-audit --no-fund && touch $@; fi
 
 test: $(VENV)/.installed-dev chromium nginx axe
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
