@@ -237,3 +237,34 @@ def test_the_leaderboard_holds_only_the_studies_its_viewer_may_see(
         ).all()
     assert [entry.detail for entry in views] == [{"view": "leaderboard"}] * 1
     assert other.get("/api/leaderboard/chess.csv").status_code == 404
+
+
+def test_the_command_line_exports_the_ranking_the_plan_and_the_leaderboard(
+    client: Any,
+    experimenter_user: Any,
+    login: Any,
+    migrated_engine: Engine,
+    settings: Settings,
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Any,
+) -> None:
+    from app.cli import main
+    from app.study.exports import LEADERBOARD_COLUMNS, PLAN_COLUMNS, RANKING_COLUMNS
+
+    login(client, experimenter_user)
+    closed_paired_study(client, migrated_engine, settings)
+    monkeypatch.setenv("HUMANLIKE_DATABASE_URL", settings.database_url)
+    monkeypatch.setenv("HUMANLIKE_DATA_DIR", str(settings.data_dir))
+    for name, columns in (("ranking", RANKING_COLUMNS), ("plan", PLAN_COLUMNS)):
+        out = tmp_path / f"{name}.csv"
+        assert main(["export", name, "--study", "apple-pairs", "--out", str(out)]) == 0
+        text = out.read_bytes().decode()
+        assert text == client.get(f"/api/studies/apple-pairs/export/{name}.csv").text
+        assert text.splitlines()[0].split(",") == columns
+    out = tmp_path / "leaderboard.csv"
+    assert main(["export", "leaderboard", "--game", "apple", "--out", str(out)]) == 0
+    rows = list(csv.DictReader(io.StringIO(out.read_text())))
+    assert list(rows[0]) == LEADERBOARD_COLUMNS
+    assert [row["agent"] for row in rows if row["estimate"] == "single study"] == [
+        "alpha (policy 1)", "beta (policy 2)", "bot optimal"
+    ]  # fmt: skip
