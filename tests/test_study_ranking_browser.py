@@ -8,8 +8,8 @@ ranking.csv does; the list of studies links the leaderboard, whose rows and CSV 
 holds the plan the page shows. On the new-study form the planner follows the fields (the
 participants statsmodels' power function gives, a refusal named, the minimum detectable
 difference of the target), and the study it creates keeps the plan the form showed. Every page
-is watched for console errors; `wait_for_function` predicates are functions (the CSP forbids
-evaluating strings).
+is watched for console errors, and axe-core checks the three pages; `wait_for_function`
+predicates are functions (the CSP forbids evaluating strings).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import httpx
 import pytest
 
 from app.study.planning import PlanQuery, plan_study
+from tests.axe_support import assert_accessible
 from tests.conftest import Account, LiveServer
 from tests.test_study_judge_browser import server_settings
 from tests.test_study_judge_browser import staff as staff  # the fixture, shared
@@ -88,6 +89,8 @@ def test_the_ranking_leaderboard_and_planner_in_chromium(
     shown = cells(page, "#ranking-table tr.ranking-row")
     assert [row[1] for row in shown] == ["Alpha", "Human", "Beta", "Gamma"]
     assert [row[0] for row in shown] == ["1", "2", "3", "4"]
+    page.click("#study-plan summary")
+    assert_accessible(page, "the paired study's results, its plan open")
     link = page.get_attribute("#ranking-downloads a", "href")
     assert link == "/api/studies/apple-pairs/export/ranking.csv"
     exported = csv_rows(page, f"{base}{link}")
@@ -123,6 +126,7 @@ def test_the_ranking_leaderboard_and_planner_in_chromium(
     rows = cells(page, "#leaderboard-table tr.leaderboard-row")
     assert [row[1] for row in rows] == ["alpha (policy 1)", "beta (policy 2)", "bot optimal"]
     assert "DerSimonian–Laird" in page.text_content("#leaderboard-method")
+    assert_accessible(page, "the leaderboard")
     studies = page.eval_on_selector_all(
         "#leaderboard-table tr.leaderboard-row:first-child li",
         "(items) => items.map((i) => i.dataset.study)",
@@ -152,6 +156,7 @@ def test_the_ranking_leaderboard_and_planner_in_chromium(
     expected = plan_study(PlanQuery(**one_source))
     planned_participants(str(expected["participants"]))
     assert page.text_content("#plan-answers") == str(expected["answers"])
+    assert_accessible(page, "the new-study form and its plan")
     below = str(round(expected["detectable_difference"]["below"], 3))
     page.wait_for_function(
         "(d) => document.getElementById('plan-detectable').textContent.startsWith(d)",
