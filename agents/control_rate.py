@@ -117,6 +117,17 @@ def policy_env(
     return rate_env(env_id, frame_skip_of(policy.metadata), env_kwargs)
 
 
+def judged_frame_skip(game: str, policies: Iterable[HasMetadata]) -> int:
+    """The one rate several sources are judged at, side by side (the `judge` kind, a sweep's
+    judge): the coarsest frame skip among the policies (each acts at its own; recordings at the
+    play env's rate are blocked to it, `agents.judge.at_agent_rate`), else the game's default
+    (Gopher's agent steps). Policies that learnt from 60 Hz demos are so judged at 60 Hz, like
+    the people they learnt from."""
+    return max(
+        (frame_skip_of(policy.metadata) for policy in policies), default=default_frame_skip(game)
+    )
+
+
 def play_ticks_per_decision(policy: HasMetadata) -> int:
     """How many ticks of the play env (one frame each) a policy's decision lasts there."""
     return frame_skip_of(policy.metadata)
@@ -167,6 +178,7 @@ __all__ = [
     "demos_frame_skip",
     "episode_frame_skip",
     "frame_skip_of",
+    "judged_frame_skip",
     "play_ticks_per_decision",
     "policy_env",
     "rate_env",

@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
-from agents.control_rate import default_frame_skip, rate_env
+from agents.control_rate import judged_frame_skip, rate_env
 from agents.csv_cells import safe_cell
 from app.demos import DemoSelection, load_demonstrations, resolve_demos
 from app.jobs.kinds import (
@@ -59,7 +59,6 @@ from games import GAMES
 
 if TYPE_CHECKING:
     from agents.demonstrations import Demonstrations
-    from agents.policy import Policy
 
 ALL_STATUSES = ["completed", "interrupted", "abandoned", "running"]
 HUMAN = "human"
@@ -327,14 +326,6 @@ def _cell(value: Any) -> Any:
     return safe_cell(value)
 
 
-def judge_frame_skip(game: str, policies: list[Policy]) -> int:
-    """The frame skip every source's windows are built at: the coarsest rate among the judged
-    policies (each acts at its own, `agents.control_rate`; recordings at the play env's rate
-    are blocked to it), else the game's default policy rate (Gopher's agent steps). A policy that
-    learnt from 60 Hz demos is so judged at 60 Hz, like the people it learnt from."""
-    return max((policy.frame_skip for policy in policies), default=default_frame_skip(game))
-
-
 def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
     from agents.behaviour import behaviour, behaviour_distances, statistics_of
     from agents.demonstrations import Demonstrations, record_bot, record_policy
@@ -343,7 +334,7 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
     game = params.game
     human = load_episodes(context, game, [str(i) for i in context.demo_episode_ids])
     policies = {policy: load_policy_of(context, policy) for policy in params.policies}
-    frame_skip = judge_frame_skip(game, list(policies.values()))
+    frame_skip = judged_frame_skip(game, policies.values())
     _, bot_env_kwargs = rate_env(GAMES[game].env_id, frame_skip, env_kwargs(game))
     plan: list[tuple[str, str, Any]] = [
         *((policy_label(p), "policy", p) for p in params.policies),
