@@ -48,6 +48,9 @@ from tests.test_study_browser import (
 )
 from tests.worker_support import running_worker
 
+# The walk takes about two minutes per database on two cores shared with other work (load
+# average 14 to 18) and four at a load of 21: more than the suite's 300 s a test.
+pytestmark = pytest.mark.timeout(900)
 TIMEOUT_MS = 30_000
 JOB_TIMEOUT_MS = 240_000
 """Training, recording and rendering on a worker that shares two cores with the rest."""
@@ -219,7 +222,11 @@ def build_and_open(page: Any, base: str, policy_id: int) -> None:
     assert page.text_content("#study-status") == "draft"
     assert_accessible(page, "the draft study's page")
     page.click("#open-study")
-    # The page follows the opening (recording, rendering) and reloads once the study is open.
+    # An opening job's own page (read-only), then back: the page follows the opening
+    # (recording, rendering) by itself and reloads once the study is open.
+    job = page.wait_for_selector("#opening-jobs a", timeout=TIMEOUT_MS)
+    visit(page, f"{base}{job.get_attribute('href')}", "an opening job's page")
+    page.goto(study_url)
     page.wait_for_function(
         "() => document.getElementById('study-status').textContent === 'open'",
         timeout=JOB_TIMEOUT_MS,
