@@ -27,7 +27,6 @@ from app.models import Episode
 from app.play.actors import PolicyActor
 from app.policies import load_stored_policy
 from app.settings import get_settings
-from app.tasks.judge import judge_frame_skip
 from app.web.routes.recordings import load_policy_actor
 from games import GAMES, gopher
 from tests.jobs_support import jobs_run
@@ -149,7 +148,8 @@ def test_an_old_policy_file_without_its_rate_keeps_gophers_agent_steps(
     env.close()
     assert actor.ticks_per_decision == 4 and spy.acts - before == 3
     assert actions[0:4] == [actions[0]] * 4 and actions[8:12] == [actions[8]] * 4
-    assert judge_frame_skip("gopher", [policy]) == 4
+    assert control_rate.judged_frame_skip("gopher", [policy]) == 4
+    assert control_rate.judged_frame_skip("gopher", []) == 4
 
 
 def test_a_policy_file_with_a_rate_its_game_has_not_is_refused(

@@ -272,6 +272,7 @@ DEFERRED_FOR_TORCH: frozenset[tuple[str, str]] = frozenset(
         ("app.tasks.reproduce", "agents.policy"),
         ("app.tasks.sweep", "agents.demonstrations"),
         ("app.tasks.sweep", "agents.evaluate"),
+        ("app.tasks.sweep", "agents.judge"),
         ("app.tasks.sweep", "agents.pipelines.sweep"),
         ("app.tasks.sweep", "agents.pipelines.sweep_judge"),
         ("app.tasks.themes", "agents.behaviour"),

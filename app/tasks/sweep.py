@@ -20,6 +20,7 @@ from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
 from agents.configs import DistillConfig, describe, field_bounds, within
+from agents.control_rate import judged_frame_skip
 from agents.csv_cells import safe_cell
 from agents.pipelines.racer_recipe import RacerRecipe
 from app.demos import DemoSelection
@@ -342,22 +343,29 @@ def judge_students(
     """The judge's rate, interval, pairwise rate and behaviour distances of every student (the
     teacher judged beside them), and the α it recommends."""
     from agents.demonstrations import record_policy
+    from agents.judge import at_agent_rate
     from agents.pipelines.sweep_judge import judge_sweep, rollout_students
 
     context.progress.update(phase="judge", done=0, total=1, unit="sweeps", fraction=1.0)
     env_id, kwargs = GAMES[params.game].env_id, env_kwargs(params.game) or None
     students = {alpha: load_policy_of(context, policy) for alpha, policy in policies.items()}
+    teacher_policy = load_policy_of(context, params.teacher)
     rollouts = rollout_students(
         students, env_id, params.judge_episodes, seed=seed, env_kwargs=kwargs
     )
     teacher = record_policy(
-        load_policy_of(context, params.teacher),
+        teacher_policy,
         env_id,
         params.judge_episodes,
         seed=seed,
         env_kwargs=kwargs,
         policy_id=params.teacher,
     )
+    # Every source at one rate, as the judge kind builds them (`agents.control_rate`).
+    rate = judged_frame_skip(params.game, [*students.values(), teacher_policy])
+    human = at_agent_rate(human, rate)
+    rollouts = {alpha: at_agent_rate(rollout, rate) for alpha, rollout in rollouts.items()}
+    teacher = at_agent_rate(teacher, rate)
     if context.should_stop():
         raise JobStopped
     judgement = judge_sweep(
