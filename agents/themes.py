@@ -27,6 +27,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -42,8 +43,9 @@ MATCH_THRESHOLD = 0.3
 """The least cosine similarity between a comment and its nearest description for the comment
 to join that description's theme (or the `none` group)."""
 MAX_CLUSTERS = 5
-MIN_SILHOUETTE = 0.05
-"""Below this best silhouette the leftovers are one theme: no k separates them."""
+MIN_SILHOUETTE = 0.1
+"""Below this best silhouette the leftovers are one theme: no k separates them (unrelated
+sentences score about as much as random vectors; docs/study.md, "Comment themes")."""
 TOP_WORDS = 4
 
 NONE_THEME = "none"
@@ -259,7 +261,9 @@ def cluster(vectors: np.ndarray, *, seed: int = 0) -> list[list[int]]:
 
     best: tuple[float, np.ndarray] | None = None
     for k in range(2, min(MAX_CLUSTERS, count - 1) + 1):
-        labels = KMeans(n_clusters=k, n_init=10, random_state=seed).fit_predict(vectors)
+        with warnings.catch_warnings():  # fewer distinct points than k: skipped below
+            warnings.simplefilter("ignore")
+            labels = KMeans(n_clusters=k, n_init=10, random_state=seed).fit_predict(vectors)
         if len(set(labels.tolist())) < 2:
             continue
         score = float(silhouette_score(vectors, labels, metric="cosine"))

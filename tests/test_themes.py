@@ -160,6 +160,24 @@ def test_every_game_describes_each_of_its_statistics() -> None:
         assert all(":" in line for line in ANCHORS[game].values()), game  # "topic: ..."
 
 
+def test_leftovers_are_clustered_with_the_k_of_the_best_silhouette() -> None:
+    from agents.themes import cluster
+
+    rng = np.random.default_rng(0)
+    centres = np.eye(8)[:3]
+    vectors = np.concatenate([centre + 0.05 * rng.normal(size=(4, 8)) for centre in centres])
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    assert cluster(vectors) == [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9, 10, 11]]
+    assert cluster(vectors[:3]) == [[0, 1, 2]]  # too few to split
+    assert cluster(np.tile(centres[:1], (6, 1))) == [list(range(6))]  # one point six times
+    # Unrelated directions (as unrelated sentences' embeddings) are not split into themes.
+    scattered = np.random.default_rng(1).normal(size=(5, 384))
+    assert cluster(scattered / np.linalg.norm(scattered, axis=1, keepdims=True)) == [
+        [0, 1, 2, 3, 4]
+    ]
+    assert cluster(np.zeros((0, 8))) == []
+
+
 def test_the_separating_statistic_is_the_one_that_tells_the_clips_apart() -> None:
     # Comments 0-2 are on clips with long holds; their reaction times are like the others'.
     values = {
