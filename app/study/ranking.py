@@ -6,12 +6,15 @@ Bradley–Terry model gives each source a worth π (log-worth θ = log π) with
 P(i beats j) = π_i / (π_i + π_j).
 
 - `bradley_terry(wins)`: the log-worths from a matrix of wins (`wins[..., i, j]`: how often i
-  beat j; any number of leading axes, each fitted on its own). Fitted by maximum likelihood
-  with Hunter's (2004) MM iteration, written here in numpy: π_i ← W_i / Σ_j n_ij / (π_i + π_j).
-  Each source also plays one virtual win and one virtual loss against a fixed source of worth 1
-  (a weak prior, Hunter's own regularisation): it fixes the scale, and keeps finite the worth
-  of a source that won or lost every comparison (where the plain likelihood has no maximum), at
-  the cost of shrinking worths a little towards the virtual source when comparisons are few.
+  beat j; any number of leading axes, each fitted on its own, so a bootstrap's replicates are
+  fitted at once). Fitted by maximum likelihood with Newton's method on θ, written here in numpy
+  (each step at most 1 in every log-worth; about ten steps, where Hunter's (2004) MM iteration
+  took some 800 on the same panels). Each source also plays one virtual win and one virtual
+  loss against a fixed source of worth 1 (a weak prior, as Hunter regularises): it fixes the
+  scale, makes the log-likelihood strictly concave (one maximum, which Newton's method finds),
+  and keeps finite the worth of a source that won or lost every comparison (where the plain
+  likelihood has no maximum), at the cost of shrinking worths a little towards the virtual
+  source when comparisons are few.
 - `rank_sources(comparisons, sources, humans, seed=..., bootstrap=...)`: the ranking. Worths
   are given relative to the human sources (their mean log-worth is 0), so a source's
   `p_vs_human` = 1 / (1 + e^−θ) is the modelled chance that its clip is picked over a human's.
@@ -33,8 +36,8 @@ import numpy as np
 
 BOOTSTRAP = 1000
 """Bootstrap replicates of a ranking's intervals."""
-MAX_ITERATIONS = 10_000
-TOLERANCE = 1e-9
+MAX_ITERATIONS = 100
+TOLERANCE = 1e-10
 
 
 @dataclass(frozen=True)
@@ -67,25 +70,29 @@ class RankedSource:
 
 
 def bradley_terry(wins: np.ndarray) -> np.ndarray:
-    """Log-worths θ (shape `wins.shape[:-1]`) of the sources in `wins[..., i, j]` (i beat j),
-    by MM with one virtual win and loss per source against a fixed worth of 1."""
+    """Log-worths θ (shape `wins.shape[:-1]`) of the sources in `wins[..., i, j]` (i beat j):
+    the maximum of the likelihood with one virtual win and loss per source against a fixed
+    worth of 1, by Newton's method on θ."""
     wins = np.asarray(wins, dtype=float)
     if wins.ndim < 2 or wins.shape[-1] != wins.shape[-2]:
         raise ValueError(f"wins must be a square matrix of sources, not of shape {wins.shape}")
     if (wins < 0).any() or not np.isfinite(wins).all():
         raise ValueError("wins must be finite counts, none negative")
     games = wins + np.swapaxes(wins, -1, -2)
-    won = wins.sum(axis=-1) + 1.0
-    worth = np.ones(wins.shape[:-1])
+    won = wins.sum(axis=-1)
+    theta = np.zeros(wins.shape[:-1])
     for _ in range(MAX_ITERATIONS):
-        pair = worth[..., :, None] + worth[..., None, :]
-        denominator = (games / pair).sum(axis=-1) + 2.0 / (worth + 1.0)
-        updated = won / denominator
-        change = float(np.max(np.abs(np.log(updated) - np.log(worth))))
-        worth = updated
-        if change < TOLERANCE:
+        beats = 1 / (1 + np.exp(theta[..., None, :] - theta[..., :, None]))  # P(i beats j)
+        virtual = 1 / (1 + np.exp(-theta))
+        gradient = won - (games * beats).sum(axis=-1) + 1 - 2 * virtual
+        weight = games * beats * (1 - beats)
+        curvature = weight.sum(axis=-1) + 2 * virtual * (1 - virtual)
+        hessian = weight - curvature[..., None] * np.eye(wins.shape[-1])
+        step = np.clip(np.linalg.solve(hessian, gradient[..., None])[..., 0], -1.0, 1.0)
+        theta = theta - step
+        if float(np.max(np.abs(step), initial=0.0)) < TOLERANCE:
             break
-    return np.asarray(np.log(worth))
+    return theta
 
 
 def _ranks(strengths: np.ndarray) -> np.ndarray:
