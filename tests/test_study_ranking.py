@@ -1,6 +1,6 @@
 """The Bradley–Terry ranking of a paired study and a game's leaderboard, on made-up panels.
 
-- The MM fit is the maximum of its (lightly penalised) likelihood, found independently by
+- The Newton fit is the maximum of its (lightly penalised) likelihood, found independently by
   scipy; over many simulated panels with a planted ordering the fit finds that ordering and
   the bootstrap intervals cover the planted worths most of the time.
 - A paired study answered by a panel drawn from planted worths ranks its sources in that order
@@ -32,7 +32,7 @@ PLANTED = {"Human": 0.0, "Alpha": 0.5, "Beta": -0.7, "Gamma": -2.0}
 
 
 def penalised_log_likelihood(theta: np.ndarray, wins: np.ndarray) -> float:
-    """The likelihood the MM fit maximises: the comparisons, and one virtual win and loss of
+    """The likelihood the fit maximises: the comparisons, and one virtual win and loss of
     each source against a fixed worth of 1 (θ = 0)."""
     diff = theta[:, None] - theta[None, :]
     real = float((wins * -np.logaddexp(0, -diff)).sum())
@@ -40,7 +40,7 @@ def penalised_log_likelihood(theta: np.ndarray, wins: np.ndarray) -> float:
     return real + virtual
 
 
-def test_the_mm_fit_is_the_maximum_scipy_finds() -> None:
+def test_the_fit_is_the_maximum_scipy_finds() -> None:
     wins = np.array([[0, 7, 9, 3], [2, 0, 5, 1], [1, 4, 0, 0], [6, 8, 12, 0]], dtype=float)
     theta = bradley_terry(wins)
     found = minimize(lambda t: -penalised_log_likelihood(t, wins), np.zeros(4), method="BFGS",
