@@ -340,6 +340,8 @@ class PlayHub:
         except SQLAlchemyError as error:
             log.warning("game places unavailable, bounding this process's paused games: %s", error)
             return
+        except RuntimeError:  # the hub shut down meanwhile
+            return
         mine = [s for s in self.paused.values() if self.addresses.get(s.episode_id) == address]
         while mine and elsewhere + len(mine) > self.paused_per_address:
             self._abandon(mine.pop(0), "evicted")

@@ -283,10 +283,9 @@ class DatabaseWindowLimiter:
     def take(self, key: str) -> float:
         key_hash = hash_token(key)
         with self._writing() as session:
-            if lock_for_transaction(session, f"{self.scope}|{key_hash}"):
-                now = self.clock()
-            else:
-                now = self.clock()
+            locked = lock_for_transaction(session, f"{self.scope}|{key_hash}")
+            now = self.clock()
+            if not locked:  # SQLite: a first write takes the database's write lock
                 session.execute(
                     delete(LimitEvent).where(
                         self._of(key_hash), LimitEvent.at <= now - self.window_s
