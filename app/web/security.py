@@ -1,4 +1,4 @@
-"""Accounts and secrets: password hashing, account creation, tokens, CSRF and login throttling.
+"""Accounts and secrets: password hashing, account creation, tokens, logins and CSRF.
 
 - Passwords: argon2id through argon2-cffi's `PasswordHasher` (its defaults follow RFC 9106);
   `password_hasher` is module state so the test suite can swap in a cheap one.
