@@ -52,6 +52,13 @@ Both demonstrators come as `agents.demonstrations.Demonstrations` (the human's f
 or a bot, the teacher's from `agents.demonstrations.record_policy`); their actions are read in the
 unit box, as the policy acts.
 
+`timing="previous_action"` makes a student that carries time (smooth steering): the policy, its
+value baseline and the discriminator read each observation with the previous action appended,
+the student's own in its rollouts (`agents.timing.PreviousActionVectorEnv`), each
+demonstrator's own in its pairs, so the learned reward judges how the wheel moves from one step
+to the next as well as where it points; the policy file carries its previous action at run time
+(`agents.timing`, "Continuous students").
+
 `bc_warm_start_steps` > 0 first regresses the policy's mean on the demonstrators (α-weighted like
 Eq. (1), both sources in every batch): a shortcut for CPU budgets far below the paper's 5e6 steps,
 off by default.
@@ -83,6 +90,11 @@ from agents.demonstrations import Demonstrations
 from agents.evaluate import CheckpointSelection
 from agents.networks import build_network, mlp_spec
 from agents.policy import Policy
+from agents.timing import (
+    PreviousActionVectorEnv,
+    previous_actions,
+    with_previous_actions,
+)
 from agents.training import (
     Checkpoint,
     Progress,
@@ -310,15 +322,20 @@ def behaviour_cloning_warm_start(
     return loss.item()
 
 
-def demonstration_pairs(demos: Demonstrations, action_space: gym.spaces.Box) -> PairBatch:
-    """A demonstrator's pairs as the discriminator reads them: float32 observations, actions in
-    the unit box, one absorbing pair per terminated episode."""
+def demonstration_pairs(
+    demos: Demonstrations, action_space: gym.spaces.Box, timing: str = "markov"
+) -> PairBatch:
+    """A demonstrator's pairs as the discriminator reads them: float32 observations (with the
+    demonstrator's previous action appended for a `"previous_action"` student, as the student's
+    own observations carry its own), actions in the unit box, one absorbing pair per terminated
+    episode."""
     transitions = demos.transitions()
-    return pairs_with_absorbing(
-        transitions.observations.astype(np.float32),
-        action_to_unit(transitions.actions, action_space),
-        transitions.terminated,
-    )
+    actions = action_to_unit(transitions.actions, action_space)
+    observations = transitions.observations.astype(np.float32)
+    if timing == "previous_action":
+        previous = previous_actions(actions, transitions.episode_index)
+        observations = with_previous_actions(observations, previous)
+    return pairs_with_absorbing(observations, actions, transitions.terminated)
 
 
 def rollout_pairs(rollout: Rollout) -> PairBatch:
@@ -420,16 +437,26 @@ def train(
                 f"{shapes[0]} / {shapes[1]} do not fit {trpo_config.env_id}'s spaces "
                 f"{obs_space.shape} / {act_space.shape}"
             )
+    if config.timing == "previous_action":
+        # Every input the student learns from carries its previous action (`agents.timing`).
+        envs = PreviousActionVectorEnv(envs)
+    learner_space, _ = box_spaces(envs)
     # Each weighted demonstrator's pairs; None for one that Eq. (1) does not weigh.
     teacher_pairs, human_pairs = (
-        demonstration_pairs(source, act_space) if weight > 0 and source is not None else None
+        demonstration_pairs(source, act_space, config.timing)
+        if weight > 0 and source is not None
+        else None
         for weight, source in ((alpha, teacher_demos), (1.0 - alpha, demos))
     )
     all_obs = np.concatenate(
-        [source.transitions().observations.astype(np.float32) for _, source in used]
+        [
+            pairs.obs[pairs.absorbing == 0].numpy()
+            for pairs in (teacher_pairs, human_pairs)
+            if pairs is not None
+        ]
     )
     discriminator = Discriminator(
-        obs_space.shape[0],
+        learner_space.shape[0],
         act_space.shape[0],
         config.discriminator_hidden_sizes,
         obs_mean=all_obs.mean(axis=0),
@@ -437,7 +464,7 @@ def train(
         obs_std=np.maximum(all_obs.std(axis=0), MIN_FEATURE_STD),
     )
     optimizer = torch.optim.Adam(discriminator.parameters(), lr=config.discriminator_lr)
-    learner = TRPO(trpo_config, obs_space, act_space)
+    learner = TRPO(trpo_config, learner_space, act_space)
     bc_loss = 0.0
     if saved is None:
         bc_loss = behaviour_cloning_warm_start(
@@ -467,6 +494,7 @@ def train(
             alpha=alpha,
             demo_episode_ids=demo_episode_ids,
             mean=averaged_mean,
+            timing={"design": config.timing} if config.timing != "markov" else None,
         )
 
     selection = CheckpointSelection(evaluate, config.eval_every)

@@ -21,7 +21,8 @@ A policy file is one `torch.save` archive holding
 | `hyperparameters`   | the training configuration, as a JSON object                            |
 | `demo_episode_ids`  | ids of the demonstration episodes trained on (empty for pure RL)        |
 | `timing`            | a timed student's design, observation scale and longest hold counted    |
-|                     | (`agents.timing`); null (or absent, in older files) for Markov policies |
+|                     | (`agents.timing`; a continuous one's `{"design": "previous_action"}`);  |
+|                     | null (or absent, in older files) for Markov policies                    |
 | `frame_skip`        | the game's frames each decision lasts, the rate it learnt at            |
 |                     | (`agents.control_rate`); absent in older files: 4 on Gopher, else 1     |
 | `code_version`      | `git describe` of the code that trained it, else the package version    |
@@ -42,7 +43,8 @@ A policy acts in any env of its game whose spaces match its own (`Policy.check_s
 it for another game is an error.
 
 A timed student (`timing` set) carries its previous action and how long it has held it from one
-`act` to the next, one context per row of the batch (`agents.timing.TimedState`): `reset()`
+`act` to the next, one context per row of the batch (`agents.timing.TimedState`; a continuous
+`"previous_action"` student, the racer's, its previous unit-box action alone): `reset()`
 forgets every row's context, `start_episodes(mask)` those of the rows whose episodes start at the
 next `act`. Whoever plays it across episodes says so; every runner here does.
 """
@@ -139,6 +141,7 @@ class Policy:
         self.observation_space = space_from_dict(self.metadata["observation_space"])
         self.action_space = space_from_dict(self.metadata["action_space"])
         self._timed_state: timing.TimedState | None = None
+        self._previous_actions: np.ndarray | None = None
 
     @property
     def game(self) -> str:
@@ -161,12 +164,16 @@ class Policy:
     def reset(self) -> None:
         """Forget a timed student's context: the next `act` starts every row's episode."""
         self._timed_state = None
+        self._previous_actions = None
 
     def start_episodes(self, starting: np.ndarray) -> None:
         """Forget the context of the rows (a boolean mask over the batch) whose episodes start
         at the next `act`."""
+        starting = np.asarray(starting, dtype=bool)
         if self._timed_state is not None and len(self._timed_state.previous) == len(starting):
-            self._timed_state.start_episodes(np.asarray(starting, dtype=bool))
+            self._timed_state.start_episodes(starting)
+        if self._previous_actions is not None and len(self._previous_actions) == len(starting):
+            self._previous_actions[starting] = 0.0
 
     def check_spaces(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
         """Raise ValueError unless an env with these single-env spaces can be played."""
@@ -218,7 +225,10 @@ class Policy:
                 f"{expected} nor a batch of them"
             )
         if isinstance(self.action_space, spaces.Box) and self.metadata["outputs"] == "actions":
-            unit = self.outputs(observation).clamp(-1.0, 1.0).cpu().numpy()
+            if self.timing is not None:
+                unit = self._act_after_previous(observation)
+            else:
+                unit = self.outputs(observation).clamp(-1.0, 1.0).cpu().numpy()
             low, high = self.action_space.low, self.action_space.high
             return (low + (unit + 1.0) * (high - low) / 2).astype(self.action_space.dtype)
         if not isinstance(self.action_space, spaces.Discrete):
@@ -232,6 +242,22 @@ class Policy:
         else:
             chosen = outputs.argmax(dim=1)
         return chosen.cpu().numpy() + int(self.action_space.start)
+
+    def _act_after_previous(self, observation: np.ndarray) -> np.ndarray:
+        """A `"previous_action"` student's unit-box actions: its network reads each row's
+        observation with the action that row took at the previous `act` (zeros at an episode's
+        first step), which then becomes the new one."""
+        assert isinstance(self.action_space, spaces.Box) and self.timing is not None
+        if self.timing.get("design") != "previous_action":
+            raise ValueError(f"no continuous timed design {self.timing.get('design')!r}")
+        previous = self._previous_actions
+        if previous is None or len(previous) != len(observation):
+            previous = np.zeros((len(observation), *self.action_space.shape), dtype=np.float32)
+        inputs = timing.with_previous_actions(observation.reshape(len(observation), -1), previous)
+        with torch.no_grad():
+            unit = self.network(torch.as_tensor(inputs, device=self.device)).clamp(-1.0, 1.0)
+        self._previous_actions = unit.cpu().numpy().astype(np.float32)
+        return self._previous_actions
 
     def _act_timed(self, observation: np.ndarray) -> np.ndarray:
         """A timed student's actions (indices from 0): sampled from its distribution given each

@@ -31,16 +31,35 @@ never cut short, so the teacher pulls the student toward jitter only where the p
 the wrong one, and α weighs how much (docs/results.md, "Students that carry time").
 
 The context holds no more than `MAX_HOLD_STEPS` of holding (longer holds read as that many).
+
+## Continuous students (the racer)
+
+A continuous student (GAIL's Gaussian policy, `agents.gail`) that sees only the state picks each
+step's steering afresh, and nothing in its input tells it how it was steering a moment ago. The
+`"previous_action"` design (`agents.configs.CONTINUOUS_TIMING_DESIGNS`) appends the action it
+took at the previous step, in the unit box (zeros at an episode's first step), to its
+observation, so it can keep turning the wheel as it was turning it. Everything that learns or
+judges it sees the same input: TRPO's rollouts come from the env wrapped in
+`PreviousActionVectorEnv`, the demonstrations' observations get the demonstrator's own previous
+action (`with_previous_actions`), and so the GAIL discriminator tells (s, previous action,
+action) of the student from the demonstrators' and its reward cannot pull the student back to a
+steering without memory. At run time the policy file (`timing: {"design": "previous_action"}`)
+carries its previous action from one `act` to the next (`agents.policy.Policy`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
+from gymnasium import spaces
+from gymnasium.vector.utils import batch_space
 
+from agents.continuous import action_to_unit
 from games import gopher
 from games.racer import dynamics as racer
 
@@ -222,6 +241,71 @@ def timed_loss(
     return alpha * teacher_term + (1.0 - alpha) * human_term
 
 
+def previous_actions(actions: np.ndarray, episode_index: np.ndarray) -> np.ndarray:
+    """The action before each step of flat demonstrations (zeros at each episode's first step),
+    as float32: (n, action dims) from actions (n, action dims) and episode indices (n,)."""
+    actions = np.asarray(actions, dtype=np.float32).reshape(len(actions), -1)
+    episode_index = np.asarray(episode_index).reshape(-1)
+    previous = np.zeros_like(actions)
+    same_episode = episode_index[1:] == episode_index[:-1]
+    previous[1:][same_episode] = actions[:-1][same_episode]
+    return previous
+
+
+def with_previous_actions(observations: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    """A `"previous_action"` student's input: each observation with the previous action (unit
+    box) appended, float32."""
+    return np.concatenate(
+        [np.asarray(observations, dtype=np.float32), np.asarray(previous, dtype=np.float32)],
+        axis=-1,
+    )
+
+
+def previous_action_space(observation_space: spaces.Box, action_space: spaces.Box) -> spaces.Box:
+    """The observation space of `with_previous_actions`: the observation's bounds, then the unit
+    box of the action."""
+    ones = np.ones(action_space.shape, dtype=np.float32)
+    return spaces.Box(
+        low=np.concatenate([observation_space.low.astype(np.float32), -ones]),
+        high=np.concatenate([observation_space.high.astype(np.float32), ones]),
+        dtype=np.float32,
+    )
+
+
+class PreviousActionVectorEnv(gym.vector.VectorWrapper):
+    """A NEXT_STEP vector env of Box actions whose observations carry the action each sub-env
+    took at the previous step, in the unit box (`with_previous_actions`): zeros after a reset,
+    and on the step that resets a sub-env (its action is ignored there)."""
+
+    def __init__(self, env: gym.vector.VectorEnv) -> None:
+        super().__init__(env)
+        obs_space, act_space = env.single_observation_space, env.single_action_space
+        if not isinstance(obs_space, spaces.Box) or not isinstance(act_space, spaces.Box):
+            raise ValueError(f"previous actions need Box spaces, got {obs_space} and {act_space}")
+        self.single_observation_space = previous_action_space(obs_space, act_space)
+        self.observation_space = batch_space(self.single_observation_space, env.num_envs)
+        self._unit_space = act_space
+        self._previous = np.zeros((env.num_envs, *act_space.shape), dtype=np.float32)
+        self._resetting = np.zeros(env.num_envs, dtype=bool)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._previous[:] = 0.0
+        self._resetting[:] = False
+        return with_previous_actions(obs, self._previous), info
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        obs, rewards, terminated, truncated, info = self.env.step(actions)
+        unit = action_to_unit(np.asarray(actions), self._unit_space)
+        self._previous = np.where(self._resetting[:, None], 0.0, unit).astype(np.float32)
+        self._resetting = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+        return with_previous_actions(obs, self._previous), rewards, terminated, truncated, info
+
+
 @dataclass
 class TimedState:
     """What a timed student carries from one step to the next, for a batch of episodes: its
@@ -271,6 +355,10 @@ class TimedState:
 
 __all__ = [
     "MAX_HOLD_STEPS",
+    "PreviousActionVectorEnv",
+    "previous_action_space",
+    "previous_actions",
+    "with_previous_actions",
     "NO_ACTION",
     "TIMED_DESIGNS",
     "TIMING_DESIGNS",

@@ -416,10 +416,13 @@ class TRPO:
         alpha: float | None = None,
         demo_episode_ids: tuple[str | int, ...] = (),
         mean: nn.Module | None = None,
+        timing: Mapping[str, Any] | None = None,
     ) -> Policy:
         """The mean action μ_θ(s) as a `Policy` (on the CPU), the form policy files take;
         `mean` stands in for the policy's own mean network (e.g. an average of its iterates,
-        of the same architecture)."""
+        of the same architecture); `timing`, a timed student's settings (`agents.timing`,
+        "Continuous students": `observation_space` is then the env's, without the previous
+        action its network also reads)."""
         return make_policy(
             copy.deepcopy(self.policy.mean if mean is None else mean).cpu(),
             game=game_name(env_id),
@@ -432,6 +435,7 @@ class TRPO:
             hyperparameters=hyperparameters,
             alpha=alpha,
             demo_episode_ids=demo_episode_ids,
+            timing=timing,
         )
 
 

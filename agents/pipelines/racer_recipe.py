@@ -17,6 +17,7 @@ from typing import Any
 
 from agents.configs import (
     Bias,
+    ContinuousTimingDesign,
     DDPGConfig,
     Decay,
     DeviceName,
@@ -105,6 +106,10 @@ class RacerRecipe:
     """Env steps between evaluations of the teacher; the best one is kept (0: the last)."""
     gail_eval_every: StepCount = 100_000
     """Env steps between evaluations of each student; the best one is kept (0: the last)."""
+    gail_timing: ContinuousTimingDesign = "markov"
+    """Every student's design in time (`GAILConfig.timing`): the paper's `markov`, or
+    `previous_action`, a student that sees the steering it took a step before (docs/results.md,
+    "In time", Racer)."""
     teacher: Path | None = None
     """A saved DDPG policy to use as the teacher instead of training one."""
     teacher_steps: StepCount | None = None
@@ -171,6 +176,7 @@ class RacerRecipe:
             policy_averaging=self.policy_averaging,
             discriminator_lr=self.discriminator_lr,
             discriminator_epochs=self.discriminator_epochs,
+            timing=self.gail_timing,
             trpo=TRPOConfig(
                 env_id=ENV_ID,
                 num_envs=self.gail_num_envs,

@@ -21,6 +21,7 @@ from pydantic import Field, model_validator
 from sqlalchemy.orm import Session
 
 from agents.configs import (
+    ContinuousTimingDesign,
     DDPGConfig,
     Device,
     DistillConfig,
@@ -365,6 +366,11 @@ class TrainGAILParams(TrainingParams):
     selection_episodes: int = config_field(
         RacerRecipe, "selection_episodes", RACER.selection_episodes
     )
+    timing: ContinuousTimingDesign = RACER.gail_timing
+    """`previous_action`: a student that sees the steering and pedal it took a step before, as
+    do its value baseline and the discriminator, so it can steer as smoothly as its
+    demonstrators (`agents.timing`, "Continuous students"); `markov`: the paper's π(a | s), the
+    default (docs/results.md, "In time", Racer)."""
     timing_episodes: TimingEpisodes = TIMING_EPISODES
     """Episodes of the student rolled out to store its timing beside the human demonstrators'
     (`app.tasks.in_time`; none at α = 1); 0 stores none."""
@@ -401,6 +407,7 @@ def gail_recipe(params: TrainGAILParams, device: str) -> RacerRecipe:
         discriminator_lr=params.discriminator_lr,
         discriminator_epochs=params.discriminator_epochs,
         gail_eval_every=params.eval_every,
+        gail_timing=params.timing,
         selection_episodes=params.selection_episodes,
         seed=params.seed,
         device=device,
@@ -434,7 +441,11 @@ def run_train_gail(context: JobContext, params: TrainGAILParams) -> dict[str, An
         name=params.name,
         default_name=default,
         teacher_id=params.teacher,
-        extra={"alpha": params.alpha, **timing_of(context, result, human, params.timing_episodes)},
+        extra={
+            "alpha": params.alpha,
+            "timing": params.timing,
+            **timing_of(context, result, human, params.timing_episodes),
+        },
     )
 
 
