@@ -128,8 +128,8 @@ def tie_sentence(
     human_value: float | None,
     unit: str,
 ) -> str:
-    """ "people who called the hybrid a machine wrote about its reactions, and its reaction
-    time is 0.0 s against the humans' 0.27 s", from the figures."""
+    """The tie in words, from the figures: "people who called Hybrid a machine wrote about
+    reaction time, and its reaction_s is 0 s against the humans' 0.27 s"."""
     called = "a human" if answer == HUMAN else "a machine"
     statistic = theme["statistic"]
     said = f"people who called {source} {called} wrote about {topic(theme)}"
