@@ -1,6 +1,6 @@
 """How well the comment themes recover planted themes, over match thresholds.
 
-    python -m bench.themes [--thresholds 0.2 0.25 0.3 0.35 0.4]
+    python -m bench.themes [--game apple|racer] [--thresholds 0.2 0.25 0.3 0.35 0.4]
 
 The planted comments are Apple comments written for known themes, each worded many ways:
 four behaviours (reaction time, the path's straightness, changes of direction, standing still),
@@ -9,7 +9,8 @@ describes (they should form a cluster of their own). `agents.themes.theme_commen
 at each threshold; printed per threshold: the adjusted Rand index against the planted themes,
 the share of behaviour comments under their behaviour's theme, the share of no-behaviour
 comments in the `none` group, and how many went to clusters. The tests' planted comments
-(tests/test_themes.py) are another set, worded apart from these.
+(tests/test_themes.py) are another set, worded apart from these. `--game racer` groups a
+smaller set of racer comments (five behaviours and verdicts, written once, not tuned on).
 """
 
 from __future__ import annotations
@@ -74,8 +75,43 @@ PLANTED: dict[str, list[str]] = {
     ],
 }
 
+RACER: dict[str, list[str]] = {
+    "speed_into_turns_mps": [
+        "it braked before every corner",
+        "slowed down before taking the turn",
+        "it never slowed down going into bends",
+        "decelerates before taking a turn",
+        "it entered the curves at full speed",
+    ],
+    "steering_side_changes_per_s": [
+        "it weaved left and right all the time",
+        "constant zigzagging on the road",
+        "the car wobbled from side to side",
+        "it kept correcting left and right",
+    ],
+    "passing_distance_m": [
+        "it passed the parked cars very closely",
+        "it gave the other cars a wide berth",
+        "nearly scraped the cars it overtook",
+        "kept a safe distance from the stopped cars",
+    ],
+    "reaction_s": [
+        "it reacted late to the car ahead",
+        "steered away the instant a car appeared",
+        "no delay avoiding obstacles",
+        "a slow response when a car came into view",
+    ],
+    "steering_rate": [
+        "the steering was smooth and gentle",
+        "it turned the wheel very quickly",
+        "slow smooth steering inputs",
+    ],
+    "none": ["looks natural", "no idea", "felt like a person", "definitely a bot"],
+}
+CORPORA = {"apple": PLANTED, "racer": RACER}
 
-def measure(thresholds: list[float]) -> list[dict[str, float]]:
+
+def measure(thresholds: list[float], game: str = "apple") -> list[dict[str, float]]:
     from sklearn.metrics import adjusted_rand_score
 
     from agents.themes import NONE_THEME, load_embedder, theme_comments
@@ -83,12 +119,13 @@ def measure(thresholds: list[float]) -> list[dict[str, float]]:
     started = time.perf_counter()
     embed = load_embedder()
     loaded = time.perf_counter() - started
-    comments = [text for texts in PLANTED.values() for text in texts]
-    truth = [key for key, texts in PLANTED.items() for _ in texts]
+    planted = CORPORA[game]
+    comments = [text for texts in planted.values() for text in texts]
+    truth = [key for key, texts in planted.items() for _ in texts]
     rows = []
     for threshold in thresholds:
         started = time.perf_counter()
-        themes = theme_comments(comments, "apple", embed, threshold=threshold)
+        themes = theme_comments(comments, game, embed, threshold=threshold)
         took = time.perf_counter() - started
         found = [""] * len(comments)
         for theme in themes:
@@ -119,9 +156,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--thresholds", type=float, nargs="+",
                         default=[0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45])  # fmt: skip
+    parser.add_argument("--game", choices=sorted(CORPORA), default="apple")
     args = parser.parse_args()
-    print(f"{sum(len(texts) for texts in PLANTED.values())} planted comments")
-    for row in measure(args.thresholds):
+    print(f"{sum(len(texts) for texts in CORPORA[args.game].values())} planted comments")
+    for row in measure(args.thresholds, args.game):
         print(
             f"threshold {row['threshold']:.2f}: ARI {row['ari']:.2f}, behaviour "
             f"{row['behaviour_right']:.0%} right, none {row['none_right']:.0%}, "
