@@ -82,6 +82,9 @@ def test_login_sets_a_signed_httponly_samesite_cookie(
 def test_a_tampered_session_cookie_is_not_a_login(client: TestClient, admin_user: Account) -> None:
     post_login(client, admin_user.email, admin_user.password)
     value = client.cookies[SESSION_COOKIE]
+    # Replaced, not set beside it: a cookie set without the server's domain is a second cookie
+    # of that name, and the client would send both.
+    client.cookies.delete(SESSION_COOKIE)
     client.cookies.set(SESSION_COOKIE, value[:-4] + ("AAAA" if value[-4:] != "AAAA" else "BBBB"))
     assert client.get("/api/me").status_code == 401
 
