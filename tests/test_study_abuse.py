@@ -17,7 +17,6 @@ from sqlalchemy import Engine, select
 from app.db import make_session_factory
 from app.models import AuditLog
 from app.settings import load_settings
-from app.study.assignments import normalise_resume_code, resume_code
 from app.web.main import create_app
 from tests.conftest import TEST_SECRET_KEY, Account, log_in
 from tests.test_study_participant import SLUG, join, open_study
@@ -192,16 +191,3 @@ def test_a_resume_code_takes_an_assignment_to_another_device_and_nothing_else_do
         assert other_device.post(f"/api/s/{SLUG}/answers", json=answer).status_code == 201
     done = join(newcomer(staff), resume_code=code)
     assert done.status_code == 409 and done.json()["error"]["code"] == "already_completed"
-
-
-def test_a_resume_code_is_read_as_typed_and_depends_on_the_key_and_the_assignment() -> None:
-    """Any case, spaces or dashes, O for 0 and I or L for 1; 12 digits of Crockford's base 32
-    in three groups; another assignment's token or another key gives another code."""
-    code = resume_code("key", "token-1")
-    assert len(code) == 14 and code.count("-") == 2
-    assert set(code.replace("-", "")) <= set("0123456789ABCDEFGHJKMNPQRSTVWXYZ")
-    assert normalise_resume_code(code.lower()) == code
-    assert normalise_resume_code(" 7k2q m9xd4rta ") == "7K2Q-M9XD-4RTA"
-    assert normalise_resume_code("oOiI-lL00") == "0011-1100"
-    assert resume_code("key", "token-2") != code and resume_code("other", "token-1") != code
-    assert resume_code("key", "token-1") == code

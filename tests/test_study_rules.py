@@ -50,8 +50,10 @@ from app.study.assignments import (
     build_order,
     join_study,
     may_see_clip,
+    normalise_resume_code,
     participant_seed,
     practice_assignment,
+    resume_code,
     shown_answer,
     stored_answer,
 )
@@ -129,11 +131,13 @@ PLACE_EXPIRY_S = 3600.0
 
 
 def join(session: Session, study: Study, caller: Participant | None = None, **fields: Any) -> Any:
+    secret_key = fields.pop("secret_key", "")
     request = JoinRequest(consent=fields.pop("consent", True), **fields)
     token = f"token-{random.getrandbits(64):x}"
     joined = join_study(
-        session, study, caller, request, token, hash_token(token), place_expiry_s=PLACE_EXPIRY_S
-    )
+        session, study, caller, request, token, hash_token(token), place_expiry_s=PLACE_EXPIRY_S,
+        secret_key=secret_key,
+    )  # fmt: skip
     session.commit()
     return joined
 
@@ -405,6 +409,64 @@ def test_a_recruit_on_another_device_resumes_with_the_attempts_id_until_complete
     with pytest.raises(StudyError) as refused:
         join(session, study, prolific_pid="P7")
     assert refusal(refused) == (409, "already_completed")
+
+
+def test_a_resume_code_resumes_its_own_assignment_in_its_own_study_until_completed(
+    session: Session,
+) -> None:
+    """The code of an assignment (under the service's key) resumes that one: not under another
+    key or without one, not another study's, not a code one digit off; a blank code is none.
+    The resume ends the first device's token (kept as the replaced one), is audit-logged
+    `by: resume_code`, and a completed assignment's code is `already_completed`."""
+    key = "rules-key"
+    study = make_study(session, clips=1)
+    first, second = join(session, study), join(session, study)
+    code = resume_code(key, first.assignment.token)
+    elsewhere = join(session, make_study(session, name="other")).assignment.token
+    last = "0" if code[-1] != "0" else "1"
+    wrong_ones = [
+        (resume_code("another key", first.assignment.token), key),
+        (resume_code(key, elsewhere), key),
+        (code[:-1] + last, key),
+        (code, ""),
+    ]
+    for wrong, secret in wrong_ones:
+        with pytest.raises(StudyError) as refused:
+            join(session, study, resume_code=wrong, secret_key=secret)
+        assert refusal(refused) == (409, "resume_refused"), (wrong, secret)
+    assert join(session, study, resume_code=" ", secret_key=key).created  # none: a newcomer
+    ended = first.participant.token_hash
+    resumed = join(session, study, resume_code=code.lower(), secret_key=key)
+    assert resumed.created is False and resumed.token is not None
+    assert resumed.assignment.id == first.assignment.id
+    assert resumed.participant.token_hash == hash_token(resumed.token)
+    assert resumed.participant.replaced_token_hash == ended
+    theirs = join(session, study, resume_code=resume_code(key, second.assignment.token),
+                  secret_key=key)  # fmt: skip
+    assert theirs.assignment.id == second.assignment.id
+    resumes = session.scalars(select(AuditLog).where(AuditLog.action == "participant.resume"))
+    assert [(entry.target, entry.detail) for entry in resumes] == [
+        ("rules", {"participant": joined.participant.id, "assignment": joined.assignment.id,
+                   "by": "resume_code"}) for joined in (first, second)
+    ]  # fmt: skip
+    for entry in first.assignment.order:
+        answer(session, study, first.assignment, item=entry["item"], answer="human")
+    with pytest.raises(StudyError) as refused:
+        join(session, study, resume_code=code, secret_key=key)
+    assert refusal(refused) == (409, "already_completed")
+
+
+def test_a_resume_code_is_read_as_typed_and_depends_on_the_key_and_the_assignment() -> None:
+    """Any case, spaces or dashes, O for 0 and I or L for 1; 12 digits of Crockford's base 32
+    in three groups; another assignment's token or another key gives another code."""
+    code = resume_code("key", "token-1")
+    assert len(code) == 14 and code.count("-") == 2
+    assert set(code.replace("-", "")) <= set("0123456789ABCDEFGHJKMNPQRSTVWXYZ")
+    assert normalise_resume_code(code.lower()) == code
+    assert normalise_resume_code(" 7k2q m9xd4rta ") == "7K2Q-M9XD-4RTA"
+    assert normalise_resume_code("oOiI-lL00") == "0011-1100"
+    assert resume_code("key", "token-2") != code and resume_code("other", "token-1") != code
+    assert resume_code("key", "token-1") == code
 
 
 def test_a_study_takes_its_target_of_participants_who_answered_and_no_more(
