@@ -48,8 +48,8 @@ from tests.test_study_browser import (
 )
 from tests.worker_support import running_worker
 
-# The walk takes about two minutes per database on two cores shared with other work (load
-# average 14 to 18) and four at a load of 21: more than the suite's 300 s a test.
+# The walk takes 90 s on SQLite on two cores shared with other work at a load average of 5 to 9,
+# about two minutes per database at 14 to 18 and four at 21: more than the suite's 300 s a test.
 pytestmark = pytest.mark.timeout(900)
 TIMEOUT_MS = 30_000
 JOB_TIMEOUT_MS = 240_000
