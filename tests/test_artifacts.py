@@ -13,6 +13,7 @@ import io
 import json
 import os
 import shutil
+import threading
 import time
 import tracemalloc
 from pathlib import Path
@@ -331,7 +332,7 @@ def test_a_policy_trained_on_one_host_plays_on_another_with_an_empty_data_direct
         training = submit_job(session, KINDS, "train_student", params)
         session.commit()
     done = run_job_in_process(worker_host, KINDS, training.id, session_factory=sessions)
-    assert done.status == JobStatus.SUCCEEDED, done.error
+    assert done.status == JobStatus.SUCCEEDED and done.result is not None, done.error
     policy_id = int(done.result["policy"])
     with sessions() as session:
         name = session.get_one(Policy, policy_id).path
@@ -414,3 +415,43 @@ def test_behind_the_proxy_a_clip_is_handed_to_nginx_once_its_fetcher_is_checked(
             shapes.add(tuple(sorted(set(answer.headers) - {"x-accel-redirect", "content-length"})))
         assert len(shapes) == 1
         assert not {"etag", "last-modified"} & set(shapes.pop())
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_a_training_stopped_on_one_host_resumes_from_its_checkpoint_on_another(
+    migrated_engine: Engine, db_url: str, tmp_path: Path
+) -> None:
+    first_host = host_settings(db_url, tmp_path / "first-host", checkpoint_every_s=0)
+    second_host = host_settings(db_url, tmp_path / "second-host")
+    sessions = make_session_factory(migrated_engine)
+    with sessions() as session:
+        recording = submit_job(session, KINDS, "record_demos", {"bot": "humanlike", "episodes": 2})
+        session.commit()
+    recorded = run_job_in_process(first_host, KINDS, recording.id, session_factory=sessions)
+    assert recorded.status == JobStatus.SUCCEEDED, recorded.error
+    params = {"game": "apple", "demos.source": "bot", "epochs": 4, "timing_episodes": 0}
+    with sessions() as session:
+        training = submit_job(session, KINDS, "train_student", params)
+        session.commit()
+    stop = threading.Event()
+
+    def stop_after_two_epochs(report: dict[str, Any]) -> None:
+        if report["done"] >= 2:
+            stop.set()
+
+    stopped = run_job_in_process(
+        first_host, KINDS, training.id, stop_after_two_epochs, session_factory=sessions, stop=stop
+    )
+    assert stopped.status == JobStatus.QUEUED
+    shutil.rmtree(tmp_path / "first-host")  # its host is gone, its working copy with it
+    seen: list[dict[str, Any]] = []
+    resumed = run_job_in_process(
+        second_host, KINDS, training.id, seen.append, session_factory=sessions
+    )
+    assert resumed.status == JobStatus.SUCCEEDED, resumed.error
+    assert seen[0]["done"] == 3  # resumed at epoch 3, from the checkpoint in the database
+    assert "resumed from its checkpoint" in (resumed.log or "")
+    with sessions() as session:
+        assert not artifact_store(second_host, session).exists(
+            f"checkpoints/job-{training.id}.ckpt"
+        )
