@@ -1,8 +1,10 @@
 # HumanLike on PostgreSQL: `docker compose up --build` (add `--scale worker=4` for more workers;
 # HUMANLIKE_WEB_PROCESSES=4 for four web processes behind the api's nginx).
 # Configure with the same HUMANLIKE_* variables as everywhere else (an .env file works).
-# Every worker and the api share the artifact store (policies, checkpoints, exports, sweeps) on
-# the app-data volume, so a job a dead worker left is resumed by any other from its checkpoint.
+# Every worker and the api keep the artifacts (policies, checkpoints, clips, exports) in
+# PostgreSQL, so a job a dead worker left is resumed by any other from its checkpoint; the
+# app-data volume holds the generated secret key and their read cache. Files an older version
+# left in /data/artifacts: `docker compose exec api humanlike artifacts migrate`, once.
 # GPU workers (the NVIDIA Container Toolkit on the host): `docker compose --profile gpu up
 # --scale worker=0 --scale worker-gpu=2` (or both kinds side by side).
 name: humanlike
