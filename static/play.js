@@ -53,7 +53,10 @@ const ENDED_BY = {
 
 // The running episode of this tab, kept across reloads (never across tabs or browser restarts).
 const storageKey = `humanlike.play.${config.game}`;
-const RESUME_RETRIES = 8; // a reloaded page may ask before the server saw the old socket drop
+// A reloaded page may ask before the server saw the old socket drop, and a game whose process
+// died on another host is taken over only once that process's heartbeat is 5 s old
+// (app.play.instances.STALE_AFTER_S, refreshed every second): 8 s of asking covers both.
+const RESUME_RETRIES = 32;
 const RESUME_RETRY_MS = 250;
 
 function remember() {
