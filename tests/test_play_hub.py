@@ -20,12 +20,13 @@ from typing import Any
 import pytest
 
 from app.models import EpisodeStatus
-from app.play import hub as hub_module
+from app.play import conversation as conversation_module
 from app.play import protocol
 from app.play.actors import Actor, BotActor, HumanActor
+from app.play.conversation import MAX_ERRORS_PER_CONNECTION
 from app.play.episode import EpisodeHistory, SessionState
 from app.play.frames import FrameStream
-from app.play.hub import MAX_ERRORS_PER_CONNECTION, Player, PlayHub
+from app.play.hub import Player, PlayHub
 from app.play.session import PlaySession
 from games import GAMES, GameSpec
 from tests.test_play_streaming import MemorySink
@@ -597,7 +598,7 @@ def test_a_binary_message_is_refused_and_a_flood_closes_the_socket_and_leaves_it
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     # Every message arrives in the same instant, so the 201st is one too many.
-    monkeypatch.setattr(hub_module, "time", types.SimpleNamespace(monotonic=lambda: 100.0))
+    monkeypatch.setattr(conversation_module, "time", types.SimpleNamespace(monotonic=lambda: 100.0))
     limit = protocol.MAX_MESSAGES_PER_SECOND
 
     async def scenario() -> tuple[MemorySink, FakeSocket, PlayHub, PlaySession]:

@@ -24,8 +24,9 @@ import pytest
 from app.play import hub as hub_module
 from app.play import protocol
 from app.play.actors import Actor, BotActor
+from app.play.conversation import WatchRequest
 from app.play.episode import SessionState
-from app.play.hub import Player, PlayHub, WatchRequest
+from app.play.hub import Player, PlayHub
 from games import GAMES
 from tests.test_play_hub import (
     APPLE,

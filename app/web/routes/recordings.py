@@ -31,7 +31,8 @@ from app.artifacts import ArtifactError, artifact_store
 from app.models import Episode, EpisodeSource, EpisodeStatus, Policy, Role, Step
 from app.play import protocol
 from app.play.actors import Actor, PolicyActor, ReplayActor
-from app.play.hub import PlayHub, WatchRequest
+from app.play.conversation import WatchRequest
+from app.play.hub import PlayHub
 from app.settings import Settings
 from app.web.deps import ExperimenterUser, SessionDep
 from app.web.errors import ApiError
