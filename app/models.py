@@ -380,7 +380,7 @@ class Job(Base):
     max_attempts: Mapped[int] = mapped_column(Integer, default=3)
     priority: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     """Workers claim the queued job of the highest priority first, the oldest among equals:
-    0 for a job submitted by hand, `app.study.studies.OPENING_PRIORITY` (lower) for the jobs
+    0 for a job submitted by hand, `app.study.opening.OPENING_PRIORITY` (lower) for the jobs
     that opening a study queues."""
     claimed_by: Mapped[str | None] = mapped_column(String(128))
     heartbeat_at: Mapped[datetime | None]

@@ -36,7 +36,7 @@ from app.study.exports import (
     SUMMARY_COLUMNS,
 )
 from app.study.judging import BEHAVIOUR_COLUMNS
-from app.study.studies import OPENING_PRIORITY
+from app.study.opening import OPENING_PRIORITY
 from app.tasks import KINDS
 from tests.study_support import FAKE_MP4, add_clips, add_policy, human_episode, study_body
 

@@ -13,7 +13,8 @@ from sqlalchemy import func, select
 
 from app.db import make_engine, make_session_factory
 from app.models import Assignment, Label
-from app.study.studies import StudyCreate, advance_open, create_study, get_study
+from app.study.opening import advance_open
+from app.study.studies import StudyCreate, create_study, get_study
 from app.tasks import KINDS
 from tests.conftest import start_server
 from tests.study_support import add_clips, add_policy, study_body

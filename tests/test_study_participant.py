@@ -15,7 +15,8 @@ from app.db import make_session_factory
 from app.models import Assignment, Clip, StudySource
 from app.settings import Settings
 from app.study.assignments import build_order
-from app.study.studies import clips_by_source, get_study
+from app.study.opening import clips_by_source
+from app.study.studies import get_study
 from tests.study_support import add_clips, add_policy, study_body
 
 SLUG = "apple-pilot"

@@ -57,9 +57,10 @@ from app.study.assignments import (
     shown_answer,
     stored_answer,
 )
+from app.study.errors import StudyError
 from app.study.exports import export_csv
 from app.study.labels import label_rows, participant_rows, study_results
-from app.study.studies import StudyError, clips_by_source
+from app.study.opening import clips_by_source
 from app.web.routes import study as study_routes
 from app.web.routes.study import assigned_clip
 from app.web.security import hash_token

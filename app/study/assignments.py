@@ -59,8 +59,9 @@ from app.models import (
     utcnow,
 )
 from app.play.protocol import ProtocolError
+from app.study.errors import StudyError
+from app.study.opening import clips_by_source
 from app.study.planning import check_pool
-from app.study.studies import StudyError, clips_by_source
 
 SINGLE_ANSWERS = ["human", "machine"]
 PAIRED_ANSWERS = ["left", "right"]

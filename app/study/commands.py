@@ -33,12 +33,11 @@ from app.jobs.submit import run_job_in_process
 from app.models import Job, JobStatus, StudyStatus
 from app.settings import get_settings
 from app.study.exports import export_csv, export_leaderboard
+from app.study.opening import advance_open, close_study
 from app.study.studies import (
     StudyCreate,
     StudyError,
-    advance_open,
     audit,
-    close_study,
     create_study,
     get_study,
     list_studies,

@@ -45,21 +45,23 @@ from app.models import StudyStatus
 from app.study import exports
 from app.study.labels import study_results
 from app.study.leaderboard import METHOD, closed_studies, leaderboard
+from app.study.opening import (
+    advance_open,
+    clips_by_source,
+    close_study,
+    open_refusal,
+    opening_job,
+)
 from app.study.planning import PlanError, PlanQuery, plan_study
 from app.study.studies import (
     TEMPLATES,
     StudyCreate,
     StudyError,
-    advance_open,
     audit,
-    clips_by_source,
-    close_study,
     counts,
     create_study,
     get_study,
     list_studies,
-    open_refusal,
-    opening_job,
     study_dict,
 )
 from app.study.themes import themes_panel
