@@ -455,13 +455,16 @@ def test_a_resume_code_resumes_its_own_assignment_in_its_own_study_until_complet
     with pytest.raises(StudyError) as refused:
         join(session, study, resume_code=code, secret_key=key)
     assert refusal(refused) == (409, "already_completed")
+    assert refused.value.message == "you have already completed this study"
 
 
 def test_a_resume_code_is_read_as_typed_and_depends_on_the_key_and_the_assignment() -> None:
     """Any case, spaces or dashes, O for 0 and I or L for 1; 12 digits of Crockford's base 32
     in three groups; another assignment's token or another key gives another code."""
     code = resume_code("key", "token-1")
-    assert len(code) == 14 and code.count("-") == 2
+    # The same key and token give the same code from one release to the next: a code shown
+    # before an upgrade still resumes after it.
+    assert code == "9WRK-EGTB-PFE6"
     assert set(code.replace("-", "")) <= set("0123456789ABCDEFGHJKMNPQRSTVWXYZ")
     assert normalise_resume_code(code.lower()) == code
     assert normalise_resume_code(" 7k2q m9xd4rta ") == "7K2Q-M9XD-4RTA"

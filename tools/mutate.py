@@ -4,8 +4,9 @@
 `[tool.humanlike.mutation]` in pyproject.toml on its own: mutmut mutates only that group's files
 (and, where the group names them, only those functions) and runs only that group's test files
 against each mutant (and of those, only the tests that reach the mutated function). Each group
-works in `build/mutation/<group>/`: a scratch project whose app/, agents/, games/, tests/ and
-migrations/ are links to this tree and whose pyproject.toml is the group's mutmut
+works in `build/mutation/<group>/`: a scratch project whose app/, agents/, games/, tests/,
+migrations/, static/ and docs/ (whose measured results some modules read at import) are links
+to this tree and whose pyproject.toml is the group's mutmut
 configuration; mutmut copies it into `build/mutation/<group>/mutants/`, which is kept between
 runs: mutmut's cache there makes a second run test only what changed since the first (mutants
 of edited functions, and the survivors of functions that new or edited tests now reach);
@@ -31,7 +32,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 BUILD = ROOT / "build" / "mutation"
-LINKED = ["app", "agents", "games", "tests", "migrations", "static", "alembic.ini"]
+LINKED = ["app", "agents", "games", "tests", "migrations", "static", "docs", "alembic.ini"]
 MUTMUT = Path(sys.executable).parent / "mutmut"
 # A mutant that makes its tests fail or run past mutmut's CPU-time limit (an endless loop, a
 # wait that never ends) is caught; one that leaves them passing, or that no test reaches, is not.
@@ -64,7 +65,7 @@ def prepare(name: str, group: dict[str, Any], fresh: bool) -> Path:
         f"""[tool.mutmut]
 source_paths = ["app", "agents", "games"]
 only_mutate = {toml_list(group["files"])}
-also_copy = ["migrations", "static", "alembic.ini"]
+also_copy = ["migrations", "static", "docs", "alembic.ini"]
 do_not_mutate_patterns = {toml_list(DO_NOT_MUTATE_PATTERNS)}
 pytest_add_cli_args = ["-p", "no:cacheprovider", "-q"]
 pytest_add_cli_args_test_selection = {toml_list(group["tests"])}
