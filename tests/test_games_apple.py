@@ -22,6 +22,7 @@ from games.apple import (
     HumanlikeBot,
     OptimalBot,
 )
+from games.apple import env as apple_env
 
 
 def _place(env: AppleEnv, avatar: tuple[int, int], apple_at: tuple[int, int]) -> None:
@@ -142,9 +143,9 @@ def test_frame_shows_apple_and_avatar_where_the_info_says() -> None:
     _, info = env.reset(seed=5)
     frame = env.render()
     (ax, ay), (px, py) = info["avatar"], info["apple"]
-    assert tuple(frame[py, px]) == apple._APPLE_COLOUR
-    assert tuple(frame[ay, ax]) == apple._AVATAR_COLOUR
-    assert tuple(frame[2, 2]) == apple._BACKGROUND
+    assert tuple(frame[py, px]) == apple_env._APPLE_COLOUR
+    assert tuple(frame[ay, ax]) == apple_env._AVATAR_COLOUR
+    assert tuple(frame[2, 2]) == apple_env._BACKGROUND
 
 
 @pytest.mark.parametrize("obs_type", ["vector", "pixels"])

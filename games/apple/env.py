@@ -1,71 +1,10 @@
-"""Apple: the paper's game. Steer an avatar across a field and collect apples for 30 seconds.
-
-One apple is on the field at a time. Touching it scores +1 and a new apple spawns elsewhere; an
-apple left alone for `APPLE_LIFETIME_S` seconds disappears and a new one spawns elsewhere. The game
-ticks at `FPS` = 30 steps per second, and an episode is `DURATION_S` = 30 s = 900 steps.
-
-## Action space
-
-`Discrete(9)` in the paper's order: action `i` moves the avatar by
-`(dx, dy) = (i % 3 - 1, i // 3 - 1)` times `SPEED` pixels, in screen coordinates (y points down):
-
-| action | 0 | 1 | 2 | 3 | 4 | 5 | 6 | 7 | 8 |
-|---|---|---|---|---|---|---|---|---|---|
-| (dx, dy) | (-1,-1) | (0,-1) | (1,-1) | (-1,0) | (0,0) | (1,0) | (-1,1) | (0,1) | (1,1) |
-
-Each axis moves at `SPEED` on its own, so a diagonal step covers both axes at once (a person holds
-two arrow keys). The avatar stops at the edges of the field.
-
-## Observation space
-
-With `obs_type="vector"` (the default), a `Box(8,)` of float32:
-
-| index | entry | range |
-|---|---|---|
-| 0 | avatar x / `WIDTH` | [0, 1] |
-| 1 | avatar y / `HEIGHT` | [0, 1] |
-| 2 | apple x / `WIDTH` | [0, 1] |
-| 3 | apple y / `HEIGHT` | [0, 1] |
-| 4 | the apple's time left / its lifetime | [0, 1] |
-| 5 | the episode's time left / its duration | [0, 1] |
-| 6 | (apple x - avatar x) / `WIDTH` | [-1, 1] |
-| 7 | (apple y - avatar y) / `HEIGHT` | [-1, 1] |
-
-Entries 6 and 7 repeat what 0-3 say, as the offset a policy steers by. With `obs_type="pixels"`,
-the observation is the rendered `(256, 256, 3)` uint8 frame.
-
-## Rewards
-
-+1 for each apple collected, 0 otherwise; `score(...)` (the paper's metric) counts the apples.
-
-## Start and end
-
-The avatar starts in the centre; the first apple spawns at once. The episode is truncated (never
-terminated) after 900 steps. `info` carries what a scripted player or a recorder needs: `avatar`
-and `apple` positions in pixels, `apple_time_left` (steps), `apple_index` (apples spawned so far in
-the episode, minus one), `apples` (collected so far) and `collected` (this step).
-
-## Seeding
-
-An episode is fixed by a 64-bit seed and an episode counter: `reset(seed=s)` starts episode 0 of
-seed `s`, and each later `reset()` the next episode. The k-th apple of an episode is placed by a
-counter-based hash (splitmix64 over seed, episode and k) instead of a sequential random stream,
-so `AppleVectorEnv` can place the apples of thousands of games at once and still give exactly the
-trajectories of the single envs (seed `s + i` for game `i`, as `SyncVectorEnv` does).
-
-## Calibration
-
-Speed, sizes and lifetime are chosen so that the paper's scores are reachable: the `optimal` bot
-should score near the paper's DQN and the `humanlike` bot near the paper's participants. The
-tuning and the measured scores are in `docs/games.md`; `python -m bench.envs --calibrate`
-measures them again.
-
-The batched NumPy game core and the bots are written here by hand: no library ships this game.
+"""Apple's game core, renderer and Gymnasium envs: the batched NumPy game (`_AppleGames`), its
+frame (`_Renderer`), `AppleEnv`, `AppleVectorEnv` and the paper's `score`. The game's rules,
+spaces and seeding are described in `games.apple`.
 """
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -78,7 +17,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from games.spec import ARROW_KEYS, GameSpec, check_render_mode, register_game
+from games.spec import check_render_mode
 
 FPS = 30
 DURATION_S = 30.0
@@ -491,165 +430,6 @@ class AppleVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.int64], n
         return tuple(self._renderer.draw(self._games, i) for i in range(self.num_envs))
 
 
-_ARROW_DIRECTIONS = {
-    "ArrowLeft": (-1, 0),
-    "ArrowRight": (1, 0),
-    "ArrowUp": (0, -1),
-    "ArrowDown": (0, 1),
-}
-KEY_DIRECTIONS: dict[str, tuple[int, int]] = {
-    key: _ARROW_DIRECTIONS[arrow] for key, arrow in ARROW_KEYS.items()
-}
-"""Each key a person steers with (`games.spec.ARROW_KEYS`) and the direction it pushes."""
-
-
-def action_from_direction(dx: int, dy: int) -> int:
-    """The action index of a move direction, each component in {-1, 0, 1}."""
-    return (dy + 1) * 3 + (dx + 1)
-
-
-class AppleKeyMap:
-    """Held keys (and optionally gamepad axes) to an Apple action.
-
-    Each held key pushes one way; pushes add up per axis and are clipped, so opposite keys cancel.
-    A gamepad stick counts as a push where an axis is past `AXIS_DEAD_ZONE`.
-    """
-
-    AXIS_DEAD_ZONE = 0.5
-    keys = frozenset(KEY_DIRECTIONS)
-
-    def reset(self) -> None:
-        """Stateless: nothing to reset."""
-
-    def __call__(self, held: frozenset[str], axes: Sequence[float] | None = None) -> int:
-        unknown = sorted(set(held) - self.keys)
-        if unknown:
-            raise ValueError(f"unknown key(s) for apple: {', '.join(map(repr, unknown))}")
-        dx = sum(KEY_DIRECTIONS[key][0] for key in set(held))
-        dy = sum(KEY_DIRECTIONS[key][1] for key in set(held))
-        if axes is not None:
-            if len(axes) < 2 or not all(np.isfinite(a) and -1.0 <= a <= 1.0 for a in axes[:2]):
-                raise ValueError(f"axes must hold at least two values in [-1, 1], got {axes!r}")
-            dx += int(np.sign(axes[0])) if abs(axes[0]) > self.AXIS_DEAD_ZONE else 0
-            dy += int(np.sign(axes[1])) if abs(axes[1]) > self.AXIS_DEAD_ZONE else 0
-        return action_from_direction(int(np.clip(dx, -1, 1)), int(np.clip(dy, -1, 1)))
-
-
-def _keys_toward(delta_x: float, delta_y: float, dead_zone: float) -> frozenset[str]:
-    keys = set()
-    if delta_x > dead_zone:
-        keys.add("ArrowRight")
-    elif delta_x < -dead_zone:
-        keys.add("ArrowLeft")
-    if delta_y > dead_zone:
-        keys.add("ArrowDown")
-    elif delta_y < -dead_zone:
-        keys.add("ArrowUp")
-    return frozenset(keys)
-
-
-class OptimalBot:
-    """Heads straight for the apple at full speed on both axes (the shortest path with these
-    moves); deterministic, so its seed is ignored."""
-
-    def reset(self, seed: int | None = None) -> None:
-        """Stateless: nothing to reset."""
-
-    def held_keys(self, observation: Any, info: Mapping[str, Any]) -> frozenset[str]:
-        (avatar_x, avatar_y), (apple_x, apple_y) = info["avatar"], info["apple"]
-        return _keys_toward(apple_x - avatar_x, apple_y - avatar_y, SPEED / 2)
-
-
-class HumanlikeBot:
-    """Plays like the paper's participants described themselves.
-
-    - Reaction: after an apple appears it keeps doing what it did for 200-300 ms
-      (`REACTION_STEPS`) before it turns to the new apple.
-    - Perception: it steers by where it saw the avatar `PERCEPTION_LAG_STEPS` ago, so it
-      overshoots a little and corrects.
-    - Aim noise: it aims at a point off the apple (`AIM_NOISE_PX`), re-aimed when it arrives
-      and misses, after a shorter reaction.
-    - Hesitation: now and then it lets go of every key for a moment.
-    - One axis, then the other: on some apples it closes the longer axis first.
-    """
-
-    REACTION_STEPS = (6, 10)
-    """Range (low inclusive, high exclusive) of the reaction delay in steps: 200-300 ms."""
-    CORRECTION_STEPS = (3, 6)
-    PERCEPTION_LAG_STEPS = 3
-    AIM_NOISE_PX = 8.0
-    HESITATION_PROBABILITY = 0.02
-    HESITATION_STEPS = (4, 12)
-    ONE_AXIS_FIRST_PROBABILITY = 0.35
-    DEAD_ZONE_PX = 3.0
-
-    def __init__(self) -> None:
-        self.reset()
-
-    def reset(self, seed: int | None = None) -> None:
-        self._rng = np.random.default_rng(seed)
-        self._apple_index = -1
-        self._wait = 0
-        self._aim = (0.0, 0.0)
-        self._first_axis: int | None = None
-        self._held: frozenset[str] = frozenset()
-        self._seen_avatar: deque[tuple[int, int]] = deque(maxlen=self.PERCEPTION_LAG_STEPS + 1)
-
-    def held_keys(self, observation: Any, info: Mapping[str, Any]) -> frozenset[str]:
-        rng = self._rng
-        self._seen_avatar.append(info["avatar"])
-        avatar_x, avatar_y = self._seen_avatar[0]
-        apple_x, apple_y = info["apple"]
-        if info["apple_index"] != self._apple_index:
-            self._apple_index = info["apple_index"]
-            self._wait = int(rng.integers(*self.REACTION_STEPS))
-            self._aim = tuple(rng.normal(0.0, self.AIM_NOISE_PX, 2))
-            longer_axis = int(abs(apple_y - avatar_y) > abs(apple_x - avatar_x))
-            one_axis_first = rng.random() < self.ONE_AXIS_FIRST_PROBABILITY
-            self._first_axis = longer_axis if one_axis_first else None
-        elif self._wait == 0 and rng.random() < self.HESITATION_PROBABILITY:
-            self._wait = int(rng.integers(*self.HESITATION_STEPS))
-            self._held = frozenset()
-        if self._wait > 0:
-            self._wait -= 1
-            return self._held
-        delta_x = apple_x + self._aim[0] - avatar_x
-        delta_y = apple_y + self._aim[1] - avatar_y
-        if self._first_axis is not None:
-            if abs((delta_x, delta_y)[self._first_axis]) > self.DEAD_ZONE_PX:
-                delta_x, delta_y = (delta_x, 0.0) if self._first_axis == 0 else (0.0, delta_y)
-            else:
-                self._first_axis = None
-        keys = _keys_toward(delta_x, delta_y, self.DEAD_ZONE_PX)
-        if not keys:
-            # Arrived at the aim point but the apple is still there: look again, aim closer.
-            self._wait = int(rng.integers(*self.CORRECTION_STEPS))
-            self._aim = tuple(rng.normal(0.0, self.AIM_NOISE_PX / 3, 2))
-        self._held = keys
-        return keys
-
-
 def score(rewards: Sequence[float], infos: Sequence[Mapping[str, Any]]) -> float:
     """The paper's Apple score: the number of apples collected in the episode."""
     return float(sum(1 for reward in rewards if reward > 0))
-
-
-def _make_play_env(**kwargs: Any) -> gym.Env:
-    return gym.make("humanlike/Apple-v0", render_mode="rgb_array", **kwargs)
-
-
-register_game(
-    GameSpec(
-        name="apple",
-        env_id="humanlike/Apple-v0",
-        version="0",
-        fps=FPS,
-        duration_s=DURATION_S,
-        make_play_env=_make_play_env,
-        make_key_map=AppleKeyMap,
-        bots={"optimal": OptimalBot, "humanlike": HumanlikeBot},
-        score=score,
-    ),
-    entry_point="games.apple:AppleEnv",
-    vector_entry_point="games.apple:AppleVectorEnv",
-)
