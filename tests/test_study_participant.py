@@ -14,8 +14,8 @@ from sqlalchemy import Engine, select
 from app.db import make_session_factory
 from app.models import Assignment, Clip, StudySource
 from app.settings import Settings
-from app.study.assignments import build_order
 from app.study.opening import clips_by_source
+from app.study.order import build_order
 from app.study.studies import get_study
 from tests.study_support import add_clips, add_policy, study_body
 

@@ -47,11 +47,9 @@ from app.study.assignments import (
     JoinRequest,
     answer_item,
     assignment_view,
-    build_order,
     join_study,
     may_see_clip,
     normalise_resume_code,
-    participant_seed,
     practice_assignment,
     resume_code,
     shown_answer,
@@ -61,6 +59,7 @@ from app.study.errors import StudyError
 from app.study.exports import export_csv
 from app.study.labels import label_rows, participant_rows, study_results
 from app.study.opening import clips_by_source
+from app.study.order import build_order, participant_seed
 from app.web.routes import study as study_routes
 from app.web.routes.study import assigned_clip
 from app.web.security import hash_token

@@ -15,7 +15,7 @@
   Both treat a participant's answers as independent of each other (the results' tests do too).
 - `check_pool(per_source, clips_per_source)`: how the attention checks are drawn (the number
   of items each check source gives a participant and the pool of clips they rotate over); the
-  order (`app.study.assignments.check_draw`) and the plan's answer count both use it.
+  order (`app.study.order.check_draw`) and the plan's answer count both use it.
 - `preregistration(study)`: the summary an opened study keeps and exports (plan.csv): sources,
   design, exclusions, planned size and the tests, with the plan stored when it was created.
 """
@@ -77,7 +77,7 @@ class PlanError(ValueError):
 def check_pool(per_source: int, clips_per_source: int) -> tuple[int, int]:
     """Each attention-check source gives every participant `count` items, rotated over its
     first `pool` clips: count / pool is the share of a judged source's clips a participant sees
-    (items_per_source / clips_per_source in lowest terms; `app.study.assignments.check_draw`
+    (items_per_source / clips_per_source in lowest terms; `app.study.order.check_draw`
     says why)."""
     shown = max(1, min(per_source, clips_per_source))
     common = math.gcd(shown, clips_per_source)
