@@ -31,7 +31,8 @@ from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.orm import Session
 
-from app.artifacts import CHUNK_BYTES, ArtifactError, artifact_store
+from app.artifacts import ArtifactError, artifact_store
+from app.artifacts.store import CHUNK_BYTES
 from app.models import Policy as PolicyRow
 from app.settings import Settings
 from games import GAMES, no_such_game

@@ -24,17 +24,15 @@ from fastapi.testclient import TestClient
 from sqlalchemy import Engine, func, select, update
 
 from app.artifacts import (
-    CHUNK_BYTES,
-    FIXED_MTIME,
-    RECENT_S,
     ArtifactError,
-    ArtifactMissing,
     ArtifactStore,
     DatabaseStore,
     DirectoryStore,
     LocalCache,
     artifact_store,
 )
+from app.artifacts.cache import RECENT_S
+from app.artifacts.store import CHUNK_BYTES, FIXED_MTIME, ArtifactMissing
 from app.cli import main
 from app.db import make_session_factory
 from app.jobs.submit import run_job_in_process, submit_job

@@ -16,8 +16,9 @@ location (`app.web.proxy.ACCEL_LOCATION`): nginx sends the file itself (sendfile
 Nothing in the response hints at the source: no `Content-Disposition` file name, no ids; the
 `ETag` is a prefix of the SHA-256 of the file's bytes (`clips.sha256`), `Cache-Control` is
 `private` (no shared cache keeps it). Through nginx the headers are nginx's for a static file
-whose modification time is the same fixed one for every clip (`app.artifacts.FIXED_MTIME`): its
-`Last-Modified` and `ETag` tell clips apart by their size only, as `Content-Length` does.
+whose modification time is the same fixed one for every clip
+(`app.artifacts.store.FIXED_MTIME`): its `Last-Modified` and `ETag` tell clips apart by their
+size only, as `Content-Length` does.
 
 Byte ranges as browsers' video elements use them (the route's own; nginx's alike): one range
 `bytes=a-b`, `bytes=a-` or the suffix `bytes=-n` is answered 206 with `Content-Range`; a range
