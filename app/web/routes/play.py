@@ -58,6 +58,17 @@ URL_IDENTIFIERS: dict[str, str] = {
 }
 """URL query parameters a recruiting platform appends, and the body fields they travel in."""
 
+
+def url_identifiers(request: Request) -> dict[str, str]:
+    """The recruiting platform's ids in the page's URL (`URL_IDENTIFIERS`), by body field, each
+    cut to 64 characters, for the page to send back when it creates the participant."""
+    return {
+        field: request.query_params[name][:64]
+        for name, field in URL_IDENTIFIERS.items()
+        if request.query_params.get(name)
+    }
+
+
 Identifier = Annotated[str | None, Field(default=None, max_length=64)]
 
 
@@ -93,11 +104,7 @@ def play_page(request: Request, game: str, session: SessionDep, settings: Settin
     spec = game_or_404(game)
     participant_id = request.session.get("participant_id")
     participant = session.get(Participant, participant_id) if participant_id else None
-    identifiers = {
-        field: request.query_params[name][:64]
-        for name, field in URL_IDENTIFIERS.items()
-        if request.query_params.get(name)
-    }
+    identifiers = url_identifiers(request)
     context = {
         "game": spec.name,
         "fps": spec.fps,

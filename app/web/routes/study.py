@@ -55,21 +55,12 @@ from app.web.deps import PUBLIC, SessionDep, SettingsDep
 from app.web.errors import ApiError
 from app.web.limits import SlidingWindowLimiter, client_address, rate_limited
 from app.web.routes.clips import register_clip_access
-from app.web.routes.play import INSTRUCTIONS, ParticipantCreate
+from app.web.routes.play import INSTRUCTIONS, ParticipantCreate, url_identifiers
 from app.web.security import hash_token, new_token
 from app.web.templating import render
 from games import GAMES
 
 router = APIRouter(dependencies=[PUBLIC])
-
-URL_IDENTIFIERS: dict[str, str] = {
-    "PROLIFIC_PID": "prolific_pid",
-    "STUDY_ID": "study_id",
-    "SESSION_ID": "session_id",
-    "workerId": "worker_id",
-    "assignmentId": "assignment_id",
-    "hitId": "hit_id",
-}
 
 
 class JoinBody(ParticipantCreate):
@@ -232,11 +223,7 @@ def study_page(request: Request, slug: str, session: SessionDep, settings: Setti
     """The study page; its consent text is the study's, or the service's
     (`HUMANLIKE_CONSENT_TEXT`) for a study that has none (`consent_text`)."""
     study = study_or_404(session, slug)
-    identifiers = {
-        field: request.query_params[name][:64]
-        for name, field in URL_IDENTIFIERS.items()
-        if request.query_params.get(name)
-    }
+    identifiers = url_identifiers(request)
     is_open = study.status == StudyStatus.OPEN
     context: dict[str, Any] = {
         "slug": study.name,
