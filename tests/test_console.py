@@ -361,6 +361,19 @@ def test_the_watch_socket_refuses_strangers_and_other_sites(
     assert foreign.value.code == 1008
 
 
+def test_the_watch_socket_of_an_unknown_game_is_told_so_and_closed(
+    client: TestClient, experimenter_user: Account, login: Any
+) -> None:
+    from starlette.websockets import WebSocketDisconnect
+
+    experimenter = staff_client(client, experimenter_user, login)
+    with experimenter.websocket_connect("/ws/watch/chess") as socket:
+        assert socket.receive_json()["code"] == "unknown_game"
+        with pytest.raises(WebSocketDisconnect) as closed:
+            socket.receive_text()
+    assert closed.value.code == 1008
+
+
 def test_an_admin_watches_a_policy_play_live_unrecorded(
     client: TestClient, migrated_engine: Engine, admin_user: Account, login: Any, settings: Any
 ) -> None:

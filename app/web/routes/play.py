@@ -167,14 +167,22 @@ def _find_player(websocket: WebSocket) -> Player:
         )
 
 
-@router.websocket("/ws/play/{game}")
-async def play_socket(websocket: WebSocket, game: str) -> None:
+async def accept_game_socket(websocket: WebSocket, game: str) -> GameSpec | None:
+    """Accept a game's socket (`/ws/play/{game}`, `/ws/watch/{game}`) and find its game; a
+    socket for no game is told `unknown_game` and closed (None)."""
     await websocket.accept()
     spec = GAMES.get(game)
     if spec is None:
         error = protocol.error_message("unknown_game", f"no game {game[:40]!r}")
         await websocket.send_text(protocol.dumps(error))
         await websocket.close(protocol.CLOSE_POLICY, "unknown_game")
+    return spec
+
+
+@router.websocket("/ws/play/{game}")
+async def play_socket(websocket: WebSocket, game: str) -> None:
+    spec = await accept_game_socket(websocket, game)
+    if spec is None:
         return
     player = await run_in_threadpool(_find_player, websocket)
     hub: PlayHub = websocket.app.state.play_hub

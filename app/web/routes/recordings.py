@@ -37,6 +37,7 @@ from app.settings import Settings
 from app.web.deps import ExperimenterUser, SessionDep
 from app.web.errors import ApiError
 from app.web.routes.demos import utc
+from app.web.routes.play import accept_game_socket
 from app.web.templating import render
 from app.web.timing import timing_view
 from games import GAMES, GameSpec
@@ -297,12 +298,8 @@ def load_policy_actor(
 
 @router.websocket("/ws/watch/{game}")
 async def watch_socket(websocket: WebSocket, game: str, user: ExperimenterUser) -> None:
-    await websocket.accept()
-    spec = GAMES.get(game)
+    spec = await accept_game_socket(websocket, game)
     if spec is None:
-        error = protocol.error_message("unknown_game", f"no game {game[:40]!r}")
-        await websocket.send_text(protocol.dumps(error))
-        await websocket.close(protocol.CLOSE_POLICY, "unknown_game")
         return
     is_admin = user.role == Role.ADMIN
     factory = websocket.app.state.session_factory
