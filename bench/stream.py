@@ -27,7 +27,6 @@ import multiprocessing
 import os
 import random
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -37,12 +36,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import psutil
 from sqlalchemy import create_engine, text
 
 from app.play.protocol import WS_MAX_SIZE
+from bench.web_server import answers_healthz, free_port
 
 MAX_CLIENTS = 64
 MAX_SECONDS = 60.0
@@ -78,12 +77,6 @@ class RunResult:
     steps_lost: int
 
 
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
 def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
     from app.db import migrate
 
@@ -109,13 +102,8 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
     log = (data_dir / "server.log").open("wb")
     process = subprocess.Popen(command, cwd=PROJECT_ROOT, env=env, stdout=log, stderr=log)
     base_url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{base_url}/healthz", timeout=1).status_code == 200:
-                return process, base_url
-        except httpx.TransportError:
-            time.sleep(0.1)
+    if answers_healthz(base_url, 30):
+        return process, base_url
     process.kill()
     raise RuntimeError("the server did not start within 30 s")
 

@@ -64,7 +64,7 @@ from app.web.proxy import find_proxy_binary, nginx_command, write_nginx_config
 from app.web.security import create_user
 from bench.databases import create_postgres_database, drop_postgres_database
 from bench.doc_sections import replace_section
-from bench.web_server import free_port, start_web_server
+from bench.web_server import answers_healthz, free_port, start_web_server
 
 MAX_PARTICIPANTS = 500
 MAX_CLIP_S = 30.0
@@ -403,14 +403,8 @@ def start_proxy(data_dir: Path, url: str, upstream: str) -> tuple[subprocess.Pop
     log = (data_dir / "proxy.log").open("wb")
     process = subprocess.Popen(nginx_command(binary, config), stdout=log, stderr=log)
     base_url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{base_url}/healthz", timeout=1).status_code == 200:
-                return process, base_url
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
+    if answers_healthz(base_url, 30):
+        return process, base_url
     process.kill()
     raise SystemExit(f"nginx did not start: {(data_dir / 'proxy.log').read_text()}")
 

@@ -21,6 +21,18 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
+def answers_healthz(base_url: str, within_s: float) -> bool:
+    """Whether `base_url/healthz` answers 200 within `within_s` seconds (asked every 0.2 s, a
+    refused connection counting as not yet)."""
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(httpx.TransportError):
+            if httpx.get(f"{base_url}/healthz", timeout=1).status_code == 200:
+                return True
+        time.sleep(0.2)
+    return False
+
+
 def start_web_server(
     data_dir: Path, database_url: str, extra_env: dict[str, str] | None = None
 ) -> tuple[subprocess.Popen[bytes], str]:
@@ -45,11 +57,7 @@ def start_web_server(
         stderr=subprocess.STDOUT,
     )
     base_url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        with contextlib.suppress(httpx.TransportError):
-            if httpx.get(f"{base_url}/healthz", timeout=1).status_code == 200:
-                return process, base_url
-        time.sleep(0.2)
+    if answers_healthz(base_url, 60):
+        return process, base_url
     process.kill()
     raise SystemExit("the server did not start")
