@@ -49,14 +49,13 @@ from sqlalchemy import select
 
 from agents.pipelines.data_sizes import frames_needed, shortfall_warning
 from app.artifacts import ArtifactError, artifact_store
-from app.demos import DemoError, select_episodes
 from app.jobs.kinds import JobKind
 from app.models import AuditLog, Job, JobStatus, Policy, User
 from app.tasks import KINDS
 from app.web.deps import AdminUser, ExperimenterUser, SessionDep, SettingsDep
 from app.web.errors import ApiError
 from app.web.job_forms import form_for, kind_summary
-from app.web.routes.demos import utc
+from app.web.routes.demos import selected_episodes
 from app.web.templating import render
 from app.web.timing import timing_view
 from games import GAMES
@@ -222,22 +221,19 @@ def demo_count(
     policy: int | None = None,
     exclude_practice: bool = False,
 ) -> dict[str, Any]:
-    try:
-        episodes = select_episodes(
-            session,
-            game,
-            sources=source,
-            statuses=status or ["completed"],
-            started_after=utc(since),
-            started_before=utc(until),
-            participant_ids=participant,
-            episode_ids=episode,
-            bot_name=bot or None,
-            policy_id=policy,
-            exclude_practice=exclude_practice,
-        )
-    except DemoError as error:
-        raise ApiError(400, "bad_request", str(error)) from None
+    episodes = selected_episodes(
+        session,
+        game,
+        source,
+        status,
+        participant,
+        episode,
+        since,
+        until,
+        bot_name=bot or None,
+        policy_id=policy,
+        exclude_practice=exclude_practice,
+    )
     frames = sum(episode.steps for episode in episodes)
     needed = frames_needed(game)
     return {

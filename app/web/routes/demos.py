@@ -12,16 +12,18 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse
+from sqlalchemy.orm import Session
 from starlette.background import BackgroundTask
 
 from app.demos import DemoError, export_minari, export_npz, load_demos, select_episodes
-from app.models import AuditLog
+from app.models import AuditLog, Episode
 from app.web.deps import ExperimenterUser, RowId, SessionDep
 from app.web.errors import ApiError
 
@@ -32,6 +34,36 @@ def utc(moment: datetime | None) -> datetime | None:
     if moment is None or moment.tzinfo is not None:
         return moment
     return moment.replace(tzinfo=UTC)
+
+
+def selected_episodes(
+    session: Session,
+    game: str,
+    source: Sequence[str],
+    status: Sequence[str],
+    participant: Sequence[int],
+    episode: Sequence[str],
+    since: datetime | None,
+    until: datetime | None,
+    **more: Any,
+) -> list[Episode]:
+    """The episodes a demo selection's query parameters pick (`app.demos.select_episodes`;
+    completed ones unless `status` says, times without a zone read as UTC, `more` the other
+    filters), or 400 `bad_request` naming what is wrong with the selection."""
+    try:
+        return select_episodes(
+            session,
+            game,
+            sources=source,
+            statuses=status or ["completed"],
+            started_after=utc(since),
+            started_before=utc(until),
+            participant_ids=participant,
+            episode_ids=episode,
+            **more,
+        )
+    except DemoError as error:
+        raise ApiError(400, "bad_request", str(error)) from None
 
 
 @router.get("/api/demos/export")
@@ -47,19 +79,7 @@ def export_demos(
     since: datetime | None = None,
     until: datetime | None = None,
 ) -> FileResponse:
-    try:
-        episodes = select_episodes(
-            session,
-            game,
-            sources=source,
-            statuses=status or ["completed"],
-            started_after=utc(since),
-            started_before=utc(until),
-            participant_ids=participant,
-            episode_ids=episode,
-        )
-    except DemoError as error:
-        raise ApiError(400, "bad_request", str(error)) from None
+    episodes = selected_episodes(session, game, source, status, participant, episode, since, until)
     demos = load_demos(session, episodes)
     if not demos:
         raise ApiError(404, "no_demos", "no recorded episode matches the selection")
