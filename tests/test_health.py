@@ -159,6 +159,9 @@ def test_the_service_starts_while_the_database_is_down_and_catches_up_when_it_re
             )
         )
     proxy.stop()
+    # The test's own connection died with the proxy a moment ago, too soon for the pool's idle
+    # ping (app.db.IDLE_PING_S): it reads the result afresh.
+    engine.dispose()
     settings = load_settings(data_dir=tmp_path / "data", database_url=url, secret_key="k")
     with TestClient(create_app(settings)) as client:
         down = client.get("/healthz")

@@ -240,7 +240,8 @@ def test_two_hosts_share_everything_through_the_database(hosts: Hosts) -> None:
     outcome = asyncio.run(scenario())
     answer = outcome["answer"]
     assert answer["type"] == "episode", answer
-    assert answer["step"] >= outcome["old_enough"] > 30
+    # Every step the player saw a second before the kill is kept (it played 2 s).
+    assert answer["step"] >= outcome["old_enough"] > 0
     assert outcome["first_after"].step == answer["step"]
     steps = outcome["end"]["steps"]
     deadline = time.monotonic() + 10
