@@ -59,13 +59,14 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
+from agents.configs import TIMING_DESIGNS
 from agents.continuous import action_to_unit
 from games import gopher
 from games.racer import dynamics as racer
 
-TIMING_DESIGNS = ("markov", "context", "hold")
-"""`"markov"`: the paper's student, π(a | s) alone; the other two are timed (module docstring)."""
-TIMED_DESIGNS = ("context", "hold")
+TIMED_DESIGNS = tuple(design for design in TIMING_DESIGNS if design != "markov")
+"""The designs of `TIMING_DESIGNS` (`agents.configs.TimingDesign`) that carry time; `"markov"` is
+the paper's student, π(a | s) alone (module docstring)."""
 MAX_HOLD_STEPS = 120
 """Holds longer than this many steps (4 s of Apple, 8 s of Gopher's agent steps) read as it."""
 NO_ACTION = -1
