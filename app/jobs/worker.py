@@ -45,7 +45,7 @@ from datetime import timedelta
 from types import FrameType
 from typing import Any
 
-from sqlalchemy import and_, select, update
+from sqlalchemy import ColumnElement, and_, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -149,25 +149,11 @@ class Worker:
     def requeue_stale(self) -> int:
         """Return jobs of dead workers to the queue (or fail them after `max_attempts`)."""
         cutoff = utcnow() - timedelta(seconds=self.settings.worker_stale_s)
-        stale = (Job.status == JobStatus.RUNNING) & (Job.heartbeat_at < cutoff)
-        with self.session_factory() as session:
-            failed = updated_rows(
-                session.execute(
-                    update(Job)
-                    .where(stale, Job.attempts >= Job.max_attempts)
-                    .values(
-                        status=JobStatus.FAILED,
-                        finished_at=utcnow(),
-                        error="its worker stopped responding on every attempt",
-                    )
-                )
-            )
-            requeued = updated_rows(
-                session.execute(
-                    update(Job).where(stale).values(status=JobStatus.QUEUED, claimed_by=None)
-                )
-            )
-            session.commit()
+        requeued, failed = _requeue_or_fail(
+            self.session_factory,
+            (Job.status == JobStatus.RUNNING) & (Job.heartbeat_at < cutoff),
+            "its worker stopped responding on every attempt",
+        )
         if failed or requeued:
             log.warning("stale jobs: %d requeued, %d failed", requeued, failed)
         return requeued + failed
@@ -334,27 +320,36 @@ def release_jobs_of(session_factory: sessionmaker[Session], worker_id: str) -> t
     a native crash): its running jobs go back to the queue at once, instead of after
     `HUMANLIKE_WORKER_STALE_S`, or to `failed` once they have used up `max_attempts` (a job that
     crashes its worker every time ends there). Returns (requeued, failed)."""
-    mine = (Job.status == JobStatus.RUNNING) & (Job.claimed_by == worker_id)
-    with session_factory() as session:
-        failed = updated_rows(
-            session.execute(
-                update(Job)
-                .where(mine, Job.attempts >= Job.max_attempts)
-                .values(
-                    status=JobStatus.FAILED,
-                    finished_at=utcnow(),
-                    error="its worker process died (killed or crashed) on every attempt",
-                )
-            )
-        )
-        requeued = updated_rows(
-            session.execute(
-                update(Job).where(mine).values(status=JobStatus.QUEUED, claimed_by=None)
-            )
-        )
-        session.commit()
+    requeued, failed = _requeue_or_fail(
+        session_factory,
+        (Job.status == JobStatus.RUNNING) & (Job.claimed_by == worker_id),
+        "its worker process died (killed or crashed) on every attempt",
+    )
     if failed or requeued:
         log.warning(
             "worker %s died: %d of its jobs requeued, %d failed", worker_id, requeued, failed
         )
+    return requeued, failed
+
+
+def _requeue_or_fail(
+    session_factory: sessionmaker[Session], orphaned: ColumnElement[bool], exhausted_error: str
+) -> tuple[int, int]:
+    """Take the running jobs matched by `orphaned` (jobs whose worker is gone) back from their
+    worker, in one transaction: those that have used up `max_attempts` fail with
+    `exhausted_error`, the rest go back to the queue. Returns (requeued, failed)."""
+    with session_factory() as session:
+        failed = updated_rows(
+            session.execute(
+                update(Job)
+                .where(orphaned, Job.attempts >= Job.max_attempts)
+                .values(status=JobStatus.FAILED, finished_at=utcnow(), error=exhausted_error)
+            )
+        )
+        requeued = updated_rows(
+            session.execute(
+                update(Job).where(orphaned).values(status=JobStatus.QUEUED, claimed_by=None)
+            )
+        )
+        session.commit()
     return requeued, failed
