@@ -118,14 +118,18 @@ class Statistic:
     description: str
 
 
+_ACTION_CHANGES = Statistic("action_changes_per_s", "1/s", "changes of action per second")
+_HOLD = Statistic("hold_s", "s", "length of each run of one action")
+"""The two timing statistics Apple and Gopher share, read off their discrete actions alike."""
+
 STATISTICS: dict[str, tuple[Statistic, ...]] = {
     "apple": (
         Statistic("reaction_s", "s", "steps from an apple's appearance to a move toward it"),
         Statistic("diagonal_share", "share", "diagonal moves among the moving actions"),
-        Statistic("action_changes_per_s", "1/s", "changes of action per second"),
+        _ACTION_CHANGES,
         Statistic("path_efficiency", "ratio", "straight distance / path length per apple"),
         Statistic("idle_share", "share", "steps standing still"),
-        Statistic("hold_s", "s", "length of each run of one action"),
+        _HOLD,
     ),
     "racer": (
         Statistic("speed_in_turns_mps", "m/s", "speed along the heading in turns"),
@@ -145,8 +149,8 @@ STATISTICS: dict[str, tuple[Statistic, ...]] = {
         Statistic("idle_share", "share", "steps not walking"),
         Statistic("run_length_s", "s", "length of runs walking the same way"),
         Statistic("fire_per_s", "1/s", "presses of fire per second"),
-        Statistic("action_changes_per_s", "1/s", "changes of action per second"),
-        Statistic("hold_s", "s", "length of each run of one action"),
+        _ACTION_CHANGES,
+        _HOLD,
     ),
 }
 
@@ -195,7 +199,7 @@ def _apple(
         "diagonal_share": _scalar(
             np.isin(actions[moving], _APPLE_DIAGONAL).mean() if moving.any() else np.nan
         ),
-        "action_changes_per_s": _scalar(np.count_nonzero(np.diff(actions)) / (steps / fps)),
+        "action_changes_per_s": _action_changes_per_s(actions, fps),
         "path_efficiency": np.asarray(efficiencies, dtype=np.float64),
         "idle_share": _scalar(np.mean(~moving)),
         "hold_s": _holds(actions, fps),
@@ -281,7 +285,7 @@ def _gopher(
         "idle_share": _scalar(np.mean(walk == 0)),
         "run_length_s": np.asarray(runs, dtype=np.float64),
         "fire_per_s": _scalar(presses / (steps / fps)),
-        "action_changes_per_s": _scalar(np.count_nonzero(np.diff(actions)) / (steps / fps)),
+        "action_changes_per_s": _action_changes_per_s(actions, fps),
         "hold_s": _holds(actions, fps),
     }
 
@@ -289,6 +293,11 @@ def _gopher(
 def _scalar(value: float | np.floating) -> np.ndarray:
     value = float(value)
     return np.array([value]) if np.isfinite(value) else np.zeros(0)
+
+
+def _action_changes_per_s(actions: np.ndarray, fps: float) -> np.ndarray:
+    """Steps whose discrete action differs from the one before, per second of the episode."""
+    return _scalar(np.count_nonzero(np.diff(actions)) / (len(actions) / fps))
 
 
 def hold_bounds(actions: np.ndarray) -> list[tuple[int, int]]:
