@@ -148,29 +148,28 @@ class RacerResult:
         return next(student for student in self.students if student.alpha == alpha)
 
 
-def evaluate(recipe: RacerRecipe, policy: Policy) -> ScoreSummary:
-    """A policy's row: `eval_episodes` episodes from `EVAL_SEED`."""
+def _score_episodes(
+    recipe: RacerRecipe, policy: Policy, num_episodes: int, seed: int
+) -> ScoreSummary:
+    """`policy` on `num_episodes` racer episodes from `seed`, in the run's env settings."""
     return evaluate_policy(
         policy,
         "racer",
-        num_episodes=recipe.eval_episodes,
+        num_episodes=num_episodes,
         num_envs=EVAL_NUM_ENVS,
-        seed=EVAL_SEED,
+        seed=seed,
         env_kwargs=recipe.env_kwargs(),
     )
+
+
+def evaluate(recipe: RacerRecipe, policy: Policy) -> ScoreSummary:
+    """A policy's row: `eval_episodes` episodes from `EVAL_SEED`."""
+    return _score_episodes(recipe, policy, recipe.eval_episodes, EVAL_SEED)
 
 
 def selection_score(recipe: RacerRecipe, policy: Policy) -> float:
     """The score checkpoints are chosen by, on the selection episodes."""
-    summary = evaluate_policy(
-        policy,
-        "racer",
-        num_episodes=recipe.selection_episodes,
-        num_envs=EVAL_NUM_ENVS,
-        seed=SELECTION_SEED,
-        env_kwargs=recipe.env_kwargs(),
-    )
-    return summary.average
+    return _score_episodes(recipe, policy, recipe.selection_episodes, SELECTION_SEED).average
 
 
 def unit_actions(demos: Demonstrations, action_space: gym.spaces.Space) -> np.ndarray:
