@@ -10,6 +10,7 @@
 // size wherever one fits the window. Stop ends the game early; a refused start (another tab
 // plays already, the server is full) is said in words on the start panel.
 
+import { changedGamepadAxes } from "/static/gamepad.js";
 import { FrameSocket } from "/static/stream.js";
 
 const config = JSON.parse(document.getElementById("play-config").textContent);
@@ -243,25 +244,16 @@ document.addEventListener("visibilitychange", () => {
   if (playing) send({ type: "visibility", hidden: document.hidden });
 });
 
-// Gamepad (the racer): left stick x steers, right trigger minus left trigger drives.
+// Gamepad (the racer): static/gamepad.js reads it.
 function pollGamepad() {
-  const pad = [...(navigator.getGamepads ? navigator.getGamepads() : [])].find(Boolean);
-  if (pad && playing) {
-    const steer = pad.axes[0] ?? 0;
-    const drive = (pad.buttons[7]?.value ?? 0) - (pad.buttons[6]?.value ?? 0);
-    const next = [clamp(steer), clamp(drive)].map((value) => Math.round(value * 100) / 100);
-    const moved = axes === null || next.some((value, i) => Math.abs(value - axes[i]) >= 0.02);
-    const idle = next.every((value) => Math.abs(value) < 0.05);
-    if (moved && !(idle && axes === null)) {
-      axes = idle ? null : next;
+  if (playing) {
+    const next = changedGamepadAxes(axes);
+    if (next !== undefined) {
+      axes = next;
       sendInput();
     }
   }
   requestAnimationFrame(pollGamepad);
-}
-
-function clamp(value) {
-  return Math.max(-1, Math.min(1, value));
 }
 
 function countdownThenStart() {

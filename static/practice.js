@@ -4,6 +4,7 @@
 // on the play page; input messages carry the whole held-key set after every change (and, for
 // the racer, a gamepad's axes). Imported by static/study.js.
 
+import { changedGamepadAxes } from "/static/gamepad.js";
 import { FrameSocket } from "/static/stream.js";
 
 // A phone or tablet: no hover and a coarse pointer; the game needs a keyboard or a gamepad.
@@ -84,21 +85,13 @@ export function playPractice({ game, assignment, keys, gamepad, canvas, onHud, o
     if (playing) stream.send({ type: "visibility", hidden: document.hidden });
   }
 
-  // Gamepad (the racer): left stick x steers, right trigger minus left trigger drives.
+  // Gamepad (the racer): static/gamepad.js reads it.
   function pollGamepad() {
     if (!playing) return;
-    const pad = [...(navigator.getGamepads ? navigator.getGamepads() : [])].find(Boolean);
-    if (pad) {
-      const clamp = (value) => Math.max(-1, Math.min(1, value));
-      const steer = pad.axes[0] ?? 0;
-      const drive = (pad.buttons[7]?.value ?? 0) - (pad.buttons[6]?.value ?? 0);
-      const next = [clamp(steer), clamp(drive)].map((value) => Math.round(value * 100) / 100);
-      const moved = axes === null || next.some((value, i) => Math.abs(value - axes[i]) >= 0.02);
-      const idle = next.every((value) => Math.abs(value) < 0.05);
-      if (moved && !(idle && axes === null)) {
-        axes = idle ? null : next;
-        send();
-      }
+    const next = changedGamepadAxes(axes);
+    if (next !== undefined) {
+      axes = next;
+      send();
     }
     requestAnimationFrame(pollGamepad);
   }

@@ -110,7 +110,8 @@ def test_a_participant_receives_nothing_that_names_a_source(
     person = TestClient(client.app)
     page = got.take("page", person.get(f"/s/{SLUG}?PROLIFIC_PID=p1"))
     assets = set(re.findall(r'(?:src|href)="(/static/[^"]+)"', page.text))
-    assets |= {"/static/practice.js", "/static/stream.js"}  # imported by study.js
+    # Imported by study.js, and by what it imports.
+    assets |= {"/static/practice.js", "/static/stream.js", "/static/gamepad.js"}
     for asset in sorted(assets):
         got.take(asset, person.get(asset))
     joined = got.take("join", person.post(f"/api/s/{SLUG}/join", json={"consent": True}))
