@@ -218,18 +218,8 @@ def test_every_game_streams_decodable_jpeg_frames_and_records_its_steps(game: st
     assert len(sink.steps) == sink.ends[0].steps >= connection.frames[-1][1]
 
 
-class ManualClock:
+class ManualClock(FastClock):
     """Time that passes only when the game loop sleeps, or when a test stalls it."""
-
-    def __init__(self) -> None:
-        self._now = 0.0
-
-    def now(self) -> float:
-        return self._now
-
-    async def sleep_until(self, deadline: float) -> None:
-        self._now = max(self._now, deadline)
-        await asyncio.sleep(0)
 
     def stall(self, seconds: float) -> None:
         self._now += seconds
