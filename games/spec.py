@@ -15,6 +15,7 @@ This module imports no game, so a game can import it without importing its sibli
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -74,6 +75,12 @@ def register_game(spec: GameSpec, **gym_kwargs: Any) -> None:
     GAMES[spec.name] = spec
     if spec.env_id not in gym.registry:
         gym.register(id=spec.env_id, **gym_kwargs)
+
+
+def registered_play_env(env_id: str) -> Callable[..., gym.Env]:
+    """The `GameSpec.make_play_env` of a game people play on its own registered env:
+    `gym.make(env_id, render_mode="rgb_array", **kwargs)`."""
+    return functools.partial(gym.make, env_id, render_mode="rgb_array")
 
 
 def spec_for_env(env_id: str) -> GameSpec | None:

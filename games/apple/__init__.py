@@ -66,10 +66,6 @@ The batched NumPy game core (`games.apple.env`), the key map (`games.apple.keys`
 
 from __future__ import annotations
 
-from typing import Any
-
-import gymnasium as gym
-
 from games.apple.bots import HumanlikeBot, OptimalBot
 from games.apple.env import (
     ACTION_DX,
@@ -96,7 +92,7 @@ from games.apple.env import (
     score,
 )
 from games.apple.keys import KEY_DIRECTIONS, AppleKeyMap, action_from_direction
-from games.spec import GameSpec, register_game
+from games.spec import GameSpec, register_game, registered_play_env
 
 __all__ = [
     "ACTION_DX",
@@ -129,18 +125,16 @@ __all__ = [
 ]
 
 
-def _make_play_env(**kwargs: Any) -> gym.Env:
-    return gym.make("humanlike/Apple-v0", render_mode="rgb_array", **kwargs)
-
+_ENV_ID = "humanlike/Apple-v0"
 
 register_game(
     GameSpec(
         name="apple",
-        env_id="humanlike/Apple-v0",
+        env_id=_ENV_ID,
         version="0",
         fps=FPS,
         duration_s=DURATION_S,
-        make_play_env=_make_play_env,
+        make_play_env=registered_play_env(_ENV_ID),
         make_key_map=AppleKeyMap,
         bots={"optimal": OptimalBot, "humanlike": HumanlikeBot},
         score=score,

@@ -128,9 +128,6 @@ of the code uses and registers the game.
 from __future__ import annotations
 
 import functools
-from typing import Any
-
-import gymnasium as gym
 
 from games.racer.driver import FAST_STYLE, HUMANLIKE_STYLE, DriverStyle, RacerDriver
 from games.racer.dynamics import (
@@ -173,7 +170,7 @@ from games.racer.keys import (
     RacerKeyMap,
 )
 from games.racer.render import FRAME_HEIGHT, FRAME_WIDTH
-from games.spec import GameSpec, register_game
+from games.spec import GameSpec, register_game, registered_play_env
 
 __all__ = [
     "CURVATURE_AHEAD_M",
@@ -223,18 +220,16 @@ __all__ = [
 ]
 
 
-def _make_play_env(**kwargs: Any) -> gym.Env:
-    return gym.make("humanlike/Racer-v0", render_mode="rgb_array", **kwargs)
-
+_ENV_ID = "humanlike/Racer-v0"
 
 register_game(
     GameSpec(
         name="racer",
-        env_id="humanlike/Racer-v0",
+        env_id=_ENV_ID,
         version="0",
         fps=FPS,
         duration_s=DURATION_S,
-        make_play_env=_make_play_env,
+        make_play_env=registered_play_env(_ENV_ID),
         make_key_map=RacerKeyMap,
         bots={
             "humanlike": functools.partial(RacerDriver, HUMANLIKE_STYLE),
