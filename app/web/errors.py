@@ -15,18 +15,21 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, TypeVar
 from urllib.parse import quote
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, RedirectResponse, Response
 from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.orm import Session
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.web.templating import templates
 
 log = logging.getLogger(__name__)
+
+Row = TypeVar("Row")
 
 STATUS_CODES: dict[int, str] = {
     400: "bad_request",
@@ -55,6 +58,16 @@ class ApiError(StarletteHTTPException):
 
 def error_body(code: str, message: str, **extra: Any) -> dict[str, Any]:
     return {"error": {"code": code, "message": message, **extra}}
+
+
+def row_or_404(session: Session, model: type[Row], key: int | str, what: str) -> Row:
+    """The `model` row whose primary key is `key`, or a 404 `not_found` saying there is no such
+    `what` (a text key is quoted and cut to 64 characters, as it came from the client)."""
+    row = session.get(model, key)
+    if row is None:
+        shown = key if isinstance(key, int) else repr(key[:64])
+        raise ApiError(404, "not_found", f"no {what} {shown}")
+    return row
 
 
 def wants_html(request: Request) -> bool:

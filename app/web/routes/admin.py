@@ -27,7 +27,7 @@ from sqlalchemy import func, select
 
 from app.models import AuditLog, Episode, Job, Role, User
 from app.web.deps import AdminUser, ExperimenterUser, RowId, SessionDep
-from app.web.errors import ApiError
+from app.web.errors import ApiError, row_or_404
 from app.web.security import (
     AccountError,
     DuplicateAccountError,
@@ -78,9 +78,7 @@ def add_user(
 
 def _other_account(session: SessionDep, user: User, user_id: int, what: str) -> User:
     """The account `user_id`, not `user`'s own (404 for none, 400 for one's own: `what`)."""
-    account = session.get(User, user_id)
-    if account is None:
-        raise ApiError(404, "not_found", f"no user {user_id}")
+    account = row_or_404(session, User, user_id, "user")
     if account.id == user.id:
         raise ApiError(400, "bad_request", f"you cannot {what}")
     return account

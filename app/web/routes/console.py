@@ -53,9 +53,9 @@ from app.jobs.kinds import JobKind
 from app.models import AuditLog, Job, JobStatus, Policy, User
 from app.tasks import KINDS
 from app.web.deps import AdminUser, ExperimenterUser, SessionDep, SettingsDep
-from app.web.errors import ApiError
+from app.web.errors import ApiError, row_or_404
 from app.web.job_forms import form_for, kind_summary
-from app.web.routes.demos import selected_episodes
+from app.web.routes.demos import DemoSelectionQuery, selected_episodes
 from app.web.templating import render
 from app.web.timing import timing_view
 from games import GAMES
@@ -128,13 +128,6 @@ def _creators(session: Any, jobs: list[Job]) -> dict[int, str]:
     return dict(session.execute(select(User.id, User.email).where(User.id.in_(ids))).all())
 
 
-def _job_or_404(session: Any, job_id: int) -> Job:
-    job = session.get(Job, job_id)
-    if job is None:
-        raise ApiError(404, "not_found", f"no job {job_id}")
-    return job
-
-
 def _policy_of(session: Any, job: Job) -> Policy | None:
     return session.scalar(select(Policy).where(Policy.job_id == job.id).order_by(Policy.id))
 
@@ -179,12 +172,12 @@ def jobs_json(_user: AdminUser, session: SessionDep) -> dict[str, Any]:
 
 @router.get("/console/jobs/{job_id}.json")
 def job_json(job_id: int, _user: AdminUser, session: SessionDep) -> dict[str, Any]:
-    return job_detail(session, _job_or_404(session, job_id))
+    return job_detail(session, row_or_404(session, Job, job_id, "job"))
 
 
 @router.get("/console/jobs/{job_id}")
 def job_page(job_id: int, request: Request, user: AdminUser, session: SessionDep) -> Response:
-    job = _job_or_404(session, job_id)
+    job = row_or_404(session, Job, job_id, "job")
     context = {"job": job_detail(session, job), "kinds": sorted(_kinds())}
     return render(request, "console/job.html", context, user=user)
 
@@ -206,33 +199,26 @@ def launch_page(kind: str, request: Request, user: AdminUser) -> Response:
     return render(request, "console/launch.html", context, user=user)
 
 
+class DemoCountQuery(DemoSelectionQuery):
+    """`GET /console/demos/count`'s query: the export's selection plus the filters of a job's
+    `demos.*` that the export has not."""
+
+    bot: str | None = None
+    policy: int | None = None
+    exclude_practice: bool = False
+
+
 @router.get("/console/demos/count")
 def demo_count(
-    _user: AdminUser,
-    session: SessionDep,
-    game: str,
-    source: Annotated[list[str], Query()] = [],  # noqa: B006 (FastAPI reads, never mutates)
-    status: Annotated[list[str], Query()] = [],  # noqa: B006
-    participant: Annotated[list[int], Query()] = [],  # noqa: B006
-    episode: Annotated[list[str], Query()] = [],  # noqa: B006
-    since: datetime | None = None,
-    until: datetime | None = None,
-    bot: str | None = None,
-    policy: int | None = None,
-    exclude_practice: bool = False,
+    _user: AdminUser, session: SessionDep, selection: Annotated[DemoCountQuery, Query()]
 ) -> dict[str, Any]:
+    game = selection.game
     episodes = selected_episodes(
         session,
-        game,
-        source,
-        status,
-        participant,
-        episode,
-        since,
-        until,
-        bot_name=bot or None,
-        policy_id=policy,
-        exclude_practice=exclude_practice,
+        selection,
+        bot_name=selection.bot or None,
+        policy_id=selection.policy,
+        exclude_practice=selection.exclude_practice,
     )
     frames = sum(episode.steps for episode in episodes)
     needed = frames_needed(game)
@@ -317,13 +303,6 @@ def policy_row(policy: Policy, jobs: dict[int, Job]) -> dict[str, Any]:
     }
 
 
-def _policy_or_404(session: Any, policy_id: int) -> Policy:
-    policy = session.get(Policy, policy_id)
-    if policy is None:
-        raise ApiError(404, "not_found", f"no policy {policy_id}")
-    return policy
-
-
 @router.get("/console/policies")
 def policies_page(request: Request, user: ExperimenterUser, session: SessionDep) -> Response:
     """The trained policies, for admins and, read-only, for experimenters (whose study form asks
@@ -337,7 +316,7 @@ def policies_page(request: Request, user: ExperimenterUser, session: SessionDep)
 
 @router.get("/console/policies/{policy_id}")
 def policy_page(policy_id: int, request: Request, user: AdminUser, session: SessionDep) -> Response:
-    policy = _policy_or_404(session, policy_id)
+    policy = row_or_404(session, Policy, policy_id, "policy")
     job = session.get(Job, policy.job_id) if policy.job_id else None
     spec = GAMES.get(policy.game)
     context = {
@@ -359,7 +338,7 @@ def policy_page(policy_id: int, request: Request, user: AdminUser, session: Sess
 def policy_file(
     policy_id: int, user: AdminUser, session: SessionDep, settings: SettingsDep
 ) -> FileResponse:
-    policy = _policy_or_404(session, policy_id)
+    policy = row_or_404(session, Policy, policy_id, "policy")
     try:
         path = artifact_store(settings, session).local_path(policy.path)
     except ArtifactError:

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import shutil
 import tempfile
-from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse
+from pydantic import BaseModel
 from sqlalchemy.orm import Session
 from starlette.background import BackgroundTask
 
@@ -36,30 +36,36 @@ def utc(moment: datetime | None) -> datetime | None:
     return moment.replace(tzinfo=UTC)
 
 
+class DemoSelectionQuery(BaseModel):
+    """A demo selection as query parameters, for every route that selects demo episodes:
+    repeatable `source`, `status`, `participant` (`RowId`s) and `episode`, `since` / `until` as
+    ISO times."""
+
+    game: str
+    source: list[str] = []
+    status: list[str] = []
+    participant: list[RowId] = []
+    episode: list[str] = []
+    since: datetime | None = None
+    until: datetime | None = None
+
+
 def selected_episodes(
-    session: Session,
-    game: str,
-    source: Sequence[str],
-    status: Sequence[str],
-    participant: Sequence[int],
-    episode: Sequence[str],
-    since: datetime | None,
-    until: datetime | None,
-    **more: Any,
+    session: Session, selection: DemoSelectionQuery, **more: Any
 ) -> list[Episode]:
-    """The episodes a demo selection's query parameters pick (`app.demos.select_episodes`;
-    completed ones unless `status` says, times without a zone read as UTC, `more` the other
-    filters), or 400 `bad_request` naming what is wrong with the selection."""
+    """The episodes `selection` picks (`app.demos.select_episodes`; completed ones unless its
+    `status` says, times without a zone read as UTC, `more` the other filters), or 400
+    `bad_request` naming what is wrong with the selection."""
     try:
         return select_episodes(
             session,
-            game,
-            sources=source,
-            statuses=status or ["completed"],
-            started_after=utc(since),
-            started_before=utc(until),
-            participant_ids=participant,
-            episode_ids=episode,
+            selection.game,
+            sources=selection.source,
+            statuses=selection.status or ["completed"],
+            started_after=utc(selection.since),
+            started_before=utc(selection.until),
+            participant_ids=selection.participant,
+            episode_ids=selection.episode,
             **more,
         )
     except DemoError as error:
@@ -70,16 +76,11 @@ def selected_episodes(
 def export_demos(
     user: ExperimenterUser,
     session: SessionDep,
-    game: str,
+    selection: Annotated[DemoSelectionQuery, Query()],
     format: Literal["npz", "minari"] = "npz",
-    source: Annotated[list[str], Query()] = [],  # noqa: B006 (FastAPI reads, never mutates)
-    status: Annotated[list[str], Query()] = [],  # noqa: B006
-    participant: Annotated[list[RowId], Query()] = [],  # noqa: B006
-    episode: Annotated[list[str], Query()] = [],  # noqa: B006
-    since: datetime | None = None,
-    until: datetime | None = None,
 ) -> FileResponse:
-    episodes = selected_episodes(session, game, source, status, participant, episode, since, until)
+    game = selection.game
+    episodes = selected_episodes(session, selection)
     demos = load_demos(session, episodes)
     if not demos:
         raise ApiError(404, "no_demos", "no recorded episode matches the selection")

@@ -34,7 +34,7 @@ from app.models import AuditLog, Job, JobStatus, Policy
 from app.policies import policy_dict
 from app.tasks import KINDS
 from app.web.deps import AdminUser, ExperimenterUser, SessionDep
-from app.web.errors import ApiError, error_body
+from app.web.errors import error_body, row_or_404
 
 router = APIRouter()
 
@@ -106,21 +106,14 @@ def list_kinds(user: AdminUser) -> dict[str, Any]:
     }
 
 
-def _job(session: Any, job_id: int) -> Job:
-    job = session.get(Job, job_id)
-    if job is None:
-        raise ApiError(404, "not_found", f"no job with id {job_id}")
-    return job
-
-
 @router.get("/api/jobs/{job_id}")
 def get_job(job_id: int, user: AdminUser, session: SessionDep) -> dict[str, Any]:
-    return job_dict(_job(session, job_id))
+    return job_dict(row_or_404(session, Job, job_id, "job"))
 
 
 @router.post("/api/jobs/{job_id}/cancel")
 def cancel(job_id: int, user: AdminUser, session: SessionDep) -> dict[str, Any]:
-    job = cancel_job(session, _job(session, job_id))
+    job = cancel_job(session, row_or_404(session, Job, job_id, "job"))
     session.add(AuditLog(user_id=user.id, action="job.cancel", target=f"job:{job.id}"))
     session.commit()
     return job_dict(job)
@@ -138,7 +131,4 @@ def list_policies(
 
 @router.get("/api/policies/{policy_id}")
 def get_policy(policy_id: int, user: ExperimenterUser, session: SessionDep) -> dict[str, Any]:
-    row = session.get(Policy, policy_id)
-    if row is None:
-        raise ApiError(404, "not_found", f"no policy with id {policy_id}")
-    return policy_dict(row)
+    return policy_dict(row_or_404(session, Policy, policy_id, "policy"))

@@ -35,7 +35,7 @@ from app.play.conversation import WatchRequest
 from app.play.hub import PlayHub
 from app.settings import Settings
 from app.web.deps import ExperimenterUser, SessionDep
-from app.web.errors import ApiError
+from app.web.errors import ApiError, row_or_404
 from app.web.routes.demos import utc
 from app.web.routes.play import accept_game_socket
 from app.web.templating import render
@@ -211,9 +211,7 @@ def recordings_page(
 def recording_page(
     episode_id: str, request: Request, user: ExperimenterUser, session: SessionDep
 ) -> Response:
-    episode = session.get(Episode, episode_id)
-    if episode is None:
-        raise ApiError(404, "not_found", f"no episode {episode_id[:64]!r}")
+    episode = row_or_404(session, Episode, episode_id, "episode")
     spec = GAMES.get(episode.game)
     problem = replay_problem(episode, spec)
     context = {
