@@ -301,6 +301,14 @@ def test_the_racer_kinds_and_the_reproduction_share_one_recipe() -> None:
     assert smoke.eval_episodes == 3 and smoke.ddpg_steps == smoke_recipe().ddpg_steps
     kept_last = racer_recipe(ReproduceParams(game="racer", teacher_eval_every=0), "cpu")
     assert recipe.ddpg_eval_every > 0 and kept_last.ddpg_eval_every == 0
+    timed = racer_recipe(ReproduceParams(game="racer", timing="previous_action"), "cpu")
+    assert recipe.gail_timing == "markov" and timed.gail_timing == "previous_action"
+    assert timed.gail_config(0.5).timing == "previous_action"
+    # Each game takes only its own students' designs.
+    with pytest.raises(ValueError, match="racer students' timing is one of markov"):
+        ReproduceParams(game="racer", timing="hold")
+    with pytest.raises(ValueError, match="apple students' timing is one of"):
+        ReproduceParams(game="apple", timing="previous_action")
 
 
 def test_the_discrete_teacher_can_be_chosen_among_its_checkpoints() -> None:

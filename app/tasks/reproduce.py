@@ -9,11 +9,22 @@ policies. A pipeline keeps no checkpoint: a stopped `reproduce` starts over on i
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from pydantic import model_validator
 
-from agents.configs import DistillConfig, DQNConfig, EnvSteps, describe, field_bounds, within
+from agents.configs import (
+    CONTINUOUS_TIMING_DESIGNS,
+    TIMING_DESIGNS,
+    ContinuousTimingDesign,
+    DistillConfig,
+    DQNConfig,
+    EnvSteps,
+    TimingDesign,
+    describe,
+    field_bounds,
+    within,
+)
 from agents.pipelines.racer_recipe import RacerRecipe, smoke_recipe
 from app.jobs.kinds import (
     FieldError,
@@ -50,9 +61,11 @@ class ReproduceParams(JobParams):
     """Apple, Gopher: agent steps of bot demonstrations."""
     epochs: int | None = config_field(DistillConfig, "epochs", None)
     """Apple, Gopher: every student's epochs."""
-    timing: Timing | None = None
-    """Apple, Gopher: the students' design (`train_student`'s `timing`); default the game's
-    (`app.tasks.training.DEFAULT_TIMING`: Apple `hold`, Gopher `markov`, the paper's)."""
+    timing: Timing | ContinuousTimingDesign | None = None
+    """The students' design in time. Apple, Gopher: `train_student`'s `timing` (`hold`,
+    `context`, `markov`); default the game's (`app.tasks.training.DEFAULT_TIMING`: Apple `hold`,
+    Gopher `markov`, the paper's). Racer: `train_gail`'s (`markov`, the default, or
+    `previous_action`), for every student of the table."""
     demo_episodes: int | None = config_field(RacerRecipe, "demo_episodes", None)
     """Racer: episodes of the human stand-in's demonstrations."""
     teacher_episodes: int | None = config_field(RacerRecipe, "teacher_episodes", None)
@@ -81,7 +94,6 @@ class ReproduceParams(JobParams):
         discrete_only = (
             "demo_steps",
             "epochs",
-            "timing",
             "teacher_double_q",
             "teacher_n_step",
             "teacher_reward_scale",
@@ -91,6 +103,13 @@ class ReproduceParams(JobParams):
         for name in wrong:
             if getattr(self, name) is not None:
                 raise FieldError(name, f"{name} is not a setting of the {self.game} pipeline")
+        designs = CONTINUOUS_TIMING_DESIGNS if self.game == "racer" else TIMING_DESIGNS
+        if self.timing is not None and self.timing not in designs:
+            raise FieldError(
+                "timing",
+                f"the {self.game} students' timing is one of {', '.join(designs)}, "
+                f"not {self.timing}",
+            )
         if self.alphas is not None:
             bounds = field_bounds(DistillConfig, "alpha")
             if not all(within(alpha, bounds) for alpha in self.alphas):
@@ -137,7 +156,7 @@ def discrete_recipe(params: ReproduceParams, device: str) -> Any:
     if params.seed is not None:
         distill = dataclasses.replace(distill, seed=params.seed)
     if params.timing is not None:
-        distill = dataclasses.replace(distill, timing=params.timing)
+        distill = dataclasses.replace(distill, timing=cast(TimingDesign, params.timing))
     changes: dict[str, Any] = {"dqn": dqn, "distill": distill}
     if params.alphas is not None:
         changes["alphas"] = tuple(params.alphas)
@@ -164,6 +183,7 @@ def racer_recipe(params: ReproduceParams, device: str) -> Any:
         ("hybrid_steps", "hybrid_steps"),
         ("bc_steps", "bc_steps"),
         ("seed", "seed"),
+        ("timing", "gail_timing"),
     ):
         if getattr(params, name) is not None:
             changes[field] = getattr(params, name)
