@@ -22,7 +22,7 @@ from app.play import protocol
 from app.play.actors import Actor, HumanActor
 from app.play.episode import DiscardSink, EpisodeSink, SessionState
 from app.play.frames import FrameStream
-from app.play.session import Clock, PlaySession
+from app.play.session import PlaySession
 from games import GameSpec
 
 MAX_ERRORS_PER_CONNECTION = 50
@@ -79,7 +79,6 @@ class ConversationHub(Protocol):
         participant_id: int | None = None,
         assignment_id: int | None = None,
         address: str | None = None,
-        clock: Clock | None = None,
         sink: EpisodeSink | None = None,
         place: str | None = None,
     ) -> PlaySession: ...

@@ -118,18 +118,24 @@ def load_policy_of(context: JobContext, policy_id: int) -> Policy:
         return load_stored_policy(session, context.settings, policy_id)
 
 
-def job_demonstrations(context: JobContext, game: str) -> Demonstrations:
-    """The job's frozen demo episodes (whatever their status now), in their frozen order."""
-    ids = [str(episode_id) for episode_id in context.demo_episode_ids]
+def load_episodes(context: JobContext, game: str, ids: list[str]) -> Demonstrations:
+    """The recorded episodes `ids` (whatever their status now), in this order, each with the rate
+    it was recorded at (`app.demos.load_demo`'s `fps`); a ValueError when one was deleted since
+    the job was submitted or they are not of `game`."""
     with context.session_factory() as session:
         rows = {row.id: row for row in session.query(Episode).filter(Episode.id.in_(ids))}
         missing = [episode_id for episode_id in ids if episode_id not in rows]
         if missing:
-            raise ValueError(f"demo episodes deleted since the job was submitted: {missing[:5]}")
+            raise ValueError(f"episodes deleted since the job was submitted: {missing[:5]}")
         demos = load_demonstrations(session, [rows[episode_id] for episode_id in ids])
     if demos.game != game:
-        raise ValueError(f"the demo episodes are of {demos.game!r}, the job trains {game!r}")
+        raise ValueError(f"the episodes are of {demos.game!r}, the job is for {game!r}")
     return demos
+
+
+def job_demonstrations(context: JobContext, game: str) -> Demonstrations:
+    """The job's frozen demo episodes, in their frozen order (`load_episodes`)."""
+    return load_episodes(context, game, [str(episode) for episode in context.demo_episode_ids])
 
 
 def checkpoint_of(context: JobContext) -> Checkpoint:

@@ -33,7 +33,7 @@ from sqlalchemy.orm import Session
 
 from agents.control_rate import judged_frame_skip, rate_env
 from agents.csv_cells import safe_cell
-from app.demos import DemoSelection, load_demonstrations, resolve_demos
+from app.demos import DemoSelection, resolve_demos
 from app.jobs.kinds import (
     FieldError,
     JobContext,
@@ -43,14 +43,16 @@ from app.jobs.kinds import (
     JobStopped,
     Seed,
 )
-from app.models import Episode, Study, StudyStatus
+from app.models import Study, StudyStatus
 from app.study.judging import BEHAVIOUR_COLUMNS, behaviour_cells, study_sources
 from app.study.studies import StudyError, get_study
 from app.tasks.common import (
     GameName,
     check_bot,
     check_policy,
+    job_demonstrations,
     jsonable,
+    load_episodes,
     load_policy_of,
     refuse,
 )
@@ -210,21 +212,6 @@ def check_judge(session: Session, params: JudgeParams) -> None:
     }
 
 
-def load_episodes(context: JobContext, game: str, ids: list[str]) -> Demonstrations:
-    """The recorded episodes `ids`, in this order, each with the rate it was recorded at
-    (`app.demos.load_demo`'s `fps`: the behaviour statistics are in seconds, and Gopher's are
-    blocked into the judged policies' steps from it)."""
-    with context.session_factory() as session:
-        rows = {row.id: row for row in session.query(Episode).filter(Episode.id.in_(ids))}
-        missing = [episode_id for episode_id in ids if episode_id not in rows]
-        if missing:
-            raise ValueError(f"episodes deleted since the job was submitted: {missing[:5]}")
-        demos = load_demonstrations(session, [rows[episode_id] for episode_id in ids])
-    if demos.game != game:
-        raise ValueError(f"the episodes are of {demos.game!r}, the job judges {game!r}")
-    return demos
-
-
 def _row(
     label: str,
     kind: str,
@@ -332,7 +319,7 @@ def run_judge(context: JobContext, params: JudgeParams) -> dict[str, Any]:
     from agents.judge import WINDOW_S, at_agent_rate, judge_sources
 
     game = params.game
-    human = load_episodes(context, game, [str(i) for i in context.demo_episode_ids])
+    human = job_demonstrations(context, game)
     policies = {policy: load_policy_of(context, policy) for policy in params.policies}
     frame_skip = judged_frame_skip(game, policies.values())
     _, bot_env_kwargs = rate_env(GAMES[game].env_id, frame_skip, env_kwargs(game))

@@ -22,8 +22,8 @@ from app.demos import DemoError
 from app.jobs.kinds import JobContext, JobKind, JobParams, Seed
 from app.study.studies import get_study
 from app.study.themes import KIND, study_clips, study_comments, themes_result
-from app.tasks.common import jsonable
-from app.tasks.judge import closed_study, load_episodes
+from app.tasks.common import jsonable, load_episodes
+from app.tasks.judge import closed_study
 from games import GAMES
 
 if TYPE_CHECKING:
