@@ -33,7 +33,7 @@ normalisation of the hidden layers (`layer_norm`) and keeping the best of period
 Written by hand (not Stable-Baselines3's DDPG, which steps one environment per gradient update
 through host-side NumPy buffers and autograd): an update is a few whole-tensor operations, its
 gradients by hand-written backward passes (`DDPGGradients`, on `agents.fast_mlp`).
-`bench/train_continuous.py` compares the two side by side (docs/benchmarks.md).
+`bench/perf/train_continuous.py` compares the two side by side (docs/benchmarks.md).
 """
 
 from __future__ import annotations

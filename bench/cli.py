@@ -6,7 +6,8 @@ field with choices offers them), its default the dataclass's own unless `default
 otherwise, its help the docstring under the field. `from_args(Recipe, args)` builds the
 dataclass from the parsed flags; the dataclass checks the values itself (its bounds,
 `agents.configs`), and a refusal is the parser's error, naming the flag. So a bench script
-restates no setting, its default or its help.
+restates no setting, its default or its help. `command_flags` writes a dataclass back as the
+flags that reproduce it, for the command line a script's section quotes.
 """
 
 from __future__ import annotations
@@ -123,3 +124,38 @@ def from_args(
         if parser is None:
             raise
         parser.error(str(error))
+
+
+def flag_text(name: str, value: Any) -> str:
+    """`--name value` as the parser reads it back (a tuple comma-separated, a bool
+    `--name`/`--no-name`)."""
+    if isinstance(value, bool):
+        return flag(name) if value else "--no-" + flag(name).removeprefix("--")
+    if isinstance(value, tuple):
+        value = ",".join(map(str, value))
+    return f"{flag(name)} {value}"
+
+
+def command_flags(instance: Any, parser: argparse.ArgumentParser, shown: Iterable[str] = ()) -> str:
+    """The flags of the dataclass `instance` that reproduce it with `parser`: those of `shown`
+    always (in that order), then every other field with a flag whose value differs from the
+    parser's default."""
+    defaults = {action.dest: action.default for action in parser._actions}
+    always = list(shown)
+    changed = [
+        item.name
+        for item in dataclasses.fields(instance)
+        if item.name in defaults
+        and item.name not in always
+        and getattr(instance, item.name) != defaults[item.name]
+    ]
+    return " ".join(flag_text(name, getattr(instance, name)) for name in [*always, *changed])
+
+
+def check_range(
+    parser: argparse.ArgumentParser, name: str, values: Iterable[float], low: float, high: float
+) -> None:
+    """`parser.error` naming the flag unless every one of `values` lies in [low, high]: the
+    bounds of a bench's own knobs (clients, seconds), which no dataclass checks."""
+    if not all(low <= value <= high for value in values):
+        parser.error(f"{flag(name)} must be between {low:g} and {high:g}")

@@ -1,5 +1,5 @@
-"""The demo frames a student needs (agents.pipelines.data_sizes) and the data-size bench's
-helpers that decide what each point of the curves was trained on (bench.imitation_data_sizes)."""
+"""The demo frames a student needs (agents.pipelines.data_sizes) and the data-size curves' grid,
+which decides what each point of the curves was trained on (agents.pipelines.data_size_curves)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,14 @@ from pathlib import Path
 
 import pytest
 
+from agents.pipelines.data_size_curves import (
+    append_row,
+    epochs_for,
+    first_frames,
+    measured,
+    record_style,
+    run,
+)
 from agents.pipelines.data_sizes import (
     STUDENT_DEMO_FRAMES,
     apple_need,
@@ -17,14 +25,6 @@ from agents.pipelines.data_sizes import (
     shortfall_warning,
 )
 from agents.pipelines.measured import APPLE_DATA_SIZES, csv_rows, over_seeds
-from bench.imitation_data_sizes import (
-    append_row,
-    epochs_for,
-    first_frames,
-    measured,
-    record_style,
-    run,
-)
 from games import GAMES
 
 

@@ -1,5 +1,5 @@
 """The discrete pipeline (agents.pipelines.discrete) end to end on a tiny Apple recipe, and the
-report writer of docs/results.md over its result (bench.results_discrete)."""
+report writer of docs/results.md over its result (agents.pipelines.reports)."""
 
 from __future__ import annotations
 
@@ -26,8 +26,8 @@ from agents.pipelines.discrete import (
     teacher_selection_score,
     train_teacher,
 )
+from agents.pipelines.reports import discrete_section
 from agents.training import Progress
-from bench.results_discrete import discrete_section
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -107,8 +107,9 @@ def test_report_has_a_row_per_agent(
     tiny_run: tuple[DiscreteResult, list[Progress]], tmp_path: Path
 ) -> None:
     result, _ = tiny_run
-    section = discrete_section(result, figures=tmp_path)
+    section = discrete_section(result, tmp_path, command="the command")
     lines = section.splitlines()
+    assert lines[0].startswith("Measured by `the command` (")
     for label, agent in (
         ("| Demonstrator (`humanlike` bot) |", "demonstrator"),
         ("| DQN (RL) |", "teacher"),

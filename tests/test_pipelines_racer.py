@@ -1,5 +1,5 @@
 """The racer pipeline (agents.pipelines.racer) end to end on a tiny recipe, and the report
-writer of docs/results.md over its result (bench.reproduce_racer)."""
+writer of docs/results.md over its result (agents.pipelines.reports)."""
 
 from __future__ import annotations
 
@@ -19,8 +19,8 @@ from agents.pipelines.racer import (
     train_student,
     write_sweep_csv,
 )
+from agents.pipelines.reports import AGENT_LABELS, racer_section
 from agents.training import Progress
-from bench.reproduce_racer import AGENT_LABELS, racer_section
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -85,8 +85,11 @@ def test_report_has_a_row_per_agent(
     sweep_csv, sweep_png = tmp_path / "results" / "sweep.csv", tmp_path / "results" / "sweep.png"
     write_sweep_csv(result, sweep_csv)
     plot_sweep(result, sweep_png)
-    section = racer_section(result, results=results, sweep_csv=sweep_csv, sweep_png=sweep_png)
+    section = racer_section(
+        result, script="reproduce", results=results, sweep_csv=sweep_csv, sweep_png=sweep_png
+    )
     lines = section.splitlines()
+    assert lines[0].startswith(f"`reproduce --demo-episodes {TINY.demo_episodes} ")
     for row in result.agents:
         summary = row.summary
         assert (
@@ -116,6 +119,7 @@ def test_a_saved_teacher_is_loaded_not_trained(
     assert result.agent("teacher").summary == trained.agent("teacher").summary
     section = racer_section(
         result,
+        script="reproduce",
         results=tmp_path / "r.md",
         sweep_csv=tmp_path / "s.csv",
         sweep_png=tmp_path / "s.png",

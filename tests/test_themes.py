@@ -1,8 +1,8 @@
 """Comment themes (`agents.themes`, `app.study.themes`, the `comment_themes` job).
 
 - Planted Apple comments of four behaviours, worded many ways (another set than
-  bench/themes.py's, on which the threshold was chosen), come back under their behaviour's theme
-  (≥ 80 %, adjusted Rand index ≥ 0.5 against the planted themes, the score comments and the
+  bench/perf/themes.py's, on which the threshold was chosen), come back under their behaviour's
+  theme (≥ 80 %, adjusted Rand index ≥ 0.5 against the planted themes, the score comments and the
   verdicts counted as themes of their own); comments that name no behaviour go to the `none`
   group, and comments on the score, which no statistic describes, to clusters.
 - The tie to behaviour: a behaviour theme takes its own statistic, a cluster the statistic that

@@ -38,7 +38,7 @@ STYLE_WORDS = {
     "jittery": "a quick, imprecise player",
     "hesitant": "a slow, hesitant player",
 }
-"""Apple's demonstrator styles (`bench.imitation_data_sizes.STYLES`) in words."""
+"""Apple's demonstrator styles (`games.apple.bots.DEMONSTRATOR_STYLES`) in words."""
 
 
 @dataclass(frozen=True)

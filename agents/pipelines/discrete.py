@@ -16,7 +16,7 @@ One run does everything the paper did, at a CPU-sized budget (`APPLE`, `GOPHER`)
 `reproduce` runs the stages in order and returns a `DiscreteResult`. Its seed is the teacher's
 (`recipe.dqn.seed`): it also picks the demos' and the demonstrator's episodes (`run_seeds`), so
 runs at seeds 0, 1, … are independent repeats whose means and intervals docs/results.md reports
-(`bench/orderings_over_seeds.py`).
+(`bench/paper/orderings_over_seeds.py`).
 
 Temperature: the paper does not state T. Softmax(Q/T) depends on the scale of Q, which differs
 by orders of magnitude between games, so T is set from the teacher itself: a fifth of the median

@@ -1,14 +1,14 @@
 """The measured results that code reads, kept as data under docs/results/ (never as constants).
 
 - `over-seeds.json`: per-seed averages the paper's orderings over seeds are checked on
-  (`bench.orderings_over_seeds`): each discrete game's run at seed 0 (its table in
+  (`bench.paper.orderings_over_seeds`): each discrete game's run at seed 0 (its table in
   docs/results.md), Gopher's students from more demo steps, the racer's runs;
 - `{game}-seeds/seed-N.json`: a `reproduce` job's result at seed N (`humanlike jobs show ID
   --json`);
 - `apple-data-sizes.csv`: behaviour cloning's and a hybrid's gap to each demonstrator style
-  against the demo frames (`bench.imitation_data_sizes`);
+  against the demo frames (`bench.paper.imitation_data_sizes`);
 - `gopher-rates.json`: ALE's and Stable-Baselines3's env steps per second on Gopher, which price
-  the paper's budget (`bench.results_discrete`).
+  the paper's budget (`agents.pipelines.reports.paper_budget_note`).
 
 Torch-free: the web process reads them (`agents.pipelines.data_sizes`' warnings).
 """

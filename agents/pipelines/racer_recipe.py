@@ -52,7 +52,7 @@ PAPER_HYBRID_ALPHA = 0.5
 
 @dataclass
 class RacerRecipe:
-    """Every setting of the racer's reproduction (defaults: `bench.reproduce_racer`'s)."""
+    """Every setting of the racer's reproduction (defaults: `bench.paper.reproduce_racer`'s)."""
 
     demo_episodes: Episodes = 100
     teacher_episodes: Episodes = 100

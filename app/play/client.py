@@ -9,7 +9,7 @@ A reader task receives every message: binary frames are unpacked (header only; t
 only when `keep_jpeg`) and acknowledged at once, like a browser that draws instantly; text
 messages wait in a queue for `next_message`. `frames` keeps `(seq, step, input_id, flags,
 received_at)` of every frame, and `input_sent_at` the monotonic send time of every input id, so
-a caller can measure key-to-frame latency. The benchmark (`bench/stream.py`) and the tests play
+a caller can measure key-to-frame latency. The benchmark (`bench/perf/stream.py`) and the tests play
 through this client; `create_participant` obtains a token over HTTP.
 """
 

@@ -57,7 +57,7 @@ trajectories of the single envs (seed `s + i` for game `i`, as `SyncVectorEnv` d
 
 Speed, sizes and lifetime are chosen so that the paper's scores are reachable: the `optimal` bot
 should score near the paper's DQN and the `humanlike` bot near the paper's participants. The
-tuning and the measured scores are in `docs/games.md`; `python -m bench.envs --calibrate`
+tuning and the measured scores are in `docs/games.md`; `python -m bench.perf.envs --calibrate`
 measures them again.
 
 The batched NumPy game core (`games.apple.env`), the key map (`games.apple.keys`) and the bots

@@ -1,5 +1,7 @@
 """Apple's scripted players: `optimal` (straight for the apple) and `humanlike` (the paper's
-participants as they described themselves), both holding keys as a person would."""
+participants as they described themselves), both holding keys as a person would; and two other
+settings of the `humanlike` bot's habits (`DEMONSTRATOR_STYLES`), the demonstrators of the
+data-size curves."""
 
 from __future__ import annotations
 
@@ -104,3 +106,32 @@ class HumanlikeBot:
             self._aim = tuple(rng.normal(0.0, self.AIM_NOISE_PX / 3, 2))
         self._held = keys
         return keys
+
+
+class HesitantBot(HumanlikeBot):
+    """Slow to react (400-600 ms), closes one axis first on nine apples of ten, a wide dead
+    zone, hesitates twice as often."""
+
+    REACTION_STEPS = (12, 18)
+    ONE_AXIS_FIRST_PROBABILITY = 0.9
+    DEAD_ZONE_PX = 6.0
+    HESITATION_PROBABILITY = 0.04
+
+
+class JitteryBot(HumanlikeBot):
+    """Quick (100-200 ms) but imprecise: twice the aim noise, no axis habit, never hesitates."""
+
+    REACTION_STEPS = (3, 6)
+    AIM_NOISE_PX = 16.0
+    ONE_AXIS_FIRST_PROBABILITY = 0.0
+    HESITATION_PROBABILITY = 0.0
+
+
+DEMONSTRATOR_STYLES: dict[str, type[HumanlikeBot]] = {
+    "humanlike": HumanlikeBot,
+    "hesitant": HesitantBot,
+    "jittery": JitteryBot,
+}
+"""The `humanlike` bot and two other settings of its parameters: the demonstrators of the
+data-size curves (`agents.pipelines.data_size_curves`), people differing in their habits. Not
+among the game's bots (`GameSpec.bots`): a recording names one of those."""

@@ -1,17 +1,17 @@
 """Several web processes: 1 process against 2 behind nginx, side by side in one run.
 
-    python -m bench.scaling --players 32 48 64 96 --processes 1 2 --seconds 30
+    python -m bench.perf.scaling --players 32 48 64 96 --processes 1 2 --seconds 30
 
 For each process count it starts `humanlike serve --web-processes N` once (N = 1: the uvicorn
 process alone, no proxy; N > 1: N web processes behind nginx), each on a fresh PostgreSQL
 database (`--postgres-url`, default the test server's); then, for each player count, runs it on
 every tier in turn (interleaved, so the machine's changing load falls on all alike), connecting
-play-protocol clients (`bench.stream.play_one`, over `--client-processes` processes), each
+play-protocol clients (`bench.perf.stream.play_one`, over `--client-processes` processes), each
 playing one Apple episode for `--seconds` and changing its held keys every 150-450 ms, every
 client a new participant (so the proxy spreads them by its participant hash). Per run:
 
 - fps per client (frames received / seconds played): median and minimum over clients;
-- key-to-frame latency p50 and p99 over all inputs (`bench.stream`'s definition);
+- key-to-frame latency p50 and p99 over all inputs (`bench.perf.stream`'s definition);
 - CPU per delivered frame: CPU seconds of the web processes and of nginx over the run, divided
   by the frames all clients received (ms), and nginx's own share (the proxy's cost per frame);
 - players per web process (the hash's spread), and the machine's load average;
@@ -25,11 +25,8 @@ Loopback only; at most 128 players and 60 s per episode.
 from __future__ import annotations
 
 import argparse
-import asyncio
-import multiprocessing
 import os
 import re
-import signal
 import statistics
 import subprocess
 import sys
@@ -38,18 +35,17 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import httpx
-import numpy as np
 import psutil
 from sqlalchemy import create_engine, text
 
-from bench.databases import create_postgres_database, drop_postgres_database
-from bench.stream import ClientResult, free_port, play_one
+from bench.cli import check_range
+from bench.databases import POSTGRES_ADMIN, create_postgres_database, drop_postgres_database
+from bench.paths import PROJECT_ROOT
+from bench.perf.stream import ClientResult, latency_percentiles, play_in_processes
+from bench.web_server import answers_healthz, free_port, service_environment, stop
 
 MAX_PLAYERS = 128
 MAX_SECONDS = 60.0
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_POSTGRES_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 WEB_LINE = re.compile(r"^web process (\d+): pid (\d+) on 127\.0\.0\.1:(\d+)$", re.MULTILINE)
 PROXY_LINE = re.compile(r"^proxy: nginx pid (\d+)", re.MULTILINE)
 
@@ -87,18 +83,16 @@ class RunResult:
 
 def start_tier(processes: int, database_url: str, data_dir: Path) -> Tier:
     port = free_port()
-    env = {
-        **{k: v for k, v in os.environ.items() if not k.startswith("HUMANLIKE_")},
-        "HUMANLIKE_DATA_DIR": str(data_dir),
-        "HUMANLIKE_DATABASE_URL": database_url,
-        "HUMANLIKE_SECRET_KEY": "bench-only",
-        "HUMANLIKE_PORT": str(port),
-        "HUMANLIKE_ADMIN_PASSWORD": "bench-only-admin",
-        "HUMANLIKE_PLAY_MAX_GAMES": str(MAX_PLAYERS),
-        "HUMANLIKE_PARTICIPANTS_PER_WINDOW": "100000",
-        "SDL_VIDEODRIVER": "dummy",
-        "SDL_AUDIODRIVER": "dummy",
-    }
+    env = service_environment(
+        data_dir,
+        database_url,
+        {
+            "HUMANLIKE_PORT": str(port),
+            "HUMANLIKE_ADMIN_PASSWORD": "bench-only-admin",
+            "HUMANLIKE_PLAY_MAX_GAMES": str(MAX_PLAYERS),
+            "HUMANLIKE_PARTICIPANTS_PER_WINDOW": "100000",
+        },
+    )
     output = data_dir / "serve.log"
     command = [sys.executable, "-m", "app.cli", "serve", "--web-processes", str(processes)]
     with output.open("wb") as log:
@@ -110,7 +104,8 @@ def start_tier(processes: int, database_url: str, data_dir: Path) -> Tier:
             raise RuntimeError(f"serve exited: {output.read_text(errors='replace')[-2000:]}")
         printed = output.read_text(errors="replace")
         ports = [int(p) for _, _, p in WEB_LINE.findall(printed)] or [port]
-        if all(_healthy(f"http://127.0.0.1:{p}") for p in ports) and _healthy(base_url):
+        urls = [*(f"http://127.0.0.1:{p}" for p in ports), base_url]
+        if all(answers_healthz(url, 0) for url in urls):
             if processes == 1:
                 return Tier(1, base_url, supervisor, output, [supervisor.pid], [], database_url)
             proxy = PROXY_LINE.search(printed)
@@ -124,22 +119,11 @@ def start_tier(processes: int, database_url: str, data_dir: Path) -> Tier:
     raise RuntimeError("the service did not start within 180 s")
 
 
-def _healthy(base_url: str) -> bool:
-    try:
-        return httpx.get(f"{base_url}/healthz", timeout=2).status_code == 200
-    except httpx.TransportError:
-        return False
-
-
 def stop_tier(tier: Tier) -> None:
     """Stop the tier, and show on stderr what its processes and nginx logged as warnings or
     errors (an uneven spread of players, say, is explained there: nginx marks a web process
     down for `fail_timeout` after a failed connection and hashes its players elsewhere)."""
-    tier.supervisor.send_signal(signal.SIGTERM)
-    try:
-        tier.supervisor.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        tier.supervisor.kill()
+    stop(tier.supervisor, 30)
     logged = tier.log.read_text(errors="replace").splitlines()
     notable = [line for line in logged if re.search(r"\[(warn|error|crit)\]|ERROR|WARNING", line)]
     print(
@@ -148,24 +132,6 @@ def stop_tier(tier: Tier) -> None:
     )
     for line in notable[:40]:
         print(f"<!--   {line[:300]} -->", file=sys.stderr)
-
-
-def client_process(
-    base_url: str, tokens: list[str], seconds: float, first_seed: int
-) -> tuple[list[ClientResult], int, float]:
-    """`bench.stream.play_one` for each token, together; the results, how many clients failed
-    (a starved server can miss a client's deadlines), and this process's CPU seconds."""
-
-    async def play_all() -> list[ClientResult | BaseException]:
-        return await asyncio.gather(
-            *(play_one(base_url, t, seconds, first_seed + i) for i, t in enumerate(tokens)),
-            return_exceptions=True,
-        )
-
-    started = time.process_time()
-    outcomes = asyncio.run(play_all())
-    results = [outcome for outcome in outcomes if isinstance(outcome, ClientResult)]
-    return results, len(outcomes) - len(results), time.process_time() - started
 
 
 def cpu_seconds(pids: list[int]) -> list[float]:
@@ -180,37 +146,29 @@ def run_once(tier: Tier, players: int, seconds: float, client_processes: int) ->
     proxy = tier.proxy_pids
     web_before, proxy_before = cpu_seconds(tier.web_pids), cpu_seconds(proxy)
     wall_before = time.monotonic()
-    groups = [tokens[i::client_processes] for i in range(client_processes)]
-    context = multiprocessing.get_context("spawn")
-    with context.Pool(client_processes) as pool:
-        pending = [
-            pool.apply_async(client_process, (tier.base_url, group, seconds, 1000 * i))
-            for i, group in enumerate(groups)
-            if group
-        ]
-        outcomes = [result.get(timeout=seconds + 120) for result in pending]
+    results, failed, client_cpu_s = play_in_processes(
+        tier.base_url, tokens, seconds, client_processes, seconds + 120
+    )
     wall = time.monotonic() - wall_before
     web_cpu = sum(cpu_seconds(tier.web_pids)) - sum(web_before)
     proxy_cpu = sum(cpu_seconds(proxy)) - sum(proxy_before)
     load_average = os.getloadavg()[0]
     time.sleep(1.5)  # longer than the recorders' flush interval
-    results: list[ClientResult] = [result for outcome, _, _ in outcomes for result in outcome]
-    failed = sum(failures for _, failures, _ in outcomes)
     frames = sum(result.fps * seconds for result in results)
     fps = [result.fps for result in results]
-    latencies = np.array([ms for result in results for ms in result.latencies_ms])
+    latency_p50_ms, latency_p99_ms = latency_percentiles(results)
     lost, per_process = stored_outcome(tier.database_url, results)
     return RunResult(
         processes=tier.processes,
         players=players,
         fps_median=statistics.median(fps),
         fps_min=min(fps),
-        latency_p50_ms=float(np.percentile(latencies, 50)),
-        latency_p99_ms=float(np.percentile(latencies, 99)),
+        latency_p50_ms=latency_p50_ms,
+        latency_p99_ms=latency_p99_ms,
         cpu_ms_per_frame=1000 * (web_cpu + proxy_cpu) / frames,
         proxy_ms_per_frame=1000 * proxy_cpu / frames,
         web_cpu_cores=web_cpu / wall,
-        client_cpu_cores=sum(cpu for _, _, cpu in outcomes) / wall,
+        client_cpu_cores=client_cpu_s / wall,
         players_per_process=per_process,
         load_average=load_average,
         steps_lost=lost,
@@ -305,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--processes", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--client-processes", type=int, default=2)
-    parser.add_argument("--postgres-url", default=DEFAULT_POSTGRES_URL)
+    parser.add_argument("--postgres-url", default=POSTGRES_ADMIN)
     parser.add_argument(
         "--replay",
         nargs="+",
@@ -320,10 +278,8 @@ def main(argv: list[str] | None = None) -> int:
             steps, ms = replay_ms(game)
             print(f"| {game} | {steps} | {ms:.0f} |", flush=True)
         return 0
-    if max(args.players) > MAX_PLAYERS or min(args.players) < 1:
-        parser.error(f"--players must be between 1 and {MAX_PLAYERS}")
-    if not 1 <= args.seconds <= MAX_SECONDS:
-        parser.error(f"--seconds must be between 1 and {MAX_SECONDS}")
+    check_range(parser, "players", args.players, 1, MAX_PLAYERS)
+    check_range(parser, "seconds", [args.seconds], 1, MAX_SECONDS)
 
     print(
         "| web processes | players | fps median | fps min | key-to-frame p50 ms | p99 ms "

@@ -1,14 +1,14 @@
 """What a timed student costs beside the paper's Markov one, side by side, written to
 `docs/benchmarks.md` (`## Timed students`).
 
-    python -m bench.timed_students [--repeats 3]
+    python -m bench.perf.timed_students [--repeats 3]
 
 Each repeat records 16,000 Apple demo frames of the `humanlike` bot and a small DQN teacher
-(20,000 env steps, as `bench/train.py`'s student measurement), then trains the hybrid at α = 0.93
-twice on them, once Markov (`timing="markov"`) and once timed (`timing="hold"`, the default),
-the two interleaved in one process, and times each design's acting: 900 steps of a batch of 100
-Apple games (`Policy.act`, the timed student carrying its context). Medians over the repeats; one
-torch thread.
+(20,000 env steps, as `bench/perf/train.py`'s student measurement), then trains the hybrid at
+α = 0.93 twice on them, once Markov (`timing="markov"`) and once timed (`timing="hold"`, the
+default), the two interleaved in one process, and times each design's acting: 900 steps of a
+batch of 100 Apple games (`Policy.act`, the timed student carrying its context). Medians over the
+repeats; one torch thread.
 """
 
 from __future__ import annotations
@@ -27,10 +27,10 @@ from agents.distill import DistillConfig
 from agents.dqn import apple_config, train
 from agents.envs import VectorStepper, make_vector_env
 from agents.policy import Policy
-from bench.doc_sections import replace_section
+from bench.doc_sections import publish
+from bench.paths import BENCHMARKS_MD
 from games import GAMES
 
-BENCHMARKS_MD = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
 DESIGNS = ("markov", "hold")
 ACT_STEPS = 900
 ACT_GAMES = 100
@@ -83,7 +83,7 @@ def main() -> None:
     act_median = {design: statistics.median(acting[design]) for design in DESIGNS}
     body = "\n".join(
         [
-            f"`python -m bench.timed_students --repeats {arguments.repeats}` (load average "
+            f"`python -m bench.perf.timed_students --repeats {arguments.repeats}` (load average "
             f"{' '.join(load_before)} before, {' '.join(load_after)} after; 2-core CPU, one "
             "torch thread). The hybrid at α = 0.93 on 16,000 Apple demo frames, 100 epochs, "
             "MLP 256-256, Markov and timed from the same demos and teacher, interleaved; acting: "
@@ -106,8 +106,7 @@ def main() -> None:
             "33 ms tick.",
         ]
     )
-    replace_section(BENCHMARKS_MD, "Timed students", body, title="Benchmarks")
-    print(body)
+    publish(BENCHMARKS_MD, "Timed students", body)
 
 
 if __name__ == "__main__":

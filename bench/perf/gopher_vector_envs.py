@@ -1,7 +1,7 @@
 """Gopher's batched envs side by side: ale-py's `AtariVectorEnv` against gymnasium's
 `SyncVectorEnv`, the same number of games, the same random actions, repeats interleaved.
 
-    nice -n 10 python -m bench.gopher_vector_envs --num-envs 16 --steps 1000 --repeats 3
+    nice -n 10 python -m bench.perf.gopher_vector_envs --num-envs 16 --steps 1000 --repeats 3
 
 Cases (all at ALE v5's settings: frame skip 4, sticky actions 0.25, the minimal action set):
 

@@ -1,6 +1,6 @@
 """Clip rendering benchmark: replay + render and H.264 encoding of one study clip per game.
 
-    python -m bench.clips --repeats 5 [--write]
+    python -m bench.perf.clips --repeats 5 [--write]
 
 For each game a bot plays one episode on the play env (seed 0, as `record_demos` would record
 it), then `app.study.clips` makes the study's clip of it (the paper's length: 15 s Apple and
@@ -40,7 +40,8 @@ from app.study.clips import (
     encode_mp4,
     render_clip,
 )
-from bench.doc_sections import replace_section
+from bench.doc_sections import publish
+from bench.paths import BENCHMARKS_MD
 from games import GAMES
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -123,7 +124,7 @@ def measure(game: str, repeats: int, out_dir: Path) -> dict[str, float | int | s
 
 def table(rows: list[dict[str, float | int | str]], repeats: int) -> str:
     lines = [
-        "`python -m bench.clips --repeats "
+        "`python -m bench.perf.clips --repeats "
         f"{repeats} --write` ({platform.processor() or platform.machine()}, one core: one "
         "encoder thread, one Python thread; medians of the repeats). One study clip of a bot "
         "episode per game, the game's default clip size and rate. Times are CPU seconds of the "
@@ -153,9 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as scratch:
         rows = [measure(game, args.repeats, Path(scratch)) for game in args.games]
     text = table(rows, args.repeats)
-    print(text)
-    if args.write:
-        replace_section("docs/benchmarks.md", "Clips", text, "Benchmarks")
+    publish(BENCHMARKS_MD, "Clips", text, write=args.write)
     return 0
 
 

@@ -16,7 +16,7 @@ Probes (each bounded by a fixed number of steps):
 The probes call only what both trees have (`gym.make_vec`, the configs, `train(config)`), so
 the base may be any revision since the trainers existed.
 
-    nice -n 10 python -m bench.compare_revisions --base 0eb7366 [--repeats 3]
+    nice -n 10 python -m bench.perf.compare_revisions --base 0eb7366 [--repeats 3]
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from bench.paths import PROJECT_ROOT
 
 PROBE = r"""
 import json, sys, time
@@ -106,7 +106,7 @@ def main() -> None:
         base = Path(scratch) / "base"
         subprocess.run(
             ["git", "worktree", "add", "--detach", str(base), args.base],
-            cwd=ROOT,
+            cwd=PROJECT_ROOT,
             check=True,
             capture_output=True,
         )
@@ -114,7 +114,7 @@ def main() -> None:
             rates: dict[tuple[str, str, str], list[float]] = {}
             for repeat in range(args.repeats):
                 for probe in args.probes:
-                    for label, tree in (("base", base), ("this", ROOT)):
+                    for label, tree in (("base", base), ("this", PROJECT_ROOT)):
                         result = run_probe(tree, probe)
                         for clock in ("cpu_s", "wall_s"):
                             rate = result["steps"] / result[clock]
@@ -122,7 +122,7 @@ def main() -> None:
                 print(f"repeat {repeat + 1} of {args.repeats} done", file=sys.stderr, flush=True)
         finally:
             subprocess.run(
-                ["git", "worktree", "remove", "--force", str(base)], cwd=ROOT, check=False
+                ["git", "worktree", "remove", "--force", str(base)], cwd=PROJECT_ROOT, check=False
             )
     print(f"| probe | base {args.base} (steps/s, CPU) | this tree | ratio | wall ratio |")
     print("|---|---|---|---|---|")

@@ -11,8 +11,8 @@
    drivers over `--racer-episodes` episodes (the paper's 5 s window score); the figures
    docs/games.md quotes. Every score is the game's own `GameSpec.score`.
 
-    python -m bench.envs                 # speed tables (about a minute)
-    python -m bench.envs --calibrate     # plus the bots' scores
+    python -m bench.perf.envs                 # speed tables (about a minute)
+    python -m bench.perf.envs --calibrate     # plus the bots' scores
 
 NumPy's element-wise operations run on one thread, so the batched figures are one core's.
 Every figure is given in wall time and in this process's CPU time: on a shared machine the CPU

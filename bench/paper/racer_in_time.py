@@ -1,14 +1,15 @@
 """The racer's GAIL student in time: the paper's Markov student beside the one that sees its
 previous action (`GAILConfig.timing`), on the same demos and seed.
 
-    OMP_NUM_THREADS=1 python -m bench.racer_in_time --timing markov --seed 0
-    OMP_NUM_THREADS=1 python -m bench.racer_in_time --timing previous_action --seed 0
-    python -m bench.racer_in_time --table docs/results/in-time/racer-*.json
+    OMP_NUM_THREADS=1 python -m bench.paper.racer_in_time --gail-timing markov --seed 0
+    OMP_NUM_THREADS=1 python -m bench.paper.racer_in_time --gail-timing previous_action --seed 0
+    python -m bench.paper.racer_in_time --table docs/results/in-time/racer-*.json
 
 Each run is the racer pipeline's own plain GAIL (`agents.pipelines.racer.train_student`, α = 0:
 the seed's `humanlike` bot demos, the behaviour-cloned warm start, TRPO with checkpoint
-selection) at `--gail-steps` (the recipe's 1,500,000 by default) with the Racer table's
-`nearest_obstacles` 2, scored on the recipe's 20 scored episodes, and rolled out for
+selection) at the recipe's settings (`RacerRecipe`'s fields as flags, `bench.cli`: `--gail-steps`
+1,500,000 by default) with the Racer table's `nearest_obstacles` 2, scored on the recipe's 20
+scored episodes, and rolled out for
 `--episodes` episodes (seeds from `STYLE_SEED`) whose timing statistics (`agents.behaviour`:
 steering rate and jerk, side changes, the reaction to a car coming into range, the speed into
 turns) sit beside those of as many fresh demonstrator episodes on the same seeds. One JSON per
@@ -29,9 +30,12 @@ import torch
 from agents.behaviour import behaviour
 from agents.demonstrations import Demonstrations, record_bot, record_policy
 from agents.pipelines import racer
-from agents.pipelines.common import seed_interval, software_versions
+from agents.pipelines.common import software_versions
 from agents.pipelines.racer_recipe import ENV_ID, STYLE_SEED, RacerRecipe
 from agents.policy import load_policy
+from bench.cli import add_fields, from_args
+from bench.paper.in_time import seed_cell, write_result
+from bench.paths import RESULTS_DIR
 from games import GAMES
 
 STATISTICS = (
@@ -56,18 +60,11 @@ def timing_row(demos: Demonstrations) -> dict[str, dict[str, float]]:
     }
 
 
-def run(
-    timing: str, seed: int, gail_steps: int, episodes: int, out: Path, demo_episodes: int
-) -> dict[str, Any]:
+def run(recipe: RacerRecipe, episodes: int, out: Path) -> dict[str, Any]:
+    """Plain GAIL of `recipe` (its `gail_timing`), scored and rolled out for `episodes`
+    episodes beside as many of the demonstrator's."""
     started = time.perf_counter()
-    recipe = RacerRecipe(
-        demo_episodes=demo_episodes,
-        nearest_obstacles=2,
-        gail_steps=gail_steps,
-        gail_timing=timing,
-        seed=seed,
-        device="cpu",
-    )
+    timing, seed = recipe.gail_timing, recipe.seed
     human = racer.record_human(recipe)
     student = racer.train_student(recipe, 0.0, human, None, out / f"racer-{timing}-seed-{seed}")
     policy = load_policy(student.policy_file, game="racer")
@@ -84,7 +81,7 @@ def run(
     return {
         "timing": timing,
         "seed": seed,
-        "gail_steps": gail_steps,
+        "gail_steps": recipe.gail_steps,
         "demo_episodes": len(human),
         "score": dataclasses.asdict(student.summary),
         "kept": student.kept,
@@ -95,13 +92,6 @@ def run(
         "wall_s": time.perf_counter() - started,
         "software": software_versions(),
     }
-
-
-def _cell(values: list[float]) -> str:
-    if len(values) == 1:
-        return f"{values[0]:.2f}"
-    interval = seed_interval(values)
-    return f"{interval.mean:.2f} [{interval.low:.2f}, {interval.high:.2f}]"
 
 
 def table(paths: list[Path]) -> str:
@@ -126,7 +116,7 @@ def table(paths: list[Path]) -> str:
             seen = {json.dumps(entry["stats"], sort_keys=True): entry for entry in entries}
             entries = list(seen.values())
         scores = [entry["score"]["average"] for entry in entries if "score" in entry]
-        cells = [name, str(len(entries)), _cell(scores) if scores else "—"]
+        cells = [name, str(len(entries)), seed_cell(scores) if scores else "—"]
         for statistic in STATISTICS:
             key = AVERAGED.get(statistic, "median")
             values = [entry["stats"][statistic][key] for entry in entries]
@@ -135,32 +125,27 @@ def table(paths: list[Path]) -> str:
                 for entry in entries
                 if entry["base"][statistic][key] not in (0, None)
             ]
-            ratio = f" ({_cell(ratios)}×)" if ratios and name != "demonstrator" else ""
-            cells.append(_cell(values) + ratio)
+            ratio = f" ({seed_cell(ratios)}×)" if ratios and name != "demonstrator" else ""
+            cells.append(seed_cell(values) + ratio)
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--timing", choices=("markov", "previous_action"), default="markov")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--gail-steps", type=int, default=RacerRecipe().gail_steps)
-    parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--demo-episodes", type=int, default=RacerRecipe().demo_episodes)
-    parser.add_argument("--out", type=Path, default=Path("docs/results/in-time"))
+    add_fields(parser, RacerRecipe, defaults={"nearest_obstacles": 2, "device": "cpu"})
+    parser.add_argument("--episodes", type=int, default=10, help="rollouts of each")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR / "in-time")
     parser.add_argument("--table", nargs="+", type=Path, help="print the table of these JSONs")
     args = parser.parse_args()
     if args.table:
         print(table(args.table))
         return
     torch.set_num_threads(1)
-    args.out.mkdir(parents=True, exist_ok=True)
-    result = run(
-        args.timing, args.seed, args.gail_steps, args.episodes, Path("/tmp"), args.demo_episodes
-    )
-    path = args.out / f"racer-{args.timing}-seed-{args.seed}.json"
-    path.write_text(json.dumps(result, indent=1, default=float) + "\n")
+    recipe = from_args(RacerRecipe, args, parser)
+    result = run(recipe, args.episodes, Path("/tmp"))
+    path = args.out / f"racer-{recipe.gail_timing}-seed-{recipe.seed}.json"
+    write_result(path, result)
     print(json.dumps({k: result[k] for k in ("timing", "score", "student", "demonstrator")}))
     print(f"wrote {path} ({result['wall_s']:.0f} s)", flush=True)
 

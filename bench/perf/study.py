@@ -1,6 +1,6 @@
 """Study benchmark: many participants answering and loading clips against one web process.
 
-    python -m bench.study [--participants 200] [--backends sqlite postgresql]
+    python -m bench.perf.study [--participants 200] [--backends sqlite postgresql]
                           [--client-processes 2] [--runs 2] [--proxy] [--write]
 
 For each backend it starts the web service as `humanlike run` starts it (`python -m
@@ -52,7 +52,6 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import numpy as np
 import psutil
 from sqlalchemy import create_engine, func, select
 
@@ -62,9 +61,11 @@ from app.models import Clip, Episode, EpisodeStatus, Label, Policy, Role, Study
 from app.settings import load_settings
 from app.web.proxy import find_proxy_binary, nginx_command, write_nginx_config
 from app.web.security import create_user
-from bench.databases import create_postgres_database, drop_postgres_database
-from bench.doc_sections import replace_section
-from bench.web_server import answers_healthz, free_port, start_web_server
+from bench.databases import drop_scratch_database, scratch_database
+from bench.doc_sections import publish
+from bench.paths import BENCHMARKS_MD
+from bench.stats import percentile
+from bench.web_server import free_port, start_web_server, start_when_healthy, stop
 
 MAX_PARTICIPANTS = 500
 MAX_CLIP_S = 30.0
@@ -73,9 +74,6 @@ MAX_RUNS = 5
 PHASES = ("joins", "answers", "clips")
 PHASE_DEADLINE_S = 120.0
 BARRIER_TIMEOUT_S = 60.0
-POSTGRES_ADMIN = os.environ.get(
-    "HUMANLIKE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-)
 SLUG = "bench-study"
 
 
@@ -84,17 +82,6 @@ def one_address_lab(participants: int) -> dict[str, str]:
     participants within the throttles' window."""
     allowed = str(2 * participants)
     return {"HUMANLIKE_JOINS_PER_WINDOW": allowed, "HUMANLIKE_PARTICIPANTS_PER_WINDOW": allowed}
-
-
-def database(backend: str, data_dir: Path) -> str:
-    if backend == "sqlite":
-        return f"sqlite:///{data_dir / 'humanlike.db'}"
-    return create_postgres_database(POSTGRES_ADMIN, "humanlike_bench_")
-
-
-def drop_database(url: str) -> None:
-    if url.startswith("postgresql"):
-        drop_postgres_database(POSTGRES_ADMIN, url)
 
 
 def open_study(base_url: str, url: str, data_dir: Path, participants: int, clip_kib: int) -> None:
@@ -151,10 +138,6 @@ def open_study(base_url: str, url: str, data_dir: Path, participants: int, clip_
     assert opened.json().get("status") == "open", opened.text
     staff.close()
     engine.dispose()
-
-
-def percentile(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q)) if values else float("nan")
 
 
 def _failure(error: Exception) -> str:
@@ -300,14 +283,6 @@ def start_profiler(pid: int, out: Path) -> subprocess.Popen[bytes]:
     return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def stop_profiler(profiler: subprocess.Popen[bytes]) -> None:
-    profiler.send_signal(signal.SIGINT)
-    try:
-        profiler.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        profiler.kill()
-
-
 def run_participants(
     base_url: str,
     server: list[psutil.Process],
@@ -336,7 +311,7 @@ def run_participants(
             barrier.wait(PHASE_DEADLINE_S + BARRIER_TIMEOUT_S)
             marks.append((_cpu_seconds(server), time.perf_counter()))
             if profiler is not None:
-                stop_profiler(profiler)
+                stop(profiler, 30, signal.SIGINT)
                 profiler = None
             if name == "joins" and profile is not None:
                 profiler = start_profiler(server[0].pid, profile)
@@ -400,13 +375,11 @@ def start_proxy(data_dir: Path, url: str, upstream: str) -> tuple[subprocess.Pop
         data_dir, "127.0.0.1", port, [(host, int(upstream_port))], served_root(settings)
     )
     binary = find_proxy_binary(settings.proxy_binary)
-    log = (data_dir / "proxy.log").open("wb")
-    process = subprocess.Popen(nginx_command(binary, config), stdout=log, stderr=log)
     base_url = f"http://127.0.0.1:{port}"
-    if answers_healthz(base_url, 30):
-        return process, base_url
-    process.kill()
-    raise SystemExit(f"nginx did not start: {(data_dir / 'proxy.log').read_text()}")
+    command = nginx_command(binary, config)
+    return start_when_healthy(
+        command, os.environ.copy(), data_dir / "proxy.log", base_url, 30
+    ), base_url
 
 
 def measure(
@@ -424,7 +397,7 @@ def measure(
     given."""
     with tempfile.TemporaryDirectory(prefix="bench-study-") as directory:
         data_dir = Path(directory)
-        url = database(backend, data_dir)
+        url = scratch_database(backend, data_dir)
         try:
             migrate(url)
             # Every participant comes from 127.0.0.1, as a lab behind one address would: the
@@ -455,15 +428,13 @@ def measure(
                 result["lost"] = result["acknowledged"] - result["stored"]
             finally:
                 if nginx is not None:
-                    nginx[0].terminate()
-                    nginx[0].wait(timeout=20)
-                process.terminate()
-                process.wait(timeout=20)
+                    stop(nginx[0], 20)
+                stop(process, 20)
                 if keep_log is not None:
                     keep_log.parent.mkdir(parents=True, exist_ok=True)
                     shutil.copyfile(data_dir / "server.log", keep_log)
         finally:
-            drop_database(url)
+            drop_scratch_database(url)
     return result
 
 
@@ -472,7 +443,7 @@ def report(
 ) -> str:
     loads = [value for _, row in rows for value in row["load"]]
     lines = [
-        f"`python -m bench.study --participants {participants} --write` on "
+        f"`python -m bench.perf.study --participants {participants} --write` on "
         f"{os.cpu_count()} cores, run {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
         f"load average {min(loads):.1f}–{max(loads):.1f} (other work beside it). One web "
         "process as `humanlike run` starts it (rows marked nginx: behind nginx, `--proxy`, "
@@ -550,9 +521,7 @@ def main(argv: list[str] | None = None) -> int:
             print(backend, {k: round(v, 2) if isinstance(v, float) else v
                             for k, v in row.items()}, flush=True)  # fmt: skip
     text_ = report(rows, participants, args.clip_kib, processes)
-    print(text_)
-    if args.write:
-        replace_section("docs/benchmarks.md", "Study", text_, "Benchmarks")
+    publish(BENCHMARKS_MD, "Study", text_, write=args.write)
     return 0
 
 

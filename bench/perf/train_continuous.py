@@ -15,16 +15,21 @@ updates), the number of gradient updates, and the final deterministic policy's s
 mean score over seeds and interleaved speed repeats. The table replaces the
 `## Training (continuous)` section of docs/benchmarks.md.
 
-    nice -n 10 python -m bench.train_continuous --steps 100000
+    nice -n 10 python -m bench.perf.train_continuous --total-steps 100000
+
+The training settings are `agents.ddpg.DDPGConfig`'s fields as flags (`bench.cli`), at this
+bench's defaults (`SCRIPT_DEFAULTS`); SB3 trains from the same config with one car.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import statistics
 import time
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -37,7 +42,9 @@ from agents.ddpg import DDPGConfig
 from agents.ddpg import train as train_ddpg
 from agents.evaluate import ScoreSummary, evaluate_policy
 from agents.networks import build_network, mlp_spec
-from bench.doc_sections import replace_section
+from bench.cli import add_fields, command_flags, from_args
+from bench.doc_sections import publish
+from bench.paths import BENCHMARKS_MD
 
 ENV_ID = "humanlike/Racer-v0"
 
@@ -128,21 +135,21 @@ def run_sb3(config: DDPGConfig) -> tuple[SB3Actor, dict[str, float]]:
     }
 
 
-def speed_repeats(args: argparse.Namespace, base: dict[str, Any]) -> dict[str, list[float]]:
+def speed_repeats(config: DDPGConfig, speed_steps: int, repeats: int) -> dict[str, list[float]]:
     """Steps/s of short runs, interleaved: ours as configured, ours with as many updates per
     env step as SB3 (only when that differs from ours as configured), and SB3."""
-    short = {**base, "total_steps": args.speed_steps, "learning_starts": 1_024}
-    short["buffer_size"] = args.speed_steps
-    ours = {"ours": DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **short)}
-    if args.gradient_steps != args.num_envs:
-        ours["ours_equal"] = DDPGConfig(
-            num_envs=args.num_envs, gradient_steps=args.num_envs, **short
-        )
+    short = dataclasses.replace(
+        config, total_steps=speed_steps, learning_starts=1_024, buffer_size=speed_steps
+    )
+    ours = {"ours": short}
+    if short.gradient_steps != short.num_envs:
+        ours["ours_equal"] = dataclasses.replace(short, gradient_steps=short.num_envs)
+    sb3 = dataclasses.replace(short, num_envs=1, gradient_steps=1)
     speeds: dict[str, list[float]] = {key: [] for key in (*ours, "sb3")}
-    for repeat in range(args.speed_repeats):
-        for key, config in ours.items():
-            speeds[key].append(train_ddpg(config).metrics["steps_per_second"])
-        speeds["sb3"].append(run_sb3(DDPGConfig(num_envs=1, **short))[1]["steps_per_second"])
+    for repeat in range(repeats):
+        for key, ours_config in ours.items():
+            speeds[key].append(train_ddpg(ours_config).metrics["steps_per_second"])
+        speeds["sb3"].append(run_sb3(sb3)[1]["steps_per_second"])
         print(
             f"speed repeat {repeat}:", {key: round(v[-1]) for key, v in speeds.items()}, flush=True
         )
@@ -169,11 +176,38 @@ def score_verdict(
     return f"{verdict}: difference {difference:+.1f}"
 
 
-def main() -> None:
+SCRIPT_DEFAULTS = {
+    "total_steps": 100_000,
+    "num_envs": 8,
+    "gradient_steps": 8,
+    "learning_starts": 5_000,
+    "hidden_sizes": (64, 64),
+    "layer_norm": True,
+    "exploration_noise": 0.2,
+    "exploration_bias": (0.0, 0.3),
+    "warm_up_noise": True,
+    "compile_updates": True,
+    "stagger_episodes": True,
+    "device": "cpu",
+}
+"""This bench's settings where they are not `DDPGConfig`'s: a short run of small networks that
+explores with the pedal pressed, as DDPG drivers for TORCS do."""
+SHOWN = ("total_steps", "num_envs", "gradient_steps", "exploration_noise", "exploration_bias")
+"""The fields the section's command line always names; any other is named where it differs
+from this bench's default."""
+
+
+def parser() -> argparse.ArgumentParser:
+    """Every `DDPGConfig` field as a flag (`bench.cli`) at this bench's defaults, but those the
+    bench sets itself (the env, the seeds, a replay buffer holding the whole run); and the
+    bench's own."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=100_000)
-    parser.add_argument("--num-envs", type=int, default=8)
-    parser.add_argument("--gradient-steps", type=int, default=8)
+    add_fields(
+        parser,
+        DDPGConfig,
+        defaults=SCRIPT_DEFAULTS,
+        exclude=("env_id", "env_kwargs", "buffer_size", "seed"),
+    )
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--seeds", type=int, default=3, help="training runs per implementation")
     parser.add_argument(
@@ -181,57 +215,34 @@ def main() -> None:
     )
     parser.add_argument("--speed-repeats", type=int, default=3)
     parser.add_argument("--speed-steps", type=int, default=10_000)
-    parser.add_argument("--noise", type=float, default=0.2, help="exploration noise σ")
-    parser.add_argument("--pedal-bias", type=float, default=0.3, help="pedal noise mean")
-    parser.add_argument("--layer-norm", action=argparse.BooleanOptionalAction, default=True)
-    parser.add_argument(
-        "--compile",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="compile our update's gradient computations (DDPGConfig.compile_updates)",
+    parser.add_argument("--output", type=Path, default=BENCHMARKS_MD)
+    return parser
+
+
+def _rate(value: float) -> str:
+    """A learning rate as the paper writes it: 1e-4."""
+    return f"{value:.0e}".replace("e-0", "e-")
+
+
+def main() -> None:
+    command_line = parser()
+    args = command_line.parse_args()
+    config = from_args(
+        DDPGConfig,
+        argparse.Namespace(**vars(args), buffer_size=min(args.total_steps, 1_000_000)),
+        command_line,
     )
-    parser.add_argument(
-        "--stagger",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="spread our cars over the lap's clock at the start (DDPGConfig.stagger_episodes)",
-    )
-    parser.add_argument(
-        "--warm-up-noise",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="add the exploration noise to our warm-up's random actions, as SB3 always does "
-        "(DDPGConfig.warm_up_noise)",
-    )
-    parser.add_argument("--output", default="docs/benchmarks.md")
-    args = parser.parse_args()
     torch.set_num_threads(1)
 
-    base = dict(
-        total_steps=args.steps,
-        buffer_size=min(args.steps, 1_000_000),
-        learning_starts=5_000,
-        batch_size=256,
-        hidden_sizes=(64, 64),
-        layer_norm=args.layer_norm,
-        exploration_noise=args.noise,
-        exploration_bias=(0.0, args.pedal_bias),
-        device="cpu",
-        compile_updates=args.compile,
-        stagger_episodes=args.stagger,
-        warm_up_noise=args.warm_up_noise,
-    )
     # (implementation, seed) → the run's metrics and the final policy's scores
     runs: dict[tuple[str, int], tuple[dict[str, float], ScoreSummary]] = {}
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     for seed in seeds:
-        seeded = {**base, "seed": seed}
-        ours = train_ddpg(
-            DDPGConfig(num_envs=args.num_envs, gradient_steps=args.gradient_steps, **seeded)
-        )
+        seeded = dataclasses.replace(config, seed=seed)
+        ours = train_ddpg(seeded)
         ours_policy, ours_metrics = ours.policy, ours.metrics
         print(f"ours seed {seed}: {ours_metrics['steps_per_second']:.0f} steps/s", flush=True)
-        sb3_actor, sb3_metrics = run_sb3(DDPGConfig(num_envs=1, gradient_steps=1, **seeded))
+        sb3_actor, sb3_metrics = run_sb3(dataclasses.replace(seeded, num_envs=1, gradient_steps=1))
         print(f"SB3 seed {seed}: {sb3_metrics['steps_per_second']:.0f} steps/s", flush=True)
         for key, actor, metrics in (
             ("ours", ours_policy, ours_metrics),
@@ -243,17 +254,17 @@ def main() -> None:
             runs[key, seed] = (metrics, summary)
             print(key, seed, summary, flush=True)
     names = {
-        "ours": f"ours ({args.num_envs} cars batched)",
+        "ours": f"ours ({config.num_envs} cars batched)",
         "sb3": "Stable-Baselines3 DDPG (1 car)",
     }
     mean_score = {
         key: statistics.mean(runs[key, seed][1].average for seed in seeds) for key in names
     }
 
-    speeds = speed_repeats(args, base)
+    speeds = speed_repeats(config, args.speed_steps, args.speed_repeats)
     # The long runs' speed with the compilation counted as training time.
     whole_run_ratio = statistics.mean(
-        args.steps / (runs["ours", seed][0]["wall_s"] + runs["ours", seed][0]["compile_s"])
+        config.total_steps / (runs["ours", seed][0]["wall_s"] + runs["ours", seed][0]["compile_s"])
         for seed in seeds
     ) / statistics.mean(runs["sb3", seed][0]["steps_per_second"] for seed in seeds)
     ratio = statistics.median(speeds["ours"]) / statistics.median(speeds["sb3"])
@@ -263,20 +274,18 @@ def main() -> None:
         else ratio
     )
     lines = [
-        f"`python -m bench.train_continuous --steps {args.steps} --num-envs {args.num_envs} "
-        f"--gradient-steps {args.gradient_steps} --eval-episodes {args.eval_episodes} "
-        f"--noise {args.noise} --pedal-bias {args.pedal_bias} --seeds {args.seeds}"
-        f"{f' --first-seed {args.first_seed}' if args.first_seed else ''}"
-        f"{'' if args.layer_norm else ' --no-layer-norm'}"
-        f"{'' if args.stagger else ' --no-stagger'}"
-        f"{'' if args.warm_up_noise else ' --no-warm-up-noise'}` "
+        f"`python -m {__spec__.name} {command_flags(config, command_line, SHOWN)} "
+        f"--eval-episodes {args.eval_episodes} --seeds {args.seeds}"
+        f"{f' --first-seed {args.first_seed}' if args.first_seed else ''}` "
         f"(`nice -n 10`, one torch thread each, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, both in the same process, one after the other, seed by "
-        f"seed). Same actor and critic MLPs {list(base['hidden_sizes'])}"
-        f"{' with layer normalisation' if args.layer_norm else ''}, batch {base['batch_size']}, "
-        "γ 0.99, τ 0.005, critic lr 1e-4, actor lr 1e-3, Gaussian noise σ "
-        f"{args.noise} (pedal mean {args.pedal_bias}), {base['learning_starts']:,} random steps "
-        f"first, {args.steps:,} env steps each. One training run per seed and implementation; "
+        f"seed). Same actor and critic MLPs {list(config.hidden_sizes)}"
+        f"{' with layer normalisation' if config.layer_norm else ''}, batch {config.batch_size}, "
+        f"γ {config.gamma}, τ {config.tau}, critic lr {_rate(config.critic_lr)}, actor lr "
+        f"{_rate(config.actor_lr)}, Gaussian noise σ {config.exploration_noise}"
+        f"{f' (pedal mean {config.exploration_bias[1]})' if config.exploration_bias else ''}, "
+        f"{config.learning_starts:,} random steps first, {config.total_steps:,} env steps each. "
+        "One training run per seed and implementation; "
         f"the score is the final deterministic policy (no checkpoint selection) over "
         f"{args.eval_episodes} racer episodes of 60 s (score = mean metres per 5 s window, 0 for "
         "a window with a crash or off-track).",
@@ -308,8 +317,8 @@ def main() -> None:
         "|---|---|---|---|",
     ]
     for key, name, updates in (
-        ("ours", f"ours, {args.num_envs} cars batched", args.gradient_steps / args.num_envs),
-        ("ours_equal", f"ours, {args.num_envs} cars, as many updates as SB3", 1.0),
+        ("ours", f"ours, {config.num_envs} cars batched", config.gradient_steps / config.num_envs),
+        ("ours_equal", f"ours, {config.num_envs} cars, as many updates as SB3", 1.0),
         ("sb3", "Stable-Baselines3 DDPG, 1 car", 1.0),
     ):
         if key not in speeds:
@@ -324,7 +333,8 @@ def main() -> None:
         f"Speed ratio ours / SB3: **{ratio:.1f}×** (target ≥ 3× at an equal or better score); "
         f"at an equal number of updates {equal_ratio:.1f}×; over the long runs above, with our "
         f"compilation counted as training time (the 'compile s' column: "
-        f"{'on' if args.compile else 'off'}, `--compile`), {whole_run_ratio:.1f}×. Final score, "
+        f"{'on' if config.compile_updates else 'off'}, `--compile-updates`), "
+        f"{whole_run_ratio:.1f}×. Final score, "
         f"mean over {args.seeds} seed(s): ours {mean_score['ours']:.1f}, SB3 "
         f"{mean_score['sb3']:.1f} ({score_verdict(runs, seeds)})"
         + (
@@ -337,14 +347,13 @@ def main() -> None:
             "Ours makes `--gradient-steps` updates per batched step of all cars, so it does "
             "fewer, not cheaper, updates per env step than SB3; that buys speed at the cost of "
             "score per env step."
-            if args.gradient_steps < args.num_envs
+            if config.gradient_steps < config.num_envs
             else "Ours makes as many updates per env step as SB3 (`--gradient-steps` = "
             "`--num-envs`): the same algorithm at the same update-to-data ratio, so the speed "
             "ratio is the cost of an update and of an env step, not fewer updates."
         ),
     ]
-    replace_section(args.output, "Training (continuous)", "\n".join(lines), title="Benchmarks")
-    print("\n".join(lines))
+    publish(args.output, "Training (continuous)", "\n".join(lines))
 
 
 if __name__ == "__main__":

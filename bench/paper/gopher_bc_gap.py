@@ -1,7 +1,7 @@
 """Why behaviour cloning scores far below the heuristic bot on Gopher: what the bot's demos hold
 once blocked into agent steps, what BC learns of it, and what the agent's timing can express.
 
-    OMP_NUM_THREADS=1 python -m bench.gopher_bc_gap --episodes 100 --demo-steps 16000,64000
+    OMP_NUM_THREADS=1 python -m bench.paper.gopher_bc_gap --episodes 100 --demo-steps 16000,64000
 
 It prints, for the `GOPHER` recipe's demonstrations (`demo_steps` agent steps of the bot at seed
 0, blocked by `games.gopher.demo_to_agent_steps`):

@@ -1,7 +1,7 @@
 """How the students play in time beside their demonstrators, Markov and timed, over seeds.
 
-    OMP_NUM_THREADS=1 python -m bench.in_time apple --seeds 0 1 2
-    OMP_NUM_THREADS=1 python -m bench.in_time gopher --seeds 0 1 2
+    OMP_NUM_THREADS=1 python -m bench.paper.in_time apple --seeds 0 1 2
+    OMP_NUM_THREADS=1 python -m bench.paper.in_time gopher --seeds 0 1 2
 
 Each seed repeats the `reproduce` job's experiment at the recipe's settings (its stages are the
 pipeline's own functions, `agents.pipelines.discrete`): the seed's demos and demonstrator
@@ -40,11 +40,14 @@ from agents.evaluate import ScoreSummary, evaluate_policy
 from agents.judge import at_agent_rate, judge_sources
 from agents.pipelines import discrete
 from agents.pipelines.common import seed_interval, software_versions
+from agents.pipelines.measured import over_seeds
 from agents.policy import Policy
+from bench.paths import RESULTS_DIR
 from games import GAMES, gopher
 
-HYBRID_ALPHA = 0.2
-"""The Apple table's hybrid (the smallest α of the grid beating the demonstrator)."""
+HYBRID_ALPHA = float(over_seeds()["apple"]["hybrid_alpha"])
+"""The Apple table's hybrid (the smallest α of the grid beating the demonstrator), as
+docs/results/over-seeds.json records it."""
 JUDGE_EPISODES = 20
 JUDGE_SEED = 50_000
 HELD_OUT_SEED = 60_000
@@ -189,7 +192,7 @@ def run_seed(
     }
 
 
-def _cell(values: list[float], digits: int) -> str:
+def seed_cell(values: list[float], digits: int = 2) -> str:
     """The mean over seeds, with its 95 % t interval when there are two seeds or more."""
     finite = [value for value in values if value == value]
     if not finite:
@@ -198,6 +201,12 @@ def _cell(values: list[float], digits: int) -> str:
         return f"{finite[0]:.{digits}f}"
     interval = seed_interval(finite)
     return f"{interval.mean:.{digits}f} [{interval.low:.{digits}f}, {interval.high:.{digits}f}]"
+
+
+def write_result(path: Path, result: dict[str, Any]) -> None:
+    """One run's result as the JSON `table` reads back (its folder made if need be)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=1, default=float) + "\n")
 
 
 def table(paths: list[Path]) -> str:
@@ -221,7 +230,7 @@ def table(paths: list[Path]) -> str:
         ]
         cells = [name, str(len(rows))]
         scores = [row["score"]["average"] for row in rows if "score" in row]
-        cells.append(_cell(scores, 2) if scores else "—")
+        cells.append(seed_cell(scores, 2) if scores else "—")
         for key in keys:
             values = [row["in_time"][key] for row in rows if "in_time" in row]
             if not values:
@@ -232,20 +241,21 @@ def table(paths: list[Path]) -> str:
                 for row, demonstrator in zip(rows, demonstrators, strict=True)
                 if demonstrator[key] > 0
             ]
-            ratio = f" ({_cell(ratios, 2)}×)" if ratios and name != "demonstrator" else ""
-            cells.append(_cell(values, 2) + ratio)
+            ratio = f" ({seed_cell(ratios, 2)}×)" if ratios and name != "demonstrator" else ""
+            cells.append(seed_cell(values, 2) + ratio)
         judged = [(pool, row["judge"][pool]) for row in rows for pool in row.get("judge", {})]
         pools = sorted({pool for pool, _ in judged})
         cells.append(
             "; ".join(
-                f"{_cell([j['rate'] for p, j in judged if p == pool], 2)} ({pool})"
+                f"{seed_cell([j['rate'] for p, j in judged if p == pool], 2)} ({pool})"
                 for pool in pools
             )
             or "—"
         )
         cells.append(
             "; ".join(
-                f"{_cell([j['human_rate'] for p, j in judged if p == pool], 2)}" for pool in pools
+                f"{seed_cell([j['human_rate'] for p, j in judged if p == pool], 2)}"
+                for pool in pools
             )
             or "—"
         )
@@ -261,7 +271,7 @@ def main() -> None:
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--gopher-episodes", type=int, default=30)
-    parser.add_argument("--out", type=Path, default=Path("docs/results/in-time"))
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR / "in-time")
     parser.add_argument("--smoke", action="store_true", help="the smoke recipe: a check in seconds")
     parser.add_argument("--timings", nargs="+", default=list(TIMINGS), help="student designs")
     parser.add_argument("--bc-only", action="store_true", help="no teacher, no hybrid")
@@ -278,7 +288,6 @@ def main() -> None:
         print(table(args.table))
         return
     torch.set_num_threads(1)
-    args.out.mkdir(parents=True, exist_ok=True)
     for seed in args.seeds:
         print(f"{args.game} seed {seed}", flush=True)
         result = run_seed(
@@ -293,7 +302,7 @@ def main() -> None:
             label=args.label,
         )
         path = args.out / f"{args.game}{args.tag}-seed-{seed}.json"
-        path.write_text(json.dumps(result, indent=1, default=float) + "\n")
+        write_result(path, result)
         print(f"  wrote {path} ({result['wall_s']:.0f} s)", flush=True)
 
 

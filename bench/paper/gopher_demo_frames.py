@@ -1,7 +1,7 @@
 """Gopher's students from more demo frames than the recipe's 16,000, with a teacher already
 trained (a `reproduce` run's `dqn.pt`), scored as the `reproduce` job scores them.
 
-    OMP_NUM_THREADS=1 python -m bench.gopher_demo_frames --teacher job-1/dqn.pt --seed 1 \\
+    OMP_NUM_THREADS=1 python -m bench.paper.gopher_demo_frames --teacher job-1/dqn.pt --seed 1 \\
         --demo-steps 64000 --alphas 0.4
 
 The demos are the run's own (the bot's episodes from `run_seeds(seed)`, as many as

@@ -1,7 +1,7 @@
 """Cost of the sliding-window limiter per throttled request: `take` in memory (one process's
 count) beside the database limiter that every web process shares (SQLite, PostgreSQL).
 
-    python -m bench.limits [--calls 2000] [--threads 1 8] [--backends memory sqlite postgresql]
+    python -m bench.perf.limits [--calls 2000] [--threads 1 8] [--backends memory sqlite postgresql]
 
 For each limiter and each thread count, `--calls` takes spread over 500 keys (client
 addresses), with a limit none of them reaches (every take counts an event: the cost of an
@@ -25,19 +25,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from sqlalchemy import Engine, event
 
 from app.db import make_engine, migrate
 from app.web.limits import DatabaseWindowLimiter, MemoryWindowLimiter, SlidingWindowLimiter
-from bench.databases import create_postgres_database, drop_postgres_database
+from bench.databases import drop_scratch_database, scratch_database
+from bench.stats import percentile
 
 MAX_CALLS = 20_000
 MAX_THREADS = 32
 KEYS = 500
-POSTGRES_ADMIN = os.environ.get(
-    "HUMANLIKE_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-)
 
 
 def count_round_trips(engine: Engine) -> list[int]:
@@ -83,8 +80,8 @@ def measure(limiter: SlidingWindowLimiter, calls: int, threads: int) -> dict[str
     taken = per_thread * threads
     return {
         "calls": taken,
-        "p50_us": float(np.percentile(latencies, 50)) * 1e6,
-        "p99_us": float(np.percentile(latencies, 99)) * 1e6,
+        "p50_us": percentile(latencies, 50) * 1e6,
+        "p99_us": percentile(latencies, 99) * 1e6,
         "cpu_us": cpu / taken * 1e6,
         "per_s": taken / wall,
     }
@@ -93,12 +90,8 @@ def measure(limiter: SlidingWindowLimiter, calls: int, threads: int) -> dict[str
 def run_backend(backend: str, calls: int, threads: list[int]) -> list[dict[str, Any]]:
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-limits-") as directory:
-        url = None
+        url = None if backend == "memory" else scratch_database(backend, Path(directory), "limits")
         engine = None
-        if backend == "sqlite":
-            url = f"sqlite:///{Path(directory) / 'limits.db'}"
-        elif backend == "postgresql":
-            url = create_postgres_database(POSTGRES_ADMIN, "humanlike_bench_")
         try:
             if url is not None:
                 migrate(url)
@@ -125,8 +118,8 @@ def run_backend(backend: str, calls: int, threads: list[int]) -> list[dict[str, 
         finally:
             if engine is not None:
                 engine.dispose()
-            if backend == "postgresql" and url is not None:
-                drop_postgres_database(POSTGRES_ADMIN, url)
+            if url is not None:
+                drop_scratch_database(url)
     return rows
 
 

@@ -1,6 +1,6 @@
 """Abuse probes against one real web process: what it holds, in memory and in its players' fps.
 
-    python -m bench.abuse [--churn-s 20] [--sockets 150] [--only churn,sockets,...]
+    python -m bench.perf.abuse [--churn-s 20] [--sockets 150] [--only churn,sockets,...]
 
 Starts the web service as `humanlike run` starts it (`python -m app.web.server`, a migrated
 SQLite database in a temporary directory, the default settings except
@@ -34,7 +34,6 @@ import argparse
 import asyncio
 import contextlib
 import multiprocessing
-import signal
 import socket
 import statistics
 import subprocess
@@ -50,7 +49,7 @@ import psutil
 
 from app.db import migrate
 from app.play.client import PlayClient
-from bench.web_server import start_web_server
+from bench.web_server import start_web_server, stop
 
 MB = 1024 * 1024
 
@@ -392,11 +391,7 @@ def main() -> None:
                 for line in result if isinstance(result, list) else [result]:
                     print(line, flush=True)
         finally:
-            process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                process.kill()
+            stop(process, 20)
 
 
 if __name__ == "__main__":

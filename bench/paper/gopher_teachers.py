@@ -2,7 +2,7 @@
 scores a teacher: the best of its checkpoints on the selection episodes, then that checkpoint
 on the rows' evaluation episodes, beside the heuristic bot on the same episodes.
 
-    OMP_NUM_THREADS=1 nice -n 5 python -m bench.gopher_teachers --steps 1000000 \\
+    OMP_NUM_THREADS=1 nice -n 5 python -m bench.paper.gopher_teachers --steps 1000000 \\
         --variant double_q=true,n_step=3 --out bench/out/gopher-teachers/double-n3.json
 
 Each `--variant` is `name=value` pairs of `agents.dqn.DQNConfig` over the `GOPHER` recipe's

@@ -1,6 +1,6 @@
 """How well the comment themes recover planted themes, over match thresholds.
 
-    python -m bench.themes [--game apple|racer] [--thresholds 0.2 0.25 0.3 0.35 0.4]
+    python -m bench.perf.themes [--game apple|racer] [--thresholds 0.2 0.25 0.3 0.35 0.4]
 
 The planted comments are Apple comments written for known themes, each worded many ways:
 four behaviours (reaction time, the path's straightness, changes of direction, standing still),

@@ -1,7 +1,7 @@
 """Training speed of the discrete agents, side by side with Stable-Baselines3, written to
 `docs/benchmarks.md` (`## Training (discrete)`).
 
-    nice -n 10 python -m bench.train [--repeats 3]
+    nice -n 10 python -m bench.perf.train [--repeats 3]
 
 Three measurements, each repeated, medians reported:
 
@@ -18,7 +18,7 @@ Three measurements, each repeated, medians reported:
 2. Wall time for our DQN to reach 1.5× the `humanlike` bot's average on Apple: the greedy policy
    is scored every `CHECK_INTERVAL` env steps (scoring time excluded).
 3. Student training time on 16,000 demo frames (`agents.distill` at the paper's settings: the
-   Markov student; the timed one beside it is `bench/timed_students.py`).
+   Markov student; the timed one beside it is `bench/perf/timed_students.py`).
 """
 
 from __future__ import annotations
@@ -43,11 +43,10 @@ from agents.dqn import DQNConfig, apple_config, train
 from agents.evaluate import evaluate_policy, summarize_demonstrations
 from agents.policy import Policy
 from agents.training import Progress
-from bench.doc_sections import replace_section
+from bench.doc_sections import publish
+from bench.paths import BENCHMARKS_MD
 from games import GAMES
 
-ROOT = Path(__file__).resolve().parent.parent
-BENCHMARKS_MD = ROOT / "docs" / "benchmarks.md"
 ENV_ID = "humanlike/Apple-v0"
 SIDE_BY_SIDE_STEPS = 300_000
 OUR_NUM_ENVS = 32
@@ -239,7 +238,7 @@ def main() -> None:
     )
     body = "\n".join(
         [
-            f"`nice -n 10 python -m bench.train --repeats {arguments.repeats} --sb3-repeats "
+            f"`nice -n 10 python -m bench.perf.train --repeats {arguments.repeats} --sb3-repeats "
             f"{sb3_repeats}` "
             f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}) on the 2-core CPU, no GPU, "
             f"shared with other work (load average {' '.join(load_before)} before, "
@@ -273,8 +272,7 @@ def main() -> None:
             f"(runs: {', '.join(f'{seconds:.0f} s' for seconds in students)}); target ≤ 60 s.",
         ]
     )
-    replace_section(BENCHMARKS_MD, "Training (discrete)", body, title="Benchmarks")
-    print(body)
+    publish(BENCHMARKS_MD, "Training (discrete)", body)
 
 
 if __name__ == "__main__":

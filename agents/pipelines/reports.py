@@ -1,50 +1,168 @@
-"""Reproduce the shape of the paper's TORCS results (its Table 3 and Fig. 8) on the racer.
+"""The Markdown of docs/results.md's sections, written from a pipeline's result: a discrete
+game's (`discrete_section`: Tables 1-2, the α sweep of Fig. 4 and 6) and the racer's
+(`racer_section`: Table 3, Fig. 8).
 
-The paper's §4.3 at a CPU budget: the racer's `humanlike` bot stands in for the human
-(`--demo-episodes` episodes of 60 s), a DDPG teacher (`--ddpg-steps`, or a saved `--teacher`)
-records τ_RL (`--teacher-episodes`, action noise `--teacher-noise`), GAIL (α = 0, `--gail-steps`)
-and the hybrids of Eq. (1) for each other α of `--alphas` (`--hybrid-steps`) learn from them, and
-every agent is scored on `--eval-episodes` racer episodes (mean metres per 5 s window).
-
-The pipeline is `agents.pipelines.racer` (`RacerRecipe`, its stages and `reproduce`); this
-script turns its command line into a recipe, runs it, and writes `racer_section` of the result:
-the `## Racer` section of docs/results.md (Table 3's format and a check of the paper's
-shape: DDPG > hybrid α = 0.5 > demonstrator ≥ GAIL on average), the α sweep as
-docs/results/racer-alpha-sweep.csv and .png (Fig. 8), and the trained policies under
-`--artifacts`. Every figure is measured by this run.
-
-    nice -n 10 python -m bench.reproduce_racer --train-teacher-only   # DDPG: ~25 min on a CPU core
-    nice -n 10 python -m bench.reproduce_racer --teacher bench/out/racer/ddpg.pt --jobs 2
-    nice -n 10 python -m bench.reproduce_racer --gail-only --seed 3   # GAIL alone: no teacher
+Torch-free: it reads the results' fields only (the pipelines' types are imported for the
+annotations), so a report can be checked without training. The scripts that run the pipelines
+and write the sections are under `bench/paper/`; the command they were run by is theirs to pass
+(`command`, `script`), so each section says how to measure it again.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
+import shutil
+import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-import torch
+from agents.configs import DistillConfig
+from agents.evaluate import ScoreSummary
+from agents.pipelines.common import AgentScore
+from agents.pipelines.measured import GOPHER_RATES, results_json
+from agents.pipelines.racer_recipe import STYLE_SEED, RacerRecipe
+from games import GAMES, gopher
 
-from agents.pipelines.racer import (
-    STYLE_SEED,
-    RacerRecipe,
-    RacerResult,
-    RacerStudent,
-    RacerTeacher,
-    plot_sweep,
-    record_human,
-    reproduce,
-    train_student,
-    train_teacher,
-    write_sweep_csv,
-)
-from agents.training import Progress
-from bench.cli import add_fields, from_args
-from bench.doc_sections import replace_section
-from games import GAMES
+if TYPE_CHECKING:
+    from agents.pipelines.discrete import DiscreteRecipe, DiscreteResult
+    from agents.pipelines.racer import RacerResult, RacerStudent, RacerTeacher
+
+PAPER_GOPHER_FRAMES = 10_010_000
+ASSUMED_GPU_UPDATE_S = 0.002
+"""Not measured (no GPU here): a Nature-CNN DQN update at batch 32 on one current GPU."""
+
+
+def _table_row(label: str, summary: ScoreSummary) -> str:
+    return (
+        f"| {label} | {summary.max:.0f} | {summary.min:.0f} | {summary.average:.2f} | "
+        f"{summary.std:.2f} |"
+    )
+
+
+def _agent_label(recipe: DiscreteRecipe, row: AgentScore) -> str:
+    if row.agent == "demonstrator":
+        return f"Demonstrator (`{recipe.bot}` bot)"
+    if row.agent == "teacher":
+        return "DQN (RL)"
+    if row.agent == "bc":
+        return "Behavior Cloning (IL, α = 0)"
+    return f"Hybrid (RL+IL), α = {row.alpha:g}"
+
+
+def discrete_section(result: DiscreteResult, figures: Path, *, command: str) -> str:
+    """The Markdown body of the game's results section, measured by `command` (the command
+    line that ran the pipeline); the sweep's CSV and PNG are copied into `figures` (the links
+    are relative to docs/)."""
+    recipe = result.recipe
+    figures.mkdir(parents=True, exist_ok=True)
+    csv_copy = Path(shutil.copy(result.sweep.csv_path, figures / result.sweep.csv_path.name))
+    png_copy = Path(shutil.copy(result.sweep.png_path, figures / result.sweep.png_path.name))
+    curve = result.teacher.curve[-1]
+    rows = [_table_row(_agent_label(recipe, row), row.summary) for row in result.agents]
+    distill_config = result.sweep.distill_config
+    lines = [
+        f"Measured by `{command}` "
+        f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, 2-core CPU shared with other "
+        f"work, no GPU; whole run {result.wall_s / 60:.1f} min). "
+        f"The `{recipe.bot}` bot stands in for the human. Scores are the game's `score` "
+        f"over {recipe.episodes} episodes per row (Std: population).",
+        "",
+        "| Agent | Max | Min | Average | Std |",
+        "|---|---|---|---|---|",
+        *rows,
+        "",
+        "The paper's ordering (hybrid = smallest α of the grid beating the demonstrator):",
+        "",
+        *(f"- {check.claim}: {'yes' if check.holds else 'NO'}" for check in result.checks),
+        "",
+        recipe.paper_note,
+        "",
+        f"α sweep ([CSV](results/{csv_copy.name}), plot below); students: "
+        f"{', '.join(f'{key}={value}' for key, value in _student_settings(distill_config))}; "
+        f"{result.num_demo_steps:,} demo steps in {result.num_demo_episodes} episodes.",
+        "",
+        "| α | Max | Min | Average | Std | best test accuracy | train s |",
+        "|---|---|---|---|---|---|---|",
+        *(
+            f"| {row.alpha:g} | {row.summary.max:.0f} | {row.summary.min:.0f} | "
+            f"{row.summary.average:.2f} | {row.summary.std:.2f} | {row.test_accuracy:.3f} | "
+            f"{row.train_seconds:.0f} |"
+            for row in result.sweep.rows
+        ),
+        "",
+        f"![{recipe.heading}: score against α](results/{png_copy.name})",
+        "",
+        f"DQN teacher: {recipe.dqn.total_steps:,} env steps "
+        f"({_frames(recipe)}) in {curve['seconds']:.0f} s of training "
+        f"({curve['steps_per_second']:,.0f} env steps/s), {_dqn_settings(recipe)}.",
+    ]
+    if recipe.game == "gopher":
+        lines += ["", paper_budget_note(curve["steps_per_second"])]
+    return "\n".join(lines)
+
+
+def paper_budget_note(steps_per_second: float) -> str:
+    """What the paper's Gopher budget costs: measured rate here, estimated rate on a GPU (the
+    measured rates of ALE and SB3 from docs/results/gopher-rates.json)."""
+    paper_steps = PAPER_GOPHER_FRAMES // gopher.AGENT_FRAME_SKIP
+    updates = paper_steps // 4
+    rates = results_json(GOPHER_RATES)
+    ale = rates["ale_steps_per_s_per_core"]
+    slowest, fastest = (rates["sb3_cnn_dqn_steps_per_s"][end] for end in ("lowest", "highest"))
+    gpu_minutes = (updates * ASSUMED_GPU_UPDATE_S + paper_steps / (8 * ale)) / 60
+    return (
+        f"The paper's {PAPER_GOPHER_FRAMES:.4g} frames are {paper_steps:,} agent steps: at this "
+        f"run's {steps_per_second:,.0f} env steps/s (RAM, MLP, this CPU) that is "
+        f"{paper_steps / steps_per_second / 3600:.1f} h here. On frames the CNN dominates: SB3's "
+        f"CNN DQN runs at {slowest}–{fastest} steps/s on this CPU (measured once, before this "
+        f"project's own DQN existed), {paper_steps / fastest / 3600:.0f}–"
+        f"{paper_steps / slowest / 3600:.0f} h. Estimate for one GPU "
+        f"(not measured, no GPU here): {updates:,} updates (one per 4 steps) at an assumed "
+        f"{ASSUMED_GPU_UPDATE_S * 1e3:.0f} ms plus ALE at {ale:,} steps/s per "
+        f"core on 8 cores: about {gpu_minutes:.0f} min."
+    )
+
+
+def _frames(recipe: DiscreteRecipe) -> str:
+    if recipe.game == "gopher":
+        frames = recipe.dqn.total_steps * gopher.AGENT_FRAME_SKIP
+        return f"{frames:,} frames at frame skip 4; the paper used 1.001e7"
+    return "one frame per step; the paper used 8e6"
+
+
+def _dqn_settings(recipe: DiscreteRecipe) -> str:
+    config = recipe.dqn
+    return (
+        f"{config.num_envs} games at once, replay {config.buffer_size:,}, ε "
+        f"{config.start_epsilon} → {config.end_epsilon} over {config.exploration_fraction:.0%} of "
+        f"the steps, MLP {list(config.hidden_sizes)}, lr {config.learning_rate:g}, batch "
+        f"{config.batch_size}, γ {config.gamma}, target copied every "
+        f"{config.target_update_interval:,} steps"
+        + (", Double DQN targets" if config.double_q else "")
+        + (f", {config.n_step}-step returns" if config.n_step > 1 else "")
+        + (f", rewards scaled by {config.reward_scale:g}" if config.reward_scale != 1 else "")
+        + (
+            f", the best of its checkpoints every {config.eval_every:,} steps on "
+            f"{recipe.teacher_selection_episodes} selection episodes"
+            if config.eval_every
+            else ""
+        )
+    )
+
+
+def _student_settings(config: DistillConfig) -> list[tuple[str, Any]]:
+    return [
+        ("MLP", list(config.hidden_sizes)),
+        ("dropout", config.dropout),
+        ("Adam lr", config.learning_rate),
+        ("batch", config.batch_size),
+        ("epochs", config.epochs),
+        ("T", f"{config.temperature:.4g}"),
+        ("test fraction", f"{config.test_fraction:.4f}"),
+    ]
+
 
 AGENT_LABELS = {
     "demonstrator": "Demonstrator (humanlike bot)",
@@ -53,50 +171,7 @@ AGENT_LABELS = {
     "gail": "GAIL (IL, α = 0)",
     "hybrid": "Hybrid (RL+IL), α = 0.5",
 }
-
-
-NEAREST_OBSTACLES_HELP = (
-    "the racer's nearest_obstacles: append the K nearest stationary cars ahead (arc distance, "
-    "lateral offset) to every agent's observation (0: TORCS' sensors only, the recorded "
-    "table's). 2 by default here: over five seeds it raised the hybrids' mean to the "
-    "demonstrator's and made the teacher crash less (docs/results.md, The orderings over "
-    "seeds). The jobs keep 0, the observation people's recorded racer demos hold"
-)
-
-
-def parser() -> argparse.ArgumentParser:
-    """The command line: every `RacerRecipe` field as a flag (`bench.cli`), and this script's
-    own."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_fields(
-        parser,
-        RacerRecipe,
-        defaults={"nearest_obstacles": 2},
-        helps={"nearest_obstacles": NEAREST_OBSTACLES_HELP},
-    )
-    parser.add_argument(
-        "--jobs", type=int, default=1, help="students trained at once, one process and CPU each"
-    )
-    parser.add_argument(
-        "--train-teacher-only",
-        action="store_true",
-        help="train and save the DDPG teacher (under --artifacts), then stop",
-    )
-    parser.add_argument(
-        "--gail-only",
-        action="store_true",
-        help="train and score plain GAIL (α = 0) alone from the human stand-in's demos, print "
-        "its row and stop (it needs no teacher); --results and the sweep files are left alone",
-    )
-    parser.add_argument("--artifacts", type=Path, default=Path("bench/out/racer"))
-    parser.add_argument("--results", type=Path, default=Path("docs/results.md"))
-    parser.add_argument(
-        "--sweep-csv", type=Path, default=Path("docs/results/racer-alpha-sweep.csv")
-    )
-    parser.add_argument(
-        "--sweep-png", type=Path, default=Path("docs/results/racer-alpha-sweep.png")
-    )
-    return parser
+"""The racer table's row labels, by `AgentScore.agent`."""
 
 
 def teacher_origin(recipe: RacerRecipe, teacher: RacerTeacher) -> str:
@@ -158,13 +233,16 @@ def _sweep_row(student: RacerStudent) -> str:
 def racer_section(
     result: RacerResult,
     *,
+    script: str,
     results: Path,
     sweep_csv: Path,
     sweep_png: Path,
     alphas_text: str | None = None,
 ) -> str:
-    """The Markdown body of docs/results.md's `## Racer` (links relative to `results`).
-    `alphas_text` is `--alphas` as it was typed (default: the recipe's α joined by commas)."""
+    """The Markdown body of docs/results.md's `## Racer` (links relative to `results`), led
+    by the command line that measures it again: `script` (how the reproduction is started) and
+    the recipe's settings as its flags. `alphas_text` is `--alphas` as it was typed (default:
+    the recipe's α joined by commas)."""
     recipe = result.recipe
     if alphas_text is None:
         alphas_text = ",".join(f"{alpha:g}" for alpha in recipe.alphas)
@@ -175,7 +253,7 @@ def racer_section(
     assert hybrid_test is not None
     teacher_origin_text = teacher_origin(recipe, result.teacher)
     lines = [
-        "`python -m bench.reproduce_racer "
+        f"`{script} "
         + " ".join(
             f"--{name.replace('_', '-')} {value}".rstrip()
             for name, value in (
@@ -310,64 +388,3 @@ def racer_section(
         + "`.",
     ]
     return "\n".join(lines)
-
-
-def print_progress(update: Progress) -> None:
-    """The teacher's mean return once per `num_envs` episodes, each student's iterations."""
-    point = update.point or {}
-    if update.phase == "teacher":
-        episodes = int(point.get("episodes", 0))
-        if episodes and episodes != getattr(print_progress, "episodes", 0):
-            print_progress.episodes = episodes  # type: ignore[attr-defined]
-            print(
-                f"ddpg {int(update.done):,} steps: mean return {point['mean_return']:.0f} m",
-                flush=True,
-            )
-    elif update.phase.startswith("α") or update.phase == "students":
-        print(f"{update.phase}: {update.done:,.0f} / {update.total:,.0f} {update.unit}", flush=True)
-
-
-def main() -> None:
-    command_line = parser()
-    args = command_line.parse_args()
-    recipe = from_args(RacerRecipe, args, command_line)
-    torch.set_num_threads(1)
-    args.artifacts.mkdir(parents=True, exist_ok=True)
-    if args.train_teacher_only:
-        teacher = train_teacher(recipe, args.artifacts, progress=print_progress)
-        print(teacher_origin(recipe, teacher))
-        return
-    if args.gail_only:
-        student = train_student(recipe, 0.0, record_human(recipe), None, args.artifacts)
-        print(
-            f"GAIL (α = 0) at seed {args.seed}: {student.summary}, {student.wall_s:.0f} s, "
-            f"kept {student.kept}, {student.style}",
-            "selection curve",
-            student.evaluations,
-            flush=True,
-        )
-        return
-    result = reproduce(recipe, args.artifacts, jobs=args.jobs, progress=print_progress)
-    for student in result.students:
-        print(
-            f"alpha {student.alpha:g}",
-            student.summary,
-            f"{student.wall_s:.0f} s, kept {student.kept}, {student.style}",
-            "selection curve",
-            student.evaluations,
-            flush=True,
-        )
-    write_sweep_csv(result, args.sweep_csv)
-    plot_sweep(result, args.sweep_png)
-    body = racer_section(
-        result,
-        results=args.results,
-        sweep_csv=args.sweep_csv,
-        sweep_png=args.sweep_png,
-    )
-    replace_section(args.results, "Racer", body, title="Results")
-    print(body)
-
-
-if __name__ == "__main__":
-    main()

@@ -1,6 +1,6 @@
 """Streaming benchmark: N concurrent protocol clients each play Apple against one uvicorn process.
 
-    python -m bench.stream --clients 8 16 32 --seconds 30 --repeats 3
+    python -m bench.perf.stream --clients 8 16 32 --seconds 30 --repeats 3
 
 For each N it starts a fresh uvicorn process on the loopback interface (a migrated SQLite
 database in a temporary directory, per-message deflate off, as `humanlike run` starts it),
@@ -24,9 +24,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import multiprocessing
-import os
 import random
-import signal
 import statistics
 import subprocess
 import sys
@@ -36,12 +34,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import psutil
 from sqlalchemy import create_engine, text
 
 from app.play.protocol import WS_MAX_SIZE
-from bench.web_server import answers_healthz, free_port
+from bench.cli import check_range
+from bench.stats import percentile
+from bench.web_server import free_port, service_environment, start_when_healthy, stop
 
 MAX_CLIENTS = 64
 MAX_SECONDS = 60.0
@@ -54,7 +53,6 @@ KEY_SETS = [
     ["ArrowRight", "ArrowDown"],
     ["ArrowLeft", "ArrowUp"],
 ]
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
 
 
 @dataclass
@@ -78,34 +76,23 @@ class RunResult:
 
 
 def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
+    """uvicorn over a migrated SQLite database in `data_dir`, per-message deflate off, as
+    `humanlike run` starts it, with the participant and game caps past the bench's clients."""
     from app.db import migrate
 
     database_url = f"sqlite:///{data_dir / 'humanlike.db'}"
     migrate(database_url)
     port = free_port()
-    env = {
-        **{k: v for k, v in os.environ.items() if not k.startswith("HUMANLIKE_")},
-        "HUMANLIKE_DATA_DIR": str(data_dir),
-        "HUMANLIKE_DATABASE_URL": database_url,
-        "HUMANLIKE_SECRET_KEY": "bench-only",
-        "HUMANLIKE_PARTICIPANTS_PER_WINDOW": "100000",
-        "HUMANLIKE_PLAY_MAX_GAMES": "1000",
-        "SDL_VIDEODRIVER": "dummy",
-        "SDL_AUDIODRIVER": "dummy",
-    }
+    caps = {"HUMANLIKE_PARTICIPANTS_PER_WINDOW": "100000", "HUMANLIKE_PLAY_MAX_GAMES": "1000"}
+    env = service_environment(data_dir, database_url, caps)
     command = [
         sys.executable, "-m", "uvicorn", "app.web.main:create_app", "--factory",
         "--host", "127.0.0.1", "--port", str(port), "--ws-per-message-deflate", "false",
         "--ws-max-size", str(WS_MAX_SIZE),
         "--log-level", "warning",
     ]  # fmt: skip
-    log = (data_dir / "server.log").open("wb")
-    process = subprocess.Popen(command, cwd=PROJECT_ROOT, env=env, stdout=log, stderr=log)
     base_url = f"http://127.0.0.1:{port}"
-    if answers_healthz(base_url, 30):
-        return process, base_url
-    process.kill()
-    raise RuntimeError("the server did not start within 30 s")
+    return start_when_healthy(command, env, data_dir / "server.log", base_url, 30), base_url
 
 
 async def play_one(base_url: str, token: str, seconds: float, seed: int) -> ClientResult:
@@ -139,15 +126,46 @@ async def play_one(base_url: str, token: str, seconds: float, seed: int) -> Clie
         return ClientResult(episode["episode"], len(frames) / played, latencies, ended["steps"])
 
 
-def client_process(base_url: str, tokens: list[str], seconds: float, first_seed: int) -> Any:
-    async def play_all() -> list[ClientResult]:
+def client_process(
+    base_url: str, tokens: list[str], seconds: float, first_seed: int
+) -> tuple[list[ClientResult], int, float]:
+    """`play_one` for each token, together; the results, how many clients failed (a starved
+    server can miss a client's deadlines), and this process's CPU seconds."""
+
+    async def play_all() -> list[ClientResult | BaseException]:
         return await asyncio.gather(
-            *(play_one(base_url, t, seconds, first_seed + i) for i, t in enumerate(tokens))
+            *(play_one(base_url, t, seconds, first_seed + i) for i, t in enumerate(tokens)),
+            return_exceptions=True,
         )
 
     started = time.process_time()
-    results = asyncio.run(play_all())
-    return results, time.process_time() - started
+    outcomes = asyncio.run(play_all())
+    results = [outcome for outcome in outcomes if isinstance(outcome, ClientResult)]
+    return results, len(outcomes) - len(results), time.process_time() - started
+
+
+def play_in_processes(
+    base_url: str, tokens: list[str], seconds: float, processes: int, timeout_s: float
+) -> tuple[list[ClientResult], int, float]:
+    """The participants of `tokens` play at once, split over `processes` client processes
+    (spawned, each waited for at most `timeout_s`); their results, how many failed, and the
+    client processes' CPU seconds."""
+    groups = [tokens[i::processes] for i in range(processes)]
+    with multiprocessing.get_context("spawn").Pool(processes) as pool:
+        pending = [
+            pool.apply_async(client_process, (base_url, group, seconds, 1000 * i))
+            for i, group in enumerate(groups)
+            if group
+        ]
+        outcomes = [result.get(timeout=timeout_s) for result in pending]
+    results = [result for outcome, _, _ in outcomes for result in outcome]
+    return results, sum(failed for _, failed, _ in outcomes), sum(cpu for _, _, cpu in outcomes)
+
+
+def latency_percentiles(results: list[ClientResult]) -> tuple[float, float]:
+    """Key-to-frame latency p50 and p99 (ms) over every input of every client."""
+    latencies = [ms for result in results for ms in result.latencies_ms]
+    return percentile(latencies, 50), percentile(latencies, 99)
 
 
 def run_once(clients: int, seconds: float, client_processes: int) -> RunResult:
@@ -161,38 +179,29 @@ def run_once(clients: int, seconds: float, client_processes: int) -> RunResult:
             server_process = psutil.Process(server.pid)
             cpu_before = server_process.cpu_times()
             wall_before = time.monotonic()
-            groups = [tokens[i::client_processes] for i in range(client_processes)]
-            context = multiprocessing.get_context("spawn")
-            with context.Pool(client_processes) as pool:
-                pending = [
-                    pool.apply_async(client_process, (base_url, group, seconds, 1000 * i))
-                    for i, group in enumerate(groups)
-                    if group
-                ]
-                outcomes = [result.get(timeout=seconds + 60) for result in pending]
+            results, failed, client_cpu_s = play_in_processes(
+                base_url, tokens, seconds, client_processes, seconds + 60
+            )
+            if failed:
+                raise RuntimeError(f"{failed} of {clients} clients failed")
             wall = time.monotonic() - wall_before
             cpu_after = server_process.cpu_times()
             server_cpu = (
                 cpu_after.user + cpu_after.system - cpu_before.user - cpu_before.system
             ) / wall
             time.sleep(1.0)  # longer than the recorder's flush interval
-            results = [result for outcome, _ in outcomes for result in outcome]
-            client_cpu = sum(cpu for _, cpu in outcomes) / wall
+            client_cpu = client_cpu_s / wall
             steps_lost = count_lost_steps(data_dir, results)
         finally:
-            server.send_signal(signal.SIGTERM)
-            try:
-                server.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                server.kill()
+            stop(server, 15)
     fps = [result.fps for result in results]
-    latencies = np.array([ms for result in results for ms in result.latencies_ms])
+    latency_p50_ms, latency_p99_ms = latency_percentiles(results)
     return RunResult(
         clients=clients,
         fps_median=statistics.median(fps),
         fps_min=min(fps),
-        latency_p50_ms=float(np.percentile(latencies, 50)),
-        latency_p99_ms=float(np.percentile(latencies, 99)),
+        latency_p50_ms=latency_p50_ms,
+        latency_p99_ms=latency_p99_ms,
         server_cpu=server_cpu,
         client_cpu=client_cpu,
         steps_lost=steps_lost,
@@ -224,10 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--client-processes", type=int, default=1)
     args = parser.parse_args(argv)
-    if max(args.clients) > MAX_CLIENTS or min(args.clients) < 1:
-        parser.error(f"--clients must be between 1 and {MAX_CLIENTS}")
-    if not 1 <= args.seconds <= MAX_SECONDS:
-        parser.error(f"--seconds must be between 1 and {MAX_SECONDS}")
+    check_range(parser, "clients", args.clients, 1, MAX_CLIENTS)
+    check_range(parser, "seconds", [args.seconds], 1, MAX_SECONDS)
 
     print(
         "| clients | fps median | fps min | key-to-frame p50 ms | p99 ms | server CPU (cores) "

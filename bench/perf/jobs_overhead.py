@@ -1,7 +1,7 @@
 """What running a training as a job costs, against calling the library directly, written to
 `docs/benchmarks.md` (`## Jobs overhead`).
 
-    nice -n 10 python -m bench.jobs_overhead [--repeats 5] [--steps 30000]
+    nice -n 10 python -m bench.perf.jobs_overhead [--repeats 5] [--steps 30000]
 
 The same DQN training on Apple (`agents.dqn.apple_config` at `--steps` env steps, 16 envs, the
 same seed) is run two ways, interleaved in one process (direct, job, direct, job, ...) so that
@@ -37,9 +37,9 @@ from app.models import JobStatus
 from app.settings import load_settings
 from app.tasks import KINDS
 from app.tasks.training import TrainDQNParams, dqn_config
-from bench.doc_sections import replace_section
+from bench.doc_sections import publish
+from bench.paths import BENCHMARKS_MD
 
-BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 HEADING = "Jobs overhead"
 
 
@@ -133,8 +133,8 @@ def main() -> None:
         f"| **median** | **{median_direct:.2f}** | **{median_job:.2f}** | **{overhead:+.1%}** "
         f"| **{cpu_direct:.2f}** | **{cpu_job:.2f}** | **{cpu_overhead:+.1%}** |"
     )
-    body = f"""`python -m bench.jobs_overhead --repeats {args.repeats} --steps {args.steps}`
-(bench/jobs_overhead.py): a DQN on Apple ({args.steps:,} env steps, 16 envs, seed {args.seed},
+    body = f"""`python -m bench.perf.jobs_overhead --repeats {args.repeats} --steps {args.steps}`
+(bench/perf/jobs_overhead.py): a DQN on Apple ({args.steps:,} env steps, 16 envs, seed {args.seed},
 torch on one thread) trained by calling `agents.dqn.train` directly and as a `train_dqn` job
 run as a worker runs it (SQLite, progress written every {args.heartbeat:g} s, a checkpoint every
 {args.checkpoint_every:g} s, the policy registered), interleaved, {args.repeats} repeats.
@@ -147,9 +147,7 @@ run as a worker runs it (SQLite, progress written every {args.heartbeat:g} s, a 
 Median of the per-pair overheads: wall {statistics.median(wall_ratios):+.1%}, CPU
 {statistics.median(cpu_ratios):+.1%} (target: at most +5 % of wall time).
 """
-    print(body)
-    if not args.no_write:
-        replace_section(BENCHMARKS_MD, HEADING, body, title="Benchmarks")
+    publish(BENCHMARKS_MD, HEADING, body, write=not args.no_write)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,9 @@
 """The paper's orderings on the mean over seeds: each agent's per-seed averages, their mean with
 a 95 % interval across seeds, and a Welch test of every ordering claim on those means.
 
-    python -m bench.orderings_over_seeds --apple-jobs /tmp/apple-seed-1.json ...
+    python -m bench.paper.orderings_over_seeds --apple-jobs /tmp/apple-seed-1.json ...
 
-Apple and Gopher: seed 0 is the game's table in docs/results.md (`bench.results_discrete`);
+Apple and Gopher: seed 0 is the game's table in docs/results.md (`bench.paper.results_discrete`);
 every further seed is a `reproduce` job's result (`humanlike jobs show ID --json`,
 `--apple-jobs`, `--gopher-jobs`), run with an α grid holding the table's hybrid α (Apple's
 `alphas=[0.2]`). A seed whose job has not finished adds the rows it has none of. The seed-0
@@ -54,7 +54,7 @@ def racer_agents() -> tuple[Agent, ...]:
 def gopher_more_demos(student: str) -> tuple[Agent, ...]:
     """Gopher's `student` ("hybrid" at the table's α, or "bc") from more demo steps than the
     recipe's, per seed with that seed's own teacher, demos and evaluation episodes
-    (`bench.gopher_demo_frames`); its demonstrator is the seed's `reproduce` row."""
+    (`bench.paper.gopher_demo_frames`); its demonstrator is the seed's `reproduce` row."""
     gopher = MEASURED["gopher"]
     alpha = float(gopher["hybrid_alpha"])
     labels = {"hybrid": f"hybrid α = {alpha:g}", "bc": "BC (α = 0)"}
@@ -62,7 +62,7 @@ def gopher_more_demos(student: str) -> tuple[Agent, ...]:
         Agent(
             f"{labels[student]} from {row['demo_steps']:,} demo steps",
             dict(enumerate(row["averages"])),
-            f"bench.gopher_demo_frames --demo-steps {row['demo_steps']} --alphas {alpha:g} "
+            f"bench.paper.gopher_demo_frames --demo-steps {row['demo_steps']} --alphas {alpha:g} "
             "with each seed's teacher",
         )
         for row in gopher["more_demos"]
