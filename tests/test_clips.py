@@ -1,7 +1,7 @@
 """Clips: recorded episodes replay exactly from seed and actions (Apple, racer, Gopher with its
 sticky actions), the `render_clips` job writes H.264 MP4s of one format per study under random
 tokens, and `GET /clips/{token}.mp4` serves them (byte ranges) only to staff and to participants
-an access check admits."""
+whose assignment in an open study holds them (the rules of who: tests/test_clip_access.py)."""
 
 from __future__ import annotations
 
@@ -14,12 +14,23 @@ from typing import Any
 import av
 import numpy as np
 import pytest
-from sqlalchemy import Engine, event, select
+from sqlalchemy import Engine, select
 
 from app.db import make_session_factory
 from app.jobs.kinds import JobParamsError
 from app.jobs.submit import run_job_in_process, submit_job
-from app.models import Clip, Episode, EpisodeSource, Job, JobStatus, Study, StudySource
+from app.models import (
+    Assignment,
+    Clip,
+    Episode,
+    EpisodeSource,
+    Job,
+    JobStatus,
+    Participant,
+    Study,
+    StudySource,
+    StudyStatus,
+)
 from app.settings import Settings
 from app.study.clips import (
     ClipError,
@@ -31,7 +42,6 @@ from app.study.clips import (
     replay,
 )
 from app.tasks import KINDS
-from app.web.routes import clips as clip_routes
 from tests.artifact_support import store_bytes, stored_path
 
 sqlite_only = pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
@@ -246,49 +256,29 @@ def served_clip(
     yield token, data
 
 
-def test_a_refused_clip_costs_the_same_work_whether_its_token_exists_or_not(
-    client: Any, served_clip: tuple[str, bytes], migrated_engine: Engine
-) -> None:
-    """A participant refused a study's clip: the same access checks run and the same statements
-    reach the database for a token that exists and for one that does not, so the time of the
-    404 tells nothing of the token (it did: 15.0 against 7.9 ms)."""
-    token, _ = served_clip
-    with make_session_factory(migrated_engine)() as session:
-        study = Study(name="timing", game="apple", clip_seconds=1.0, seed=0)
+def admit(engine: Engine, token: str) -> None:
+    """Give the newest participant an assignment in an open study holding clip `token` (the
+    unknown-or-forbidden rules: tests/test_clip_access.py)."""
+    with make_session_factory(engine)() as session:
+        study = Study(name="served", game="apple", clip_seconds=1.0, seed=0,
+                      status=StudyStatus.OPEN)  # fmt: skip
         session.add(study)
         session.flush()
-        session.scalars(select(Clip).where(Clip.token == token)).one().study_id = study.id
+        clip = session.scalars(select(Clip).where(Clip.token == token)).one()
+        clip.study_id = study.id
+        participant = session.scalars(select(Participant).order_by(Participant.id.desc())).first()
+        assert participant is not None
+        session.add(Assignment(study_id=study.id, participant_id=participant.id, seed=0,
+                               order=[{"item": "i", "clips": [clip.id]}], token="a"))  # fmt: skip
         session.commit()
-    assert client.post("/api/participants", json={"consent": True}).status_code == 201
-    asked: list[str] = []
-    statements: list[str] = []
-
-    def refuse(request: Any, session: Any, clip: Clip) -> bool:
-        asked.append(clip.token)
-        return False
-
-    def count(connection: Any, cursor: Any, statement: str, *rest: Any) -> None:
-        statements.append(statement)
-
-    clip_routes.register_clip_access(refuse)
-    event.listen(Engine, "before_cursor_execute", count)
-    work = {}
-    try:
-        for name, wanted in (("exists", token), ("missing", "B" * len(token))):
-            asked.clear()
-            statements.clear()
-            refused = client.get(f"/clips/{wanted}.mp4")
-            assert (refused.status_code, refused.json()["error"]["code"]) == (404, "not_found")
-            work[name] = (len(asked), list(statements))
-    finally:
-        event.remove(Engine, "before_cursor_execute", count)
-        clip_routes.unregister_clip_access(refuse)
-    assert work["exists"][0] == 1 and work["exists"][1]
-    assert work["missing"] == work["exists"]
 
 
 def test_a_clip_is_served_in_ranges_to_staff_and_admitted_participants_only(
-    client: Any, served_clip: tuple[str, bytes], experimenter_user: Any, login: Any
+    client: Any,
+    served_clip: tuple[str, bytes],
+    experimenter_user: Any,
+    login: Any,
+    migrated_engine: Engine,
 ) -> None:
     token, data = served_clip
     size = len(data)
@@ -300,48 +290,49 @@ def test_a_clip_is_served_in_ranges_to_staff_and_admitted_participants_only(
 
     created = client.post("/api/participants", json={"consent": True})
     assert created.status_code == 201
-    assert client.get(url).status_code == 404  # a participant no check admits
+    assert client.get(url).status_code == 404  # a participant whose assignments lack it
 
-    def admit(request: Any, session: Any, clip: Clip) -> bool:
-        return request.session.get("participant_id") is not None and clip.token == token
+    admit(migrated_engine, token)
+    client.app.state.clip_access.grants.clear()  # else refused a few seconds more
+    whole = client.get(url)
+    assert whole.status_code == 200 and whole.content == data
+    assert whole.headers["content-type"] == "video/mp4"
+    assert whole.headers["accept-ranges"] == "bytes"
+    assert whole.headers["cache-control"].startswith("private")
+    assert "content-disposition" not in whole.headers
+    assert whole.headers["etag"] == f'"{hashlib.sha256(data).hexdigest()[:32]}"'
 
-    clip_routes.register_clip_access(admit)
-    try:
-        whole = client.get(url)
-        assert whole.status_code == 200 and whole.content == data
-        assert whole.headers["content-type"] == "video/mp4"
-        assert whole.headers["accept-ranges"] == "bytes"
-        assert whole.headers["cache-control"].startswith("private")
-        assert "content-disposition" not in whole.headers
-        assert whole.headers["etag"] == f'"{hashlib.sha256(data).hexdigest()[:32]}"'
-
-        part = client.get(url, headers={"Range": "bytes=0-99"})
-        assert part.status_code == 206 and part.content == data[:100]
-        assert part.headers["content-range"] == f"bytes 0-99/{size}"
-        tail = client.get(url, headers={"Range": "bytes=-50"})
-        assert tail.status_code == 206 and tail.content == data[-50:]
-        assert tail.headers["content-range"] == f"bytes {size - 50}-{size - 1}/{size}"
-        rest = client.get(url, headers={"Range": "bytes=100-"})
-        assert rest.status_code == 206 and rest.content == data[100:]
-        beyond = client.get(url, headers={"Range": f"bytes={size - 10}-{size + 500}"})
-        assert beyond.status_code == 206 and beyond.content == data[-10:]
-        for unsatisfiable in (f"bytes={size}-", "bytes=-0"):
-            refused = client.get(url, headers={"Range": unsatisfiable})
-            assert refused.status_code == 416
-            assert refused.headers["content-range"] == f"bytes */{size}"
-        ignored = client.get(url, headers={"Range": "bytes=0-1,5-9"})
-        assert ignored.status_code == 200 and ignored.content == data
-        stale = client.get(url, headers={"Range": "bytes=0-9", "If-Range": '"other"'})
-        assert stale.status_code == 200 and stale.content == data
-        current = client.get(url, headers={"Range": "bytes=0-9", "If-Range": whole.headers["etag"]})
-        assert current.status_code == 206 and current.content == data[:10]
-        assert whole.headers["content-length"] == str(size)
-        assert part.headers["content-length"] == "100"
-        head = client.head(url)
-        assert head.status_code == 200 and head.content == b""
-        assert head.headers["content-length"] == str(size)
-    finally:
-        clip_routes.unregister_clip_access(admit)
+    part = client.get(url, headers={"Range": "bytes=0-99"})
+    assert part.status_code == 206 and part.content == data[:100]
+    assert part.headers["content-range"] == f"bytes 0-99/{size}"
+    tail = client.get(url, headers={"Range": "bytes=-50"})
+    assert tail.status_code == 206 and tail.content == data[-50:]
+    assert tail.headers["content-range"] == f"bytes {size - 50}-{size - 1}/{size}"
+    rest = client.get(url, headers={"Range": "bytes=100-"})
+    assert rest.status_code == 206 and rest.content == data[100:]
+    beyond = client.get(url, headers={"Range": f"bytes={size - 10}-{size + 500}"})
+    assert beyond.status_code == 206 and beyond.content == data[-10:]
+    for unsatisfiable in (f"bytes={size}-", "bytes=-0"):
+        refused = client.get(url, headers={"Range": unsatisfiable})
+        assert refused.status_code == 416
+        assert refused.headers["content-range"] == f"bytes */{size}"
+    ignored = client.get(url, headers={"Range": "bytes=0-1,5-9"})
+    assert ignored.status_code == 200 and ignored.content == data
+    stale = client.get(url, headers={"Range": "bytes=0-9", "If-Range": '"other"'})
+    assert stale.status_code == 200 and stale.content == data
+    current = client.get(url, headers={"Range": "bytes=0-9", "If-Range": whole.headers["etag"]})
+    assert current.status_code == 206 and current.content == data[:10]
+    assert whole.headers["content-length"] == str(size)
+    assert part.headers["content-length"] == "100"
+    head = client.head(url)
+    assert head.status_code == 200 and head.content == b""
+    assert head.headers["content-length"] == str(size)
+    with make_session_factory(migrated_engine)() as session:
+        session.scalars(
+            select(Study).where(Study.name == "served")
+        ).one().status = StudyStatus.CLOSED
+        session.commit()
+    client.app.state.clip_access.grants.clear()  # else served a few seconds more
     assert client.get(url).status_code == 404
 
     login(client, experimenter_user)

@@ -16,8 +16,10 @@
   `watched_ms` falls short of the item's clip length (`clip_length_ms`) by more than
   `WATCH_TOLERANCE_MS` is refused `not_watched`, and nothing is stored, so the page plays the
   clip again and the item may be answered then.
-- `may_see_clip(session, participant_id, clip)`: whether the participant's assignment holds it
-  (the clip route's check).
+- `participant_clips(session, participant_id)`: the clips a participant may fetch, by token:
+  those their assignments hold in studies that are open (what the clip route keeps in memory a
+  few seconds, `app.web.routes.clips`); `may_see_clip(session, participant_id, clip)` asks it of
+  one clip.
 """
 
 from __future__ import annotations
@@ -493,16 +495,37 @@ def answer_item(
     return {"next": _next(assignment.order, answered), "completion": completion(study, assignment)}
 
 
+@dataclass(frozen=True, slots=True)
+class ClipFile:
+    """What serving a clip needs of its row: the artifact's name and its SHA-256 (None for a
+    row written before clips were hashed)."""
+
+    path: str
+    sha256: str | None
+
+
+def participant_clips(session: Session, participant_id: int) -> dict[str, ClipFile]:
+    """The clips `participant_id` may fetch, by token: those their assignments hold in studies
+    that are open (a closed study's items can no longer be answered, so its clips are no longer
+    served to its participants; staff still see them). Two queries whichever clip is asked for:
+    what is read depends on the participant alone, never on the token."""
+    orders = session.scalars(
+        select(Assignment.order)
+        .join(Study, Study.id == Assignment.study_id)
+        .where(Assignment.participant_id == participant_id, Study.status == StudyStatus.OPEN)
+    ).all()
+    clip_ids = {clip_id for order in orders for entry in order for clip_id in entry["clips"]}
+    rows = session.execute(
+        select(Clip.token, Clip.path, Clip.sha256).where(Clip.id.in_(clip_ids))
+    ).all()
+    return {row.token: ClipFile(row.path, row.sha256) for row in rows}
+
+
 def may_see_clip(session: Session, participant_id: int | None, clip: Clip) -> bool:
-    """Whether `participant_id`'s assignment in the clip's study holds the clip."""
+    """Whether `clip` is among `participant_clips` of `participant_id` (never for nobody)."""
     if participant_id is None:
         return False
-    order = session.scalar(
-        select(Assignment.order).where(
-            Assignment.study_id == clip.study_id, Assignment.participant_id == participant_id
-        )
-    )
-    return any(clip.id in entry["clips"] for entry in order or [])
+    return clip.token in participant_clips(session, participant_id)
 
 
 def practice_assignment(session: Session, participant_id: int, token: str, game: str) -> int:

@@ -56,6 +56,7 @@ from app.web.limits import LARGER_BODY_ROUTES, BodyLimit, HashSlots, make_limite
 from app.web.logs import install_log_redaction
 from app.web.middleware import SecurityHeaders, WebSocketOrigins
 from app.web.routes import ROUTERS
+from app.web.routes.clips import ClipAccess, ClipRoute
 from games import GAMES
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
@@ -81,7 +82,8 @@ def healthz(request: Request) -> JSONResponse:
 
 class HumanLikeApp(FastAPI):
     """FastAPI with `app.web.middleware` and `app.web.limits.BodyLimit` wrapped round
-    everything, the 500 handler included, and, when proxies are trusted, uvicorn's
+    everything, the 500 handler included, a participant's clips answered inside them but before
+    the application (`app.web.routes.clips.ClipRoute`), and, when proxies are trusted, uvicorn's
     `ProxyHeadersMiddleware` outermost (so the access log sees the client it names)."""
 
     allowed_origins: tuple[str, ...] = ()
@@ -92,7 +94,9 @@ class HumanLikeApp(FastAPI):
     def build_middleware_stack(self) -> ASGIApp:
         stack = super().build_middleware_stack()
         limited = BodyLimit(stack, self.max_body_bytes, self.larger_bodies)
-        app: ASGIApp = SecurityHeaders(WebSocketOrigins(limited, self.allowed_origins))
+        # A participant's clips are answered before the application (app.web.routes.clips).
+        clips = ClipRoute(limited, self, SESSION_COOKIE)
+        app: ASGIApp = SecurityHeaders(WebSocketOrigins(clips, self.allowed_origins))
         if self.trusted_proxies:
             app = cast(ASGIApp, ProxyHeadersMiddleware(app, list(self.trusted_proxies)))  # type: ignore[arg-type]
         return app
@@ -198,6 +202,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         settings.password_hash_concurrency, settings.password_hash_wait_s
     )
     app.state.instance_id = instance_id
+    app.state.clip_access = ClipAccess()
 
     app.add_middleware(
         SessionMiddleware,

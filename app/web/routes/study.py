@@ -23,8 +23,9 @@ Identity: the participant cookie (the session's `participant_id`, as on the play
   length (nothing stored: the item may be answered once watched).
 
 Nothing here names a clip's source: items and clips are opaque random tokens. The clip route
-(`app.web.routes.clips`) serves a participant the clips of their own assignment only
-(`assigned_clip`, registered with it).
+(`app.web.routes.clips`) serves a participant the clips of their own assignments in open
+studies only: it knows the caller as `caller_id` does (`clip_caller_key`, without a query) and
+asks `caller_clips` once per caller and a few seconds.
 """
 
 from __future__ import annotations
@@ -42,11 +43,12 @@ from app.models import Assignment, Clip, Participant, Study, StudyStatus
 from app.settings import Settings
 from app.study.assignments import (
     AnswerBody,
+    ClipFile,
     JoinRequest,
     answer_item,
     assignment_view,
     join_study,
-    may_see_clip,
+    participant_clips,
     resume_code,
     study_full,
 )
@@ -54,7 +56,6 @@ from app.study.studies import StudyError
 from app.web.deps import PUBLIC, SessionDep, SettingsDep
 from app.web.errors import ApiError
 from app.web.limits import SlidingWindowLimiter, client_address, rate_limited
-from app.web.routes.clips import register_clip_access
 from app.web.routes.play import INSTRUCTIONS, ParticipantCreate, url_identifiers
 from app.web.security import hash_token, new_token
 from app.web.templating import render
@@ -109,10 +110,27 @@ def caller_id(request: Request, session: Session) -> int | None:
     return participant_id if isinstance(participant_id, int) else None
 
 
-@register_clip_access
+def clip_caller_key(request: Request) -> tuple[str, int | str] | None:
+    """Who `caller_id` would find, known without the database, for the clip route to keep the
+    caller's clips by: the bearer token's hash (the token wins, as in `caller_id`), else the
+    cookie's participant id; None for a stranger, whom no clip is served."""
+    token = _bearer_token(request)
+    if token is not None:
+        return ("token", hash_token(token))
+    participant_id = request.session.get("participant_id")
+    return ("participant", participant_id) if isinstance(participant_id, int) else None
+
+
+def caller_clips(request: Request, session: Session) -> dict[str, ClipFile]:
+    """The clips the caller may fetch, by token (`participant_clips` of `caller_id`); none for
+    a stranger or an ended token. What it reads depends on the caller alone."""
+    participant_id = caller_id(request, session)
+    return {} if participant_id is None else participant_clips(session, participant_id)
+
+
 def assigned_clip(request: Request, session: Session, clip: Clip) -> bool:
-    """The clip route's participant check: the caller's assignment in the clip's study holds it."""
-    return may_see_clip(session, caller_id(request, session), clip)
+    """Whether the caller may fetch `clip` (among `caller_clips`)."""
+    return clip.token in caller_clips(request, session)
 
 
 def study_or_404(session: Session, slug: str) -> Study:
