@@ -49,20 +49,24 @@ def clock(client: Any) -> ManualClock:
     return manual
 
 
-@pytest.fixture
-def staff(client: Any, experimenter_user: Account, migrated_engine: Engine, settings: Any) -> Any:
+def open_study(client: Any, account: Account, engine: Engine, settings: Any) -> TestClient:
     """A staff client beside `client` (its own cookies), and an open study of three sources,
     two clips each, every clip row with its SHA-256 as the render job writes it."""
     staff = TestClient(client.app)
-    log_in(staff, experimenter_user)
-    policy = add_policy(migrated_engine)
+    log_in(staff, account)
+    policy = add_policy(engine)
     body = study_body(policy, items_per_source=1, target_participants=10)
     assert staff.post("/api/studies", json=body).status_code == 201
-    add_clips(migrated_engine, SLUG, settings)
-    with migrated_engine.begin() as connection:
+    add_clips(engine, SLUG, settings)
+    with engine.begin() as connection:
         connection.execute(update(Clip).values(sha256=SHA256))
     assert staff.post(f"/api/studies/{SLUG}/open").json()["status"] == "open"
     return staff
+
+
+@pytest.fixture
+def staff(client: Any, experimenter_user: Account, migrated_engine: Engine, settings: Any) -> Any:
+    return open_study(client, experimenter_user, migrated_engine, settings)
 
 
 def join(client: Any) -> Joined:
@@ -232,6 +236,24 @@ def test_staff_and_html_pages_are_left_to_the_application(
     statements.clear()
     assert staff.get(theirs).status_code == 200
     assert statements
+
+
+def test_behind_nginx_a_participant_gets_the_redirect_staff_get(
+    settings: Any, migrated_engine: Engine, experimenter_user: Account
+) -> None:
+    from app.web.main import create_app
+
+    behind = settings.model_copy(update={"accel_redirect": True})
+    with TestClient(create_app(behind)) as client:
+        staff = open_study(client, experimenter_user, migrated_engine, behind)
+        me = join(client)
+        for address in me.clips:
+            mine = me.client.get(address)
+            assert mine.status_code == 200 and mine.content == b""
+            assert mine.headers["x-accel-redirect"].startswith(clip_routes.ACCEL_LOCATION)
+            assert shown(mine) == shown(staff.get(address))
+        unknown = me.client.get("/clips/" + "D" * 22 + ".mp4")
+        assert unknown.status_code == 404 and "x-accel-redirect" not in unknown.headers
 
 
 def test_the_kept_callers_and_bytes_are_bounded() -> None:

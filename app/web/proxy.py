@@ -26,6 +26,9 @@ What the configuration does:
   artifact files (the artifact store's local copies, `ArtifactStore.served_root`): a web
   process that has decided who may fetch a clip answers `X-Accel-Redirect` there and nginx
   sends the file (sendfile, ranges, `HEAD`). No client reaches that location by its URL.
+- **Kept-alive upstream connections**: up to 256 idle ones, closed after 20 s (before the web
+  processes' `HUMANLIKE_KEEP_ALIVE_TIMEOUT_S`, 30 s by default, would close one under a
+  request), so that many participants loading clips at once do not each open a connection.
 - **No access log** (tokens travel in socket URLs); errors to stderr. Responses are not buffered
   to disk (clips stream through); request bodies up to 2 MiB are kept in memory and the web
   processes apply their own, smaller limits.
@@ -134,7 +137,11 @@ http {{
     upstream humanlike_web {{
         hash $route_key consistent;
 {servers}
-        keepalive 16;
+        # Idle connections to the web processes kept for reuse: as many as participants load
+        # clips at once, so a clip's request is not a new connection to the web process; closed
+        # before the web process's own keep-alive timeout would close them under a request.
+        keepalive 256;
+        keepalive_timeout 20s;
     }}
 
     server {{

@@ -18,7 +18,8 @@ thread once the answer is known (`ClipAccess`, one per web process):
   whose clips are not known yet waits for the read, whichever token they ask for.
 - **the bytes**: this host's copy (`local_path`, found by the clip's SHA-256 without asking the
   database once cached), its length, and for a clip of at most `CHUNK_BYTES` the bytes
-  themselves, kept in memory (at most `MEMORY_BYTES` together) by the SHA-256, so never stale;
+  themselves, kept in memory (at most `MEMORY_BYTES` together) by the artifact's name and
+  SHA-256, so never stale;
   a path handed to nginx is checked again (and its cached copy's use stamped, so the read
   cache keeps it) every `RECHECK_S`.
 
@@ -293,9 +294,9 @@ class ClipGrants:
 
 
 class LocalCopies:
-    """The clips' copies this process has found, by SHA-256 (content-addressed: never stale),
-    at most `max_copies` and `max_bytes` of bytes kept; one without its bytes (nginx's, or a
-    large one) is looked up again after `recheck_s`."""
+    """The clips' copies this process has found, by artifact name and SHA-256 (so never stale:
+    a replaced artifact has another hash), at most `max_copies` and `max_bytes` of bytes kept;
+    one without its bytes (nginx's, or a large one) is looked up again after `recheck_s`."""
 
     def __init__(
         self,
@@ -309,30 +310,30 @@ class LocalCopies:
         self.recheck_s = recheck_s
         self.clock = clock
         self.bytes_kept = 0
-        self._copies: OrderedDict[str, tuple[float, LocalCopy]] = OrderedDict()
+        self._copies: OrderedDict[Hashable, tuple[float, LocalCopy]] = OrderedDict()
 
-    def get(self, sha256: str) -> LocalCopy | None:
-        entry = self._copies.get(sha256)
+    def get(self, key: Hashable) -> LocalCopy | None:
+        entry = self._copies.get(key)
         if entry is None:
             return None
         found_at, copy = entry
         if copy.body is None and self.clock() - found_at >= self.recheck_s:
-            self._drop(sha256)
+            self._drop(key)
             return None
-        self._copies.move_to_end(sha256)
+        self._copies.move_to_end(key)
         return copy
 
-    def put(self, sha256: str, copy: LocalCopy) -> None:
+    def put(self, key: Hashable, copy: LocalCopy) -> None:
         if copy.body is not None and len(copy.body) > self.max_bytes:
             copy = LocalCopy(copy.path, copy.size, copy.etag, None, copy.internal)
-        self._drop(sha256)
-        self._copies[sha256] = (self.clock(), copy)
+        self._drop(key)
+        self._copies[key] = (self.clock(), copy)
         self.bytes_kept += len(copy.body or b"")
         while len(self._copies) > self.max_copies or self.bytes_kept > self.max_bytes:
             self._drop(next(iter(self._copies)))
 
-    def _drop(self, sha256: str) -> None:
-        entry = self._copies.pop(sha256, None)
+    def _drop(self, key: Hashable) -> None:
+        entry = self._copies.pop(key, None)
         if entry is not None:
             self.bytes_kept -= len(entry[1].body or b"")
 
@@ -416,7 +417,7 @@ async def answer_participant(web_app: FastAPI, request: Request, token: str) -> 
     file = clips.get(token)
     if file is None:
         return not_found_response()
-    copy = access.copies.get(file.sha256) if file.sha256 else None
+    copy = access.copies.get(file) if file.sha256 else None
     if copy is None:
         settings: Settings = web_app.state.settings
         try:
@@ -426,7 +427,7 @@ async def answer_participant(web_app: FastAPI, request: Request, token: str) -> 
         except Exception:
             return None
         if file.sha256:
-            access.copies.put(file.sha256, copy)
+            access.copies.put(file, copy)
     return copy_response(
         request.method, request.headers.get("range"), request.headers.get("if-range"), copy
     )
