@@ -238,6 +238,8 @@ def test_the_order_is_drawn_from_the_seed(session: Session) -> None:
     assert len({participant_seed(11, number) for number in range(50)}) == 50
     assert participant_seed(11, 0) != participant_seed(12, 0)
     assert all(0 <= participant_seed(11, number) < 2**31 for number in range(50))
+    # The seed is stored with the order; the same study and number keep drawing the same one.
+    assert (participant_seed(11, 0), participant_seed(11, 7)) == (1181230768, 1375889570)
 
 
 def test_an_attention_check_is_one_item_never_first_with_its_known_answer(
@@ -313,6 +315,38 @@ def test_a_paired_item_is_a_machine_clip_beside_a_human_clip_on_a_random_side(
                 assert entry["check"] == human_side  # the check's answer is the human's side
         assert sorted(humans_used.values()) == [2, 3]  # the two human clips take turns
     assert min(sides.values()) > 30
+
+
+def test_the_human_clips_partner_a_participants_items_in_turn_from_their_number(
+    session: Session,
+) -> None:
+    """Participant n's items take the human clips in turn from n × items_per_source on, so the
+    human clips are used evenly over the participants."""
+    study = make_study(session, design="paired", clips=3, config={"items_per_source": 1})
+    kinds = source_of(session, study)
+    clips = clips_by_source(session, study)
+    humans = sorted(clip.id for clip in clips[study.sources[0].id])
+    for number in range(6):
+        order = build_order(study, clips, number, seed=number)
+        assert len(order) == 2  # a policy and a bot item
+        partners = {clip for entry in order for clip in entry["clips"]
+                    if kinds[clip].source == EpisodeSource.HUMAN}  # fmt: skip
+        assert partners == {humans[number % 3], humans[(number + 1) % 3]}, number
+
+
+def test_a_source_with_fewer_clips_than_the_others_fills_fewer_blocks(session: Session) -> None:
+    study = make_study(session, clips=2, config={"items_per_source": 3})
+    token = f"t{random.getrandbits(64):x}"
+    session.add(Clip(token=token, study_id=study.id, source_id=study.sources[0].id, frames=75,
+                     path=f"clips/{token}.mp4"))  # fmt: skip
+    session.commit()
+    kinds = source_of(session, study)
+    for number in range(3):
+        order = build_order(study, clips_by_source(session, study), number, seed=number)
+        names = [kinds[entry["clips"][0]].name for entry in order]
+        assert len(names) == 7, names  # three human clips, two of each machine
+        assert set(names[0:3]) == set(names[3:6]) == {"Human", "Policy", "Bot"}
+        assert names[6] == "Human"
 
 
 # -- joining ----------------------------------------------------------------------------------
@@ -429,6 +463,7 @@ def test_a_resume_code_resumes_its_own_assignment_in_its_own_study_until_complet
         (resume_code(key, elsewhere), key),
         (code[:-1] + last, key),
         (code, ""),
+        (resume_code("", first.assignment.token), ""),  # without a key there are no codes
     ]
     for wrong, secret in wrong_ones:
         with pytest.raises(StudyError) as refused:
@@ -488,6 +523,8 @@ def test_a_study_takes_its_target_of_participants_who_answered_and_no_more(
     assert refusal(refused) == (409, "study_full")
     assert len(session.scalars(select(Assignment)).all()) == 4
     assert join(session, study, second.participant).assignment.id == second.assignment.id
+    other = make_study(session, name="other", target_participants=1)
+    assert join(session, other).created  # the places taken in the first study are its own
     unlimited = make_study(session, name="unlimited")
     assert all(join(session, unlimited).created for _ in range(3))
 
@@ -637,6 +674,63 @@ def test_an_answer_is_stored_once_with_what_it_was_about(session: Session) -> No
         answer(session, study, assignment, item=entry["item"], answer="human")
     assert refusal(refused) == (409, "already_answered")
     assert session.scalars(select(Label.answer)).all() == [Answer.MACHINE]
+
+
+def test_an_answer_watched_short_of_its_items_length_is_refused_and_nothing_is_stored(
+    session: Session,
+) -> None:
+    """An item plays for its longest clip's frames over their rate, or the study's clip_seconds
+    for a clip without a rate. An answer watched more than WATCH_TOLERANCE_MS (250 ms) short of
+    that is refused 422 `not_watched`, saying both lengths, and nothing is stored; one within
+    it, or one that says nothing of watching, is stored. Another participant's answers are not
+    counted as this one's."""
+    study = make_study(session, clips=2)
+    other = join(session, study).assignment
+    mine = join(session, study).assignment
+    for entry in other.order[1:]:
+        answer(session, study, other, item=entry["item"], answer="human")
+    # (frames, fps) of the clip at each position of mine, and how long it plays
+    plays = [((90, 30), 3000), ((4, 1), 4000), ((75, None), 5000), ((75, 0), 5000)]
+    for position, ((frames, fps), _) in enumerate(plays):
+        clip = session.get(Clip, mine.order[position]["clips"][0])
+        assert clip is not None
+        clip.frames, clip.fps = frames, fps
+    session.commit()
+    for position, (_, length) in enumerate(plays):
+        item = mine.order[position]["item"]
+        with pytest.raises(StudyError) as refused:
+            answer_item(session, study, mine,
+                        AnswerBody(item=item, answer="human", watched_ms=length - 251))  # fmt: skip
+        assert refusal(refused) == (422, "not_watched")
+        assert refused.value.message == (
+            f"the clip was watched {length - 251} ms of {length} ms: "
+            "answer once it has played to its end"
+        )
+        session.refresh(study)  # the refusal rolled back (a request would end here)
+        session.refresh(mine)
+        stored = select(Label.id).where(Label.assignment_id == mine.id, Label.position == position)
+        assert session.scalar(stored) is None
+        result = answer(session, study, mine, item=item, answer="human", watched_ms=length - 250)
+        assert result == {"next": position + 1, "completion": None}
+    result = answer(session, study, mine, item=mine.order[4]["item"], answer="machine")
+    assert result["next"] == 5
+    paired = make_study(session, name="paired", design="paired")
+    entry = join(session, paired).assignment.order[0]
+    assignment = session.scalars(select(Assignment).where(Assignment.study_id == paired.id)).one()
+    for clip_id, frames in zip(entry["clips"], (90, 120), strict=True):
+        clip = session.get(Clip, clip_id)
+        assert clip is not None
+        clip.frames, clip.fps = frames, 30
+    session.commit()
+    with pytest.raises(StudyError) as refused:
+        answer(session, paired, assignment, item=entry["item"], answer="left", watched_ms=3749)
+    assert "3749 ms of 4000 ms" in refused.value.message  # the longer of the two clips
+    session.refresh(paired)
+    session.refresh(assignment)
+    answer(session, paired, assignment, item=entry["item"], answer="left", watched_ms=3750)
+    assert (
+        session.scalar(select(Label.watched_ms).where(Label.assignment_id == assignment.id)) == 3750
+    )
 
 
 def test_the_completion_code_comes_with_the_last_answer_and_not_one_before(

@@ -46,6 +46,14 @@ def groups() -> dict[str, dict[str, Any]]:
     return dict(config["tool"]["humanlike"]["mutation"])
 
 
+def selected(name: str, configured: dict[str, dict[str, Any]]) -> list[str]:
+    """The groups `name` stands for: itself, else the groups named `name_*` (`study` is every
+    study group); an unknown name is kept, to be refused."""
+    if name in configured:
+        return [name]
+    return [group for group in configured if group.startswith(f"{name}_")] or [name]
+
+
 def toml_list(values: list[str]) -> str:
     return "[" + ", ".join(json.dumps(value) for value in values) + "]"
 
@@ -150,7 +158,11 @@ def run_group(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("groups", nargs="*", help="groups to run (default: all)")
+    parser.add_argument(
+        "groups",
+        nargs="*",
+        help="groups to run (default: all); a prefix such as `study` runs every `study_*` group",
+    )
     parser.add_argument(
         "--fresh", action="store_true", help="forget the earlier runs' results and start over"
     )
@@ -174,8 +186,8 @@ def main() -> None:
         "spend much of their time waiting on timers, not computing)",
     )
     arguments = parser.parse_args()
-    names = arguments.groups
     configured = groups()
+    names = [group for name in arguments.groups for group in selected(name, configured)]
     unknown = sorted(set(names) - set(configured))
     if unknown:
         parser.error(f"unknown groups {unknown}; configured: {sorted(configured)}")
