@@ -1,7 +1,8 @@
 """Study benchmark: many participants answering and loading clips against one web process.
 
     python -m bench.perf.study [--participants 200] [--backends sqlite postgresql]
-                          [--client-processes 2] [--runs 2] [--proxy] [--write]
+                          [--client-processes 2] [--runs 2] [--proxy] [--lean-clients]
+                          [--write]
 
 For each backend it starts the web service as `humanlike run` starts it (`python -m
 app.web.server`, a freshly migrated database: a SQLite file in a temporary directory, or a new
@@ -18,7 +19,11 @@ not a queue in front of the server's; the processes start each phase together (a
   answers sent, refused or failed, and lost (sent and acknowledged but not in the database).
 - clips: the same participants fetch their clips whole, one after another, for `--clip-s`
   seconds; reported: clip bytes served per second and requests per second, the clip
-  request's latency p50 / p99, and the requests that failed.
+  request's latency p50 / p99, and the requests that failed. With `--lean-clients` each
+  participant fetches them on one kept-alive connection of its own written for this
+  (`LeanConnection`: a GET with the participant's cookies, a `Content-Length` body read back),
+  at a small share of httpx's CPU a request, so that on a small machine the clients' work
+  is less of what the clip's latency measures (a browser's HTTP stack is not Python's).
 
 Also, per phase, the server's CPU and the client processes' CPU (CPU seconds / wall seconds),
 the server's CPU per answer (its CPU seconds through the answers phase / answers sent),
@@ -37,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import io
 import multiprocessing
 import os
@@ -50,6 +56,7 @@ import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import httpx
 import psutil
@@ -145,8 +152,62 @@ def _failure(error: Exception) -> str:
     return f"{type(error).__name__}: {str(error)[:80]}"
 
 
+class LeanConnection:
+    """One participant's kept-alive HTTP/1.1 connection for `GET`s: their cookies in every
+    request, a response read by its `Content-Length` (the server's clip answers and 404s all
+    carry one); reconnected, and the request resent once, when the server closed it between
+    requests."""
+
+    def __init__(self, base_url: str, cookies: httpx.Cookies) -> None:
+        parts = urlsplit(base_url)
+        self.host, self.port = parts.hostname or "127.0.0.1", parts.port or 80
+        cookie = "; ".join(f"{cookie.name}={cookie.value}" for cookie in cookies.jar)
+        self.headers = f"Host: {parts.netloc}\r\nCookie: {cookie}\r\n\r\n"
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+        self.resent = 0
+
+    async def get(self, path: str) -> tuple[int, bytes]:
+        for attempt in range(2):
+            try:
+                return await self._get(path)
+            except (ConnectionError, asyncio.IncompleteReadError):
+                await self.close()
+                if attempt:
+                    raise
+                self.resent += 1
+        raise AssertionError("unreachable")
+
+    async def _get(self, path: str) -> tuple[int, bytes]:
+        if self.reader is None or self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        self.writer.write(f"GET {path} HTTP/1.1\r\n{self.headers}".encode())
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        status, length, close = int(head[9:12]), None, False
+        for line in head.split(b"\r\n")[1:]:
+            name, _, value = line.partition(b":")
+            name = name.strip().lower()
+            if name == b"content-length":
+                length = int(value)
+            elif name == b"connection":
+                close = value.strip().lower() == b"close"
+            elif name == b"transfer-encoding":
+                raise ValueError("a response without Content-Length")
+        body = await self.reader.readexactly(length or 0)
+        if close:
+            await self.close()
+        return status, body
+
+    async def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            with contextlib.suppress(OSError):
+                await self.writer.wait_closed()
+        self.reader = self.writer = None
+
+
 async def _participants(
-    base_url: str, numbers: list[int], clip_s: float, barrier: Any
+    base_url: str, numbers: list[int], clip_s: float, barrier: Any, lean: bool = False
 ) -> dict[str, Any]:
     """One client process's participants through both phases, on this process's loop; it waits
     at `barrier` after the joins, the answers and the clips, so that every process starts each
@@ -231,6 +292,33 @@ async def _participants(
             else:
                 failures[f"clip HTTP {response.status_code}"] += 1
 
+    async def load_clips_lean(
+        client: httpx.AsyncClient, assignment: dict[str, Any], end: float
+    ) -> None:
+        addresses = [address for item in assignment["items"] for address in item["clips"]]
+        connection = LeanConnection(base_url, client.cookies)
+        index = 0
+        try:
+            while time.perf_counter() < end:
+                start = time.perf_counter()
+                counts["clip_requests"] += 1
+                try:
+                    status, body = await connection.get(addresses[index % len(addresses)])
+                except (OSError, ValueError, asyncio.IncompleteReadError) as error:
+                    failures[f"clip {_failure(error)}"] += 1
+                    continue
+                finally:
+                    index += 1
+                if status == 200:
+                    counts["clip_bytes"] += len(body)
+                    clip_latencies.append((time.perf_counter() - start) * 1000)
+                else:
+                    failures[f"clip HTTP {status}"] += 1
+        finally:
+            if connection.resent:
+                resent["clip connection closed between requests"] += connection.resent
+            await connection.close()
+
     async def phase(name: str, work: Any) -> Any:
         cpu0, wall0 = time.process_time(), time.perf_counter()
         result = await asyncio.wait_for(work, PHASE_DEADLINE_S)
@@ -243,7 +331,8 @@ async def _participants(
         pairs = list(zip(clients, assignments, strict=True))
         await phase("answers", asyncio.gather(*(answer_all(c, a) for c, a in pairs)))
         end = time.perf_counter() + clip_s
-        await phase("clips", asyncio.gather(*(load_clips(c, a, end) for c, a in pairs)))
+        loader = load_clips_lean if lean else load_clips
+        await phase("clips", asyncio.gather(*(loader(c, a, end) for c, a in pairs)))
     finally:
         await asyncio.gather(*(client.aclose() for client in clients))
     return {**counts, "latencies": latencies, "clip_latencies": clip_latencies,
@@ -252,11 +341,12 @@ async def _participants(
 
 
 def client_process(
-    base_url: str, numbers: list[int], clip_s: float, barrier: Any, results: Any
-) -> None:
+    base_url: str, numbers: list[int], clip_s: float, barrier: Any, results: Any,
+    lean: bool = False,
+) -> None:  # fmt: skip
     """A client process: its participants on its own asyncio loop; its results on `results`."""
     try:
-        results.put(asyncio.run(_participants(base_url, numbers, clip_s, barrier)))
+        results.put(asyncio.run(_participants(base_url, numbers, clip_s, barrier, lean)))
     except BaseException as error:
         barrier.abort()
         results.put({"error": repr(error)})
@@ -290,6 +380,7 @@ def run_participants(
     clip_s: float,
     processes: int,
     profile: Path | None = None,
+    lean: bool = False,
 ) -> dict[str, Any]:
     """`count` participants spread over `processes` client processes; the merged figures.
     With `profile`, the server is sampled by py-spy through the answers phase into that file."""
@@ -298,7 +389,7 @@ def run_participants(
     results = context.Queue()
     shares = [list(range(count))[index::processes] for index in range(processes)]
     workers = [context.Process(target=client_process,
-                               args=(base_url, share, clip_s, barrier, results))
+                               args=(base_url, share, clip_s, barrier, results, lean))
                for share in shares]  # fmt: skip
     for worker in workers:
         worker.start()
@@ -391,6 +482,7 @@ def measure(
     keep_log: Path | None = None,
     profile: Path | None = None,
     proxy: bool = False,
+    lean: bool = False,
 ) -> dict[str, Any]:
     """One run on `backend` (behind nginx with `proxy`); the server's log is copied to
     `keep_log` when given, and the server's answers phase is profiled into `profile` when
@@ -417,7 +509,7 @@ def measure(
                 open_study(base_url, url, data_dir, participants, clip_kib)
                 load0 = os.getloadavg()[0]
                 result = run_participants(
-                    base_url, server, participants, clip_s, processes, profile
+                    base_url, server, participants, clip_s, processes, profile, lean
                 )
                 result["load"] = (load0, os.getloadavg()[0])
                 engine = create_engine(url)
@@ -497,6 +589,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--proxy", action="store_true", help="the web process behind nginx (PostgreSQL only)"
     )
+    parser.add_argument(
+        "--lean-clients",
+        action="store_true",
+        help="load the clips on one lean kept-alive connection per participant, not httpx",
+    )
     parser.add_argument("--logs", type=Path, help="keep each run's server log in this folder")
     parser.add_argument(
         "--profile",
@@ -514,10 +611,10 @@ def main(argv: list[str] | None = None) -> int:
             profile = args.profile / f"{backend}-{run + 1}.txt" if args.profile else None
             if args.proxy and backend != "postgresql":
                 raise SystemExit("--proxy runs on PostgreSQL only: --backends postgresql")
-            row = measure(
-                backend, participants, clip_s, args.clip_kib, processes, log, profile, args.proxy
-            )
-            rows.append((f"{backend}, nginx" if args.proxy else backend, row))
+            row = measure(backend, participants, clip_s, args.clip_kib, processes, log, profile,
+                          args.proxy, args.lean_clients)  # fmt: skip
+            name = f"{backend}, nginx" if args.proxy else backend
+            rows.append((f"{name}, lean clients" if args.lean_clients else name, row))
             print(backend, {k: round(v, 2) if isinstance(v, float) else v
                             for k, v in row.items()}, flush=True)  # fmt: skip
     text_ = report(rows, participants, args.clip_kib, processes)
