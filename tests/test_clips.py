@@ -5,13 +5,16 @@ whose assignment in an open study holds them (the rules of who: tests/test_clip_
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import hashlib
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import av
+import itsdangerous
 import numpy as np
 import pytest
 from sqlalchemy import Engine, select
@@ -42,6 +45,7 @@ from app.study.clips import (
     replay,
 )
 from app.tasks import KINDS
+from app.web.main import SESSION_COOKIE
 from tests.artifact_support import store_bytes, stored_path
 
 sqlite_only = pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
@@ -338,6 +342,79 @@ def test_a_clip_is_served_in_ranges_to_staff_and_admitted_participants_only(
     login(client, experimenter_user)
     staff = client.get(url, headers={"Range": "bytes=10-19"})
     assert staff.status_code == 206 and staff.content == data[10:20]
+
+
+def asgi_get(app: Any, method: str, path: str, cookie: str) -> tuple[int, bytes]:
+    """`method path` sent to the ASGI application itself, with the session cookie and no other
+    header: the status, and every body byte the application sends (an HTTP client drops a
+    HEAD's body however many bytes were sent)."""
+    sent: list[dict[str, Any]] = []
+    asked = False
+
+    async def receive() -> dict[str, Any]:
+        nonlocal asked
+        if not asked:
+            asked = True
+            return {"type": "http.request", "body": b"", "more_body": False}
+        await asyncio.Event().wait()  # no disconnect while the answer is sent
+        raise AssertionError("unreachable")
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method,
+             "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"",
+             "root_path": "", "headers": [(b"host", b"testserver"),
+                                          (b"cookie", f"{SESSION_COOKIE}={cookie}".encode())],
+             "client": ("127.0.0.1", 50000), "server": ("testserver", 80)}  # fmt: skip
+    asyncio.run(app(scope, receive, send))
+    (status,) = [message["status"] for message in sent if message["type"] == "http.response.start"]
+    body = b"".join(message.get("body", b"") for message in sent
+                    if message["type"] == "http.response.body")  # fmt: skip
+    return status, body
+
+
+@sqlite_only
+def test_a_head_sends_no_bytes_and_an_expired_cookie_is_a_strangers(
+    client: Any,
+    served_clip: tuple[str, bytes],
+    experimenter_user: Any,
+    login: Any,
+    migrated_engine: Engine,
+) -> None:
+    """A HEAD is answered with no byte of the clip, by the route in front of the application (a
+    participant) and by the application's (staff); a request with no Accept header is answered
+    like any; a participant's browser asking for HTML is answered by the application's route,
+    their own clip too; a session cookie signed longer than `session_max_age_s` ago is no
+    one's, as the session middleware has it; and staff's ranges heed `If-Range` too."""
+    token, data = served_clip
+    url = f"/clips/{token}.mp4"
+    assert client.post("/api/participants", json={"consent": True}).status_code == 201
+    admit(migrated_engine, token)
+    client.app.state.clip_access.grants.clear()
+    cookie = client.cookies[SESSION_COOKIE]
+    assert asgi_get(client.app, "GET", url, cookie) == (200, data)
+    assert asgi_get(client.app, "HEAD", url, cookie) == (200, b"")
+    page = client.get(url, headers={"Accept": "text/html"})
+    assert page.status_code == 200 and page.content == data
+
+    settings = client.app.state.settings
+    secret = settings.resolved_secret_key()
+
+    class SignedLongAgo(itsdangerous.TimestampSigner):
+        def get_timestamp(self) -> int:
+            return int(time.time()) - settings.session_max_age_s - 60
+
+    payload = itsdangerous.TimestampSigner(secret).unsign(cookie.encode())
+    expired = SignedLongAgo(secret).sign(payload).decode()
+    client.app.state.clip_access.grants.clear()
+    assert asgi_get(client.app, "GET", url, expired)[0] == 404
+    assert asgi_get(client.app, "GET", url, cookie)[0] == 200
+
+    login(client, experimenter_user)
+    assert asgi_get(client.app, "HEAD", url, client.cookies[SESSION_COOKIE]) == (200, b"")
+    stale = client.get(url, headers={"Range": "bytes=0-9", "If-Range": '"other"'})
+    assert stale.status_code == 200 and stale.content == data
 
 
 def test_a_streaming_clip_holds_no_database_connection(
