@@ -20,7 +20,7 @@ from datetime import timedelta
 from typing import Any
 
 import pytest
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, event, insert, select
 from sqlalchemy.orm import Session
 from starlette.requests import Request
 
@@ -583,6 +583,42 @@ def test_a_recruit_of_another_study_starts_this_one_afresh(session: Session) -> 
     assert joined.assignment.study_id == later.id
 
 
+def test_a_caller_who_joins_twice_at_once_is_refused_the_second_as_a_conflict(
+    session: Session,
+) -> None:
+    """Two joins of one caller at the same instant both find no assignment; the unique (study,
+    participant) refuses the second's insert, answered 409 `conflict` with a word to try again,
+    and nothing of the refused join is kept."""
+    study = make_study(session)
+    caller = join(session, make_study(session, name="other")).participant
+    raced: list[int] = []
+
+    def first_join_lands(flushing: Session, *_: Any) -> None:  # the other request's insert
+        for new in list(flushing.new):
+            if isinstance(new, Assignment) and not raced:
+                raced.append(new.participant_id)
+                flushing.connection().execute(
+                    insert(Assignment).values(
+                        study_id=new.study_id,
+                        participant_id=new.participant_id,
+                        seed=0,
+                        order=[],
+                        token="first",
+                    )  # fmt: skip
+                )
+
+    event.listen(session, "before_flush", first_join_lands)
+    try:
+        with pytest.raises(StudyError) as refused:
+            join(session, study, caller)
+    finally:
+        event.remove(session, "before_flush", first_join_lands)
+    assert raced == [caller.id]
+    assert refusal(refused) == (409, "conflict")
+    assert refused.value.message == "joined twice at once; try again"
+    assert session.scalars(select(Assignment.id).where(Assignment.study_id == study.id)).all() == []
+
+
 def test_a_study_of_one_participant_takes_its_first(session: Session) -> None:
     study = make_study(session, target_participants=1)
     first = join(session, study)
@@ -1009,7 +1045,8 @@ def test_every_field_of_an_answer_reads_back_in_order_of_participant_and_positio
     session: Session,
 ) -> None:
     study = make_study(session)
-    first, second = join(session, study), join(session, study)
+    first = join(session, study, prolific_pid="P1", study_id="S1", session_id="X1")
+    second = join(session, study)
     clips = {clip.id: clip for clip in session.scalars(select(Clip))}
     for clip in clips.values():  # each clip cut from an episode of its own
         episode = Episode(game="apple", game_version="1", source=EpisodeSource.BOT,
@@ -1044,6 +1081,9 @@ def test_every_field_of_an_answer_reads_back_in_order_of_participant_and_positio
         first.assignment.created_at,
         second.assignment.created_at,
     ]
+    recruited = [(person.prolific_pid, person.prolific_study_id, person.prolific_session_id)
+                 for person in people]  # fmt: skip
+    assert recruited == [("P1", "S1", "X1"), (None, None, None)]  # participants.csv's last columns
     # Everyone said "human": every machine a false alarm, a liberal criterion (c < 0).
     assert all(person.false_alarm_rate == 1.0 and person.criterion < 0 for person in people)
     # A participant none of whose answers are given has a row of no answers; rates with no
