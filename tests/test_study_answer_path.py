@@ -18,7 +18,7 @@ from starlette.requests import Request
 
 from app.db import make_engine, make_session_factory, one_writer
 from app.models import Clip, Label, Participant, StudyStatus, utcnow
-from app.study.assignments import AnswerBody, answer_item, may_see_clip
+from app.study.assignments import AnswerBody, answer_item, participant_clips
 from app.study.studies import StudyError
 from app.web.errors import ApiError
 from app.web.routes.study import _mine, study_and_mine, study_or_404
@@ -100,7 +100,8 @@ def test_a_caller_gets_their_own_assignment_when_its_id_is_not_their_participant
         assert outcome(study_and_mine, session, cookie, "rules") == mine
         clips = {clip for entry in one.assignment.order for clip in entry["clips"]}
         for clip in session.scalars(select(Clip).where(Clip.study_id == study.id)):
-            assert may_see_clip(session, one.participant.id, clip) == (clip.id in clips)
+            seen = clip.token in participant_clips(session, one.participant.id)
+            assert seen == (clip.id in clips)
 
 
 def writes_at_once(engine: Engine) -> list[str]:

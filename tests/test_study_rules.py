@@ -48,8 +48,8 @@ from app.study.assignments import (
     answer_item,
     assignment_view,
     join_study,
-    may_see_clip,
     normalise_resume_code,
+    participant_clips,
     practice_assignment,
     resume_code,
     shown_answer,
@@ -61,7 +61,7 @@ from app.study.labels import label_rows, participant_rows, study_results
 from app.study.opening import clips_by_source
 from app.study.order import build_order, participant_seed
 from app.web.routes import study as study_routes
-from app.web.routes.study import assigned_clip
+from app.web.routes.study import caller_clips
 from app.web.security import hash_token
 
 MACHINES = ("policy", "bot")
@@ -842,13 +842,12 @@ def test_a_participant_may_fetch_the_clips_of_their_own_assignment_only(session:
     mine = {clip for entry in me.assignment.order for clip in entry["clips"]}
     every_clip = session.scalars(select(Clip).where(Clip.study_id == study.id)).all()
     for clip in every_clip:
-        assert may_see_clip(session, me.participant.id, clip) == (clip.id in mine)
-        assert not may_see_clip(session, None, clip)
+        assert (clip.token in participant_clips(session, me.participant.id)) == (clip.id in mine)
     assert any(clip.id not in mine for clip in every_clip)
     assert len(mine) >= 3  # both clips of a paired item
     other = make_study(session, name="other")
     for clip in session.scalars(select(Clip).where(Clip.study_id == other.id)):
-        assert not may_see_clip(session, me.participant.id, clip)
+        assert clip.token not in participant_clips(session, me.participant.id)
     assert them.participant.id != me.participant.id
 
 
@@ -878,8 +877,8 @@ def test_the_clip_route_knows_the_participant_by_bearer_token_or_cookie(session:
         request_of(participant_id=them.participant.id),
         request_of(f"Bearer {them.token}", participant_id=me.participant.id),  # the token wins
     ]
-    assert [assigned_clip(request, session, mine) for request in admitted] == [True] * 4
-    assert [assigned_clip(request, session, mine) for request in refused] == [False] * 6
+    assert [mine.token in caller_clips(request, session) for request in admitted] == [True] * 4
+    assert [mine.token in caller_clips(request, session) for request in refused] == [False] * 6
 
 
 def test_the_caller_is_the_participant_of_the_bearer_token_else_of_the_cookie(

@@ -18,8 +18,7 @@
   clip again and the item may be answered then.
 - `participant_clips(session, participant_id)`: the clips a participant may fetch, by token:
   those their assignments hold in studies that are open (what the clip route keeps in memory a
-  few seconds, `app.web.routes.clips`); `may_see_clip(session, participant_id, clip)` asks it of
-  one clip.
+  few seconds, `app.web.routes.clips`).
 """
 
 from __future__ import annotations
@@ -519,13 +518,6 @@ def participant_clips(session: Session, participant_id: int) -> dict[str, ClipFi
         select(Clip.token, Clip.path, Clip.sha256).where(Clip.id.in_(clip_ids))
     ).all()
     return {row.token: ClipFile(row.path, row.sha256) for row in rows}
-
-
-def may_see_clip(session: Session, participant_id: int | None, clip: Clip) -> bool:
-    """Whether `clip` is among `participant_clips` of `participant_id` (never for nobody)."""
-    if participant_id is None:
-        return False
-    return clip.token in participant_clips(session, participant_id)
 
 
 def practice_assignment(session: Session, participant_id: int, token: str, game: str) -> int:

@@ -39,7 +39,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db import one_writer
-from app.models import Assignment, Clip, Participant, Study, StudyStatus
+from app.models import Assignment, Participant, Study, StudyStatus
 from app.settings import Settings
 from app.study.assignments import (
     AnswerBody,
@@ -126,11 +126,6 @@ def caller_clips(request: Request, session: Session) -> dict[str, ClipFile]:
     a stranger or an ended token. What it reads depends on the caller alone."""
     participant_id = caller_id(request, session)
     return {} if participant_id is None else participant_clips(session, participant_id)
-
-
-def assigned_clip(request: Request, session: Session, clip: Clip) -> bool:
-    """Whether the caller may fetch `clip` (among `caller_clips`)."""
-    return clip.token in caller_clips(request, session)
 
 
 def study_or_404(session: Session, slug: str) -> Study:
