@@ -8,7 +8,7 @@ Databases (every database test runs on SQLite and on PostgreSQL):
   cannot be reached the test FAILS saying so; `HUMANLIKE_TEST_POSTGRES=skip` removes the
   `postgresql` parameter explicitly (and only then).
 - `migrated_engine`: an engine on `db_url` after `alembic upgrade head` (a copy of a database
-  migrated once per run; `tests/test_migrations.py` migrates fresh databases itself).
+  migrated once per run; `tests/app/test_migrations.py` migrates fresh databases itself).
 - `settings`: `Settings` with a temporary `data_dir` and the migrated `db_url`.
 - `client`: a `fastapi.testclient.TestClient` on `create_app(settings)` (lifespan running).
 
@@ -202,7 +202,7 @@ def migrated_engine(
 ) -> Iterator[Engine]:
     """`db_url` at `alembic upgrade head`: a copy of a database migrated once per test run
     (same schema and alembic_version as running the migrations here, in a fraction of the time;
-    tests/test_migrations.py runs the migrations themselves on fresh databases)."""
+    tests/app/test_migrations.py runs the migrations themselves on fresh databases)."""
     backend = make_url(db_url).get_backend_name()
     template = _migrated_template(backend, _migrated_templates, tmp_path_factory.getbasetemp())
     if backend == "sqlite":

@@ -35,10 +35,7 @@ from sqlalchemy import select, update
 
 from app.db import make_session_factory
 from app.models import Episode, EpisodeSource, Label, Role
-from tests.axe_support import assert_accessible
-from tests.conftest import LiveServer, add_account
-from tests.console_support import record_bot_episodes
-from tests.test_study_browser import (
+from tests.app.study.test_study_browser import (
     CODE,
     PHONE,
     SLUG,
@@ -46,6 +43,9 @@ from tests.test_study_browser import (
     answer_every_item,
     consent,
 )
+from tests.axe_support import assert_accessible
+from tests.conftest import LiveServer, add_account
+from tests.console_support import record_bot_episodes
 from tests.worker_support import running_worker
 
 # The walk takes 90 s on SQLite on two cores shared with other work at a load average of 5 to 9,

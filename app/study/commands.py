@@ -48,7 +48,7 @@ from app.tasks import KINDS
 EXIT_PENDING = 3
 STUDY_EXPORTS = ("labels", "summary", "participants", "behaviour", "themes", "ranking", "plan")
 """`app.study.exports.EXPORTS`, written out so that building the command line does not import
-the statistics (tests/test_study_api.py holds the two equal)."""
+the statistics (tests/app/study/test_study_api.py holds the two equal)."""
 
 
 def add_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -20,9 +20,9 @@ add `PUBLIC` to the route's or its router's `dependencies`,
     router = APIRouter(dependencies=[PUBLIC])            # every route of the router
     @router.get("/thing", dependencies=[PUBLIC])          # one route
 
-`is_public(route)` reads the marker; `tests/test_routes_auth_walk.py` walks every route of the app
-(`iter_routes(app)`) and checks that each route without it refuses anonymous requests and wrong
-roles. A public route that still wants to know the user asks for `OptionalUser`. `/static` (a
+`is_public(route)` reads the marker; `tests/app/web/test_routes_auth_walk.py` walks every route of
+the app (`iter_routes(app)`) and checks that each route without it refuses anonymous requests and
+wrong roles. A public route that still wants to know the user asks for `OptionalUser`. `/static` (a
 mount, not a route) is public.
 
 The session cookie (Starlette's `SessionMiddleware`: itsdangerous-signed, HttpOnly,

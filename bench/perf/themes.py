@@ -9,7 +9,7 @@ describes (they should form a cluster of their own). `agents.themes.theme_commen
 at each threshold; printed per threshold: the adjusted Rand index against the planted themes,
 the share of behaviour comments under their behaviour's theme, the share of no-behaviour
 comments in the `none` group, and how many went to clusters. The tests' planted comments
-(tests/test_themes.py) are another set, worded apart from these. `--game racer` groups a
+(tests/app/study/test_themes.py) are another set, worded apart from these. `--game racer` groups a
 smaller set of racer comments (five behaviours and verdicts, written once, not tuned on).
 """
 

@@ -33,7 +33,7 @@ from app.tasks import KINDS
 from app.web.job_forms import form_for
 from tests.conftest import Account
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
+PROJECT_ROOT = Path(__file__).resolve().parents[3]
 TRAINING_KINDS = ("train_dqn", "train_ddpg", "train_student", "train_gail", "sweep_alpha",
                   "reproduce")  # fmt: skip
 REQUIRED = {"sweep_alpha": {"teacher": 1}}

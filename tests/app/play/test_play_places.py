@@ -21,8 +21,8 @@ from app.play.hub import PlayHub
 from app.play.places import SharedPlaces, new_place
 from app.play.session import PlaySession
 from games import GAMES
-from tests.test_play_hub import endings, until
-from tests.test_play_streaming import MemorySink
+from tests.app.play.test_play_hub import endings, until
+from tests.app.play.test_play_streaming import MemorySink
 
 APPLE = GAMES["apple"]
 ADDRESS = "198.51.100.4"

@@ -24,7 +24,7 @@ from app.play.instances import InstanceHeartbeat, live_instances, this_host
 from app.play.rebuild import EpisodeStore
 from app.play.recorder import Recorder, interrupt_orphaned_episodes
 from games import GAMES
-from tests.test_play_hub import FakeSocket, input_message, until
+from tests.app.play.test_play_hub import FakeSocket, input_message, until
 
 APPLE = GAMES["apple"]
 RESUME_TIMEOUT_S = 60.0

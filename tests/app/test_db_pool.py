@@ -1,6 +1,6 @@
 """The PostgreSQL pool without a ping on every checkout (`app.db`): a connection in steady use
 is handed out as it is, one that sat idle is pinged first, and one the server dropped meanwhile
-(here: every connection cut by the TCP proxy of tests/test_health.py) is replaced before the
+(here: every connection cut by the TCP proxy of tests/app/test_health.py) is replaced before the
 request that checks it out, which succeeds."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from sqlalchemy.exc import OperationalError
 
 from app import db
 from app.db import make_engine
-from tests.test_health import TcpProxy, proxied_postgres  # noqa: F401 (the fixture)
+from tests.app.test_health import TcpProxy, proxied_postgres  # noqa: F401 (the fixture)
 
 
 def counting_pings(engine: Engine, monkeypatch: pytest.MonkeyPatch) -> list[int]:

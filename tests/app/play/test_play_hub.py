@@ -29,7 +29,7 @@ from app.play.frames import FrameStream
 from app.play.hub import Player, PlayHub
 from app.play.session import PlaySession
 from games import GAMES, GameSpec
-from tests.test_play_streaming import MemorySink
+from tests.app.play.test_play_streaming import MemorySink
 
 APPLE = GAMES["apple"]
 GOPHER = GAMES["gopher"]

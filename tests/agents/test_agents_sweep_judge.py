@@ -9,7 +9,7 @@ from agents.evaluate import ScoreSummary
 from agents.judge import SYNTHETIC
 from agents.pipelines.sweep import SweepRow
 from agents.pipelines.sweep_judge import AlphaJudgement, judge_sweep, recommend_alpha
-from tests.test_agents_judge import bot, random_player
+from tests.agents.test_agents_judge import bot, random_player
 
 
 def judged(alpha: float, average: float, rate: float, pairwise: float = 0.5) -> AlphaJudgement:

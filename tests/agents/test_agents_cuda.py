@@ -17,8 +17,8 @@ import torch
 from agents import ddpg, distill, dqn, gail
 from agents.trpo import TRPOConfig
 from tests.action_envs import ACTION_MATCHING_ID
-from tests.test_agents_distill import _demonstrations, _toy_demos
-from tests.test_agents_gail import _gaussian_demos
+from tests.agents.test_agents_distill import _demonstrations, _toy_demos
+from tests.agents.test_agents_gail import _gaussian_demos
 
 NO_CUDA = "no CUDA device on this machine; the CUDA paths run where one is"
 

@@ -203,7 +203,7 @@ def test_a_500_carries_the_security_headers_too(settings: Settings) -> None:
 
 
 def test_no_template_has_an_inline_script_or_style() -> None:
-    templates = Path(__file__).resolve().parent.parent / "app" / "web" / "templates"
+    templates = Path(__file__).resolve().parents[3] / "app" / "web" / "templates"
     for template in templates.rglob("*.html"):
         text = template.read_text()
         for start in range(len(text)):

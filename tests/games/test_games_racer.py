@@ -1,6 +1,6 @@
-"""The racer's own promises beyond tests/test_games_common.py: the sensors read the circuit and the
-obstacles correctly, crashes and leaving the track are reported and survivable, the reward is
-the distance raced, the paper's 5 s window score, the ramped key map, the batched env's
+"""The racer's own promises beyond tests/games/test_games_common.py: the sensors read the circuit
+and the obstacles correctly, crashes and leaving the track are reported and survivable, the
+reward is the distance raced, the paper's 5 s window score, the ramped key map, the batched env's
 equivalence to single envs, and drivers that keep their lane, slow for turns and pass obstacles."""
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """Clips: recorded episodes replay exactly from seed and actions (Apple, racer, Gopher with its
 sticky actions), the `render_clips` job writes H.264 MP4s of one format per study under random
 tokens, and `GET /clips/{token}.mp4` serves them (byte ranges) only to staff and to participants
-whose assignment in an open study holds them (the rules of who: tests/test_clip_access.py)."""
+whose assignment in an open study holds them (the rules of who:
+tests/app/study/test_clip_access.py)."""
 
 from __future__ import annotations
 
@@ -262,7 +263,7 @@ def served_clip(
 
 def admit(engine: Engine, token: str) -> None:
     """Give the newest participant an assignment in an open study holding clip `token` (the
-    unknown-or-forbidden rules: tests/test_clip_access.py)."""
+    unknown-or-forbidden rules: tests/app/study/test_clip_access.py)."""
     with make_session_factory(engine)() as session:
         study = Study(name="served", game="apple", clip_seconds=1.0, seed=0,
                       status=StudyStatus.OPEN)  # fmt: skip

@@ -23,8 +23,8 @@ from app.study.studies import StudyError
 from app.web.errors import ApiError
 from app.web.routes.study import _mine, study_and_mine, study_or_404
 from app.web.security import hash_token
+from tests.app.study.test_study_rules import join, make_study, request_of
 from tests.conftest import create_postgres_database, drop_postgres_database
-from tests.test_study_rules import join, make_study, request_of
 
 
 @pytest.fixture

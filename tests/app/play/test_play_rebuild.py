@@ -5,7 +5,8 @@ participant's, is held by this process and forgotten when it ends, the `reconnec
 the process and status it came from, and the refusals (`unknown_episode`, `not_replayable`)
 carry the codes and messages of docs/protocol.md. Histories here are recorded by playing the
 game's bot on a fresh env (an in-memory store hands them out); the last test goes through the
-database, on SQLite and PostgreSQL. The multi-process scenarios: tests/test_scaling_rebuild.py.
+database, on SQLite and PostgreSQL. The multi-process scenarios:
+tests/app/play/test_scaling_rebuild.py.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ from app.play.frames import FrameStream
 from app.play.hub import Player, PlayHub
 from app.play.session import PlaySession
 from games import GAMES, GameSpec
-from tests.test_play_hub import input_message, until
-from tests.test_play_streaming import MemorySink
-from tests.test_scaling_rebuild import (
+from tests.app.play.test_play_hub import input_message, until
+from tests.app.play.test_play_streaming import MemorySink
+from tests.app.play.test_scaling_rebuild import (
     APPLE,
     FrameSocket,
     add_participant,

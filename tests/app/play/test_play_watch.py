@@ -28,7 +28,7 @@ from app.play.conversation import WatchRequest
 from app.play.episode import SessionState
 from app.play.hub import Player, PlayHub
 from games import GAMES
-from tests.test_play_hub import (
+from tests.app.play.test_play_hub import (
     APPLE,
     PLAYER,
     START,
@@ -37,7 +37,7 @@ from tests.test_play_hub import (
     error,
     until,
 )
-from tests.test_play_streaming import MemorySink
+from tests.app.play.test_play_streaming import MemorySink
 
 WATCH = {"type": "watch", "policy": 3, "seed": 5}
 BAD_STATE = error("bad_state", "this socket watches: send 'watch' or 'replay' to start an episode")

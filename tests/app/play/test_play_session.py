@@ -1,7 +1,7 @@
 """What a play session records of each step and of its end, checked against the game itself:
 the session's own time limit, each step's kept infos and the score made from them, the final
 observation, and the episode each pause and resume is recorded under. Sessions run on
-`FastClock` with an in-memory sink, as in tests/test_play_streaming.py.
+`FastClock` with an in-memory sink, as in tests/app/play/test_play_streaming.py.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from app.models import EpisodeStatus
 from app.play.actors import Actor, BotActor, Decision, HumanActor, ReplayActor
 from app.play.session import FastClock, PlaySession
 from games import GAMES, GameSpec
-from tests.test_play_streaming import MemorySink, run
+from tests.app.play.test_play_streaming import MemorySink, run
 
 APPLE = GAMES["apple"]
 RACER = GAMES["racer"]

@@ -1,7 +1,7 @@
 """The ranking, the leaderboard and the planner in a real browser (Debian's Chromium through
 Playwright, a uvicorn process on SQLite and on PostgreSQL).
 
-Two closed studies of Apple answered by made-up panels (tests/test_study_ranking.py's): a
+Two closed studies of Apple answered by made-up panels (tests/app/study/test_study_ranking.py's): a
 paired one whose sources have a planted Bradley–Terry ordering, and a single one judging two of
 the same agents. The paired study's results page ranks its sources in the planted order, as its
 ranking.csv does; the list of studies links the leaderboard, whose rows and CSV agree; plan.csv
@@ -22,17 +22,17 @@ import httpx
 import pytest
 
 from app.study.planning import PlanQuery, plan_study
+from tests.app.study.test_study_judge_browser import server_settings
+from tests.app.study.test_study_judge_browser import staff as staff  # the fixture, shared
+from tests.app.study.test_study_ranking import PLANTED, closed_paired_study, closed_single_study
 from tests.axe_support import assert_accessible
 from tests.conftest import Account, LiveServer
-from tests.test_study_judge_browser import server_settings
-from tests.test_study_judge_browser import staff as staff  # the fixture, shared
-from tests.test_study_ranking import PLANTED, closed_paired_study, closed_single_study
 
 TIMEOUT_MS = 30_000
 
 
 def closed_studies(live_server: LiveServer, client: httpx.Client) -> None:
-    """tests/test_study_ranking.py's two closed studies, on the live server's database."""
+    """tests/app/study/test_study_ranking.py's two closed studies, on the live server's database."""
     engine = live_server.engine()
     try:
         closed_paired_study(client, engine, server_settings(live_server))
@@ -77,7 +77,7 @@ def cells(page: Any, selector: str) -> list[list[str]]:
 def test_the_ranking_leaderboard_and_planner_in_chromium(
     live_server: LiveServer, staff: tuple[httpx.Client, Account], page: Any
 ) -> None:
-    """(`staff` and `server_settings` are tests/test_study_judge_browser.py's.)"""
+    """(`staff` and `server_settings` are tests/app/study/test_study_judge_browser.py's.)"""
     client, account = staff
     closed_studies(live_server, client)
     base = live_server.base_url

@@ -18,8 +18,8 @@ from app.db import make_session_factory
 from app.models import AuditLog
 from app.settings import load_settings
 from app.web.main import create_app
+from tests.app.study.test_study_participant import SLUG, join, open_study
 from tests.conftest import TEST_SECRET_KEY, Account, log_in
-from tests.test_study_participant import SLUG, join, open_study
 
 
 @pytest.fixture
