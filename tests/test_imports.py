@@ -4,7 +4,10 @@ import graph between them has no circle.
 Importing a module alone is what a command, a worker or a test does first; an import loop or a
 module that works only once some other module was imported before it fails here, naming the
 module. The modules are found by walking the package folders (nothing is imported to find
-them), and imported in parallel subprocesses once per run.
+them), and imported once per run, each in a process of its own forked from a server that has
+imported the third-party libraries alone (`PRELOADED`): those are most of an import's time
+(torch alone about a second of CPU), and no project module is in the server, so each module's own
+import, and every project module it pulls in, still runs fresh.
 
 The graph is read from the source (`ast`): every import of a project module, at a module's top,
 under `TYPE_CHECKING` or inside a function, is an arrow, and no arrows may form a circle. Imports
@@ -15,10 +18,12 @@ that never need it (the web process above all, checked by importing it).
 from __future__ import annotations
 
 import ast
+import importlib
+import multiprocessing
 import os
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,22 +56,40 @@ def module_names() -> list[str]:
 MODULES = module_names()
 
 
-def _import_alone(module: str) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_AUDIODRIVER": "dummy"}
-    return subprocess.run(
-        [sys.executable, "-c", f"import {module}"],
-        cwd=PROJECT_ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=IMPORT_TIMEOUT_S,
-    )
+PRELOADED = (
+    "numpy",
+    "torch",
+    "gymnasium",
+    "pygame",
+    "cv2",
+    "av",
+    "scipy.stats",
+    "sqlalchemy.orm",
+    "fastapi",
+    "pydantic",
+    "jinja2",
+)
+"""The third-party libraries the fork server imports before any module's process is forked."""
+
+
+def _import_alone(module: str) -> str | None:
+    """Import `module` in this process (one forked for it alone); its traceback if that fails."""
+    try:
+        importlib.import_module(module)
+    except BaseException:
+        return traceback.format_exc()
+    return None
 
 
 @pytest.fixture(scope="module")
-def imports() -> dict[str, subprocess.CompletedProcess[str]]:
-    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1)) as pool:
-        return dict(zip(MODULES, pool.map(_import_alone, MODULES), strict=True))
+def imports() -> dict[str, str | None]:
+    """Each module's import error (None when it imported), every module in a fresh process."""
+    os.environ.update(SDL_VIDEODRIVER="dummy", SDL_AUDIODRIVER="dummy")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(PRELOADED))
+    with context.Pool(max(2, os.cpu_count() or 1), maxtasksperchild=1) as pool:
+        pending = {module: pool.apply_async(_import_alone, (module,)) for module in MODULES}
+        return {module: result.get(IMPORT_TIMEOUT_S) for module, result in pending.items()}
 
 
 def test_every_package_has_modules() -> None:
@@ -76,11 +99,9 @@ def test_every_package_has_modules() -> None:
 
 
 @pytest.mark.parametrize("module", MODULES)
-def test_module_imports_on_its_own(
-    module: str, imports: dict[str, subprocess.CompletedProcess[str]]
-) -> None:
-    result = imports[module]
-    assert result.returncode == 0, f"`import {module}` failed:\n{result.stderr[-3000:]}"
+def test_module_imports_on_its_own(module: str, imports: dict[str, str | None]) -> None:
+    error = imports[module]
+    assert error is None, f"`import {module}` failed:\n{error[-3000:]}"
 
 
 # ---------------------------------------------------------------------------------------------
